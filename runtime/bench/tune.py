@@ -1,0 +1,76 @@
+"""`ugv bench tune`: a documented grid search giving every method its own best on a scenario.
+
+Each method is scored by the mean of its per-stage mean errors (disturbed and smooth weigh the
+same), averaged over tuning seeds that are disjoint from the bench's evaluation seeds, so the
+tables are never measured on the seeds the parameters were picked on.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from runtime.bench.metrics import stage_masks
+from runtime.estimator import TUNING_GRID, make_estimator
+from runtime.scenario.model import Scenario
+from runtime.sim.lidar import mount_of
+from runtime.sim.lockstep import run_estimation
+from runtime.tracker_config import TrackerConfig
+
+TUNING_SEED_OFFSET = 1000  # tuning seeds: scenario.seed + 1000 + i, never used by `bench paper`
+
+
+def tuning_seeds(scenario: Scenario, n: int) -> list[int]:
+    return [scenario.seed + TUNING_SEED_OFFSET + i for i in range(n)]
+
+
+def grid(space: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    keys = list(space)
+    return [dict(zip(keys, values, strict=True)) for values in itertools.product(*space.values())]
+
+
+def tune_estimators(
+    scenario: Scenario,
+    tracker: TrackerConfig,
+    seeds: Sequence[int],
+    names: Sequence[str] | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """{name: {"best": params, "score": x, "stages": {...}, "table": [(params, score), ...]}}"""
+    mount, noise = mount_of(scenario.lidar), tracker.sensor.noise()
+    names = list(names or TUNING_GRID)
+    candidates: dict[tuple[str, int], Any] = {}
+    params_of: dict[tuple[str, int], dict[str, Any]] = {}
+    for name in names:
+        for i, params in enumerate(grid(TUNING_GRID[name])):
+            merged = {**tracker.estimator.get(name, {}), **params}
+            candidates[(name, i)] = make_estimator(name, merged, mount, noise)
+            params_of[(name, i)] = params
+    scores: dict[tuple[str, int], list[list[float]]] = {key: [] for key in candidates}
+    for seed in seeds:
+        run = run_estimation(scenario, seed, {f"{n}#{i}": est for (n, i), est in candidates.items()})
+        masks = stage_masks(run.stage)
+        for n, i in candidates:
+            err = np.hypot(*(run.estimates[f"{n}#{i}"] - run.truth).T)
+            scores[(n, i)].append([float(np.nanmean(err[masks[s]])) for s in ("disturbed", "smooth")])
+        if progress:
+            progress()
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        rows = []
+        for (n, i), per_seed in scores.items():
+            if n == name:
+                stages = np.mean(per_seed, axis=0)
+                rows.append((params_of[(n, i)], float(stages.mean()), stages.tolist()))
+        rows.sort(key=lambda r: r[1])
+        best = rows[0]
+        out[name] = {
+            "best": best[0],
+            "score": best[1],
+            "stages": {"disturbed": best[2][0], "smooth": best[2][1]},
+            "table": [(p, s) for p, s, _ in rows],
+        }
+    return out

@@ -1,0 +1,121 @@
+"""`ugv`: the command line. Argument parsing lives here only; every command calls a plain function."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from runtime.errors import ConfigError
+
+console = Console(stderr=True)
+
+
+@contextmanager
+def progress_bars() -> Iterator[Callable[[str, int], Callable[[], None]]]:
+    """Yields make(label, total) -> tick(); bars draw on stderr (plain lines when not a terminal)."""
+    with Progress(
+        TextColumn("{task.description:<12}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as bars:
+
+        def make(label: str, total: int) -> Callable[[], None]:
+            task = bars.add_task(label, total=total)
+            return lambda: bars.advance(task)
+
+        yield make
+
+
+def cmd_bench_paper(args: argparse.Namespace) -> int:
+    from runtime.bench import paper
+
+    t0 = time.perf_counter()
+    with progress_bars() as make:
+        results = paper.run(args.scenario, args.tracker, args.seeds, Path(args.out), make)
+    table = Table(title=f"estimation, scenario {results['scenario']}, seeds {results['seeds']}")
+    for col in ("estimator", "disturbed mean (m)", "smooth mean (m)", "overall RMSE (m)"):
+        table.add_column(col)
+    for name, st in results["estimation"].items():
+        table.add_row(
+            name,
+            f"{st['disturbed']['mean_error_m']:.4f}",
+            f"{st['smooth']['mean_error_m']:.4f}",
+            f"{st['overall']['rmse_m']:.4f}",
+        )
+    Console().print(table)
+    print(f"wrote {args.out}/results.json, results.md and figures")
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_bench_tune(args: argparse.Namespace) -> int:
+    from runtime.bench import tune
+    from runtime.scenario.model import load_scenario
+    from runtime.tracker_config import load_tracker
+
+    t0 = time.perf_counter()
+    scenario = load_scenario(args.scenario)
+    tracker = load_tracker(args.tracker)
+    seeds = tune.tuning_seeds(scenario, args.seeds)
+    with progress_bars() as make:
+        result = tune.tune_estimators(scenario, tracker, seeds, args.only or None, make("tuning", len(seeds)))
+    for name, r in result.items():
+        table = Table(title=f"{name}: best {r['best']} (score {r['score']:.4f} m)")
+        table.add_column("params")
+        table.add_column("score (m)")
+        for params, score in r["table"][: args.top]:
+            table.add_row(json.dumps(params), f"{score:.5f}")
+        Console().print(table)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"seeds": seeds, "estimator": result}, indent=2) + "\n")
+    print(f"tuning seeds {seeds}; wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
+    sub = parser.add_subparsers(dest="command", required=True)
+    bench = sub.add_parser("bench", help="lockstep benchmarks").add_subparsers(dest="bench", required=True)
+
+    p = bench.add_parser("paper", help="the paper's tables on a scenario, over seeds")
+    p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
+    p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
+    p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_bench_paper)
+
+    p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
+    p.add_argument("--scenario")
+    p.add_argument("--tracker")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--only", nargs="*", help="estimator names (default: all with a grid)")
+    p.add_argument("--top", type=int, default=5, help="rows shown per method")
+    p.add_argument("--json", help="write the full tables here")
+    p.set_defaults(func=cmd_bench_tune)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ConfigError as exc:
+        print(f"ugv: configuration error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

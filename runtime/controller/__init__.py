@@ -1,0 +1,73 @@
+"""Controllers by name, imported lazily (python-can style).
+
+    from runtime.controller import make_controller
+    mpc = make_controller("mpc", {"horizon": 25, "q_lateral": 20.0}, load_vehicle())
+    out = mpc.step(vehicle_state, forecast)     # call every params.dt seconds
+
+Every controller is a pure core behind `runtime.controller.base.Controller`; its parameters are a
+frozen pydantic model (`params_model(name)`), validated here so that a typo or a bad value is a
+ConfigError naming the controller, the field and the reason.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from pydantic import BaseModel
+
+from runtime.config import validate
+from runtime.controller.base import Command, ControlOutput, Controller, VehicleState
+from runtime.registry import resolve
+from runtime.vehicle.params import VehicleParams
+
+__all__ = [
+    "CONTROLLERS",
+    "TUNING_GRID",
+    "Command",
+    "ControlOutput",
+    "Controller",
+    "VehicleState",
+    "make_controller",
+    "params_model",
+]
+
+CONTROLLERS: dict[str, str] = {
+    "mpc": "runtime.controller.mpc.ltv_mpc:LtvMpcController",
+    "pp": "runtime.controller.pure_pursuit:PurePursuit",
+}
+
+# The grid each controller is searched over for its own best on a scenario (docs/control.md,
+# "Tuning"). Only lateral parameters: both share the longitudinal cascade, left at its defaults,
+# so the comparison isolates the steering law. Values not listed keep their defaults.
+TUNING_GRID: dict[str, dict[str, list[Any]]] = {
+    "pp": {
+        "lookahead_distance": [0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0],
+        "lookahead_time": [0.0, 0.4, 0.8],
+    },
+    "mpc": {
+        "q_lateral": [10.0, 20.0, 40.0],
+        "r_increment": [10.0, 30.0, 100.0],
+    },
+}
+
+
+def params_model(name: str) -> type[BaseModel]:
+    return resolve("controller", CONTROLLERS, name).Params
+
+
+def make_controller(
+    name: str,
+    params: Mapping[str, Any] | BaseModel | None,
+    vehicle_params: VehicleParams,
+    source: str = "controller",
+) -> Controller:
+    """Build controller `name` from a params mapping (validated) or a ready params model."""
+    cls = resolve("controller", CONTROLLERS, name)
+    if isinstance(params, cls.Params):
+        model = params
+    elif isinstance(params, BaseModel):
+        model = validate(cls.Params, params.model_dump(), f"{source}.{name}")
+    else:
+        model = validate(cls.Params, dict(params or {}), f"{source}.{name}")
+    return cls(model, vehicle_params)

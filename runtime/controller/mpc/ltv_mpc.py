@@ -1,0 +1,363 @@
+"""Lateral LTV-MPC (paper Eq. 20) with the longitudinal position-speed cascade.
+
+Every control step (docs/control.md, "LTV-MPC"):
+
+1. reference: the forecast as a path (arc length, heading, curvature); the vehicle's foot point on
+   it gives the lateral error e_y and the heading error e_theta;
+2. speed: the cascade gives the speed command; the horizon's speed plan v_k approaches it with the
+   ECU's time constant, and the reference point advances s_k = s_0 + sum v_j dt along the path;
+3. linearize: the error model is discretized at (v_k, kappa(s_k)) for k = 0..N_p-1 in one
+   vectorized call (linear time-varying along the predicted reference);
+4. condense: with u_k = u_prev + sum_{j<=min(k, N_c-1)} du_j (incremental form, inputs held after
+   the control horizon), the stacked states are X = X_free + M dU; the lifted recursion
+   X_k = A_{k-1} X_{k-1} + R_k is solved by log2(N_p) doubling steps of batched matmuls (no loop
+   over the horizon);
+5. QP over z = [dU (N_c), eps]:
+       min  sum_k q_y e_y,k^2 + q_th e_theta,k^2 (x q_T at k = N_p) + r_du |dU|^2 + r_u |U - U_ff|^2
+            + rho eps^2 + rho_1 eps
+       s.t. u_min <= u_prev + T_c dU <= u_max              (steering bounds, hard)
+            -du_max <= du_j <= du_max                       (increment bounds = rate limit x dt, hard)
+            -c - eps <= e_y,k <= c + eps,  eps >= 0         (soft lateral corridor)
+   which is always feasible (dU = 0 with a large enough eps);
+6. apply the first increment: u = u_prev + du_0 (Eq. 20's u_ang(t) = u_ang(t-1) + du(t)).
+
+Fallback (never an exception): if the reference is unusable the vehicle brakes to a stop and holds
+its steering (status "stop"). If the QP is invalid, fails, or the optional deadline is already
+missed before solving, the previous plan's input for this step is used while that plan is at most
+N_c steps old, else the previous command is held (status "fallback"); both are counted in the
+diagnostics (`qp_failures`, `fallback`, `fallback_steps`) and still obey the bounds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from runtime.config import Frozen
+from runtime.controller.base import Command, ControlOutput, VehicleState
+from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
+from runtime.controller.mpc.vehicle_model import ErrorModel, make_error_model
+from runtime.controller.reference import ReferencePath, build_path, forecast_is_usable, project, target_at
+from runtime.predictor.base import Forecast
+from runtime.vehicle.params import VehicleParams
+
+# Shorter forecast paths carry no direction (a hovering target): drive straight at it instead.
+MIN_PATH_M = 0.05
+# Closer than this to a hovering target the vehicle just holds its steering.
+ARRIVED_M = 0.15
+
+FALLBACK_NONE, FALLBACK_PLAN, FALLBACK_HOLD = 0.0, 1.0, 2.0
+
+
+class MpcParams(Frozen):
+    dt: float = Field(0.05, gt=0, le=0.5, description="control period = prediction step, s (call at 1/dt)")
+    horizon: int = Field(25, ge=2, le=200, description="N_p: prediction steps")
+    control_horizon: int = Field(8, ge=1, le=50, description="N_c: free steering increments (then held)")
+    model: Literal["kinematic", "dynamic"] = Field("kinematic", description="error model of the prediction")
+    q_lateral: float = Field(20.0, ge=0, description="q_y: weight of e_y^2, 1/m^2")
+    q_heading: float = Field(2.0, ge=0, description="q_theta: weight of e_theta^2, 1/rad^2")
+    q_terminal: float = Field(1.0, ge=0, description="multiplier of both weights at the last step")
+    weight_decay: float | None = Field(
+        None,
+        gt=0,
+        description="time constant of the weights along the horizon, s: the far forecast is less sure (None: flat)",
+    )
+    r_increment: float = Field(30.0, gt=0, description="r_du: weight of du^2, 1/rad^2")
+    r_steer: float = Field(0.0, ge=0, description="r_u: weight of (u - u_ff)^2, 1/rad^2")
+    corridor: float = Field(0.2, gt=0, description="soft bound on |e_y| over the horizon, m")
+    corridor_stride: int = Field(2, ge=1, description="the corridor is imposed every this many steps (and at the end)")
+    slack_quadratic: float = Field(2.0e3, ge=0, description="rho: weight of eps^2")
+    slack_linear: float = Field(2.0e2, ge=0, description="rho_1: weight of eps (exact penalty)")
+    max_steer: float | None = Field(None, gt=0, description="steering bound, rad (None: the vehicle's)")
+    max_steer_rate: float | None = Field(
+        None, gt=0, description="increment bound / dt, rad/s (None: the vehicle's steering rate limit)"
+    )
+    min_speed: float = Field(0.3, gt=0, description="speed floor of the linearisation, m/s")
+    use_course: bool = Field(
+        True,
+        description="heading error from the course (heading + sideslip at the reference point) when moving",
+    )
+    deadline_ms: float | None = Field(
+        None, gt=0, description="skip the solve if the build already took this long (None: never; lockstep)"
+    )
+    solver: PiqpSettings = Field(default_factory=PiqpSettings)
+    cascade: CascadeParams = Field(default_factory=CascadeParams)
+
+    @model_validator(mode="after")
+    def _horizons(self) -> MpcParams:
+        if self.control_horizon > self.horizon:
+            raise ValueError(f"control_horizon {self.control_horizon} exceeds horizon {self.horizon}")
+        return self
+
+
+class LtvMpcController:
+    """`step(state, forecast)` at 1/dt; see the module doc. One QP solver for the controller's life."""
+
+    Params = MpcParams
+
+    def __init__(
+        self,
+        params: MpcParams,
+        vehicle: VehicleParams,
+        *,
+        solver: QPSolver | None = None,
+        model: ErrorModel | None = None,
+    ) -> None:
+        self.params = params
+        self.vehicle = vehicle
+        self.model: ErrorModel = model or make_error_model(params.model, vehicle)
+        self.solver: QPSolver = solver or PiqpDenseSolver(params.solver)
+        self.cascade = SpeedCascade(params.cascade, vehicle, params.dt)
+        self.max_steer = min(params.max_steer or vehicle.steering.max_angle, vehicle.steering.max_angle)
+        rate = params.max_steer_rate or vehicle.steering.max_rate
+        self.max_increment = rate * params.dt
+        self.max_curvature = vehicle.max_curvature
+        self._precompute()
+        self.qp_failures = 0
+        self.late_solves = 0
+        self.reset()
+
+    # -- structure, built once -------------------------------------------------------------------
+
+    def _precompute(self) -> None:
+        p, n = self.params, self.model.nx
+        N, Nc = p.horizon, p.control_horizon
+        self.N, self.Nc, self.n = N, Nc, n
+        # U = u_prev 1 + T dU: input k accumulates increments 0..min(k, N_c - 1).
+        k = np.arange(N)[:, None]
+        j = np.arange(Nc)[None, :]
+        self.T = (j <= k).astype(float)
+        self.Tc = self.T[:Nc]
+        # Speed plan: first-order approach to the command with the ECU's time constant.
+        t_mid = (np.arange(N) + 0.5) * p.dt
+        self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
+        self.steps = np.arange(N) * p.dt
+        # Weights of the stacked outputs [e_y,1..N ; e_theta,1..N] (square roots: Z = sqrt(Q) Y).
+        profile = np.ones(N) if p.weight_decay is None else np.exp(-(np.arange(N) + 1) * p.dt / p.weight_decay)
+        qy = p.q_lateral * profile
+        qh = p.q_heading * profile
+        qy[-1] *= p.q_terminal
+        qh[-1] *= p.q_terminal
+        self.sqrt_q = np.sqrt(np.concatenate([qy, qh]))
+        self.H_const = p.r_increment * np.eye(Nc) + p.r_steer * (self.T.T @ self.T)
+        # Steps where the soft corridor is imposed (every corridor_stride-th and the last).
+        ks = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
+        if ks[-1] != N - 1:
+            ks = np.append(ks, N - 1)
+        self.corridor_steps = ks
+        nc = len(ks)
+        self.nc = nc
+        # QP buffers. Rows: N_c steering bounds, then nc lower and nc upper corridor rows.
+        nz, m = Nc + 1, Nc + 2 * nc
+        self.P = np.zeros((nz, nz))
+        self.P[Nc, Nc] = 2.0 * p.slack_quadratic
+        self.c = np.zeros(nz)
+        self.c[Nc] = p.slack_linear
+        self.G = np.zeros((m, nz), order="F")
+        self.G[:Nc, :Nc] = self.Tc
+        self.G[Nc : Nc + nc, Nc] = 1.0
+        self.G[Nc + nc :, Nc] = -1.0
+        self.h_l = np.full(m, -np.inf)
+        self.h_u = np.full(m, np.inf)
+        self.x_l = np.concatenate([np.full(Nc, -self.max_increment), [0.0]])
+        self.x_u = np.concatenate([np.full(Nc, self.max_increment), [np.inf]])
+        self.R = np.zeros((N, n, 1 + Nc))
+        # The lateral output is usually one state: a view then, not a contraction.
+        row = self.model.lateral_row
+        nz_idx = np.flatnonzero(row)
+        self._lateral_index = int(nz_idx[0]) if len(nz_idx) == 1 and row[nz_idx[0]] == 1.0 else None
+
+    def reset(self) -> None:
+        """Forget the steering memory, the plan and the integrators (the QP solver is kept)."""
+        self._u_prev: float | None = None
+        self._plan: np.ndarray | None = None
+        self._plan_age = 0
+        self._fallback_steps = 0
+        self.cascade.reset()
+
+    # -- the control step ------------------------------------------------------------------------
+
+    def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
+        t0 = time.perf_counter()
+        u_prev = self._u_prev if self._u_prev is not None else state.steer
+        u_prev = min(max(u_prev, -self.max_steer), self.max_steer)
+        reason = forecast_is_usable(reference)
+        if reason:
+            return self._stop(state, u_prev, t0)
+        casc = self.cascade.step(state, reference)
+        diag: dict[str, float] = {
+            "along_track_error": casc.along_error,
+            "speed_setpoint": casc.setpoint,
+            "speed_command": casc.speed,
+            "target_speed": casc.target_speed,
+        }
+        path = build_path(reference, self.max_curvature)
+        if path is None or path.length < MIN_PATH_M:
+            path = self._path_to_target(state, reference)
+            diag["reference_degenerate"] = 1.0
+            if path is None:  # at the hovering target: nothing to steer for
+                self._remember(u_prev, None)
+                diag.update(self._timing(t0, None))
+                return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
+
+        problem, info = self._build(state, path, casc.speed, u_prev)
+        diag.update(info)
+        late = self.params.deadline_ms is not None and (time.perf_counter() - t0) * 1e3 > self.params.deadline_ms
+        if late:
+            self.late_solves += 1
+            result = QPResult(status="late", reason="deadline passed before the solve")
+        elif problem is None:
+            result = QPResult(status="invalid_problem", reason="non-finite linearisation")
+        else:
+            result = self.solver.solve(problem)
+
+        if result.ok:
+            assert result.x is not None
+            du = result.x[: self.Nc]
+            u = min(max(u_prev + float(du[0]), -self.max_steer), self.max_steer)
+            self._remember(u, u_prev + self.T @ du)
+            self._fallback_steps = 0
+            status, fallback = "ok", FALLBACK_NONE
+            diag["slack"] = float(result.x[self.Nc])
+            diag["qp_objective"] = result.objective + info["cost_free"]
+        else:
+            self.qp_failures += 1
+            u, fallback = self._fallback_input(u_prev)
+            self._fallback_steps += 1
+            status = "fallback"
+        diag.update(
+            {
+                "steer_increment": u - u_prev,
+                "qp_ok": 1.0 if result.ok else 0.0,
+                "qp_iterations": float(result.iterations),
+                "qp_failures": float(self.qp_failures),
+                "qp_late": float(self.late_solves),
+                "fallback": fallback,
+                "fallback_steps": float(self._fallback_steps),
+            }
+        )
+        diag.update(self._timing(t0, result))
+        return ControlOutput(Command(casc.speed, u), status, diag)
+
+    # -- pieces ----------------------------------------------------------------------------------
+
+    def _build(
+        self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
+    ) -> tuple[QPProblem | None, dict[str, float]]:
+        p, N, Nc, n = self.params, self.N, self.Nc, self.n
+        proj = project(path, state.x, state.y)
+        heading = state.heading
+        if p.use_course and state.speed > p.min_speed:
+            # The lateral error grows with the direction of the velocity, not of the body: on a
+            # real (slipping) vehicle the two differ by the sideslip angle, which the kinematic
+            # model does not have. Using the course keeps its prediction unbiased in a curve.
+            heading += math.atan2(state.lateral_speed, state.speed)
+        e_th0 = math.remainder(heading - proj.heading, 2.0 * math.pi)
+        # Horizon: speed plan, the reference point's progress, the linearisation points.
+        v_plan = speed_cmd + (state.speed - speed_cmd) * self.decay
+        v_lin = np.maximum(v_plan, p.min_speed)
+        s_mid = proj.s + np.cumsum(v_lin * p.dt) - 0.5 * v_lin * p.dt
+        kappa = path.curvature_at(s_mid)
+        A, B, W = self.model.discretize(v_lin, kappa, p.dt)
+        x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
+        # Lifted recursion x_{k+1} = A_k x_k + B_k u_k + W_k with u_k = u_prev + T_k dU:
+        # columns [free response | response to each increment].
+        R = self.R
+        R[:, :, 0] = B * u_prev + W
+        R[0, :, 0] += A[0] @ x0
+        R[:, :, 1:] = B[:, :, None] * self.T[:, None, :]
+        X = _lifted_solve(A, R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
+        if self._lateral_index is not None:
+            ey = X[:, self._lateral_index, :]
+        else:
+            ey = np.einsum("j,kjc->kc", self.model.lateral_row, X)
+        eth = X[:, self.model.heading_index, :]
+        Z = np.concatenate([ey, eth]) * self.sqrt_q[:, None]
+        Mq, fq = Z[:, 1:], Z[:, 0]
+        H = Mq.T @ Mq + self.H_const
+        f = Mq.T @ fq
+        if p.r_steer > 0:
+            u_ff = self.model.feedforward(kappa)
+            f += p.r_steer * (self.T.T @ (u_prev - u_ff))
+        self.P[:Nc, :Nc] = 2.0 * H
+        self.c[:Nc] = 2.0 * f
+        G, h_l, h_u, nc = self.G, self.h_l, self.h_u, self.nc
+        ey_c = ey[self.corridor_steps]
+        G[Nc : Nc + nc, :Nc] = ey_c[:, 1:]
+        G[Nc + nc :, :Nc] = ey_c[:, 1:]
+        h_l[:Nc] = -self.max_steer - u_prev
+        h_u[:Nc] = self.max_steer - u_prev
+        h_l[Nc : Nc + nc] = -p.corridor - ey_c[:, 0]
+        h_u[Nc + nc :] = p.corridor - ey_c[:, 0]
+        info = {
+            "lateral_error": proj.lateral,
+            "heading_error": e_th0,
+            "curvature": float(kappa[0]),
+            "cost_free": float(fq @ fq),
+        }
+        # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
+        return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
+
+    def _fallback_input(self, u_prev: float) -> tuple[float, float]:
+        """The previous plan's input for this step while it is fresh enough, else hold."""
+        self._plan_age += 1
+        plan = self._plan
+        if plan is not None and self._plan_age < self.Nc:
+            u, kind = float(plan[self._plan_age]), FALLBACK_PLAN
+        else:
+            u, kind = u_prev, FALLBACK_HOLD
+        # The plan was feasible when made; the bounds are applied again against the current memory.
+        u = min(max(u, u_prev - self.max_increment), u_prev + self.max_increment)
+        u = min(max(u, -self.max_steer), self.max_steer)
+        self._u_prev = u
+        return u, kind
+
+    def _remember(self, u: float, plan: np.ndarray | None) -> None:
+        self._u_prev = u
+        self._plan = plan
+        self._plan_age = 0
+
+    def _stop(self, state: VehicleState, u_prev: float, t0: float) -> ControlOutput:
+        speed = self.cascade.hold(state)
+        self._u_prev = u_prev
+        diag = {"speed_command": speed, "reference_ok": 0.0, "qp_failures": float(self.qp_failures)}
+        diag.update(self._timing(t0, None))
+        return ControlOutput(Command(speed, u_prev), "stop", diag)
+
+    def _path_to_target(self, state: VehicleState, reference: Forecast) -> ReferencePath | None:
+        """A straight path from the vehicle to a (nearly) stationary target; None when there."""
+        gx, gy, _, _ = target_at(reference, state.t)
+        if math.hypot(gx - state.x, gy - state.y) < ARRIVED_M:
+            return None
+        xy = np.array([[state.x, state.y], [gx, gy]])
+        return build_path(Forecast(t=np.array([state.t, state.t + 1.0]), xy=xy), self.max_curvature)
+
+    @staticmethod
+    def _timing(t0: float, result: QPResult | None) -> dict[str, float]:
+        out = {"mpc_step_ms": (time.perf_counter() - t0) * 1e3}
+        if result is not None:
+            out["qp_solve_ms"] = result.solve_time_s * 1e3
+        return out
+
+
+def _lifted_solve(A: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Solve X_0 = R_0, X_k = A_k X_{k-1} + R_k for all k at once.
+
+    Doubling: after the level with stride s, X holds the sums over the last 2s terms and P[k] the
+    product A_k ... A_{k-2s+1}; ceil(log2 N) batched matmuls instead of a loop over the horizon.
+    """
+    X = R.copy()
+    P = A.copy()
+    N = len(A)
+    stride = 1
+    while stride < N:
+        X[stride:] += P[stride:] @ X[:-stride]
+        if 2 * stride < N:
+            P[2 * stride :] = P[2 * stride :] @ P[stride:-stride]
+        stride *= 2
+    return X

@@ -1,0 +1,101 @@
+"""Pure Pursuit (`pp`), the paper's baseline, with the same longitudinal cascade as the MPC.
+
+Lookahead distance, time-scaled and clipped (both forms in one: lookahead_time = 0 gives a fixed
+distance, lookahead_distance = 0 a pure time lookahead):
+
+    L_d = clip(lookahead_distance + lookahead_time * v, lookahead_min, lookahead_max)
+
+The goal point lies L_d ahead of the vehicle's foot point along the forecast path (the path is
+extended past its end, see runtime.controller.reference). With alpha the goal's bearing in the body
+frame and l its distance, the arc through it has curvature kappa = 2 sin(alpha) / l; the
+counter-phase vehicle drives curvature 2 tan(delta) / L (Eq. 2), so delta = atan(kappa L / 2),
+clipped to the steering limit. No increment bound: the servo's own rate limit applies.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from pydantic import Field, model_validator
+
+from runtime.config import Frozen
+from runtime.controller.base import Command, ControlOutput, VehicleState
+from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.reference import build_path, forecast_is_usable, project, target_at
+from runtime.predictor.base import Forecast
+from runtime.vehicle.params import VehicleParams
+
+MIN_PATH_M = 0.05
+ARRIVED_M = 0.15
+
+
+class PurePursuitParams(Frozen):
+    dt: float = Field(0.05, gt=0, le=0.5, description="control period, s (call at 1/dt)")
+    lookahead_distance: float = Field(0.6, ge=0, description="constant part of L_d, m")
+    lookahead_time: float = Field(0.4, ge=0, description="speed-proportional part of L_d, s")
+    lookahead_min: float = Field(0.3, gt=0, description="lower clip of L_d, m")
+    lookahead_max: float = Field(3.0, gt=0, description="upper clip of L_d, m")
+    cascade: CascadeParams = Field(default_factory=CascadeParams)
+
+    @model_validator(mode="after")
+    def _clip_order(self) -> PurePursuitParams:
+        if self.lookahead_min > self.lookahead_max:
+            raise ValueError("lookahead_min exceeds lookahead_max")
+        return self
+
+
+class PurePursuit:
+    Params = PurePursuitParams
+
+    def __init__(self, params: PurePursuitParams, vehicle: VehicleParams) -> None:
+        self.params = params
+        self.vehicle = vehicle
+        self.max_steer = vehicle.steering.max_angle
+        self.cascade = SpeedCascade(params.cascade, vehicle, params.dt)
+        self.reset()
+
+    def reset(self) -> None:
+        self._steer: float | None = None
+        self.cascade.reset()
+
+    def lookahead(self, speed: float) -> float:
+        p = self.params
+        return min(max(p.lookahead_distance + p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max)
+
+    def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
+        t0 = time.perf_counter()
+        held = self._steer if self._steer is not None else state.steer
+        if forecast_is_usable(reference):
+            speed = self.cascade.hold(state)
+            self._steer = held
+            return ControlOutput(Command(speed, held), "stop", {"speed_command": speed, "reference_ok": 0.0})
+        casc = self.cascade.step(state, reference)
+        diag = {
+            "along_track_error": casc.along_error,
+            "speed_setpoint": casc.setpoint,
+            "speed_command": casc.speed,
+            "target_speed": casc.target_speed,
+        }
+        path = build_path(reference, self.vehicle.max_curvature)
+        l_d = self.lookahead(state.speed)
+        if path is None or path.length < MIN_PATH_M:
+            gx, gy, _, _ = target_at(reference, state.t)  # a hovering target: aim at it
+            diag["reference_degenerate"] = 1.0
+            lateral = 0.0
+        else:
+            proj = project(path, state.x, state.y)
+            gx, gy = path.point(proj.s + l_d).tolist()
+            lateral = proj.lateral
+        rx, ry = gx - state.x, gy - state.y
+        dist = math.hypot(rx, ry)
+        if dist < ARRIVED_M:
+            steer = held
+        else:
+            alpha = math.atan2(ry, rx) - state.heading
+            kappa = 2.0 * math.sin(alpha) / dist
+            steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
+        steer = min(max(steer, -self.max_steer), self.max_steer)
+        self._steer = steer
+        diag.update({"lateral_error": lateral, "lookahead": l_d, "pp_step_ms": (time.perf_counter() - t0) * 1e3})
+        return ControlOutput(Command(casc.speed, steer), "ok", diag)

@@ -1,0 +1,56 @@
+"""The estimator interface: lidar frames plus odometry in, the target's global position out.
+
+Every estimator is a pure core (numpy in, numbers out, explicit float time, no I/O). It keeps its
+own belief between calls; `reset()` forgets it. A frame without a target (a dropped detection) is
+still a call: the estimator predicts through it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from runtime.geometry import Pose2D
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """What the vehicle knows of itself at a frame's time (its own localisation, possibly noisy)."""
+
+    pose: Pose2D
+    speed: float = 0.0  # m/s along the body x axis
+    yaw_rate: float = 0.0  # rad/s; Eq. (2): 2 v tan(delta) / L
+
+
+@dataclass(frozen=True)
+class LidarFrame:
+    """One lidar frame: the sensor's stamp and the target in Sigma_T, or None when not detected."""
+
+    t: float
+    position: np.ndarray | None  # (2,) metres in the turntable frame
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The estimated target state in Sigma_G at time t."""
+
+    t: float
+    position: np.ndarray  # (2,)
+    covariance: np.ndarray  # (2, 2) of the position
+    velocity: np.ndarray | None = None  # (2,) when the estimator has one
+    status: str = "updated"  # "updated" | "predicted" | "rejected" | "init" | "waiting"
+    extras: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def valid(self) -> bool:
+        return self.status != "waiting"
+
+
+class Estimator(Protocol):
+    """One verb: a frame in, an estimate out."""
+
+    def step(self, frame: LidarFrame, odom: Odometry) -> Estimate: ...
+
+    def reset(self) -> None: ...

@@ -1,0 +1,249 @@
+"""Our predictor: a bank of simple motion models blended by their measured recent errors.
+
+Why this should beat ATP. ATP blends a turning model (CLAV) and a straight one (CV) by J_LM, the
+residual of a polynomial fit on the last N_L estimates. J is a proxy: it measures how wiggly the
+*past* window is, in units that have to be tuned (H, the residual unit, J_min, J_max), and it says
+nothing about which model predicts better *at the horizon that matters*. Noise on a straight line
+reads as disturbance, a steady turn fits a quadratic perfectly whatever the drift around it, and
+both of ATP's models share one window, so it cannot be both smooth (long window) on a jittery
+line and agile (short window) in a turn. What we want to know is cheap to measure directly: how
+wrong each model was, over the last second or so, when it predicted lag tau ahead. That is a
+backtest, and inverse-MSE weights from it are the classical forecast combination of Bates and
+Granger (1969): when one model is consistently better the blend follows it, when models are
+comparable it averages their partly independent errors, and the weights are per horizon, so a
+model that is good at 0.5 s and poor at 2 s is used accordingly. Each model keeps its own window:
+the default bank is a long-window line (CV, averages a crosswind drift that is unpredictable at
+the horizon back onto the mean path) and a constant-turn model (CT, follows the curve).
+
+Per call:
+1. Fit every model at the newest estimate and at backtest origins in the past. CV: a polynomial
+   of x(t), y(t) on its window, extrapolated with position and velocity at the origin. CT
+   (constant speed and turn rate, the closed form of Eq. 13): speed, heading and turn rate from
+   the fitted velocity over its window, exactly as the `clav` baseline. All origins of a model are
+   fitted at once: the windows are gathered into one array and the normal equations solved as a
+   batch.
+2. For each backtest lag lambda in `lags_s` and each of the newest `n_backtest` estimates (every
+   `stride`-th), predict that estimate from the latest origin at least lambda older, and record
+   each model's squared error: mse_m(lambda). The reference is the estimate, not the truth: only
+   estimates exist online.
+3. Weights w_m(lambda) proportional to (mse_m(lambda) + floor_m^2)^-power, interpolated over the
+   query offset (held constant before the first and after the last lag).
+4. The forecast at offset tau is sum_m w_m(tau) model_m(tau).
+
+History needed: max(lags_s) + n_backtest * stride * dt + the longest window, about 10 s at the
+defaults (10 Hz). With less, the backtest uses the lags it can check; with none, equal weights
+(ok=False, reason "no backtest yet").
+
+Forecast.weights reports (sum of CT weights, sum of CV weights) at the largest query offset, in
+the (turning, straight) order of ATP's (CLAV, CV).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from runtime.config import Frozen
+from runtime.predictor.common import Output, PredictorBase
+
+
+class ModelSpec(Frozen):
+    """One member of the bank."""
+
+    kind: Literal["cv", "ct"] = Field(description="cv: extrapolate position and velocity; ct: constant turn")
+    window: int = Field(ge=2, le=500, description="estimates in this model's fit, points")
+    order: int = Field(1, ge=1, le=4, description="order of the x(t), y(t) fit (ct needs >= 2 to turn)")
+
+
+class BacktestBlendParams(Frozen):
+    models: tuple[ModelSpec, ...] = Field(
+        (ModelSpec(kind="cv", window=60, order=1), ModelSpec(kind="ct", window=40, order=2)),
+        min_length=1,
+        description="the bank of models blended by their backtested errors",
+    )
+    omega_max: float = Field(1.5, gt=0.0, description="bound on a CT model's fitted turn rate, rad/s")
+    lags_s: tuple[float, ...] = Field(
+        (0.5, 1.0, 2.0), min_length=1, description="backtest lags, s, increasing; weights interpolate between them"
+    )
+    n_backtest: int = Field(20, ge=1, le=500, description="backtest targets per lag (the newest estimates), points")
+    stride: int = Field(1, ge=1, le=50, description="spacing of the backtest targets, points")
+    half_life_s: float | None = Field(
+        None, gt=0.0, description="backtest errors fade with this half-life (age of the target), s; None: equal"
+    )
+    power: float = Field(1.0, gt=0.0, le=10.0, description="weights ~ mse^-power: 1 is Bates-Granger, large -> best only")
+    correlation_shrink: float = Field(
+        1.0, ge=0.0, le=1.0, description="1: inverse-MSE weights; 0: minimum-variance weights using error covariances"
+    )
+    floor_m: float = Field(0.01, gt=0.0, description="error floor added to each RMSE so no weight is infinite, m")
+
+    @field_validator("lags_s")
+    @classmethod
+    def _increasing(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(x <= 0.0 for x in v) or any(b <= a for a, b in zip(v, v[1:], strict=False)):
+            raise ValueError(f"lags must be positive and increasing, got {v}")
+        return v
+
+
+def batched_fits(tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, window: int, order: int):
+    """Polynomial fits of x(t), y(t) on the `window` estimates ending at each origin index.
+
+    Returns (coef (n_o, order+1, 2), u (n_o, W), span (n_o, 1)): p(u) = sum_j coef_j u^j with
+    u = (t - t_origin) / span in [-1, 0]. Centring and scaling per origin keeps every normal
+    matrix equally well conditioned; all are solved as one batch.
+    """
+    idx = origins[:, None] + np.arange(1 - window, 1)[None, :]
+    tt = tr[idx] - tr[origins][:, None]  # (n_o, W), <= 0
+    span = np.maximum(-tt[:, :1], 1e-6)
+    u = tt / span
+    v = u[..., None] ** np.arange(order + 1)  # (n_o, W, K)
+    vt = np.swapaxes(v, 1, 2)
+    coef = np.linalg.solve(vt @ v, vt @ xy[idx])  # (n_o, K, 2)
+    return coef, u, span
+
+
+def cv_forecast(coef: np.ndarray, span: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """p(origin) + p'(origin) tau for each origin; tau (n_o, m) -> (n_o, m, 2)."""
+    vel = coef[:, 1] / span
+    return coef[:, None, 0] + tau[..., None] * vel[:, None, :]
+
+
+def ct_forecast(coef: np.ndarray, u: np.ndarray, span: np.ndarray, tau: np.ndarray, omega_max: float):
+    """Constant speed and turn rate fitted on each origin's window; tau (n_o, m) -> (n_o, m, 2).
+
+    As runtime.predictor.common.fit_turn, batched: speed is the mean fitted speed on the window,
+    the turn rate the speed-weighted slope of the unwrapped fitted heading, the heading its value at
+    the origin; the chord form of the exact solution has no 1/omega singularity.
+    """
+    k = coef.shape[1]
+    powers = np.arange(1, k)
+    du = (u[..., None] ** (powers - 1)) * powers  # (n_o, W, K-1): d u^j / du
+    vel = np.einsum("owj,ojd->owd", du, coef[:, 1:]) / span[..., None]  # (n_o, W, 2)
+    speed = np.hypot(vel[..., 0], vel[..., 1])
+    heading = np.unwrap(np.arctan2(vel[..., 1], vel[..., 0]), axis=1)
+    t = u * span
+    sw = np.maximum(speed.sum(axis=1), 1e-12)
+    tm = (speed * t).sum(axis=1) / sw
+    hm = (speed * heading).sum(axis=1) / sw
+    dt = t - tm[:, None]
+    stt = (speed * dt * dt).sum(axis=1)
+    omega = np.where(stt > 1e-12, (speed * dt * (heading - hm[:, None])).sum(axis=1) / np.maximum(stt, 1e-12), 0.0)
+    omega = np.clip(omega, -omega_max, omega_max)
+    theta0 = hm - omega * tm
+    v = speed.mean(axis=1)
+    half = 0.5 * omega[:, None] * tau
+    chord = v[:, None] * tau * np.sinc(half / np.pi)
+    ang = theta0[:, None] + half
+    return coef[:, None, 0] + np.stack((chord * np.cos(ang), chord * np.sin(ang)), axis=-1)
+
+
+class BacktestBlend(PredictorBase):
+    """A bank of CV / constant-turn models blended per horizon by backtested errors (module doc)."""
+
+    Params = BacktestBlendParams
+    min_points = 2
+
+    def __init__(self, params: BacktestBlendParams | None = None) -> None:
+        super().__init__(params)
+        p: BacktestBlendParams = self.params  # type: ignore[assignment]
+        self._lags = np.asarray(p.lags_s, dtype=float)
+        self._floor2 = p.floor_m**2
+        self._longest = max(m.window for m in p.models)
+        self._is_ct = np.array([m.kind == "ct" for m in p.models])
+
+    def _forecasts(self, spec: ModelSpec, tr, xy, origins, tau) -> np.ndarray:
+        p: BacktestBlendParams = self.params  # type: ignore[assignment]
+        window = min(spec.window, tr.size)
+        order = min(spec.order, window - 1)
+        coef, u, span = batched_fits(tr, xy, origins, window, order)
+        if spec.kind == "ct" and order >= 2:
+            return ct_forecast(coef, u, span, tau, p.omega_max)
+        return cv_forecast(coef, span, tau)
+
+    def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
+        p: BacktestBlendParams = self.params  # type: ignore[assignment]
+        n = tr.size
+        ok, notes = True, []
+        if n < self._longest:
+            ok = False
+            notes.append(f"warm-up: {n} of {self._longest} estimates")
+        need = min(self._longest, n) - 1  # the oldest index at which every window fits
+
+        # Backtest pairs (origin, target): the target is one of the newest estimates, the origin
+        # the latest estimate at least `lag` older than it.
+        tgt = (n - 1) - p.stride * np.arange(p.n_backtest)
+        tgt = tgt[tgt > need]
+        lag_of = np.repeat(np.arange(self._lags.size), tgt.size)
+        tgt_all = np.tile(tgt, self._lags.size)
+        org_all = np.searchsorted(tr, tr[tgt_all] - self._lags[lag_of], side="right") - 1
+        valid = org_all >= need
+        lag_of, tgt_all, org_all = lag_of[valid], tgt_all[valid], org_all[valid]
+        nb = org_all.size
+
+        # One batch per model: row 0 is the forecast from now at the query offsets, rows 1.. the
+        # backtest forecasts at their own lag (padded to the query count, only column 0 is used).
+        origins = np.append(n - 1, org_all)
+        m = max(qr.size, 1)
+        tau = np.zeros((nb + 1, m))
+        tau[0, : qr.size] = qr
+        tau[1:, 0] = tr[tgt_all] - tr[org_all]
+        preds = [self._forecasts(spec, tr, xy, origins, tau) for spec in p.models]
+        now = np.stack([f[0, : qr.size] for f in preds])  # (n_models, Q, 2)
+
+        if nb == 0:
+            notes.append("no backtest yet: equal weights")
+            w = np.full(len(preds), 1.0 / len(preds))
+            return Output(np.tensordot(w, now, axes=1), ok=False, reason="; ".join(notes), weights=self._split(w))
+
+        truth = xy[tgt_all]
+        if p.half_life_s is None:
+            age_w = np.ones(nb)
+        else:
+            age_w = 0.5 ** (-tr[tgt_all] / p.half_life_s)  # tr <= 0: age of each target
+        err = np.stack([f[1:, 0] - truth for f in preds], axis=1)  # (nb, n_models, 2)
+        # Per lag, the age-weighted error Gram matrix G_ij = mean <e_i, e_j>; its diagonal is
+        # each model's MSE.
+        n_lags = self._lags.size
+        wsum = np.bincount(lag_of, age_w, minlength=n_lags)
+        have = wsum > 0
+        cross = np.einsum("s,sid,sjd->sij", age_w, err, err)  # (nb, M, M)
+        gram = np.zeros((n_lags, len(preds), len(preds)))
+        np.add.at(gram, lag_of, cross)
+        gram = gram[have] / wsum[have][:, None, None]
+        if not have.all():
+            ok = False
+            notes.append(f"backtest at {int(have.sum())} of {have.size} lags")
+        w_lag = self._combine(gram).T  # (n_models, n_lags with data)
+        lags = self._lags[have]
+        w_q = np.stack([np.interp(qr, lags, wl) for wl in w_lag])  # (n_models, Q)
+        out = np.einsum("mq,mqd->qd", w_q, now)
+        w_rep = w_q[:, -1] if qr.size else w_lag[:, -1]
+        return Output(out, ok=ok, reason="; ".join(notes), weights=self._split(w_rep))
+
+    def _combine(self, gram: np.ndarray) -> np.ndarray:
+        """Weights per lag (n_lags, M) from the error Gram matrices (n_lags, M, M).
+
+        correlation_shrink = 1: inverse-MSE weights, (mse + floor^2)^-power (Bates-Granger at
+        power 1). Below 1 the off-diagonal covariances enter: minimising w' G w subject to
+        sum w = 1 is the minimum-variance combination (Granger-Ramanathan with the weights
+        summing to one), which moves weight away from a model whose errors merely repeat
+        another's. Negative weights are clipped and the rest renormalised.
+        """
+        p: BacktestBlendParams = self.params  # type: ignore[assignment]
+        m = gram.shape[-1]
+        diag = np.einsum("lii->li", gram) + self._floor2
+        if p.correlation_shrink >= 1.0:
+            a = diag**-p.power
+            return a / a.sum(axis=1, keepdims=True)
+        eye = np.eye(m)
+        g = (1.0 - p.correlation_shrink) * gram + p.correlation_shrink * gram * eye + self._floor2 * eye
+        a = np.linalg.solve(g, np.ones((gram.shape[0], m, 1)))[..., 0]
+        a = np.maximum(a, 0.0)
+        total = a.sum(axis=1, keepdims=True)
+        a = np.where(total > 0, a / np.where(total > 0, total, 1.0), 1.0 / m)
+        return a
+
+    def _split(self, w: np.ndarray) -> tuple[float, float]:
+        ct = float(w[self._is_ct].sum())
+        return ct, 1.0 - ct

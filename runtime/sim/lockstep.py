@@ -1,0 +1,70 @@
+"""Lockstep runs: the world, the sensor and the cores called in-process on simulated time."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.estimator.base import Estimator
+from runtime.geometry import turntable_to_global
+from runtime.scenario.model import Scenario
+from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
+from runtime.sim.vehicle_script import ScriptedVehicle
+from runtime.sim.world import World, make_world
+
+
+@dataclass
+class EstimationRun:
+    """One seed's open-loop run: per lidar frame, truth, detection and every estimator's output."""
+
+    seed: int
+    world: World
+    t: np.ndarray  # (K,) frame stamps
+    truth: np.ndarray  # (K, 2) drone ground position at the frame stamps
+    detection: np.ndarray  # (K, 2) detections converted to Sigma_G with the measured pose; NaN if none
+    vehicle: np.ndarray  # (K, 3) true vehicle pose (x, y, heading)
+    stage: np.ndarray  # (K,) stage labels
+    estimates: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, 2), NaN while waiting
+    covariances: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, 2, 2)
+    step_seconds: dict[str, float] = field(default_factory=dict)  # name -> total core time
+
+
+def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estimator]) -> EstimationRun:
+    world = make_world(scenario, seed)
+    schedule = make_schedule(scenario, seed)
+    mount = mount_of(scenario.lidar)
+    vehicle = ScriptedVehicle(world.nominal, scenario.vehicle.lag_s)
+    k = len(schedule)
+    truth = world.drone_position(schedule.t)
+    run = EstimationRun(
+        seed=seed,
+        world=world,
+        t=schedule.t,
+        truth=truth,
+        detection=np.full((k, 2), np.nan),
+        vehicle=np.zeros((k, 3)),
+        stage=np.array([scenario.stage_kind(float(t)) for t in schedule.t]),
+    )
+    for name, est in estimators.items():
+        est.reset()
+        run.estimates[name] = np.full((k, 2), np.nan)
+        run.covariances[name] = np.full((k, 2, 2), np.nan)
+        run.step_seconds[name] = 0.0
+    for i in range(k):
+        true = vehicle.odometry(float(schedule.t[i]))
+        frame = observe(schedule, i, truth[i], true.pose, mount)
+        odom = measured_odometry(schedule, i, true)
+        run.vehicle[i] = (true.pose.x, true.pose.y, true.pose.heading)
+        if frame.position is not None:
+            run.detection[i] = turntable_to_global(frame.position, odom.pose, mount)
+        for name, est in estimators.items():
+            t0 = time.perf_counter()
+            out = est.step(frame, odom)
+            run.step_seconds[name] += time.perf_counter() - t0
+            if out.valid:
+                run.estimates[name][i] = out.position
+                run.covariances[name][i] = out.covariance
+    return run

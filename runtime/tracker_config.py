@@ -1,0 +1,64 @@
+"""The tracker file: what the algorithms assume and how each is tuned.
+
+Separate from the scenario (what the world does) so one tuned tracker runs on many scenarios and a
+vehicle ships the same file it was benchmarked with. Sections per family hold each method's
+parameters by name; they are validated against the method's own pydantic model when the method is
+built, and `check()` validates them all at load so a typo fails early with file and field named.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from runtime.config import Frozen, load
+from runtime.estimator.observation import SensorNoise
+
+
+class SensorModel(Frozen):
+    """The sensor's and the localisation's noise as the datasheet (or a calibration) gives it."""
+
+    detection_std_m: float = Field(0.05, gt=0, description="lidar detection noise std per axis, m")
+    pose_std_m: float = Field(0.0, ge=0, description="vehicle localisation std per axis, m")
+    heading_std_deg: float = Field(0.0, ge=0, description="vehicle heading std, deg")
+    speed_std_mps: float = Field(0.0, ge=0, description="odometry speed std, m/s")
+    yaw_rate_std_dps: float = Field(0.0, ge=0, description="odometry yaw-rate std, deg/s")
+
+    def noise(self) -> SensorNoise:
+        return SensorNoise(
+            self.detection_std_m,
+            self.pose_std_m,
+            math.radians(self.heading_std_deg),
+            self.speed_std_mps,
+            math.radians(self.yaw_rate_std_dps),
+        )
+
+
+class TrackerConfig(Frozen):
+    sensor: SensorModel = Field(default_factory=SensorModel)
+    estimator: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
+    predictor: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
+    controller: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
+    source: str = Field("<defaults>", description="set by the loader: the file it came from")
+
+
+DEFAULT_TRACKER = Path(__file__).resolve().parents[1] / "deploy" / "tracker.toml"
+
+
+def load_tracker(path: str | Path | None = None) -> TrackerConfig:
+    path = Path(path) if path else DEFAULT_TRACKER
+    cfg = load(TrackerConfig, path, {"source": str(path)})
+    check(cfg)
+    return cfg
+
+
+def check(cfg: TrackerConfig) -> None:
+    """Validate every named section against its method's parameter model (ConfigError if bad)."""
+    from runtime.config import validate
+    from runtime.estimator import params_model
+
+    for name, params in cfg.estimator.items():
+        validate(params_model(name), params, f"{cfg.source}: estimator.{name}")
