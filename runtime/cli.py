@@ -85,6 +85,13 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config_doc(args: argparse.Namespace) -> int:
+    from runtime.config_doc import render
+
+    sys.stdout.write(render())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -105,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
     p.set_defaults(func=cmd_bench_tune)
+    config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
+    p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")
+    p.set_defaults(func=cmd_config_doc)
     return parser
 
 

@@ -57,6 +57,7 @@ class PaperEkf:
         self.x: np.ndarray | None = None
         self.e = np.eye(2)
         self.t = 0.0
+        self._odom: Odometry | None = None
         self._rel: deque[tuple[float, np.ndarray]] = deque(maxlen=self.params.velocity_window)
 
     def _relative_velocity(self) -> np.ndarray:
@@ -87,7 +88,7 @@ class PaperEkf:
         h_x, mrm, _ = innovation_covariance(self.x, np.zeros((2, 2)), odom.pose, self.mount, self.noise)
         h_inv = np.linalg.inv(h_x)
         self.e = h_inv @ mrm @ h_inv.T
-        self.t = frame.t
+        self.t, self._odom = frame.t, odom
         self._rel.clear()
         self._rel.append((frame.t, np.asarray(frame.position, dtype=float)))
         return Estimate(frame.t, self.x.copy(), self.e.copy(), status="init")
@@ -102,8 +103,10 @@ class PaperEkf:
             return self._initialise(frame, odom)
         dt = frame.t - self.t
         if dt > 0:
-            self._predict(dt, odom)
+            assert self._odom is not None
+            self._predict(dt, self._odom)  # Eq. 9 propagates with the previous input U_{k-1}
             self.t = frame.t
+        self._odom = odom
         status = "predicted"
         if has_z:
             assert z is not None

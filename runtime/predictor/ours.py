@@ -86,7 +86,18 @@ class BacktestBlendParams(Frozen):
         return v
 
 
-def batched_fits(tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, window: int, order: int):
+def _powers(u: np.ndarray, order: int) -> np.ndarray:
+    """u[..., None] ** [0..order] by repeated products (a float power is ten times slower)."""
+    out = np.empty((*u.shape, order + 1))
+    out[..., 0] = 1.0
+    for k in range(1, order + 1):
+        np.multiply(out[..., k - 1], u, out=out[..., k])
+    return out
+
+
+def batched_fits(
+    tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, window: int, order: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Polynomial fits of x(t), y(t) on the `window` estimates ending at each origin index.
 
     Returns (coef (n_o, order+1, 2), u (n_o, W), span (n_o, 1)): p(u) = sum_j coef_j u^j with
@@ -97,7 +108,7 @@ def batched_fits(tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, window: in
     tt = tr[idx] - tr[origins][:, None]  # (n_o, W), <= 0
     span = np.maximum(-tt[:, :1], 1e-6)
     u = tt / span
-    v = u[..., None] ** np.arange(order + 1)  # (n_o, W, K)
+    v = _powers(u, order)  # (n_o, W, K)
     vt = np.swapaxes(v, 1, 2)
     coef = np.linalg.solve(vt @ v, vt @ xy[idx])  # (n_o, K, 2)
     return coef, u, span
@@ -109,29 +120,36 @@ def cv_forecast(coef: np.ndarray, span: np.ndarray, tau: np.ndarray) -> np.ndarr
     return coef[:, None, 0] + tau[..., None] * vel[:, None, :]
 
 
-def ct_forecast(coef: np.ndarray, u: np.ndarray, span: np.ndarray, tau: np.ndarray, omega_max: float):
+def ct_forecast(
+    coef: np.ndarray, u: np.ndarray, span: np.ndarray, tau: np.ndarray, omega_max: float
+) -> np.ndarray:
     """Constant speed and turn rate fitted on each origin's window; tau (n_o, m) -> (n_o, m, 2).
 
     As runtime.predictor.common.fit_turn, batched: speed is the mean fitted speed on the window,
-    the turn rate the speed-weighted slope of the unwrapped fitted heading, the heading its value at
-    the origin; the chord form of the exact solution has no 1/omega singularity.
+    the turn rate the speed-weighted slope of the unwrapped fitted heading, the heading its value
+    at the origin; the chord form of the exact solution has no 1/omega singularity.
     """
-    k = coef.shape[1]
-    powers = np.arange(1, k)
-    du = (u[..., None] ** (powers - 1)) * powers  # (n_o, W, K-1): d u^j / du
-    vel = np.einsum("owj,ojd->owd", du, coef[:, 1:]) / span[..., None]  # (n_o, W, 2)
-    speed = np.hypot(vel[..., 0], vel[..., 1])
-    heading = np.unwrap(np.arctan2(vel[..., 1], vel[..., 0]), axis=1)
+    k = coef.shape[1] - 1
+    # p'(u) = sum_j j c_j u^(j-1) / span
+    dcoef = coef[:, 1:] * (np.arange(1, k + 1, dtype=float)[None, :, None] / span[:, :, None])
+    vel = _powers(u, k - 1) @ dcoef  # (n_o, W, 2)
+    vx, vy = vel[..., 0], vel[..., 1]
+    speed = np.sqrt(vx * vx + vy * vy)
+    heading = np.arctan2(vy, vx)
+    d = np.diff(heading, axis=1)
+    d -= 2.0 * np.pi * np.round(d / (2.0 * np.pi))
+    heading[:, 1:] = heading[:, :1] + np.cumsum(d, axis=1)  # unwrapped along each window
     t = u * span
     sw = np.maximum(speed.sum(axis=1), 1e-12)
     tm = (speed * t).sum(axis=1) / sw
     hm = (speed * heading).sum(axis=1) / sw
     dt = t - tm[:, None]
-    stt = (speed * dt * dt).sum(axis=1)
-    omega = np.where(stt > 1e-12, (speed * dt * (heading - hm[:, None])).sum(axis=1) / np.maximum(stt, 1e-12), 0.0)
-    omega = np.clip(omega, -omega_max, omega_max)
+    wdt = speed * dt
+    stt = (wdt * dt).sum(axis=1)
+    slope = (wdt * (heading - hm[:, None])).sum(axis=1) / np.maximum(stt, 1e-12)
+    omega = np.clip(np.where(stt > 1e-12, slope, 0.0), -omega_max, omega_max)
     theta0 = hm - omega * tm
-    v = speed.mean(axis=1)
+    v = sw / speed.shape[1]
     half = 0.5 * omega[:, None] * tau
     chord = v[:, None] * tau * np.sinc(half / np.pi)
     ang = theta0[:, None] + half

@@ -1,0 +1,71 @@
+"""The configuration reference (docs/config.md), generated from the pydantic models themselves.
+
+`ugv config doc > docs/config.md` regenerates it; a test fails when the file and the models differ,
+so the reference cannot drift from the code.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+from pydantic_core import PydanticUndefined
+
+
+def _default(field: FieldInfo) -> str:
+    if field.default is not PydanticUndefined:
+        return f"`{field.default!r}`"
+    if field.default_factory is not None:
+        return "(table)"
+    return "**required**"
+
+
+def _type(field: FieldInfo) -> str:
+    ann: Any = field.annotation
+    text = getattr(ann, "__name__", None) or str(ann)
+    return text.replace("typing.", "").replace("|", "\\|")
+
+
+def model_table(title: str, model: type[BaseModel], skip: tuple[str, ...] = ()) -> list[str]:
+    lines = [f"### {title}", "", "| key | type | default | meaning |", "|---|---|---|---|"]
+    for name, field in model.model_fields.items():
+        if name in skip:
+            continue
+        desc = (field.description or "").replace("|", "\\|")
+        lines.append(f"| `{name}` | {_type(field)} | {_default(field)} | {desc} |")
+    return [*lines, ""]
+
+
+def render() -> str:
+    from runtime.estimator import ESTIMATORS, params_model
+    from runtime.scenario import model as sm
+    from runtime.tracker_config import SensorModel, TrackerConfig
+
+    out = [
+        "# Configuration reference",
+        "",
+        "Generated from the pydantic models by `ugv config doc` (a test keeps it in step).",
+        "Unknown keys are errors; every error names the file and the field.",
+        "",
+        "## Scenario file (`deploy/scenarios/*.toml`)",
+        "",
+    ]
+    out += model_table("top level", sm.Scenario, skip=("source_dir",))
+    out += model_table("[track]", sm.TrackSpec)
+    out += model_table("[[stages]]", sm.Stage)
+    out += model_table("[lidar]", sm.LidarSpec)
+    out += model_table("[lidar.mount]", sm.Mount)
+    out += model_table("[vehicle]", sm.VehicleSpec)
+    out += ["## Tracker file (`deploy/tracker.toml`)", ""]
+    out += model_table("top level", TrackerConfig, skip=("source",))
+    out += model_table("[sensor]", SensorModel)
+    for name in ESTIMATORS:
+        out += model_table(f"[estimator.{name}]", params_model(name))
+    try:
+        from runtime.predictor import PREDICTORS, params_model as predictor_params
+    except ImportError:
+        PREDICTORS = {}
+    for name in PREDICTORS:
+        out += model_table(f"[predictor.{name}]", predictor_params(name))
+    return "\n".join(out).rstrip() + "\n"

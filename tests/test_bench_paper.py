@@ -1,0 +1,66 @@
+"""The paper bench end to end: the contract of results.json, and Table I's claims on paper.toml."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from runtime.bench import estimation
+from runtime.cli import main
+
+
+@pytest.fixture(scope="module")
+def table_i(paper_scenario, tracker):
+    seeds = [paper_scenario.seed + i for i in range(5)]
+    return estimation.estimation_stats(estimation.run_seeds(paper_scenario, tracker, seeds))
+
+
+def test_paper_ekf_beats_mean_filter_by_the_papers_ratios(table_i):
+    mf, ekf = table_i["mean_filter"], table_i["ekf"]
+    for stage, ratio in (("disturbed", 0.554), ("smooth", 0.325)):
+        cut = 1.0 - ekf[stage]["mean_error_m"] / mf[stage]["mean_error_m"]
+        assert cut >= ratio, (stage, cut)
+
+
+def test_our_estimator_beats_the_paper_ekf_in_both_stages(table_i):
+    for stage in ("disturbed", "smooth"):
+        assert table_i["imm"][stage]["mean_error_m"] < table_i["ekf"][stage]["mean_error_m"], stage
+
+
+def test_mean_filter_error_is_of_the_papers_order(table_i):
+    # Table I: about 4 cm. Ours is within a factor 1.5 of it.
+    assert 0.03 < table_i["mean_filter"]["disturbed"]["mean_error_m"] < 0.066
+
+
+def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "paper", "--seeds", "2", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["scenario"] == "paper"
+    assert results["seeds"] == [1, 2]
+    for name in ("mean_filter", "ekf", "imm"):
+        for stage in ("disturbed", "smooth", "overall"):
+            row = results["estimation"][name][stage]
+            assert {"mean_error_m", "rmse_m", "max_error_m"} <= row.keys()
+            assert row["mean_error_m"] > 0
+    assert (out / "results.md").read_text().startswith("# Bench")
+    assert (out / "fig4_estimation.png").stat().st_size > 10_000
+    assert "wall time" in capsys.readouterr().out
+
+
+def test_bench_on_a_scenario_without_stages(tmp_path):
+    scen = tmp_path / "plain.toml"
+    scen.write_text('name = "plain"\nduration_s = 8.0\n[track]\nkind = "sine"\n[lidar]\nnoise_std_m = 0.02\n')
+    out = tmp_path / "b"
+    assert main(["bench", "paper", "--scenario", str(scen), "--seeds", "1", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())["estimation"]["ekf"]
+    assert res["disturbed"] == res["smooth"] == res["overall"]
+
+
+def test_bad_scenario_is_a_clear_error(tmp_path, capsys):
+    scen = tmp_path / "bad.toml"
+    scen.write_text('name = "bad"\nduration_s = 8.0\n[track]\nkind = "straight"\nspeed_mps = -2\n')
+    assert main(["bench", "paper", "--scenario", str(scen), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(scen) in err and "track.speed_mps" in err

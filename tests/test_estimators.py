@@ -1,0 +1,190 @@
+"""Estimator cores: hand-computed steps, Jacobians, dropouts, irregular dt, gating, consistency."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from runtime.errors import ConfigError
+from runtime.estimator import ESTIMATORS, make_estimator
+from runtime.estimator.base import LidarFrame, Odometry
+from runtime.estimator.observation import SensorNoise, h, jacobians
+from runtime.geometry import Pose2D, TurntableMount
+
+ORIGIN = Odometry(Pose2D(0.0, 0.0, 0.0))
+NO_MOUNT = TurntableMount()
+
+
+def frame(t, z=None):
+    return LidarFrame(t, None if z is None else np.asarray(z, dtype=float))
+
+
+def test_paper_ekf_update_by_hand():
+    noise = SensorNoise(detection_std_m=0.1)
+    ekf = make_estimator("ekf", {"rel_velocity_std": 0.5}, NO_MOUNT, noise)
+    first = ekf.step(frame(0.0, [1.0, 0.0]), ORIGIN)
+    assert first.status == "init"
+    np.testing.assert_allclose(first.covariance, 0.01 * np.eye(2))
+    out = ekf.step(frame(0.1, [1.1, 0.05]), ORIGIN)
+    # E- = E + dt^2 sigma_v^2 I = 0.0125 I; S = 0.0225 I; K = 5/9 I (Eq. 9 by hand).
+    k = 0.0125 / 0.0225
+    np.testing.assert_allclose(out.position, [1.0 + k * 0.1, k * 0.05], atol=1e-12)
+    np.testing.assert_allclose(out.covariance, (1 - k) * 0.0125 * np.eye(2), atol=1e-12)
+
+
+def test_paper_ekf_prediction_with_turning_vehicle_by_hand():
+    noise = SensorNoise(detection_std_m=0.1)
+    ekf = make_estimator("ekf", {"rel_velocity_std": 0.5}, NO_MOUNT, noise)
+    moving = Odometry(Pose2D(0.0, 0.0, 0.0), speed=1.0, yaw_rate=0.5)
+    ekf.step(frame(0.0, [1.0, 0.0]), moving)
+    out = ekf.step(frame(0.2), moving)  # a dropped frame: prediction only
+    assert out.status == "predicted"
+    # Eq. 5: X- = X + dt (omega J (X - P_B) + v_B e_x) = (1, 0) + 0.2 ((0, 0.5) + (1, 0)).
+    np.testing.assert_allclose(out.position, [1.2, 0.1], atol=1e-12)
+    f = np.array([[1.0, -0.1], [0.1, 1.0]])
+    expected = f @ (0.01 * np.eye(2)) @ f.T + 0.04 * 0.25 * np.eye(2)
+    np.testing.assert_allclose(out.covariance, expected, atol=1e-12)
+
+
+def test_cv_ekf_step_by_hand_with_irregular_dt():
+    noise = SensorNoise(detection_std_m=0.1)
+    est = make_estimator("cv_ekf", {"accel_psd": 0.3, "initial_speed_std": 1.0}, NO_MOUNT, noise)
+    est.step(frame(0.0, [1.0, 0.0]), ORIGIN)
+    dt, q = 0.13, 0.3
+    out = est.step(frame(dt, [1.1, -0.1]), ORIGIN)
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    qq = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q, np.eye(2))
+    p = f @ np.diag([0.01, 0.01, 1.0, 1.0]) @ f.T + qq
+    hh = np.hstack([np.eye(2), np.zeros((2, 2))])
+    k = p @ hh.T @ np.linalg.inv(hh @ p @ hh.T + 0.01 * np.eye(2))
+    s = np.array([1.0, 0.0, 0.0, 0.0]) + k @ (np.array([1.1, -0.1]) - np.array([1.0, 0.0]))
+    np.testing.assert_allclose(out.position, s[:2], atol=1e-12)
+    np.testing.assert_allclose(out.velocity, s[2:], atol=1e-12)
+    i_kh = np.eye(4) - k @ hh
+    np.testing.assert_allclose(out.covariance, (i_kh @ p @ i_kh.T + k @ (0.01 * np.eye(2)) @ k.T)[:2, :2])
+
+
+def test_observation_jacobians_match_finite_differences():
+    pose, mount = Pose2D(0.4, -0.2, 0.8), TurntableMount(0.3, 0.05, 0.2)
+    x = np.array([2.0, 1.0])
+    big_h, big_m = jacobians(x, pose, mount)
+    eps = 1e-6
+    for i in range(2):
+        d = np.zeros(2)
+        d[i] = eps
+        num = (h(x + d, pose, mount) - h(x - d, pose, mount)) / (2 * eps)
+        np.testing.assert_allclose(big_h[:, i], num, atol=1e-7)
+    # Pose-noise columns: the pose is perturbed, the observation moves by M's columns 2-4.
+    for i, delta in enumerate([(eps, 0, 0), (0, eps, 0), (0, 0, eps)]):
+        up = Pose2D(pose.x + delta[0], pose.y + delta[1], pose.heading + delta[2])
+        dn = Pose2D(pose.x - delta[0], pose.y - delta[1], pose.heading - delta[2])
+        num = (h(x, up, mount) - h(x, dn, mount)) / (2 * eps)
+        np.testing.assert_allclose(big_m[:, 2 + i], num, atol=1e-7)
+    np.testing.assert_allclose(big_m[:, :2], np.eye(2))
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_dropped_frames_grow_covariance_and_coast(name):
+    noise = SensorNoise(detection_std_m=0.05)
+    est = make_estimator(name, {}, NO_MOUNT, noise)
+    t = 0.0
+    for k in range(30):  # a target moving at 1 m/s along x
+        t = 0.1 * k
+        est.step(frame(t, [1.0 + t, 0.0]), ORIGIN)
+    traces, positions = [], []
+    for j in range(1, 6):
+        out = est.step(frame(t + 0.1 * j), ORIGIN)
+        assert out.status in ("predicted", "updated")  # mean filter holds, others predict
+        traces.append(np.trace(out.covariance))
+        positions.append(out.position)
+    assert np.all(np.isfinite(positions))
+    if name != "mean_filter":
+        assert np.all(np.diff(traces) > 0), traces
+        # Coasting keeps the motion: after 0.5 s the estimate is near where the target went.
+        assert abs(positions[-1][0] - (1.0 + t + 0.5)) < 0.15
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_contract_every_estimator(name):
+    est = make_estimator(name, {}, TurntableMount(0.3, 0.0, 0.0), SensorNoise(0.05, 0.01, 0.003))
+    assert not est.step(frame(0.0), ORIGIN).valid  # nothing seen yet: waiting, not a guess
+    assert not est.step(frame(0.1, [np.nan, 1.0]), ORIGIN).valid  # NaN is no detection
+    first = est.step(frame(0.2, [1.0, 0.0]), ORIGIN)
+    assert first.valid and np.all(np.isfinite(first.position))
+    again = est.step(frame(0.2, [1.0, 0.01]), ORIGIN)  # a repeated stamp: no prediction, no crash
+    assert np.all(np.isfinite(again.position)) and np.all(np.isfinite(again.covariance))
+    rng = np.random.default_rng(0)
+    for k in range(50):
+        z = None if rng.random() < 0.2 else rng.normal([1.0, 0.0], 0.05)
+        if rng.random() < 0.05:
+            z = np.array([np.inf, 0.0])
+        out = est.step(frame(0.3 + 0.1 * k + rng.uniform(-0.03, 0.03), z), ORIGIN)
+        assert np.all(np.isfinite(out.position))
+        assert np.all(np.linalg.eigvalsh(0.5 * (out.covariance + out.covariance.T)) > 0)
+    est.reset()
+    assert not est.step(frame(10.0), ORIGIN).valid
+
+
+def test_unknown_estimator_and_bad_params():
+    with pytest.raises(ConfigError, match="known: .*ekf"):
+        make_estimator("kalman9000", {}, NO_MOUNT, SensorNoise(0.05))
+    with pytest.raises(ConfigError, match="accel_psd"):
+        make_estimator("cv_ekf", {"accel_psd": -1}, NO_MOUNT, SensorNoise(0.05))
+    with pytest.raises(ConfigError, match="windw: Extra inputs"):
+        make_estimator("mean_filter", {"windw": 3}, NO_MOUNT, SensorNoise(0.05))
+
+
+@pytest.mark.parametrize("name", ["cv_ekf", "ekf_cv", "imm"])
+def test_gating_rejects_outliers_and_reinitialises_on_loss(name):
+    est = make_estimator(name, {"max_rejections": 3}, NO_MOUNT, SensorNoise(0.02))
+    for k in range(20):
+        est.step(frame(0.1 * k, [2.0, 0.0]), ORIGIN)
+    wild = est.step(frame(2.0, [6.0, 3.0]), ORIGIN)
+    assert wild.status == "rejected"
+    assert np.hypot(*(wild.position - [2.0, 0.0])) < 0.05
+    assert est.step(frame(2.1, [2.0, 0.0]), ORIGIN).status == "updated"
+    # The target really moved: after max_rejections in a row the filter starts over there.
+    statuses = [est.step(frame(2.2 + 0.1 * j, [6.0, 3.0]), ORIGIN).status for j in range(3)]
+    assert statuses == ["rejected", "rejected", "init"]
+    assert est.rejected_total == 4
+
+
+def _wna_truth(rng, n, dt, q):
+    s = np.array([2.0, 1.0, 0.5, -0.3])
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    qq = np.kron(np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]]) * q, np.eye(2))
+    chol = np.linalg.cholesky(qq)
+    out = [s]
+    for _ in range(n - 1):
+        s = f @ s + chol @ rng.standard_normal(4)
+        out.append(s)
+    return np.array(out)
+
+
+def test_cv_ekf_nees_inside_chi_square_bounds():
+    """Monte Carlo consistency: truth drawn from the filter's own model and noise."""
+    runs, steps, dt, q = 60, 80, 0.1, 0.2
+    noise = SensorNoise(detection_std_m=0.05, pose_std_m=0.01, heading_std_rad=math.radians(0.3))
+    mount = TurntableMount(0.3, 0.0, 0.0)
+    rng = np.random.default_rng(42)
+    nees = np.zeros((runs, steps))
+    for r in range(runs):
+        est = make_estimator("cv_ekf", {"accel_psd": q, "initial_speed_std": 2.0}, mount, noise)
+        truth = _wna_truth(rng, steps, dt, q)
+        for k in range(steps):
+            true_pose = Pose2D(0.0, 0.0, 0.2)
+            z = h(truth[k, :2], true_pose, mount) + rng.normal(0, 0.05, 2)
+            meas = Pose2D(*(rng.normal(0, 0.01, 2)), 0.2 + rng.normal(0, math.radians(0.3)))
+            out = est.step(frame(k * dt, z), Odometry(meas))
+            e = out.position - truth[k, :2]
+            nees[r, k] = e @ np.linalg.solve(out.covariance, e)
+    avg = nees[:, 5:].mean(axis=0)  # past the initial transient
+    lo, hi = chi2.ppf(0.025, 2 * runs) / runs, chi2.ppf(0.975, 2 * runs) / runs
+    inside = np.mean((avg > lo) & (avg < hi))
+    assert inside > 0.85, (inside, avg.mean())
+    assert 1.8 < avg.mean() < 2.2

@@ -1,0 +1,146 @@
+import textwrap
+
+import numpy as np
+import pytest
+
+from runtime.errors import ConfigError
+from runtime.scenario.model import load_scenario
+from runtime.scenario.tracks import build_track
+from runtime.sim.lidar import make_schedule
+from runtime.sim.world import make_world
+
+MINIMAL = """
+name = "t"
+duration_s = 10.0
+[track]
+kind = "straight"
+"""
+
+
+def write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def test_paper_scenario_loads(paper_scenario):
+    assert paper_scenario.track.speed_mps == 1.0
+    assert {s.kind for s in paper_scenario.stages} == {"disturbed", "smooth"}
+    assert paper_scenario.stage_kind(10.0) == "disturbed"
+    assert paper_scenario.stage_kind(25.0) == "smooth"
+
+
+@pytest.mark.parametrize(
+    ("patch", "field"),
+    [
+        ("duration_s = -1.0", "duration_s"),
+        ('[track]\nkind = "spiral"', "track.kind"),
+        ("[lidar]\ndropout_probability = 1.5", "lidar.dropout_probability"),
+        ("[lidar]\nrate_hz = nan", "lidar.rate_hz"),
+        ("[lidar]\nrate_hz = 10\nratehz = 5", "lidar.ratehz"),
+    ],
+)
+def test_bad_field_names_file_and_field(tmp_path, patch, field):
+    base = MINIMAL
+    if patch.startswith("duration_s"):
+        base = base.replace("duration_s = 10.0", patch)
+    elif patch.startswith("[track]"):
+        base = base.replace('[track]\nkind = "straight"', patch)
+    else:
+        base = base + patch
+    path = write(tmp_path, base)
+    with pytest.raises(ConfigError) as err:
+        load_scenario(path)
+    assert str(path) in str(err.value)
+    assert field in str(err.value)
+
+
+def test_overlapping_stages_rejected(tmp_path):
+    text = MINIMAL + textwrap.dedent(
+        """
+        [[stages]]
+        kind = "disturbed"
+        start_s = 0
+        end_s = 5
+        [[stages]]
+        kind = "smooth"
+        start_s = 4
+        end_s = 10
+        """
+    )
+    with pytest.raises(ConfigError, match="overlap"):
+        load_scenario(write(tmp_path, text))
+
+
+def test_stage_end_before_start(tmp_path):
+    text = MINIMAL + '[[stages]]\nkind = "smooth"\nstart_s = 5\nend_s = 2\n'
+    with pytest.raises(ConfigError, match="stages.0"):
+        load_scenario(write(tmp_path, text))
+
+
+def test_not_toml_and_missing(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_scenario(write(tmp_path, "name = = 1"))
+    with pytest.raises(ConfigError, match="no such file"):
+        load_scenario(tmp_path / "absent.toml")
+
+
+@pytest.mark.parametrize("kind", ["straight", "arc", "sine", "figure_eight", "waypoints"])
+def test_builtin_shapes_run_at_speed(tmp_path, kind):
+    extra = "points = [[0, 0], [5, 0], [5, 5]]\n" if kind == "waypoints" else ""
+    text = MINIMAL.replace('kind = "straight"', f'kind = "{kind}"\nspeed_mps = 1.5\nradius_m = 4\n{extra}')
+    track = build_track(load_scenario(write(tmp_path, text)))
+    speed = np.hypot(*np.diff(track.xy, axis=0).T) / np.diff(track.t)
+    moving = speed[track.t[1:] < 6.0]  # waypoints run out at 10 m
+    assert np.all(np.isfinite(track.xy))
+    # Chords cut a polyline's corners, so one sample per corner is slower: check the bulk.
+    assert np.percentile(moving, 2) == pytest.approx(1.5, rel=0.02)
+    assert moving.max() == pytest.approx(1.5, rel=0.02)
+
+
+def test_csv_track_in_scenario(tmp_path):
+    (tmp_path / "track.csv").write_text("t,x,y\n0,0,0\n10,10,0\n20,10,10\n")
+    text = MINIMAL.replace('kind = "straight"', 'kind = "csv"\npath = "track.csv"')
+    track = build_track(load_scenario(write(tmp_path, text)))
+    np.testing.assert_allclose(track.position(5.0), [5.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(track.position(15.0), [10.0, 5.0], atol=1e-9)
+
+
+def test_tlog_track_in_scenario(tmp_path, repo):
+    log = repo.parent / "shared" / "data" / "dronekit-flight.tlog"
+    if not log.exists():
+        pytest.skip(f"{log} not present")
+    text = MINIMAL.replace('kind = "straight"', f'kind = "tlog"\npath = "{log}"\nsegment = 1')
+    scenario = load_scenario(write(tmp_path, text))
+    world = make_world(scenario, seed=1)
+    assert np.all(np.isfinite(world.xy))
+    np.testing.assert_allclose(world.xy[0], [0.0, 0.0], atol=1e-6)
+    assert np.hypot(*(world.xy[-1] - world.xy[0])) > 1.0  # the drone went somewhere
+
+
+def test_same_seed_same_world_and_sensor(paper_scenario):
+    a, b, c = (make_world(paper_scenario, s) for s in (3, 3, 4))
+    np.testing.assert_array_equal(a.xy, b.xy)
+    assert not np.allclose(a.xy, c.xy)
+    sa, sb = make_schedule(paper_scenario, 3), make_schedule(paper_scenario, 3)
+    np.testing.assert_array_equal(sa.t, sb.t)
+    np.testing.assert_array_equal(sa.noise, sb.noise)
+
+
+def test_disturbance_matches_stage_figures(paper_scenario):
+    world = make_world(paper_scenario, 1)
+    gust = (world.t >= 8.75) & (world.t < 16.05)
+    # The peak lateral drift in the strongest window is the paper's 0.33 m (cross-fades only
+    # lower it near the window's edges).
+    assert abs(np.abs(world.drift[gust]).max() - 0.33) < 0.02
+    smooth = world.t > 22.0
+    assert np.abs(world.drift[smooth]).max() < 0.05
+
+
+def test_lidar_schedule_is_irregular_with_dropouts(paper_scenario):
+    sch = make_schedule(paper_scenario, 1)
+    dt = np.diff(sch.t)
+    assert 0.09 < dt.mean() < 0.11
+    assert dt.std() > 0.005  # frame-rate fluctuation
+    assert 0.03 < (~sch.detected).mean() < 0.25
+    assert np.all(dt > 0)
