@@ -63,7 +63,8 @@ def render() -> str:
     for name in ESTIMATORS:
         out += model_table(f"[estimator.{name}]", params_model(name))
     try:
-        from runtime.predictor import PREDICTORS, params_model as predictor_params
+        from runtime.predictor import PREDICTORS
+        from runtime.predictor import params_model as predictor_params
     except ImportError:
         PREDICTORS = {}
     for name in PREDICTORS:

@@ -130,7 +130,7 @@ def test_contract_every_estimator(name):
 
 
 def test_unknown_estimator_and_bad_params():
-    with pytest.raises(ConfigError, match="known: .*ekf"):
+    with pytest.raises(ConfigError, match=r"known: .*ekf"):
         make_estimator("kalman9000", {}, NO_MOUNT, SensorNoise(0.05))
     with pytest.raises(ConfigError, match="accel_psd"):
         make_estimator("cv_ekf", {"accel_psd": -1}, NO_MOUNT, SensorNoise(0.05))

@@ -74,7 +74,7 @@ def test_overlapping_stages_rejected(tmp_path):
 
 def test_stage_end_before_start(tmp_path):
     text = MINIMAL + '[[stages]]\nkind = "smooth"\nstart_s = 5\nend_s = 2\n'
-    with pytest.raises(ConfigError, match="stages.0"):
+    with pytest.raises(ConfigError, match=r"stages\.0"):
         load_scenario(write(tmp_path, text))
 
 
