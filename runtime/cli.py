@@ -70,7 +70,15 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
     tracker = load_tracker(args.tracker)
     seeds = tune.tuning_seeds(scenario, args.seeds)
     with progress_bars() as make:
-        result = tune.tune_estimators(scenario, tracker, seeds, args.only or None, make("tuning", len(seeds)))
+        if args.family == "estimator":
+            result = tune.tune_estimators(
+                scenario, tracker, seeds, args.only or None, make("tuning", len(seeds))
+            )
+        else:
+            from runtime.predictor import TUNING_GRID
+
+            names = args.only or list(TUNING_GRID)
+            result = tune.tune_predictors(scenario, tracker, seeds, names, make("tuning", len(names)))
     for name, r in result.items():
         table = Table(title=f"{name}: best {r['best']} (score {r['score']:.4f} m)")
         table.add_column("params")
@@ -80,7 +88,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         Console().print(table)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"seeds": seeds, "estimator": result}, indent=2) + "\n")
+        Path(args.json).write_text(json.dumps({"seeds": seeds, args.family: result}, indent=2) + "\n")
     print(f"tuning seeds {seeds}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -108,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario")
     p.add_argument("--tracker")
     p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--only", nargs="*", help="estimator names (default: all with a grid)")
+    p.add_argument("--family", choices=["estimator", "predictor"], default="estimator")
+    p.add_argument("--only", nargs="*", help="method names (default: all with a grid)")
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
     p.set_defaults(func=cmd_bench_tune)

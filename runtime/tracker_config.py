@@ -37,8 +37,19 @@ class SensorModel(Frozen):
         )
 
 
+class PredictionSettings(Frozen):
+    """How predictions are made and scored (Table II)."""
+
+    source_estimator: str = Field("ekf", description="whose estimates the predictors are fed")
+    horizon_s: float = Field(1.0, gt=0, description="the horizon of the prediction table, s")
+    report_horizons_s: list[float] = Field([0.5, 1.0, 2.0], description="extra horizons in results.md, s")
+    history_len: int = Field(150, ge=2, description="most recent estimates handed to a predictor")
+    warmup_s: float = Field(1.0, ge=0, description="no predictions are scored before this time, s")
+
+
 class TrackerConfig(Frozen):
     sensor: SensorModel = Field(default_factory=SensorModel)
+    prediction: PredictionSettings = Field(default_factory=PredictionSettings)
     estimator: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     predictor: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     controller: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
@@ -62,3 +73,7 @@ def check(cfg: TrackerConfig) -> None:
 
     for name, params in cfg.estimator.items():
         validate(params_model(name), params, f"{cfg.source}: estimator.{name}")
+    from runtime.predictor import params_model as predictor_params
+
+    for name, params in cfg.predictor.items():
+        validate(predictor_params(name), params, f"{cfg.source}: predictor.{name}")

@@ -44,3 +44,44 @@ def estimation_figure(run: EstimationRun, out: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def prediction_figure(run, pruns, snapshot_t: float, horizon: float, out: Path) -> Path:
+    """Fig. 5: (a) each method's predicted trajectory at snapshot_t; (b) error over time at the horizon."""
+    fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(13, 5))
+    pr = pruns[0]
+    t_future = np.linspace(snapshot_t, snapshot_t + 3.0, 31)
+    truth_future = run.world.drone_position(t_future)
+    past = run.world.drone_position(np.linspace(max(0.0, snapshot_t - 6.0), snapshot_t, 61))
+    ax_a.plot(past[:, 0], past[:, 1], "r-", lw=2, label="truth (past)")
+    ax_a.plot(truth_future[:, 0], truth_future[:, 1], "r--", lw=2, label="truth (next 3 s)")
+    for name, (xy, hist) in pr.snapshots.items():
+        if name == "stationary":
+            continue
+        ax_a.plot(xy[:, 0], xy[:, 1], "-", lw=1.2, label=name)
+    first = next(iter(pr.snapshots.values()), None)
+    if first is not None:
+        ax_a.plot(first[1][-60:, 0], first[1][-60:, 1], ".", color="0.5", ms=3, label="estimates")
+        lo, hi = np.vstack([past, truth_future]).min(axis=0), np.vstack([past, truth_future]).max(axis=0)
+        pad = 0.6
+        ax_a.set_xlim(lo[0] - pad, hi[0] + pad)
+        ax_a.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax_a.set_title(f"(a) predicted trajectory at t = {snapshot_t} s")
+    ax_a.set_xlabel("x (m)")
+    ax_a.set_ylabel("y (m)")
+    ax_a.legend(fontsize=7)
+    h = int(np.argmin(np.abs(pr.horizons - horizon)))
+    _stage_spans(ax_b, pr.t, pr.stage)
+    for name, err in pr.errors.items():
+        if name in ("poly5", "stationary"):
+            continue  # off the scale; their figures are in the tables
+        ax_b.plot(pr.t, np.hypot(*err[:, h].T), lw=1, label=name)
+    ax_b.set_title(f"(b) prediction error at h = {pr.horizons[h]} s (poly5, stationary: see tables)")
+    ax_b.set_xlabel("t (s)")
+    ax_b.set_ylabel("error (m)")
+    ax_b.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "fig5_prediction.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.bench import estimation
-from runtime.bench.figures import estimation_figure
+from runtime.bench import estimation, prediction
+from runtime.bench.figures import estimation_figure, prediction_figure
 from runtime.scenario.model import Scenario, load_scenario
 from runtime.tracker_config import TrackerConfig, load_tracker
 
@@ -47,11 +47,37 @@ def run(
         "estimation": estimation.estimation_stats(runs),
     }
     figures = [estimation_figure(runs[0], out).name]
+    if tracker.predictor:
+        results["prediction"], results["prediction_horizons"], timing, pruns = _prediction(
+            runs, tracker, progress
+        )
+        results["timing"] = timing
+        figures.append(prediction_figure(runs[0], pruns, SNAPSHOT_T, tracker.prediction.horizon_s, out).name)
     results["figures"] = figures
     results["wall_time_s"] = round(time.perf_counter() - t_start, 2)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text(render_markdown(results, scenario, tracker))
     return results
+
+
+SNAPSHOT_T = 9.65  # Fig. 5(a) of the paper shows the prediction at T = 9.65 s
+
+
+def _prediction(runs, tracker: TrackerConfig, progress):
+    h = tracker.prediction.horizon_s
+    tick = progress("prediction", len(runs)) if progress else None
+    pruns = []
+    for run in runs:
+        pruns.append(prediction.run_predictions(run, tracker, tracker.predictor, SNAPSHOT_T))
+        if tick:
+            tick()
+    section: dict[str, Any] = {"horizon_s": h, **prediction.prediction_stats(pruns, h)}
+    others = {
+        str(other): prediction.prediction_stats(pruns, other)
+        for other in prediction.horizons_of(tracker)
+        if other != h
+    }
+    return section, others, prediction.timing_stats(pruns), pruns
 
 
 def _pct(ours: float, base: float) -> str:
@@ -125,5 +151,107 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
             f"| {name} | {st['disturbed']['detected_mean_error_m']:.4f} | "
             f"{st['smooth']['detected_mean_error_m']:.4f} |"
         )
+    if "prediction" in results:
+        lines += render_prediction(results)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in results.get("figures", [])]
     return "\n".join(lines) + "\n"
+
+
+def _prediction_table(stats: dict[str, Any], with_paper: bool) -> list[str]:
+    head = "| predictor | dist. RMSE | dist. max | dist. mean | dist. bias | smooth RMSE | smooth max | smooth mean | smooth bias |"
+    lines = [
+        head + (" paper dist. RMSE / max | paper smooth RMSE / max |" if with_paper else ""),
+        "|---" * (9 + (2 if with_paper else 0)) + "|",
+    ]
+    for name, st in stats.items():
+        if name == "horizon_s":
+            continue
+        d, s = st["disturbed"], st["smooth"]
+        row = (
+            f"| {name} | {d['rmse_mm']:.1f} | {d['max_error_mm']:.1f} | {d['mean_error_mm']:.1f} | "
+            f"{d['bias_mm']:+.1f} | {s['rmse_mm']:.1f} | {s['max_error_mm']:.1f} | "
+            f"{s['mean_error_mm']:.1f} | {s['bias_mm']:+.1f} |"
+        )
+        if with_paper:
+            p = prediction.PAPER_TABLE_II.get(name)
+            row += (
+                f" {p['disturbed'][1]:g} / {p['disturbed'][2]:g} | {p['smooth'][1]:g} / {p['smooth'][2]:g} |"
+                if p
+                else " - | - |"
+            )
+        lines.append(row)
+    return lines
+
+
+def render_prediction(results: dict[str, Any]) -> list[str]:
+    pred = results["prediction"]
+    h = pred["horizon_s"]
+    lines = [
+        "",
+        f"## Table II: prediction error (mm) at horizon h = {h} s",
+        "",
+        "Error: Euclidean distance from the position predicted for t + h to the true drone position at",
+        "t + h, over every prediction (one per lidar frame after the warm-up). bias: its signed lateral",
+        "component, left of the target's motion (the paper's signed \"average error\" is of this kind).",
+        "The paper does not state its horizon.",
+        "",
+        *_prediction_table(pred, with_paper=True),
+    ]
+    for other, stats in results.get("prediction_horizons", {}).items():
+        lines += ["", f"### At h = {other} s", "", *_prediction_table(stats, with_paper=False)]
+    lines += ["", *ordering_checks(pred)]
+    timing = results.get("timing", {})
+    if timing:
+        lines += [
+            "",
+            "Per-call time (ms), measured inside the bench run:",
+            "",
+            "| predictor | p50 | p99 | max |",
+            "|---|---|---|---|",
+        ]
+        for key, t in timing.items():
+            if key.endswith("_ms") and key != "mpc_step_ms" and key != "qp_solve_ms":
+                lines.append(f"| {key[:-3]} | {t['p50']:.3f} | {t['p99']:.3f} | {t['max']:.3f} |")
+    return lines
+
+
+def ordering_checks(pred: dict[str, Any]) -> list[str]:
+    """The shape of the paper's Table II, checked on our figures (a finding either way)."""
+    baselines = [n for n in ("poly5", "kf", "cv", "clav") if n in pred]
+    if "atp" not in pred or not baselines:
+        return []
+    atp = pred["atp"]
+    lines = ["### The paper's ordering, checked", ""]
+    worse_d = [n for n in baselines if atp["disturbed"]["rmse_mm"] > pred[n]["disturbed"]["rmse_mm"]]
+    worse_max = [
+        n for n in baselines if atp["disturbed"]["max_error_mm"] > pred[n]["disturbed"]["max_error_mm"]
+    ]
+    best_smooth = min(baselines, key=lambda n: pred[n]["smooth"]["rmse_mm"])
+    ratio = atp["smooth"]["rmse_mm"] / pred[best_smooth]["smooth"]["rmse_mm"]
+    lines.append(
+        "- ATP's disturbed RMSE no worse than every baseline's: "
+        + ("**holds**" if not worse_d else f"**does not hold** (better: {', '.join(worse_d)})")
+    )
+    lines.append(
+        "- ATP's disturbed max error no worse than every baseline's: "
+        + ("**holds**" if not worse_max else f"**does not hold** (better: {', '.join(worse_max)})")
+    )
+    lines.append(
+        f"- ATP's smooth RMSE within 10 % of the best baseline's ({best_smooth}): ratio {ratio:.3f}, "
+        + ("**holds**" if ratio <= 1.10 else "**does not hold**")
+    )
+    if "poly5" in pred:
+        r = pred["poly5"]["disturbed"]["max_error_mm"] / atp["disturbed"]["max_error_mm"]
+        lines.append(f"- poly5's disturbed max error is {r:.1f}x ATP's (unstable under disturbance).")
+    ours = [n for n in pred if n not in ("horizon_s", "atp", "stationary", *baselines)]
+    for n in ours:
+        beats = all(
+            pred[n][s]["rmse_mm"] < pred[m][s]["rmse_mm"]
+            for s in ("disturbed", "smooth")
+            for m in ["atp", *baselines]
+        )
+        lines.append(
+            f"- ours `{n}` has a lower RMSE than ATP and every baseline in both stages: "
+            + ("**yes**" if beats else "**no**")
+        )
+    return lines

@@ -74,3 +74,45 @@ def tune_estimators(
             "table": [(p, s) for p, s, _ in rows],
         }
     return out
+
+
+def tune_predictors(
+    scenario: Scenario,
+    tracker: TrackerConfig,
+    seeds: Sequence[int],
+    names: Sequence[str] | None = None,
+    progress: Callable[[], None] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Each predictor's grid, scored by the mean of its disturbed and smooth RMSE at the horizon."""
+    from runtime.bench.estimation import build_estimators
+    from runtime.bench.prediction import prediction_stats, run_predictions
+    from runtime.errors import ConfigError
+    from runtime.predictor import TUNING_GRID as PREDICTOR_GRID
+    from runtime.predictor import make_predictor
+
+    source = tracker.prediction.source_estimator
+    runs = [run_estimation(scenario, s, build_estimators(scenario, tracker, [source])) for s in seeds]
+    names = list(names or PREDICTOR_GRID)
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        rows = []
+        for params in grid(PREDICTOR_GRID[name]):
+            merged = {**tracker.predictor.get(name, {}), **params}
+            try:
+                make_predictor(name, merged)
+            except ConfigError:
+                continue  # an invalid corner of the grid (the params model says why)
+            pruns = [run_predictions(r, tracker, {name: merged}) for r in runs]
+            st = prediction_stats(pruns, tracker.prediction.horizon_s)[name]
+            score = 0.5 * (st["disturbed"]["rmse_mm"] + st["smooth"]["rmse_mm"])
+            rows.append((params, score, st["disturbed"]["rmse_mm"], st["smooth"]["rmse_mm"]))
+        rows.sort(key=lambda r: r[1])
+        out[name] = {
+            "best": rows[0][0],
+            "score": rows[0][1],
+            "stages": {"disturbed": rows[0][2], "smooth": rows[0][3]},
+            "table": [(p, s) for p, s, _, _ in rows],
+        }
+        if progress:
+            progress()
+    return out

@@ -42,6 +42,16 @@ PREDICTORS: dict[str, str] = {
     "bt_blend": "runtime.predictor.ours:BacktestBlend",
 }
 
+def _cv(window: int) -> dict[str, Any]:
+    return {"kind": "cv", "window": window, "order": 1}
+
+
+def _ct(window: int, order: int) -> dict[str, Any]:
+    return {"kind": "ct", "window": window, "order": order}
+
+
+_BANK_DEFAULT = [_cv(80), _ct(60, 3), _ct(30, 2)]
+
 # The grid each method is searched over on the scenario (a fair comparison tunes every method for
 # its own best). Values not listed stay at their defaults. Combinations that a params model
 # rejects (e.g. ATP's J_max below the J floor of a short window) are invalid points of the grid,
@@ -53,19 +63,25 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "j_max": [12.0, 18.0, 25.0, 40.0, 60.0, 100.0],
         "cv_velocity": ["mirrored", "latest"],
     },
-    "poly5": {"window": [10, 15, 20, 30, 40, 60]},
+    "poly5": {"window": [10, 15, 20, 30, 40, 60, 80]},
     "kf": {
         "window": [20, 40, 80],
         "accel_psd": [0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
         "meas_std": [0.02, 0.05],
     },
-    "cv": {"window": [5, 10, 15, 20, 30, 40, 60], "order": [1, 2]},
-    "clav": {"window": [10, 15, 20, 30, 40, 60], "order": [2, 3]},
+    "cv": {"window": [5, 10, 20, 30, 40, 60, 80, 100], "order": [1, 2]},
+    "clav": {"window": [10, 20, 30, 40, 60, 80], "order": [2, 3], "omega_max": [0.3, 1.5]},
     "stationary": {"window": [1, 3, 5]},
     "bt_blend": {
-        "cv_window": [10, 20, 30, 40],
-        "ct_window": [15, 20, 30],
-        "power": [1.0, 2.0],
+        "models": [
+            _BANK_DEFAULT,
+            [_cv(60), _ct(60, 3), _ct(30, 2)],
+            [_cv(100), _ct(60, 3), _ct(20, 2)],
+            [_cv(80), _cv(30), _ct(60, 3), _ct(30, 2)],
+            [_cv(60), _ct(40, 2)],
+        ],
+        "combine": ["min_variance", "inverse_mse"],
+        "half_life_s": [0.7, 1.5, None],
     },
 }
 

@@ -191,8 +191,17 @@ class Poly:
 
 
 def vander(u: np.ndarray, order: int) -> np.ndarray:
-    """Vandermonde matrix with increasing powers, (len(u), order + 1)."""
-    return np.asarray(u, dtype=float).reshape(-1, 1) ** _POWERS[order]
+    """Vandermonde matrix with increasing powers, (len(u), order + 1).
+
+    Built by a running product along the row, which is a few times faster than a float power.
+    """
+    u = np.asarray(u, dtype=float).reshape(-1, 1)
+    out = np.empty((u.shape[0], order + 1))
+    out[:, :1] = 1.0
+    if order:
+        out[:, 1:] = u
+        np.multiply.accumulate(out, axis=1, out=out)
+    return out
 
 
 def fit_poly(s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None) -> Poly:

@@ -59,7 +59,11 @@ class ModelSpec(Frozen):
 
 class BacktestBlendParams(Frozen):
     models: tuple[ModelSpec, ...] = Field(
-        (ModelSpec(kind="cv", window=60, order=1), ModelSpec(kind="ct", window=40, order=2)),
+        (
+            ModelSpec(kind="cv", window=80, order=1),
+            ModelSpec(kind="ct", window=60, order=3),
+            ModelSpec(kind="ct", window=30, order=2),
+        ),
         min_length=1,
         description="the bank of models blended by their backtested errors",
     )
@@ -70,11 +74,17 @@ class BacktestBlendParams(Frozen):
     n_backtest: int = Field(20, ge=1, le=500, description="backtest targets per lag (the newest estimates), points")
     stride: int = Field(1, ge=1, le=50, description="spacing of the backtest targets, points")
     half_life_s: float | None = Field(
-        None, gt=0.0, description="backtest errors fade with this half-life (age of the target), s; None: equal"
+        0.7, gt=0.0, description="backtest errors fade with this half-life (age of the target), s; None: equal"
     )
-    power: float = Field(1.0, gt=0.0, le=10.0, description="weights ~ mse^-power: 1 is Bates-Granger, large -> best only")
+    combine: Literal["min_variance", "inverse_mse"] = Field(
+        "min_variance",
+        description="weights from the error covariances (min w'Gw, sum w = 1) or from each MSE alone",
+    )
     correlation_shrink: float = Field(
-        1.0, ge=0.0, le=1.0, description="1: inverse-MSE weights; 0: minimum-variance weights using error covariances"
+        0.0, ge=0.0, le=1.0, description="min_variance: shrink of the error covariances toward 0 (1: ignore them)"
+    )
+    power: float = Field(
+        2.0, gt=0.0, le=10.0, description="inverse_mse: weights ~ mse^-power (1: Bates-Granger; large: best only)"
     )
     floor_m: float = Field(0.01, gt=0.0, description="error floor added to each RMSE so no weight is infinite, m")
 
@@ -242,16 +252,17 @@ class BacktestBlend(PredictorBase):
     def _combine(self, gram: np.ndarray) -> np.ndarray:
         """Weights per lag (n_lags, M) from the error Gram matrices (n_lags, M, M).
 
-        correlation_shrink = 1: inverse-MSE weights, (mse + floor^2)^-power (Bates-Granger at
-        power 1). Below 1 the off-diagonal covariances enter: minimising w' G w subject to
-        sum w = 1 is the minimum-variance combination (Granger-Ramanathan with the weights
-        summing to one), which moves weight away from a model whose errors merely repeat
-        another's. Negative weights are clipped and the rest renormalised.
+        inverse_mse: (mse + floor^2)^-power, normalised (Bates-Granger at power 1).
+        min_variance: minimise w' G w subject to sum w = 1, the minimum-variance combination
+        (Granger-Ramanathan with weights summing to one). Unlike inverse-MSE it sees that two
+        models err together and moves weight to the one whose errors are not a copy of another's;
+        correlation_shrink blends G toward its diagonal (1 gives inverse-MSE at power 1).
+        Negative weights are clipped and the rest renormalised.
         """
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
         m = gram.shape[-1]
         diag = np.einsum("lii->li", gram) + self._floor2
-        if p.correlation_shrink >= 1.0:
+        if p.combine == "inverse_mse":
             a = diag**-p.power
             return a / a.sum(axis=1, keepdims=True)
         eye = np.eye(m)

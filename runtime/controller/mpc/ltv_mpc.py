@@ -265,13 +265,7 @@ class LtvMpcController:
         kappa = path.curvature_at(s_mid)
         A, B, W = self.model.discretize(v_lin, kappa, p.dt)
         x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
-        # Lifted recursion x_{k+1} = A_k x_k + B_k u_k + W_k with u_k = u_prev + T_k dU:
-        # columns [free response | response to each increment].
-        R = self.R
-        R[:, :, 0] = B * u_prev + W
-        R[0, :, 0] += A[0] @ x0
-        R[:, :, 1:] = B[:, :, None] * self.T[:, None, :]
-        X = _lifted_solve(A, R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
+        X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
         if self._lateral_index is not None:
             ey = X[:, self._lateral_index, :]
         else:
@@ -345,13 +339,36 @@ class LtvMpcController:
         return out
 
 
-def _lifted_solve(A: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Solve X_0 = R_0, X_k = A_k X_{k-1} + R_k for all k at once.
+def condense(
+    A: np.ndarray,
+    B: np.ndarray,
+    W: np.ndarray,
+    x0: np.ndarray,
+    u_prev: float,
+    T: np.ndarray,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Stacked predictions of x_{k+1} = A_k x_k + B_k u_k + W_k, u = u_prev + T dU, k = 0..N-1.
 
-    Doubling: after the level with stride s, X holds the sums over the last 2s terms and P[k] the
-    product A_k ... A_{k-2s+1}; ceil(log2 N) batched matmuls instead of a loop over the horizon.
+    Returns X (N, n, 1 + N_c): x_{k+1} = X[k, :, 0] + X[k, :, 1:] @ dU. `out` (same shape) is
+    used as the work buffer when given (no allocation in the control loop).
     """
-    X = R.copy()
+    N, n = B.shape
+    R = np.empty((N, n, 1 + T.shape[1])) if out is None else out
+    R[:, :, 0] = B * u_prev + W
+    R[0, :, 0] += A[0] @ x0
+    np.multiply(B[:, :, None], T[:, None, :], out=R[:, :, 1:])
+    return lifted_solve(A, R)
+
+
+def lifted_solve(A: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Solve X_0 = R_0, X_k = A_k X_{k-1} + R_k for all k at once (R is overwritten with X).
+
+    Doubling (a parallel prefix): after the level with stride s, X[k] holds the sum over the last
+    2s terms and P[k] the product A_k ... A_{k-2s+1}. ceil(log2 N) levels of batched matmuls
+    instead of a Python loop over the horizon.
+    """
+    X = R
     P = A.copy()
     N = len(A)
     stride = 1

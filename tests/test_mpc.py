@@ -1,0 +1,303 @@
+"""LTV-MPC: the error models' linearization and discretization, condensing, the QP seam, fallbacks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from runtime.controller.base import VehicleState
+from runtime.controller.mpc.ltv_mpc import LtvMpcController, MpcParams, condense, lifted_solve
+from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, validate_problem
+from runtime.controller.mpc.vehicle_model import DynamicErrorModel, KinematicErrorModel
+from runtime.predictor.base import Forecast
+from runtime.vehicle import VehicleParams, load_vehicle
+from runtime.vehicle.models import dynamic_rates
+from tests.test_controllers import circle, closed_loop, line
+
+
+@pytest.fixture(scope="module")
+def vp() -> VehicleParams:
+    return load_vehicle()
+
+
+def rk4_flow(f, x0: np.ndarray, dt: float, n: int = 200) -> np.ndarray:
+    h = dt / n
+    x = x0.astype(float)
+    for _ in range(n):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+# -- linearization ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("v", "kappa"), [(1.0, 0.0), (1.0, 0.125), (2.0, -0.3), (0.4, 0.6)])
+def test_kinematic_discretization_matches_finite_differences_of_the_nonlinear_flow(
+    vp: VehicleParams, v: float, kappa: float
+) -> None:
+    model = KinematicErrorModel.from_vehicle(vp)
+    dt = 0.05
+    A, B, W = model.discretize(v, kappa, dt)
+    delta_r = float(np.arctan(0.5 * vp.geometry.wheelbase * kappa))
+    x_star = np.array([0.0, 0.0, delta_r])  # the linearisation point is an equilibrium
+
+    def flow(x0: np.ndarray, u: float) -> np.ndarray:
+        return rk4_flow(lambda x: model.continuous(x, u, v, kappa), x0, dt)
+
+    eps = 1e-6
+    A_fd = np.column_stack(
+        [(flow(x_star + eps * e, delta_r) - flow(x_star - eps * e, delta_r)) / (2 * eps) for e in np.eye(3)]
+    )
+    B_fd = (flow(x_star, delta_r + eps) - flow(x_star, delta_r - eps)) / (2 * eps)
+    np.testing.assert_allclose(A, A_fd, atol=1e-7)
+    np.testing.assert_allclose(B, B_fd, atol=1e-7)
+    # Affine part: the discrete model reproduces the equilibrium.
+    np.testing.assert_allclose(A @ x_star + B * delta_r + W, flow(x_star, delta_r), atol=1e-10)
+
+
+def test_discretize_is_vectorized_over_the_horizon(vp: VehicleParams) -> None:
+    model = KinematicErrorModel.from_vehicle(vp)
+    v = np.array([0.5, 1.0, 1.5])
+    kappa = np.array([0.0, 0.2, -0.1])
+    A, B, W = model.discretize(v, kappa, 0.05)
+    assert A.shape == (3, 3, 3) and B.shape == (3, 3) and W.shape == (3, 3)
+    for i in range(3):
+        Ai, Bi, Wi = model.discretize(float(v[i]), float(kappa[i]), 0.05)
+        np.testing.assert_allclose(A[i], Ai)
+        np.testing.assert_allclose(B[i], Bi)
+        np.testing.assert_allclose(W[i], Wi)
+
+
+def test_dynamic_error_model_is_eq8_about_the_path(vp: VehicleParams) -> None:
+    """A_c x + B_c u + W_c equals Eq. 8 (via the simulator's rates) rewritten in path errors."""
+    model = DynamicErrorModel.from_vehicle(vp)
+    v, kappa = 1.5, 0.2
+    A, B, W = model.continuous_matrices(np.array(v), np.array(kappa))
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        e_y, e_y_rate, e_th, e_th_rate, delta = rng.normal(0, [0.1, 0.05, 0.05, 0.05, 0.1])
+        # Small-angle error kinematics: e_y' = v_y + v e_theta, e_theta' = r - v kappa.
+        v_y, r = e_y_rate - v * e_th, e_th_rate + v * kappa
+        _, dv_y, dr = dynamic_rates(v, v_y, r, delta, v, vp)
+        expected = np.array([e_y_rate, dv_y + v * e_th_rate, e_th_rate, dr])
+        x = np.array([e_y, e_y_rate, e_th, e_th_rate, delta])
+        np.testing.assert_allclose((A @ x + W)[:4], expected, atol=1e-9)
+    assert B[4] == pytest.approx(1.0 / vp.steering.tau)
+
+
+def test_dynamic_discretization_is_close_to_the_exact_one(vp: VehicleParams) -> None:
+    from scipy.linalg import expm
+
+    model = DynamicErrorModel.from_vehicle(vp)
+    dt = 0.05
+    A, B, W = model.continuous_matrices(np.array(1.0), np.array(0.1))
+    M = np.zeros((7, 7))
+    M[:5, :5], M[:5, 5], M[:5, 6] = A, B, W
+    E = expm(M * dt)
+    Ad, Bd, Wd = model.discretize(1.0, 0.1, dt)
+    # Tustin is not exact but stable; on the slow (path) modes it matches to a few per cent.
+    np.testing.assert_allclose(Ad[[0, 2]], E[[0, 2], :5], atol=0.02)
+    assert np.all(np.abs(np.linalg.eigvals(Ad)) <= 1.0 + 1e-9)
+
+
+# -- condensing ------------------------------------------------------------------------------------
+
+
+def test_lifted_solve_equals_the_recursion() -> None:
+    rng = np.random.default_rng(0)
+    for n_steps in (1, 2, 7, 25, 33):
+        A = rng.normal(0, 0.5, (n_steps, 3, 3))
+        R = rng.normal(0, 1, (n_steps, 3, 4))
+        expected = R.copy()
+        for k in range(1, n_steps):
+            expected[k] += A[k] @ expected[k - 1]
+        np.testing.assert_allclose(lifted_solve(A, R.copy()), expected, atol=1e-12)
+
+
+def test_condensed_prediction_equals_simulating_the_discrete_model(vp: VehicleParams) -> None:
+    model = KinematicErrorModel.from_vehicle(vp)
+    N, Nc = 20, 6
+    rng = np.random.default_rng(1)
+    A, B, W = model.discretize(rng.uniform(0.5, 2.0, N), rng.uniform(-0.3, 0.3, N), 0.05)
+    x0, u_prev = np.array([0.2, -0.1, 0.05]), 0.03
+    T = (np.arange(Nc)[None, :] <= np.arange(N)[:, None]).astype(float)
+    du = rng.normal(0, 0.02, Nc)
+    X = condense(A, B, W, x0, u_prev, T)
+    x, u = x0, u_prev
+    for k in range(N):
+        if k < Nc:
+            u = u + du[k]
+        x = A[k] @ x + B[k] * u + W[k]
+        np.testing.assert_allclose(X[k, :, 0] + X[k, :, 1:] @ du, x, atol=1e-12)
+
+
+# -- the QP seam -----------------------------------------------------------------------------------
+
+
+def small_qp() -> QPProblem:
+    return QPProblem(
+        P=np.array([[2.0, 0.0], [0.0, 2.0]]),
+        c=np.array([1.0, -1.0]),
+        G=np.array([[1.0, 1.0]], order="F"),
+        h_l=np.array([-np.inf]),
+        h_u=np.array([0.25]),
+        x_l=np.array([-1.0, -1.0]),
+        x_u=np.array([1.0, 1.0]),
+    )
+
+
+def test_piqp_solves_and_reuses_its_solver() -> None:
+    solver = PiqpDenseSolver()
+    for _ in range(3):
+        res = solver.solve(small_qp())
+        assert res.ok
+        np.testing.assert_allclose(res.x, [-0.5, 0.5], atol=1e-6)
+    assert (solver.setups, solver.updates) == (1, 2)
+    bigger = QPProblem(np.eye(3) * 2, np.ones(3), np.ones((1, 3)), np.array([-1.0]), np.array([1.0]),
+                       -np.ones(3), np.ones(3))
+    assert solver.solve(bigger).ok
+    assert solver.setups == 2  # new dimensions: a fresh setup
+
+
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        lambda p: p.P.__setitem__((0, 0), np.nan),
+        lambda p: p.c.__setitem__(1, np.inf),
+        lambda p: p.G.__setitem__((0, 1), np.nan),
+        lambda p: p.h_u.__setitem__(0, np.nan),
+        lambda p: setattr(p, "c", np.ones(3)),
+        lambda p: setattr(p, "x_l", np.array([2.0, -1.0])),
+        lambda p: setattr(p, "G", np.ones((1, 3))),
+    ],
+)
+def test_bad_problems_are_rejected_before_piqp_sees_them(corrupt) -> None:
+    solver = PiqpDenseSolver()
+    assert solver.solve(small_qp()).ok
+    bad = small_qp()
+    corrupt(bad)
+    assert validate_problem(bad)
+    res = solver.solve(bad)
+    assert res.status == "invalid_problem" and not res.ok
+    assert solver.solve(small_qp()).ok  # the solver is still usable (and nothing crashed)
+
+
+def test_an_infeasible_problem_fails_cleanly_and_the_next_one_solves() -> None:
+    solver = PiqpDenseSolver()
+    bad = small_qp()
+    bad.G = np.array([[1.0, 0.0], [-1.0, 0.0]], order="F")
+    bad.h_l = np.array([-np.inf, -np.inf])
+    bad.h_u = np.array([-0.5, -0.5])  # x0 <= -0.5 and x0 >= 0.5
+    res = solver.solve(bad)
+    assert res.status == "primal_infeasible"
+    assert solver.solve(small_qp()).ok
+    assert solver.setups == 2  # no update on top of a failed solve
+
+
+# -- the controller --------------------------------------------------------------------------------
+
+
+class FailingSolver:
+    """A solver seam that fails on demand (to exercise the fallback without crafting bad QPs)."""
+
+    def __init__(self) -> None:
+        self.inner = PiqpDenseSolver()
+        self.fail = False
+
+    def solve(self, problem: QPProblem) -> QPResult:
+        return QPResult(status="numerics", reason="forced") if self.fail else self.inner.solve(problem)
+
+
+def moving_state(t: float = 0.0, y: float = 0.0, steer: float = 0.0) -> VehicleState:
+    return VehicleState(t=t, x=t, y=y, heading=0.0, speed=1.0, steer=steer)
+
+
+def test_fallback_uses_the_previous_plan_then_holds(vp: VehicleParams) -> None:
+    solver = FailingSolver()
+    mpc = LtvMpcController(MpcParams(), vp, solver=solver)
+    fc = line(1.0)
+    first = mpc.step(moving_state(0.0, y=0.4), fc(0.0))  # off the path: a non-trivial plan
+    assert first.status == "ok"
+    plan = mpc._plan.copy()
+    solver.fail = True
+    outs = [mpc.step(moving_state(0.05 * k, y=0.4), fc(0.05 * k)) for k in range(1, 12)]
+    assert all(o.status == "fallback" for o in outs)
+    assert [o.diagnostics["qp_failures"] for o in outs] == list(range(1, 12))
+    nc = mpc.params.control_horizon
+    for k, o in enumerate(outs[: nc - 1], start=1):
+        assert o.diagnostics["fallback"] == 1.0
+        assert o.command.steer == pytest.approx(plan[k])
+    held = outs[nc - 1].command.steer
+    for o in outs[nc - 1 :]:
+        assert o.diagnostics["fallback"] == 2.0
+        assert o.command.steer == held
+    solver.fail = False
+    back = mpc.step(moving_state(0.6, y=0.4), fc(0.6))
+    assert back.status == "ok" and back.diagnostics["fallback"] == 0.0
+    assert abs(back.command.steer - held) <= mpc.max_increment + 1e-9
+
+
+def test_a_nan_state_falls_back_without_exception_or_crash(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(), vp)
+    fc = line(1.0)
+    ok = mpc.step(moving_state(), fc(0.0))
+    bad = VehicleState(t=0.05, x=float("nan"), y=0.0, heading=0.0, speed=1.0, steer=0.0)
+    out = mpc.step(bad, fc(0.05))
+    assert out.status == "fallback"
+    assert out.diagnostics["qp_failures"] == 1.0
+    assert math.isfinite(out.command.steer) and abs(out.command.steer - ok.command.steer) <= mpc.max_increment
+    assert mpc.step(moving_state(0.1), fc(0.1)).status == "ok"
+
+
+def test_a_real_solver_failure_is_a_fallback(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(solver=PiqpSettings(max_iter=1)), vp)
+    out = mpc.step(moving_state(y=0.5), line(1.0)(0.0))
+    assert out.status == "fallback" and out.diagnostics["qp_ok"] == 0.0
+    assert out.diagnostics["fallback"] == 2.0  # no plan yet: hold the measured steering
+
+
+def test_late_solves_fall_back_when_a_deadline_is_set(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(deadline_ms=1e-6), vp)
+    out = mpc.step(moving_state(), line(1.0)(0.0))
+    assert out.status == "fallback" and out.diagnostics["qp_late"] == 1.0
+
+
+def test_an_unusable_forecast_stops_the_vehicle(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(), vp)
+    bad = Forecast(np.array([0.0, 0.1]), np.array([[0.0, 0.0], [np.nan, 0.0]]))
+    speeds = []
+    for k in range(40):
+        out = mpc.step(moving_state(0.05 * k), bad)
+        assert out.status == "stop" and out.command.steer == 0.0
+        speeds.append(out.command.speed)
+    assert np.all(np.diff(speeds) <= 0) and speeds[-1] == 0.0
+    assert -np.diff(speeds).max() <= vp.drive.max_decel * mpc.params.dt + 1e-12
+
+
+def test_steering_and_increment_bounds_hold_at_every_step(vp: VehicleParams) -> None:
+    # A start 1.5 m beside a tight circle makes both bounds active.
+    mpc = LtvMpcController(MpcParams(), vp)
+    run = closed_loop(mpc, circle(3.0, 1.0), vp, seconds=12.0, start=(0.0, -1.5, 0.0))
+    steer = np.array([o.command.steer for o in run.outputs])
+    prev = np.concatenate([[0.0], steer[:-1]])
+    assert np.abs(steer).max() <= vp.steering.max_angle + 1e-9
+    assert np.abs(steer - prev).max() <= mpc.max_increment + 1e-9
+    assert np.isclose(np.abs(steer).max(), vp.steering.max_angle) or np.isclose(
+        np.abs(steer - prev).max(), mpc.max_increment
+    )
+    assert all(o.status == "ok" for o in run.outputs)
+    assert max(o.diagnostics["slack"] for o in run.outputs) > 0  # the soft corridor was used
+    assert run.errors[-40:].max() < 0.05
+
+
+def test_the_dynamic_error_model_tracks_too(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(model="dynamic"), vp)
+    run = closed_loop(mpc, circle(5.0, 1.5), vp, seconds=12.0)
+    assert all(o.status == "ok" for o in run.outputs)
+    assert run.errors[-100:].max() < 0.05

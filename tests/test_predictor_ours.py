@@ -1,0 +1,86 @@
+"""Our backtest-weighted blend: its batched fits agree with the one-off ones, and its weights
+go to the model that has been predicting better."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.errors import ConfigError
+from runtime.predictor import History, make_predictor
+from runtime.predictor.common import fit_poly
+from runtime.predictor.ours import BacktestBlend, BacktestBlendParams, batched_fits
+
+T = 0.1 * np.arange(150)
+
+
+def circle(t: np.ndarray, r: float = 8.0) -> np.ndarray:
+    return np.column_stack((r * np.sin(t / r), r * (1.0 - np.cos(t / r))))
+
+
+def test_batched_fits_match_single_fits() -> None:
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.05, 0.15, 50))
+    tr = t - t[-1]
+    xy = rng.normal(0, 1, (50, 2))
+    origins = np.array([20, 35, 49])
+    coef, u, span = batched_fits(tr, xy, origins, 12, 2)
+    for k, o in enumerate(origins):
+        w = slice(o - 11, o + 1)
+        ref = fit_poly(tr[w], xy[w], 2, s0=float(tr[o]))
+        pos = ref(np.array([tr[o]]))[0]
+        vel = ref.derivative(np.array([tr[o]]))[0]
+        np.testing.assert_allclose(coef[k, 0], pos, atol=1e-9)
+        np.testing.assert_allclose(coef[k, 1] / span[k, 0], vel, atol=1e-9)
+
+
+def test_ct_member_agrees_with_the_clav_baseline() -> None:
+    rng = np.random.default_rng(1)
+    xy = circle(T) + rng.normal(0, 0.02, (150, 2))
+    q = T[-1] + np.array([0.5, 1.0, 2.0])
+    ours = make_predictor("bt_blend", {"models": [{"kind": "ct", "window": 40, "order": 2}]})
+    clav = make_predictor("clav", {"window": 40, "order": 2})
+    np.testing.assert_allclose(ours.predict(History(T, xy), q).xy, clav.predict(History(T, xy), q).xy, atol=1e-9)
+
+
+@pytest.mark.parametrize("combine", ["min_variance", "inverse_mse"])
+def test_weights_follow_the_better_model(combine: str) -> None:
+    q = T[-1] + np.array([0.5, 1.0, 2.0])
+    p = make_predictor("bt_blend", {"combine": combine})
+    # On a circle, the turning models predict better than the straight line: CT takes the weight.
+    on_curve = p.predict(History(T, circle(T)), q)
+    assert on_curve.ok, on_curve.reason
+    assert on_curve.weights[0] > 0.9
+    np.testing.assert_allclose(on_curve.xy, circle(q), atol=0.02)
+    # On a straight line with a fast lateral wiggle, the long line fit is the better guess.
+    rng = np.random.default_rng(2)
+    wiggle = np.column_stack((T, 0.2 * np.sin(2.0 * np.pi * 0.4 * T + 1.0))) + rng.normal(0, 0.02, (150, 2))
+    truth = np.column_stack((q, 0.2 * np.sin(2.0 * np.pi * 0.4 * q + 1.0)))
+    on_line = p.predict(History(T, wiggle), q)
+    assert on_line.weights[1] > 0.5
+    assert sum(on_line.weights) == pytest.approx(1.0)
+    ct_only = make_predictor("bt_blend", {"models": [{"kind": "ct", "window": 30, "order": 2}]})
+    err = np.linalg.norm(on_line.xy - truth, axis=1)
+    err_ct = np.linalg.norm(ct_only.predict(History(T, wiggle), q).xy - truth, axis=1)
+    assert err.mean() < err_ct.mean()
+
+
+def test_short_history_degrades_to_equal_weights() -> None:
+    p = make_predictor("bt_blend", None)
+    fc = p.predict(History(T[:30], circle(T[:30])), np.array([3.5]))
+    assert not fc.ok and "no backtest" in fc.reason
+    assert np.isfinite(fc.xy).all()
+    assert fc.weights == pytest.approx((2 / 3, 1 / 3))  # two CT members of three
+
+
+def test_lags_must_increase() -> None:
+    with pytest.raises(ConfigError, match="increasing"):
+        make_predictor("bt_blend", {"lags_s": [1.0, 0.5]})
+    with pytest.raises(ConfigError):
+        make_predictor("bt_blend", {"models": []})
+
+
+def test_history_needed_is_documented_by_the_defaults() -> None:
+    # With 15 s of history (150 estimates at 10 Hz) the defaults run without degradation.
+    p = BacktestBlend(BacktestBlendParams())
+    assert p.predict(History(T, circle(T)), np.array([T[-1] + 1.0])).ok
