@@ -55,7 +55,7 @@ def prediction_figure(run, pruns, snapshot_t: float, horizon: float, out: Path) 
     past = run.world.drone_position(np.linspace(max(0.0, snapshot_t - 6.0), snapshot_t, 61))
     ax_a.plot(past[:, 0], past[:, 1], "r-", lw=2, label="truth (past)")
     ax_a.plot(truth_future[:, 0], truth_future[:, 1], "r--", lw=2, label="truth (next 3 s)")
-    for name, (xy, hist) in pr.snapshots.items():
+    for name, (xy, _history) in pr.snapshots.items():
         if name == "stationary":
             continue
         ax_a.plot(xy[:, 0], xy[:, 1], "-", lw=1.2, label=name)

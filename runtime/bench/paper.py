@@ -158,7 +158,8 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
 
 
 def _prediction_table(stats: dict[str, Any], with_paper: bool) -> list[str]:
-    head = "| predictor | dist. RMSE | dist. max | dist. mean | dist. bias | smooth RMSE | smooth max | smooth mean | smooth bias |"
+    cols = ["RMSE", "max", "mean", "bias"]
+    head = "| predictor | " + " | ".join([f"dist. {c}" for c in cols] + [f"smooth {c}" for c in cols]) + " |"
     lines = [
         head + (" paper dist. RMSE / max | paper smooth RMSE / max |" if with_paper else ""),
         "|---" * (9 + (2 if with_paper else 0)) + "|",
