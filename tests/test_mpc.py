@@ -91,18 +91,21 @@ def test_dynamic_error_model_is_eq8_about_the_path(vp: VehicleParams) -> None:
     assert B[4] == pytest.approx(1.0 / vp.steering.tau)
 
 
-def test_dynamic_discretization_is_close_to_the_exact_one(vp: VehicleParams) -> None:
+def test_dynamic_discretization_is_the_exact_zero_order_hold(vp: VehicleParams) -> None:
     from scipy.linalg import expm
 
     model = DynamicErrorModel.from_vehicle(vp)
     dt = 0.05
-    A, B, W = model.continuous_matrices(np.array(1.0), np.array(0.1))
-    M = np.zeros((7, 7))
-    M[:5, :5], M[:5, 5], M[:5, 6] = A, B, W
-    E = expm(M * dt)
-    Ad, Bd, Wd = model.discretize(1.0, 0.1, dt)
-    # Tustin is not exact but stable; on the slow (path) modes it matches to a few per cent.
-    np.testing.assert_allclose(Ad[[0, 2]], E[[0, 2], :5], atol=0.02)
+    v, kappa = np.array([1.0, 1.0, 1.5]), np.array([0.1, -0.2, 0.1])
+    Ad, Bd, Wd = model.discretize(v, kappa, dt)
+    for i in range(3):
+        A, B, W = model.continuous_matrices(v[i], kappa[i])
+        M = np.zeros((7, 7))
+        M[:5, :5], M[:5, 5], M[:5, 6] = A, B, W
+        E = expm(M * dt)
+        np.testing.assert_allclose(Ad[i], E[:5, :5], atol=1e-12)
+        np.testing.assert_allclose(Bd[i], E[:5, 5], atol=1e-12)
+        np.testing.assert_allclose(Wd[i], E[:5, 6], atol=1e-12)
     assert np.all(np.abs(np.linalg.eigvals(Ad)) <= 1.0 + 1e-9)
 
 
@@ -159,8 +162,9 @@ def test_piqp_solves_and_reuses_its_solver() -> None:
         assert res.ok
         np.testing.assert_allclose(res.x, [-0.5, 0.5], atol=1e-6)
     assert (solver.setups, solver.updates) == (1, 2)
-    bigger = QPProblem(np.eye(3) * 2, np.ones(3), np.ones((1, 3)), np.array([-1.0]), np.array([1.0]),
-                       -np.ones(3), np.ones(3))
+    bigger = QPProblem(
+        np.eye(3) * 2, np.ones(3), np.ones((1, 3)), np.array([-1.0]), np.array([1.0]), -np.ones(3), np.ones(3)
+    )
     assert solver.solve(bigger).ok
     assert solver.setups == 2  # new dimensions: a fresh setup
 

@@ -62,7 +62,9 @@ def test_clav_exact_on_a_circle() -> None:
 
 def test_turn_closed_form_limits() -> None:
     st = TurnState(np.array([1.0, 1.0]), math.pi / 2, 2.0, 0.0)
-    np.testing.assert_allclose(turn_closed_form(st, np.array([0.0, 1.5])), [[1.0, 1.0], [1.0, 4.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        turn_closed_form(st, np.array([0.0, 1.5])), [[1.0, 1.0], [1.0, 4.0]], atol=1e-12
+    )
     st = TurnState(np.zeros(2), 0.0, 1.0, 0.5)  # radius 2, a quarter turn in pi s
     np.testing.assert_allclose(turn_closed_form(st, np.array([math.pi])), [[2.0, 2.0]], atol=1e-12)
 
@@ -100,7 +102,9 @@ def test_poly5_unstable_under_jitter_but_finite() -> None:
 
 
 def test_poly5_reduces_its_order_on_few_points() -> None:
-    fc = make_predictor("poly5", None).predict(History(T[:3], np.column_stack((T[:3], T[:3]))), np.array([1.0]))
+    fc = make_predictor("poly5", None).predict(
+        History(T[:3], np.column_stack((T[:3], T[:3]))), np.array([1.0])
+    )
     assert not fc.ok and np.isfinite(fc.xy).all()
 
 

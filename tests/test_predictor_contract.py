@@ -47,7 +47,7 @@ def test_registry_names() -> None:
 
 
 def test_unknown_name_lists_the_known_ones() -> None:
-    with pytest.raises(ConfigError, match="unknown predictor 'nope'.*atp.*poly5"):
+    with pytest.raises(ConfigError, match=r"unknown predictor 'nope'.*atp.*poly5"):
         make_predictor("nope", None)
 
 
@@ -175,7 +175,9 @@ finite = st.floats(-1e3, 1e3, allow_nan=False)
 @st.composite
 def histories(draw: st.DrawFn) -> tuple[History, np.ndarray]:
     n = draw(st.integers(0, 90))
-    steps = draw(st.lists(st.sampled_from([0.0, 1e-6, 0.05, 0.1, 0.1, 0.1, 0.15, 0.5, 3.0]), min_size=n, max_size=n))
+    steps = draw(
+        st.lists(st.sampled_from([0.0, 1e-6, 0.05, 0.1, 0.1, 0.1, 0.15, 0.5, 3.0]), min_size=n, max_size=n)
+    )
     t = draw(st.floats(-1e4, 2e9, allow_nan=False)) + np.cumsum(np.asarray(steps, dtype=float))
     kind = draw(st.sampled_from(["random", "walk", "line", "constant"]))
     seed = draw(st.integers(0, 2**32 - 1))

@@ -24,7 +24,7 @@ def test_batched_fits_match_single_fits() -> None:
     tr = t - t[-1]
     xy = rng.normal(0, 1, (50, 2))
     origins = np.array([20, 35, 49])
-    coef, u, span = batched_fits(tr, xy, origins, 12, 2)
+    coef, _, span = batched_fits(tr, xy, origins, 12, 2)
     for k, o in enumerate(origins):
         w = slice(o - 11, o + 1)
         ref = fit_poly(tr[w], xy[w], 2, s0=float(tr[o]))
@@ -40,7 +40,9 @@ def test_ct_member_agrees_with_the_clav_baseline() -> None:
     q = T[-1] + np.array([0.5, 1.0, 2.0])
     ours = make_predictor("bt_blend", {"models": [{"kind": "ct", "window": 40, "order": 2}]})
     clav = make_predictor("clav", {"window": 40, "order": 2})
-    np.testing.assert_allclose(ours.predict(History(T, xy), q).xy, clav.predict(History(T, xy), q).xy, atol=1e-9)
+    np.testing.assert_allclose(
+        ours.predict(History(T, xy), q).xy, clav.predict(History(T, xy), q).xy, atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("combine", ["min_variance", "inverse_mse"])

@@ -34,7 +34,7 @@ class Track:
             (np.interp(t, self.truth_t, self.truth_xy[:, 0]), np.interp(t, self.truth_t, self.truth_xy[:, 1]))
         )
 
-    def history(self, k: int, length: int = 100) -> History:
+    def history(self, k: int, length: int = 150) -> History:
         lo = max(0, k + 1 - length)
         return History(self.est_t[lo : k + 1], self.est_xy[lo : k + 1])
 
@@ -76,7 +76,7 @@ def paper_like_track(
     lat = drift + hf * np.maximum(disturbed, 0.3)
     truth = np.column_stack((x - np.sin(heading) * lat, y + np.cos(heading) * lat))
     # 10 Hz estimates: stamp jitter, dropped frames, white noise of est_noise_m per axis.
-    stamps = np.arange(0.0, duration, 0.1) + rng.uniform(-0.015, 0.015, int(round(duration / 0.1)))
+    stamps = np.arange(0.0, duration, 0.1) + rng.uniform(-0.015, 0.015, round(duration / 0.1))
     stamps = np.sort(np.clip(stamps, 0.0, duration))
     stamps = stamps[rng.random(stamps.size) > drop_rate]
     tr = Track(t, truth, stamps, np.zeros((stamps.size, 2)))
@@ -90,7 +90,7 @@ def evaluate(
     track: Track,
     horizon: float = 1.0,
     t_start: float = 5.0,
-    history_len: int = 100,
+    history_len: int = 150,
 ) -> dict[str, float]:
     """RMSE (m) of the position predicted `horizon` ahead, per stage (by the time predicted for)."""
     pred = make_predictor(name, params)

@@ -17,7 +17,7 @@ from typing import Any
 from pydantic import BaseModel
 
 from runtime.config import validate
-from runtime.controller.base import Command, ControlOutput, Controller, VehicleState
+from runtime.controller.base import Command, Controller, ControlOutput, VehicleState
 from runtime.registry import resolve
 from runtime.vehicle.params import VehicleParams
 
@@ -42,12 +42,14 @@ CONTROLLERS: dict[str, str] = {
 # so the comparison isolates the steering law. Values not listed keep their defaults.
 TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "pp": {
-        "lookahead_distance": [0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0],
-        "lookahead_time": [0.0, 0.4, 0.8],
+        "lookahead_distance": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6],
+        "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
     },
     "mpc": {
-        "q_lateral": [10.0, 20.0, 40.0],
-        "r_increment": [10.0, 30.0, 100.0],
+        "q_lateral": [20.0, 50.0],
+        "q_heading": [5.0, 20.0, 40.0],
+        "r_increment": [10.0, 30.0],
+        "trust_horizon": [None, 0.3],
     },
 }
 

@@ -30,9 +30,13 @@ _MOVING_MPS = 0.05
 
 class CascadeParams(Frozen):
     position_gain: float = Field(1.2, ge=0, description="k_p: speed per metre of along-track error, 1/s")
-    position_integral_gain: float = Field(0.0, ge=0, description="k_i: 1/s^2 (0: the feed-forward carries the speed)")
+    position_integral_gain: float = Field(
+        0.0, ge=0, description="k_i: 1/s^2 (0: the feed-forward carries the speed)"
+    )
     position_integral_limit: float = Field(0.3, ge=0, description="clamp of k_i int(e_s), m/s")
-    feedforward_gain: float = Field(1.0, ge=0, le=2, description="k_ff: share of the target's speed fed forward")
+    feedforward_gain: float = Field(
+        1.0, ge=0, le=2, description="k_ff: share of the target's speed fed forward"
+    )
     feedforward_lead: float | None = Field(
         None, ge=0, description="look-ahead of the feed-forward, s (None: the vehicle's speed_tau)"
     )
@@ -45,8 +49,12 @@ class CascadeParams(Frozen):
     min_speed: float = Field(0.0, description="lowest speed command, m/s (0: never reverse)")
     max_speed: float | None = Field(None, gt=0, description="highest speed command (None: the vehicle's)")
     max_accel: float | None = Field(None, gt=0, description="command rate limit up, m/s^2 (None: vehicle's)")
-    max_decel: float | None = Field(None, gt=0, description="command rate limit down, m/s^2 (None: vehicle's)")
-    standoff: float = Field(0.0, ge=0, description="desired along-track gap behind the target, m (0: coincide)")
+    max_decel: float | None = Field(
+        None, gt=0, description="command rate limit down, m/s^2 (None: vehicle's)"
+    )
+    standoff: float = Field(
+        0.0, ge=0, description="desired along-track gap behind the target, m (0: coincide)"
+    )
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,9 @@ class PurePursuit:
 
     def lookahead(self, speed: float) -> float:
         p = self.params
-        return min(max(p.lookahead_distance + p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max)
+        return min(
+            max(p.lookahead_distance + p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max
+        )
 
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
@@ -97,5 +99,7 @@ class PurePursuit:
             steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
         steer = min(max(steer, -self.max_steer), self.max_steer)
         self._steer = steer
-        diag.update({"lateral_error": lateral, "lookahead": l_d, "pp_step_ms": (time.perf_counter() - t0) * 1e3})
+        diag.update(
+            {"lateral_error": lateral, "lookahead": l_d, "pp_step_ms": (time.perf_counter() - t0) * 1e3}
+        )
         return ControlOutput(Command(casc.speed, steer), "ok", diag)

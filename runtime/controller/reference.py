@@ -67,23 +67,33 @@ class ReferencePath:
         return float(np.interp(s, self.s_mid, self.heading))
 
     def point(self, s: float) -> np.ndarray:
-        """Position at arc length s, extended straight before the start and along the end arc after it."""
-        if s <= 0.0:
-            return self.xy[0] + s * self.d[0] / self.seg[0]
-        if s <= self.s[-1]:
-            return np.array([np.interp(s, self.s, self.xy[:, 0]), np.interp(s, self.s, self.xy[:, 1])])
-        ds = s - float(self.s[-1])
-        h0, k = float(self.heading[-1]), float(self.curvature[-1])
-        x0, y0 = float(self.xy[-1, 0]), float(self.xy[-1, 1])
-        if abs(k * ds) < 1e-6:
-            return np.array([x0 + ds * math.cos(h0), y0 + ds * math.sin(h0)])
-        # Exact point on the arc of curvature k started at the last point.
-        return np.array(
-            [
-                x0 + (math.sin(h0 + k * ds) - math.sin(h0)) / k,
-                y0 + (math.cos(h0) - math.cos(h0 + k * ds)) / k,
-            ]
-        )
+        """Position at arc length s (see `points`)."""
+        return self.points(np.array([s]))[0]
+
+    def points(self, s: np.ndarray) -> np.ndarray:
+        """Positions (K, 2) at arc lengths s: on the polyline, straight before its start, along
+        the arc of the last curvature after its end."""
+        out = np.empty((len(s), 2))
+        out[:, 0] = np.interp(s, self.s, self.xy[:, 0])
+        out[:, 1] = np.interp(s, self.s, self.xy[:, 1])
+        before = s < 0.0
+        if before.any():
+            out[before] = self.xy[0] + s[before, None] * (self.d[0] / self.seg[0])
+        ds = s - self.s[-1]
+        after = ds > 0.0
+        if after.any():
+            # The arc starts at the last vertex with the tangent there (half a segment past the
+            # last chord's direction).
+            k = float(self.curvature[-1])
+            h0 = float(self.heading[-1]) + 0.5 * k * float(self.seg[-1])
+            ds = ds[after]
+            if abs(k) * float(ds.max()) < 1e-6:
+                step = np.stack([ds * math.cos(h0), ds * math.sin(h0)], -1)
+            else:  # exact points on the arc of curvature k started at the last vertex
+                h = h0 + k * ds
+                step = np.stack([(np.sin(h) - math.sin(h0)) / k, (math.cos(h0) - np.cos(h)) / k], -1)
+            out[after] = self.xy[-1] + step
+        return out
 
 
 @dataclass(frozen=True)

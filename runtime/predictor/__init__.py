@@ -42,6 +42,7 @@ PREDICTORS: dict[str, str] = {
     "bt_blend": "runtime.predictor.ours:BacktestBlend",
 }
 
+
 def _cv(window: int) -> dict[str, Any]:
     return {"kind": "cv", "window": window, "order": 1}
 
@@ -58,19 +59,24 @@ _BANK_DEFAULT = [_cv(80), _ct(60, 3), _ct(30, 2)]
 # not errors: `make_predictor` raises ConfigError for them and the search skips them.
 TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "atp": {
-        "n_l": [10, 20, 30, 45, 60],
+        "n_l": [10, 20, 30, 45, 60, 90],
         "order": [1, 2, 3],
         "j_max": [12.0, 18.0, 25.0, 40.0, 60.0, 100.0],
         "cv_velocity": ["mirrored", "latest"],
+        "origin": ["estimate", "fit"],
     },
-    "poly5": {"window": [10, 15, 20, 30, 40, 60, 80]},
+    "poly5": {"window": [10, 15, 20, 30, 40, 60, 80, 100, 150]},
     "kf": {
-        "window": [20, 40, 80],
-        "accel_psd": [0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
-        "meas_std": [0.02, 0.05],
+        "window": [20, 40, 80, 150],
+        "accel_psd": [0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0],
+        "meas_std": [0.02, 0.05, 0.1],
     },
-    "cv": {"window": [5, 10, 20, 30, 40, 60, 80, 100], "order": [1, 2]},
-    "clav": {"window": [10, 20, 30, 40, 60, 80], "order": [2, 3], "omega_max": [0.3, 1.5]},
+    "cv": {"window": [5, 10, 20, 30, 40, 60, 80, 100, 150], "order": [1, 2]},
+    "clav": {
+        "window": [10, 20, 30, 40, 60, 80, 100, 150],
+        "order": [2, 3],
+        "omega_max": [0.15, 0.3, 1.5],
+    },
     "stationary": {"window": [1, 3, 5]},
     "bt_blend": {
         "models": [

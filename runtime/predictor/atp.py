@@ -29,7 +29,6 @@ from pydantic import Field, model_validator
 from runtime.config import Frozen
 from runtime.predictor.common import (
     Output,
-    Poly,
     PredictorBase,
     TurnState,
     clav_recursion,
@@ -54,12 +53,22 @@ class ATPParams(Frozen):
         0.01, gt=0.0, description="unit of the residuals r_i in Eq. 12 (m); J depends on it through H + r^2"
     )
     j_min: float | None = Field(
-        None, gt=0.0, description="J_min of Eq. 18 (dimensionless); None: the J of a perfect fit, sqrt(sum H/d_i)"
+        None,
+        gt=0.0,
+        description="J_min of Eq. 18 (dimensionless); None: the J of a perfect fit, sqrt(sum H/d_i)",
     )
-    j_max: float = Field(14.0, gt=0.0, description="J_max of Eq. 18 (dimensionless): J at or above it is all CV")
-    clip_j: bool = Field(True, description="clip J into [J_min, J_max] before Eq. 18 (False: literal, weights may leave [0,1])")
-    n_p: int = Field(30, ge=1, le=1000, description="N_p: recursion steps over the prediction horizon (Eq. 16), steps")
-    n_x: int = Field(6, ge=1, le=1000, description="N_x: interval coefficient, an anchor every N_p/N_x steps (Eq. 16)")
+    j_max: float = Field(
+        14.0, gt=0.0, description="J_max of Eq. 18 (dimensionless): J at or above it is all CV"
+    )
+    clip_j: bool = Field(
+        True, description="clip J into [J_min, J_max] before Eq. 18 (False: literal, weights may leave [0,1])"
+    )
+    n_p: int = Field(
+        30, ge=1, le=1000, description="N_p: recursion steps over the prediction horizon (Eq. 16), steps"
+    )
+    n_x: int = Field(
+        6, ge=1, le=1000, description="N_x: interval coefficient, an anchor every N_p/N_x steps (Eq. 16)"
+    )
     dt: float = Field(0.1, gt=0.0, le=1.0, description="step of the CLAV/CV recursions (Eq. 15), s")
     fit: Literal["time", "y_of_x"] = Field(
         "time", description="Eq. 11/19 fit: x(t), y(t) against time, or the literal y(x)"

@@ -26,7 +26,9 @@ def _warmup(n: int, window: int) -> tuple[bool, str]:
 
 class Poly5Params(Frozen):
     window: int = Field(20, ge=2, le=500, description="estimates in the fitted window, points")
-    order: int = Field(5, ge=1, le=8, description="polynomial order of x(t) and y(t); 5 is the paper's quintic")
+    order: int = Field(
+        5, ge=1, le=8, description="polynomial order of x(t) and y(t); 5 is the paper's quintic"
+    )
 
 
 class Poly5(PredictorBase):
@@ -53,7 +55,9 @@ class Poly5(PredictorBase):
 
 class CVParams(Frozen):
     window: int = Field(10, ge=2, le=500, description="estimates in the fitted window, points")
-    order: int = Field(1, ge=1, le=3, description="order of the window fit whose derivative at now is the velocity")
+    order: int = Field(
+        1, ge=1, le=3, description="order of the window fit whose derivative at now is the velocity"
+    )
     origin: Literal["fit", "estimate"] = Field(
         "fit", description="start of the extrapolation: the fit at now, or the newest estimate"
     )
@@ -84,7 +88,9 @@ class CV(PredictorBase):
 
 class CLAVParams(Frozen):
     window: int = Field(20, ge=3, le=500, description="estimates in the fitted window, points")
-    order: int = Field(2, ge=1, le=4, description="order of the x(t), y(t) fit that gives speed, heading, turn rate")
+    order: int = Field(
+        2, ge=1, le=4, description="order of the x(t), y(t) fit that gives speed, heading, turn rate"
+    )
     omega_max: float = Field(1.5, gt=0.0, description="bound on the fitted turn rate, rad/s")
     origin: Literal["fit", "estimate"] = Field(
         "fit", description="start of the extrapolation: the fit at now, or the newest estimate"
@@ -115,12 +121,18 @@ class CLAV(PredictorBase):
 
 
 class KFParams(Frozen):
-    window: int = Field(30, ge=2, le=1000, description="estimates filtered on each call (oldest first), points")
+    window: int = Field(
+        30, ge=2, le=1000, description="estimates filtered on each call (oldest first), points"
+    )
     accel_psd: float = Field(
         0.5, gt=0.0, description="q: white-acceleration spectral density of the CV model, m^2/s^3"
     )
-    meas_std: float = Field(0.03, gt=0.0, description="r: standard deviation of an estimate as a measurement, m")
-    init_speed_std: float = Field(2.0, gt=0.0, description="prior standard deviation of the initial velocity, m/s")
+    meas_std: float = Field(
+        0.03, gt=0.0, description="r: standard deviation of an estimate as a measurement, m"
+    )
+    init_speed_std: float = Field(
+        2.0, gt=0.0, description="prior standard deviation of the initial velocity, m/s"
+    )
 
 
 class KF(PredictorBase):
@@ -170,7 +182,9 @@ class KF(PredictorBase):
 
 
 class StationaryParams(Frozen):
-    window: int = Field(1, ge=1, le=500, description="newest estimates averaged into the held position, points")
+    window: int = Field(
+        1, ge=1, le=500, description="newest estimates averaged into the held position, points"
+    )
 
 
 class Stationary(PredictorBase):

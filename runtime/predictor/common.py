@@ -102,7 +102,9 @@ class PredictorBase:
         if params is None:
             params = self.Params()
         elif not isinstance(params, self.Params):
-            raise TypeError(f"{type(self).__name__} takes {self.Params.__name__}, got {type(params).__name__}")
+            raise TypeError(
+                f"{type(self).__name__} takes {self.Params.__name__}, got {type(params).__name__}"
+            )
         self.params = params
 
     def __repr__(self) -> str:

@@ -40,6 +40,8 @@ the (turning, straight) order of ATP's (CLAV, CV).
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -69,29 +71,43 @@ class BacktestBlendParams(Frozen):
     )
     omega_max: float = Field(1.5, gt=0.0, description="bound on a CT model's fitted turn rate, rad/s")
     lags_s: tuple[float, ...] = Field(
-        (0.5, 1.0, 2.0), min_length=1, description="backtest lags, s, increasing; weights interpolate between them"
+        (0.5, 1.0, 2.0),
+        min_length=1,
+        description="backtest lags, s, increasing; weights interpolate between them",
     )
-    n_backtest: int = Field(20, ge=1, le=500, description="backtest targets per lag (the newest estimates), points")
+    n_backtest: int = Field(
+        20, ge=1, le=500, description="backtest targets per lag (the newest estimates), points"
+    )
     stride: int = Field(1, ge=1, le=50, description="spacing of the backtest targets, points")
     half_life_s: float | None = Field(
-        0.7, gt=0.0, description="backtest errors fade with this half-life (age of the target), s; None: equal"
+        0.7,
+        gt=0.0,
+        description="backtest errors fade with this half-life (age of the target), s; None: equal",
     )
     combine: Literal["min_variance", "inverse_mse"] = Field(
         "min_variance",
         description="weights from the error covariances (min w'Gw, sum w = 1) or from each MSE alone",
     )
     correlation_shrink: float = Field(
-        0.0, ge=0.0, le=1.0, description="min_variance: shrink of the error covariances toward 0 (1: ignore them)"
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="min_variance: shrink of the error covariances toward 0 (1: ignore them)",
     )
     power: float = Field(
-        2.0, gt=0.0, le=10.0, description="inverse_mse: weights ~ mse^-power (1: Bates-Granger; large: best only)"
+        2.0,
+        gt=0.0,
+        le=10.0,
+        description="inverse_mse: weights ~ mse^-power (1: Bates-Granger; large: best only)",
     )
-    floor_m: float = Field(0.01, gt=0.0, description="error floor added to each RMSE so no weight is infinite, m")
+    floor_m: float = Field(
+        0.01, gt=0.0, description="error floor added to each RMSE so no weight is infinite, m"
+    )
 
     @field_validator("lags_s")
     @classmethod
     def _increasing(cls, v: tuple[float, ...]) -> tuple[float, ...]:
-        if any(x <= 0.0 for x in v) or any(b <= a for a, b in zip(v, v[1:], strict=False)):
+        if any(x <= 0.0 for x in v) or any(b <= a for a, b in itertools.pairwise(v)):
             raise ValueError(f"lags must be positive and increasing, got {v}")
         return v
 
@@ -124,20 +140,22 @@ def batched_fits(
     return coef, u, span
 
 
-def cv_forecast(coef: np.ndarray, span: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """p(origin) + p'(origin) tau for each origin; tau (n_o, m) -> (n_o, m, 2)."""
-    vel = coef[:, 1] / span
-    return coef[:, None, 0] + tau[..., None] * vel[:, None, :]
+def cv_state(coef: np.ndarray, span: np.ndarray) -> np.ndarray:
+    """[x, y, vx, vy] at each origin: the fit's position and velocity there, (n_o, 4)."""
+    return np.concatenate((coef[:, 0], coef[:, 1] / span), axis=1)
 
 
-def ct_forecast(
-    coef: np.ndarray, u: np.ndarray, span: np.ndarray, tau: np.ndarray, omega_max: float
-) -> np.ndarray:
-    """Constant speed and turn rate fitted on each origin's window; tau (n_o, m) -> (n_o, m, 2).
+def cv_eval(state: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """p + v tau; state (n, 4), tau (n, m) -> (n, m, 2)."""
+    return state[:, None, :2] + tau[..., None] * state[:, None, 2:]
+
+
+def ct_state(coef: np.ndarray, u: np.ndarray, span: np.ndarray, omega_max: float) -> np.ndarray:
+    """[x, y, heading, speed, omega] at each origin, fitted on its window, (n_o, 5).
 
     As runtime.predictor.common.fit_turn, batched: speed is the mean fitted speed on the window,
-    the turn rate the speed-weighted slope of the unwrapped fitted heading, the heading its value
-    at the origin; the chord form of the exact solution has no 1/omega singularity.
+    the turn rate the speed-weighted slope of the unwrapped fitted heading, the heading that
+    line's value at the origin.
     """
     k = coef.shape[1] - 1
     # p'(u) = sum_j j c_j u^(j-1) / span
@@ -158,12 +176,18 @@ def ct_forecast(
     stt = (wdt * dt).sum(axis=1)
     slope = (wdt * (heading - hm[:, None])).sum(axis=1) / np.maximum(stt, 1e-12)
     omega = np.clip(np.where(stt > 1e-12, slope, 0.0), -omega_max, omega_max)
-    theta0 = hm - omega * tm
-    v = sw / speed.shape[1]
-    half = 0.5 * omega[:, None] * tau
-    chord = v[:, None] * tau * np.sinc(half / np.pi)
-    ang = theta0[:, None] + half
-    return coef[:, None, 0] + np.stack((chord * np.cos(ang), chord * np.sin(ang)), axis=-1)
+    return np.column_stack((coef[:, 0], hm - omega * tm, sw / speed.shape[1], omega))
+
+
+def ct_eval(state: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Constant speed and turn rate; state (n, 5), tau (n, m) -> (n, m, 2).
+
+    The chord form of the exact solution of Eq. 13 has no 1/omega singularity.
+    """
+    half = 0.5 * state[:, 4:5] * tau
+    chord = state[:, 3:4] * tau * np.sinc(half / np.pi)
+    ang = state[:, 2:3] + half
+    return state[:, None, :2] + np.stack((chord * np.cos(ang), chord * np.sin(ang)), axis=-1)
 
 
 class BacktestBlend(PredictorBase):
@@ -180,14 +204,17 @@ class BacktestBlend(PredictorBase):
         self._longest = max(m.window for m in p.models)
         self._is_ct = np.array([m.kind == "ct" for m in p.models])
 
-    def _forecasts(self, spec: ModelSpec, tr, xy, origins, tau) -> np.ndarray:
+    def _member(
+        self, spec: ModelSpec, tr: np.ndarray, xy: np.ndarray, origins: np.ndarray
+    ) -> tuple[np.ndarray, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
+        """One member's state at each origin, and the function that extrapolates it."""
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
         window = min(spec.window, tr.size)
         order = min(spec.order, window - 1)
         coef, u, span = batched_fits(tr, xy, origins, window, order)
         if spec.kind == "ct" and order >= 2:
-            return ct_forecast(coef, u, span, tau, p.omega_max)
-        return cv_forecast(coef, span, tau)
+            return ct_state(coef, u, span, p.omega_max), ct_eval
+        return cv_state(coef, span), cv_eval
 
     def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
@@ -209,34 +236,35 @@ class BacktestBlend(PredictorBase):
         lag_of, tgt_all, org_all = lag_of[valid], tgt_all[valid], org_all[valid]
         nb = org_all.size
 
-        # One batch per model: row 0 is the forecast from now at the query offsets, rows 1.. the
-        # backtest forecasts at their own lag (padded to the query count, only column 0 is used).
-        origins = np.append(n - 1, org_all)
-        m = max(qr.size, 1)
-        tau = np.zeros((nb + 1, m))
-        tau[0, : qr.size] = qr
-        tau[1:, 0] = tr[tgt_all] - tr[org_all]
-        preds = [self._forecasts(spec, tr, xy, origins, tau) for spec in p.models]
-        now = np.stack([f[0, : qr.size] for f in preds])  # (n_models, Q, 2)
+        # Each member is fitted once per distinct origin (the lags share most of theirs): the
+        # newest estimate, for the forecast, and every backtest origin.
+        origins, inv = np.unique(np.append(org_all, n - 1), return_inverse=True)
+        dtau = (tr[tgt_all] - tr[org_all])[:, None]
+        now_list, bt_list = [], []
+        for spec in p.models:
+            state, extrapolate = self._member(spec, tr, xy, origins)
+            now_list.append(extrapolate(state[-1:], qr[None, :])[0])
+            bt_list.append(extrapolate(state[inv[:-1]], dtau)[:, 0])
+        now = np.stack(now_list)  # (n_models, Q, 2)
 
         if nb == 0:
             notes.append("no backtest yet: equal weights")
-            w = np.full(len(preds), 1.0 / len(preds))
-            return Output(np.tensordot(w, now, axes=1), ok=False, reason="; ".join(notes), weights=self._split(w))
+            w = np.full(len(now_list), 1.0 / len(now_list))
+            return Output(
+                np.tensordot(w, now, axes=1), ok=False, reason="; ".join(notes), weights=self._split(w)
+            )
 
         truth = xy[tgt_all]
-        if p.half_life_s is None:
-            age_w = np.ones(nb)
-        else:
-            age_w = 0.5 ** (-tr[tgt_all] / p.half_life_s)  # tr <= 0: age of each target
-        err = np.stack([f[1:, 0] - truth for f in preds], axis=1)  # (nb, n_models, 2)
+        # tr <= 0 is each target's age: older backtest errors fade with the half-life.
+        age_w = np.ones(nb) if p.half_life_s is None else 0.5 ** (-tr[tgt_all] / p.half_life_s)
+        err = np.stack([b - truth for b in bt_list], axis=1)  # (nb, n_models, 2)
         # Per lag, the age-weighted error Gram matrix G_ij = mean <e_i, e_j>; its diagonal is
         # each model's MSE.
         n_lags = self._lags.size
         wsum = np.bincount(lag_of, age_w, minlength=n_lags)
         have = wsum > 0
         cross = np.einsum("s,sid,sjd->sij", age_w, err, err)  # (nb, M, M)
-        gram = np.zeros((n_lags, len(preds), len(preds)))
+        gram = np.zeros((n_lags, len(now_list), len(now_list)))
         np.add.at(gram, lag_of, cross)
         gram = gram[have] / wsum[have][:, None, None]
         if not have.all():

@@ -76,7 +76,9 @@ def main(argv: list[str]) -> int:
     n_calls = int(argv[0]) if argv else 1000
     names = argv[1:] or None
     res = time_predictors(names, n_calls)
-    print(f"{'predictor':12s} {'p50 ms':>8s} {'p99 ms':>8s}  ({n_calls} calls, {N_QUERY} points over {HORIZON_S} s)")
+    print(
+        f"{'predictor':12s} {'p50 ms':>8s} {'p99 ms':>8s}  ({n_calls} calls, {N_QUERY} points, {HORIZON_S} s)"
+    )
     for name, r in res.items():
         print(f"{name:12s} {r['p50_ms']:8.3f} {r['p99_ms']:8.3f}")
     return 0

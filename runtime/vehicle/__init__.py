@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from runtime.vehicle.models import VehicleSim
 from runtime.vehicle.params import (
     DEFAULT_VEHICLE,
     Drive,
@@ -12,7 +13,6 @@ from runtime.vehicle.params import (
     VehicleParams,
     load_vehicle,
 )
-from runtime.vehicle.models import VehicleSim
 
 __all__ = [
     "DEFAULT_VEHICLE",
@@ -25,4 +25,3 @@ __all__ = [
     "VehicleSim",
     "load_vehicle",
 ]
-

@@ -46,7 +46,9 @@ from runtime.vehicle.params import VehicleParams
 X, Y, THETA, U, V, R, DELTA, UW = range(8)
 
 
-def kinematic_rates(heading: float, speed: float, steer: float, wheelbase: float) -> tuple[float, float, float]:
+def kinematic_rates(
+    heading: float, speed: float, steer: float, wheelbase: float
+) -> tuple[float, float, float]:
     """Eq. 2: (x', y', theta') of the mid-wheelbase point for counter-phase steering."""
     return (
         speed * math.cos(heading),

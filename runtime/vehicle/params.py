@@ -45,7 +45,9 @@ class Tyres(Frozen):
 
 
 class Steering(Frozen):
-    max_angle: float = Field(0.5, gt=0, lt=math.pi / 2, description="|delta| limit (front; rear = -front), rad")
+    max_angle: float = Field(
+        0.5, gt=0, lt=math.pi / 2, description="|delta| limit (front; rear = -front), rad"
+    )
     max_rate: float = Field(1.2, gt=0, description="|d delta / dt| limit of the steering motor, rad/s")
     tau: float = Field(0.1, ge=0, description="first-order lag of the steering servo, s (0: rate limit only)")
 

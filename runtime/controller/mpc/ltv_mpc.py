@@ -3,11 +3,13 @@
 Every control step (docs/control.md, "LTV-MPC"):
 
 1. reference: the forecast as a path (arc length, heading, curvature); the vehicle's foot point on
-   it gives the lateral error e_y and the heading error e_theta;
+   it gives the lateral error e_y and the heading error e_theta (of the course, i.e. heading plus
+   the measured sideslip, when moving: `use_course`);
 2. speed: the cascade gives the speed command; the horizon's speed plan v_k approaches it with the
    ECU's time constant, and the reference point advances s_k = s_0 + sum v_j dt along the path;
 3. linearize: the error model is discretized at (v_k, kappa(s_k)) for k = 0..N_p-1 in one
-   vectorized call (linear time-varying along the predicted reference);
+   vectorized call (linear time-varying along the predicted reference); beyond `trust_horizon`
+   seconds the reference is taken straight (kappa = 0), if set;
 4. condense: with u_k = u_prev + sum_{j<=min(k, N_c-1)} du_j (incremental form, inputs held after
    the control horizon), the stacked states are X = X_free + M dU; the lifted recursion
    X_k = A_{k-1} X_{k-1} + R_k is solved by log2(N_p) doubling steps of batched matmuls (no loop
@@ -56,21 +58,23 @@ FALLBACK_NONE, FALLBACK_PLAN, FALLBACK_HOLD = 0.0, 1.0, 2.0
 
 class MpcParams(Frozen):
     dt: float = Field(0.05, gt=0, le=0.5, description="control period = prediction step, s (call at 1/dt)")
-    horizon: int = Field(25, ge=2, le=200, description="N_p: prediction steps")
+    horizon: int = Field(20, ge=2, le=200, description="N_p: prediction steps")
     control_horizon: int = Field(8, ge=1, le=50, description="N_c: free steering increments (then held)")
     model: Literal["kinematic", "dynamic"] = Field("kinematic", description="error model of the prediction")
-    q_lateral: float = Field(20.0, ge=0, description="q_y: weight of e_y^2, 1/m^2")
-    q_heading: float = Field(2.0, ge=0, description="q_theta: weight of e_theta^2, 1/rad^2")
+    q_lateral: float = Field(50.0, ge=0, description="q_y: weight of e_y^2, 1/m^2")
+    q_heading: float = Field(40.0, ge=0, description="q_theta: weight of e_theta^2, 1/rad^2")
     q_terminal: float = Field(1.0, ge=0, description="multiplier of both weights at the last step")
     weight_decay: float | None = Field(
         None,
         gt=0,
-        description="time constant of the weights along the horizon, s: the far forecast is less sure (None: flat)",
+        description="time constant of the weights along the horizon, s (None: flat)",
     )
-    r_increment: float = Field(30.0, gt=0, description="r_du: weight of du^2, 1/rad^2")
+    r_increment: float = Field(10.0, gt=0, description="r_du: weight of du^2, 1/rad^2")
     r_steer: float = Field(0.0, ge=0, description="r_u: weight of (u - u_ff)^2, 1/rad^2")
     corridor: float = Field(0.2, gt=0, description="soft bound on |e_y| over the horizon, m")
-    corridor_stride: int = Field(2, ge=1, description="the corridor is imposed every this many steps (and at the end)")
+    corridor_stride: int = Field(
+        2, ge=1, description="the corridor is imposed every this many steps (and at the end)"
+    )
     slack_quadratic: float = Field(2.0e3, ge=0, description="rho: weight of eps^2")
     slack_linear: float = Field(2.0e2, ge=0, description="rho_1: weight of eps (exact penalty)")
     max_steer: float | None = Field(None, gt=0, description="steering bound, rad (None: the vehicle's)")
@@ -78,6 +82,12 @@ class MpcParams(Frozen):
         None, gt=0, description="increment bound / dt, rad/s (None: the vehicle's steering rate limit)"
     )
     min_speed: float = Field(0.3, gt=0, description="speed floor of the linearisation, m/s")
+    trust_horizon: float | None = Field(
+        None,
+        gt=0,
+        description="beyond this look-ahead (s) the reference is taken straight: the far forecast "
+        "is the least sure (None: the whole forecast)",
+    )
     use_course: bool = Field(
         True,
         description="heading error from the course (heading + sideslip at the reference point) when moving",
@@ -136,9 +146,11 @@ class LtvMpcController:
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
-        self.steps = np.arange(N) * p.dt
+        self._untrusted = None if p.trust_horizon is None else t_mid > p.trust_horizon
         # Weights of the stacked outputs [e_y,1..N ; e_theta,1..N] (square roots: Z = sqrt(Q) Y).
-        profile = np.ones(N) if p.weight_decay is None else np.exp(-(np.arange(N) + 1) * p.dt / p.weight_decay)
+        profile = (
+            np.ones(N) if p.weight_decay is None else np.exp(-(np.arange(N) + 1) * p.dt / p.weight_decay)
+        )
         qy = p.q_lateral * profile
         qh = p.q_heading * profile
         qy[-1] *= p.q_terminal
@@ -206,8 +218,11 @@ class LtvMpcController:
                 return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
 
         problem, info = self._build(state, path, casc.speed, u_prev)
+        cost_free = info.pop("cost_free")  # the constant part of the cost, for the objective
         diag.update(info)
-        late = self.params.deadline_ms is not None and (time.perf_counter() - t0) * 1e3 > self.params.deadline_ms
+        late = (
+            self.params.deadline_ms is not None and (time.perf_counter() - t0) * 1e3 > self.params.deadline_ms
+        )
         if late:
             self.late_solves += 1
             result = QPResult(status="late", reason="deadline passed before the solve")
@@ -224,7 +239,7 @@ class LtvMpcController:
             self._fallback_steps = 0
             status, fallback = "ok", FALLBACK_NONE
             diag["slack"] = float(result.x[self.Nc])
-            diag["qp_objective"] = result.objective + info["cost_free"]
+            diag["qp_objective"] = result.objective + cost_free
         else:
             self.qp_failures += 1
             u, fallback = self._fallback_input(u_prev)
@@ -249,7 +264,7 @@ class LtvMpcController:
     def _build(
         self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
     ) -> tuple[QPProblem | None, dict[str, float]]:
-        p, N, Nc, n = self.params, self.N, self.Nc, self.n
+        p, Nc = self.params, self.Nc
         proj = project(path, state.x, state.y)
         heading = state.heading
         if p.use_course and state.speed > p.min_speed:
@@ -263,6 +278,8 @@ class LtvMpcController:
         v_lin = np.maximum(v_plan, p.min_speed)
         s_mid = proj.s + np.cumsum(v_lin * p.dt) - 0.5 * v_lin * p.dt
         kappa = path.curvature_at(s_mid)
+        if self._untrusted is not None:
+            kappa[self._untrusted] = 0.0
         A, B, W = self.model.discretize(v_lin, kappa, p.dt)
         x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
@@ -319,6 +336,7 @@ class LtvMpcController:
     def _stop(self, state: VehicleState, u_prev: float, t0: float) -> ControlOutput:
         speed = self.cascade.hold(state)
         self._u_prev = u_prev
+        self._plan_age += 1  # the plan ages while no QP runs, so a later fallback cannot reuse it
         diag = {"speed_command": speed, "reference_ok": 0.0, "qp_failures": float(self.qp_failures)}
         diag.update(self._timing(t0, None))
         return ControlOutput(Command(speed, u_prev), "stop", diag)

@@ -67,7 +67,9 @@ class QPSolver(Protocol):
 
 
 class PiqpSettings(Frozen):
-    max_iter: int = Field(60, ge=1, description="interior-point iterations before giving up (bounds the time)")
+    max_iter: int = Field(
+        60, ge=1, description="interior-point iterations before giving up (bounds the time)"
+    )
     eps_abs: float = Field(1e-7, gt=0, description="absolute tolerance")
     eps_rel: float = Field(1e-8, gt=0, description="relative tolerance")
 
@@ -176,13 +178,22 @@ class PiqpDenseSolver:
         if name != "solved":
             self._ready = False  # re-setup next time rather than update a solver that just failed
             return QPResult(
-                status=name, x=None, iterations=int(info.iter), solve_time_s=elapsed, setup=did_setup,
+                status=name,
+                x=None,
+                iterations=int(info.iter),
+                solve_time_s=elapsed,
+                setup=did_setup,
                 reason=f"piqp: {name}",
             )
         if x.shape != (problem.shape[0],) or not np.isfinite(x).all():
             self._ready = False
-            return QPResult(status="bad_solution", iterations=int(info.iter), solve_time_s=elapsed,
-                            setup=did_setup, reason="solution has NaN/inf or wrong size")
+            return QPResult(
+                status="bad_solution",
+                iterations=int(info.iter),
+                solve_time_s=elapsed,
+                setup=did_setup,
+                reason="solution has NaN/inf or wrong size",
+            )
         return QPResult(
             status="solved",
             x=x,

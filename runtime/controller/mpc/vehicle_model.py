@@ -18,8 +18,8 @@ Two models:
   linearized at e = 0, delta = delta_r = atan(kappa L / 2) (the steering that drives the path's
   curvature), discretized exactly (zero-order hold, closed form: the matrix is triangular).
 - `DynamicErrorModel`: Eq. 8 about the path (Rajamani's lateral error dynamics, for the
-  counter-phase rear axle), x = [e_y, e_y', e_theta, e_theta', delta] at the CG; discretized with
-  the bilinear (Tustin) transform, which stays stable where the tyre modes are stiff (low speed).
+  counter-phase rear axle), x = [e_y, e_y', e_theta, e_theta', delta] at the CG; discretized
+  exactly (matrix exponential per distinct speed: the tyre modes are stiff at low speed).
 """
 
 from __future__ import annotations
@@ -74,13 +74,13 @@ class KinematicErrorModel:
 
     def feedforward(self, curvature: np.ndarray) -> np.ndarray:
         """delta_r: the steering whose Eq. 2 curvature 2 tan(delta) / L equals the path's."""
-        return np.clip(np.arctan(0.5 * self.wheelbase * np.asarray(curvature)), -self.max_steer, self.max_steer)
+        return np.clip(
+            np.arctan(0.5 * self.wheelbase * np.asarray(curvature)), -self.max_steer, self.max_steer
+        )
 
-    def continuous(
-        self, x: np.ndarray, u: float, v: float, curvature: float
-    ) -> np.ndarray:
+    def continuous(self, x: np.ndarray, u: float, v: float, curvature: float) -> np.ndarray:
         """The nonlinear error dynamics that `discretize` linearizes (for tests and docs)."""
-        e_y, e_th, delta = x
+        _, e_th, delta = x
         return np.array(
             [
                 v * np.sin(e_th),
@@ -143,6 +143,7 @@ class DynamicErrorModel:
 
     nx = 5
     state_names = ("e_y", "e_y_rate", "e_theta", "e_theta_rate", "delta")
+    SPEED_QUANTUM = 0.05  # m/s: speeds this close share one matrix exponential
     heading_index = 2
     steer_index = 4
 
@@ -203,13 +204,31 @@ class DynamicErrorModel:
     def discretize(
         self, v: np.ndarray | float, curvature: np.ndarray | float, dt: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        A, B, W = self.continuous_matrices(np.asarray(v), np.asarray(curvature))
-        eye = np.eye(5)
-        left = eye - 0.5 * dt * A
-        right = eye + 0.5 * dt * A
-        rhs = np.concatenate([right, dt * B[..., None], dt * W[..., None]], axis=-1)
-        sol = np.linalg.solve(left, rhs)
-        return sol[..., :5], sol[..., 5], sol[..., 6]
+        """Exact zero-order hold. The tyre modes (~ -4 C / (m v)) are far faster than a control
+        period, where a bilinear transform would turn them into ringing discrete poles; the matrix
+        exponential is computed once per distinct speed (speeds rounded to SPEED_QUANTUM), the
+        curvature only enters the affine term."""
+        from scipy.linalg import expm  # only this (optional) model needs scipy
+
+        v = np.asarray(v, dtype=float)
+        kappa = np.asarray(curvature, dtype=float)
+        if v.shape != kappa.shape:
+            v, kappa = np.broadcast_arrays(v, kappa)
+        q = np.maximum(np.round(v / self.SPEED_QUANTUM) * self.SPEED_QUANTUM, self.min_speed)
+        speeds, inverse = np.unique(q, return_inverse=True)
+        A_c, B_c, _ = self.continuous_matrices(speeds, np.zeros_like(speeds))
+        # [[A, B, I], [0, 0, 0]] -> [[Phi, Gamma B, Gamma], ...], Gamma = int_0^dt exp(A s) ds.
+        M = np.zeros((len(speeds), 11, 11))
+        M[:, :5, :5] = A_c
+        M[:, :5, 5] = B_c
+        M[:, :5, 6:] = np.eye(5)
+        E = expm(M * dt)
+        inverse = inverse.reshape(q.shape)
+        _, _, W_c = self.continuous_matrices(q, kappa)
+        A = E[inverse, :5, :5]
+        B = E[inverse, :5, 5]
+        W = np.einsum("...ij,...j->...i", E[inverse, :5, 6:], W_c)
+        return A, B, W
 
     def initial_state(
         self, lateral: float, heading_error: float, curvature: float, state: VehicleState

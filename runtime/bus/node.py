@@ -1,0 +1,366 @@
+"""The node base: a named participant of one vehicle, alive exactly for its `with` block.
+
+    stop = threading.Event()
+    with open_session(config) as session, Node("estimator", vehicle_id, session) as node:
+        estimates = node.publisher("target/estimate")
+        node.subscribe("perception/detection", on_detection, max_age_s=0.5)
+        run_until_stopped(stop)          # SIGTERM / SIGINT set `stop`
+
+- Liveliness: the node holds a token at ugv/<id>/health/<name> from `__enter__` to `__exit__`
+  (and zenoh drops it when the process dies, as its TCP link closes).
+- Publishing: `publisher(short).put(msg)` numbers the payload (seq), encodes and puts it.
+- Receiving: `subscribe(short, callback)` decodes, validates and stamp-checks every sample in
+  zenoh's callback thread. A bad payload is counted per key and reason, logged at most once per
+  `log_interval_s` per key, and never reaches the callback; nothing raises into zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from types import FrameType, TracebackType
+from typing import Any, Generic, Self, TypeVar
+
+import zenoh
+
+from runtime.bus.session import BusError
+from runtime.messages import (
+    KEYS,
+    Payload,
+    PayloadRejected,
+    StampGuard,
+    decode,
+    encode,
+    health_key,
+    key_for,
+)
+
+__all__ = [
+    "Node",
+    "RateLimitedLog",
+    "Subscription",
+    "TypedPublisher",
+    "handle_stop_signals",
+    "run_until_stopped",
+]
+
+log = logging.getLogger(__name__)
+
+P = TypeVar("P", bound=Payload)
+
+# Reasons the node adds to runtime.messages.REASONS: a DELETE sample on a data key, and a
+# callback that raised (the payload was valid; the consumer failed on it).
+REASON_DELETE = "delete"
+REASON_CALLBACK = "callback_error"
+
+
+class RateLimitedLog:
+    """At most one record per `interval_s` per key; the next one says how many were suppressed."""
+
+    def __init__(
+        self,
+        logger: logging.Logger,
+        interval_s: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._logger = logger
+        self.interval_s = interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def warning(self, key: str, msg: str, *, exc_info: bool = False) -> bool:
+        """Log `msg` unless `key` was logged within the interval; True if it was logged."""
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self.interval_s:
+                self._suppressed[key] += 1
+                return False
+            self._last[key] = now
+            suppressed = self._suppressed.pop(key, 0)
+        suffix = f" ({suppressed} more suppressed in the last {self.interval_s:g} s)" if suppressed else ""
+        self._logger.warning("%s%s", msg, suffix, exc_info=exc_info)
+        return True
+
+
+class TypedPublisher(Generic[P]):
+    """Puts payloads of one key's model, numbering them 0, 1, 2... (the `seq` field)."""
+
+    def __init__(self, session: zenoh.Session, key: str, short: str, model: type[P]) -> None:
+        self.key = key
+        self.short = short
+        self.model = model
+        # express: no batching. Payloads are small and at most tens of Hz, and the pipeline's
+        # latency budget (issue 5) is a few ms; batching would only add delay.
+        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON, express=True)
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    @property
+    def next_seq(self) -> int:
+        return self._seq
+
+    def put(self, msg: P) -> P:
+        """Publish `msg` with the next seq; returns the payload as sent (with its seq)."""
+        if not isinstance(msg, self.model):
+            raise TypeError(f"{self.short} carries {self.model.__name__}, not {type(msg).__name__}")
+        with self._lock:  # seq order == put order, even with several producer threads
+            sent = msg.model_copy(update={"seq": self._seq})
+            data = encode(sent)
+            try:
+                self._pub.put(data)
+            except zenoh.ZError as exc:
+                raise BusError(f"{self.key}: put failed: {exc}") from exc
+            self._seq += 1
+        return sent
+
+    def matched(self) -> bool:
+        """True when at least one subscriber matches (useful to wait for before a burst)."""
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.matched():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def close(self) -> None:
+        self._pub.undeclare()
+
+
+class Subscription(Generic[P]):
+    """One validated subscription; created by `Node.subscribe`."""
+
+    def __init__(
+        self,
+        node: Node,
+        short: str,
+        callback: Callable[[P], Any],
+        guard: StampGuard | None,
+    ) -> None:
+        self.short = short
+        self.key = node.key(short)
+        self._node = node
+        self._callback = callback
+        self.guard = guard
+        self._open = True
+        # A Python callback makes this a "background" subscriber in zenoh-python 1.x: dropping
+        # the object does not undeclare it, so close() must.
+        self._sub = node.session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Runs in zenoh's callback thread (one per subscriber): never let anything escape.
+        if not self._open:
+            return
+        node = self._node
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                raise PayloadRejected(self.short, REASON_DELETE, "DELETE sample on a data key")
+            msg = decode(self.short, sample.payload.to_bytes())
+            if self.guard is not None:
+                self.guard.admit(msg)
+        except PayloadRejected as exc:
+            node._drop(self.short, exc.reason, str(exc))
+            return
+        except Exception as exc:  # a bug of ours: count it, keep the subscription alive
+            node._drop(self.short, "invalid", f"{self.short}: {type(exc).__name__}: {exc}", exc_info=True)
+            return
+        try:
+            self._callback(msg)
+        except Exception as exc:
+            node._drop(self.short, REASON_CALLBACK, f"{self.short}: callback raised {exc!r}", exc_info=True)
+            return
+        node._delivered(self.short)
+
+    def close(self) -> None:
+        if self._open:
+            self._open = False
+            self._sub.undeclare()
+
+
+class Node:
+    """A named node of vehicle `vehicle_id` on an open zenoh session (which it does not own).
+
+    `clock` is the timebase of the payloads' stamps (default: time.time), used for staleness.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        vehicle_id: str,
+        session: zenoh.Session,
+        *,
+        clock: Callable[[], float] = time.time,
+        log_interval_s: float = 5.0,
+    ) -> None:
+        self.health_key = health_key(vehicle_id, name)  # validates both names
+        self.name = name
+        self.vehicle_id = vehicle_id
+        self.session = session
+        self.clock = clock
+        self._log = RateLimitedLog(logging.getLogger(f"{__name__}.{name}"), log_interval_s)
+        self._lock = threading.Lock()
+        self._drops: Counter[tuple[str, str]] = Counter()
+        self._delivered_n: Counter[str] = Counter()
+        self._token: zenoh.LivelinessToken | None = None
+        self._publishers: list[TypedPublisher[Any]] = []
+        self._subscriptions: list[Subscription[Any]] = []
+
+    # -- lifetime --------------------------------------------------------------------------
+
+    def __enter__(self) -> Self:
+        if self._token is not None:
+            raise RuntimeError(f"node {self.name} is already running")
+        try:
+            self._token = self.session.liveliness().declare_token(self.health_key)
+        except zenoh.ZError as exc:
+            raise BusError(f"{self.health_key}: could not declare the liveliness token: {exc}") from exc
+        log.info("node %s up on %s", self.name, self.health_key)
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare subscriptions, publishers, then the token (idempotent).
+
+        The token goes last, so the node never looks dead while it can still publish.
+        """
+        for sub in self._subscriptions:
+            _quietly(sub.close)
+        for pub in self._publishers:
+            _quietly(pub.close)
+        self._subscriptions.clear()
+        self._publishers.clear()
+        if self._token is not None:
+            _quietly(self._token.undeclare)
+            self._token = None
+            log.info("node %s down", self.name)
+
+    @property
+    def running(self) -> bool:
+        return self._token is not None
+
+    def _require_running(self) -> None:
+        if self._token is None:
+            raise RuntimeError(f"node {self.name} is not running: use it inside its `with` block")
+
+    # -- keys, publishing, subscribing -------------------------------------------------------
+
+    def key(self, short: str) -> str:
+        return key_for(self.vehicle_id, short)
+
+    def publisher(self, short: str) -> TypedPublisher[Any]:
+        self._require_running()
+        pub: TypedPublisher[Any] = TypedPublisher(self.session, self.key(short), short, KEYS[short].model)
+        self._publishers.append(pub)
+        return pub
+
+    def subscribe(
+        self,
+        short: str,
+        callback: Callable[[Any], Any],
+        *,
+        max_age_s: float | None = None,
+        ordered: bool = True,
+        max_future_s: float = 0.25,
+    ) -> Subscription[Any]:
+        """Deliver valid payloads of `short` to `callback` (in zenoh's thread; keep it short).
+
+        ordered: drop out-of-order, duplicate and future stamps (StampGuard); max_age_s: also
+        drop payloads older than that on `clock`.
+        """
+        self._require_running()
+        guard = None
+        if ordered or max_age_s is not None:
+            guard = StampGuard(max_age_s, self.clock, max_future_s=max_future_s, key=short)
+        sub: Subscription[Any] = Subscription(self, short, callback, guard)
+        self._subscriptions.append(sub)
+        return sub
+
+    # -- accounting --------------------------------------------------------------------------
+
+    def _drop(self, short: str, reason: str, msg: str, *, exc_info: bool = False) -> None:
+        with self._lock:
+            self._drops[(short, reason)] += 1
+        self._log.warning(short, f"node {self.name}: dropped {msg}", exc_info=exc_info)
+
+    def _delivered(self, short: str) -> None:
+        with self._lock:
+            self._delivered_n[short] += 1
+
+    def drop_counts(self) -> dict[str, dict[str, int]]:
+        """{short key: {reason: count}} of payloads dropped so far (a copy)."""
+        out: dict[str, dict[str, int]] = {}
+        with self._lock:
+            for (short, reason), n in self._drops.items():
+                out.setdefault(short, {})[reason] = n
+        return out
+
+    def delivered_counts(self) -> dict[str, int]:
+        """{short key: count} of payloads handed to callbacks without error (a copy)."""
+        with self._lock:
+            return dict(self._delivered_n)
+
+
+def _quietly(fn: Callable[[], Any]) -> None:
+    try:
+        fn()
+    except zenoh.ZError as exc:  # e.g. the session was closed first: nothing left to undeclare
+        log.debug("ignored on close: %s", exc)
+
+
+# -- stop signals ---------------------------------------------------------------------------------
+
+
+@contextmanager
+def handle_stop_signals(
+    stop: threading.Event,
+    signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT),
+) -> Iterator[threading.Event]:
+    """Within the block, SIGTERM / SIGINT set `stop`; the previous handlers come back after.
+
+    A second signal of the same kind gets the previous handler (Ctrl-C twice forces the exit).
+    Main thread only (Python's rule for signal handlers).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("signal handlers can only be installed from the main thread")
+    previous: dict[int, Any] = {}
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        signal.signal(signum, previous[signum])
+        # Not stop.set() here: the handler runs in the main thread, possibly while that thread
+        # holds the event's internal lock inside stop.wait(), and set() would then deadlock.
+        threading.Thread(target=stop.set, name="stop-signal", daemon=True).start()
+
+    for sig in signals:
+        previous[sig] = signal.signal(sig, on_signal)
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run_until_stopped(
+    stop: threading.Event,
+    signals: Sequence[int] = (signal.SIGTERM, signal.SIGINT),
+) -> None:
+    """Block until `stop` is set: by SIGTERM / SIGINT, or by any thread of the program."""
+    with handle_stop_signals(stop, signals):
+        stop.wait()

@@ -1,0 +1,77 @@
+"""The embedded zenoh router: a zenoh-python session in router mode (no separate zenohd).
+
+    python -m runtime.bus.router --listen tcp/127.0.0.1:7447 [--config deploy/zenoh/router.json5]
+
+Without --config the router is `loopback_config("router", listen=[...])`; with one (e.g. the
+vehicle's, with access control), --listen replaces the file's listen endpoints. Either way
+multicast scouting must be off (runtime.bus.session refuses the config otherwise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from collections.abc import Sequence
+
+import zenoh
+
+from runtime.bus.node import handle_stop_signals
+from runtime.bus.session import BusError, ConfigSource, loopback_config, open_session
+from runtime.errors import ConfigError
+
+__all__ = ["DEFAULT_LISTEN", "main", "open_router", "run_router"]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def open_router(
+    listen_endpoint: str = DEFAULT_LISTEN, *, config: ConfigSource | None = None
+) -> zenoh.Session:
+    """Open (and return) a router session listening on `listen_endpoint`."""
+    if config is None:
+        return open_session(loopback_config("router", listen=[listen_endpoint]))
+    return open_session(config, mode="router", listen=[listen_endpoint])
+
+
+def run_router(
+    listen_endpoint: str,
+    stop_event: threading.Event,
+    *,
+    config: ConfigSource | None = None,
+    ready: threading.Event | None = None,
+) -> None:
+    """Route until `stop_event` is set. `ready` is set once the router listens."""
+    with open_router(listen_endpoint, config=config) as session:
+        log.info("zenoh router %s listening on %s", session.zid(), listen_endpoint)
+        if ready is not None:
+            ready.set()
+        stop_event.wait()
+    log.info("zenoh router stopped")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m runtime.bus.router", description="embedded zenoh router")
+    parser.add_argument("--listen", default=DEFAULT_LISTEN, help=f"endpoint (default {DEFAULT_LISTEN})")
+    parser.add_argument("--config", default=None, help="zenoh JSON5 config (default: loopback only)")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    try:
+        with handle_stop_signals(stop):
+            run_router(args.listen, stop, config=args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except BusError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""Open a python-can bus from a typed config: the only place where the vehicle and the bench differ.
+
+A real vehicle::
+
+    interface = "socketcan"
+    channel = "can0"        # bitrate is set by `ip link`, not here (docs/can.md)
+
+The virtual bench (the simulated bus, runtime/drivers/can/simbus.py)::
+
+    interface = "socketcand"
+    channel = "vcan0"
+    options = { host = "127.0.0.1", port = 29536, tcp_tune = true }
+
+In-process tests: ``interface = "virtual"`` with any channel name.
+
+Everything above the bus (codec, driver, ECU) is the same code for all three.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from typing import Any
+
+import can
+from pydantic import Field, field_validator, model_validator
+
+from runtime.config import Frozen
+from runtime.errors import DriverError
+
+# Options a backend cannot open without; checked up front so a bad file names the missing key
+# instead of failing with a TypeError deep inside python-can.
+_REQUIRED_OPTIONS: dict[str, tuple[str, ...]] = {"socketcand": ("host", "port")}
+
+
+class CanFilter(Frozen):
+    """One python-can acceptance filter: a frame passes when ``id & can_mask == can_id & can_mask``."""
+
+    can_id: int = Field(ge=0, le=0x1FFFFFFF, description="id to match")
+    can_mask: int = Field(0x7FF, ge=0, le=0x1FFFFFFF, description="bits of the id that must match")
+    extended: bool = Field(False, description="match 29-bit ids instead of 11-bit ones")
+
+
+class BusConfig(Frozen):
+    """Which python-can backend to open, and how."""
+
+    interface: str = Field(description="python-can interface name: socketcan, socketcand, virtual, ...")
+    channel: str = Field(
+        description="can0 / vcan0 (socketcan), the served bus name (socketcand), any (virtual)"
+    )
+    bitrate: int | None = Field(
+        None, gt=0, description="bit/s, for backends that set it; socketcan's comes from `ip link`"
+    )
+    receive_own_messages: bool = Field(False, description="see our own frames (off: like a real node)")
+    can_filters: tuple[CanFilter, ...] = Field((), description="acceptance filters; none: receive every id")
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="backend-specific keyword arguments passed to can.Bus"
+    )
+    connect_timeout_s: float = Field(
+        5.0, gt=0, le=60, description="how long to wait for a network backend's server to accept"
+    )
+
+    @field_validator("interface")
+    @classmethod
+    def _known_interface(cls, name: str) -> str:
+        if name not in can.VALID_INTERFACES:
+            raise ValueError(
+                f"unknown CAN interface {name!r}; known: {', '.join(sorted(can.VALID_INTERFACES))}"
+            )
+        return name
+
+    @model_validator(mode="after")
+    def _required_options(self) -> BusConfig:
+        missing = [k for k in _REQUIRED_OPTIONS.get(self.interface, ()) if k not in self.options]
+        if missing:
+            raise ValueError(f"interface {self.interface!r} needs options {missing}")
+        return self
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments for ``can.Bus``."""
+        kwargs: dict[str, Any] = {
+            "interface": self.interface,
+            "channel": self.channel,
+            "receive_own_messages": self.receive_own_messages,
+            **self.options,
+        }
+        if self.bitrate is not None:
+            kwargs["bitrate"] = self.bitrate
+        if self.can_filters:
+            kwargs["can_filters"] = [f.model_dump() for f in self.can_filters]
+        return kwargs
+
+
+def sim_bus_config(port: int, host: str = "127.0.0.1", channel: str = "vcan0") -> BusConfig:
+    """The config of the simulated bus served by ``python -m runtime.drivers.can.simbus --port P``."""
+    return BusConfig(
+        interface="socketcand", channel=channel, options={"host": host, "port": port, "tcp_tune": True}
+    )
+
+
+def _wait_for_server(host: str, port: int, timeout_s: float) -> None:
+    # python-can's socketcand client retries connect() in a tight loop for 10 s, logging a warning
+    # each time, when nothing listens. Probe first so that a missing server is one clear error.
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=min(1.0, timeout_s)):
+                return
+        except OSError as exc:
+            if time.monotonic() >= deadline:
+                raise DriverError(
+                    f"no CAN server accepts on {host}:{port} after {timeout_s:g} s: {exc}"
+                ) from exc
+            time.sleep(0.05)
+
+
+def open_bus(config: BusConfig) -> can.BusABC:
+    """Open the bus or raise DriverError (with the backend's error chained). Close it with
+    ``shutdown()`` or use it as a context manager."""
+    kwargs = config.bus_kwargs()
+    attempts = 1
+    if config.interface == "socketcand":
+        _wait_for_server(str(config.options["host"]), int(config.options["port"]), config.connect_timeout_s)
+        # A real socketcand daemon on a busy bus can send a frame in the same TCP read as the
+        # handshake's `< ok >`, which python-can's client refuses; a new connection succeeds.
+        attempts = 3
+    for attempt in range(1, attempts + 1):
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError, TypeError) as exc:
+            if attempt == attempts:
+                where = f"{config.interface}:{config.channel}"
+                raise DriverError(f"cannot open CAN bus {where}: {type(exc).__name__}: {exc}") from exc
+    raise AssertionError("unreachable")

@@ -1,0 +1,513 @@
+"""Bus payloads: one pydantic v2 model per key of DESIGN.md's table, JSON on the wire.
+
+Every payload carries
+- `schema_version`: a Literal of the model's current version. Readers accept exactly their own
+  version; any change to a model bumps it (docs/bus.md, "Versioning").
+- `stamp`: float seconds on the source's clock (the sensor's frame time, the estimate's time...),
+  not the time of publication, so that latency and staleness are measured from the source.
+- `seq`: a counter per publisher (runtime.bus.node assigns it), for duplicate/replay detection.
+
+Decoding is strict (no "1.5" -> 1.5, no true -> 1.0), finite floats only, unknown fields
+rejected, size-limited before parsing. Every failure is a `PayloadRejected` (a PayloadError) with
+a short machine-readable `reason`, so that nodes count drops per key and reason (docs/bus.md).
+
+Frames (DESIGN.md, "Frames and units"): SI units, radians; positions are in the global frame
+Sigma_G unless the model says otherwise (the detection is in the turntable frame Sigma_T).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from runtime.errors import PayloadError
+
+__all__ = [
+    "KEYS",
+    "MAX_PAYLOAD_BYTES",
+    "ControlCommand",
+    "Detection",
+    "KeySpec",
+    "Payload",
+    "PayloadRejected",
+    "StampGuard",
+    "TargetEstimate",
+    "TargetPrediction",
+    "TargetTruth",
+    "VehiclePose",
+    "VehicleStatus",
+    "decode",
+    "encode",
+    "example",
+    "fleet_key",
+    "health_key",
+    "json_schema",
+    "key_for",
+    "parse_key",
+]
+
+# -- limits -------------------------------------------------------------------------------------
+# Bounds are sanity limits against garbage, far outside anything this vehicle class does; the
+# vehicle's own limits (deploy/vehicle/*.toml) are enforced by the controller and the ECU.
+
+MAX_PAYLOAD_BYTES = 64 * 1024  # the largest legal payload (a 500-point prediction) is ~27 KB
+MAX_STAMP_S = 1.0e10  # year 2286 in epoch seconds; sim time starts at 0
+MAX_SEQ = 2**63 - 1
+MAX_POSITION_M = 1.0e5  # the local frame around the configured origin: 100 km
+MAX_RANGE_M = 500.0  # turntable-frame detections: beyond any automotive lidar's range
+MAX_ALTITUDE_M = 1.0e4
+MAX_SPEED_MPS = 20.0
+MAX_STEER_RAD = 1.0  # ~57 deg road-wheel angle: beyond any steering rack
+MAX_YAW_RATE_RPS = 10.0
+MAX_COVARIANCE = 1.0e6  # m^2 (a 1 km standard deviation: the estimate is meaningless anyway)
+MAX_PREDICTION_POINTS = 500
+MAX_SOLVE_MS = 60_000.0
+MAX_FAULTS = 32
+
+_IDENT = r"^[a-z][a-z0-9_]{0,31}$"  # method, QP status and fault names: registry-style identifiers
+_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # vehicle ids and node names (one key chunk each)
+
+Stamp = Annotated[float, Field(ge=0.0, le=MAX_STAMP_S, description="source time, s")]
+Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
+GlobalM = Annotated[float, Field(ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
+RangeM = Annotated[float, Field(ge=-MAX_RANGE_M, le=MAX_RANGE_M)]
+SpeedMps = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+SteerRad = Annotated[float, Field(ge=-MAX_STEER_RAD, le=MAX_STEER_RAD)]
+Ident = Annotated[str, Field(pattern=_IDENT)]
+CovM2 = Annotated[float, Field(ge=-MAX_COVARIANCE, le=MAX_COVARIANCE)]
+
+# What the ECU reports it is doing, and what the controller asks of it (the CAN frame's mode).
+VehicleMode = Literal["manual", "auto", "stop", "estop"]
+CommandMode = Literal["auto", "stop", "estop"]
+EstimateStatus = Literal["updated", "predicted", "rejected", "init"]
+
+
+# -- errors -------------------------------------------------------------------------------------
+
+# Reasons are a small closed set so drop counters stay bounded whatever an attacker sends.
+REASONS = (
+    "empty", "too_large", "not_json", "wrong_type", "missing_field", "extra_field", "non_finite",
+    "out_of_range", "wrong_shape", "bad_value", "inconsistent", "version", "unknown_key",
+    "stale", "future", "out_of_order", "duplicate", "invalid",
+)  # fmt: skip
+
+_PYDANTIC_REASON = {
+    "json_invalid": "not_json",
+    "json_type": "not_json",
+    "missing": "missing_field",
+    "extra_forbidden": "extra_field",
+    "finite_number": "non_finite",
+    "greater_than": "out_of_range",
+    "greater_than_equal": "out_of_range",
+    "less_than": "out_of_range",
+    "less_than_equal": "out_of_range",
+    "too_long": "wrong_shape",
+    "too_short": "wrong_shape",
+    "literal_error": "bad_value",
+    "string_pattern_mismatch": "bad_value",
+    "value_error": "inconsistent",
+    "assertion_error": "inconsistent",
+}
+
+
+class PayloadRejected(PayloadError):
+    """A payload refused on receipt: `reason` is one of REASONS, `detail` is for humans."""
+
+    def __init__(self, key: str, reason: str, detail: str = "") -> None:
+        self.key = key
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{key or '<payload>'}: {reason}" + (f": {detail}" if detail else ""))
+
+
+def _reason_of(err: ValidationError) -> str:
+    errors = err.errors(include_input=False)
+    # A newer writer's payload usually fails on its new fields too; the version is the cause.
+    if any(e["loc"][:1] == ("schema_version",) for e in errors):
+        return "version"
+    kind, loc = errors[0]["type"], errors[0]["loc"]
+    if kind == "missing" and loc and isinstance(loc[-1], int):
+        return "wrong_shape"  # pydantic reports a too-short fixed tuple as a missing item
+    if kind in _PYDANTIC_REASON:
+        return _PYDANTIC_REASON[kind]
+    if kind.endswith(("_type", "_parsing")):
+        return "wrong_type"
+    return "invalid"
+
+
+def _detail_of(err: ValidationError, limit: int = 300) -> str:
+    # Never echo the input: it may be huge or hostile, and it ends up in logs.
+    parts = [
+        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}"
+        for e in err.errors(include_input=False, include_url=False)[:3]
+    ]
+    if err.error_count() > 3:
+        parts.append(f"(+{err.error_count() - 3} more)")
+    return "; ".join(parts)[:limit]
+
+
+# -- models -------------------------------------------------------------------------------------
+
+
+class Payload(BaseModel):
+    """Base of every bus payload: frozen, unknown fields rejected, finite floats only.
+
+    Construction from Python is lax (numpy arrays and numpy floats are accepted, so producers
+    can pass core outputs directly); decoding from the wire is strict (see `decode`).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    schema_version: int
+    stamp: Stamp
+    seq: Seq = 0
+
+
+def _both_or_neither(a: object, b: object, names: str) -> None:
+    if (a is None) != (b is None):
+        raise ValueError(f"{names}: give both or neither")
+
+
+class Detection(Payload):
+    """perception/detection: the target in the turntable frame Sigma_T at the lidar frame's stamp.
+
+    A frame without a target is published too (`detected=False`, no x/y), so consumers can
+    tell "no target in this frame" from "no frame".
+    """
+
+    schema_version: Literal[1] = 1
+    detected: bool
+    x: RangeM | None = None  # m, Sigma_T (body x forward: theta_T = theta_B, Sec. II-B)
+    y: RangeM | None = None  # m, Sigma_T (left)
+
+    @model_validator(mode="after")
+    def _check(self) -> Detection:
+        has_xy = self.x is not None and self.y is not None
+        _both_or_neither(self.x, self.y, "x, y")
+        if self.detected != has_xy:
+            raise ValueError("detected=True needs x and y; detected=False must have neither")
+        return self
+
+    @classmethod
+    def hit(cls, stamp: float, x: float, y: float) -> Detection:
+        return cls(stamp=stamp, detected=True, x=x, y=y)
+
+    @classmethod
+    def miss(cls, stamp: float) -> Detection:
+        return cls(stamp=stamp, detected=False)
+
+
+class VehiclePose(Payload):
+    """vehicle/pose: the UGV's reference point (mid-wheelbase) in Sigma_G."""
+
+    schema_version: Literal[1] = 1
+    x: GlobalM
+    y: GlobalM
+    # (-pi, pi] by convention; -pi itself is accepted because atan2 returns it.
+    heading: Annotated[float, Field(ge=-math.pi, le=math.pi)]
+    speed: SpeedMps  # m/s, body x
+    steering: SteerRad  # rad, front road-wheel angle (rear = -steering, Eq. 2)
+    yaw_rate: Annotated[float, Field(ge=-MAX_YAW_RATE_RPS, le=MAX_YAW_RATE_RPS)] = 0.0
+
+
+class VehicleStatus(Payload):
+    """vehicle/status: the ECU's status frame, decoded (the CAN driver publishes every frame)."""
+
+    schema_version: Literal[1] = 1
+    speed: SpeedMps  # m/s, measured
+    steer: SteerRad  # rad, measured front road-wheel angle
+    mode: VehicleMode
+    faults: Annotated[tuple[Ident, ...], Field(max_length=MAX_FAULTS)] = ()  # active fault names
+    counter: Annotated[int, Field(ge=0, le=255)]  # the frame's rolling counter
+
+
+class TargetTruth(Payload):
+    """target/truth: the drone's own position from its telemetry, in Sigma_G (ground truth)."""
+
+    schema_version: Literal[1] = 1
+    x: GlobalM
+    y: GlobalM
+    z: Annotated[float, Field(ge=-MAX_ALTITUDE_M, le=MAX_ALTITUDE_M)] | None = None  # m, up
+    source: Literal["mavlink"] = "mavlink"
+
+
+class TargetEstimate(Payload):
+    """target/estimate: the estimator's target position (+ velocity if it has one) in Sigma_G."""
+
+    schema_version: Literal[1] = 1
+    x: GlobalM
+    y: GlobalM
+    vx: SpeedMps | None = None
+    vy: SpeedMps | None = None
+    # Position covariance, row-major [[xx, xy], [yx, yy]], m^2: symmetric positive semi-definite.
+    covariance: tuple[tuple[CovM2, CovM2], tuple[CovM2, CovM2]]
+    status: EstimateStatus
+
+    @model_validator(mode="after")
+    def _check(self) -> TargetEstimate:
+        _both_or_neither(self.vx, self.vy, "vx, vy")
+        (a, b), (b2, d) = self.covariance
+        scale = max(abs(a), abs(b), abs(b2), abs(d))
+        tol = 1e-9 * scale + 1e-15
+        if abs(b - b2) > tol:
+            raise ValueError("covariance is not symmetric")
+        # PSD for a symmetric 2x2: both diagonal entries and the determinant non-negative.
+        if a < -tol or d < -tol or a * d - b * b2 < -1e-9 * scale * scale - 1e-30:
+            raise ValueError("covariance is not positive semi-definite")
+        return self
+
+
+class TargetPrediction(Payload):
+    """target/prediction: predicted target positions in Sigma_G at absolute times t (s).
+
+    `stamp` is the time of the newest estimate the prediction was made from. A predictor that
+    cannot predict publishes nothing: consumers treat silence as staleness.
+    """
+
+    schema_version: Literal[1] = 1
+    t: Annotated[tuple[Stamp, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
+    x: Annotated[tuple[GlobalM, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
+    y: Annotated[tuple[GlobalM, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
+    j_score: Annotated[float, Field(ge=0.0)] | None = None  # ATP's disturbance score J (Eq. 17)
+    weights: tuple[float, float] | None = None  # ATP's (CLAV, CV) weights (Eq. 18)
+    method: Ident  # the predictor's registry name, e.g. "atp"
+
+    @model_validator(mode="after")
+    def _check(self) -> TargetPrediction:
+        if not len(self.t) == len(self.x) == len(self.y):
+            raise ValueError(f"t, x, y lengths differ: {len(self.t)}, {len(self.x)}, {len(self.y)}")
+        if any(b <= a for a, b in zip(self.t, self.t[1:], strict=False)):
+            raise ValueError("t must be strictly increasing")
+        return self
+
+
+class ControlCommand(Payload):
+    """control/command: what the controller asks of the vehicle, with its solver's report.
+
+    `detection_stamp` / `detection_seq` name the newest detection behind this command (None
+    before the first), for end-to-end latency accounting (issue 5's detection_age).
+    """
+
+    schema_version: Literal[1] = 1
+    speed: SpeedMps  # m/s setpoint
+    steer: SteerRad  # rad, front road-wheel angle (rear = -steer)
+    mode: CommandMode
+    qp_status: Ident  # "solved", "late", "max_iter", ...; "none" for controllers without a QP
+    solve_ms: Annotated[float, Field(ge=0.0, le=MAX_SOLVE_MS)]
+    detection_stamp: Stamp | None = None
+    detection_seq: Seq | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> ControlCommand:
+        _both_or_neither(self.detection_stamp, self.detection_seq, "detection_stamp, detection_seq")
+        return self
+
+
+# -- the key table ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """One row of DESIGN.md's key table: the payload model, the nominal rate and the publisher."""
+
+    model: type[Payload]
+    rate_hz: float  # nominal rate for monitoring; the node that publishes the key must honour it
+    publisher: str
+    doc: str
+
+
+KEYS: Mapping[str, KeySpec] = {
+    "perception/detection": KeySpec(Detection, 10.0, "perception bridge", "lidar frame rate"),
+    "vehicle/pose": KeySpec(VehiclePose, 50.0, "localization (sim: world)", "pose of the UGV"),
+    "vehicle/status": KeySpec(VehicleStatus, 50.0, "CAN driver", "one per ECU status frame"),
+    "target/truth": KeySpec(TargetTruth, 10.0, "MAVLink bridge", "one per GLOBAL_POSITION_INT"),
+    "target/estimate": KeySpec(TargetEstimate, 10.0, "estimator", "one per lidar frame"),
+    "target/prediction": KeySpec(TargetPrediction, 10.0, "predictor", "one per estimate"),
+    "control/command": KeySpec(ControlCommand, 20.0, "controller", "one per control tick (dt 0.05 s)"),
+}
+
+ROOT = "ugv"
+HEALTH = "health"
+
+
+def _check_id(value: str, what: str) -> str:
+    if not isinstance(value, str) or not _ID_RE.match(value):
+        raise ValueError(f"invalid {what} {value!r}: use 1-64 characters of [A-Za-z0-9_-]")
+    return value
+
+
+def _spec(short: str) -> KeySpec:
+    try:
+        return KEYS[short]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown key {short!r}; known: {', '.join(KEYS)}") from None
+
+
+def key_for(vehicle_id: str, short: str) -> str:
+    """`ugv/<vehicle_id>/<short>` for a key of KEYS."""
+    _spec(short)
+    return f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/{short}"
+
+
+def health_key(vehicle_id: str, node: str) -> str:
+    """The liveliness key of a node: `ugv/<vehicle_id>/health/<node>`."""
+    return f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/{HEALTH}/{_check_id(node, 'node name')}"
+
+
+def fleet_key(short: str) -> str:
+    """A key expression matching `short` on every vehicle (ground-station tools): `ugv/*/<short>`."""
+    if short != HEALTH:
+        _spec(short)
+    return f"{ROOT}/*/{short}" + ("/*" if short == HEALTH else "")
+
+
+def parse_key(key: str) -> tuple[str, str]:
+    """`ugv/<id>/<short>` -> (vehicle_id, short); short is a key of KEYS or `health/<node>`."""
+    parts = str(key).split("/")
+    if len(parts) < 3 or parts[0] != ROOT or not _ID_RE.match(parts[1]):
+        raise ValueError(f"not a ugv/<vehicle_id>/... key: {key!r}")
+    short = "/".join(parts[2:])
+    if short in KEYS or (len(parts) == 4 and parts[2] == HEALTH and _ID_RE.match(parts[3])):
+        return parts[1], short
+    raise ValueError(f"unknown key {short!r} in {key!r}")
+
+
+# -- codec --------------------------------------------------------------------------------------
+
+P = TypeVar("P", bound=Payload)
+
+
+def encode(msg: Payload) -> bytes:
+    """The JSON bytes of a payload; PayloadError if it exceeds MAX_PAYLOAD_BYTES."""
+    if not isinstance(msg, Payload):
+        raise TypeError(f"not a bus payload: {type(msg).__name__}")
+    data = msg.model_dump_json().encode()
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise PayloadRejected("", "too_large", f"{len(data)} bytes > {MAX_PAYLOAD_BYTES}")
+    return data
+
+
+def decode(short: str, data: bytes | bytearray | memoryview) -> Payload:
+    """Validate the bytes received on `short` into its model, or raise PayloadRejected."""
+    spec = KEYS.get(short) if isinstance(short, str) else None
+    if spec is None:
+        raise PayloadRejected(str(short), "unknown_key", f"known: {', '.join(KEYS)}")
+    size = len(data)
+    if size == 0:
+        raise PayloadRejected(short, "empty")
+    # Checked before parsing: a huge payload must cost nothing but this comparison.
+    if size > MAX_PAYLOAD_BYTES:
+        raise PayloadRejected(short, "too_large", f"{size} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        msg = spec.model.model_validate_json(bytes(data), strict=True)
+    except ValidationError as exc:
+        raise PayloadRejected(short, _reason_of(exc), _detail_of(exc)) from None
+    # The field has a default for producers' convenience, but on the wire a payload that does
+    # not say its version is not trusted to be ours.
+    if "schema_version" not in msg.model_fields_set:
+        raise PayloadRejected(short, "version", "schema_version missing")
+    return msg
+
+
+def example(short: str, stamp: float = 100.0) -> Payload:
+    """A valid payload of `short`: for docs, as seeds of payload fuzzing, and for tests."""
+    _spec(short)
+    cov = ((0.0004, 0.00005), (0.00005, 0.0003))
+    examples: dict[str, Payload] = {
+        "perception/detection": Detection.hit(stamp, 3.2, -0.4),
+        "vehicle/pose": VehiclePose(stamp=stamp, x=1.0, y=2.0, heading=0.1, speed=1.0, steering=0.05),
+        "vehicle/status": VehicleStatus(stamp=stamp, speed=1.0, steer=0.05, mode="auto", counter=7),
+        "target/truth": TargetTruth(stamp=stamp, x=4.0, y=1.5, z=3.0),
+        "target/estimate": TargetEstimate(
+            stamp=stamp, x=4.0, y=1.5, vx=1.0, vy=0.0, covariance=cov, status="updated"
+        ),
+        "target/prediction": TargetPrediction(
+            stamp=stamp,
+            t=tuple(stamp + 0.1 * k for k in range(1, 11)),
+            x=tuple(4.0 + 0.1 * k for k in range(1, 11)),
+            y=(1.5,) * 10,
+            j_score=2.5,
+            weights=(0.3, 0.7),
+            method="atp",
+        ),
+        "control/command": ControlCommand(
+            stamp=stamp, speed=1.0, steer=0.05, mode="auto", qp_status="solved", solve_ms=1.2,
+            detection_stamp=stamp - 0.03, detection_seq=41,
+        ),
+    }  # fmt: skip
+    return examples[short]
+
+
+def json_schema(short: str) -> dict[str, Any]:
+    """The JSON schema of a key's payload (for recordings: MCAP channels carry it)."""
+    return _spec(short).model.model_json_schema()
+
+
+# -- stale / out-of-order / duplicate detection -------------------------------------------------
+
+
+class StampGuard:
+    """Accepts a stream of stamps only forwards in time, and optionally only fresh ones.
+
+    Rejects (PayloadRejected, reason in parentheses), in this order:
+    - a stamp more than `max_future_s` ahead of now (future): accepting it would make every
+      later, genuine message look out of order;
+    - a stamp older than now - `max_age_s` (stale);
+    - a stamp older than the last accepted one (out_of_order);
+    - the last accepted stamp again with a seq not above the last one (duplicate). A lower seq
+      with a newer stamp is accepted: that is a restarted publisher, not a replay.
+
+    Now-based checks need a time: `check(..., now=t)` or a `clock` given at construction
+    (`admit`). Without one, only the ordering checks run. The state advances only on acceptance,
+    so a rejected payload never changes what is accepted next. Not thread-safe: one guard per
+    subscription (zenoh calls one subscription's callback from one thread).
+    """
+
+    def __init__(
+        self,
+        max_age_s: float | None = None,
+        clock: Callable[[], float] | None = None,
+        *,
+        max_future_s: float = 0.25,
+        key: str = "",
+    ) -> None:
+        if max_age_s is not None and not (math.isfinite(max_age_s) and max_age_s > 0):
+            raise ValueError(f"max_age_s must be a positive number or None, got {max_age_s!r}")
+        if not (math.isfinite(max_future_s) and max_future_s >= 0):
+            raise ValueError(f"max_future_s must be a non-negative number, got {max_future_s!r}")
+        self.max_age_s = max_age_s
+        self.max_future_s = max_future_s
+        self.key = key
+        self._clock = clock
+        self.last_stamp: float | None = None
+        self.last_seq: int | None = None
+
+    def check(self, stamp: float, seq: int | None = None, now: float | None = None) -> None:
+        """Accept (and remember) `stamp`, or raise PayloadRejected. Pure apart from that memory."""
+        if now is not None:
+            if stamp > now + self.max_future_s:
+                raise PayloadRejected(self.key, "future", f"stamp {stamp:.6f} > now {now:.6f}")
+            if self.max_age_s is not None and now - stamp > self.max_age_s:
+                raise PayloadRejected(
+                    self.key, "stale", f"age {now - stamp:.3f} s > {self.max_age_s:.3f} s"
+                )
+        if self.last_stamp is not None:
+            if stamp < self.last_stamp:
+                raise PayloadRejected(
+                    self.key, "out_of_order", f"stamp {stamp:.6f} < last {self.last_stamp:.6f}"
+                )
+            if stamp == self.last_stamp and (seq is None or self.last_seq is None or seq <= self.last_seq):
+                raise PayloadRejected(self.key, "duplicate", f"stamp {stamp:.6f} seq {seq}")
+        self.last_stamp, self.last_seq = stamp, seq
+
+    def admit(self, msg: Payload) -> None:
+        """`check` a payload against the guard's clock (if any)."""
+        self.check(msg.stamp, msg.seq, self._clock() if self._clock is not None else None)
+
+    def reset(self) -> None:
+        self.last_stamp = self.last_seq = None

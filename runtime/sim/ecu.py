@@ -1,0 +1,224 @@
+"""The simulated vehicle ECU: a pure core (no I/O, explicit float time) behind the CAN protocol.
+
+What it does, in order of priority:
+
+1. **Emergency stop.** A valid command with mode Estop starts a stop and, with ``estop_latch``
+   (default), latches: later Auto commands are ignored until a Standby command resets the latch.
+   Resuming motion straight from an e-stop is what a latch exists to prevent.
+2. **Command timeout.** When no *valid* command has arrived for longer than
+   ``command_timeout_s`` (and before the first one), the ECU stops and reports CMD_TIMEOUT. The
+   stop starts at ``last valid arrival + command_timeout_s``, however often the core is called.
+   The next valid Auto command resumes driving: a link that comes back is not a fault to latch.
+3. **Standby.** A valid Standby command stops the vehicle (no fault).
+4. **Auto.** The commanded speed and steering, clamped to the vehicle's limits (LIMITED fault bit).
+
+A stop ramps the speed setpoint to 0 at ``stop_decel`` from the speed at its onset (the measured
+speed when :meth:`Ecu.measure` has been fed, else the last setpoint), never faster and never
+accelerating; steering holds its last value so the path stays predictable while braking.
+
+Rejected frames (:meth:`Ecu.reject`) never change the setpoint; they set CMD_INVALID for
+``invalid_hold_s`` so the controller's side can see that its frames are being refused.
+
+The node (runtime/sim/ecu_node.py) owns I/O: it feeds :meth:`command` / :meth:`reject` with
+frames from :class:`~runtime.drivers.can.driver.EcuCanDriver` and their arrival times, calls
+:meth:`setpoint` each tick for the vehicle dynamics, feeds back :meth:`measure`, and sends
+:meth:`status` in UGV_Status.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pydantic import Field
+
+from runtime.config import Frozen
+from runtime.drivers.can.codec import CommandFrame, Fault, Mode, RejectReason
+from runtime.vehicle.params import VehicleParams
+
+
+class EcuParams(Frozen):
+    """Safety behaviour and limits of the simulated ECU."""
+
+    command_timeout_s: float = Field(
+        0.2, gt=0, le=5.0, description="stop when no valid command for this long, s"
+    )
+    stop_decel: float = Field(
+        4.0,
+        gt=0,
+        description="deceleration of a safety stop, m/s^2 (harder than the comfort ramp: from 1 m/s the "
+        "vehicle is at rest 0.2 + 0.25 s after the last command)",
+    )
+    max_speed: float = Field(2.5, gt=0, description="|speed| limit applied to commands, m/s")
+    max_steer: float = Field(0.5, gt=0, lt=math.pi / 2, description="|front steering| limit, rad")
+    estop_latch: bool = Field(True, description="an e-stop holds until a Standby command resets it")
+    invalid_hold_s: float = Field(
+        1.0, ge=0, description="CMD_INVALID stays set this long after a rejected frame, s"
+    )
+
+    @classmethod
+    def from_vehicle(cls, vehicle: VehicleParams, **overrides: object) -> EcuParams:
+        """Limits from a vehicle file (deploy/vehicle/*.toml), the rest from defaults or overrides."""
+        values: dict[str, object] = {
+            "max_speed": vehicle.drive.max_speed,
+            "max_steer": vehicle.steering.max_angle,
+        }
+        values.update(overrides)
+        return cls.model_validate(values)
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """What the ECU asks of the vehicle's actuators now."""
+
+    speed: float  # m/s
+    steer_front: float  # rad; the rear axle gets -steer_front
+    mode: Mode  # the mode being applied
+    faults: Fault
+    stopping: bool  # a stop (timeout, e-stop or standby) is in progress or complete
+
+    @property
+    def steer_rear(self) -> float:
+        return -self.steer_front
+
+
+@dataclass(frozen=True, slots=True)
+class EcuStatus:
+    """The content of one UGV_Status frame (the counter is added by the sender)."""
+
+    speed: float
+    steer: float
+    mode: Mode
+    faults: Fault
+
+
+@dataclass(frozen=True, slots=True)
+class _Stop:
+    onset: float  # s
+    v0: float  # signed speed at the onset, m/s
+    steer: float  # front steering held during the stop, rad
+
+
+class Ecu:
+    """See the module docstring. Times are float seconds on one monotonic clock, never decreasing."""
+
+    def __init__(self, params: EcuParams | None = None) -> None:
+        self.params = params or EcuParams()
+        self._last_valid_t: float | None = None
+        self._mode = Mode.STANDBY  # mode of the last valid command
+        self._speed = 0.0  # last commanded values, clamped
+        self._steer = 0.0
+        self._limited = False
+        self._estop_t: float | None = None  # when the active e-stop began
+        self._last_reject_t: float | None = None
+        self._stop: _Stop | None = None
+        self._out_speed = 0.0  # last speed setpoint handed out
+        self._measured: tuple[float, float] | None = None
+        self.commands_accepted = 0
+        self.commands_rejected = 0
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def command(self, frame: CommandFrame, t: float) -> None:
+        """A valid (decoded, checked) command that arrived at time t."""
+        _check_time(t)
+        p = self.params
+        self.commands_accepted += 1
+        self._last_valid_t = t if self._last_valid_t is None else max(self._last_valid_t, t)
+        self._mode = frame.mode
+        if frame.mode is Mode.ESTOP:
+            if self._estop_t is None:
+                self._estop_t = t
+            return  # an e-stop frame's setpoints mean nothing
+        if frame.mode is Mode.STANDBY or not p.estop_latch:
+            self._estop_t = None  # Standby resets the latch; without a latch any non-estop frame does
+        if self._estop_t is not None or frame.mode is not Mode.AUTO:
+            return  # setpoints of a Standby frame, or sent during a latched e-stop, are not applied
+        speed = min(max(frame.speed, -p.max_speed), p.max_speed)
+        steer = min(max(frame.steer_front, -p.max_steer), p.max_steer)
+        self._limited = speed != frame.speed or steer != frame.steer_front
+        self._speed, self._steer = speed, steer
+
+    def reject(self, reason: RejectReason, t: float) -> None:
+        """A command frame that failed validation arrived at time t: it changes nothing but a flag."""
+        _check_time(t)
+        self.commands_rejected += 1
+        self._last_reject_t = t
+
+    def measure(self, speed: float, steer: float) -> None:
+        """The vehicle's measured speed and front steering (from the dynamics, or sensors)."""
+        if math.isfinite(speed) and math.isfinite(steer):
+            self._measured = (float(speed), float(steer))
+
+    # -- outputs -------------------------------------------------------------------------------
+
+    def _timed_out(self, t: float) -> bool:
+        return self._last_valid_t is None or t - self._last_valid_t > self.params.command_timeout_s
+
+    def _faults(self, t: float) -> Fault:
+        faults = Fault.NONE
+        if self._timed_out(t):
+            faults |= Fault.CMD_TIMEOUT
+        if self._estop_t is not None:
+            faults |= Fault.ESTOP
+        if self._last_reject_t is not None and t - self._last_reject_t <= self.params.invalid_hold_s:
+            faults |= Fault.CMD_INVALID
+        if self._limited and self._applied_mode(t) is Mode.AUTO:
+            faults |= Fault.LIMITED
+        return faults
+
+    def _applied_mode(self, t: float) -> Mode:
+        if self._estop_t is not None:
+            return Mode.ESTOP
+        if self._timed_out(t):
+            return Mode.STANDBY
+        return self._mode
+
+    def setpoint(self, t: float) -> Setpoint:
+        """The actuator setpoint at time t (advances the stop ramp; call once per tick)."""
+        _check_time(t)
+        mode = self._applied_mode(t)
+        if mode is Mode.AUTO:
+            self._stop = None
+            self._out_speed = self._speed
+            return Setpoint(self._speed, self._steer, mode, self._faults(t), stopping=False)
+        if self._stop is None:
+            self._stop = _Stop(self._stop_onset(t), self._onset_speed(), self._steer)
+        elapsed = max(0.0, t - self._stop.onset)
+        magnitude = max(abs(self._stop.v0) - self.params.stop_decel * elapsed, 0.0)
+        self._out_speed = math.copysign(magnitude, self._stop.v0)
+        return Setpoint(self._out_speed, self._stop.steer, mode, self._faults(t), stopping=True)
+
+    def _stop_onset(self, t: float) -> float:
+        if self._estop_t is not None:
+            return min(self._estop_t, t)
+        if self._last_valid_t is not None and self._timed_out(t):
+            return self._last_valid_t + self.params.command_timeout_s
+        return t  # standby, or never commanded
+
+    def _onset_speed(self) -> float:
+        # Ramp from what the vehicle really does when known: ramping down from a higher setpoint
+        # than the actual speed would let the speed loop accelerate during a stop.
+        if self._measured is not None:
+            return self._measured[0]
+        return self._out_speed
+
+    def status(self, t: float) -> EcuStatus:
+        """What UGV_Status carries at time t: measured values (the setpoint if nothing is measured)."""
+        _check_time(t)
+        mode = self._applied_mode(t)
+        if self._measured is not None:
+            speed, steer = self._measured
+        else:
+            speed, steer = self._out_speed, (self._stop.steer if self._stop is not None else self._steer)
+        return EcuStatus(speed, steer, mode, self._faults(t))
+
+    @property
+    def last_command_time(self) -> float | None:
+        """Arrival time of the last valid command (None before the first)."""
+        return self._last_valid_t
+
+
+def _check_time(t: float) -> None:
+    if not math.isfinite(t):
+        raise ValueError(f"time must be finite, got {t!r}")

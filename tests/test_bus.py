@@ -1,0 +1,426 @@
+"""The bus over real zenoh sessions, hermetic: an in-process router on a free loopback port, client
+sessions connecting to it explicitly, multicast scouting off everywhere. Waits are deadlines on
+the condition itself, never fixed sleeps."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from runtime.bus import BusError, Node, loopback_config, open_router, open_session, run_router
+from runtime.bus.node import RateLimitedLog
+from runtime.bus.session import check_config, load_config
+from runtime.errors import ConfigError
+from runtime.messages import Detection, VehiclePose, encode, example, health_key, key_for
+
+REPO = Path(__file__).resolve().parents[1]
+VID = "t1"
+DEADLINE_S = 5.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = DEADLINE_S) -> bool:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with open_router(ep):
+        yield ep
+
+
+@pytest.fixture
+def client(endpoint: str) -> Callable[[], zenoh.Session]:
+    sessions: list[zenoh.Session] = []
+
+    def make() -> zenoh.Session:
+        s = open_session(loopback_config("client", connect=[endpoint]))
+        sessions.append(s)
+        return s
+
+    yield make
+    for s in sessions:
+        s.close()
+
+
+def kind(sample: zenoh.Sample) -> str:
+    # zenoh's SampleKind is a Rust enum exposed to Python: no `.name`, compare with the members.
+    return "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
+
+
+def make_pose(stamp: float) -> VehiclePose:
+    return VehiclePose(stamp=stamp, x=1.0, y=2.0, heading=0.5, speed=1.0, steering=0.0)
+
+
+# -- delivery ---------------------------------------------------------------------------------------
+
+
+def test_exact_counts_in_order(client):
+    received: list[VehiclePose] = []
+    with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
+        b.subscribe("vehicle/pose", received.append)
+        pub = a.publisher("vehicle/pose")
+        assert pub.wait_matched(DEADLINE_S)
+        n = 300
+        t0 = time.time() - 1.0  # stamps in the recent past: the node drops future ones
+        sent = [pub.put(make_pose(t0 + 1e-3 * k)) for k in range(n)]
+        assert wait_for(lambda: len(received) >= n)
+        assert not wait_for(lambda: len(received) > n, timeout=0.1)  # nothing extra turns up
+        assert [m.seq for m in received] == list(range(n))
+        assert received == sent
+        assert b.delivered_counts() == {"vehicle/pose": n}
+        assert b.drop_counts() == {}
+        assert pub.next_seq == n
+
+
+def test_publisher_checks_the_model(client):
+    with Node("pub", VID, client()) as a:
+        pub = a.publisher("vehicle/pose")
+        with pytest.raises(TypeError, match="VehiclePose"):
+            pub.put(Detection.miss(1.0))
+        with pytest.raises(ValueError, match="unknown key"):
+            a.publisher("vehicle/nope")
+
+
+def test_malformed_payloads_are_counted_and_never_delivered(client):
+    received: list[Detection] = []
+    raw = client()
+    key = key_for(VID, "perception/detection")
+    t0 = time.time()
+    good = example("perception/detection", stamp=t0)
+    bad: list[tuple[bytes, str]] = [
+        (b"", "empty"),
+        (b"not json", "not_json"),
+        (b"x" * 100_000, "too_large"),
+        (json.dumps({**json.loads(encode(good)), "x": float("nan")}).encode(), "non_finite"),
+        (json.dumps({**json.loads(encode(good)), "x": "1.0"}).encode(), "wrong_type"),
+        (json.dumps({**json.loads(encode(good)), "extra": 1}).encode(), "extra_field"),
+        (json.dumps({**json.loads(encode(good)), "schema_version": 99}).encode(), "version"),
+        (json.dumps({**json.loads(encode(good)), "detected": False}).encode(), "inconsistent"),
+        (encode(example("perception/detection", stamp=t0 + 3600)), "future"),
+    ]
+    with Node("sub", VID, client()) as node:
+        node.subscribe("perception/detection", received.append, max_age_s=10.0)
+        pub = raw.declare_publisher(key)
+        assert wait_for(lambda: pub.matching_status.matching)
+        pub.put(encode(good))  # accepted first: it sets the guard's last stamp
+        for data, _ in bad:
+            pub.put(data)
+        pub.put(encode(good))  # the same message again: a replay
+        pub.put(encode(example("perception/detection", stamp=t0 - 1)))  # older than the last
+        pub.put(encode(example("perception/detection", stamp=t0 - 60)))  # too old for max_age_s
+        pub.delete()
+        later = Detection.miss(t0 + 0.01)
+        pub.put(encode(later))
+        expected = Counter(reason for _, reason in bad)
+        expected.update(["duplicate", "out_of_order", "stale", "delete"])
+        total = sum(expected.values())
+
+        def dropped() -> int:
+            return sum(sum(r.values()) for r in node.drop_counts().values())
+
+        assert wait_for(lambda: dropped() >= total and len(received) >= 2), (node.drop_counts(), received)
+        assert node.drop_counts() == {"perception/detection": dict(expected)}
+        assert received == [good, later]
+        assert node.delivered_counts() == {"perception/detection": 2}
+
+
+def test_a_failing_callback_is_counted_and_the_subscription_survives(client, caplog):
+    seen: list[float] = []
+
+    def callback(msg: VehiclePose) -> None:
+        seen.append(msg.stamp)
+        if len(seen) == 1:
+            raise RuntimeError("consumer bug")
+
+    with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
+        b.subscribe("vehicle/pose", callback)
+        pub = a.publisher("vehicle/pose")
+        assert pub.wait_matched(DEADLINE_S)
+        with caplog.at_level(logging.WARNING, logger="runtime.bus.node"):
+            for k in range(3):
+                pub.put(make_pose(1.0 + k))
+            assert wait_for(lambda: len(seen) == 3)
+        assert b.drop_counts() == {"vehicle/pose": {"callback_error": 1}}
+        assert b.delivered_counts() == {"vehicle/pose": 2}
+        assert any("consumer bug" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_drop_logging_is_rate_limited(client, caplog):
+    raw = client()
+    with Node("sub", VID, client(), log_interval_s=60.0) as node:
+        node.subscribe("vehicle/pose", lambda m: None)
+        node.subscribe("target/truth", lambda m: None)
+        pubs = [raw.declare_publisher(key_for(VID, k)) for k in ("vehicle/pose", "target/truth")]
+        assert wait_for(lambda: all(p.matching_status.matching for p in pubs))
+        with caplog.at_level(logging.WARNING, logger="runtime.bus.node"):
+            for _ in range(50):
+                for p in pubs:
+                    p.put(b"{bad")
+            assert wait_for(lambda: sum(sum(r.values()) for r in node.drop_counts().values()) == 100)
+        records = [r for r in caplog.records if "dropped" in r.getMessage()]
+        assert len(records) == 2  # one per key within the interval
+        assert node.drop_counts() == {"vehicle/pose": {"not_json": 50}, "target/truth": {"not_json": 50}}
+
+
+def test_rate_limited_log_reports_suppressed(caplog):
+    now = [0.0]
+    rl = RateLimitedLog(logging.getLogger("test.rl"), interval_s=1.0, clock=lambda: now[0])
+    with caplog.at_level(logging.WARNING, logger="test.rl"):
+        assert rl.warning("k", "first")
+        assert not rl.warning("k", "second")
+        assert not rl.warning("k", "third")
+        assert rl.warning("other", "other key")
+        now[0] = 1.5
+        assert rl.warning("k", "fourth")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == ["first", "other key", "fourth (2 more suppressed in the last 1 s)"]
+
+
+# -- liveliness ---------------------------------------------------------------------------------------
+
+
+def test_liveliness_token_lives_exactly_as_long_as_the_with_block(client):
+    events: list[tuple[str, str]] = []
+    observer = client()
+    watch = observer.liveliness().declare_subscriber(
+        f"ugv/{VID}/health/**", lambda s: events.append((kind(s), str(s.key_expr))), history=True
+    )
+    try:
+        node = Node("estimator", VID, client())
+        assert not wait_for(lambda: bool(events), timeout=0.1)  # constructed, not yet alive
+        with node:
+            assert node.running
+            assert wait_for(lambda: len(events) >= 1)
+            assert events == [("PUT", health_key(VID, "estimator"))]
+        assert not node.running
+        assert wait_for(lambda: len(events) >= 2)
+        assert events[1] == ("DELETE", health_key(VID, "estimator"))
+        with pytest.raises(RuntimeError, match="not running"):
+            node.publisher("vehicle/pose")
+    finally:
+        watch.undeclare()
+
+
+def test_liveliness_history_and_closed_session(client):
+    session = client()
+    with Node("controller", VID, session):
+        events: list[str] = []
+        # A monitor that starts late still sees the node (history=True).
+        observer = client().liveliness().declare_subscriber(
+            health_key(VID, "controller"), lambda s: events.append(kind(s)), history=True
+        )
+        assert wait_for(lambda: events == ["PUT"])
+        session.close()  # the process's session going away takes the token with it
+        assert wait_for(lambda: events == ["PUT", "DELETE"])
+    observer.undeclare()
+
+
+def test_node_names_are_validated(client):
+    with pytest.raises(ValueError):
+        Node("bad/name", VID, client())
+    with pytest.raises(ValueError):
+        Node("ok", "*", client())
+
+
+# -- configs ----------------------------------------------------------------------------------------
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("body", "match"),
+    [
+        ('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"]}}', "multicast scouting is not set"),
+        (
+            '{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"]}, scouting: {multicast: {enabled: true}}}',
+            "multicast scouting is enabled",
+        ),
+        ('{connect: {endpoints: ["tcp/127.0.0.1:1"]}, scouting: {multicast: {enabled: false}}}', "mode not set"),
+        ('{mode: "client", scouting: {multicast: {enabled: false}}}', "needs connect.endpoints"),
+        ('{mode: "router", scouting: {multicast: {enabled: false}}}', "explicit listen.endpoints"),
+        (
+            '{mode: "peer", listen: {endpoints: {peer: ["tcp/[::]:0"]}}, scouting: {multicast: {enabled: false}}}',
+            "explicit listen.endpoints",
+        ),
+        ('{mode: "router", bogus: 1}', "not a valid zenoh config"),
+        ("{mode: ", "not a valid zenoh config"),
+    ],
+)
+def test_unsafe_or_bad_configs_are_refused(tmp_path, body, match):
+    path = write(tmp_path, "c.json5", "// a comment\n" + body)
+    with pytest.raises(ConfigError, match=match) as info:
+        open_session(path)
+    assert str(path) in str(info.value)
+
+
+def test_refused_mappings_and_overrides():
+    with pytest.raises(ConfigError, match="multicast"):
+        open_session({"mode": "client", "connect": {"endpoints": ["tcp/127.0.0.1:1"]}})
+    cfg = loopback_config("client", connect=["tcp/127.0.0.1:1"])
+    cfg["scouting"]["multicast"]["enabled"] = True
+    with pytest.raises(ConfigError, match="multicast scouting is enabled"):
+        open_session(cfg)
+    ok = loopback_config("client", connect=["tcp/127.0.0.1:1"])
+    with pytest.raises(ConfigError, match="endpoints must be a list"):
+        open_session(ok, connect="tcp/127.0.0.1:2")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="mode override"):
+        open_session(ok, mode="broker")  # type: ignore[arg-type]
+    # An override cannot turn an explicit router into one on zenoh's all-interfaces default.
+    with pytest.raises(ConfigError, match="explicit listen"):
+        load_config(ok, mode="router")
+    with pytest.raises(ConfigError, match="no such file"):
+        open_session(Path("/nonexistent/zenoh.json5"))
+    with pytest.raises(ValueError):
+        loopback_config("broker")  # type: ignore[arg-type]
+
+
+def test_overrides_replace_endpoints_and_mode():
+    cfg = load_config(REPO / "deploy" / "zenoh" / "node.json5", connect=["tcp/127.0.0.1:9"])
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
+    cfg = load_config(REPO / "deploy" / "zenoh" / "node.json5", mode="peer", listen=["tcp/127.0.0.1:0"])
+    assert json.loads(cfg.get_json("mode")) == "peer"
+
+
+def test_a_client_without_a_router_fails_with_bus_error():
+    cfg = loopback_config("client", connect=[f"tcp/127.0.0.1:{free_port()}"])
+    cfg["connect"]["timeout_ms"] = 0  # fail at once (the shipped default waits 3 s for the router)
+    with pytest.raises(BusError, match="could not open"):
+        open_session(cfg)
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "deploy" / "zenoh").glob("*.json5")), ids=lambda p: p.name)
+def test_shipped_configs_have_multicast_off(path):
+    cfg = zenoh.Config.from_file(path)
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    check_config(cfg, str(path))  # and the rest of the policy: explicit mode and endpoints
+    for key in ("listen/endpoints", "connect/endpoints"):
+        value = json.loads(cfg.get_json(key))
+        endpoints = [e for v in value.values() for e in v] if isinstance(value, dict) else value
+        mode = json.loads(cfg.get_json("mode"))
+        if (key == "listen/endpoints") == (mode != "client"):
+            assert endpoints and all(e.startswith("tcp/127.0.0.1:") for e in endpoints), (key, endpoints)
+
+
+def test_shipped_node_config_talks_to_a_router(endpoint):
+    node_cfg = REPO / "deploy" / "zenoh" / "node.json5"
+    got: list[VehiclePose] = []
+    with (
+        open_session(node_cfg, connect=[endpoint]) as s1,
+        open_session(node_cfg, connect=[endpoint]) as s2,
+        Node("a", VID, s1) as a,
+        Node("b", VID, s2) as b,
+    ):
+        b.subscribe("vehicle/pose", got.append)
+        pub = a.publisher("vehicle/pose")
+        assert pub.wait_matched(DEADLINE_S)
+        pub.put(make_pose(time.time()))
+        assert wait_for(lambda: len(got) == 1)
+
+
+# -- the router ---------------------------------------------------------------------------------------
+
+
+def test_run_router_in_a_thread_stops_on_its_event():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop, ready = threading.Event(), threading.Event()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            run_router(ep, stop, ready=ready)
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    try:
+        assert ready.wait(DEADLINE_S), errors
+        with open_session(loopback_config("client", connect=[ep])) as s:
+            assert not s.is_closed()
+    finally:
+        stop.set()
+        thread.join(DEADLINE_S)
+    assert not thread.is_alive() and not errors
+
+
+def test_router_process_serves_and_exits_cleanly_on_sigterm():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.bus.router", "--listen", ep],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        session: Any = None
+
+        def connected() -> bool:
+            nonlocal session
+            try:
+                session = open_session(
+                    {**loopback_config("client", connect=[ep]), "connect": {"endpoints": [ep], "timeout_ms": 0}}
+                )
+            except BusError:
+                return proc.poll() is not None  # give up at once if the router died
+            return True
+
+        assert wait_for(connected, timeout=10.0) and session is not None, proc.stderr
+        assert proc.poll() is None
+        got: list[VehiclePose] = []
+        with open_session(loopback_config("client", connect=[ep])) as other:
+            with Node("a", VID, session) as a, Node("b", VID, other) as b:
+                b.subscribe("vehicle/pose", got.append)
+                pub = a.publisher("vehicle/pose")
+                assert pub.wait_matched(DEADLINE_S)
+                pub.put(make_pose(time.time()))
+                assert wait_for(lambda: len(got) == 1)
+        session.close()
+        os.kill(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=DEADLINE_S) == 0
+        err = proc.stderr.read() if proc.stderr else ""
+        assert "signal SIGTERM: stopping" in err and "router stopped" in err, err
+        assert "Traceback" not in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()  # by its own pid, whatever happened above
+            proc.wait(timeout=DEADLINE_S)
+        for stream in (proc.stdout, proc.stderr):
+            if stream:
+                stream.close()
+
+
+def test_router_refuses_an_unsafe_config(tmp_path):
+    path = write(tmp_path, "r.json5", '{mode: "router", listen: {endpoints: ["tcp/127.0.0.1:0"]}}')
+    with pytest.raises(ConfigError, match="multicast"):
+        open_router("tcp/127.0.0.1:0", config=path)
+    from runtime.bus.router import main
+
+    assert main(["--listen", "tcp/127.0.0.1:0", "--config", str(path)]) == 2

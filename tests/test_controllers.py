@@ -1,0 +1,273 @@
+"""Controllers through the registry: contract, closed-loop tracking, cascade, Pure Pursuit, reference.
+
+The closed loops here use a synthetic target moving along a line or a circle and a perfect
+forecast built from it, with the VehicleSim (dynamic model) as the plant.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from runtime.controller import CONTROLLERS, TUNING_GRID, make_controller, params_model
+from runtime.controller.base import Controller, ControlOutput, VehicleState
+from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.pure_pursuit import PurePursuit, PurePursuitParams
+from runtime.controller.reference import build_path, project, target_at
+from runtime.errors import ConfigError
+from runtime.predictor.base import Forecast
+from runtime.vehicle import VehicleParams, VehicleSim, load_vehicle
+
+
+@pytest.fixture(scope="module")
+def vp() -> VehicleParams:
+    return load_vehicle()
+
+
+# -- synthetic targets and a closed loop (shared with test_mpc) ------------------------------------
+
+
+@dataclass(frozen=True)
+class Target:
+    """A target moving on a known curve; calling it gives the perfect forecast from time t."""
+
+    position: Callable[[np.ndarray], np.ndarray]  # (K,) times -> (K, 2)
+    speed: float
+    horizon: float = 2.0
+    spacing: float = 0.1
+
+    def __call__(self, t: float) -> Forecast:
+        q = t + np.arange(0.0, self.horizon + 1e-9, self.spacing)
+        return Forecast(q, self.position(q))
+
+
+def line(v: float, heading: float = 0.0) -> Target:
+    c, s = math.cos(heading), math.sin(heading)
+    return Target(lambda t: np.stack([c * v * t, s * v * t], -1), v)
+
+
+def circle(radius: float, v: float) -> Target:
+    """Counter-clockwise circle through the origin, heading +x there, centre (0, radius)."""
+
+    def pos(t: np.ndarray) -> np.ndarray:
+        phi = v * np.asarray(t) / radius
+        return np.stack([radius * np.sin(phi), radius * (1.0 - np.cos(phi))], -1)
+
+    return Target(pos, v)
+
+
+@dataclass
+class Run:
+    t: np.ndarray
+    errors: np.ndarray  # Euclidean distance reference point -> target after each step
+    outputs: list[ControlOutput]
+    states: list[VehicleState]
+
+
+def closed_loop(
+    ctrl: Controller,
+    target: Target,
+    vp: VehicleParams,
+    seconds: float,
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    speed: float | None = None,
+) -> Run:
+    dt = ctrl.params.dt  # type: ignore[attr-defined]
+    v0 = target.speed if speed is None else speed
+    sim = VehicleSim(vp, VehicleState(0.0, *start, v0, 0.0))
+    state = sim.state
+    outputs, states, errors, times = [], [], [], []
+    for _ in range(round(seconds / dt)):
+        out = ctrl.step(state, target(state.t))
+        state = sim.step(out.command, dt)
+        goal = target.position(np.array([state.t]))[0]
+        outputs.append(out)
+        states.append(state)
+        errors.append(math.hypot(goal[0] - state.x, goal[1] - state.y))
+        times.append(state.t)
+    return Run(np.array(times), np.array(errors), outputs, states)
+
+
+# -- registry and contract -------------------------------------------------------------------------
+
+
+def test_registry_names_and_unknown_name(vp: VehicleParams) -> None:
+    assert set(CONTROLLERS) == {"mpc", "pp"}
+    with pytest.raises(ConfigError, match=r"unknown controller 'lqr'.*mpc, pp"):
+        make_controller("lqr", {}, vp)
+
+
+def test_bad_parameters_are_config_errors(vp: VehicleParams) -> None:
+    with pytest.raises(ConfigError, match=r"controller\.mpc"):
+        make_controller("mpc", {"horizon": 5, "control_horizon": 8}, vp)
+    with pytest.raises(ConfigError, match="lookahed"):
+        make_controller("pp", {"lookahed_distance": 1.0}, vp)
+
+
+def test_every_tuning_grid_point_is_a_valid_parameter_set(vp: VehicleParams) -> None:
+    for name, grid in TUNING_GRID.items():
+        assert name in CONTROLLERS
+        for combo in itertools.product(*grid.values()):
+            make_controller(name, dict(zip(grid, combo, strict=True)), vp)
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_contract_every_controller(name: str, vp: VehicleParams) -> None:
+    ctrl = make_controller(name, None, vp)
+    assert isinstance(ctrl.params, params_model(name))  # type: ignore[attr-defined]
+    target = line(1.0)
+    state = VehicleState(0.0, -0.2, 0.1, 0.05, 1.0, 0.0)
+    out = ctrl.step(state, target(0.0))
+    assert out.status == "ok"
+    assert math.isfinite(out.command.speed) and math.isfinite(out.command.steer)
+    assert abs(out.command.steer) <= vp.steering.max_angle
+    assert 0.0 <= out.command.speed <= vp.drive.max_speed
+    assert all(isinstance(v, float) for v in out.diagnostics.values())
+    # An unusable forecast: stop, never raise.
+    for bad in (
+        Forecast(np.array([0.0]), np.zeros((1, 2))),
+        Forecast(np.array([0.0, 0.1]), np.zeros((2, 2)), ok=False, reason="no estimate"),
+        Forecast(np.array([0.1, 0.0]), np.zeros((2, 2))),
+    ):
+        assert ctrl.step(state, bad).status == "stop"
+    # A hovering target (all points equal) ahead: drive at it; on top of it: stop.
+    hover = Forecast(np.linspace(0, 2, 21), np.tile([2.0, 0.5], (21, 1)))
+    out = ctrl.step(state, hover)
+    assert out.status == "ok" and out.command.steer > 0
+    ctrl.reset()
+    on_top = Forecast(np.linspace(0, 2, 21), np.tile([-0.2, 0.1], (21, 1)))
+    out = ctrl.step(VehicleState(0.0, -0.2, 0.1, 0.0, 0.0, 0.0), on_top)
+    assert out.status == "ok" and out.command.speed == pytest.approx(0.0, abs=0.06)
+
+
+# -- closed-loop tracking --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+def test_straight_line_tracking_converges(name: str, vp: VehicleParams) -> None:
+    ctrl = make_controller(name, None, vp)
+    run = closed_loop(ctrl, line(1.0), vp, seconds=15.0, start=(-0.4, 0.4, 0.2))
+    assert run.errors[-1] < 0.005
+    assert run.errors[-40:].max() < 0.01
+    assert run.errors[-1] < 0.02 * run.errors[0]
+
+
+@pytest.mark.parametrize(
+    ("name", "speed", "bound"), [("mpc", 1.0, 0.01), ("mpc", 2.0, 0.02), ("pp", 1.0, 0.03)]
+)
+def test_curve_tracking(name: str, speed: float, bound: float, vp: VehicleParams) -> None:
+    ctrl = make_controller(name, None, vp)
+    run = closed_loop(ctrl, circle(5.0, speed), vp, seconds=16.0, start=(-0.3, -0.2, 0.0))
+    steady = run.errors[run.t > 8.0]
+    assert steady.max() < bound, f"{name} at {speed} m/s: max {steady.max():.4f} m"
+    assert all(o.status == "ok" for o in run.outputs)
+
+
+def test_mpc_beats_a_short_lookahead_pure_pursuit_on_a_tight_curve_at_2_mps(vp: VehicleParams) -> None:
+    # Where the preview matters (the curvature changes at the start of the circle).
+    errs = {}
+    for name in ("mpc", "pp"):
+        run = closed_loop(make_controller(name, None, vp), circle(4.0, 2.0), vp, seconds=8.0)
+        errs[name] = float(np.sqrt(np.mean(run.errors**2)))
+    assert errs["mpc"] < errs["pp"]
+
+
+# -- the longitudinal cascade ----------------------------------------------------------------------
+
+
+def test_cascade_limits_and_feed_forward(vp: VehicleParams) -> None:
+    dt = 0.05
+    casc = SpeedCascade(CascadeParams(), vp, dt)
+    target = line(1.0)
+    # Far behind: the command ramps at the acceleration limit up to the speed limit.
+    prev = 0.0
+    for k in range(100):
+        out = casc.step(VehicleState(k * dt, -5.0, 0.0, 0.0, prev, 0.0), target(k * dt))
+        assert out.speed - prev <= vp.drive.max_accel * dt + 1e-12
+        assert out.speed <= vp.drive.max_speed
+        prev = out.speed
+    assert prev == pytest.approx(vp.drive.max_speed)
+    # On the target at its speed: the command is the target's speed (feed-forward, no error).
+    casc.reset()
+    out = casc.step(VehicleState(2.0, 2.0, 0.0, 0.0, 1.0, 0.0), target(2.0))
+    assert out.along_error == pytest.approx(0.0, abs=1e-12)
+    assert out.speed == pytest.approx(1.0)
+    # Ahead of the target: slow down, never reverse.
+    casc.reset()
+    out = casc.step(VehicleState(2.0, 4.0, 0.0, 0.0, 0.0, 0.0), target(2.0))
+    assert out.speed == 0.0 and out.along_error < 0
+
+
+def test_cascade_feeds_forward_the_speed_in_a_turn(vp: VehicleParams) -> None:
+    casc = SpeedCascade(CascadeParams(), vp, 0.05)
+    target = circle(2.0, 1.5)
+    x, y = target.position(np.array([1.0]))[0]
+    out = casc.step(VehicleState(1.0, x, y, 0.75, 1.5, 0.0), target(1.0))
+    assert out.target_speed == pytest.approx(1.5, rel=1e-3)
+
+
+# -- Pure Pursuit ----------------------------------------------------------------------------------
+
+
+def test_pure_pursuit_lookahead_is_clipped(vp: VehicleParams) -> None:
+    pp = PurePursuit(PurePursuitParams(lookahead_distance=0.2, lookahead_time=1.0, lookahead_max=1.5), vp)
+    assert pp.lookahead(0.0) == pytest.approx(0.3)  # lookahead_min
+    assert pp.lookahead(1.0) == pytest.approx(1.2)
+    assert pp.lookahead(3.0) == pytest.approx(1.5)
+
+
+def test_pure_pursuit_steers_the_counter_phase_arc_through_the_goal(vp: VehicleParams) -> None:
+    pp = PurePursuit(PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0), vp)
+    target = line(1.0)
+    out = pp.step(VehicleState(0.0, 0.0, -0.5, 0.0, 1.0, 0.0), target(0.0))
+    # Goal 1 m along the path from the foot point (0, 0): (1, 0), seen from (0, -0.5).
+    alpha, dist = math.atan2(0.5, 1.0), math.hypot(1.0, 0.5)
+    expected = math.atan(0.5 * (2 * math.sin(alpha) / dist) * vp.geometry.wheelbase)
+    assert out.command.steer == pytest.approx(expected)
+
+
+# -- the reference path ----------------------------------------------------------------------------
+
+
+def test_path_geometry_on_a_circle() -> None:
+    fc = circle(4.0, 1.0)(0.0)
+    path = build_path(fc, max_curvature=10.0)
+    assert path is not None
+    np.testing.assert_allclose(path.curvature, 0.25, rtol=1e-3)
+    assert path.heading_at(0.0) == pytest.approx(0.0, abs=1e-6)
+    assert path.heading_at(1.0) == pytest.approx(0.25, abs=1e-3)
+    # Left of the path is positive; behind the first point the first segment extends.
+    inside = project(path, 0.0, 0.1)
+    assert inside.lateral == pytest.approx(0.1, abs=1e-3)
+    behind = project(path, -0.5, -0.05)
+    assert behind.s == pytest.approx(-0.5, abs=0.01) and behind.lateral < 0
+
+
+def test_degenerate_forecasts() -> None:
+    still = Forecast(np.linspace(0, 1, 5), np.zeros((5, 2)))
+    assert build_path(still, 1.0) is None
+    x, y, vx, vy = target_at(line(1.0)(0.0), 5.0)  # beyond the forecast: extrapolated
+    assert (x, y, vx, vy) == pytest.approx((5.0, 0.0, 1.0, 0.0))
+
+
+def test_path_extension_beyond_the_forecast_continues_the_arc() -> None:
+    target = circle(4.0, 1.0)
+    path = build_path(target(0.0), max_curvature=10.0)
+    assert path is not None
+    s = np.array([-0.5, 1.0, path.length + 1.5])
+    pts = path.points(s)
+    chord = path.d[0] / path.seg[0]
+    np.testing.assert_allclose(pts[0], -0.5 * chord, atol=1e-12)  # along the first chord before the start
+    expected = target.position(np.array([1.0, (path.length + 1.5) / 1.0]))
+    np.testing.assert_allclose(pts[1:], expected, atol=2e-3)  # on the circle, also past the end
+
+
+def test_mpc_with_a_short_trust_horizon_still_tracks_a_curve(vp: VehicleParams) -> None:
+    mpc = make_controller("mpc", {"trust_horizon": 0.3}, vp)
+    run = closed_loop(mpc, circle(5.0, 1.0), vp, seconds=12.0)
+    assert run.errors[run.t > 6.0].max() < 0.03

@@ -1,0 +1,493 @@
+"""MAVLink truth: frames and decoding (pure), validation, and the link end to end on loopback UDP.
+
+Network: 127.0.0.1 only. Every receiver binds port 0 (udpin:127.0.0.1:0) and reports the port the
+kernel chose, so there is no window in which another process could take it. The emulator CLI
+runs as a subprocess that each test ends by its own pid, also when the test fails.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pymap3d
+import pytest
+
+from runtime.drivers.mavlink import (
+    SIM_ORIGIN,
+    FixSource,
+    GeodeticOrigin,
+    MavlinkParams,
+    MavlinkReceiver,
+    Rejection,
+    RejectReason,
+    TruthDecoder,
+    TruthFix,
+    decode_global_position_int,
+    decode_local_position_ned,
+    open_connection,
+)
+from runtime.drivers.mavlink.link import check_connection_string
+from runtime.errors import ConfigError, DriverError
+from runtime.sim.drone_emulator import DroneEmulator
+
+REPO = Path(__file__).resolve().parents[1]
+TLOG = Path(__file__).resolve().parents[2] / "shared" / "data" / "dronekit-flight.tlog"
+
+#: GLOBAL_POSITION_INT carries 1e-7 deg: 1.11 cm of latitude, 1.11 cm x cos(lat) of longitude;
+#: rounding to the nearest step errs by half of that per axis (0.56 cm), plus 0.5 mm of altitude.
+#: 1 cm in 3D bounds it with margin and would still catch any frame or unit error.
+GPI_TOL_M = 0.01
+#: LOCAL_POSITION_NED is float32: 6e-8 relative, i.e. < 0.01 mm at the tens of metres used here.
+LPN_TOL_M = 1e-4
+#: GLOBAL_POSITION_INT velocities are whole cm/s: 0.5 cm/s rounding per axis.
+GPI_VEL_TOL = 0.01
+
+
+@pytest.fixture(scope="module")
+def mav2() -> Any:
+    from pymavlink.dialects.v20 import all as dialect
+
+    return dialect
+
+
+def wire(mav2: Any, msg: Any, system: int = 1, component: int = 1, mavlink1: bool = False) -> Any:
+    """`msg` as a receiver gets it: packed with the sender's ids and decoded by pymavlink."""
+    enc = mav2.MAVLink(None, srcSystem=system, srcComponent=component)
+    return enc.decode(bytearray(msg.pack(enc, force_mavlink1=mavlink1)))
+
+
+def gpi(mav2: Any, t_ms: int, origin: GeodeticOrigin, x: float, y: float, z: float, system: int = 1) -> Any:
+    lat, lon, alt = pymap3d.enu2geodetic(x, y, z, origin.lat, origin.lon, origin.alt)
+    m = mav2.MAVLink_global_position_int_message(
+        t_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), round(z * 1e3), 0, 0, 0, 65535)
+    return wire(mav2, m, system)
+
+
+def lpn(mav2: Any, t_ms: int, x_ned: float, y_ned: float, z_ned: float, system: int = 1) -> Any:
+    msg = mav2.MAVLink_local_position_ned_message(t_ms, x_ned, y_ned, z_ned, 0.1, 0.2, 0.3)
+    return wire(mav2, msg, system)
+
+
+def heartbeat(mav2: Any, base_mode: int, system: int = 1, mav_type: int = 2, autopilot: int = 3) -> Any:
+    return wire(mav2, mav2.MAVLink_heartbeat_message(mav_type, autopilot, base_mode, 0, 4, 3), system)
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+
+
+@pytest.mark.parametrize("origin", [SIM_ORIGIN, GeodeticOrigin(-35.363261, 149.165230, 584.0),
+                                    GeodeticOrigin(0.0, 179.9999, 0.0)])
+def test_geodetic_round_trip(origin: GeodeticOrigin) -> None:
+    # Across the dateline too (the last origin): east of it is lon -179.99...
+    pts = [(0.0, 0.0, 0.0), (25.0, -40.0, 3.0), (-1500.0, 800.0, 120.0), (0.3, 0.0, 0.0)]
+    for x, y, z in pts:
+        lat, lon, alt = pymap3d.enu2geodetic(x, y, z, origin.lat, origin.lon, origin.alt)
+        assert origin.to_local(lat, lon, alt) == pytest.approx((x, y, z), abs=1e-6)
+        assert origin.to_local(*origin.to_geodetic(x, y, z)) == pytest.approx((x, y, z), abs=1e-6)
+
+
+def test_local_frame_is_east_north_up() -> None:
+    o = GeodeticOrigin(45.0, 7.0, 100.0)
+    north = o.to_local(45.001, 7.0, 100.0)  # 1e-3 deg of latitude: 111.1 m at 45 deg
+    east = o.to_local(45.0, 7.001, 100.0)  # 1e-3 deg of longitude: 78.8 m at 45 deg
+    up = o.to_local(45.0, 7.0, 110.0)
+    assert north[1] == pytest.approx(111.1, abs=0.2) and abs(north[0]) < 1e-6
+    assert east[0] == pytest.approx(78.8, abs=0.2) and abs(east[1]) < 0.01
+    assert up == pytest.approx((0.0, 0.0, 10.0), abs=1e-6)
+
+
+def test_origin_rejects_bad_values() -> None:
+    for bad in [(90.0, 0.0, 0.0), (0.0, 181.0, 0.0), (math.nan, 0.0, 0.0), (0.0, 0.0, math.inf)]:
+        with pytest.raises(ValueError):
+            GeodeticOrigin(*bad)
+
+
+def test_local_position_ned_maps_to_enu(mav2: Any) -> None:
+    s = decode_local_position_ned(lpn(mav2, 1500, 1.0, 2.0, -3.0))  # 1 m north, 2 m east, 3 m up
+    assert (s.x, s.y, s.z) == pytest.approx((2.0, 1.0, 3.0))
+    assert (s.vx, s.vy, s.vz) == pytest.approx((0.2, 0.1, -0.3))  # NED (0.1, 0.2, 0.3)
+    assert s.time_boot_s == 1.5
+
+
+def test_global_position_int_decodes_within_its_resolution(mav2: Any) -> None:
+    o = SIM_ORIGIN
+    for x, y, z in [(12.345, -6.789, 3.0), (-300.0, 250.0, 40.0)]:
+        s = decode_global_position_int(gpi(mav2, 100, o, x, y, z), o)
+        assert math.dist((s.x, s.y, s.z), (x, y, z)) < GPI_TOL_M
+    # Velocity: NED cm/s -> ENU m/s.
+    m = wire(mav2, mav2.MAVLink_global_position_int_message(0, 473977420, 85455940, 488000, 0,
+                                                            150, -250, 30, 0))
+    s = decode_global_position_int(m, o)
+    assert (s.vx, s.vy, s.vz) == pytest.approx((-2.5, 1.5, -0.3))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+
+
+def feed_all(dec: TruthDecoder, msgs: list[Any]) -> list[TruthFix | Rejection | None]:
+    return [dec.feed(m, now=100.0 + i) for i, m in enumerate(msgs)]
+
+
+def reasons(results: list[TruthFix | Rejection | None]) -> list[str]:
+    return [r.reason.value if isinstance(r, Rejection) else ("fix" if r else "none") for r in results]
+
+
+def test_decoder_rejects_wrong_system_and_absurd_positions(mav2: Any) -> None:
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, expected_system_id=1, max_speed_mps=5.0)
+    msgs = [
+        gpi(mav2, 100, o, 1.0, 2.0, 3.0),  # fix
+        gpi(mav2, 200, o, 1.0, 2.0, 3.0, system=2),  # another system
+        wire(mav2, mav2.MAVLink_global_position_int_message(300, 0, 0, 0, 0, 0, 0, 0, 0)),  # 0/0: no GPS yet
+        wire(mav2, mav2.MAVLink_global_position_int_message(400, 950000000, 0, 0, 0, 0, 0, 0, 0)),  # lat 95
+        gpi(mav2, 500, o, 30_000.0, 0.0, 3.0),  # a real place, but 30 km away
+        lpn(mav2, 600, math.nan, 0.0, 0.0),  # not a number
+        gpi(mav2, 700, o, 1.1, 2.0, 3.0),  # fix again: nothing above changed the state
+    ]
+    results = feed_all(dec, msgs)
+    assert reasons(results) == ["fix", "wrong_system", "no_fix", "out_of_range", "out_of_range",
+                                "bad_message", "fix"]
+    c = dec.counters
+    assert (c.fixes, c.wrong_system, c.no_fix, c.out_of_range, c.bad_message) == (2, 1, 1, 2, 1)
+    assert c.rejected == 5
+    assert isinstance(results[1], Rejection) and results[1].system_id == 2
+    # Something that is not a MAVLink message at all is counted, not raised.
+    assert dec.feed(object(), 0.0).reason is RejectReason.BAD_MESSAGE  # type: ignore[arg-type, union-attr]
+
+
+def test_decoder_rejects_jumps_and_reanchors(mav2: Any) -> None:
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0, jump_slack_m=0.5)
+    msgs = [gpi(mav2, 0, o, 0.0, 0.0, 0.0), gpi(mav2, 100, o, 1.0, 0.0, 0.0)]  # 1 m in 0.1 s: allowed 1.0 m
+    # A glitch 100 m away, then back on track: only the glitch goes.
+    msgs += [gpi(mav2, 200, o, 100.0, 0.0, 0.0), gpi(mav2, 300, o, 1.5, 0.0, 0.0)]
+    assert reasons(feed_all(dec, msgs)) == ["fix", "fix", "jump", "fix"]
+    # The drone really is elsewhere (or the reference was the glitch): after 5 jumps in a row the
+    # decoder trusts the new place again rather than rejecting the rest of the flight.
+    later = [gpi(mav2, 400 + 100 * k, o, 500.0 + 0.1 * k, 0.0, 0.0) for k in range(7)]
+    assert reasons(feed_all(dec, later)) == ["jump"] * 5 + ["fix", "fix"]
+    assert (dec.counters.jump, dec.counters.reanchors) == (6, 1)
+
+
+def test_decoder_rejects_time_going_backwards_but_follows_a_reboot(mav2: Any) -> None:
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    msgs = [
+        gpi(mav2, 10_000, o, 0.0, 0.0, 0.0),
+        gpi(mav2, 10_100, o, 0.1, 0.0, 0.0),
+        gpi(mav2, 10_050, o, 0.05, 0.0, 0.0),  # late copy from the past
+        gpi(mav2, 10_100, o, 0.1, 0.0, 0.0),  # duplicate
+        # LOCAL_POSITION_NED of the same instant: its own history, not "backwards".
+        lpn(mav2, 10_100, 0.0, 0.1, 0.0),
+        gpi(mav2, 500, o, 40.0, 0.0, 0.0),  # 9.6 s back: the autopilot rebooted (and was moved)
+        gpi(mav2, 600, o, 40.1, 0.0, 0.0),
+    ]
+    assert reasons(feed_all(dec, msgs)) == ["fix", "fix", "time_backwards", "time_backwards", "fix",
+                                            "fix", "fix"]
+    assert (dec.counters.time_backwards, dec.counters.reboots) == (2, 1)
+
+
+def test_decoder_sources_and_local_offset(mav2: Any) -> None:
+    only_global = TruthDecoder(SIM_ORIGIN, 1, sources=frozenset({FixSource.GLOBAL_POSITION_INT}))
+    assert only_global.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0) is None
+    assert only_global.counters.ignored == 1
+    shifted = TruthDecoder(SIM_ORIGIN, 1, local_offset=(10.0, 20.0, 0.0))
+    fix = shifted.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0)
+    assert isinstance(fix, TruthFix) and (fix.x, fix.y, fix.z) == pytest.approx((12.0, 21.0, 3.0))
+    assert fix.source is FixSource.LOCAL_POSITION_NED
+
+
+def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
+    dec = TruthDecoder(SIM_ORIGIN, 1)
+    assert dec.heartbeat is None and not dec.link_alive(0.0)
+    # base_mode values from the example log: 81 (0x51) on the bench, 209 (0xD1) in flight.
+    assert dec.feed(heartbeat(mav2, 81), now=10.0) is None
+    assert dec.heartbeat is not None and not dec.heartbeat.armed
+    dec.feed(heartbeat(mav2, 209), now=11.0)
+    hb = dec.heartbeat
+    assert hb is not None and hb.armed and hb.count == 2 and hb.stamp == 11.0
+    assert (hb.system_id, hb.component_id, hb.mav_type, hb.autopilot) == (1, 1, 2, 3)
+    # A ground station's heartbeat (MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID) is not the drone's.
+    dec.feed(heartbeat(mav2, 0, system=255, mav_type=6, autopilot=8), now=12.0)
+    # Another vehicle's is a wrong system and leaves our state alone.
+    r = dec.feed(heartbeat(mav2, 81, system=2), now=12.5)
+    assert isinstance(r, Rejection) and r.reason is RejectReason.WRONG_SYSTEM
+    assert dec.heartbeat is hb
+    assert dec.link_alive(15.9, timeout_s=5.0) and not dec.link_alive(16.1, timeout_s=5.0)
+    c = dec.counters
+    assert (c.heartbeats, c.ignored, c.wrong_system) == (2, 1, 1)
+
+
+def test_connection_strings_are_checked() -> None:
+    for ok in ["udpin:0.0.0.0:14550", "udpout:127.0.0.1:14550", "tcp:127.0.0.1:5760", "/dev/ttyUSB0,57600"]:
+        assert check_connection_string(ok) == ok
+    # A bare path would make pymavlink read a log, or execute a program under /bin/.
+    for bad in ["/bin/ls", "flight.tlog", "udp:127.0.0.1:14550", "udpin:14550", "udpin:127.0.0.1:x"]:
+        with pytest.raises(ConfigError, match="not one of"):
+            check_connection_string(bad)
+    with pytest.raises(ConfigError):
+        from runtime.config import validate
+
+        validate(MavlinkParams, {"connection": "/bin/sh", "origin": [47.0, 8.0, 400.0]}, "test")
+    p = MavlinkParams(connection="udpin:127.0.0.1:0", origin=(47.0, 8.0, 400.0), system_id=3)
+    with MavlinkReceiver.from_params(p) as rx:
+        assert rx.decoder.expected_system_id == 3 and rx.decoder.origin == GeodeticOrigin(47.0, 8.0, 400.0)
+
+
+def test_open_failure_is_a_driver_error() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:  # no SO_REUSEADDR: exclusive
+        taken.bind(("127.0.0.1", 0))
+        with pytest.raises(DriverError, match="cannot open"):
+            open_connection(f"udpin:127.0.0.1:{taken.getsockname()[1]}")
+
+
+# --------------------------------------------------------------------------------------------
+# End to end on loopback
+
+
+def circle(t: float) -> tuple[float, float, float]:
+    """1 m/s on a 20 m circle around (5, -3), 3 m up: curved, so every axis and sign is exercised."""
+    a = t / 20.0
+    return 5.0 + 20.0 * math.cos(a), -3.0 + 20.0 * math.sin(a), 3.0
+
+
+def elsewhere(t: float) -> tuple[float, float, float]:
+    return 300.0 + t, 300.0, 10.0
+
+
+@pytest.fixture
+def receiver() -> Iterator[MavlinkReceiver]:
+    rx = MavlinkReceiver("udpin:127.0.0.1:0", TruthDecoder(SIM_ORIGIN, 1, max_speed_mps=5.0))
+    try:
+        yield rx
+    finally:
+        rx.close()
+
+
+def target(rx: MavlinkReceiver) -> str:
+    addr = rx.local_address
+    assert addr is not None
+    return f"udpout:127.0.0.1:{addr[1]}"
+
+
+def collect(
+    rx: MavlinkReceiver, until: Callable[[list[TruthFix]], bool], deadline_s: float = 3.0
+) -> list[TruthFix]:
+    """Poll until the condition holds on what arrived, or fail at the deadline (no fixed sleeps)."""
+    fixes: list[TruthFix] = []
+    end = time.monotonic() + deadline_s
+    while not until(fixes):
+        if time.monotonic() > end:
+            pytest.fail(f"timed out after {deadline_s} s with {len(fixes)} fixes; {rx.counters}")
+        fixes += rx.poll(0.1)
+    return fixes
+
+
+def count(source: FixSource, n: int) -> Callable[[list[TruthFix]], bool]:
+    return lambda fixes: sum(f.source is source for f in fixes) >= n
+
+
+def check_against_truth(fixes: list[TruthFix], truth: Callable[[float], tuple[float, float, float]]) -> None:
+    for f in fixes:
+        tol = GPI_TOL_M if f.source is FixSource.GLOBAL_POSITION_INT else LPN_TOL_M
+        assert math.dist((f.x, f.y, f.z), truth(f.source_time_s)) < tol, f
+        # Velocity: the truth's derivative (central difference, exact enough on a 20 m circle).
+        h = 1e-3
+        a, b = truth(f.source_time_s - h), truth(f.source_time_s + h)
+        v = [(q - p) / (2 * h) for p, q in zip(a, b, strict=True)]
+        vtol = GPI_VEL_TOL if f.source is FixSource.GLOBAL_POSITION_INT else 1e-3
+        assert math.dist((f.vx, f.vy, f.vz), v) < vtol, f
+
+
+@pytest.mark.parametrize("mavlink1", [False, True], ids=["mavlink2", "mavlink1"])
+def test_emulator_to_receiver_fixes_match_the_truth(receiver: MavlinkReceiver, mavlink1: bool) -> None:
+    t_wall = time.time()
+    with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0, mavlink1=mavlink1) as emu:
+        emu.start()
+        fixes = collect(receiver, lambda f: count(FixSource.GLOBAL_POSITION_INT, 8)(f)
+                        and count(FixSource.LOCAL_POSITION_NED, 8)(f))
+    check_against_truth(fixes, circle)
+    assert all(t_wall <= f.stamp <= time.time() and f.system_id == 1 for f in fixes)
+    times = [f.source_time_s for f in fixes if f.source is FixSource.GLOBAL_POSITION_INT]
+    assert times == sorted(times) and times[0] < 0.1  # t = 0 is the emulator's start
+    hb = receiver.heartbeat
+    assert hb is not None and hb.armed and receiver.link_alive()
+    c = receiver.counters
+    assert c.dropped == 0 and c.decoder.fixes == len(fixes)
+
+
+def test_emulator_wire_protocol(mav2: Any) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sniff:
+        sniff.bind(("127.0.0.1", 0))
+        sniff.settimeout(2.0)
+        port = sniff.getsockname()[1]
+        for mavlink1, magic in [(False, 0xFD), (True, 0xFE)]:
+            with DroneEmulator(f"udpout:127.0.0.1:{port}", 9, SIM_ORIGIN, circle, mavlink1=mavlink1) as emu:
+                emu.send_heartbeat()
+                data = sniff.recv(512)
+            assert data[0] == magic
+            hb = mav2.MAVLink(None).decode(bytearray(data))
+            assert (hb.get_type(), hb.get_srcSystem(), hb.get_srcComponent()) == ("HEARTBEAT", 9, 1)
+
+
+def test_bad_crc_frames_are_counted_and_ignored(receiver: MavlinkReceiver, mav2: Any) -> None:
+    port = receiver.local_address[1]  # type: ignore[index]
+    # A frame that is perfect but for its checksum, from the right system, at an absurd place: if
+    # the CRC were not checked, the jump rule might still catch it; with it, it never gets there.
+    enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    lat, lon, alt = SIM_ORIGIN.to_geodetic(900.0, 900.0, 3.0)
+    good = mav2.MAVLink_global_position_int_message(50, round(lat * 1e7), round(lon * 1e7),
+                                                    round(alt * 1e3), 3000, 0, 0, 0, 0).pack(enc)
+    corrupt = bytearray(good)
+    corrupt[-1] ^= 0x5A
+    n_bad = 5
+    with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as emu, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as inject:
+        emu.start()
+        collect(receiver, count(FixSource.GLOBAL_POSITION_INT, 2))
+        for _ in range(n_bad):
+            inject.sendto(bytes(corrupt), ("127.0.0.1", port))
+        inject.sendto(b"\x00\x01not mavlink\x02", ("127.0.0.1", port))  # no start marker at all
+        after = collect(receiver, lambda f: receiver.counters.bad_crc == n_bad
+                        and count(FixSource.GLOBAL_POSITION_INT, 5)(f))
+    c = receiver.counters
+    assert c.bad_crc == n_bad and c.bad_data >= 1
+    assert c.decoder.rejected == 0  # nothing bad reached the decoder
+    check_against_truth(after, circle)  # the stream goes on, and only the truth came through
+
+
+def test_second_system_is_rejected(receiver: MavlinkReceiver) -> None:
+    with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as ours, \
+            DroneEmulator(target(receiver), 2, SIM_ORIGIN, elsewhere, rate_hz=25.0) as theirs:
+        ours.start()
+        theirs.start()
+        fixes = collect(receiver, lambda f: len(f) >= 20 and receiver.counters.decoder.wrong_system >= 10)
+    assert {f.system_id for f in fixes} == {1}
+    check_against_truth(fixes, circle)
+    hb = receiver.heartbeat
+    assert hb is not None and hb.system_id == 1
+    assert receiver.last_rejection is not None and receiver.last_rejection.system_id == 2
+
+
+def test_poll_timeout_and_close(receiver: MavlinkReceiver) -> None:
+    t0 = time.monotonic()
+    assert receiver.poll(0.2) == []
+    assert 0.15 <= time.monotonic() - t0 < 0.6
+    receiver.close()
+    receiver.close()  # idempotent
+    with pytest.raises(DriverError, match="closed"):
+        receiver.poll(0.1)
+
+
+# --------------------------------------------------------------------------------------------
+# The emulator as a process (the distributed bench's drone)
+
+
+def _emulator_cmd(rx: MavlinkReceiver, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "runtime.sim.drone_emulator", "--connect", target(rx),
+            "--scenario", str(REPO / "deploy" / "scenarios" / "paper.toml"), "--seed", "1",
+            "--rate", "10", *extra]
+
+
+def _end(proc: subprocess.Popen[bytes]) -> None:
+    """End the process this test started, by its pid, whatever happened in the test."""
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(5.0)
+
+
+def test_emulator_process_sends_the_scenario_truth_and_stops_on_sigterm(
+    receiver: MavlinkReceiver, paper_scenario: Any
+) -> None:
+    from runtime.sim.world import make_world
+
+    world = make_world(paper_scenario, 1)
+
+    def truth(t: float) -> tuple[float, float, float]:
+        x, y = world.drone_position(t)
+        return float(x), float(y), 3.0  # DEFAULT_ALTITUDE_M
+
+    proc = subprocess.Popen(_emulator_cmd(receiver), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        fixes = collect(receiver, count(FixSource.GLOBAL_POSITION_INT, 5), deadline_s=10.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=5.0)
+        assert proc.returncode == 0, err.decode()
+    finally:
+        _end(proc)
+    # The world's velocity has 1-2 Hz jitter, which the emulator's 40 ms central difference and
+    # this check's 2 ms one see differently: compare positions only.
+    for f in fixes:
+        tol = GPI_TOL_M if f.source is FixSource.GLOBAL_POSITION_INT else LPN_TOL_M
+        assert math.dist((f.x, f.y, f.z), truth(f.source_time_s)) < tol, f
+    assert b"SIGTERM: stopping" in err
+
+
+def test_emulator_process_ends_after_its_duration(receiver: MavlinkReceiver) -> None:
+    proc = subprocess.Popen(_emulator_cmd(receiver, "--duration", "0.5"), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _, err = proc.communicate(timeout=10.0)
+        assert proc.returncode == 0, err.decode()
+    finally:
+        _end(proc)
+    fixes = receiver.poll(0.0)  # already queued in the socket
+    gpi_times = [f.source_time_s for f in fixes if f.source is FixSource.GLOBAL_POSITION_INT]
+    # 10 Hz for 0.5 s: t = 0, 0.1, ..., 0.4 (one slot may be skipped on a loaded machine).
+    assert 4 <= len(gpi_times) <= 5 and max(gpi_times) < 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# A real flight log through the same decoder
+
+
+@pytest.mark.skipif(not TLOG.is_file(), reason=f"{TLOG} not present")
+def test_real_flight_log_decodes_to_plausible_speeds() -> None:
+    from pymavlink import mavutil
+
+    conn = mavutil.mavlink_connection(str(TLOG), robust_parsing=True)
+    try:
+        msgs = []
+        while (m := conn.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"])) is not None:
+            msgs.append(m)
+    finally:
+        conn.close()
+    # Origin: the log's last fix (ArduPilot reports alt as height above home until its EKF origin
+    # has a GPS altitude, then AMSL: a late fix has the real datum).
+    last = next(m for m in reversed(msgs) if m.get_type() == "GLOBAL_POSITION_INT")
+    origin = GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+    c = dec.counters
+    # The log (shared/data/README.md): ~2800 positions at ~3 Hz; fixes of lat = lon = 0 before the
+    # first GPS lock; one autopilot reboot; the ground station's heartbeats (system 255) ignored.
+    assert len(fixes) == c.fixes > 2500
+    assert c.no_fix > 100 and c.reboots == 1 and c.wrong_system == 0 and c.bad_message == 0
+    assert c.heartbeats > 1000 and c.ignored > 1000
+    # The altitude datum switch (about +588 m, once per boot) is the only "jump": 5 fixes
+    # rejected each time, then the decoder re-anchors.
+    assert (c.jump, c.reanchors) == (10, 2)
+    t = np.array([f.source_time_s for f in fixes])
+    xy = np.array([(f.x, f.y) for f in fixes])
+    boot = np.concatenate([[0], np.cumsum(np.diff(t) < 0)])
+    speeds = []
+    for b in np.unique(boot):  # ground speed over >= 2 s windows: GPS noise averages out
+        tb, pb = t[boot == b], xy[boot == b]
+        j = np.searchsorted(tb, tb + 2.0)
+        i = np.flatnonzero(j < tb.size)
+        speeds.append(np.hypot(*(pb[j[i]] - pb[i]).T) / (tb[j[i]] - tb[i]))
+    s = np.concatenate(speeds)
+    # README: segment medians 0.8-3.5 m/s, 8 m/s at most; the log also has minutes on the ground.
+    assert np.median(s) < 3.5 and 4.0 < s.max() < 10.0
+    assert max(math.hypot(f.vx, f.vy) for f in fixes) < 10.0  # the autopilot's own velocity field
