@@ -493,9 +493,7 @@ class StampGuard:
             if stamp > now + self.max_future_s:
                 raise PayloadRejected(self.key, "future", f"stamp {stamp:.6f} > now {now:.6f}")
             if self.max_age_s is not None and now - stamp > self.max_age_s:
-                raise PayloadRejected(
-                    self.key, "stale", f"age {now - stamp:.3f} s > {self.max_age_s:.3f} s"
-                )
+                raise PayloadRejected(self.key, "stale", f"age {now - stamp:.3f} s > {self.max_age_s:.3f} s")
         if self.last_stamp is not None:
             if stamp < self.last_stamp:
                 raise PayloadRejected(

@@ -129,8 +129,12 @@ def test_malformed_payloads_are_counted_and_never_delivered(client):
         pub = raw.declare_publisher(key)
         assert wait_for(lambda: pub.matching_status.matching)
         pub.put(encode(good))  # accepted first: it sets the guard's last stamp
-        for data, _ in bad:
+        for data, reason in bad:
             pub.put(data)
+            if reason == "too_large":
+                # Its fragments fill the link's queue, and zenoh (congestion control DROP) would
+                # drop what follows at once: wait for it to be through.
+                assert wait_for(lambda: "too_large" in node.drop_counts().get("perception/detection", {}))
         pub.put(encode(good))  # the same message again: a replay
         pub.put(encode(example("perception/detection", stamp=t0 - 1)))  # older than the last
         pub.put(encode(example("perception/detection", stamp=t0 - 60)))  # too old for max_age_s
@@ -232,8 +236,10 @@ def test_liveliness_history_and_closed_session(client):
     with Node("controller", VID, session):
         events: list[str] = []
         # A monitor that starts late still sees the node (history=True).
-        observer = client().liveliness().declare_subscriber(
-            health_key(VID, "controller"), lambda s: events.append(kind(s)), history=True
+        observer = (
+            client()
+            .liveliness()
+            .declare_subscriber(health_key(VID, "controller"), lambda s: events.append(kind(s)), history=True)
         )
         assert wait_for(lambda: events == ["PUT"])
         session.close()  # the process's session going away takes the token with it
@@ -251,6 +257,9 @@ def test_node_names_are_validated(client):
 # -- configs ----------------------------------------------------------------------------------------
 
 
+MCAST_OFF = "scouting: {multicast: {enabled: false}}"
+
+
 def write(tmp_path: Path, name: str, text: str) -> Path:
     path = tmp_path / name
     path.write_text(text)
@@ -260,24 +269,22 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
 @pytest.mark.parametrize(
     ("body", "match"),
     [
-        ('{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"]}}', "multicast scouting is not set"),
+        ('mode: "client", connect: {endpoints: [EP]}', "multicast scouting is not set"),
+        ('mode: "client", connect: {endpoints: [EP]}, scouting: {multicast: {enabled: true}}', "is enabled"),
+        ("connect: {endpoints: [EP]}, scouting: {multicast: {enabled: false}}", "mode not set"),
+        ('mode: "client", scouting: {multicast: {enabled: false}}', "needs connect.endpoints"),
+        ('mode: "router", scouting: {multicast: {enabled: false}}', "explicit listen.endpoints"),
         (
-            '{mode: "client", connect: {endpoints: ["tcp/127.0.0.1:1"]}, scouting: {multicast: {enabled: true}}}',
-            "multicast scouting is enabled",
-        ),
-        ('{connect: {endpoints: ["tcp/127.0.0.1:1"]}, scouting: {multicast: {enabled: false}}}', "mode not set"),
-        ('{mode: "client", scouting: {multicast: {enabled: false}}}', "needs connect.endpoints"),
-        ('{mode: "router", scouting: {multicast: {enabled: false}}}', "explicit listen.endpoints"),
-        (
-            '{mode: "peer", listen: {endpoints: {peer: ["tcp/[::]:0"]}}, scouting: {multicast: {enabled: false}}}',
+            'mode: "peer", listen: {endpoints: {peer: ["tcp/[::]:0"]}}, MCAST_OFF',
             "explicit listen.endpoints",
         ),
-        ('{mode: "router", bogus: 1}', "not a valid zenoh config"),
-        ("{mode: ", "not a valid zenoh config"),
+        ('mode: "router", bogus: 1', "not a valid zenoh config"),
+        ("mode: ", "not a valid zenoh config"),
     ],
 )
 def test_unsafe_or_bad_configs_are_refused(tmp_path, body, match):
-    path = write(tmp_path, "c.json5", "// a comment\n" + body)
+    text = "// a comment\n{" + body.replace("EP", '"tcp/127.0.0.1:1"').replace("MCAST_OFF", MCAST_OFF) + "}"
+    path = write(tmp_path, "c.json5", text)
     with pytest.raises(ConfigError, match=match) as info:
         open_session(path)
     assert str(path) in str(info.value)
@@ -386,7 +393,10 @@ def test_router_process_serves_and_exits_cleanly_on_sigterm():
             nonlocal session
             try:
                 session = open_session(
-                    {**loopback_config("client", connect=[ep]), "connect": {"endpoints": [ep], "timeout_ms": 0}}
+                    {
+                        **loopback_config("client", connect=[ep]),
+                        "connect": {"endpoints": [ep], "timeout_ms": 0},
+                    }
                 )
             except BusError:
                 return proc.poll() is not None  # give up at once if the router died
@@ -395,13 +405,16 @@ def test_router_process_serves_and_exits_cleanly_on_sigterm():
         assert wait_for(connected, timeout=10.0) and session is not None, proc.stderr
         assert proc.poll() is None
         got: list[VehiclePose] = []
-        with open_session(loopback_config("client", connect=[ep])) as other:
-            with Node("a", VID, session) as a, Node("b", VID, other) as b:
-                b.subscribe("vehicle/pose", got.append)
-                pub = a.publisher("vehicle/pose")
-                assert pub.wait_matched(DEADLINE_S)
-                pub.put(make_pose(time.time()))
-                assert wait_for(lambda: len(got) == 1)
+        with (
+            open_session(loopback_config("client", connect=[ep])) as other,
+            Node("a", VID, session) as a,
+            Node("b", VID, other) as b,
+        ):
+            b.subscribe("vehicle/pose", got.append)
+            pub = a.publisher("vehicle/pose")
+            assert pub.wait_matched(DEADLINE_S)
+            pub.put(make_pose(time.time()))
+            assert wait_for(lambda: len(got) == 1)
         session.close()
         os.kill(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=DEADLINE_S) == 0
@@ -424,3 +437,49 @@ def test_router_refuses_an_unsafe_config(tmp_path):
     from runtime.bus.router import main
 
     assert main(["--listen", "tcp/127.0.0.1:0", "--config", str(path)]) == 2
+
+
+# -- stop signals -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_stop_signals_set_the_event_and_restore_handlers(sig):
+    from runtime.bus import handle_stop_signals
+
+    before = signal.getsignal(sig)
+    stop = threading.Event()
+    with handle_stop_signals(stop):
+        assert signal.getsignal(sig) is not before
+        os.kill(os.getpid(), sig)  # handlers are installed: this only sets `stop`
+        assert stop.wait(DEADLINE_S)
+    assert signal.getsignal(sig) is before
+
+
+def test_run_until_stopped_returns_when_another_thread_stops():
+    from runtime.bus import run_until_stopped
+
+    stop = threading.Event()
+    timer = threading.Timer(0.05, stop.set)
+    timer.start()
+    t0 = time.monotonic()
+    run_until_stopped(stop)
+    assert stop.is_set() and time.monotonic() - t0 < DEADLINE_S
+    timer.join()
+
+
+def test_stop_signals_need_the_main_thread():
+    from runtime.bus import handle_stop_signals
+
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            with handle_stop_signals(threading.Event()):
+                pass
+        except RuntimeError as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=target)
+    thread.start()
+    thread.join()
+    assert errors and "main thread" in str(errors[0])

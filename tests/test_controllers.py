@@ -271,3 +271,14 @@ def test_mpc_with_a_short_trust_horizon_still_tracks_a_curve(vp: VehicleParams) 
     mpc = make_controller("mpc", {"trust_horizon": 0.3}, vp)
     run = closed_loop(mpc, circle(5.0, 1.0), vp, seconds=12.0)
     assert run.errors[run.t > 6.0].max() < 0.03
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_a_non_finite_state_never_makes_a_non_finite_command(name: str, vp: VehicleParams) -> None:
+    ctrl = make_controller(name, None, vp)
+    target = line(1.0)
+    ctrl.step(VehicleState(0.0, 0.0, 0.0, 0.0, 1.0, 0.0), target(0.0))
+    for bad in (float("nan"), float("inf")):
+        out = ctrl.step(VehicleState(0.05, bad, 0.0, 0.0, 1.0, 0.0), target(0.05))
+        assert out.status == "fallback"
+        assert math.isfinite(out.command.speed) and math.isfinite(out.command.steer)

@@ -3,6 +3,7 @@ stamp guarding. Pure: no zenoh here (tests/test_bus.py has the transport)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Iterator
@@ -108,7 +109,13 @@ def test_key_helpers():
         key_for("a", "vehicle/nope")
     with pytest.raises(ValueError):
         health_key("a", "bad/name")
-    for bad in ("ugv/a", "ros/a/vehicle/pose", "ugv/a/vehicle/nope", "ugv/*/vehicle/pose", "ugv/a/health/x/y"):
+    for bad in (
+        "ugv/a",
+        "ros/a/vehicle/pose",
+        "ugv/a/vehicle/nope",
+        "ugv/*/vehicle/pose",
+        "ugv/a/health/x/y",
+    ):
         with pytest.raises(ValueError):
             parse_key(bad)
 
@@ -138,9 +145,7 @@ def test_producers_may_pass_numpy():
         stamp=np.float64(1.5), x=np.float64(1), y=2, covariance=np.eye(2) * 0.01, status="predicted"
     )
     assert decode("target/estimate", encode(est)) == est
-    pred = TargetPrediction(
-        stamp=1.0, t=np.arange(1.1, 2.0, 0.1), x=np.zeros(9), y=np.ones(9), method="cv"
-    )
+    pred = TargetPrediction(stamp=1.0, t=np.arange(1.1, 2.0, 0.1), x=np.zeros(9), y=np.ones(9), method="cv")
     assert decode("target/prediction", encode(pred)).t == tuple(pred.t)
 
 
@@ -348,25 +353,50 @@ def detections() -> st.SearchStrategy[Detection]:
 def commands() -> st.SearchStrategy[ControlCommand]:
     return st.builds(
         lambda stamp, seq, v, d, mode, qp, ms, det: ControlCommand(
-            stamp=stamp, seq=seq, speed=v, steer=d, mode=mode, qp_status=qp, solve_ms=ms,
-            detection_stamp=None if det is None else det[0], detection_seq=None if det is None else det[1],
-        ),  # fmt: skip
-        stamps, seqs, speeds, steers, st.sampled_from(["auto", "stop", "estop"]), idents,
-        finite(0, 6e4), st.one_of(st.none(), st.tuples(stamps, seqs)),
-    )  # fmt: skip
+            stamp=stamp,
+            seq=seq,
+            speed=v,
+            steer=d,
+            mode=mode,
+            qp_status=qp,
+            solve_ms=ms,
+            detection_stamp=None if det is None else det[0],
+            detection_seq=None if det is None else det[1],
+        ),
+        stamps,
+        seqs,
+        speeds,
+        steers,
+        st.sampled_from(["auto", "stop", "estop"]),
+        idents,
+        finite(0, 6e4),
+        st.one_of(st.none(), st.tuples(stamps, seqs)),
+    )
 
 
 MODELS = {
     "perception/detection": detections(),
     "vehicle/pose": st.builds(
-        VehiclePose, stamp=stamps, seq=seqs, x=pos, y=pos, heading=finite(-math.pi, math.pi),
-        speed=speeds, steering=steers, yaw_rate=finite(-10, 10),
-    ),  # fmt: skip
+        VehiclePose,
+        stamp=stamps,
+        seq=seqs,
+        x=pos,
+        y=pos,
+        heading=finite(-math.pi, math.pi),
+        speed=speeds,
+        steering=steers,
+        yaw_rate=finite(-10, 10),
+    ),
     "vehicle/status": st.builds(
-        VehicleStatus, stamp=stamps, seq=seqs, speed=speeds, steer=steers,
+        VehicleStatus,
+        stamp=stamps,
+        seq=seqs,
+        speed=speeds,
+        steer=steers,
         mode=st.sampled_from(["manual", "auto", "stop", "estop"]),
-        faults=st.lists(idents, max_size=5).map(tuple), counter=st.integers(0, 255),
-    ),  # fmt: skip
+        faults=st.lists(idents, max_size=5).map(tuple),
+        counter=st.integers(0, 255),
+    ),
     "target/truth": st.builds(
         TargetTruth, stamp=stamps, seq=seqs, x=pos, y=pos, z=st.one_of(st.none(), finite(-1e4, 1e4))
     ),
@@ -495,5 +525,5 @@ def test_property_guard_accepts_only_forwards(events):
     for stamp, seq in events:
         if reason(g, stamp, seq) is None:
             accepted.append((stamp, seq))
-    for (s0, q0), (s1, q1) in zip(accepted, accepted[1:], strict=False):
+    for (s0, q0), (s1, q1) in itertools.pairwise(accepted):
         assert s1 > s0 or (s1 == s0 and q1 > q0)

@@ -251,12 +251,26 @@ def test_a_nan_state_falls_back_without_exception_or_crash(vp: VehicleParams) ->
     mpc = LtvMpcController(MpcParams(), vp)
     fc = line(1.0)
     ok = mpc.step(moving_state(), fc(0.0))
-    bad = VehicleState(t=0.05, x=float("nan"), y=0.0, heading=0.0, speed=1.0, steer=0.0)
+    bad = VehicleState(t=0.05, x=float("nan"), y=0.0, heading=0.0, speed=float("inf"), steer=0.0)
     out = mpc.step(bad, fc(0.05))
     assert out.status == "fallback"
-    assert out.diagnostics["qp_failures"] == 1.0
-    assert math.isfinite(out.command.steer) and abs(out.command.steer - ok.command.steer) <= mpc.max_increment
+    assert out.diagnostics["bad_states"] == 1.0 and out.diagnostics["fallback"] == 1.0
+    assert math.isfinite(out.command.steer) and math.isfinite(out.command.speed)
+    assert abs(out.command.steer - ok.command.steer) <= mpc.max_increment + 1e-12
+    assert out.command.speed <= ok.command.speed
     assert mpc.step(moving_state(0.1), fc(0.1)).status == "ok"
+
+
+def test_a_nan_problem_reaching_the_solver_is_a_fallback(vp: VehicleParams) -> None:
+    class Corrupting(PiqpDenseSolver):
+        def solve(self, problem: QPProblem) -> QPResult:
+            problem.c[0] = np.nan  # as if the linearisation had overflowed
+            return super().solve(problem)
+
+    mpc = LtvMpcController(MpcParams(), vp, solver=Corrupting())
+    out = mpc.step(moving_state(y=0.3), line(1.0)(0.0))
+    assert out.status == "fallback" and out.diagnostics["qp_failures"] == 1.0
+    assert mpc.solver.setups == 0  # piqp never saw it
 
 
 def test_a_real_solver_failure_is_a_fallback(vp: VehicleParams) -> None:

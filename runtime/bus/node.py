@@ -97,9 +97,13 @@ class TypedPublisher(Generic[P]):
         self.key = key
         self.short = short
         self.model = model
-        # express: no batching. Payloads are small and at most tens of Hz, and the pipeline's
-        # latency budget (issue 5) is a few ms; batching would only add delay.
-        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON, express=True)
+        # Congestion control stays DROP (zenoh's default): a stalled subscriber (a SIGSTOPped
+        # node) must never block a publisher, nor the router forwarding to everyone else.
+        # Not `express`: an express message takes a whole batch slot of the link's queue (two
+        # by default), so a burst overflows it and is dropped; batched, a burst of small
+        # payloads shares one batch. zenoh batches only while the link is busy, so an idle
+        # link sends at once either way.
+        self._pub = session.declare_publisher(key, encoding=zenoh.Encoding.APPLICATION_JSON)
         self._seq = 0
         self._lock = threading.Lock()
 

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
 from runtime.controller.base import Command, ControlOutput, VehicleState
 from runtime.controller.cascade import CascadeParams, SpeedCascade
-from runtime.controller.reference import build_path, forecast_is_usable, project, target_at
+from runtime.controller.reference import build_path, forecast_is_usable, project, state_is_usable, target_at
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
 
@@ -72,6 +73,11 @@ class PurePursuit:
             speed = self.cascade.hold(state)
             self._steer = held
             return ControlOutput(Command(speed, held), "stop", {"speed_command": speed, "reference_ok": 0.0})
+        if state_is_usable(state):
+            # A localisation glitch: hold the steering, ramp the speed down from the last command.
+            prev = self.cascade.previous_command
+            speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
+            return ControlOutput(Command(speed, held), "fallback", {"speed_command": speed, "bad_state": 1.0})
         casc = self.cascade.step(state, reference)
         diag = {
             "along_track_error": casc.along_error,

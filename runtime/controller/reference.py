@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.controller.base import VehicleState
 from runtime.predictor.base import Forecast
 
 # Points closer than this to their predecessor carry no direction (a hovering target's jitter).
@@ -118,6 +119,24 @@ def forecast_is_usable(forecast: Forecast) -> str:
         return "forecast has NaN or inf"
     if not bool((t[1:] > t[:-1]).all()):
         return "forecast times not increasing"
+    return ""
+
+
+def state_is_usable(state: VehicleState) -> str:
+    """'' if the vehicle state is finite, else the reason (a localisation glitch must not reach
+    the arithmetic: NaN would propagate into the commands)."""
+    values = (
+        state.t,
+        state.x,
+        state.y,
+        state.heading,
+        state.speed,
+        state.steer,
+        state.yaw_rate,
+        state.lateral_speed,
+    )
+    if not all(math.isfinite(v) for v in values):
+        return "vehicle state has NaN or inf"
     return ""
 
 

@@ -51,8 +51,6 @@ def _ct(window: int, order: int) -> dict[str, Any]:
     return {"kind": "ct", "window": window, "order": order}
 
 
-_BANK_DEFAULT = [_cv(80), _ct(60, 3), _ct(30, 2)]
-
 # The grid each method is searched over on the scenario (a fair comparison tunes every method for
 # its own best). Values not listed stay at their defaults. Combinations that a params model
 # rejects (e.g. ATP's J_max below the J floor of a short window) are invalid points of the grid,
@@ -61,9 +59,9 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "atp": {
         "n_l": [10, 20, 30, 45, 60, 90],
         "order": [1, 2, 3],
-        "j_max": [12.0, 18.0, 25.0, 40.0, 60.0, 100.0],
-        "cv_velocity": ["mirrored", "latest"],
+        "j_max": [12.0, 18.0, 25.0, 40.0, 100.0],
         "origin": ["estimate", "fit"],
+        "omega_max": [0.15, 0.3, 1.5],
     },
     "poly5": {"window": [10, 15, 20, 30, 40, 60, 80, 100, 150]},
     "kf": {
@@ -75,19 +73,20 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "clav": {
         "window": [10, 20, 30, 40, 60, 80, 100, 150],
         "order": [2, 3],
-        "omega_max": [0.15, 0.3, 1.5],
+        "omega_max": [0.1, 0.15, 0.3, 1.5],
     },
     "stationary": {"window": [1, 3, 5]},
     "bt_blend": {
         "models": [
-            _BANK_DEFAULT,
-            [_cv(60), _ct(60, 3), _ct(30, 2)],
-            [_cv(100), _ct(60, 3), _ct(20, 2)],
-            [_cv(80), _cv(30), _ct(60, 3), _ct(30, 2)],
-            [_cv(60), _ct(40, 2)],
+            [_cv(100), _ct(20, 3)],
+            [_cv(100), _ct(20, 3), _cv(10)],
+            [_cv(60), _ct(20, 3), _ct(40, 3)],
+            [_cv(40), _ct(20, 3), _ct(40, 3)],
         ],
+        "lags_s": [[0.5], [0.5, 1.0, 2.0]],
         "combine": ["min_variance", "inverse_mse"],
-        "half_life_s": [0.7, 1.5, None],
+        "half_life_s": [0.4, 1.5],
+        "omega_max": [0.15, 0.3],
     },
 }
 

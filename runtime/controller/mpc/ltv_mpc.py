@@ -24,16 +24,18 @@ Every control step (docs/control.md, "LTV-MPC"):
 6. apply the first increment: u = u_prev + du_0 (Eq. 20's u_ang(t) = u_ang(t-1) + du(t)).
 
 Fallback (never an exception): if the reference is unusable the vehicle brakes to a stop and holds
-its steering (status "stop"). If the QP is invalid, fails, or the optional deadline is already
-missed before solving, the previous plan's input for this step is used while that plan is at most
-N_c steps old, else the previous command is held (status "fallback"); both are counted in the
-diagnostics (`qp_failures`, `fallback`, `fallback_steps`) and still obey the bounds.
+its steering (status "stop"). If the vehicle state is not finite (the speed then ramps down), or
+the QP is invalid, fails, or the optional deadline is already missed before solving, the previous
+plan's input for this step is used while that plan is at most N_c steps old, else the previous
+command is held (status "fallback"); all are counted in the diagnostics (`bad_states`,
+`qp_failures`, `qp_late`, `fallback`, `fallback_steps`) and still obey the bounds.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
@@ -44,7 +46,14 @@ from runtime.controller.base import Command, ControlOutput, VehicleState
 from runtime.controller.cascade import CascadeParams, SpeedCascade
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
 from runtime.controller.mpc.vehicle_model import ErrorModel, make_error_model
-from runtime.controller.reference import ReferencePath, build_path, forecast_is_usable, project, target_at
+from runtime.controller.reference import (
+    ReferencePath,
+    build_path,
+    forecast_is_usable,
+    project,
+    state_is_usable,
+    target_at,
+)
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
 
@@ -130,6 +139,7 @@ class LtvMpcController:
         self._precompute()
         self.qp_failures = 0
         self.late_solves = 0
+        self.bad_states = 0
         self.reset()
 
     # -- structure, built once -------------------------------------------------------------------
@@ -198,9 +208,10 @@ class LtvMpcController:
         t0 = time.perf_counter()
         u_prev = self._u_prev if self._u_prev is not None else state.steer
         u_prev = min(max(u_prev, -self.max_steer), self.max_steer)
-        reason = forecast_is_usable(reference)
-        if reason:
+        if forecast_is_usable(reference):
             return self._stop(state, u_prev, t0)
+        if state_is_usable(state):
+            return self._bad_state(state, u_prev, t0)
         casc = self.cascade.step(state, reference)
         diag: dict[str, float] = {
             "along_track_error": casc.along_error,
@@ -226,8 +237,6 @@ class LtvMpcController:
         if late:
             self.late_solves += 1
             result = QPResult(status="late", reason="deadline passed before the solve")
-        elif problem is None:
-            result = QPResult(status="invalid_problem", reason="non-finite linearisation")
         else:
             result = self.solver.solve(problem)
 
@@ -263,7 +272,7 @@ class LtvMpcController:
 
     def _build(
         self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
-    ) -> tuple[QPProblem | None, dict[str, float]]:
+    ) -> tuple[QPProblem, dict[str, float]]:
         p, Nc = self.params, self.Nc
         proj = project(path, state.x, state.y)
         heading = state.heading
@@ -327,6 +336,23 @@ class LtvMpcController:
         u = min(max(u, -self.max_steer), self.max_steer)
         self._u_prev = u
         return u, kind
+
+    def _bad_state(self, state: VehicleState, u_prev: float, t0: float) -> ControlOutput:
+        """A non-finite vehicle state: steer as on a QP failure, ramp the speed down."""
+        self.bad_states += 1
+        prev = self.cascade.previous_command
+        speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
+        u, fallback = self._fallback_input(u_prev)
+        self._fallback_steps += 1
+        diag = {
+            "speed_command": speed,
+            "bad_states": float(self.bad_states),
+            "qp_failures": float(self.qp_failures),
+            "fallback": fallback,
+            "fallback_steps": float(self._fallback_steps),
+        }
+        diag.update(self._timing(t0, None))
+        return ControlOutput(Command(speed, u), "fallback", diag)
 
     def _remember(self, u: float, plan: np.ndarray | None) -> None:
         self._u_prev = u
