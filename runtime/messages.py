@@ -30,6 +30,7 @@ from runtime.errors import PayloadError
 __all__ = [
     "KEYS",
     "MAX_PAYLOAD_BYTES",
+    "REASONS",
     "ControlCommand",
     "Detection",
     "KeySpec",
@@ -81,19 +82,21 @@ SteerRad = Annotated[float, Field(ge=-MAX_STEER_RAD, le=MAX_STEER_RAD)]
 Ident = Annotated[str, Field(pattern=_IDENT)]
 CovM2 = Annotated[float, Field(ge=-MAX_COVARIANCE, le=MAX_COVARIANCE)]
 
-# What the ECU reports it is doing, and what the controller asks of it (the CAN frame's mode).
-VehicleMode = Literal["manual", "auto", "stop", "estop"]
-CommandMode = Literal["auto", "stop", "estop"]
+# The CAN frames' Mode signal (deploy/can/ugv.dbc; runtime.drivers.can.codec.Mode by lower-case
+# name): requested in control/command, applied by the ECU in vehicle/status.
+DriveMode = Literal["standby", "auto", "estop"]
 EstimateStatus = Literal["updated", "predicted", "rejected", "init"]
 
 
 # -- errors -------------------------------------------------------------------------------------
 
 # Reasons are a small closed set so drop counters stay bounded whatever an attacker sends.
+# The last two are the node's (runtime.bus.node): a DELETE sample on a data key, and a valid
+# payload whose consumer raised.
 REASONS = (
     "empty", "too_large", "not_json", "wrong_type", "missing_field", "extra_field", "non_finite",
     "out_of_range", "wrong_shape", "bad_value", "inconsistent", "version", "unknown_key",
-    "stale", "future", "out_of_order", "duplicate", "invalid",
+    "stale", "future", "out_of_order", "duplicate", "invalid", "delete", "callback_error",
 )  # fmt: skip
 
 _PYDANTIC_REASON = {
@@ -221,8 +224,10 @@ class VehicleStatus(Payload):
     schema_version: Literal[1] = 1
     speed: SpeedMps  # m/s, measured
     steer: SteerRad  # rad, measured front road-wheel angle
-    mode: VehicleMode
-    faults: Annotated[tuple[Ident, ...], Field(max_length=MAX_FAULTS)] = ()  # active fault names
+    mode: DriveMode  # the mode the ECU applies (standby after a command timeout)
+    # Active faults by lower-case name of the DBC's fault bits: cmd_timeout, estop, cmd_invalid,
+    # limited. Names, not a bit mask, so consumers need not know the frame layout.
+    faults: Annotated[tuple[Ident, ...], Field(max_length=MAX_FAULTS)] = ()
     counter: Annotated[int, Field(ge=0, le=255)]  # the frame's rolling counter
 
 
@@ -273,7 +278,7 @@ class TargetPrediction(Payload):
     t: Annotated[tuple[Stamp, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
     x: Annotated[tuple[GlobalM, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
     y: Annotated[tuple[GlobalM, ...], Field(min_length=1, max_length=MAX_PREDICTION_POINTS)]
-    j_score: Annotated[float, Field(ge=0.0)] | None = None  # ATP's disturbance score J (Eq. 17)
+    j_score: Annotated[float, Field(ge=0.0)] | None = None  # ATP's disturbance score J_LM (Eq. 12)
     weights: tuple[float, float] | None = None  # ATP's (CLAV, CV) weights (Eq. 18)
     method: Ident  # the predictor's registry name, e.g. "atp"
 
@@ -296,7 +301,7 @@ class ControlCommand(Payload):
     schema_version: Literal[1] = 1
     speed: SpeedMps  # m/s setpoint
     steer: SteerRad  # rad, front road-wheel angle (rear = -steer)
-    mode: CommandMode
+    mode: DriveMode  # "standby" asks the ECU to stop and hold; "estop" latches in the ECU
     qp_status: Ident  # "solved", "late", "max_iter", ...; "none" for controllers without a QP
     solve_ms: Annotated[float, Field(ge=0.0, le=MAX_SOLVE_MS)]
     detection_stamp: Stamp | None = None

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -47,9 +47,44 @@ class PredictionSettings(Frozen):
     warmup_s: float = Field(1.0, ge=0, description="no predictions are scored before this time, s")
 
 
+class Pipeline(Frozen):
+    """One closed-loop configuration of the tracking table: which estimator, predictor, controller."""
+
+    controller: str
+    estimator: str = "ekf"
+    predictor: str = "atp"
+
+
+class TrackingSettings(Frozen):
+    """The closed loop (the paper's tracking result)."""
+
+    vehicle_file: str = Field("vehicle/ugv.toml", description="vehicle parameters, relative to this file")
+    pipelines: dict[str, Pipeline] = Field(
+        default_factory=lambda: {
+            "mpc": Pipeline(controller="mpc"),
+            "pp": Pipeline(controller="pp"),
+        },
+        description="table rows: name -> (controller, estimator, predictor)",
+    )
+    reference_pipeline: str = Field(
+        "mpc",
+        description="whose closed-loop runs carry every estimator as a shadow on the same frames "
+        "('' for none)",
+    )
+    tables_from: Literal["open_loop", "closed_loop"] = Field(
+        "open_loop",
+        description="estimation and prediction tables from open-loop runs (the scripted vehicle) or "
+        "from the reference pipeline's closed loop; the other is reported beside them",
+    )
+    warmup_s: float = Field(2.0, ge=0, description="acquisition: tracking errors are counted after this, s")
+    forecast_horizon_s: float = Field(2.0, gt=0, description="how far the controller's forecast reaches, s")
+    forecast_step_s: float = Field(0.1, gt=0, description="spacing of the forecast's points, s")
+
+
 class TrackerConfig(Frozen):
     sensor: SensorModel = Field(default_factory=SensorModel)
     prediction: PredictionSettings = Field(default_factory=PredictionSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
     estimator: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     predictor: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     controller: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
@@ -77,3 +112,13 @@ def check(cfg: TrackerConfig) -> None:
 
     for name, params in cfg.predictor.items():
         validate(predictor_params(name), params, f"{cfg.source}: predictor.{name}")
+    from runtime.controller import params_model as controller_params
+
+    for name, params in cfg.controller.items():
+        validate(controller_params(name), params, f"{cfg.source}: controller.{name}")
+
+
+def vehicle_path(cfg: TrackerConfig) -> Path:
+    base = Path(cfg.source).parent if cfg.source != "<defaults>" else DEFAULT_TRACKER.parent
+    p = Path(cfg.tracking.vehicle_file)
+    return p if p.is_absolute() else base / p

@@ -297,6 +297,8 @@ def test_refused_mappings_and_overrides():
     cfg["scouting"]["multicast"]["enabled"] = True
     with pytest.raises(ConfigError, match="multicast scouting is enabled"):
         open_session(cfg)
+    # Only an explicit decision in code lets a multicast config through.
+    assert load_config(cfg, allow_multicast=True)
     ok = loopback_config("client", connect=["tcp/127.0.0.1:1"])
     with pytest.raises(ConfigError, match="endpoints must be a list"):
         open_session(ok, connect="tcp/127.0.0.1:2")  # type: ignore[arg-type]

@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -237,7 +238,8 @@ def test_physical_ranges():
     assert rejected("vehicle/status", {**status, "counter": 256}).reason == "out_of_range"
     assert rejected("vehicle/status", {**status, "faults": ["ok"] * 33}).reason == "wrong_shape"
     assert rejected("vehicle/status", {**status, "faults": ["Bad-Fault"]}).reason == "bad_value"
-    assert decode("vehicle/status", json.dumps({**status, "faults": ["overheat", "can_timeout"]}).encode())
+    assert decode("vehicle/status", json.dumps({**status, "faults": ["cmd_timeout", "limited"]}).encode())
+    assert rejected("vehicle/status", {**status, "mode": "manual"}).reason == "bad_value"
     truth = raw("target/truth")
     assert rejected("target/truth", {**truth, "source": "gps"}).reason == "bad_value"
     assert rejected("target/truth", {**truth, "x": 2e5}).reason == "out_of_range"
@@ -367,7 +369,7 @@ def commands() -> st.SearchStrategy[ControlCommand]:
         seqs,
         speeds,
         steers,
-        st.sampled_from(["auto", "stop", "estop"]),
+        st.sampled_from(["standby", "auto", "estop"]),
         idents,
         finite(0, 6e4),
         st.one_of(st.none(), st.tuples(stamps, seqs)),
@@ -393,7 +395,7 @@ MODELS = {
         seq=seqs,
         speed=speeds,
         steer=steers,
-        mode=st.sampled_from(["manual", "auto", "stop", "estop"]),
+        mode=st.sampled_from(["standby", "auto", "estop"]),
         faults=st.lists(idents, max_size=5).map(tuple),
         counter=st.integers(0, 255),
     ),
@@ -527,3 +529,13 @@ def test_property_guard_accepts_only_forwards(events):
             accepted.append((stamp, seq))
     for (s0, q0), (s1, q1) in itertools.pairwise(accepted):
         assert s1 > s0 or (s1 == s0 and q1 > q0)
+
+
+def test_docs_key_table_matches_keys():
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "bus.md").read_text()
+    rows = {}
+    for line in doc.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and cells[0] in KEYS:
+            rows[cells[0]] = (cells[1].strip("`"), float(cells[2]))
+    assert rows == {k: (spec.model.__name__, spec.rate_hz) for k, spec in KEYS.items()}

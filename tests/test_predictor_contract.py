@@ -143,8 +143,8 @@ def test_odd_query_times(name: str) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_inputs_are_not_mutated(name: str) -> None:
     rng = np.random.default_rng(5)
-    t = np.cumsum(rng.uniform(0.05, 0.15, 80))
-    xy = np.column_stack((t, np.sin(t))) + rng.normal(0, 0.02, (80, 2))
+    t = np.cumsum(rng.uniform(0.05, 0.15, 150))
+    xy = np.column_stack((t, np.sin(t))) + rng.normal(0, 0.02, (150, 2))
     q = t[-1] + np.linspace(0.0, 2.0, 20)
     copies = (t.copy(), xy.copy(), q.copy())
     fc = BUILT[name].predict(History(frozen(t), frozen(xy)), frozen(q))

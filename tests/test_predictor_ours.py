@@ -48,23 +48,31 @@ def test_ct_member_agrees_with_the_clav_baseline() -> None:
 @pytest.mark.parametrize("combine", ["min_variance", "inverse_mse"])
 def test_weights_follow_the_better_model(combine: str) -> None:
     q = T[-1] + np.array([0.5, 1.0, 2.0])
-    p = make_predictor("bt_blend", {"combine": combine})
-    # On a circle, the turning models predict better than the straight line: CT takes the weight.
+    # Backtests at the horizons themselves, so the weights at 2 s judge 2 s forecasts.
+    p = make_predictor("bt_blend", {"combine": combine, "lags_s": [0.5, 1.0, 2.0]})
+    # On a circle, the turning members predict better than the straight line: ct takes the weight.
     on_curve = p.predict(History(T, circle(T)), q)
     assert on_curve.ok, on_curve.reason
     assert on_curve.weights[0] > 0.9
     np.testing.assert_allclose(on_curve.xy, circle(q), atol=0.02)
-    # On a straight line with a fast lateral wiggle, the long line fit is the better guess.
+    # On a straight with a lateral wiggle of period 2.5 s, a short cubic extrapolates the wiggle
+    # badly at 2 s; the 10 s line is the better guess there and takes the weight.
     rng = np.random.default_rng(2)
     wiggle = np.column_stack((T, 0.2 * np.sin(2.0 * np.pi * 0.4 * T + 1.0))) + rng.normal(0, 0.02, (150, 2))
     truth = np.column_stack((q, 0.2 * np.sin(2.0 * np.pi * 0.4 * q + 1.0)))
     on_line = p.predict(History(T, wiggle), q)
-    assert on_line.weights[1] > 0.5
+    assert on_line.weights[1] > 0.5  # at the last query, 2 s
     assert sum(on_line.weights) == pytest.approx(1.0)
-    ct_only = make_predictor("bt_blend", {"models": [{"kind": "ct", "window": 30, "order": 2}]})
+    ct_only = make_predictor("clav", {"window": 20, "order": 3, "omega_max": 0.15})
     err = np.linalg.norm(on_line.xy - truth, axis=1)
     err_ct = np.linalg.norm(ct_only.predict(History(T, wiggle), q).xy - truth, axis=1)
-    assert err.mean() < err_ct.mean()
+    assert err[-1] < 0.5 * err_ct[-1]
+
+
+def test_one_short_lag_gives_one_weight_for_every_horizon() -> None:
+    p = make_predictor("bt_blend", {"lags_s": [0.3]})
+    fc = p.predict(History(T, circle(T)), T[-1] + np.array([0.5, 3.0]))
+    assert fc.ok and fc.weights[0] > 0.9
 
 
 def test_short_history_degrades_to_equal_weights() -> None:
@@ -72,7 +80,7 @@ def test_short_history_degrades_to_equal_weights() -> None:
     fc = p.predict(History(T[:30], circle(T[:30])), np.array([3.5]))
     assert not fc.ok and "no backtest" in fc.reason
     assert np.isfinite(fc.xy).all()
-    assert fc.weights == pytest.approx((2 / 3, 1 / 3))  # two CT members of three
+    assert fc.weights == pytest.approx((2 / 3, 1 / 3))  # two ct members of three
 
 
 def test_lags_must_increase() -> None:

@@ -85,3 +85,34 @@ def prediction_figure(run, pruns, snapshot_t: float, horizon: float, out: Path) 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def tracking_figure(runs_by_pipeline: dict, warmup_s: float, out: Path) -> Path:
+    """Fig. 6: (a) drone and UGV paths per pipeline; (b) tracking error (and its lateral part) over time."""
+    fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(13, 5))
+    first = next(iter(runs_by_pipeline.values()))[0]
+    ax_a.plot(first.truth[:, 0], first.truth[:, 1], "r-", lw=2, label="drone (truth)")
+    for name, runs in runs_by_pipeline.items():
+        r = runs[0]
+        ax_a.plot(r.vehicle[:, 0], r.vehicle[:, 1], "-", lw=1.2, label=f"UGV, {name}")
+    ax_a.set_title(f"(a) tracking trajectory, seed {first.seed}")
+    ax_a.set_xlabel("x (m)")
+    ax_a.set_ylabel("y (m)")
+    ax_a.axis("equal")
+    ax_a.legend(fontsize=8)
+    _stage_spans(ax_b, first.t, first.stage)
+    for name, runs in runs_by_pipeline.items():
+        r = runs[0]
+        line = ax_b.plot(r.t, r.error, lw=1.2, label=f"{name}: distance")[0]
+        ax_b.plot(r.t, np.abs(r.lateral), lw=0.8, ls=":", color=line.get_color(), label=f"{name}: |lateral|")
+    ax_b.axvline(warmup_s, color="0.5", lw=0.8, ls="--")
+    ax_b.axhline(0.346, color="k", lw=0.8, ls="--", label="paper's 0.346 m")
+    ax_b.set_title("(b) tracking error (distance to the drone; lateral part dotted)")
+    ax_b.set_xlabel("t (s)")
+    ax_b.set_ylabel("error (m)")
+    ax_b.legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "fig6_tracking.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

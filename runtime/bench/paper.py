@@ -8,14 +8,17 @@ Later sections (prediction, tracking, timing) sit beside it.
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.bench import estimation, prediction
-from runtime.bench.figures import estimation_figure, prediction_figure
+from runtime.bench import estimation, prediction, tracking
+from runtime.bench.figures import estimation_figure, prediction_figure, tracking_figure
 from runtime.scenario.model import Scenario, load_scenario
 from runtime.tracker_config import TrackerConfig, load_tracker
 
@@ -39,13 +42,24 @@ def run(
     tracker = load_tracker(tracker_path)
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
+    reference = tracker.tracking.reference_pipeline
+    tracking_runs = _tracking(scenario, tracker, seeds, progress) if tracker.tracking.pipelines else {}
+    closed = [r.estimation for r in tracking_runs.get(reference, [])]
     tick = progress("estimation", len(seeds)) if progress else None
-    runs = estimation.run_seeds(scenario, tracker, seeds, progress=tick)
+    open_loop = estimation.run_seeds(scenario, tracker, seeds, progress=tick)
+    from_closed = tracker.tracking.tables_from == "closed_loop" and bool(closed)
+    runs = closed if from_closed else open_loop
+    other = open_loop if from_closed else closed
+    source = f"closed loop of pipeline {reference!r}" if from_closed else "open loop (scripted vehicle)"
     results: dict[str, Any] = {
         "scenario": scenario.name,
         "seeds": seeds,
+        "estimation_source": source,
         "estimation": estimation.estimation_stats(runs),
     }
+    if other:
+        key = "estimation_open_loop" if from_closed else "estimation_closed_loop"
+        results[key] = estimation.estimation_stats(other)
     figures = [estimation_figure(runs[0], out).name]
     if tracker.predictor:
         results["prediction"], results["prediction_horizons"], timing, pruns = _prediction(
@@ -53,6 +67,12 @@ def run(
         )
         results["timing"] = timing
         figures.append(prediction_figure(runs[0], pruns, SNAPSHOT_T, tracker.prediction.horizon_s, out).name)
+    if tracking_runs:
+        warm = tracker.tracking.warmup_s
+        results["tracking"] = {n: tracking.tracking_stats(r, warm) for n, r in tracking_runs.items()}
+        mpc_runs = [r for runs_ in tracking_runs.values() for r in runs_ if r.step_ms]
+        results.setdefault("timing", {}).update(tracking.timing_stats(mpc_runs))
+        figures.append(tracking_figure(tracking_runs, warm, out).name)
     results["figures"] = figures
     results["wall_time_s"] = round(time.perf_counter() - t_start, 2)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -80,6 +100,30 @@ def _prediction(runs, tracker: TrackerConfig, progress):
     return section, others, prediction.timing_stats(pruns), pruns
 
 
+def _tracking_job(job: tuple) -> Any:
+    scenario, tracker, seed, name, with_shadows = job
+    shadows = estimation.build_estimators(scenario, tracker) if with_shadows else None
+    return name, tracking.run_pipeline(scenario, tracker, seed, name, shadows=shadows)
+
+
+def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], progress) -> dict[str, list]:
+    """Closed-loop runs, one per (pipeline, seed), spread over the machine's cores."""
+    ref = tracker.tracking.reference_pipeline
+    jobs = [
+        (scenario, tracker, seed, name, name == ref) for name in tracker.tracking.pipelines for seed in seeds
+    ]
+    tick = progress("tracking", len(jobs)) if progress else None
+    out: dict[str, list] = {name: [] for name in tracker.tracking.pipelines}
+    workers = min(len(jobs), os.cpu_count() or 1)
+    ctx = multiprocessing.get_context("fork")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        for name, run in pool.map(_tracking_job, jobs):
+            out[name].append(run)
+            if tick:
+                tick()
+    return out
+
+
 def _pct(ours: float, base: float) -> str:
     return f"{100.0 * (1.0 - ours / base):.1f} %"
 
@@ -90,6 +134,7 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
         f"# Bench `paper` on scenario `{scenario.name}`",
         "",
         f"Seeds {results['seeds']}; tracker file `{tracker.source}`; wall time {results['wall_time_s']} s.",
+        f"Estimation data: {results['estimation_source']}; all estimators see the same frames and odometry.",
         "Errors are averaged over seeds; each seed's error is taken at every lidar frame (dropped frames",
         "included: an estimator must say where the target is even when the frame has no detection).",
         "",
@@ -139,6 +184,26 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
                 f"(disturbed), {_pct(est[best]['smooth']['mean_error_m'], ekf['smooth']['mean_error_m'])} "
                 "lower (smooth).",
             ]
+    other_key = next((k for k in ("estimation_closed_loop", "estimation_open_loop") if k in results), None)
+    if other_key:
+        label = "closed loop (shadows of the reference pipeline)" if "closed" in other_key else "open loop"
+        lines += [
+            "",
+            f"The same estimators on the {label}, same seeds (mean error, m):",
+            "",
+            "| estimator | disturbed | smooth | cut vs mean filter (dist. / smooth) |",
+            "|---|---|---|---|",
+        ]
+        o = results[other_key]
+        for name, st in o.items():
+            cut = (
+                f"{_pct(st['disturbed']['mean_error_m'], o['mean_filter']['disturbed']['mean_error_m'])} / "
+                f"{_pct(st['smooth']['mean_error_m'], o['mean_filter']['smooth']['mean_error_m'])}"
+                if "mean_filter" in o and name != "mean_filter"
+                else "-"
+            )
+            d, sm = st["disturbed"]["mean_error_m"], st["smooth"]["mean_error_m"]
+            lines.append(f"| {name} | {d:.4f} | {sm:.4f} | {cut} |")
     lines += [
         "",
         "Mean error on frames that had a detection (coasting through dropouts excluded):",
@@ -153,6 +218,8 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
         )
     if "prediction" in results:
         lines += render_prediction(results)
+    if "tracking" in results:
+        lines += render_tracking(results)
     lines += ["", "## Figures", ""] + [f"![{f}]({f})" for f in results.get("figures", [])]
     return "\n".join(lines) + "\n"
 
@@ -255,4 +322,45 @@ def ordering_checks(pred: dict[str, Any]) -> list[str]:
             f"- ours `{n}` has a lower RMSE than ATP and every baseline in both stages: "
             + ("**yes**" if beats else "**no**")
         )
+    return lines
+
+
+def render_tracking(results: dict[str, Any]) -> list[str]:
+    trk = results["tracking"]
+    lines = [
+        "",
+        "## Tracking (closed loop)",
+        "",
+        "Distance: UGV reference point (mid-wheelbase) to the drone's true ground position, every control",
+        "tick after the acquisition warm-up; lateral: its component across the drone's path.",
+        "Averaged over seeds (max: the mean of per-seed maxima; worst: the largest over seeds).",
+        "",
+        "| pipeline | dist. RMS | dist. max | dist. lateral RMS | smooth RMS | smooth max"
+        " | smooth lateral RMS"
+        " | overall max | worst max | QP failures |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, st in trk.items():
+        d, s, o = st["disturbed"], st["smooth"], st["overall"]
+        lines.append(
+            f"| {name} | {d['rms_error_m']:.3f} | {d['max_error_m']:.3f} | {d['rms_lateral_m']:.3f} | "
+            f"{s['rms_error_m']:.3f} | {s['max_error_m']:.3f} | {s['rms_lateral_m']:.3f} | "
+            f"{o['max_error_m']:.3f} | {o['worst_seed_max_error_m']:.3f} | {st['qp_failures']} |"
+        )
+    if "mpc" in trk and "pp" in trk:
+        cut = {
+            stage: 1.0 - trk["mpc"][stage]["rms_error_m"] / trk["pp"][stage]["rms_error_m"]
+            for stage in ("disturbed", "smooth")
+        }
+        lines += [
+            "",
+            f"MPC's RMS error against Pure Pursuit's: {100 * cut['disturbed']:.1f} % lower (disturbed), "
+            f"{100 * cut['smooth']:.1f} % lower (smooth); paper: 41.0 % and 52.7 %.",
+            f"MPC's overall max error {trk['mpc']['overall']['max_error_m']:.3f} m (paper: within 0.346 m).",
+        ]
+    timing = results.get("timing", {})
+    for key in ("mpc_step_ms", "qp_solve_ms"):
+        if key in timing:
+            t = timing[key]
+            lines.append(f"- {key}: p50 {t['p50']:.3f}, p99 {t['p99']:.3f}, max {t['max']:.3f}")
     return lines

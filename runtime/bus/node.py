@@ -31,6 +31,7 @@ import zenoh
 from runtime.bus.session import BusError
 from runtime.messages import (
     KEYS,
+    MAX_PAYLOAD_BYTES,
     Payload,
     PayloadRejected,
     StampGuard,
@@ -53,10 +54,9 @@ log = logging.getLogger(__name__)
 
 P = TypeVar("P", bound=Payload)
 
-# Reasons the node adds to runtime.messages.REASONS: a DELETE sample on a data key, and a
-# callback that raised (the payload was valid; the consumer failed on it).
-REASON_DELETE = "delete"
-REASON_CALLBACK = "callback_error"
+# The node's own drop reasons (listed in runtime.messages.REASONS with the payload ones).
+REASON_DELETE = "delete"  # a DELETE sample on a data key: nobody deletes our keys
+REASON_CALLBACK = "callback_error"  # a valid payload whose consumer raised
 
 
 class RateLimitedLog:
@@ -169,6 +169,9 @@ class Subscription(Generic[P]):
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 raise PayloadRejected(self.short, REASON_DELETE, "DELETE sample on a data key")
+            size = len(sample.payload)
+            if size > MAX_PAYLOAD_BYTES:  # before to_bytes(): never copy a hostile blob
+                raise PayloadRejected(self.short, "too_large", f"{size} bytes > {MAX_PAYLOAD_BYTES}")
             msg = decode(self.short, sample.payload.to_bytes())
             if self.guard is not None:
                 self.guard.admit(msg)

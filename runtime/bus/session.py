@@ -7,8 +7,9 @@ session opens, the effective config (after overrides) must:
 - name its mode (router, peer or client) rather than fall back to zenoh's default (peer);
 - name its endpoints: a client its `connect` endpoints; a router or peer its `listen` endpoints
   (zenoh's default listens on every interface: tcp/[::]:7447 for a router).
-Anything else is a ConfigError naming the source and the fix. ZENOH_CONFIG and other
-environment variables are never read.
+Anything else is a ConfigError naming the source and the fix. A deployment that really wants
+multicast discovery says so in code (`allow_multicast=True`), not only in a file. ZENOH_CONFIG and
+other environment variables are never read.
 """
 
 from __future__ import annotations
@@ -99,6 +100,7 @@ def load_config(
     connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None,
     mode: Mode | None = None,
+    allow_multicast: bool = False,
 ) -> zenoh.Config:
     """Parse a config file or mapping with zenoh's own parser, apply overrides, `check_config` it.
 
@@ -133,14 +135,14 @@ def load_config(
             cfg.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
             raise ConfigError(f"{source}: override {key}={value!r} refused by zenoh: {exc}") from exc
-    check_config(cfg, source)
+    check_config(cfg, source, allow_multicast=allow_multicast)
     return cfg
 
 
-def check_config(cfg: zenoh.Config, source: str = "<config>") -> None:
+def check_config(cfg: zenoh.Config, source: str = "<config>", *, allow_multicast: bool = False) -> None:
     """Refuse a config without multicast scouting explicitly off, a mode, or explicit endpoints."""
     multicast = _get(cfg, "scouting/multicast/enabled")
-    if multicast is not False:
+    if multicast is not False and not allow_multicast:
         state = "enabled" if multicast else "not set (zenoh's default: enabled)"
         raise ConfigError(
             f"{source}: multicast scouting is {state}; set scouting.multicast.enabled: false "
@@ -170,13 +172,14 @@ def open_session(
     connect: Sequence[str] | None = None,
     listen: Sequence[str] | None = None,
     mode: Mode | None = None,
+    allow_multicast: bool = False,
 ) -> zenoh.Session:
     """Open a zenoh session (a context manager: `with open_session(...) as session:`).
 
     ConfigError for a bad or unsafe config; BusError when zenoh cannot open it (a client whose
     router is not reachable within its connect timeout, a listen port already taken).
     """
-    cfg = load_config(config, connect=connect, listen=listen, mode=mode)
+    cfg = load_config(config, connect=connect, listen=listen, mode=mode, allow_multicast=allow_multicast)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:

@@ -17,6 +17,7 @@ ESTIMATORS: dict[str, str] = {
     "cv_ekf": "runtime.estimator.kalman:CvEkf",
     "imm": "runtime.estimator.imm:Imm",
     "ekf_cv": "runtime.estimator.kalman:EkfCv",
+    "singer_ekf": "runtime.estimator.kalman:SingerEkf",
 }
 
 # Grid searched by `ugv bench tune` for each method's own best on a scenario (docs/estimators.md).
@@ -28,6 +29,7 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     },
     "cv_ekf": {"accel_psd": [0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.1, 0.2, 0.5, 1.0]},
     "ekf_cv": {"accel_psd": [0.002, 0.005, 0.01, 0.02, 0.035, 0.05, 0.1, 0.2, 0.5]},
+    "singer_ekf": {"accel_std": [0.05, 0.1, 0.2, 0.4, 0.8], "tau": [0.5, 1.0, 2.0, 4.0, 8.0]},
     "imm": {
         "frame": ["relative", "global", "global_turn"],
         "quiet_accel_psd": [0.0001, 0.0003, 0.001],

@@ -17,7 +17,7 @@ from pydantic import Field
 
 from runtime.config import Frozen
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
-from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv
+from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
 from runtime.estimator.observation import SensorNoise, h, innovation_covariance, invert
 from runtime.geometry import TurntableMount
 
@@ -31,17 +31,25 @@ class Update:
 
 
 def initial_state(
-    frame: LidarFrame, odom: Odometry, mount: TurntableMount, noise: SensorNoise, speed_std: float
+    frame: LidarFrame,
+    odom: Odometry,
+    mount: TurntableMount,
+    noise: SensorNoise,
+    speed_std: float,
+    dim: int = 4,
+    accel_std: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """From one detection: the position through Eq. 4, its covariance through H^-1 M R M^T H^-T."""
     assert frame.position is not None
     pos = invert(frame.position, odom.pose, mount)
     h_x, mrm, _ = innovation_covariance(pos, np.zeros((2, 2)), odom.pose, mount, noise)
     h_inv = np.linalg.inv(h_x)
-    p = np.zeros((4, 4))
+    p = np.zeros((dim, dim))
     p[:2, :2] = h_inv @ mrm @ h_inv.T
-    p[2:, 2:] = np.eye(2) * speed_std**2
-    return np.concatenate([pos, np.zeros(2)]), p
+    p[2:4, 2:4] = np.eye(2) * speed_std**2
+    if dim > 4:
+        p[4:, 4:] = np.eye(dim - 4) * accel_std**2
+    return np.concatenate([pos, np.zeros(dim - 2)]), p
 
 
 def innovation(
@@ -59,10 +67,10 @@ def update(
     nu, s_cov, h_x, mrm = innovation(s, p, z, odom, mount, noise)
     s_inv = np.linalg.inv(s_cov)
     nis = float(nu @ s_inv @ nu)
-    big_h = np.zeros((2, 4))
+    big_h = np.zeros((2, s.size))
     big_h[:, :2] = h_x
     k = p @ big_h.T @ s_inv
-    i_kh = np.eye(4) - k @ big_h
+    i_kh = np.eye(s.size) - k @ big_h
     log_l = -0.5 * nis - np.log(2.0 * np.pi) - 0.5 * float(np.log(np.linalg.det(s_cov)))
     return Update(s + k @ nu, i_kh @ p @ i_kh.T + k @ mrm @ k.T, nis, log_l)
 
@@ -90,7 +98,7 @@ class GatedEkf:
 
     def reset(self) -> None:
         self.s: np.ndarray | None = None
-        self.p = np.eye(4)
+        self.p = np.eye(self.model.dim)
         self.t = 0.0
         self._odom: Odometry | None = None
         self._rejected_in_row = 0
@@ -107,7 +115,9 @@ class GatedEkf:
         )
 
     def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
-        self.s, self.p = initial_state(frame, odom, self.mount, self.noise, self.params.initial_speed_std)
+        self.s, self.p = initial_state(
+            frame, odom, self.mount, self.noise, self.params.initial_speed_std, self.model.dim
+        )
         self.t, self._odom, self._rejected_in_row = frame.t, odom, 0
         return self._out(frame.t, "init")
 
@@ -166,3 +176,18 @@ class EkfCv(GatedEkf):
     def make_model(self, params: GateParams) -> MotionModel:
         assert isinstance(params, EkfCvParams)
         return RelativeCv(params.accel_psd, self.mount, self.noise.speed_std_mps, self.noise.yaw_rate_std_rad)
+
+
+class SingerEkfParams(GateParams):
+    accel_std: float = Field(0.3, gt=0, description="sigma_a: the target's acceleration std, m/s^2")
+    tau: float = Field(2.0, gt=0, description="correlation time of the acceleration, s")
+
+
+class SingerEkf(GatedEkf):
+    """Singer's correlated-acceleration model in Sigma_G, with gating (`singer_ekf`)."""
+
+    Params = SingerEkfParams
+
+    def make_model(self, params: GateParams) -> MotionModel:
+        assert isinstance(params, SingerEkfParams)
+        return SingerCa(params.accel_std, params.tau)

@@ -34,6 +34,8 @@ def _wna_blocks(q: float, dt: float, r: np.ndarray) -> np.ndarray:
 
 
 class MotionModel(Protocol):
+    dim: int
+
     def predict(
         self, s: np.ndarray, p: np.ndarray, dt: float, odom: Odometry
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -46,6 +48,7 @@ class MotionModel(Protocol):
 @dataclass(frozen=True)
 class GlobalCv:
     accel_psd: float
+    dim = 4
     # Turn the velocity with the vehicle's measured yaw rate: a follower turns as its target does, so
     # the gyro is a low-noise prior on the target's turn rate (0 when the vehicle drives straight).
     follow_turn: bool = False
@@ -66,6 +69,7 @@ class GlobalCv:
 @dataclass(frozen=True)
 class RelativeCv:
     accel_psd: float
+    dim = 4
     mount: TurntableMount
     speed_std: float = 0.0  # odometry speed error (xi_xB, xi_yB of Eq. 2), m/s
     yaw_rate_std: float = 0.0  # odometry yaw-rate error (xi_thetaB), rad/s
@@ -96,3 +100,55 @@ class RelativeCv:
 
     def absolute_velocity(self, s: np.ndarray, odom: Odometry) -> np.ndarray:
         return self._parts(s, odom)[2]
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series (small, well-scaled matrices)."""
+    norm = float(np.abs(a).sum(axis=1).max())
+    k = max(0, int(np.ceil(np.log2(norm))) + 1) if norm > 0.5 else 0
+    m = a / 2.0**k
+    out, term = np.eye(a.shape[0]), np.eye(a.shape[0])
+    for i in range(1, 12):
+        term = term @ m / i
+        out = out + term
+    for _ in range(k):
+        out = out @ out
+    return out
+
+
+@dataclass(frozen=True)
+class SingerCa:
+    """Singer's model: s = (x, y, vx, vy, ax, ay) in Sigma_G, acceleration a Gauss-Markov process.
+
+    a' = -a / tau + w, with w white of PSD 2 sigma_a^2 / tau, so the acceleration has standard
+    deviation sigma_a and correlation time tau. A crosswind gust pushes the drone with an
+    acceleration that persists for seconds: white acceleration (CV) forgets it at once, constant
+    acceleration never does; Singer's model sits between. Discretised exactly (Van Loan).
+    """
+
+    accel_std: float  # sigma_a, m/s^2
+    tau: float  # correlation time, s
+    dim = 6
+
+    def _discrete(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        a1 = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / self.tau]])
+        q1 = np.zeros((3, 3))
+        q1[2, 2] = 2.0 * self.accel_std**2 / self.tau
+        big = np.zeros((6, 6))
+        big[:3, :3] = -a1
+        big[:3, 3:] = q1
+        big[3:, 3:] = a1.T
+        e = _expm(big * dt)
+        f1 = e[3:, 3:].T
+        qd1 = f1 @ e[:3, 3:]
+        # One axis' (pos, vel, acc) blocks, applied to x and y alike: state order (x, y, vx, vy, ax, ay).
+        return np.kron(f1, np.eye(2)), np.kron(0.5 * (qd1 + qd1.T), np.eye(2))
+
+    def predict(
+        self, s: np.ndarray, p: np.ndarray, dt: float, odom: Odometry
+    ) -> tuple[np.ndarray, np.ndarray]:
+        f, q = self._discrete(dt)
+        return f @ s, f @ p @ f.T + q
+
+    def absolute_velocity(self, s: np.ndarray, odom: Odometry) -> np.ndarray:
+        return s[2:4].copy()

@@ -3,38 +3,43 @@
 Why this should beat ATP. ATP blends a turning model (CLAV) and a straight one (CV) by J_LM, the
 residual of a polynomial fit on the last N_L estimates. J is a proxy: it measures how wiggly the
 *past* window is, in units that have to be tuned (H, the residual unit, J_min, J_max), and it says
-nothing about which model predicts better *at the horizon that matters*. Noise on a straight line
-reads as disturbance, a steady turn fits a quadratic perfectly whatever the drift around it, and
-both of ATP's models share one window, so it cannot be both smooth (long window) on a jittery
-line and agile (short window) in a turn. What we want to know is cheap to measure directly: how
-wrong each model was, over the last second or so, when it predicted lag tau ahead. That is a
-backtest, and inverse-MSE weights from it are the classical forecast combination of Bates and
-Granger (1969): when one model is consistently better the blend follows it, when models are
-comparable it averages their partly independent errors, and the weights are per horizon, so a
-model that is good at 0.5 s and poor at 2 s is used accordingly. Each model keeps its own window:
-the default bank is a long-window line (CV, averages a crosswind drift that is unpredictable at
-the horizon back onto the mean path) and a constant-turn model (CT, follows the curve).
+nothing about which model predicts better. A slow crosswind drift is fitted by the window's
+polynomial (small J, so ATP trusts CLAV, which then extrapolates the drift's curvature), noise on
+a straight reads as disturbance, and both of ATP's models share one window, so ATP cannot be
+smooth (long window) on a jittery straight and agile (short window) in a turn. What we want to
+know is cheap to measure directly: how wrong each model has just been when it predicted ahead.
+That is a backtest, and combining forecasts by their measured errors is classical: inverse-MSE
+weights (Bates and Granger 1969), or minimum-variance weights from the error covariances
+(Granger and Ramanathan 1984), which also see that two members err together. Each member keeps
+its own window. The default bank is what the paper scenario needs: a line through the last 10 s
+(`cv`, 100 estimates: on a straight it is the mean path, and a drift that is unpredictable at
+the horizon averages out), and two constant-turn models (`ct`, cubic fits on 2 s and 4 s) that
+follow the curve.
 
 Per call:
-1. Fit every model at the newest estimate and at backtest origins in the past. CV: a polynomial
-   of x(t), y(t) on its window, extrapolated with position and velocity at the origin. CT
+1. Fit every member at the newest estimate and at backtest origins in the past. cv: a polynomial
+   of x(t), y(t) on its window, extrapolated with position and velocity at the origin. ct
    (constant speed and turn rate, the closed form of Eq. 13): speed, heading and turn rate from
-   the fitted velocity over its window, exactly as the `clav` baseline. All origins of a model are
-   fitted at once: the windows are gathered into one array and the normal equations solved as a
-   batch.
+   the fitted velocity over its window, exactly as the `clav` baseline. The lags share most
+   origins, so each member is fitted once per distinct origin: the windows are gathered into one
+   array and the normal equations solved as a batch.
 2. For each backtest lag lambda in `lags_s` and each of the newest `n_backtest` estimates (every
-   `stride`-th), predict that estimate from the latest origin at least lambda older, and record
-   each model's squared error: mse_m(lambda). The reference is the estimate, not the truth: only
-   estimates exist online.
-3. Weights w_m(lambda) proportional to (mse_m(lambda) + floor_m^2)^-power, interpolated over the
-   query offset (held constant before the first and after the last lag).
-4. The forecast at offset tau is sum_m w_m(tau) model_m(tau).
+   `stride`-th), predict that estimate from the latest origin at least lambda older and record
+   every member's error. The reference is the estimate, not the truth: only estimates exist
+   online. Older errors fade with `half_life_s`.
+3. Per lag, weights from the error Gram matrix G_ij = mean <e_i, e_j> (`combine`), interpolated
+   over the query offset (held before the first and after the last lag).
+4. The forecast at offset tau is sum_m w_m(tau) member_m(tau).
 
-History needed: max(lags_s) + n_backtest * stride * dt + the longest window, about 10 s at the
-defaults (10 Hz). With less, the backtest uses the lags it can check; with none, equal weights
-(ok=False, reason "no backtest yet").
+The default lag is short (0.3 s): a backtest at lag lambda can only judge forecasts made lambda
+ago, so the shorter the lag, the sooner the weights notice that the straight has become a curve.
+Longer lags judge the horizon itself but react later (docs/predictors.md has the measurements).
 
-Forecast.weights reports (sum of CT weights, sum of CV weights) at the largest query offset, in
+History needed: the longest window + max(lags_s) + n_backtest * stride estimates, about 12.5 s
+at the defaults (10 Hz); the bench hands predictors 15 s. With less, the backtest uses the lags it
+can check; with none, equal weights (ok=False, reason "no backtest yet").
+
+Forecast.weights reports (sum of ct weights, sum of cv weights) at the largest query offset, in
 the (turning, straight) order of ATP's (CLAV, CV).
 """
 
@@ -62,16 +67,16 @@ class ModelSpec(Frozen):
 class BacktestBlendParams(Frozen):
     models: tuple[ModelSpec, ...] = Field(
         (
-            ModelSpec(kind="cv", window=80, order=1),
-            ModelSpec(kind="ct", window=60, order=3),
-            ModelSpec(kind="ct", window=30, order=2),
+            ModelSpec(kind="cv", window=100, order=1),
+            ModelSpec(kind="ct", window=20, order=3),
+            ModelSpec(kind="ct", window=40, order=3),
         ),
         min_length=1,
         description="the bank of models blended by their backtested errors",
     )
-    omega_max: float = Field(1.5, gt=0.0, description="bound on a CT model's fitted turn rate, rad/s")
+    omega_max: float = Field(0.15, gt=0.0, description="bound on a CT member's fitted turn rate, rad/s")
     lags_s: tuple[float, ...] = Field(
-        (0.5, 1.0, 2.0),
+        (0.3,),
         min_length=1,
         description="backtest lags, s, increasing; weights interpolate between them",
     )
@@ -80,7 +85,7 @@ class BacktestBlendParams(Frozen):
     )
     stride: int = Field(1, ge=1, le=50, description="spacing of the backtest targets, points")
     half_life_s: float | None = Field(
-        0.7,
+        1.0,
         gt=0.0,
         description="backtest errors fade with this half-life (age of the target), s; None: equal",
     )

@@ -76,14 +76,23 @@ def _shape_polyline(spec: TrackSpec, length: float) -> np.ndarray:
     raise ConfigError(f"track kind {spec.kind!r} is not a built-in shape")
 
 
-def _walk(polyline: np.ndarray, speed: float, duration: float, dt: float) -> NominalTrack:
+def _distance(t: np.ndarray, speed: float, hold: float, accel: float | None) -> np.ndarray:
+    """Arc length travelled by time t: hover for `hold`, speed up at `accel`, then cruise."""
+    tau = np.clip(t - hold, 0.0, None)
+    if accel is None:
+        return speed * tau
+    ramp = speed / accel
+    return np.where(tau < ramp, 0.5 * accel * tau**2, 0.5 * accel * ramp**2 + speed * (tau - ramp))
+
+
+def _walk(polyline: np.ndarray, spec: TrackSpec, duration: float, dt: float) -> NominalTrack:
     seg = np.hypot(*np.diff(polyline, axis=0).T)
     keep = np.concatenate([[True], seg > 0])
     polyline = polyline[keep]
     s = np.concatenate([[0.0], np.cumsum(seg[seg > 0])])
     t = np.arange(0.0, duration + dt, dt)
     # At the polyline's end the drone hovers there (waypoints run out before the duration).
-    travelled = np.minimum(speed * t, s[-1])
+    travelled = np.minimum(_distance(t, spec.speed_mps, spec.hold_s, spec.accel_mps2), s[-1])
     xy = np.stack([np.interp(travelled, s, polyline[:, 0]), np.interp(travelled, s, polyline[:, 1])], -1)
     return NominalTrack(t, xy)
 
@@ -112,5 +121,5 @@ def build_track(scenario: Scenario, dt: float = 0.01) -> NominalTrack:
     length = spec.speed_mps * duration * 1.05 + 1.0
     if spec.kind == "sine":
         length *= 1.0 + (2.0 * np.pi * spec.amplitude_m / spec.wavelength_m) ** 2
-    track = _walk(_shape_polyline(spec, length), spec.speed_mps, duration, dt)
+    track = _walk(_shape_polyline(spec, length), spec, duration, dt)
     return NominalTrack(track.t, _place(track.xy, spec))

@@ -112,8 +112,9 @@ class DroneEmulator:
     def send_heartbeat(self) -> None:
         base_mode = _MAV_MODE_FLAG_AUTO_ENABLED | (MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
         status = _MAV_STATE_ACTIVE if self.armed else _MAV_STATE_STANDBY
-        self._conn.mav.heartbeat_send(_MAV_TYPE_QUADROTOR, _MAV_AUTOPILOT_GENERIC, base_mode, 0, status,
-                                      force_mavlink1=self.mavlink1)
+        self._conn.mav.heartbeat_send(
+            _MAV_TYPE_QUADROTOR, _MAV_AUTOPILOT_GENERIC, base_mode, 0, status, force_mavlink1=self.mavlink1
+        )
         self.heartbeats_sent += 1
 
     def send_position(self, t: float) -> int:
@@ -132,12 +133,22 @@ class DroneEmulator:
         lat, lon, alt = self.origin.to_geodetic(x, y, z)
         speed = math.hypot(ve, vn)
         # hdg: compass (clockwise from north) in cdeg, unlike our counter-clockwise-from-east.
-        hdg = round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000 \
-            if speed >= _HEADING_MIN_SPEED_MPS else HDG_UNKNOWN
+        hdg = (
+            round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100.0) % 36000
+            if speed >= _HEADING_MIN_SPEED_MPS
+            else HDG_UNKNOWN
+        )
         mav = self._conn.mav
         mav.global_position_int_send(
-            t_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), round(z * 1e3),
-            _int16(vn * 100.0), _int16(ve * 100.0), _int16(-vu * 100.0), hdg,
+            t_ms,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1e3),
+            round(z * 1e3),
+            _int16(vn * 100.0),
+            _int16(ve * 100.0),
+            _int16(-vu * 100.0),
+            hdg,
             force_mavlink1=self.mavlink1,
         )
         # NED: x north, y east, z down.
@@ -240,19 +251,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m runtime.sim.drone_emulator",
         description="Send a simulated drone's MAVLink telemetry (HEARTBEAT, GLOBAL_POSITION_INT, "
-                    "LOCAL_POSITION_NED) from a scenario's truth.",
+        "LOCAL_POSITION_NED) from a scenario's truth.",
     )
     parser.add_argument("--connect", required=True, help="pymavlink connection, e.g. udpout:127.0.0.1:14550")
     parser.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario TOML file")
     parser.add_argument("--seed", type=int, default=None, help="world seed (default: the scenario's)")
     parser.add_argument("--rate", type=float, default=10.0, help="position message rate, Hz")
-    parser.add_argument("--duration", type=float, default=None,
-                        help="stop after S seconds (default: run until SIGTERM/SIGINT)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after S seconds (default: run until SIGTERM/SIGINT)",
+    )
     parser.add_argument("--system-id", type=int, default=1, help="the drone's MAVLink system id")
-    parser.add_argument("--origin", type=_origin, default=SIM_ORIGIN,
-                        help="geodetic origin LAT,LON,ALT of the global frame (default: the sim origin)")
-    parser.add_argument("--altitude", type=float, default=DEFAULT_ALTITUDE_M,
-                        help="flight height above the origin, m")
+    parser.add_argument(
+        "--origin",
+        type=_origin,
+        default=SIM_ORIGIN,
+        help="geodetic origin LAT,LON,ALT of the global frame (default: the sim origin)",
+    )
+    parser.add_argument(
+        "--altitude", type=float, default=DEFAULT_ALTITUDE_M, help="flight height above the origin, m"
+    )
     parser.add_argument("--mavlink1", action="store_true", help="send MAVLink 1 frames")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s drone-emulator %(levelname)s %(message)s")
@@ -270,8 +290,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             x, y = world.drone_position(t)
             return float(x), float(y), altitude
 
-        emulator = DroneEmulator(args.connect, args.system_id, args.origin, position, args.rate,
-                                 mavlink1=args.mavlink1)
+        emulator = DroneEmulator(
+            args.connect, args.system_id, args.origin, position, args.rate, mavlink1=args.mavlink1
+        )
     except (ConfigError, ValueError) as exc:
         log.error("%s", exc)
         return 2
@@ -287,9 +308,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    log.info("system %d -> %s: scenario %s seed %d, %.3g Hz, %s", args.system_id, args.connect,
-             scenario.name, seed, args.rate,
-             "until signalled" if args.duration is None else f"{args.duration:g} s")
+    log.info(
+        "system %d -> %s: scenario %s seed %d, %.3g Hz, %s",
+        args.system_id,
+        args.connect,
+        scenario.name,
+        seed,
+        args.rate,
+        "until signalled" if args.duration is None else f"{args.duration:g} s",
+    )
     try:
         emulator.run(stop, args.duration)
     finally:

@@ -277,8 +277,18 @@ class SimBusThread:
     ``with SimBusThread() as bus: ... bus.port ...``; leaving the block stops the server.
     """
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = 0, channels: Iterable[str] = (DEFAULT_CHANNEL,)):
-        self.server = SimBusServer(host, port, channels)
+    def __init__(
+        self,
+        host: str = DEFAULT_HOST,
+        port: int = 0,
+        channels: Iterable[str] = (DEFAULT_CHANNEL,),
+        *,
+        max_client_buffer: int = 256 * 1024,
+        raw_grace_s: float = 0.05,
+    ) -> None:
+        self.server = SimBusServer(
+            host, port, channels, max_client_buffer=max_client_buffer, raw_grace_s=raw_grace_s
+        )
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="simbus", daemon=True)
 

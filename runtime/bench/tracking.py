@@ -1,0 +1,87 @@
+"""The tracking part of the paper bench: closed-loop runs of each pipeline, errors per stage.
+
+Tracking error: Euclidean distance from the UGV's reference point (mid-wheelbase) to the drone's
+true ground position at every control tick after the acquisition warm-up; lateral: its signed
+component across the drone's path (the paper's Fig. 6(b) plots an error "in Y", which on its
+mostly-x track is close to this lateral error).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from runtime.bench.estimation import build_estimators
+from runtime.bench.metrics import STAGES, stage_masks
+from runtime.predictor import make_predictor
+from runtime.scenario.model import Scenario
+from runtime.sim.closed_loop import TrackingRun, run_tracking
+from runtime.tracker_config import TrackerConfig, vehicle_path
+from runtime.vehicle.params import load_vehicle
+
+PAPER_TRACKING = {"mpc_vs_pp_rms_cut": {"disturbed": 0.410, "smooth": 0.527}, "max_error_m": 0.346}
+
+
+def run_pipeline(
+    scenario: Scenario,
+    tracker: TrackerConfig,
+    seed: int,
+    name: str,
+    controller_params: dict | None = None,
+    shadows: dict | None = None,
+) -> TrackingRun:
+    pipe = tracker.tracking.pipelines[name]
+    est = build_estimators(scenario, tracker, [pipe.estimator])[pipe.estimator]
+    pred = make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+    params = (
+        controller_params if controller_params is not None else tracker.controller.get(pipe.controller, {})
+    )
+    return run_tracking(
+        scenario,
+        seed,
+        est,
+        pred,
+        pipe.controller,
+        params,
+        load_vehicle(vehicle_path(tracker)),
+        forecast_horizon_s=tracker.tracking.forecast_horizon_s,
+        forecast_step_s=tracker.tracking.forecast_step_s,
+        history_len=tracker.prediction.history_len,
+        shadows=shadows,
+    )
+
+
+def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, float | dict]:
+    per_stage: dict[str, dict[str, float]] = {}
+    for stage in STAGES:
+        rows = []
+        for r in runs:
+            mask = stage_masks(r.stage)[stage] & (r.t >= warmup_s)
+            e, lat = r.error[mask], r.lateral[mask]
+            rows.append([np.sqrt(np.mean(e**2)), e.max(), np.sqrt(np.mean(lat**2))])
+        m = np.mean(rows, axis=0)
+        per_stage[stage] = {
+            "rms_error_m": float(m[0]),
+            "max_error_m": float(m[1]),
+            "rms_lateral_m": float(m[2]),
+        }
+        per_stage[stage]["worst_seed_max_error_m"] = float(np.max([r[1] for r in rows]))
+    return {
+        **per_stage,
+        "qp_failures": int(sum(r.qp_failures for r in runs)),
+        "fallback_steps": int(sum(r.fallbacks for r in runs)),
+    }
+
+
+def timing_stats(runs: Sequence[TrackingRun]) -> dict[str, dict[str, float]]:
+    out = {}
+    for key, attr in (("mpc_step_ms", "step_ms"), ("qp_solve_ms", "qp_ms")):
+        vals = np.concatenate([np.asarray(getattr(r, attr)) for r in runs]) if runs else np.array([])
+        if vals.size:
+            out[key] = {
+                "p50": float(np.percentile(vals, 50)),
+                "p99": float(np.percentile(vals, 99)),
+                "max": float(vals.max()),
+            }
+    return out

@@ -1,0 +1,182 @@
+"""The closed loop in lockstep: scenario -> lidar -> estimator -> predictor -> controller -> vehicle.
+
+Each runs at its own rate on simulated time: the lidar at its (irregular) frame stamps, the
+estimator and predictor on every frame, the controller every control period, the vehicle dynamics
+in fixed sub-steps inside `VehicleSim.step`. Events are merged in time order; the vehicle is
+integrated exactly up to each event, so a lidar frame sees the vehicle where it really is at the
+frame's stamp. The controller acts on the newest forecast (absolute-time points, so it needs no
+resampling when it runs between frames).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from runtime.controller import make_controller
+from runtime.controller.base import Command, VehicleState
+from runtime.estimator.base import Estimator, Odometry
+from runtime.geometry import Pose2D, lateral_component, turntable_to_global
+from runtime.predictor import History, TrajectoryPredictor
+from runtime.predictor.base import Forecast
+from runtime.scenario.model import Scenario
+from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
+from runtime.sim.lockstep import EstimationRun
+from runtime.sim.world import make_world
+from runtime.vehicle.models import VehicleSim
+from runtime.vehicle.params import VehicleParams
+
+
+@dataclass
+class TrackingRun:
+    seed: int
+    t: np.ndarray  # (M,) control ticks
+    vehicle: np.ndarray  # (M, 5) x, y, heading, speed, steer at the tick
+    truth: np.ndarray  # (M, 2) drone ground position at the tick
+    stage: np.ndarray  # (M,)
+    error: np.ndarray  # (M,) Euclidean distance vehicle reference point -> drone
+    lateral: np.ndarray  # (M,) signed component across the drone's path (left +)
+    command: np.ndarray  # (M, 2) speed, steer commanded
+    status: list[str] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
+    qp_ms: list[float] = field(default_factory=list)
+    predict_ms: list[float] = field(default_factory=list)
+    qp_failures: int = 0
+    fallbacks: int = 0
+    # Per lidar frame: truth, detections and the driving and shadow estimators' outputs, in the
+    # same form as an open-loop run, so the estimation and prediction tables come from the very
+    # data the closed loop produced (the vehicle drives as the tracker makes it drive).
+    estimation: EstimationRun | None = None
+
+
+def run_tracking(
+    scenario: Scenario,
+    seed: int,
+    estimator: Estimator,
+    predictor: TrajectoryPredictor,
+    controller_name: str,
+    controller_params: dict,
+    vehicle_params: VehicleParams,
+    *,
+    forecast_horizon_s: float = 2.0,
+    forecast_step_s: float = 0.1,
+    history_len: int = 150,
+    shadows: Mapping[str, Estimator] | None = None,
+) -> TrackingRun:
+    """One seed's closed loop. `shadows` are estimators fed the same frames and odometry as the
+    driving one, without acting: every estimator is judged on identical data."""
+    world = make_world(scenario, seed)
+    schedule = make_schedule(scenario, seed)
+    mount = mount_of(scenario.lidar)
+    controller = make_controller(controller_name, controller_params, vehicle_params)
+    period = float(getattr(controller.params, "dt", 0.05))
+    start = scenario.vehicle.start
+    sim = VehicleSim(
+        vehicle_params,
+        VehicleState(0.0, start.x, start.y, np.radians(start.heading_deg), 0.0, 0.0),
+    )
+    estimator.reset()
+    offsets = np.arange(0.0, forecast_horizon_s + 1e-9, forecast_step_s)
+    hist_t: list[float] = []
+    hist_xy: list[np.ndarray] = []
+    forecast: Forecast | None = None
+    command = Command(0.0, 0.0)
+    n_ticks = int(scenario.duration_s / period) + 1
+    ticks = np.arange(n_ticks) * period
+    rec_vehicle = np.zeros((n_ticks, 5))
+    rec_command = np.zeros((n_ticks, 2))
+    run_status: list[str] = []
+    step_ms: list[float] = []
+    qp_ms: list[float] = []
+    predict_ms: list[float] = []
+    qp_failures = fallbacks = 0
+    frame_i, now = 0, 0.0
+    n_frames = len(schedule)
+    shadows = dict(shadows or {})
+    for sh in shadows.values():
+        sh.reset()
+    est_rec = EstimationRun(
+        seed=seed,
+        world=world,
+        t=schedule.t,
+        truth=world.drone_position(schedule.t),
+        detection=np.full((n_frames, 2), np.nan),
+        vehicle=np.zeros((n_frames, 3)),
+        stage=np.array([scenario.stage_kind(float(t)) for t in schedule.t]),
+    )
+    for name in shadows:
+        est_rec.estimates[name] = np.full((n_frames, 2), np.nan)
+        est_rec.covariances[name] = np.full((n_frames, 2, 2), np.nan)
+        est_rec.step_seconds[name] = 0.0
+    for k, t_tick in enumerate(ticks):
+        # Lidar frames up to this tick, each with the vehicle where it is at the frame's stamp.
+        while frame_i < n_frames and schedule.t[frame_i] <= t_tick:
+            t_frame = float(schedule.t[frame_i])
+            if t_frame > now:
+                sim.step(command, t_frame - now)
+                now = t_frame
+            st = sim.state
+            true = Odometry(Pose2D(st.x, st.y, st.heading), st.speed, st.yaw_rate)
+            frame = observe(schedule, frame_i, est_rec.truth[frame_i], true.pose, mount)
+            odom = measured_odometry(schedule, frame_i, true)
+            est = estimator.step(frame, odom)
+            est_rec.vehicle[frame_i] = (st.x, st.y, st.heading)
+            if frame.position is not None:
+                est_rec.detection[frame_i] = turntable_to_global(frame.position, odom.pose, mount)
+            for name, sh in shadows.items():
+                t0 = time.perf_counter()
+                out_sh = sh.step(frame, odom)
+                est_rec.step_seconds[name] += time.perf_counter() - t0
+                if out_sh.valid:
+                    est_rec.estimates[name][frame_i] = out_sh.position
+                    est_rec.covariances[name][frame_i] = out_sh.covariance
+            if est.valid:
+                hist_t.append(est.t)
+                hist_xy.append(est.position)
+                lo = max(0, len(hist_t) - history_len)
+                history = History(np.asarray(hist_t[lo:]), np.asarray(hist_xy[lo:]))
+                t0 = time.perf_counter()
+                forecast = predictor.predict(history, t_frame + offsets)
+                predict_ms.append((time.perf_counter() - t0) * 1e3)
+            frame_i += 1
+        if t_tick > now:
+            sim.step(command, t_tick - now)
+            now = t_tick
+        st = sim.state
+        if forecast is None:
+            command, status = Command(0.0, st.steer), "waiting"
+        else:
+            out = controller.step(st, forecast)
+            command, status = out.command, out.status
+            d = out.diagnostics
+            if "mpc_step_ms" in d:
+                step_ms.append(d["mpc_step_ms"])
+            if "qp_solve_ms" in d:
+                qp_ms.append(d["qp_solve_ms"])
+            qp_failures = int(d.get("qp_failures", qp_failures))
+            fallbacks += status == "fallback"
+        rec_vehicle[k] = (st.x, st.y, st.heading, st.speed, st.steer)
+        rec_command[k] = (command.speed, command.steer)
+        run_status.append(status)
+    truth = world.drone_position(ticks)
+    err_vec = rec_vehicle[:, :2] - truth
+    return TrackingRun(
+        seed=seed,
+        t=ticks,
+        vehicle=rec_vehicle,
+        truth=truth,
+        stage=np.array([scenario.stage_kind(float(t)) for t in ticks]),
+        error=np.hypot(*err_vec.T),
+        lateral=lateral_component(err_vec, world.drone_heading(ticks)),
+        command=rec_command,
+        status=run_status,
+        step_ms=step_ms,
+        qp_ms=qp_ms,
+        predict_ms=predict_ms,
+        qp_failures=qp_failures,
+        fallbacks=fallbacks,
+        estimation=est_rec,
+    )
