@@ -100,6 +100,19 @@ def cmd_config_doc(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_launch(args: argparse.Namespace) -> int:
+    import threading
+
+    from runtime.launch.spec import load_launch
+    from runtime.launch.supervisor import Supervisor, install_stop_handlers
+
+    spec = load_launch(args.file)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    sup = Supervisor(spec, router_endpoint=args.router, log_dir=Path(args.log_dir) if args.log_dir else None)
+    return sup.run(stop)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -121,6 +134,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
     p.set_defaults(func=cmd_bench_tune)
+    p = sub.add_parser("launch", help="start the router and every process of a launch file")
+    p.add_argument("file", help="launch TOML (e.g. deploy/launch/sim.toml)")
+    p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")
+    p.add_argument("--log-dir", help="write each process's log here")
+    p.set_defaults(func=cmd_launch)
+
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")
     p.set_defaults(func=cmd_config_doc)

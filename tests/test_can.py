@@ -556,9 +556,10 @@ def test_simbus_stops_cleanly_on_sigterm():
 
 def test_a_stalled_client_never_blocks_the_bus():
     """A client that stops reading (SIGSTOP in the chaos tests) loses frames; the others lose none."""
-    with SimBusThread(max_client_buffer=8 * 1024) as hub:
-        stalled = socket.create_connection(("127.0.0.1", hub.port))
-        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    with SimBusThread(max_client_buffer=16 * 1024, socket_sndbuf=16 * 1024) as hub:
+        stalled = socket.socket()
+        stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect: a small window
+        stalled.connect(("127.0.0.1", hub.port))
         stalled.sendall(b"< open vcan0 >< rawmode >")  # and never read again
         with stalled, open_bus(sim_bus_config(hub.port)) as a, open_bus(sim_bus_config(hub.port)) as b:
             drv, ecu = CanDriver(a), EcuCanDriver(b)
@@ -572,11 +573,14 @@ def test_a_stalled_client_never_blocks_the_bus():
             reader.start()
             try:
                 deadline = time.monotonic() + 15.0
+                # Paced like a busy CAN bus (~10 000 frames/s), so that only the client that never
+                # reads falls behind; an unpaced flood would overrun any reader, as on real CAN.
                 while hub.server.stats.frames_dropped == 0:
                     assert time.monotonic() < deadline, "the stalled client's buffer never filled"
-                    for _ in range(100):
+                    for _ in range(20):
                         drv.send_command(0.5, 0.0, Mode.AUTO)
-                for _ in range(100):  # and the bus still flows after the drops began
+                    time.sleep(0.002)
+                for _ in range(20):  # and the bus still flows after the drops began
                     drv.send_command(0.5, 0.0, Mode.AUTO)
                 while ecu.receiver.stats.accepted < drv.commands_sent:
                     assert time.monotonic() < deadline, (ecu.stats(), drv.commands_sent)
@@ -585,6 +589,8 @@ def test_a_stalled_client_never_blocks_the_bus():
                 done.set()
                 reader.join(2.0)
             assert ecu.stats()["commands_received"] == drv.commands_sent and ecu.stats()["rejected"] == 0
+            dropped = hub.server.stats.frames_dropped
+            print(f"{drv.commands_sent} frames sent, {dropped} dropped for the stalled client")
 
 
 def test_socketcand_wire_format():

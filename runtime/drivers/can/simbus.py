@@ -16,9 +16,12 @@ raw mode only.
 
 Two deliberate differences from a CAN controller, both for robustness of the test bench:
 
-* A slow or stopped client (SIGSTOP in the chaos tests) never stalls the bus: its send buffer is
-  bounded and frames beyond it are dropped for that client and counted, like a receive FIFO
-  overrun, while the other clients keep receiving.
+* A slow or stopped client (SIGSTOP in the chaos tests) never stalls the bus: what is queued for
+  it is bounded (32 KiB in the kernel plus 32 KiB in the server, a few hundred frames) and frames
+  beyond that are dropped for that client and counted, like a receive FIFO overrun, while the
+  other clients keep receiving. A client resuming after a pause still reads a backlog of old
+  frames, as it would from a real CAN socket: judge freshness by the frame's stamp (set here on
+  arrival), not by the time it was read.
 * python-can's client reads the ``< ok >`` of ``rawmode`` with one ``recv`` and fails if a frame
   arrives in the same read (the race SavvyCAN fixed in its own client, PR #495). So frames for a
   client that has just entered raw mode are held for ``raw_grace_s`` (50 ms) and then delivered in
@@ -37,6 +40,7 @@ import contextlib
 import logging
 import re
 import signal
+import socket
 import sys
 import threading
 import time
@@ -115,7 +119,8 @@ class SimBusServer:
         port: int = DEFAULT_PORT,
         channels: Iterable[str] = (DEFAULT_CHANNEL,),
         *,
-        max_client_buffer: int = 256 * 1024,
+        max_client_buffer: int = 32 * 1024,
+        socket_sndbuf: int = 32 * 1024,
         raw_grace_s: float = 0.05,
     ) -> None:
         self.host = host
@@ -124,6 +129,7 @@ class SimBusServer:
         if not self.channels:
             raise ValueError("at least one channel is needed")
         self.max_client_buffer = max_client_buffer
+        self.socket_sndbuf = socket_sndbuf
         self.raw_grace_s = raw_grace_s
         self.stats = BusStats()
         self._clients: set[_Client] = set()
@@ -152,6 +158,11 @@ class SimBusServer:
 
     async def _serve_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = "{}:{}".format(*writer.get_extra_info("peername")[:2])
+        sock = writer.get_extra_info("socket")
+        if sock is not None and self.socket_sndbuf > 0:
+            # A fixed kernel send buffer (no autotuning to megabytes) keeps what a stalled client
+            # can have queued, and so how stale its backlog is when it resumes, bounded.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.socket_sndbuf)
         client = _Client(writer, peer)
         self._clients.add(client)
         self.stats.clients_connected += 1
@@ -283,11 +294,17 @@ class SimBusThread:
         port: int = 0,
         channels: Iterable[str] = (DEFAULT_CHANNEL,),
         *,
-        max_client_buffer: int = 256 * 1024,
+        max_client_buffer: int = 32 * 1024,
+        socket_sndbuf: int = 32 * 1024,
         raw_grace_s: float = 0.05,
     ) -> None:
         self.server = SimBusServer(
-            host, port, channels, max_client_buffer=max_client_buffer, raw_grace_s=raw_grace_s
+            host,
+            port,
+            channels,
+            max_client_buffer=max_client_buffer,
+            socket_sndbuf=socket_sndbuf,
+            raw_grace_s=raw_grace_s,
         )
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="simbus", daemon=True)

@@ -1,0 +1,1 @@
+"""`ugv launch FILE`: start the router and every process of a launch file, supervise, stop cleanly."""

@@ -1,0 +1,68 @@
+"""The launch file: which processes make up a deployment, and how each is supervised.
+
+A TOML file validated by pydantic. Each `[[process]]` is either a runtime node (`node = "estimator"`,
+run as `python -m runtime.cli node estimator --config <config>`) or a raw `command`. The router, when
+present, is started first and the others only once it accepts connections.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from runtime.config import Frozen, load
+
+
+class RouterSpec(Frozen):
+    listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
+    config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
+
+
+class ProcessSpec(Frozen):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="prefix of its log lines and log file")
+    node: str | None = Field(None, description="a runtime node: `ugv node <node>`")
+    command: list[str] | None = Field(None, description="or a raw command; {python} is this interpreter")
+    config: str | None = Field(None, description="the node's config file, relative to this file")
+    args: list[str] = Field(default_factory=list, description="extra arguments")
+    env: dict[str, str] = Field(default_factory=dict, description="extra environment variables")
+    restart: Literal["on-failure", "always", "never"] = Field("on-failure")
+    max_restarts: int = Field(5, ge=0, description="restarts allowed within `restart_window_s`")
+    restart_window_s: float = Field(60.0, gt=0)
+    backoff_s: float = Field(0.2, gt=0, description="first restart delay; doubles up to backoff_max_s")
+    backoff_max_s: float = Field(5.0, gt=0)
+    required: bool = Field(True, description="if it keeps failing, the launcher stops everything and exits 1")
+    stop_timeout_s: float = Field(3.0, gt=0, description="SIGTERM, then SIGKILL after this")
+
+    @model_validator(mode="after")
+    def _one_of(self) -> ProcessSpec:
+        if (self.node is None) == (self.command is None):
+            raise ValueError("give exactly one of `node` or `command`")
+        return self
+
+
+class LaunchSpec(Frozen):
+    name: str = "launch"
+    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
+    log_dir: str | None = Field(None, description="where per-process logs go (default: none)")
+    router: RouterSpec | None = None
+    process: list[ProcessSpec] = Field(default_factory=list)
+    source_dir: str = "."
+
+    @model_validator(mode="after")
+    def _unique(self) -> LaunchSpec:
+        names = [p.name for p in self.process]
+        dupes = {n for n in names if names.count(n) > 1}
+        if dupes:
+            raise ValueError(f"duplicate process names: {sorted(dupes)}")
+        return self
+
+    def resolve(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else Path(self.source_dir) / p
+
+
+def load_launch(path: str | Path) -> LaunchSpec:
+    path = Path(path)
+    return load(LaunchSpec, path, {"source_dir": str(path.resolve().parent)})

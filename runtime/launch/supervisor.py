@@ -1,0 +1,233 @@
+"""The supervisor: start processes, prefix and collect their logs, restart with backoff, stop cleanly.
+
+Each child runs in its own session (process group), so a stop reaches whatever it spawned, and asks
+the kernel to SIGTERM it if the launcher itself dies (PR_SET_PDEATHSIG): no orphans even on a
+SIGKILL of the launcher. Restarts back off exponentially; a required process that keeps failing
+(more than `max_restarts` within `restart_window_s`) stops the whole launch with exit code 1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from runtime.launch.spec import LaunchSpec, ProcessSpec
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
+    _, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_listening(endpoint: str, timeout_s: float) -> bool:
+    host, port = endpoint_host_port(endpoint)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@dataclass
+class Child:
+    spec: ProcessSpec
+    argv: list[str]
+    proc: subprocess.Popen[bytes] | None = None
+    starts: list[float] = field(default_factory=list)
+    next_start: float = 0.0
+    backoff: float = 0.0
+    done: bool = False
+    last_rc: int | None = None
+    pump: threading.Thread | None = None
+
+
+class Supervisor:
+    def __init__(
+        self,
+        spec: LaunchSpec,
+        *,
+        router_endpoint: str | None = None,
+        sink: Callable[[str], None] | None = None,
+        log_dir: Path | None = None,
+    ) -> None:
+        self.spec = spec
+        self.router_endpoint = router_endpoint or (spec.router.listen if spec.router else None)
+        self.sink = sink or (lambda line: print(line, flush=True))
+        self.log_dir = log_dir or (spec.resolve(spec.log_dir) if spec.log_dir else None)
+        self._lock = threading.Lock()
+        self.children: list[Child] = []
+        if spec.router is not None:
+            argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
+            if spec.router.config:
+                argv += ["--config", str(spec.resolve(spec.router.config))]
+            router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)
+            self.children.append(Child(router, argv))
+        for p in spec.process:
+            self.children.append(Child(p, self._argv(p)))
+        self.failed: str | None = None
+
+    def _argv(self, p: ProcessSpec) -> list[str]:
+        if p.command is not None:
+            return [sys.executable if a == "{python}" else a for a in p.command] + list(p.args)
+        argv = [sys.executable, "-m", "runtime.cli", "node", str(p.node), "--vehicle", self.spec.vehicle_id]
+        if p.config:
+            argv += ["--config", str(self.spec.resolve(p.config))]
+        if self.router_endpoint:
+            argv += ["--connect", self.router_endpoint]
+        return argv + list(p.args)
+
+    # -- logging ---------------------------------------------------------------------------
+    def _log(self, name: str, line: str) -> None:
+        text = f"[{name}] {line}"
+        with self._lock:
+            self.sink(text)
+
+    def _pump(self, child: Child, stream: IO[bytes], log_file: IO[str] | None) -> None:
+        for raw in iter(stream.readline, b""):
+            line = raw.decode(errors="replace").rstrip("\n")
+            self._log(child.spec.name, line)
+            if log_file:
+                log_file.write(line + "\n")
+                log_file.flush()
+        stream.close()
+        if log_file:
+            log_file.close()
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def _spawn(self, child: Child) -> None:
+        env = {**os.environ, **child.spec.env, "PYTHONUNBUFFERED": "1"}
+        child.proc = subprocess.Popen(
+            child.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_die_with_parent,
+        )
+        child.starts.append(time.monotonic())
+        log_file = None
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            log_file = (self.log_dir / f"{child.spec.name}.log").open("a")
+        assert child.proc.stdout is not None
+        child.pump = threading.Thread(
+            target=self._pump, args=(child, child.proc.stdout, log_file), daemon=True
+        )
+        child.pump.start()
+        self._log("launch", f"started {child.spec.name} (pid {child.proc.pid})")
+
+    def start(self) -> None:
+        for child in self.children:
+            self._spawn(child)
+            is_router = child.spec.name == "router" and self.router_endpoint
+            if is_router and not wait_listening(str(self.router_endpoint), 10.0):
+                self.failed = "router did not start listening"
+                return
+
+    def pids(self) -> dict[str, int]:
+        return {c.spec.name: c.proc.pid for c in self.children if c.proc and c.proc.poll() is None}
+
+    def poll(self) -> None:
+        """Reap exited children and restart them per their policy."""
+        now = time.monotonic()
+        for child in self.children:
+            if child.done:
+                continue
+            if child.proc is not None and child.proc.poll() is None:
+                continue
+            if child.proc is not None:  # it has just exited
+                rc = child.proc.returncode
+                child.last_rc, child.proc = rc, None
+                self._log("launch", f"{child.spec.name} exited with {rc}")
+                policy = child.spec.restart
+                if policy == "never" or (policy == "on-failure" and rc == 0):
+                    child.done = True
+                    continue
+                recent = [s for s in child.starts if now - s < child.spec.restart_window_s]
+                if len(recent) > child.spec.max_restarts:
+                    child.done = True
+                    window = child.spec.restart_window_s
+                    msg = f"{child.spec.name} keeps failing ({len(recent)} starts in {window} s)"
+                    self._log("launch", msg)
+                    if child.spec.required:
+                        self.failed = msg
+                    continue
+                child.backoff = min(
+                    child.spec.backoff_max_s, child.backoff * 2 if child.backoff else child.spec.backoff_s
+                )
+                # A child that ran well for a while starts its backoff afresh.
+                if child.starts and now - child.starts[-1] > 10 * child.spec.backoff_max_s:
+                    child.backoff = child.spec.backoff_s
+                child.next_start = now + child.backoff
+                self._log("launch", f"restarting {child.spec.name} in {child.backoff:.1f} s")
+            if now >= child.next_start:
+                self._spawn(child)
+
+    def run(self, stop: threading.Event) -> int:
+        self.start()
+        while not stop.is_set() and self.failed is None:
+            self.poll()
+            if all(c.done for c in self.children):
+                break
+            stop.wait(0.05)
+        self.shutdown()
+        if self.failed:
+            self._log("launch", f"failed: {self.failed}")
+            return 1
+        return 0
+
+    def shutdown(self) -> None:
+        """SIGTERM every process group (nodes first, the router last), then SIGKILL stragglers."""
+        order = [c for c in self.children if c.spec.name != "router"] + [
+            c for c in self.children if c.spec.name == "router"
+        ]
+        for child in order:
+            proc = child.proc
+            if proc is None or proc.poll() is not None:
+                continue
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        for child in order:
+            proc = child.proc
+            if proc is None:
+                continue
+            try:
+                proc.wait(timeout=child.spec.stop_timeout_s)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=5)
+            # Descendants left in the group (a node's own children) go too.
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            child.done = True
+        for child in self.children:
+            if child.pump:
+                child.pump.join(timeout=2)
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())

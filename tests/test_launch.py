@@ -1,0 +1,174 @@
+"""The launcher's supervisor with plain child programs: logs, restarts, failure, clean stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import pytest
+
+from runtime.errors import ConfigError
+from runtime.launch.spec import LaunchSpec, ProcessSpec, load_launch
+from runtime.launch.supervisor import Supervisor
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie still answers kill(0); it is gone for our purposes.
+    with open(f"/proc/{pid}/stat") as fh:
+        return fh.read().split()[2] != "Z"
+
+
+def spec(*procs: ProcessSpec) -> LaunchSpec:
+    return LaunchSpec(name="t", process=list(procs))
+
+
+def py(code: str) -> list[str]:
+    return ["{python}", "-c", textwrap.dedent(code)]
+
+
+def run_in_thread(sup: Supervisor) -> tuple[threading.Thread, threading.Event, list]:
+    stop, result = threading.Event(), []
+    th = threading.Thread(target=lambda: result.append(sup.run(stop)), daemon=True)
+    th.start()
+    return th, stop, result
+
+
+def wait_for(cond, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_logs_are_prefixed_and_collected(tmp_path):
+    lines: list[str] = []
+    sup = Supervisor(
+        spec(ProcessSpec(name="hello", command=py("print('hi there')"), restart="never")),
+        sink=lines.append,
+        log_dir=tmp_path,
+    )
+    assert sup.run(threading.Event()) == 0
+    assert "[hello] hi there" in lines
+    assert (tmp_path / "hello.log").read_text() == "hi there\n"
+
+
+def test_crashed_process_is_restarted_with_backoff():
+    lines: list[str] = []
+    crash = ProcessSpec(name="crashy", command=py("import sys; sys.exit(3)"), max_restarts=2, backoff_s=0.05)
+    sup = Supervisor(spec(crash), sink=lines.append)
+    assert sup.run(threading.Event()) == 1  # keeps failing: non-zero exit
+    starts = [line for line in lines if line.startswith("[launch] started crashy")]
+    assert len(starts) == 3
+    assert any("keeps failing" in line for line in lines)
+
+
+def test_optional_process_failing_does_not_stop_the_launch():
+    crash = ProcessSpec(name="opt", command=py("raise SystemExit(1)"), max_restarts=0, required=False)
+    sup = Supervisor(spec(crash), sink=lambda _: None)
+    assert sup.run(threading.Event()) == 0
+
+
+def test_stop_terminates_children_and_their_children():
+    # The child spawns a grandchild and both sleep; stopping the launch must leave neither behind.
+    code = """
+        import subprocess, sys, time
+        g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+        print("grandchild", g.pid, flush=True)
+        time.sleep(60)
+    """
+    lines: list[str] = []
+    sup = Supervisor(spec(ProcessSpec(name="parent", command=py(code))), sink=lines.append)
+    th, stop, result = run_in_thread(sup)
+    try:
+        assert wait_for(lambda: any("grandchild" in line for line in lines))
+        child_pid = sup.pids()["parent"]
+        grand_pid = int(next(line for line in lines if "grandchild" in line).split()[-1])
+        stop.set()
+        th.join(timeout=15)
+        assert result == [0]
+        assert wait_for(lambda: not alive(child_pid) and not alive(grand_pid), 5)
+    finally:
+        stop.set()
+        sup.shutdown()
+
+
+def test_sigterm_ignoring_child_is_killed():
+    code = """
+        import signal, time
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        print("ready", flush=True)
+        time.sleep(60)
+    """
+    lines: list[str] = []
+    stubborn = ProcessSpec(name="stubborn", command=py(code), stop_timeout_s=0.5)
+    sup = Supervisor(spec(stubborn), sink=lines.append)
+    th, stop, _ = run_in_thread(sup)
+    try:
+        assert wait_for(lambda: any("ready" in line for line in lines))
+        pid = sup.pids()["stubborn"]
+        stop.set()
+        th.join(timeout=10)
+        assert wait_for(lambda: not alive(pid), 3)
+    finally:
+        stop.set()
+        sup.shutdown()
+
+
+def test_launcher_process_sigterm_leaves_no_orphans(tmp_path):
+    launch = tmp_path / "l.toml"
+    launch.write_text(
+        textwrap.dedent(
+            """
+            name = "orphans"
+            [[process]]
+            name = "sleeper"
+            command = ["{python}", "-c", "import time; print('up', flush=True); time.sleep(60)"]
+            """
+        )
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "launch", str(launch)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    child_pid = None
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "started sleeper (pid" in line:
+                child_pid = int(line.rsplit("pid", 1)[1].strip(" )\n"))
+            if "[sleeper] up" in line:
+                break
+        assert child_pid is not None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=15) == 0
+        assert wait_for(lambda: not alive(child_pid), 5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if child_pid and alive(child_pid):
+            os.kill(child_pid, signal.SIGKILL)
+
+
+def test_launch_file_validation(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[process]]\nname = "x"\n')
+    with pytest.raises(ConfigError, match="exactly one of"):
+        load_launch(bad)
+    dup = tmp_path / "dup.toml"
+    dup.write_text('[[process]]\nname = "x"\nnode = "a"\n[[process]]\nname = "x"\nnode = "b"\n')
+    with pytest.raises(ConfigError, match="duplicate"):
+        load_launch(dup)
