@@ -439,6 +439,17 @@ def test_router_refuses_an_unsafe_config(tmp_path):
     from runtime.bus.router import main
 
     assert main(["--listen", "tcp/127.0.0.1:0", "--config", str(path)]) == 2
+    with pytest.raises(ConfigError, match="not a router config"):
+        open_router("tcp/127.0.0.1:0", config=REPO / "deploy" / "zenoh" / "node.json5")
+
+
+def test_router_from_the_shipped_config_on_another_port():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_router(ep, config=REPO / "deploy" / "zenoh" / "router.json5"),
+        open_session(REPO / "deploy" / "zenoh" / "node.json5", connect=[ep]) as s,
+    ):
+        assert not s.is_closed()
 
 
 # -- stop signals -------------------------------------------------------------------------------------

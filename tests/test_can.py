@@ -11,8 +11,11 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
+import pty
 import queue
 import re
+import select
 import signal
 import socket
 import subprocess
@@ -556,7 +559,9 @@ def test_simbus_stops_cleanly_on_sigterm():
 
 def test_a_stalled_client_never_blocks_the_bus():
     """A client that stops reading (SIGSTOP in the chaos tests) loses frames; the others lose none."""
-    with SimBusThread(max_client_buffer=16 * 1024, socket_sndbuf=16 * 1024) as hub:
+    # No handshake hold here: the flood starts only after both clients finished opening, and at this
+    # rate the 50 ms hold alone would fill the small buffer under test.
+    with SimBusThread(max_client_buffer=16 * 1024, socket_sndbuf=16 * 1024, raw_grace_s=0.0) as hub:
         stalled = socket.socket()
         stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect: a small window
         stalled.connect(("127.0.0.1", hub.port))
@@ -591,6 +596,70 @@ def test_a_stalled_client_never_blocks_the_bus():
             assert ecu.stats()["commands_received"] == drv.commands_sent and ecu.stats()["rejected"] == 0
             dropped = hub.server.stats.frames_dropped
             print(f"{drv.commands_sent} frames sent, {dropped} dropped for the stalled client")
+
+
+def test_driver_raises_driver_error_when_the_bus_server_goes():
+    hub = SimBusThread().start()
+    try:
+        bus = open_bus(sim_bus_config(hub.port))
+    finally:
+        hub.stop()
+    with bus:
+        drv = CanDriver(bus)
+        with pytest.raises(DriverError, match="send failed"):
+            for _ in range(5):  # the first write after the close may still be accepted by the kernel
+                drv.send_command(0.0, 0.0, Mode.STANDBY)
+        assert drv.stats()["send_errors"] == 1
+
+
+def test_can_viewer_shows_the_sim_bus(simbus_port: int):
+    """can.viewer is a curses program: run it on a pseudo-terminal and look for our id on screen."""
+    master, slave = pty.openpty()
+    env = {**os.environ, "TERM": "xterm", "COLUMNS": "120", "LINES": "30"}
+    viewer = subprocess.Popen(
+        [sys.executable, "-m", "can.viewer", *_cli_bus_args(simbus_port)],
+        stdin=slave,
+        stdout=slave,
+        stderr=slave,
+        env=env,
+        cwd=REPO,
+        start_new_session=True,  # its own session, so the pty becomes its controlling terminal
+    )
+    os.close(slave)
+    screen = b""
+    try:
+        with open_bus(sim_bus_config(simbus_port)) as bus:
+            drv = CanDriver(bus)
+            deadline = time.monotonic() + 10.0
+            while b"0x100" not in screen:
+                assert viewer.poll() is None, screen[-500:]
+                assert time.monotonic() < deadline, screen[-500:]
+                drv.send_command(0.5, 0.1, Mode.AUTO)
+                if select.select([master], [], [], 0.05)[0]:
+                    screen += os.read(master, 65536)
+    finally:
+        if viewer.poll() is None:
+            viewer.terminate()
+            try:
+                viewer.wait(5)
+            except subprocess.TimeoutExpired:
+                viewer.kill()
+                viewer.wait(5)
+        os.close(master)
+
+
+def test_docs_frame_tables_match_the_dbc(repo: Path):
+    doc = (repo / "docs" / "can.md").read_text()
+    for name in ("UGV_Command", "UGV_Status"):
+        msg = CODEC.message(name)
+        assert f"### {name}, 0x{msg.frame_id:03X}, {msg.length} bytes, every {msg.cycle_time} ms" in doc
+        for sig in msg.signals:
+            kind = "signed" if sig.is_signed else "unsigned"
+            row = (
+                f"| `{sig.name}` | {sig.start} | {sig.length} | {kind} | {sig.scale:g} | "
+                f"{sig.minimum:g} .. {sig.maximum:g} | {sig.unit or ''}"
+            )
+            assert row in doc, row
 
 
 def test_socketcand_wire_format():

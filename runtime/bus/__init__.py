@@ -12,7 +12,14 @@ Payload models and the key table are in `runtime.messages`. See docs/bus.md.
 from typing import Any
 
 from runtime.bus.node import Node, Subscription, TypedPublisher, handle_stop_signals, run_until_stopped
-from runtime.bus.session import BusError, check_config, load_config, loopback_config, open_session
+from runtime.bus.session import (
+    BusError,
+    check_config,
+    load_config,
+    loopback_config,
+    open_loaded,
+    open_session,
+)
 
 __all__ = [
     "BusError",
@@ -23,6 +30,7 @@ __all__ = [
     "handle_stop_signals",
     "load_config",
     "loopback_config",
+    "open_loaded",
     "open_router",
     "open_session",
     "run_router",

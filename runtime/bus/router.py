@@ -10,15 +10,23 @@ multicast scouting must be off (runtime.bus.session refuses the config otherwise
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import zenoh
 
 from runtime.bus.node import handle_stop_signals
-from runtime.bus.session import BusError, ConfigSource, loopback_config, open_session
+from runtime.bus.session import (
+    BusError,
+    ConfigSource,
+    load_config,
+    loopback_config,
+    open_loaded,
+    open_session,
+)
 from runtime.errors import ConfigError
 
 __all__ = ["DEFAULT_LISTEN", "main", "open_router", "run_router"]
@@ -31,10 +39,19 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 def open_router(
     listen_endpoint: str = DEFAULT_LISTEN, *, config: ConfigSource | None = None
 ) -> zenoh.Session:
-    """Open (and return) a router session listening on `listen_endpoint`."""
+    """Open (and return) a router session listening on `listen_endpoint`.
+
+    A config file must itself be a router's: turning a node's file into a router by override
+    would keep its connect endpoints and make a second router that dials the first.
+    """
     if config is None:
         return open_session(loopback_config("router", listen=[listen_endpoint]))
-    return open_session(config, mode="router", listen=[listen_endpoint])
+    source = str(config) if not isinstance(config, Mapping) else "<config mapping>"
+    cfg = load_config(config, listen=[listen_endpoint])
+    mode = json.loads(cfg.get_json("mode"))
+    if mode != "router":
+        raise ConfigError(f"{source}: not a router config (mode {mode!r}); see deploy/zenoh/router.json5")
+    return open_loaded(cfg, source)
 
 
 def run_router(

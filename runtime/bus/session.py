@@ -23,7 +23,15 @@ import zenoh
 
 from runtime.errors import ConfigError, RuntimeErrorBase
 
-__all__ = ["BusError", "Mode", "check_config", "load_config", "loopback_config", "open_session"]
+__all__ = [
+    "BusError",
+    "Mode",
+    "check_config",
+    "load_config",
+    "loopback_config",
+    "open_loaded",
+    "open_session",
+]
 
 Mode = Literal["router", "peer", "client"]
 MODES: tuple[str, ...] = ("router", "peer", "client")
@@ -180,8 +188,15 @@ def open_session(
     router is not reachable within its connect timeout, a listen port already taken).
     """
     cfg = load_config(config, connect=connect, listen=listen, mode=mode, allow_multicast=allow_multicast)
+    return open_loaded(cfg, str(config) if not isinstance(config, Mapping) else "<config mapping>")
+
+
+def open_loaded(
+    cfg: zenoh.Config, source: str = "<config>", *, allow_multicast: bool = False
+) -> zenoh.Session:
+    """Open a config from `load_config` (checked again: it may have been changed since)."""
+    check_config(cfg, source, allow_multicast=allow_multicast)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
-        where = config if not isinstance(config, Mapping) else "<config mapping>"
-        raise BusError(f"{where}: zenoh could not open the session: {exc}") from exc
+        raise BusError(f"{source}: zenoh could not open the session: {exc}") from exc

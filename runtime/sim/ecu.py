@@ -19,10 +19,27 @@ accelerating; steering holds its last value so the path stays predictable while 
 Rejected frames (:meth:`Ecu.reject`) never change the setpoint; they set CMD_INVALID for
 ``invalid_hold_s`` so the controller's side can see that its frames are being refused.
 
-The node (runtime/sim/ecu_node.py) owns I/O: it feeds :meth:`command` / :meth:`reject` with
-frames from :class:`~runtime.drivers.can.driver.EcuCanDriver` and their arrival times, calls
-:meth:`setpoint` each tick for the vehicle dynamics, feeds back :meth:`measure`, and sends
-:meth:`status` in UGV_Status.
+The node (runtime/sim/ecu_node.py) owns I/O. A sketch of its loop::
+
+    with open_bus(config) as bus:
+        link, ecu = EcuCanDriver(bus), Ecu(EcuParams.from_vehicle(vehicle))
+        while running:
+            got = link.poll_command(timeout=until_next_tick)
+            if isinstance(got, Received):
+                ecu.command(got.frame, got.stamp)
+            elif isinstance(got, Rejected):
+                ecu.reject(got.reason, got.stamp)
+            if tick_due:
+                now = time.time()
+                sp = ecu.setpoint(now)                  # -> vehicle dynamics
+                ecu.measure(v_measured, steer_measured)  # <- vehicle dynamics
+                st = ecu.status(now)
+                link.send_status(st.speed, st.steer, st.mode, st.faults)
+
+Use the frame's bus stamp (``got.stamp``: the kernel's on socketcan, the server's on the
+simulated bus; both wall-clock) as its arrival time, not the time the node read it: a node that
+resumes after a pause reads a backlog of old commands, and with their own stamps they count as
+old, so the ECU stays stopped instead of obeying stale setpoints.
 """
 
 from __future__ import annotations

@@ -8,7 +8,10 @@ simulated ECU node. Both own a rolling counter for what they send and a counted
 
 Errors by phase: a frame that fails validation is returned as a ``Rejected`` and counted (raised
 only with ``strict=True``); a bus that fails to send or receive raises ``DriverError``, because the
-node must know its link is gone (it stops and lets the launcher restart it).
+node must know its link is gone (it stops and lets the launcher restart it). On the simulated bus
+a vanished server shows up on the second send after it went (python-can's socketcand client does
+not notice end-of-stream while receiving: its ``recv`` just returns None), so a node that sends
+every tick learns it within two ticks.
 
 Threads: sending and receiving may run in two different threads (one each); they share no
 mutable state besides their own counters.
@@ -90,7 +93,7 @@ class _Endpoint:
     def _send(self, encoded: Encoded) -> int:
         try:
             self.bus.send(message_from_frame(encoded.frame), timeout=self.send_timeout_s)
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:  # socketcand's client lets BrokenPipeError through
             self._send_errors += 1
             raise DriverError(f"CAN send failed on {self.bus.channel_info}: {exc}") from exc
         # Advance only after the frame left: the counter counts frames on the wire, so a failed
@@ -104,7 +107,7 @@ class _Endpoint:
     def _poll(self, timeout: float | None) -> Received | Rejected | None:
         try:
             msg = self.bus.recv(timeout)
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:
             raise DriverError(f"CAN receive failed on {self.bus.channel_info}: {exc}") from exc
         if msg is None:
             return None

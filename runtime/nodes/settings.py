@@ -1,0 +1,92 @@
+"""The deployment file every node reads (`--config`): one TOML per deployment (sim, vehicle).
+
+Sections are per concern; a node reads what it needs. Relative paths resolve against the file.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from runtime.config import Frozen, load
+
+
+class ZenohSection(Frozen):
+    config: str = Field("zenoh/node.json5", description="the nodes' zenoh JSON5 config")
+
+
+class SimSection(Frozen):
+    scenario: str = Field("scenarios/paper.toml", description="the world's scenario")
+    seed: int = Field(1, description="the run's seed (same meaning as in `ugv bench paper`)")
+    epoch_wait_s: float = Field(10.0, gt=0, description="how long sim processes wait for the world's epoch")
+    state_rate_hz: float = Field(100.0, gt=0, description="ECU -> world vehicle-state rate")
+
+
+class CanSection(Frozen):
+    interface: str = Field("remote", description="python-can interface: socketcan, remote (sim), virtual")
+    channel: str = Field("ws://127.0.0.1:54701/", description="can0 on a vehicle; the sim bus URL in sim")
+    dbc: str = Field("can/ugv.dbc")
+    bitrate: int | None = Field(500000)
+    command_timeout_s: float = Field(0.2, gt=0, description="ECU: stop when valid commands stop this long")
+    status_rate_hz: float = Field(50.0, gt=0)
+    sim_port: int = Field(54701, ge=1, le=65535, description="sim: the simulated CAN bus server's port")
+
+
+class MavlinkSection(Frozen):
+    connection: str = Field("udpin:127.0.0.1:14550", description="pymavlink connection string")
+    system_id: int = Field(1, ge=1, le=255, description="the drone's MAVLink system id")
+    origin: tuple[float, float, float] = Field(
+        (47.397742, 8.545594, 488.0), description="lat, lon, alt of the local frame's origin"
+    )
+    rate_hz: float = Field(10.0, gt=0, description="sim emulator: position message rate")
+
+
+class ControlSection(Frozen):
+    pipeline: str = Field("mpc", description="the tracker file's pipeline to run (estimator, predictor, controller)")
+    pose_rate_hz: float = Field(50.0, gt=0, description="vehicle/pose rate (the world, in sim)")
+    prediction_timeout_s: float = Field(0.5, gt=0, description="older prediction: command a stop")
+    pose_timeout_s: float = Field(0.3, gt=0, description="older pose: command a stop")
+    command_timeout_s: float = Field(0.25, gt=0, description="CAN driver: older command -> send stop")
+
+
+class Deployment(Frozen):
+    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
+    tracker: str = Field("tracker.toml", description="the tracker file (algorithms, tuning)")
+    zenoh: ZenohSection = Field(default_factory=ZenohSection)
+    sim: SimSection = Field(default_factory=SimSection)
+    can: CanSection = Field(default_factory=CanSection)
+    mavlink: MavlinkSection = Field(default_factory=MavlinkSection)
+    control: ControlSection = Field(default_factory=ControlSection)
+    source_dir: str = "."
+
+    def resolve(self, relative: str) -> Path:
+        p = Path(relative)
+        return p if p.is_absolute() else Path(self.source_dir) / p
+
+
+def load_deployment(path: str | Path) -> Deployment:
+    path = Path(path)
+    return load(Deployment, path, {"source_dir": str(path.resolve().parent)})
+
+
+@dataclass
+class NodeContext:
+    """What `ugv node` hands a node program."""
+
+    name: str
+    deployment: Deployment
+    vehicle_id: str
+    connect: list[str]
+    stop: threading.Event
+    mode: Literal["client", "peer"] = "client"
+
+    def open_session(self):
+        from runtime.bus.session import open_session
+
+        return open_session(
+            self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
+        )
