@@ -187,6 +187,7 @@ class Detection(Payload):
     detected: bool
     x: RangeM | None = None  # m, Sigma_T (body x forward: theta_T = theta_B, Sec. II-B)
     y: RangeM | None = None  # m, Sigma_T (left)
+    sent: Stamp | None = None  # wall time the bridge published it (latency accounting)
 
     @model_validator(mode="after")
     def _check(self) -> Detection:
@@ -281,6 +282,7 @@ class TargetPrediction(Payload):
     j_score: Annotated[float, Field(ge=0.0)] | None = None  # ATP's disturbance score J_LM (Eq. 12)
     weights: tuple[float, float] | None = None  # ATP's (CLAV, CV) weights (Eq. 18)
     method: Ident  # the predictor's registry name, e.g. "atp"
+    detection_seq: Seq | None = None  # the detection this prediction was made on (stamp = its stamp)
 
     @model_validator(mode="after")
     def _check(self) -> TargetPrediction:
@@ -306,6 +308,9 @@ class ControlCommand(Payload):
     solve_ms: Annotated[float, Field(ge=0.0, le=MAX_SOLVE_MS)]
     detection_stamp: Stamp | None = None
     detection_seq: Seq | None = None
+    # How long the newest prediction waited for this control tick (the deliberate part of the
+    # detection's age); None before the first prediction.
+    wait_ms: Annotated[float, Field(ge=0.0, le=10_000.0)] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ControlCommand:
@@ -336,6 +341,40 @@ KEYS: Mapping[str, KeySpec] = {
     "control/command": KeySpec(ControlCommand, 20.0, "controller", "one per control tick (dt 0.05 s)"),
 }
 
+
+class Detection3D(BaseModel):
+    """One object of an external 3-D detector, in the lidar (turntable) frame."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    x: RangeM
+    y: RangeM
+    z: Annotated[float, Field(ge=-MAX_ALTITUDE_M, le=MAX_ALTITUDE_M)]
+    score: Annotated[float, Field(ge=0.0, le=1.0)] = 1.0
+    size: Annotated[float, Field(ge=0.0, le=100.0)] | None = None  # m, largest extent
+
+
+class SensorDetections(Payload):
+    """sensor/detections: a 3-D detector's output for one lidar frame (possibly empty)."""
+
+    schema_version: Literal[1] = 1
+    objects: Annotated[tuple[Detection3D, ...], Field(max_length=64)] = ()
+
+
+class SimEpoch(Payload):
+    """sim/epoch: the virtual bench's time origin (wall clock of the world's t = 0)."""
+
+    schema_version: Literal[1] = 1
+    epoch: Stamp
+
+
+# Keys beside DESIGN.md's table: the raw sensor input of the perception bridge, and the virtual
+# bench's own (the ECU's true vehicle state for the world; the world's time origin).
+AUX_KEYS: Mapping[str, KeySpec] = {
+    "sensor/detections": KeySpec(SensorDetections, 10.0, "3-D detector (sim: world)", "one per lidar frame"),
+    "sim/vehicle_truth": KeySpec(VehiclePose, 100.0, "simulated ECU", "the simulated vehicle's true state"),
+    "sim/epoch": KeySpec(SimEpoch, 1.0, "world", "the bench's t = 0"),
+}
+
 ROOT = "ugv"
 HEALTH = "health"
 
@@ -348,9 +387,14 @@ def _check_id(value: str, what: str) -> str:
 
 def _spec(short: str) -> KeySpec:
     try:
-        return KEYS[short]
+        return KEYS[short] if short in KEYS else AUX_KEYS[short]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown key {short!r}; known: {', '.join(KEYS)}") from None
+        raise ValueError(f"unknown key {short!r}; known: {', '.join([*KEYS, *AUX_KEYS])}") from None
+
+
+def spec_of(short: str) -> KeySpec:
+    """The KeySpec of a short key, from DESIGN.md's table or the auxiliary keys."""
+    return _spec(short)
 
 
 def key_for(vehicle_id: str, short: str) -> str:
@@ -399,9 +443,9 @@ def encode(msg: Payload) -> bytes:
 
 def decode(short: str, data: bytes | bytearray | memoryview) -> Payload:
     """Validate the bytes received on `short` into its model, or raise PayloadRejected."""
-    spec = KEYS.get(short) if isinstance(short, str) else None
+    spec = (KEYS.get(short) or AUX_KEYS.get(short)) if isinstance(short, str) else None
     if spec is None:
-        raise PayloadRejected(str(short), "unknown_key", f"known: {', '.join(KEYS)}")
+        raise PayloadRejected(str(short), "unknown_key", f"known: {', '.join([*KEYS, *AUX_KEYS])}")
     size = len(data)
     if size == 0:
         raise PayloadRejected(short, "empty")

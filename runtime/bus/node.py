@@ -30,7 +30,6 @@ import zenoh
 
 from runtime.bus.session import BusError
 from runtime.messages import (
-    KEYS,
     MAX_PAYLOAD_BYTES,
     Payload,
     PayloadRejected,
@@ -39,6 +38,7 @@ from runtime.messages import (
     encode,
     health_key,
     key_for,
+    spec_of,
 )
 
 __all__ = [
@@ -273,7 +273,7 @@ class Node:
 
     def publisher(self, short: str) -> TypedPublisher[Any]:
         self._require_running()
-        pub: TypedPublisher[Any] = TypedPublisher(self.session, self.key(short), short, KEYS[short].model)
+        pub: TypedPublisher[Any] = TypedPublisher(self.session, self.key(short), short, spec_of(short).model)
         self._publishers.append(pub)
         return pub
 
