@@ -113,6 +113,24 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return sup.run(stop)
 
 
+def cmd_node(args: argparse.Namespace) -> int:
+    import logging
+    import threading
+
+    from runtime.bus.node import handle_stop_signals
+    from runtime.nodes import NODES
+    from runtime.nodes.settings import NodeContext, load_deployment
+    from runtime.registry import resolve
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    run = resolve("node", NODES, args.name)
+    deployment = load_deployment(args.config)
+    stop = threading.Event()
+    ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
+    with handle_stop_signals(stop):
+        return int(run(ctx))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -134,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
     p.set_defaults(func=cmd_bench_tune)
+    p = sub.add_parser("node", help="run one node of the distributed runtime")
+    p.add_argument("name", help="perception, tracker, controller, can_driver, mavlink, world, ecu, drone")
+    p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")
+    p.add_argument("--vehicle", help="vehicle id (default: the deployment's)")
+    p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
+    p.set_defaults(func=cmd_node)
+
     p = sub.add_parser("launch", help="start the router and every process of a launch file")
     p.add_argument("file", help="launch TOML (e.g. deploy/launch/sim.toml)")
     p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")

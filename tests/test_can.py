@@ -143,6 +143,8 @@ def test_encode_refuses_non_finite(bad: float):
 def test_encode_refuses_bad_mode_and_counter():
     with pytest.raises(ValueError):
         CODEC.encode_command(0.0, 0.0, 7, 0)
+    with pytest.raises(ValueError, match="bits"):
+        CODEC.encode_status(0.0, 0.0, Mode.AUTO, 16, 0)
     for counter in (-1, 16, 1.0):
         with pytest.raises(ValueError, match="counter"):
             CODEC.encode_command(0.0, 0.0, Mode.AUTO, counter)  # type: ignore[arg-type]
@@ -803,3 +805,23 @@ def test_ecu_params_from_the_vehicle_file():
     p = EcuParams.from_vehicle(vehicle, command_timeout_s=0.15)
     assert p.max_speed == vehicle.drive.max_speed and p.max_steer == vehicle.steering.max_angle
     assert p.command_timeout_s == 0.15
+
+
+def test_ecu_standby_ramps_from_its_first_frame():
+    ecu = Ecu()
+    _drive(ecu, 0.45, speed=1.0)
+    ecu.command(_cmd(1.0, mode=Mode.STANDBY), 0.5)  # its setpoints are not applied
+    ecu.command(_cmd(1.0, mode=Mode.STANDBY), 0.55)
+    sp = ecu.setpoint(0.6)
+    assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE
+    assert sp.speed == pytest.approx(1.0 - 4.0 * 0.1)
+
+
+def test_ecu_estop_without_latch_resumes_on_auto():
+    ecu = Ecu(EcuParams(estop_latch=False))
+    ecu.command(_cmd(1.0), 0.0)
+    ecu.command(_cmd(0.0, mode=Mode.ESTOP), 0.05)
+    assert ecu.setpoint(0.06).mode is Mode.ESTOP
+    ecu.command(_cmd(0.4), 0.1)
+    sp = ecu.setpoint(0.1)
+    assert not sp.stopping and sp.speed == 0.4

@@ -18,7 +18,7 @@ from runtime.predictor.atp import (
     j_score,
     mirrored_times,
 )
-from runtime.predictor.common import TurnState, clav_recursion, cv_recursion
+from runtime.predictor.common import TurnState, clav_recursion, cv_recursion, fit_poly
 
 
 def line(n: int, dt: float = 0.1, v: tuple[float, float] = (1.0, 0.0), t0: float = 0.0) -> History:
@@ -134,6 +134,10 @@ def test_j_straight_line_vs_jitter() -> None:
     assert straight.j_score == pytest.approx(j_floor(20, 21.0))
     assert jittered.j_score > straight.j_score + 3.0
     assert jittered.weights[1] > straight.weights[1]
+    # The fast path inside ATP (precomputed 1/d) is Eq. 12 as written.
+    tr = h.t - h.t[-1]
+    resid = np.linalg.norm(jitter - fit_poly(tr, jitter, 2)(tr), axis=1)
+    assert jittered.j_score == pytest.approx(j_score(resid, 20, 21.0, 0.01))
 
 
 def test_weights_at_and_between_the_limits() -> None:

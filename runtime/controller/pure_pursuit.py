@@ -37,6 +37,10 @@ class PurePursuitParams(Frozen):
     lookahead_time: float = Field(0.4, ge=0, description="speed-proportional part of L_d, s")
     lookahead_min: float = Field(0.3, gt=0, description="lower clip of L_d, m")
     lookahead_max: float = Field(3.0, gt=0, description="upper clip of L_d, m")
+    curvature_window: float = Field(
+        0.0, ge=0, description="arc length over which the path's curvature is measured, m (0: neighbours);"
+        " it shapes the path's extension past the forecast's end"
+    )
     cascade: CascadeParams = Field(default_factory=CascadeParams)
 
     @model_validator(mode="after")
@@ -85,7 +89,7 @@ class PurePursuit:
             "speed_command": casc.speed,
             "target_speed": casc.target_speed,
         }
-        path = build_path(reference, self.vehicle.max_curvature)
+        path = build_path(reference, self.vehicle.max_curvature, self.params.curvature_window)
         l_d = self.lookahead(state.speed)
         if path is None or path.length < MIN_PATH_M:
             gx, gy, _, _ = target_at(reference, state.t)  # a hovering target: aim at it

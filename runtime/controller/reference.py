@@ -140,8 +140,17 @@ def state_is_usable(state: VehicleState) -> str:
     return ""
 
 
-def build_path(forecast: Forecast, max_curvature: float) -> ReferencePath | None:
-    """The forecast as a path; None if fewer than two of its points are MIN_SEGMENT_M apart."""
+def build_path(forecast: Forecast, max_curvature: float, curvature_window: float = 0.0) -> ReferencePath | None:
+    """The forecast as a path; None if fewer than two of its points are MIN_SEGMENT_M apart.
+
+    `curvature_window` (m): the curvature is the heading's change over this much arc length (the
+    window moved inside the path at its ends), not between neighbouring segments. A forecast's
+    points are 0.1 s apart, 2-10 cm at a slow target, so a centimetre of position noise turns the
+    neighbour-to-neighbour slope into +-0.5 /m of curvature noise; over a window w it is ~w times
+    smaller. A path whose mid-points span less than w gets its whole heading change divided by w:
+    a short forecast cannot tell a curve, and is taken as (nearly) straight. 0: neighbours (exact
+    on a circle at any spacing).
+    """
     xy = np.asarray(forecast.xy, dtype=float)
     d = xy[1:] - xy[:-1]
     seg = np.hypot(d[:, 0], d[:, 1])
@@ -165,12 +174,24 @@ def build_path(forecast: Forecast, max_curvature: float) -> ReferencePath | None
         turn = np.remainder(raw[1:] - raw[:-1] + math.pi, _TWO_PI) - math.pi  # wrapped heading steps
         np.cumsum(turn, out=heading[1:])
         heading[1:] += raw[0]
-        k_mid = turn / (0.5 * (seg[:-1] + seg[1:]))
-        np.minimum(np.maximum(k_mid, -max_curvature), max_curvature, out=kappa[1:-1])
-        kappa[0], kappa[-1] = kappa[1], kappa[-2]
+        s_mid = s[:-1] + 0.5 * seg
+        if curvature_window > 0.0:
+            w = curvature_window
+            lo, hi = float(s_mid[0]), float(s_mid[-1])
+            if hi - lo >= w:
+                centre = np.clip(s, lo + 0.5 * w, hi - 0.5 * w)
+                ends = np.interp(np.concatenate([centre - 0.5 * w, centre + 0.5 * w]), s_mid, heading)
+                kappa[:] = (ends[k:] - ends[:k]) / w
+            else:
+                kappa[:] = (float(heading[-1]) - float(heading[0])) / w
+            np.minimum(np.maximum(kappa, -max_curvature), max_curvature, out=kappa)
+        else:
+            k_mid = turn / (0.5 * (seg[:-1] + seg[1:]))
+            np.minimum(np.maximum(k_mid, -max_curvature), max_curvature, out=kappa[1:-1])
+            kappa[0], kappa[-1] = kappa[1], kappa[-2]
     else:
         kappa[:] = 0.0
-    s_mid = s[:-1] + 0.5 * seg
+        s_mid = s[:-1] + 0.5 * seg
     return ReferencePath(xy=xy, s=s, d=d, seg=seg, s_mid=s_mid, heading=heading, curvature=kappa)
 
 

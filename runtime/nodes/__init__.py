@@ -12,5 +12,4 @@ NODES: dict[str, str] = {
     "world": "runtime.nodes.world:run",
     "ecu": "runtime.nodes.ecu:run",
     "drone": "runtime.nodes.drone:run",
-    "simbus": "runtime.nodes.simbus:run",
 }

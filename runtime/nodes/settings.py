@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import Field
 
 from runtime.config import Frozen, load
+from runtime.drivers.can.bus import BusConfig
 
 
 class ZenohSection(Frozen):
@@ -27,13 +28,23 @@ class SimSection(Frozen):
 
 
 class CanSection(Frozen):
-    interface: str = Field("remote", description="python-can interface: socketcan, remote (sim), virtual")
-    channel: str = Field("ws://127.0.0.1:54701/", description="can0 on a vehicle; the sim bus URL in sim")
-    dbc: str = Field("can/ugv.dbc")
-    bitrate: int | None = Field(500000)
+    bus: BusConfig = Field(
+        default_factory=lambda: BusConfig(interface="socketcan", channel="can0"),
+        description="python-can bus: socketcan can0 on a vehicle, the simulated socketcand bus in sim",
+    )
+    dbc: str = Field("can/ugv.dbc", description="the frames' DBC file")
     command_timeout_s: float = Field(0.2, gt=0, description="ECU: stop when valid commands stop this long")
-    status_rate_hz: float = Field(50.0, gt=0)
-    sim_port: int = Field(54701, ge=1, le=65535, description="sim: the simulated CAN bus server's port")
+    status_rate_hz: float = Field(50.0, gt=0, description="ECU status frame rate")
+    sim_port: int = Field(29536, ge=1, le=65535, description="sim: the simulated CAN bus server's port")
+
+
+class PerceptionSection(Frozen):
+    """The turntable on the body (^B P_T, ^B theta_T): a calibration of the vehicle."""
+
+    mount_x: float = Field(0.30, description="^B x_T, m")
+    mount_y: float = Field(0.0, description="^B y_T, m")
+    mount_yaw_deg: float = Field(0.0, description="^B theta_T, deg (0 in the paper)")
+    min_score: float = Field(0.3, ge=0, le=1, description="3-D detections below this score are ignored")
 
 
 class MavlinkSection(Frozen):
@@ -46,7 +57,7 @@ class MavlinkSection(Frozen):
 
 
 class ControlSection(Frozen):
-    pipeline: str = Field("mpc", description="the tracker file's pipeline to run (estimator, predictor, controller)")
+    pipeline: str = Field("mpc", description="the tracker file's pipeline (estimator, predictor, controller)")
     pose_rate_hz: float = Field(50.0, gt=0, description="vehicle/pose rate (the world, in sim)")
     prediction_timeout_s: float = Field(0.5, gt=0, description="older prediction: command a stop")
     pose_timeout_s: float = Field(0.3, gt=0, description="older pose: command a stop")
@@ -60,6 +71,7 @@ class Deployment(Frozen):
     sim: SimSection = Field(default_factory=SimSection)
     can: CanSection = Field(default_factory=CanSection)
     mavlink: MavlinkSection = Field(default_factory=MavlinkSection)
+    perception: PerceptionSection = Field(default_factory=PerceptionSection)
     control: ControlSection = Field(default_factory=ControlSection)
     source_dir: str = "."
 
@@ -90,3 +102,11 @@ class NodeContext:
         return open_session(
             self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
         )
+
+
+def mount_of(p: PerceptionSection):
+    import math
+
+    from runtime.geometry import TurntableMount
+
+    return TurntableMount(p.mount_x, p.mount_y, math.radians(p.mount_yaw_deg))

@@ -117,12 +117,14 @@ class _Stop:
 
 
 class Ecu:
-    """See the module docstring. Times are float seconds on one monotonic clock, never decreasing."""
+    """See the module docstring. Times are float seconds on one clock: the frames' bus stamps and
+    ``time.time()`` in a node, simulated time in lockstep."""
 
     def __init__(self, params: EcuParams | None = None) -> None:
         self.params = params or EcuParams()
         self._last_valid_t: float | None = None
         self._mode = Mode.STANDBY  # mode of the last valid command
+        self._mode_t = -math.inf  # arrival of the first frame of that mode
         self._speed = 0.0  # last commanded values, clamped
         self._steer = 0.0
         self._limited = False
@@ -142,7 +144,8 @@ class Ecu:
         p = self.params
         self.commands_accepted += 1
         self._last_valid_t = t if self._last_valid_t is None else max(self._last_valid_t, t)
-        self._mode = frame.mode
+        if frame.mode is not self._mode:
+            self._mode, self._mode_t = frame.mode, t
         if frame.mode is Mode.ESTOP:
             if self._estop_t is None:
                 self._estop_t = t
@@ -211,7 +214,9 @@ class Ecu:
             return min(self._estop_t, t)
         if self._last_valid_t is not None and self._timed_out(t):
             return self._last_valid_t + self.params.command_timeout_s
-        return t  # standby, or never commanded
+        if self._last_valid_t is not None and self._mode is Mode.STANDBY:
+            return min(self._mode_t, t)  # since the first Standby frame
+        return t  # never commanded: standing still already
 
     def _onset_speed(self) -> float:
         # Ramp from what the vehicle really does when known: ramping down from a higher setpoint

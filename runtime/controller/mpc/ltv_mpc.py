@@ -91,6 +91,9 @@ class MpcParams(Frozen):
         None, gt=0, description="increment bound / dt, rad/s (None: the vehicle's steering rate limit)"
     )
     min_speed: float = Field(0.3, gt=0, description="speed floor of the linearisation, m/s")
+    curvature_window: float = Field(
+        0.0, ge=0, description="arc length over which the reference's curvature is measured, m (0: neighbours)"
+    )
     trust_horizon: float | None = Field(
         None,
         gt=0,
@@ -219,7 +222,7 @@ class LtvMpcController:
             "speed_command": casc.speed,
             "target_speed": casc.target_speed,
         }
-        path = build_path(reference, self.max_curvature)
+        path = build_path(reference, self.max_curvature, self.params.curvature_window)
         if path is None or path.length < MIN_PATH_M:
             path = self._path_to_target(state, reference)
             diag["reference_degenerate"] = 1.0

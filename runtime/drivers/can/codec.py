@@ -91,6 +91,7 @@ _FAULT_SIGNALS = {
     Fault.CMD_INVALID: "FaultCmdInvalid",
     Fault.LIMITED: "FaultLimited",
 }
+_ALL_FAULTS = Fault.CMD_TIMEOUT | Fault.ESTOP | Fault.CMD_INVALID | Fault.LIMITED
 
 
 class RejectReason(StrEnum):
@@ -415,6 +416,8 @@ class CanCodec:
             "Mode": int(Mode(mode)),
             "Counter": _check_counter(counter),
         }
+        if int(faults) & ~int(_ALL_FAULTS):
+            raise ValueError(f"faults 0x{int(faults):X} has bits the DBC does not define")
         faults = Fault(faults)
         for bit, sig in _FAULT_SIGNALS.items():
             values[sig] = 1 if faults & bit else 0

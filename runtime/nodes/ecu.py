@@ -1,0 +1,73 @@
+"""The simulated vehicle ECU on the simulated CAN bus.
+
+Decodes UGV_Command frames (the ECU core checks counters, checksums and the command timeout),
+applies the setpoint to the vehicle dynamics (`VehicleSim`, the same model as the lockstep bench)
+in real time, sends UGV_Status frames, and publishes the true vehicle state on sim/vehicle_truth for
+the world. When valid commands stop for longer than the timeout, the ECU core stops the vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from runtime.controller.base import Command, VehicleState
+from runtime.drivers.can.bus import open_bus
+from runtime.drivers.can.codec import CanCodec
+from runtime.drivers.can.driver import EcuCanDriver
+from runtime.messages import VehiclePose
+from runtime.nodes.settings import NodeContext
+from runtime.scenario.model import load_scenario
+from runtime.sim.ecu import Ecu, EcuParams
+from runtime.tracker_config import load_tracker, vehicle_path
+from runtime.vehicle.models import VehicleSim
+from runtime.vehicle.params import load_vehicle
+
+
+def run(ctx: NodeContext) -> int:
+    from runtime.bus.node import Node
+
+    dep = ctx.deployment
+    vp = load_vehicle(vehicle_path(load_tracker(dep.resolve(dep.tracker))))
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=dep.can.command_timeout_s))
+    start = load_scenario(dep.resolve(dep.sim.scenario)).vehicle.start
+    sim = VehicleSim(vp, VehicleState(0.0, start.x, start.y, math.radians(start.heading_deg), 0.0, 0.0))
+    bus = open_bus(dep.can.bus)
+    driver = EcuCanDriver(bus, CanCodec(str(dep.resolve(dep.can.dbc))))
+    dt = 1.0 / dep.sim.state_rate_hz
+    status_period = 1.0 / dep.can.status_rate_hz
+    try:
+        with ctx.open_session() as session, Node("ecu", ctx.vehicle_id, session) as node:
+            pub = node.publisher("sim/vehicle_truth")
+            last, next_status = time.time(), 0.0
+            while not ctx.stop.is_set():
+                # Drain every frame that arrived; each carries its own arrival stamp.
+                while (got := driver.poll_command(timeout=0.0)) is not None:
+                    if hasattr(got, "frame"):
+                        ecu.command(got.frame, got.stamp)
+                    else:
+                        ecu.reject(got.reason, time.time())
+                now = time.time()
+                sp = ecu.setpoint(now)
+                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last))
+                last = now
+                ecu.measure(st.speed, st.steer)
+                pub.put(
+                    VehiclePose(
+                        stamp=now,
+                        x=st.x,
+                        y=st.y,
+                        heading=math.remainder(st.heading, math.tau),
+                        speed=st.speed,
+                        steering=st.steer,
+                        yaw_rate=st.yaw_rate,
+                    )
+                )
+                if now >= next_status:
+                    next_status = now + status_period
+                    s = ecu.status(now)
+                    driver.send_status(s.speed, s.steer, s.mode, s.faults)
+                ctx.stop.wait(max(0.0, dt - (time.time() - now)))
+    finally:
+        bus.shutdown()
+    return 0

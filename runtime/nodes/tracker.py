@@ -1,0 +1,110 @@
+"""Estimator and predictor in one process: perception/detection + vehicle/pose in,
+target/estimate and target/prediction out.
+
+Why one process: the predictor consumes every estimate the moment it exists and nothing else
+consumes estimates on the vehicle, so a bus hop between them would add latency to every control
+cycle and buy no isolation (a crash of either stops the same pipeline). The two stay separate
+cores and publish separate keys, so a deployment can still split them.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+import numpy as np
+
+from runtime.estimator.base import LidarFrame, Odometry
+from runtime.geometry import Pose2D
+from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes.settings import NodeContext, mount_of
+from runtime.predictor import History, make_predictor
+from runtime.tracker_config import load_tracker
+
+
+class TrackerCore:
+    """The node's logic without I/O: a detection and the latest pose in, two payloads out."""
+
+    def __init__(self, ctx_deployment, tracker, mount) -> None:
+        pipe = tracker.tracking.pipelines[ctx_deployment.control.pipeline]
+        noise = tracker.sensor.noise()
+        from runtime.estimator import make_estimator
+
+        self.estimator = make_estimator(
+            pipe.estimator, tracker.estimator.get(pipe.estimator, {}), mount, noise
+        )
+        self.method = pipe.predictor
+        self.predictor = make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+        self.offsets = np.arange(
+            0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
+        )
+        self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=tracker.prediction.history_len)
+
+    def step(
+        self, det: Detection, pose: VehiclePose
+    ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
+        odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
+        z = np.array([det.x, det.y]) if det.detected else None
+        est = self.estimator.step(LidarFrame(det.stamp, z), odom)
+        if not est.valid:
+            return None, None
+        cov = est.covariance
+        vel = est.velocity
+        estimate = TargetEstimate(
+            stamp=det.stamp,
+            x=float(est.position[0]),
+            y=float(est.position[1]),
+            vx=None if vel is None else float(vel[0]),
+            vy=None if vel is None else float(vel[1]),
+            covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
+            status=est.status if est.status != "waiting" else "predicted",
+        )
+        self.history.append((det.stamp, est.position))
+        t = np.array([a for a, _ in self.history])
+        xy = np.array([b for _, b in self.history])
+        fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
+        prediction = TargetPrediction(
+            stamp=det.stamp,
+            t=tuple(float(v) for v in fc.t),
+            x=tuple(float(v) for v in fc.xy[:, 0]),
+            y=tuple(float(v) for v in fc.xy[:, 1]),
+            j_score=fc.j_score,
+            weights=fc.weights,
+            method=self.method,
+            detection_seq=det.seq,
+        )
+        return estimate, prediction
+
+
+def run(ctx: NodeContext) -> int:
+    from runtime.bus.node import Node
+
+    dep = ctx.deployment
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    core = TrackerCore(dep, tracker, mount_of(dep.perception))
+    lock = threading.Lock()
+    latest_pose: list[VehiclePose] = []
+    max_pose_age = dep.control.pose_timeout_s
+    with ctx.open_session() as session, Node("tracker", ctx.vehicle_id, session) as node:
+        pub_est = node.publisher("target/estimate")
+        pub_pred = node.publisher("target/prediction")
+
+        def on_pose(pose: VehiclePose) -> None:
+            with lock:
+                latest_pose[:] = [pose]
+
+        def on_detection(det: Detection) -> None:
+            with lock:
+                pose = latest_pose[0] if latest_pose else None
+                if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
+                    return  # no trustworthy pose for this frame: the frame cannot be placed
+                est, pred = core.step(det, pose)
+            if est is not None:
+                pub_est.put(est)
+            if pred is not None:
+                pub_pred.put(pred)
+
+        node.subscribe("vehicle/pose", on_pose)
+        node.subscribe("perception/detection", on_detection)
+        ctx.stop.wait()
+    return 0

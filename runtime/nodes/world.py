@@ -1,0 +1,112 @@
+"""The virtual bench's world: the drone's truth, the lidar's 3-D detections, the vehicle's pose.
+
+Real time: t = 0 is the epoch it publishes on sim/epoch (the drone emulator uses it, so the MAVLink
+truth and the lidar see the same drone). Lidar frames follow the seeded schedule of the lockstep
+simulator (`make_schedule`): same stamps, dropouts and noise for the same seed. Each frame is seen
+from the vehicle's true pose, which the simulated ECU publishes on sim/vehicle_truth; the world
+extrapolates it to the frame's stamp. vehicle/pose is the vehicle's localisation: the true pose
+plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+
+from runtime.geometry import Pose2D, global_to_turntable
+from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose
+from runtime.nodes.settings import NodeContext
+from runtime.scenario.model import load_scenario
+from runtime.sim.lidar import make_schedule, mount_of
+from runtime.sim.world import make_world
+
+DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects onto the ground plane
+START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
+
+
+def extrapolate(pose: VehiclePose, t: float) -> Pose2D:
+    """The vehicle's pose at t from its last true state (constant speed and yaw rate)."""
+    dt = max(0.0, t - pose.stamp)
+    heading = pose.heading + pose.yaw_rate * dt
+    mid = pose.heading + 0.5 * pose.yaw_rate * dt
+    return Pose2D(pose.x + pose.speed * dt * math.cos(mid), pose.y + pose.speed * dt * math.sin(mid), heading)
+
+
+def run(ctx: NodeContext) -> int:
+    from runtime.bus.node import Node
+
+    dep = ctx.deployment
+    scenario = load_scenario(dep.resolve(dep.sim.scenario))
+    seed = dep.sim.seed
+    world = make_world(scenario, seed)
+    schedule = make_schedule(scenario, seed)
+    mount = mount_of(scenario.lidar)
+    start = scenario.vehicle.start
+    lock = threading.Lock()
+    truth: list[VehiclePose] = []
+    epoch = time.time() + START_DELAY_S
+    rng = np.random.default_rng([seed, 0x90E5])
+    veh = scenario.vehicle
+    with ctx.open_session() as session, Node("world", ctx.vehicle_id, session) as node:
+        pub_det = node.publisher("sensor/detections")
+        pub_pose = node.publisher("vehicle/pose")
+        pub_epoch = node.publisher("sim/epoch")
+
+        def on_truth(p: VehiclePose) -> None:
+            with lock:
+                truth[:] = [p]
+
+        node.subscribe("sim/vehicle_truth", on_truth)
+
+        def true_state(now: float) -> VehiclePose:
+            with lock:
+                if truth:
+                    return truth[0]
+            heading = math.radians(start.heading_deg)
+            return VehiclePose(stamp=now, x=start.x, y=start.y, heading=heading, speed=0.0, steering=0.0)
+
+        def pose_loop() -> None:
+            period = 1.0 / dep.control.pose_rate_hz
+            while not ctx.stop.wait(period):
+                now = time.time()
+                p = true_state(now)
+                x, y = p.x + veh.pose_noise_m * rng.standard_normal(2)
+                heading = math.remainder(
+                    p.heading + math.radians(veh.heading_noise_deg) * rng.standard_normal(), math.tau
+                )
+                pub_pose.put(
+                    VehiclePose(
+                        stamp=now,
+                        x=float(x),
+                        y=float(y),
+                        heading=heading,
+                        speed=p.speed + veh.speed_noise_mps * float(rng.standard_normal()),
+                        steering=p.steering,
+                        yaw_rate=p.yaw_rate
+                        + math.radians(veh.yaw_rate_noise_dps) * float(rng.standard_normal()),
+                    )
+                )
+
+        def epoch_loop() -> None:
+            while not ctx.stop.is_set():
+                pub_epoch.put(SimEpoch(stamp=time.time(), epoch=epoch))
+                ctx.stop.wait(0.5)
+
+        threading.Thread(target=pose_loop, name="pose", daemon=True).start()
+        threading.Thread(target=epoch_loop, name="epoch", daemon=True).start()
+        for k in range(len(schedule)):
+            t_frame = epoch + float(schedule.t[k])
+            if ctx.stop.wait(max(0.0, t_frame - time.time())):
+                break
+            objects: tuple[Detection3D, ...] = ()
+            if schedule.detected[k]:
+                pose = extrapolate(true_state(t_frame), t_frame)
+                p_t = global_to_turntable(world.drone_position(float(schedule.t[k])), pose, mount)
+                p_t = p_t + schedule.noise[k]
+                objects = (Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=0.9),)
+            pub_det.put(SensorDetections(stamp=t_frame, objects=objects))
+        ctx.stop.wait()
+    return 0
