@@ -131,6 +131,50 @@ def cmd_node(args: argparse.Namespace) -> int:
         return int(run(ctx))
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from runtime.demo import run_demo
+
+    out = Path(args.out)
+    with Progress(console=console) as bars:
+        task = bars.add_task("virtual bench", total=1.0)
+
+        def progress(done: float, total: float) -> None:
+            bars.update(task, completed=done, total=total, description=f"virtual bench {done:5.1f} s")
+
+        summary = run_demo(args.duration, out, progress, seed=args.seed)
+    t = summary.get("tracking", {})
+    table = Table(
+        title="ugv demo: the virtual bench, separate processes over Zenoh and the simulated CAN bus"
+    )
+    table.add_column("figure")
+    table.add_column("value")
+    table.add_row(
+        "tracking RMS / max error (m)",
+        f"{t.get('rms_error_m', float('nan')):.3f} / {t.get('max_error_m', float('nan')):.3f}",
+    )
+    table.add_row(
+        "estimation mean error (m)", f"{summary.get('estimation', {}).get('mean_error_m', float('nan')):.4f}"
+    )
+    can = summary["can"]
+    table.add_row(
+        "CAN commands / status / rejected",
+        f"{can['commands_sent']} / {can['status_received']} / {can['rejected']}",
+    )
+    lat = summary["latency_ms"]
+    for name in ("pipeline", "detection_age"):
+        s = lat[name]
+        table.add_row(
+            f"latency {name} p50 / p99 / max (ms)", f"{s['p50']:.2f} / {s['p99']:.2f} / {s['max']:.2f}"
+        )
+    for key, k in summary["keys"].items():
+        table.add_row(key, f"{k['count']} msgs, {k['rate_hz']:.1f} Hz")
+    Console().print(table)
+    print(f"wrote {out}/summary.json")
+    return 0 if summary.get("launcher_exit") == 0 else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -152,6 +196,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
     p.set_defaults(func=cmd_bench_tune)
+    p = sub.add_parser("demo", help="the virtual bench end to end as separate processes")
+    p.add_argument("--duration", type=float, help="seconds (default: the scenario's duration)")
+    p.add_argument("--seed", type=int, help="the run's seed (default: the deployment's)")
+    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.set_defaults(func=cmd_demo)
+
     p = sub.add_parser("node", help="run one node of the distributed runtime")
     p.add_argument("name", help="perception, tracker, controller, can_driver, mavlink, world, ecu, drone")
     p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")

@@ -73,7 +73,8 @@ def run(ctx: NodeContext) -> int:
             while not ctx.stop.wait(period):
                 now = time.time()
                 p = true_state(now)
-                x, y = p.x + veh.pose_noise_m * rng.standard_normal(2)
+                dx, dy = veh.pose_noise_m * rng.standard_normal(2)
+                x, y = p.x + dx, p.y + dy
                 heading = math.remainder(
                     p.heading + math.radians(veh.heading_noise_deg) * rng.standard_normal(), math.tau
                 )

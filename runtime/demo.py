@@ -1,0 +1,230 @@
+"""`ugv demo`: the virtual bench end to end as separate processes, with a summary.
+
+It writes a copy of the sim deployment and launch files with free loopback ports into the output
+directory, runs them under the launcher (router, simulated CAN bus, ECU, world, drone emulator,
+MAVLink bridge, perception, tracker, controller, CAN driver), records every key under
+ugv/<id>/** from its own Zenoh session, and at the end prints and writes DIR/summary.json:
+tracking and estimation errors against the MAVLink truth, CAN counters, per-key counts and rates,
+and the pipeline latency (perception bridge publication -> first CAN command frame computed from
+that detection, minus the deliberate wait for the control tick) and the detection age.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.launch.spec import LaunchSpec, load_launch
+from runtime.launch.supervisor import Supervisor
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+SIM_LAUNCH = DEPLOY / "launch" / "sim.toml"
+SIM_DEPLOYMENT = DEPLOY / "config" / "sim.toml"
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Ports:
+    router: int
+    simbus: int
+    mavlink: int
+
+    @classmethod
+    def pick(cls) -> Ports:
+        return cls(free_port(), free_port(), free_port(socket.SOCK_DGRAM))
+
+
+def write_deployment(out: Path, ports: Ports, *, seed: int | None = None) -> Path:
+    """The sim deployment with these ports and absolute paths, as out/deployment.toml."""
+    text = SIM_DEPLOYMENT.read_text()
+    text = text.replace('"../', f'"{DEPLOY}/')
+    text = text.replace("port = 29536", f"port = {ports.simbus}").replace(
+        "sim_port = 29536", f"sim_port = {ports.simbus}"
+    )
+    text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}")
+    if seed is not None:
+        text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
+    path = out / "deployment.toml"
+    path.write_text(text)
+    return path
+
+
+def sim_launch(deployment: Path, ports: Ports, log_dir: Path | None = None) -> tuple[LaunchSpec, str]:
+    base = load_launch(SIM_LAUNCH)
+    procs = []
+    for p in base.process:
+        if p.name == "simbus":
+            p = p.model_copy(
+                update={"command": [c if c != "29536" else str(ports.simbus) for c in p.command or []]}
+            )
+        elif p.config:
+            p = p.model_copy(update={"config": str(deployment)})
+        procs.append(p)
+    endpoint = f"tcp/127.0.0.1:{ports.router}"
+    spec = base.model_copy(update={"process": procs, "log_dir": str(log_dir) if log_dir else None})
+    return spec, endpoint
+
+
+@dataclass
+class Recorder:
+    """Every sample under ugv/<id>/**: arrival time, key, bytes."""
+
+    vehicle_id: str
+    samples: list[tuple[float, str, bytes]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def on_sample(self, sample: Any) -> None:
+        t = time.time()
+        with self.lock:
+            self.samples.append((t, str(sample.key_expr), bytes(sample.payload.to_bytes())))
+
+    def by_key(self) -> dict[str, list[tuple[float, bytes]]]:
+        out: dict[str, list[tuple[float, bytes]]] = defaultdict(list)
+        with self.lock:
+            for t, key, data in self.samples:
+                out[key].append((t, data))
+        return out
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    if not values:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+    a = np.asarray(values)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
+    vid = rec.vehicle_id
+    keys = rec.by_key()
+    root = f"ugv/{vid}/"
+
+    def docs(short: str) -> list[dict[str, Any]]:
+        return [json.loads(d) for _, d in keys.get(root + short, [])]
+
+    epochs = docs("sim/epoch")
+    epoch = epochs[0]["epoch"] if epochs else 0.0
+    truth = docs("target/truth")
+    summary: dict[str, Any] = {}
+    if truth:
+        tt = np.array([d["stamp"] for d in truth])
+        tx, ty = np.array([d["x"] for d in truth]), np.array([d["y"] for d in truth])
+
+        def err(stamp: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            inside = (stamp >= tt[0]) & (stamp <= tt[-1]) & (stamp >= epoch + warmup_s)
+            gx, gy = np.interp(stamp, tt, tx), np.interp(stamp, tt, ty)
+            return np.hypot(x - gx, y - gy)[inside]
+
+        poses = docs("vehicle/pose")
+        if poses:
+            e = err(
+                np.array([p["stamp"] for p in poses]),
+                np.array([p["x"] for p in poses]),
+                np.array([p["y"] for p in poses]),
+            )
+            summary["tracking"] = (
+                {"rms_error_m": float(np.sqrt(np.mean(e**2))), "max_error_m": float(e.max())}
+                if e.size
+                else {}
+            )
+        ests = docs("target/estimate")
+        if ests:
+            e = err(
+                np.array([p["stamp"] for p in ests]),
+                np.array([p["x"] for p in ests]),
+                np.array([p["y"] for p in ests]),
+            )
+            summary["estimation"] = {"mean_error_m": float(e.mean())} if e.size else {}
+    stats = docs("diag/can_driver/stats")
+    last = stats[-1] if stats else {}
+    summary["can"] = {
+        "commands_sent": int(last.get("commands_sent", 0)),
+        "status_received": int(last.get("status_received", 0)),
+        "rejected": int(last.get("rejected", 0)),
+    }
+    summary["keys"] = {}
+    for key, samples in sorted(keys.items()):
+        if "/diag/" in key:
+            continue
+        times = [t for t, _ in samples]
+        span = times[-1] - times[0] if len(times) > 1 else 0.0
+        summary["keys"][key] = {"count": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
+    sent = {d["seq"]: d["sent"] for d in docs("perception/detection") if d.get("sent") is not None}
+    pipeline, age, seen = [], [], set()
+    for tx in docs("diag/can_driver/tx"):
+        seq = tx.get("detection_seq")
+        if seq is None or seq not in sent:
+            continue
+        wait = (tx.get("wait_ms") or 0.0) / 1e3
+        age.append((tx["t_send"] - sent[seq]) * 1e3)
+        if seq not in seen:  # the first CAN frame computed from this detection
+            seen.add(seq)
+            pipeline.append((tx["t_send"] - sent[seq] - wait) * 1e3)
+    summary["latency_ms"] = {"pipeline": _stats(pipeline), "detection_age": _stats(age)}
+    return summary
+
+
+def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | None = None) -> dict[str, Any]:
+    from runtime.bus.session import open_session
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+
+    out.mkdir(parents=True, exist_ok=True)
+    ports = Ports.pick()
+    deployment_path = write_deployment(out, ports, seed=seed)
+    dep = load_deployment(deployment_path)
+    scenario = load_scenario(dep.resolve(dep.sim.scenario))
+    duration = duration_s if duration_s is not None else scenario.duration_s
+    spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
+    log_lines: list[str] = []
+    sup = Supervisor(spec, router_endpoint=endpoint, sink=log_lines.append)
+    stop = threading.Event()
+    result: list[int] = []
+    th = threading.Thread(target=lambda: result.append(sup.run(stop)), name="launcher", daemon=True)
+    th.start()
+    rec = Recorder(dep.vehicle_id)
+    try:
+        with open_session(DEPLOY / "zenoh" / "node.json5", connect=[endpoint]) as session:
+            sub = session.declare_subscriber(f"ugv/{dep.vehicle_id}/**", rec.on_sample)
+            # The run lasts from the world's epoch (its t = 0) for the scenario's duration.
+            deadline = time.monotonic() + 30.0
+            while not any(k.endswith("/sim/epoch") for _, k, _ in list(rec.samples)):
+                if time.monotonic() > deadline or sup.failed:
+                    raise RuntimeError("the virtual bench did not start: see " + str(out / "logs"))
+                time.sleep(0.05)
+            epoch = json.loads(next(d for _, k, d in rec.samples if k.endswith("/sim/epoch")))["epoch"]
+            end = epoch + duration + 0.5
+            while time.time() < end and not sup.failed:
+                if progress:
+                    progress(min(duration, max(0.0, time.time() - epoch)), duration)
+                time.sleep(0.2)
+            sub.undeclare()
+    finally:
+        stop.set()
+        th.join(timeout=30)
+    with (out / "recording.jsonl").open("w") as fh:  # everything seen, for later analysis
+        for t, key, data in rec.samples:
+            fh.write(json.dumps({"t": t, "key": key, "payload": data.decode(errors="replace")}) + "\n")
+    summary = summarize(rec)
+    summary["duration_s"] = duration
+    summary["launcher_exit"] = result[0] if result else None
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "launch.log").write_text("\n".join(log_lines) + "\n")
+    return summary
