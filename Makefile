@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ugv bench paper --out runs/paper
+	$(BIN)/ugv demo --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/ruff check runtime tests

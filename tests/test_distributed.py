@@ -1,0 +1,170 @@
+"""The distributed runtime end to end: real processes (router, nodes, simulation) over loopback.
+
+One short run of the virtual bench (free ports, multicast off) serves several checks; a second
+test drives the simulated ECU over the simulated CAN bus and checks its command timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.demo import DEPLOY, Ports, run_demo, write_deployment
+from runtime.messages import KEYS
+
+pytestmark = pytest.mark.slow
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    summary = run_demo(8.0, out)
+    return out, summary
+
+
+def test_every_design_key_carries_data(demo_run):
+    _, summary = demo_run
+    for short, spec in KEYS.items():
+        stats = summary["keys"].get(f"ugv/ugv1/{short}")
+        assert stats is not None and stats["count"] > 0, short
+        # Within 25 % of its nominal rate over the run (a loaded 2-core machine runs all of it).
+        assert stats["rate_hz"] == pytest.approx(spec.rate_hz, rel=0.25), (short, stats)
+
+
+def test_summary_contract_and_sane_figures(demo_run):
+    out, _ = demo_run
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert {"tracking", "estimation", "can", "keys", "latency_ms"} <= on_disk.keys()
+    assert {"commands_sent", "status_received", "rejected"} == set(on_disk["can"])
+    assert on_disk["can"]["commands_sent"] > 50 and on_disk["can"]["status_received"] > 100
+    assert on_disk["can"]["rejected"] == 0  # every frame on the bus decodes with the DBC
+    assert on_disk["estimation"]["mean_error_m"] < 0.2
+    assert on_disk["tracking"]["max_error_m"] < 1.5
+    for name in ("pipeline", "detection_age"):
+        assert {"p50", "p99", "max"} <= on_disk["latency_ms"][name].keys()
+
+
+def test_launcher_leaves_no_child_behind(demo_run):
+    out, summary = demo_run
+    assert summary["launcher_exit"] == 0
+    log = (out / "launch.log").read_text()
+    pids = [int(p) for p in re.findall(r"started \S+ \(pid (\d+)\)", log)]
+    assert len(pids) >= 10
+    deadline = time.monotonic() + 5
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in pids if alive(p)]
+
+
+def test_ecu_stops_the_vehicle_after_its_command_timeout(tmp_path):
+    from runtime.bus.router import open_router
+    from runtime.drivers.can.bus import open_bus
+    from runtime.drivers.can.codec import CanCodec, Fault
+    from runtime.drivers.can.driver import CanDriver
+    from runtime.drivers.can.simbus import SimBusThread
+    from runtime.nodes.settings import load_deployment
+
+    ports = Ports.pick()
+    deployment = write_deployment(tmp_path, ports)
+    endpoint = f"tcp/127.0.0.1:{ports.router}"
+    dep = load_deployment(deployment)
+    with SimBusThread(host="127.0.0.1", port=ports.simbus), open_router(endpoint):
+        ecu = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "runtime.cli",
+                "node",
+                "ecu",
+                "--config",
+                str(deployment),
+                "--connect",
+                endpoint,
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        bus = None
+        try:
+            bus = open_bus(dep.can.bus)
+            driver = CanDriver(bus, CanCodec(str(DEPLOY / "can" / "ugv.dbc")))
+
+            def latest_status(window_s: float):
+                last, end = None, time.monotonic() + window_s
+                while time.monotonic() < end:
+                    got = driver.poll_status(timeout=0.02)
+                    if got is not None and hasattr(got, "frame"):
+                        last = got.frame
+                return last
+
+            # Drive at 1 m/s for 2 s with 20 Hz commands.
+            start = time.monotonic()
+            while time.monotonic() - start < 2.0:
+                driver.send_command(1.0, 0.0)
+                latest_status(0.05)
+            moving = latest_status(0.1)
+            assert moving is not None and moving.speed > 0.5
+            # Commands stop. The ECU flags the timeout once 0.2 s pass without a valid command and
+            # ramps its setpoint to zero; the vehicle's speed loop (first order, tau 0.35 s, 2 m/s^2
+            # braking) follows.
+            stopped_at = time.monotonic()
+            flagged = slow = None
+            while time.monotonic() - stopped_at < 3.0 and slow is None:
+                status = latest_status(0.02)
+                if status is None:
+                    continue
+                if flagged is None and status.faults & Fault.CMD_TIMEOUT:
+                    flagged = time.monotonic() - stopped_at
+                if abs(status.speed) < 0.05:
+                    slow = time.monotonic() - stopped_at
+            assert flagged is not None and flagged < 0.4, flagged
+            assert slow is not None and slow < 2.0, slow
+        finally:
+            if bus is not None:
+                bus.shutdown()
+            ecu.terminate()
+            try:
+                ecu.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                ecu.kill()
+                ecu.wait()
+
+
+def test_every_shipped_zenoh_config_has_multicast_off():
+    from runtime.bus.session import load_config
+
+    configs = sorted((DEPLOY / "zenoh").glob("*.json5"))
+    assert configs
+    for path in configs:
+        load_config(path)  # refuses any config whose multicast scouting is not explicitly off
+        assert re.search(r"multicast:\s*\{\s*enabled:\s*false", path.read_text()), path
+
+
+def test_sim_deployment_matches_the_scenario():
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+
+    dep = load_deployment(DEPLOY / "config" / "sim.toml")
+    mount = load_scenario(dep.resolve(dep.sim.scenario)).lidar.mount
+    p = dep.perception
+    assert (p.mount_x, p.mount_y, p.mount_yaw_deg) == (mount.x, mount.y, mount.yaw_deg)
+    assert Path(dep.resolve(dep.tracker)).exists()
