@@ -69,4 +69,30 @@ def render() -> str:
         PREDICTORS = {}
     for name in PREDICTORS:
         out += model_table(f"[predictor.{name}]", predictor_params(name))
+    from runtime.controller import CONTROLLERS
+    from runtime.controller import params_model as controller_params
+    from runtime.tracker_config import PredictionSettings, TrackingSettings
+
+    out += model_table("[prediction]", PredictionSettings)
+    out += model_table("[tracking]", TrackingSettings)
+    for name in CONTROLLERS:
+        out += model_table(f"[controller.{name}]", controller_params(name))
+    from runtime.launch.spec import LaunchSpec, ProcessSpec, RouterSpec
+    from runtime.nodes import settings as ns
+
+    out += ["## Deployment file (`deploy/config/*.toml`, read by every node)", ""]
+    out += model_table("top level", ns.Deployment, skip=("source_dir",))
+    for title, model in (
+        ("[zenoh]", ns.ZenohSection),
+        ("[sim]", ns.SimSection),
+        ("[can]", ns.CanSection),
+        ("[mavlink]", ns.MavlinkSection),
+        ("[perception]", ns.PerceptionSection),
+        ("[control]", ns.ControlSection),
+    ):
+        out += model_table(title, model)
+    out += ["## Launch file (`deploy/launch/*.toml`)", ""]
+    out += model_table("top level", LaunchSpec, skip=("source_dir",))
+    out += model_table("[router]", RouterSpec)
+    out += model_table("[[process]]", ProcessSpec)
     return "\n".join(out).rstrip() + "\n"
