@@ -168,3 +168,17 @@ def test_sim_deployment_matches_the_scenario():
     p = dep.perception
     assert (p.mount_x, p.mount_y, p.mount_yaw_deg) == (mount.x, mount.y, mount.yaw_deg)
     assert Path(dep.resolve(dep.tracker)).exists()
+
+
+@pytest.mark.parametrize("name", ["sim", "vehicle"])
+def test_shipped_launch_and_deployment_files_validate(name):
+    from runtime.launch.spec import load_launch
+    from runtime.nodes import NODES
+    from runtime.nodes.settings import load_deployment
+
+    spec = load_launch(DEPLOY / "launch" / f"{name}.toml")
+    for proc in spec.process:
+        if proc.node:
+            assert proc.node in NODES
+            assert spec.resolve(proc.config or "").exists()
+    load_deployment(DEPLOY / "config" / f"{name}.toml")

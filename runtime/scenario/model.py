@@ -34,7 +34,9 @@ class TrackSpec(Frozen):
         description="built-in shape, or a recorded track replayed from a file"
     )
     speed_mps: PositiveFloat = Field(1.0, description="ground speed along built-in shapes, m/s")
-    hold_s: NonNegFloat = Field(0.0, description="built-in shapes: the drone hovers at the start this long, s")
+    hold_s: NonNegFloat = Field(
+        0.0, description="built-in shapes: the drone hovers at the start this long, s"
+    )
     accel_mps2: float | None = Field(
         None, gt=0, description="built-in shapes: speed-up after the hold, m/s^2 (None: instant)"
     )
