@@ -175,6 +175,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if summary.get("launcher_exit") == 0 else 1
 
 
+def cmd_bench_latency(args: argparse.Namespace) -> int:
+    from runtime.bench import latency
+
+    result = latency.run(args.duration, Path(args.out))
+    f = result["zenoh_floor"]
+    table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
+    for col in ("figure", "p50", "p99", "max"):
+        table.add_column(col)
+    table.add_row("zenoh hop (half round trip)", f"{f['hop_p50_ms']:.3f}", f"{f['hop_p99_ms']:.3f}", "")
+    for name in ("pipeline", "detection_age", "detection_age_first_frame"):
+        s = result["latency_ms"][name]
+        table.add_row(name, f"{s['p50']:.2f}", f"{s['p99']:.2f}", f"{s['max']:.2f}")
+    Console().print(table)
+    (Path(args.out) / "latency.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"targets: pipeline p50 <= 2, p99 <= 5; detection_age p99 <= {result['control_period_ms'] + 5:.0f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -186,6 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_bench_paper)
+
+    p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of the virtual bench (default 20)")
+    p.add_argument("--out", default="runs/latency")
+    p.set_defaults(func=cmd_bench_latency)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario")

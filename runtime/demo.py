@@ -167,7 +167,7 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         span = times[-1] - times[0] if len(times) > 1 else 0.0
         summary["keys"][key] = {"count": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
     sent = {d["seq"]: d["sent"] for d in docs("perception/detection") if d.get("sent") is not None}
-    pipeline, age, seen = [], [], set()
+    pipeline, age, first_age, seen = [], [], [], set()
     for tx in docs("diag/can_driver/tx"):
         seq = tx.get("detection_seq")
         if seq is None or seq not in sent:
@@ -177,7 +177,15 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         if seq not in seen:  # the first CAN frame computed from this detection
             seen.add(seq)
             pipeline.append((tx["t_send"] - sent[seq] - wait) * 1e3)
-    summary["latency_ms"] = {"pipeline": _stats(pipeline), "detection_age": _stats(age)}
+            first_age.append((tx["t_send"] - sent[seq]) * 1e3)
+    summary["latency_ms"] = {
+        "pipeline": _stats(pipeline),
+        # Every command frame: with a 10 Hz lidar and a 20 Hz control loop, every other frame
+        # carries a detection up to one lidar period old, whatever the pipeline's speed.
+        "detection_age": _stats(age),
+        # The first frame computed from each detection: its wait for the tick included.
+        "detection_age_first_frame": _stats(first_age),
+    }
     return summary
 
 
@@ -186,6 +194,7 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
 
+    out = out.resolve()  # the launch file resolves relative paths against its own folder
     out.mkdir(parents=True, exist_ok=True)
     ports = Ports.pick()
     deployment_path = write_deployment(out, ports, seed=seed)
