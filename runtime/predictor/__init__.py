@@ -85,7 +85,7 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "lags_s": [[0.2], [0.3], [0.5], [0.5, 1.0, 2.0]],
         "combine": ["min_variance", "inverse_mse"],
         "half_life_s": [1.0, 3.0, 6.0],
-        "omega_max": [0.1, 0.15, 0.2],
+        "omega_max": [0.1, 0.15],
     },
 }
 
