@@ -74,6 +74,12 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
             result = tune.tune_estimators(
                 scenario, tracker, seeds, args.only or None, make("tuning", len(seeds))
             )
+        elif args.family == "controller":
+            from runtime.bench import tune_control
+
+            names = args.only or tune_control.DEFAULT_NAMES
+            bar = make("tuning", tune_control.n_runs(names, len(seeds)))
+            result = tune_control.tune_controllers(scenario, tracker, seeds, names, bar)
         else:
             from runtime.predictor import TUNING_GRID
 
@@ -193,6 +199,23 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_predictors(args: argparse.Namespace) -> int:
+    from runtime.predictor import PREDICTORS
+    from runtime.predictor.timing import time_predictors
+    from runtime.tracker_config import load_tracker
+
+    tracker = load_tracker(args.tracker)
+    names = args.only or list(PREDICTORS)
+    timing = time_predictors(names, args.calls, params={n: tracker.predictor.get(n, {}) for n in names})
+    table = Table(title=f"predictor per-call time (ms), {args.calls} calls each, 15 s of 10 Hz history")
+    for col in ("predictor", "median", "p99", "max"):
+        table.add_column(col)
+    for name, t in timing.items():
+        table.add_row(name, f"{t['p50_ms']:.3f}", f"{t['p99_ms']:.3f}", f"{t['max_ms']:.3f}")
+    Console().print(table)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -205,6 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_bench_paper)
 
+    p = bench.add_parser("predictors", help="each predictor's per-call time (median, p99)")
+    p.add_argument("--tracker")
+    p.add_argument("--calls", type=int, default=2000)
+    p.add_argument("--only", nargs="*")
+    p.set_defaults(func=cmd_bench_predictors)
+
     p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of the virtual bench (default 20)")
     p.add_argument("--out", default="runs/latency")
@@ -214,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario")
     p.add_argument("--tracker")
     p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--family", choices=["estimator", "predictor"], default="estimator")
+    p.add_argument("--family", choices=["estimator", "predictor", "controller"], default="estimator")
     p.add_argument("--only", nargs="*", help="method names (default: all with a grid)")
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")

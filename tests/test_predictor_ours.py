@@ -75,9 +75,19 @@ def test_one_short_lag_gives_one_weight_for_every_horizon() -> None:
     assert fc.ok and fc.weights[0] > 0.9
 
 
-def test_short_history_degrades_to_equal_weights() -> None:
+def test_short_history_caps_the_windows_and_still_backtests() -> None:
+    # 30 estimates: shorter than the 10 s line member. Its window is capped so every member can
+    # be backtested, and on a circle the turning members win the weight.
     p = make_predictor("bt_blend", None)
     fc = p.predict(History(T[:30], circle(T[:30])), np.array([3.5]))
+    assert not fc.ok and "warm-up" in fc.reason and "no backtest" not in fc.reason
+    assert np.isfinite(fc.xy).all()
+    assert fc.weights[0] > 0.5
+
+
+def test_very_short_history_degrades_to_equal_weights() -> None:
+    p = make_predictor("bt_blend", None)
+    fc = p.predict(History(T[:3], circle(T[:3])), np.array([3.5]))
     assert not fc.ok and "no backtest" in fc.reason
     assert np.isfinite(fc.xy).all()
     assert fc.weights == pytest.approx((2 / 3, 1 / 3))  # two ct members of three

@@ -31,6 +31,9 @@ from runtime.scenario.model import Scenario
 from runtime.tracker_config import TrackerConfig
 
 STAGE_KEYS = ("disturbed", "smooth")
+# What `ugv bench tune --family controller` tunes when no names are given: the shared cascade
+# first, then each controller's lateral grid with it.
+DEFAULT_NAMES = ("cascade", "mpc", "pp")
 
 
 def merge_params(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
@@ -129,6 +132,87 @@ def evaluate(
     return out
 
 
+def _valid_points(
+    name: str, base: Mapping[str, Any], space: Mapping[str, Sequence[Any]]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(grid points, full parameter sets) of `space` around `base`, minus the points the
+    controller's model rejects (an invalid corner of a grid, e.g. N_c > N_p)."""
+    from runtime.config import validate
+    from runtime.controller import params_model
+
+    points, full = [], []
+    for point in grid({k: list(v) for k, v in space.items()}):
+        params = merge_params(base, point)
+        try:
+            validate(params_model(name), params, f"tuning grid of {name}")
+        except ConfigError:
+            continue
+        points.append(point)
+        full.append(params)
+    return points, full
+
+
+def _ranked(points: Sequence[dict[str, Any]], stats: Sequence[dict[str, Any]]) -> list[tuple[dict, dict]]:
+    # A point with a QP failure ranks after every point without one, whatever its errors.
+    return sorted(zip(points, stats, strict=True), key=lambda r: (r[1]["qp_failures"] > 0, r[1]["score"]))
+
+
+def tune_cascade(
+    scenario: Scenario,
+    tracker: TrackerConfig,
+    seeds: Sequence[int],
+    controllers: Sequence[str] | None = None,
+    space: Mapping[str, Sequence[Any]] | None = None,
+    progress: Callable[[], None] | None = None,
+    workers: int | None = None,
+) -> dict[str, Any]:
+    """The shared longitudinal cascade, tuned once for every controller: each grid point is run
+    with each controller (its lateral parameters as in the tracker file) on that controller's
+    pipeline, and scored by the mean of the controllers' scores, so the cascade favours none."""
+    from runtime.controller import CASCADE_GRID, TUNING_GRID
+
+    space = space if space is not None else CASCADE_GRID
+    controllers = list(controllers or TUNING_GRID)
+    cascade_space = {f"cascade.{k}": v for k, v in space.items()}
+    per_controller: dict[str, list[dict[str, Any]]] = {}
+    points: list[dict[str, Any]] = []
+    for name in controllers:
+        pts, full = _valid_points(name, tracker.controller.get(name, {}), cascade_space)
+        if points and pts != points:
+            raise ConfigError(f"cascade grid is valid for some controllers only ({name})")
+        points = pts
+        per_controller[name] = evaluate(
+            scenario, tracker, pipeline_for(tracker, name), full, seeds, workers=workers, progress=progress
+        )
+    combined = []
+    for i in range(len(points)):
+        rows = [per_controller[n][i] for n in controllers]
+        combined.append(
+            {
+                "score": float(np.mean([r["score"] for r in rows])),
+                "qp_failures": int(sum(r["qp_failures"] for r in rows)),
+                "per_controller": {n: r["score"] for n, r in zip(controllers, rows, strict=True)},
+            }
+        )
+    rows = _ranked([{k.removeprefix("cascade."): v for k, v in p.items()} for p in points], combined)
+    best_point, best = rows[0]
+    return {
+        "controllers": controllers,
+        "best": best_point,
+        "score": best["score"],
+        "per_controller": best["per_controller"],
+        "table": [(p, s["score"]) for p, s in rows],
+    }
+
+
+def with_cascade(tracker: TrackerConfig, cascade: Mapping[str, Any], controllers: Sequence[str]) -> TrackerConfig:
+    """`tracker` with the cascade parameters `cascade` set in each controller's section."""
+    sections = dict(tracker.controller)
+    for name in controllers:
+        sections[name] = merge_params(sections.get(name, {}), {f"cascade.{k}": v for k, v in cascade.items()})
+    return tracker.model_copy(update={"controller": sections})
+
+
 def tune_controllers(
     scenario: Scenario,
     tracker: TrackerConfig,
@@ -139,30 +223,29 @@ def tune_controllers(
     workers: int | None = None,
 ) -> dict[str, dict[str, Any]]:
     """{name: {"best": params, "score": x, "stages": {...}, "pipeline": p, "table": [(params,
-    score), ...]}} for each controller's grid (default `runtime.controller.TUNING_GRID`).
+    score), ...]}} for each name's grid (default `runtime.controller.TUNING_GRID`, and
+    `CASCADE_GRID` for the name "cascade").
 
-    Grid points whose parameters the controller's model rejects are skipped (the model says
-    why); a point with any QP failure is ranked after every point without one."""
-    from runtime.controller import TUNING_GRID, params_model
-    from runtime.config import validate
+    "cascade" (if named) is tuned first, for all the controllers named with it (all if none),
+    and its best is then used while the controllers' own grids are searched: one pass of
+    coordinate descent, longitudinal then lateral."""
+    from runtime.controller import CASCADE_GRID, TUNING_GRID
 
-    grids = grids if grids is not None else TUNING_GRID
+    grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
     names = list(names or grids)
+    lateral = [n for n in names if n != "cascade"]
     out: dict[str, dict[str, Any]] = {}
-    for name in names:
+    if "cascade" in names:
+        controllers = lateral or [n for n in grids if n != "cascade"]
+        out["cascade"] = tune_cascade(
+            scenario, tracker, seeds, controllers, grids["cascade"], progress, workers
+        )
+        tracker = with_cascade(tracker, out["cascade"]["best"], controllers)
+    for name in lateral:
         pipeline = pipeline_for(tracker, name)
-        base = tracker.controller.get(name, {})
-        points, full = [], []
-        for point in grid({k: list(v) for k, v in grids[name].items()}):
-            params = merge_params(base, point)
-            try:
-                validate(params_model(name), params, f"tuning grid of {name}")
-            except ConfigError:
-                continue
-            points.append(point)
-            full.append(params)
+        points, full = _valid_points(name, tracker.controller.get(name, {}), grids[name])
         stats = evaluate(scenario, tracker, pipeline, full, seeds, workers=workers, progress=progress)
-        rows = sorted(zip(points, stats, strict=True), key=lambda r: (r[1]["qp_failures"] > 0, r[1]["score"]))
+        rows = _ranked(points, stats)
         best_point, best = rows[0]
         out[name] = {
             "pipeline": pipeline,
@@ -176,8 +259,16 @@ def tune_controllers(
     return out
 
 
-def grid_size(name: str, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None) -> int:
-    from runtime.controller import TUNING_GRID
+def n_runs(names: Sequence[str], n_seeds: int, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None) -> int:
+    """Closed-loop runs `tune_controllers` makes (for a progress bar): grid points x seeds, the
+    cascade's once per controller."""
+    from runtime.controller import CASCADE_GRID, TUNING_GRID
 
-    space = (grids if grids is not None else TUNING_GRID)[name]
-    return int(np.prod([len(v) for v in space.values()]))
+    grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
+    lateral = [n for n in names if n != "cascade"]
+    total = sum(int(np.prod([len(v) for v in grids[n].values()])) for n in lateral)
+    if "cascade" in names:
+        total += int(np.prod([len(v) for v in grids["cascade"].values()])) * len(
+            lateral or [n for n in grids if n != "cascade"]
+        )
+    return total * n_seeds

@@ -22,6 +22,7 @@ from runtime.registry import resolve
 from runtime.vehicle.params import VehicleParams
 
 __all__ = [
+    "CASCADE_GRID",
     "CONTROLLERS",
     "TUNING_GRID",
     "Command",
@@ -51,6 +52,16 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "r_increment": [10.0, 30.0],
         "trust_horizon": [None, 0.3],
     },
+}
+
+# The shared longitudinal cascade's grid (CascadeParams fields), searched once for all the
+# controllers together (`runtime.bench.tune_control.tune_cascade`): whatever it finds applies
+# to every controller alike, so it cannot tilt the comparison.
+CASCADE_GRID: dict[str, list[Any]] = {
+    "position_gain": [1.2, 1.6, 2.0, 2.5],
+    "speed_p_gain": [0.3, 1.0, 2.0],
+    "max_accel": [None, 2.0, 3.0, 5.0],
+    "align_exponent": [0.0, 2.0],
 }
 
 

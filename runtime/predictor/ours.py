@@ -210,11 +210,11 @@ class BacktestBlend(PredictorBase):
         self._is_ct = np.array([m.kind == "ct" for m in p.models])
 
     def _member(
-        self, spec: ModelSpec, tr: np.ndarray, xy: np.ndarray, origins: np.ndarray
+        self, spec: ModelSpec, tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, cap: int
     ) -> tuple[np.ndarray, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
         """One member's state at each origin, and the function that extrapolates it."""
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
-        window = min(spec.window, tr.size)
+        window = min(spec.window, tr.size, cap)
         order = min(spec.order, window - 1)
         coef, u, span = batched_fits(tr, xy, origins, window, order)
         if spec.kind == "ct" and order >= 2:
@@ -228,7 +228,14 @@ class BacktestBlend(PredictorBase):
         if n < self._longest:
             ok = False
             notes.append(f"warm-up: {n} of {self._longest} estimates")
-        need = min(self._longest, n) - 1  # the oldest index at which every window fits
+        # While the history is short, every window is capped so that the members can still be
+        # backtested: a long-window member then runs as a shorter one instead of blending in
+        # blind (at a start from hover, a 10 s line through the hover is badly wrong, and without
+        # a backtest nothing would say so).
+        dt = float(np.median(np.diff(tr))) if n > 1 else 0.1
+        lag_pts = int(np.ceil(float(self._lags.max()) / max(dt, 1e-3))) + 1
+        cap = max(min(n, 3), n - (p.stride * p.n_backtest + lag_pts))
+        need = min(self._longest, n, cap) - 1  # the oldest index at which every window fits
 
         # Backtest pairs (origin, target): the target is one of the newest estimates, the origin
         # the latest estimate at least `lag` older than it.
@@ -247,7 +254,7 @@ class BacktestBlend(PredictorBase):
         dtau = (tr[tgt_all] - tr[org_all])[:, None]
         now_list, bt_list = [], []
         for spec in p.models:
-            state, extrapolate = self._member(spec, tr, xy, origins)
+            state, extrapolate = self._member(spec, tr, xy, origins, cap)
             now_list.append(extrapolate(state[-1:], qr[None, :])[0])
             bt_list.append(extrapolate(state[inv[:-1]], dtau)[:, 0])
         now = np.stack(now_list)  # (n_models, Q, 2)
