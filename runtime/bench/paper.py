@@ -308,6 +308,11 @@ def ordering_checks(pred: dict[str, Any]) -> list[str]:
         f"- ATP's smooth RMSE within 10 % of the best baseline's ({best_smooth}): ratio {ratio:.3f}, "
         + ("**holds**" if ratio <= 1.10 else "**does not hold**")
     )
+    if worse_d or worse_max or ratio > 1.10:
+        lines.append(
+            "- Where the paper's ordering fails, it is a finding, not a failure: every baseline is tuned"
+            ' for its own best on this scenario (docs/predictors.md, "Tuning", has the reading).'
+        )
     if "poly5" in pred:
         r = pred["poly5"]["disturbed"]["max_error_mm"] / atp["disturbed"]["max_error_mm"]
         lines.append(f"- poly5's disturbed max error is {r:.1f}x ATP's (unstable under disturbance).")
