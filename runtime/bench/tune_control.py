@@ -79,7 +79,9 @@ def _combine(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for stage in ("disturbed", "smooth", "overall"):
         rows = [s[stage] for s in per_seed]
-        out[stage] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "worst_seed_max_error_m"}
+        out[stage] = {
+            k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "worst_seed_max_error_m"
+        }
         out[stage]["worst_seed_max_error_m"] = float(max(r["worst_seed_max_error_m"] for r in rows))
     out["qp_failures"] = int(sum(s["qp_failures"] for s in per_seed))
     out["fallback_steps"] = int(sum(s["fallback_steps"] for s in per_seed))
@@ -205,7 +207,9 @@ def tune_cascade(
     }
 
 
-def with_cascade(tracker: TrackerConfig, cascade: Mapping[str, Any], controllers: Sequence[str]) -> TrackerConfig:
+def with_cascade(
+    tracker: TrackerConfig, cascade: Mapping[str, Any], controllers: Sequence[str]
+) -> TrackerConfig:
     """`tracker` with the cascade parameters `cascade` set in each controller's section."""
     sections = dict(tracker.controller)
     for name in controllers:
@@ -259,7 +263,40 @@ def tune_controllers(
     return out
 
 
-def n_runs(names: Sequence[str], n_seeds: int, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None) -> int:
+def with_upstream(
+    tracker: TrackerConfig, estimator: str, predictor: str, pipelines: Sequence[str] = ("mpc", "pp")
+) -> TrackerConfig:
+    """`tracker` with the named pipelines fed by `estimator` -> `predictor` (controllers kept)."""
+    pipes = dict(tracker.tracking.pipelines)
+    for name in pipelines:
+        pipes[name] = pipes[name].model_copy(update={"estimator": estimator, "predictor": predictor})
+    return tracker.model_copy(update={"tracking": tracker.tracking.model_copy(update={"pipelines": pipes})})
+
+
+def tune_upstreams(
+    scenario: Scenario,
+    tracker: TrackerConfig,
+    seeds: Sequence[int],
+    upstreams: Sequence[tuple[str, str]],
+    names: Sequence[str] = ("mpc", "pp"),
+    progress: Callable[[], None] | None = None,
+    workers: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Which (estimator, predictor) serves tracking best: for each, every controller in `names`
+    is tuned on its own grid with that upstream (the cascade as in the tracker file), and the
+    upstream is scored by the mean of the controllers' best scores, so that it is chosen for
+    the loop, not for one controller. {"est/pred": {"score": x, <controller>: result, ...}}."""
+    out: dict[str, dict[str, Any]] = {}
+    for estimator, predictor in upstreams:
+        trial = with_upstream(tracker, estimator, predictor, [pipeline_for(tracker, n) for n in names])
+        res = tune_controllers(scenario, trial, seeds, list(names), progress, workers=workers)
+        out[f"{estimator}/{predictor}"] = {"score": float(np.mean([res[n]["score"] for n in names])), **res}
+    return dict(sorted(out.items(), key=lambda kv: kv[1]["score"]))
+
+
+def n_runs(
+    names: Sequence[str], n_seeds: int, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None
+) -> int:
     """Closed-loop runs `tune_controllers` makes (for a progress bar): grid points x seeds, the
     cascade's once per controller."""
     from runtime.controller import CASCADE_GRID, TUNING_GRID

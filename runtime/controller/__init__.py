@@ -38,19 +38,24 @@ CONTROLLERS: dict[str, str] = {
     "pp": "runtime.controller.pure_pursuit:PurePursuit",
 }
 
-# The grid each controller is searched over for its own best on a scenario (docs/control.md,
-# "Tuning"). Only lateral parameters: both share the longitudinal cascade, left at its defaults,
-# so the comparison isolates the steering law. Values not listed keep their defaults.
+# The grid each controller is searched over for its own best in the closed loop (docs/control.md,
+# "Tuning"; `ugv bench tune --family controller`). Lateral parameters only: the longitudinal
+# cascade is shared and tuned once for both (CASCADE_GRID). Values not listed keep what the
+# tracker file sets. Pure Pursuit's grid is the finer one per parameter, so that the baseline is
+# not held back by a coarse search.
 TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "pp": {
         "lookahead_distance": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6],
         "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
+        "lookahead_min": [0.3, 0.6],
     },
     "mpc": {
-        "q_lateral": [20.0, 50.0],
-        "q_heading": [5.0, 20.0, 40.0],
-        "r_increment": [10.0, 30.0],
-        "trust_horizon": [None, 0.3],
+        "q_lateral": [100.0, 200.0, 400.0],
+        "q_heading": [1.0, 3.0, 10.0],
+        "r_increment": [0.1, 1.0],
+        "control_horizon": [2, 3],
+        "weight_decay": [None, 1.0],
+        "trust_horizon": [0.1, 0.3],
     },
 }
 
@@ -58,10 +63,9 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
 # controllers together (`runtime.bench.tune_control.tune_cascade`): whatever it finds applies
 # to every controller alike, so it cannot tilt the comparison.
 CASCADE_GRID: dict[str, list[Any]] = {
-    "position_gain": [1.2, 1.6, 2.0, 2.5],
+    "position_gain": [0.8, 1.2, 1.6, 2.0],
     "speed_p_gain": [0.3, 1.0, 2.0],
     "max_accel": [None, 2.0, 3.0, 5.0],
-    "align_exponent": [0.0, 2.0],
 }
 
 

@@ -55,12 +55,6 @@ class CascadeParams(Frozen):
     standoff: float = Field(
         0.0, ge=0, description="desired along-track gap behind the target, m (0: coincide)"
     )
-    align_exponent: float = Field(
-        0.0,
-        ge=0,
-        description="catch-up only while heading along the target: the position loop's push above the "
-        "feed-forward is scaled by max(cos(heading - target course), 0) ** this (0: off)",
-    )
 
 
 @dataclass(frozen=True)
@@ -121,15 +115,7 @@ class SpeedCascade:
         i_pos = self._i_pos
         if abs(e_s) < p.integral_band:
             i_pos = _clamp(i_pos + p.position_integral_gain * e_s * dt, p.position_integral_limit)
-        push = p.position_gain * e_s + i_pos
-        if p.align_exponent > 0.0 and push > 0.0 and speed > _MOVING_MPS:
-            # A vehicle heading across the target's path makes along-track progress v cos(angle):
-            # the position loop would ask for ever more speed, and the extra speed only carries
-            # the vehicle further sideways (a lateral excursion that feeds itself). Catch up once
-            # the steering has turned it back.
-            c = math.cos(state.heading) * tx + math.sin(state.heading) * ty
-            push *= max(c, 0.0) ** p.align_exponent
-        v_sp = v_target + push
+        v_sp = v_target + p.position_gain * e_s + i_pos
         v_sp_clipped = min(max(v_sp, p.min_speed), self.max_speed)
 
         err_v = v_sp_clipped - state.speed

@@ -38,8 +38,10 @@ class PurePursuitParams(Frozen):
     lookahead_min: float = Field(0.3, gt=0, description="lower clip of L_d, m")
     lookahead_max: float = Field(3.0, gt=0, description="upper clip of L_d, m")
     curvature_window: float = Field(
-        0.0, ge=0, description="arc length over which the path's curvature is measured, m (0: neighbours);"
-        " it shapes the path's extension past the forecast's end"
+        0.0,
+        ge=0,
+        description="arc length over which the path's curvature is measured, m (0: neighbours);"
+        " it shapes the path's extension past the forecast's end",
     )
     cascade: CascadeParams = Field(default_factory=CascadeParams)
 

@@ -140,7 +140,9 @@ def state_is_usable(state: VehicleState) -> str:
     return ""
 
 
-def build_path(forecast: Forecast, max_curvature: float, curvature_window: float = 0.0) -> ReferencePath | None:
+def build_path(
+    forecast: Forecast, max_curvature: float, curvature_window: float = 0.0
+) -> ReferencePath | None:
     """The forecast as a path; None if fewer than two of its points are MIN_SEGMENT_M apart.
 
     `curvature_window` (m): the curvature is the heading's change over this much arc length (the

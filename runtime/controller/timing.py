@@ -219,7 +219,18 @@ def bench_mpc(
     return result
 
 
-if __name__ == "__main__":
-    import json
+def shipped_params(tracker_path: str | None = None) -> MpcParams:
+    """The MPC parameters of the tracker file (`[controller.mpc]`): time what ships."""
+    from runtime.config import validate
+    from runtime.tracker_config import load_tracker
 
-    print(json.dumps(bench_mpc(), indent=2))
+    tracker = load_tracker(tracker_path)
+    return validate(MpcParams, tracker.controller.get("mpc", {}), f"{tracker.source}: controller.mpc")
+
+
+if __name__ == "__main__":
+    # python -m runtime.controller.timing [tracker.toml]: the shipped MPC, our step vs piqp vs cvxpy.
+    import json
+    import sys
+
+    print(json.dumps(bench_mpc(params=shipped_params(sys.argv[1] if len(sys.argv) > 1 else None)), indent=2))

@@ -92,7 +92,9 @@ class MpcParams(Frozen):
     )
     min_speed: float = Field(0.3, gt=0, description="speed floor of the linearisation, m/s")
     curvature_window: float = Field(
-        0.0, ge=0, description="arc length over which the reference's curvature is measured, m (0: neighbours)"
+        0.0,
+        ge=0,
+        description="arc length over which the reference's curvature is measured, m (0: neighbours)",
     )
     trust_horizon: float | None = Field(
         None,

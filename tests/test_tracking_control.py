@@ -1,0 +1,142 @@
+"""The shipped controllers in the lockstep closed loop, and their tuning (runtime/bench/tune_control.py)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.bench import tune_control
+from runtime.bench.tracking import run_pipeline, tracking_stats
+from runtime.cli import main
+from runtime.controller import CASCADE_GRID, TUNING_GRID, make_controller
+from runtime.scenario.model import Scenario, load_scenario
+from runtime.tracker_config import TrackerConfig, vehicle_path
+from runtime.vehicle.params import load_vehicle
+
+
+def shortened(repo: Path, duration: float, smooth_from: float) -> Scenario:
+    """The paper scenario cut to `duration` s, its smooth stage (weak drift) from `smooth_from`:
+    both table columns get samples. The track is the paper's (straight for the first 17 s)."""
+    path = repo / "deploy" / "scenarios" / "paper.toml"
+    paper = load_scenario(path)
+    gusts = paper.stages[0].model_dump() | {"end_s": smooth_from}
+    calm = paper.stages[-1].model_dump() | {"start_s": smooth_from, "end_s": duration}
+    return load_scenario(path, {"duration_s": duration, "stages": [gusts, calm]})
+
+
+@pytest.fixture(scope="module")
+def short_scenario(repo: Path) -> Scenario:
+    # The hover, the speed-up, 5 s of gusts and 4 s of calm.
+    return shortened(repo, 12.0, 8.0)
+
+
+@pytest.fixture(scope="module")
+def tiny_scenario(repo: Path) -> Scenario:
+    return shortened(repo, 6.0, 4.5)
+
+
+def test_shipped_mpc_obeys_its_bounds_at_every_step_of_a_closed_loop(
+    short_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    vp = load_vehicle(vehicle_path(tracker))
+    mpc = make_controller("mpc", tracker.controller.get("mpc", {}), vp)
+    du_max = mpc.max_increment  # type: ignore[attr-defined]
+    run = run_pipeline(short_scenario, tracker, 1, "mpc")
+    status = np.asarray(run.status)
+    active = status != "waiting"  # the controller runs once a first forecast exists
+    # "stop" while the predictor warms up (no usable forecast yet: brake, hold the steering), then ok.
+    assert set(status[run.t >= tracker.tracking.warmup_s]) == {"ok"}
+    assert run.qp_failures == 0 and run.fallbacks == 0
+    steer = run.command[:, 1]
+    assert np.abs(steer).max() <= vp.steering.max_angle + 1e-9
+    assert np.abs(run.vehicle[:, 4]).max() <= vp.steering.max_angle + 1e-9
+    # Each step's command moves by at most the increment bound (the QP's box, to its tolerance).
+    inc = np.abs(np.diff(steer))[active[1:] & active[:-1]]
+    assert inc.max() <= du_max + 1e-6
+    assert inc.max() > 0.5 * du_max  # the bound is reached: the check is not vacuous
+    assert len(run.step_ms) == active.sum()
+
+
+def test_shipped_pipelines_track_the_short_scenario(short_scenario: Scenario, tracker: TrackerConfig) -> None:
+    for name in ("mpc", "pp"):
+        st = tracking_stats([run_pipeline(short_scenario, tracker, 2, name)], tracker.tracking.warmup_s)
+        assert st["disturbed"]["rms_error_m"] < 0.25, (name, st)
+        assert st["qp_failures"] == 0
+
+
+def test_shipped_rows_compare_controllers_on_one_upstream(tracker: TrackerConfig) -> None:
+    pipes = tracker.tracking.pipelines
+    assert (pipes["mpc"].controller, pipes["pp"].controller) == ("mpc", "pp")
+    assert (pipes["mpc"].estimator, pipes["mpc"].predictor) == (pipes["pp"].estimator, pipes["pp"].predictor)
+    for name, ctrl in (("mpc_paper", "mpc"), ("pp_paper", "pp")):
+        assert (pipes[name].controller, pipes[name].estimator, pipes[name].predictor) == (ctrl, "ekf", "atp")
+    # The longitudinal cascade is shared: tuned once, the same numbers for both controllers.
+    assert tracker.controller["mpc"].get("cascade") == tracker.controller["pp"].get("cascade")
+
+
+def test_merge_params_reaches_into_nested_models() -> None:
+    base = {"horizon": 20, "cascade": {"position_gain": 1.2, "speed_p_gain": 0.3}}
+    out = tune_control.merge_params(base, {"horizon": 30, "cascade.position_gain": 2.0})
+    assert out == {"horizon": 30, "cascade": {"position_gain": 2.0, "speed_p_gain": 0.3}}
+    assert base["cascade"]["position_gain"] == 1.2  # the base is not mutated
+    assert tune_control.merge_params({}, {"cascade.max_accel": 3.0}) == {"cascade": {"max_accel": 3.0}}
+
+
+def test_tuning_ranks_a_tiny_grid_and_skips_invalid_points(
+    tiny_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    grids = {
+        "pp": {"lookahead_distance": [0.0, 1.2], "lookahead_time": [0.5]},
+        # control_horizon 11 > horizon 10: rejected by the params model, not run.
+        "mpc": {"horizon": [10], "control_horizon": [3, 11]},
+    }
+    seeds = [1001]
+    out = tune_control.tune_controllers(tiny_scenario, tracker, seeds, ["pp", "mpc"], grids=grids)
+    pp, mpc = out["pp"], out["mpc"]
+    assert len(pp["table"]) == 2 and len(mpc["table"]) == 1
+    assert pp["best"] == pp["table"][0][0] and pp["table"][0][1] <= pp["table"][1][1]
+    assert mpc["best"] == {"horizon": 10, "control_horizon": 3} and mpc["qp_failures"] == 0
+    # The score is the mean of the stages' RMS errors of the same closed loop, rerun here.
+    params = tune_control.merge_params(tracker.controller.get("pp", {}), pp["best"])
+    run = run_pipeline(tiny_scenario, tracker, 1001, tune_control.pipeline_for(tracker, "pp"), params)
+    st = tracking_stats([run], tracker.tracking.warmup_s)
+    assert pp["score"] == pytest.approx(tune_control.score_of(st), rel=1e-9)
+    assert pp["pipeline"] == "pp"
+
+
+def test_cascade_is_tuned_once_for_all_controllers(tiny_scenario: Scenario, tracker: TrackerConfig) -> None:
+    out = tune_control.tune_cascade(
+        tiny_scenario, tracker, [1001], ["mpc", "pp"], {"position_gain": [0.8, 2.0]}, workers=1
+    )
+    assert out["controllers"] == ["mpc", "pp"] and len(out["table"]) == 2
+    assert out["score"] == pytest.approx(np.mean(list(out["per_controller"].values())))
+    shared = tune_control.with_cascade(tracker, out["best"], ["mpc", "pp"])
+    for name in ("mpc", "pp"):
+        assert shared.controller[name]["cascade"]["position_gain"] == out["best"]["position_gain"]
+
+
+def test_every_cascade_grid_point_is_valid_for_every_controller(tracker: TrackerConfig) -> None:
+    vp = load_vehicle(vehicle_path(tracker))
+    for name in TUNING_GRID:
+        for point in tune_control.grid(CASCADE_GRID):
+            make_controller(name, {"cascade": point}, vp)
+
+
+def test_cli_tunes_the_controller_family(
+    tmp_path: Path, repo: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import runtime.controller as controller
+
+    monkeypatch.setitem(controller.TUNING_GRID, "pp", {"lookahead_distance": [0.4, 1.0]})
+    scen = tmp_path / "plain.toml"  # no stages: both table columns are the whole run
+    scen.write_text('name = "plain"\nduration_s = 5.0\nseed = 1\n[track]\nkind = "sine"\n')
+    out = tmp_path / "tune.json"
+    argv = ["bench", "tune", "--family", "controller", "--only", "pp", "--seeds", "1"]
+    assert main([*argv, "--scenario", str(scen), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["seeds"] == [1001]
+    assert len(result["controller"]["pp"]["table"]) == 2
+    assert "tuning seeds [1001]" in capsys.readouterr().out
