@@ -248,6 +248,29 @@ def test_path_geometry_on_a_circle() -> None:
     assert behind.s == pytest.approx(-0.5, abs=0.01) and behind.lateral < 0
 
 
+def test_curvature_window_keeps_circles_and_calms_short_noisy_forecasts() -> None:
+    fc = circle(4.0, 1.0)(0.0)
+    for w in (0.3, 1.0):
+        path = build_path(fc, max_curvature=10.0, curvature_window=w)
+        assert path is not None
+        np.testing.assert_allclose(path.curvature, 0.25, rtol=2e-3)  # a circle stays a circle
+    # A 9 cm forecast of a slowly starting target with 3 mm of jitter: neighbours see tight
+    # turns (clipped at 0.91 /m); chords of 0.25 m do not exist, so the turn of the two halves of
+    # the path (a few degrees) is divided by 0.25 m.
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 2.0, 21)
+    xy = np.stack([0.045 * t, np.zeros_like(t)], -1) + rng.normal(0.0, 0.003, (21, 2))
+    noisy = Forecast(t, xy)
+    raw = build_path(noisy, max_curvature=0.91)
+    calm = build_path(noisy, max_curvature=0.91, curvature_window=0.5)
+    assert raw is not None and calm is not None
+    assert np.abs(raw.curvature).max() > 0.9
+    assert np.abs(calm.curvature).max() < 0.3
+    assert np.ptp(calm.curvature) == 0.0  # one figure for the whole short path
+    # Window 0 is the neighbour-to-neighbour curvature.
+    np.testing.assert_array_equal(build_path(noisy, 0.91, 0.0).curvature, raw.curvature)  # type: ignore[union-attr]
+
+
 def test_degenerate_forecasts() -> None:
     still = Forecast(np.linspace(0, 1, 5), np.zeros((5, 2)))
     assert build_path(still, 1.0) is None

@@ -145,13 +145,14 @@ def build_path(
 ) -> ReferencePath | None:
     """The forecast as a path; None if fewer than two of its points are MIN_SEGMENT_M apart.
 
-    `curvature_window` (m): the curvature is the heading's change over this much arc length (the
-    window moved inside the path at its ends), not between neighbouring segments. A forecast's
-    points are 0.1 s apart, 2-10 cm at a slow target, so a centimetre of position noise turns the
-    neighbour-to-neighbour slope into +-0.5 /m of curvature noise; over a window w it is ~w times
-    smaller. A path whose mid-points span less than w gets its whole heading change divided by w:
-    a short forecast cannot tell a curve, and is taken as (nearly) straight. 0: neighbours (exact
-    on a circle at any spacing).
+    `curvature_window` (m): the curvature at a vertex is the turn between the two chords of
+    length w/2 that meet at the path point there (the window moved inside the path at its ends),
+    divided by w/2, instead of the turn between neighbouring segments. A forecast's points are
+    0.1 s apart, 2-10 cm at a slow target, so a centimetre of position noise makes the
+    neighbour-to-neighbour curvature noise of +-0.5 /m; with chords of w/2 the direction noise is
+    that of w/2 of path. A path shorter than w gets the turn of its two halves divided by w/2: a
+    short forecast cannot tell a curve and is taken as (nearly) straight. Exact on a circle for
+    either choice; 0: neighbours.
     """
     xy = np.asarray(forecast.xy, dtype=float)
     d = xy[1:] - xy[:-1]
@@ -176,16 +177,8 @@ def build_path(
         turn = np.remainder(raw[1:] - raw[:-1] + math.pi, _TWO_PI) - math.pi  # wrapped heading steps
         np.cumsum(turn, out=heading[1:])
         heading[1:] += raw[0]
-        s_mid = s[:-1] + 0.5 * seg
         if curvature_window > 0.0:
-            w = curvature_window
-            lo, hi = float(s_mid[0]), float(s_mid[-1])
-            if hi - lo >= w:
-                centre = np.clip(s, lo + 0.5 * w, hi - 0.5 * w)
-                ends = np.interp(np.concatenate([centre - 0.5 * w, centre + 0.5 * w]), s_mid, heading)
-                kappa[:] = (ends[k:] - ends[:k]) / w
-            else:
-                kappa[:] = (float(heading[-1]) - float(heading[0])) / w
+            kappa[:] = _windowed_curvature(s, s[:-1] + 0.5 * seg, heading, curvature_window)
             np.minimum(np.maximum(kappa, -max_curvature), max_curvature, out=kappa)
         else:
             k_mid = turn / (0.5 * (seg[:-1] + seg[1:]))
@@ -193,8 +186,36 @@ def build_path(
             kappa[0], kappa[-1] = kappa[1], kappa[-2]
     else:
         kappa[:] = 0.0
-        s_mid = s[:-1] + 0.5 * seg
+    s_mid = s[:-1] + 0.5 * seg
     return ReferencePath(xy=xy, s=s, d=d, seg=seg, s_mid=s_mid, heading=heading, curvature=kappa)
+
+
+def _windowed_curvature(s: np.ndarray, s_mid: np.ndarray, heading: np.ndarray, window: float) -> np.ndarray:
+    """Curvature from the mean heading over the halves of a window (see `build_path`).
+
+    H(s) is the heading, linear between the segment mid-points; F its integral. The mean heading
+    over [c, c + h] minus that over [c - h, c], divided by h, is (F(c+h) - 2 F(c) + F(c-h)) / h^2:
+    exact where H is linear (a circle), and an average of the segments' noisy headings elsewhere.
+    """
+    x, h_mid = s_mid, heading
+    dx = np.diff(x)
+    slope = np.diff(h_mid) / dx
+    f_knot = np.concatenate([[0.0], np.cumsum(0.5 * (h_mid[:-1] + h_mid[1:]) * dx)])
+    lo, hi = float(x[0]), float(x[-1])
+    h = 0.5 * window
+    n_vertices = len(s)
+    if hi - lo >= window:
+        centre = np.clip(s, lo + h, hi - h)
+        reach = h
+    else:  # too short to resolve a curve over the window: its two halves, divided by w / 2
+        reach = 0.5 * (hi - lo)
+        centre = np.full(n_vertices, lo + reach)
+    q = np.concatenate([centre - reach, centre, centre + reach])
+    i = np.clip(np.searchsorted(x, q, side="right") - 1, 0, len(slope) - 1)
+    d = q - x[i]
+    f = f_knot[i] + h_mid[i] * d + 0.5 * slope[i] * d * d
+    n = n_vertices
+    return (f[2 * n :] - 2.0 * f[n : 2 * n] + f[:n]) / (reach * h) if reach > 0.0 else np.zeros(n)
 
 
 def project(path: ReferencePath, x: float, y: float) -> Projection:
