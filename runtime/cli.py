@@ -216,6 +216,23 @@ def cmd_bench_predictors(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_mpc(args: argparse.Namespace) -> int:
+    from runtime.controller.timing import bench_mpc
+
+    r = bench_mpc(args.steps)
+    table = Table(title=f"MPC step vs piqp bare vs cvxpy, the same {args.steps} QPs (ms)")
+    for col in ("what", "p50", "p99", "max"):
+        table.add_column(col)
+    for key in ("mpc_step_ms", "qp_solve_ms", "piqp_bare_ms", "cvxpy_ms"):
+        if r.get(key):
+            t = r[key]
+            table.add_row(key, f"{t['p50']:.3f}", f"{t['p99']:.3f}", f"{t['max']:.3f}")
+    Console().print(table)
+    for name, value in r.get("ratios", {}).items():
+        print(f"{name}: {value:.2f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -227,6 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_bench_paper)
+
+    p = bench.add_parser("mpc", help="our MPC step beside piqp's bare solve and cvxpy, same QPs")
+    p.add_argument("--steps", type=int, default=400)
+    p.set_defaults(func=cmd_bench_mpc)
 
     p = bench.add_parser("predictors", help="each predictor's per-call time (median, p99)")
     p.add_argument("--tracker")
