@@ -53,6 +53,11 @@ class Pipeline(Frozen):
     controller: str
     estimator: str = "ekf"
     predictor: str = "atp"
+    estimator_params: dict[str, Any] = Field(
+        default_factory=dict,
+        description="overrides of [estimator.<estimator>] for this pipeline only (e.g. a closed-loop "
+        "choice that differs from the open-loop table's)",
+    )
 
 
 class TrackingSettings(Frozen):
@@ -76,6 +81,11 @@ class TrackingSettings(Frozen):
         description="estimation and prediction tables from open-loop runs (the scripted vehicle) or "
         "from the reference pipeline's closed loop; the other is reported beside them",
     )
+    true_forecast_pipelines: list[str] = Field(
+        default_factory=lambda: ["mpc", "pp"],
+        description="pipelines run once more with the true future as their forecast (the controller's "
+        "floor, `tracking_true_forecast` in results.json); [] for none",
+    )
     warmup_s: float = Field(2.0, ge=0, description="acquisition: tracking errors are counted after this, s")
     forecast_horizon_s: float = Field(2.0, gt=0, description="how far the controller's forecast reaches, s")
     forecast_step_s: float = Field(0.1, gt=0, description="spacing of the forecast's points, s")
@@ -89,6 +99,11 @@ class TrackerConfig(Frozen):
     predictor: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     controller: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     source: str = Field("<defaults>", description="set by the loader: the file it came from")
+
+    def pipeline_estimator_params(self, pipeline: str) -> dict[str, Any]:
+        """The estimator parameters a pipeline runs with: its method's section, then its overrides."""
+        pipe = self.tracking.pipelines[pipeline]
+        return {**self.estimator.get(pipe.estimator, {}), **pipe.estimator_params}
 
 
 DEFAULT_TRACKER = Path(__file__).resolve().parents[1] / "deploy" / "tracker.toml"
@@ -108,6 +123,12 @@ def check(cfg: TrackerConfig) -> None:
 
     for name, params in cfg.estimator.items():
         validate(params_model(name), params, f"{cfg.source}: estimator.{name}")
+    for name, pipe in cfg.tracking.pipelines.items():
+        validate(
+            params_model(pipe.estimator),
+            cfg.pipeline_estimator_params(name),
+            f"{cfg.source}: tracking.pipelines.{name}.estimator_params",
+        )
     from runtime.predictor import params_model as predictor_params
 
     for name, params in cfg.predictor.items():

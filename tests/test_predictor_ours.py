@@ -80,7 +80,7 @@ def test_short_history_caps_the_windows_and_still_backtests() -> None:
     # be backtested, and on a circle the turning members win the weight.
     p = make_predictor("bt_blend", None)
     fc = p.predict(History(T[:30], circle(T[:30])), np.array([3.5]))
-    assert not fc.ok and "warm-up" in fc.reason and "no backtest" not in fc.reason
+    assert fc.ok and "warm-up" in fc.reason and "no backtest" not in fc.reason
     assert np.isfinite(fc.xy).all()
     assert fc.weights[0] > 0.5
 

@@ -77,6 +77,34 @@ def test_shipped_rows_compare_controllers_on_one_upstream(tracker: TrackerConfig
     assert tracker.controller["mpc"].get("cascade") == tracker.controller["pp"].get("cascade")
 
 
+def test_pipelines_share_one_estimator_configuration(tracker: TrackerConfig) -> None:
+    # mpc and pp compare steering laws: the same estimator with the same parameters.
+    assert tracker.pipeline_estimator_params("mpc") == tracker.pipeline_estimator_params("pp")
+    merged = tracker.pipeline_estimator_params("mpc")
+    assert merged == {**tracker.estimator["imm"], **tracker.tracking.pipelines["mpc"].estimator_params}
+
+
+def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> None:
+    from runtime.errors import ConfigError
+    from runtime.tracker_config import load_tracker
+
+    text = (repo / "deploy" / "tracker.toml").read_text().replace('frame = "global" }', 'frame = "sideways" }')
+    bad = tmp_path / "tracker.toml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_tracker(bad)
+    assert str(bad) in str(err.value) and "tracking.pipelines.mpc.estimator_params" in str(err.value)
+
+
+def test_the_true_future_is_the_controllers_floor(short_scenario: Scenario, tracker: TrackerConfig) -> None:
+    # With the truth as its forecast the same loop must track closer than with its predictor.
+    warm = tracker.tracking.warmup_s
+    real = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc")], warm)
+    true = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc", true_forecast=True)], warm)
+    for stage in ("disturbed", "smooth"):
+        assert true[stage]["rms_error_m"] < 0.8 * real[stage]["rms_error_m"], (stage, true, real)
+
+
 def test_merge_params_reaches_into_nested_models() -> None:
     base = {"horizon": 20, "cascade": {"position_gain": 1.2, "speed_p_gain": 0.3}}
     out = tune_control.merge_params(base, {"horizon": 30, "cascade.position_gain": 2.0})

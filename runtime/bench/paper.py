@@ -69,7 +69,19 @@ def run(
         figures.append(prediction_figure(runs[0], pruns, SNAPSHOT_T, tracker.prediction.horizon_s, out).name)
     if tracking_runs:
         warm = tracker.tracking.warmup_s
-        results["tracking"] = {n: tracking.tracking_stats(r, warm) for n, r in tracking_runs.items()}
+        results["tracking"] = {
+            n: tracking.tracking_stats(r, warm)
+            for n, r in tracking_runs.items()
+            if not n.endswith(TRUE_SUFFIX)
+        }
+        floor = {
+            n.removesuffix(TRUE_SUFFIX): tracking.tracking_stats(r, warm)
+            for n, r in tracking_runs.items()
+            if n.endswith(TRUE_SUFFIX)
+        }
+        if floor:
+            results["tracking_true_forecast"] = floor
+        tracking_runs = {n: r for n, r in tracking_runs.items() if not n.endswith(TRUE_SUFFIX)}
         mpc_runs = [r for runs_ in tracking_runs.values() for r in runs_ if r.step_ms]
         results.setdefault("timing", {}).update(tracking.timing_stats(mpc_runs))
         figures.append(tracking_figure(tracking_runs, warm, out).name)
@@ -100,20 +112,32 @@ def _prediction(runs, tracker: TrackerConfig, progress):
     return section, others, prediction.timing_stats(pruns), pruns
 
 
+# Runs of a pipeline driven by the true future (the controller's floor) are keyed name + this.
+TRUE_SUFFIX = "+true_future"
+
+
 def _tracking_job(job: tuple) -> Any:
-    scenario, tracker, seed, name, with_shadows = job
+    scenario, tracker, seed, name, with_shadows, true_forecast = job
     shadows = estimation.build_estimators(scenario, tracker) if with_shadows else None
-    return name, tracking.run_pipeline(scenario, tracker, seed, name, shadows=shadows)
+    run = tracking.run_pipeline(scenario, tracker, seed, name, shadows=shadows, true_forecast=true_forecast)
+    return name + (TRUE_SUFFIX if true_forecast else ""), run
 
 
 def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], progress) -> dict[str, list]:
-    """Closed-loop runs, one per (pipeline, seed), spread over the machine's cores."""
+    """Closed-loop runs, one per (pipeline, seed), spread over the machine's cores; the
+    `true_forecast_pipelines` once more with the true future as their forecast."""
     ref = tracker.tracking.reference_pipeline
+    pipes = tracker.tracking.pipelines
+    variants = [(name, False) for name in pipes] + [
+        (name, True) for name in tracker.tracking.true_forecast_pipelines if name in pipes
+    ]
     jobs = [
-        (scenario, tracker, seed, name, name == ref) for name in tracker.tracking.pipelines for seed in seeds
+        (scenario, tracker, seed, name, name == ref and not true, true)
+        for name, true in variants
+        for seed in seeds
     ]
     tick = progress("tracking", len(jobs)) if progress else None
-    out: dict[str, list] = {name: [] for name in tracker.tracking.pipelines}
+    out: dict[str, list] = {name + (TRUE_SUFFIX if true else ""): [] for name, true in variants}
     workers = min(len(jobs), os.cpu_count() or 1)
     ctx = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
@@ -330,6 +354,22 @@ def ordering_checks(pred: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _tracking_table(stats: dict[str, Any]) -> list[str]:
+    lines = [
+        "| pipeline | dist. RMS | dist. max | dist. lateral RMS | smooth RMS | smooth max"
+        " | smooth lateral RMS | overall max | worst max | QP failures |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, st in stats.items():
+        d, s, o = st["disturbed"], st["smooth"], st["overall"]
+        lines.append(
+            f"| {name} | {d['rms_error_m']:.3f} | {d['max_error_m']:.3f} | {d['rms_lateral_m']:.3f} | "
+            f"{s['rms_error_m']:.3f} | {s['max_error_m']:.3f} | {s['rms_lateral_m']:.3f} | "
+            f"{o['max_error_m']:.3f} | {o['worst_seed_max_error_m']:.3f} | {st['qp_failures']} |"
+        )
+    return lines
+
+
 def render_tracking(results: dict[str, Any]) -> list[str]:
     trk = results["tracking"]
     lines = [
@@ -340,18 +380,8 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
         "tick after the acquisition warm-up; lateral: its component across the drone's path.",
         "Averaged over seeds (max: the mean of per-seed maxima; worst: the largest over seeds).",
         "",
-        "| pipeline | dist. RMS | dist. max | dist. lateral RMS | smooth RMS | smooth max"
-        " | smooth lateral RMS"
-        " | overall max | worst max | QP failures |",
-        "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, st in trk.items():
-        d, s, o = st["disturbed"], st["smooth"], st["overall"]
-        lines.append(
-            f"| {name} | {d['rms_error_m']:.3f} | {d['max_error_m']:.3f} | {d['rms_lateral_m']:.3f} | "
-            f"{s['rms_error_m']:.3f} | {s['max_error_m']:.3f} | {s['rms_lateral_m']:.3f} | "
-            f"{o['max_error_m']:.3f} | {o['worst_seed_max_error_m']:.3f} | {st['qp_failures']} |"
-        )
+    lines += _tracking_table(trk)
     if "mpc" in trk and "pp" in trk:
         cut = {
             stage: 1.0 - trk["mpc"][stage]["rms_error_m"] / trk["pp"][stage]["rms_error_m"]
@@ -363,6 +393,15 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
             f"{100 * cut['smooth']:.1f} % lower (smooth); paper: 41.0 % and 52.7 %.",
             f"MPC's overall max error {trk['mpc']['overall']['max_error_m']:.3f} m (paper: within 0.346 m).",
         ]
+    floor = results.get("tracking_true_forecast", {})
+    if floor:
+        lines += [
+            "",
+            "The same pipelines driven by the true future instead of their predictor (the controller's",
+            "floor on this loop; the gap to the rows above is what the forecast costs):",
+            "",
+        ]
+        lines += _tracking_table(floor)
     timing = results.get("timing", {})
     for key in ("mpc_step_ms", "qp_solve_ms"):
         if key in timing:

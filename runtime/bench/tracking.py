@@ -12,11 +12,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from runtime.bench.estimation import build_estimators
 from runtime.bench.metrics import STAGES, stage_masks
+from runtime.estimator import make_estimator
 from runtime.predictor import make_predictor
 from runtime.scenario.model import Scenario
 from runtime.sim.closed_loop import TrackingRun, run_tracking
+from runtime.sim.lidar import mount_of
+from runtime.sim.true_future import TrueFuture
+from runtime.sim.world import make_world
 from runtime.tracker_config import TrackerConfig, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
@@ -30,10 +33,23 @@ def run_pipeline(
     name: str,
     controller_params: dict | None = None,
     shadows: dict | None = None,
+    true_forecast: bool = False,
 ) -> TrackingRun:
+    """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the truth
+    (`runtime.sim.true_future`): the controller's own floor on the same loop."""
     pipe = tracker.tracking.pipelines[name]
-    est = build_estimators(scenario, tracker, [pipe.estimator])[pipe.estimator]
-    pred = make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+    est = make_estimator(
+        pipe.estimator,
+        tracker.pipeline_estimator_params(name),
+        mount_of(scenario.lidar),
+        tracker.sensor.noise(),
+        f"{tracker.source}: tracking.pipelines.{name}",
+    )
+    pred = (
+        TrueFuture(make_world(scenario, seed))
+        if true_forecast
+        else make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+    )
     params = (
         controller_params if controller_params is not None else tracker.controller.get(pipe.controller, {})
     )

@@ -269,7 +269,12 @@ def with_upstream(
     """`tracker` with the named pipelines fed by `estimator` -> `predictor` (controllers kept)."""
     pipes = dict(tracker.tracking.pipelines)
     for name in pipelines:
-        pipes[name] = pipes[name].model_copy(update={"estimator": estimator, "predictor": predictor})
+        pipe = pipes[name]
+        # A pipeline's estimator overrides belong to its estimator: another one starts from its own section.
+        overrides = pipe.estimator_params if estimator == pipe.estimator else {}
+        pipes[name] = pipe.model_copy(
+            update={"estimator": estimator, "predictor": predictor, "estimator_params": overrides}
+        )
     return tracker.model_copy(update={"tracking": tracker.tracking.model_copy(update={"pipelines": pipes})})
 
 

@@ -12,13 +12,14 @@ on the combined estimate, as in `GatedEkf`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
-from runtime.estimator.kalman import GateParams, initial_state, innovation, update
+from runtime.estimator.kalman import GatedFilter, GateParams, initial_state, innovation, update
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv
 from runtime.estimator.observation import SensorNoise
 from runtime.geometry import TurntableMount
@@ -33,7 +34,7 @@ class ImmParams(GateParams):
     sojourn_s: float = Field(3.0, gt=0, description="mean time spent in a mode before switching, s")
 
 
-class Imm:
+class Imm(GatedFilter):
     Params = ImmParams
 
     def __init__(self, params: ImmParams, mount: TurntableMount, noise: SensorNoise) -> None:
@@ -48,11 +49,11 @@ class Imm:
         self.reset()
 
     def reset(self) -> None:
-        self.s: np.ndarray | None = None  # (2, 4): one state per model
+        self.s = None  # (2, 4) when set: one state per model
         self.p = np.zeros((2, 4, 4))
         self.mu = np.array([0.5, 0.5])
         self.t = 0.0
-        self._odom: Odometry | None = None
+        self._odom = None
         self._rejected_in_row = 0
 
     def _combined(self) -> tuple[np.ndarray, np.ndarray]:
@@ -99,36 +100,18 @@ class Imm:
             s_new[j], p_new[j] = model.predict(s_mix, p_mix, dt, odom)
         self.s, self.p, self.mu = s_new, p_new, c
 
-    def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
-        z = frame.position
-        has_z = z is not None and bool(np.all(np.isfinite(z)))
-        if self.s is None or frame.t - self.t > self.params.max_dt:
-            if not has_z:
-                self.s = None
-                return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
-            return self._initialise(frame, odom)
-        assert self._odom is not None
-        if frame.t > self.t:
-            self._predict(frame.t - self.t, self._odom)
-            self.t = frame.t
-        self._odom = odom
-        if not has_z:
-            return self._out(frame.t, "predicted")
-        assert z is not None
+    def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
+        # Gated on the combined estimate; both models are updated only if it passes.
         x, p = self._combined()
         nu, s_cov, _, _ = innovation(x, p, z, odom, self.mount, self.noise)
         nis = float(nu @ np.linalg.solve(s_cov, nu))
-        if nis > self.params.gate_chi2:
-            self.rejected_total += 1
-            self._rejected_in_row += 1
-            if self._rejected_in_row >= self.params.max_rejections:
-                return self._initialise(frame, odom)
-            return self._out(frame.t, "rejected", nis)
-        self._rejected_in_row = 0
+        return nis, lambda: self._update(z, odom)
+
+    def _update(self, z: np.ndarray, odom: Odometry) -> None:
+        assert self.s is not None
         ups = [update(self.s[j], self.p[j], z, odom, self.mount, self.noise) for j in range(2)]
         self.s = np.stack([u.s for u in ups])
         self.p = np.stack([u.p for u in ups])
         log_mu = np.log(np.maximum(self.mu, 1e-300)) + np.array([u.log_likelihood for u in ups])
         mu = np.exp(log_mu - log_mu.max())
         self.mu = mu / mu.sum()
-        return self._out(frame.t, "updated", nis)

@@ -10,6 +10,7 @@ target, not the sensor). Prediction runs through frames without a target; a gap 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,7 +83,62 @@ class GateParams(Frozen):
     max_dt: float = Field(1.5, gt=0, description="longer gaps re-initialise from the next detection, s")
 
 
-class GatedEkf:
+class GatedFilter:
+    """The frame loop every gated filter shares: (re)initialise, predict to the frame's stamp with
+    the previous frame's input, gate the detection on its NIS, update; counted rejections, and a
+    re-initialisation after `max_rejections` in a row. Subclasses give the filter itself:
+    `_initialise`, `_predict`, `_gate` and `_out`."""
+
+    params: GateParams
+    s: np.ndarray | None
+    t: float
+    rejected_total: int
+    _odom: Odometry | None
+    _rejected_in_row: int
+
+    def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        raise NotImplementedError
+
+    def _predict(self, dt: float, odom: Odometry) -> None:
+        raise NotImplementedError
+
+    def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
+        """The detection's NIS, and the update to apply if it passes the gate."""
+        raise NotImplementedError
+
+    def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
+        raise NotImplementedError
+
+    def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        z = frame.position
+        has_z = z is not None and bool(np.all(np.isfinite(z)))
+        if self.s is None or frame.t - self.t > self.params.max_dt:
+            if not has_z:
+                self.s = None
+                return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
+            return self._initialise(frame, odom)
+        assert self._odom is not None
+        if frame.t > self.t:
+            # Eq. 9 propagates with the previous frame's input U_{k-1}.
+            self._predict(frame.t - self.t, self._odom)
+            self.t = frame.t
+        self._odom = odom
+        if not has_z:
+            return self._out(frame.t, "predicted")
+        assert z is not None
+        nis, apply_update = self._gate(z, odom)
+        if nis > self.params.gate_chi2:
+            self.rejected_total += 1
+            self._rejected_in_row += 1
+            if self._rejected_in_row >= self.params.max_rejections:
+                return self._initialise(frame, odom)
+            return self._out(frame.t, "rejected", nis)
+        self._rejected_in_row = 0
+        apply_update()
+        return self._out(frame.t, "updated", nis)
+
+
+class GatedEkf(GatedFilter):
     """A single-model EKF with gating; subclasses only say which transition model they use."""
 
     Params: type[GateParams] = GateParams
@@ -97,10 +153,10 @@ class GatedEkf:
         raise NotImplementedError
 
     def reset(self) -> None:
-        self.s: np.ndarray | None = None
+        self.s = None
         self.p = np.eye(self.model.dim)
         self.t = 0.0
-        self._odom: Odometry | None = None
+        self._odom = None
         self._rejected_in_row = 0
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
@@ -121,33 +177,18 @@ class GatedEkf:
         self.t, self._odom, self._rejected_in_row = frame.t, odom, 0
         return self._out(frame.t, "init")
 
-    def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
-        z = frame.position
-        has_z = z is not None and bool(np.all(np.isfinite(z)))
-        if self.s is None or frame.t - self.t > self.params.max_dt:
-            if not has_z:
-                self.s = None
-                return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
-            return self._initialise(frame, odom)
-        assert self._odom is not None
-        if frame.t > self.t:
-            # Eq. 9 propagates with the previous frame's input U_{k-1}.
-            self.s, self.p = self.model.predict(self.s, self.p, frame.t - self.t, self._odom)
-            self.t = frame.t
-        self._odom = odom
-        if not has_z:
-            return self._out(frame.t, "predicted")
-        assert z is not None
+    def _predict(self, dt: float, odom: Odometry) -> None:
+        assert self.s is not None
+        self.s, self.p = self.model.predict(self.s, self.p, dt, odom)
+
+    def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
+        assert self.s is not None
         up = update(self.s, self.p, z, odom, self.mount, self.noise)
-        if up.nis > self.params.gate_chi2:
-            self.rejected_total += 1
-            self._rejected_in_row += 1
-            if self._rejected_in_row >= self.params.max_rejections:
-                return self._initialise(frame, odom)
-            return self._out(frame.t, "rejected", up.nis)
-        self._rejected_in_row = 0
-        self.s, self.p = up.s, up.p
-        return self._out(frame.t, "updated", up.nis)
+
+        def apply() -> None:
+            self.s, self.p = up.s, up.p
+
+        return up.nis, apply
 
 
 class CvEkfParams(GateParams):

@@ -31,7 +31,7 @@ class TrackerCore:
         from runtime.estimator import make_estimator
 
         self.estimator = make_estimator(
-            pipe.estimator, tracker.estimator.get(pipe.estimator, {}), mount, noise
+            pipe.estimator, tracker.pipeline_estimator_params(ctx_deployment.control.pipeline), mount, noise
         )
         self.method = pipe.predictor
         self.predictor = make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))

@@ -226,8 +226,9 @@ class BacktestBlend(PredictorBase):
         n = tr.size
         ok, notes = True, []
         if n < self._longest:
-            ok = False
-            notes.append(f"warm-up: {n} of {self._longest} estimates")
+            # A note, not a failure: the capped members below are backtested like the others, so
+            # the blend is as fit to act on as its backtest says (the controller may use it).
+            notes.append(f"warm-up: {n} of {self._longest} estimates, windows capped")
         # While the history is short, every window is capped so that the members can still be
         # backtested: a long-window member then runs as a shorter one instead of blending in
         # blind (at a start from hover, a 10 s line through the hover is badly wrong, and without

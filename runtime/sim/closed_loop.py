@@ -19,7 +19,7 @@ import numpy as np
 from runtime.controller import make_controller
 from runtime.controller.base import Command, VehicleState
 from runtime.estimator.base import Estimator, Odometry
-from runtime.geometry import Pose2D, lateral_component, turntable_to_global
+from runtime.geometry import Pose2D, lateral_component
 from runtime.predictor import History, TrajectoryPredictor
 from runtime.predictor.base import Forecast
 from runtime.scenario.model import Scenario
@@ -96,21 +96,7 @@ def run_tracking(
     frame_i, now = 0, 0.0
     n_frames = len(schedule)
     shadows = dict(shadows or {})
-    for sh in shadows.values():
-        sh.reset()
-    est_rec = EstimationRun(
-        seed=seed,
-        world=world,
-        t=schedule.t,
-        truth=world.drone_position(schedule.t),
-        detection=np.full((n_frames, 2), np.nan),
-        vehicle=np.zeros((n_frames, 3)),
-        stage=np.array([scenario.stage_kind(float(t)) for t in schedule.t]),
-    )
-    for name in shadows:
-        est_rec.estimates[name] = np.full((n_frames, 2), np.nan)
-        est_rec.covariances[name] = np.full((n_frames, 2, 2), np.nan)
-        est_rec.step_seconds[name] = 0.0
+    est_rec = EstimationRun.start(scenario, seed, world, schedule, shadows)
     for k, t_tick in enumerate(ticks):
         # Lidar frames up to this tick, each with the vehicle where it is at the frame's stamp.
         while frame_i < n_frames and schedule.t[frame_i] <= t_tick:
@@ -123,16 +109,7 @@ def run_tracking(
             frame = observe(schedule, frame_i, est_rec.truth[frame_i], true.pose, mount)
             odom = measured_odometry(schedule, frame_i, true)
             est = estimator.step(frame, odom)
-            est_rec.vehicle[frame_i] = (st.x, st.y, st.heading)
-            if frame.position is not None:
-                est_rec.detection[frame_i] = turntable_to_global(frame.position, odom.pose, mount)
-            for name, sh in shadows.items():
-                t0 = time.perf_counter()
-                out_sh = sh.step(frame, odom)
-                est_rec.step_seconds[name] += time.perf_counter() - t0
-                if out_sh.valid:
-                    est_rec.estimates[name][frame_i] = out_sh.position
-                    est_rec.covariances[name][frame_i] = out_sh.covariance
+            est_rec.record_frame(frame_i, frame, odom, true.pose, mount, shadows)
             if est.valid:
                 hist_t.append(est.t)
                 hist_xy.append(est.position)

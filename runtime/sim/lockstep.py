@@ -8,10 +8,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from runtime.estimator.base import Estimator
-from runtime.geometry import turntable_to_global
+from runtime.estimator.base import Estimator, LidarFrame, Odometry
+from runtime.geometry import Pose2D, TurntableMount, turntable_to_global
 from runtime.scenario.model import Scenario
-from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
+from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of, observe
 from runtime.sim.vehicle_script import ScriptedVehicle
 from runtime.sim.world import World, make_world
 
@@ -31,40 +31,63 @@ class EstimationRun:
     covariances: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, 2, 2)
     step_seconds: dict[str, float] = field(default_factory=dict)  # name -> total core time
 
+    @classmethod
+    def start(
+        cls,
+        scenario: Scenario,
+        seed: int,
+        world: World,
+        schedule: LidarSchedule,
+        estimators: Mapping[str, Estimator],
+    ) -> EstimationRun:
+        """An empty record for every frame of `schedule`; resets the estimators it will record."""
+        k = len(schedule)
+        run = cls(
+            seed=seed,
+            world=world,
+            t=schedule.t,
+            truth=world.drone_position(schedule.t),
+            detection=np.full((k, 2), np.nan),
+            vehicle=np.zeros((k, 3)),
+            stage=np.array([scenario.stage_kind(float(t)) for t in schedule.t]),
+        )
+        for name, est in estimators.items():
+            est.reset()
+            run.estimates[name] = np.full((k, 2), np.nan)
+            run.covariances[name] = np.full((k, 2, 2), np.nan)
+            run.step_seconds[name] = 0.0
+        return run
+
+    def record_frame(
+        self,
+        i: int,
+        frame: LidarFrame,
+        odom: Odometry,
+        true_pose: Pose2D,
+        mount: TurntableMount,
+        estimators: Mapping[str, Estimator],
+    ) -> None:
+        """Frame i: the true pose, the detection in Sigma_G, and each estimator stepped (timed)."""
+        self.vehicle[i] = (true_pose.x, true_pose.y, true_pose.heading)
+        if frame.position is not None:
+            self.detection[i] = turntable_to_global(frame.position, odom.pose, mount)
+        for name, est in estimators.items():
+            t0 = time.perf_counter()
+            out = est.step(frame, odom)
+            self.step_seconds[name] += time.perf_counter() - t0
+            if out.valid:
+                self.estimates[name][i] = out.position
+                self.covariances[name][i] = out.covariance
+
 
 def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estimator]) -> EstimationRun:
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
     vehicle = ScriptedVehicle(world.nominal, scenario.vehicle.lag_s)
-    k = len(schedule)
-    truth = world.drone_position(schedule.t)
-    run = EstimationRun(
-        seed=seed,
-        world=world,
-        t=schedule.t,
-        truth=truth,
-        detection=np.full((k, 2), np.nan),
-        vehicle=np.zeros((k, 3)),
-        stage=np.array([scenario.stage_kind(float(t)) for t in schedule.t]),
-    )
-    for name, est in estimators.items():
-        est.reset()
-        run.estimates[name] = np.full((k, 2), np.nan)
-        run.covariances[name] = np.full((k, 2, 2), np.nan)
-        run.step_seconds[name] = 0.0
-    for i in range(k):
+    run = EstimationRun.start(scenario, seed, world, schedule, estimators)
+    for i in range(len(schedule)):
         true = vehicle.odometry(float(schedule.t[i]))
-        frame = observe(schedule, i, truth[i], true.pose, mount)
-        odom = measured_odometry(schedule, i, true)
-        run.vehicle[i] = (true.pose.x, true.pose.y, true.pose.heading)
-        if frame.position is not None:
-            run.detection[i] = turntable_to_global(frame.position, odom.pose, mount)
-        for name, est in estimators.items():
-            t0 = time.perf_counter()
-            out = est.step(frame, odom)
-            run.step_seconds[name] += time.perf_counter() - t0
-            if out.valid:
-                run.estimates[name][i] = out.position
-                run.covariances[name][i] = out.covariance
+        frame = observe(schedule, i, run.truth[i], true.pose, mount)
+        run.record_frame(i, frame, measured_odometry(schedule, i, true), true.pose, mount, estimators)
     return run
