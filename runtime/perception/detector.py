@@ -1,0 +1,168 @@
+"""The cloud detector: points of one frame -> target-like clusters (candidates), no I/O.
+
+Steps (docs/perception.md, "Detector"), each vectorised over the frame:
+1. drop non-finite rows (counted: a ROS cloud with is_dense false marks "no return" with NaN);
+2. keep the height band above the ground (`ground_z_m` is the ground's z in Sigma_T) and the range;
+3. voxel clustering: points fall into cubic cells of `cluster_eps_m`; occupied cells that touch
+   (26-neighbourhood) form one cluster. Cells are found by sorted-key search, so the cost is
+   O(M log M) in the M band points, independent of how dense a cluster is (a k-d tree's pair
+   query explodes on a dense canopy);
+4. target-like clusters: few enough points, small extent, not cut by the band's floor (a pole or
+   a tree trunk rising from the ground is cut there and so rejected).
+Selection among the candidates (gating against the tracker's prediction) is `runtime.perception.target`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field, model_validator
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from runtime.config import Frozen
+
+# The 13 "forward" neighbours of a cell; with their mirrors they make the 26-neighbourhood.
+_OFFSETS = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
+    dtype=np.int64,
+)
+_BITS = 21  # cell index bits per axis: +-1M cells of 0.25 m = +-260 km, beyond any range
+_BIAS = 1 << (_BITS - 1)
+
+
+class DetectorConfig(Frozen):
+    """The cloud detector and target selection (defaults: a small quadrotor a few metres up)."""
+
+    ground_z_m: float = Field(-0.8, allow_inf_nan=False, description="the ground's z in Sigma_T, m")
+    min_height_m: float = Field(1.0, ge=0, allow_inf_nan=False, description="band floor above ground, m")
+    max_height_m: float = Field(15.0, gt=0, allow_inf_nan=False, description="band ceiling above ground, m")
+    max_range_m: float = Field(40.0, gt=0, allow_inf_nan=False, description="planar range kept, m")
+    cluster_eps_m: float = Field(
+        0.25, gt=0, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
+    )
+    min_points: int = Field(2, ge=1, description="a target cluster has at least this many returns")
+    max_points: int = Field(400, ge=1, description="... and at most this many (larger: a structure)")
+    max_extent_m: float = Field(
+        0.9, gt=0, allow_inf_nan=False, description="largest side of a target cluster's box, m"
+    )
+    floor_margin_m: float = Field(
+        0.15,
+        ge=0,
+        allow_inf_nan=False,
+        description="a cluster reaching this close to the band floor rises from the ground: rejected, m",
+    )
+    min_score: float = Field(
+        0.3, ge=0, le=1, description="3-D detections: objects below this score are ignored"
+    )
+    gate_m: float = Field(0.5, gt=0, allow_inf_nan=False, description="gate radius around the prediction, m")
+    gate_sigma: float = Field(
+        3.0, ge=0, allow_inf_nan=False, description="the gate also spans this many predicted std"
+    )
+    max_gate_m: float = Field(2.0, gt=0, allow_inf_nan=False, description="the gate never exceeds this, m")
+    acquire_range_m: float = Field(
+        3.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="no prediction: acquire the nearest target-like candidate this close to the sensor, m",
+    )
+    lost_after_frames: int = Field(
+        10, ge=1, description="consecutive frames without the target: report it lost"
+    )
+
+    @model_validator(mode="after")
+    def _order(self) -> DetectorConfig:
+        if self.max_height_m <= self.min_height_m:
+            raise ValueError("max_height_m must exceed min_height_m")
+        if self.max_points < self.min_points:
+            raise ValueError("max_points must be >= min_points")
+        if self.max_gate_m < self.gate_m:
+            raise ValueError("max_gate_m must be >= gate_m")
+        return self
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Target-like clusters of one frame, and what the frame had."""
+
+    centers: np.ndarray  # (C, 3) centroid of each target-like cluster, Sigma_T
+    counts: np.ndarray  # (C,) returns per cluster
+    extents: np.ndarray  # (C,) largest box side, m
+    n_points: int  # rows in the frame
+    n_nonfinite: int  # rows dropped for NaN/inf
+    n_band: int  # rows inside the height band and range
+    n_clusters: int  # clusters of any shape
+
+    def __len__(self) -> int:
+        return int(self.centers.shape[0])
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    c = cells + _BIAS
+    return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
+
+
+def voxel_clusters(points: np.ndarray, eps: float) -> np.ndarray:
+    """Cluster labels (M,) 0..K-1: points whose cubic cells of side eps touch share a label."""
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    cells = np.floor(points / eps).astype(np.int64)
+    keys = _cell_keys(cells)
+    uniq, inverse = np.unique(keys, return_inverse=True)
+    ucells = cells[np.unique(inverse, return_index=True)[1]]
+    rows, cols = [], []
+    for off in _OFFSETS:
+        nk = _cell_keys(ucells + off)
+        j = np.searchsorted(uniq, nk)
+        j = np.minimum(j, uniq.size - 1)
+        hit = uniq[j] == nk
+        rows.append(np.nonzero(hit)[0])
+        cols.append(j[hit])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(uniq.size, uniq.size))
+    _, cell_label = connected_components(graph, directed=False)
+    return cell_label[inverse.ravel()]
+
+
+def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
+    """A frame's points (N, 3) in Sigma_T -> its target-like clusters. The input is not mutated."""
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be N x 3, got {pts.shape}")
+    n = pts.shape[0]
+    finite = np.isfinite(pts).all(axis=1)
+    n_nonfinite = int(n - np.count_nonzero(finite))
+    z = pts[:, 2]
+    floor = cfg.ground_z_m + cfg.min_height_m
+    with np.errstate(invalid="ignore"):  # NaN rows fail every comparison: already counted
+        keep = (
+            finite
+            & (z >= floor)
+            & (z <= cfg.ground_z_m + cfg.max_height_m)
+            & (pts[:, 0] * pts[:, 0] + pts[:, 1] * pts[:, 1] <= cfg.max_range_m**2)
+        )
+    band = pts[keep]
+    empty = Candidates(
+        np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros(0), n, n_nonfinite, band.shape[0], 0
+    )
+    if band.shape[0] == 0:
+        return empty
+    labels = voxel_clusters(band, cfg.cluster_eps_m)
+    order = np.argsort(labels, kind="stable")
+    sorted_pts = band[order].astype(np.float64)
+    sorted_lab = labels[order]
+    starts = np.flatnonzero(np.r_[True, sorted_lab[1:] != sorted_lab[:-1]])
+    counts = np.diff(np.r_[starts, sorted_lab.size])
+    lo = np.minimum.reduceat(sorted_pts, starts, axis=0)
+    hi = np.maximum.reduceat(sorted_pts, starts, axis=0)
+    centers = np.add.reduceat(sorted_pts, starts, axis=0) / counts[:, None]
+    extents = (hi - lo).max(axis=1)
+    ok = (
+        (counts >= cfg.min_points)
+        & (counts <= cfg.max_points)
+        & (extents <= cfg.max_extent_m)
+        & (lo[:, 2] >= floor + cfg.floor_margin_m)
+    )
+    return Candidates(centers[ok], counts[ok], extents[ok], n, n_nonfinite, band.shape[0], int(starts.size))

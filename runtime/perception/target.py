@@ -1,0 +1,104 @@
+"""Target selection: which candidate of a frame is the drone, gated against the tracker's prediction.
+
+State is only what a gate needs (the last accepted position and the run of misses), so the core
+stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
+- with a prediction (the tracker's estimate carried to the frame and seen from the vehicle), the
+  nearest candidate within the gate; the gate spans `gate_sigma` predicted std, at least `gate_m`,
+  at most `max_gate_m`. A candidate outside it (clutter, the decoy) never captures the track;
+- without one, the selector's own last position, the gate grown by the distance the target can
+  fly since (`max_speed_mps`);
+- with neither, or once the target is lost (`lost_after_frames` misses in a row): acquisition,
+  the nearest target-like candidate within `acquire_range_m` of the sensor (the UGV follows
+  the drone, so at start and after a loss the target is the one close by).
+A frame without the target is a result with `position=None` and a reason; `lost` says when the
+misses have lasted long enough to distrust any prediction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.perception.detector import DetectorConfig
+
+REASONS = ("tracked", "acquired", "no_candidate", "gated_out", "not_acquired")
+MAX_SPEED_MPS = 5.0  # the selector's own coasting gate: a small quadrotor's top ground speed
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Where the tracker expects the target in this frame: Sigma_T position and its std."""
+
+    position: np.ndarray  # (2,)
+    std_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class TargetResult:
+    """The planar target of one frame (Sigma_T, the sensor's stamp), or an explicit miss."""
+
+    stamp: float
+    position: np.ndarray | None  # (2,) m in Sigma_T
+    z: float | None  # m in Sigma_T (height of the cluster / object)
+    reason: str  # one of REASONS
+    lost: bool  # misses in a row >= lost_after_frames
+    misses: int  # misses in a row, this frame included
+    n_candidates: int
+    gate_m: float | None  # the gate used (None: acquisition)
+
+    @property
+    def detected(self) -> bool:
+        return self.position is not None
+
+
+class TargetSelector:
+    """One verb: `select(stamp, candidates, prediction)`; `reset()` forgets the track."""
+
+    def __init__(self, cfg: DetectorConfig) -> None:
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: np.ndarray | None = None
+        self._last_t = 0.0
+        self.misses = 0
+
+    @property
+    def lost(self) -> bool:
+        return self.misses >= self.cfg.lost_after_frames
+
+    def _gate(self, stamp: float, prediction: Prediction | None) -> tuple[np.ndarray | None, float | None]:
+        cfg = self.cfg
+        if self.lost:
+            return None, None
+        if prediction is not None:
+            gate = min(max(cfg.gate_m, cfg.gate_sigma * prediction.std_m), cfg.max_gate_m)
+            return np.asarray(prediction.position, dtype=float), gate
+        if self._last is not None:
+            gate = min(cfg.gate_m + MAX_SPEED_MPS * max(0.0, stamp - self._last_t), cfg.max_gate_m)
+            return self._last, gate
+        return None, None
+
+    def select(self, stamp: float, centers: np.ndarray, prediction: Prediction | None = None) -> TargetResult:
+        """centers: (C, 3) target-like candidates of the frame in Sigma_T."""
+        cfg = self.cfg
+        centers = np.asarray(centers, dtype=float).reshape(-1, 3)
+        centre, gate = self._gate(stamp, prediction)
+        if centre is not None and gate is not None:
+            d = np.hypot(*(centers[:, :2] - centre).T) if len(centers) else np.zeros(0)
+            i = int(np.argmin(d)) if d.size else -1
+            ok = i >= 0 and d[i] <= gate
+            reason = "tracked" if ok else ("gated_out" if len(centers) else "no_candidate")
+        else:
+            d = np.hypot(centers[:, 0], centers[:, 1]) if len(centers) else np.zeros(0)
+            i = int(np.argmin(d)) if d.size else -1
+            ok = i >= 0 and d[i] <= cfg.acquire_range_m
+            reason = "acquired" if ok else ("not_acquired" if len(centers) else "no_candidate")
+        if ok:
+            self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
+            return TargetResult(
+                stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate
+            )
+        self.misses += 1
+        return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)
