@@ -99,6 +99,57 @@ class Mount(Frozen):
     yaw_deg: FiniteFloat = 0.0
 
 
+class TargetBody(Frozen):
+    """A small multirotor as the lidar sees it: a sparse cross of arms and motors around a body."""
+
+    span_m: PositiveFloat = Field(0.35, description="motor-to-motor diagonal, m")
+    height_m: PositiveFloat = Field(0.10, description="vertical extent of the returns, m")
+    fill: Probability = Field(0.1, description="share of the span's square that returns beams (mostly air)")
+    max_returns: Annotated[int, Field(ge=1)] = Field(300, description="cap on returns per frame")
+
+
+class DecoySpec(Frozen):
+    """A second small aerial object (another drone, a bird) flying a straight line in Sigma_G."""
+
+    start: Point = Field(default_factory=Point, description="position at t = 0, m")
+    velocity: Point = Field(default_factory=Point, description="constant ground velocity, m/s")
+    altitude_m: PositiveFloat = Field(3.0, description="height above ground, m")
+    body: TargetBody = Field(default_factory=TargetBody)
+
+
+class ClutterSpec(Frozen):
+    """Static structures around the track (Sigma_G), placed once per seed, plus airborne noise."""
+
+    poles: Annotated[int, Field(ge=0)] = Field(0, description="lamp posts / trunks without canopy")
+    pole_height_m: tuple[PositiveFloat, PositiveFloat] = Field((2.0, 6.0), description="height range, m")
+    trees: Annotated[int, Field(ge=0)] = Field(0, description="trees: a trunk and a round canopy")
+    canopy_radius_m: tuple[PositiveFloat, PositiveFloat] = Field((0.8, 2.0), description="radius range, m")
+    canopy_base_m: tuple[PositiveFloat, PositiveFloat] = Field((1.5, 3.0), description="canopy bottom, m")
+    area_margin_m: NonNegFloat = Field(15.0, description="structures lie within this of the track's box, m")
+    clearance_m: NonNegFloat = Field(2.5, description="no structure this close to the drone's track, m")
+    noise_points: Annotated[int, Field(ge=0)] = Field(
+        0, description="spurious returns per frame (dust, rain, multipath), uniform in the volume"
+    )
+
+
+class PointCloudSpec(Frozen):
+    """The simulated lidar's point clouds (`runtime/sim/pointcloud.py`); defaults: a clean cloud."""
+
+    points_per_frame: Annotated[int, Field(ge=100, le=400_000)] = Field(
+        40_000, description="rows per frame (ground fills what the objects leave)"
+    )
+    sensor_height_m: PositiveFloat = Field(0.8, description="turntable above the ground, m")
+    drone_altitude_m: PositiveFloat = Field(3.0, description="the tracked drone's height above ground, m")
+    h_resolution_deg: PositiveFloat = Field(0.2, description="azimuth step (RoboSense 80-line at 10 Hz)")
+    v_resolution_deg: PositiveFloat = Field(0.5, description="mean elevation step (80 lines over 40 deg)")
+    range_noise_m: NonNegFloat = Field(0.02, description="per-point range noise std, m")
+    max_range_m: PositiveFloat = Field(40.0, description="ground returns out to this range, m")
+    ground_roughness_m: NonNegFloat = Field(0.03, description="std of the ground's height, m")
+    target: TargetBody = Field(default_factory=TargetBody)
+    decoy: DecoySpec | None = Field(None, description="a second aerial object (None: none)")
+    clutter: ClutterSpec = Field(default_factory=ClutterSpec)
+
+
 class LidarSpec(Frozen):
     rate_hz: PositiveFloat = Field(10.0, description="nominal frame rate, Hz")
     jitter_std_s: NonNegFloat = Field(0.0, description="std of the frame interval's fluctuation, s")
@@ -110,6 +161,7 @@ class LidarSpec(Frozen):
     outlier_probability: Probability = Field(0.0, description="chance of a wild detection")
     outlier_std_m: NonNegFloat = Field(1.0, description="std of a wild detection's error, m")
     mount: Mount = Field(default_factory=Mount)
+    points: PointCloudSpec = Field(default_factory=PointCloudSpec, description="point-cloud simulation")
 
 
 class Pose(Frozen):

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from runtime.estimator.base import Estimator
-from runtime.geometry import turntable_to_global
+from runtime.estimator.base import Estimate, Estimator, LidarFrame, Odometry
+from runtime.geometry import Pose2D, turntable_to_global
 from runtime.scenario.model import Scenario
-from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
+from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of, observe
 from runtime.sim.vehicle_script import ScriptedVehicle
 from runtime.sim.world import World, make_world
 
@@ -32,10 +33,32 @@ class EstimationRun:
     step_seconds: dict[str, float] = field(default_factory=dict)  # name -> total core time
 
 
-def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estimator]) -> EstimationRun:
+class FrameSource(Protocol):
+    """Where frame i's detection comes from when it is not the simulator's direct detection.
+
+    `previous` is the gating estimator's last output (None before its first): a perception chain
+    gates its candidates against it, as the distributed bridge gates against target/estimate.
+    """
+
+    def frame(
+        self, i: int, truth_xy: np.ndarray, true_pose: Pose2D, odom: Odometry, previous: Estimate | None
+    ) -> LidarFrame: ...
+
+
+def run_estimation(
+    scenario: Scenario,
+    seed: int,
+    estimators: Mapping[str, Estimator],
+    source: Callable[[World, LidarSchedule], FrameSource] | None = None,
+    gate_on: str | None = None,
+) -> EstimationRun:
+    """One seed in lockstep. `source` (built from the run's world and schedule) replaces the direct
+    detections, e.g. by the point-cloud chain; `gate_on` names the estimator it gates against."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
+    frames = source(world, schedule) if source is not None else None
+    previous: Estimate | None = None
     vehicle = ScriptedVehicle(world.nominal, scenario.vehicle.lag_s)
     k = len(schedule)
     truth = world.drone_position(schedule.t)
@@ -55,8 +78,11 @@ def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estim
         run.step_seconds[name] = 0.0
     for i in range(k):
         true = vehicle.odometry(float(schedule.t[i]))
-        frame = observe(schedule, i, truth[i], true.pose, mount)
         odom = measured_odometry(schedule, i, true)
+        if frames is None:
+            frame = observe(schedule, i, truth[i], true.pose, mount)
+        else:
+            frame = frames.frame(i, truth[i], true.pose, odom, previous)
         run.vehicle[i] = (true.pose.x, true.pose.y, true.pose.heading)
         if frame.position is not None:
             run.detection[i] = turntable_to_global(frame.position, odom.pose, mount)
@@ -67,4 +93,6 @@ def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estim
             if out.valid:
                 run.estimates[name][i] = out.position
                 run.covariances[name][i] = out.covariance
+            if name == gate_on:
+                previous = out if out.valid else None
     return run
