@@ -233,6 +233,42 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_perception(args: argparse.Namespace) -> int:
+    from runtime.bench import perception
+    from runtime.nodes.settings import load_deployment
+
+    dep = load_deployment(
+        args.config or Path(__file__).resolve().parents[1] / "deploy" / "config" / "sim.toml"
+    )
+    with progress_bars() as make:
+        r = perception.run(
+            args.scenario,
+            args.tracker,
+            args.seeds,
+            Path(args.out),
+            dep.perception.detector,
+            make("seeds", args.seeds),
+        )
+    d = r.pop("details")
+    table = Table(title=f"perception from point clouds, scenario {d['scenario']}, seeds {d['seeds']}")
+    for col in ("figure", "value", "target"):
+        table.add_column(col)
+    table.add_row("frames", str(r["frames"]), "")
+    table.add_row(f"recall (gate {d['recall_gate_m']} m)", f"{r['recall']:.4f}", ">= 0.99")
+    table.add_row("false_rate", f"{r['false_rate']:.4f}", "<= 0.005")
+    table.add_row(
+        f"estimation_error_ratio ({d['estimator']})", f"{r['estimation_error_ratio']:.3f}", "<= 1.10"
+    )
+    table.add_row(
+        f"cloud_ms p50 / p99 ({d['points_per_frame']} points)",
+        f"{r['cloud_ms']['p50']:.2f} / {r['cloud_ms']['p99']:.2f}",
+        "p99 <= 20",
+    )
+    Console().print(table)
+    print(f"wrote {args.out}/perception.json and perception_details.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -244,6 +280,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_bench_paper)
+
+    p = bench.add_parser("perception", help="the bridge from simulated point clouds vs direct detections")
+    p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
+    p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
+    p.add_argument(
+        "--config", help="deployment whose [perception.detector] is used (default deploy/config/sim.toml)"
+    )
+    p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=cmd_bench_perception)
 
     p = bench.add_parser("mpc", help="our MPC step beside piqp's bare solve and cvxpy, same QPs")
     p.add_argument("--steps", type=int, default=400)

@@ -329,6 +329,7 @@ class KeySpec:
     rate_hz: float  # nominal rate for monitoring; the node that publishes the key must honour it
     publisher: str
     doc: str
+    encoding: str = "json"  # "binary": not a JSON payload (its module decodes it; see doc)
 
 
 KEYS: Mapping[str, KeySpec] = {
@@ -360,6 +361,18 @@ class SensorDetections(Payload):
     objects: Annotated[tuple[Detection3D, ...], Field(max_length=64)] = ()
 
 
+class PointCloudHeader(Payload):
+    """sensor/points: the header of a binary point-cloud frame (runtime/perception/cloud.py layout).
+
+    Not JSON on the wire: 32 header bytes (magic, version, columns, stamp, seq, n) then n rows of
+    float32 x, y, z[, intensity]. This model documents the header's fields; `decode` refuses the key.
+    """
+
+    schema_version: Literal[1] = 1
+    columns: Literal[3, 4] = 4
+    n_points: Annotated[int, Field(ge=0, le=500_000)] = 0
+
+
 class SimEpoch(Payload):
     """sim/epoch: the virtual bench's time origin (wall clock of the world's t = 0)."""
 
@@ -371,6 +384,9 @@ class SimEpoch(Payload):
 # bench's own (the ECU's true vehicle state for the world; the world's time origin).
 AUX_KEYS: Mapping[str, KeySpec] = {
     "sensor/detections": KeySpec(SensorDetections, 10.0, "3-D detector (sim: world)", "one per lidar frame"),
+    "sensor/points": KeySpec(
+        PointCloudHeader, 10.0, "lidar driver (sim: world)", "one binary cloud per lidar frame", "binary"
+    ),
     "sim/vehicle_truth": KeySpec(VehiclePose, 100.0, "simulated ECU", "the simulated vehicle's true state"),
     "sim/epoch": KeySpec(SimEpoch, 1.0, "world", "the bench's t = 0"),
 }
@@ -446,6 +462,8 @@ def decode(short: str, data: bytes | bytearray | memoryview) -> Payload:
     spec = (KEYS.get(short) or AUX_KEYS.get(short)) if isinstance(short, str) else None
     if spec is None:
         raise PayloadRejected(str(short), "unknown_key", f"known: {', '.join([*KEYS, *AUX_KEYS])}")
+    if spec.encoding != "json":
+        raise PayloadRejected(short, "not_json", "a binary key: decode it with runtime.perception.cloud")
     size = len(data)
     if size == 0:
         raise PayloadRejected(short, "empty")

@@ -14,6 +14,8 @@ from pydantic import Field
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
+from runtime.perception.detector import DetectorConfig
+from runtime.perception.transform import SensorExtrinsic
 
 
 class ZenohSection(Frozen):
@@ -25,6 +27,9 @@ class SimSection(Frozen):
     seed: int = Field(1, description="the run's seed (same meaning as in `ugv bench paper`)")
     epoch_wait_s: float = Field(10.0, gt=0, description="how long sim processes wait for the world's epoch")
     state_rate_hz: float = Field(100.0, gt=0, description="ECU -> world vehicle-state rate")
+    sensor: Literal["detections", "points"] = Field(
+        "detections", description="the world's lidar output: 3-D detections, or point clouds (sensor/points)"
+    )
 
 
 class CanSection(Frozen):
@@ -45,6 +50,15 @@ class PerceptionSection(Frozen):
     mount_y: float = Field(0.0, description="^B y_T, m")
     mount_yaw_deg: float = Field(0.0, description="^B theta_T, deg (0 in the paper)")
     min_score: float = Field(0.3, ge=0, le=1, description="3-D detections below this score are ignored")
+    detector: DetectorConfig = Field(default_factory=DetectorConfig, description="cloud detector, gating")
+    extrinsic: SensorExtrinsic = Field(default_factory=SensorExtrinsic, description="lidar on the turntable")
+    ros_topic: str | None = Field(
+        None,
+        description="zenoh key of a ROS 2 PointCloud2 topic (zenoh-bridge-ros2dds), e.g. 'points'; None: off",
+    )
+    estimate_max_age_s: float = Field(
+        1.0, gt=0, description="gate on target/estimate only while it is younger than this"
+    )
 
 
 class MavlinkSection(Frozen):

@@ -4,8 +4,10 @@ Real time: t = 0 is the epoch it publishes on sim/epoch (the drone emulator uses
 truth and the lidar see the same drone). Lidar frames follow the seeded schedule of the lockstep
 simulator (`make_schedule`): same stamps, dropouts and noise for the same seed. Each frame is seen
 from the vehicle's true pose, which the simulated ECU publishes on sim/vehicle_truth; the world
-extrapolates it to the frame's stamp. vehicle/pose is the vehicle's localisation: the true pose
-plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`.
+extrapolates it to the frame's stamp. With `sim.sensor = "points"` the frames are point clouds
+(runtime.sim.pointcloud, the same schedule) on sensor/points instead of 3-D detections.
+vehicle/pose is the vehicle's localisation: the true pose plus the scenario's localisation and
+odometry noise, at `control.pose_rate_hz`.
 """
 
 from __future__ import annotations
@@ -52,6 +54,14 @@ def run(ctx: NodeContext) -> int:
     veh = scenario.vehicle
     with ctx.open_session() as session, Node("world", ctx.vehicle_id, session) as node:
         pub_det = node.publisher("sensor/detections")
+        clouds = None
+        if dep.sim.sensor == "points":
+            from runtime.messages import key_for
+            from runtime.perception.cloud import KEY, encode_cloud
+            from runtime.sim.pointcloud import PointCloudSim
+
+            clouds = PointCloudSim(scenario, seed, world, schedule)
+            pub_points = session.declare_publisher(key_for(ctx.vehicle_id, KEY))
         pub_pose = node.publisher("vehicle/pose")
         pub_epoch = node.publisher("sim/epoch")
 
@@ -102,6 +112,11 @@ def run(ctx: NodeContext) -> int:
             t_frame = epoch + float(schedule.t[k])
             if ctx.stop.wait(max(0.0, t_frame - time.time())):
                 break
+            if clouds is not None:
+                cloud = clouds.frame(k, extrapolate(true_state(t_frame), t_frame), mount)
+                # The sensor's stamp on the bench clock (epoch + sim time), as for detections.
+                pub_points.put(encode_cloud(t_frame, cloud.points, cloud.intensity, seq=k))
+                continue
             objects: tuple[Detection3D, ...] = ()
             if schedule.detected[k]:
                 pose = extrapolate(true_state(t_frame), t_frame)

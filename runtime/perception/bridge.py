@@ -40,8 +40,11 @@ def prediction_from_estimate(
 
 
 class PerceptionBridge:
-    def __init__(self, cfg: DetectorConfig, extrinsic: SensorExtrinsic | None = None) -> None:
+    def __init__(
+        self, cfg: DetectorConfig, extrinsic: SensorExtrinsic | None = None, min_score: float = 0.0
+    ) -> None:
         self.cfg = cfg
+        self.min_score = min_score
         self.extrinsic = extrinsic or SensorExtrinsic()
         self.selector = TargetSelector(cfg)
 
@@ -56,5 +59,5 @@ class PerceptionBridge:
     def from_objects(
         self, stamp: float, objects: Sequence[Detection3D], prediction: Prediction | None = None
     ) -> BridgeOutput:
-        centers = object_candidates(objects, self.cfg, self.extrinsic)
+        centers = object_candidates(objects, self.cfg, self.extrinsic, self.min_score)
         return BridgeOutput(self.selector.select(stamp, centers, prediction), None)

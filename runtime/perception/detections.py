@@ -1,8 +1,9 @@
 """An external 3-D detector's objects -> candidates for the same selection as clouds.
 
 Objects are in the sensor frame; the extrinsic brings them into Sigma_T. An object is target-like
-when its score reaches `min_score`, its size (when given) does not exceed `max_extent_m`, and it
-lies in the height band above the ground, like a cluster of the cloud detector.
+when its score reaches `min_score` (the deployment's perception.min_score), its size (when given)
+does not exceed `max_extent_m`, and it lies in the height band above the ground, like a cluster
+of the cloud detector.
 """
 
 from __future__ import annotations
@@ -17,10 +18,13 @@ from runtime.perception.transform import SensorExtrinsic
 
 
 def object_candidates(
-    objects: Sequence[Detection3D], cfg: DetectorConfig, extrinsic: SensorExtrinsic | None = None
+    objects: Sequence[Detection3D],
+    cfg: DetectorConfig,
+    extrinsic: SensorExtrinsic | None = None,
+    min_score: float = 0.0,
 ) -> np.ndarray:
     """(C, 3) Sigma_T positions of the target-like objects, best score first."""
-    good = [o for o in objects if o.score >= cfg.min_score and (o.size is None or o.size <= cfg.max_extent_m)]
+    good = [o for o in objects if o.score >= min_score and (o.size is None or o.size <= cfg.max_extent_m)]
     good.sort(key=lambda o: -o.score)
     if not good:
         return np.zeros((0, 3))

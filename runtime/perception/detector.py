@@ -40,7 +40,7 @@ class DetectorConfig(Frozen):
     max_height_m: float = Field(15.0, gt=0, allow_inf_nan=False, description="band ceiling above ground, m")
     max_range_m: float = Field(40.0, gt=0, allow_inf_nan=False, description="planar range kept, m")
     cluster_eps_m: float = Field(
-        0.25, gt=0, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
+        0.3, gt=0, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
     )
     min_points: int = Field(2, ge=1, description="a target cluster has at least this many returns")
     max_points: int = Field(400, ge=1, description="... and at most this many (larger: a structure)")
@@ -53,16 +53,13 @@ class DetectorConfig(Frozen):
         allow_inf_nan=False,
         description="a cluster reaching this close to the band floor rises from the ground: rejected, m",
     )
-    min_score: float = Field(
-        0.3, ge=0, le=1, description="3-D detections: objects below this score are ignored"
-    )
     gate_m: float = Field(0.5, gt=0, allow_inf_nan=False, description="gate radius around the prediction, m")
     gate_sigma: float = Field(
         3.0, ge=0, allow_inf_nan=False, description="the gate also spans this many predicted std"
     )
     max_gate_m: float = Field(2.0, gt=0, allow_inf_nan=False, description="the gate never exceeds this, m")
     acquire_range_m: float = Field(
-        3.0,
+        2.5,
         gt=0,
         allow_inf_nan=False,
         description="no prediction: acquire the nearest target-like candidate this close to the sensor, m",
