@@ -59,7 +59,7 @@ class DetectorConfig(Frozen):
     )
     max_gate_m: float = Field(2.0, gt=0, allow_inf_nan=False, description="the gate never exceeds this, m")
     acquire_range_m: float = Field(
-        2.5,
+        1.5,
         gt=0,
         allow_inf_nan=False,
         description="no prediction: acquire the nearest target-like candidate this close to the sensor, m",
@@ -154,7 +154,7 @@ def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
     counts = np.diff(np.r_[starts, sorted_lab.size])
     lo = np.minimum.reduceat(sorted_pts, starts, axis=0)
     hi = np.maximum.reduceat(sorted_pts, starts, axis=0)
-    centers = np.add.reduceat(sorted_pts, starts, axis=0) / counts[:, None]
+    centers = 0.5 * (0.5 * (lo + hi) + np.add.reduceat(sorted_pts, starts, axis=0) / counts[:, None])
     extents = (hi - lo).max(axis=1)
     ok = (
         (counts >= cfg.min_points)

@@ -1,0 +1,340 @@
+"""The lidar detection bridge: transforms, cloud decoding, detector, gating, loss, malformed input."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from runtime.geometry import Pose2D, TurntableMount, global_to_turntable
+from runtime.messages import Detection3D, PayloadRejected, SensorDetections, decode
+from runtime.nodes.settings import PerceptionSection
+from runtime.perception.bridge import PerceptionBridge
+from runtime.perception.cloud import HEADER, CloudRejected, decode_cloud, encode_cloud
+from runtime.perception.detections import object_candidates
+from runtime.perception.detector import DetectorConfig, find_candidates, voxel_clusters
+from runtime.perception.pointcloud2 import decode_pointcloud2, encode_pointcloud2
+from runtime.perception.target import Prediction, TargetSelector
+from runtime.perception.transform import SensorExtrinsic, predicted_in_turntable
+from runtime.scenario.model import load_scenario
+from runtime.sim.lidar import make_schedule, mount_of
+from runtime.sim.pointcloud import PointCloudSim
+from runtime.sim.vehicle_script import ScriptedVehicle
+from runtime.sim.world import make_world
+
+CFG = DetectorConfig()
+GROUND = CFG.ground_z_m
+
+
+def blob(rng, centre, n=30, spread=0.1):
+    return np.asarray(centre, dtype=np.float32) + spread * rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+
+
+def scene(rng, drone=(0.2, 0.1, 2.2), decoy=(1.5, 0.5, 2.7), n_ground=5000):
+    ground = np.column_stack(
+        [rng.uniform(-20, 20, (n_ground, 2)), GROUND + 0.03 * rng.standard_normal(n_ground)]
+    ).astype(np.float32)
+    pole = np.column_stack([np.full(300, 4.0), np.full(300, -3.0), np.linspace(GROUND, GROUND + 4, 300)])
+    canopy = blob(rng, (-5.0, 4.0, 3.0), 800, 1.5)
+    parts = [ground, pole.astype(np.float32), canopy, blob(rng, decoy)]
+    if drone is not None:
+        parts.append(blob(rng, drone))
+    return np.vstack(parts).astype(np.float32)
+
+
+# -- transforms ------------------------------------------------------------------------------
+
+
+def test_extrinsic_rotates_then_translates():
+    ext = SensorExtrinsic(x=0.1, z=0.2, yaw_deg=90.0)
+    out = ext.to_turntable(np.array([[1.0, 0.0, 0.0]], dtype=np.float32))
+    assert np.allclose(out, [[0.1, 1.0, 0.2]], atol=1e-6)
+    pitched = SensorExtrinsic(pitch_deg=90.0).to_turntable(np.array([[1.0, 0.0, 0.0]], dtype=np.float32))
+    assert np.allclose(pitched, [[0.0, 0.0, -1.0]], atol=1e-6)  # x forward pitched down by +90 deg about y
+    pts = np.ones((4, 3), dtype=np.float32)
+    assert SensorExtrinsic().to_turntable(pts) is pts  # identity: no copy of 40 000 rows
+
+
+def test_prediction_is_carried_to_the_frame_and_seen_from_the_vehicle():
+    pose, mount = Pose2D(1.0, 2.0, math.pi / 2), TurntableMount(0.3, 0.0, 0.0)
+    p = predicted_in_turntable(np.array([1.0, 5.0]), np.array([0.0, 1.0]), 10.0, 10.5, pose, mount)
+    # Target at (1, 5.5) in Sigma_G, vehicle at (1, 2) facing +y: 3.5 m ahead, minus the 0.3 m mount.
+    assert np.allclose(p, [3.2, 0.0], atol=1e-9)
+    assert np.allclose(global_to_turntable(np.array([1.0, 5.5]), pose, mount), p)
+
+
+def test_objects_pass_score_size_and_band_then_the_extrinsic():
+    objs = [
+        Detection3D(x=1.0, y=0.0, z=2.0, score=0.9, size=0.4),
+        Detection3D(x=2.0, y=0.0, z=2.0, score=0.1),  # low score
+        Detection3D(x=3.0, y=0.0, z=2.0, score=0.9, size=3.0),  # a car-sized object
+        Detection3D(x=4.0, y=0.0, z=-0.7, score=0.95),  # on the ground
+    ]
+    c = object_candidates(objs, CFG, SensorExtrinsic(yaw_deg=90.0), min_score=0.3)
+    assert c.shape == (1, 3) and np.allclose(c[0], [0.0, 1.0, 2.0], atol=1e-6)
+
+
+# -- the bus layout --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("with_intensity", [False, True])
+def test_bus_layout_round_trip(with_intensity):
+    rng = np.random.default_rng(0)
+    pts = rng.standard_normal((100, 3)).astype(np.float32)
+    inten = rng.uniform(0, 255, 100).astype(np.float32) if with_intensity else None
+    data = encode_cloud(12.5, pts, inten, seq=7)
+    assert len(data) == HEADER.size + 4 * (4 if with_intensity else 3) * 100
+    cloud = decode_cloud(data)
+    assert cloud.stamp == 12.5 and cloud.seq == 7 and np.array_equal(cloud.points, pts)
+    assert (cloud.intensity is None) == (not with_intensity)
+
+
+def _header(**kw):
+    f = {"magic": b"UGVP", "version": 1, "cols": 3, "stamp": 1.0, "seq": 0, "n": 0} | kw
+    return HEADER.pack(f["magic"], f["version"], f["cols"], 0, f["stamp"], f["seq"], f["n"], 0)
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"", "truncated"),
+        (b"UGVP\x01", "truncated"),
+        (_header(magic=b"XXXX"), "magic"),
+        (_header(version=2), "version"),
+        (_header(cols=5), "layout"),
+        (_header(n=10) + b"\x00" * 100, "size"),  # 10 x 3 float32 is 120 bytes
+        (_header(stamp=float("nan")), "stamp"),
+        (_header(stamp=-1.0), "stamp"),
+        (_header(n=10**7), "too_large"),
+    ],
+)
+def test_malformed_bus_clouds_are_rejected_with_a_reason(data, reason):
+    with pytest.raises(CloudRejected) as exc:
+        decode_cloud(data)
+    assert exc.value.reason == reason
+
+
+def test_json_decode_refuses_the_binary_key():
+    with pytest.raises(PayloadRejected) as exc:
+        decode("sensor/points", encode_cloud(1.0, np.zeros((1, 3))))
+    assert exc.value.reason == "not_json"
+
+
+# -- ROS 2 PointCloud2 -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"little_endian": False},  # big-endian CDR encapsulation
+        {"data_big_endian": True},  # is_bigendian point data
+        {"xyz_type": "f8"},  # float64 coordinates
+        {"point_step": 32},  # padded points (x y z intensity + 16 bytes)
+        {"row_padding": 12, "height": 4},  # organised cloud with padded rows
+    ],
+)
+def test_pointcloud2_layouts(kw):
+    rng = np.random.default_rng(1)
+    pts = rng.standard_normal((40, 3)).astype(np.float32)
+    inten = rng.uniform(0, 100, 40).astype(np.float32)
+    cloud = decode_pointcloud2(encode_pointcloud2(1700000000.25, pts, inten, frame_id="rslidar", **kw))
+    assert cloud.frame_id == "rslidar" and cloud.stamp == pytest.approx(1700000000.25)
+    assert np.allclose(cloud.points, pts) and np.allclose(cloud.intensity, inten)
+
+
+def test_pointcloud2_not_dense_keeps_nan_rows_for_the_detector():
+    pts = np.array([[1.0, 2.0, 3.0], [np.nan, np.nan, np.nan], [0.5, 0.5, 2.0]], dtype=np.float32)
+    cloud = decode_pointcloud2(encode_pointcloud2(5.0, pts, is_dense=False))
+    assert np.isnan(cloud.points[1]).all() and np.allclose(cloud.points[[0, 2]], pts[[0, 2]])
+    assert find_candidates(cloud.points, CFG).n_nonfinite == 1
+
+
+def test_pointcloud2_matches_an_independent_serializer():
+    """Messages serialized by rosbags (a ROS-free implementation of ROS 2 CDR) decode the same."""
+    rosbags = pytest.importorskip("rosbags.typesys")
+    ts = rosbags.get_typestore(rosbags.Stores.ROS2_HUMBLE)
+    T = ts.types
+    # An Ouster-like layout: intensity before x, padding, a uint16 ring field we do not read.
+    fields = [
+        T["sensor_msgs/msg/PointField"](name="intensity", offset=0, datatype=7, count=1),
+        T["sensor_msgs/msg/PointField"](name="x", offset=4, datatype=7, count=1),
+        T["sensor_msgs/msg/PointField"](name="y", offset=8, datatype=7, count=1),
+        T["sensor_msgs/msg/PointField"](name="z", offset=12, datatype=7, count=1),
+        T["sensor_msgs/msg/PointField"](name="ring", offset=16, datatype=4, count=1),
+    ]
+    rng = np.random.default_rng(2)
+    pts = rng.standard_normal((25, 3)).astype(np.float32)
+    rows = np.zeros(25, dtype=np.dtype({"names": ["i", "x", "y", "z", "ring"],
+                                        "formats": ["<f4", "<f4", "<f4", "<f4", "<u2"],
+                                        "offsets": [0, 4, 8, 12, 16], "itemsize": 24}))  # fmt: skip
+    rows["x"], rows["y"], rows["z"], rows["i"], rows["ring"] = *pts.T, 7.0, 3
+    header = T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=42, nanosec=500_000_000), frame_id="os"
+    )
+    for little in (True, False):
+        msg = T["sensor_msgs/msg/PointCloud2"](
+            header=header, height=1, width=25, fields=fields, is_bigendian=False, point_step=24,
+            row_step=600, data=rows.view(np.uint8).copy(), is_dense=True,
+        )  # fmt: skip
+        raw = bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2", little_endian=little))
+        cloud = decode_pointcloud2(raw)
+        assert cloud.stamp == 42.5 and cloud.frame_id == "os"
+        assert np.array_equal(cloud.points, pts) and np.all(cloud.intensity == 7.0)
+    # And the other way: our encoder's bytes read back by the independent deserializer.
+    ours = ts.deserialize_cdr(encode_pointcloud2(3.0, pts), "sensor_msgs/msg/PointCloud2")
+    assert ours.width == 25 and ours.point_step == 12 and [f.name for f in ours.fields] == ["x", "y", "z"]
+
+
+def test_malformed_pointcloud2_is_rejected():
+    good = encode_pointcloud2(1.0, np.zeros((10, 3)))
+    for data, reason in [
+        (b"\x07\x07\x00\x00", "cdr"),
+        (good[:40], "cdr"),
+        (good[:-20] + good[-1:], "cdr"),  # data sequence shorter than it says
+    ]:
+        with pytest.raises(CloudRejected) as exc:
+            decode_pointcloud2(data)
+        assert exc.value.reason == reason
+    no_z = bytearray(encode_pointcloud2(1.0, np.zeros((2, 3))))
+    at = no_z.index(b"z\x00")
+    no_z[at] = ord("q")  # rename field z
+    with pytest.raises(CloudRejected) as exc:
+        decode_pointcloud2(bytes(no_z))
+    assert exc.value.reason == "layout"
+
+
+# -- clustering, selection, loss -------------------------------------------------------------
+
+
+def test_voxel_clusters_split_separated_blobs_and_join_chains():
+    rng = np.random.default_rng(3)
+    a, b = blob(rng, (0, 0, 2)), blob(rng, (2, 0, 2))
+    labels = voxel_clusters(np.vstack([a, b]), 0.3)
+    assert len(set(labels[:30])) == 1 and len(set(labels[30:])) == 1 and labels[0] != labels[30]
+    chain = np.column_stack([np.arange(0, 5, 0.2), np.zeros(25), np.full(25, 2.0)]).astype(np.float32)
+    assert len(set(voxel_clusters(chain, 0.3))) == 1  # points 0.2 m apart: one cluster
+
+
+def test_clutter_and_decoy_do_not_capture_the_track():
+    rng = np.random.default_rng(4)
+    cands = find_candidates(scene(rng), CFG)
+    # Drone and decoy are target-like; the pole (cut by the band floor) and the canopy are not.
+    assert len(cands) == 2
+    sel = TargetSelector(CFG)
+    first = sel.select(1.0, cands.centers)  # acquisition: the one near the sensor
+    assert first.reason == "acquired" and np.allclose(first.position, [0.2, 0.1], atol=0.05)
+    # The drone hides for a frame; the decoy is 1.4 m from the prediction: outside the gate.
+    hidden = find_candidates(scene(rng, drone=None), CFG)
+    r = sel.select(1.1, hidden.centers, Prediction(np.array([0.2, 0.1]), 0.02))
+    assert r.position is None and r.reason == "gated_out" and not r.lost
+    back = sel.select(1.2, find_candidates(scene(rng), CFG).centers, Prediction(np.array([0.25, 0.1]), 0.02))
+    assert back.reason == "tracked" and np.allclose(back.position, [0.2, 0.1], atol=0.05)
+
+
+def test_losing_the_target_is_reported_and_reacquisition_needs_it_close():
+    cfg = DetectorConfig(lost_after_frames=3)
+    sel = TargetSelector(cfg)
+    assert sel.select(0.0, np.array([[0.1, 0.0, 2.0]])).reason == "acquired"
+    decoy = np.array([[1.8, 0.0, 2.5]])
+    results = [sel.select(0.1 * k, decoy, Prediction(np.array([0.1, 0.0]))) for k in range(1, 5)]
+    assert [r.lost for r in results] == [False, False, True, True]
+    assert all(r.position is None for r in results)
+    # Lost: acquisition mode, which never takes the decoy 1.8 m out (acquire_range_m 1.5 m); the
+    # drone, back near the sensor, is re-acquired.
+    r = sel.select(0.6, np.vstack([decoy, [[0.2, 0.1, 2.1]]]))
+    assert r.reason == "acquired" and np.allclose(r.position, [0.2, 0.1])
+
+
+def test_empty_cloud_is_an_explicit_miss():
+    bridge = PerceptionBridge(CFG)
+    for cloud in (
+        decode_cloud(encode_cloud(3.0, np.zeros((0, 3)))),
+        decode_pointcloud2(encode_pointcloud2(3.0, np.zeros((0, 3)))),
+    ):
+        out = bridge.from_cloud(cloud)
+        assert out.result.position is None and out.result.reason == "no_candidate" and out.result.stamp == 3.0
+
+
+def test_nan_points_are_dropped_and_counted():
+    rng = np.random.default_rng(5)
+    pts = scene(rng)
+    pts[::7] = np.nan
+    pts[1::7, 2] = np.inf
+    c = find_candidates(pts, CFG)
+    assert c.n_nonfinite == len(pts[::7]) + len(pts[1::7])
+    assert np.any(np.hypot(*(c.centers[:, :2] - [0.2, 0.1]).T) < 0.05)
+
+
+def test_malformed_payloads_are_counted_and_dropped_by_the_node_adapter():
+    from runtime.nodes.perception import BridgeAdapter
+
+    ad = BridgeAdapter(PerceptionSection())
+    rng = np.random.default_rng(6)
+    assert ad.on_cloud_bytes(b"garbage", "points") is None
+    assert ad.on_cloud_bytes(b"\x00\x01\x00\x00\xff", "ros") is None
+    good = ad.on_cloud_bytes(encode_cloud(10.0, scene(rng), seq=1), "points")
+    assert good is not None and good.detected and good.stamp == 10.0
+    assert ad.on_cloud_bytes(encode_cloud(9.0, scene(rng), seq=2), "points") is None  # older stamp
+    assert ad.drops == {"points:truncated": 1, "ros:cdr": 1, "points:out_of_order": 1}
+    miss = ad.on_objects(SensorDetections(stamp=10.1, objects=()))
+    assert not miss.detected and miss.stamp == 10.1
+
+
+# -- the simulator and the lockstep chain ----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def short_paper():
+    return load_scenario(None, {"duration_s": 8.0})
+
+
+def test_simulated_clouds_follow_the_schedule(short_paper):
+    sc, seed = short_paper, 3
+    world, schedule = make_world(sc, seed), make_schedule(sc, seed)
+    sim = PointCloudSim(sc, seed, world, schedule)
+    veh, mount = ScriptedVehicle(world.nominal, sc.vehicle.lag_s), mount_of(sc.lidar)
+    for k in range(len(schedule)):
+        cloud = sim.frame(k, veh.odometry(float(schedule.t[k])).pose, mount)
+        assert cloud.stamp == schedule.t[k] and len(cloud) == sc.lidar.points.points_per_frame
+        assert (sim.last_target_returns > 0) <= bool(schedule.detected[k])  # dropped: no drone returns
+    again = sim.frame(5, veh.odometry(float(schedule.t[5])).pose, mount)
+    assert np.array_equal(again.points, sim.frame(5, veh.odometry(float(schedule.t[5])).pose, mount).points)
+
+
+def test_bench_writes_the_contract_keys(tmp_path, short_paper):
+    from runtime.bench import perception
+
+    scen = tmp_path / "short.toml"
+    from runtime.scenario.model import DEFAULT_SCENARIO
+
+    scen.write_text(DEFAULT_SCENARIO.read_text().replace("duration_s = 36.0", "duration_s = 8.0"))
+    perception.run(str(scen), None, 1, tmp_path)
+    r = json.loads((tmp_path / "perception.json").read_text())
+    assert set(r) == {"frames", "recall", "false_rate", "estimation_error_ratio", "cloud_ms"}
+    assert set(r["cloud_ms"]) == {"p50", "p99"}
+    assert r["frames"] > 60 and r["recall"] >= 0.95 and r["false_rate"] <= 0.02
+    assert 0.8 < r["estimation_error_ratio"] < 1.3
+
+
+def test_detector_time_on_40k_points():
+    """A sanity bound on a shared machine (the bench reports p99 against 20 ms)."""
+    import time
+
+    rng = np.random.default_rng(7)
+    pts = np.vstack([scene(rng, n_ground=34_000), rng.uniform(-20, 20, (5000, 3)).astype(np.float32)])
+    assert pts.shape[0] >= 40_000
+    bridge = PerceptionBridge(CFG)
+    times = []
+    for k in range(15):
+        t0 = time.perf_counter()
+        bridge.from_cloud(decode_cloud(encode_cloud(float(k), pts)))
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 0.020
+
+
+def test_cloud_header_struct_is_32_bytes():
+    assert HEADER.size == 32 and struct.calcsize("<4sBBHdQII") == 32
