@@ -56,6 +56,10 @@ def render() -> str:
     out += model_table("[[stages]]", sm.Stage)
     out += model_table("[lidar]", sm.LidarSpec)
     out += model_table("[lidar.mount]", sm.Mount)
+    out += model_table("[lidar.points]", sm.PointCloudSpec)
+    out += model_table("[lidar.points.target] (and decoy.body)", sm.TargetBody)
+    out += model_table("[lidar.points.decoy]", sm.DecoySpec)
+    out += model_table("[lidar.points.clutter]", sm.ClutterSpec)
     out += model_table("[vehicle]", sm.VehicleSpec)
     out += ["## Tracker file (`deploy/tracker.toml`)", ""]
     out += model_table("top level", TrackerConfig, skip=("source",))
@@ -88,6 +92,8 @@ def render() -> str:
         ("[can]", ns.CanSection),
         ("[mavlink]", ns.MavlinkSection),
         ("[perception]", ns.PerceptionSection),
+        ("[perception.detector]", ns.DetectorConfig),
+        ("[perception.extrinsic]", ns.SensorExtrinsic),
         ("[control]", ns.ControlSection),
     ):
         out += model_table(title, model)
