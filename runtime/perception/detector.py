@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field, model_validator
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from runtime.config import Frozen
@@ -28,8 +28,9 @@ _OFFSETS = np.array(
     [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
     dtype=np.int64,
 )
-_BITS = 21  # cell index bits per axis: +-1M cells of 0.25 m = +-260 km, beyond any range
+_BITS = 21  # cell index bits per axis: +-1M cells of 0.3 m = +-300 km, beyond any range
 _BIAS = 1 << (_BITS - 1)
+_OFFSET_KEYS = (_OFFSETS[:, 0] << (2 * _BITS)) + (_OFFSETS[:, 1] << _BITS) + _OFFSETS[:, 2]
 
 
 class DetectorConfig(Frozen):
@@ -107,10 +108,11 @@ def voxel_clusters(points: np.ndarray, eps: float) -> np.ndarray:
     cells = np.floor(points / eps).astype(np.int64)
     keys = _cell_keys(cells)
     uniq, inverse = np.unique(keys, return_inverse=True)
-    ucells = cells[np.unique(inverse, return_index=True)[1]]
     rows, cols = [], []
-    for off in _OFFSETS:
-        nk = _cell_keys(ucells + off)
+    # Keys are additive in the biased cell coordinates, so a neighbour's key is key + a constant,
+    # and the shifted array stays sorted (searchsorted of sorted queries is cache-friendly).
+    for off in _OFFSET_KEYS:
+        nk = uniq + off
         j = np.searchsorted(uniq, nk)
         j = np.minimum(j, uniq.size - 1)
         hit = uniq[j] == nk
@@ -118,7 +120,7 @@ def voxel_clusters(points: np.ndarray, eps: float) -> np.ndarray:
         cols.append(j[hit])
     r = np.concatenate(rows)
     c = np.concatenate(cols)
-    graph = coo_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(uniq.size, uniq.size))
+    graph = csr_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(uniq.size, uniq.size))
     _, cell_label = connected_components(graph, directed=False)
     return cell_label[inverse.ravel()]
 
@@ -147,19 +149,24 @@ def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
     if band.shape[0] == 0:
         return empty
     labels = voxel_clusters(band, cfg.cluster_eps_m)
-    order = np.argsort(labels, kind="stable")
-    sorted_pts = band[order].astype(np.float64)
-    sorted_lab = labels[order]
+    n_clusters = int(labels.max()) + 1
+    # Only clusters of a target's size need their box: a canopy's thousands of points skip the sort.
+    sizes = np.bincount(labels, minlength=n_clusters)
+    small = (sizes >= cfg.min_points) & (sizes <= cfg.max_points)
+    pick = small[labels]
+    if not pick.any():
+        return Candidates(
+            np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros(0), n, n_nonfinite, band.shape[0], n_clusters
+        )
+    sub_lab = labels[pick]
+    order = np.argsort(sub_lab, kind="stable")
+    sorted_pts = band[pick][order].astype(np.float64)
+    sorted_lab = sub_lab[order]
     starts = np.flatnonzero(np.r_[True, sorted_lab[1:] != sorted_lab[:-1]])
     counts = np.diff(np.r_[starts, sorted_lab.size])
     lo = np.minimum.reduceat(sorted_pts, starts, axis=0)
     hi = np.maximum.reduceat(sorted_pts, starts, axis=0)
     centers = 0.5 * (0.5 * (lo + hi) + np.add.reduceat(sorted_pts, starts, axis=0) / counts[:, None])
     extents = (hi - lo).max(axis=1)
-    ok = (
-        (counts >= cfg.min_points)
-        & (counts <= cfg.max_points)
-        & (extents <= cfg.max_extent_m)
-        & (lo[:, 2] >= floor + cfg.floor_margin_m)
-    )
-    return Candidates(centers[ok], counts[ok], extents[ok], n, n_nonfinite, band.shape[0], int(starts.size))
+    ok = (extents <= cfg.max_extent_m) & (lo[:, 2] >= floor + cfg.floor_margin_m)
+    return Candidates(centers[ok], counts[ok], extents[ok], n, n_nonfinite, band.shape[0], n_clusters)
