@@ -338,3 +338,65 @@ def test_detector_time_on_40k_points():
 
 def test_cloud_header_struct_is_32_bytes():
     assert HEADER.size == 32 and struct.calcsize("<4sBBHdQII") == 32
+
+
+# -- robustness: whatever arrives, a clean rejection or a valid cloud ----------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_GOOD_ROS = encode_pointcloud2(2.0, np.ones((6, 3)), np.ones(6), height=2)
+_GOOD_BUS = encode_cloud(2.0, np.ones((6, 3)), np.ones(6))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.data())
+def test_mutated_payloads_never_crash_the_decoders(data):
+    for good, dec in ((_GOOD_ROS, decode_pointcloud2), (_GOOD_BUS, decode_cloud)):
+        raw = bytearray(good)
+        for _ in range(data.draw(st.integers(0, 4))):
+            i = data.draw(st.integers(0, len(raw) - 1))
+            raw[i] = data.draw(st.integers(0, 255))
+        raw = raw[: data.draw(st.integers(0, len(raw)))]
+        try:
+            cloud = dec(bytes(raw))
+        except CloudRejected:
+            continue
+        assert cloud.points.ndim == 2 and cloud.points.shape[1] == 3 and np.isfinite(cloud.stamp)
+        find_candidates(cloud.points, CFG)  # and the detector takes whatever decoded
+
+
+def test_node_adapter_and_lockstep_bridge_agree():
+    """The node's adapter and the core the lockstep chain calls give the same frames."""
+    from runtime.nodes.perception import BridgeAdapter
+
+    rng = np.random.default_rng(8)
+    clouds = [scene(rng, drone=(0.2 + 0.05 * k, 0.1, 2.2) if k % 4 else None) for k in range(12)]
+    ad, core = BridgeAdapter(PerceptionSection()), PerceptionBridge(DetectorConfig())
+    for k, pts in enumerate(clouds):
+        det = ad.on_cloud_bytes(encode_cloud(float(k), pts, seq=k), "points")
+        res = core.from_cloud(decode_cloud(encode_cloud(float(k), pts))).result
+        assert det is not None and det.detected == res.detected
+        if res.detected:
+            assert np.allclose([det.x, det.y], res.position)
+
+
+def test_lockstep_chain_keeps_the_sensor_stamps(short_paper):
+    from runtime.bench.estimation import build_estimators
+    from runtime.sim.cloud_chain import CloudChain
+    from runtime.sim.lockstep import run_estimation
+    from runtime.tracker_config import load_tracker
+
+    tracker = load_tracker(None)
+    direct = run_estimation(short_paper, 2, build_estimators(short_paper, tracker, ["imm"]))
+    chain = []
+
+    def source(world, schedule):
+        chain.append(CloudChain(short_paper, 2, world, schedule, CFG))
+        return chain[0]
+
+    clouds = run_estimation(short_paper, 2, build_estimators(short_paper, tracker, ["imm"]), source, "imm")
+    assert np.array_equal(clouds.t, direct.t)  # the same frames at the same sensor stamps
+    dropped = ~make_schedule(short_paper, 2).detected
+    assert dropped.any() and not np.isfinite(clouds.detection[dropped, 0]).any()  # dropped stay dropped
+    assert np.nanmean(np.hypot(*(clouds.estimates["imm"] - clouds.truth).T)) < 0.05
