@@ -400,3 +400,11 @@ def test_lockstep_chain_keeps_the_sensor_stamps(short_paper):
     dropped = ~make_schedule(short_paper, 2).detected
     assert dropped.any() and not np.isfinite(clouds.detection[dropped, 0]).any()  # dropped stay dropped
     assert np.nanmean(np.hypot(*(clouds.estimates["imm"] - clouds.truth).T)) < 0.05
+
+
+def test_bench_refuses_a_detector_ground_that_contradicts_the_scenario(tmp_path):
+    from runtime.bench import perception
+    from runtime.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="ground_z_m"):
+        perception.run(None, None, 1, tmp_path, DetectorConfig(ground_z_m=-1.5))

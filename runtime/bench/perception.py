@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.bench.estimation import build_estimators, run_error
+from runtime.errors import ConfigError
 from runtime.perception.cloud import decode_cloud, encode_cloud
 from runtime.perception.detector import DetectorConfig
 from runtime.scenario.model import load_scenario
@@ -50,6 +51,13 @@ def run(
     scenario = load_scenario(scenario_path)
     tracker = load_tracker(tracker_path)
     cfg = cfg or DetectorConfig()
+    height = scenario.lidar.points.sensor_height_m
+    if abs(cfg.ground_z_m + height) > 0.05:
+        # The detector's band hangs off the ground; a wrong ground silently empties or floods it.
+        raise ConfigError(
+            f"perception.detector.ground_z_m = {cfg.ground_z_m} but the scenario's "
+            f"lidar.points.sensor_height_m = {height}: the ground must be at z = {-height} in Sigma_T"
+        )
     hits = present = false = frames = 0
     times: list[float] = []
     per_seed = []
