@@ -243,8 +243,9 @@ def test_losing_the_target_is_reported_and_reacquisition_needs_it_close():
     results = [sel.select(0.1 * k, decoy, Prediction(np.array([0.1, 0.0]))) for k in range(1, 5)]
     assert [r.lost for r in results] == [False, False, True, True]
     assert all(r.position is None for r in results)
-    # Lost: acquisition mode, which never takes the decoy 1.8 m out (acquire_range_m 1.5 m); the
-    # drone, back near the sensor, is re-acquired.
+    # Lost and no prediction (tracker silent): acquisition, which never takes the decoy 1.8 m out
+    # (acquire_range_m 1.5 m); the drone, back near the sensor, is re-acquired.
+    assert sel.select(0.5, decoy).reason == "not_acquired"
     r = sel.select(0.6, np.vstack([decoy, [[0.2, 0.1, 2.1]]]))
     assert r.reason == "acquired" and np.allclose(r.position, [0.2, 0.1])
 

@@ -5,11 +5,11 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
 - with a prediction (the tracker's estimate carried to the frame and seen from the vehicle), the
   nearest candidate within the gate; the gate spans `gate_sigma` predicted std, at least `gate_m`,
   at most `max_gate_m`. A candidate outside it (clutter, the decoy) never captures the track;
+  The prediction is used even after a loss: the tracker's covariance grows while it coasts;
 - without one, the selector's own last position, the gate grown by the distance the target can
-  fly since (`max_speed_mps`);
-- with neither, or once the target is lost (`lost_after_frames` misses in a row): acquisition,
-  the nearest target-like candidate within `acquire_range_m` of the sensor (the UGV follows
-  the drone, so at start and after a loss the target is the one close by).
+  fly since (MAX_SPEED_MPS), until the target is lost (`lost_after_frames` misses in a row);
+- with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
+  sensor (the UGV starts under the drone and follows it, so the target is the one close by).
 A frame without the target is a result with `position=None` and a reason; `lost` says when the
 misses have lasted long enough to distrust any prediction.
 """
@@ -70,12 +70,11 @@ class TargetSelector:
 
     def _gate(self, stamp: float, prediction: Prediction | None) -> tuple[np.ndarray | None, float | None]:
         cfg = self.cfg
-        if self.lost:
-            return None, None
         if prediction is not None:
+            # Even once lost: the tracker's covariance grows while it coasts, and so does the gate.
             gate = min(max(cfg.gate_m, cfg.gate_sigma * prediction.std_m), cfg.max_gate_m)
             return np.asarray(prediction.position, dtype=float), gate
-        if self._last is not None:
+        if self._last is not None and not self.lost:
             gate = min(cfg.gate_m + MAX_SPEED_MPS * max(0.0, stamp - self._last_t), cfg.max_gate_m)
             return self._last, gate
         return None, None
