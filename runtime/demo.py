@@ -47,7 +47,7 @@ class Ports:
         return cls(free_port(), free_port(), free_port(socket.SOCK_DGRAM))
 
 
-def write_deployment(out: Path, ports: Ports, *, seed: int | None = None) -> Path:
+def write_deployment(out: Path, ports: Ports, *, seed: int | None = None, sensor: str | None = None) -> Path:
     """The sim deployment with these ports and absolute paths, as out/deployment.toml."""
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
@@ -57,6 +57,8 @@ def write_deployment(out: Path, ports: Ports, *, seed: int | None = None) -> Pat
     text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}")
     if seed is not None:
         text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
+    if sensor is not None:  # "points": the world publishes clouds, the perception node detects
+        text = text.replace('sensor = "detections"', f'sensor = "{sensor}"', 1)
     path = out / "deployment.toml"
     path.write_text(text)
     return path
@@ -89,7 +91,10 @@ class Recorder:
     def on_sample(self, sample: Any) -> None:
         t = time.time()
         with self.lock:
-            self.samples.append((t, str(sample.key_expr), bytes(sample.payload.to_bytes())))
+            key = str(sample.key_expr)
+            # Clouds (640 KB a frame) are counted, not kept: 36 s of them would be 230 MB.
+            data = b"" if key.endswith("/sensor/points") else bytes(sample.payload.to_bytes())
+            self.samples.append((t, key, data))
 
     def by_key(self) -> dict[str, list[tuple[float, bytes]]]:
         out: dict[str, list[tuple[float, bytes]]] = defaultdict(list)
@@ -189,7 +194,9 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
     return summary
 
 
-def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | None = None) -> dict[str, Any]:
+def run_demo(
+    duration_s: float | None, out: Path, progress=None, seed: int | None = None, sensor: str | None = None
+) -> dict[str, Any]:
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
@@ -197,7 +204,7 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     out = out.resolve()  # the launch file resolves relative paths against its own folder
     out.mkdir(parents=True, exist_ok=True)
     ports = Ports.pick()
-    deployment_path = write_deployment(out, ports, seed=seed)
+    deployment_path = write_deployment(out, ports, seed=seed, sensor=sensor)
     dep = load_deployment(deployment_path)
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
     duration = duration_s if duration_s is not None else scenario.duration_s

@@ -409,3 +409,12 @@ def test_bench_refuses_a_detector_ground_that_contradicts_the_scenario(tmp_path)
 
     with pytest.raises(ConfigError, match="ground_z_m"):
         perception.run(None, None, 1, tmp_path, DetectorConfig(ground_z_m=-1.5))
+
+
+def test_mailbox_serves_the_newest_cloud_and_counts_overruns():
+    from runtime.nodes.perception import LatestMailbox
+
+    box = LatestMailbox()
+    assert box.take(0.01) is None
+    assert box.put("a") is False and box.put("b") is True  # "a" never reached the detector
+    assert box.take(0.01) == "b" and box.take(0.01) is None and box.overruns == 1

@@ -121,6 +121,36 @@ class BridgeAdapter:
             return None
 
 
+class LatestMailbox:
+    """One slot between zenoh's callback and the detector thread: a newer cloud replaces a waiting one.
+
+    When the detector falls behind (a loaded machine), queued clouds would reach the tracker later
+    and later; instead the older frame is dropped (counted as an overrun) and the newest is served.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: Any = None
+        self.overruns = 0  # clouds replaced before the detector took them
+
+    def put(self, item: Any) -> bool:
+        """Leave `item`; True if it replaced one that was never taken."""
+        with self._cond:
+            replaced = self._item is not None
+            self.overruns += replaced
+            self._item = item
+            self._cond.notify()
+            return replaced
+
+    def take(self, timeout: float) -> Any:
+        """The waiting item (None after `timeout` s without one)."""
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+
 def run(ctx: NodeContext) -> int:
     import zenoh
 
@@ -137,14 +167,14 @@ def run(ctx: NodeContext) -> int:
             if det is not None:
                 pub.put(det.model_copy(update={"sent": time.time()}))
 
+        mailbox = LatestMailbox()
+
         def raw(kind: str) -> Callable[[Any], None]:
             def on_sample(sample: zenoh.Sample) -> None:
-                try:  # zenoh's callback thread: nothing may escape
-                    before = sum(adapter.drops.values())
-                    publish(adapter.on_cloud_bytes(sample.payload.to_bytes(), kind))
-                    if sum(adapter.drops.values()) > before:
+                try:  # zenoh's callback thread: nothing may escape, and nothing slow runs here
+                    if mailbox.put((sample.payload.to_bytes(), kind)):
                         rate_log.warning(
-                            kind, f"perception: dropped a malformed cloud; drops {dict(adapter.drops)}"
+                            "overrun", f"perception: fell behind, skipped clouds: {mailbox.overruns}"
                         )
                 except Exception as exc:
                     adapter.drops[f"{kind}:invalid"] += 1
@@ -152,6 +182,23 @@ def run(ctx: NodeContext) -> int:
 
             return on_sample
 
+        def detect_loop() -> None:
+            while not ctx.stop.is_set():
+                item = mailbox.take(0.2)
+                if item is None:
+                    continue
+                data, kind = item
+                try:
+                    before = sum(adapter.drops.values())
+                    publish(adapter.on_cloud_bytes(data, kind))
+                    if sum(adapter.drops.values()) > before:
+                        rate_log.warning(kind, f"perception: dropped a cloud; drops {dict(adapter.drops)}")
+                except Exception as exc:
+                    adapter.drops[f"{kind}:invalid"] += 1
+                    rate_log.warning(kind, f"perception: cloud failed: {exc!r}", exc_info=True)
+
+        worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
+        worker.start()
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
         node.subscribe("target/estimate", adapter.on_estimate, ordered=False)
         node.subscribe("vehicle/pose", adapter.on_pose, ordered=False)
@@ -161,10 +208,12 @@ def run(ctx: NodeContext) -> int:
         ctx.stop.wait()
         for s in subs:
             s.undeclare()
+        worker.join(timeout=2.0)
         log.info(
-            "perception: outcomes %s, losses %d, drops %s",
+            "perception: outcomes %s, losses %d, drops %s, overruns %d",
             dict(adapter.outcomes),
             adapter.losses,
             dict(adapter.drops),
+            mailbox.overruns,
         )
     return 0
