@@ -88,7 +88,8 @@ def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> 
     from runtime.errors import ConfigError
     from runtime.tracker_config import load_tracker
 
-    text = (repo / "deploy" / "tracker.toml").read_text().replace('frame = "global" }', 'frame = "sideways" }')
+    shipped = (repo / "deploy" / "tracker.toml").read_text()
+    text = shipped.replace('frame = "global" }', 'frame = "sideways" }')
     bad = tmp_path / "tracker.toml"
     bad.write_text(text)
     with pytest.raises(ConfigError) as err:

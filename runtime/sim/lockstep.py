@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from runtime.estimator.base import Estimator, LidarFrame, Odometry
+from runtime.estimator.base import Estimate, Estimator, LidarFrame, Odometry
 from runtime.geometry import Pose2D, TurntableMount, turntable_to_global
 from runtime.scenario.model import Scenario
 from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of, observe
@@ -66,28 +67,60 @@ class EstimationRun:
         true_pose: Pose2D,
         mount: TurntableMount,
         estimators: Mapping[str, Estimator],
-    ) -> None:
-        """Frame i: the true pose, the detection in Sigma_G, and each estimator stepped (timed)."""
+    ) -> dict[str, Estimate]:
+        """Frame i: the true pose, the detection in Sigma_G, and each estimator stepped (timed);
+        returns their outputs."""
         self.vehicle[i] = (true_pose.x, true_pose.y, true_pose.heading)
         if frame.position is not None:
             self.detection[i] = turntable_to_global(frame.position, odom.pose, mount)
+        outs: dict[str, Estimate] = {}
         for name, est in estimators.items():
             t0 = time.perf_counter()
-            out = est.step(frame, odom)
+            out = outs[name] = est.step(frame, odom)
             self.step_seconds[name] += time.perf_counter() - t0
             if out.valid:
                 self.estimates[name][i] = out.position
                 self.covariances[name][i] = out.covariance
+        return outs
 
 
-def run_estimation(scenario: Scenario, seed: int, estimators: Mapping[str, Estimator]) -> EstimationRun:
+class FrameSource(Protocol):
+    """Where frame i's detection comes from when it is not the simulator's direct detection.
+
+    `previous` is the gating estimator's last output (None before its first): a perception chain
+    gates its candidates against it, as the distributed bridge gates against target/estimate.
+    """
+
+    def frame(
+        self, i: int, truth_xy: np.ndarray, true_pose: Pose2D, odom: Odometry, previous: Estimate | None
+    ) -> LidarFrame: ...
+
+
+def run_estimation(
+    scenario: Scenario,
+    seed: int,
+    estimators: Mapping[str, Estimator],
+    source: Callable[[World, LidarSchedule], FrameSource] | None = None,
+    gate_on: str | None = None,
+) -> EstimationRun:
+    """One seed in lockstep. `source` (built from the run's world and schedule) replaces the direct
+    detections, e.g. by the point-cloud chain; `gate_on` names the estimator it gates against."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
+    frames = source(world, schedule) if source is not None else None
+    previous: Estimate | None = None
     vehicle = ScriptedVehicle(world.nominal, scenario.vehicle.lag_s)
     run = EstimationRun.start(scenario, seed, world, schedule, estimators)
     for i in range(len(schedule)):
         true = vehicle.odometry(float(schedule.t[i]))
-        frame = observe(schedule, i, run.truth[i], true.pose, mount)
-        run.record_frame(i, frame, measured_odometry(schedule, i, true), true.pose, mount, estimators)
+        odom = measured_odometry(schedule, i, true)
+        if frames is None:
+            frame = observe(schedule, i, run.truth[i], true.pose, mount)
+        else:
+            frame = frames.frame(i, run.truth[i], true.pose, odom, previous)
+        outs = run.record_frame(i, frame, odom, true.pose, mount, estimators)
+        if gate_on is not None:
+            out = outs[gate_on]
+            previous = out if out.valid else None
     return run
