@@ -49,7 +49,8 @@ def run(ctx: NodeContext) -> int:
                         ecu.reject(got.reason, time.time())
                 now = time.time()
                 sp = ecu.setpoint(now)
-                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last))
+                # A safety stop brakes (firm decel, then hold) instead of following the comfort ramp.
+                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last), brake=sp.stopping)
                 last = now
                 ecu.measure(st.speed, st.steer)
                 pub.put(

@@ -112,6 +112,7 @@ class _Constants:
         )
         self.speed_max, self.speed_tau = p.drive.max_speed, p.drive.speed_tau
         self.accel, self.decel = p.drive.max_accel, p.drive.max_decel
+        self.brake_decel, self.hold_speed = p.drive.brake_decel, p.drive.hold_speed
 
 
 class VehicleSim:
@@ -186,7 +187,10 @@ class VehicleSim:
             lateral_speed=s[V] - s[R] * self._d,
         )
 
-    def step(self, command: Command, dt: float) -> VehicleState:
+    def step(self, command: Command, dt: float, *, brake: bool = False) -> VehicleState:
+        """Advance by dt. `brake`: a safety stop (the ECU says so): the speed command is ignored,
+        the wheels decelerate at `drive.brake_decel` and are held at rest below `drive.hold_speed`
+        (the speed loop's first-order tail would otherwise take ~5 tau to settle)."""
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         steer_cmd, speed_cmd = float(command.steer), float(command.speed)
@@ -197,11 +201,26 @@ class VehicleSim:
         h = dt / n
         for _ in range(n):
             self._update_mode()
-            self._x = self._rk4(self._x, steer_cmd, speed_cmd, h)
+            if brake:
+                self._brake(h)
+                self._x = self._rk4(self._x, steer_cmd, self._x[UW], h)  # wheel speed held by the brake
+            else:
+                self._x = self._rk4(self._x, steer_cmd, speed_cmd, h)
             if not self._dynamic:
                 self._make_kinematic()
         self._t += dt
         return self.state
+
+    def _brake(self, h: float) -> None:
+        """One sub-step of a safety stop on the wheel speed: constant deceleration, then hold."""
+        s, c_ = self._x, self._c
+        uw = s[UW]
+        if abs(uw) <= c_.hold_speed:
+            s[UW] = 0.0
+            if not self._dynamic:
+                s[U] = 0.0
+            return
+        s[UW] = math.copysign(max(abs(uw) - c_.brake_decel * h, 0.0), uw)
 
     # -- internals ---------------------------------------------------------------------------
 

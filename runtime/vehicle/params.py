@@ -57,6 +57,14 @@ class Drive(Frozen):
     max_speed: float = Field(2.5, gt=0, description="forward speed limit, m/s")
     max_accel: float = Field(1.0, gt=0, description="acceleration limit, m/s^2")
     max_decel: float = Field(2.0, gt=0, description="deceleration limit (a positive number), m/s^2")
+    # A safety stop (the ECU's command timeout, Standby, E-stop) bypasses the comfort speed loop:
+    # the brakes decelerate at `brake_decel` and hold the vehicle once it is below `hold_speed`.
+    brake_decel: float = Field(
+        5.0, gt=0, description="deceleration of a safety stop (brakes, not the speed loop), m/s^2"
+    )
+    hold_speed: float = Field(
+        0.2, ge=0, description="a safety stop clamps the wheels (brake-to-hold) below this speed, m/s"
+    )
 
 
 class VehicleParams(Frozen):
