@@ -14,6 +14,8 @@ from pydantic import Field
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
+from runtime.safety.divergence import DivergenceParams
+from runtime.safety.governor import GovernorParams
 
 
 class ZenohSection(Frozen):
@@ -64,6 +66,13 @@ class ControlSection(Frozen):
     command_timeout_s: float = Field(0.25, gt=0, description="CAN driver: older command -> send stop")
 
 
+class SafetySection(Frozen):
+    """Degradation: the controller's speed governor and the tracker's divergence detector."""
+
+    governor: GovernorParams = Field(default_factory=GovernorParams)
+    divergence: DivergenceParams = Field(default_factory=DivergenceParams)
+
+
 class Deployment(Frozen):
     vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
     tracker: str = Field("tracker.toml", description="the tracker file (algorithms, tuning)")
@@ -73,6 +82,7 @@ class Deployment(Frozen):
     mavlink: MavlinkSection = Field(default_factory=MavlinkSection)
     perception: PerceptionSection = Field(default_factory=PerceptionSection)
     control: ControlSection = Field(default_factory=ControlSection)
+    safety: SafetySection = Field(default_factory=SafetySection)
     source_dir: str = "."
 
     def resolve(self, relative: str) -> Path:

@@ -1,0 +1,115 @@
+"""The speed governor: the controller slows while the target is unseen, and stops when it is lost.
+
+Inputs per control tick (all floats, one clock):
+- `now`, and `last_update`: the stamp of the newest estimate that used a real detection (status
+  "updated" or "init"; None before the first). `lost_s = now - last_update` is how long the
+  estimator has been predicting through a dropout.
+- `cov_trace`: trace of the newest estimate's position covariance, m^2 (it grows while coasting).
+- `speed`: the speed the controller wants; `measured`: the vehicle's speed.
+
+The cap, a factor of the wanted speed then a ramp:
+
+    factor = 1                                            lost_s <= coast_s
+           = 1 - (1 - min_factor) (lost_s - coast_s) / (stop_after_s - coast_s)   in between
+    factor = min(factor, cov_ok_m2 / cov_trace)            the belief's spread slows too
+    lost_s > stop_after_s: a controlled stop: the cap ramps from the speed at the onset to 0 at
+    `stop_decel` (comfort braking, below the ECU's safety brake); once at rest the mode is standby.
+
+Reacquisition: the cap may rise at most at `resume_accel` per second, so a target that comes
+back after a stop is rejoined smoothly, not with a step. The cap never exceeds |speed| and
+keeps its sign.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pydantic import Field, model_validator
+
+from runtime.config import Frozen
+
+
+class GovernorParams(Frozen):
+    """How the controller degrades when the target is not seen."""
+
+    coast_s: float = Field(0.3, ge=0, description="dropout up to this long: full speed, s")
+    stop_after_s: float = Field(
+        1.5, gt=0, description="no detection for longer: controlled stop (dropout bursts up to 1 s coast)"
+    )
+    min_factor: float = Field(0.4, ge=0, le=1, description="speed factor reached at stop_after_s")
+    cov_ok_m2: float = Field(
+        0.05, gt=0, description="covariance trace up to which speed is not reduced (twice it: half), m^2"
+    )
+    stop_decel: float = Field(1.0, gt=0, description="controlled-stop ramp, m/s^2")
+    resume_accel: float = Field(1.0, gt=0, description="how fast the cap may rise again, m/s^2")
+    at_rest_mps: float = Field(0.05, gt=0, description="below this measured speed a stop is complete")
+
+    @model_validator(mode="after")
+    def _order(self) -> GovernorParams:
+        if self.stop_after_s <= self.coast_s:
+            raise ValueError(f"stop_after_s ({self.stop_after_s}) must exceed coast_s ({self.coast_s})")
+        return self
+
+
+@dataclass(frozen=True, slots=True)
+class GovernorState:
+    """One tick's decision."""
+
+    speed: float  # m/s, the governed speed command
+    standby: bool  # the controlled stop is complete: command standby (the ECU holds the vehicle)
+    reason: str  # "ok" | "coasting" | "uncertain" | "stopping" | "lost"
+    factor: float  # the cap as a fraction of the wanted speed (0 while stopping)
+    lost_s: float  # time since the last real detection, s (inf before the first)
+
+
+class SpeedGovernor:
+    """See the module docstring. Keeps only the previous cap and the stop's onset."""
+
+    def __init__(self, params: GovernorParams | None = None) -> None:
+        self.params = params or GovernorParams()
+        self._cap: float | None = None  # last |speed| cap handed out
+        self._t: float | None = None
+        self._stop: tuple[float, float] | None = None  # (onset time, |speed| at onset)
+        self.stops = 0  # controlled stops begun (for diagnostics)
+
+    def step(
+        self, now: float, last_update: float | None, cov_trace: float, speed: float, measured: float
+    ) -> GovernorState:
+        p = self.params
+        for name, value in (("now", now), ("speed", speed), ("measured", measured)):
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+        lost_s = math.inf if last_update is None else max(0.0, now - last_update)
+        dt = 0.0 if self._t is None else max(0.0, now - self._t)
+        self._t = now
+        want = abs(speed)
+        if lost_s > p.stop_after_s:
+            if self._stop is None:
+                self._stop = (now, abs(measured) if self._cap is None else min(self._cap, abs(measured)))
+                self.stops += 1
+            onset, v0 = self._stop
+            cap = max(0.0, v0 - p.stop_decel * (now - onset))
+            self._cap = min(cap, want)
+            at_rest = cap == 0.0 and abs(measured) < p.at_rest_mps
+            reason = "lost" if at_rest else "stopping"
+            return GovernorState(math.copysign(self._cap, speed), at_rest, reason, 0.0, lost_s)
+        self._stop = None
+        factor, reason = 1.0, "ok"
+        if lost_s > p.coast_s:
+            frac = (lost_s - p.coast_s) / (p.stop_after_s - p.coast_s)
+            factor, reason = 1.0 - (1.0 - p.min_factor) * frac, "coasting"
+        if math.isfinite(cov_trace) and cov_trace > 0:
+            spread = min(1.0, p.cov_ok_m2 / cov_trace)
+            if spread < factor:
+                factor, reason = spread, ("uncertain" if reason == "ok" else reason)
+        elif not math.isfinite(cov_trace):
+            factor, reason = 0.0, "uncertain"
+        target = factor * want
+        if self._cap is not None:
+            target = min(target, self._cap + p.resume_accel * dt)  # no step up on reacquisition
+        self._cap = target
+        return GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
+
+    def reset(self) -> None:
+        self._cap = self._t = self._stop = None
