@@ -15,9 +15,11 @@ import numpy as np
 
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
-from runtime.messages import ControlCommand, TargetPrediction, VehiclePose
+from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.settings import NodeContext
 from runtime.predictor.base import Forecast
+from runtime.safety import SpeedGovernor
+from runtime.safety.hooks import UPDATED, govern_command
 from runtime.tracker_config import load_tracker, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
@@ -104,6 +106,9 @@ def run(ctx: NodeContext) -> int:
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
     lock = threading.Lock()
     state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
+    # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
+    governor = SpeedGovernor(dep.safety.governor)
+    seen: dict[str, float | None] = {"update": None, "cov": 0.0}
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
 
@@ -115,8 +120,15 @@ def run(ctx: NodeContext) -> int:
             with lock:
                 state["pred"], state["arrival"] = pred, time.time()
 
+        def on_estimate(est: TargetEstimate) -> None:
+            with lock:
+                if est.status in UPDATED:
+                    seen["update"] = est.stamp
+                seen["cov"] = est.covariance[0][0] + est.covariance[1][1]
+
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("target/prediction", on_prediction)
+        node.subscribe("target/estimate", on_estimate)
         next_tick = time.monotonic()
         while not ctx.stop.is_set():
             next_tick += period
@@ -127,5 +139,8 @@ def run(ctx: NodeContext) -> int:
                 break
             with lock:
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-            pub.put(core.tick(time.time(), pose, pred, arrival))  # type: ignore[arg-type]
+                update, cov = seen["update"], float(seen["cov"] or 0.0)
+            cmd = core.tick(time.time(), pose, pred, arrival)  # type: ignore[arg-type]
+            measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
+            pub.put(govern_command(governor, cmd, update, cov, measured))
     return 0
