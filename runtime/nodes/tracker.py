@@ -9,6 +9,7 @@ cores and publish separate keys, so a deployment can still split them.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import deque
 
@@ -19,7 +20,11 @@ from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.predictor import History, make_predictor
+from runtime.safety import DivergenceDetector
+from runtime.safety.hooks import check_estimate
 from runtime.tracker_config import load_tracker
+
+log = logging.getLogger(__name__)
 
 
 class TrackerCore:
@@ -85,6 +90,8 @@ def run(ctx: NodeContext) -> int:
     lock = threading.Lock()
     latest_pose: list[VehiclePose] = []
     max_pose_age = dep.control.pose_timeout_s
+    # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
+    divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
     with ctx.open_session() as session, Node("tracker", ctx.vehicle_id, session) as node:
         pub_est = node.publisher("target/estimate")
         pub_pred = node.publisher("target/prediction")
@@ -99,6 +106,11 @@ def run(ctx: NodeContext) -> int:
                 if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
                     return  # no trustworthy pose for this frame: the frame cannot be placed
                 est, pred = core.step(det, pose)
+                if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
+                    log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
+                    core.estimator.reset()
+                    core.history.clear()
+                    est = pred = None
             if est is not None:
                 pub_est.put(est)
             if pred is not None:
