@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
@@ -221,6 +222,7 @@ class Node:
         self._token: zenoh.LivelinessToken | None = None
         self._publishers: list[TypedPublisher[Any]] = []
         self._subscriptions: list[Subscription[Any]] = []
+        self._counters_q: Any = None
 
     # -- lifetime --------------------------------------------------------------------------
 
@@ -231,8 +233,23 @@ class Node:
             self._token = self.session.liveliness().declare_token(self.health_key)
         except zenoh.ZError as exc:
             raise BusError(f"{self.health_key}: could not declare the liveliness token: {exc}") from exc
+        # Counters on demand (a queryable: no thread, no traffic until asked), for the ground
+        # station and `ugv chaos`: ugv/<id>/diag/<name>/drops -> {"dropped": ..., "delivered": ...}.
+        try:
+            self._counters_q = self.session.declare_queryable(
+                f"ugv/{self.vehicle_id}/diag/{self.name}/drops", self._reply_counters
+            )
+        except zenoh.ZError as exc:  # diagnostics only: the node runs without them
+            log.warning("node %s: no counters queryable: %s", self.name, exc)
         log.info("node %s up on %s", self.name, self.health_key)
         return self
+
+    def _reply_counters(self, query: zenoh.Query) -> None:
+        doc = {"dropped": self.drop_counts(), "delivered": self.delivered_counts()}
+        try:
+            query.reply(query.key_expr, json.dumps(doc))
+        except zenoh.ZError as exc:
+            log.debug("counters reply failed: %s", exc)
 
     def __exit__(
         self,
@@ -253,6 +270,9 @@ class Node:
             _quietly(pub.close)
         self._subscriptions.clear()
         self._publishers.clear()
+        if self._counters_q is not None:
+            _quietly(self._counters_q.undeclare)
+            self._counters_q = None
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
