@@ -233,6 +233,12 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_chaos(args: argparse.Namespace) -> int:
+    from runtime.chaos import cli as chaos_cli
+
+    return chaos_cli.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -287,6 +293,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--log-dir", help="write each process's log here")
     p.set_defaults(func=cmd_launch)
+
+    chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
+    chaos_sub = chaos.add_subparsers(dest="chaos", required=True)
+    p = chaos_sub.add_parser("fuzz", help="N seeded malformed payloads on every key -> DIR/fuzz.json")
+    p.add_argument("--count", type=int, default=10_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rate", type=float, default=800.0, help="payloads per second (default 800)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
+    p = chaos_sub.add_parser("faults", help="kill / pause each node, restart the router -> DIR/faults.json")
+    p.add_argument("--only", nargs="*", help="node names (default: every node, then the router)")
+    p.add_argument("--pause", type=float, default=1.5, help="SIGSTOP duration, s (default 1.5)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
+    p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--sample", type=float, default=5.0, help="sampling period, s (default 5)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
 
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")
