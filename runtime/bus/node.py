@@ -236,9 +236,8 @@ class Node:
         # Counters on demand (a queryable: no thread, no traffic until asked), for the ground
         # station and `ugv chaos`: ugv/<id>/diag/<name>/drops -> {"dropped": ..., "delivered": ...}.
         try:
-            self._counters_q = self.session.declare_queryable(
-                f"ugv/{self.vehicle_id}/diag/{self.name}/drops", self._reply_counters
-            )
+            self._counters_key = f"ugv/{self.vehicle_id}/diag/{self.name}/drops"
+            self._counters_q = self.session.declare_queryable(self._counters_key, self._reply_counters)
         except zenoh.ZError as exc:  # diagnostics only: the node runs without them
             log.warning("node %s: no counters queryable: %s", self.name, exc)
         log.info("node %s up on %s", self.name, self.health_key)
@@ -247,7 +246,7 @@ class Node:
     def _reply_counters(self, query: zenoh.Query) -> None:
         doc = {"dropped": self.drop_counts(), "delivered": self.delivered_counts()}
         try:
-            query.reply(query.key_expr, json.dumps(doc))
+            query.reply(self._counters_key, json.dumps(doc))
         except zenoh.ZError as exc:
             log.debug("counters reply failed: %s", exc)
 
