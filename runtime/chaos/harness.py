@@ -181,16 +181,21 @@ def run_faults(
     *,
     pause_s: float = 1.5,
     recover_timeout_s: float = 10.0,
+    cruise_mps: float = 0.9,
     progress: Progress = _quiet,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Each (node, kind) of `plan` in turn; the issue's faults.json and the details."""
+    """Each (node, kind) of `plan` in turn; the issue's faults.json and the details.
+
+    Before each fault the vehicle is back at `cruise_mps` (the drone flies at 1.0 m/s), so that
+    vehicle_stopped_s is a stop from cruise, not from a vehicle still speeding up.
+    """
     t0 = time.time()
     entries: list[dict[str, Any]] = []
     details: list[dict[str, Any]] = []
     restarts: list[tuple[float, str]] = []
     router_recovered: float | None = None
     for node, kind in plan:
-        moving = bench.wait_moving(15.0)
+        moving = bench.wait_moving(15.0, min_speed=cruise_mps)
         v_before = bench.speed()
         if kind == "kill":
             f = _Fault(node, kind, bench.kill(node), 0.0)

@@ -1,0 +1,126 @@
+"""`ugv chaos`: the fuzz generator, the evidence checks, and a short fuzz + fault run (CI)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+
+import pytest
+
+from runtime.chaos.evidence import check_can, check_outputs
+from runtime.chaos.fuzz import FUZZ_KEYS, KINDS, MARK_COMMAND, STAMP_KINDS, TAG_SEQ_BASE, FuzzGenerator
+from runtime.messages import PayloadRejected, StampGuard, decode
+
+NOW = 1.8e9
+
+
+def test_every_structural_malformation_is_rejected_by_decode():
+    gen = FuzzGenerator(7)
+    kinds: Counter[tuple[str, str]] = Counter()
+    for _ in range(6000):
+        m = gen.next(NOW, {})
+        kinds[(m.short, m.kind)] += 1
+        if m.data is None or m.kind in STAMP_KINDS:
+            continue
+        with pytest.raises(PayloadRejected):
+            decode(m.short, m.data)
+    # every key got every kind (the round robin and the weights cover the table)
+    assert {k for k, _ in kinds} == set(FUZZ_KEYS)
+    assert {kind for _, kind in kinds} >= set(KINDS) - {"replay"}  # no recent payloads given: none
+
+
+def test_stamp_malformations_decode_but_fail_a_live_streams_guard():
+    gen = FuzzGenerator(3)
+    for short in FUZZ_KEYS:
+        for kind in ("future", "out_of_order"):
+            m = gen.make(short, kind, NOW, {})
+            msg = decode(short, m.data)  # well-formed...
+            guard = StampGuard(None, max_future_s=0.25, key=short)
+            guard.check(NOW - 0.01, 1, now=NOW)  # ...but the subscriber has seen the live stream
+            with pytest.raises(PayloadRejected) as err:
+                guard.check(msg.stamp, msg.seq, now=NOW)
+            assert err.value.reason in ("future", "out_of_order")
+
+
+def test_generator_is_deterministic_and_tags_its_payloads():
+    g1, g2 = FuzzGenerator(11), FuzzGenerator(11)
+    a = [g1.next(NOW, {}) for _ in range(300)]
+    b = [g2.next(NOW, {}) for _ in range(300)]
+    assert a == b
+    tagged = [json.loads(m.data) for m in a if m.data and m.kind in ("extra_field", "future")]
+    assert tagged and all(d.get("seq", 0) >= TAG_SEQ_BASE for d in tagged)
+
+
+def _est(stamp: float, x: float = 1.0) -> bytes:
+    cov = [[1e-3, 0.0], [0.0, 1e-3]]
+    return json.dumps({"stamp": stamp, "x": x, "y": 0.0, "covariance": cov, "status": "updated"}).encode()
+
+
+def test_evidence_sees_a_malformed_input_in_the_outputs():
+    tags = {"perception/detection": {NOW + 0.0123}}
+    clean = [(0.0, "target/estimate", _est(NOW)), (0.1, "target/estimate", _est(NOW + 0.1))]
+    assert check_outputs(clean, tags) == []
+    tagged = [*clean, (0.2, "target/estimate", _est(NOW + 0.0123))]
+    found = check_outputs(tagged, tags)
+    assert any("malformed perception/detection" in f.what for f in found)  # its stamp came through
+    assert any("went back" in f.what for f in found)  # and it was older than the last one
+    far = check_outputs([(0.0, "target/estimate", _est(NOW, x=77_000.0))], {})
+    assert [f.what for f in far] == ["estimate from a malformed pose"]
+    cmd = json.dumps({"stamp": NOW, "mode": "auto", "detection_stamp": NOW - 1.0, "detection_seq": 3})
+    assert check_outputs([(0.0, "control/command", cmd.encode())], {}, prediction_timeout_s=0.5)
+    tx = json.dumps({"t_send": NOW, "command_stamp": NOW - 0.6, "detection_seq": TAG_SEQ_BASE + 4})
+    found = check_outputs([(0.0, "diag/can_driver/tx", tx.encode())], {}, command_timeout_s=0.25)
+    assert {f.what for f in found} == {"tagged detection_seq", "stale command sent on CAN"}
+    assert len(check_can([(0.0, *MARK_COMMAND), (0.1, 1.0, 0.05)])) == 1
+
+
+# -- the short run in CI: one bench, fuzz then faults -------------------------------------------
+
+
+@pytest.mark.slow
+def test_short_fuzz_and_fault_run(tmp_path):
+    from runtime.chaos.bench import Bench
+    from runtime.chaos.fuzz import base_document
+    from runtime.chaos.harness import NODES, run_faults, run_fuzz
+
+    plan = [
+        ("controller", "kill"),
+        ("can_driver", "kill"),
+        ("controller", "pause"),
+        ("can_driver", "pause"),
+        ("router", "router"),
+    ]
+    with Bench(tmp_path) as bench:
+        fuzz, fuzz_detail = run_fuzz(bench, 2000, seed=5)
+        faults, faults_detail = run_faults(bench, plan)
+        # Positive control: a *valid* tagged sensor frame is used by the perception bridge, and
+        # the evidence checks must see that (else invalid_acted_on = 0 would prove nothing).
+        bench.wait_moving(10.0)
+        t0 = time.time()
+        stamp = t0 + 0.01
+        bench.put_raw("sensor/detections", json.dumps(base_document("sensor/detections", stamp, 1)).encode())
+        time.sleep(0.5)
+        from runtime.chaos.harness import _findings
+
+        control = _findings(bench, t0, {"sensor/detections": {stamp}})
+    (tmp_path / "result.json").write_text(json.dumps([fuzz, fuzz_detail, faults, faults_detail], default=str))
+    # fuzz: the issue's keys, every node alive, nothing acted on, drops counted by the consumers
+    assert set(fuzz) == {"payloads_sent", "nodes_alive", "invalid_acted_on", "dropped_by_node"}
+    assert fuzz["payloads_sent"] == 2000
+    assert set(fuzz["nodes_alive"]) == set(NODES) and all(fuzz["nodes_alive"].values()), fuzz
+    assert fuzz["invalid_acted_on"] == 0, fuzz_detail["findings"]
+    for node, key in (("perception", "sensor/detections"), ("tracker", "perception/detection"),
+                      ("controller", "target/prediction"), ("can_driver", "control/command")):  # fmt: skip
+        assert sum(fuzz["dropped_by_node"][node][key].values()) > 100, (node, key)
+    assert control, "the evidence checks did not see a valid tagged payload being used"
+    # faults: the issue's keys and targets
+    assert set(faults) == {"faults", "router_restart_recovered_s", "invalid_acted_on"}
+    for f in faults["faults"]:
+        assert set(f) == {"node", "kind", "vehicle_stopped_s", "recovered_s"}
+        if f["kind"] in ("kill", "pause"):
+            assert f["vehicle_stopped_s"] is not None and f["vehicle_stopped_s"] < 0.5, faults_detail
+        if f["kind"] == "kill":
+            assert f["recovered_s"] is not None and f["recovered_s"] < 3.0, faults_detail
+    assert faults["router_restart_recovered_s"] is not None and faults["router_restart_recovered_s"] < 5.0
+    assert faults["invalid_acted_on"] == 0, faults_detail["findings"]

@@ -1,0 +1,272 @@
+"""Safety cores and degradation: governor, divergence detector, safety brake, dropouts, watchdogs."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from runtime.controller.base import Command, VehicleState
+from runtime.errors import ConfigError
+from runtime.messages import Detection, TargetPrediction, VehiclePose
+from runtime.safety import DivergenceDetector, DivergenceParams, GovernorParams, SpeedGovernor
+from runtime.sim.ecu import Ecu, EcuParams
+from runtime.vehicle.models import VehicleSim
+from runtime.vehicle.params import load_vehicle
+
+# -- speed governor -------------------------------------------------------------------------------
+
+
+def _run(gov: SpeedGovernor, times, last_update, cov=0.001, speed=1.0, measured=1.0):
+    return [gov.step(t, last_update(t), cov, speed, measured) for t in times]
+
+
+def test_governor_full_speed_while_the_target_is_seen():
+    gov = SpeedGovernor()
+    out = _run(gov, np.arange(0, 5, 0.05), lambda t: t - 0.05)
+    assert all(o.speed == 1.0 and o.reason == "ok" for o in out)
+
+
+def test_governor_slows_through_a_one_second_dropout_and_does_not_stop():
+    p = GovernorParams()
+    gov = SpeedGovernor(p)
+    times = np.arange(0.0, 1.0 + 1e-9, 0.05)
+    out = _run(gov, times, lambda t: 0.0)
+    speeds = [o.speed for o in out]
+    assert speeds[0] == 1.0
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(speeds))  # monotone down
+    expected = 1.0 - (1.0 - p.min_factor) * (1.0 - p.coast_s) / (p.stop_after_s - p.coast_s)
+    assert speeds[-1] == pytest.approx(expected)
+    assert 0.0 < speeds[-1] < 1.0 and not any(o.standby for o in out)
+
+
+def test_governor_stops_after_a_long_loss_then_resumes_smoothly():
+    p = GovernorParams()
+    gov = SpeedGovernor(p)
+    dt, t, measured = 0.05, 0.0, 1.0
+    states = []
+    while t < 5.0:  # lost from t = 0; the "vehicle" follows the cap exactly
+        st = gov.step(t, 0.0 if t < 0.01 else -0.01, 0.001, 1.0, measured)
+        measured = abs(st.speed)
+        states.append(st)
+        t += dt
+    assert states[-1].standby and states[-1].speed == 0.0 and states[-1].reason == "lost"
+    onset = next(i for i, s in enumerate(states) if s.reason in ("stopping", "lost"))
+    ramp = [s.speed for s in states[onset:]]
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(ramp))
+    # the controlled stop ramps at stop_decel (never a step to zero)
+    assert max(a - b for a, b in itertools.pairwise(ramp)) <= p.stop_decel * dt + 1e-9
+    assert gov.stops == 1
+    # reacquired at t = 5: the cap rises at resume_accel, not in one step
+    back = [gov.step(5.0 + k * dt, 5.0 + k * dt, 0.001, 1.0, 0.0) for k in range(1, 30)]
+    assert back[0].speed <= p.resume_accel * dt + 1e-9 and not back[0].standby
+    assert back[-1].speed == pytest.approx(1.0)
+
+
+def test_governor_slows_on_a_wide_covariance_and_refuses_nonsense():
+    p = GovernorParams()
+    gov = SpeedGovernor(p)
+    assert gov.step(0.0, 0.0, 4 * p.cov_ok_m2, 1.0, 1.0).speed == pytest.approx(0.25)
+    assert gov.step(0.05, 0.05, math.inf, 1.0, 1.0).speed == 0.0
+    with pytest.raises(ValueError):
+        gov.step(math.nan, 0.0, 0.0, 1.0, 1.0)
+    with pytest.raises(ValueError):
+        GovernorParams(coast_s=2.0, stop_after_s=1.0)
+    assert gov.step(0.1, 0.1, 0.001, -1.0, -1.0).speed <= 0.0  # sign of the wanted speed kept
+
+
+def test_bad_safety_config_names_file_and_field(tmp_path):
+    from runtime.nodes.settings import load_deployment
+
+    bad = tmp_path / "dep.toml"
+    bad.write_text("[safety.governor]\nstop_after_s = -1.0\n")
+    with pytest.raises(ConfigError) as err:
+        load_deployment(bad)
+    assert "dep.toml" in str(err.value) and "stop_after_s" in str(err.value)
+
+
+# -- divergence detector ----------------------------------------------------------------------------
+
+
+def test_divergence_quiet_on_consistent_measurements():
+    det = DivergenceDetector()
+    rng = np.random.default_rng(0)
+    cov = np.diag([4e-4, 4e-4])
+    for _ in range(500):
+        x = rng.normal(size=2)
+        v = det.check(x, cov, x + rng.normal(scale=0.03, size=2))
+        assert not v.diverged
+    assert det.resets == 0
+
+
+def test_divergence_after_consecutive_far_measurements_only():
+    p = DivergenceParams()
+    det = DivergenceDetector(p)
+    cov = np.diag([1e-3, 1e-3])
+    x = np.zeros(2)
+    far = np.array([3.0, 0.0])
+    for _ in range(p.consecutive - 1):
+        assert not det.check(x, cov, far).diverged
+    assert not det.check(x, cov, None).diverged  # a dropout neither trips nor clears the streak
+    assert det.check(x, cov, far).diverged and det.resets == 1
+    # a single far frame between good ones never trips
+    det2 = DivergenceDetector(p)
+    for k in range(50):
+        assert not det2.check(x, cov, far if k % 3 == 0 else x).diverged
+
+
+@pytest.mark.parametrize(
+    "position, cov, reason",
+    [
+        (np.array([np.nan, 0.0]), np.eye(2), "non_finite"),
+        (np.zeros(2), np.eye(2) * 1e3, "covariance"),
+        (np.zeros(2), -np.eye(2), "covariance"),
+        (np.zeros(3), np.eye(2), "inconsistent"),
+    ],
+)
+def test_divergence_at_once_on_absurd_numbers(position, cov, reason):
+    v = DivergenceDetector().check(position, cov, np.zeros(2))
+    assert v.diverged and v.reason == reason
+
+
+def _tracker_core():
+    from runtime.demo import SIM_DEPLOYMENT
+    from runtime.nodes.settings import load_deployment, mount_of
+    from runtime.nodes.tracker import TrackerCore
+    from runtime.tracker_config import load_tracker
+
+    dep = load_deployment(SIM_DEPLOYMENT)
+    return dep, TrackerCore(dep, load_tracker(dep.resolve(dep.tracker)), mount_of(dep.perception))
+
+
+def test_estimator_coasts_through_a_one_second_dropout_with_growing_covariance():
+    _dep, core = _tracker_core()
+    pose = lambda t: VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)  # noqa: E731
+    traces, preds = [], 0
+    for k in range(60):  # 6 s at 10 Hz, the target walks along x at 1 m/s, 3 m ahead
+        t = 100.0 + 0.1 * k
+        seen = not (30 <= k < 40)  # frames 30-39: a 1 s dropout
+        det = Detection.hit(t, 2.7 + 0.1 * k, 0.0) if seen else Detection.miss(t)
+        est, pred = core.step(det.model_copy(update={"seq": k}), pose(t))
+        assert est is not None
+        traces.append(est.covariance[0][0] + est.covariance[1][1])
+        preds += pred is not None
+        if not seen:
+            assert est.status == "predicted"
+    coast = traces[29:40]
+    assert all(b > a for a, b in itertools.pairwise(coast)), coast  # grows while coasting
+    assert traces[45] < traces[39]  # and shrinks once the target is back
+    assert preds == 60  # a prediction for every frame, dropout or not
+
+
+def test_divergence_detector_resets_an_estimator_locked_out_of_its_target():
+    """An estimator that rejects the real target forever (its gate locked on a wrong belief).
+
+    The shipped EKF re-initialises itself after a few rejections; the detector is the backstop
+    for one that does not: it trips after `consecutive` far frames and the tracker resets it.
+    """
+    from runtime.estimator.base import Estimate
+    from runtime.safety.hooks import check_estimate
+
+    class Locked:
+        def __init__(self) -> None:
+            self.frozen = True
+
+        def step(self, frame, odom):
+            if self.frozen:
+                return Estimate(frame.t, np.array([3.3, 0.5]), np.eye(2) * 1e-3, status="rejected")
+            p = turntable_to_global(frame.position, odom.pose, mount)
+            return Estimate(frame.t, p, np.eye(2) * 1e-3, status="updated")
+
+        def reset(self) -> None:
+            self.frozen = False
+
+    from runtime.geometry import turntable_to_global
+    from runtime.nodes.settings import mount_of
+
+    dep, core = _tracker_core()
+    mount = mount_of(dep.perception)
+    core.estimator = Locked()
+    det = DivergenceDetector(dep.safety.divergence)
+    pose = VehiclePose(stamp=0.0, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+    trips = []
+    for k in range(20):
+        t = 100.0 + 0.1 * k
+        frame = Detection.hit(t, 9.0, 0.5).model_copy(update={"seq": k})
+        p = pose.model_copy(update={"stamp": t})
+        est, _ = core.step(frame, p)
+        if check_estimate(det, frame, p, est, mount).diverged:
+            trips.append(k)
+            core.estimator.reset()
+            core.history.clear()
+    assert trips == [dep.safety.divergence.consecutive - 1]  # once, after `consecutive` far frames
+    assert abs(est.x - 9.3) < 1e-9 and abs(est.y - 0.5) < 1e-9  # re-initialised on the target
+
+
+# -- safety brake and watchdogs ---------------------------------------------------------------------
+
+
+def _cruise(v0: float, sim: VehicleSim, ecu: Ecu, t: float, dt: float = 0.01):
+    from runtime.drivers.can.codec import CommandFrame, Mode
+
+    k = 0
+    while sim.state.speed < v0 - 0.01:
+        if k % 5 == 0:  # 20 Hz commands
+            ecu.command(CommandFrame(v0, 0.0, 0.0, Mode.AUTO, k % 16), t)
+        sp = ecu.setpoint(t)
+        sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(sim.state.speed, sim.state.steer)
+        t, k = t + dt, k + 1
+    return t
+
+
+@pytest.mark.parametrize("v0", [1.0, 1.5])
+def test_vehicle_at_rest_within_half_a_second_of_the_last_command(v0):
+    """The kill of the controller or the CAN driver, in lockstep: commands stop at t_kill."""
+    vp = load_vehicle()
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    t_kill = _cruise(v0, sim, ecu, 0.0)
+    t, dt = t_kill, 0.01
+    while sim.state.speed != 0.0 and t < t_kill + 3.0:
+        sp = ecu.setpoint(t)
+        sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(sim.state.speed, sim.state.steer)
+        t += dt
+    budget = 0.2 + (v0 - vp.drive.hold_speed) / vp.drive.brake_decel  # timeout + braking
+    assert sim.state.speed == 0.0  # held: exactly at rest
+    assert t - t_kill <= budget + 0.03 and t - t_kill < 0.5
+
+
+def test_brake_is_what_makes_the_stop_short():
+    vp = load_vehicle()
+
+    def stop_time(brake: bool) -> float:
+        sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 1.0, 0.0))
+        t = 0.0
+        while abs(sim.state.speed) > 0.01 and t < 10:
+            sim.step(Command(0.0, 0.0), 0.01, brake=brake)
+            t += 0.01
+        return t
+
+    braked, loop = stop_time(True), stop_time(False)
+    assert braked < 0.25 and loop > 3 * braked  # the speed loop's first-order tail is far longer
+
+
+def test_controller_core_commands_a_stop_on_stale_inputs_and_on_errors():
+    from runtime.nodes.controller import ControllerCore
+
+    class Boom:
+        def step(self, state, forecast):
+            raise RuntimeError("solver exploded")
+
+    core = ControllerCore(Boom(), prediction_timeout_s=0.5, pose_timeout_s=0.3)
+    pose = VehiclePose(stamp=10.0, x=0, y=0, heading=0, speed=1.0, steering=0.1)
+    pred = TargetPrediction(stamp=10.0, t=(10.1, 10.2), x=(1.0, 1.1), y=(0.0, 0.0), method="atp")
+    stale = core.tick(10.6, pose, pred, 10.0)  # prediction 0.6 s old, pose 0.6 s old
+    assert (stale.speed, stale.mode, stale.qp_status) == (0.0, "standby", "stale")
+    err = core.tick(10.1, pose, pred, 10.0)
+    assert (err.speed, err.mode, err.qp_status) == (0.0, "standby", "error")
+    assert core.tick(10.1, None, pred, 10.0).mode == "standby"
