@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -119,7 +120,29 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return sup.run(stop)
 
 
+_STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
+
+
+def _wait_promotion() -> bool:
+    """A warm spare: imports done; wait for SIGUSR1 (promoted: True) or SIGTERM / SIGINT (False)."""
+    import importlib
+
+    from runtime.launch.supervisor import STANDBY_READY
+
+    for module in ("runtime.bus.node", "runtime.bus.session", "zenoh"):  # the rest of a start-up
+        importlib.import_module(module)
+
+    print(STANDBY_READY, flush=True)
+    sig = signal.sigwait(_STANDBY_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STANDBY_SIGNALS)
+    return sig == signal.SIGUSR1
+
+
 def cmd_node(args: argparse.Namespace) -> int:
+    # A warm spare (runtime/launch/supervisor.py) blocks its signals before any import can start
+    # a thread (numpy's BLAS pool): every thread then inherits the mask, and SIGUSR1 waits for sigwait.
+    if args.standby:
+        signal.pthread_sigmask(signal.SIG_BLOCK, _STANDBY_SIGNALS)
     import logging
     import threading
 
@@ -131,6 +154,8 @@ def cmd_node(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run = resolve("node", NODES, args.name)
     deployment = load_deployment(args.config)
+    if args.standby and not _wait_promotion():
+        return 0
     stop = threading.Event()
     ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
     with handle_stop_signals(stop):
@@ -286,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")
     p.add_argument("--vehicle", help="vehicle id (default: the deployment's)")
     p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
+    p.add_argument(
+        "--standby", action="store_true", help="a warm spare: load, then wait for SIGUSR1 (the launcher's)"
+    )
     p.set_defaults(func=cmd_node)
 
     p = sub.add_parser("launch", help="start the router and every process of a launch file")

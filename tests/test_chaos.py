@@ -87,6 +87,7 @@ def test_short_fuzz_and_fault_run(tmp_path):
     plan = [
         ("controller", "kill"),
         ("can_driver", "kill"),
+        ("can_driver", "kill_cold"),
         ("controller", "pause"),
         ("can_driver", "pause"),
         ("router", "router"),
@@ -116,11 +117,16 @@ def test_short_fuzz_and_fault_run(tmp_path):
     assert control, "the evidence checks did not see a valid tagged payload being used"
     # faults: the keys and targets
     assert set(faults) == {"faults", "router_restart_recovered_s", "invalid_acted_on"}
-    for f in faults["faults"]:
+    timeout = 0.2  # the ECU's command timeout (deploy/config/sim.toml [can])
+    for f, d in zip(faults["faults"], faults_detail["faults"], strict=True):
         assert set(f) == {"node", "kind", "vehicle_stopped_s", "recovered_s"}
-        if f["kind"] in ("kill", "pause"):
-            assert f["vehicle_stopped_s"] is not None and f["vehicle_stopped_s"] < 0.5, faults_detail
         if f["kind"] == "kill":
             assert f["recovered_s"] is not None and f["recovered_s"] < 3.0, faults_detail
+        if f["kind"] in ("kill", "pause"):
+            # The vehicle stops within 0.5 s, unless a warm spare took over before the ECU's
+            # command timeout ran out (then no command was missed long enough to need a stop).
+            bridged = d["warm_spare"] and f["recovered_s"] < timeout
+            stopped = f["vehicle_stopped_s"]
+            assert bridged or (stopped is not None and stopped < 0.5), faults_detail
     assert faults["router_restart_recovered_s"] is not None and faults["router_restart_recovered_s"] < 5.0
     assert faults["invalid_acted_on"] == 0, faults_detail["findings"]

@@ -270,3 +270,25 @@ def test_controller_core_commands_a_stop_on_stale_inputs_and_on_errors():
     err = core.tick(10.1, pose, pred, 10.0)
     assert (err.speed, err.mode, err.qp_status) == (0.0, "standby", "error")
     assert core.tick(10.1, None, pred, 10.0).mode == "standby"
+
+
+def test_a_timeout_stop_runs_to_standstill_even_if_commands_come_back():
+    """A warm spare can restore the link in ~0.2 s: the begun stop still ends at rest, then resumes."""
+    from runtime.drivers.can.codec import CommandFrame, Mode
+
+    vp = load_vehicle()
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    t_gap = _cruise(1.0, sim, ecu, 0.0)
+    t, dt, k, speeds = t_gap, 0.01, 0, []
+    while t < t_gap + 3.0:
+        if t > t_gap + 0.25 and k % 5 == 0:  # the link is back 0.25 s after the last command
+            ecu.command(CommandFrame(1.0, 0.0, 0.0, Mode.AUTO, k % 16), t)
+        sp = ecu.setpoint(t)
+        sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(sim.state.speed, sim.state.steer)
+        speeds.append((t - t_gap, sim.state.speed))
+        t, k = t + dt, k + 1
+    rest = [s for s, v in speeds if v == 0.0]
+    assert rest and rest[0] < 0.5  # at standstill within 0.5 s despite the commands
+    assert speeds[-1][1] > 0.5  # and driving again afterwards

@@ -85,6 +85,7 @@ class Bench:
         scenario: Path = CHAOS_SCENARIO,
         keep: frozenset[str] | None = None,
         can_tap: bool = True,
+        standby: bool = True,
     ) -> None:
         from runtime.nodes.settings import load_deployment
 
@@ -95,6 +96,9 @@ class Bench:
         self.dep = load_deployment(self.deployment_path)
         self.vid = self.dep.vehicle_id
         spec, self.endpoint = sim_launch(self.deployment_path, self.ports, self.out / "logs")
+        if standby:  # warm spares for every node: a killed node is replaced without its imports
+            procs = [p.model_copy(update={"standby": True}) if p.node else p for p in spec.process]
+            spec = spec.model_copy(update={"process": procs})
         self.log_lines: list[str] = []
         self.sup = Supervisor(spec, router_endpoint=self.endpoint, sink=self.log_lines.append)
         self.tape = Tape(keep=keep)
@@ -254,8 +258,19 @@ class Bench:
         os.kill(pid, sig)
         return t
 
-    def kill(self, name: str) -> float:
+    def kill(self, name: str, *, cold: bool = False) -> float:
+        """SIGKILL the active process; `cold`: its warm spare first, so the restart is a cold one."""
+        if cold:
+            spare = self.spare_pid(name)
+            if spare is not None:
+                os.kill(spare, signal.SIGKILL)
         return self.signal(name, signal.SIGKILL)
+
+    def spare_pid(self, name: str) -> int | None:
+        for c in self.sup.children:
+            if c.spec.name == name and c.spare is not None and c.spare.poll() is None:
+                return c.spare.pid
+        return None
 
     def starts(self, name: str) -> int:
         for c in self.sup.children:

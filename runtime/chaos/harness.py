@@ -44,9 +44,13 @@ NODE_KEY: dict[str, str] = {
 NODES = tuple(NODE_KEY)
 # Faults after which the vehicle need not stop: the optional MAVLink side; the ECU is the vehicle.
 NEED_NOT_STOP = frozenset({"mavlink", "drone", "ecu"})
+# "kill_cold": the warm spare is killed first, so the node restarts from scratch (the launcher's
+# cold path, and the ECU's timeout stop, which a promoted spare can beat); faults.json says "kill".
 FULL_PLAN: tuple[tuple[str, str], ...] = (
     ("controller", "kill"),
     ("can_driver", "kill"),
+    ("controller", "kill_cold"),
+    ("can_driver", "kill_cold"),
     ("controller", "pause"),
     ("can_driver", "pause"),
     ("perception", "kill"),
@@ -197,9 +201,11 @@ def run_faults(
     for node, kind in plan:
         moving = bench.wait_moving(15.0, min_speed=cruise_mps)
         v_before = bench.speed()
-        if kind == "kill":
-            f = _Fault(node, kind, bench.kill(node), 0.0)
+        spare = bench.spare_pid(node) is not None if node in NODE_KEY else False
+        if kind in ("kill", "kill_cold"):
+            f = _Fault(node, "kill", bench.kill(node, cold=kind == "kill_cold"), 0.0)
             f.t_resume = f.t
+            spare = spare and kind == "kill"
         elif kind == "pause":
             t = bench.signal(node, signal.SIGSTOP)
             time.sleep(pause_s)
@@ -209,19 +215,19 @@ def run_faults(
             up = wait_listening(bench.endpoint, recover_timeout_s)
             f = _Fault("router", kind, t, time.time() if up else t)
         else:
-            raise ValueError(f"unknown fault kind {kind!r}: kill, pause, router")
+            raise ValueError(f"unknown fault kind {kind!r}: kill, kill_cold, pause, router")
         progress(f"faults: {kind} {node}")
         recovered = _wait_recovered(bench, f, recover_timeout_s)
         stopped = None if node in NEED_NOT_STOP else _stopped_after(bench, f.t, window_s=5.0)
-        if kind == "kill":
+        if f.kind == "kill":
             restarts.extend((f.t, k) for k in _outputs_of(node))
         if kind == "router":
             router_recovered = recovered
             restarts.extend((f.t, k) for n in NODES for k in _outputs_of(n))
-        entries.append({"node": node, "kind": kind, "vehicle_stopped_s": stopped, "recovered_s": recovered})
+        entries.append({"node": node, "kind": f.kind, "vehicle_stopped_s": stopped, "recovered_s": recovered})
         details.append(
-            {**entries[-1], "moving_at_fault": moving, "speed_at_fault": v_before, "t": f.t - t0,
-             "resumed_s": f.t_resume - f.t}
+            {**entries[-1], "plan": kind, "warm_spare": spare, "moving_at_fault": moving,
+             "speed_at_fault": v_before, "t": f.t - t0, "resumed_s": f.t_resume - f.t}
         )  # fmt: skip
     time.sleep(1.0)
     findings = _findings(bench, t0, None, restarts)

@@ -97,7 +97,7 @@ def run_soak(
     duration = 60.0 * minutes
     series: dict[str, list[tuple[float, float, float]]] = {}  # name -> (t, rss_kb, cpu_pct)
     last_cpu: dict[int, tuple[float, float]] = {}
-    with Bench(out, keep=keep, can_tap=False) as bench:
+    with Bench(out, keep=keep, can_tap=False, standby=False) as bench:
         assert bench.epoch is not None
         t_start = time.time()
         starts0 = {c.spec.name: len(c.starts) for c in bench.sup.children}

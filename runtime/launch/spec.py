@@ -34,11 +34,18 @@ class ProcessSpec(Frozen):
     backoff_max_s: float = Field(5.0, gt=0)
     required: bool = Field(True, description="if it keeps failing, the launcher stops everything and exits 1")
     stop_timeout_s: float = Field(3.0, gt=0, description="SIGTERM, then SIGKILL after this")
+    standby: bool = Field(
+        False,
+        description="keep a warm spare (a node process with its imports done, waiting) that takes over "
+        "at once when the process dies; nodes only",
+    )
 
     @model_validator(mode="after")
     def _one_of(self) -> ProcessSpec:
         if (self.node is None) == (self.command is None):
             raise ValueError("give exactly one of `node` or `command`")
+        if self.standby and self.node is None:
+            raise ValueError("`standby` needs a `node` process (a raw command cannot wait to be promoted)")
         return self
 
 

@@ -4,6 +4,13 @@ Each child runs in its own session (process group), so a stop reaches whatever i
 the kernel to SIGTERM it if the launcher itself dies (PR_SET_PDEATHSIG): no orphans even on a
 SIGKILL of the launcher. Restarts back off exponentially; a required process that keeps failing
 (more than `max_restarts` within `restart_window_s`) stops the whole launch with exit code 1.
+
+Warm spares (`standby = true` on a node process): a second copy of the node is started with
+`--standby`; it does its imports (most of a Python node's start-up: numpy, pydantic, zenoh, the
+solver), prints STANDBY_READY and waits for SIGUSR1. When the active process dies, the spare is
+promoted at once (no backoff, no imports) and a new spare is started `spare_delay_s` later, so
+its imports do not compete with the promoted process's start. A spare not ready yet is not
+promoted: the restart is then a cold one, as without a spare.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from typing import IO
 from runtime.launch.spec import LaunchSpec, ProcessSpec
 
 _PR_SET_PDEATHSIG = 1
+STANDBY_READY = "ugv-node-standby-ready"  # the line a spare prints once it waits for SIGUSR1
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -60,6 +68,10 @@ class Child:
     done: bool = False
     last_rc: int | None = None
     pump: threading.Thread | None = None
+    spare: subprocess.Popen[bytes] | None = None  # warm spare (standby = true)
+    spare_ready: bool = False
+    spare_due: float = 0.0
+    spare_pump: threading.Thread | None = None
 
 
 class Supervisor:
@@ -70,11 +82,13 @@ class Supervisor:
         router_endpoint: str | None = None,
         sink: Callable[[str], None] | None = None,
         log_dir: Path | None = None,
+        spare_delay_s: float = 2.0,
     ) -> None:
         self.spec = spec
         self.router_endpoint = router_endpoint or (spec.router.listen if spec.router else None)
         self.sink = sink or (lambda line: print(line, flush=True))
         self.log_dir = log_dir or (spec.resolve(spec.log_dir) if spec.log_dir else None)
+        self.spare_delay_s = spare_delay_s
         self._lock = threading.Lock()
         self.children: list[Child] = []
         if spec.router is not None:
@@ -103,9 +117,13 @@ class Supervisor:
         with self._lock:
             self.sink(text)
 
-    def _pump(self, child: Child, stream: IO[bytes], log_file: IO[str] | None) -> None:
+    def _pump(
+        self, child: Child, stream: IO[bytes], log_file: IO[str] | None, spare: bool = False
+    ) -> None:
         for raw in iter(stream.readline, b""):
             line = raw.decode(errors="replace").rstrip("\n")
+            if spare and line == STANDBY_READY:
+                child.spare_ready = True
             self._log(child.spec.name, line)
             if log_file:
                 log_file.write(line + "\n")
@@ -115,10 +133,10 @@ class Supervisor:
             log_file.close()
 
     # -- lifecycle -------------------------------------------------------------------------
-    def _spawn(self, child: Child) -> None:
+    def _spawn(self, child: Child, *, spare: bool = False) -> None:
         env = {**os.environ, **child.spec.env, "PYTHONUNBUFFERED": "1"}
-        child.proc = subprocess.Popen(
-            child.argv,
+        proc = subprocess.Popen(
+            [*child.argv, "--standby"] if spare else child.argv,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -126,20 +144,44 @@ class Supervisor:
             start_new_session=True,
             preexec_fn=_die_with_parent,
         )
-        child.starts.append(time.monotonic())
+        if spare:
+            child.spare, child.spare_ready = proc, False
+        else:
+            child.proc = proc
+            child.starts.append(time.monotonic())
         log_file = None
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             log_file = (self.log_dir / f"{child.spec.name}.log").open("a")
-        assert child.proc.stdout is not None
-        child.pump = threading.Thread(
-            target=self._pump, args=(child, child.proc.stdout, log_file), daemon=True
-        )
-        child.pump.start()
-        self._log("launch", f"started {child.spec.name} (pid {child.proc.pid})")
+        assert proc.stdout is not None
+        pump = threading.Thread(target=self._pump, args=(child, proc.stdout, log_file, spare), daemon=True)
+        pump.start()
+        if spare:
+            child.spare_pump = pump
+            self._log("launch", f"started a warm spare of {child.spec.name} (pid {proc.pid})")
+        else:
+            child.pump = pump
+            self._log("launch", f"started {child.spec.name} (pid {proc.pid})")
+
+    def _promote(self, child: Child) -> bool:
+        """Hand the role to the ready spare (SIGUSR1); False if there is none."""
+        spare = child.spare
+        if spare is None or not child.spare_ready or spare.poll() is not None:
+            return False
+        try:
+            os.kill(spare.pid, signal.SIGUSR1)
+        except ProcessLookupError:
+            return False
+        child.proc, child.spare, child.spare_ready = spare, None, False
+        child.pump, child.spare_pump = child.spare_pump, None
+        child.starts.append(time.monotonic())
+        child.spare_due = time.monotonic() + self.spare_delay_s
+        self._log("launch", f"promoted the warm spare of {child.spec.name} (pid {spare.pid})")
+        return True
 
     def start(self) -> None:
         for child in self.children:
+            child.spare_due = time.monotonic() + self.spare_delay_s  # spares once everyone is up
             self._spawn(child)
             is_router = child.spec.name == "router" and self.router_endpoint
             if is_router and not wait_listening(str(self.router_endpoint), 10.0):
@@ -155,6 +197,12 @@ class Supervisor:
         for child in self.children:
             if child.done:
                 continue
+            if child.spec.standby and now >= child.spare_due:
+                if child.spare is not None and child.spare.poll() is not None:
+                    child.spare = None  # a spare that dies is replaced, but not in a tight loop
+                    child.spare_due = now + child.spec.backoff_max_s
+                elif child.spare is None:
+                    self._spawn(child, spare=True)
             if child.proc is not None and child.proc.poll() is None:
                 continue
             if child.proc is not None:  # it has just exited
@@ -181,6 +229,8 @@ class Supervisor:
                 if child.starts and now - child.starts[-1] > 10 * child.spec.backoff_max_s:
                     child.backoff = child.spec.backoff_s
                 child.next_start = now + child.backoff
+                if self._promote(child):
+                    continue
                 self._log("launch", f"restarting {child.spec.name} in {child.backoff:.1f} s")
             if now >= child.next_start:
                 self._spawn(child)
@@ -200,6 +250,12 @@ class Supervisor:
 
     def shutdown(self) -> None:
         """SIGTERM every process group (nodes first, the router last), then SIGKILL stragglers."""
+        for child in self.children:  # spares first: they hold no session, nothing to drain
+            spare, child.spare = child.spare, None
+            if spare is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(spare.pid, signal.SIGKILL)
+                spare.wait(timeout=5)
         order = [c for c in self.children if c.spec.name != "router"] + [
             c for c in self.children if c.spec.name == "router"
         ]

@@ -8,7 +8,11 @@ What it does, in order of priority:
 2. **Command timeout.** When no *valid* command has arrived for longer than
    ``command_timeout_s`` (and before the first one), the ECU stops and reports CMD_TIMEOUT. The
    stop starts at ``last valid arrival + command_timeout_s``, however often the core is called.
-   The next valid Auto command resumes driving: a link that comes back is not a fault to latch.
+   With ``timeout_stop_to_rest`` (default) the stop, once begun, runs to standstill: a link that
+   comes back within the braking time does not resume a half-finished stop (the vehicle stops
+   within ~0.4 s of losing its commands either way, and a flapping link cannot keep it lurching).
+   The next valid Auto command after standstill resumes driving: a link that comes back is not a
+   fault to latch.
 3. **Standby.** A valid Standby command stops the vehicle (no fault).
 4. **Auto.** The commanded speed and steering, clamped to the vehicle's limits (LIMITED fault bit).
 
@@ -72,6 +76,10 @@ class EcuParams(Frozen):
     invalid_hold_s: float = Field(
         1.0, ge=0, description="CMD_INVALID stays set this long after a rejected frame, s"
     )
+    timeout_stop_to_rest: bool = Field(
+        True, description="a command-timeout stop, once begun, runs to standstill before Auto resumes"
+    )
+    rest_speed: float = Field(0.01, gt=0, description="|measured speed| below this is standstill, m/s")
 
     @classmethod
     def from_vehicle(cls, vehicle: VehicleParams, **overrides: object) -> EcuParams:
@@ -114,6 +122,7 @@ class _Stop:
     onset: float  # s
     v0: float  # signed speed at the onset, m/s
     steer: float  # front steering held during the stop, rad
+    timeout: bool = False  # begun by the command timeout
 
 
 class Ecu:
@@ -194,16 +203,30 @@ class Ecu:
             return Mode.STANDBY
         return self._mode
 
+    def _finishing(self) -> bool:
+        """A command-timeout stop still under way (with timeout_stop_to_rest): Auto waits for it."""
+        stop = self._stop
+        if stop is None or not stop.timeout or not self.params.timeout_stop_to_rest:
+            return False
+        at_rest = self._out_speed == 0.0 and (
+            self._measured is None or abs(self._measured[0]) < self.params.rest_speed
+        )
+        return not at_rest
+
     def setpoint(self, t: float) -> Setpoint:
         """The actuator setpoint at time t (advances the stop ramp; call once per tick)."""
         _check_time(t)
         mode = self._applied_mode(t)
+        if mode is Mode.AUTO and self._finishing():
+            mode = Mode.STANDBY
         if mode is Mode.AUTO:
             self._stop = None
             self._out_speed = self._speed
             return Setpoint(self._speed, self._steer, mode, self._faults(t), stopping=False)
         if self._stop is None:
-            self._stop = _Stop(self._stop_onset(t), self._onset_speed(), self._steer)
+            self._stop = _Stop(
+                self._stop_onset(t), self._onset_speed(), self._steer, timeout=self._timed_out(t)
+            )
         elapsed = max(0.0, t - self._stop.onset)
         magnitude = max(abs(self._stop.v0) - self.params.stop_decel * elapsed, 0.0)
         self._out_speed = math.copysign(magnitude, self._stop.v0)
@@ -229,6 +252,8 @@ class Ecu:
         """What UGV_Status carries at time t: measured values (the setpoint if nothing is measured)."""
         _check_time(t)
         mode = self._applied_mode(t)
+        if mode is Mode.AUTO and self._finishing():
+            mode = Mode.STANDBY
         if self._measured is not None:
             speed, steer = self._measured
         else:
