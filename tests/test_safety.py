@@ -292,3 +292,83 @@ def test_a_timeout_stop_runs_to_standstill_even_if_commands_come_back():
     rest = [s for s, v in speeds if v == 0.0]
     assert rest and rest[0] < 0.5  # at standstill within 0.5 s despite the commands
     assert speeds[-1][1] > 0.5  # and driving again afterwards
+
+
+def _closed_loop(loss: tuple[float, float], duration: float = 16.0):
+    """The nodes' cores in lockstep: tracker -> controller (+ governor) -> ECU -> vehicle.
+
+    The target walks along x at 1 m/s from 3 m ahead; the lidar sees nothing during `loss`.
+    Returns rows (t, vehicle speed, gap to the target, governor reason, command mode).
+    """
+    from runtime.controller import make_controller
+    from runtime.drivers.can.codec import CommandFrame, Mode
+    from runtime.geometry import Pose2D, global_to_turntable
+    from runtime.nodes.controller import ControllerCore
+    from runtime.nodes.settings import mount_of
+    from runtime.safety.hooks import govern_command
+    from runtime.tracker_config import load_tracker, vehicle_path
+
+    dep, core = _tracker_core()
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    pipe = tracker.tracking.pipelines[dep.control.pipeline]
+    vp = load_vehicle(vehicle_path(tracker))
+    ctrl = ControllerCore(
+        make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vp), 0.5, 0.3
+    )
+    gov = SpeedGovernor(dep.safety.governor)
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    mount = mount_of(dep.perception)
+    dt, t, k = 0.01, 0.0, 0
+    pred = last_update = None
+    cov = 0.0
+    rows = []
+    mode_map = {"auto": Mode.AUTO, "standby": Mode.STANDBY, "estop": Mode.ESTOP}
+    while t < duration:
+        s = sim.state
+        pose = VehiclePose(stamp=t, x=s.x, y=s.y, heading=math.remainder(s.heading, math.tau),
+                           speed=s.speed, steering=s.steer, yaw_rate=s.yaw_rate)  # fmt: skip
+        target = np.array([3.0 + max(0.0, t - 1.0), 0.0])
+        if k % 10 == 0:  # lidar, 10 Hz
+            seen = not (loss[0] <= t < loss[1])
+            p_t = global_to_turntable(target, Pose2D(s.x, s.y, s.heading), mount)
+            det = Detection.hit(t, *map(float, p_t)) if seen else Detection.miss(t)
+            est, p = core.step(det.model_copy(update={"seq": k}), pose)
+            if est is not None:
+                last_update = est.stamp if est.status in ("updated", "init") else last_update
+                cov = est.covariance[0][0] + est.covariance[1][1]
+            pred = p or pred
+        if k % 5 == 0:  # controller, 20 Hz, with the node's governor hook
+            cmd = govern_command(gov, ctrl.tick(t, pose, pred, t), last_update, cov, pose.speed)
+            ecu.command(CommandFrame(cmd.speed, cmd.steer, -cmd.steer, mode_map[cmd.mode], k % 16), t)
+            reason = gov.last.reason if gov.last is not None else ""
+            mode = cmd.mode
+        sp = ecu.setpoint(t)
+        st = sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(st.speed, st.steer)
+        rows.append((t, st.speed, float(np.hypot(*(target - [st.x, st.y]))), reason, mode))
+        t, k = t + dt, k + 1
+    return rows
+
+
+def test_closed_loop_slows_through_a_one_second_dropout():
+    rows = _closed_loop((6.0, 7.0), duration=10.0)
+    during = [v for t, v, *_ in rows if 6.0 <= t < 7.3]
+    assert 0.5 < min(during) < 0.97  # slower, not stopped
+    assert all(m != "standby" for t, *_, m in rows if t > 3.0)
+    assert max(g for t, _, g, *_ in rows if t > 5.0) < 0.3  # kept up with the target
+    assert any(r == "coasting" for *_, r, _ in rows)
+
+
+def test_closed_loop_long_loss_ends_in_a_controlled_stop_then_reacquires():
+    rows = _closed_loop((6.0, 10.0), duration=16.0)
+    standby = [t for t, *_, m in rows if m == "standby" and t > 3.0]
+    assert standby and 7.5 <= standby[0] < 10.0  # stopped after stop_after_s, within the loss
+    at_rest = [v for t, v, *_ in rows if standby[0] <= t < 10.0]
+    assert max(at_rest) < 0.01
+    # the stop was a ramp (no safety-brake jump): speed never fell by more than 0.1 m/s per 10 ms
+    speeds = [v for t, v, *_ in rows if 7.0 <= t < standby[0]]
+    assert max(a - b for a, b in itertools.pairwise(speeds)) < 0.1
+    # reacquired: moving again, and back on the target
+    assert max(v for t, v, *_ in rows if t > 10.5) > 1.0
+    assert rows[-1][2] < 0.5

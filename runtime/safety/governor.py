@@ -72,6 +72,7 @@ class SpeedGovernor:
         self._t: float | None = None
         self._stop: tuple[float, float] | None = None  # (onset time, |speed| at onset)
         self.stops = 0  # controlled stops begun (for diagnostics)
+        self.last: GovernorState | None = None  # the latest decision (for diagnostics)
 
     def step(
         self, now: float, last_update: float | None, cov_trace: float, speed: float, measured: float
@@ -93,7 +94,8 @@ class SpeedGovernor:
             self._cap = min(cap, want)
             at_rest = cap == 0.0 and abs(measured) < p.at_rest_mps
             reason = "lost" if at_rest else "stopping"
-            return GovernorState(math.copysign(self._cap, speed), at_rest, reason, 0.0, lost_s)
+            self.last = GovernorState(math.copysign(self._cap, speed), at_rest, reason, 0.0, lost_s)
+            return self.last
         self._stop = None
         factor, reason = 1.0, "ok"
         if lost_s > p.coast_s:
@@ -109,7 +111,8 @@ class SpeedGovernor:
         if self._cap is not None:
             target = min(target, self._cap + p.resume_accel * dt)  # no step up on reacquisition
         self._cap = target
-        return GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
+        self.last = GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
+        return self.last
 
     def reset(self) -> None:
         self._cap = self._t = self._stop = None
