@@ -39,8 +39,10 @@ def model_table(title: str, model: type[BaseModel], skip: tuple[str, ...] = ()) 
 
 def render() -> str:
     from runtime.estimator import ESTIMATORS, params_model
+    from runtime.safety import DivergenceParams, GovernorParams
     from runtime.scenario import model as sm
     from runtime.tracker_config import SensorModel, TrackerConfig
+    from runtime.vehicle import params as vparams
 
     out = [
         "# Configuration reference",
@@ -89,6 +91,17 @@ def render() -> str:
         ("[mavlink]", ns.MavlinkSection),
         ("[perception]", ns.PerceptionSection),
         ("[control]", ns.ControlSection),
+        ("[safety.governor]", GovernorParams),
+        ("[safety.divergence]", DivergenceParams),
+    ):
+        out += model_table(title, model)
+    out += ["## Vehicle file (`deploy/vehicle/*.toml`)", ""]
+    for title, model in (
+        ("[geometry]", vparams.Geometry),
+        ("[inertia]", vparams.Inertia),
+        ("[tyres]", vparams.Tyres),
+        ("[steering]", vparams.Steering),
+        ("[drive]", vparams.Drive),
     ):
         out += model_table(title, model)
     out += ["## Launch file (`deploy/launch/*.toml`)", ""]
