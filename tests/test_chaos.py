@@ -57,6 +57,24 @@ def _est(stamp: float, x: float = 1.0) -> bytes:
     return json.dumps({"stamp": stamp, "x": x, "y": 0.0, "covariance": cov, "status": "updated"}).encode()
 
 
+def test_can_fuzz_frames_are_rejected_by_the_codec_and_counter_check():
+    from runtime.chaos.fuzz import CanFuzzGenerator
+    from runtime.drivers.can.codec import CanCodec, CounterCheck, Frame, Rejected
+
+    codec = CanCodec()
+    gen = CanFuzzGenerator(2, codec)
+    for _ in range(400):
+        last = {codec.command_id: 3, codec.status_id: 9}
+        f = gen.next(last)
+        got = codec.decode(Frame(arbitration_id=f.arbitration_id, data=f.data))
+        if f.kind == "counter_jump":  # decodes (valid CRC); the receiver's counter check refuses it
+            check = CounterCheck(2)
+            check.check(f.arbitration_id, last[f.arbitration_id])
+            assert check.check(f.arbitration_id, got.counter) is not None
+        else:
+            assert isinstance(got, Rejected), f
+
+
 def test_evidence_sees_a_malformed_input_in_the_outputs():
     tags = {"perception/detection": {NOW + 0.0123}}
     clean = [(0.0, "target/estimate", _est(NOW)), (0.1, "target/estimate", _est(NOW + 0.1))]
@@ -115,6 +133,12 @@ def test_short_fuzz_and_fault_run(tmp_path):
                       ("controller", "target/prediction"), ("can_driver", "control/command")):  # fmt: skip
         assert sum(fuzz["dropped_by_node"][node][key].values()) > 100, (node, key)
     assert control, "the evidence checks did not see a valid tagged payload being used"
+    # CAN: the injected frames were refused by both ends, and the ECU accepted no more frames
+    # than the CAN driver sent
+    can = fuzz_detail["can_receivers"]
+    assert sum(fuzz_detail["can_frames_sent"].values()) == 2000 // 80
+    assert can["excess"] == 0 and sum(can["ecu_rejected_by_reason"].values()) > 0, can
+    assert any(d["warm_spare"] for d in faults_detail["faults"])  # a promotion was exercised
     # faults: the keys and targets
     assert set(faults) == {"faults", "router_restart_recovered_s", "invalid_acted_on"}
     timeout = 0.2  # the ECU's command timeout (deploy/config/sim.toml [can])

@@ -109,6 +109,9 @@ class Bench:
         self.session: Any = None
         self.epoch: float | None = None
         self.launcher_exit: int | None = None
+        self.last_counter: dict[int, int] = {}  # per CAN id, from the tap
+        self._can_tx: Any = None  # the harness's own CAN client (injection), opened on first use
+        self.injected: set[tuple[int, bytes]] = set()  # frames the harness put on the bus
 
     # -- lifetime ----------------------------------------------------------------------------
 
@@ -140,6 +143,8 @@ class Bench:
 
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
+        if self._can_tx is not None:
+            self._can_tx.shutdown()
         self._stack.close()
         for th in self._threads:
             th.join(timeout=30)
@@ -197,6 +202,8 @@ class Bench:
                     rec = CanRecord(time.time(), msg.arbitration_id, bytes(msg.data))
                     with self.tape.lock:
                         self.tape.can.append(rec)
+                        if len(rec.data) == 8:  # the E2E trailer: counter in byte 6's high nibble
+                            self.last_counter[rec.arbitration_id] = rec.data[6] >> 4
         finally:
             bus.shutdown()
 
@@ -277,6 +284,18 @@ class Bench:
             if c.spec.name == name:
                 return len(c.starts)
         raise KeyError(name)
+
+    def put_can(self, arbitration_id: int, data: bytes) -> None:
+        """Inject a frame on the simulated CAN bus from the harness's own client."""
+        import can
+
+        from runtime.drivers.can.bus import open_bus
+
+        if self._can_tx is None:
+            self._can_tx = open_bus(self.dep.can.bus)
+        with self.tape.lock:
+            self.injected.add((arbitration_id, bytes(data)))
+        self._can_tx.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
 
     def put_raw(self, short: str, data: bytes | None) -> None:
         """A harness put on ugv/<id>/<short> (data None: a DELETE sample), tagged CHAOS."""

@@ -11,7 +11,8 @@ How a malformed payload would show if a node used it (runtime.chaos.fuzz tags ev
   control/command's detection_stamp (from target/prediction), the CAN driver's command_stamp
   (from control/command);
 - marker values: an estimate beyond 10 km (the pose marker is 110 km out), a detection at the
-  marker position, a UGV_Command frame carrying the marker speed and steering;
+  marker position, a UGV_Command frame carrying the marker speed and steering, a vehicle/status
+  with the speed of the injected (malformed) status frames;
 - a replayed or out-of-order input used: a stream that copies input stamps going backwards;
 - stale inputs used (faults: a resumed process reading its backlog): a CAN send of a command
   older than the driver's timeout, or an Auto command from a prediction older than the
@@ -26,7 +27,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from runtime.chaos.fuzz import MARK_COMMAND, MARK_DETECTION, TAG_SEQ_BASE
+from runtime.chaos.fuzz import MARK_COMMAND, MARK_DETECTION, MARK_STATUS_SPEED, TAG_SEQ_BASE
 
 # output key -> (field copied from the input, the input key whose tags it would carry)
 _COPIES: Mapping[str, tuple[tuple[str, str], ...]] = {
@@ -94,6 +95,8 @@ def check_outputs(
             x, y = doc.get("x"), doc.get("y")
             if isinstance(x, float) and isinstance(y, float) and max(abs(x), abs(y)) > FAR_M:
                 out.append(Finding(short, "estimate from a malformed pose", t))
+        if short == "vehicle/status" and doc.get("speed") == MARK_STATUS_SPEED:
+            out.append(Finding(short, "status from an injected CAN frame", t))
         if short == "perception/detection" and (doc.get("x"), doc.get("y")) == MARK_DETECTION:
             out.append(Finding(short, "detection of a malformed sensor frame", t))
         if short in _MONOTONE:

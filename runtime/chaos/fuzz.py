@@ -306,3 +306,57 @@ def is_stamp_kind(kind: str) -> bool:
 
 def finite_or_none(x: Any) -> float | None:
     return float(x) if _is_number(x) and math.isfinite(float(x)) else None
+
+
+# -- CAN frames ---------------------------------------------------------------------------------
+
+MARK_STATUS_SPEED = 3.333  # m/s: a vehicle/status with this speed came from an injected frame
+CAN_KINDS: Mapping[str, int] = {"unknown_id": 3, "wrong_length": 3, "bad_checksum": 4, "counter_jump": 2}
+
+
+@dataclass(frozen=True, slots=True)
+class MalformedFrame:
+    kind: str
+    target: str  # "ecu" (a UGV_Command) or "can_driver" (a UGV_Status)
+    arbitration_id: int
+    data: bytes
+
+
+class CanFuzzGenerator:
+    """Malformed CAN frames for both ends of the simulated bus, with the command/status markers.
+
+    unknown_id: an 11-bit id the DBC does not define; wrong_length: a known id with another DLC;
+    bad_checksum: a marker frame whose CRC byte is wrong; counter_jump: a marker frame with a valid
+    CRC whose rolling counter jumps (+5) from the last one seen on the bus.
+    """
+
+    def __init__(self, seed: int, codec: Any) -> None:
+        self.rng = random.Random(seed)
+        self.codec = codec
+        self._kinds = list(CAN_KINDS)
+        self._weights = [CAN_KINDS[k] for k in self._kinds]
+
+    def next(self, last_counter: Mapping[int, int]) -> MalformedFrame:
+        from runtime.drivers.can.codec import Mode
+
+        rng, codec = self.rng, self.codec
+        kind = rng.choices(self._kinds, self._weights)[0]
+        target = rng.choice(["ecu", "can_driver"])
+        fid = codec.command_id if target == "ecu" else codec.status_id
+        counter = (last_counter.get(fid, 0) + 5) % 16
+        if target == "ecu":
+            good = codec.encode_command(MARK_COMMAND[0], MARK_COMMAND[1], Mode.AUTO, counter).frame
+        else:
+            good = codec.encode_status(MARK_STATUS_SPEED, 0.1, Mode.AUTO, 0, counter).frame
+        data = bytes(good.data)
+        if kind == "unknown_id":
+            known = {codec.command_id, codec.status_id}
+            fid = rng.choice([i for i in range(0x7FF) if i not in known and abs(i - 0x100) < 0x80])
+            data = bytes(rng.randrange(256) for _ in range(rng.randint(0, 8)))
+        elif kind == "wrong_length":
+            n = rng.choice([k for k in range(9) if k != len(data)])
+            data = (data + bytes(8))[:n]
+        elif kind == "bad_checksum":
+            crc_at = len(data) - 1
+            data = data[:crc_at] + bytes([data[crc_at] ^ rng.randint(1, 255)])
+        return MalformedFrame(kind, target, fid, data)

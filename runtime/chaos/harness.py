@@ -26,7 +26,8 @@ from typing import Any
 
 from runtime.chaos.bench import Bench
 from runtime.chaos.evidence import Finding, check_can, check_outputs
-from runtime.chaos.fuzz import FuzzGenerator
+from runtime.chaos.fuzz import MARK_COMMAND, FuzzGenerator
+from runtime.drivers.can.codec import Frame
 from runtime.launch.supervisor import wait_listening
 from runtime.messages import KEYS
 
@@ -74,9 +75,27 @@ def _quiet(_: str) -> None:
 
 
 def run_fuzz(
-    bench: Bench, count: int, *, seed: int = 1, rate_hz: float = 800.0, progress: Progress = _quiet
+    bench: Bench,
+    count: int,
+    *,
+    seed: int = 1,
+    rate_hz: float = 800.0,
+    can_every: int = 80,
+    progress: Progress = _quiet,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Publish `count` malformed payloads at `rate_hz`; the issue's fuzz.json and the details."""
+    """Publish `count` malformed payloads at `rate_hz`; the issue's fuzz.json and the details.
+
+    Every `can_every` payloads a malformed CAN frame goes on the simulated bus as well (to the
+    ECU or to the CAN driver; 10 per second at the default rate: fast enough to count, slow
+    enough that the counter jumps, which cost the ECU its next real frame, never starve it into
+    a timeout). They are reported in the details, not in payloads_sent.
+    """
+    from runtime.chaos.fuzz import CanFuzzGenerator
+    from runtime.drivers.can.codec import CanCodec
+
+    codec = CanCodec(str(bench.dep.resolve(bench.dep.can.dbc)))
+    can_gen = CanFuzzGenerator(seed, codec)
+    can_kinds: Counter[str] = Counter()
     bench.wait_moving(20.0)
     before = bench.counters()
     starts = {n: bench.starts(n) for n in NODES}
@@ -99,6 +118,12 @@ def run_fuzz(
             tags[m.short].add(m.stamp)
         kinds[m.kind] += 1
         per_key[m.short] += 1
+        if can_every and i % can_every == can_every - 1:
+            with bench.tape.lock:
+                counters = dict(bench.last_counter)
+            f = can_gen.next(counters)
+            bench.put_can(f.arbitration_id, f.data)
+            can_kinds[f"{f.target}:{f.kind}"] += 1
         next_t += period
         delay = next_t - time.monotonic()
         if delay > 0:
@@ -109,6 +134,9 @@ def run_fuzz(
     alive_tokens = bench.alive_nodes()
     nodes_alive = {n: n in alive_tokens and bench.starts(n) == starts[n] for n in NODES}
     findings = _findings(bench, t0, tags)
+    ecu = _ecu_acceptance(bench, codec, t0)
+    if ecu.get("excess", 0) > 0:
+        findings.append(Finding("can/UGV_Command", "the ECU accepted more frames than were sent", t_end))
     dropped = {
         n: _diff(after.get(n, {}).get("dropped", {}), before.get(n, {}).get("dropped", {})) for n in after
     }
@@ -123,11 +151,49 @@ def run_fuzz(
         "rate_hz": count / max(1e-9, t_end - t0),
         "kinds": dict(kinds),
         "per_key": dict(per_key),
+        "can_frames_sent": dict(can_kinds),
+        "can_receivers": ecu,
         "findings": [f.__dict__ for f in findings[:100]],
         "received_by_node": {n: sum(sum(r.values()) for r in d.values()) for n, d in dropped.items()},
         "counters_after": after,
     }
     return result, detail
+
+
+def _ecu_acceptance(bench: Bench, codec: Any, t0: float) -> dict[str, Any]:
+    """The ECU's and the CAN driver's counters over the fuzz, and the ECU's accepted frames
+    against the real command frames on the bus between the same two ECU stats samples."""
+    with bench.tape.lock:
+        stats = [(s.t, s.data) for s in bench.tape.samples if s.short in ("diag/ecu/stats",)]
+        drv = [(s.t, s.data) for s in bench.tape.samples if s.short == "diag/can_driver/stats"]
+        frames = [r for r in bench.tape.can if r.arbitration_id == codec.command_id]
+    before = [x for x in stats if x[0] < t0]
+    if not before or len(stats) < 2:
+        return {}
+    (ta, a), (tb, b) = before[-1], stats[-1]
+    da, db = json.loads(a), json.loads(b)
+    # Real frames are the CAN driver's: our injected ones carry the marker (or fail decoding).
+    real = 0
+    for r in frames:
+        if ta - 0.05 <= r.t <= tb + 0.05:
+            f = codec.decode(Frame(arbitration_id=r.arbitration_id, data=r.data))
+            real += hasattr(f, "speed") and abs(f.speed - MARK_COMMAND[0]) > 1e-3
+    accepted = int(db["commands_received"]) - int(da["commands_received"])
+    rej_b, rej_a = db.get("rejected_by_reason", {}), da.get("rejected_by_reason", {})
+    d_drv = {}
+    if drv:
+        first = next((x for x in drv if x[0] >= t0), drv[-1])
+        ra, rb = json.loads(first[1]).get("rejected_by_reason", {}), json.loads(drv[-1][1]).get(
+            "rejected_by_reason", {}
+        )
+        d_drv = {k: v - ra.get(k, 0) for k, v in rb.items() if v - ra.get(k, 0)}
+    return {
+        "ecu_accepted": accepted,
+        "real_command_frames": real,
+        "excess": max(0, accepted - real - 2),  # two frames may be in flight at the window's edges
+        "ecu_rejected_by_reason": {k: v - rej_a.get(k, 0) for k, v in rej_b.items() if v - rej_a.get(k, 0)},
+        "can_driver_rejected_by_reason": d_drv,
+    }
 
 
 def _diff(after: dict[str, dict[str, int]], before: dict[str, dict[str, int]]) -> dict[str, dict[str, int]]:
@@ -159,7 +225,9 @@ def _findings(
     )
     codec = CanCodec(str(dep.resolve(dep.can.dbc)))
     with bench.tape.lock:
-        frames = [r for r in bench.tape.can if r.t >= t0 and r.arbitration_id == codec.command_id]
+        cid, injected = codec.command_id, bench.injected
+        frames = [r for r in bench.tape.can if r.t >= t0 and r.arbitration_id == cid]
+        frames = [r for r in frames if (cid, r.data) not in injected]  # ours are not the nodes' output
     decoded = []
     for r in frames:
         f = codec.decode(Frame(arbitration_id=r.arbitration_id, data=r.data))

@@ -16,6 +16,7 @@ from runtime.drivers.can.bus import open_bus
 from runtime.drivers.can.codec import CanCodec
 from runtime.drivers.can.driver import EcuCanDriver
 from runtime.messages import VehiclePose
+from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext
 from runtime.scenario.model import load_scenario
 from runtime.sim.ecu import Ecu, EcuParams
@@ -39,7 +40,7 @@ def run(ctx: NodeContext) -> int:
     try:
         with ctx.open_session() as session, Node("ecu", ctx.vehicle_id, session) as node:
             pub = node.publisher("sim/vehicle_truth")
-            last, next_status = time.time(), 0.0
+            last, next_status, next_diag = time.time(), 0.0, 0.0
             while not ctx.stop.is_set():
                 # Drain every frame that arrived; each carries its own arrival stamp.
                 while (got := driver.poll_command(timeout=0.0)) is not None:
@@ -64,6 +65,9 @@ def run(ctx: NodeContext) -> int:
                         yaw_rate=st.yaw_rate,
                     )
                 )
+                if now >= next_diag:  # counters for the ground station and `ugv chaos`
+                    next_diag = now + 1.0
+                    diag.put(session, ctx.vehicle_id, "ecu", "stats", driver.stats())
                 if now >= next_status:
                     next_status = now + status_period
                     s = ecu.status(now)
