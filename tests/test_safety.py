@@ -273,11 +273,11 @@ def test_controller_core_commands_a_stop_on_stale_inputs_and_on_errors():
 
 
 def test_a_timeout_stop_runs_to_standstill_even_if_commands_come_back():
-    """A warm spare can restore the link in ~0.2 s: the begun stop still ends at rest, then resumes."""
+    """With timeout_stop_to_rest: a link back after 0.25 s; the begun stop ends at rest, then resumes."""
     from runtime.drivers.can.codec import CommandFrame, Mode
 
     vp = load_vehicle()
-    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2, timeout_stop_to_rest=True))
     sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
     t_gap = _cruise(1.0, sim, ecu, 0.0)
     t, dt, k, speeds = t_gap, 0.01, 0, []

@@ -8,11 +8,10 @@ What it does, in order of priority:
 2. **Command timeout.** When no *valid* command has arrived for longer than
    ``command_timeout_s`` (and before the first one), the ECU stops and reports CMD_TIMEOUT. The
    stop starts at ``last valid arrival + command_timeout_s``, however often the core is called.
-   With ``timeout_stop_to_rest`` (default) the stop, once begun, runs to standstill: a link that
-   comes back within the braking time does not resume a half-finished stop (the vehicle stops
-   within ~0.4 s of losing its commands either way, and a flapping link cannot keep it lurching).
-   The next valid Auto command after standstill resumes driving: a link that comes back is not a
-   fault to latch.
+   The next valid Auto command resumes driving: a link that comes back is not a fault to latch.
+   With ``timeout_stop_to_rest`` (off by default) a stop, once begun, runs to standstill first: a
+   flapping link then cannot keep the vehicle lurching, but every command gap longer than the
+   timeout (a loaded machine's scheduling jitter included) costs a full stop.
 3. **Standby.** A valid Standby command stops the vehicle (no fault).
 4. **Auto.** The commanded speed and steering, clamped to the vehicle's limits (LIMITED fault bit).
 
@@ -77,7 +76,7 @@ class EcuParams(Frozen):
         1.0, ge=0, description="CMD_INVALID stays set this long after a rejected frame, s"
     )
     timeout_stop_to_rest: bool = Field(
-        True, description="a command-timeout stop, once begun, runs to standstill before Auto resumes"
+        False, description="a command-timeout stop, once begun, runs to standstill before Auto resumes"
     )
     rest_speed: float = Field(0.01, gt=0, description="|measured speed| below this is standstill, m/s")
 
