@@ -271,7 +271,16 @@ class Bench:
             spare = self.spare_pid(name)
             if spare is not None:
                 os.kill(spare, signal.SIGKILL)
+                # until the launcher has seen it die: else it could promote the dying spare
+                deadline = time.monotonic() + 2.0
+                while self._spare_known(name, spare) and time.monotonic() < deadline:
+                    time.sleep(0.01)
         return self.signal(name, signal.SIGKILL)
+
+    def _spare_known(self, name: str, pid: int) -> bool:
+        return any(
+            c.spec.name == name and c.spare is not None and c.spare.pid == pid for c in self.sup.children
+        )
 
     def spare_pid(self, name: str) -> int | None:
         for c in self.sup.children:
