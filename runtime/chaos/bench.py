@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import threading
@@ -230,11 +231,12 @@ class Bench:
             last = data[-1] if data else None
         return None if last is None else float(json.loads(last)["speed"])
 
-    def wait_moving(self, timeout_s: float, min_speed: float = 0.5) -> bool:
+    def wait_moving(self, timeout_s: float, min_speed: float = 0.5, max_speed: float = math.inf) -> bool:
+        """Until the vehicle's speed is within [min_speed, max_speed] (False on timeout)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             v = self.speed()
-            if v is not None and abs(v) >= min_speed:
+            if v is not None and min_speed <= abs(v) <= max_speed:
                 return True
             time.sleep(0.05)
         return False

@@ -253,13 +253,14 @@ def run_faults(
     *,
     pause_s: float = 1.5,
     recover_timeout_s: float = 10.0,
-    cruise_mps: float = 0.9,
+    cruise_mps: tuple[float, float] = (0.9, 1.3),
     progress: Progress = _quiet,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """Each (node, kind) of `plan` in turn; the issue's faults.json and the details.
 
-    Before each fault the vehicle is back at `cruise_mps` (the drone flies at 1.0 m/s), so that
-    vehicle_stopped_s is a stop from cruise, not from a vehicle still speeding up.
+    Before each fault the vehicle is back at cruise, its speed within `cruise_mps` (the drone
+    flies at 1.0 m/s; the UGV is faster only while catching up), so that vehicle_stopped_s is a
+    stop from cruise (docs/reliability.md gives the stop time against speed).
     """
     t0 = time.time()
     entries: list[dict[str, Any]] = []
@@ -267,7 +268,7 @@ def run_faults(
     restarts: list[tuple[float, str]] = []
     router_recovered: float | None = None
     for node, kind in plan:
-        moving = bench.wait_moving(15.0, min_speed=cruise_mps)
+        moving = bench.wait_moving(15.0, min_speed=cruise_mps[0], max_speed=cruise_mps[1])
         v_before = bench.speed()
         spare = bench.spare_pid(node) is not None if node in NODE_KEY else False
         if kind in ("kill", "kill_cold"):
