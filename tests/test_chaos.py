@@ -156,3 +156,11 @@ def test_short_fuzz_and_fault_run(tmp_path):
             assert bridged or (stopped is not None and stopped < 0.5), faults_detail
     assert faults["router_restart_recovered_s"] is not None and faults["router_restart_recovered_s"] < 5.0
     assert faults["invalid_acted_on"] == 0, faults_detail["findings"]
+
+
+def test_standby_needs_a_node_process():
+    from runtime.launch.spec import ProcessSpec
+
+    assert ProcessSpec(name="c", node="controller", standby=True).standby
+    with pytest.raises(ValueError, match="standby"):
+        ProcessSpec(name="x", command=["true"], standby=True)
