@@ -200,7 +200,11 @@ class Bench:
             while not self._stop.is_set():
                 msg = bus.recv(timeout=0.1)
                 if msg is not None:
-                    rec = CanRecord(time.time(), msg.arbitration_id, bytes(msg.data))
+                    # The bus server's stamp (its arrival time), not ours: a tap that falls behind
+                    # reads a backlog, and stamping old frames now would misdate them.
+                    now = time.time()
+                    t = msg.timestamp if abs(now - msg.timestamp) < 10.0 else now
+                    rec = CanRecord(t, msg.arbitration_id, bytes(msg.data))
                     with self.tape.lock:
                         self.tape.can.append(rec)
                         if len(rec.data) == 8:  # the E2E trailer: counter in byte 6's high nibble
