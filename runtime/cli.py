@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -119,7 +120,29 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return sup.run(stop)
 
 
+_STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
+
+
+def _wait_promotion() -> bool:
+    """A warm spare: imports done; wait for SIGUSR1 (promoted: True) or SIGTERM / SIGINT (False)."""
+    import importlib
+
+    from runtime.launch.supervisor import STANDBY_READY
+
+    for module in ("runtime.bus.node", "runtime.bus.session", "zenoh"):  # the rest of a start-up
+        importlib.import_module(module)
+
+    print(STANDBY_READY, flush=True)
+    sig = signal.sigwait(_STANDBY_SIGNALS)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STANDBY_SIGNALS)
+    return sig == signal.SIGUSR1
+
+
 def cmd_node(args: argparse.Namespace) -> int:
+    # A warm spare (runtime/launch/supervisor.py) blocks its signals before any import can start
+    # a thread (numpy's BLAS pool): every thread then inherits the mask, and SIGUSR1 waits for sigwait.
+    if args.standby:
+        signal.pthread_sigmask(signal.SIG_BLOCK, _STANDBY_SIGNALS)
     import logging
     import threading
 
@@ -131,6 +154,8 @@ def cmd_node(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run = resolve("node", NODES, args.name)
     deployment = load_deployment(args.config)
+    if args.standby and not _wait_promotion():
+        return 0
     stop = threading.Event()
     ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
     with handle_stop_signals(stop):
@@ -269,6 +294,12 @@ def cmd_bench_perception(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_chaos(args: argparse.Namespace) -> int:
+    from runtime.chaos import cli as chaos_cli
+
+    return chaos_cli.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -329,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")
     p.add_argument("--vehicle", help="vehicle id (default: the deployment's)")
     p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
+    p.add_argument(
+        "--standby", action="store_true", help="a warm spare: load, then wait for SIGUSR1 (the launcher's)"
+    )
     p.set_defaults(func=cmd_node)
 
     p = sub.add_parser("launch", help="start the router and every process of a launch file")
@@ -336,6 +370,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--log-dir", help="write each process's log here")
     p.set_defaults(func=cmd_launch)
+
+    chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
+    chaos_sub = chaos.add_subparsers(dest="chaos", required=True)
+    p = chaos_sub.add_parser("fuzz", help="N seeded malformed payloads on every key -> DIR/fuzz.json")
+    p.add_argument("--count", type=int, default=10_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rate", type=float, default=800.0, help="payloads per second (default 800)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
+    p = chaos_sub.add_parser("faults", help="kill / pause each node, restart the router -> DIR/faults.json")
+    p.add_argument("--only", nargs="*", help="node names (default: every node, then the router)")
+    p.add_argument("--pause", type=float, default=1.5, help="SIGSTOP duration, s (default 1.5)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
+    p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--sample", type=float, default=5.0, help="sampling period, s (default 5)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_chaos)
 
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")

@@ -16,6 +16,7 @@ from runtime.drivers.can.bus import open_bus
 from runtime.drivers.can.codec import CanCodec
 from runtime.drivers.can.driver import EcuCanDriver
 from runtime.messages import VehiclePose
+from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext
 from runtime.scenario.model import load_scenario
 from runtime.sim.ecu import Ecu, EcuParams
@@ -39,7 +40,7 @@ def run(ctx: NodeContext) -> int:
     try:
         with ctx.open_session() as session, Node("ecu", ctx.vehicle_id, session) as node:
             pub = node.publisher("sim/vehicle_truth")
-            last, next_status = time.time(), 0.0
+            last, next_status, next_diag = time.time(), 0.0, 0.0
             while not ctx.stop.is_set():
                 # Drain every frame that arrived; each carries its own arrival stamp.
                 while (got := driver.poll_command(timeout=0.0)) is not None:
@@ -49,7 +50,8 @@ def run(ctx: NodeContext) -> int:
                         ecu.reject(got.reason, time.time())
                 now = time.time()
                 sp = ecu.setpoint(now)
-                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last))
+                # A safety stop brakes (firm decel, then hold) instead of following the comfort ramp.
+                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last), brake=sp.stopping)
                 last = now
                 ecu.measure(st.speed, st.steer)
                 pub.put(
@@ -63,6 +65,9 @@ def run(ctx: NodeContext) -> int:
                         yaw_rate=st.yaw_rate,
                     )
                 )
+                if now >= next_diag:  # counters for the ground station and `ugv chaos`
+                    next_diag = now + 1.0
+                    diag.put(session, ctx.vehicle_id, "ecu", "stats", driver.stats())
                 if now >= next_status:
                     next_status = now + status_period
                     s = ecu.status(now)
