@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.latency import stage_rows, stage_table, tick_report
 from runtime.launch.spec import LaunchSpec, load_launch
 from runtime.launch.supervisor import Supervisor
 
@@ -186,6 +187,13 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         # The first frame computed from each detection: its wait for the tick included.
         "detection_age_first_frame": _stats(first_age),
     }
+    # Where the milliseconds go (the nodes' own spans) and how the controller ticked.
+    ctl = docs("diag/controller/span")
+    rows = stage_rows(
+        docs("perception/detection"), docs("diag/tracker/span"), ctl, docs("diag/can_driver/tx")
+    )
+    summary["latency_ms"]["stages"] = stage_table(rows)
+    summary["ticks"] = tick_report(d for d in ctl if d["t_in"] >= epoch + warmup_s)
     return summary
 
 

@@ -19,6 +19,7 @@ from runtime.errors import DriverError
 from runtime.messages import ControlCommand, VehicleStatus
 from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext
+from runtime.nodes.spans import Spans
 
 log = logging.getLogger(__name__)
 _MODES = {"standby": Mode.STANDBY, "auto": Mode.AUTO, "estop": Mode.ESTOP}
@@ -61,12 +62,14 @@ def run(ctx: NodeContext) -> int:
                     return driver.send_command(speed, steer, mode)
 
             def on_command(cmd: ControlCommand) -> None:
+                spans = Spans()
                 try:
                     counter = send(cmd.speed, cmd.steer, _MODES[cmd.mode])
                 except (ValueError, DriverError) as exc:  # NaN/bad mode, or the bus failed
                     log.warning("command not sent: %s", exc)
                     return
-                t_send = time.time()
+                spans.mark("send")
+                t_send = spans.wall_now()
                 last_command[0] = t_send
                 diag.put(
                     session,
@@ -80,6 +83,9 @@ def run(ctx: NodeContext) -> int:
                         "detection_stamp": cmd.detection_stamp,
                         "wait_ms": cmd.wait_ms,
                         "command_stamp": cmd.stamp,
+                        "command_seq": cmd.seq,
+                        "t_in": spans.t_in,
+                        "send_ms": spans.ms["send"],
                     },
                 )
 

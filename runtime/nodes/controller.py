@@ -16,7 +16,10 @@ import numpy as np
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetPrediction, VehiclePose
+from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext
+from runtime.nodes.spans import Spans
+from runtime.nodes.tick_schedule import TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.tracker_config import load_tracker, vehicle_path
 from runtime.vehicle.params import load_vehicle
@@ -102,7 +105,9 @@ def run(ctx: NodeContext) -> int:
     )
     period = float(getattr(controller.params, "dt", 0.05))
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
+    schedule = TickSchedule(period, dep.control.tick_schedule, coast_after=dep.control.coast_after_periods)
     lock = threading.Lock()
+    wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
     state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
@@ -112,20 +117,36 @@ def run(ctx: NodeContext) -> int:
                 state["pose"] = pose
 
         def on_prediction(pred: TargetPrediction) -> None:
+            arrival = time.time()
             with lock:
-                state["pred"], state["arrival"] = pred, time.time()
+                state["pred"], state["arrival"] = pred, arrival
+                schedule.on_prediction(pred.stamp, arrival)
+            wake.set()
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("target/prediction", on_prediction)
-        next_tick = time.monotonic()
         while not ctx.stop.is_set():
-            next_tick += period
-            delay = next_tick - time.monotonic()
-            if delay < -period:  # fell behind (a pause): skip the missed ticks, do not burst
-                next_tick = time.monotonic()
-            elif delay > 0 and ctx.stop.wait(delay):
-                break
+            with lock:
+                due, reason = schedule.next_tick(time.time())
+            delay = due - time.time()
+            if delay > 0:
+                # Bounded, so a stop request is seen within 0.1 s even with no data at all.
+                if wake.wait(min(delay, 0.1)):
+                    wake.clear()
+                continue  # re-read the schedule: a prediction may have arrived
+            spans = Spans()
             with lock:
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-            pub.put(core.tick(time.time(), pose, pred, arrival))  # type: ignore[arg-type]
+                schedule.ticked(spans.t_in, reason)
+            cmd = core.tick(spans.t_in, pose, pred, arrival)  # type: ignore[arg-type]
+            spans.mark("step")
+            sent = pub.put(cmd)
+            spans.mark("put")
+            diag.put(
+                session,
+                ctx.vehicle_id,
+                "controller",
+                "span",
+                spans.doc(reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival),
+            )
     return 0

@@ -62,6 +62,14 @@ class ControlSection(Frozen):
     prediction_timeout_s: float = Field(0.5, gt=0, description="older prediction: command a stop")
     pose_timeout_s: float = Field(0.3, gt=0, description="older pose: command a stop")
     command_timeout_s: float = Field(0.25, gt=0, description="CAN driver: older command -> send stop")
+    tick_schedule: Literal["phase_locked", "fixed"] = Field(
+        "phase_locked",
+        description="controller ticks: on each prediction's arrival + follow-ups (20 Hz on average), "
+        "or a fixed clock (docs/latency.md)",
+    )
+    coast_after_periods: float = Field(
+        2.0, ge=1.0, le=4.0, description="phase_locked: tick on old data after this many periods without one"
+    )
 
 
 class Deployment(Frozen):

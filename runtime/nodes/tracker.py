@@ -10,6 +10,7 @@ cores and publish separate keys, so a deployment can still split them.
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 
 import numpy as np
@@ -17,7 +18,9 @@ import numpy as np
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext, mount_of
+from runtime.nodes.spans import Spans
 from runtime.predictor import History, make_predictor
 from runtime.tracker_config import load_tracker
 
@@ -39,13 +42,17 @@ class TrackerCore:
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
         self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=tracker.prediction.history_len)
+        self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
 
     def step(
         self, det: Detection, pose: VehiclePose
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
+        t0 = time.perf_counter()
         est = self.estimator.step(LidarFrame(det.stamp, z), odom)
+        t1 = time.perf_counter()
+        self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
             return None, None
         cov = est.covariance
@@ -62,7 +69,9 @@ class TrackerCore:
         self.history.append((det.stamp, est.position))
         t = np.array([a for a, _ in self.history])
         xy = np.array([b for _, b in self.history])
+        t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
+        t3 = time.perf_counter()
         prediction = TargetPrediction(
             stamp=det.stamp,
             t=tuple(float(v) for v in fc.t),
@@ -72,6 +81,11 @@ class TrackerCore:
             weights=fc.weights,
             method=self.method,
             detection_seq=det.seq,
+        )
+        self.last_ms.update(
+            estimate_msg=(t2 - t1) * 1e3,
+            predictor=(t3 - t2) * 1e3,
+            prediction_msg=(time.perf_counter() - t3) * 1e3,
         )
         return estimate, prediction
 
@@ -94,15 +108,22 @@ def run(ctx: NodeContext) -> int:
                 latest_pose[:] = [pose]
 
         def on_detection(det: Detection) -> None:
+            spans = Spans()
             with lock:
                 pose = latest_pose[0] if latest_pose else None
                 if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
                     return  # no trustworthy pose for this frame: the frame cannot be placed
                 est, pred = core.step(det, pose)
-            if est is not None:
-                pub_est.put(est)
+            spans.mark("step")
+            # The prediction first: the controller waits for it, nothing on the vehicle for the estimate.
             if pred is not None:
                 pub_pred.put(pred)
+            spans.mark("put_prediction")
+            if est is not None:
+                pub_est.put(est)
+            spans.mark("put_estimate")
+            stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
+            diag.put(session, ctx.vehicle_id, "tracker", "span", spans.doc(detection_seq=det.seq, **stages))
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)

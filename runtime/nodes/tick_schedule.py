@@ -1,0 +1,119 @@
+"""When the controller ticks: phase-locked to prediction arrivals, 20 Hz on average (docs/latency.md).
+
+A fixed 20 Hz clock beside a 10 Hz lidar whose frames come 100 +- 15 ms apart gives every other
+command a detection up to one lidar period old, and a prediction waits up to one period for the
+next tick. The phase-locked rule instead:
+
+1. arrival: a new prediction is used at once (one tick as soon as it arrives);
+2. follow-ups: then n - 1 more ticks at the detection's stamp + k * period, k = 1..n-1, where
+   n = round(frame period / period) and the frame period is the median interval of the last
+   `window` prediction stamps (so 2 ticks per frame for a 10 Hz lidar and a 50 ms period, hence
+   20 Hz on average whatever the frame jitter);
+3. coast: when the next prediction is late, the controller waits for it up to `coast_after`
+   periods after the last tick (the usual lidar jitter is far less), then ticks every period on
+   the newest data it has, so the node's stale-input watchdog keeps running and the CAN side
+   keeps receiving commands (a gap of at most `coast_after` periods, well inside the ECU's 0.2 s).
+
+A follow-up is never less than `min_gap` periods after the previous tick, nor an arrival tick
+less than `min_gap` periods after the previous one (a burst of predictions cannot burst
+commands). `fixed` mode is the plain clock: a tick every period, prediction arrivals ignored.
+
+A pure core: explicit float times (any clock, the same for stamps and arrivals), no I/O, no threads.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from typing import Literal
+
+TickMode = Literal["phase_locked", "fixed"]
+TickReason = Literal["arrival", "follow", "coast", "clock"]
+
+
+class TickSchedule:
+    """`next_tick()` says when and why the controller ticks next; `ticked()` records that it did."""
+
+    def __init__(
+        self,
+        period: float,
+        mode: TickMode = "phase_locked",
+        *,
+        coast_after: float = 2.0,
+        min_gap: float = 0.25,
+        window: int = 15,
+    ) -> None:
+        if not (math.isfinite(period) and period > 0):
+            raise ValueError(f"period must be a positive number of seconds, got {period!r}")
+        if mode not in ("phase_locked", "fixed"):
+            raise ValueError(f"unknown tick mode {mode!r}; known: phase_locked, fixed")
+        if not coast_after >= 1.0:
+            raise ValueError(f"coast_after must be at least 1 period, got {coast_after!r}")
+        if not 0.0 <= min_gap <= 1.0:
+            raise ValueError(f"min_gap must be within [0, 1] periods, got {min_gap!r}")
+        self.period = period
+        self.mode = mode
+        self.coast_after = coast_after
+        self.min_gap = min_gap
+        self._stamps: deque[float] = deque(maxlen=max(2, window + 1))
+        self._last_tick: float | None = None
+        self._arrival: float | None = None  # a prediction waiting for its arrival tick
+        self._follow: deque[float] = deque()
+        self._coasting = False
+
+    # -- inputs ----------------------------------------------------------------------------------
+
+    def on_prediction(self, stamp: float, arrival: float) -> None:
+        """A new prediction made from the detection stamped `stamp` arrived at `arrival`."""
+        if self.mode == "fixed" or not (math.isfinite(stamp) and math.isfinite(arrival)):
+            return
+        if self._stamps and stamp <= self._stamps[-1]:
+            return  # not newer than the last one: nothing new to act on
+        self._stamps.append(stamp)
+        self._arrival = arrival
+        n = self.ticks_per_frame()
+        self._follow = deque(stamp + k * self.period for k in range(1, n))
+        self._coasting = False
+
+    def ticked(self, at: float, reason: TickReason) -> None:
+        """The controller ticked at `at` for `reason` (the one `next_tick` gave)."""
+        self._last_tick = at
+        if reason == "arrival":
+            self._arrival = None
+        elif reason == "follow" and self._follow:
+            self._follow.popleft()
+        elif reason == "coast":
+            self._coasting = True
+
+    # -- outputs ---------------------------------------------------------------------------------
+
+    def frame_period(self) -> float | None:
+        """The median interval of the recent prediction stamps (None before two)."""
+        if len(self._stamps) < 2:
+            return None
+        s = list(self._stamps)
+        gaps = sorted(b - a for a, b in itertools.pairwise(s))
+        m = len(gaps)
+        return gaps[m // 2] if m % 2 else 0.5 * (gaps[m // 2 - 1] + gaps[m // 2])
+
+    def ticks_per_frame(self) -> int:
+        """n of the rule: round(frame period / period), at least 1 (1 before the period is known)."""
+        fp = self.frame_period()
+        return 1 if fp is None else max(1, round(fp / self.period))
+
+    def next_tick(self, now: float) -> tuple[float, TickReason]:
+        """The time of the next tick (maybe already past: tick at once) and its reason."""
+        last = self._last_tick
+        if last is None:
+            return now, "clock"
+        gap = self.min_gap * self.period
+        if self.mode == "fixed":
+            due = last + self.period
+            # Fell behind by more than a period (a pause): restart the clock, do not burst.
+            return (now, "clock") if now - due > self.period else (due, "clock")
+        if self._arrival is not None:
+            return max(self._arrival, last + gap), "arrival"
+        if self._follow:
+            return max(self._follow[0], last + gap), "follow"
+        return last + (self.period if self._coasting else self.coast_after * self.period), "coast"
