@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -185,15 +186,44 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
 
     result = latency.run(args.duration, Path(args.out))
-    f = result["zenoh_floor"]
+    f, fp = result["zenoh_floor"], result["zenoh_floor_paced"]
+    lat = result["latency_ms"]
     table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
     for col in ("figure", "p50", "p99", "max"):
         table.add_column(col)
-    table.add_row("zenoh hop (half round trip)", f"{f['hop_p50_ms']:.3f}", f"{f['hop_p99_ms']:.3f}", "")
+    table.add_row(
+        "zenoh hop, back to back (half round trip)", f"{f['hop_p50_ms']:.3f}", f"{f['hop_p99_ms']:.3f}", ""
+    )
+    table.add_row(
+        f"zenoh hop, paced {fp.get('pace_ms', 0):.0f} ms, across processes",
+        f"{fp['hop_p50_ms']:.3f}",
+        f"{fp['hop_p99_ms']:.3f}",
+        "",
+    )
     for name in ("pipeline", "detection_age", "detection_age_first_frame"):
-        s = result["latency_ms"][name]
+        s = lat[name]
         table.add_row(name, f"{s['p50']:.2f}", f"{s['p99']:.2f}", f"{s['max']:.2f}")
     Console().print(table)
+    stages = Table(title="where the pipeline's milliseconds go (first command of each detection)")
+    for col in ("stage", "p50", "p99", "max", "share of p50"):
+        stages.add_column(col)
+    for name, s in lat.get("stages", {}).items():
+        share = "" if name == "wait" else f"{s['share_of_p50']:.0%}"
+        stages.add_row(name, f"{s['p50']:.3f}", f"{s['p99']:.3f}", f"{s['max']:.3f}", share)
+    Console().print(stages)
+    ticks = result.get("ticks") or {}
+    if ticks.get("interval_ms"):
+        iv = ticks["interval_ms"]
+        print(
+            f"control ticks: {ticks['rate_hz']:.2f} Hz, interval p1 / p50 / p99 "
+            f"{iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} ms, by reason {ticks['reasons']}"
+        )
+    load = result["load_avg"]
+    if load["before"]:
+        print(
+            f"machine load (1 min) before / after: {load['before'][0]:.2f} / {load['after'][0]:.2f}"
+            f" on {os.cpu_count()} cores"
+        )
     (Path(args.out) / "latency.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"targets: pipeline p50 <= 2, p99 <= 5; detection_age p99 <= {result['control_period_ms'] + 5:.0f}")
     return 0

@@ -120,6 +120,9 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
     def docs(short: str) -> list[dict[str, Any]]:
         return [json.loads(d) for _, d in keys.get(root + short, [])]
 
+    def spans(short: str) -> list[dict[str, Any]]:  # batched span documents (runtime/nodes/spans.py)
+        return [s for d in docs(short) for s in d.get("spans", ())]
+
     epochs = docs("sim/epoch")
     epoch = epochs[0]["epoch"] if epochs else 0.0
     truth = docs("target/truth")
@@ -188,9 +191,9 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         "detection_age_first_frame": _stats(first_age),
     }
     # Where the milliseconds go (the nodes' own spans) and how the controller ticked.
-    ctl = docs("diag/controller/span")
+    ctl = spans("diag/controller/spans")
     rows = stage_rows(
-        docs("perception/detection"), docs("diag/tracker/span"), ctl, docs("diag/can_driver/tx")
+        docs("perception/detection"), spans("diag/tracker/spans"), ctl, docs("diag/can_driver/tx")
     )
     summary["latency_ms"]["stages"] = stage_table(rows)
     summary["ticks"] = tick_report(d for d in ctl if d["t_in"] >= epoch + warmup_s)

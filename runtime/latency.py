@@ -10,7 +10,8 @@ computed from it (issue 5's "pipeline") are:
     tracker_estimator    the estimator's step
     tracker_predictor    the predictor (ATP), plus the estimate/prediction payloads and the put
     hop_tracker_ctl      prediction put -> controller callback
-    wait                 prediction arrival -> control tick (the deliberate part, not in "pipeline")
+    wait                 prediction arrival -> control tick start; its deliberate part (until the
+                         tick was due: the command's wait_ms) is not in "pipeline", the rest is
     controller           the tick: watchdog checks, the MPC step, the command payload, the put
     hop_ctl_can          command put -> CAN driver callback
     can_send             encode, counter and checksum, bus write
@@ -88,7 +89,7 @@ def stage_rows(
             "hop_ctl_can": (tx["t_in"] - t_cmd_out) * 1e3,
             "can_send": tx["send_ms"],
         }
-        row["pipeline"] = (tx["t_send"] - sent[dseq]) * 1e3 - row["wait"]
+        row["pipeline"] = (tx["t_send"] - sent[dseq]) * 1e3 - (tx.get("wait_ms") or 0.0)
         rows.append(row)
     return rows
 

@@ -16,9 +16,8 @@ import numpy as np
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetPrediction, VehiclePose
-from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext
-from runtime.nodes.spans import Spans
+from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.tick_schedule import TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.tracker_config import load_tracker, vehicle_path
@@ -36,8 +35,15 @@ class ControllerCore:
         self.pose_timeout_s = pose_timeout_s
 
     def tick(
-        self, now: float, pose: VehiclePose | None, pred: TargetPrediction | None, pred_arrival: float
+        self,
+        now: float,
+        pose: VehiclePose | None,
+        pred: TargetPrediction | None,
+        pred_arrival: float,
+        due: float | None = None,
     ) -> ControlCommand:
+        """`due`: when the schedule wanted this tick. Only the wait until then is deliberate
+        (wait_ms); a late start (a thread wake-up, a busy core) counts as pipeline latency."""
         stale = (
             pose is None
             or pred is None
@@ -49,7 +55,8 @@ class ControllerCore:
             if pred is not None and pred.detection_seq is not None
             else {}
         )
-        wait = {"wait_ms": max(0.0, (now - pred_arrival) * 1e3)} if pred is not None else {}
+        until = now if due is None else min(now, due)
+        wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if pred is not None else {}
         if stale:
             steer = pose.steering if pose is not None else 0.0
             return ControlCommand(
@@ -106,11 +113,31 @@ def run(ctx: NodeContext) -> int:
     period = float(getattr(controller.params, "dt", 0.05))
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
     schedule = TickSchedule(period, dep.control.tick_schedule, coast_after=dep.control.coast_after_periods)
-    lock = threading.Lock()
+    lock = threading.Lock()  # the shared inputs and the schedule
+    tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
     state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
+        span_log = SpanBuffer(session, ctx.vehicle_id, "controller")
+
+        def tick_if_due() -> bool:
+            """Tick now if the schedule says so (the caller holds tick_lock); True if it ticked."""
+            spans = Spans()
+            with lock:
+                due, reason = schedule.next_tick(spans.t_in)
+                if due > spans.t_in:
+                    return False
+                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
+                schedule.ticked(spans.t_in, reason)
+            cmd = core.tick(spans.t_in, pose, pred, arrival, due)  # type: ignore[arg-type]
+            spans.mark("step")
+            sent = pub.put(cmd)
+            spans.mark("put")
+            span_log.add(
+                spans.doc(reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival)
+            )
+            return True
 
         def on_pose(pose: VehiclePose) -> None:
             with lock:
@@ -121,32 +148,28 @@ def run(ctx: NodeContext) -> int:
             with lock:
                 state["pred"], state["arrival"] = pred, arrival
                 schedule.on_prediction(pred.stamp, arrival)
-            wake.set()
+            # The arrival tick runs right here, in zenoh's callback thread: handing it to the main
+            # thread would add a thread wake-up (~0.1 ms, more on a loaded machine) to every
+            # detection's latency. It blocks this subscriber for one tick (~1 ms) at the lidar rate.
+            with tick_lock:
+                tick_if_due()
+            wake.set()  # the main loop re-reads the schedule (follow-ups, or a deferred arrival)
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("target/prediction", on_prediction)
         while not ctx.stop.is_set():
             with lock:
-                due, reason = schedule.next_tick(time.time())
+                due, _ = schedule.next_tick(time.time())
             delay = due - time.time()
+            if delay > 0.01 and span_log.due():  # an idle moment: nothing downstream is running
+                span_log.flush()
+                continue
             if delay > 0:
                 # Bounded, so a stop request is seen within 0.1 s even with no data at all.
                 if wake.wait(min(delay, 0.1)):
                     wake.clear()
                 continue  # re-read the schedule: a prediction may have arrived
-            spans = Spans()
-            with lock:
-                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-                schedule.ticked(spans.t_in, reason)
-            cmd = core.tick(spans.t_in, pose, pred, arrival)  # type: ignore[arg-type]
-            spans.mark("step")
-            sent = pub.put(cmd)
-            spans.mark("put")
-            diag.put(
-                session,
-                ctx.vehicle_id,
-                "controller",
-                "span",
-                spans.doc(reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival),
-            )
+            with tick_lock:
+                tick_if_due()  # re-checked under the lock: the callback may have ticked meanwhile
+        span_log.flush()
     return 0

@@ -3,15 +3,18 @@
 A `Spans` is started when a node's callback receives an event; `mark(name)` closes the span since
 the previous mark. `doc()` gives the wall time the event entered the node (`t_in`, time.time(), so
 that the hop from the previous node can be measured across processes on the same clock) and every
-span in ms. Nodes publish it on diag/<node>/span after their hot-path put, so the timing costs the
-pipeline nothing but the perf_counter calls; `ugv demo` turns these into the per-stage table of
-summary.json (runtime/latency.py).
+span in ms. Nodes publish them on diag/<node>/spans after their hot-path put, so the timing costs the
+pipeline nothing but the perf_counter calls (SpanBuffer batches them); `ugv demo` turns these into
+the per-stage table of summary.json (runtime/latency.py).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
+
+from runtime.nodes import diag
 
 
 class Spans:
@@ -39,3 +42,35 @@ class Spans:
     def doc(self, **extra: Any) -> dict[str, Any]:
         spans = {f"{k}_ms": v for k, v in self.ms.items()}
         return {"t_in": self.t_in, "t_out": self.wall_now(), **spans, **extra}
+
+
+class SpanBuffer:
+    """Span documents of one node, published in batches on diag/<node>/spans as {"spans": [...]}.
+
+    Batched (about once a second, from the node's own idle moments) rather than one put per event:
+    a put right after the hot-path put would compete with the next node for the two cores and the
+    router just when the pipeline's next stage runs.
+    """
+
+    def __init__(self, session: Any, vehicle_id: str, node: str, *, interval_s: float = 1.0) -> None:
+        self._session = session
+        self._vehicle_id = vehicle_id
+        self._node = node
+        self.interval_s = interval_s
+        self._docs: list[dict[str, Any]] = []
+        self._lock = threading.Lock()
+        self._last_flush = time.monotonic()
+
+    def add(self, doc: dict[str, Any]) -> None:
+        with self._lock:
+            self._docs.append(doc)
+
+    def due(self) -> bool:
+        return time.monotonic() - self._last_flush >= self.interval_s
+
+    def flush(self) -> None:
+        with self._lock:
+            docs, self._docs = self._docs, []
+        self._last_flush = time.monotonic()
+        if docs:
+            diag.put(self._session, self._vehicle_id, self._node, "spans", {"spans": docs})

@@ -18,9 +18,8 @@ import numpy as np
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
-from runtime.nodes import diag
 from runtime.nodes.settings import NodeContext, mount_of
-from runtime.nodes.spans import Spans
+from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.predictor import History, make_predictor
 from runtime.tracker_config import load_tracker
 
@@ -102,6 +101,7 @@ def run(ctx: NodeContext) -> int:
     with ctx.open_session() as session, Node("tracker", ctx.vehicle_id, session) as node:
         pub_est = node.publisher("target/estimate")
         pub_pred = node.publisher("target/prediction")
+        span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
         def on_pose(pose: VehiclePose) -> None:
             with lock:
@@ -123,9 +123,11 @@ def run(ctx: NodeContext) -> int:
                 pub_est.put(est)
             spans.mark("put_estimate")
             stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
-            diag.put(session, ctx.vehicle_id, "tracker", "span", spans.doc(detection_seq=det.seq, **stages))
+            span_log.add(spans.doc(detection_seq=det.seq, **stages))
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)
-        ctx.stop.wait()
+        while not ctx.stop.wait(span_log.interval_s):
+            span_log.flush()
+        span_log.flush()
     return 0

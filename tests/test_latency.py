@@ -1,0 +1,118 @@
+"""Latency accounting: the per-stage table from the nodes' spans, and the controller's wait_ms."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from runtime.latency import STAGES, stage_rows, stage_table, tick_report
+from runtime.messages import TargetPrediction, VehiclePose
+from runtime.nodes.controller import ControllerCore
+from runtime.nodes.spans import Spans
+
+T0 = 1000.0
+
+
+def _docs(n: int = 5):
+    """n detections through the pipeline with known stage times (ms): 0.5, 0.7, 0.9, 0.4, wait 0.1,
+    1.0, 0.3, 0.2; the second command of each detection must not count."""
+    dets, trk, ctl, tx = [], [], [], []
+    for k in range(n):
+        sent = T0 + 0.1 * k
+        dets.append({"seq": k, "sent": sent, "stamp": sent - 0.001})
+        t_in = sent + 0.5e-3
+        trk.append(
+            {"detection_seq": k, "t_in": t_in, "estimator_ms": 0.7, "step_ms": 1.4, "put_prediction_ms": 0.2}
+        )
+        arrival = t_in + 1.6e-3 + 0.4e-3
+        c_in = arrival + 0.1e-3
+        ctl.append({"seq": 2 * k, "t_in": c_in, "arrival": arrival, "step_ms": 0.9, "put_ms": 0.1})
+        ctl.append({"seq": 2 * k + 1, "t_in": c_in + 0.05, "arrival": arrival, "step_ms": 0.9, "put_ms": 0.1})
+        can_in = c_in + 1.0e-3 + 0.3e-3
+        for cseq, extra in ((2 * k, 0.0), (2 * k + 1, 0.05)):
+            tx.append(
+                {
+                    "detection_seq": k,
+                    "command_seq": cseq,
+                    "t_in": can_in + extra,
+                    "send_ms": 0.2,
+                    "t_send": can_in + extra + 0.2e-3,
+                    "wait_ms": 0.0 if cseq % 2 == 0 else 50.0,
+                }
+            )
+    return dets, trk, ctl, tx
+
+
+def test_stage_rows_recover_known_stage_times():
+    rows = stage_rows(*_docs())
+    assert len(rows) == 5  # one per detection: its first command frame only
+    expected = {
+        "hop_bridge_tracker": 0.5,
+        "tracker_estimator": 0.7,
+        "tracker_predictor": 0.9,
+        "hop_tracker_ctl": 0.4,
+        "wait": 0.1,
+        "controller": 1.0,
+        "hop_ctl_can": 0.3,
+        "can_send": 0.2,
+    }
+    for row in rows:
+        for name, ms in expected.items():
+            assert row[name] == pytest.approx(ms, abs=1e-6), name
+        # wait_ms 0 (nothing deliberate): the whole tick start delay counts, so stages sum up.
+        assert row["pipeline"] == pytest.approx(sum(expected.values()), abs=1e-6)
+    table = stage_table(rows)
+    assert set(table) == {*STAGES, "pipeline"}
+    assert table["pipeline"]["share_of_p50"] == pytest.approx(1.0)
+
+
+def test_stage_rows_skip_detections_with_missing_spans():
+    dets, trk, ctl, tx = _docs(3)
+    rows = stage_rows(dets, trk[1:], ctl, tx)  # the tracker's span of detection 0 was lost
+    assert len(rows) == 2
+    assert stage_rows([], trk, ctl, tx) == []
+    assert math.isnan(stage_table([])["pipeline"]["p50"])
+
+
+def test_tick_report_rate_and_reasons():
+    docs = [{"t_in": T0 + 0.05 * k, "reason": "arrival" if k % 2 == 0 else "follow"} for k in range(41)]
+    rep = tick_report(docs)
+    assert rep["rate_hz"] == pytest.approx(20.0)
+    assert rep["interval_ms"]["p50"] == pytest.approx(50.0)
+    assert rep["reasons"] == {"arrival": 21, "follow": 20}
+    assert math.isnan(tick_report([])["rate_hz"])
+
+
+class _Stub:
+    def step(self, state, forecast):  # pragma: no cover - the stale path never calls it
+        raise AssertionError
+
+
+def _inputs(now: float):
+    pose = VehiclePose(stamp=now, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+    pred = TargetPrediction(
+        stamp=now - 0.003, t=(now, now + 0.1), x=(1.0, 1.1), y=(0.0, 0.0), method="atp", detection_seq=3
+    )
+    return pose, pred
+
+
+def test_only_the_scheduled_wait_is_deliberate():
+    core = ControllerCore(_Stub(), prediction_timeout_s=1e-6, pose_timeout_s=1e-6)  # stale: no step
+    now = T0
+    pose, pred = _inputs(now)
+    # Arrival tick: due at the arrival itself, started 0.2 ms later: nothing deliberate.
+    assert core.tick(now + 0.2e-3, pose, pred, now, due=now).wait_ms == pytest.approx(0.0)
+    # Follow-up due 47 ms after the arrival, started 0.5 ms late: 47 ms deliberate.
+    assert core.tick(now + 0.0475, pose, pred, now, due=now + 0.047).wait_ms == pytest.approx(47.0)
+    # Without a schedule (the old fixed clock), the whole wait counts as deliberate.
+    assert core.tick(now + 0.01, pose, pred, now).wait_ms == pytest.approx(10.0)
+
+
+def test_spans_mark_consecutive_intervals():
+    s = Spans(t_in=T0)
+    a = s.mark("a")
+    b = s.mark("b")
+    doc = s.doc(extra=1)
+    assert doc["a_ms"] == a and doc["b_ms"] == b and doc["extra"] == 1
+    assert doc["t_out"] == pytest.approx(T0 + (a + b) / 1e3, abs=1e-6)

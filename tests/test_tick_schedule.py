@@ -1,0 +1,131 @@
+"""The controller's tick schedule (runtime/nodes/tick_schedule.py), on simulated time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from runtime.nodes.tick_schedule import TickSchedule
+
+PERIOD = 0.05
+
+
+def simulate(
+    sched: TickSchedule, stamps: np.ndarray, lag: float, until: float
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Drive the schedule like the node does: predictions arrive `lag` after their stamp.
+
+    Returns the tick times, the age of the newest detection at each tick and the reasons.
+    """
+    arrivals = list(stamps + lag)
+    now, newest = 0.0, None
+    ticks, ages, reasons = [], [], []
+    i = 0
+    while now < until:
+        due, reason = sched.next_tick(now)
+        if i < len(arrivals) and arrivals[i] <= max(due, now):
+            now = arrivals[i]
+            sched.on_prediction(float(stamps[i]), now)
+            newest = float(stamps[i])
+            i += 1
+            continue
+        now = max(due, now)
+        sched.ticked(now, reason)
+        ticks.append(now)
+        reasons.append(reason)
+        ages.append(np.nan if newest is None else now - newest)
+    return np.array(ticks), np.array(ages), reasons
+
+
+def lidar(n: int, seed: int = 1, period: float = 0.1, jitter: float = 0.015) -> np.ndarray:
+    """Frame stamps like the simulated lidar's: jittered intervals, clipped like make_schedule."""
+    rng = np.random.default_rng(seed)
+    intervals = np.clip(period + jitter * rng.standard_normal(n), 0.3 * period, 3 * period)
+    return 1.0 + np.cumsum(intervals)
+
+
+def test_phase_locked_keeps_20_hz_on_average_and_fresh_detections():
+    stamps = lidar(600)
+    ticks, ages, reasons = simulate(TickSchedule(PERIOD), stamps, lag=0.003, until=stamps[-1])
+    inside = ticks > stamps[20]  # after the frame period is learned
+    rate = (inside.sum() - 1) / (ticks[inside][-1] - ticks[inside][0])
+    frames = 1 / np.mean(np.diff(stamps))
+    assert rate == pytest.approx(2 * frames, rel=0.02)  # two ticks per frame: 20 Hz for a 10 Hz lidar
+    a = ages[inside]
+    # Follow-ups sit one period after the detection's stamp: age = period (+ nothing else here).
+    assert np.percentile(a, 99) <= PERIOD + 0.005
+    assert a.max() <= 2 * PERIOD + 0.01  # a late frame: the coast tick, never older than that
+    assert set(reasons) <= {"clock", "arrival", "follow", "coast"}
+
+
+def test_fixed_clock_leaves_every_other_command_a_frame_old():
+    """The baseline the rule replaces: a 20 Hz clock beside the same lidar."""
+    stamps = lidar(600)
+    ticks, ages, _ = simulate(TickSchedule(PERIOD, "fixed"), stamps, lag=0.003, until=stamps[-1])
+    inside = ticks > stamps[20]
+    assert np.mean(np.diff(ticks[inside])) == pytest.approx(PERIOD, rel=1e-6)
+    assert np.percentile(ages[inside], 99) > 0.09  # the issue's 107-122 ms, in miniature
+
+
+def test_arrival_is_used_at_once():
+    sched = TickSchedule(PERIOD)
+    sched.ticked(0.0, "clock")
+    sched.on_prediction(0.097, 0.1)
+    assert sched.next_tick(0.1) == (0.1, "arrival")
+    sched.ticked(0.1, "arrival")
+    due, reason = sched.next_tick(0.1)
+    assert reason == "coast"  # one tick per frame until the frame period is known
+    assert due == pytest.approx(0.1 + 2 * PERIOD)
+
+
+def test_follow_up_one_period_after_the_stamp():
+    sched = TickSchedule(PERIOD)
+    for k in range(5):
+        stamp = 0.1 * k
+        sched.on_prediction(stamp, stamp + 0.004)
+        sched.ticked(stamp + 0.004, "arrival")
+        if k >= 2:
+            due, reason = sched.next_tick(stamp + 0.004)
+            assert reason == "follow" and due == pytest.approx(stamp + PERIOD)
+            sched.ticked(due, reason)
+    assert sched.frame_period() == pytest.approx(0.1)
+    assert sched.ticks_per_frame() == 2
+
+
+def test_coasts_every_period_when_predictions_stop():
+    """No prediction: the node still ticks (its stale-input watchdog commands the stop)."""
+    sched = TickSchedule(PERIOD, coast_after=2.0)
+    ticks, _, reasons = simulate(sched, np.array([0.1, 0.2, 0.3]), lag=0.002, until=2.0)
+    late = ticks[ticks > 0.5]
+    assert set(np.array(reasons)[ticks > 0.5]) == {"coast"}
+    assert np.diff(late).max() == pytest.approx(PERIOD)
+    assert np.diff(ticks).max() <= 2 * PERIOD + 1e-9  # the longest gap: inside the ECU's 0.2 s
+
+
+def test_a_burst_of_predictions_cannot_burst_commands():
+    sched = TickSchedule(PERIOD, min_gap=0.25)
+    stamps = 1.0 + 0.001 * np.arange(200)  # a misbehaving publisher at 1 kHz
+    ticks, _, _ = simulate(sched, stamps, lag=0.0, until=1.2)
+    assert np.diff(ticks).min() >= 0.25 * PERIOD - 1e-12
+
+
+def test_old_or_repeated_stamps_change_nothing():
+    sched = TickSchedule(PERIOD)
+    sched.ticked(0.0, "clock")
+    sched.on_prediction(1.0, 1.001)
+    sched.ticked(1.001, "arrival")
+    sched.on_prediction(1.0, 1.01)  # the same detection again
+    sched.on_prediction(0.9, 1.02)  # an older one
+    assert sched.next_tick(1.02)[1] == "coast"
+    sched.on_prediction(float("nan"), 1.03)
+    assert sched.next_tick(1.03)[1] == "coast"
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"period": 0.0}, {"period": float("nan")}, {"mode": "wild"}, {"coast_after": 0.5}, {"min_gap": 2.0}],
+)
+def test_bad_parameters_are_refused(kwargs):
+    args = {"period": PERIOD, **kwargs}
+    with pytest.raises(ValueError):
+        TickSchedule(**args)
