@@ -185,7 +185,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
 
-    result = latency.run(args.duration, Path(args.out))
+    result = latency.run(args.duration, Path(args.out), args.ticks)
     f, fp = result["zenoh_floor"], result["zenoh_floor_paced"]
     lat = result["latency_ms"]
     table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
@@ -288,6 +288,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of the virtual bench (default 20)")
     p.add_argument("--out", default="runs/latency")
+    p.add_argument(
+        "--ticks",
+        choices=("phase_locked", "fixed"),
+        default=None,
+        help="the controller's tick rule (default: the deployment's, phase_locked)",
+    )
     p.set_defaults(func=cmd_bench_latency)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")

@@ -48,8 +48,13 @@ class Ports:
         return cls(free_port(), free_port(), free_port(socket.SOCK_DGRAM))
 
 
-def write_deployment(out: Path, ports: Ports, *, seed: int | None = None) -> Path:
-    """The sim deployment with these ports and absolute paths, as out/deployment.toml."""
+def write_deployment(
+    out: Path, ports: Ports, *, seed: int | None = None, tick_schedule: str | None = None
+) -> Path:
+    """The sim deployment with these ports and absolute paths, as out/deployment.toml.
+
+    tick_schedule: the controller's tick rule (control.tick_schedule) instead of the file's.
+    """
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
     text = text.replace("port = 29536", f"port = {ports.simbus}").replace(
@@ -58,6 +63,8 @@ def write_deployment(out: Path, ports: Ports, *, seed: int | None = None) -> Pat
     text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}")
     if seed is not None:
         text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
+    if tick_schedule is not None:
+        text = text.replace("\n[control]\n", f'\n[control]\ntick_schedule = "{tick_schedule}"\n', 1)
     path = out / "deployment.toml"
     path.write_text(text)
     return path
@@ -200,7 +207,13 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
     return summary
 
 
-def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | None = None) -> dict[str, Any]:
+def run_demo(
+    duration_s: float | None,
+    out: Path,
+    progress=None,
+    seed: int | None = None,
+    tick_schedule: str | None = None,
+) -> dict[str, Any]:
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
@@ -208,7 +221,7 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     out = out.resolve()  # the launch file resolves relative paths against its own folder
     out.mkdir(parents=True, exist_ok=True)
     ports = Ports.pick()
-    deployment_path = write_deployment(out, ports, seed=seed)
+    deployment_path = write_deployment(out, ports, seed=seed, tick_schedule=tick_schedule)
     dep = load_deployment(deployment_path)
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
     duration = duration_s if duration_s is not None else scenario.duration_s

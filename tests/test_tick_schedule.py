@@ -121,9 +121,26 @@ def test_old_or_repeated_stamps_change_nothing():
     assert sched.next_tick(1.03)[1] == "coast"
 
 
+def test_lead_starts_follow_ups_early_and_keeps_the_rate():
+    stamps = lidar(600)
+    plain = simulate(TickSchedule(PERIOD), stamps, lag=0.003, until=stamps[-1])
+    early = simulate(TickSchedule(PERIOD, lead=0.003), stamps, lag=0.003, until=stamps[-1])
+    assert abs(len(early[0]) - len(plain[0])) <= 1  # as many ticks (but the last): the same rate
+    follow = np.array(early[2]) == "follow"
+    assert np.allclose(early[1][follow], PERIOD - 0.003)
+
+
 @pytest.mark.parametrize(
     "kwargs",
-    [{"period": 0.0}, {"period": float("nan")}, {"mode": "wild"}, {"coast_after": 0.5}, {"min_gap": 2.0}],
+    [
+        {"period": 0.0},
+        {"period": float("nan")},
+        {"mode": "wild"},
+        {"coast_after": 0.5},
+        {"min_gap": 2.0},
+        {"lead": -0.001},
+        {"lead": 0.02},
+    ],
 )
 def test_bad_parameters_are_refused(kwargs):
     args = {"period": PERIOD, **kwargs}

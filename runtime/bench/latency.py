@@ -132,12 +132,13 @@ def machine_load() -> tuple[float, float, float] | None:
         return None
 
 
-def run(duration_s: float, out: Path) -> dict[str, Any]:
+def run(duration_s: float, out: Path, tick_schedule: str | None = None) -> dict[str, Any]:
     load_before = machine_load()
     floor = zenoh_round_trip()
     paced = paced_round_trip()
-    summary = run_demo(duration_s, out)
+    summary = run_demo(duration_s, out, tick_schedule=tick_schedule)
     return {
+        "tick_schedule": tick_schedule or "deployment default",
         "zenoh_floor": floor,
         "zenoh_floor_paced": paced,
         "latency_ms": summary["latency_ms"],

@@ -112,7 +112,12 @@ def run(ctx: NodeContext) -> int:
     )
     period = float(getattr(controller.params, "dt", 0.05))
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
-    schedule = TickSchedule(period, dep.control.tick_schedule, coast_after=dep.control.coast_after_periods)
+    schedule = TickSchedule(
+        period,
+        dep.control.tick_schedule,
+        coast_after=dep.control.coast_after_periods,
+        lead=dep.control.follow_lead_ms / 1e3,
+    )
     lock = threading.Lock()  # the shared inputs and the schedule
     tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth

@@ -70,6 +70,13 @@ class ControlSection(Frozen):
     coast_after_periods: float = Field(
         2.0, ge=1.0, le=4.0, description="phase_locked: tick on old data after this many periods without one"
     )
+    follow_lead_ms: float = Field(
+        3.0,
+        ge=0.0,
+        le=12.5,
+        description="phase_locked: follow-up ticks start this early, so their frames carry a detection "
+        "about one period old",
+    )
 
 
 class Deployment(Frozen):

@@ -5,10 +5,12 @@ command a detection up to one lidar period old, and a prediction waits up to one
 next tick. The phase-locked rule instead:
 
 1. arrival: a new prediction is used at once (one tick as soon as it arrives);
-2. follow-ups: then n - 1 more ticks at the detection's stamp + k * period, k = 1..n-1, where
-   n = round(frame period / period) and the frame period is the median interval of the last
+2. follow-ups: then n - 1 more ticks at the detection's stamp + k * period - lead, k = 1..n-1,
+   where n = round(frame period / period) and the frame period is the median interval of the last
    `window` prediction stamps (so 2 ticks per frame for a 10 Hz lidar and a 50 ms period, hence
-   20 Hz on average whatever the frame jitter);
+   20 Hz on average whatever the frame jitter). `lead` (a few ms) starts a follow-up that much
+   early, so that its CAN frame, one tick and one hop later, carries a detection about one period
+   old rather than one period plus the controller's own latency;
 3. coast: when the next prediction is late, the controller waits for it up to `coast_after`
    periods after the last tick (the usual lidar jitter is far less), then ticks every period on
    the newest data it has, so the node's stale-input watchdog keeps running and the CAN side
@@ -43,6 +45,7 @@ class TickSchedule:
         coast_after: float = 2.0,
         min_gap: float = 0.25,
         window: int = 15,
+        lead: float = 0.0,
     ) -> None:
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"period must be a positive number of seconds, got {period!r}")
@@ -52,7 +55,10 @@ class TickSchedule:
             raise ValueError(f"coast_after must be at least 1 period, got {coast_after!r}")
         if not 0.0 <= min_gap <= 1.0:
             raise ValueError(f"min_gap must be within [0, 1] periods, got {min_gap!r}")
+        if not 0.0 <= lead <= 0.25 * period:
+            raise ValueError(f"lead must be within [0, period / 4], got {lead!r}")
         self.period = period
+        self.lead = lead
         self.mode = mode
         self.coast_after = coast_after
         self.min_gap = min_gap
@@ -73,7 +79,7 @@ class TickSchedule:
         self._stamps.append(stamp)
         self._arrival = arrival
         n = self.ticks_per_frame()
-        self._follow = deque(stamp + k * self.period for k in range(1, n))
+        self._follow = deque(stamp + k * self.period - self.lead for k in range(1, n))
         self._coasting = False
 
     def ticked(self, at: float, reason: TickReason) -> None:
