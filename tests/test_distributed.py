@@ -221,6 +221,11 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     dep = load_deployment(out / "deployment.toml")
     core = TrackerCore(dep, load_tracker(dep.resolve(dep.tracker)), mount_of(dep.perception))
     rows = [json.loads(line) for line in (out / "recording.jsonl").read_text().splitlines()]
+    # The tracker's spans name every detection it ran through its core. On a loaded machine it may
+    # subscribe a few frames after the world's epoch (the recorder saw those frames, it did not):
+    # the replay starts where the tracker did, or its filter would start from different frames.
+    processed = [s["detection_seq"] for d in _recording(out, "diag/tracker/spans") for s in d["spans"]]
+    first = min(processed, default=0)
     pose = None
     replayed = {}
     # The recorder saw poses and detections in arrival order, as the tracker did (one router, one
@@ -231,7 +236,7 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
             pose = VehiclePose.model_validate_json(r["payload"])
         elif r["key"].endswith("/perception/detection") and pose is not None:
             det = Detection.model_validate_json(r["payload"])
-            if abs(det.stamp - pose.stamp) > dep.control.pose_timeout_s:
+            if det.seq < first or abs(det.stamp - pose.stamp) > dep.control.pose_timeout_s:
                 continue
             est, _ = core.step(det, pose)
             if est is not None:
@@ -243,3 +248,29 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     # Most frames agree exactly; a pose that crossed a detection in flight changes a frame a little.
     assert np.median(diffs) < 1e-9
     assert np.percentile(diffs, 90) < 0.02
+
+
+def test_control_ticks_are_phase_locked_to_the_lidar_at_20_hz(demo_run):
+    """Two ticks per lidar frame (arrival + follow-up): 20 Hz on average, fresh detections.
+
+    Timing bounds are loose (a loaded 2-core machine runs the whole bench); the fixed 20 Hz clock
+    this replaced gives a 90th percentile detection age near 95 ms, so the age bound still tells
+    the two apart. The targets themselves are measured by `ugv bench latency` (docs/latency.md).
+    """
+    import numpy as np
+
+    out, summary = demo_run
+    ticks = summary["ticks"]
+    assert ticks["rate_hz"] == pytest.approx(20.0, rel=0.1)
+    assert ticks["reasons"].get("arrival", 0) > 20 and ticks["reasons"].get("follow", 0) > 20
+    assert ticks["interval_ms"]["max"] < 200.0  # never a gap the ECU's 0.2 s timeout would catch
+    sent = {d["seq"]: d["sent"] for d in _recording(out, "perception/detection")}
+    ages = [
+        (tx["t_send"] - sent[tx["detection_seq"]]) * 1e3
+        for tx in _recording(out, "diag/can_driver/tx")
+        if tx.get("detection_seq") in sent
+    ]
+    assert len(ages) > 50
+    assert np.percentile(ages, 90) < 75.0
+    stages = summary["latency_ms"]["stages"]
+    assert stages["pipeline"]["n"] > 30 and stages["pipeline"]["p50"] > 0
