@@ -172,3 +172,38 @@ def test_launch_file_validation(tmp_path):
     dup.write_text('[[process]]\nname = "x"\nnode = "a"\n[[process]]\nname = "x"\nnode = "b"\n')
     with pytest.raises(ConfigError, match="duplicate"):
         load_launch(dup)
+
+
+def _fifo_allowed() -> bool:
+    """Whether this machine lets us use SCHED_FIFO (CAP_SYS_NICE), tried in a throwaway child."""
+    code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_realtime_priority_reaches_every_thread_or_is_warned():
+    """SCHED_FIFO is set before exec, so threads the program starts later inherit it."""
+    code = """
+        import os, threading
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))
+        t.start(); t.join()
+        print("policy", os.sched_getscheduler(0), seen[0], os.sched_getparam(0).sched_priority, flush=True)
+    """
+    lines: list[str] = []
+    sup = Supervisor(spec(ProcessSpec(name="rt", command=py(code), restart="never", realtime_priority=3)),
+                     sink=lines.append)  # fmt: skip
+    assert sup.run(threading.Event()) == 0
+    out = next(line for line in lines if "policy" in line)
+    warned = any("SCHED_FIFO refused" in line for line in lines)
+    if _fifo_allowed():
+        assert out.endswith(f"policy {os.SCHED_FIFO} {os.SCHED_FIFO} 3") and not warned
+    else:
+        assert out.endswith(f"policy {os.SCHED_OTHER} {os.SCHED_OTHER} 0") and warned
+
+
+def test_default_processes_keep_the_default_scheduler():
+    lines: list[str] = []
+    code = "import os; print('policy', os.sched_getscheduler(0), flush=True)"
+    sup = Supervisor(spec(ProcessSpec(name="plain", command=py(code), restart="never")), sink=lines.append)
+    assert sup.run(threading.Event()) == 0
+    assert any(line.endswith(f"policy {os.SCHED_OTHER}") for line in lines)

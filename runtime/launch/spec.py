@@ -18,6 +18,13 @@ from runtime.config import Frozen, load
 class RouterSpec(Frozen):
     listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
     config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
+    realtime_priority: int | None = Field(
+        None,
+        ge=1,
+        le=99,
+        description="run under SCHED_FIFO at this priority (the hot path); needs CAP_SYS_NICE, else a "
+        "warning and the default scheduler",
+    )
 
 
 class ProcessSpec(Frozen):
@@ -34,6 +41,13 @@ class ProcessSpec(Frozen):
     backoff_max_s: float = Field(5.0, gt=0)
     required: bool = Field(True, description="if it keeps failing, the launcher stops everything and exits 1")
     stop_timeout_s: float = Field(3.0, gt=0, description="SIGTERM, then SIGKILL after this")
+    realtime_priority: int | None = Field(
+        None,
+        ge=1,
+        le=99,
+        description="run under SCHED_FIFO at this priority (the hot path); needs CAP_SYS_NICE, else a "
+        "warning and the default scheduler",
+    )
 
     @model_validator(mode="after")
     def _one_of(self) -> ProcessSpec:

@@ -32,6 +32,27 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+def _child_setup(realtime_priority: int | None) -> Callable[[], None]:
+    """The child's setup between fork and exec: die with the launcher, then its scheduler.
+
+    SCHED_FIFO is set here, before exec, because threads inherit their creator's policy: set
+    later from outside, only the main thread would have it, not zenoh's threads that deliver the
+    samples. A refused policy (no CAP_SYS_NICE) leaves the default; the launcher checks and warns.
+    Why: the hot path's processes sleep between lidar frames, and on a loaded machine a woken
+    process waits for a core behind every other runnable one; a real-time one preempts them at
+    once. The nodes are event-driven (they block between samples), so they cannot hog a core, and
+    the kernel's RT throttling (sched_rt_runtime_us) bounds a runaway anyway (docs/latency.md).
+    """
+
+    def setup() -> None:
+        _die_with_parent()
+        if realtime_priority is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+
+    return setup
+
+
 def endpoint_host_port(endpoint: str) -> tuple[str, int]:
     """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
     _, _, addr = endpoint.partition("/")
@@ -81,7 +102,13 @@ class Supervisor:
             argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
             if spec.router.config:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
-            router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)
+            router = ProcessSpec(
+                name="router",
+                command=argv,
+                max_restarts=1000,
+                backoff_s=0.1,
+                realtime_priority=spec.router.realtime_priority,
+            )
             self.children.append(Child(router, argv))
         for p in spec.process:
             self.children.append(Child(p, self._argv(p)))
@@ -124,9 +151,17 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=_child_setup(child.spec.realtime_priority),
         )
         child.starts.append(time.monotonic())
+        if child.spec.realtime_priority is not None:
+            with contextlib.suppress(OSError):  # it may have exited already
+                if os.sched_getscheduler(child.proc.pid) != os.SCHED_FIFO:
+                    self._log(
+                        "launch",
+                        f"warning: {child.spec.name}: SCHED_FIFO refused (needs CAP_SYS_NICE), "
+                        "running under the default scheduler",
+                    )
         log_file = None
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)
