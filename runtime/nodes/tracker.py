@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -46,6 +47,17 @@ class TrackerCore:
     def step(
         self, det: Detection, pose: VehiclePose
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
+        prediction, finish = self.step_prediction_first(det, pose)
+        return finish(), prediction
+
+    def step_prediction_first(
+        self, det: Detection, pose: VehiclePose
+    ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
+        """`step` for the node's hot path: the prediction, and a function that builds the estimate.
+
+        The controller waits for the prediction; nothing on the vehicle waits for the estimate, so
+        its payload is built after the prediction is published (`finish()`, pure).
+        """
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
         t0 = time.perf_counter()
@@ -53,18 +65,7 @@ class TrackerCore:
         t1 = time.perf_counter()
         self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
-            return None, None
-        cov = est.covariance
-        vel = est.velocity
-        estimate = TargetEstimate(
-            stamp=det.stamp,
-            x=float(est.position[0]),
-            y=float(est.position[1]),
-            vx=None if vel is None else float(vel[0]),
-            vy=None if vel is None else float(vel[1]),
-            covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
-            status=est.status if est.status != "waiting" else "predicted",
-        )
+            return None, lambda: None
         self.history.append((det.stamp, est.position))
         t = np.array([a for a, _ in self.history])
         xy = np.array([b for _, b in self.history])
@@ -82,11 +83,24 @@ class TrackerCore:
             detection_seq=det.seq,
         )
         self.last_ms.update(
-            estimate_msg=(t2 - t1) * 1e3,
+            history=(t2 - t1) * 1e3,
             predictor=(t3 - t2) * 1e3,
             prediction_msg=(time.perf_counter() - t3) * 1e3,
         )
-        return estimate, prediction
+
+        def finish() -> TargetEstimate:
+            cov, vel = est.covariance, est.velocity
+            return TargetEstimate(
+                stamp=det.stamp,
+                x=float(est.position[0]),
+                y=float(est.position[1]),
+                vx=None if vel is None else float(vel[0]),
+                vy=None if vel is None else float(vel[1]),
+                covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
+                status=est.status if est.status != "waiting" else "predicted",
+            )
+
+        return prediction, finish
 
 
 def run(ctx: NodeContext) -> int:
@@ -113,12 +127,13 @@ def run(ctx: NodeContext) -> int:
                 pose = latest_pose[0] if latest_pose else None
                 if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
                     return  # no trustworthy pose for this frame: the frame cannot be placed
-                est, pred = core.step(det, pose)
+                pred, finish = core.step_prediction_first(det, pose)
             spans.mark("step")
             # The prediction first: the controller waits for it, nothing on the vehicle for the estimate.
             if pred is not None:
                 pub_pred.put(pred)
             spans.mark("put_prediction")
+            est = finish()
             if est is not None:
                 pub_est.put(est)
             spans.mark("put_estimate")
