@@ -229,6 +229,34 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_ticks(args: argparse.Namespace) -> int:
+    from runtime.bench.ticks import compare
+
+    r = compare(list(range(1, args.seeds + 1)))
+    table = Table(
+        title=f"lockstep closed loop, seeds 1-{args.seeds}: fixed 20 Hz ticks vs phase-locked ticks"
+    )
+    for col in ("ticks", "RMS / max disturbed (m)", "RMS / max smooth (m)", "detection age p50 / p99 (ms)"):
+        table.add_column(col)
+    for name in ("fixed", "phase_locked"):
+        t, a = r[name]["tracking"], r[name]["detection_age_ms"]
+        table.add_row(
+            name,
+            f"{t['disturbed']['rms_error_m']:.4f} / {t['disturbed']['max_error_m']:.3f}",
+            f"{t['smooth']['rms_error_m']:.4f} / {t['smooth']['max_error_m']:.3f}",
+            f"{a['p50']:.1f} / {a['p99']:.1f}",
+        )
+    Console().print(table)
+    iv = r["phase_locked"]["interval_ms"]
+    print(
+        f"phase-locked intervals p1 / p50 / p99 / mean: {iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} / "
+        f"{iv['mean']:.2f} ms; ticks {r['phase_locked']['ticks']} vs {r['fixed']['ticks']}"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
+    return 0
+
+
 def cmd_bench_predictors(args: argparse.Namespace) -> int:
     from runtime.predictor import PREDICTORS
     from runtime.predictor.timing import time_predictors
@@ -295,6 +323,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the controller's tick rule (default: the deployment's, phase_locked)",
     )
     p.set_defaults(func=cmd_bench_latency)
+    p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
+    p.add_argument("--json", default=None, help="also write the figures to this file")
+    p.set_defaults(func=cmd_bench_ticks)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario")

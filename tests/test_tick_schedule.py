@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from runtime.nodes.tick_schedule import TickSchedule
+from runtime.nodes.tick_schedule import TickSchedule, simulate_ticks
 
 PERIOD = 0.05
 
@@ -13,28 +13,11 @@ PERIOD = 0.05
 def simulate(
     sched: TickSchedule, stamps: np.ndarray, lag: float, until: float
 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Drive the schedule like the node does: predictions arrive `lag` after their stamp.
-
-    Returns the tick times, the age of the newest detection at each tick and the reasons.
-    """
-    arrivals = list(stamps + lag)
-    now, newest = 0.0, None
-    ticks, ages, reasons = [], [], []
-    i = 0
-    while now < until:
-        due, reason = sched.next_tick(now)
-        if i < len(arrivals) and arrivals[i] <= max(due, now):
-            now = arrivals[i]
-            sched.on_prediction(float(stamps[i]), now)
-            newest = float(stamps[i])
-            i += 1
-            continue
-        now = max(due, now)
-        sched.ticked(now, reason)
-        ticks.append(now)
-        reasons.append(reason)
-        ages.append(np.nan if newest is None else now - newest)
-    return np.array(ticks), np.array(ages), reasons
+    """Predictions arrive `lag` after their stamp: tick times, newest detection's age, reasons."""
+    ticks, reasons, used = simulate_ticks(sched, stamps, stamps + lag, until)
+    t = np.array(ticks)
+    ages = np.array([np.nan if u is None else tk - u for tk, u in zip(ticks, used, strict=True)])
+    return t, ages, list(reasons)
 
 
 def lidar(n: int, seed: int = 1, period: float = 0.1, jitter: float = 0.015) -> np.ndarray:
@@ -146,3 +129,32 @@ def test_bad_parameters_are_refused(kwargs):
     args = {"period": PERIOD, **kwargs}
     with pytest.raises(ValueError):
         TickSchedule(**args)
+
+
+def test_bench_tick_helpers_on_the_paper_schedule():
+    """The lockstep comparison's inputs: the rule's ticks for the scenario's real frame stamps."""
+    from runtime.bench.ticks import DEPLOY, fixed_ages, phase_locked_ticks
+    from runtime.scenario.model import load_scenario
+    from runtime.sim.lidar import make_schedule
+
+    scenario = load_scenario(DEPLOY / "scenarios" / "paper.toml")
+    stamps = make_schedule(scenario, 1).t
+    ticks, ages = phase_locked_ticks(stamps, PERIOD, scenario.duration_s, lag_s=0.004, lead_s=0.003)
+    assert np.all(np.diff(ticks) > 0) and ticks[-1] <= scenario.duration_s
+    assert len(ticks) / scenario.duration_s == pytest.approx(20.0, rel=0.03)
+    assert np.nanpercentile(ages, 99) < PERIOD + 0.005
+    fixed = np.arange(int(scenario.duration_s / PERIOD) + 1) * PERIOD
+    assert np.nanpercentile(fixed_ages(stamps, fixed, 0.004), 99) > 0.09
+
+
+def test_closed_loop_refuses_bad_tick_times():
+    from runtime.bench.ticks import DEPLOY
+    from runtime.bench.tracking import run_pipeline
+    from runtime.scenario.model import load_scenario
+    from runtime.tracker_config import load_tracker
+
+    scenario = load_scenario(DEPLOY / "scenarios" / "paper.toml")
+    with pytest.raises(ValueError, match="strictly increasing"):
+        run_pipeline(
+            scenario, load_tracker(DEPLOY / "tracker.toml"), 1, "mpc", tick_times=np.array([0.1, 0.1])
+        )

@@ -30,6 +30,7 @@ def run_pipeline(
     name: str,
     controller_params: dict | None = None,
     shadows: dict | None = None,
+    tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
     pipe = tracker.tracking.pipelines[name]
     est = build_estimators(scenario, tracker, [pipe.estimator])[pipe.estimator]
@@ -49,6 +50,7 @@ def run_pipeline(
         forecast_step_s=tracker.tracking.forecast_step_s,
         history_len=tracker.prediction.history_len,
         shadows=shadows,
+        tick_times=tick_times,
     )
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
+from collections.abc import Sequence
 from typing import Literal
 
 TickMode = Literal["phase_locked", "fixed"]
@@ -123,3 +124,31 @@ class TickSchedule:
         if self._follow:
             return max(self._follow[0], last + gap), "follow"
         return last + (self.period if self._coasting else self.coast_after * self.period), "coast"
+
+
+def simulate_ticks(
+    schedule: TickSchedule, stamps: Sequence[float], arrivals: Sequence[float], until: float
+) -> tuple[list[float], list[TickReason], list[float | None]]:
+    """Drive `schedule` on simulated time as the controller node does: prediction k (of the
+    detection stamped stamps[k]) arrives at arrivals[k]; ticks happen when due.
+
+    Returns the tick times, their reasons and the stamp of the newest detection at each tick.
+    """
+    now, newest, i = 0.0, None, 0
+    ticks: list[float] = []
+    reasons: list[TickReason] = []
+    used: list[float | None] = []
+    while now < until:
+        due, reason = schedule.next_tick(now)
+        if i < len(arrivals) and arrivals[i] <= max(due, now):
+            now = float(arrivals[i])
+            schedule.on_prediction(float(stamps[i]), now)
+            newest = float(stamps[i])
+            i += 1
+            continue
+        now = max(due, now)
+        schedule.ticked(now, reason)
+        ticks.append(now)
+        reasons.append(reason)
+        used.append(newest)
+    return ticks, reasons, used

@@ -65,9 +65,13 @@ def run_tracking(
     forecast_step_s: float = 0.1,
     history_len: int = 150,
     shadows: Mapping[str, Estimator] | None = None,
+    tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
     """One seed's closed loop. `shadows` are estimators fed the same frames and odometry as the
-    driving one, without acting: every estimator is judged on identical data."""
+    driving one, without acting: every estimator is judged on identical data. `tick_times`: the
+    controller's ticks (s, increasing) instead of every control period, e.g. the distributed
+    controller's phase-locked ticks (runtime/nodes/tick_schedule.py); the controller still
+    assumes its own period between ticks, which is what such a run measures."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
@@ -84,8 +88,13 @@ def run_tracking(
     hist_xy: list[np.ndarray] = []
     forecast: Forecast | None = None
     command = Command(0.0, 0.0)
-    n_ticks = int(scenario.duration_s / period) + 1
-    ticks = np.arange(n_ticks) * period
+    if tick_times is None:
+        ticks = np.arange(int(scenario.duration_s / period) + 1) * period
+    else:
+        ticks = np.asarray(tick_times, dtype=float)
+        if ticks.ndim != 1 or np.any(np.diff(ticks) <= 0) or not np.all(np.isfinite(ticks)):
+            raise ValueError("tick_times must be finite and strictly increasing")
+    n_ticks = int(ticks.size)
     rec_vehicle = np.zeros((n_ticks, 5))
     rec_command = np.zeros((n_ticks, 2))
     run_status: list[str] = []
