@@ -116,3 +116,25 @@ def test_spans_mark_consecutive_intervals():
     doc = s.doc(extra=1)
     assert doc["a_ms"] == a and doc["b_ms"] == b and doc["extra"] == 1
     assert doc["t_out"] == pytest.approx(T0 + (a + b) / 1e3, abs=1e-6)
+
+
+@pytest.mark.parametrize("maxlen", [1, 2, 5, 150])
+def test_tracker_history_keeps_the_newest_pairs_like_a_deque(maxlen):
+    from collections import deque
+
+    import numpy as np
+
+    from runtime.nodes.tracker import _History
+
+    rng = np.random.default_rng(maxlen)
+    hist, ref = _History(maxlen), deque(maxlen=maxlen)
+    for k in range(3 * maxlen + 7):
+        p = rng.standard_normal(2)
+        hist.append(float(k), p)
+        ref.append((float(k), p))
+        t, xy = hist.arrays()
+        assert len(hist) == len(ref)
+        np.testing.assert_array_equal(t, [a for a, _ in ref])
+        np.testing.assert_array_equal(xy, np.array([b for _, b in ref]))
+    t[:] = -1.0  # the arrays are copies: a predictor may keep or change them
+    assert hist.arrays()[0][-1] == 3 * maxlen + 6

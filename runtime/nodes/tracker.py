@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -23,6 +22,37 @@ from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.predictor import History, make_predictor
 from runtime.tracker_config import load_tracker
+
+
+class _History:
+    """The newest `maxlen` (stamp, position) pairs as arrays, without rebuilding them every frame.
+
+    Twice the length is allocated so that appending is a write, and once in `maxlen` frames a
+    shift; `arrays()` returns copies (a predictor may keep what it is given).
+    """
+
+    def __init__(self, maxlen: int) -> None:
+        self.maxlen = maxlen
+        self._t = np.empty(2 * maxlen)
+        self._xy = np.empty((2 * maxlen, 2))
+        self._end = 0
+
+    def __len__(self) -> int:
+        return min(self._end, self.maxlen)
+
+    def append(self, stamp: float, position: np.ndarray) -> None:
+        if self._end == self._t.size:  # full: keep the newest maxlen - 1 at the front
+            keep = self.maxlen - 1
+            self._t[:keep] = self._t[self._end - keep : self._end]
+            self._xy[:keep] = self._xy[self._end - keep : self._end]
+            self._end = keep
+        self._t[self._end] = stamp
+        self._xy[self._end] = position
+        self._end += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        start = max(0, self._end - self.maxlen)
+        return self._t[start : self._end].copy(), self._xy[start : self._end].copy()
 
 
 class TrackerCore:
@@ -41,7 +71,7 @@ class TrackerCore:
         self.offsets = np.arange(
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
-        self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=tracker.prediction.history_len)
+        self.history = _History(tracker.prediction.history_len)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
 
     def step(
@@ -66,9 +96,8 @@ class TrackerCore:
         self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
             return None, lambda: None
-        self.history.append((det.stamp, est.position))
-        t = np.array([a for a, _ in self.history])
-        xy = np.array([b for _, b in self.history])
+        self.history.append(det.stamp, est.position)
+        t, xy = self.history.arrays()
         t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
         t3 = time.perf_counter()
