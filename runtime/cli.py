@@ -133,7 +133,14 @@ def cmd_node(args: argparse.Namespace) -> int:
     run = resolve("node", NODES, args.name)
     deployment = load_deployment(args.config)
     stop = threading.Event()
-    ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
+    ctx = NodeContext(
+        args.name,
+        deployment,
+        args.vehicle or deployment.vehicle_id,
+        args.connect or [],
+        stop,
+        realtime_priority=args.realtime,
+    )
     with handle_stop_signals(stop):
         return int(run(ctx))
 
@@ -348,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")
     p.add_argument("--vehicle", help="vehicle id (default: the deployment's)")
     p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
+    p.add_argument(
+        "--realtime", type=int, default=None, metavar="PRIO", help="SCHED_FIFO at PRIO once the node is up"
+    )
     p.set_defaults(func=cmd_node)
 
     p = sub.add_parser("launch", help="start the router and every process of a launch file")

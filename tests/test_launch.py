@@ -207,3 +207,43 @@ def test_default_processes_keep_the_default_scheduler():
     sup = Supervisor(spec(ProcessSpec(name="plain", command=py(code), restart="never")), sink=lines.append)
     assert sup.run(threading.Event()) == 0
     assert any(line.endswith(f"policy {os.SCHED_OTHER}") for line in lines)
+
+
+def test_make_realtime_switches_threads_that_already_run():
+    """A node turns real-time once up: threads started before (zenoh's) must be switched too."""
+    code = """
+        import os, threading, time
+        from runtime.launch.priority import make_realtime
+        ready, done = threading.Event(), threading.Event()
+        seen = []
+        def worker():
+            ready.set(); done.wait(); seen.append(os.sched_getscheduler(0))
+        t = threading.Thread(target=worker); t.start(); ready.wait()
+        ok = make_realtime(2, "test")
+        done.set(); t.join()
+        print("result", ok, os.sched_getscheduler(0), seen[0], flush=True)
+    """
+    out = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    line = next(x for x in out.stdout.splitlines() if x.startswith("result"))
+    if _fifo_allowed():
+        assert line == f"result True {os.SCHED_FIFO} {os.SCHED_FIFO}"
+    else:
+        assert line == f"result False {os.SCHED_OTHER} {os.SCHED_OTHER}"
+        assert "SCHED_FIFO refused" in out.stderr
+
+
+def test_nodes_get_realtime_as_an_argument_not_at_exec():
+    """Start-up (imports, solver set-up) must not run real-time: a node switches once up."""
+    launch = LaunchSpec(
+        name="t",
+        router={"listen": "tcp/127.0.0.1:7447", "realtime_priority": 7},
+        process=[ProcessSpec(name="tracker", node="tracker", config="x.toml", realtime_priority=9)],
+    )
+    sup = Supervisor(launch)
+    argv = {c.spec.name: c.argv for c in sup.children}
+    assert argv["tracker"][-2:] == ["--realtime", "9"]
+    assert argv["router"][-2:] == ["--realtime", "7"]
+    assert all(c.spec.realtime_priority is None for c in sup.children if c.spec.name == "router")

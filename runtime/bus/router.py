@@ -60,10 +60,18 @@ def run_router(
     *,
     config: ConfigSource | None = None,
     ready: threading.Event | None = None,
+    realtime_priority: int | None = None,
 ) -> None:
-    """Route until `stop_event` is set. `ready` is set once the router listens."""
+    """Route until `stop_event` is set. `ready` is set once the router listens.
+
+    realtime_priority: SCHED_FIFO for this process once it listens (runtime/launch/priority.py).
+    """
     with open_router(listen_endpoint, config=config) as session:
         log.info("zenoh router %s listening on %s", session.zid(), listen_endpoint)
+        if realtime_priority is not None:
+            from runtime.launch.priority import make_realtime
+
+            make_realtime(realtime_priority, "router")
         if ready is not None:
             ready.set()
         stop_event.wait()
@@ -75,12 +83,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--listen", default=DEFAULT_LISTEN, help=f"endpoint (default {DEFAULT_LISTEN})")
     parser.add_argument("--config", default=None, help="zenoh JSON5 config (default: loopback only)")
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument(
+        "--realtime", type=int, default=None, metavar="PRIO", help="SCHED_FIFO at PRIO once listening"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     stop = threading.Event()
     try:
         with handle_stop_signals(stop):
-            run_router(args.listen, stop, config=args.config)
+            run_router(args.listen, stop, config=args.config, realtime_priority=args.realtime)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -22,8 +22,8 @@ class RouterSpec(Frozen):
         None,
         ge=1,
         le=99,
-        description="run under SCHED_FIFO at this priority (the hot path); needs CAP_SYS_NICE, else a "
-        "warning and the default scheduler",
+        description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
+        "CAP_SYS_NICE, else a warning and the default scheduler",
     )
 
 
@@ -45,8 +45,8 @@ class ProcessSpec(Frozen):
         None,
         ge=1,
         le=99,
-        description="run under SCHED_FIFO at this priority (the hot path); needs CAP_SYS_NICE, else a "
-        "warning and the default scheduler",
+        description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
+        "CAP_SYS_NICE, else a warning and the default scheduler",
     )
 
     @model_validator(mode="after")

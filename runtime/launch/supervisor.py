@@ -33,15 +33,11 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 
 def _child_setup(realtime_priority: int | None) -> Callable[[], None]:
-    """The child's setup between fork and exec: die with the launcher, then its scheduler.
+    """A raw command's setup between fork and exec: die with the launcher, and SCHED_FIFO if asked.
 
-    SCHED_FIFO is set here, before exec, because threads inherit their creator's policy: set
-    later from outside, only the main thread would have it, not zenoh's threads that deliver the
-    samples. A refused policy (no CAP_SYS_NICE) leaves the default; the launcher checks and warns.
-    Why: the hot path's processes sleep between lidar frames, and on a loaded machine a woken
-    process waits for a core behind every other runnable one; a real-time one preempts them at
-    once. The nodes are event-driven (they block between samples), so they cannot hog a core, and
-    the kernel's RT throttling (sched_rt_runtime_us) bounds a runaway anyway (docs/latency.md).
+    Nodes and the router switch themselves once they are up (runtime/launch/priority.py), so that
+    their start-up does not run real-time; a raw command cannot, so it gets the policy at exec
+    (threads inherit it). Refused without CAP_SYS_NICE: the default scheduler stays.
     """
 
     def setup() -> None:
@@ -102,13 +98,9 @@ class Supervisor:
             argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
             if spec.router.config:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
-            router = ProcessSpec(
-                name="router",
-                command=argv,
-                max_restarts=1000,
-                backoff_s=0.1,
-                realtime_priority=spec.router.realtime_priority,
-            )
+            if spec.router.realtime_priority is not None:
+                argv += ["--realtime", str(spec.router.realtime_priority)]
+            router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)
             self.children.append(Child(router, argv))
         for p in spec.process:
             self.children.append(Child(p, self._argv(p)))
@@ -122,6 +114,8 @@ class Supervisor:
             argv += ["--config", str(self.spec.resolve(p.config))]
         if self.router_endpoint:
             argv += ["--connect", self.router_endpoint]
+        if p.realtime_priority is not None:
+            argv += ["--realtime", str(p.realtime_priority)]
         return argv + list(p.args)
 
     # -- logging ---------------------------------------------------------------------------
@@ -151,10 +145,11 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,
-            preexec_fn=_child_setup(child.spec.realtime_priority),
+            # Nodes get --realtime instead (they switch once up); only raw commands at exec.
+            preexec_fn=_child_setup(child.spec.realtime_priority if child.spec.command else None),
         )
         child.starts.append(time.monotonic())
-        if child.spec.realtime_priority is not None:
+        if child.spec.command and child.spec.realtime_priority is not None:
             with contextlib.suppress(OSError):  # it may have exited already
                 if os.sched_getscheduler(child.proc.pid) != os.SCHED_FIFO:
                     self._log(

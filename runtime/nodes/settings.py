@@ -110,13 +110,21 @@ class NodeContext:
     connect: list[str]
     stop: threading.Event
     mode: Literal["client", "peer"] = "client"
+    realtime_priority: int | None = None  # SCHED_FIFO once the session is open (the hot path)
 
     def open_session(self):
+        """The node's zenoh session. Nodes open it after their start-up (imports, solver set-up),
+        so this is where a hot-path node turns real-time (runtime/launch/priority.py)."""
         from runtime.bus.session import open_session
 
-        return open_session(
+        session = open_session(
             self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
         )
+        if self.realtime_priority is not None:
+            from runtime.launch.priority import make_realtime
+
+            make_realtime(self.realtime_priority, f"node {self.name}")
+        return session
 
 
 def mount_of(p: PerceptionSection):

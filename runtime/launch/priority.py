@@ -1,0 +1,46 @@
+"""Real-time scheduling for the hot path: SCHED_FIFO on every thread of this process, once it is up.
+
+Why: the hot path's processes sleep between lidar frames, and on a loaded machine a woken process
+waits for a core behind every other runnable one; a SCHED_FIFO one preempts them at once
+(docs/latency.md). Why once up, not at exec: a node's start-up (imports, solver set-up) is seconds
+of CPU, and under SCHED_FIFO that would take both cores from everything else on the machine.
+So a node switches after its start-up, when its session is open (NodeContext.open_session), and
+the router after it listens. On Linux the policy is per thread: every thread that exists is
+switched (/proc/self/task), and threads created later inherit it from their creator.
+
+The nodes are event-driven (they block between samples), so they cannot hog a core; the kernel's
+RT throttling (sched_rt_runtime_us, 95 % by default) bounds a runaway anyway. Needs CAP_SYS_NICE
+(or an RLIMIT_RTPRIO): without it nothing changes and the caller logs a warning.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+
+def make_realtime(priority: int, who: str = "process") -> bool:
+    """Move every thread of this process to SCHED_FIFO at `priority`; False (and a warning) if refused."""
+    if not 1 <= priority <= 99:
+        raise ValueError(f"realtime priority must be within 1..99, got {priority!r}")
+    if not hasattr(os, "sched_setscheduler"):
+        log.warning("%s: no SCHED_FIFO on this platform: running under the default scheduler", who)
+        return False
+    param = os.sched_param(priority)
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]  # no /proc: this thread only
+    try:
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            except ProcessLookupError:
+                continue  # the thread ended meanwhile
+    except PermissionError:
+        log.warning("%s: SCHED_FIFO refused (needs CAP_SYS_NICE): running under the default scheduler", who)
+        return False
+    log.info("%s: SCHED_FIFO priority %d on %d threads", who, priority, len(tids))
+    return True
