@@ -178,21 +178,27 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         span = times[-1] - times[0] if len(times) > 1 else 0.0
         summary["keys"][key] = {"count": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
     sent = {d["seq"]: d["sent"] for d in docs("perception/detection") if d.get("sent") is not None}
+    # Ages count while the sensor runs: up to one frame interval after its last frame. The
+    # recording outlasts the scenario (its last 0.5 s), when no frame can come and the ages of
+    # the commands the controller keeps sending grow by construction (its watchdog's business).
+    times = np.sort(np.fromiter(sent.values(), float)) if sent else np.zeros(0)
+    sensor_end = times[-1] + float(np.median(np.diff(times))) if times.size > 1 else float("inf")
     pipeline, age, first_age, seen = [], [], [], set()
     for tx in docs("diag/can_driver/tx"):
         seq = tx.get("detection_seq")
         if seq is None or seq not in sent:
             continue
         wait = (tx.get("wait_ms") or 0.0) / 1e3
-        age.append((tx["t_send"] - sent[seq]) * 1e3)
+        if tx["t_send"] <= sensor_end:
+            age.append((tx["t_send"] - sent[seq]) * 1e3)
         if seq not in seen:  # the first CAN frame computed from this detection
             seen.add(seq)
             pipeline.append((tx["t_send"] - sent[seq] - wait) * 1e3)
             first_age.append((tx["t_send"] - sent[seq]) * 1e3)
     summary["latency_ms"] = {
         "pipeline": _stats(pipeline),
-        # Every command frame: with a 10 Hz lidar and a 20 Hz control loop, every other frame
-        # carries a detection up to one lidar period old, whatever the pipeline's speed.
+        # Every command frame while the sensor runs (the controller's tick rule decides how old
+        # the detection behind each is: docs/latency.md).
         "detection_age": _stats(age),
         # The first frame computed from each detection: its wait for the tick included.
         "detection_age_first_frame": _stats(first_age),

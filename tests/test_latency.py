@@ -138,3 +138,34 @@ def test_tracker_history_keeps_the_newest_pairs_like_a_deque(maxlen):
         np.testing.assert_array_equal(xy, np.array([b for _, b in ref]))
     t[:] = -1.0  # the arrays are copies: a predictor may keep or change them
     assert hist.arrays()[0][-1] == 3 * maxlen + 6
+
+
+def test_detection_age_counts_only_while_the_sensor_runs():
+    """After the last frame the controller keeps commanding on old data: those are not ages."""
+    import json
+
+    from runtime.demo import Recorder, summarize
+
+    rec = Recorder("ugv1")
+    put = lambda t, short, doc: rec.samples.append((t, f"ugv/ugv1/{short}", json.dumps(doc).encode()))  # noqa: E731
+    put(T0, "sim/epoch", {"stamp": T0, "epoch": T0})
+    for k in range(10):
+        sent = T0 + 0.1 * k
+        put(sent, "perception/detection", {"seq": k, "sent": sent, "stamp": sent})
+        for j, dt in enumerate((0.004, 0.050)):
+            put(
+                sent + dt,
+                "diag/can_driver/tx",
+                {"detection_seq": k, "t_send": sent + dt, "wait_ms": 0.0, "command_seq": 2 * k + j},
+            )
+    for j in range(1, 11):  # 0.5 s of coasting after the last frame (seq 9)
+        put(
+            T0 + 0.9 + 0.05 * (j + 1),
+            "diag/can_driver/tx",
+            {"detection_seq": 9, "t_send": T0 + 0.9 + 0.05 * (j + 1), "wait_ms": 0.0},
+        )
+    age = summarize(rec)["latency_ms"]["detection_age"]
+    assert (
+        age["n"] == 20 + 1
+    )  # the 20 commands of the frames, and the first coast tick (within a frame interval)
+    assert age["max"] == pytest.approx(100.0, abs=1e-6)
