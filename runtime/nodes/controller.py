@@ -1,4 +1,7 @@
-"""Controller node: target/prediction + vehicle/pose in, control/command out every control period.
+"""Controller node: target/prediction + vehicle/pose in, control/command out, 20 Hz on average.
+
+Ticks follow runtime/nodes/tick_schedule.py (docs/latency.md): one as each prediction arrives,
+in the subscriber's callback, and the follow-ups and coast ticks from the main loop.
 
 Watchdog: when the newest prediction or pose is older than its timeout the node commands a stop
 (speed 0, mode standby) instead of steering on stale data; the ECU stops by itself as well when
