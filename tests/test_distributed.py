@@ -224,28 +224,34 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     # The tracker's spans name every detection it ran through its core. On a loaded machine it may
     # subscribe a few frames after the world's epoch (the recorder saw those frames, it did not):
     # the replay starts where the tracker did, or its filter would start from different frames.
-    processed = [s["detection_seq"] for d in _recording(out, "diag/tracker/spans") for s in d["spans"]]
-    first = min(processed, default=0)
+    spans = [s for d in _recording(out, "diag/tracker/spans") for s in d["spans"]]
+    first = min((s["detection_seq"] for s in spans), default=0)
+    # The pose each frame was placed with, as the tracker reports it. The recorder's own order of
+    # poses and detections can differ from the tracker's (the router forwards the two publishers'
+    # samples from two threads), and one such frame early on would shift every later estimate a
+    # little through the filter's memory. Frames without a span (its last batch may not be
+    # recorded) fall back to the recorder's order.
+    used_pose = {s["detection_seq"]: s["pose_seq"] for s in spans if "pose_seq" in s}
+    poses: dict[int, VehiclePose] = {}
     pose = None
     replayed = {}
-    # The recorder saw poses and detections in arrival order, as the tracker did (one router, one
-    # hop each); a pose arriving between a detection and the tracker's use of it would differ,
-    # which the tolerance below would catch as a mismatch rather than hide.
     for r in rows:
         if r["key"].endswith("/vehicle/pose"):
             pose = VehiclePose.model_validate_json(r["payload"])
+            poses[pose.seq] = pose
         elif r["key"].endswith("/perception/detection") and pose is not None:
             det = Detection.model_validate_json(r["payload"])
-            if det.seq < first or abs(det.stamp - pose.stamp) > dep.control.pose_timeout_s:
+            placed = poses.get(used_pose.get(det.seq, -1), pose)
+            if det.seq < first or abs(det.stamp - placed.stamp) > dep.control.pose_timeout_s:
                 continue
-            est, _ = core.step(det, pose)
+            est, _ = core.step(det, placed)
             if est is not None:
                 replayed[round(est.stamp, 6)] = (est.x, est.y)
     published = {round(e["stamp"], 6): (e["x"], e["y"]) for e in _recording(out, "target/estimate")}
     common = sorted(set(replayed) & set(published))
     assert len(common) > 0.8 * len(published)
     diffs = [np.hypot(*np.subtract(replayed[k], published[k])) for k in common]
-    # Most frames agree exactly; a pose that crossed a detection in flight changes a frame a little.
+    # Frames agree exactly; only the last ones (placed by the recorder's order) may differ a little.
     assert np.median(diffs) < 1e-9
     assert np.percentile(diffs, 90) < 0.02
 

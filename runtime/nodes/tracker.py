@@ -167,7 +167,8 @@ def run(ctx: NodeContext) -> int:
                 pub_est.put(est)
             spans.mark("put_estimate")
             stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
-            span_log.add(spans.doc(detection_seq=det.seq, **stages))
+            # pose_seq: which pose the frame was placed with, so that a replay can use the same one.
+            span_log.add(spans.doc(detection_seq=det.seq, pose_seq=pose.seq, **stages))
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)
