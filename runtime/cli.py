@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
@@ -157,7 +158,14 @@ def cmd_node(args: argparse.Namespace) -> int:
     if args.standby and not _wait_promotion():
         return 0
     stop = threading.Event()
-    ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
+    ctx = NodeContext(
+        args.name,
+        deployment,
+        args.vehicle or deployment.vehicle_id,
+        args.connect or [],
+        stop,
+        realtime_priority=args.realtime,
+    )
     with handle_stop_signals(stop):
         return int(run(ctx))
 
@@ -209,18 +217,75 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
 
-    result = latency.run(args.duration, Path(args.out))
-    f = result["zenoh_floor"]
+    result = latency.run(args.duration, Path(args.out), args.ticks)
+    f, fp = result["zenoh_floor"], result["zenoh_floor_paced"]
+    lat = result["latency_ms"]
     table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
     for col in ("figure", "p50", "p99", "max"):
         table.add_column(col)
-    table.add_row("zenoh hop (half round trip)", f"{f['hop_p50_ms']:.3f}", f"{f['hop_p99_ms']:.3f}", "")
+    table.add_row(
+        "zenoh hop, back to back (half round trip)", f"{f['hop_p50_ms']:.3f}", f"{f['hop_p99_ms']:.3f}", ""
+    )
+    table.add_row(
+        f"zenoh hop, paced {fp.get('pace_ms', 0):.0f} ms, across processes",
+        f"{fp['hop_p50_ms']:.3f}",
+        f"{fp['hop_p99_ms']:.3f}",
+        "",
+    )
     for name in ("pipeline", "detection_age", "detection_age_first_frame"):
-        s = result["latency_ms"][name]
+        s = lat[name]
         table.add_row(name, f"{s['p50']:.2f}", f"{s['p99']:.2f}", f"{s['max']:.2f}")
     Console().print(table)
+    stages = Table(title="where the pipeline's milliseconds go (first command of each detection)")
+    for col in ("stage", "p50", "p99", "max", "share of p50"):
+        stages.add_column(col)
+    for name, s in lat.get("stages", {}).items():
+        share = "" if name == "wait" else f"{s['share_of_p50']:.0%}"
+        stages.add_row(name, f"{s['p50']:.3f}", f"{s['p99']:.3f}", f"{s['max']:.3f}", share)
+    Console().print(stages)
+    ticks = result.get("ticks") or {}
+    if ticks.get("interval_ms"):
+        iv = ticks["interval_ms"]
+        print(
+            f"control ticks: {ticks['rate_hz']:.2f} Hz, interval p1 / p50 / p99 "
+            f"{iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} ms, by reason {ticks['reasons']}"
+        )
+    load = result["load_avg"]
+    if load["before"]:
+        print(
+            f"machine load (1 min) before / after: {load['before'][0]:.2f} / {load['after'][0]:.2f}"
+            f" on {os.cpu_count()} cores"
+        )
     (Path(args.out) / "latency.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"targets: pipeline p50 <= 2, p99 <= 5; detection_age p99 <= {result['control_period_ms'] + 5:.0f}")
+    return 0
+
+
+def cmd_bench_ticks(args: argparse.Namespace) -> int:
+    from runtime.bench.ticks import compare
+
+    r = compare(list(range(1, args.seeds + 1)))
+    table = Table(
+        title=f"lockstep closed loop, seeds 1-{args.seeds}: fixed 20 Hz ticks vs phase-locked ticks"
+    )
+    for col in ("ticks", "RMS / max disturbed (m)", "RMS / max smooth (m)", "detection age p50 / p99 (ms)"):
+        table.add_column(col)
+    for name in ("fixed", "phase_locked"):
+        t, a = r[name]["tracking"], r[name]["detection_age_ms"]
+        table.add_row(
+            name,
+            f"{t['disturbed']['rms_error_m']:.4f} / {t['disturbed']['max_error_m']:.3f}",
+            f"{t['smooth']['rms_error_m']:.4f} / {t['smooth']['max_error_m']:.3f}",
+            f"{a['p50']:.1f} / {a['p99']:.1f}",
+        )
+    Console().print(table)
+    iv = r["phase_locked"]["interval_ms"]
+    print(
+        f"phase-locked intervals p1 / p50 / p99 / mean: {iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} / "
+        f"{iv['mean']:.2f} ms; ticks {r['phase_locked']['ticks']} vs {r['fixed']['ticks']}"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
     return 0
 
 
@@ -335,7 +400,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
     p.add_argument("--duration", type=float, default=20.0, help="seconds of the virtual bench (default 20)")
     p.add_argument("--out", default="runs/latency")
+    p.add_argument(
+        "--ticks",
+        choices=("phase_locked", "fixed"),
+        default=None,
+        help="the controller's tick rule (default: the deployment's, phase_locked)",
+    )
     p.set_defaults(func=cmd_bench_latency)
+    p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
+    p.add_argument("--json", default=None, help="also write the figures to this file")
+    p.set_defaults(func=cmd_bench_ticks)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario")
@@ -362,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
     p.add_argument(
         "--standby", action="store_true", help="a warm spare: load, then wait for SIGUSR1 (the launcher's)"
+    )
+    p.add_argument(
+        "--realtime", type=int, default=None, metavar="PRIO", help="SCHED_FIFO at PRIO once the node is up"
     )
     p.set_defaults(func=cmd_node)
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.latency import stage_rows, stage_table, tick_report
 from runtime.launch.spec import LaunchSpec, load_launch
 from runtime.launch.supervisor import Supervisor
 
@@ -47,8 +48,19 @@ class Ports:
         return cls(free_port(), free_port(), free_port(socket.SOCK_DGRAM))
 
 
-def write_deployment(out: Path, ports: Ports, *, seed: int | None = None, sensor: str | None = None) -> Path:
-    """The sim deployment with these ports and absolute paths, as out/deployment.toml."""
+def write_deployment(
+    out: Path,
+    ports: Ports,
+    *,
+    seed: int | None = None,
+    sensor: str | None = None,
+    tick_schedule: str | None = None,
+) -> Path:
+    """The sim deployment with these ports and absolute paths, as out/deployment.toml.
+
+    sensor: "points" makes the world publish clouds and the perception node detect in them;
+    tick_schedule: the controller's tick rule (control.tick_schedule) instead of the file's.
+    """
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
     text = text.replace("port = 29536", f"port = {ports.simbus}").replace(
@@ -59,6 +71,8 @@ def write_deployment(out: Path, ports: Ports, *, seed: int | None = None, sensor
         text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
     if sensor is not None:  # "points": the world publishes clouds, the perception node detects
         text = text.replace('sensor = "detections"', f'sensor = "{sensor}"', 1)
+    if tick_schedule is not None:
+        text = text.replace("\n[control]\n", f'\n[control]\ntick_schedule = "{tick_schedule}"\n', 1)
     path = out / "deployment.toml"
     path.write_text(text)
     return path
@@ -124,6 +138,9 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
     def docs(short: str) -> list[dict[str, Any]]:
         return [json.loads(d) for _, d in keys.get(root + short, [])]
 
+    def spans(short: str) -> list[dict[str, Any]]:  # batched span documents (runtime/nodes/spans.py)
+        return [s for d in docs(short) for s in d.get("spans", ())]
+
     epochs = docs("sim/epoch")
     epoch = epochs[0]["epoch"] if epochs else 0.0
     truth = docs("target/truth")
@@ -172,30 +189,48 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         span = times[-1] - times[0] if len(times) > 1 else 0.0
         summary["keys"][key] = {"count": len(times), "rate_hz": (len(times) - 1) / span if span > 0 else 0.0}
     sent = {d["seq"]: d["sent"] for d in docs("perception/detection") if d.get("sent") is not None}
+    # Ages count while the sensor runs: up to one frame interval after its last frame. The
+    # recording outlasts the scenario (its last 0.5 s), when no frame can come and the ages of
+    # the commands the controller keeps sending grow by construction (its watchdog's business).
+    times = np.sort(np.fromiter(sent.values(), float)) if sent else np.zeros(0)
+    sensor_end = times[-1] + float(np.median(np.diff(times))) if times.size > 1 else float("inf")
     pipeline, age, first_age, seen = [], [], [], set()
     for tx in docs("diag/can_driver/tx"):
         seq = tx.get("detection_seq")
         if seq is None or seq not in sent:
             continue
         wait = (tx.get("wait_ms") or 0.0) / 1e3
-        age.append((tx["t_send"] - sent[seq]) * 1e3)
+        if tx["t_send"] <= sensor_end:
+            age.append((tx["t_send"] - sent[seq]) * 1e3)
         if seq not in seen:  # the first CAN frame computed from this detection
             seen.add(seq)
             pipeline.append((tx["t_send"] - sent[seq] - wait) * 1e3)
             first_age.append((tx["t_send"] - sent[seq]) * 1e3)
     summary["latency_ms"] = {
         "pipeline": _stats(pipeline),
-        # Every command frame: with a 10 Hz lidar and a 20 Hz control loop, every other frame
-        # carries a detection up to one lidar period old, whatever the pipeline's speed.
+        # Every command frame while the sensor runs (the controller's tick rule decides how old
+        # the detection behind each is: docs/latency.md).
         "detection_age": _stats(age),
         # The first frame computed from each detection: its wait for the tick included.
         "detection_age_first_frame": _stats(first_age),
     }
+    # Where the milliseconds go (the nodes' own spans) and how the controller ticked.
+    ctl = spans("diag/controller/spans")
+    rows = stage_rows(
+        docs("perception/detection"), spans("diag/tracker/spans"), ctl, docs("diag/can_driver/tx")
+    )
+    summary["latency_ms"]["stages"] = stage_table(rows)
+    summary["ticks"] = tick_report(d for d in ctl if d["t_in"] >= epoch + warmup_s)
     return summary
 
 
 def run_demo(
-    duration_s: float | None, out: Path, progress=None, seed: int | None = None, sensor: str | None = None
+    duration_s: float | None,
+    out: Path,
+    progress=None,
+    seed: int | None = None,
+    sensor: str | None = None,
+    tick_schedule: str | None = None,
 ) -> dict[str, Any]:
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
@@ -204,7 +239,7 @@ def run_demo(
     out = out.resolve()  # the launch file resolves relative paths against its own folder
     out.mkdir(parents=True, exist_ok=True)
     ports = Ports.pick()
-    deployment_path = write_deployment(out, ports, seed=seed, sensor=sensor)
+    deployment_path = write_deployment(out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule)
     dep = load_deployment(deployment_path)
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
     duration = duration_s if duration_s is not None else scenario.duration_s

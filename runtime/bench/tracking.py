@@ -34,6 +34,7 @@ def run_pipeline(
     controller_params: dict | None = None,
     shadows: dict | None = None,
     true_forecast: bool = False,
+    tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
     """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the truth
     (`runtime.sim.true_future`): the controller's own floor on the same loop."""
@@ -65,6 +66,7 @@ def run_pipeline(
         forecast_step_s=tracker.tracking.forecast_step_s,
         history_len=tracker.prediction.history_len,
         shadows=shadows,
+        tick_times=tick_times,
     )
 
 

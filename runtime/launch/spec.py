@@ -18,6 +18,13 @@ from runtime.config import Frozen, load
 class RouterSpec(Frozen):
     listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
     config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
+    realtime_priority: int | None = Field(
+        None,
+        ge=1,
+        le=99,
+        description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
+        "CAP_SYS_NICE, else a warning and the default scheduler",
+    )
 
 
 class ProcessSpec(Frozen):
@@ -38,6 +45,13 @@ class ProcessSpec(Frozen):
         False,
         description="keep a warm spare (a node process with its imports done, waiting) that takes over "
         "at once when the process dies; nodes only",
+    )
+    realtime_priority: int | None = Field(
+        None,
+        ge=1,
+        le=99,
+        description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
+        "CAP_SYS_NICE, else a warning and the default scheduler",
     )
 
     @model_validator(mode="after")

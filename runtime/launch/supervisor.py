@@ -40,6 +40,23 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+def _child_setup(realtime_priority: int | None) -> Callable[[], None]:
+    """A raw command's setup between fork and exec: die with the launcher, and SCHED_FIFO if asked.
+
+    Nodes and the router switch themselves once they are up (runtime/launch/priority.py), so that
+    their start-up does not run real-time; a raw command cannot, so it gets the policy at exec
+    (threads inherit it). Refused without CAP_SYS_NICE: the default scheduler stays.
+    """
+
+    def setup() -> None:
+        _die_with_parent()
+        if realtime_priority is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime_priority))
+
+    return setup
+
+
 def endpoint_host_port(endpoint: str) -> tuple[str, int]:
     """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
     _, _, addr = endpoint.partition("/")
@@ -95,6 +112,8 @@ class Supervisor:
             argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
             if spec.router.config:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
+            if spec.router.realtime_priority is not None:
+                argv += ["--realtime", str(spec.router.realtime_priority)]
             router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)
             self.children.append(Child(router, argv))
         for p in spec.process:
@@ -109,6 +128,8 @@ class Supervisor:
             argv += ["--config", str(self.spec.resolve(p.config))]
         if self.router_endpoint:
             argv += ["--connect", self.router_endpoint]
+        if p.realtime_priority is not None:
+            argv += ["--realtime", str(p.realtime_priority)]
         return argv + list(p.args)
 
     # -- logging ---------------------------------------------------------------------------
@@ -142,13 +163,22 @@ class Supervisor:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            # Nodes get --realtime instead (they switch once up); only raw commands at exec.
+            preexec_fn=_child_setup(child.spec.realtime_priority if child.spec.command else None),
         )
         if spare:
             child.spare, child.spare_ready = proc, False
         else:
             child.proc = proc
             child.starts.append(time.monotonic())
+        if child.spec.command and child.spec.realtime_priority is not None:
+            with contextlib.suppress(OSError):  # it may have exited already
+                if os.sched_getscheduler(proc.pid) != os.SCHED_FIFO:
+                    self._log(
+                        "launch",
+                        f"warning: {child.spec.name}: SCHED_FIFO refused (needs CAP_SYS_NICE), "
+                        "running under the default scheduler",
+                    )
         log_file = None
         if self.log_dir:
             self.log_dir.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,7 @@
-"""Controller node: target/prediction + vehicle/pose in, control/command out every control period.
+"""Controller node: target/prediction + vehicle/pose in, control/command out, 20 Hz on average.
+
+Ticks follow runtime/nodes/tick_schedule.py (docs/latency.md): one as each prediction arrives,
+in the subscriber's callback, and the follow-ups and coast ticks from the main loop.
 
 Watchdog: when the newest prediction or pose is older than its timeout the node commands a stop
 (speed 0, mode standby) instead of steering on stale data; the ECU stops by itself as well when
@@ -17,6 +20,8 @@ from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.settings import NodeContext
+from runtime.nodes.spans import SpanBuffer, Spans
+from runtime.nodes.tick_schedule import TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
 from runtime.safety.hooks import UPDATED, govern_command
@@ -35,8 +40,15 @@ class ControllerCore:
         self.pose_timeout_s = pose_timeout_s
 
     def tick(
-        self, now: float, pose: VehiclePose | None, pred: TargetPrediction | None, pred_arrival: float
+        self,
+        now: float,
+        pose: VehiclePose | None,
+        pred: TargetPrediction | None,
+        pred_arrival: float,
+        due: float | None = None,
     ) -> ControlCommand:
+        """`due`: when the schedule wanted this tick. Only the wait until then is deliberate
+        (wait_ms); a late start (a thread wake-up, a busy core) counts as pipeline latency."""
         stale = (
             pose is None
             or pred is None
@@ -48,7 +60,8 @@ class ControllerCore:
             if pred is not None and pred.detection_seq is not None
             else {}
         )
-        wait = {"wait_ms": max(0.0, (now - pred_arrival) * 1e3)} if pred is not None else {}
+        until = now if due is None else min(now, due)
+        wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if pred is not None else {}
         if stale:
             steer = pose.steering if pose is not None else 0.0
             return ControlCommand(
@@ -104,21 +117,60 @@ def run(ctx: NodeContext) -> int:
     )
     period = float(getattr(controller.params, "dt", 0.05))
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
-    lock = threading.Lock()
+    schedule = TickSchedule(
+        period,
+        dep.control.tick_schedule,
+        coast_after=dep.control.coast_after_periods,
+        lead=dep.control.follow_lead_ms / 1e3,
+    )
+    lock = threading.Lock()  # the shared inputs and the schedule
+    tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
+    wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
     state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
     governor = SpeedGovernor(dep.safety.governor)
     seen: dict[str, float | None] = {"update": None, "cov": 0.0}
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
+        span_log = SpanBuffer(session, ctx.vehicle_id, "controller")
+
+        def tick_if_due() -> bool:
+            """Tick now if the schedule says so (the caller holds tick_lock); True if it ticked."""
+            spans = Spans()
+            with lock:
+                due, reason = schedule.next_tick(spans.t_in)
+                if due > spans.t_in:
+                    return False
+                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
+                update, cov = seen["update"], float(seen["cov"] or 0.0)
+                schedule.ticked(spans.t_in, reason)
+            cmd = core.tick(spans.t_in, pose, pred, arrival, due)  # type: ignore[arg-type]
+            # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
+            measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
+            cmd = govern_command(governor, cmd, update, cov, measured)
+            spans.mark("step")
+            sent = pub.put(cmd)
+            spans.mark("put")
+            span_log.add(
+                spans.doc(reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival)
+            )
+            return True
 
         def on_pose(pose: VehiclePose) -> None:
             with lock:
                 state["pose"] = pose
 
         def on_prediction(pred: TargetPrediction) -> None:
+            arrival = time.time()
             with lock:
-                state["pred"], state["arrival"] = pred, time.time()
+                state["pred"], state["arrival"] = pred, arrival
+                schedule.on_prediction(pred.stamp, arrival)
+            # The arrival tick runs right here, in zenoh's callback thread: handing it to the main
+            # thread would add a thread wake-up (~0.1 ms, more on a loaded machine) to every
+            # detection's latency. It blocks this subscriber for one tick (~1 ms) at the lidar rate.
+            with tick_lock:
+                tick_if_due()
+            wake.set()  # the main loop re-reads the schedule (follow-ups, or a deferred arrival)
 
         def on_estimate(est: TargetEstimate) -> None:
             with lock:
@@ -129,18 +181,19 @@ def run(ctx: NodeContext) -> int:
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("target/prediction", on_prediction)
         node.subscribe("target/estimate", on_estimate)
-        next_tick = time.monotonic()
         while not ctx.stop.is_set():
-            next_tick += period
-            delay = next_tick - time.monotonic()
-            if delay < -period:  # fell behind (a pause): skip the missed ticks, do not burst
-                next_tick = time.monotonic()
-            elif delay > 0 and ctx.stop.wait(delay):
-                break
             with lock:
-                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-                update, cov = seen["update"], float(seen["cov"] or 0.0)
-            cmd = core.tick(time.time(), pose, pred, arrival)  # type: ignore[arg-type]
-            measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
-            pub.put(govern_command(governor, cmd, update, cov, measured))
+                due, _ = schedule.next_tick(time.time())
+            delay = due - time.time()
+            if delay > 0.01 and span_log.due():  # an idle moment: nothing downstream is running
+                span_log.flush()
+                continue
+            if delay > 0:
+                # Bounded, so a stop request is seen within 0.1 s even with no data at all.
+                if wake.wait(min(delay, 0.1)):
+                    wake.clear()
+                continue  # re-read the schedule: a prediction may have arrived
+            with tick_lock:
+                tick_if_due()  # re-checked under the lock: the callback may have ticked meanwhile
+        span_log.flush()
     return 0

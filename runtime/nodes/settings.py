@@ -78,6 +78,21 @@ class ControlSection(Frozen):
     prediction_timeout_s: float = Field(0.5, gt=0, description="older prediction: command a stop")
     pose_timeout_s: float = Field(0.3, gt=0, description="older pose: command a stop")
     command_timeout_s: float = Field(0.25, gt=0, description="CAN driver: older command -> send stop")
+    tick_schedule: Literal["phase_locked", "fixed"] = Field(
+        "phase_locked",
+        description="controller ticks: on each prediction's arrival + follow-ups (20 Hz on average), "
+        "or a fixed clock (docs/latency.md)",
+    )
+    coast_after_periods: float = Field(
+        2.0, ge=1.0, le=4.0, description="phase_locked: tick on old data after this many periods without one"
+    )
+    follow_lead_ms: float = Field(
+        3.0,
+        ge=0.0,
+        le=12.5,
+        description="phase_locked: follow-up ticks start this early, so their frames carry a detection "
+        "about one period old",
+    )
 
 
 class SafetySection(Frozen):
@@ -119,13 +134,21 @@ class NodeContext:
     connect: list[str]
     stop: threading.Event
     mode: Literal["client", "peer"] = "client"
+    realtime_priority: int | None = None  # SCHED_FIFO once the session is open (the hot path)
 
     def open_session(self):
+        """The node's zenoh session. Nodes open it after their start-up (imports, solver set-up),
+        so this is where a hot-path node turns real-time (runtime/launch/priority.py)."""
         from runtime.bus.session import open_session
 
-        return open_session(
+        session = open_session(
             self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
         )
+        if self.realtime_priority is not None:
+            from runtime.launch.priority import make_realtime
+
+            make_realtime(self.realtime_priority, f"node {self.name}")
+        return session
 
 
 def mount_of(p: PerceptionSection):

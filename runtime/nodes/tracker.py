@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import deque
+import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,12 +20,47 @@ from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.settings import NodeContext, mount_of
+from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
 from runtime.tracker_config import load_tracker
 
 log = logging.getLogger(__name__)
+
+
+class _History:
+    """The newest `maxlen` (stamp, position) pairs as arrays, without rebuilding them every frame.
+
+    Twice the length is allocated so that appending is a write, and once in `maxlen` frames a
+    shift; `arrays()` returns copies (a predictor may keep what it is given).
+    """
+
+    def __init__(self, maxlen: int) -> None:
+        self.maxlen = maxlen
+        self._t = np.empty(2 * maxlen)
+        self._xy = np.empty((2 * maxlen, 2))
+        self._end = 0
+
+    def __len__(self) -> int:
+        return min(self._end, self.maxlen)
+
+    def append(self, stamp: float, position: np.ndarray) -> None:
+        if self._end == self._t.size:  # full: keep the newest maxlen - 1 at the front
+            keep = self.maxlen - 1
+            self._t[:keep] = self._t[self._end - keep : self._end]
+            self._xy[:keep] = self._xy[self._end - keep : self._end]
+            self._end = keep
+        self._t[self._end] = stamp
+        self._xy[self._end] = position
+        self._end += 1
+
+    def clear(self) -> None:
+        self._end = 0
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        start = max(0, self._end - self.maxlen)
+        return self._t[start : self._end].copy(), self._xy[start : self._end].copy()
 
 
 class TrackerCore:
@@ -43,31 +79,41 @@ class TrackerCore:
         self.offsets = np.arange(
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
-        self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=tracker.prediction.history_len)
+        self.history = _History(tracker.prediction.history_len)
+        self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
+
+    def reset(self) -> None:
+        """Forget the target (a diverged estimator): the next detection re-initialises."""
+        self.estimator.reset()
+        self.history.clear()
 
     def step(
         self, det: Detection, pose: VehiclePose
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
+        prediction, finish = self.step_prediction_first(det, pose)
+        return finish(), prediction
+
+    def step_prediction_first(
+        self, det: Detection, pose: VehiclePose
+    ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
+        """`step` for the node's hot path: the prediction, and a function that builds the estimate.
+
+        The controller waits for the prediction; nothing on the vehicle waits for the estimate, so
+        its payload is built after the prediction is published (`finish()`, pure).
+        """
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
+        t0 = time.perf_counter()
         est = self.estimator.step(LidarFrame(det.stamp, z), odom)
+        t1 = time.perf_counter()
+        self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
-            return None, None
-        cov = est.covariance
-        vel = est.velocity
-        estimate = TargetEstimate(
-            stamp=det.stamp,
-            x=float(est.position[0]),
-            y=float(est.position[1]),
-            vx=None if vel is None else float(vel[0]),
-            vy=None if vel is None else float(vel[1]),
-            covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
-            status=est.status if est.status != "waiting" else "predicted",
-        )
-        self.history.append((det.stamp, est.position))
-        t = np.array([a for a, _ in self.history])
-        xy = np.array([b for _, b in self.history])
+            return None, lambda: None
+        self.history.append(det.stamp, est.position)
+        t, xy = self.history.arrays()
+        t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
+        t3 = time.perf_counter()
         prediction = TargetPrediction(
             stamp=det.stamp,
             t=tuple(float(v) for v in fc.t),
@@ -78,7 +124,25 @@ class TrackerCore:
             method=self.method,
             detection_seq=det.seq,
         )
-        return estimate, prediction
+        self.last_ms.update(
+            history=(t2 - t1) * 1e3,
+            predictor=(t3 - t2) * 1e3,
+            prediction_msg=(time.perf_counter() - t3) * 1e3,
+        )
+
+        def finish() -> TargetEstimate:
+            cov, vel = est.covariance, est.velocity
+            return TargetEstimate(
+                stamp=det.stamp,
+                x=float(est.position[0]),
+                y=float(est.position[1]),
+                vx=None if vel is None else float(vel[0]),
+                vy=None if vel is None else float(vel[1]),
+                covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
+                status=est.status if est.status != "waiting" else "predicted",
+            )
+
+        return prediction, finish
 
 
 def run(ctx: NodeContext) -> int:
@@ -95,28 +159,42 @@ def run(ctx: NodeContext) -> int:
     with ctx.open_session() as session, Node("tracker", ctx.vehicle_id, session) as node:
         pub_est = node.publisher("target/estimate")
         pub_pred = node.publisher("target/prediction")
+        span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
         def on_pose(pose: VehiclePose) -> None:
             with lock:
                 latest_pose[:] = [pose]
 
         def on_detection(det: Detection) -> None:
+            spans = Spans()
             with lock:
                 pose = latest_pose[0] if latest_pose else None
                 if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
                     return  # no trustworthy pose for this frame: the frame cannot be placed
-                est, pred = core.step(det, pose)
-                if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
-                    log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
-                    core.estimator.reset()
-                    core.history.clear()
-                    est = pred = None
-            if est is not None:
-                pub_est.put(est)
+                pred, finish = core.step_prediction_first(det, pose)
+            spans.mark("step")
+            # The prediction first: the controller waits for it, nothing on the vehicle for the estimate.
             if pred is not None:
                 pub_pred.put(pred)
+            spans.mark("put_prediction")
+            est = finish()
+            if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
+                # Checked after the prediction went out (off the hot path): the detector needs
+                # several frames in a row beyond the gate, so one more forecast changes nothing.
+                log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
+                with lock:
+                    core.reset()
+                est = None
+            if est is not None:
+                pub_est.put(est)
+            spans.mark("put_estimate")
+            stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
+            # pose_seq: which pose the frame was placed with, so that a replay can use the same one.
+            span_log.add(spans.doc(detection_seq=det.seq, pose_seq=pose.seq, **stages))
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)
-        ctx.stop.wait()
+        while not ctx.stop.wait(span_log.interval_s):
+            span_log.flush()
+        span_log.flush()
     return 0
