@@ -133,6 +133,9 @@ def cmd_node(args: argparse.Namespace) -> int:
     deployment = load_deployment(args.config)
     stop = threading.Event()
     ctx = NodeContext(args.name, deployment, args.vehicle or deployment.vehicle_id, args.connect or [], stop)
+    from runtime.nodes.diag import start_drop_reporter
+
+    start_drop_reporter(ctx.vehicle_id, stop)  # dropped-payload counters for the ground station
     with handle_stop_signals(stop):
         return int(run(ctx))
 
@@ -287,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--log-dir", help="write each process's log here")
     p.set_defaults(func=cmd_launch)
+
+    from runtime.groundstation.cli import add_commands as add_groundstation_commands
+
+    add_groundstation_commands(sub)  # monitor, record, replay, report
 
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")

@@ -202,6 +202,7 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
     duration = duration_s if duration_s is not None else scenario.duration_s
     spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
+    (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     log_lines: list[str] = []
     sup = Supervisor(spec, router_endpoint=endpoint, sink=log_lines.append)
     stop = threading.Event()

@@ -372,7 +372,7 @@ class SimEpoch(Payload):
 AUX_KEYS: Mapping[str, KeySpec] = {
     "sensor/detections": KeySpec(SensorDetections, 10.0, "3-D detector (sim: world)", "one per lidar frame"),
     "sim/vehicle_truth": KeySpec(VehiclePose, 100.0, "simulated ECU", "the simulated vehicle's true state"),
-    "sim/epoch": KeySpec(SimEpoch, 1.0, "world", "the bench's t = 0"),
+    "sim/epoch": KeySpec(SimEpoch, 2.0, "world", "the bench's t = 0 (every 0.5 s)"),
 }
 
 ROOT = "ugv"

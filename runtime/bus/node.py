@@ -20,6 +20,7 @@ import logging
 import signal
 import threading
 import time
+import weakref
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -48,6 +49,7 @@ __all__ = [
     "TypedPublisher",
     "handle_stop_signals",
     "run_until_stopped",
+    "running_nodes",
 ]
 
 log = logging.getLogger(__name__)
@@ -232,6 +234,7 @@ class Node:
         except zenoh.ZError as exc:
             raise BusError(f"{self.health_key}: could not declare the liveliness token: {exc}") from exc
         log.info("node %s up on %s", self.name, self.health_key)
+        _RUNNING.add(self)
         return self
 
     def __exit__(
@@ -253,6 +256,7 @@ class Node:
             _quietly(pub.close)
         self._subscriptions.clear()
         self._publishers.clear()
+        _RUNNING.discard(self)
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
@@ -322,6 +326,16 @@ class Node:
         """{short key: count} of payloads handed to callbacks without error (a copy)."""
         with self._lock:
             return dict(self._delivered_n)
+
+
+# The nodes of this process inside their `with` block: the drop reporter of `ugv node`
+# (runtime.nodes.diag) publishes their counters without each node program wiring it.
+_RUNNING: weakref.WeakSet[Node] = weakref.WeakSet()
+
+
+def running_nodes() -> list[Node]:
+    """The nodes of this process that are running (inside their `with` block)."""
+    return list(_RUNNING)
 
 
 def _quietly(fn: Callable[[], Any]) -> None:

@@ -3,8 +3,10 @@
     python -m runtime.bus.router --listen tcp/127.0.0.1:7447 [--config deploy/zenoh/router.json5]
 
 Without --config the router is `loopback_config("router", listen=[...])`; with one (e.g. the
-vehicle's, with access control), --listen replaces the file's listen endpoints. Either way
-multicast scouting must be off (runtime.bus.session refuses the config otherwise).
+vehicle's, with access control), --listen (repeatable) replaces the file's listen endpoints, and
+without --listen the file's own endpoints stand (deploy/zenoh/vehicle-router.json5 listens on
+loopback for the nodes and on TLS for the ground station). Either way multicast scouting must be
+off (runtime.bus.session refuses the config otherwise).
 """
 
 from __future__ import annotations
@@ -36,18 +38,24 @@ log = logging.getLogger(__name__)
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
+def _listen_list(listen: str | Sequence[str] | None) -> list[str] | None:
+    return None if listen is None else [listen] if isinstance(listen, str) else list(listen)
+
+
 def open_router(
-    listen_endpoint: str = DEFAULT_LISTEN, *, config: ConfigSource | None = None
+    listen_endpoint: str | Sequence[str] | None = DEFAULT_LISTEN, *, config: ConfigSource | None = None
 ) -> zenoh.Session:
-    """Open (and return) a router session listening on `listen_endpoint`.
+    """Open (and return) a router session listening on `listen_endpoint` (one or several).
 
     A config file must itself be a router's: turning a node's file into a router by override
-    would keep its connect endpoints and make a second router that dials the first.
+    would keep its connect endpoints and make a second router that dials the first. With a
+    config, `listen_endpoint=None` keeps the file's listen endpoints.
     """
+    listen = _listen_list(listen_endpoint)
     if config is None:
-        return open_session(loopback_config("router", listen=[listen_endpoint]))
+        return open_session(loopback_config("router", listen=listen or [DEFAULT_LISTEN]))
     source = str(config) if not isinstance(config, Mapping) else "<config mapping>"
-    cfg = load_config(config, listen=[listen_endpoint])
+    cfg = load_config(config, listen=listen)
     mode = json.loads(cfg.get_json("mode"))
     if mode != "router":
         raise ConfigError(f"{source}: not a router config (mode {mode!r}); see deploy/zenoh/router.json5")
@@ -55,7 +63,7 @@ def open_router(
 
 
 def run_router(
-    listen_endpoint: str,
+    listen_endpoint: str | Sequence[str] | None,
     stop_event: threading.Event,
     *,
     config: ConfigSource | None = None,
@@ -72,7 +80,11 @@ def run_router(
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m runtime.bus.router", description="embedded zenoh router")
-    parser.add_argument("--listen", default=DEFAULT_LISTEN, help=f"endpoint (default {DEFAULT_LISTEN})")
+    parser.add_argument(
+        "--listen",
+        action="append",
+        help=f"endpoint, repeatable (default: the config's endpoints, or {DEFAULT_LISTEN} without --config)",
+    )
     parser.add_argument("--config", default=None, help="zenoh JSON5 config (default: loopback only)")
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
@@ -80,7 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = threading.Event()
     try:
         with handle_stop_signals(stop):
-            run_router(args.listen, stop, config=args.config)
+            listen = args.listen or (None if args.config else [DEFAULT_LISTEN])
+            run_router(listen, stop, config=args.config)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -18,6 +18,10 @@ from runtime.config import Frozen, load
 class RouterSpec(Frozen):
     listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
     config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
+    extra_listen: list[str] = Field(
+        default_factory=list,
+        description="more endpoints beside `listen`, e.g. the ground station's tls/<vehicle-ip>:7448",
+    )
 
 
 class ProcessSpec(Frozen):

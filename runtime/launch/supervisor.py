@@ -79,6 +79,8 @@ class Supervisor:
         self.children: list[Child] = []
         if spec.router is not None:
             argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
+            for extra in spec.router.extra_listen:
+                argv += ["--listen", extra]
             if spec.router.config:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
             router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)

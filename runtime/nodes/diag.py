@@ -7,7 +7,11 @@ demo's summary, and nothing on the vehicle acts on them.
 from __future__ import annotations
 
 import json
+import logging
+import threading
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 
 def diag_key(vehicle_id: str, node: str, what: str) -> str:
@@ -16,3 +20,28 @@ def diag_key(vehicle_id: str, node: str, what: str) -> str:
 
 def put(session: Any, vehicle_id: str, node: str, what: str, doc: dict[str, Any]) -> None:
     session.put(diag_key(vehicle_id, node, what), json.dumps(doc))
+
+
+def drop_report(node: Any) -> dict[str, Any]:
+    """A node's payload counters: {"dropped": {short: {reason: n}}, "delivered": {short: n}}."""
+    return {"dropped": node.drop_counts(), "delivered": node.delivered_counts()}
+
+
+def start_drop_reporter(vehicle_id: str, stop: threading.Event, period_s: float = 1.0) -> threading.Thread:
+    """Every `period_s`, put each running node's counters on ugv/<id>/diag/<node>/drops.
+
+    The ground station shows them (`ugv monitor`); a daemon thread, ended by `stop`.
+    """
+    from runtime.bus.node import running_nodes
+
+    def loop() -> None:
+        while not stop.wait(period_s):
+            for node in running_nodes():
+                try:
+                    put(node.session, vehicle_id, node.name, "drops", drop_report(node))
+                except Exception as exc:  # a closing session: the next round, or none, will do
+                    log.debug("drop report of %s skipped: %s", node.name, exc)
+
+    th = threading.Thread(target=loop, name="drop-reporter", daemon=True)
+    th.start()
+    return th

@@ -40,6 +40,7 @@ def run(ctx: NodeContext) -> int:
         with ctx.open_session() as session, Node("ecu", ctx.vehicle_id, session) as node:
             pub = node.publisher("sim/vehicle_truth")
             last, next_status = time.time(), 0.0
+            next_tick = time.monotonic()
             while not ctx.stop.is_set():
                 # Drain every frame that arrived; each carries its own arrival stamp.
                 while (got := driver.poll_command(timeout=0.0)) is not None:
@@ -64,10 +65,19 @@ def run(ctx: NodeContext) -> int:
                     )
                 )
                 if now >= next_status:
-                    next_status = now + status_period
+                    # On a schedule, not `now + period`: that would add a part of a tick to every
+                    # period (45 Hz instead of 50 on a loaded machine, measured by `ugv monitor`).
+                    next_status = max(next_status + status_period, now - status_period)
                     s = ecu.status(now)
                     driver.send_status(s.speed, s.steer, s.mode, s.faults)
-                ctx.stop.wait(max(0.0, dt - (time.time() - now)))
+                # Absolute deadlines, so the work and the wake-up delay do not stretch the period;
+                # after a pause (behind by more than a tick) it skips ahead rather than bursting.
+                next_tick += dt
+                delay = next_tick - time.monotonic()
+                if delay < -dt:
+                    next_tick = time.monotonic()
+                elif delay > 0:
+                    ctx.stop.wait(delay)
     finally:
         bus.shutdown()
     return 0

@@ -18,6 +18,11 @@ from runtime.drivers.can.bus import BusConfig
 
 class ZenohSection(Frozen):
     config: str = Field("zenoh/node.json5", description="the nodes' zenoh JSON5 config")
+    credentials: str | None = Field(
+        None,
+        description="file with one line `user:password` (mode 600) when the router has usrpwd auth on "
+        "(docs/deploy.md); none for a router without auth (the virtual bench)",
+    )
 
 
 class SimSection(Frozen):
@@ -97,11 +102,15 @@ class NodeContext:
     mode: Literal["client", "peer"] = "client"
 
     def open_session(self):
-        from runtime.bus.session import open_session
+        from runtime.bus.auth import apply_auth
+        from runtime.bus.session import load_config, open_loaded
 
-        return open_session(
-            self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
-        )
+        z = self.deployment.zenoh
+        path = self.deployment.resolve(z.config)
+        cfg = load_config(path, connect=self.connect or None)
+        if z.credentials is not None:
+            apply_auth(cfg, credentials=self.deployment.resolve(z.credentials), source=str(path))
+        return open_loaded(cfg, str(path))
 
 
 def mount_of(p: PerceptionSection):

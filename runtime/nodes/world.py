@@ -70,7 +70,16 @@ def run(ctx: NodeContext) -> int:
 
         def pose_loop() -> None:
             period = 1.0 / dep.control.pose_rate_hz
-            while not ctx.stop.wait(period):
+            next_tick = time.monotonic()
+            while not ctx.stop.is_set():
+                # Absolute deadlines: `wait(period)` after the work ran at ~47 Hz instead of 50 on a
+                # loaded machine; after a pause it skips ahead rather than bursting.
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay < -period:
+                    next_tick = time.monotonic()
+                elif delay > 0 and ctx.stop.wait(delay):
+                    break
                 now = time.time()
                 p = true_state(now)
                 dx, dy = veh.pose_noise_m * rng.standard_normal(2)

@@ -1,0 +1,78 @@
+"""Zenoh credentials and TLS trust, applied to a loaded config: secrets stay out of config files.
+
+A router with `transport.auth.usrpwd` on accepts only clients that present a user and password
+of its dictionary file, on every link (loopback included), so the vehicle's own nodes need
+credentials too. A committed JSON5 file never holds a password: the client's password lives in
+a credentials file (one line `user:password`, the format of zenoh's own dictionary file), given
+to `apply_auth` by path; the deployment names that path (`[zenoh] credentials`), the ground
+station tools take `--credentials`. See docs/deploy.md, "Ground station access".
+
+Checked with eclipse-zenoh 1.10.2: a client with usrpwd set cannot connect to a router without
+auth, so credentials are applied only when given; a TLS root CA in a client's config costs
+nothing on tcp links (it is read when a tls link is opened).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+from pathlib import Path
+
+import zenoh
+
+from runtime.errors import ConfigError
+
+__all__ = ["apply_auth", "read_credentials"]
+
+
+def read_credentials(path: str | Path) -> tuple[str, str]:
+    """(user, password) from a one-line `user:password` file; ConfigError naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the credentials file: {exc.strerror}") from None
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
+    if len(lines) != 1 or ":" not in lines[0]:
+        raise ConfigError(f"{path}: expected one line `user:password`")
+    user, _, password = lines[0].partition(":")
+    if not user or not password:
+        raise ConfigError(f"{path}: user and password must both be non-empty")
+    return user, password
+
+
+def check_private(path: str | Path) -> None:
+    """Refuse a credentials file readable by group or others (a password on a shared machine)."""
+    mode = os.stat(path).st_mode
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError(f"{path}: readable by group/others (mode {oct(mode & 0o777)}); chmod 600 it")
+
+
+def apply_auth(
+    cfg: zenoh.Config,
+    *,
+    credentials: str | Path | None = None,
+    tls_root_ca: str | Path | None = None,
+    source: str = "<config>",
+) -> zenoh.Config:
+    """Insert the user/password of `credentials` and the CA that signs the router's certificate.
+
+    Returns `cfg` (changed in place). Nothing is inserted for an argument that is None.
+    """
+    updates: list[tuple[str, str]] = []
+    if credentials is not None:
+        check_private(credentials)
+        user, password = read_credentials(credentials)
+        updates += [("transport/auth/usrpwd/user", user), ("transport/auth/usrpwd/password", password)]
+    if tls_root_ca is not None:
+        ca = Path(tls_root_ca)
+        if not ca.is_file():
+            raise ConfigError(f"{ca}: no such TLS root certificate")
+        updates.append(("transport/link/tls/root_ca_certificate", str(ca.resolve())))
+    for key, value in updates:
+        try:
+            cfg.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:  # the message would not contain the password: zenoh names the key
+            raise ConfigError(f"{source}: zenoh refused {key}: {exc}") from exc
+    return cfg

@@ -1,0 +1,146 @@
+"""The ground station's commands of `ugv` (monitor, record, replay, report): parsing only.
+
+Registered by runtime.cli; each command calls a plain function of runtime.groundstation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+
+def _link(args: argparse.Namespace, default: Path | None = None):
+    from runtime.groundstation.connect import DEFAULT_CONFIG, GroundLink
+
+    connect = list(args.connect or [])
+    for i, ep in enumerate(connect):  # `@DIR/endpoint.txt` (what `ugv demo` writes) reads the endpoint
+        if ep.startswith("@"):
+            connect[i] = Path(ep[1:]).read_text().strip()
+    return GroundLink(
+        config=Path(args.zenoh) if args.zenoh else (default or DEFAULT_CONFIG),
+        connect=tuple(connect),
+        credentials=Path(args.credentials) if args.credentials else None,
+        tls_ca=Path(args.tls_ca) if args.tls_ca else None,
+    )
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    import threading
+
+    from runtime.groundstation.monitor import dumps, run_monitor, snapshot_once
+    from runtime.groundstation.rates import expected_rates
+    from runtime.groundstation.state import GroundState
+
+    deployment = None
+    if args.config:
+        from runtime.nodes.settings import load_deployment
+
+        deployment = load_deployment(args.config)
+    rates = expected_rates(deployment)
+    state = GroundState(args.vehicle, rates, window_s=args.window, tolerance=args.tolerance)
+    link = _link(args)
+    if args.once:
+        snap = snapshot_once(link, state, window_s=args.window, connect_timeout_s=args.timeout)
+        if snap is None:
+            print(f"ugv monitor: no router answered within {args.timeout} s", file=sys.stderr)
+            return 1
+        if args.json:
+            print(dumps(snap))
+        else:
+            from runtime.groundstation.monitor import render
+
+            Console().print(render(snap))
+        return 0
+    from runtime.bus.node import handle_stop_signals
+
+    stop = threading.Event()
+    with handle_stop_signals(stop):
+        return run_monitor(link, state, stop)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    import threading
+
+    from runtime.bus.node import handle_stop_signals
+    from runtime.groundstation.record import record
+
+    stop = threading.Event()
+    with handle_stop_signals(stop):
+        counts = record(_link(args), args.file, stop, vehicle=args.vehicle, duration_s=args.duration)
+    print(f"wrote {args.file}: {counts['written']} messages ({counts['skipped']} not JSON objects, skipped)")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    import threading
+
+    from runtime.bus.node import handle_stop_signals
+    from runtime.groundstation.replay import SENSOR_KEYS, replay
+
+    keys = list(SENSOR_KEYS) if args.sensors else (args.keys or None)
+    stop = threading.Event()
+    link = _link(args, default=Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "node.json5")
+    with handle_stop_signals(stop), link.open() as session:
+        counts = replay(session, args.file, stop, keys=keys, speed=args.speed)
+    late = counts["max_late_ms"]
+    print(f"replayed {counts['sent']} of {counts['records']} messages (at most {late} ms late)")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from runtime.groundstation.report import make_report, summary_markdown
+
+    summary = make_report(args.file, args.out, args.vehicle)
+    print(summary_markdown(summary))
+    figures = ", ".join(Path(f).name for f in summary["figures"])
+    print(f"wrote {args.out}/summary.json, summary.md, {figures}")
+    return 0
+
+
+def _connection_flags(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument("--zenoh", help=f"zenoh JSON5 config (default {default})")
+    p.add_argument("--connect", action="append", help="router endpoint(s); @FILE reads one from FILE")
+    p.add_argument("--credentials", help="file with one line `user:password` (mode 600)")
+    p.add_argument("--tls-ca", help="CA certificate of the router's TLS certificate")
+
+
+def add_commands(sub: Any) -> None:
+    """Register the ground station's commands on `ugv`'s subparsers."""
+    p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
+    _connection_flags(p, "deploy/zenoh/groundstation.json5")
+    p.add_argument("--vehicle", default="*", help="vehicle id, or '*' for every vehicle (default)")
+    p.add_argument("--config", help="the vehicle's deployment file: expected rates from its settings")
+    p.add_argument("--once", action="store_true", help="print one snapshot after --window seconds")
+    p.add_argument("--json", action="store_true", help="with --once: the snapshot as JSON")
+    p.add_argument("--window", type=float, default=5.0, help="rate window, s (default 5)")
+    p.add_argument("--tolerance", type=float, default=0.10, help="rate_ok tolerance, relative (default 0.10)")
+    p.add_argument("--timeout", type=float, default=10.0, help="with --once: wait this long for the router")
+    p.set_defaults(func=cmd_monitor)
+
+    p = sub.add_parser("record", help="record every key under ugv/** into an MCAP file")
+    p.add_argument("file")
+    _connection_flags(p, "deploy/zenoh/groundstation.json5")
+    p.add_argument("--vehicle", default="*", help="vehicle id, or '*' (default)")
+    p.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser("replay", help="publish a recording back at its recorded timing")
+    p.add_argument("file")
+    _connection_flags(p, "deploy/zenoh/node.json5: a bench router on tcp/127.0.0.1:7447")
+    p.add_argument(
+        "--sensors", action="store_true", help="only the sensor-side keys (a live tracker recomputes)"
+    )
+    p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
+    p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("report", help="paper-style figures and a summary table from a recording")
+    p.add_argument("file")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--vehicle", help="vehicle id (default: the first in the recording)")
+    p.set_defaults(func=cmd_report)
+

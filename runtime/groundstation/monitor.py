@@ -1,0 +1,199 @@
+"""`ugv monitor`: the live view (rich) of one vehicle or a fleet, or one JSON snapshot.
+
+The adapter around `GroundState`: one subscriber on ugv/<id>/** (or ugv/** for a fleet) and one
+liveliness subscriber on the health tokens (with history: tokens alive before we came are
+reported). zenoh calls both from its own threads; a lock keeps the state consistent for the
+renderer. When the router goes, zenoh drops the tokens it had reported (the nodes show down) and
+reconnects by itself; when it comes back, the tokens and samples come back with it.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
+from typing import Any
+
+import zenoh
+
+from runtime.groundstation.connect import GroundLink, open_with_retry
+from runtime.groundstation.state import GroundState
+
+__all__ = ["render", "run_monitor", "snapshot_once", "watching"]
+
+
+def _prefix(vehicle: str) -> str:
+    return "ugv" if vehicle == "*" else f"ugv/{vehicle}"
+
+
+@contextmanager
+def watching(session: zenoh.Session, state: GroundState, lock: threading.Lock) -> Iterator[None]:
+    """Feed `state` from `session` for the duration of the block."""
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        t = time.time()
+        try:
+            data = sample.payload.to_bytes()
+            with lock:
+                state.on_sample(str(sample.key_expr), data, t)
+        except Exception:  # never into zenoh's thread; the state counts what it can
+            pass
+
+    def on_token(sample: zenoh.Sample) -> None:
+        t = time.time()
+        with lock:
+            state.on_liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, t)
+
+    prefix = _prefix(state.vehicle)
+    sub = session.declare_subscriber(f"{prefix}/**", on_sample)
+    health = "ugv/*/health/*" if state.vehicle == "*" else f"{prefix}/health/*"
+    tokens = session.liveliness().declare_subscriber(health, on_token, history=True)
+    try:
+        yield
+    finally:
+        for s in (tokens, sub):
+            with suppress(zenoh.ZError):
+                s.undeclare()
+
+
+def snapshot_once(
+    link: GroundLink,
+    state: GroundState,
+    *,
+    window_s: float,
+    connect_timeout_s: float = 10.0,
+) -> dict[str, Any] | None:
+    """Connect, listen for `window_s`, return the snapshot (None when no router answered)."""
+    stop = threading.Event()
+    session = open_with_retry(link, stop, deadline_s=connect_timeout_s)
+    if session is None:
+        return None
+    lock = threading.Lock()
+    with session, watching(session, state, lock):
+        time.sleep(window_s)
+        with lock:
+            return state.snapshot(time.time())
+
+
+# -- the live view ------------------------------------------------------------------------------
+
+
+def _fmt(v: Any, spec: str = ".3f") -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return format(v, spec)
+    return str(v)
+
+
+def render(snap: dict[str, Any], status: str = "") -> Any:
+    """The snapshot as rich renderables (tables of nodes, keys and each vehicle)."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    nodes = Table(title="nodes (liveliness)", expand=False)
+    for col in ("node", "state", "for (s)", "dropped payloads"):
+        nodes.add_column(col)
+    for name, n in snap["nodes"].items():
+        state = Text("alive", style="green") if n["alive"] else Text("DOWN", style="bold red")
+        drops = ", ".join(f"{k}: {sum(r.values())}" for k, r in n["dropped"].items()) or "0"
+        nodes.add_row(name, state, f"{n['since_s']:.1f}", drops)
+    keys = Table(title=f"keys (rate over {snap['window_s']:g} s)")
+    for col in ("key", "rate (Hz)", "expected", "ok", "age (s)", "count", "invalid"):
+        keys.add_column(col)
+    for key, k in snap["keys"].items():
+        ok = k.get("rate_ok")
+        mark = Text("-") if ok is None else Text("ok", style="green") if ok else Text("OFF", style="bold red")
+        keys.add_row(
+            key, f"{k['rate_hz']:.1f}", _fmt(k["expected_hz"], ".0f"), mark, _fmt(k["age_s"], ".2f"),
+            str(k["count"]), str(k["invalid"]),
+        )  # fmt: skip
+    parts: list[Any] = [Text(status)] if status else []
+    parts += [nodes, keys]
+    for vid, v in snap["vehicles"].items():
+        t = Table(title=f"vehicle {vid}", show_header=False)
+        t.add_column("what")
+        t.add_column("value")
+        if "estimate" in v:
+            e = v["estimate"]
+            t.add_row("target estimate", f"x {e['x']:.3f}  y {e['y']:.3f}  ({e['status']})")
+        if "prediction" in v:
+            p = v["prediction"]
+            t.add_row(
+                "prediction",
+                f"{p['method']}: {p['points']} pts over {p['horizon_s']:.2f} s -> "
+                f"({p['end'][0]:.2f}, {p['end'][1]:.2f})  J {_fmt(p['j_score'], '.2f')}  w {p['weights']}",
+            )
+        if "pose" in v:
+            q = v["pose"]
+            t.add_row(
+                "UGV pose", f"x {q['x']:.3f}  y {q['y']:.3f}  heading {q['heading']:.3f}  v {q['speed']:.2f}"
+            )
+        if "command" in v:
+            c = v["command"]
+            t.add_row(
+                "command",
+                f"v {c['speed']:.2f}  steer {c['steer']:.3f}  {c['mode']}  QP {c['qp_status']}  "
+                f"solve {c['solve_ms']:.2f} ms",
+            )
+        err = v["errors"]
+        if err.get("truth"):
+            t.add_row(
+                "errors vs MAVLink truth",
+                f"estimation {_fmt(err.get('estimation_m'))} m (mean {_fmt(err.get('estimation_mean_m'))}), "
+                f"tracking {_fmt(err.get('tracking_m'))} m (lateral {_fmt(err.get('tracking_lateral_m'))})",
+            )
+        else:
+            t.add_row("errors vs MAVLink truth", "no truth (target/truth silent)")
+        if v["can"]:
+            c = v["can"]
+            t.add_row(
+                "CAN",
+                f"sent {c.get('commands_sent')}  status {c.get('status_received')}  "
+                f"rejected {c.get('rejected')}  lost {c.get('status_lost')}",
+            )
+        if v["mavlink"]:
+            m = v["mavlink"]
+            t.add_row("MAVLink", ", ".join(f"{k} {m[k]}" for k in list(m)[:6] if not isinstance(m[k], dict)))
+        parts.append(t)
+    return Group(*parts)
+
+
+def run_monitor(
+    link: GroundLink,
+    state: GroundState,
+    stop: threading.Event,
+    *,
+    refresh_hz: float = 2.0,
+) -> int:
+    """The live view until `stop`: waits for the router, then redraws at `refresh_hz`."""
+    from rich.console import Console
+    from rich.live import Live
+
+    console = Console()
+    lock = threading.Lock()
+    status = ["connecting..."]
+    with Live(render(state.snapshot(time.time()), status[0]), console=console, auto_refresh=False) as live:
+
+        def waiting(msg: str) -> None:
+            status[0] = f"waiting for the router: {msg[:100]}"
+            live.update(render(state.snapshot(time.time()), status[0]), refresh=True)
+
+        session = open_with_retry(link, stop, on_wait=waiting)
+        if session is None:
+            return 0
+        with session, watching(session, state, lock):
+            while not stop.wait(1.0 / refresh_hz):
+                with lock:
+                    snap = state.snapshot(time.time())
+                routers = len(list(session.info.routers_zid()))
+                status[0] = "connected" if routers else "router lost: reconnecting (zenoh retries, <= 1 s)"
+                live.update(render(snap, status[0]), refresh=True)
+    return 0
+
+
+def dumps(snap: dict[str, Any]) -> str:
+    return json.dumps(snap, indent=2, sort_keys=False, default=str)

@@ -1,0 +1,121 @@
+"""`ugv report FILE.mcap --out DIR`: the paper-style figures and a summary table from a recording.
+
+Writes DIR/paths.png (the drone's truth, the estimate, the UGV, and the predicted horizons' end
+points), DIR/errors.png (estimation, prediction at the horizon's end, and tracking errors over
+time), DIR/summary.json and DIR/summary.md. Figures as in runtime.bench.figures: matplotlib with
+the Agg backend, nothing shown.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from runtime.groundstation.mcapfile import read_records
+from runtime.groundstation.metrics import Series, error_series, summarize, to_series
+
+__all__ = ["make_report", "summary_markdown"]
+
+
+def _figures(s: Series, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, ax = plt.subplots(figsize=(7, 6))
+    if s.truth.size:
+        ax.plot(s.truth[:, 1], s.truth[:, 2], "k-", lw=1.5, label="drone (MAVLink truth)")
+    if s.estimates.size:
+        ax.plot(s.estimates[:, 1], s.estimates[:, 2], ".", ms=3, color="tab:blue", label="target estimate")
+    if s.poses.size:
+        ax.plot(s.poses[:, 1], s.poses[:, 2], "-", lw=1.2, color="tab:orange", label="UGV")
+    if s.predictions:
+        ends = np.array([xy[-1] for _, _, xy in s.predictions])
+        label = "prediction (horizon end)"
+        ax.plot(ends[:, 0], ends[:, 1], "x", ms=3, color="tab:green", alpha=0.5, label=label)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"paths, vehicle {s.vehicle}")
+    fig.tight_layout()
+    written.append(out / "paths.png")
+    fig.savefig(written[-1], dpi=120)
+    plt.close(fig)
+
+    e = error_series(s)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    panels = [
+        ("estimation", "estimation error (m)", [("estimation", "|estimate - truth|")]),
+        ("prediction", "prediction error (m)", [("prediction", "horizon end")]),
+        (
+            "tracking",
+            "tracking error (m)",
+            [("tracking", "UGV to drone ground position"), ("tracking_lateral", "lateral (body y)")],
+        ),
+    ]
+    for ax, (name, label, lines) in zip(axes, panels, strict=True):
+        t = e.get(f"{name}_t")
+        for key, legend in lines:
+            if t is not None and key in e and e[key].size:
+                ax.plot(t, e[key], lw=1, label=legend)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(loc="upper right", fontsize=8)
+        else:
+            msg = "no data (needs target/truth)"
+            ax.text(0.5, 0.5, msg, ha="center", va="center", transform=ax.transAxes)
+    axes[-1].set_xlabel("time from the epoch (s)")
+    fig.tight_layout()
+    written.append(out / "errors.png")
+    fig.savefig(written[-1], dpi=120)
+    plt.close(fig)
+    return written
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    horizon = summary.get("prediction_horizon_s", 0.0)
+    rows = [
+        ("estimation error (m)", summary["estimation_m"]),
+        (f"prediction error at {horizon:.1f} s (m)", summary["prediction_final_m"]),
+        ("prediction error, every point (m)", summary["prediction_all_m"]),
+        ("tracking error, UGV to drone (m)", summary["tracking_m"]),
+        ("tracking error, lateral (m)", summary["tracking_lateral_m"]),
+    ]
+    lines = [f"# Report: vehicle {summary['vehicle']}", ""]
+    lines += ["| figure | n | mean | RMSE | max |", "| --- | --- | --- | --- | --- |"]
+    for name, st in rows:
+        if st.get("n"):
+            lines.append(f"| {name} | {st['n']} | {st['mean']:.4f} | {st['rmse']:.4f} | {st['max']:.4f} |")
+        else:
+            lines.append(f"| {name} | 0 | - | - | - |")
+    solve = summary["solve_ms"]
+    if solve:
+        figures = f"p50 {solve['p50']:.2f}, p99 {solve['p99']:.2f}, max {solve['max']:.2f}"
+        lines += ["", f"MPC solve time (ms): {figures}"]
+    lines += ["", "QP status: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["qp_status"].items()))]
+    lines += [
+        "",
+        "Lateral error is signed (mean signed, max of |e|); the others are distances. Errors are taken",
+        "from 2 s after the epoch, against the MAVLink truth interpolated at each stamp.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def make_report(path: str | Path, out: str | Path, vehicle: str | None = None) -> dict[str, Any]:
+    """Read the recording, write the figures and the summary; returns the summary."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = to_series(read_records(path), vehicle)
+    summary = summarize(s)
+    summary["figures"] = [str(p) for p in _figures(s, out)]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_markdown(summary))
+    return summary
