@@ -123,23 +123,28 @@ class GroundState:
         vid, short = split
         veh = self._veh(vid)
         veh.last_seen = t
-        self._rates.setdefault(key, RateMeter(self.window_s)).add(t)
+        # Rates count valid payloads only: an invalid one is a drop, counted in `invalid`.
+        meter = self._rates.setdefault(key, RateMeter(self.window_s))
         if short.startswith("diag/"):
             try:
                 doc = json.loads(data)
             except ValueError:
+                doc = None
+            if not isinstance(doc, dict):
                 self._invalid[key] = self._invalid.get(key, 0) + 1
                 return
-            if isinstance(doc, dict):
-                veh.diag[short[len("diag/") :]] = doc
+            meter.add(t)
+            veh.diag[short[len("diag/") :]] = doc
             return
         if short not in KEYS and short not in AUX_KEYS:
+            meter.add(t)
             return  # a key of a newer version of the table: rated, not interpreted
         try:
             msg = decode(short, data)
         except PayloadRejected:
             self._invalid[key] = self._invalid.get(key, 0) + 1
             return
+        meter.add(t)
         if isinstance(msg, TargetTruth):
             veh.truth.append((msg.stamp, msg.x, msg.y))
             while veh.truth and veh.truth[0][0] < msg.stamp - TRUTH_HISTORY_S:

@@ -1,0 +1,142 @@
+"""The vehicle router's access control, user/password auth and TLS, on loopback.
+
+The router is the shipped deploy/zenoh/vehicle-router.json5 (its access-control block as shipped)
+with secrets generated for the test (runtime.groundstation.pki) and free ports; the ground
+station connects with the shipped deploy/zenoh/groundstation.json5 over TLS.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from runtime.bus.auth import apply_auth, read_credentials
+from runtime.bus.router import open_router
+from runtime.bus.session import BusError, load_config, open_loaded
+from runtime.demo import DEPLOY, free_port
+from runtime.errors import ConfigError
+from runtime.groundstation.connect import GroundLink
+from runtime.groundstation.pki import make_secrets, write_secured_router
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pki")
+    secrets = make_secrets(out / "secrets")
+    tcp, tls = f"tcp/127.0.0.1:{free_port()}", f"tls/127.0.0.1:{free_port()}"
+    shipped = DEPLOY / "zenoh" / "vehicle-router.json5"
+    cfg = write_secured_router(shipped, secrets, [tcp, tls], out / "router.json5")
+    with open_router([tcp, tls], config=cfg):
+        yield secrets, tcp, tls
+
+
+def _vehicle_session(tcp: str, credentials):
+    cfg = load_config(DEPLOY / "zenoh" / "node.json5", connect=[tcp])
+    return open_loaded(apply_auth(cfg, credentials=credentials))
+
+
+def _wait(cond, timeout_s: float = 5.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_ground_station_reads_but_cannot_put_on_control(secured):
+    secrets, tcp, tls = secured
+    link = GroundLink(connect=(tls,), credentials=secrets.groundstation, tls_ca=secrets.ca)
+    at_vehicle: list[tuple[str, bytes]] = []
+    at_ground: list[tuple[str, bytes]] = []
+    tokens: list[str] = []
+    lock = threading.Lock()
+
+    def keep(into):
+        def cb(sample):
+            with lock:
+                into.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+        return cb
+
+    with (
+        _vehicle_session(tcp, secrets.vehicle) as controller,
+        _vehicle_session(tcp, secrets.vehicle) as can_driver,
+        link.open() as ground,
+    ):
+        can_driver.declare_subscriber("ugv/ugv1/**", keep(at_vehicle))
+        ground.declare_subscriber("ugv/**", keep(at_ground))
+        ground.liveliness().declare_subscriber(
+            "ugv/*/health/*", lambda s: tokens.append(str(s.key_expr)), history=True
+        )
+        token = controller.liveliness().declare_token("ugv/ugv1/health/controller")
+        pub = controller.declare_publisher("ugv/ugv1/control/command")
+        # The vehicle's own traffic reaches both the vehicle and the ground station.
+        assert _wait(lambda: (pub.put(b'{"n": 1}'), bool(pub.matching_status.matching))[1])
+        assert _wait(lambda: any(k == "ugv/ugv1/control/command" for k, _ in at_ground))
+        assert _wait(lambda: "ugv/ugv1/health/controller" in tokens)
+        # The ground station's puts go nowhere: on the control key, and on any other.
+        ground.put("ugv/ugv1/control/command", b'{"from": "ground"}')
+        ground.put("ugv/ugv1/vehicle/pose", b'{"from": "ground"}')
+        # A marker sent by the vehicle after the ground's puts: once it is in, the refused puts
+        # would have been in too (plus a margin: they travel another link).
+        controller.put("ugv/ugv1/control/command", b'{"marker": true}')
+        assert _wait(lambda: any(d == b'{"marker": true}' for _, d in at_vehicle))
+        time.sleep(0.3)
+        with lock:
+            assert not [d for _, d in at_vehicle if b"ground" in d]
+        token.undeclare()
+
+
+def _quick(cfg):
+    """A refused client gives up after 1 s instead of the shipped 3 s (keeps the test short)."""
+    cfg.insert_json5("connect/timeout_ms", '{"router": -1, "peer": -1, "client": 1000}')
+    return cfg
+
+
+def test_clients_without_the_credentials_cannot_connect(secured, tmp_path):
+    secrets, tcp, tls = secured
+    node = DEPLOY / "zenoh" / "node.json5"
+    with pytest.raises(BusError):
+        open_loaded(_quick(load_config(node, connect=[tcp])))  # no credentials at all
+    wrong = tmp_path / "wrong.credentials"
+    wrong.write_text("vehicle:not-the-password\n")
+    wrong.chmod(0o600)
+    with pytest.raises(BusError):
+        open_loaded(_quick(apply_auth(load_config(node, connect=[tcp]), credentials=wrong)))
+    # The ground station's own credentials over TLS, trusting another CA than the router's.
+    other = make_secrets(tmp_path / "other")
+    link = GroundLink(connect=(tls,), credentials=secrets.groundstation, tls_ca=other.ca)
+    with pytest.raises(BusError):
+        open_loaded(_quick(link.load()))
+    # And the right ones do connect (the negative results above are not a dead router).
+    with _vehicle_session(tcp, secrets.vehicle):
+        pass
+
+
+def test_a_node_authenticates_with_its_deployment_credentials(secured):
+    from runtime.nodes.settings import Deployment, NodeContext
+
+    secrets, tcp, _ = secured
+    dep = Deployment.model_validate(
+        {"zenoh": {"config": str(DEPLOY / "zenoh" / "node.json5"), "credentials": str(secrets.vehicle)}}
+    )
+    ctx = NodeContext("tracker", dep, "ugv1", [tcp], threading.Event())
+    with ctx.open_session() as session:
+        assert list(session.info.routers_zid())
+
+
+def test_credentials_files_are_checked(tmp_path):
+    f = tmp_path / "c"
+    f.write_text("user:pw\n")
+    f.chmod(0o644)
+    cfg = load_config(DEPLOY / "zenoh" / "node.json5")
+    with pytest.raises(ConfigError, match="chmod 600"):
+        apply_auth(cfg, credentials=f)
+    f.chmod(0o600)
+    assert read_credentials(f) == ("user", "pw")
+    f.write_text("no colon\n")
+    with pytest.raises(ConfigError, match="user:password"):
+        read_credentials(f)
