@@ -1,0 +1,211 @@
+"""The ground station against a live virtual bench: monitor, a killed node, record -> replay -> report.
+
+One short run of the bench (the launcher's processes on free loopback ports, multicast off)
+serves every test here; a recorder runs beside it from the start. The replay test then starts a
+fresh router and a tracker node of its own, replays only the sensor-side keys, and compares the
+recomputed estimates' error with the run's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from runtime.demo import DEPLOY, Ports, free_port, sim_launch, write_deployment
+from runtime.groundstation.connect import GroundLink
+from runtime.launch.supervisor import Supervisor
+from runtime.messages import KEYS
+
+pytestmark = pytest.mark.slow
+
+RUN_S = 8.0  # seconds of the scenario recorded (from the world's epoch)
+NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
+
+
+@dataclass
+class Bench:
+    out: Path
+    endpoint: str
+    deployment: Path
+    supervisor: Supervisor
+    recording: Path
+    stop_recording: threading.Event
+    recorder: threading.Thread
+    started: float
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    from runtime.groundstation.record import record
+
+    out = tmp_path_factory.mktemp("gs")
+    ports = Ports.pick()
+    deployment = write_deployment(out, ports)
+    spec, endpoint = sim_launch(deployment, ports, out / "logs")
+    lines: list[str] = []
+    sup = Supervisor(spec, router_endpoint=endpoint, sink=lines.append)
+    stop = threading.Event()
+    th = threading.Thread(target=sup.run, args=(stop,), name="launcher", daemon=True)
+    th.start()
+    stop_rec = threading.Event()
+    rec_path = out / "run.mcap"
+    link = GroundLink(config=NODE_CONFIG, connect=(endpoint,))
+    rec = threading.Thread(target=record, args=(link, rec_path, stop_rec), name="recorder", daemon=True)
+    rec.start()
+    try:
+        yield Bench(out, endpoint, deployment, sup, rec_path, stop_rec, rec, time.monotonic())
+    finally:
+        stop_rec.set()
+        rec.join(timeout=10)
+        stop.set()  # the supervisor SIGTERMs every process group, then SIGKILLs stragglers
+        th.join(timeout=30)
+
+
+def _monitor_once(bench: Bench, window_s: float) -> dict:
+    cmd = [
+        sys.executable, "-m", "runtime.cli", "monitor", "--once", "--json", "--zenoh", str(NODE_CONFIG),
+        "--connect", bench.endpoint, "--vehicle", "ugv1", "--config", str(bench.deployment),
+        "--window", str(window_s),
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout)
+
+
+def _wait_for_run(bench: Bench, seconds: float) -> None:
+    """Until the bench's clock has run `seconds` (the processes need ~3-5 s to come up here)."""
+    while time.monotonic() - bench.started < seconds:
+        assert not bench.supervisor.failed, bench.supervisor.failed
+        time.sleep(0.1)
+
+
+def test_monitor_once_every_node_alive_every_rate_within_10pct(bench):
+    _wait_for_run(bench, 5.0)
+    snap = _monitor_once(bench, window_s=3.0)
+    expected_nodes = {p.node for p in bench.supervisor.spec.process if p.node}
+    assert expected_nodes <= set(snap["nodes"]), snap["nodes"].keys()
+    assert all(snap["nodes"][n]["alive"] for n in expected_nodes)
+    off = {}
+    for short in KEYS:
+        k = snap["keys"][f"ugv/ugv1/{short}"]
+        assert k["expected_hz"] == pytest.approx(KEYS[short].rate_hz)  # the sim deployment's rates
+        if not k["rate_ok"]:
+            off[short] = round(k["rate_hz"], 2)
+    assert not off, off
+    v = snap["vehicles"]["ugv1"]
+    assert {"estimate", "prediction", "pose", "command", "errors", "can"} <= v.keys()
+    assert v["errors"]["truth"] and v["errors"]["estimation_m"] < 1.0
+    assert v["can"]["commands_sent"] > 0 and v["command"]["qp_status"] in ("solved", "stale")
+
+
+def test_killed_node_is_shown_down_within_2s_and_back_after_restart(bench):
+    from runtime.bus.session import open_session
+    from runtime.groundstation.monitor import watching
+    from runtime.groundstation.state import GroundState
+
+    _wait_for_run(bench, 5.0)
+    state = GroundState("ugv1")
+    lock = threading.Lock()
+
+    def alive(name: str) -> bool | None:
+        with lock:
+            node = state.snapshot(time.time())["nodes"].get(name)
+        return None if node is None else node["alive"]
+
+    with open_session(NODE_CONFIG, connect=[bench.endpoint]) as session, watching(session, state, lock):
+        deadline = time.monotonic() + 5
+        while alive("perception") is not True:
+            assert time.monotonic() < deadline, "perception never seen alive"
+            time.sleep(0.01)
+        pid = bench.supervisor.pids()["perception"]
+        os.kill(pid, signal.SIGKILL)  # by its own pid; the supervisor restarts it (on-failure)
+        killed = time.monotonic()
+        while alive("perception") is not False and time.monotonic() - killed < 5:
+            time.sleep(0.005)
+        down_after = time.monotonic() - killed
+        assert down_after < 2.0, down_after
+        while alive("perception") is not True and time.monotonic() - killed < 20:
+            time.sleep(0.05)
+        assert alive("perception") is True, "not back after its restart"
+    print(f"perception shown down {down_after * 1e3:.0f} ms after SIGKILL")
+
+
+def _recorded(bench: Bench) -> Path:
+    _wait_for_run(bench, 5.0 + RUN_S)
+    bench.stop_recording.set()
+    bench.recorder.join(timeout=10)
+    assert bench.recording.exists()
+    return bench.recording
+
+
+def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench, tmp_path):
+    from runtime.bus.router import open_router
+    from runtime.bus.session import open_session
+    from runtime.groundstation.mcapfile import Record, read_records
+    from runtime.groundstation.metrics import summarize, to_series
+    from runtime.groundstation.replay import SENSOR_KEYS, replay
+
+    path = _recorded(bench)
+    original = summarize(to_series(read_records(path), "ugv1"))
+    assert original["estimation_m"]["n"] > 30
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    got: list[Record] = []
+    with open_router(endpoint):
+        tracker = subprocess.Popen(
+            [sys.executable, "-m", "runtime.cli", "node", "tracker", "--config", str(bench.deployment),
+             "--connect", endpoint],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        )  # fmt: skip
+        try:
+            with open_session(NODE_CONFIG, connect=[endpoint]) as session:
+                sub = session.declare_subscriber(
+                    "ugv/ugv1/**",
+                    lambda s: got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
+                )
+                up = threading.Event()
+                session.liveliness().declare_subscriber(
+                    "ugv/ugv1/health/tracker", lambda s: up.set(), history=True
+                )
+                assert up.wait(30), "the tracker did not come up"
+                counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS)
+                time.sleep(0.5)  # the last estimates in flight
+                sub.undeclare()
+        finally:
+            os.killpg(tracker.pid, signal.SIGTERM)  # its own process group
+            try:
+                tracker.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(tracker.pid, signal.SIGKILL)
+                tracker.wait()
+    assert counts["sent"] > 100
+    replayed = summarize(to_series(got, "ugv1"))
+    a, b = original["estimation_m"], replayed["estimation_m"]
+    print(f"estimation error: run {a['mean']:.4f} m (n {a['n']}), replay {b['mean']:.4f} m (n {b['n']})")
+    assert b["n"] >= 0.9 * a["n"]
+    assert b["mean"] == pytest.approx(a["mean"], rel=0.05)
+
+
+def test_report_writes_the_figures_and_the_table(bench, tmp_path):
+    path = _recorded(bench)
+    out = tmp_path / "report"
+    done = subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "report", str(path), "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    for name in ("paths.png", "errors.png", "summary.md", "summary.json"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    for figure in ("estimation_m", "prediction_final_m", "tracking_m"):
+        assert summary[figure]["n"] > 10 and 0 < summary[figure]["mean"] < 5.0, (figure, summary[figure])
+    assert summary["solve_ms"]["p50"] > 0
+    assert "| estimation error (m) |" in (out / "summary.md").read_text()
