@@ -27,7 +27,7 @@ from runtime.messages import KEYS
 
 pytestmark = pytest.mark.slow
 
-RUN_S = 8.0  # seconds of the scenario recorded (from the world's epoch)
+RUN_S = 8.0  # seconds recorded after the bench's first 5 s (its start-up)
 NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
 
 

@@ -39,8 +39,6 @@ def run(ctx: NodeContext) -> int:
             if time.monotonic() > deadline:
                 print("no sim/epoch from the world: is it running?", flush=True)
                 return 1
-        started = time.time()
-
         def position(t: float) -> tuple[float, float, float]:
             x, y = world.drone_position(started + t - epoch[0])
             return float(x), float(y), DRONE_ALTITUDE_M
@@ -49,5 +47,9 @@ def run(ctx: NodeContext) -> int:
         emu = DroneEmulator(
             target, dep.mavlink.system_id, GeodeticOrigin(*dep.mavlink.origin), position, dep.mavlink.rate_hz
         )
+        # The emulator's t = 0 is the start of run(), so the world time of its t is taken here,
+        # after the emulator is built: taken before it (as it was), the MAVLink truth described
+        # the drone ~0.3 s late on this machine, and that lag showed as estimation error.
+        started = time.time()
         emu.run(ctx.stop)
     return 0
