@@ -20,6 +20,14 @@ from runtime.groundstation.metrics import Series, error_series, summarize, to_se
 __all__ = ["make_report", "summary_markdown"]
 
 
+def _gapped(t: np.ndarray, y: np.ndarray, max_gap_s: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A NaN in every gap longer than `max_gap_s`, so a line plot does not bridge an outage."""
+    if t.size < 2:
+        return t, y
+    cut = np.flatnonzero(np.diff(t) > max_gap_s) + 1
+    return np.insert(t.astype(float), cut, np.nan), np.insert(y.astype(float), cut, np.nan)
+
+
 def _figures(s: Series, out: Path) -> list[Path]:
     import matplotlib
 
@@ -64,7 +72,7 @@ def _figures(s: Series, out: Path) -> list[Path]:
         t = e.get(f"{name}_t")
         for key, legend in lines:
             if t is not None and key in e and e[key].size:
-                ax.plot(t, e[key], lw=1, label=legend)
+                ax.plot(*_gapped(t, e[key]), lw=1, label=legend)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         if ax.lines:
