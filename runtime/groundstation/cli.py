@@ -101,6 +101,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_secrets(args: argparse.Namespace) -> int:
+    from runtime.groundstation.pki import make_secrets
+
+    s = make_secrets(args.out, tuple(args.host), days=args.days)
+    print(f"router (to /etc/ugv/zenoh/, mode 600 kept): {s.users}, {s.router_cert}, {s.router_key}")
+    print(f"vehicle nodes: {s.vehicle}")
+    print(f"ground station: {s.ca}, {s.groundstation} (docs/deploy.md, 'Ground station access')")
+    return 0
+
+
 def _connection_flags(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--zenoh", help=f"zenoh JSON5 config (default {default})")
     p.add_argument("--connect", action="append", help="router endpoint(s); @FILE reads one from FILE")
@@ -137,6 +147,12 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
     p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
     p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser("secrets", help="generate a CA, the router's TLS certificate and the zenoh passwords")
+    p.add_argument("out", help="output directory (created; keys and passwords mode 600)")
+    p.add_argument("--host", action="append", required=True, help="address or name the router is reached at")
+    p.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
+    p.set_defaults(func=cmd_secrets)
 
     p = sub.add_parser("report", help="paper-style figures and a summary table from a recording")
     p.add_argument("file")
