@@ -209,3 +209,52 @@ def test_report_writes_the_figures_and_the_table(bench, tmp_path):
         assert summary[figure]["n"] > 10 and 0 < summary[figure]["mean"] < 5.0, (figure, summary[figure])
     assert summary["solve_ms"]["p50"] > 0
     assert "| estimation error (m) |" in (out / "summary.md").read_text()
+
+
+def test_monitor_survives_the_vehicle_going_away_and_coming_back():
+    """The vehicle's router goes (its nodes show down) and comes back on the same endpoint."""
+    from runtime.bus.router import open_router
+    from runtime.bus.session import open_session
+    from runtime.groundstation.monitor import render, watching
+    from runtime.groundstation.state import GroundState
+    from runtime.messages import encode, example
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    state, lock = GroundState("ugv1"), threading.Lock()
+
+    def snap() -> dict:
+        with lock:
+            return state.snapshot(time.time())
+
+    def wait(cond, timeout_s: float = 10.0) -> bool:
+        end = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def tracker_alive() -> bool | None:
+        node = snap()["nodes"].get("tracker")
+        return None if node is None else node["alive"]
+
+    router = open_router(endpoint)
+    try:
+        with (
+            open_session(NODE_CONFIG, connect=[endpoint]) as vehicle,
+            open_session(NODE_CONFIG, connect=[endpoint]) as ground,
+            watching(ground, state, lock),
+        ):
+            token = vehicle.liveliness().declare_token("ugv/ugv1/health/tracker")
+            assert wait(lambda: tracker_alive() is True)
+            router.close()  # the vehicle goes away
+            assert wait(lambda: tracker_alive() is False, 5.0)
+            router = open_router(endpoint)  # and comes back: both clients reconnect by themselves
+            assert wait(lambda: tracker_alive() is True, 15.0)
+            pose = encode(example("vehicle/pose", stamp=time.time()))
+            assert wait(lambda: (vehicle.put("ugv/ugv1/vehicle/pose", pose), snap()["keys"].get(
+                "ugv/ugv1/vehicle/pose", {}).get("count", 0) > 0)[1])  # fmt: skip
+            render(snap(), "connected")  # the live view draws this state
+            token.undeclare()
+    finally:
+        router.close()
