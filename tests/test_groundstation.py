@@ -122,3 +122,14 @@ def test_metrics_from_a_synthetic_recording(tmp_path):
     assert s["estimation_m"]["mean"] == pytest.approx(0.03, abs=1e-9)
     assert s["tracking_m"]["mean"] == pytest.approx(math.hypot(0.5, 0.2), abs=1e-9)
     assert s["tracking_lateral_m"]["mean"] == pytest.approx(-0.2, abs=1e-9)  # the drone is to the right
+
+
+def test_unreadable_recording_is_a_clear_error(tmp_path):
+    from runtime.groundstation.mcapfile import RecordingError
+
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match=r"bad\.mcap"):
+        list(read_records(bad))
+    with pytest.raises(RecordingError, match=r"missing\.mcap"):
+        list(read_records(tmp_path / "missing.mcap"))

@@ -258,3 +258,35 @@ def test_monitor_survives_the_vehicle_going_away_and_coming_back():
             token.undeclare()
     finally:
         router.close()
+
+
+def test_replay_keeps_the_recorded_timing_and_selects_keys(tmp_path):
+    from runtime.bus.router import open_router
+    from runtime.bus.session import open_session
+    from runtime.groundstation.mcapfile import McapRecorder
+    from runtime.groundstation.replay import replay
+    from runtime.messages import encode, example
+
+    path = tmp_path / "t.mcap"
+    with McapRecorder(path) as rec:
+        for k in range(20):  # 50 ms apart, then one 300 ms gap
+            t = 1000.0 + 0.05 * k + (0.3 if k >= 10 else 0.0)
+            rec.write("ugv/ugv1/vehicle/pose", encode(example("vehicle/pose", stamp=t)), t)
+            rec.write("ugv/ugv1/control/command", encode(example("control/command", stamp=t)), t)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    arrivals: list[tuple[float, str]] = []
+    with (
+        open_router(endpoint),
+        open_session(NODE_CONFIG, connect=[endpoint]) as pub,
+        open_session(NODE_CONFIG, connect=[endpoint]) as sub,
+    ):
+        sub.declare_subscriber("ugv/**", lambda s: arrivals.append((time.monotonic(), str(s.key_expr))))
+        counts = replay(pub, path, threading.Event(), keys=["vehicle/*"])
+        end = time.monotonic() + 2
+        while len(arrivals) < 20 and time.monotonic() < end:
+            time.sleep(0.01)
+    assert counts["sent"] == 20
+    assert {k for _, k in arrivals} == {"ugv/ugv1/vehicle/pose"}  # the command was not selected
+    t = [a for a, _ in arrivals]
+    assert t[-1] - t[0] == pytest.approx(0.95 + 0.3, abs=0.1)
+    assert t[10] - t[9] == pytest.approx(0.35, abs=0.1)

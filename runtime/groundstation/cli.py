@@ -118,6 +118,22 @@ def _connection_flags(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--tls-ca", help="CA certificate of the router's TLS certificate")
 
 
+def _bus_errors(fn):
+    """A router that never answered, or an unreadable recording: a message and exit code 1."""
+
+    def wrapped(args: argparse.Namespace) -> int:
+        from runtime.bus.session import BusError
+        from runtime.groundstation.mcapfile import RecordingError
+
+        try:
+            return fn(args)
+        except (BusError, TimeoutError, RecordingError) as exc:
+            print(f"ugv {args.command}: {exc}", file=sys.stderr)
+            return 1
+
+    return wrapped
+
+
 def add_commands(sub: Any) -> None:
     """Register the ground station's commands on `ugv`'s subparsers."""
     p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
@@ -129,14 +145,14 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--window", type=float, default=5.0, help="rate window, s (default 5)")
     p.add_argument("--tolerance", type=float, default=0.10, help="rate_ok tolerance, relative (default 0.10)")
     p.add_argument("--timeout", type=float, default=10.0, help="with --once: wait this long for the router")
-    p.set_defaults(func=cmd_monitor)
+    p.set_defaults(func=_bus_errors(cmd_monitor))
 
     p = sub.add_parser("record", help="record every key under ugv/** into an MCAP file")
     p.add_argument("file")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
     p.add_argument("--vehicle", default="*", help="vehicle id, or '*' (default)")
     p.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
-    p.set_defaults(func=cmd_record)
+    p.set_defaults(func=_bus_errors(cmd_record))
 
     p = sub.add_parser("replay", help="publish a recording back at its recorded timing")
     p.add_argument("file")
@@ -146,7 +162,7 @@ def add_commands(sub: Any) -> None:
     )
     p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
     p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
-    p.set_defaults(func=cmd_replay)
+    p.set_defaults(func=_bus_errors(cmd_replay))
 
     p = sub.add_parser("secrets", help="generate a CA, the router's TLS certificate and the zenoh passwords")
     p.add_argument("out", help="output directory (created; keys and passwords mode 600)")
@@ -158,5 +174,5 @@ def add_commands(sub: Any) -> None:
     p.add_argument("file")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--vehicle", help="vehicle id (default: the first in the recording)")
-    p.set_defaults(func=cmd_report)
+    p.set_defaults(func=_bus_errors(cmd_report))
 

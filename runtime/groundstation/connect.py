@@ -3,7 +3,8 @@
 `deploy/zenoh/groundstation.json5` by default (TLS to the vehicle's router, user `groundstation`);
 `--connect` replaces its endpoint, `--credentials` adds the user/password (runtime.bus.auth),
 `--tls-ca` the CA. For the virtual bench's loopback router without auth, pass
-`--zenoh deploy/zenoh/node.json5 --connect tcp/127.0.0.1:PORT` (what `ugv demo` prints).
+`--zenoh deploy/zenoh/node.json5 --connect @runs/demo/endpoint.txt` (`ugv demo` writes its
+router's endpoint there).
 """
 
 from __future__ import annotations

@@ -23,12 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
+from runtime.errors import RuntimeErrorBase
 from runtime.messages import AUX_KEYS, KEYS
 
-__all__ = ["LIVELINESS_SCHEMA", "McapRecorder", "Record", "read_records", "schema_for"]
+__all__ = ["LIVELINESS_SCHEMA", "McapRecorder", "Record", "RecordingError", "read_records", "schema_for"]
 
 DIAG_SCHEMA: dict[str, Any] = {
     "title": "Diag",
@@ -109,6 +111,11 @@ class McapRecorder:
             self.written += 1
         return True
 
+    def skip(self) -> None:
+        """Count a sample that could not be recorded (the callback failed before `write`)."""
+        with self._lock:
+            self.skipped += 1
+
     def liveliness(self, key: str, alive: bool, log_time_s: float) -> None:
         self.write(key, json.dumps({"alive": alive}).encode(), log_time_s)
 
@@ -144,10 +151,17 @@ class Record:
         return json.loads(self.data)
 
 
+class RecordingError(RuntimeErrorBase):
+    """A recording that cannot be read (missing, not MCAP, truncated)."""
+
+
 def read_records(path: str | Path) -> Iterator[Record]:
-    """Every message of a recording in log-time order."""
-    with Path(path).open("rb") as fh:
-        reader = make_reader(fh)
-        for schema, channel, message in reader.iter_messages(log_time_order=True):
-            name = schema.name if schema else ""
-            yield Record(message.log_time / 1e9, channel.topic, bytes(message.data), name)
+    """Every message of a recording in log-time order; RecordingError naming the file otherwise."""
+    try:
+        with Path(path).open("rb") as fh:
+            reader = make_reader(fh)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                name = schema.name if schema else ""
+                yield Record(message.log_time / 1e9, channel.topic, bytes(message.data), name)
+    except (OSError, McapError, EOFError) as exc:
+        raise RecordingError(f"{path}: not a readable MCAP recording: {exc}") from exc

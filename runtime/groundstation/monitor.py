@@ -38,8 +38,9 @@ def watching(session: zenoh.Session, state: GroundState, lock: threading.Lock) -
             data = sample.payload.to_bytes()
             with lock:
                 state.on_sample(str(sample.key_expr), data, t)
-        except Exception:  # never into zenoh's thread; the state counts what it can
-            pass
+        except Exception:  # a bug of ours: never into zenoh's thread, but counted (snapshot "errors")
+            with lock:
+                state.errors += 1
 
     def on_token(sample: zenoh.Sample) -> None:
         t = time.time()

@@ -39,12 +39,16 @@ def record(
     with session, McapRecorder(path, meta) as rec:
 
         def on_sample(sample: zenoh.Sample) -> None:
-            with suppress(Exception):  # never into zenoh's thread
+            try:
                 rec.write(str(sample.key_expr), sample.payload.to_bytes(), time.time())
+            except Exception:  # never into zenoh's thread; counted in `skipped`
+                rec.skip()
 
         def on_token(sample: zenoh.Sample) -> None:
-            with suppress(Exception):
+            try:
                 rec.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time())
+            except Exception:
+                rec.skip()
 
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
         health = "ugv/*/health/*" if vehicle == "*" else f"{prefix}/health/*"

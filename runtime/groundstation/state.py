@@ -102,6 +102,7 @@ class GroundState:
         self._nodes: dict[tuple[str, str], _Node] = {}
         self._vehicles: dict[str, _Vehicle] = {}
         self.ignored = 0  # samples outside ugv/<id>/... or of another vehicle
+        self.errors = 0  # samples the adapter could not hand over (a bug: reported, not hidden)
 
     # -- input ---------------------------------------------------------------------------
 
@@ -273,6 +274,7 @@ class GroundState:
             "vehicle": self.vehicle,
             "window_s": self.window_s,
             "tolerance": self.tolerance,
+            "errors": self.errors,
             "nodes": nodes,
             "keys": keys,
             "vehicles": vehicles,
