@@ -152,7 +152,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         def progress(done: float, total: float) -> None:
             bars.update(task, completed=done, total=total, description=f"virtual bench {done:5.1f} s")
 
-        summary = run_demo(args.duration, out, progress, seed=args.seed)
+        summary = run_demo(args.duration, out, progress, seed=args.seed, secure=args.secure)
     t = summary.get("tracking", {})
     table = Table(
         title="ugv demo: the virtual bench, separate processes over Zenoh and the simulated CAN bus"
@@ -276,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's duration)")
     p.add_argument("--seed", type=int, help="the run's seed (default: the deployment's)")
     p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.add_argument(
+        "--secure", action="store_true", help="the vehicle's router: TLS, passwords, access control"
+    )
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("node", help="run one node of the distributed runtime")

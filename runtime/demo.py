@@ -189,7 +189,11 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
     return summary
 
 
-def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | None = None) -> dict[str, Any]:
+def run_demo(
+    duration_s: float | None, out: Path, progress=None, seed: int | None = None, *, secure: bool = False
+) -> dict[str, Any]:
+    """The bench for `duration_s` (default: the scenario's). `secure`: the vehicle's router instead
+    of the loopback one (TLS for the ground station, passwords for everyone: docs/groundstation.md)."""
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
@@ -197,12 +201,20 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     out = out.resolve()  # the launch file resolves relative paths against its own folder
     out.mkdir(parents=True, exist_ok=True)
     ports = Ports.pick()
-    deployment_path = write_deployment(out, ports, seed=seed)
+    bench = None
+    if secure:
+        from runtime.groundstation.bench import secure_launch
+
+        bench = secure_launch(out, ports, seed=seed, log_dir=out / "logs")
+        deployment_path, spec, endpoint = bench.deployment, bench.spec, bench.endpoint
+        (out / "endpoint_tls.txt").write_text(bench.tls_endpoint + "\n")
+    else:
+        deployment_path = write_deployment(out, ports, seed=seed)
+        spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
+    (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     dep = load_deployment(deployment_path)
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
     duration = duration_s if duration_s is not None else scenario.duration_s
-    spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
-    (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     log_lines: list[str] = []
     sup = Supervisor(spec, router_endpoint=endpoint, sink=log_lines.append)
     stop = threading.Event()
@@ -211,7 +223,11 @@ def run_demo(duration_s: float | None, out: Path, progress=None, seed: int | Non
     th.start()
     rec = Recorder(dep.vehicle_id)
     try:
-        with open_session(DEPLOY / "zenoh" / "node.json5", connect=[endpoint]) as session:
+        if bench is not None:
+            opened = bench.vehicle_link().open()
+        else:
+            opened = open_session(DEPLOY / "zenoh" / "node.json5", connect=[endpoint])
+        with opened as session:
             sub = session.declare_subscriber(f"ugv/{dep.vehicle_id}/**", rec.on_sample)
             # The run lasts from the world's epoch (its t = 0) for the scenario's duration.
             deadline = time.monotonic() + 30.0

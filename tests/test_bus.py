@@ -337,7 +337,9 @@ def test_shipped_configs_have_multicast_off(path):
         endpoints = [e for v in value.values() for e in v] if isinstance(value, dict) else value
         mode = json.loads(cfg.get_json("mode"))
         if (key == "listen/endpoints") == (mode != "client"):
-            assert endpoints and all(e.startswith("tcp/127.0.0.1:") for e in endpoints), (key, endpoints)
+            # Loopback only; tls too (the ground station's link in vehicle-router.json5).
+            loopback = ("tcp/127.0.0.1:", "tls/127.0.0.1:")
+            assert endpoints and all(e.startswith(loopback) for e in endpoints), (key, endpoints)
 
 
 def test_shipped_node_config_talks_to_a_router(endpoint):

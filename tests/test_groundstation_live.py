@@ -1,9 +1,12 @@
 """The ground station against a live virtual bench: monitor, a killed node, record -> replay -> report.
 
 One short run of the bench (the launcher's processes on free loopback ports, multicast off)
-serves every test here; a recorder runs beside it from the start. The replay test then starts a
-fresh router and a tracker node of its own, replays only the sensor-side keys, and compares the
-recomputed estimates' error with the run's.
+serves every test here. It runs with the vehicle's secured router (`ugv demo --secure`: the nodes
+log in with their deployment's credentials) and the ground station watches it as on a vehicle:
+the shipped deploy/zenoh/groundstation.json5 over TLS, user `groundstation`, read-only. A
+recorder runs beside it from the start. The replay test then starts a fresh router and a tracker
+node of its own, replays only the sensor-side keys, and compares the recomputed estimates' error
+with the run's.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ from pathlib import Path
 
 import pytest
 
-from runtime.demo import DEPLOY, Ports, free_port, sim_launch, write_deployment
+from runtime.demo import DEPLOY, Ports, free_port, write_deployment
+from runtime.groundstation.bench import SecureBench, secure_launch
 from runtime.groundstation.connect import GroundLink
 from runtime.launch.supervisor import Supervisor
 from runtime.messages import KEYS
@@ -34,7 +38,8 @@ NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
 @dataclass
 class Bench:
     out: Path
-    endpoint: str
+    setup: SecureBench
+    link: GroundLink  # the ground station's: TLS, user groundstation
     deployment: Path
     supervisor: Supervisor
     recording: Path
@@ -48,21 +53,19 @@ def bench(tmp_path_factory):
     from runtime.groundstation.record import record
 
     out = tmp_path_factory.mktemp("gs")
-    ports = Ports.pick()
-    deployment = write_deployment(out, ports)
-    spec, endpoint = sim_launch(deployment, ports, out / "logs")
+    setup = secure_launch(out, Ports.pick(), log_dir=out / "logs")
     lines: list[str] = []
-    sup = Supervisor(spec, router_endpoint=endpoint, sink=lines.append)
+    sup = Supervisor(setup.spec, router_endpoint=setup.endpoint, sink=lines.append)
     stop = threading.Event()
     th = threading.Thread(target=sup.run, args=(stop,), name="launcher", daemon=True)
     th.start()
     stop_rec = threading.Event()
     rec_path = out / "run.mcap"
-    link = GroundLink(config=NODE_CONFIG, connect=(endpoint,))
+    link = setup.ground_link()
     rec = threading.Thread(target=record, args=(link, rec_path, stop_rec), name="recorder", daemon=True)
     rec.start()
     try:
-        yield Bench(out, endpoint, deployment, sup, rec_path, stop_rec, rec, time.monotonic())
+        yield Bench(out, setup, link, setup.deployment, sup, rec_path, stop_rec, rec, time.monotonic())
     finally:
         stop_rec.set()
         rec.join(timeout=10)
@@ -71,9 +74,11 @@ def bench(tmp_path_factory):
 
 
 def _monitor_once(bench: Bench, window_s: float) -> dict:
+    secrets = bench.setup.secrets
     cmd = [
-        sys.executable, "-m", "runtime.cli", "monitor", "--once", "--json", "--zenoh", str(NODE_CONFIG),
-        "--connect", bench.endpoint, "--vehicle", "ugv1", "--config", str(bench.deployment),
+        sys.executable, "-m", "runtime.cli", "monitor", "--once", "--json",  # groundstation.json5
+        "--connect", bench.setup.tls_endpoint, "--credentials", str(secrets.groundstation),
+        "--tls-ca", str(secrets.ca), "--vehicle", "ugv1", "--config", str(bench.deployment),
         "--window", str(window_s),
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
@@ -108,7 +113,6 @@ def test_monitor_once_every_node_alive_every_rate_within_10pct(bench):
 
 
 def test_killed_node_is_shown_down_within_2s_and_back_after_restart(bench):
-    from runtime.bus.session import open_session
     from runtime.groundstation.monitor import watching
     from runtime.groundstation.state import GroundState
 
@@ -121,7 +125,7 @@ def test_killed_node_is_shown_down_within_2s_and_back_after_restart(bench):
             node = state.snapshot(time.time())["nodes"].get(name)
         return None if node is None else node["alive"]
 
-    with open_session(NODE_CONFIG, connect=[bench.endpoint]) as session, watching(session, state, lock):
+    with bench.link.open() as session, watching(session, state, lock):
         deadline = time.monotonic() + 5
         while alive("perception") is not True:
             assert time.monotonic() < deadline, "perception never seen alive"
@@ -158,10 +162,11 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
     original = summarize(to_series(read_records(path), "ugv1"))
     assert original["estimation_m"]["n"] > 30
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    plain = write_deployment(tmp_path, Ports.pick())  # the run's, without credentials: a bench router
     got: list[Record] = []
     with open_router(endpoint):
         tracker = subprocess.Popen(
-            [sys.executable, "-m", "runtime.cli", "node", "tracker", "--config", str(bench.deployment),
+            [sys.executable, "-m", "runtime.cli", "node", "tracker", "--config", str(plain),
              "--connect", endpoint],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
         )  # fmt: skip

@@ -5,9 +5,10 @@
   `ugv.<Model>` (e.g. `ugv.TargetEstimate`). Diagnostics (`diag/...`, free-form JSON documents)
   get a permissive object schema `ugv.Diag`; liveliness changes of `health/<node>` are messages
   `{"alive": bool}` of schema `ugv.Liveliness` on the token's key.
-- log_time: the arrival time at the recorder (ns, wall clock), which replay follows;
-  publish_time: the payload's source `stamp` when it has one, else the arrival time; sequence:
-  the payload's `seq`.
+- log_time: the arrival time at the recorder (ns, wall clock); publish_time: the best known
+  time the source published it: the payload's `sent` when it has one (the perception bridge's
+  publication time), else its `stamp` (for the sensor-side keys, the publication time), else the
+  arrival time; sequence: the payload's `seq`. Replay follows either (runtime.groundstation.replay).
 - A metadata record `ugv-runtime` holds the recorder's version and what it watched.
 
 A sample that is not a JSON object cannot go on a json channel (Foxglove would reject the file):
@@ -100,8 +101,12 @@ class McapRecorder:
                 self.skipped += 1
             return False
         log_ns = int(log_time_s * 1e9)
-        stamp = doc.get("stamp")
-        pub_ns = int(stamp * 1e9) if isinstance(stamp, int | float) and 0 <= stamp < 1e10 else log_ns
+        pub_ns = log_ns
+        for field in ("sent", "stamp"):
+            value = doc.get(field)
+            if isinstance(value, int | float) and not isinstance(value, bool) and 0 <= value < 1e10:
+                pub_ns = int(value * 1e9)
+                break
         seq = doc.get("seq")
         seq = seq if isinstance(seq, int) and 0 <= seq < 2**32 else 0
         with self._lock:
@@ -142,6 +147,7 @@ class Record:
     key: str
     data: bytes
     schema: str
+    published: float | None = None  # publish time, s (the source's, see the module's doc)
 
     @property
     def short(self) -> str:
@@ -162,6 +168,7 @@ def read_records(path: str | Path) -> Iterator[Record]:
             reader = make_reader(fh)
             for schema, channel, message in reader.iter_messages(log_time_order=True):
                 name = schema.name if schema else ""
-                yield Record(message.log_time / 1e9, channel.topic, bytes(message.data), name)
+                t, published = message.log_time / 1e9, message.publish_time / 1e9
+                yield Record(t, channel.topic, bytes(message.data), name, published)
     except (OSError, McapError, EOFError) as exc:
         raise RecordingError(f"{path}: not a readable MCAP recording: {exc}") from exc
