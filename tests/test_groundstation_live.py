@@ -172,8 +172,9 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
         )  # fmt: skip
         try:
             with open_session(NODE_CONFIG, connect=[endpoint]) as session:
+                # Only the outputs (and the truth): the inputs' publishers then match the tracker alone.
                 sub = session.declare_subscriber(
-                    "ugv/ugv1/**",
+                    "ugv/ugv1/target/**",
                     lambda s: got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
                 )
                 up = threading.Event()
@@ -181,7 +182,8 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
                     "ugv/ugv1/health/tracker", lambda s: up.set(), history=True
                 )
                 assert up.wait(30), "the tracker did not come up"
-                counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS)
+                inputs = ("perception/detection", "vehicle/pose")  # the tracker's subscriptions
+                counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS, wait_for=inputs)
                 time.sleep(0.5)  # the last estimates in flight
                 sub.undeclare()
         finally:

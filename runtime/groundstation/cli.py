@@ -85,7 +85,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     stop = threading.Event()
     link = _link(args, default=Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "node.json5")
     with handle_stop_signals(stop), link.open() as session:
-        counts = replay(session, args.file, stop, keys=keys, speed=args.speed, timing=args.timing)
+        counts = replay(session, args.file, stop, keys=keys, speed=args.speed, wait_for=args.wait_for or ())
     late = counts["max_late_ms"]
     print(f"replayed {counts['sent']} of {counts['records']} messages (at most {late} ms late)")
     return 0
@@ -163,8 +163,8 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
     p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
     p.add_argument(
-        "--timing", choices=["log", "publish"], help="arrival at the recorder, or the source's publication "
-        "(default: publish with --sensors, else log; docs/groundstation.md)",
+        "--wait-for", nargs="*", metavar="KEY", help="start once these short keys have a subscriber "
+        "(e.g. perception/detection vehicle/pose: a live tracker is listening); up to 30 s",
     )
     p.set_defaults(func=_bus_errors(cmd_replay))
 

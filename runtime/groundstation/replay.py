@@ -6,13 +6,13 @@ back as tokens, so a monitor shows the recorded nodes. With `keys=SENSOR_KEYS` (
 only the vehicle's inputs are replayed (detections, pose, status, the MAVLink truth, the bench's
 epoch): a live tracker (`ugv node tracker`) then recomputes the estimates and predictions.
 
-Which recorded time: `timing="log"` is the arrival at the recorder; `timing="publish"` the
-source's publication time (mcapfile: a detection's `sent`, a pose's `stamp`). The sensor replay
-uses the publication time by default, because the tracker pairs each detection with the newest
-pose it has received: the order in which poses and detections reached the tracker follows their
-publication, while the recorder's arrival order also carries its own link's delays (a ground
-station over TLS saw a few poses on the other side of a detection than the tracker did, and the
-replayed estimation error differed by 10 % instead of 1 %).
+The timing is the arrival at the recorder (MCAP log_time). Replayed into a tracker, that order
+reproduces the run: the tracker pairs each detection with the newest pose it has received, and a
+recorder on the same router sees poses and detections in nearly the tracker's order (offline,
+the demo's recording in log order gives the node's estimates exactly for the first 22 frames and
+for half of all frames, 166 of 333; ordered by the sources' stamps instead, they differ from the
+second frame). What breaks a replay is a tracker that misses its first inputs: `wait_for` holds
+the replay until those keys have a subscriber (`--wait-for perception/detection vehicle/pose`).
 
 Payload stamps stay those of the recording: the tracker checks a detection against its pose by
 stamp, and its stamp checks only refuse stamps from the future, so old stamps are fine for it.
@@ -28,7 +28,6 @@ import threading
 import time
 from collections.abc import Iterable, Sequence
 from contextlib import suppress
-from dataclasses import replace
 from pathlib import Path
 
 import zenoh
@@ -64,23 +63,30 @@ def replay(
     keys: Sequence[str] | None = None,
     speed: float = 1.0,
     lead_s: float = 0.5,
-    timing: str | None = None,
+    wait_for: Sequence[str] = (),
+    wait_timeout_s: float = 30.0,
 ) -> dict[str, int]:
-    """Publish the recording; returns counts. `lead_s`: a pause before the first message, so
-    that subscribers that have just connected are matched. `timing`: "log" or "publish"
-    (default: "publish" for the sensor keys, else "log")."""
+    """Publish the recording; returns counts. `lead_s`: a pause before the first message.
+    `wait_for`: short keys whose publishers must have a subscriber before the replay starts
+    (waited for up to `wait_timeout_s`; TimeoutError after)."""
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
-    timing = timing or ("publish" if keys is not None and set(keys) <= set(SENSOR_KEYS) else "log")
-    if timing not in ("log", "publish"):
-        raise ValueError(f"timing must be 'log' or 'publish', got {timing!r}")
     records = select(read_records(path), keys)
-    if timing == "publish":
-        records = [replace(r, t=r.published) for r in records if r.published is not None]
-        records.sort(key=lambda r: r.t)  # stable: equal times keep the recorded order
     pubs: dict[str, zenoh.Publisher] = {}
     tokens: dict[str, zenoh.LivelinessToken] = {}
     sent = lateness_ms = 0
+    for r in records:  # declared up front: subscribers match them before the first message
+        if r.schema != "ugv.Liveliness" and r.key not in pubs:
+            pubs[r.key] = session.declare_publisher(r.key, encoding=zenoh.Encoding.APPLICATION_JSON)
+    waiting = [p for key, p in pubs.items() if any(key.endswith("/" + w) for w in wait_for)]
+    if wait_for and not waiting:
+        raise ValueError(f"none of {list(wait_for)} is in the replayed keys")
+    end = time.monotonic() + wait_timeout_s
+    while not all(p.matching_status.matching for p in waiting):
+        if time.monotonic() > end:
+            raise TimeoutError(f"no subscriber for {list(wait_for)} within {wait_timeout_s} s")
+        if stop.wait(0.01):
+            break
     if stop.wait(lead_s) or not records:
         return {"sent": 0, "records": len(records), "max_late_ms": 0}
     t0, start = records[0].t, time.monotonic()
@@ -98,8 +104,6 @@ def replay(
                 elif not alive and r.key in tokens:
                     tokens.pop(r.key).undeclare()
                 continue
-            if r.key not in pubs:
-                pubs[r.key] = session.declare_publisher(r.key, encoding=zenoh.Encoding.APPLICATION_JSON)
             pubs[r.key].put(r.data)
             sent += 1
     finally:
