@@ -105,13 +105,22 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
     keys = Table(title=f"keys (rate over {snap['window_s']:g} s)")
     for col in ("key", "rate (Hz)", "expected", "ok", "age (s)", "count", "invalid"):
         keys.add_column(col)
+    vehicles = {key.split("/")[1] for key in snap["keys"]}
+    diag = 0
     for key, k in snap["keys"].items():
+        short = key.split("/", 2)[2]
+        if short.startswith("diag/"):  # shown through the tables below (counters), not as rates
+            diag += 1
+            continue
         ok = k.get("rate_ok")
         mark = Text("-") if ok is None else Text("ok", style="green") if ok else Text("OFF", style="bold red")
         keys.add_row(
-            key, f"{k['rate_hz']:.1f}", _fmt(k["expected_hz"], ".0f"), mark, _fmt(k["age_s"], ".2f"),
+            short if len(vehicles) == 1 else key, f"{k['rate_hz']:.1f}", _fmt(k["expected_hz"], ".0f"), mark,
+            _fmt(k["age_s"], ".2f"),
             str(k["count"]), str(k["invalid"]),
         )  # fmt: skip
+    if diag:
+        keys.caption = f"+ {diag} diagnostics keys (diag/...)"
     parts: list[Any] = [Text(status)] if status else []
     parts += [nodes, keys]
     for vid, v in snap["vehicles"].items():
@@ -126,7 +135,8 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
             t.add_row(
                 "prediction",
                 f"{p['method']}: {p['points']} pts over {p['horizon_s']:.2f} s -> "
-                f"({p['end'][0]:.2f}, {p['end'][1]:.2f})  J {_fmt(p['j_score'], '.2f')}  w {p['weights']}",
+                f"({p['end'][0]:.2f}, {p['end'][1]:.2f})  J {_fmt(p['j_score'], '.2f')}  "
+                f"w {'-' if p['weights'] is None else ', '.join(f'{w:.2f}' for w in p['weights'])}",
             )
         if "pose" in v:
             q = v["pose"]
