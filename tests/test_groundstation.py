@@ -118,8 +118,11 @@ def test_metrics_from_a_synthetic_recording(tmp_path):
             update = {"stamp": t, "x": t - 0.5, "y": 0.2, "heading": 0.0}
             pose = example("vehicle/pose").model_copy(update=update)
             rec.write("ugv/u/vehicle/pose", encode(pose), t)
-    s = summarize(to_series(read_records(path)))
+    s = summarize(to_series(read_records(path)), stage_of=lambda t: "disturbed" if t < 4.0 else "smooth")
     assert s["estimation_m"]["mean"] == pytest.approx(0.03, abs=1e-9)
+    stages = s["stages"]
+    assert stages["disturbed"]["estimation_m"]["n"] == 20 and stages["smooth"]["estimation_m"]["n"] == 20
+    assert stages["smooth"]["tracking_m"]["mean"] == pytest.approx(math.hypot(0.5, 0.2), abs=1e-9)
     assert s["tracking_m"]["mean"] == pytest.approx(math.hypot(0.5, 0.2), abs=1e-9)
     assert s["tracking_lateral_m"]["mean"] == pytest.approx(-0.2, abs=1e-9)  # the drone is to the right
 

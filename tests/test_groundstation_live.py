@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from runtime.demo import DEPLOY, Ports, free_port, write_deployment
 from runtime.groundstation.bench import SecureBench, secure_launch
@@ -205,7 +206,8 @@ def test_report_writes_the_figures_and_the_table(bench, tmp_path):
     path = _recorded(bench)
     out = tmp_path / "report"
     done = subprocess.run(
-        [sys.executable, "-m", "runtime.cli", "report", str(path), "--out", str(out)],
+        [sys.executable, "-m", "runtime.cli", "report", str(path), "--out", str(out),
+         "--scenario", str(DEPLOY / "scenarios" / "paper.toml")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
@@ -215,6 +217,7 @@ def test_report_writes_the_figures_and_the_table(bench, tmp_path):
     for figure in ("estimation_m", "prediction_final_m", "tracking_m"):
         assert summary[figure]["n"] > 10 and 0 < summary[figure]["mean"] < 5.0, (figure, summary[figure])
     assert summary["solve_ms"]["p50"] > 0
+    assert summary["stages"]["disturbed"]["estimation_m"]["n"] > 10  # an 8 s run is all disturbed stage
     assert "| estimation error (m) |" in (out / "summary.md").read_text()
 
 
@@ -280,6 +283,8 @@ def test_replay_keeps_the_recorded_timing_and_selects_keys(tmp_path):
             t = 1000.0 + 0.05 * k + (0.3 if k >= 10 else 0.0)
             rec.write("ugv/ugv1/vehicle/pose", encode(example("vehicle/pose", stamp=t)), t)
             rec.write("ugv/ugv1/control/command", encode(example("control/command", stamp=t)), t)
+            if k in (0, 15):  # the node up at the start, down in the middle
+                rec.liveliness("ugv/ugv1/health/world", k == 0, t)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     arrivals: list[tuple[float, str]] = []
     with (
@@ -288,11 +293,16 @@ def test_replay_keeps_the_recorded_timing_and_selects_keys(tmp_path):
         open_session(NODE_CONFIG, connect=[endpoint]) as sub,
     ):
         sub.declare_subscriber("ugv/**", lambda s: arrivals.append((time.monotonic(), str(s.key_expr))))
-        counts = replay(pub, path, threading.Event(), keys=["vehicle/*"])
+        tokens: list[bool] = []
+        sub.liveliness().declare_subscriber(
+            "ugv/*/health/*", lambda s: tokens.append(s.kind == zenoh.SampleKind.PUT)
+        )
+        counts = replay(pub, path, threading.Event(), keys=["vehicle/*", "health/*"])
         end = time.monotonic() + 2
         while len(arrivals) < 20 and time.monotonic() < end:
             time.sleep(0.01)
     assert counts["sent"] == 20
+    assert tokens == [True, False]  # the recorded node came and went: a monitor of the replay sees it
     assert {k for _, k in arrivals} == {"ugv/ugv1/vehicle/pose"}  # the command was not selected
     t = [a for a, _ in arrivals]
     assert t[-1] - t[0] == pytest.approx(0.95 + 0.3, abs=0.1)

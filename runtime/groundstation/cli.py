@@ -94,7 +94,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from runtime.groundstation.report import make_report, summary_markdown
 
-    summary = make_report(args.file, args.out, args.vehicle)
+    summary = make_report(args.file, args.out, args.vehicle, args.scenario)
     print(summary_markdown(summary))
     figures = ", ".join(Path(f).name for f in summary["figures"])
     print(f"wrote {args.out}/summary.json, summary.md, {figures}")
@@ -178,5 +178,6 @@ def add_commands(sub: Any) -> None:
     p.add_argument("file")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--vehicle", help="vehicle id (default: the first in the recording)")
+    p.add_argument("--scenario", help="the run's scenario file: figures per stage (disturbed, smooth)")
     p.set_defaults(func=_bus_errors(cmd_report))
 

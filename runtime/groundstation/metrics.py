@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -147,8 +147,27 @@ def _stats(e: np.ndarray) -> dict[str, float | int]:
     }
 
 
-def summarize(s: Series, warmup_s: float = WARMUP_S) -> dict[str, Any]:
-    """The summary table's figures (m; ms for solve times)."""
+def by_stage(e: dict[str, np.ndarray], stage_of: Callable[[float], str]) -> dict[str, dict[str, Any]]:
+    """The error figures split by the scenario's stage of each time (the paper's table columns)."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, label in (
+        ("estimation", "estimation_m"), ("prediction", "prediction_final_m"), ("tracking", "tracking_m"),
+        ("tracking_lateral", "tracking_lateral_m"),
+    ):  # fmt: skip
+        t = e.get(f"{name.split('_')[0]}_t")
+        if t is None or name not in e:
+            continue
+        kinds = np.array([stage_of(float(x)) for x in t])
+        for kind in dict.fromkeys(kinds):
+            out.setdefault(str(kind), {})[label] = _stats(e[name][kinds == kind])
+    return out
+
+
+def summarize(
+    s: Series, warmup_s: float = WARMUP_S, stage_of: Callable[[float], str] | None = None
+) -> dict[str, Any]:
+    """The summary table's figures (m; ms for solve times). `stage_of(t)` (t from the epoch, e.g.
+    `Scenario.stage_kind`) adds the figures per stage ("disturbed", "smooth")."""
     e = error_series(s, warmup_s)
     out: dict[str, Any] = {"vehicle": s.vehicle, "counts": s.counts}
     out["estimation_m"] = _stats(e.get("estimation", np.empty(0)))
@@ -164,4 +183,6 @@ def summarize(s: Series, warmup_s: float = WARMUP_S) -> dict[str, Any]:
         p50, p99 = np.percentile(solve, [50, 99])
         out["solve_ms"] = {"p50": float(p50), "p99": float(p99), "max": float(solve.max())}
     out["qp_status"] = dict(Counter(c.get("qp_status", "?") for c in s.commands))
+    if stage_of is not None:
+        out["stages"] = by_stage(e, stage_of)
     return out

@@ -104,6 +104,17 @@ def summary_markdown(summary: dict[str, Any]) -> str:
             lines.append(f"| {name} | {st['n']} | {st['mean']:.4f} | {st['rmse']:.4f} | {st['max']:.4f} |")
         else:
             lines.append(f"| {name} | 0 | - | - | - |")
+    names = {
+        "estimation_m": "estimation error (m)",
+        "prediction_final_m": f"prediction error at {horizon:.1f} s (m)",
+        "tracking_m": "tracking error, UGV to drone (m)",
+        "tracking_lateral_m": "tracking error, lateral (m)",
+    }
+    for stage, figures in summary.get("stages", {}).items():
+        for name, st in figures.items():
+            if st.get("n"):
+                figures_ = f"{st['n']} | {st['mean']:.4f} | {st['rmse']:.4f} | {st['max']:.4f}"
+                lines.append(f"| {names.get(name, name)}, {stage} stage | {figures_} |")
     solve = summary["solve_ms"]
     if solve:
         figures = f"p50 {solve['p50']:.2f}, p99 {solve['p99']:.2f}, max {solve['max']:.2f}"
@@ -117,12 +128,22 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def make_report(path: str | Path, out: str | Path, vehicle: str | None = None) -> dict[str, Any]:
-    """Read the recording, write the figures and the summary; returns the summary."""
+def make_report(
+    path: str | Path, out: str | Path, vehicle: str | None = None, scenario: str | Path | None = None
+) -> dict[str, Any]:
+    """Read the recording, write the figures and the summary; returns the summary.
+
+    `scenario`: the run's scenario file, for the figures per stage (disturbed / smooth); its time
+    0 is the bench's epoch (sim/epoch), so it applies to recordings of the virtual bench."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = to_series(read_records(path), vehicle)
-    summary = summarize(s)
+    stage_of = None
+    if scenario is not None:
+        from runtime.scenario.model import load_scenario
+
+        stage_of = load_scenario(scenario).stage_kind
+    summary = summarize(s, stage_of=stage_of)
     summary["figures"] = [str(p) for p in _figures(s, out)]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(summary_markdown(summary))
