@@ -96,17 +96,25 @@ def _wait_for_run(bench: Bench, seconds: float) -> None:
 
 def test_monitor_once_every_node_alive_every_rate_within_10pct(bench):
     _wait_for_run(bench, 5.0)
-    snap = _monitor_once(bench, window_s=3.0)
     expected_nodes = {p.node for p in bench.supervisor.spec.process if p.node}
-    assert expected_nodes <= set(snap["nodes"]), snap["nodes"].keys()
-    assert all(snap["nodes"][n]["alive"] for n in expected_nodes)
-    off = {}
-    for short in KEYS:
-        k = snap["keys"][f"ugv/ugv1/{short}"]
-        assert k["expected_hz"] == pytest.approx(KEYS[short].rate_hz)  # the sim deployment's rates
-        if not k["rate_ok"]:
-            off[short] = round(k["rate_hz"], 2)
-    assert not off, off
+    # Up to three 3-s snapshots: on this shared 2-core machine a burst of other work can starve
+    # every process of the bench for a second or more (seen once: every rate 25-30 % low at once),
+    # which no monitor can hide; a bench that runs at its rates shows it in one window.
+    attempts = []
+    for _ in range(3):
+        snap = _monitor_once(bench, window_s=3.0)
+        assert expected_nodes <= set(snap["nodes"]), snap["nodes"].keys()
+        assert all(snap["nodes"][n]["alive"] for n in expected_nodes)
+        off = {}
+        for short in KEYS:
+            k = snap["keys"][f"ugv/ugv1/{short}"]
+            assert k["expected_hz"] == pytest.approx(KEYS[short].rate_hz)  # the sim deployment's rates
+            if not k["rate_ok"]:
+                off[short] = round(k["rate_hz"], 2)
+        attempts.append(off)
+        if not off:
+            break
+    assert not attempts[-1], attempts
     v = snap["vehicles"]["ugv1"]
     assert {"estimate", "prediction", "pose", "command", "errors", "can"} <= v.keys()
     assert v["errors"]["truth"] and v["errors"]["estimation_m"] < 1.0
