@@ -166,6 +166,9 @@ def cmd_node(args: argparse.Namespace) -> int:
         stop,
         realtime_priority=args.realtime,
     )
+    from runtime.nodes.diag import start_drop_reporter
+
+    start_drop_reporter(ctx.vehicle_id, stop)  # dropped-payload counters for the ground station
     with handle_stop_signals(stop):
         return int(run(ctx))
 
@@ -182,7 +185,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         def progress(done: float, total: float) -> None:
             bars.update(task, completed=done, total=total, description=f"virtual bench {done:5.1f} s")
 
-        summary = run_demo(args.duration, out, progress, seed=args.seed, sensor=args.sensor)
+        summary = run_demo(
+            args.duration, out, progress, seed=args.seed, sensor=args.sensor, secure=args.secure
+        )
     t = summary.get("tracking", {})
     table = Table(
         title="ugv demo: the virtual bench, separate processes over Zenoh and the simulated CAN bus"
@@ -428,6 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--sensor", choices=["detections", "points"], help="the lidar's output (default: detections)"
     )
+    p.add_argument(
+        "--secure", action="store_true", help="the vehicle's router: TLS, passwords, access control"
+    )
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("node", help="run one node of the distributed runtime")
@@ -467,6 +475,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample", type=float, default=5.0, help="sampling period, s (default 5)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_chaos)
+
+    from runtime.groundstation.cli import add_commands as add_groundstation_commands
+
+    add_groundstation_commands(sub)  # monitor, record, replay, report
 
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")

@@ -388,7 +388,7 @@ AUX_KEYS: Mapping[str, KeySpec] = {
         PointCloudHeader, 10.0, "lidar driver (sim: world)", "one binary cloud per lidar frame", "binary"
     ),
     "sim/vehicle_truth": KeySpec(VehiclePose, 100.0, "simulated ECU", "the simulated vehicle's true state"),
-    "sim/epoch": KeySpec(SimEpoch, 1.0, "world", "the bench's t = 0"),
+    "sim/epoch": KeySpec(SimEpoch, 2.0, "world", "the bench's t = 0 (every 0.5 s)"),
 }
 
 ROOT = "ugv"

@@ -25,6 +25,10 @@ class RouterSpec(Frozen):
         description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
         "CAP_SYS_NICE, else a warning and the default scheduler",
     )
+    extra_listen: list[str] = Field(
+        default_factory=list,
+        description="more endpoints beside `listen`, e.g. the ground station's tls/<vehicle-ip>:7448",
+    )
 
 
 class ProcessSpec(Frozen):

@@ -22,6 +22,11 @@ from runtime.safety.governor import GovernorParams
 
 class ZenohSection(Frozen):
     config: str = Field("zenoh/node.json5", description="the nodes' zenoh JSON5 config")
+    credentials: str | None = Field(
+        None,
+        description="file with one line `user:password` (mode 600) when the router has usrpwd auth on "
+        "(docs/deploy.md); none for a router without auth (the virtual bench)",
+    )
 
 
 class SimSection(Frozen):
@@ -137,13 +142,18 @@ class NodeContext:
     realtime_priority: int | None = None  # SCHED_FIFO once the session is open (the hot path)
 
     def open_session(self):
-        """The node's zenoh session. Nodes open it after their start-up (imports, solver set-up),
-        so this is where a hot-path node turns real-time (runtime/launch/priority.py)."""
-        from runtime.bus.session import open_session
+        """The node's zenoh session (with the deployment's credentials, if any). Nodes open it
+        after their start-up (imports, solver set-up), so this is where a hot-path node turns
+        real-time (runtime/launch/priority.py)."""
+        from runtime.bus.auth import apply_auth
+        from runtime.bus.session import load_config, open_loaded
 
-        session = open_session(
-            self.deployment.resolve(self.deployment.zenoh.config), connect=self.connect or None
-        )
+        z = self.deployment.zenoh
+        path = self.deployment.resolve(z.config)
+        cfg = load_config(path, connect=self.connect or None)
+        if z.credentials is not None:
+            apply_auth(cfg, credentials=self.deployment.resolve(z.credentials), source=str(path))
+        session = open_loaded(cfg, str(path))
         if self.realtime_priority is not None:
             from runtime.launch.priority import make_realtime
 

@@ -1,0 +1,113 @@
+"""`ugv replay FILE.mcap`: publish a recording back on Zenoh at its recorded timing.
+
+Every message goes out on its own key with its recorded bytes (stamps and seqs unchanged), at
+its recorded time relative to the first one (divided by `speed`). The liveliness changes come
+back as tokens, so a monitor shows the recorded nodes. With `keys=SENSOR_KEYS` (`--sensors`)
+only the vehicle's inputs are replayed (detections, pose, status, the MAVLink truth, the bench's
+epoch): a live tracker (`ugv node tracker`) then recomputes the estimates and predictions.
+
+The timing is the arrival at the recorder (MCAP log_time). Replayed into a tracker, that order
+reproduces the run: the tracker pairs each detection with the newest pose it has received, and a
+recorder on the same router sees poses and detections in nearly the tracker's order (offline,
+the demo's recording in log order gives the node's estimates exactly for the first 22 frames and
+for half of all frames, 166 of 333; ordered by the sources' stamps instead, they differ from the
+second frame). What breaks a replay is a tracker that misses its first inputs: `wait_for` holds
+the replay until those keys have a subscriber (`--wait-for perception/detection vehicle/pose`).
+
+Payload stamps stay those of the recording: the tracker checks a detection against its pose by
+stamp, and its stamp checks only refuse stamps from the future, so old stamps are fine for it.
+
+Replay onto a bench router (`python -m runtime.bus.router`), not a vehicle's: the vehicle
+router's access control refuses every put of the ground station's identity anyway.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from contextlib import suppress
+from pathlib import Path
+
+import zenoh
+
+from runtime.groundstation.mcapfile import Record, read_records
+
+__all__ = ["SENSOR_KEYS", "replay", "select"]
+
+# What the vehicle's sensors and the bench produce, i.e. everything upstream of the tracker.
+SENSOR_KEYS: tuple[str, ...] = (
+    "perception/detection",
+    "vehicle/pose",
+    "vehicle/status",
+    "target/truth",
+    "sim/epoch",
+)
+
+
+def select(records: Iterable[Record], keys: Sequence[str] | None) -> list[Record]:
+    """The records whose short key matches one of the patterns (fnmatch); all if keys is None."""
+    out = []
+    for r in records:
+        if keys is None or any(fnmatch.fnmatchcase(r.short, k) for k in keys):
+            out.append(r)
+    return out
+
+
+def replay(
+    session: zenoh.Session,
+    path: str | Path,
+    stop: threading.Event,
+    *,
+    keys: Sequence[str] | None = None,
+    speed: float = 1.0,
+    lead_s: float = 0.5,
+    wait_for: Sequence[str] = (),
+    wait_timeout_s: float = 30.0,
+) -> dict[str, int]:
+    """Publish the recording; returns counts. `lead_s`: a pause before the first message.
+    `wait_for`: short keys whose publishers must have a subscriber before the replay starts
+    (waited for up to `wait_timeout_s`; TimeoutError after)."""
+    if not speed > 0:
+        raise ValueError(f"speed must be positive, got {speed}")
+    records = select(read_records(path), keys)
+    pubs: dict[str, zenoh.Publisher] = {}
+    tokens: dict[str, zenoh.LivelinessToken] = {}
+    sent = lateness_ms = 0
+    for r in records:  # declared up front: subscribers match them before the first message
+        if r.schema != "ugv.Liveliness" and r.key not in pubs:
+            pubs[r.key] = session.declare_publisher(r.key, encoding=zenoh.Encoding.APPLICATION_JSON)
+    waiting = [p for key, p in pubs.items() if any(key.endswith("/" + w) for w in wait_for)]
+    if wait_for and not waiting:
+        raise ValueError(f"none of {list(wait_for)} is in the replayed keys")
+    end = time.monotonic() + wait_timeout_s
+    while not all(p.matching_status.matching for p in waiting):
+        if time.monotonic() > end:
+            raise TimeoutError(f"no subscriber for {list(wait_for)} within {wait_timeout_s} s")
+        if stop.wait(0.01):
+            break
+    if stop.wait(lead_s) or not records:
+        return {"sent": 0, "records": len(records), "max_late_ms": 0}
+    t0, start = records[0].t, time.monotonic()
+    try:
+        for r in records:
+            due = start + (r.t - t0) / speed
+            delay = due - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+            lateness_ms = max(lateness_ms, int((time.monotonic() - due) * 1e3))
+            if r.schema == "ugv.Liveliness":
+                alive = bool(r.doc().get("alive"))
+                if alive and r.key not in tokens:
+                    tokens[r.key] = session.liveliness().declare_token(r.key)
+                elif not alive and r.key in tokens:
+                    tokens.pop(r.key).undeclare()
+                continue
+            pubs[r.key].put(r.data)
+            sent += 1
+    finally:
+        for obj in [*pubs.values(), *tokens.values()]:
+            with suppress(zenoh.ZError):
+                obj.undeclare()
+    return {"sent": sent, "records": len(records), "max_late_ms": lateness_ms}
