@@ -158,7 +158,8 @@ def test_estimator_coasts_through_a_one_second_dropout_with_growing_covariance()
     coast = traces[29:40]
     assert all(b > a for a, b in itertools.pairwise(coast)), coast  # grows while coasting
     assert traces[45] < traces[39]  # and shrinks once the target is back
-    assert preds == 60  # a prediction for every frame, dropout or not
+    # A prediction for every frame once the predictor is warm (N_L estimates), dropout or not.
+    assert preds == 60 - (core.predictor.params.n_l - 1)
 
 
 def test_divergence_detector_resets_an_estimator_locked_out_of_its_target():
@@ -356,7 +357,9 @@ def test_closed_loop_slows_through_a_one_second_dropout():
     during = [v for t, v, *_ in rows if 6.0 <= t < 7.3]
     assert 0.5 < min(during) < 0.97  # slower, not stopped
     assert all(m != "standby" for t, *_, m in rows if t > 3.0)
-    assert max(g for t, _, g, *_ in rows if t > 5.0) < 0.3  # kept up with the target
+    # Kept up with the target through the dropout (the 3 m catch-up from rest ends by ~5.5 s: the
+    # vehicle starts once the predictor is warm, at ~0.9 s).
+    assert max(g for t, _, g, *_ in rows if t > 5.5) < 0.3
     assert any(r == "coasting" for *_, r, _ in rows)
 
 
@@ -372,3 +375,19 @@ def test_closed_loop_long_loss_ends_in_a_controlled_stop_then_reacquires():
     # reacquired: moving again, and back on the target
     assert max(v for t, v, *_ in rows if t > 10.5) > 1.0
     assert rows[-1][2] < 0.5
+
+
+def test_the_tracker_withholds_forecasts_its_predictor_calls_unfit() -> None:
+    # ATP's warm-up forecasts (fewer than N_L estimates) are not ok: nothing is published, so the
+    # controller sees silence (standby) instead of a two-point extrapolation; estimates still flow.
+    _dep, core = _tracker_core()
+    pose = VehiclePose(stamp=100.0, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+    got = []
+    for k in range(15):
+        t = 100.0 + 0.1 * k
+        est, pred = core.step(Detection.hit(t, 3.0 + 0.1 * k, 0.0).model_copy(update={"seq": k}), pose)
+        assert est is not None
+        got.append(pred is not None)
+    n_l = core.predictor.params.n_l
+    assert not any(got[: n_l - 1]) and all(got[n_l:]), got
+    assert core.withheld >= n_l - 1

@@ -81,6 +81,7 @@ class TrackerCore:
         )
         self.history = _History(tracker.prediction.history_len)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
+        self.withheld = 0  # forecasts not published because the predictor said they are not ok
 
     def reset(self) -> None:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
@@ -114,6 +115,14 @@ class TrackerCore:
         t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
         t3 = time.perf_counter()
+        if not fc.ok:
+            # Not fit to act on (a warm-up, a numerical failure): TargetPrediction's contract is
+            # silence, which the controller treats as staleness (standby), as the lockstep loop
+            # brakes on a forecast that is not ok. Acting on it drove the demo's vehicle 0.5 m
+            # past the hovering drone on a two-point extrapolation.
+            self.withheld += 1
+            self.last_ms.update(history=(t2 - t1) * 1e3, predictor=(t3 - t2) * 1e3)
+            return None, lambda: self._estimate_payload(det, est)
         prediction = TargetPrediction(
             stamp=det.stamp,
             t=tuple(float(v) for v in fc.t),
@@ -130,19 +139,20 @@ class TrackerCore:
             prediction_msg=(time.perf_counter() - t3) * 1e3,
         )
 
-        def finish() -> TargetEstimate:
-            cov, vel = est.covariance, est.velocity
-            return TargetEstimate(
-                stamp=det.stamp,
-                x=float(est.position[0]),
-                y=float(est.position[1]),
-                vx=None if vel is None else float(vel[0]),
-                vy=None if vel is None else float(vel[1]),
-                covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
-                status=est.status if est.status != "waiting" else "predicted",
-            )
+        return prediction, lambda: self._estimate_payload(det, est)
 
-        return prediction, finish
+    @staticmethod
+    def _estimate_payload(det: Detection, est) -> TargetEstimate:
+        cov, vel = est.covariance, est.velocity
+        return TargetEstimate(
+            stamp=det.stamp,
+            x=float(est.position[0]),
+            y=float(est.position[1]),
+            vx=None if vel is None else float(vel[0]),
+            vy=None if vel is None else float(vel[1]),
+            covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
+            status=est.status if est.status != "waiting" else "predicted",
+        )
 
 
 def run(ctx: NodeContext) -> int:
