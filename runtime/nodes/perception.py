@@ -200,8 +200,8 @@ def run(ctx: NodeContext) -> int:
         worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
         worker.start()
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
-        node.subscribe("target/estimate", adapter.on_estimate, ordered=False)
-        node.subscribe("vehicle/pose", adapter.on_pose, ordered=False)
+        node.subscribe("target/estimate", adapter.on_estimate)
+        node.subscribe("vehicle/pose", adapter.on_pose)
         subs = [session.declare_subscriber(key_for(ctx.vehicle_id, POINTS_KEY), raw("points"))]
         if section.ros_topic:
             subs.append(session.declare_subscriber(section.ros_topic, raw("ros")))
