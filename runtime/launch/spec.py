@@ -8,23 +8,29 @@ present, is started first and the others only once it accepts connections.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
 
-
-class RouterSpec(Frozen):
-    listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
-    config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
-    realtime_priority: int | None = Field(
-        None,
+# SCHED_FIFO priority for a process once it is up (the hot path; a raw command from exec); needs
+# CAP_SYS_NICE, else a warning and the default scheduler (runtime/launch/priority.py).
+RealtimePriority = Annotated[
+    int | None,
+    Field(
         ge=1,
         le=99,
         description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
         "CAP_SYS_NICE, else a warning and the default scheduler",
-    )
+    ),
+]
+
+
+class RouterSpec(Frozen):
+    listen: str = Field("tcp/127.0.0.1:7447", description="the router's endpoint (loopback by default)")
+    config: str | None = Field(None, description="zenoh JSON5 config for the router, relative to this file")
+    realtime_priority: RealtimePriority = None
     extra_listen: list[str] = Field(
         default_factory=list,
         description="more endpoints beside `listen`, e.g. the ground station's tls/<vehicle-ip>:7448",
@@ -50,13 +56,7 @@ class ProcessSpec(Frozen):
         description="keep a warm spare (a node process with its imports done, waiting) that takes over "
         "at once when the process dies; nodes only",
     )
-    realtime_priority: int | None = Field(
-        None,
-        ge=1,
-        le=99,
-        description="SCHED_FIFO at this priority once up (the hot path; a raw command from exec); needs "
-        "CAP_SYS_NICE, else a warning and the default scheduler",
-    )
+    realtime_priority: RealtimePriority = None
 
     @model_validator(mode="after")
     def _one_of(self) -> ProcessSpec:
