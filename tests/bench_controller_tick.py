@@ -1,0 +1,107 @@
+"""Per-call time of the controller node's stage: ControllerCore.tick + the governor hook.
+
+    .venv/bin/python tests/bench_controller_tick.py [--cold-calls 150]
+
+Inputs: the recorded TargetPrediction / VehiclePose sequence of paper.toml seed 1
+(tests/data/mpc_paper_io.npz), through the shipped "mpc" pipeline's controller. Three regimes:
+hot (back to back), cold-sleep (50 ms asleep between calls: the node's 10-20 Hz) and cold-touch
+(8 MB of memory walked between calls: caches flushed). The bare MPC step is timed the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.controller import make_controller
+from runtime.controller.base import VehicleState
+from runtime.messages import ControlCommand, TargetPrediction, VehiclePose
+from runtime.nodes.controller import ControllerCore
+from runtime.predictor.base import Forecast
+from runtime.safety import SpeedGovernor
+from runtime.safety.hooks import govern_command
+from runtime.tracker_config import load_tracker, vehicle_path
+from runtime.vehicle.params import load_vehicle
+
+DATA = Path(__file__).resolve().parent / "data" / "mpc_paper_io.npz"
+
+
+def inputs(seed: int = 1) -> list[tuple[VehiclePose, TargetPrediction]]:
+    d = np.load(DATA)
+    out = []
+    for st, t, xy, n in zip(d[f"s{seed}_state"], d[f"s{seed}_t"], d[f"s{seed}_xy"], d[f"s{seed}_len"], strict=True):
+        now, x, y, heading, speed, steer, yaw_rate, _ = (float(v) for v in st)
+        pose = VehiclePose(
+            stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate
+        )
+        pred = TargetPrediction(
+            stamp=now, t=tuple(t[:n].tolist()), x=tuple(xy[:n, 0].tolist()), y=tuple(xy[:n, 1].tolist()),
+            method="atp", detection_seq=1,
+        )
+        out.append((pose, pred))
+    return out
+
+
+def make_core() -> ControllerCore:
+    tracker = load_tracker()
+    ctl = make_controller("mpc", tracker.controller.get("mpc", {}), load_vehicle(vehicle_path(tracker)))
+    return ControllerCore(ctl, 1.0, 1.0)
+
+
+_JUNK = np.zeros(8 * 2**20 // 8)
+
+
+def _between(mode: str) -> None:
+    if mode == "sleep":
+        time.sleep(0.05)
+    elif mode == "touch":
+        np.add(_JUNK, 1.0, out=_JUNK)  # walk 8 MB: the caches hold the junk afterwards, not the controller
+
+
+def time_stage(seq, mode: str, calls: int) -> np.ndarray:
+    core, gov = make_core(), SpeedGovernor()
+    ms = []
+    for pose, pred in seq[:calls]:
+        _between(mode)
+        t0 = time.perf_counter()
+        cmd: ControlCommand = core.tick(pose.stamp, pose, pred, pose.stamp, None)
+        govern_command(gov, cmd, pose.stamp, 0.01, pose.speed)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return np.array(ms[5:])
+
+
+def time_step(seq, mode: str, calls: int) -> np.ndarray:
+    ctl = make_core().controller
+    ms = []
+    for pose, pred in seq[:calls]:
+        state = VehicleState(pose.stamp, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
+        fc = Forecast(np.asarray(pred.t), np.column_stack([pred.x, pred.y]))
+        _between(mode)
+        t0 = time.perf_counter()
+        ctl.step(state, fc)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return np.array(ms[5:])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cold-calls", type=int, default=150)
+    ap.add_argument("--hot-repeats", type=int, default=3)
+    a = ap.parse_args()
+    seq = inputs()
+    for name, fn in (("stage (tick + governor)", time_stage), ("bare MPC step", time_step)):
+        hot = np.concatenate([fn(seq, "hot", len(seq)) for _ in range(a.hot_repeats)])
+        for mode, ms in (
+            ("hot", hot),
+            ("cold-sleep", fn(seq, "sleep", a.cold_calls)),
+            ("cold-touch", fn(seq, "touch", a.cold_calls)),
+        ):
+            p50, p90, p99 = np.percentile(ms, [50, 90, 99])
+            print(f"{name:24s} {mode:10s} n={len(ms):4d}  p50 {p50:.3f}  p90 {p90:.3f}  p99 {p99:.3f} ms")
+
+
+if __name__ == "__main__":
+    main()
