@@ -32,7 +32,8 @@ DATA = Path(__file__).resolve().parent / "data" / "mpc_paper_io.npz"
 def inputs(seed: int = 1) -> list[tuple[VehiclePose, TargetPrediction]]:
     d = np.load(DATA)
     out = []
-    for st, t, xy, n in zip(d[f"s{seed}_state"], d[f"s{seed}_t"], d[f"s{seed}_xy"], d[f"s{seed}_len"], strict=True):
+    pre = f"s{seed}_"
+    for st, t, xy, n in zip(d[pre + "state"], d[pre + "t"], d[pre + "xy"], d[pre + "len"], strict=True):
         now, x, y, heading, speed, steer, yaw_rate, _ = (float(v) for v in st)
         pose = VehiclePose(
             stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate
@@ -77,7 +78,9 @@ def time_step(seq, mode: str, calls: int) -> np.ndarray:
     ctl = make_core().controller
     ms = []
     for pose, pred in seq[:calls]:
-        state = VehicleState(pose.stamp, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
+        state = VehicleState(
+            pose.stamp, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate
+        )
         fc = Forecast(np.asarray(pred.t), np.column_stack([pred.x, pred.y]))
         _between(mode)
         t0 = time.perf_counter()

@@ -66,7 +66,8 @@ def test_mpc_steps_match_the_reference(tracker, seed):
         assert out.status == str(d[p + "status"][i]), i
         np.testing.assert_allclose([out.command.speed, out.command.steer], d[p + "out"][i], rtol=0, atol=TOL)
         diag = {k: v for k, v in out.diagnostics.items() if k not in ("mpc_step_ms", "qp_solve_ms")}
-        assert sorted(diag) == [k for k, present in zip(names, d[p + "present"][i], strict=True) if present], i
+        expected = [k for k, present in zip(names, d[p + "present"][i], strict=True) if present]
+        assert sorted(diag) == expected, i
         for k, present, ref in zip(names, d[p + "present"][i], d[p + "diag"][i], strict=True):
             if not present:
                 continue
@@ -125,7 +126,9 @@ def test_controller_core_ticks_match_the_reference(tracker, seed):
             for ctl in (core.controller, ref_ctl):
                 ctl.step(VehicleState(*(float(v) for v in st)), Forecast(t, xy, ok=False))
             continue
-        pose = VehiclePose(stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate)
+        pose = VehiclePose(
+            stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate
+        )
         pred = TargetPrediction(
             stamp=now, t=tuple(t.tolist()), x=tuple(xy[:, 0].tolist()), y=tuple(xy[:, 1].tolist()),
             method="atp", detection_seq=i,
