@@ -169,24 +169,24 @@ def build_path(
     k = len(xy)
     s = np.zeros(k)
     np.cumsum(seg, out=s[1:])
+    s_mid = s[:-1] + 0.5 * seg
     raw = np.arctan2(d[:, 1], d[:, 0])
     heading = np.empty(k - 1)
     heading[0] = raw[0]
-    kappa = np.empty(k)
     if k > 2:
         turn = np.remainder(raw[1:] - raw[:-1] + math.pi, _TWO_PI) - math.pi  # wrapped heading steps
         np.cumsum(turn, out=heading[1:])
         heading[1:] += raw[0]
         if curvature_window > 0.0:
-            kappa[:] = _windowed_curvature(s, s[:-1] + 0.5 * seg, heading, curvature_window)
+            kappa = _windowed_curvature(s, s_mid, heading, curvature_window)  # a fresh array
             np.minimum(np.maximum(kappa, -max_curvature), max_curvature, out=kappa)
         else:
+            kappa = np.empty(k)
             k_mid = turn / (0.5 * (seg[:-1] + seg[1:]))
             np.minimum(np.maximum(k_mid, -max_curvature), max_curvature, out=kappa[1:-1])
             kappa[0], kappa[-1] = kappa[1], kappa[-2]
     else:
-        kappa[:] = 0.0
-    s_mid = s[:-1] + 0.5 * seg
+        kappa = np.zeros(k)
     return ReferencePath(xy=xy, s=s, d=d, seg=seg, s_mid=s_mid, heading=heading, curvature=kappa)
 
 
@@ -196,25 +196,34 @@ def _windowed_curvature(s: np.ndarray, s_mid: np.ndarray, heading: np.ndarray, w
     H(s) is the heading, linear between the segment mid-points; F its integral. The mean heading
     over [c, c + h] minus that over [c - h, c], divided by h, is (F(c+h) - 2 F(c) + F(c-h)) / h^2:
     exact where H is linear (a circle), and an average of the segments' noisy headings elsewhere.
+
+    Written for few numpy calls (it runs every control step on ~20 points, where each call costs
+    more than its arithmetic): slices instead of np.diff, minimum/maximum instead of np.clip, the
+    three query sets written into one buffer. The arithmetic is that of the plain formulas.
     """
     x, h_mid = s_mid, heading
-    dx = np.diff(x)
-    slope = np.diff(h_mid) / dx
-    f_knot = np.concatenate([[0.0], np.cumsum(0.5 * (h_mid[:-1] + h_mid[1:]) * dx)])
+    dx = x[1:] - x[:-1]
+    slope = (h_mid[1:] - h_mid[:-1]) / dx
+    f_knot = np.zeros(len(x))
+    np.cumsum(0.5 * (h_mid[:-1] + h_mid[1:]) * dx, out=f_knot[1:])
     lo, hi = float(x[0]), float(x[-1])
     h = 0.5 * window
-    n_vertices = len(s)
+    n = len(s)
+    q = np.empty(3 * n)  # [centre - reach, centre, centre + reach]
+    centre = q[n : 2 * n]
     if hi - lo >= window:
-        centre = np.clip(s, lo + h, hi - h)
+        np.minimum(np.maximum(s, lo + h), hi - h, out=centre)
         reach = h
     else:  # too short to resolve a curve over the window: its two halves, divided by w / 2
         reach = 0.5 * (hi - lo)
-        centre = np.full(n_vertices, lo + reach)
-    q = np.concatenate([centre - reach, centre, centre + reach])
-    i = np.clip(np.searchsorted(x, q, side="right") - 1, 0, len(slope) - 1)
+        centre.fill(lo + reach)
+    np.subtract(centre, reach, out=q[:n])
+    np.add(centre, reach, out=q[2 * n :])
+    # The segment of each query, clipped to [0, len(slope) - 1]: searching the inner knots only
+    # gives exactly that (x is strictly increasing), in one call.
+    i = np.searchsorted(x[1:-1], q, side="right")
     d = q - x[i]
     f = f_knot[i] + h_mid[i] * d + 0.5 * slope[i] * d * d
-    n = n_vertices
     return (f[2 * n :] - 2.0 * f[n : 2 * n] + f[:n]) / (reach * h) if reach > 0.0 else np.zeros(n)
 
 
@@ -222,13 +231,13 @@ def project(path: ReferencePath, x: float, y: float) -> Projection:
     """Foot point of (x, y) on the polyline (first and last segment extended as lines)."""
     d, seg = path.d, path.seg
     rel = np.array([x, y]) - path.xy[:-1]
-    tau = (rel * d).sum(axis=1) / (seg * seg)
+    tau = np.add.reduce(rel * d, axis=1) / (seg * seg)  # = .sum(axis=1), without its Python wrapper
     # Clip to the segments, except that the first extends backwards and the last forwards.
     lo = tau.copy()
     np.maximum(tau[1:], 0.0, out=lo[1:])
     np.minimum(lo[:-1], 1.0, out=lo[:-1])
     gap = rel - lo[:, None] * d
-    i = int(np.argmin((gap * gap).sum(axis=1)))
+    i = int(np.add.reduce(gap * gap, axis=1).argmin())
     dx, dy = float(d[i, 0]), float(d[i, 1])
     gx, gy = float(gap[i, 0]), float(gap[i, 1])
     length = float(seg[i])

@@ -76,7 +76,11 @@ class ControllerCore:
             )
         assert pose is not None and pred is not None
         state = VehicleState(now, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
-        forecast = Forecast(np.asarray(pred.t), np.column_stack([pred.x, pred.y]))
+        # (H, 2) filled column by column: one conversion per tuple (np.column_stack costs twice that).
+        xy = np.empty((len(pred.x), 2))
+        xy[:, 0] = pred.x
+        xy[:, 1] = pred.y
+        forecast = Forecast(np.asarray(pred.t), xy)
         try:
             out = self.controller.step(state, forecast)
         except Exception:  # the core must not raise; if it does, the vehicle stops, the node lives
@@ -96,7 +100,7 @@ class ControllerCore:
         mode = "auto" if out.status != "stop" else "standby"
         return ControlCommand(
             stamp=now,
-            speed=float(np.clip(out.command.speed, -3.0, 3.0)),
+            speed=float(min(max(out.command.speed, -3.0), 3.0)),  # = np.clip, NaN kept; no ufunc call
             steer=float(out.command.steer),
             mode=mode,
             qp_status=status,

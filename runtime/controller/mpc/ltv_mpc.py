@@ -161,7 +161,10 @@ class LtvMpcController:
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
-        self._untrusted = None if p.trust_horizon is None else t_mid > p.trust_horizon
+        # t_mid increases: the untrusted steps are a tail, zeroed as a slice (not a boolean mask).
+        self._untrusted = (
+            None if p.trust_horizon is None else int(np.searchsorted(t_mid, p.trust_horizon, side="right"))
+        )
         # Weights of the stacked outputs [e_y,1..N ; e_theta,1..N] (square roots: Z = sqrt(Q) Y).
         profile = (
             np.ones(N) if p.weight_decay is None else np.exp(-(np.arange(N) + 1) * p.dt / p.weight_decay)
@@ -171,12 +174,18 @@ class LtvMpcController:
         qy[-1] *= p.q_terminal
         qh[-1] *= p.q_terminal
         self.sqrt_q = np.sqrt(np.concatenate([qy, qh]))
+        self._sqrt_q_col = self.sqrt_q[:, None]
         self.H_const = p.r_increment * np.eye(Nc) + p.r_steer * (self.T.T @ self.T)
         # Steps where the soft corridor is imposed (every corridor_stride-th and the last).
         ks = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
         if ks[-1] != N - 1:
             ks = np.append(ks, N - 1)
         self.corridor_steps = ks
+        # Usually every stride-th step up to the last: a slice then (a view, not a gather).
+        regular = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
+        self._corridor_index: slice | np.ndarray = (
+            slice(p.corridor_stride - 1, N, p.corridor_stride) if np.array_equal(ks, regular) else ks
+        )
         nc = len(ks)
         self.nc = nc
         # QP buffers. Rows: N_c steering bounds, then nc lower and nc upper corridor rows.
@@ -194,6 +203,9 @@ class LtvMpcController:
         self.x_l = np.concatenate([np.full(Nc, -self.max_increment), [0.0]])
         self.x_u = np.concatenate([np.full(Nc, self.max_increment), [np.inf]])
         self.R = np.zeros((N, n, 1 + Nc))
+        # The discretized horizon (A, B, W), written in place every step.
+        self._abw = (np.zeros((N, n, n)), np.zeros((N, n)), np.zeros((N, n)))
+        self._Z = np.empty((2 * N, 1 + Nc))  # weighted outputs [sqrt(q_y) e_y ; sqrt(q_th) e_theta]
         # The lateral output is usually one state: a view then, not a contraction.
         row = self.model.lateral_row
         nz_idx = np.flatnonzero(row)
@@ -288,13 +300,15 @@ class LtvMpcController:
             heading += math.atan2(state.lateral_speed, state.speed)
         e_th0 = math.remainder(heading - proj.heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
-        v_plan = speed_cmd + (state.speed - speed_cmd) * self.decay
-        v_lin = np.maximum(v_plan, p.min_speed)
-        s_mid = proj.s + np.cumsum(v_lin * p.dt) - 0.5 * v_lin * p.dt
+        v_lin = speed_cmd + (state.speed - speed_cmd) * self.decay  # the speed plan
+        np.maximum(v_lin, p.min_speed, out=v_lin)
+        advance = v_lin * p.dt
+        # 0.5 (v dt) = (0.5 v) dt exactly (a power of two): one product serves both terms.
+        s_mid = proj.s + advance.cumsum() - 0.5 * advance
         kappa = path.curvature_at(s_mid)
         if self._untrusted is not None:
-            kappa[self._untrusted] = 0.0
-        A, B, W = self.model.discretize(v_lin, kappa, p.dt)
+            kappa[self._untrusted :] = 0.0
+        A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
         x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
         if self._lateral_index is not None:
@@ -302,23 +316,25 @@ class LtvMpcController:
         else:
             ey = np.einsum("j,kjc->kc", self.model.lateral_row, X)
         eth = X[:, self.model.heading_index, :]
-        Z = np.concatenate([ey, eth]) * self.sqrt_q[:, None]
+        Z, N = self._Z, self.N
+        np.multiply(ey, self._sqrt_q_col[:N], out=Z[:N])
+        np.multiply(eth, self._sqrt_q_col[N:], out=Z[N:])
         Mq, fq = Z[:, 1:], Z[:, 0]
         H = Mq.T @ Mq + self.H_const
         f = Mq.T @ fq
         if p.r_steer > 0:
             u_ff = self.model.feedforward(kappa)
             f += p.r_steer * (self.T.T @ (u_prev - u_ff))
-        self.P[:Nc, :Nc] = 2.0 * H
-        self.c[:Nc] = 2.0 * f
+        np.multiply(H, 2.0, out=self.P[:Nc, :Nc])
+        np.multiply(f, 2.0, out=self.c[:Nc])
         G, h_l, h_u, nc = self.G, self.h_l, self.h_u, self.nc
-        ey_c = ey[self.corridor_steps]
+        ey_c = ey[self._corridor_index]
         G[Nc : Nc + nc, :Nc] = ey_c[:, 1:]
         G[Nc + nc :, :Nc] = ey_c[:, 1:]
         h_l[:Nc] = -self.max_steer - u_prev
         h_u[:Nc] = self.max_steer - u_prev
-        h_l[Nc : Nc + nc] = -p.corridor - ey_c[:, 0]
-        h_u[Nc + nc :] = p.corridor - ey_c[:, 0]
+        np.subtract(-p.corridor, ey_c[:, 0], out=h_l[Nc : Nc + nc])
+        np.subtract(p.corridor, ey_c[:, 0], out=h_u[Nc + nc :])
         info = {
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
@@ -404,7 +420,8 @@ def condense(
     """
     N, n = B.shape
     R = np.empty((N, n, 1 + T.shape[1])) if out is None else out
-    R[:, :, 0] = B * u_prev + W
+    np.multiply(B, u_prev, out=R[:, :, 0])
+    R[:, :, 0] += W
     R[0, :, 0] += A[0] @ x0
     np.multiply(B[:, :, None], T[:, None, :], out=R[:, :, 1:])
     return lifted_solve(A, R)

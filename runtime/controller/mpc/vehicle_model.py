@@ -44,7 +44,11 @@ class ErrorModel(Protocol):
     lateral_row: np.ndarray  # (nx,): lateral error of the reference point (mid-wheelbase) = row @ x
 
     def discretize(
-        self, v: np.ndarray | float, curvature: np.ndarray | float, dt: float
+        self,
+        v: np.ndarray | float,
+        curvature: np.ndarray | float,
+        dt: float,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
     def initial_state(
@@ -90,8 +94,15 @@ class KinematicErrorModel:
         )
 
     def discretize(
-        self, v: np.ndarray | float, curvature: np.ndarray | float, dt: float
+        self,
+        v: np.ndarray | float,
+        curvature: np.ndarray | float,
+        dt: float,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`out`: (A, B, W) buffers of the result's shapes, zeros or filled by an earlier call
+        (the entries that are always zero are not written): the MPC's horizon, every step,
+        without allocating."""
         v = np.asarray(v, dtype=float)
         kappa = np.asarray(curvature, dtype=float)
         if v.shape != kappa.shape:
@@ -111,20 +122,22 @@ class KinematicErrorModel:
         phi1 = (1.0 - alpha) / a  # integral of exp(-a t) over the step
         phi2 = (dt - phi1) / a  # integral of (1 - exp(-a t)) / a over the step
         vg = v * g
-        A = np.zeros((*v.shape, 3, 3))
+        if out is None:
+            A, B, W = np.zeros((*v.shape, 3, 3)), np.empty((*v.shape, 3)), np.zeros((*v.shape, 3))
+        else:
+            A, B, W = out
+        # Products written straight into the (strided) entries: no temporaries.
         A[..., 0, 0] = 1.0
-        A[..., 0, 1] = v * dt
-        A[..., 0, 2] = vg * phi2
+        np.multiply(v, dt, out=A[..., 0, 1])
+        np.multiply(vg, phi2, out=A[..., 0, 2])
         A[..., 1, 1] = 1.0
-        A[..., 1, 2] = g * phi1
+        np.multiply(g, phi1, out=A[..., 1, 2])
         A[..., 2, 2] = alpha
-        B = np.empty((*v.shape, 3))
-        B[..., 0] = vg * (0.5 * dt * dt - phi2)
-        B[..., 1] = g * (dt - phi1)
+        np.multiply(vg, 0.5 * dt * dt - phi2, out=B[..., 0])
+        np.multiply(g, dt - phi1, out=B[..., 1])
         B[..., 2] = 1.0 - alpha
-        W = np.zeros((*v.shape, 3))
-        W[..., 0] = (0.5 * dt * dt) * v * w
-        W[..., 1] = dt * w
+        np.multiply((0.5 * dt * dt) * v, w, out=W[..., 0])
+        np.multiply(dt, w, out=W[..., 1])
         return A, B, W
 
     def initial_state(
@@ -202,7 +215,11 @@ class DynamicErrorModel:
         return A, B, W
 
     def discretize(
-        self, v: np.ndarray | float, curvature: np.ndarray | float, dt: float
+        self,
+        v: np.ndarray | float,
+        curvature: np.ndarray | float,
+        dt: float,
+        out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact zero-order hold. The tyre modes (~ -4 C / (m v)) are far faster than a control
         period, where a bilinear transform would turn them into ringing discrete poles; the matrix
@@ -228,6 +245,9 @@ class DynamicErrorModel:
         A = E[inverse, :5, :5]
         B = E[inverse, :5, 5]
         W = np.einsum("...ij,...j->...i", E[inverse, :5, 6:], W_c)
+        if out is not None:  # the seam's buffers (this model allocates its own anyway)
+            out[0][...], out[1][...], out[2][...] = A, B, W
+            return out
         return A, B, W
 
     def initial_state(
