@@ -94,15 +94,21 @@ def validate_problem(problem: QPProblem) -> str:
         if vec.shape != (size,):
             return f"{name} must have shape ({size},), got {vec.shape}"
     # One reduction per array: a NaN or inf anywhere makes the sum non-finite (a finite sum that
-    # overflows is rejected too, which is right for a problem with entries near 1e308).
-    if not math.isfinite(float(P.sum()) + float(c.sum()) + float(G.sum())):
+    # overflows is rejected too, which is right for a problem with entries near 1e308). The ufunc
+    # reductions are called directly: the array methods' Python wrappers cost more than the sums
+    # of these small arrays (this runs every control step).
+    if not math.isfinite(float(_sum(P, None)) + float(_sum(c, None)) + float(_sum(G, None))):
         return "P, c or G has NaN or inf"
     for name, lo, hi in (("h", problem.h_l, problem.h_u), ("x", problem.x_l, problem.x_u)):
-        if not bool((lo <= hi).all()):  # also False where either bound is NaN
+        if not _all(_le(lo, hi), None):  # also False where either bound is NaN
             return f"{name} bounds: NaN, or lower above upper"
-        if lo.size and (float(lo.max()) == math.inf or float(hi.min()) == -math.inf):
+        if lo.size and (float(_max(lo, None)) == math.inf or float(_min(hi, None)) == -math.inf):
             return f"{name} bounds exclude every value (lower +inf or upper -inf)"
     return ""
+
+
+_sum, _all, _le = np.add.reduce, np.logical_and.reduce, np.less_equal
+_max, _min = np.maximum.reduce, np.minimum.reduce
 
 
 _STATUS = {
@@ -172,7 +178,8 @@ class PiqpDenseSolver:
             return QPResult(status="setup_failed", reason=f"{type(exc).__name__}: {exc}", setup=did_setup)
         elapsed = time.perf_counter() - t0
         res = self._solver.result  # type: ignore[attr-defined]
-        name = _STATUS.get(getattr(status, "name", str(status)), "unsolved")
+        label = getattr(status, "name", None)  # str() only when needed: the default is not free
+        name = _STATUS.get(label if label is not None else str(status), "unsolved")
         info = res.info
         x = np.array(res.x, dtype=float)
         if name != "solved":
