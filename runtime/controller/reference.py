@@ -168,14 +168,14 @@ def build_path(
         seg = np.hypot(d[:, 0], d[:, 1])
     k = len(xy)
     s = np.zeros(k)
-    np.cumsum(seg, out=s[1:])
+    seg.cumsum(out=s[1:])  # the array methods: np.cumsum & co. add a Python wrapper
     s_mid = s[:-1] + 0.5 * seg
     raw = np.arctan2(d[:, 1], d[:, 0])
     heading = np.empty(k - 1)
     heading[0] = raw[0]
     if k > 2:
         turn = np.remainder(raw[1:] - raw[:-1] + math.pi, _TWO_PI) - math.pi  # wrapped heading steps
-        np.cumsum(turn, out=heading[1:])
+        turn.cumsum(out=heading[1:])
         heading[1:] += raw[0]
         if curvature_window > 0.0:
             kappa = _windowed_curvature(s, s_mid, heading, curvature_window)  # a fresh array
@@ -205,7 +205,7 @@ def _windowed_curvature(s: np.ndarray, s_mid: np.ndarray, heading: np.ndarray, w
     dx = x[1:] - x[:-1]
     slope = (h_mid[1:] - h_mid[:-1]) / dx
     f_knot = np.zeros(len(x))
-    np.cumsum(0.5 * (h_mid[:-1] + h_mid[1:]) * dx, out=f_knot[1:])
+    (0.5 * (h_mid[:-1] + h_mid[1:]) * dx).cumsum(out=f_knot[1:])
     lo, hi = float(x[0]), float(x[-1])
     h = 0.5 * window
     n = len(s)
@@ -221,7 +221,7 @@ def _windowed_curvature(s: np.ndarray, s_mid: np.ndarray, heading: np.ndarray, w
     np.add(centre, reach, out=q[2 * n :])
     # The segment of each query, clipped to [0, len(slope) - 1]: searching the inner knots only
     # gives exactly that (x is strictly increasing), in one call.
-    i = np.searchsorted(x[1:-1], q, side="right")
+    i = x[1:-1].searchsorted(q, side="right")
     d = q - x[i]
     f = f_knot[i] + h_mid[i] * d + 0.5 * slope[i] * d * d
     return (f[2 * n :] - 2.0 * f[n : 2 * n] + f[:n]) / (reach * h) if reach > 0.0 else np.zeros(n)
@@ -249,7 +249,7 @@ def target_at(forecast: Forecast, t: float) -> tuple[float, float, float, float]
     """(x, y, vx, vy) of the target at time t: linear interpolation in the forecast, extrapolated
     along the first/last segment outside it; the velocity is that segment's."""
     ft = forecast.t
-    i = int(np.searchsorted(ft, t)) - 1
+    i = int(ft.searchsorted(t)) - 1
     i = min(max(i, 0), len(ft) - 2)
     t0, t1 = float(ft[i]), float(ft[i + 1])
     (x0, y0), (x1, y1) = forecast.xy[i].tolist(), forecast.xy[i + 1].tolist()
