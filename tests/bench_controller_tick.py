@@ -6,6 +6,8 @@ Inputs: the recorded TargetPrediction / VehiclePose sequence of paper.toml seed 
 (tests/data/mpc_paper_io.npz), through the shipped "mpc" pipeline's controller. Three regimes:
 hot (back to back), cold-sleep (50 ms asleep between calls: the node's 10-20 Hz) and cold-touch
 (8 MB of memory walked between calls: caches flushed). The bare MPC step is timed the same way.
+Wall time and the thread's CPU time per call: on a shared machine (a soak at real-time priority)
+the wall time includes preemption, the CPU time does not; compare runs on the CPU time.
 """
 
 from __future__ import annotations
@@ -62,31 +64,33 @@ def _between(mode: str) -> None:
         np.add(_JUNK, 1.0, out=_JUNK)  # walk 8 MB: the caches hold the junk afterwards, not the controller
 
 
-def time_stage(seq, mode: str, calls: int) -> np.ndarray:
+def time_stage(seq, mode: str, calls: int) -> tuple[np.ndarray, np.ndarray]:
     core, gov = make_core(), SpeedGovernor()
-    ms = []
+    ms, cpu = [], []
     for pose, pred in seq[:calls]:
         _between(mode)
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time_ns(), time.perf_counter()
         cmd: ControlCommand = core.tick(pose.stamp, pose, pred, pose.stamp, None)
         govern_command(gov, cmd, pose.stamp, 0.01, pose.speed)
         ms.append((time.perf_counter() - t0) * 1e3)
-    return np.array(ms[5:])
+        cpu.append((time.thread_time_ns() - c0) * 1e-6)
+    return np.array(ms[5:]), np.array(cpu[5:])
 
 
-def time_step(seq, mode: str, calls: int) -> np.ndarray:
+def time_step(seq, mode: str, calls: int) -> tuple[np.ndarray, np.ndarray]:
     ctl = make_core().controller
-    ms = []
+    ms, cpu = [], []
     for pose, pred in seq[:calls]:
         state = VehicleState(
             pose.stamp, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate
         )
         fc = Forecast(np.asarray(pred.t), np.column_stack([pred.x, pred.y]))
         _between(mode)
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time_ns(), time.perf_counter()
         ctl.step(state, fc)
         ms.append((time.perf_counter() - t0) * 1e3)
-    return np.array(ms[5:])
+        cpu.append((time.thread_time_ns() - c0) * 1e-6)
+    return np.array(ms[5:]), np.array(cpu[5:])
 
 
 def main() -> None:
@@ -96,14 +100,18 @@ def main() -> None:
     a = ap.parse_args()
     seq = inputs()
     for name, fn in (("stage (tick + governor)", time_stage), ("bare MPC step", time_step)):
-        hot = np.concatenate([fn(seq, "hot", len(seq)) for _ in range(a.hot_repeats)])
-        for mode, ms in (
-            ("hot", hot),
+        hot = [fn(seq, "hot", len(seq)) for _ in range(a.hot_repeats)]
+        for mode, (ms, cpu) in (
+            ("hot", (np.concatenate([h[0] for h in hot]), np.concatenate([h[1] for h in hot]))),
             ("cold-sleep", fn(seq, "sleep", a.cold_calls)),
             ("cold-touch", fn(seq, "touch", a.cold_calls)),
         ):
             p50, p90, p99 = np.percentile(ms, [50, 90, 99])
-            print(f"{name:24s} {mode:10s} n={len(ms):4d}  p50 {p50:.3f}  p90 {p90:.3f}  p99 {p99:.3f} ms")
+            c50, c99 = np.percentile(cpu, [50, 99])
+            print(
+                f"{name:24s} {mode:10s} n={len(ms):4d}  wall p50 {p50:.3f} p90 {p90:.3f} p99 {p99:.3f}"
+                f"  cpu p50 {c50:.3f} p99 {c99:.3f} ms"
+            )
 
 
 if __name__ == "__main__":
