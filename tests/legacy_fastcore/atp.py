@@ -1,0 +1,231 @@
+"""Adaptive Trajectory Prediction, ATP (paper Sec. III-B, Eq. 10-19).
+
+Per call, on the newest N_L estimates L_M (Eq. 10):
+
+1. Fit a polynomial of order M to L_M (Eq. 11) and score the disturbance J_LM from its residuals
+   (Eq. 12): J = sqrt(sum_i (H + r_i^2) / (H + k - N_L - i)); the denominators run from H-1
+   (oldest) down to H-N_L (newest), so H must exceed N_L.
+2. Roll two motion models forward from the newest estimate k0 with step dt (Eq. 15):
+   CLAV (Eq. 13: speed v and turn rate omega fitted on L_M) and CV (Eq. 14: the velocity observed
+   at the mirrored past time k0 - (k - k0)).
+3. Keep anchors every N_p/N_x steps up to N_p (Eq. 16-17) and blend the two anchor sets with the
+   weights ((J_max - J)/(J_max - J_min), (J - J_min)/(J_max - J_min)), J clipped (Eq. 18).
+4. Fit one polynomial through L_M and the anchors (Eq. 19) and evaluate it at the query times.
+
+Decisions on the paper's ambiguities (docs/predictors.md): the fits are x(t), y(t) against time
+by default (fit="time"; Eq. 11's literal y(x) is fit="y_of_x"), J uses the Euclidean residual of
+the time fit in units of `residual_unit_m`, J is clipped before weighting, the CV velocity is the
+literal mirrored one (cv_velocity="latest" holds the newest velocity instead).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from runtime.config import Frozen
+from tests.legacy_fastcore.common import (
+    Output,
+    PredictorBase,
+    TurnState,
+    clav_recursion,
+    cv_recursion,
+    fit_poly,
+    fit_turn,
+)
+
+
+class ATPParams(Frozen):
+    """Parameters of ATP; symbols are the paper's (Sec. III-B)."""
+
+    n_l: int = Field(20, ge=2, le=500, description="N_L: estimates in the window L_M (Eq. 10), points")
+    order: int = Field(2, ge=1, le=6, description="M: order of the window fit (Eq. 11), dimensionless")
+    final_order: int | None = Field(
+        None, ge=1, le=6, description="order of the final fit through L_M and anchors (Eq. 19); None: M"
+    )
+    h: float | None = Field(
+        None, description="H of Eq. 12 (dimensionless), must exceed N_L; None: N_L + 1 (steepest valid)"
+    )
+    residual_unit_m: float = Field(
+        0.01, gt=0.0, description="unit of the residuals r_i in Eq. 12 (m); J depends on it through H + r^2"
+    )
+    j_min: float | None = Field(
+        None,
+        gt=0.0,
+        description="J_min of Eq. 18 (dimensionless); None: the J of a perfect fit, sqrt(sum H/d_i)",
+    )
+    j_max: float = Field(
+        14.0, gt=0.0, description="J_max of Eq. 18 (dimensionless): J at or above it is all CV"
+    )
+    clip_j: bool = Field(
+        True, description="clip J into [J_min, J_max] before Eq. 18 (False: literal, weights may leave [0,1])"
+    )
+    n_p: int = Field(
+        30, ge=1, le=1000, description="N_p: recursion steps over the prediction horizon (Eq. 16), steps"
+    )
+    n_x: int = Field(
+        6, ge=1, le=1000, description="N_x: interval coefficient, an anchor every N_p/N_x steps (Eq. 16)"
+    )
+    dt: float = Field(0.1, gt=0.0, le=1.0, description="step of the CLAV/CV recursions (Eq. 15), s")
+    fit: Literal["time", "y_of_x"] = Field(
+        "time", description="Eq. 11/19 fit: x(t), y(t) against time, or the literal y(x)"
+    )
+    cv_velocity: Literal["mirrored", "latest"] = Field(
+        "mirrored", description="Eq. 14 velocity: literal mirrored past k0-(k-k0), or the newest one held"
+    )
+    origin: Literal["estimate", "fit"] = Field(
+        "estimate", description="recursion start: the newest estimate (literal) or the window fit at k0"
+    )
+    omega_max: float = Field(1.5, gt=0.0, description="bound on the fitted turn rate of CLAV, rad/s")
+    min_x_span_m: float = Field(
+        0.05, ge=0.0, description="fit='y_of_x' only: below this x extent of L_M, y(x) is ill-posed (m)"
+    )
+
+    @property
+    def h_eff(self) -> float:
+        return float(self.n_l + 1) if self.h is None else float(self.h)
+
+    @property
+    def j_min_eff(self) -> float:
+        return j_floor(self.n_l, self.h_eff) if self.j_min is None else float(self.j_min)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ATPParams:
+        if self.h_eff <= self.n_l:
+            raise ValueError(f"H ({self.h_eff}) must exceed N_L ({self.n_l}): Eq. 12 divides by H - N_L")
+        if self.n_p % self.n_x:
+            raise ValueError(f"N_p ({self.n_p}) must be a multiple of N_x ({self.n_x}) (Eq. 16)")
+        if self.j_max <= self.j_min_eff:
+            raise ValueError(f"J_max ({self.j_max}) must exceed J_min ({self.j_min_eff:.4g})")
+        return self
+
+
+def j_denominators(n: int, n_l: int, h: float) -> np.ndarray:
+    """H + k - N_L - i of Eq. 12 for the newest n of N_L points, oldest first: ..., H-N_L+1, H-N_L."""
+    return h - n_l + np.arange(n - 1, -1, -1, dtype=float)
+
+
+def j_floor(n_l: int, h: float) -> float:
+    """The J of a window that the polynomial fits exactly: Eq. 12 with every residual 0."""
+    return float(np.sqrt(np.sum(h / j_denominators(n_l, n_l, h))))
+
+
+def j_score(residuals_m: np.ndarray, n_l: int, h: float, unit_m: float) -> float:
+    """Eq. 12 on residuals (m) of the newest len(residuals) points, oldest first."""
+    r = np.asarray(residuals_m, dtype=float) / unit_m
+    d = j_denominators(r.size, n_l, h)
+    return float(np.sqrt(np.sum((h + r * r) / d)))
+
+
+def blend_weights(j: float, j_min: float, j_max: float, clip: bool = True) -> tuple[float, float]:
+    """Eq. 18: (CLAV, CV) weights, J clipped into [J_min, J_max] first unless clip=False."""
+    if clip:
+        j = min(max(j, j_min), j_max)
+    span = j_max - j_min
+    return (j_max - j) / span, (j - j_min) / span
+
+
+def mirrored_times(window_start: float, dt: float, n_steps: int) -> np.ndarray:
+    """Times (relative to k0 = 0) whose velocity drives CV step k0+j -> k0+j+1: k0 - j dt.
+
+    Clamped to the window start: L_M holds no velocity older than that, and extrapolating a fit
+    backwards is exactly the instability ATP exists to avoid.
+    """
+    return np.maximum(-dt * np.arange(n_steps), window_start)
+
+
+@dataclass(frozen=True)
+class ATPSteps:
+    """The intermediate results of one ATP call, for tests, plots and diagnostics (Fig. 5)."""
+
+    j_score: float  # J_LM (Eq. 12), unclipped
+    weights: tuple[float, float]  # (CLAV, CV), Eq. 18
+    anchor_t: np.ndarray  # (N_x + 1,) anchor times relative to k0, s
+    clav: np.ndarray  # (N_x + 1, 2) CLAV anchors (Eq. 13, 17)
+    cv: np.ndarray  # (N_x + 1, 2) CV anchors (Eq. 14, 17)
+    anchors: np.ndarray  # (N_x + 1, 2) blended anchors (Eq. 18)
+    speed: float  # CLAV's v, m/s
+    heading: float  # CLAV's theta at k0, rad
+    omega: float  # CLAV's omega, rad/s
+    mode: str  # the fit actually used: "time" or "y_of_x"
+    notes: tuple[str, ...]  # warm-up and degradations; empty when ATP ran as configured
+
+
+class ATP(PredictorBase):
+    """The paper's ATP; see the module docstring for the steps and docs/predictors.md for the choices."""
+
+    Params = ATPParams
+    min_points = 2
+
+    def __init__(self, params: ATPParams | None = None) -> None:
+        super().__init__(params)
+        p: ATPParams = self.params  # type: ignore[assignment]
+        self._h = p.h_eff
+        self._j_min = p.j_min_eff
+        stride = p.n_p // p.n_x
+        self._anchor_idx = np.arange(0, p.n_p + 1, stride)
+        self._anchor_t = self._anchor_idx * p.dt
+        self._final_order = p.order if p.final_order is None else p.final_order
+        # Eq. 12's weights 1 / (H + k - N_L - i) for the full window, newest last.
+        self._inv_d = 1.0 / j_denominators(p.n_l, p.n_l, self._h)
+
+    def steps(self, tr: np.ndarray, xy: np.ndarray) -> ATPSteps:
+        """Eq. 10-18 on clean estimates (times relative to the newest, increasing; finite)."""
+        p: ATPParams = self.params  # type: ignore[assignment]
+        n = min(tr.size, p.n_l)
+        tw, pw = tr[-n:], xy[-n:]
+        notes: list[str] = []
+        if n < p.n_l:
+            notes.append(f"warm-up: {n} of N_L={p.n_l} estimates")
+        mode = p.fit
+        if mode == "y_of_x" and float(np.ptp(pw[:, 0])) < p.min_x_span_m:
+            # y(x) has no solution when x barely changes (motion along y); degrade to the time
+            # fit rather than return a curve from a singular system.
+            notes.append(f"y(x) ill-posed (x span {np.ptp(pw[:, 0]):.3g} m): time fit used")
+            mode = "time"
+
+        # Eq. 11: the window fit. The time fit also drives both recursions in either mode: a path
+        # y(x) carries no timing, so v, omega and the CV velocities can only come from x(t), y(t).
+        tfit = fit_poly(tw, pw, p.order)
+        if mode == "time":
+            d = pw - tfit(tw)
+            r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+        else:
+            yfit = fit_poly(pw[:, 0], pw[:, 1], p.order, s0=float(pw[-1, 0]))
+            r2 = (pw[:, 1] - yfit(pw[:, 0])[:, 0]) ** 2
+        # Eq. 12 with precomputed 1/d: sqrt(sum (H + r^2) / d).
+        inv_d = self._inv_d[-n:]
+        j = float(np.sqrt(self._h * inv_d.sum() + (r2 @ inv_d) / p.residual_unit_m**2))
+        weights = blend_weights(j, self._j_min, p.j_max, p.clip_j)
+
+        # Eq. 13-17: recursions from k0, anchors every N_p/N_x steps.
+        origin = pw[-1] if p.origin == "estimate" else tfit(np.zeros(1))[0]
+        speed, heading, omega = fit_turn(tw, tfit, p.omega_max)
+        clav = clav_recursion(TurnState(origin, heading, speed, omega), p.dt, p.n_p)[self._anchor_idx]
+        if p.cv_velocity == "mirrored":
+            vel = tfit.derivative(mirrored_times(float(tw[0]), p.dt, p.n_p))
+        else:
+            vel = np.repeat(tfit.derivative(np.zeros(1)), p.n_p, axis=0)
+        cv = cv_recursion(origin, vel, p.dt)[self._anchor_idx]
+        anchors = weights[0] * clav + weights[1] * cv  # Eq. 18
+        return ATPSteps(
+            j, weights, self._anchor_t, clav, cv, anchors, speed, heading, omega, mode, tuple(notes)
+        )
+
+    def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
+        p: ATPParams = self.params  # type: ignore[assignment]
+        st = self.steps(tr, xy)
+        n = min(tr.size, p.n_l)
+        # Eq. 19: one fit through the history window and the anchors.
+        t_all = np.concatenate((tr[-n:], st.anchor_t))
+        p_all = np.concatenate((xy[-n:], st.anchors))
+        out = fit_poly(t_all, p_all, self._final_order)(qr)
+        if st.mode == "y_of_x":
+            path = fit_poly(p_all[:, 0], p_all[:, 1], self._final_order, s0=float(st.anchors[0, 0]))
+            out = np.column_stack((out[:, 0], path(out[:, 0])[:, 0]))
+        return Output(
+            out, ok=not st.notes, reason="; ".join(st.notes), j_score=st.j_score, weights=st.weights
+        )

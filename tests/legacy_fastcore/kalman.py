@@ -1,0 +1,234 @@
+"""Shared Kalman machinery for the velocity-state estimators: initialisation, update, gating.
+
+`GatedEkf` is one estimator parametrised by a transition model (tests.legacy_fastcore.motion): swap the
+model, keep the filter. The observation is Eq. 6 with the pose-noise Jacobian M; a detection whose
+normalised innovation squared exceeds the chi-square gate is rejected and counted, and after
+`max_rejections` rejections in a row the filter re-initialises from the detection (it has lost the
+target, not the sensor). Prediction runs through frames without a target; a gap longer than
+`max_dt` re-initialises.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+
+from runtime.config import Frozen
+from runtime.estimator.base import Estimate, LidarFrame, Odometry
+from tests.legacy_fastcore.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
+from tests.legacy_fastcore.observation import SensorNoise, h, innovation_covariance, invert
+from runtime.geometry import TurntableMount
+
+
+@dataclass(frozen=True)
+class Update:
+    s: np.ndarray
+    p: np.ndarray
+    nis: float
+    log_likelihood: float
+
+
+def initial_state(
+    frame: LidarFrame,
+    odom: Odometry,
+    mount: TurntableMount,
+    noise: SensorNoise,
+    speed_std: float,
+    dim: int = 4,
+    accel_std: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """From one detection: the position through Eq. 4, its covariance through H^-1 M R M^T H^-T."""
+    assert frame.position is not None
+    pos = invert(frame.position, odom.pose, mount)
+    h_x, mrm, _ = innovation_covariance(pos, np.zeros((2, 2)), odom.pose, mount, noise)
+    h_inv = np.linalg.inv(h_x)
+    p = np.zeros((dim, dim))
+    p[:2, :2] = h_inv @ mrm @ h_inv.T
+    p[2:4, 2:4] = np.eye(2) * speed_std**2
+    if dim > 4:
+        p[4:, 4:] = np.eye(dim - 4) * accel_std**2
+    return np.concatenate([pos, np.zeros(dim - 2)]), p
+
+
+def innovation(
+    s: np.ndarray, p: np.ndarray, z: np.ndarray, odom: Odometry, mount: TurntableMount, noise: SensorNoise
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """nu, S, H (2x2) and M R M^T at state s."""
+    h_x, mrm, s_cov = innovation_covariance(s[:2], p[:2, :2], odom.pose, mount, noise)
+    return z - h(s[:2], odom.pose, mount), s_cov, h_x, mrm
+
+
+def update(
+    s: np.ndarray, p: np.ndarray, z: np.ndarray, odom: Odometry, mount: TurntableMount, noise: SensorNoise
+) -> Update:
+    """The EKF update of Eq. 9 (Joseph form with M R M^T) on the position part of s."""
+    nu, s_cov, h_x, mrm = innovation(s, p, z, odom, mount, noise)
+    s_inv = np.linalg.inv(s_cov)
+    nis = float(nu @ s_inv @ nu)
+    big_h = np.zeros((2, s.size))
+    big_h[:, :2] = h_x
+    k = p @ big_h.T @ s_inv
+    i_kh = np.eye(s.size) - k @ big_h
+    log_l = -0.5 * nis - np.log(2.0 * np.pi) - 0.5 * float(np.log(np.linalg.det(s_cov)))
+    return Update(s + k @ nu, i_kh @ p @ i_kh.T + k @ mrm @ k.T, nis, log_l)
+
+
+class GateParams(Frozen):
+    initial_speed_std: float = Field(1.0, gt=0, description="prior std of the velocity state, m/s")
+    gate_chi2: float = Field(13.8, gt=0, description="chi-square gate, 2 dof (13.8 = 99.9 %)")
+    max_rejections: int = Field(3, ge=1, description="consecutive rejections before re-initialising")
+    max_dt: float = Field(1.5, gt=0, description="longer gaps re-initialise from the next detection, s")
+
+
+class GatedFilter:
+    """The frame loop every gated filter shares: (re)initialise, predict to the frame's stamp with
+    the previous frame's input, gate the detection on its NIS, update; counted rejections, and a
+    re-initialisation after `max_rejections` in a row. Subclasses give the filter itself:
+    `_initialise`, `_predict`, `_gate` and `_out`."""
+
+    params: GateParams
+    s: np.ndarray | None
+    t: float
+    rejected_total: int
+    _odom: Odometry | None
+    _rejected_in_row: int
+
+    def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        raise NotImplementedError
+
+    def _predict(self, dt: float, odom: Odometry) -> None:
+        raise NotImplementedError
+
+    def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
+        """The detection's NIS, and the update to apply if it passes the gate."""
+        raise NotImplementedError
+
+    def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
+        raise NotImplementedError
+
+    def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        z = frame.position
+        has_z = z is not None and bool(np.all(np.isfinite(z)))
+        if self.s is None or frame.t - self.t > self.params.max_dt:
+            if not has_z:
+                self.s = None
+                return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
+            return self._initialise(frame, odom)
+        assert self._odom is not None
+        if frame.t > self.t:
+            # Eq. 9 propagates with the previous frame's input U_{k-1}.
+            self._predict(frame.t - self.t, self._odom)
+            self.t = frame.t
+        self._odom = odom
+        if not has_z:
+            return self._out(frame.t, "predicted")
+        assert z is not None
+        nis, apply_update = self._gate(z, odom)
+        if nis > self.params.gate_chi2:
+            self.rejected_total += 1
+            self._rejected_in_row += 1
+            if self._rejected_in_row >= self.params.max_rejections:
+                return self._initialise(frame, odom)
+            return self._out(frame.t, "rejected", nis)
+        self._rejected_in_row = 0
+        apply_update()
+        return self._out(frame.t, "updated", nis)
+
+
+class GatedEkf(GatedFilter):
+    """A single-model EKF with gating; subclasses only say which transition model they use."""
+
+    Params: type[GateParams] = GateParams
+
+    def __init__(self, params: GateParams, mount: TurntableMount, noise: SensorNoise) -> None:
+        self.params, self.mount, self.noise = params, mount, noise
+        self.model = self.make_model(params)
+        self.rejected_total = 0
+        self.reset()
+
+    def make_model(self, params: GateParams) -> MotionModel:
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        self.s = None
+        self.p = np.eye(self.model.dim)
+        self.t = 0.0
+        self._odom = None
+        self._rejected_in_row = 0
+
+    def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
+        assert self.s is not None and self._odom is not None
+        return Estimate(
+            t,
+            self.s[:2].copy(),
+            self.p[:2, :2].copy(),
+            velocity=self.model.absolute_velocity(self.s, self._odom),
+            status=status,
+            extras={"nis": nis, "rejected_total": float(self.rejected_total)},
+        )
+
+    def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        self.s, self.p = initial_state(
+            frame, odom, self.mount, self.noise, self.params.initial_speed_std, self.model.dim
+        )
+        self.t, self._odom, self._rejected_in_row = frame.t, odom, 0
+        return self._out(frame.t, "init")
+
+    def _predict(self, dt: float, odom: Odometry) -> None:
+        assert self.s is not None
+        self.s, self.p = self.model.predict(self.s, self.p, dt, odom)
+
+    def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
+        assert self.s is not None
+        up = update(self.s, self.p, z, odom, self.mount, self.noise)
+
+        def apply() -> None:
+            self.s, self.p = up.s, up.p
+
+        return up.nis, apply
+
+
+class CvEkfParams(GateParams):
+    accel_psd: float = Field(0.01, gt=0, description="q: white-acceleration PSD in Sigma_G, m^2/s^3")
+
+
+class CvEkf(GatedEkf):
+    """Constant velocity in the global frame, with gating (`cv_ekf`)."""
+
+    Params = CvEkfParams
+
+    def make_model(self, params: GateParams) -> MotionModel:
+        assert isinstance(params, CvEkfParams)
+        return GlobalCv(params.accel_psd)
+
+
+class EkfCvParams(GateParams):
+    accel_psd: float = Field(0.005, gt=0, description="q: white relative-acceleration PSD, m^2/s^3")
+
+
+class EkfCv(GatedEkf):
+    """The paper's EKF with ^T v_D as a state (Eq. 5 with odometry as input), with gating (`ekf_cv`)."""
+
+    Params = EkfCvParams
+
+    def make_model(self, params: GateParams) -> MotionModel:
+        assert isinstance(params, EkfCvParams)
+        return RelativeCv(params.accel_psd, self.mount, self.noise.speed_std_mps, self.noise.yaw_rate_std_rad)
+
+
+class SingerEkfParams(GateParams):
+    accel_std: float = Field(0.3, gt=0, description="sigma_a: the target's acceleration std, m/s^2")
+    tau: float = Field(2.0, gt=0, description="correlation time of the acceleration, s")
+
+
+class SingerEkf(GatedEkf):
+    """Singer's correlated-acceleration model in Sigma_G, with gating (`singer_ekf`)."""
+
+    Params = SingerEkfParams
+
+    def make_model(self, params: GateParams) -> MotionModel:
+        assert isinstance(params, SingerEkfParams)
+        return SingerCa(params.accel_std, params.tau)
