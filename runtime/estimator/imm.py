@@ -12,6 +12,7 @@ on the combined estimate, as in `GatedEkf`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Literal
 
@@ -19,9 +20,9 @@ import numpy as np
 from pydantic import Field
 
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
-from runtime.estimator.kalman import GatedFilter, GateParams, initial_state, innovation, update
+from runtime.estimator.kalman import GatedFilter, GateParams, initial_state, innovations, update_many
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv
-from runtime.estimator.observation import SensorNoise
+from runtime.estimator.observation import Linearisation, SensorNoise
 from runtime.geometry import TurntableMount
 
 
@@ -45,6 +46,9 @@ class Imm(GatedFilter):
             else GlobalCv(q, follow_turn=params.frame == "global_turn")
             for q in (params.quiet_accel_psd, params.manoeuvre_accel_psd)
         ]
+        # Both models GlobalCv (frames "global", "global_turn"): they share F, so the two predictions
+        # run as one batched product; RelativeCv's F depends on the state and predicts per model.
+        self._shared_f = all(isinstance(m, GlobalCv) for m in self.models)
         self.rejected_total = 0
         self.reset()
 
@@ -60,7 +64,7 @@ class Imm(GatedFilter):
         assert self.s is not None
         x = self.mu @ self.s
         d = self.s - x
-        return x, np.einsum("i,ijk->jk", self.mu, self.p + np.einsum("ij,ik->ijk", d, d))
+        return x, np.einsum("i,ijk->jk", self.mu, self.p + d[:, :, None] * d[:, None, :])
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self._odom is not None
@@ -87,31 +91,40 @@ class Imm(GatedFilter):
 
     def _predict(self, dt: float, odom: Odometry) -> None:
         assert self.s is not None
-        stay = np.exp(-dt / self.params.sojourn_s)
-        trans = np.array([[stay, 1.0 - stay], [1.0 - stay, stay]])
-        c = self.mu @ trans
-        w = trans * self.mu[:, None] / np.maximum(c[None, :], 1e-300)  # w[i, j] = P(was i | now j)
-        s_new = np.empty_like(self.s)
-        p_new = np.empty_like(self.p)
-        for j, model in enumerate(self.models):
-            s_mix = w[:, j] @ self.s
-            d = self.s - s_mix
-            p_mix = np.einsum("i,ijk->jk", w[:, j], self.p + np.einsum("ij,ik->ijk", d, d))
-            s_new[j], p_new[j] = model.predict(s_mix, p_mix, dt, odom)
-        self.s, self.p, self.mu = s_new, p_new, c
+        # The Markov chain in floats (2x2): trans = [[stay, move], [move, stay]], c = mu @ trans.
+        stay = math.exp(-dt / self.params.sojourn_s)
+        move = 1.0 - stay
+        mu0, mu1 = float(self.mu[0]), float(self.mu[1])
+        c0, c1 = mu0 * stay + mu1 * move, mu0 * move + mu1 * stay
+        d0, d1 = max(c0, 1e-300), max(c1, 1e-300)
+        # w[i, j] = P(was i | now j)
+        w = np.array([[stay * mu0 / d0, move * mu0 / d1], [move * mu1 / d0, stay * mu1 / d1]])
+        # Mixing for both models at once: s_mix[j] = sum_i w[i, j] s[i], d[j, i] = s[i] - s_mix[j].
+        s_mix = w.T @ self.s
+        d = self.s[None, :, :] - s_mix[:, None, :]
+        p_mix = np.einsum("ij,jikl->jkl", w, self.p[None] + d[..., :, None] * d[..., None, :])
+        if self._shared_f:
+            f = self.models[0].transition(dt, odom)  # type: ignore[attr-defined]
+            q = np.stack([m.process_noise(dt) for m in self.models])  # type: ignore[attr-defined]
+            self.s, self.p = s_mix @ f.T, f @ p_mix @ f.T + q
+        else:
+            preds = [m.predict(s_mix[j], p_mix[j], dt, odom) for j, m in enumerate(self.models)]
+            self.s, self.p = np.stack([sp[0] for sp in preds]), np.stack([sp[1] for sp in preds])
+        self.mu = np.array([c0, c1])
 
     def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
-        # Gated on the combined estimate; both models are updated only if it passes.
+        # Gated on the combined estimate; both models are updated only if it passes. One
+        # linearisation serves the gate and both updates (it depends only on the pose).
         x, p = self._combined()
-        nu, s_cov, _, _ = innovation(x, p, z, odom, self.mount, self.noise)
-        nis = float(nu @ np.linalg.solve(s_cov, nu))
-        return nis, lambda: self._update(z, odom)
+        lin = Linearisation.at(odom.pose, self.mount)
+        nu, s_cov, _ = innovations(x[None], p[None], z, lin, self.noise.r)
+        nis = float(nu[0] @ np.linalg.solve(s_cov[0], nu[0]))
+        return nis, lambda: self._update(z, lin)
 
-    def _update(self, z: np.ndarray, odom: Odometry) -> None:
+    def _update(self, z: np.ndarray, lin: Linearisation) -> None:
         assert self.s is not None
-        ups = [update(self.s[j], self.p[j], z, odom, self.mount, self.noise) for j in range(2)]
-        self.s = np.stack([u.s for u in ups])
-        self.p = np.stack([u.p for u in ups])
-        log_mu = np.log(np.maximum(self.mu, 1e-300)) + np.array([u.log_likelihood for u in ups])
+        ups = update_many(self.s, self.p, z, lin, self.noise.r)
+        self.s, self.p = ups.s, ups.p
+        log_mu = np.log(np.maximum(self.mu, 1e-300)) + ups.log_likelihood
         mu = np.exp(log_mu - log_mu.max())
         self.mu = mu / mu.sum()

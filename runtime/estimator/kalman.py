@@ -19,7 +19,7 @@ from pydantic import Field
 from runtime.config import Frozen
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
-from runtime.estimator.observation import SensorNoise, h, innovation_covariance, invert
+from runtime.estimator.observation import Linearisation, SensorNoise, h, innovation_covariance, invert
 from runtime.geometry import TurntableMount
 
 
@@ -74,6 +74,56 @@ def update(
     i_kh = np.eye(s.size) - k @ big_h
     log_l = -0.5 * nis - np.log(2.0 * np.pi) - 0.5 * float(np.log(np.linalg.det(s_cov)))
     return Update(s + k @ nu, i_kh @ p @ i_kh.T + k @ mrm @ k.T, nis, log_l)
+
+
+_EYE2 = np.eye(2)
+
+
+@dataclass(frozen=True)
+class Updates:
+    """`update` of k states at once: arrays with a leading axis of k."""
+
+    s: np.ndarray  # (k, n)
+    p: np.ndarray  # (k, n, n)
+    nis: np.ndarray  # (k,)
+    log_likelihood: np.ndarray  # (k,)
+
+
+def innovations(
+    s: np.ndarray, p: np.ndarray, z: np.ndarray, lin: Linearisation, r: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`innovation` for k states (k, n) and covariances (k, n, n) at once: nu, S and M R M^T.
+
+    The same arithmetic as `innovation`, batched: for the IMM's models every numpy call on a 2x2
+    costs as much as the numbers in it, so one call per quantity instead of one per model.
+    `lin` is `Linearisation.at(odom.pose, mount)`, `r` the sensor's `SensorNoise.r`.
+    """
+    rel = s[:, :2] - lin.position
+    m = np.empty((s.shape[0], 2, 5))
+    m[:, :, :2] = _EYE2
+    m[:, :, 2:4] = -lin.h_x
+    m[:, :, 4] = rel @ lin.a.T  # d_theta of each state
+    mrm = m @ r @ m.transpose(0, 2, 1)
+    s_cov = lin.h_x @ p[:, :2, :2] @ lin.h_x.T + mrm
+    nu = z - (rel @ lin.r_b - lin.offset) @ lin.r_t  # z - h(x), Eq. 6
+    return nu, s_cov, mrm
+
+
+def update_many(
+    s: np.ndarray, p: np.ndarray, z: np.ndarray, lin: Linearisation, r: np.ndarray
+) -> Updates:
+    """`update` of k states (k, n) and covariances (k, n, n) at once, the same arithmetic batched."""
+    nu, s_cov, mrm = innovations(s, p, z, lin, r)
+    s_inv = np.linalg.inv(s_cov)
+    nis = (nu[:, None, :] @ s_inv @ nu[:, :, None])[:, 0, 0]
+    # H is zero beyond the position: K = P[:, :2] H^T S^-1, and I - K H differs from I in two columns.
+    k = p[:, :, :2] @ lin.h_x.T @ s_inv
+    n = s.shape[1]
+    i_kh = np.tile(np.eye(n), (s.shape[0], 1, 1))
+    i_kh[:, :, :2] -= k @ lin.h_x
+    log_l = -0.5 * nis - np.log(2.0 * np.pi) - 0.5 * np.log(np.linalg.det(s_cov))
+    p_new = i_kh @ p @ i_kh.transpose(0, 2, 1) + k @ mrm @ k.transpose(0, 2, 1)
+    return Updates(s + (k @ nu[:, :, None])[:, :, 0], p_new, nis, log_l)
 
 
 class GateParams(Frozen):

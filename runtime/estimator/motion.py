@@ -12,6 +12,7 @@ position/velocity pair (Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -31,6 +32,12 @@ def _wna_blocks(q: float, dt: float, r: np.ndarray) -> np.ndarray:
     qq[2:, :2] = qq[:2, 2:].T
     qq[2:, 2:] = np.eye(2) * q * dt
     return qq
+
+
+def _wna_axes(q: float, dt: float) -> np.ndarray:
+    """`_wna_blocks(q, dt, I)` in one array construction (the IMM predicts with it every frame)."""
+    pp, pv, vv = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+    return np.array([[pp, 0.0, pv, 0.0], [0.0, pp, 0.0, pv], [pv, 0.0, vv, 0.0], [0.0, pv, 0.0, vv]])
 
 
 class MotionModel(Protocol):
@@ -53,14 +60,20 @@ class GlobalCv:
     # the gyro is a low-noise prior on the target's turn rate (0 when the vehicle drives straight).
     follow_turn: bool = False
 
+    def transition(self, dt: float, odom: Odometry) -> np.ndarray:
+        """F: the same for every process noise, so the IMM's models share it."""
+        turn = odom.yaw_rate * dt
+        c, s = (math.cos(turn), math.sin(turn)) if self.follow_turn else (1.0, 0.0)
+        return np.array([[1.0, 0.0, dt, 0.0], [0.0, 1.0, 0.0, dt], [0.0, 0.0, c, -s], [0.0, 0.0, s, c]])
+
+    def process_noise(self, dt: float) -> np.ndarray:
+        return _wna_axes(self.accel_psd, dt)
+
     def predict(
         self, s: np.ndarray, p: np.ndarray, dt: float, odom: Odometry
     ) -> tuple[np.ndarray, np.ndarray]:
-        f = np.eye(4)
-        f[0, 2] = f[1, 3] = dt
-        if self.follow_turn:
-            f[2:, 2:] = rotation(odom.yaw_rate * dt)
-        return f @ s, f @ p @ f.T + _wna_blocks(self.accel_psd, dt, np.eye(2))
+        f = self.transition(dt, odom)
+        return f @ s, f @ p @ f.T + self.process_noise(dt)
 
     def absolute_velocity(self, s: np.ndarray, odom: Odometry) -> np.ndarray:
         return s[2:].copy()

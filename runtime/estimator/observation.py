@@ -9,6 +9,7 @@ the innovation covariance instead of being ignored.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -27,9 +28,10 @@ class SensorNoise:
     speed_std_mps: float = 0.0  # odometry speed error (xi_xB, xi_yB of Eq. 2)
     yaw_rate_std_rad: float = 0.0  # odometry yaw-rate error (xi_thetaB)
 
-    @property
+    @cached_property
     def r(self) -> np.ndarray:
-        return np.diag(
+        """diag of the detection, pose and heading variances (read-only: computed once, shared)."""
+        r = np.diag(
             [
                 self.detection_std_m**2,
                 self.detection_std_m**2,
@@ -38,6 +40,8 @@ class SensorNoise:
                 self.heading_std_rad**2,
             ]
         )
+        r.flags.writeable = False
+        return r
 
 
 def h(x: np.ndarray, pose: Pose2D, mount: TurntableMount) -> np.ndarray:
@@ -52,6 +56,23 @@ def jacobians(x: np.ndarray, pose: Pose2D, mount: TurntableMount) -> tuple[np.nd
     d_theta = r_t.T @ (r_b @ _J).T @ (x - pose.position)
     m = np.column_stack([np.eye(2), -h_x, d_theta])
     return h_x, m
+
+
+@dataclass(frozen=True)
+class Linearisation:
+    """The parts of h, H and M that depend only on the vehicle's pose: one per frame, any states."""
+
+    position: np.ndarray  # P_B
+    offset: np.ndarray  # ^B P_T
+    r_b: np.ndarray  # R_B
+    r_t: np.ndarray  # R_T
+    h_x: np.ndarray  # H = R_T^T R_B^T
+    a: np.ndarray  # M's heading column is d_theta = A (X - P_B), as in `jacobians`
+
+    @classmethod
+    def at(cls, pose: Pose2D, mount: TurntableMount) -> Linearisation:
+        r_b, r_t = rotation(pose.heading), rotation(mount.yaw)
+        return cls(pose.position, mount.offset, r_b, r_t, r_t.T @ r_b.T, r_t.T @ (r_b @ _J).T)
 
 
 def invert(z: np.ndarray, pose: Pose2D, mount: TurntableMount) -> np.ndarray:

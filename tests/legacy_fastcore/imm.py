@@ -19,10 +19,10 @@ import numpy as np
 from pydantic import Field
 
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
+from runtime.geometry import TurntableMount
 from tests.legacy_fastcore.kalman import GatedFilter, GateParams, initial_state, innovation, update
 from tests.legacy_fastcore.motion import GlobalCv, MotionModel, RelativeCv
 from tests.legacy_fastcore.observation import SensorNoise
-from runtime.geometry import TurntableMount
 
 
 class ImmParams(GateParams):

@@ -18,9 +18,9 @@ from pydantic import Field
 
 from runtime.config import Frozen
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
+from runtime.geometry import TurntableMount
 from tests.legacy_fastcore.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
 from tests.legacy_fastcore.observation import SensorNoise, h, innovation_covariance, invert
-from runtime.geometry import TurntableMount
 
 
 @dataclass(frozen=True)
