@@ -1,7 +1,8 @@
 """Per-call time of the tracker's two cores, hot (back to back) and cold (as at 10 Hz).
 
-    .venv/bin/python -m tests.bench_fastcore            # the current code
-    .venv/bin/python -m tests.bench_fastcore --legacy   # the code before the fast-core work
+    .venv/bin/python -m tests.bench_fastcore [n_calls]   # the old code and the current, side by side
+    .venv/bin/python -m tests.bench_fastcore --legacy    # only the code before the fast-core work
+    .venv/bin/python -m tests.bench_fastcore --current   # only the current code
 
 The cores: the IMM estimator step as the "mpc" pipeline runs it (deploy/tracker.toml) and ATP's
 predict() with the shipped [predictor.atp] params on a 150-point history and 21 query times, as
@@ -31,18 +32,25 @@ def _cool() -> None:
     _SCRATCH.sum()  # evicts the core's data and code from the caches
 
 
-def _time(calls: list[Callable[[], object]], cold: bool) -> np.ndarray:
-    us = np.empty(len(calls))
-    for i, call in enumerate(calls):
-        if cold:
-            _cool()
-        t0 = time.perf_counter_ns()
-        call()
-        us[i] = (time.perf_counter_ns() - t0) * 1e-3
+def _time(calls: dict[str, list[Callable[[], object]]], cold: bool) -> dict[str, np.ndarray]:
+    """Microseconds per call. The versions take turns (one call each when cold, blocks of 20
+    back-to-back calls when hot) so that the load of a shared machine falls on both alike."""
+    names = list(calls)
+    n = len(calls[names[0]])
+    block = 1 if cold else 20
+    us = {name: np.empty(n) for name in names}
+    for b, lo in enumerate(range(0, n, block)):
+        for name in names if b % 2 else names[::-1]:
+            for i in range(lo, min(lo + block, n)):
+                if cold:
+                    _cool()
+                t0 = time.perf_counter_ns()
+                calls[name][i]()
+                us[name][i] = (time.perf_counter_ns() - t0) * 1e-3
     return us
 
 
-def make_cores(legacy: bool):
+def make_cores(legacy: bool) -> tuple:
     tracker = load_tracker()
     noise = tracker.sensor.noise()
     params = tracker.pipeline_estimator_params("mpc")
@@ -63,36 +71,48 @@ def make_cores(legacy: bool):
     return imm, atp, mount
 
 
-def bench(legacy: bool, n: int) -> dict[str, dict[str, float]]:
-    imm, atp, mount = make_cores(legacy)
+def bench(versions: list[str], n: int) -> dict[str, dict[str, float]]:
+    cores = {v: make_cores(v == "legacy") for v in versions}
+    mount = TurntableMount(0.0, 0.0, 0.0)
     res: dict[str, dict[str, float]] = {}
     for mode in ("hot", "cold"):
         # Steady tracking (no dropouts or outliers): the per-frame path the bench measures.
         frames = tracker_frames(n + 20, seed=1, mount=mount, events=False)
-        imm.reset()
-        for frame, odom in frames[:20]:
-            imm.step(frame, odom)
-        us = _time([lambda f=f, o=o: imm.step(f, o) for f, o in frames[20:]], mode == "cold")
-        res[f"imm step {mode}"] = {"p50": float(np.median(us)), "p99": float(np.percentile(us, 99))}
+        calls: dict[str, list[Callable[[], object]]] = {}
+        for v, (imm, _atp, _) in cores.items():
+            imm.reset()
+            for frame, odom in frames[:20]:
+                imm.step(frame, odom)
+            calls[v] = [lambda f=f, o=o, imm=imm: imm.step(f, o) for f, o in frames[20:]]
+        for v, us in _time(calls, mode == "cold").items():
+            res[f"{v:7s} imm step    {mode}"] = _stats(us)
         hists = [atp_history(i) for i in range(n + 20)]
-        calls = [
-            lambda t=t, xy=xy: atp.predict(History(t, xy), t[-1] + FORECAST_OFFSETS) for t, xy in hists
-        ]
-        for c in calls[:20]:
-            c()
-        us = _time(calls[20:], mode == "cold")
-        res[f"atp predict {mode}"] = {"p50": float(np.median(us)), "p99": float(np.percentile(us, 99))}
+        for v, (_imm, atp, _) in cores.items():
+            calls[v] = [
+                lambda t=t, xy=xy, atp=atp: atp.predict(History(t, xy), t[-1] + FORECAST_OFFSETS)
+                for t, xy in hists
+            ]
+            for c in calls[v][:20]:
+                c()
+            calls[v] = calls[v][20:]
+        for v, us in _time(calls, mode == "cold").items():
+            res[f"{v:7s} atp predict {mode}"] = _stats(us)
     return res
 
 
+def _stats(us: np.ndarray) -> dict[str, float]:
+    return {"p50": float(np.median(us)), "p99": float(np.percentile(us, 99)), "min": float(us.min())}
+
+
 def main(argv: list[str]) -> int:
-    legacy = "--legacy" in argv
+    only = [v for v in ("legacy", "current") if f"--{v}" in argv]
+    versions = only or ["legacy", "current"]
     nums = [a for a in argv if a.isdigit()]
     n = int(nums[0]) if nums else 300
-    res = bench(legacy, n)
-    print(f"{'legacy' if legacy else 'current'} code, {n} calls each; microseconds per call")
-    for name, r in res.items():
-        print(f"  {name:18s} p50 {r['p50']:8.1f}  p99 {r['p99']:8.1f}")
+    res = bench(versions, n)
+    print(f"{n} calls each; microseconds per call")
+    for name, r in sorted(res.items(), key=lambda kv: (kv[0].split()[1:], kv[0])):
+        print(f"  {name}  p50 {r['p50']:8.1f}  p99 {r['p99']:8.1f}  min {r['min']:8.1f}")
     return 0
 
 

@@ -20,6 +20,7 @@ literal mirrored one (cv_velocity="latest" holds the newest velocity instead).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -34,7 +35,8 @@ from runtime.predictor.common import (
     clav_recursion,
     cv_recursion,
     fit_poly,
-    fit_turn,
+    fit_poly_vander,
+    turn_from_velocity,
 )
 
 
@@ -171,6 +173,8 @@ class ATP(PredictorBase):
         self._final_order = p.order if p.final_order is None else p.final_order
         # Eq. 12's weights 1 / (H + k - N_L - i) for the full window, newest last.
         self._inv_d = 1.0 / j_denominators(p.n_l, p.n_l, self._h)
+        self._h_sum = self._h * self._inv_d.sum()  # its H sum (1/d) term, for a full window
+        self._mirrored = -p.dt * np.arange(p.n_p)
 
     def steps(self, tr: np.ndarray, xy: np.ndarray) -> ATPSteps:
         """Eq. 10-18 on clean estimates (times relative to the newest, increasing; finite)."""
@@ -189,24 +193,26 @@ class ATP(PredictorBase):
 
         # Eq. 11: the window fit. The time fit also drives both recursions in either mode: a path
         # y(x) carries no timing, so v, omega and the CV velocities can only come from x(t), y(t).
-        tfit = fit_poly(tw, pw, p.order)
+        tfit, v = fit_poly_vander(tw, pw, p.order)
         if mode == "time":
-            d = pw - tfit(tw)
+            d = pw - v @ tfit.coef  # tfit(tw), from the matrix the fit was solved with
             r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
         else:
             yfit = fit_poly(pw[:, 0], pw[:, 1], p.order, s0=float(pw[-1, 0]))
             r2 = (pw[:, 1] - yfit(pw[:, 0])[:, 0]) ** 2
         # Eq. 12 with precomputed 1/d: sqrt(sum (H + r^2) / d).
         inv_d = self._inv_d[-n:]
-        j = float(np.sqrt(self._h * inv_d.sum() + (r2 @ inv_d) / p.residual_unit_m**2))
+        h_sum = self._h_sum if n == p.n_l else self._h * inv_d.sum()
+        j = math.sqrt(h_sum + float(r2 @ inv_d) / p.residual_unit_m**2)
         weights = blend_weights(j, self._j_min, p.j_max, p.clip_j)
 
         # Eq. 13-17: recursions from k0, anchors every N_p/N_x steps.
         origin = pw[-1] if p.origin == "estimate" else tfit(np.zeros(1))[0]
-        speed, heading, omega = fit_turn(tw, tfit, p.omega_max)
+        speed, heading, omega = turn_from_velocity(tw, tfit.derivative_from(v), p.omega_max)
         clav = clav_recursion(TurnState(origin, heading, speed, omega), p.dt, p.n_p)[self._anchor_idx]
         if p.cv_velocity == "mirrored":
-            vel = tfit.derivative(mirrored_times(float(tw[0]), p.dt, p.n_p))
+            # mirrored_times(tw[0], dt, N_p), its -j dt precomputed
+            vel = tfit.derivative(np.maximum(self._mirrored, float(tw[0])))
         else:
             vel = np.repeat(tfit.derivative(np.zeros(1)), p.n_p, axis=0)
         cv = cv_recursion(origin, vel, p.dt)[self._anchor_idx]

@@ -12,6 +12,7 @@ costs a few tens of microseconds and stays well conditioned whatever the window'
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -57,6 +58,11 @@ def clean_history(history: History) -> Cleaned:
         return Cleaned(
             np.zeros(0), np.zeros((0, 2)), (f"history shapes t{t.shape} xy{xy.shape} do not match",), True
         )
+    # The common case, a clean history, in three array calls: the sums are finite only if every
+    # value is (finite values that overflow the sum take the full path below, which is exact).
+    clean = t.size > 1 and math.isfinite(float(t.sum()) + float(xy.sum()))
+    if clean and float(np.diff(t).min()) > SAME_STAMP_S:
+        return Cleaned(t, xy, (), False)
     notes: list[str] = []
     finite = np.isfinite(t) & np.isfinite(xy).all(axis=1)
     corrupt = not bool(finite.all())
@@ -191,6 +197,14 @@ class Poly:
         u = (np.asarray(s, dtype=float) - self.s0) / self.scale
         return vander(u, n - nu) @ (self.coef[nu:] * (factor / self.scale**nu)[:, None])
 
+    def derivative_from(self, v: np.ndarray) -> np.ndarray:
+        """The first derivative at the abscissae of the Vandermonde matrix v (from `fit_poly_vander`
+        or `vander`, order >= self.order): `derivative(s)` without rebuilding the matrix."""
+        n = self.order
+        if n < 1:
+            return np.zeros((v.shape[0], self.coef.shape[1]))
+        return v[:, :n] @ (self.coef[1:] * (_POWERS[n][1:].astype(float) / self.scale)[:, None])
+
 
 def vander(u: np.ndarray, order: int) -> np.ndarray:
     """Vandermonde matrix with increasing powers, (len(u), order + 1).
@@ -213,6 +227,14 @@ def fit_poly(s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None) 
     distance from it, so every power stays within [-1, 1] and the Vandermonde matrix is well
     conditioned for any window length, time unit or epoch.
     """
+    return fit_poly_vander(s, y, order, s0)[0]
+
+
+def fit_poly_vander(
+    s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None
+) -> tuple[Poly, np.ndarray]:
+    """`fit_poly`, and its Vandermonde matrix V at s: the fit at s is V @ coef, its derivative
+    V[:, :order] @ ... (`Poly.derivative_from`), with no second matrix built for the same s."""
     s = np.asarray(s, dtype=float)
     y2 = np.asarray(y, dtype=float).reshape(s.size, -1)
     order = clip_order(order, s.size)
@@ -226,10 +248,10 @@ def fit_poly(s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None) 
     if order <= _NORMAL_EQ_MAX_ORDER:
         vt = v.T
         try:
-            return Poly(np.linalg.solve(vt @ v, vt @ y2), s0, scale)
+            return Poly(np.linalg.solve(vt @ v, vt @ y2), s0, scale), v
         except np.linalg.LinAlgError:
             pass  # repeated abscissae leave the Gram matrix singular: the SVD copes
-    return Poly(np.linalg.lstsq(v, y2, rcond=None)[0], s0, scale)
+    return Poly(np.linalg.lstsq(v, y2, rcond=None)[0], s0, scale), v
 
 
 def clip_order(order: int, n: int) -> int:
@@ -269,7 +291,11 @@ def fit_turn(tr: np.ndarray, poly: Poly, omega_max: float) -> tuple[float, float
     speed: where the target barely moves its heading is noise and must not steer the fit.
     Returns (speed, heading at 0, omega), omega clipped to +-omega_max.
     """
-    vel = poly.derivative(tr)
+    return turn_from_velocity(tr, poly.derivative(tr), omega_max)
+
+
+def turn_from_velocity(tr: np.ndarray, vel: np.ndarray, omega_max: float) -> tuple[float, float, float]:
+    """`fit_turn` given the fitted velocity (n, 2) at the window times tr."""
     vx, vy = vel[:, 0], vel[:, 1]
     speed = np.sqrt(vx * vx + vy * vy)
     heading = unwrap(np.arctan2(vy, vx))
