@@ -64,7 +64,9 @@ class Imm(GatedFilter):
         assert self.s is not None
         x = self.mu @ self.s
         d = self.s - x
-        return x, np.einsum("i,ijk->jk", self.mu, self.p + d[:, :, None] * d[:, None, :])
+        # sum_i mu_i (P_i + d_i d_i^T), as one product over the flattened covariances
+        spread = (self.p + d[:, :, None] * d[:, None, :]).reshape(2, -1)
+        return x, (self.mu @ spread).reshape(self.p.shape[1:])
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self._odom is not None
@@ -84,7 +86,7 @@ class Imm(GatedFilter):
 
     def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         s0, p0 = initial_state(frame, odom, self.mount, self.noise, self.params.initial_speed_std)
-        self.s, self.p = np.stack([s0, s0]), np.stack([p0, p0])
+        self.s, self.p = np.array([s0, s0]), np.array([p0, p0])
         self.mu = np.array([0.5, 0.5])
         self.t, self._odom, self._rejected_in_row = frame.t, odom, 0
         return self._out(frame.t, "init")
@@ -102,14 +104,15 @@ class Imm(GatedFilter):
         # Mixing for both models at once: s_mix[j] = sum_i w[i, j] s[i], d[j, i] = s[i] - s_mix[j].
         s_mix = w.T @ self.s
         d = self.s[None, :, :] - s_mix[:, None, :]
-        p_mix = np.einsum("ij,jikl->jkl", w, self.p[None] + d[..., :, None] * d[..., None, :])
+        spread = (self.p[None] + d[..., :, None] * d[..., None, :]).reshape(2, 2, -1)  # (j, i, 16)
+        p_mix = (w.T[:, None, :] @ spread).reshape(self.p.shape)  # sum_i w[i, j] spread[j, i]
         if self._shared_f:
             f = self.models[0].transition(dt, odom)  # type: ignore[attr-defined]
-            q = np.stack([m.process_noise(dt) for m in self.models])  # type: ignore[attr-defined]
+            q = np.array([m.process_noise(dt) for m in self.models])  # type: ignore[attr-defined]
             self.s, self.p = s_mix @ f.T, f @ p_mix @ f.T + q
         else:
             preds = [m.predict(s_mix[j], p_mix[j], dt, odom) for j, m in enumerate(self.models)]
-            self.s, self.p = np.stack([sp[0] for sp in preds]), np.stack([sp[1] for sp in preds])
+            self.s, self.p = np.array([sp[0] for sp in preds]), np.array([sp[1] for sp in preds])
         self.mu = np.array([c0, c1])
 
     def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
@@ -118,13 +121,20 @@ class Imm(GatedFilter):
         x, p = self._combined()
         lin = Linearisation.at(odom.pose, self.mount)
         nu, s_cov, _ = innovations(x[None], p[None], z, lin, self.noise.r)
-        nis = float(nu[0] @ np.linalg.solve(s_cov[0], nu[0]))
+        (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
+        # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
+        nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
         return nis, lambda: self._update(z, lin)
 
     def _update(self, z: np.ndarray, lin: Linearisation) -> None:
         assert self.s is not None
         ups = update_many(self.s, self.p, z, lin, self.noise.r)
         self.s, self.p = ups.s, ups.p
-        log_mu = np.log(np.maximum(self.mu, 1e-300)) + ups.log_likelihood
-        mu = np.exp(log_mu - log_mu.max())
-        self.mu = mu / mu.sum()
+        # Bayes on the mode probabilities, in floats (two of them), in the log domain
+        log_mu = [
+            math.log(max(m, 1e-300)) + ll
+            for m, ll in zip(self.mu.tolist(), ups.log_likelihood.tolist(), strict=True)
+        ]
+        top = max(log_mu)
+        mu0, mu1 = math.exp(log_mu[0] - top), math.exp(log_mu[1] - top)
+        self.mu = np.array([mu0 / (mu0 + mu1), mu1 / (mu0 + mu1)])

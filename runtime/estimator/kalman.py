@@ -10,6 +10,8 @@ target, not the sensor). Prediction runs through frames without a target; a gap 
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -109,21 +111,44 @@ def innovations(
     return nu, s_cov, mrm
 
 
+def inv2(s_cov: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """Inverses and determinants of k 2x2 matrices (k, 2, 2), written out: np.linalg's wrappers
+    cost tens of microseconds a call on a cold cache, the arithmetic a few."""
+    inv, det = [], []
+    for (a, b), (c, d) in s_cov.tolist():
+        dt = a * d - b * c
+        inv.append([[d / dt, -b / dt], [-c / dt, a / dt]])
+        det.append(dt)
+    return np.array(inv), det
+
+
 def update_many(
     s: np.ndarray, p: np.ndarray, z: np.ndarray, lin: Linearisation, r: np.ndarray
 ) -> Updates:
     """`update` of k states (k, n) and covariances (k, n, n) at once, the same arithmetic batched."""
     nu, s_cov, mrm = innovations(s, p, z, lin, r)
-    s_inv = np.linalg.inv(s_cov)
+    s_inv, det = inv2(s_cov)
     nis = (nu[:, None, :] @ s_inv @ nu[:, :, None])[:, 0, 0]
     # H is zero beyond the position: K = P[:, :2] H^T S^-1, and I - K H differs from I in two columns.
     k = p[:, :, :2] @ lin.h_x.T @ s_inv
-    n = s.shape[1]
-    i_kh = np.tile(np.eye(n), (s.shape[0], 1, 1))
+    i_kh = _eye(s.shape[1]).repeat(s.shape[0], axis=0)
     i_kh[:, :, :2] -= k @ lin.h_x
-    log_l = -0.5 * nis - np.log(2.0 * np.pi) - 0.5 * np.log(np.linalg.det(s_cov))
+    log_l = [
+        -0.5 * e - _LOG_2PI - 0.5 * math.log(dt) for e, dt in zip(nis.tolist(), det, strict=True)
+    ]
     p_new = i_kh @ p @ i_kh.transpose(0, 2, 1) + k @ mrm @ k.transpose(0, 2, 1)
-    return Updates(s + (k @ nu[:, :, None])[:, :, 0], p_new, nis, log_l)
+    return Updates(s + (k @ nu[:, :, None])[:, :, 0], p_new, nis, np.array(log_l))
+
+
+@functools.cache
+def _eye(n: int) -> np.ndarray:
+    """(1, n, n) identity, shared: read-only."""
+    e = np.eye(n)[None]
+    e.flags.writeable = False
+    return e
+
+
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class GateParams(Frozen):

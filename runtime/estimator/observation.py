@@ -8,6 +8,7 @@ the innovation covariance instead of being ignored.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -71,8 +72,18 @@ class Linearisation:
 
     @classmethod
     def at(cls, pose: Pose2D, mount: TurntableMount) -> Linearisation:
-        r_b, r_t = rotation(pose.heading), rotation(mount.yaw)
-        return cls(pose.position, mount.offset, r_b, r_t, r_t.T @ r_b.T, r_t.T @ (r_b @ _J).T)
+        # rotation() in math floats: numpy's scalar cos/sin cost more than the matrices' arithmetic
+        cb, sb = math.cos(pose.heading), math.sin(pose.heading)
+        ct, st = math.cos(mount.yaw), math.sin(mount.yaw)
+        r_b, r_t = np.array([[cb, -sb], [sb, cb]]), np.array([[ct, -st], [st, ct]])
+        return cls(
+            np.array([pose.x, pose.y]),
+            np.array([mount.x, mount.y]),
+            r_b,
+            r_t,
+            r_t.T @ r_b.T,
+            r_t.T @ (r_b @ _J).T,
+        )
 
 
 def invert(z: np.ndarray, pose: Pose2D, mount: TurntableMount) -> np.ndarray:

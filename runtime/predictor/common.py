@@ -61,7 +61,7 @@ def clean_history(history: History) -> Cleaned:
     # The common case, a clean history, in three array calls: the sums are finite only if every
     # value is (finite values that overflow the sum take the full path below, which is exact).
     clean = t.size > 1 and math.isfinite(float(t.sum()) + float(xy.sum()))
-    if clean and float(np.diff(t).min()) > SAME_STAMP_S:
+    if clean and float((t[1:] - t[:-1]).min()) > SAME_STAMP_S:
         return Cleaned(t, xy, (), False)
     notes: list[str] = []
     finite = np.isfinite(t) & np.isfinite(xy).all(axis=1)
@@ -146,7 +146,7 @@ class PredictorBase:
             notes.append(out.reason)
         if out.j_score is not None and np.isfinite(out.j_score):
             j_score = float(out.j_score)
-        if out.weights is not None and all(np.isfinite(out.weights)):
+        if out.weights is not None and all(math.isfinite(w) for w in out.weights):
             weights = (float(out.weights[0]), float(out.weights[1]))
         bad = ~(np.isfinite(xy).all(axis=1) & q_ok)
         if bad.any():
@@ -260,8 +260,8 @@ def clip_order(order: int, n: int) -> int:
 
 def unwrap(angle: np.ndarray) -> np.ndarray:
     """np.unwrap for a 1-D array, in four array operations instead of a dozen."""
-    d = np.diff(angle)
-    d -= 2.0 * np.pi * np.round(d / (2.0 * np.pi))
+    d = angle[1:] - angle[:-1]  # np.diff and np.round, as the ufuncs beneath their wrappers
+    d -= 2.0 * np.pi * np.rint(d / (2.0 * np.pi))
     out = np.empty_like(angle)
     out[0] = angle[0]
     np.cumsum(d, out=out[1:])
@@ -333,7 +333,10 @@ def clav_recursion(state: TurnState, dt: float, n_steps: int) -> np.ndarray:
     theta(k) = theta0 + k omega dt is known in closed form, so only the positions accumulate.
     """
     theta = state.heading + state.omega * dt * np.arange(n_steps)
-    steps = state.speed * dt * np.column_stack((np.cos(theta), np.sin(theta)))
+    steps = np.empty((n_steps, 2))  # v dt (cos theta, sin theta), without column_stack's wrapper
+    np.cos(theta, out=steps[:, 0])
+    np.sin(theta, out=steps[:, 1])
+    steps *= state.speed * dt
     out = np.empty((n_steps + 1, 2))
     out[0] = state.xy
     np.cumsum(steps, axis=0, out=out[1:])
