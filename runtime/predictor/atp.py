@@ -193,7 +193,7 @@ class ATP(PredictorBase):
 
         # Eq. 11: the window fit. The time fit also drives both recursions in either mode: a path
         # y(x) carries no timing, so v, omega and the CV velocities can only come from x(t), y(t).
-        tfit, v = fit_poly_vander(tw, pw, p.order)
+        tfit, v = fit_poly_vander(tw, pw, p.order, ascending=True)  # clean_history sorted the stamps
         if mode == "time":
             d = pw - v @ tfit.coef  # tfit(tw), from the matrix the fit was solved with
             r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
@@ -228,7 +228,8 @@ class ATP(PredictorBase):
         # Eq. 19: one fit through the history window and the anchors.
         t_all = np.concatenate((tr[-n:], st.anchor_t))
         p_all = np.concatenate((xy[-n:], st.anchors))
-        out = fit_poly(t_all, p_all, self._final_order)(qr)
+        # The window (times <= 0, increasing) then the anchors (0 s upwards): t_all is sorted.
+        out = fit_poly_vander(t_all, p_all, self._final_order, ascending=True)[0](qr)
         if st.mode == "y_of_x":
             path = fit_poly(p_all[:, 0], p_all[:, 1], self._final_order, s0=float(st.anchors[0, 0]))
             out = np.column_stack((out[:, 0], path(out[:, 0])[:, 0]))

@@ -231,14 +231,15 @@ def fit_poly(s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None) 
 
 
 def fit_poly_vander(
-    s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None
+    s: np.ndarray, y: np.ndarray, order: int, s0: float | None = None, ascending: bool = False
 ) -> tuple[Poly, np.ndarray]:
     """`fit_poly`, and its Vandermonde matrix V at s: the fit at s is V @ coef, its derivative
-    V[:, :order] @ ... (`Poly.derivative_from`), with no second matrix built for the same s."""
+    V[:, :order] @ ... (`Poly.derivative_from`), with no second matrix built for the same s.
+    `ascending`: the caller knows s is sorted (times), so its range is its ends, not two reductions."""
     s = np.asarray(s, dtype=float)
     y2 = np.asarray(y, dtype=float).reshape(s.size, -1)
     order = clip_order(order, s.size)
-    lo, hi = float(s.min()), float(s.max())
+    lo, hi = (float(s[0]), float(s[-1])) if ascending else (float(s.min()), float(s.max()))
     if s0 is None:
         s0 = 0.5 * (lo + hi)
     scale = max(hi - s0, s0 - lo)
