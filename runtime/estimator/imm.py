@@ -20,7 +20,14 @@ import numpy as np
 from pydantic import Field
 
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
-from runtime.estimator.kalman import GatedFilter, GateParams, initial_state, innovations, update_many
+from runtime.estimator.kalman import (
+    GatedFilter,
+    GateParams,
+    Updates,
+    initial_state,
+    innovations,
+    update_from_innovations,
+)
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv
 from runtime.estimator.observation import Linearisation, SensorNoise
 from runtime.geometry import TurntableMount
@@ -116,19 +123,21 @@ class Imm(GatedFilter):
         self.mu = np.array([c0, c1])
 
     def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
-        # Gated on the combined estimate; both models are updated only if it passes. One
-        # linearisation serves the gate and both updates (it depends only on the pose).
+        # Gated on the combined estimate; both models are updated only if it passes. The
+        # innovations of the combined state and of both models come from one batched call (they
+        # share the frame's linearisation); the models' are used only if the gate passes.
+        assert self.s is not None
         x, p = self._combined()
         lin = Linearisation.at(odom.pose, self.mount)
-        nu, s_cov, _ = innovations(x[None], p[None], z, lin, self.noise.r)
+        s3, p3 = np.concatenate((x[None], self.s)), np.concatenate((p[None], self.p))
+        nu, s_cov, mrm = innovations(s3, p3, z, lin, self.noise.r)
         (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
         # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
         nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
-        return nis, lambda: self._update(z, lin)
+        s, p = self.s, self.p
+        return nis, lambda: self._update(update_from_innovations(s, p, nu[1:], s_cov[1:], mrm[1:], lin))
 
-    def _update(self, z: np.ndarray, lin: Linearisation) -> None:
-        assert self.s is not None
-        ups = update_many(self.s, self.p, z, lin, self.noise.r)
+    def _update(self, ups: Updates) -> None:
         self.s, self.p = ups.s, ups.p
         # Bayes on the mode probabilities, in floats (two of them), in the log domain
         log_mu = [

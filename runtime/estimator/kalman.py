@@ -116,17 +116,17 @@ def inv2(s_cov: np.ndarray) -> tuple[np.ndarray, list[float]]:
     cost tens of microseconds a call on a cold cache, the arithmetic a few."""
     inv, det = [], []
     for (a, b), (c, d) in s_cov.tolist():
-        dt = a * d - b * c
-        inv.append([[d / dt, -b / dt], [-c / dt, a / dt]])
-        det.append(dt)
+        det_k = a * d - b * c
+        inv.append([[d / det_k, -b / det_k], [-c / det_k, a / det_k]])
+        det.append(det_k)
     return np.array(inv), det
 
 
-def update_many(
-    s: np.ndarray, p: np.ndarray, z: np.ndarray, lin: Linearisation, r: np.ndarray
+def update_from_innovations(
+    s: np.ndarray, p: np.ndarray, nu: np.ndarray, s_cov: np.ndarray, mrm: np.ndarray, lin: Linearisation
 ) -> Updates:
-    """`update` of k states (k, n) and covariances (k, n, n) at once, the same arithmetic batched."""
-    nu, s_cov, mrm = innovations(s, p, z, lin, r)
+    """`update` of k states (k, n) and covariances (k, n, n) at once, given their `innovations`
+    (computed in one call with other states', e.g. the IMM's combined one for its gate)."""
     s_inv, det = inv2(s_cov)
     nis = (nu[:, None, :] @ s_inv @ nu[:, :, None])[:, 0, 0]
     # H is zero beyond the position: K = P[:, :2] H^T S^-1, and I - K H differs from I in two columns.
@@ -134,7 +134,7 @@ def update_many(
     i_kh = _eye(s.shape[1]).repeat(s.shape[0], axis=0)
     i_kh[:, :, :2] -= k @ lin.h_x
     log_l = [
-        -0.5 * e - _LOG_2PI - 0.5 * math.log(dt) for e, dt in zip(nis.tolist(), det, strict=True)
+        -0.5 * e - _LOG_2PI - 0.5 * math.log(det_k) for e, det_k in zip(nis.tolist(), det, strict=True)
     ]
     p_new = i_kh @ p @ i_kh.transpose(0, 2, 1) + k @ mrm @ k.transpose(0, 2, 1)
     return Updates(s + (k @ nu[:, :, None])[:, :, 0], p_new, nis, np.array(log_l))
