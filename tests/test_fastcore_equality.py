@@ -155,7 +155,8 @@ def test_atp_matches_legacy(tracker, overrides):
 
 
 @pytest.mark.slow
-def test_closed_loop_lockstep_matches_legacy(paper_scenario, tracker):
+@pytest.mark.parametrize("seed", [1, 4])  # seed 4: the 0.8 s dropout of deploy/tracker.toml's notes
+def test_closed_loop_lockstep_matches_legacy(paper_scenario, tracker, seed):
     """A full lockstep run of the paper scenario as the "mpc" pipeline, both cores side by side."""
     from runtime.sim.closed_loop import run_tracking
     from runtime.sim.lidar import mount_of
@@ -168,7 +169,7 @@ def test_closed_loop_lockstep_matches_legacy(paper_scenario, tracker):
     pred = SideBySidePredictor(make_predictor("atp", params), legacy_atp.ATP(legacy_atp.ATPParams(**params)))
     run = run_tracking(
         paper_scenario,
-        1,
+        seed,
         est,
         pred,
         pipe.controller,
@@ -179,3 +180,4 @@ def test_closed_loop_lockstep_matches_legacy(paper_scenario, tracker):
         history_len=tracker.prediction.history_len,
     )
     assert est.frames > 100 and pred.calls > 100 and run.t.size > 100
+    print(f"seed {seed}: {est.frames} frames, {pred.calls} forecasts, {run.t.size} control ticks compared")
