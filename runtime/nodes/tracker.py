@@ -125,9 +125,10 @@ class TrackerCore:
             return None, lambda: self._estimate_payload(det, est)
         prediction = TargetPrediction(
             stamp=det.stamp,
-            t=tuple(float(v) for v in fc.t),
-            x=tuple(float(v) for v in fc.xy[:, 0]),
-            y=tuple(float(v) for v in fc.xy[:, 1]),
+            # tolist(): the same Python floats as float(v) per element, in one C call per axis
+            t=tuple(fc.t.tolist()),
+            x=tuple(fc.xy[:, 0].tolist()),
+            y=tuple(fc.xy[:, 1].tolist()),
             j_score=fc.j_score,
             weights=fc.weights,
             method=self.method,
