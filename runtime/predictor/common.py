@@ -265,7 +265,7 @@ def unwrap(angle: np.ndarray) -> np.ndarray:
     d -= 2.0 * np.pi * np.rint(d / (2.0 * np.pi))
     out = np.empty_like(angle)
     out[0] = angle[0]
-    np.cumsum(d, out=out[1:])
+    d.cumsum(out=out[1:])  # the method: np.cumsum adds a Python wrapper
     out[1:] += angle[0]
     return out
 
@@ -340,7 +340,7 @@ def clav_recursion(state: TurnState, dt: float, n_steps: int) -> np.ndarray:
     steps *= state.speed * dt
     out = np.empty((n_steps + 1, 2))
     out[0] = state.xy
-    np.cumsum(steps, axis=0, out=out[1:])
+    steps.cumsum(axis=0, out=out[1:])
     out[1:] += state.xy
     return out
 
@@ -353,6 +353,6 @@ def cv_recursion(origin: np.ndarray, velocities: np.ndarray, dt: float) -> np.nd
     """
     out = np.empty((velocities.shape[0] + 1, 2))
     out[0] = origin
-    np.cumsum(velocities * dt, axis=0, out=out[1:])
+    (velocities * dt).cumsum(axis=0, out=out[1:])
     out[1:] += origin
     return out
