@@ -134,8 +134,10 @@ class Imm(GatedFilter):
         (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
         # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
         nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
-        s, p = self.s, self.p
-        return nis, lambda: self._update(update_from_innovations(s, p, nu[1:], s_cov[1:], mrm[1:], lin))
+        s_models, p_models = self.s, self.p
+        return nis, lambda: self._update(
+            update_from_innovations(s_models, p_models, nu[1:], s_cov[1:], mrm[1:], lin)
+        )
 
     def _update(self, ups: Updates) -> None:
         self.s, self.p = ups.s, ups.p
