@@ -12,6 +12,7 @@ on the combined estimate, as in `GatedEkf`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Literal
 
@@ -19,9 +20,16 @@ import numpy as np
 from pydantic import Field
 
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
-from runtime.estimator.kalman import GatedFilter, GateParams, initial_state, innovation, update
+from runtime.estimator.kalman import (
+    GatedFilter,
+    GateParams,
+    Updates,
+    initial_state,
+    innovations,
+    update_from_innovations,
+)
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv
-from runtime.estimator.observation import SensorNoise
+from runtime.estimator.observation import Linearisation, SensorNoise
 from runtime.geometry import TurntableMount
 
 
@@ -45,6 +53,9 @@ class Imm(GatedFilter):
             else GlobalCv(q, follow_turn=params.frame == "global_turn")
             for q in (params.quiet_accel_psd, params.manoeuvre_accel_psd)
         ]
+        # Both models GlobalCv (frames "global", "global_turn"): they share F, so the two predictions
+        # run as one batched product; RelativeCv's F depends on the state and predicts per model.
+        self._shared_f = all(isinstance(m, GlobalCv) for m in self.models)
         self.rejected_total = 0
         self.reset()
 
@@ -60,7 +71,9 @@ class Imm(GatedFilter):
         assert self.s is not None
         x = self.mu @ self.s
         d = self.s - x
-        return x, np.einsum("i,ijk->jk", self.mu, self.p + np.einsum("ij,ik->ijk", d, d))
+        # sum_i mu_i (P_i + d_i d_i^T), as one product over the flattened covariances
+        spread = (self.p + d[:, :, None] * d[:, None, :]).reshape(2, -1)
+        return x, (self.mu @ spread).reshape(self.p.shape[1:])
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self._odom is not None
@@ -80,38 +93,59 @@ class Imm(GatedFilter):
 
     def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         s0, p0 = initial_state(frame, odom, self.mount, self.noise, self.params.initial_speed_std)
-        self.s, self.p = np.stack([s0, s0]), np.stack([p0, p0])
+        self.s, self.p = np.array([s0, s0]), np.array([p0, p0])
         self.mu = np.array([0.5, 0.5])
         self.t, self._odom, self._rejected_in_row = frame.t, odom, 0
         return self._out(frame.t, "init")
 
     def _predict(self, dt: float, odom: Odometry) -> None:
         assert self.s is not None
-        stay = np.exp(-dt / self.params.sojourn_s)
-        trans = np.array([[stay, 1.0 - stay], [1.0 - stay, stay]])
-        c = self.mu @ trans
-        w = trans * self.mu[:, None] / np.maximum(c[None, :], 1e-300)  # w[i, j] = P(was i | now j)
-        s_new = np.empty_like(self.s)
-        p_new = np.empty_like(self.p)
-        for j, model in enumerate(self.models):
-            s_mix = w[:, j] @ self.s
-            d = self.s - s_mix
-            p_mix = np.einsum("i,ijk->jk", w[:, j], self.p + np.einsum("ij,ik->ijk", d, d))
-            s_new[j], p_new[j] = model.predict(s_mix, p_mix, dt, odom)
-        self.s, self.p, self.mu = s_new, p_new, c
+        # The Markov chain in floats (2x2): trans = [[stay, move], [move, stay]], c = mu @ trans.
+        stay = math.exp(-dt / self.params.sojourn_s)
+        move = 1.0 - stay
+        mu0, mu1 = float(self.mu[0]), float(self.mu[1])
+        c0, c1 = mu0 * stay + mu1 * move, mu0 * move + mu1 * stay
+        d0, d1 = max(c0, 1e-300), max(c1, 1e-300)
+        # w[i, j] = P(was i | now j)
+        w = np.array([[stay * mu0 / d0, move * mu0 / d1], [move * mu1 / d0, stay * mu1 / d1]])
+        # Mixing for both models at once: s_mix[j] = sum_i w[i, j] s[i], d[j, i] = s[i] - s_mix[j].
+        s_mix = w.T @ self.s
+        d = self.s[None, :, :] - s_mix[:, None, :]
+        spread = (self.p[None] + d[..., :, None] * d[..., None, :]).reshape(2, 2, -1)  # (j, i, 16)
+        p_mix = (w.T[:, None, :] @ spread).reshape(self.p.shape)  # sum_i w[i, j] spread[j, i]
+        if self._shared_f:
+            f = self.models[0].transition(dt, odom)  # type: ignore[attr-defined]
+            q = np.array([m.process_noise(dt) for m in self.models])  # type: ignore[attr-defined]
+            self.s, self.p = s_mix @ f.T, f @ p_mix @ f.T + q
+        else:
+            preds = [m.predict(s_mix[j], p_mix[j], dt, odom) for j, m in enumerate(self.models)]
+            self.s, self.p = np.array([sp[0] for sp in preds]), np.array([sp[1] for sp in preds])
+        self.mu = np.array([c0, c1])
 
     def _gate(self, z: np.ndarray, odom: Odometry) -> tuple[float, Callable[[], None]]:
-        # Gated on the combined estimate; both models are updated only if it passes.
-        x, p = self._combined()
-        nu, s_cov, _, _ = innovation(x, p, z, odom, self.mount, self.noise)
-        nis = float(nu @ np.linalg.solve(s_cov, nu))
-        return nis, lambda: self._update(z, odom)
-
-    def _update(self, z: np.ndarray, odom: Odometry) -> None:
+        # Gated on the combined estimate; both models are updated only if it passes. The
+        # innovations of the combined state and of both models come from one batched call (they
+        # share the frame's linearisation); the models' are used only if the gate passes.
         assert self.s is not None
-        ups = [update(self.s[j], self.p[j], z, odom, self.mount, self.noise) for j in range(2)]
-        self.s = np.stack([u.s for u in ups])
-        self.p = np.stack([u.p for u in ups])
-        log_mu = np.log(np.maximum(self.mu, 1e-300)) + np.array([u.log_likelihood for u in ups])
-        mu = np.exp(log_mu - log_mu.max())
-        self.mu = mu / mu.sum()
+        x, p = self._combined()
+        lin = Linearisation.at(odom.pose, self.mount)
+        s3, p3 = np.concatenate((x[None], self.s)), np.concatenate((p[None], self.p))
+        nu, s_cov, mrm = innovations(s3, p3, z, lin, self.noise.r)
+        (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
+        # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
+        nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
+        s_models, p_models = self.s, self.p
+        return nis, lambda: self._update(
+            update_from_innovations(s_models, p_models, nu[1:], s_cov[1:], mrm[1:], lin)
+        )
+
+    def _update(self, ups: Updates) -> None:
+        self.s, self.p = ups.s, ups.p
+        # Bayes on the mode probabilities, in floats (two of them), in the log domain
+        log_mu = [
+            math.log(max(m, 1e-300)) + ll
+            for m, ll in zip(self.mu.tolist(), ups.log_likelihood.tolist(), strict=True)
+        ]
+        top = max(log_mu)
+        mu0, mu1 = math.exp(log_mu[0] - top), math.exp(log_mu[1] - top)
+        self.mu = np.array([mu0 / (mu0 + mu1), mu1 / (mu0 + mu1)])
