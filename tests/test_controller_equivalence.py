@@ -152,4 +152,7 @@ def test_closed_loop_commands_match_the_reference(paper_scenario, tracker):
 
     d = np.load(DATA)
     run = run_pipeline(paper_scenario, tracker, 1, "mpc")
-    np.testing.assert_allclose(run.command, d["s1_run_command"], rtol=0, atol=TOL)
+    # 1e-9, not TOL: the tracker side's rewritten 2x2 algebra (tests/test_fastcore_equality.py)
+    # rounds differently in the last bits, and 36 s of closed loop grow that to ~2e-12 here. The
+    # controller's own equality is the step-by-step replay above, at TOL.
+    np.testing.assert_allclose(run.command, d["s1_run_command"], rtol=0, atol=1e-9)
