@@ -391,3 +391,24 @@ def test_the_tracker_withholds_forecasts_its_predictor_calls_unfit() -> None:
     n_l = core.predictor.params.n_l
     assert not any(got[: n_l - 1]) and all(got[n_l:]), got
     assert core.withheld >= n_l - 1
+
+
+def test_a_prediction_silent_for_minutes_stops_the_vehicle_without_failing_the_node() -> None:
+    # The soak found it: after 10 s without predictions the stale command's wait (the prediction's
+    # age) exceeded ControlCommand's bound and the node died. A stale command carries no wait.
+    from runtime.controller import make_controller
+    from runtime.messages import TargetPrediction
+    from runtime.nodes.controller import ControllerCore, standby_command
+    from runtime.tracker_config import load_tracker, vehicle_path
+
+    dep, _core = _tracker_core()
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    ctrl = make_controller("mpc", tracker.controller["mpc"], load_vehicle(vehicle_path(tracker)))
+    core = ControllerCore(ctrl, 0.5, 0.3)
+    pred = TargetPrediction(stamp=100.0, t=(100.0, 100.1), x=(1.0, 1.1), y=(0.0, 0.0), method="atp")
+    for silence in (0.6, 11.0, 600.0):
+        now = 100.0 + silence
+        pose = VehiclePose(stamp=now, x=0.0, y=0.0, heading=0.0, speed=1.0, steering=0.1)
+        cmd = core.tick(now, pose, pred, 100.001)
+        assert (cmd.mode, cmd.speed, cmd.wait_ms) == ("standby", 0.0, None)
+    assert standby_command(1.0, None).mode == "standby"

@@ -31,6 +31,18 @@ from runtime.vehicle.params import load_vehicle
 log = logging.getLogger(__name__)
 
 
+def standby_command(now: float, pose: VehiclePose | None) -> ControlCommand | None:
+    """Stop and hold the steering; None if even that cannot be built (a corrupt pose)."""
+    try:
+        steer = pose.steering if pose is not None else 0.0
+        return ControlCommand(
+            stamp=now, speed=0.0, steer=steer, mode="standby", qp_status="error", solve_ms=0.0
+        )
+    except Exception:
+        log.exception("standby command failed")
+        return None
+
+
 class ControllerCore:
     """One tick's decision, without I/O."""
 
@@ -61,7 +73,11 @@ class ControllerCore:
             else {}
         )
         until = now if due is None else min(now, due)
-        wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if pred is not None else {}
+        # The deliberate wait of a command computed from the prediction; a stale one computes
+        # nothing from it (and after a long loss its age would exceed any bound: the soak's
+        # 10 s of silence made a 10 022 ms wait that failed validation and took the node down).
+        fresh = pred is not None and not stale
+        wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if fresh else {}
         if stale:
             steer = pose.steering if pose is not None else 0.0
             return ControlCommand(
@@ -148,10 +164,16 @@ def run(ctx: NodeContext) -> int:
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
                 update, cov = seen["update"], float(seen["cov"] or 0.0)
                 schedule.ticked(spans.t_in, reason)
-            cmd = core.tick(spans.t_in, pose, pred, arrival, due)  # type: ignore[arg-type]
-            # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
-            measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
-            cmd = govern_command(governor, cmd, update, cov, measured)
+            try:
+                cmd = core.tick(spans.t_in, pose, pred, arrival, due)  # type: ignore[arg-type]
+                # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
+                measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
+                cmd = govern_command(governor, cmd, update, cov, measured)
+            except Exception:  # never out of the node: a bug here must stop the vehicle, not the node
+                log.exception("controller tick failed: commanding standby")
+                cmd = standby_command(spans.t_in, pose)  # type: ignore[arg-type]
+                if cmd is None:
+                    return True  # nothing valid to send: the CAN driver's watchdog stops the vehicle
             spans.mark("step")
             sent = pub.put(cmd)
             spans.mark("put")
