@@ -85,8 +85,12 @@ def test_tick_report_rate_and_reasons():
 
 
 class _Stub:
-    def step(self, state, forecast):  # pragma: no cover - the stale path never calls it
-        raise AssertionError
+    """A controller that always answers: the tick's accounting is under test, not the control law."""
+
+    def step(self, state, forecast):
+        from runtime.controller.base import Command, ControlOutput
+
+        return ControlOutput(Command(0.5, 0.0), "ok", {})
 
 
 def _inputs(now: float):
@@ -98,7 +102,7 @@ def _inputs(now: float):
 
 
 def test_only_the_scheduled_wait_is_deliberate():
-    core = ControllerCore(_Stub(), prediction_timeout_s=1e-6, pose_timeout_s=1e-6)  # stale: no step
+    core = ControllerCore(_Stub(), prediction_timeout_s=1.0, pose_timeout_s=1.0)
     now = T0
     pose, pred = _inputs(now)
     # Arrival tick: due at the arrival itself, started 0.2 ms later: nothing deliberate.
