@@ -419,3 +419,18 @@ def test_mailbox_serves_the_newest_cloud_and_counts_overruns():
     assert box.take(0.01) is None
     assert box.put("a") is False and box.put("b") is True  # "a" never reached the detector
     assert box.take(0.01) == "b" and box.take(0.01) is None and box.overruns == 1
+
+
+def test_a_sole_classified_object_is_taken_whatever_the_gate_says():
+    # An external detector's objects are already the target: with one, a wrong prediction must not
+    # gate it out (the soak's lock-out); with several, the gate still chooses (no decoy capture).
+    far = Prediction(position=np.array([6.0, 0.0]), std_m=0.05)
+    sel = TargetSelector(DetectorConfig())
+    r = sel.select(0.0, np.array([[2.0, 0.5, 1.0]]), far, classified=True)
+    assert r.reason == "sole_object" and np.allclose(r.position, [2.0, 0.5])
+    # The same lone candidate from a cloud's clusters is gated as before.
+    lone = TargetSelector(DetectorConfig()).select(0.0, np.array([[2.0, 0.5, 1.0]]), far)
+    assert lone.reason == "gated_out"
+    two = np.array([[2.0, 0.5, 1.0], [6.1, 0.0, 1.0]])
+    r2 = sel.select(0.1, two, far, classified=True)
+    assert r2.reason == "tracked" and np.allclose(r2.position, [6.1, 0.0])

@@ -60,4 +60,4 @@ class PerceptionBridge:
         self, stamp: float, objects: Sequence[Detection3D], prediction: Prediction | None = None
     ) -> BridgeOutput:
         centers = object_candidates(objects, self.cfg, self.extrinsic, self.min_score)
-        return BridgeOutput(self.selector.select(stamp, centers, prediction), None)
+        return BridgeOutput(self.selector.select(stamp, centers, prediction, classified=True), None)

@@ -22,7 +22,7 @@ import numpy as np
 
 from runtime.perception.detector import DetectorConfig
 
-REASONS = ("tracked", "acquired", "no_candidate", "gated_out", "not_acquired")
+REASONS = ("tracked", "acquired", "sole_object", "no_candidate", "gated_out", "not_acquired")
 MAX_SPEED_MPS = 5.0  # the selector's own coasting gate: a small quadrotor's top ground speed
 
 
@@ -79,11 +79,32 @@ class TargetSelector:
             return self._last, gate
         return None, None
 
-    def select(self, stamp: float, centers: np.ndarray, prediction: Prediction | None = None) -> TargetResult:
-        """centers: (C, 3) target-like candidates of the frame in Sigma_T."""
+    def select(
+        self,
+        stamp: float,
+        centers: np.ndarray,
+        prediction: Prediction | None = None,
+        *,
+        classified: bool = False,
+    ) -> TargetResult:
+        """centers: (C, 3) target-like candidates of the frame in Sigma_T.
+
+        `classified`: the candidates are an external detector's objects (already classified as
+        the target, not clusters of a cloud). A sole one is then taken whatever the gate says:
+        the gates only choose among several. Why: the bench's 30-minute soak showed the double
+        gate lock out the real target. A coasting estimate gated the drone's detections out here,
+        so the tracker saw only misses, could not re-initialise, and its stale estimate kept the
+        gate on the wrong spot; once the drone was farther than `acquire_range_m` from the
+        stopped vehicle nothing re-acquired it for tens of seconds. The tracker has its own
+        chi-square gate and re-initialisation for a sole wrong object.
+        """
         cfg = self.cfg
         centers = np.asarray(centers, dtype=float).reshape(-1, 3)
         centre, gate = self._gate(stamp, prediction)
+        if classified and len(centers) == 1:
+            self._last, self._last_t, self.misses = centers[0, :2].copy(), stamp, 0
+            pos = centers[0, :2].copy()
+            return TargetResult(stamp, pos, float(centers[0, 2]), "sole_object", False, 0, 1, gate)
         if centre is not None and gate is not None:
             d = np.hypot(*(centers[:, :2] - centre).T) if len(centers) else np.zeros(0)
             i = int(np.argmin(d)) if d.size else -1
