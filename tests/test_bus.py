@@ -126,15 +126,17 @@ def test_malformed_payloads_are_counted_and_never_delivered(client):
     ]
     with Node("sub", VID, client()) as node:
         node.subscribe("perception/detection", received.append, max_age_s=10.0)
-        pub = raw.declare_publisher(key)
+        # BLOCK, not zenoh's default DROP: the 100 kB payload's fragments fill the link's queue, and
+        # under DROP zenoh may discard it or what follows on a loaded machine (CI saw it), which
+        # would test zenoh's congestion policy rather than our guard.
+        pub = raw.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_for(lambda: pub.matching_status.matching)
         pub.put(encode(good))  # accepted first: it sets the guard's last stamp
         for data, reason in bad:
             pub.put(data)
-            if reason == "too_large":
-                # Its fragments fill the link's queue, and zenoh (congestion control DROP) would
-                # drop what follows at once: wait for it to be through.
-                assert wait_for(lambda: "too_large" in node.drop_counts().get("perception/detection", {}))
+            # One at a time: each is through the guard before the next is sent.
+            assert wait_for(lambda r=reason: r in node.drop_counts().get("perception/detection", {})), (
+                reason, node.drop_counts())
         pub.put(encode(good))  # the same message again: a replay
         pub.put(encode(example("perception/detection", stamp=t0 - 1)))  # older than the last
         pub.put(encode(example("perception/detection", stamp=t0 - 60)))  # too old for max_age_s
