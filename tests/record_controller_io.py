@@ -1,7 +1,7 @@
 """Record the MPC controller's inputs and outputs in the lockstep loop of paper.toml.
 
-Run once with the code whose results are the reference (it was run before the controller's speed
-work, commit 4b8bfb0):
+Run with the code whose results are the reference (first before the controller's speed work,
+commit 4b8bfb0; again after the cascade's direction blend, a deliberate change of results):
 
     .venv/bin/python tests/record_controller_io.py tests/data/mpc_paper_io.npz
 

@@ -211,6 +211,25 @@ def test_cascade_feeds_forward_the_speed_in_a_turn(vp: VehicleParams) -> None:
     assert out.target_speed == pytest.approx(1.5, rel=1e-3)
 
 
+def test_cascade_does_not_drive_off_towards_a_hovering_target_beside_it(vp: VehicleParams) -> None:
+    """A hovering drone 0.15 m to the left whose forecast drifts left at 0.1 m/s (its jitter): the
+    along-track axis is mostly the UGV's heading, so the UGV stays (the target's axis alone gave
+    e_s = 0.15 m and drove it off; it cannot close a sideways gap at rest without overshooting)."""
+    casc = SpeedCascade(CascadeParams(), vp, 0.05)
+    q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+    hover = Forecast(q, np.stack([np.zeros_like(q), 0.15 + 0.1 * q], -1))
+    out = casc.step(VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), hover)
+    # Axis: 2/3 of the heading (+x) and 1/3 of the target's direction (+y), normalised.
+    assert out.along_error == pytest.approx(0.15 / math.sqrt(5.0))
+    assert out.speed < 0.2
+    # The same target moving at 1 m/s: its own direction sets the axis in full.
+    fast = Forecast(q, np.stack([np.zeros_like(q), 0.15 + 1.0 * q], -1))
+    assert casc.step(VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), fast).along_error == pytest.approx(0.15)
+    # direction_speed = 0: the target's direction whatever its speed (the axis without the blend).
+    plain = SpeedCascade(CascadeParams(direction_speed=0.0), vp, 0.05)
+    assert plain.step(VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), hover).along_error == pytest.approx(0.15)
+
+
 # -- Pure Pursuit ----------------------------------------------------------------------------------
 
 

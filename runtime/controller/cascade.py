@@ -5,10 +5,13 @@
     u_vel = v_sp + k_pv (v_sp - v) + k_iv int(v_sp - v)     speed loop (PI) around the ECU's own
     u_vel clipped to [min_speed, max_speed], rate-limited to the acceleration limits
 
-t_hat is the target's direction of motion from the forecast (the UGV's heading while the target
-is nearly at rest). The feed-forward looks `feedforward_lead` seconds ahead so that the ECU's
-first-order speed lag does not make the vehicle fall behind a target that changes speed. The
-integrators are frozen while the command saturates (anti-windup) and clamped.
+t_hat is the target's direction of motion from the forecast, blended towards the UGV's heading as
+the target's speed falls below `direction_speed`: a hovering drone's velocity is its jitter, and
+projecting on that direction made the UGV drive off towards a target beside it (a car cannot close
+a sideways gap at rest without an overshoot; the demo's start swung 0.5 m ahead of the drone).
+The feed-forward looks `feedforward_lead` seconds ahead so that the ECU's first-order speed lag
+does not make the vehicle fall behind a target that changes speed. The integrators are frozen
+while the command saturates (anti-windup) and clamped.
 """
 
 from __future__ import annotations
@@ -23,9 +26,6 @@ from runtime.controller.base import VehicleState
 from runtime.controller.reference import target_at
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
-
-# Below this target speed its direction of motion is noise; the UGV's heading is used instead.
-_MOVING_MPS = 0.05
 
 
 class CascadeParams(Frozen):
@@ -51,6 +51,12 @@ class CascadeParams(Frozen):
     max_accel: float | None = Field(None, gt=0, description="command rate limit up, m/s^2 (None: vehicle's)")
     max_decel: float | None = Field(
         None, gt=0, description="command rate limit down, m/s^2 (None: vehicle's)"
+    )
+    direction_speed: float = Field(
+        0.3,
+        ge=0,
+        description="target speed from which its direction of motion sets the along-track axis in"
+        " full, m/s; below, the axis blends linearly towards the UGV's heading (0: always the target's)",
     )
     standoff: float = Field(
         0.0, ge=0, description="desired along-track gap behind the target, m (0: coincide)"
@@ -101,10 +107,16 @@ class SpeedCascade:
         x, y, vx, vy = target_at(forecast, state.t)
         _, _, vx_ahead, vy_ahead = target_at(forecast, state.t + self.lead)
         speed = math.hypot(vx, vy)
-        if speed > _MOVING_MPS:
-            tx, ty = vx / speed, vy / speed
+        hx, hy = math.cos(state.heading), math.sin(state.heading)
+        w = 1.0 if speed >= p.direction_speed else speed / p.direction_speed
+        tx, ty = hx * (1.0 - w), hy * (1.0 - w)
+        if speed > 0.0:
+            tx, ty = tx + w * vx / speed, ty + w * vy / speed
+        norm = math.hypot(tx, ty)
+        if norm < 1e-6:  # the target moves straight against the heading at the blend's midpoint
+            tx, ty = hx, hy
         else:
-            tx, ty = math.cos(state.heading), math.sin(state.heading)
+            tx, ty = tx / norm, ty / norm
         e_s = (x - state.x) * tx + (y - state.y) * ty - p.standoff
         # The speed along its own path (not projected on today's tangent: in a turn that would
         # feed forward v cos(omega t_lead) and leave a steady along-track lag).
