@@ -256,6 +256,50 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     assert np.percentile(diffs, 90) < 0.02
 
 
+# Lockstep vs distributed tracking, stated tolerance (docs/architecture.md, "Lockstep and
+# distributed agree"): after the 2 s acquisition the distributed vehicle's true path stays within
+# PATH_TOL_M of the lockstep run's on the same scenario, seed, pipeline and tick times, and the two
+# tracking RMS errors differ by at most RMS_TOL_M. Measured on a quiet machine (36 s demo): path gap
+# p50 0.023 / max 0.15 m (0.07 m in the first 8 s), RMS 0.102 vs 0.090 m. The distributed loop has
+# what lockstep does not: real transport and compute latency, the ECU's CAN round trip, wall-clock
+# jitter; a controller that misbehaves in only one of them (the hover drive-off, 0.5 m) fails it.
+PATH_TOL_M = 0.2
+RMS_TOL_M = 0.06
+
+
+def test_distributed_tracking_agrees_with_lockstep(demo_run):
+    import numpy as np
+
+    from runtime.bench.tracking import run_pipeline
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+    from runtime.tracker_config import load_tracker
+
+    out, _ = demo_run
+    dep = load_deployment(out / "deployment.toml")
+    epoch = _recording(out, "sim/epoch")[0]["epoch"]
+    truth = _recording(out, "sim/vehicle_truth")
+    vt = np.array([d["stamp"] for d in truth]) - epoch
+    vxy = np.array([(d["x"], d["y"]) for d in truth])
+    ticks = np.unique(np.array([c["stamp"] for c in _recording(out, "control/command")]) - epoch)
+    ticks = ticks[ticks > 0.0]
+    run = run_pipeline(
+        load_scenario(dep.resolve(dep.sim.scenario)),
+        load_tracker(dep.resolve(dep.tracker)),
+        dep.sim.seed,
+        dep.control.pipeline,
+        tick_times=ticks,
+    )
+    keep = (run.t >= 2.0) & (run.t <= vt[-1])
+    assert keep.sum() > 50
+    dist = np.stack([np.interp(run.t[keep], vt, vxy[:, i]) for i in (0, 1)], -1)
+    gap = np.hypot(*(dist - run.vehicle[keep, :2]).T)
+    assert gap.max() < PATH_TOL_M, (float(np.median(gap)), float(gap.max()))
+    err_dist = np.hypot(*(dist - run.truth[keep]).T)
+    rms = [float(np.sqrt(np.mean(e**2))) for e in (err_dist, run.error[keep])]
+    assert abs(rms[0] - rms[1]) < RMS_TOL_M, rms
+
+
 def test_control_ticks_are_phase_locked_to_the_lidar_at_20_hz(demo_run):
     """Two ticks per lidar frame (arrival + follow-up): 20 Hz on average, fresh detections.
 
