@@ -1,8 +1,13 @@
-"""Simulated tracker inputs shared by the fast-core equality test and its benchmark.
+"""Simulated tracker inputs shared by the fast-core equality test, its recording and its benchmark.
 
 A drone on a gusty curve, a vehicle following it with noisy odometry, lidar detections with
 noise, dropouts, outliers (single and in runs, so the gate rejects and re-initialises) and gaps
 longer than the estimators' max_dt: every branch of the gated filters' frame loop is visited.
+
+tests/data/fastcore_io.npz holds the results of the code before the fast-core work on these inputs
+(tests/record_fastcore_io.py); tests/test_fastcore_equality.py regenerates them from their seeds.
+That code is gone, so the recording cannot be made again: change what these functions return and
+the test no longer compares against the old code's results.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import numpy as np
 
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D, TurntableMount, global_to_turntable
+from runtime.predictor.base import History
 
 
 def tracker_frames(
@@ -61,3 +67,20 @@ def atp_history(i: int, n: int = 150, seed: int = 0) -> tuple[np.ndarray, np.nda
 
 
 FORECAST_OFFSETS = np.arange(0.0, 2.0 + 1e-9, 0.1)  # TrackerCore's 21 query offsets
+
+
+def atp_calls() -> list[tuple[History, np.ndarray]]:
+    """ATP's (history, query times): full, warm-up and short histories, then one with NaN rows,
+    a repeated and an out-of-order stamp."""
+    calls = []
+    for i in range(150):
+        t, xy = atp_history(i)
+        n = [150, 150, 150, 1, 2, 5, 9, 10, 11, 40][i % 10]  # warm-up and short histories too
+        calls.append((History(t[-n:], xy[-n:]), t[-1] + FORECAST_OFFSETS))
+    # What the template must clean.
+    t, xy = atp_history(7)
+    xy[3] = np.nan
+    t[100] = t[99]
+    t[[50, 51]] = t[[51, 50]]
+    calls.append((History(t, xy), t[-1] + FORECAST_OFFSETS))
+    return calls
