@@ -1,8 +1,10 @@
 """Per-call time of the tracker's two cores, hot (back to back) and cold (as at 10 Hz).
 
-    .venv/bin/python -m tests.bench_fastcore [n_calls]   # the old code and the current, side by side
-    .venv/bin/python -m tests.bench_fastcore --legacy    # only the code before the fast-core work
-    .venv/bin/python -m tests.bench_fastcore --current   # only the current code
+    .venv/bin/python -m tests.bench_fastcore [n_calls]
+
+Only the current code: the code before the fast-core work left the tree when its results were
+recorded (tests/data/fastcore_io.npz). Commit 638f78b still has it and times both side by side;
+docs/latency.md has the stage timings before and after.
 
 The cores: the IMM estimator step as the "mpc" pipeline runs it (deploy/tracker.toml) and ATP's
 predict() with the shipped [predictor.atp] params on a 150-point history and 21 query times, as
@@ -18,7 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from runtime.estimator.observation import SensorNoise
+from runtime.estimator import make_estimator
 from runtime.geometry import TurntableMount
 from runtime.predictor import History, make_predictor
 from runtime.tracker_config import load_tracker
@@ -50,29 +52,15 @@ def _time(calls: dict[str, list[Callable[[], object]]], cold: bool) -> dict[str,
     return us
 
 
-def make_cores(legacy: bool) -> tuple:
+def make_cores() -> tuple:
     tracker = load_tracker()
-    noise = tracker.sensor.noise()
-    params = tracker.pipeline_estimator_params("mpc")
     mount = TurntableMount(0.0, 0.0, 0.0)
-    if legacy:
-        from tests.legacy_fastcore.atp import ATP, ATPParams
-        from tests.legacy_fastcore.imm import Imm, ImmParams
-        from tests.legacy_fastcore.observation import SensorNoise as LegacyNoise
-
-        noise = LegacyNoise(*(getattr(noise, f) for f in SensorNoise.__dataclass_fields__))
-        imm = Imm(ImmParams(**params), mount, noise)
-        atp = ATP(ATPParams(**tracker.predictor["atp"]))
-    else:
-        from runtime.estimator import make_estimator
-
-        imm = make_estimator("imm", params, mount, noise)
-        atp = make_predictor("atp", tracker.predictor["atp"])
-    return imm, atp, mount
+    imm = make_estimator("imm", tracker.pipeline_estimator_params("mpc"), mount, tracker.sensor.noise())
+    return imm, make_predictor("atp", tracker.predictor["atp"]), mount
 
 
-def bench(versions: list[str], n: int) -> dict[str, dict[str, float]]:
-    cores = {v: make_cores(v == "legacy") for v in versions}
+def bench(n: int) -> dict[str, dict[str, float]]:
+    cores = {"current": make_cores()}
     mount = TurntableMount(0.0, 0.0, 0.0)
     res: dict[str, dict[str, float]] = {}
     for mode in ("hot", "cold"):
@@ -105,11 +93,9 @@ def _stats(us: np.ndarray) -> dict[str, float]:
 
 
 def main(argv: list[str]) -> int:
-    only = [v for v in ("legacy", "current") if f"--{v}" in argv]
-    versions = only or ["legacy", "current"]
     nums = [a for a in argv if a.isdigit()]
     n = int(nums[0]) if nums else 300
-    res = bench(versions, n)
+    res = bench(n)
     print(f"{n} calls each; microseconds per call")
     for name, r in sorted(res.items(), key=lambda kv: (kv[0].split()[1:], kv[0])):
         print(f"  {name}  p50 {r['p50']:8.1f}  p99 {r['p99']:8.1f}  min {r['min']:8.1f}")

@@ -2,11 +2,11 @@
 
 The old IMM/Kalman/motion/observation and ATP/common modules (runtime/ at commit 4b8bfb0) were kept
 verbatim under tests/legacy_fastcore until this recording replaced them. It was made at commit
-RECORDED_AT, the last with that copy, by
+638f78b, the last with that copy, by
 
     .venv/bin/python -m tests.record_fastcore_io tests/data/fastcore_io.npz
 
-(to record again: `git checkout RECORDED_AT -- tests/legacy_fastcore` first, and delete it after).
+(to record again: `git checkout 638f78b -- tests/legacy_fastcore` first, and delete it after).
 The cases are the side-by-side test's: the IMM (4 parameter sets x 2 mounts) and the three gated
 EKFs on simulated tracker frames that visit every branch, ATP (5 parameter sets) on 151 histories
 (tests/fastcore_inputs.py; the test regenerates these inputs from their seeds), and two lockstep

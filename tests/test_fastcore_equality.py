@@ -1,33 +1,41 @@
-"""The fast cores give the results of the code they replaced (tests/legacy_fastcore), to 1e-12.
+"""The fast cores give the results of the code they replaced, to 1e-12.
 
-The old IMM/Kalman/motion/observation and ATP/common modules are kept verbatim under
-tests/legacy_fastcore; here both run side by side, on simulated tracker inputs that visit every
-branch (init, predict-only, gated rejections, re-initialisation, long gaps) and in a full
-closed-loop lockstep run of deploy/scenarios/paper.toml as the "mpc" pipeline runs it.
+tests/data/fastcore_io.npz holds the old IMM/Kalman and ATP code's results (runtime/ at commit
+4b8bfb0, recorded at commit 638f78b by tests/record_fastcore_io.py, whose docstring has the layout):
+on simulated tracker inputs that visit every branch (init, predict-only, gated rejections,
+re-initialisation, long gaps; regenerated here by tests/fastcore_inputs.py), and on the recorded
+inputs of two full closed-loop lockstep runs of deploy/scenarios/paper.toml as the "mpc" pipeline
+ran them, replayed here open loop. Each case's parameters come from the recording, not from
+deploy/tracker.toml. The recording stands for the old code: it is never re-recorded to make a
+change pass; a deliberate change of the cores' results needs a new reference, in its own commit.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from runtime.estimator import make_estimator
-from runtime.estimator.base import Estimate
-from runtime.geometry import TurntableMount
+from runtime.estimator.base import Estimate, LidarFrame, Odometry
+from runtime.estimator.observation import SensorNoise
+from runtime.geometry import Pose2D, TurntableMount
 from runtime.predictor import History, make_predictor
-from tests.fastcore_inputs import FORECAST_OFFSETS, atp_history, tracker_frames
-from tests.legacy_fastcore import atp as legacy_atp
-from tests.legacy_fastcore import imm as legacy_imm
-from tests.legacy_fastcore import kalman as legacy_kalman
-from tests.legacy_fastcore import observation as legacy_obs
+from runtime.predictor.base import Forecast
+from tests.fastcore_inputs import atp_calls, tracker_frames
 
+DATA = Path(__file__).resolve().parent / "data" / "fastcore_io.npz"
 TOL = 1e-12
 
+with np.load(DATA) as _npz:
+    REC: dict[str, np.ndarray] = dict(_npz)
+CASES: dict[str, dict] = json.loads(str(REC["cases"]))
 
-def _legacy_noise(noise):
-    return legacy_obs.SensorNoise(*(getattr(noise, f.name) for f in dataclasses.fields(noise)))
+
+def _cases(family: str) -> list[str]:
+    return sorted(name for name, case in CASES.items() if case["family"] == family)
 
 
 def _close(a, b) -> bool:
@@ -37,147 +45,129 @@ def _close(a, b) -> bool:
     return a.shape == b.shape and bool(np.allclose(a, b, rtol=TOL, atol=TOL, equal_nan=True))
 
 
-def assert_same_estimate(new: Estimate, old) -> None:
-    assert (new.t, new.status) == (old.t, old.status)
-    assert _close(new.position, old.position)
-    assert _close(new.covariance, old.covariance)
-    assert _close(new.velocity, old.velocity)
-    assert new.extras.keys() == old.extras.keys()
+def assert_same_estimate(new: Estimate, old: Estimate, where: str) -> None:
+    assert (new.t, new.status) == (old.t, old.status), where
+    assert _close(new.position, old.position), where
+    assert _close(new.covariance, old.covariance), where
+    assert _close(new.velocity, old.velocity), where
+    assert new.extras.keys() == old.extras.keys(), where
     for key in new.extras:
-        assert _close(new.extras[key], old.extras[key]), key
+        assert _close(new.extras[key], old.extras[key]), (where, key)
 
 
-def assert_same_forecast(new, old) -> None:
-    assert (new.ok, new.reason) == (old.ok, old.reason)
-    assert _close(new.t, old.t) and _close(new.xy, old.xy)
-    assert _close(new.j_score, old.j_score) and _close(new.weights, old.weights)
+def assert_same_forecast(new: Forecast, old: Forecast, where: str) -> None:
+    assert (new.ok, new.reason) == (old.ok, old.reason), where
+    assert _close(new.t, old.t) and _close(new.xy, old.xy), where
+    assert _close(new.j_score, old.j_score) and _close(new.weights, old.weights), where
 
 
-class SideBySideEstimator:
-    """Steps the new and the old estimator on every frame, asserts equality, returns the new one's."""
-
-    def __init__(self, new, old) -> None:
-        self.new, self.old, self.frames = new, old, 0
-
-    def reset(self) -> None:
-        self.new.reset()
-        self.old.reset()
-
-    def step(self, frame, odom):
-        est = self.new.step(frame, odom)
-        assert_same_estimate(est, self.old.step(frame, odom))
-        self.frames += 1
-        return est
+def _row(case: str, field: str, i: int) -> np.ndarray | None:
+    return None if REC[f"{case}_{field}_none"][i] else REC[f"{case}_{field}"][i]
 
 
-class SideBySidePredictor:
-    def __init__(self, new, old) -> None:
-        self.new, self.old, self.calls = new, old, 0
-
-    def predict(self, history, query_t):
-        fc = self.new.predict(history, query_t)
-        assert_same_forecast(fc, self.old.predict(History(history.t.copy(), history.xy.copy()), query_t))
-        self.calls += 1
-        return fc
-
-
-IMM_VARIANTS = [
-    {},  # the mpc pipeline's params, below
-    {"frame": "global_turn"},
-    {"frame": "relative"},
-    {"quiet_accel_psd": 0.003, "sojourn_s": 3.0},
-]
-
-
-def _imm_pair(tracker, mount, overrides):
-    params = {**tracker.pipeline_estimator_params("mpc"), **overrides}
-    noise = tracker.sensor.noise()
-    new = make_estimator("imm", params, mount, noise)
-    old = legacy_imm.Imm(legacy_imm.ImmParams(**params), mount, _legacy_noise(noise))
-    return SideBySideEstimator(new, old)
+def recorded_estimates(case: str, frame_t: list[float]) -> list[Estimate]:
+    """The old code's estimates; their times are their frames' (the recording checked)."""
+    p = f"{case}_est_"
+    names = [str(n) for n in REC[p + "extras_names"]]
+    out = []
+    for i, t in enumerate(frame_t):
+        extras = {
+            k: float(v)
+            for k, v, present in zip(names, REC[p + "extras"][i], REC[p + "extras_present"][i], strict=True)
+            if present
+        }
+        out.append(
+            Estimate(
+                t,
+                _row(case, "est_position", i),
+                _row(case, "est_covariance", i),
+                _row(case, "est_velocity", i),
+                str(REC[p + "status"][i]),
+                extras,
+            )
+        )
+    assert len(REC[p + "status"]) == len(frame_t)
+    return out
 
 
-@pytest.mark.parametrize("overrides", IMM_VARIANTS)
-@pytest.mark.parametrize("mount", [TurntableMount(), TurntableMount(0.2, 0.05, 0.03)])
-def test_imm_matches_legacy(tracker, mount, overrides):
-    pair = _imm_pair(tracker, mount, overrides)
+def recorded_forecasts(case: str, queries: list[np.ndarray]) -> list[Forecast]:
+    """The old code's forecasts; their times are the query times (the recording checked)."""
+    p = f"{case}_fc_"
+    assert len(REC[p + "ok"]) == len(queries)
+    out = []
+    for i, q in enumerate(queries):
+        j, w = _row(case, "fc_j_score", i), _row(case, "fc_weights", i)
+        out.append(
+            Forecast(
+                q,
+                REC[p + "xy"][i],
+                bool(REC[p + "ok"][i]),
+                str(REC[p + "reason"][i]),
+                None if j is None else float(j),
+                None if w is None else (float(w[0]), float(w[1])),
+            )
+        )
+    return out
+
+
+def _estimator(case: dict):
+    mount = TurntableMount(*case["mount"])
+    return make_estimator(case["estimator"], case["params"], mount, SensorNoise(**case["noise"])), mount
+
+
+@pytest.mark.parametrize("case", _cases("imm"))
+def test_imm_matches_legacy(case):
+    est, mount = _estimator(CASES[case])
+    frames = tracker_frames(**CASES[case]["frames"], mount=mount)
+    ref = recorded_estimates(case, [f.t for f, _ in frames])
     statuses = set()
-    for frame, odom in tracker_frames(700, seed=3, mount=mount):
-        statuses.add(pair.step(frame, odom).status)
+    for i, ((frame, odom), old) in enumerate(zip(frames, ref, strict=True)):
+        new = est.step(frame, odom)
+        assert_same_estimate(new, old, f"{case} frame {i}")
+        statuses.add(new.status)
     assert statuses == {"init", "updated", "predicted", "rejected", "waiting"}
 
 
-@pytest.mark.parametrize(
-    ("name", "legacy_cls"),
-    [
-        ("cv_ekf", legacy_kalman.CvEkf),
-        ("ekf_cv", legacy_kalman.EkfCv),
-        ("singer_ekf", legacy_kalman.SingerEkf),
-    ],
-)
-def test_gated_ekfs_match_legacy(tracker, name, legacy_cls):
+@pytest.mark.parametrize("case", _cases("ekf"))
+def test_gated_ekfs_match_legacy(case):
     """The shared Kalman and motion code changed under these too."""
-    mount, noise = TurntableMount(0.2, 0.05, 0.03), tracker.sensor.noise()
-    params = tracker.estimator.get(name, {})
-    new = make_estimator(name, params, mount, noise)
-    old = legacy_cls(legacy_cls.Params(**params), mount, _legacy_noise(noise))
-    pair = SideBySideEstimator(new, old)
-    for frame, odom in tracker_frames(400, seed=5, mount=mount):
-        pair.step(frame, odom)
+    est, mount = _estimator(CASES[case])
+    frames = tracker_frames(**CASES[case]["frames"], mount=mount)
+    ref = recorded_estimates(case, [f.t for f, _ in frames])
+    for i, ((frame, odom), old) in enumerate(zip(frames, ref, strict=True)):
+        assert_same_estimate(est.step(frame, odom), old, f"{case} frame {i}")
 
 
-ATP_VARIANTS = [
-    {},  # the shipped [predictor.atp]
-    {"n_l": 20, "order": 2, "omega_max": 1.5},
-    {"fit": "y_of_x"},
-    {"cv_velocity": "latest", "origin": "fit", "final_order": 5},
-    {"clip_j": False, "h": 40.0},
-]
+@pytest.mark.parametrize("case", _cases("atp"))
+def test_atp_matches_legacy(case):
+    """Full, warm-up and short histories, and one with NaN rows and bad stamps to clean."""
+    atp = make_predictor("atp", CASES[case]["params"])
+    calls = atp_calls()
+    ref = recorded_forecasts(case, [q for _, q in calls])
+    for i, ((history, query), old) in enumerate(zip(calls, ref, strict=True)):
+        assert_same_forecast(atp.predict(history, query), old, f"{case} call {i}")
 
 
-@pytest.mark.parametrize("overrides", ATP_VARIANTS)
-def test_atp_matches_legacy(tracker, overrides):
-    params = {**tracker.predictor["atp"], **overrides}
-    pair = SideBySidePredictor(
-        make_predictor("atp", params), legacy_atp.ATP(legacy_atp.ATPParams(**params))
-    )
-    for i in range(150):
-        t, xy = atp_history(i)
-        n = [150, 150, 150, 1, 2, 5, 9, 10, 11, 40][i % 10]  # warm-up and short histories too
-        pair.predict(History(t[-n:], xy[-n:]), t[-1] + FORECAST_OFFSETS)
-    assert pair.calls == 150
-    # Inputs the template must clean: NaN rows, repeated and out-of-order stamps.
-    t, xy = atp_history(7)
-    xy[3] = np.nan
-    t[100] = t[99]
-    t[[50, 51]] = t[[51, 50]]
-    pair.predict(History(t, xy), t[-1] + FORECAST_OFFSETS)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 4])  # seed 4: the 0.8 s dropout of deploy/tracker.toml's notes
-def test_closed_loop_lockstep_matches_legacy(paper_scenario, tracker, seed):
-    """A full lockstep run of the paper scenario as the "mpc" pipeline, both cores side by side."""
-    from runtime.sim.closed_loop import run_tracking
-    from runtime.sim.lidar import mount_of
-    from runtime.tracker_config import vehicle_path
-    from runtime.vehicle.params import load_vehicle
-
-    pipe = tracker.tracking.pipelines["mpc"]
-    est = _imm_pair(tracker, mount_of(paper_scenario.lidar), {})
-    params = tracker.predictor["atp"]
-    pred = SideBySidePredictor(make_predictor("atp", params), legacy_atp.ATP(legacy_atp.ATPParams(**params)))
-    run = run_tracking(
-        paper_scenario,
-        seed,
-        est,
-        pred,
-        pipe.controller,
-        tracker.controller.get(pipe.controller, {}),
-        load_vehicle(vehicle_path(tracker)),
-        forecast_horizon_s=tracker.tracking.forecast_horizon_s,
-        forecast_step_s=tracker.tracking.forecast_step_s,
-        history_len=tracker.prediction.history_len,
-    )
-    assert est.frames > 100 and pred.calls > 100 and run.t.size > 100
-    print(f"seed {seed}: {est.frames} frames, {pred.calls} forecasts, {run.t.size} control ticks compared")
+@pytest.mark.parametrize("case", _cases("lockstep"))
+def test_closed_loop_lockstep_matches_legacy(case):
+    """Every frame and odometry the IMM got in a lockstep run of paper.toml, and every history and
+    query ATP got, replayed in order through the current cores."""
+    c, p = CASES[case], f"{case}_in_"
+    est, _ = _estimator(c)
+    est.reset()  # as run_tracking does
+    frame_t = [float(t) for t in REC[p + "frame_t"]]
+    ref_est = recorded_estimates(case, frame_t)
+    for i, t in enumerate(frame_t):
+        z = None if REC[p + "frame_z_none"][i] else REC[p + "frame_z"][i].copy()
+        x, y, heading, speed, yaw_rate = (float(v) for v in REC[p + "odom"][i])
+        new = est.step(LidarFrame(t, z), Odometry(Pose2D(x, y, heading), speed, yaw_rate))
+        assert_same_estimate(new, ref_est[i], f"{case} frame {i}")
+    atp = make_predictor("atp", c["atp_params"])
+    hist_t, hist_xy, offsets = REC[p + "hist_t"], REC[p + "hist_xy"], REC[p + "offsets"]
+    windows = list(zip(REC[p + "hist_end"], REC[p + "hist_len"], strict=True))
+    queries = [hist_t[end - 1] + offsets for end, _ in windows]
+    ref_fc = recorded_forecasts(case, queries)
+    for i, ((end, n), query) in enumerate(zip(windows, queries, strict=True)):
+        history = History(hist_t[end - n : end].copy(), hist_xy[end - n : end].copy())
+        assert_same_forecast(atp.predict(history, query), ref_fc[i], f"{case} forecast {i}")
+    assert len(frame_t) > 100 and len(queries) > 100
