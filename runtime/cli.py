@@ -168,7 +168,7 @@ def cmd_node(args: argparse.Namespace) -> int:
     )
     from runtime.nodes.diag import start_drop_reporter
 
-    start_drop_reporter(ctx.vehicle_id, stop)  # dropped-payload counters for the ground station
+    start_drop_reporter(stop)  # dropped-payload counters for the ground station
     with handle_stop_signals(stop):
         return int(run(ctx))
 

@@ -194,6 +194,48 @@ def test_drop_logging_is_rate_limited(client, caplog):
         assert node.drop_counts() == {"vehicle/pose": {"not_json": 50}, "target/truth": {"not_json": 50}}
 
 
+def test_both_drop_counter_consumers_see_the_same_counts(client):
+    """diag/<node>/drops on its two transports: `ugv chaos`'s query and the ground station's 1 Hz
+    puts carry the same document (Node.drop_report), and the ground station keeps the last one
+    when the node goes, where the query has nobody left to answer."""
+    from runtime.chaos.bench import read_counters
+    from runtime.groundstation.monitor import watching
+    from runtime.groundstation.state import GroundState
+    from runtime.nodes.diag import start_drop_reporter
+
+    raw, ground, state, lock = client(), client(), GroundState(VID), threading.Lock()
+    stop = threading.Event()
+    good = example("perception/detection", stamp=time.time())
+    expected = {"perception/detection": {"not_json": 3, "empty": 2}}
+
+    def monitor_sees() -> dict[str, Any]:
+        with lock:
+            return state.snapshot(time.time())["nodes"].get("counted", {})
+
+    with watching(ground, state, lock):
+        with Node("counted", VID, client()) as node:
+            node.subscribe("perception/detection", lambda m: None)
+            pub = raw.declare_publisher(
+                key_for(VID, "perception/detection"), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            assert wait_for(lambda: pub.matching_status.matching)
+            for data in (b"{", b"", b"x", encode(good), b"", b"y"):
+                pub.put(data)
+            report = {"dropped": expected, "delivered": {"perception/detection": 1}}
+            assert wait_for(lambda: node.drop_report() == report), node.drop_report()
+            reporter = start_drop_reporter(stop, period_s=0.05)
+            try:
+                assert wait_for(lambda: monitor_sees().get("dropped") == expected), monitor_sees()
+                assert read_counters(ground, VID)["counted"] == report
+            finally:
+                stop.set()
+                reporter.join(timeout=DEADLINE_S)
+            assert monitor_sees()["dropped_total"] == 5
+        assert wait_for(lambda: monitor_sees().get("alive") is False)
+        assert monitor_sees()["dropped"] == expected  # the node is gone; its last counts stay shown
+        assert "counted" not in read_counters(ground, VID, timeout_s=0.5)
+
+
 def test_rate_limited_log_reports_suppressed(caplog):
     now = [0.0]
     rl = RateLimitedLog(logging.getLogger("test.rl"), interval_s=1.0, clock=lambda: now[0])

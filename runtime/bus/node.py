@@ -12,6 +12,14 @@
 - Receiving: `subscribe(short, callback)` decodes, validates and stamp-checks every sample in
   zenoh's callback thread. A bad payload is counted per key and reason, logged at most once per
   `log_interval_s` per key, and never reaches the callback; nothing raises into zenoh.
+- Counters: `drop_report()` is the one source of the diag/<name>/drops document, `{"dropped":
+  {short: {reason: n}}, "delivered": {short: n}}` on `drops_key`. Two transports carry it, since
+  neither serves both consumers: this node answers queries on the key (exact counts at the moment
+  asked, what `ugv chaos` needs before and after a fuzz run; a put is up to a period old and
+  carries no time), and `ugv node`'s reporter (runtime/nodes/diag.py) puts it every second for the
+  ground station, which may not query (its access control allows subscriptions only,
+  deploy/zenoh/vehicle-router.json5), records what it receives, and shows the last document when
+  the vehicle goes away. docs/bus.md, "Counters".
 """
 
 from __future__ import annotations
@@ -213,6 +221,7 @@ class Node:
         log_interval_s: float = 5.0,
     ) -> None:
         self.health_key = health_key(vehicle_id, name)  # validates both names
+        self.drops_key = f"ugv/{vehicle_id}/diag/{name}/drops"  # drop_report()'s, on both transports
         self.name = name
         self.vehicle_id = vehicle_id
         self.session = session
@@ -235,11 +244,10 @@ class Node:
             self._token = self.session.liveliness().declare_token(self.health_key)
         except zenoh.ZError as exc:
             raise BusError(f"{self.health_key}: could not declare the liveliness token: {exc}") from exc
-        # Counters on demand (a queryable: no thread, no traffic until asked), for the ground
-        # station and `ugv chaos`: ugv/<id>/diag/<name>/drops -> {"dropped": ..., "delivered": ...}.
+        # Counters on demand (a queryable: no thread, no traffic until asked), for `ugv chaos`:
+        # exact at the moment asked (the module's docstring has why the puts do not do for it).
         try:
-            self._counters_key = f"ugv/{self.vehicle_id}/diag/{self.name}/drops"
-            self._counters_q = self.session.declare_queryable(self._counters_key, self._reply_counters)
+            self._counters_q = self.session.declare_queryable(self.drops_key, self._reply_counters)
         except zenoh.ZError as exc:  # diagnostics only: the node runs without them
             log.warning("node %s: no counters queryable: %s", self.name, exc)
         log.info("node %s up on %s", self.name, self.health_key)
@@ -247,9 +255,8 @@ class Node:
         return self
 
     def _reply_counters(self, query: zenoh.Query) -> None:
-        doc = {"dropped": self.drop_counts(), "delivered": self.delivered_counts()}
         try:
-            query.reply(self._counters_key, json.dumps(doc))
+            query.reply(self.drops_key, json.dumps(self.drop_report()))
         except zenoh.ZError as exc:
             log.debug("counters reply failed: %s", exc)
 
@@ -335,16 +342,25 @@ class Node:
 
     def drop_counts(self) -> dict[str, dict[str, int]]:
         """{short key: {reason: count}} of payloads dropped so far (a copy)."""
-        out: dict[str, dict[str, int]] = {}
         with self._lock:
-            for (short, reason), n in self._drops.items():
-                out.setdefault(short, {})[reason] = n
-        return out
+            return self._drop_counts_locked()
 
     def delivered_counts(self) -> dict[str, int]:
         """{short key: count} of payloads handed to callbacks without error (a copy)."""
         with self._lock:
             return dict(self._delivered_n)
+
+    def drop_report(self) -> dict[str, Any]:
+        """The diag/<name>/drops document, both transports' (the query reply and the 1 Hz put):
+        {"dropped": {short: {reason: n}}, "delivered": {short: n}}, one consistent snapshot."""
+        with self._lock:  # both counters at one instant: delivered + dropped = received so far
+            return {"dropped": self._drop_counts_locked(), "delivered": dict(self._delivered_n)}
+
+    def _drop_counts_locked(self) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {}
+        for (short, reason), n in self._drops.items():
+            out.setdefault(short, {})[reason] = n
+        return out
 
 
 # The nodes of this process inside their `with` block: the drop reporter of `ugv node`

@@ -33,6 +33,22 @@ CHAOS = b"chaos"  # attachment of every harness put
 CHAOS_SCENARIO = DEPLOY / "scenarios" / "chaos.toml"
 
 
+def read_counters(session: Any, vehicle_id: str, timeout_s: float = 2.0) -> dict[str, Any]:
+    """{node: its drop_report()} from every running node's diag/<node>/drops queryable.
+
+    A query, not the 1 Hz puts on the same key that the tape also gets: the harness takes the
+    counts before and after a run, and a put may be up to a second old (runtime/bus/node.py).
+    """
+    out: dict[str, Any] = {}
+    for reply in session.get(f"ugv/{vehicle_id}/diag/*/drops", timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        node = str(reply.ok.key_expr).split("/")[-2]
+        with contextlib.suppress(ValueError):
+            out[node] = json.loads(reply.ok.payload.to_bytes())
+    return out
+
+
 @dataclass
 class Sample:
     t: float  # arrival, wall clock
@@ -246,15 +262,8 @@ class Bench:
         return False
 
     def counters(self, timeout_s: float = 2.0) -> dict[str, Any]:
-        """Every node's drop/delivery counters (their diag/<node>/drops queryables)."""
-        out: dict[str, Any] = {}
-        for reply in self.session.get(f"ugv/{self.vid}/diag/*/drops", timeout=timeout_s):
-            if reply.ok is None:
-                continue
-            node = str(reply.ok.key_expr).split("/")[-2]
-            with contextlib.suppress(ValueError):
-                out[node] = json.loads(reply.ok.payload.to_bytes())
-        return out
+        """Every node's drop/delivery counters, exact at the moment asked (`read_counters`)."""
+        return read_counters(self.session, self.vid, timeout_s)
 
     # -- faults ------------------------------------------------------------------------------
 

@@ -22,15 +22,13 @@ def put(session: Any, vehicle_id: str, node: str, what: str, doc: dict[str, Any]
     session.put(diag_key(vehicle_id, node, what), json.dumps(doc))
 
 
-def drop_report(node: Any) -> dict[str, Any]:
-    """A node's payload counters: {"dropped": {short: {reason: n}}, "delivered": {short: n}}."""
-    return {"dropped": node.drop_counts(), "delivered": node.delivered_counts()}
+def start_drop_reporter(stop: threading.Event, period_s: float = 1.0) -> threading.Thread:
+    """Every `period_s`, put each running node's `drop_report()` on its `drops_key`
+    (ugv/<id>/diag/<node>/drops, the key its queryable answers on); a daemon thread, ended by `stop`.
 
-
-def start_drop_reporter(vehicle_id: str, stop: threading.Event, period_s: float = 1.0) -> threading.Thread:
-    """Every `period_s`, put each running node's counters on ugv/<id>/diag/<node>/drops.
-
-    The ground station shows them (`ugv monitor`); a daemon thread, ended by `stop`.
+    The ground station's feed (`ugv monitor`, `ugv record`): it may only subscribe, and keeps the
+    last document when the vehicle goes. The same document also answers queries on the same key,
+    from the node itself, for `ugv chaos`'s exact counts (runtime/bus/node.py has the decision).
     """
     from runtime.bus.node import running_nodes
 
@@ -38,7 +36,7 @@ def start_drop_reporter(vehicle_id: str, stop: threading.Event, period_s: float 
         while not stop.wait(period_s):
             for node in running_nodes():
                 try:
-                    put(node.session, vehicle_id, node.name, "drops", drop_report(node))
+                    node.session.put(node.drops_key, json.dumps(node.drop_report()))
                 except Exception as exc:  # a closing session: the next round, or none, will do
                     log.debug("drop report of %s skipped: %s", node.name, exc)
 
