@@ -188,3 +188,32 @@ def test_cv_ekf_nees_inside_chi_square_bounds():
     inside = np.mean((avg > lo) & (avg < hi))
     assert inside > 0.85, (inside, avg.mean())
     assert 1.8 < avg.mean() < 2.2
+
+
+def _hover_then_set_off(gate_on: str, seed: int) -> tuple[str, object]:
+    """The tracker pipelines' IMM: a 3 s hover, then the drone sets off at 0.5 m/s^2 (paper.toml's
+    start), detections with 1.5 cm noise. One letter per frame of the set-off: u(pdated),
+    r(ejected), i(nit)."""
+    params = {"frame": "global", "quiet_accel_psd": 1e-4, "manoeuvre_accel_psd": 0.1, "sojourn_s": 8.0}
+    est = make_estimator("imm", {**params, "gate_on": gate_on}, NO_MOUNT, SensorNoise(0.015))
+    rng = np.random.default_rng(seed)
+    for k in range(31):
+        est.step(frame(0.1 * k, np.array([2.0, 0.0]) + rng.normal(0.0, 0.015, 2)), ORIGIN)
+    letters = ""
+    for k in range(1, 16):
+        t = 0.1 * k
+        z = np.array([2.0 + 0.25 * t * t, 0.0]) + rng.normal(0.0, 0.015, 2)
+        letters += est.step(frame(3.0 + t, z), ORIGIN).status[0]
+    return letters, est
+
+
+def test_the_any_model_gate_keeps_a_manoeuvre_onset_and_still_rejects_outliers():
+    # The combined gate (the quiet model's, after a calm) turns the set-off away on some seeds:
+    # seed 3 rejects twice and re-initialises, as the distributed demo's tracker did.
+    combined = [_hover_then_set_off("combined", seed)[0] for seed in range(6)]
+    assert "rri" in combined[3] and sum(c.count("r") for c in combined) >= 3, combined
+    for seed in range(6):
+        letters, est = _hover_then_set_off("any_model", seed)
+        assert letters == "u" * 15, (seed, letters)
+        # A wild detection is still turned away: no model explains it.
+        assert est.step(frame(4.6, [6.0, 3.0]), ORIGIN).status == "rejected"

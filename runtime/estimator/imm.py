@@ -40,6 +40,11 @@ class ImmParams(GateParams):
     quiet_accel_psd: float = Field(0.003, gt=0, description="quiet model's acceleration PSD, m^2/s^3")
     manoeuvre_accel_psd: float = Field(0.1, gt=0, description="manoeuvring model's PSD, m^2/s^3")
     sojourn_s: float = Field(3.0, gt=0, description="mean time spent in a mode before switching, s")
+    gate_on: Literal["combined", "any_model"] = Field(
+        "combined",
+        description="the gate's innovation: the combined estimate's, or the most permissive of the"
+        " combined and the models' (a detection any model explains is kept)",
+    )
 
 
 class Imm(GatedFilter):
@@ -134,6 +139,12 @@ class Imm(GatedFilter):
         (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
         # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
         nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
+        if self.params.gate_on == "any_model":
+            # After a long calm the quiet model carries the combined estimate and its gate is
+            # tight; at the onset of a manoeuvre (a hovering drone setting off) it rejected the
+            # detections the manoeuvring model was made for, and the estimate fell 0.4 m behind.
+            for (m0, m1), ((ma, mb), (mc, md)) in zip(nu[1:].tolist(), s_cov[1:].tolist(), strict=True):
+                nis = min(nis, (m0 * (md * m0 - mb * m1) + m1 * (ma * m1 - mc * m0)) / (ma * md - mb * mc))
         s_models, p_models = self.s, self.p
         return nis, lambda: self._update(
             update_from_innovations(s_models, p_models, nu[1:], s_cov[1:], mrm[1:], lin)

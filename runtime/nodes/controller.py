@@ -11,6 +11,7 @@ commands stop coming. A controller exception never escapes: the tick commands a 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 
@@ -41,6 +42,28 @@ def standby_command(now: float, pose: VehiclePose | None) -> ControlCommand | No
     except Exception:
         log.exception("standby command failed")
         return None
+
+
+def state_at(pose: VehiclePose, t: float) -> VehicleState:
+    """The vehicle's state at time t, dead-reckoned from its pose (constant speed and yaw rate).
+
+    The pose comes at 50 Hz and crosses a hop: at a tick it is 1-25 ms old, and at 1 m/s the
+    vehicle has moved on by as many millimetres; the lockstep loop gives its controller the state
+    at the tick. Midpoint heading over the interval: exact for a straight line, second order in
+    a turn. Backwards (a pose stamped after t, clock skew) it is taken as it is."""
+    dt = t - pose.stamp
+    if dt <= 0.0:
+        return VehicleState(t, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
+    mid = pose.heading + 0.5 * pose.yaw_rate * dt
+    return VehicleState(
+        t,
+        pose.x + pose.speed * dt * math.cos(mid),
+        pose.y + pose.speed * dt * math.sin(mid),
+        pose.heading + pose.yaw_rate * dt,
+        pose.speed,
+        pose.steering,
+        pose.yaw_rate,
+    )
 
 
 class ControllerCore:
@@ -91,7 +114,7 @@ class ControllerCore:
                 **wait,
             )
         assert pose is not None and pred is not None
-        state = VehicleState(now, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
+        state = state_at(pose, now)
         # (H, 2) filled column by column: one conversion per tuple (np.column_stack costs twice that).
         xy = np.empty((len(pred.x), 2))
         xy[:, 0] = pred.x
