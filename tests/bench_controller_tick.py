@@ -5,7 +5,8 @@
 Inputs: the recorded TargetPrediction / VehiclePose sequence of paper.toml seed 1
 (tests/data/mpc_paper_io.npz), through the shipped "mpc" pipeline's controller. Three regimes:
 hot (back to back), cold-sleep (50 ms asleep between calls: the node's 10-20 Hz) and cold-touch
-(8 MB of memory walked between calls: caches flushed). The bare MPC step is timed the same way.
+(8 MB of memory walked between calls: caches flushed) and cold-spin (50 ms of busy waiting: the
+CPU never idles). The bare MPC step is timed the same way.
 Wall time and the thread's CPU time per call: on a shared machine (a soak at real-time priority)
 the wall time includes preemption, the CPU time does not; compare runs on the CPU time.
 """
@@ -62,6 +63,12 @@ def _between(mode: str) -> None:
         time.sleep(0.05)
     elif mode == "touch":
         np.add(_JUNK, 1.0, out=_JUNK)  # walk 8 MB: the caches hold the junk afterwards, not the controller
+    elif mode == "spin":
+        # 50 ms awake doing nothing: the CPU never idles. Beside "sleep" it separates the cost of
+        # waking a halted (virtual) CPU from the cost of time passing (other processes' use).
+        end = time.perf_counter() + 0.05
+        while time.perf_counter() < end:
+            pass
 
 
 def time_stage(seq, mode: str, calls: int) -> tuple[np.ndarray, np.ndarray]:
@@ -105,6 +112,7 @@ def main() -> None:
             ("hot", (np.concatenate([h[0] for h in hot]), np.concatenate([h[1] for h in hot]))),
             ("cold-sleep", fn(seq, "sleep", a.cold_calls)),
             ("cold-touch", fn(seq, "touch", a.cold_calls)),
+            ("cold-spin", fn(seq, "spin", a.cold_calls)),
         ):
             p50, p90, p99 = np.percentile(ms, [50, 90, 99])
             c50, c99 = np.percentile(cpu, [50, 99])
