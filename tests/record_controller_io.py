@@ -1,13 +1,13 @@
 """Record the MPC controller's inputs and outputs in the lockstep loop of paper.toml.
 
 Run with the code whose results are the reference (first before the controller's speed work,
-commit 4b8bfb0; again after the cascade's direction blend, a deliberate change of results):
+commit 4b8bfb0; again after each deliberate change of results, see the test's docstring):
 
     .venv/bin/python tests/record_controller_io.py tests/data/mpc_paper_io.npz
 
 tests/test_controller_equivalence.py replays the recorded inputs through the current code and
-asserts identical outputs. The recording is of inputs, so a change on the tracker side does not
-invalidate it.
+asserts identical outputs. The per-step replays are of recorded inputs, so a change on the tracker
+side does not invalidate them; the whole closed-loop run (the last test) does depend on it.
 """
 
 from __future__ import annotations

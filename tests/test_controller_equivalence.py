@@ -3,12 +3,13 @@
 tests/data/mpc_paper_io.npz holds every MPC step's inputs (vehicle state, forecast) and outputs
 (command, status, diagnostics) of the lockstep loop of paper.toml, seeds 1 and 2 (recorded by
 tests/record_controller_io.py). First recorded with the code before the speed work (commit
-4b8bfb0): the speed work passed against that recording. Re-recorded once since, for a deliberate
-change of behaviour (the cascade's along-track axis blends towards the UGV's heading for a slow
-target, docs/control.md): a change of results is re-recorded in its own commit, never to make a
-refactoring pass. The replay goes
-through the current MPC and through the node's ControllerCore.tick from payloads: every command,
-QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
+4b8bfb0): the speed work passed against that recording. Re-recorded since only for deliberate
+changes of results, each in its own commit, never to make a refactoring pass: the cascade's
+along-track axis blending towards the UGV's heading for a slow target (docs/control.md), and the
+closed-loop pipelines' IMM gate (`gate_on = "any_model"`, docs/estimators.md), which changes the
+whole run the last test compares. The replay goes through the current MPC and through the node's
+ControllerCore.tick from payloads: every command, QP objective, slack and piqp iteration count
+must agree to 1e-12 (iterations exactly).
 """
 
 from __future__ import annotations

@@ -89,7 +89,8 @@ def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> 
     from runtime.tracker_config import load_tracker
 
     shipped = (repo / "deploy" / "tracker.toml").read_text()
-    text = shipped.replace('frame = "global" }', 'frame = "sideways" }')
+    assert 'frame = "global",' in shipped  # the text the test breaks
+    text = shipped.replace('frame = "global",', 'frame = "sideways",')
     bad = tmp_path / "tracker.toml"
     bad.write_text(text)
     with pytest.raises(ConfigError) as err:
