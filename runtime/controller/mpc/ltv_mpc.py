@@ -102,6 +102,18 @@ class MpcParams(Frozen):
         description="beyond this look-ahead (s) the reference is taken straight: the far forecast "
         "is the least sure (None: the whole forecast)",
     )
+    curvature_gain: float = Field(
+        0.0,
+        ge=0,
+        description="k_i: the reference's curvature bias is integrated from the lateral error, "
+        "d' = -k_i e_y, 1/(m^2 s) (0: off; see `curvature_bias_max`)",
+    )
+    curvature_leak_time: float | None = Field(
+        None, gt=0, description="the integrated curvature bias forgets with this time constant, s (None: never)"
+    )
+    curvature_bias_max: float = Field(
+        0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
+    )
     use_course: bool = Field(
         True,
         description="heading error from the course (heading + sideslip at the reference point) when moving",
@@ -217,6 +229,7 @@ class LtvMpcController:
         self._plan: np.ndarray | None = None
         self._plan_age = 0
         self._fallback_steps = 0
+        self._curvature_bias = 0.0
         self.cascade.reset()
 
     # -- the control step ------------------------------------------------------------------------
@@ -308,6 +321,8 @@ class LtvMpcController:
         kappa = path.curvature_at(s_mid)
         if self._untrusted is not None:
             kappa[self._untrusted :] = 0.0
+        if p.curvature_gain > 0.0:
+            kappa += self._integrate_bias(proj.lateral, state.speed)
         A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
         x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
@@ -339,10 +354,28 @@ class LtvMpcController:
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
             "curvature": float(kappa[0]),
+            "curvature_bias": self._curvature_bias,
             "cost_free": float(fq @ fq),
         }
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
         return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
+
+    def _integrate_bias(self, lateral: float, speed: float) -> float:
+        """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).
+
+        A forecast that bends less than the target's path (ATP in a curve: the truth is ~9 cm
+        inside its path 1 s ahead) makes each new forecast start inside the last one's straighter
+        extension: the path rotates inwards faster than its own curvature says, and a path follower
+        that trusts the curvature sits outside it in steady state (6 cm on paper.toml's curve). The
+        integrated bias is added to the linearisation's curvature, so the plan steers for the
+        curve the target really drives; only while moving (a standing vehicle does not turn)."""
+        p = self.params
+        if speed > p.min_speed:
+            b = self._curvature_bias - p.curvature_gain * lateral * p.dt
+            if p.curvature_leak_time is not None:
+                b -= self._curvature_bias * min(p.dt / p.curvature_leak_time, 1.0)
+            self._curvature_bias = min(max(b, -p.curvature_bias_max), p.curvature_bias_max)
+        return self._curvature_bias
 
     def _fallback_input(self, u_prev: float) -> tuple[float, float]:
         """The previous plan's input for this step while it is fresh enough, else hold."""
