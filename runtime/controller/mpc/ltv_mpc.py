@@ -102,6 +102,22 @@ class MpcParams(Frozen):
         description="beyond this look-ahead (s) the reference is taken straight: the far forecast "
         "is the least sure (None: the whole forecast)",
     )
+    nominal: Literal["path", "arc"] = Field(
+        "path",
+        description="what the error states are measured about: the forecast's polyline ('path', Eq. 20's "
+        "form) or a smooth arc through the foot point, the forecast's points entering as offsets ('arc')",
+    )
+    reference_timing: Literal["arc_length", "time"] = Field(
+        "arc_length",
+        description="'arc' nominal: step k's reference is the path point the vehicle's progress reaches "
+        "('arc_length') or the target's forecast position at step k's time ('time')",
+    )
+    heading_window: float = Field(
+        0.0,
+        ge=0,
+        description="the reference heading at the foot point is the chord's over this arc length "
+        "around it, m (0: the local segment's)",
+    )
     curvature_gain: float = Field(
         0.0,
         ge=0,
@@ -109,7 +125,9 @@ class MpcParams(Frozen):
         "d' = -k_i e_y, 1/(m^2 s) (0: off; see `curvature_bias_max`)",
     )
     curvature_leak_time: float | None = Field(
-        None, gt=0, description="the integrated curvature bias forgets with this time constant, s (None: never)"
+        None,
+        gt=0,
+        description="the integrated curvature bias forgets with this time constant, s (None: never)",
     )
     curvature_bias_max: float = Field(
         0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
@@ -172,6 +190,7 @@ class LtvMpcController:
         self.Tc = self.T[:Nc]
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
+        self._t_end = (np.arange(N) + 1.0) * p.dt  # x_{k+1}'s time after now
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
         # t_mid increases: the untrusted steps are a tail, zeroed as a slice (not a boolean mask).
         self._untrusted = (
@@ -258,7 +277,7 @@ class LtvMpcController:
                 diag.update(self._timing(t0, None))
                 return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
 
-        problem, info = self._build(state, path, casc.speed, u_prev)
+        problem, info = self._build(state, path, casc.speed, u_prev, reference)
         cost_free = info.pop("cost_free")  # the constant part of the cost, for the objective
         diag.update(info)
         late = (
@@ -301,7 +320,12 @@ class LtvMpcController:
     # -- pieces ----------------------------------------------------------------------------------
 
     def _build(
-        self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
+        self,
+        state: VehicleState,
+        path: ReferencePath,
+        speed_cmd: float,
+        u_prev: float,
+        reference: Forecast,
     ) -> tuple[QPProblem, dict[str, float]]:
         p, Nc = self.params, self.Nc
         proj = project(path, state.x, state.y)
@@ -311,7 +335,10 @@ class LtvMpcController:
             # real (slipping) vehicle the two differ by the sideslip angle, which the kinematic
             # model does not have. Using the course keeps its prediction unbiased in a curve.
             heading += math.atan2(state.lateral_speed, state.speed)
-        e_th0 = math.remainder(heading - proj.heading, 2.0 * math.pi)
+        ref_heading = proj.heading
+        if p.heading_window > 0.0:
+            ref_heading = self._chord_heading(path, proj.s, proj.heading)
+        e_th0 = math.remainder(heading - ref_heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
         v_lin = speed_cmd + (state.speed - speed_cmd) * self.decay  # the speed plan
         np.maximum(v_lin, p.min_speed, out=v_lin)
@@ -321,10 +348,21 @@ class LtvMpcController:
         kappa = path.curvature_at(s_mid)
         if self._untrusted is not None:
             kappa[self._untrusted :] = 0.0
-        if p.curvature_gain > 0.0:
+        lateral0, offsets = proj.lateral, None
+        if p.nominal == "arc":
+            lateral0, e_th0, offsets = self._arc_offsets(
+                path, proj.s, heading, state, advance, kappa, reference
+            )
+            if p.curvature_gain > 0.0:
+                bias = self._integrate_bias(proj.lateral, state.speed)
+                # The missed curvature bends the reference points, not the nominal (which only
+                # carries the linearisation): an arc's offset grows as b s^2 / 2.
+                ahead = advance.cumsum()
+                offsets += 0.5 * bias * ahead * ahead
+        elif p.curvature_gain > 0.0:
             kappa += self._integrate_bias(proj.lateral, state.speed)
         A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
-        x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
+        x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
         if self._lateral_index is not None:
             ey = X[:, self._lateral_index, :]
@@ -333,6 +371,10 @@ class LtvMpcController:
         eth = X[:, self.model.heading_index, :]
         Z, N = self._Z, self.N
         np.multiply(ey, self._sqrt_q_col[:N], out=Z[:N])
+        ey_free = ey[:, 0]
+        if offsets is not None:  # e_y - offset is the error to the reference point
+            Z[:N, 0] -= self.sqrt_q[:N] * offsets
+            ey_free = ey_free - offsets
         np.multiply(eth, self._sqrt_q_col[N:], out=Z[N:])
         Mq, fq = Z[:, 1:], Z[:, 0]
         H = Mq.T @ Mq + self.H_const
@@ -348,8 +390,9 @@ class LtvMpcController:
         G[Nc + nc :, :Nc] = ey_c[:, 1:]
         h_l[:Nc] = -self.max_steer - u_prev
         h_u[:Nc] = self.max_steer - u_prev
-        np.subtract(-p.corridor, ey_c[:, 0], out=h_l[Nc : Nc + nc])
-        np.subtract(p.corridor, ey_c[:, 0], out=h_u[Nc + nc :])
+        ey_c0 = ey_free[self._corridor_index]
+        np.subtract(-p.corridor, ey_c0, out=h_l[Nc : Nc + nc])
+        np.subtract(p.corridor, ey_c0, out=h_u[Nc + nc :])
         info = {
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
@@ -359,6 +402,54 @@ class LtvMpcController:
         }
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
         return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
+
+    def _arc_offsets(
+        self,
+        path: ReferencePath,
+        s0: float,
+        course: float,
+        state: VehicleState,
+        advance: np.ndarray,
+        kappa: np.ndarray,
+        reference: Forecast,
+    ) -> tuple[float, float, np.ndarray]:
+        """(e_y0, e_theta0, offsets) about a smooth nominal arc (`nominal = "arc"`).
+
+        The nominal starts at the foot point with the chord's heading (`_chord_heading`) and turns
+        with the horizon's (windowed, possibly straightened) curvature: the error model is exact
+        about it, and the forecast's point-to-point wobble, which about the polyline enters the
+        initial heading error and the model's curvature, enters only as the reference points'
+        signed offsets from the arc (n_k . (r_k - c_k) at the end of each step)."""
+        h0 = self._chord_heading(path, s0, path.heading_at(s0))
+        p0 = path.point(s0)
+        e_y0 = -math.sin(h0) * (state.x - p0[0]) + math.cos(h0) * (state.y - p0[1])
+        e_th0 = math.remainder(course - h0, 2.0 * math.pi)
+        dh = kappa * advance
+        h_end = h0 + dh.cumsum()
+        h_mid = h_end - 0.5 * dh
+        c = np.empty((len(advance), 2))
+        (advance * np.cos(h_mid)).cumsum(out=c[:, 0])
+        (advance * np.sin(h_mid)).cumsum(out=c[:, 1])
+        c += p0
+        if self.params.reference_timing == "time":
+            r = _positions_at(reference, state.t + self._t_end)
+        else:
+            r = path.points(s0 + advance.cumsum())
+        d = r - c
+        offsets = np.cos(h_end) * d[:, 1] - np.sin(h_end) * d[:, 0]
+        return e_y0, e_th0, offsets
+
+    def _chord_heading(self, path: ReferencePath, s: float, local: float) -> float:
+        """The path's direction over `heading_window` centred on s (extended as `points` extends it).
+
+        The forecast's points are 0.1 s apart, 10 cm at 1 m/s: the target's 1-2 Hz wobble of a few
+        millimetres turns a segment's direction by several degrees, and an initial heading error
+        of 0.07 rad puts the prediction 2 cm off after 0.25 s (measured with the true future as
+        the forecast). The chord over a window averages that; exact on a circle (the tangent at
+        the chord's middle)."""
+        half = 0.5 * max(self.params.heading_window, MIN_PATH_M)
+        (x0, y0), (x1, y1) = path.points(np.array([s - half, s + half])).tolist()
+        return local + math.remainder(math.atan2(y1 - y0, x1 - x0) - local, 2.0 * math.pi)
 
     def _integrate_bias(self, lateral: float, speed: float) -> float:
         """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).
@@ -435,6 +526,20 @@ class LtvMpcController:
         if result is not None:
             out["qp_solve_ms"] = result.solve_time_s * 1e3
         return out
+
+
+def _positions_at(forecast: Forecast, t: np.ndarray) -> np.ndarray:
+    """The forecast's positions (K, 2) at times t: linear in time, extrapolated along the last
+    segment past its end (held at its first point before it; a forecast starts at or before now)."""
+    ft, xy = forecast.t, forecast.xy
+    out = np.empty((len(t), 2))
+    out[:, 0] = np.interp(t, ft, xy[:, 0])
+    out[:, 1] = np.interp(t, ft, xy[:, 1])
+    late = t > ft[-1]
+    if late.any():
+        vel = (xy[-1] - xy[-2]) / (ft[-1] - ft[-2])
+        out[late] = xy[-1] + (t[late] - ft[-1])[:, None] * vel
+    return out
 
 
 def condense(
