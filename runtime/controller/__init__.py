@@ -49,15 +49,15 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
         "lookahead_min": [0.3, 0.6],
     },
-    # The integrated curvature bias (curvature_gain, its leak) is searched with the weights it
-    # interacts with; r_increment, control_horizon and weight_decay moved the score by < 1 % on the
-    # previous 144-point grid and keep the tracker file's values.
+    # The nominal (Eq. 20's polyline or the smooth arc) and the integrated curvature bias are
+    # searched with the weights they interact with; r_increment, control_horizon and weight_decay
+    # moved the score by < 1 % on the previous 144-point grid and keep the tracker file's values.
     "mpc": {
         "q_lateral": [100.0, 200.0, 400.0],
-        "q_heading": [1.0, 3.0, 10.0],
+        "q_heading": [3.0, 10.0, 30.0],
         "trust_horizon": [0.3, None],
-        "curvature_gain": [0.0, 0.3, 0.5, 1.0],
-        "curvature_leak_time": [None, 3.0],
+        "nominal": ["path", "arc"],
+        "curvature_gain": [0.0, 0.5, 0.7, 1.0],
     },
 }
 

@@ -107,11 +107,6 @@ class MpcParams(Frozen):
         description="what the error states are measured about: the forecast's polyline ('path', Eq. 20's "
         "form) or a smooth arc through the foot point, the forecast's points entering as offsets ('arc')",
     )
-    reference_timing: Literal["arc_length", "time"] = Field(
-        "arc_length",
-        description="'arc' nominal: step k's reference is the path point the vehicle's progress reaches "
-        "('arc_length') or the target's forecast position at step k's time ('time')",
-    )
     heading_window: float = Field(
         0.0,
         ge=0,
@@ -123,11 +118,6 @@ class MpcParams(Frozen):
         ge=0,
         description="k_i: the reference's curvature bias is integrated from the lateral error, "
         "d' = -k_i e_y, 1/(m^2 s) (0: off; see `curvature_bias_max`)",
-    )
-    curvature_leak_time: float | None = Field(
-        None,
-        gt=0,
-        description="the integrated curvature bias forgets with this time constant, s (None: never)",
     )
     curvature_bias_max: float = Field(
         0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
@@ -190,7 +180,7 @@ class LtvMpcController:
         self.Tc = self.T[:Nc]
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
-        self._t_end = (np.arange(N) + 1.0) * p.dt  # x_{k+1}'s time after now
+        self._learns_curvature = p.curvature_gain > 0.0
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
         # t_mid increases: the untrusted steps are a tail, zeroed as a slice (not a boolean mask).
         self._untrusted = (
@@ -277,7 +267,7 @@ class LtvMpcController:
                 diag.update(self._timing(t0, None))
                 return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
 
-        problem, info = self._build(state, path, casc.speed, u_prev, reference)
+        problem, info = self._build(state, path, casc.speed, u_prev)
         cost_free = info.pop("cost_free")  # the constant part of the cost, for the objective
         diag.update(info)
         late = (
@@ -320,12 +310,7 @@ class LtvMpcController:
     # -- pieces ----------------------------------------------------------------------------------
 
     def _build(
-        self,
-        state: VehicleState,
-        path: ReferencePath,
-        speed_cmd: float,
-        u_prev: float,
-        reference: Forecast,
+        self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
     ) -> tuple[QPProblem, dict[str, float]]:
         p, Nc = self.params, self.Nc
         proj = project(path, state.x, state.y)
@@ -346,21 +331,21 @@ class LtvMpcController:
         # 0.5 (v dt) = (0.5 v) dt exactly (a power of two): one product serves both terms.
         s_mid = proj.s + advance.cumsum() - 0.5 * advance
         kappa = path.curvature_at(s_mid)
+        lateral0, offsets = proj.lateral, None
+        bias = 0.0
+        if self._learns_curvature:
+            bias = self._missed_curvature(proj.lateral, state.speed)
         if self._untrusted is not None:
             kappa[self._untrusted :] = 0.0
-        lateral0, offsets = proj.lateral, None
         if p.nominal == "arc":
-            lateral0, e_th0, offsets = self._arc_offsets(
-                path, proj.s, heading, state, advance, kappa, reference
-            )
-            if p.curvature_gain > 0.0:
-                bias = self._integrate_bias(proj.lateral, state.speed)
+            lateral0, e_th0, offsets = self._arc_offsets(path, proj.s, heading, state, advance, kappa)
+            if bias != 0.0:
                 # The missed curvature bends the reference points, not the nominal (which only
                 # carries the linearisation): an arc's offset grows as b s^2 / 2.
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
-        elif p.curvature_gain > 0.0:
-            kappa += self._integrate_bias(proj.lateral, state.speed)
+        elif bias != 0.0:
+            kappa += bias
         A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
         x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
@@ -397,7 +382,7 @@ class LtvMpcController:
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
             "curvature": float(kappa[0]),
-            "curvature_bias": self._curvature_bias,
+            "curvature_bias": bias,
             "cost_free": float(fq @ fq),
         }
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
@@ -411,7 +396,6 @@ class LtvMpcController:
         state: VehicleState,
         advance: np.ndarray,
         kappa: np.ndarray,
-        reference: Forecast,
     ) -> tuple[float, float, np.ndarray]:
         """(e_y0, e_theta0, offsets) about a smooth nominal arc (`nominal = "arc"`).
 
@@ -431,10 +415,7 @@ class LtvMpcController:
         (advance * np.cos(h_mid)).cumsum(out=c[:, 0])
         (advance * np.sin(h_mid)).cumsum(out=c[:, 1])
         c += p0
-        if self.params.reference_timing == "time":
-            r = _positions_at(reference, state.t + self._t_end)
-        else:
-            r = path.points(s0 + advance.cumsum())
+        r = path.points(s0 + advance.cumsum())
         d = r - c
         offsets = np.cos(h_end) * d[:, 1] - np.sin(h_end) * d[:, 0]
         return e_y0, e_th0, offsets
@@ -451,20 +432,18 @@ class LtvMpcController:
         (x0, y0), (x1, y1) = path.points(np.array([s - half, s + half])).tolist()
         return local + math.remainder(math.atan2(y1 - y0, x1 - x0) - local, 2.0 * math.pi)
 
-    def _integrate_bias(self, lateral: float, speed: float) -> float:
+    def _missed_curvature(self, lateral: float, speed: float) -> float:
         """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).
 
-        A forecast that bends less than the target's path (ATP in a curve: the truth is ~9 cm
-        inside its path 1 s ahead) makes each new forecast start inside the last one's straighter
-        extension: the path rotates inwards faster than its own curvature says, and a path follower
-        that trusts the curvature sits outside it in steady state (6 cm on paper.toml's curve). The
-        integrated bias is added to the linearisation's curvature, so the plan steers for the
-        curve the target really drives; only while moving (a standing vehicle does not turn)."""
+        A forecast that bends less than the target's path (ATP in paper.toml's curve: the truth
+        is ~4 cm inside its path 0.5 s ahead, ~9 cm 1 s ahead) makes each new forecast start
+        inside the last one's straighter extension: the path turns faster than its own curvature
+        says, and a path follower that trusts that curvature sits outside it in steady state
+        (6 cm on the curve). b' = -k_i e_y (bounded, anti-windup) is the disturbance state of an
+        offset-free MPC; it is integrated only while moving (a standing vehicle does not turn)."""
         p = self.params
         if speed > p.min_speed:
             b = self._curvature_bias - p.curvature_gain * lateral * p.dt
-            if p.curvature_leak_time is not None:
-                b -= self._curvature_bias * min(p.dt / p.curvature_leak_time, 1.0)
             self._curvature_bias = min(max(b, -p.curvature_bias_max), p.curvature_bias_max)
         return self._curvature_bias
 
@@ -526,20 +505,6 @@ class LtvMpcController:
         if result is not None:
             out["qp_solve_ms"] = result.solve_time_s * 1e3
         return out
-
-
-def _positions_at(forecast: Forecast, t: np.ndarray) -> np.ndarray:
-    """The forecast's positions (K, 2) at times t: linear in time, extrapolated along the last
-    segment past its end (held at its first point before it; a forecast starts at or before now)."""
-    ft, xy = forecast.t, forecast.xy
-    out = np.empty((len(t), 2))
-    out[:, 0] = np.interp(t, ft, xy[:, 0])
-    out[:, 1] = np.interp(t, ft, xy[:, 1])
-    late = t > ft[-1]
-    if late.any():
-        vel = (xy[-1] - xy[-2]) / (ft[-1] - ft[-2])
-        out[late] = xy[-1] + (t[late] - ft[-1])[:, None] * vel
-    return out
 
 
 def condense(
