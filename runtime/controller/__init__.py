@@ -49,15 +49,15 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
         "lookahead_min": [0.3, 0.6],
     },
-    # The nominal (Eq. 20's polyline or the smooth arc) and the integrated curvature bias are
-    # searched with the weights they interact with; r_increment, control_horizon and weight_decay
-    # moved the score by < 1 % on the previous 144-point grid and keep the tracker file's values.
+    # The integrated curvature bias (its gain and the clip of the error it integrates) is
+    # searched with the weights it interacts with. Held at the tracker file's values, from the
+    # earlier grids: r_increment, control_horizon, weight_decay (< 1 % on 144 points), the nominal
+    # (path or arc: < 1 %) and trust_horizon (0.3 or None: < 1 %).
     "mpc": {
         "q_lateral": [100.0, 200.0, 400.0],
-        "q_heading": [3.0, 10.0, 30.0],
-        "trust_horizon": [0.3, None],
-        "nominal": ["path", "arc"],
-        "curvature_gain": [0.0, 0.5, 0.7, 1.0],
+        "q_heading": [1.0, 3.0, 10.0],
+        "curvature_gain": [0.0, 0.5, 1.0, 2.0],
+        "curvature_error_clip": [0.02, 0.03, 0.05, 0.08],
     },
 }
 

@@ -119,6 +119,11 @@ class MpcParams(Frozen):
         description="k_i: the reference's curvature bias is integrated from the lateral error, "
         "d' = -k_i e_y, 1/(m^2 s) (0: off; see `curvature_bias_max`)",
     )
+    curvature_error_clip: float | None = Field(
+        None,
+        gt=0,
+        description="the lateral error integrated into the bias is clipped to +-this, m (None: not)",
+    )
     curvature_bias_max: float = Field(
         0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
     )
@@ -443,6 +448,8 @@ class LtvMpcController:
         offset-free MPC; it is integrated only while moving (a standing vehicle does not turn)."""
         p = self.params
         if speed > p.min_speed:
+            if p.curvature_error_clip is not None:
+                lateral = min(max(lateral, -p.curvature_error_clip), p.curvature_error_clip)
             b = self._curvature_bias - p.curvature_gain * lateral * p.dt
             self._curvature_bias = min(max(b, -p.curvature_bias_max), p.curvature_bias_max)
         return self._curvature_bias
