@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from runtime.controller.base import VehicleState
+from runtime.controller.base import Command, VehicleState
 from runtime.controller.mpc.ltv_mpc import LtvMpcController, MpcParams, condense, lifted_solve
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, validate_problem
 from runtime.controller.mpc.vehicle_model import DynamicErrorModel, KinematicErrorModel
+from runtime.controller.reference import build_path
 from runtime.predictor.base import Forecast
 from runtime.vehicle import VehicleParams, load_vehicle
-from runtime.vehicle.models import dynamic_rates
+from runtime.vehicle.models import VehicleSim, dynamic_rates
 from tests.test_controllers import circle, closed_loop, line
 
 
@@ -319,3 +320,97 @@ def test_the_dynamic_error_model_tracks_too(vp: VehicleParams) -> None:
     run = closed_loop(mpc, circle(5.0, 1.5), vp, seconds=12.0)
     assert all(o.status == "ok" for o in run.outputs)
     assert run.errors[-100:].max() < 0.05
+
+
+# -- the prediction model against the simulator, the reference's heading, the curvature bias --------
+
+
+def test_the_lagged_kinematic_model_predicts_the_simulated_vehicle(vp: VehicleParams) -> None:
+    # The kinematic error model with the servo's first-order lag as a state, from the measured
+    # course, against the dynamic simulator (tyres, servo lag and rate limit) over the MPC's 1.5 s
+    # horizon at 1 m/s, for steering walks within the increment bound: the vehicle is not where
+    # the MPC loses accuracy (docs/control.md "Formulation": the reference's geometry is).
+    model = KinematicErrorModel.from_vehicle(vp)
+    dt, n, v = 0.05, 30, 1.0
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(10):
+        sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, v, 0.0))
+        for _ in range(40):
+            sim.step(Command(v, 0.0), dt)
+        u = np.clip(np.cumsum(rng.uniform(-1.0, 1.0, n) * vp.steering.max_rate * dt), -0.3, 0.3)
+        st = sim.state
+        A, B, W = model.discretize(np.full(n, v), np.zeros(n), dt)
+        x = model.initial_state(0.0, st.heading + math.atan2(st.lateral_speed, st.speed), 0.0, st)
+        for k in range(n):
+            x = A[k] @ x + B[k] * u[k] + W[k]
+            actual = sim.step(Command(v, float(u[k])), dt)
+            worst = max(worst, abs(x[0] - (actual.y - st.y)))
+    assert worst < 0.03  # 2.1 cm at worst, 0.8 cm rms after 1.5 s
+
+
+def test_the_chord_heading_is_exact_on_a_circle_and_averages_a_wobble(vp: VehicleParams) -> None:
+    mpc = LtvMpcController(MpcParams(heading_window=0.5), vp)
+    fc = circle(5.0, 1.0)(0.0)
+    path = build_path(fc, vp.max_curvature, 0.5)
+    assert path is not None
+    for s in (0.0, 0.05, 0.3, 1.0, 1.95):  # the path's ends included (the vehicle is near its start)
+        assert mpc._chord_heading(path, s, path.heading_at(s)) == pytest.approx(s / 5.0, abs=2e-3)
+    # A 5 mm wobble on points 0.1 m apart turns single segments by ~0.1 rad; the chord over 0.5 m
+    # sees a fifth of it.
+    wobble = fc.xy + np.outer(0.005 * (-1.0) ** np.arange(len(fc.t)), [0.0, 1.0])
+    noisy = build_path(Forecast(fc.t, wobble), vp.max_curvature, 0.5)
+    assert noisy is not None
+    local = abs(noisy.heading_at(0.25) - 0.05)  # a segment's middle: that segment's direction
+    chord = abs(mpc._chord_heading(noisy, 0.25, noisy.heading_at(0.25)) - 0.05)
+    assert local > 0.05 and chord < 0.25 * local
+
+
+@pytest.mark.parametrize("target", [circle(5.0, 1.5), line(1.0, 0.3)])
+def test_the_arc_nominal_tracks_like_the_path(vp: VehicleParams, target) -> None:
+    errors = {}
+    for nominal in ("path", "arc"):
+        mpc = LtvMpcController(MpcParams(nominal=nominal, heading_window=0.5), vp)
+        run = closed_loop(mpc, target, vp, seconds=10.0)
+        assert all(o.status == "ok" for o in run.outputs)
+        errors[nominal] = run.errors[-100:].max()
+    assert errors["arc"] < 0.05 and errors["arc"] < errors["path"] + 0.01
+
+
+class _UnderCurved:
+    """A forecast from the target's true position and tangent on a circle that bends only
+    `share` as much as the circle: what ATP does in paper.toml's curve, in closed form."""
+
+    def __init__(self, radius: float, v: float, share: float) -> None:
+        self.radius, self.v, self.share = radius, v, share
+
+    def __call__(self, t: float) -> Forecast:
+        phi0 = self.v * t / self.radius
+        p0 = np.array([self.radius * math.sin(phi0), self.radius * (1.0 - math.cos(phi0))])
+        q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+        r = self.radius / self.share
+        h = phi0 + self.v * q / r
+        xy = p0 + np.stack([r * (np.sin(h) - math.sin(phi0)), r * (math.cos(phi0) - np.cos(h))], -1)
+        return Forecast(t + q, xy)
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        return circle(self.radius, self.v).position(t)
+
+    @property
+    def speed(self) -> float:
+        return self.v
+
+
+def test_the_curvature_bias_removes_the_offset_of_an_under_curved_forecast(vp: VehicleParams) -> None:
+    target = _UnderCurved(8.0, 1.0, share=0.4)
+    base = {"q_lateral": 400.0, "q_heading": 1.0, "control_horizon": 3, "trust_horizon": 0.3}
+    plain = closed_loop(LtvMpcController(MpcParams(**base), vp), target, vp, seconds=20.0)
+    params = MpcParams(**base, curvature_gain=2.0, curvature_error_clip=0.02, curvature_bias_max=0.25)
+    biased = closed_loop(LtvMpcController(params, vp), target, vp, seconds=20.0)
+    assert all(o.diagnostics["curvature_bias"] == 0.0 for o in plain.outputs)  # off by default
+    bias = np.array([o.diagnostics["curvature_bias"] for o in biased.outputs])
+    # Bounded, at most gain x clip x dt per step, and turning the same way as the curve (left).
+    assert np.abs(bias).max() <= 0.25 + 1e-12
+    assert np.abs(np.diff(bias)).max() <= 2.0 * 0.02 * params.dt + 1e-12
+    assert bias[-40:].mean() > 0.02
+    assert biased.errors[-100:].mean() < 0.5 * plain.errors[-100:].mean()

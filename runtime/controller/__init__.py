@@ -49,15 +49,16 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
         "lookahead_min": [0.3, 0.6],
     },
-    # The integrated curvature bias (its gain and the clip of the error it integrates) is
-    # searched with the weights it interacts with. Held at the tracker file's values, from the
-    # earlier grids: r_increment, control_horizon, weight_decay (< 1 % on 144 points), the nominal
-    # (path or arc: < 1 %) and trust_horizon (0.3 or None: < 1 %).
+    # The integrated curvature bias (gain, the clip of the error it integrates, the error above
+    # which it holds) is searched with the weights it interacts with. Held at the tracker file's
+    # values, from the earlier grids (docs/control.md "Tuning"): horizon, r_increment,
+    # control_horizon, weight_decay, trust_horizon, the nominal, heading_window, curvature_bias_max.
     "mpc": {
-        "q_lateral": [100.0, 200.0, 400.0],
-        "q_heading": [1.0, 3.0, 10.0],
-        "curvature_gain": [0.0, 0.5, 1.0, 2.0],
-        "curvature_error_clip": [0.02, 0.03, 0.05, 0.08],
+        "q_lateral": [400.0, 800.0],
+        "q_heading": [1.0, 3.0],
+        "curvature_gain": [1.0, 2.0, 4.0],
+        "curvature_error_clip": [0.01, 0.02, 0.05],
+        "curvature_error_gate": [None, 0.07, 0.1, 0.15],
     },
 }
 

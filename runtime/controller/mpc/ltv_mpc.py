@@ -124,6 +124,12 @@ class MpcParams(Frozen):
         gt=0,
         description="the lateral error integrated into the bias is clipped to +-this, m (None: not)",
     )
+    curvature_error_gate: float | None = Field(
+        None,
+        gt=0,
+        description="the bias is not integrated while |e_y| exceeds this, m: a gust's excursion, "
+        "not a curve's steady offset (None: always)",
+    )
     curvature_bias_max: float = Field(
         0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
     )
@@ -426,16 +432,20 @@ class LtvMpcController:
         return e_y0, e_th0, offsets
 
     def _chord_heading(self, path: ReferencePath, s: float, local: float) -> float:
-        """The path's direction over `heading_window` centred on s (extended as `points` extends it).
+        """The path's direction at s from the chord over `heading_window` (on `local`'s branch).
 
         The forecast's points are 0.1 s apart, 10 cm at 1 m/s: the target's 1-2 Hz wobble of a few
         millimetres turns a segment's direction by several degrees, and an initial heading error
         of 0.07 rad puts the prediction 2 cm off after 0.25 s (measured with the true future as
-        the forecast). The chord over a window averages that; exact on a circle (the tangent at
-        the chord's middle)."""
+        the forecast). The chord over a window averages that. Near the path's ends the window is
+        moved inside the path (before its start the path is only a straight extension) and the
+        heading carried from the chord's middle to s with the curvature there: exact on a circle."""
         half = 0.5 * max(self.params.heading_window, MIN_PATH_M)
-        (x0, y0), (x1, y1) = path.points(np.array([s - half, s + half])).tolist()
-        return local + math.remainder(math.atan2(y1 - y0, x1 - x0) - local, 2.0 * math.pi)
+        centre = min(max(s, half), path.length - half) if path.length > 2.0 * half else 0.5 * path.length
+        (x0, y0), (x1, y1) = path.points(np.array([centre - half, centre + half])).tolist()
+        kappa = float(path.curvature_at(np.array([0.5 * (s + centre)]))[0])
+        chord = math.atan2(y1 - y0, x1 - x0) + kappa * (s - centre)
+        return local + math.remainder(chord - local, 2.0 * math.pi)
 
     def _missed_curvature(self, lateral: float, speed: float) -> float:
         """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).
@@ -448,6 +458,8 @@ class LtvMpcController:
         offset-free MPC; it is integrated only while moving (a standing vehicle does not turn)."""
         p = self.params
         if speed > p.min_speed:
+            if p.curvature_error_gate is not None and abs(lateral) > p.curvature_error_gate:
+                return self._curvature_bias  # held: a gust's excursion, not the curve's offset
             if p.curvature_error_clip is not None:
                 lateral = min(max(lateral, -p.curvature_error_clip), p.curvature_error_clip)
             b = self._curvature_bias - p.curvature_gain * lateral * p.dt
