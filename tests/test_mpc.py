@@ -407,7 +407,7 @@ def test_the_curvature_bias_removes_the_offset_of_an_under_curved_forecast(vp: V
     plain = closed_loop(LtvMpcController(MpcParams(**base), vp), target, vp, seconds=20.0)
     params = MpcParams(**base, curvature_gain=2.0, curvature_error_clip=0.02, curvature_bias_max=0.25)
     biased = closed_loop(LtvMpcController(params, vp), target, vp, seconds=20.0)
-    assert all(o.diagnostics["curvature_bias"] == 0.0 for o in plain.outputs)  # off by default
+    assert all("curvature_bias" not in o.diagnostics for o in plain.outputs)  # off by default
     bias = np.array([o.diagnostics["curvature_bias"] for o in biased.outputs])
     # Bounded, at most gain x clip x dt per step, and turning the same way as the curve (left).
     assert np.abs(bias).max() <= 0.25 + 1e-12

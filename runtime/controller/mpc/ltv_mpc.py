@@ -393,9 +393,10 @@ class LtvMpcController:
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
             "curvature": float(kappa[0]),
-            "curvature_bias": bias,
             "cost_free": float(fq @ fq),
         }
+        if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
+            info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
         return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
 
