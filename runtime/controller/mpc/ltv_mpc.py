@@ -23,6 +23,11 @@ Every control step (docs/control.md, "LTV-MPC"):
    which is always feasible (dU = 0 with a large enough eps);
 6. apply the first increment: u = u_prev + du_0 (Eq. 20's u_ang(t) = u_ang(t-1) + du(t)).
 
+Options beyond Eq. 20 (docs/control.md "Formulation"; off by default): the reference heading from
+a chord (`heading_window`), the errors about a smooth nominal arc with the forecast's points as
+offsets (`nominal = "arc"`), and an integrated curvature bias for a forecast that bends less than
+the target (`curvature_gain`, offset-free MPC).
+
 Fallback (never an exception): if the reference is unusable the vehicle brakes to a stop and holds
 its steering (status "stop"). If the vehicle state is not finite (the speed then ramps down), or
 the QP is invalid, fails, or the optional deadline is already missed before solving, the previous
@@ -189,9 +194,9 @@ class LtvMpcController:
         j = np.arange(Nc)[None, :]
         self.T = (j <= k).astype(float)
         self.Tc = self.T[:Nc]
+        self._learns_curvature = p.curvature_gain > 0.0
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
-        self._learns_curvature = p.curvature_gain > 0.0
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
         # t_mid increases: the untrusted steps are a tail, zeroed as a slice (not a boolean mask).
         self._untrusted = (
