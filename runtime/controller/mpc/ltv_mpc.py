@@ -23,6 +23,11 @@ Every control step (docs/control.md, "LTV-MPC"):
    which is always feasible (dU = 0 with a large enough eps);
 6. apply the first increment: u = u_prev + du_0 (Eq. 20's u_ang(t) = u_ang(t-1) + du(t)).
 
+Options beyond Eq. 20 (docs/control.md "Formulation"; off by default): the reference heading from
+a chord (`heading_window`), the errors about a smooth nominal arc with the forecast's points as
+offsets (`nominal = "arc"`), and an integrated curvature bias for a forecast that bends less than
+the target (`curvature_gain`, offset-free MPC).
+
 Fallback (never an exception): if the reference is unusable the vehicle brakes to a stop and holds
 its steering (status "stop"). If the vehicle state is not finite (the speed then ramps down), or
 the QP is invalid, fails, or the optional deadline is already missed before solving, the previous
@@ -102,6 +107,37 @@ class MpcParams(Frozen):
         description="beyond this look-ahead (s) the reference is taken straight: the far forecast "
         "is the least sure (None: the whole forecast)",
     )
+    nominal: Literal["path", "arc"] = Field(
+        "path",
+        description="what the error states are measured about: the forecast's polyline ('path', Eq. 20's "
+        "form) or a smooth arc through the foot point, the forecast's points entering as offsets ('arc')",
+    )
+    heading_window: float = Field(
+        0.0,
+        ge=0,
+        description="the reference heading at the foot point is the chord's over this arc length "
+        "around it, m (0: the local segment's)",
+    )
+    curvature_gain: float = Field(
+        0.0,
+        ge=0,
+        description="k_i: the reference's curvature bias is integrated from the lateral error, "
+        "d' = -k_i e_y, 1/(m^2 s) (0: off; see `curvature_bias_max`)",
+    )
+    curvature_error_clip: float | None = Field(
+        None,
+        gt=0,
+        description="the lateral error integrated into the bias is clipped to +-this, m (None: not)",
+    )
+    curvature_error_gate: float | None = Field(
+        None,
+        gt=0,
+        description="the bias is not integrated while |e_y| exceeds this, m: a gust's excursion, "
+        "not a curve's steady offset (None: always)",
+    )
+    curvature_bias_max: float = Field(
+        0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
+    )
     use_course: bool = Field(
         True,
         description="heading error from the course (heading + sideslip at the reference point) when moving",
@@ -158,6 +194,7 @@ class LtvMpcController:
         j = np.arange(Nc)[None, :]
         self.T = (j <= k).astype(float)
         self.Tc = self.T[:Nc]
+        self._learns_curvature = p.curvature_gain > 0.0
         # Speed plan: first-order approach to the command with the ECU's time constant.
         t_mid = (np.arange(N) + 0.5) * p.dt
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
@@ -217,6 +254,7 @@ class LtvMpcController:
         self._plan: np.ndarray | None = None
         self._plan_age = 0
         self._fallback_steps = 0
+        self._curvature_bias = 0.0
         self.cascade.reset()
 
     # -- the control step ------------------------------------------------------------------------
@@ -298,7 +336,10 @@ class LtvMpcController:
             # real (slipping) vehicle the two differ by the sideslip angle, which the kinematic
             # model does not have. Using the course keeps its prediction unbiased in a curve.
             heading += math.atan2(state.lateral_speed, state.speed)
-        e_th0 = math.remainder(heading - proj.heading, 2.0 * math.pi)
+        ref_heading = proj.heading
+        if p.heading_window > 0.0:
+            ref_heading = self._chord_heading(path, proj.s, proj.heading)
+        e_th0 = math.remainder(heading - ref_heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
         v_lin = speed_cmd + (state.speed - speed_cmd) * self.decay  # the speed plan
         np.maximum(v_lin, p.min_speed, out=v_lin)
@@ -306,10 +347,23 @@ class LtvMpcController:
         # 0.5 (v dt) = (0.5 v) dt exactly (a power of two): one product serves both terms.
         s_mid = proj.s + advance.cumsum() - 0.5 * advance
         kappa = path.curvature_at(s_mid)
+        lateral0, offsets = proj.lateral, None
+        bias = 0.0
+        if self._learns_curvature:
+            bias = self._missed_curvature(proj.lateral, state.speed)
         if self._untrusted is not None:
             kappa[self._untrusted :] = 0.0
+        if p.nominal == "arc":
+            lateral0, e_th0, offsets = self._arc_offsets(path, proj.s, heading, state, advance, kappa)
+            if bias != 0.0:
+                # The missed curvature bends the reference points, not the nominal (which only
+                # carries the linearisation): an arc's offset grows as b s^2 / 2.
+                ahead = advance.cumsum()
+                offsets += 0.5 * bias * ahead * ahead
+        elif bias != 0.0:
+            kappa += bias
         A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
-        x0 = self.model.initial_state(proj.lateral, e_th0, float(kappa[0]), state)
+        x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
         X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
         if self._lateral_index is not None:
             ey = X[:, self._lateral_index, :]
@@ -318,6 +372,10 @@ class LtvMpcController:
         eth = X[:, self.model.heading_index, :]
         Z, N = self._Z, self.N
         np.multiply(ey, self._sqrt_q_col[:N], out=Z[:N])
+        ey_free = ey[:, 0]
+        if offsets is not None:  # e_y - offset is the error to the reference point
+            Z[:N, 0] -= self.sqrt_q[:N] * offsets
+            ey_free = ey_free - offsets
         np.multiply(eth, self._sqrt_q_col[N:], out=Z[N:])
         Mq, fq = Z[:, 1:], Z[:, 0]
         H = Mq.T @ Mq + self.H_const
@@ -333,16 +391,86 @@ class LtvMpcController:
         G[Nc + nc :, :Nc] = ey_c[:, 1:]
         h_l[:Nc] = -self.max_steer - u_prev
         h_u[:Nc] = self.max_steer - u_prev
-        np.subtract(-p.corridor, ey_c[:, 0], out=h_l[Nc : Nc + nc])
-        np.subtract(p.corridor, ey_c[:, 0], out=h_u[Nc + nc :])
+        ey_c0 = ey_free[self._corridor_index]
+        np.subtract(-p.corridor, ey_c0, out=h_l[Nc : Nc + nc])
+        np.subtract(p.corridor, ey_c0, out=h_u[Nc + nc :])
         info = {
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
             "curvature": float(kappa[0]),
             "cost_free": float(fq @ fq),
         }
+        if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
+            info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
         return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
+
+    def _arc_offsets(
+        self,
+        path: ReferencePath,
+        s0: float,
+        course: float,
+        state: VehicleState,
+        advance: np.ndarray,
+        kappa: np.ndarray,
+    ) -> tuple[float, float, np.ndarray]:
+        """(e_y0, e_theta0, offsets) about a smooth nominal arc (`nominal = "arc"`).
+
+        The nominal starts at the foot point with the chord's heading (`_chord_heading`) and turns
+        with the horizon's (windowed, possibly straightened) curvature: the error model is exact
+        about it, and the forecast's point-to-point wobble, which about the polyline enters the
+        initial heading error and the model's curvature, enters only as the reference points'
+        signed offsets from the arc (n_k . (r_k - c_k) at the end of each step)."""
+        h0 = self._chord_heading(path, s0, path.heading_at(s0))
+        p0 = path.point(s0)
+        e_y0 = -math.sin(h0) * (state.x - p0[0]) + math.cos(h0) * (state.y - p0[1])
+        e_th0 = math.remainder(course - h0, 2.0 * math.pi)
+        dh = kappa * advance
+        h_end = h0 + dh.cumsum()
+        h_mid = h_end - 0.5 * dh
+        c = np.empty((len(advance), 2))
+        (advance * np.cos(h_mid)).cumsum(out=c[:, 0])
+        (advance * np.sin(h_mid)).cumsum(out=c[:, 1])
+        c += p0
+        r = path.points(s0 + advance.cumsum())
+        d = r - c
+        offsets = np.cos(h_end) * d[:, 1] - np.sin(h_end) * d[:, 0]
+        return e_y0, e_th0, offsets
+
+    def _chord_heading(self, path: ReferencePath, s: float, local: float) -> float:
+        """The path's direction at s from the chord over `heading_window` (on `local`'s branch).
+
+        The forecast's points are 0.1 s apart, 10 cm at 1 m/s: the target's 1-2 Hz wobble of a few
+        millimetres turns a segment's direction by several degrees, and an initial heading error
+        of 0.07 rad puts the prediction 2 cm off after 0.25 s (measured with the true future as
+        the forecast). The chord over a window averages that. Near the path's ends the window is
+        moved inside the path (before its start the path is only a straight extension) and the
+        heading carried from the chord's middle to s with the curvature there: exact on a circle."""
+        half = 0.5 * max(self.params.heading_window, MIN_PATH_M)
+        centre = min(max(s, half), path.length - half) if path.length > 2.0 * half else 0.5 * path.length
+        (x0, y0), (x1, y1) = path.points(np.array([centre - half, centre + half])).tolist()
+        kappa = float(path.curvature_at(np.array([0.5 * (s + centre)]))[0])
+        chord = math.atan2(y1 - y0, x1 - x0) + kappa * (s - centre)
+        return local + math.remainder(chord - local, 2.0 * math.pi)
+
+    def _missed_curvature(self, lateral: float, speed: float) -> float:
+        """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).
+
+        A forecast that bends less than the target's path (ATP in paper.toml's curve: the truth
+        is ~4 cm inside its path 0.5 s ahead, ~9 cm 1 s ahead) makes each new forecast start
+        inside the last one's straighter extension: the path turns faster than its own curvature
+        says, and a path follower that trusts that curvature sits outside it in steady state
+        (6 cm on the curve). b' = -k_i e_y (bounded, anti-windup) is the disturbance state of an
+        offset-free MPC; it is integrated only while moving (a standing vehicle does not turn)."""
+        p = self.params
+        if speed > p.min_speed:
+            if p.curvature_error_gate is not None and abs(lateral) > p.curvature_error_gate:
+                return self._curvature_bias  # held: a gust's excursion, not the curve's offset
+            if p.curvature_error_clip is not None:
+                lateral = min(max(lateral, -p.curvature_error_clip), p.curvature_error_clip)
+            b = self._curvature_bias - p.curvature_gain * lateral * p.dt
+            self._curvature_bias = min(max(b, -p.curvature_bias_max), p.curvature_bias_max)
+        return self._curvature_bias
 
     def _fallback_input(self, u_prev: float) -> tuple[float, float]:
         """The previous plan's input for this step while it is fresh enough, else hold."""
