@@ -232,17 +232,24 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     # little through the filter's memory. Frames without a span (its last batch may not be
     # recorded) fall back to the recorder's order.
     used_pose = {s["detection_seq"]: s["pose_seq"] for s in spans if "pose_seq" in s}
-    poses: dict[int, VehiclePose] = {}
+    # Every pose of the run first: the pose a frame was placed with may reach the recorder after
+    # the frame (CI saw it on the first frame: its init, 2.5 cm off, then every estimate after).
+    parsed = {
+        i: VehiclePose.model_validate_json(r["payload"])
+        for i, r in enumerate(rows)
+        if r["key"].endswith("/vehicle/pose")
+    }
+    poses = {p.seq: p for p in parsed.values()}
+    max_age = dep.control.pose_timeout_s
     pose = None
     replayed = {}
-    for r in rows:
-        if r["key"].endswith("/vehicle/pose"):
-            pose = VehiclePose.model_validate_json(r["payload"])
-            poses[pose.seq] = pose
-        elif r["key"].endswith("/perception/detection") and pose is not None:
+    for i, r in enumerate(rows):
+        if i in parsed:
+            pose = parsed[i]
+        elif r["key"].endswith("/perception/detection"):
             det = Detection.model_validate_json(r["payload"])
             placed = poses.get(used_pose.get(det.seq, -1), pose)
-            if det.seq < first or abs(det.stamp - placed.stamp) > dep.control.pose_timeout_s:
+            if placed is None or det.seq < first or abs(det.stamp - placed.stamp) > max_age:
                 continue
             est, _ = core.step(det, placed)
             if est is not None:
