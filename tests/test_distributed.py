@@ -213,6 +213,7 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     import numpy as np
 
     from runtime.messages import Detection, VehiclePose
+    from runtime.nodes.pose_history import pose_at
     from runtime.nodes.settings import load_deployment, mount_of
     from runtime.nodes.tracker import TrackerCore
     from runtime.tracker_config import load_tracker
@@ -226,41 +227,32 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
     # the replay starts where the tracker did, or its filter would start from different frames.
     spans = [s for d in _recording(out, "diag/tracker/spans") for s in d["spans"]]
     first = min((s["detection_seq"] for s in spans), default=0)
-    # The pose each frame was placed with, as the tracker reports it. The recorder's own order of
-    # poses and detections can differ from the tracker's (the router forwards the two publishers'
-    # samples from two threads), and one such frame early on would shift every later estimate a
-    # little through the filter's memory. Frames without a span (its last batch may not be
-    # recorded) fall back to the recorder's order.
-    used_pose = {s["detection_seq"]: s["pose_seq"] for s in spans if "pose_seq" in s}
-    # Every pose of the run first: the pose a frame was placed with may reach the recorder after
-    # the frame (CI saw it on the first frame: its init, 2.5 cm off, then every estimate after).
-    parsed = {
-        i: VehiclePose.model_validate_json(r["payload"])
-        for i, r in enumerate(rows)
-        if r["key"].endswith("/vehicle/pose")
-    }
-    poses = {p.seq: p for p in parsed.values()}
-    max_age = dep.control.pose_timeout_s
-    pose = None
+    # The poses each frame was placed with, as the tracker reports them (the pose at the frame's
+    # stamp is interpolated between two, or dead-reckoned from one: runtime/nodes/pose_history.py).
+    # The recorder's own order of poses and detections can differ from the tracker's (the router
+    # forwards the two publishers' samples from two threads), so the replay takes the tracker's
+    # poses by seq from the whole recording. Frames without a span (its last batch may not be
+    # recorded) are not compared.
+    used = {s["detection_seq"]: s["pose_seqs"] for s in spans if "pose_seqs" in s}
+    pose_rows = (r["payload"] for r in rows if r["key"].endswith("/vehicle/pose"))
+    poses = {p.seq: p for p in map(VehiclePose.model_validate_json, pose_rows)}
     replayed = {}
-    for i, r in enumerate(rows):
-        if i in parsed:
-            pose = parsed[i]
-        elif r["key"].endswith("/perception/detection"):
-            det = Detection.model_validate_json(r["payload"])
-            placed = poses.get(used_pose.get(det.seq, -1), pose)
-            if placed is None or det.seq < first or abs(det.stamp - placed.stamp) > max_age:
-                continue
-            est, _ = core.step(det, placed)
-            if est is not None:
-                replayed[round(est.stamp, 6)] = (est.x, est.y)
+    for r in rows:
+        if not r["key"].endswith("/perception/detection"):
+            continue
+        det = Detection.model_validate_json(r["payload"])
+        seqs = used.get(det.seq)
+        if det.seq < first or seqs is None or not all(q in poses for q in seqs):
+            continue
+        est, _ = core.step(det, pose_at(tuple(poses[q] for q in seqs), det.stamp))
+        if est is not None:
+            replayed[round(est.stamp, 6)] = (est.x, est.y)
     published = {round(e["stamp"], 6): (e["x"], e["y"]) for e in _recording(out, "target/estimate")}
     common = sorted(set(replayed) & set(published))
     assert len(common) > 0.8 * len(published)
     diffs = [np.hypot(*np.subtract(replayed[k], published[k])) for k in common]
-    # Frames agree exactly; only the last ones (placed by the recorder's order) may differ a little.
-    assert np.median(diffs) < 1e-9
-    assert np.percentile(diffs, 90) < 0.02
+    # Every frame agrees: the same detections placed with the same poses through the same core.
+    assert max(diffs) < 1e-9, (float(np.median(diffs)), float(max(diffs)))
 
 
 # Lockstep vs distributed tracking, stated tolerance (docs/architecture.md, "Lockstep and

@@ -11,7 +11,6 @@ commands stop coming. A controller exception never escapes: the tick commands a 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 
@@ -20,6 +19,7 @@ import numpy as np
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes.pose_history import extrapolate
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.tick_schedule import TickSchedule
@@ -45,25 +45,11 @@ def standby_command(now: float, pose: VehiclePose | None) -> ControlCommand | No
 
 
 def state_at(pose: VehiclePose, t: float) -> VehicleState:
-    """The vehicle's state at time t, dead-reckoned from its pose (constant speed and yaw rate).
-
-    The pose comes at 50 Hz and crosses a hop: at a tick it is 1-25 ms old, and at 1 m/s the
-    vehicle has moved on by as many millimetres; the lockstep loop gives its controller the state
-    at the tick. Midpoint heading over the interval: exact for a straight line, second order in
-    a turn. Backwards (a pose stamped after t, clock skew) it is taken as it is."""
-    dt = t - pose.stamp
-    if dt <= 0.0:
-        return VehicleState(t, pose.x, pose.y, pose.heading, pose.speed, pose.steering, pose.yaw_rate)
-    mid = pose.heading + 0.5 * pose.yaw_rate * dt
-    return VehicleState(
-        t,
-        pose.x + pose.speed * dt * math.cos(mid),
-        pose.y + pose.speed * dt * math.sin(mid),
-        pose.heading + pose.yaw_rate * dt,
-        pose.speed,
-        pose.steering,
-        pose.yaw_rate,
-    )
+    """The vehicle's state at time t, dead-reckoned from its pose (runtime/nodes/pose_history.py):
+    the pose comes at 50 Hz over a hop and is 1-25 ms old at a tick, and the lockstep loop gives
+    its controller the state at the tick."""
+    p = extrapolate(pose, t)
+    return VehicleState(t, p.x, p.y, p.heading, p.speed, p.steering, p.yaw_rate)
 
 
 class ControllerCore:

@@ -19,6 +19,7 @@ import numpy as np
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes.pose_history import PoseHistory, pose_at
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.predictor import History, make_predictor
@@ -163,7 +164,7 @@ def run(ctx: NodeContext) -> int:
     tracker = load_tracker(dep.resolve(dep.tracker))
     core = TrackerCore(dep, tracker, mount_of(dep.perception))
     lock = threading.Lock()
-    latest_pose: list[VehiclePose] = []
+    poses = PoseHistory()
     max_pose_age = dep.control.pose_timeout_s
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
@@ -174,14 +175,16 @@ def run(ctx: NodeContext) -> int:
 
         def on_pose(pose: VehiclePose) -> None:
             with lock:
-                latest_pose[:] = [pose]
+                poses.add(pose)
 
         def on_detection(det: Detection) -> None:
             spans = Spans()
             with lock:
-                pose = latest_pose[0] if latest_pose else None
-                if pose is None or abs(det.stamp - pose.stamp) > max_pose_age:
+                used = poses.at(det.stamp, max_pose_age)
+                if used is None:
                     return  # no trustworthy pose for this frame: the frame cannot be placed
+                # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
+                pose = pose_at(used, det.stamp)
                 pred, finish = core.step_prediction_first(det, pose)
             spans.mark("step")
             # The prediction first: the controller waits for it, nothing on the vehicle for the estimate.
@@ -200,8 +203,9 @@ def run(ctx: NodeContext) -> int:
                 pub_est.put(est)
             spans.mark("put_estimate")
             stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
-            # pose_seq: which pose the frame was placed with, so that a replay can use the same one.
-            span_log.add(spans.doc(detection_seq=det.seq, pose_seq=pose.seq, **stages))
+            # pose_seqs: the poses the frame was placed with, so that a replay can use the same ones.
+            seqs = [p.seq for p in used]
+            span_log.add(spans.doc(detection_seq=det.seq, pose_seqs=seqs, **stages))
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)

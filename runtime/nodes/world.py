@@ -20,6 +20,7 @@ import numpy as np
 
 from runtime.geometry import Pose2D, global_to_turntable
 from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose
+from runtime.nodes.pose_history import extrapolate
 from runtime.nodes.settings import NodeContext
 from runtime.scenario.model import load_scenario
 from runtime.sim.lidar import make_schedule, mount_of
@@ -29,12 +30,6 @@ DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects ont
 START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
 
 
-def extrapolate(pose: VehiclePose, t: float) -> Pose2D:
-    """The vehicle's pose at t from its last true state (constant speed and yaw rate)."""
-    dt = max(0.0, t - pose.stamp)
-    heading = pose.heading + pose.yaw_rate * dt
-    mid = pose.heading + 0.5 * pose.yaw_rate * dt
-    return Pose2D(pose.x + pose.speed * dt * math.cos(mid), pose.y + pose.speed * dt * math.sin(mid), heading)
 
 
 def run(ctx: NodeContext) -> int:
@@ -78,6 +73,11 @@ def run(ctx: NodeContext) -> int:
             heading = math.radians(start.heading_deg)
             return VehiclePose(stamp=now, x=start.x, y=start.y, heading=heading, speed=0.0, steering=0.0)
 
+        def true_pose_at(t: float) -> Pose2D:
+            """The true pose at t: the ECU's last state (100 Hz, over a hop) dead-reckoned to t."""
+            p = extrapolate(true_state(t), t)
+            return Pose2D(p.x, p.y, p.heading)
+
         def pose_loop() -> None:
             period = 1.0 / dep.control.pose_rate_hz
             next_tick = time.monotonic()
@@ -91,7 +91,9 @@ def run(ctx: NodeContext) -> int:
                 elif delay > 0 and ctx.stop.wait(delay):
                     break
                 now = time.time()
-                p = true_state(now)
+                # A localisation stamps its pose when it holds: the truth carried to `now` (the
+                # ECU's last state is up to 10 ms old, plus its hop).
+                p = extrapolate(true_state(now), now)
                 dx, dy = veh.pose_noise_m * rng.standard_normal(2)
                 x, y = p.x + dx, p.y + dy
                 heading = math.remainder(
@@ -122,13 +124,13 @@ def run(ctx: NodeContext) -> int:
             if ctx.stop.wait(max(0.0, t_frame - time.time())):
                 break
             if clouds is not None:
-                cloud = clouds.frame(k, extrapolate(true_state(t_frame), t_frame), mount)
+                cloud = clouds.frame(k, true_pose_at(t_frame), mount)
                 # The sensor's stamp on the bench clock (epoch + sim time), as for detections.
                 pub_points.put(encode_cloud(t_frame, cloud.points, cloud.intensity, seq=k))
                 continue
             objects: tuple[Detection3D, ...] = ()
             if schedule.detected[k]:
-                pose = extrapolate(true_state(t_frame), t_frame)
+                pose = true_pose_at(t_frame)
                 p_t = global_to_turntable(world.drone_position(float(schedule.t[k])), pose, mount)
                 p_t = p_t + schedule.noise[k]
                 objects = (Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=0.9),)

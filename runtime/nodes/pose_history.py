@@ -1,0 +1,117 @@
+"""The vehicle's pose at a given time, from the poses received: the tracker places each detection
+with the pose at the detection's own stamp, the controller plans from the pose at its tick.
+
+Why: vehicle/pose comes at 50 Hz over a hop, so the newest pose is 1-25 ms older than a lidar
+frame or a control tick, and at 1 m/s the vehicle has moved on by as many millimetres. Placed with
+the newest pose as it was, a detection lands up to 2 cm behind where the vehicle saw it (the
+distributed demo's estimation error was twice the lockstep run's, which places every frame with
+the pose at its stamp); and which pose was newest depended on the order two publishers' samples
+reached the tracker, so a replay of the same recording gave a different error.
+
+Between two poses: linear interpolation (the heading along the shorter arc). After the newest:
+dead reckoning at constant speed and yaw rate (midpoint heading: exact on a straight line, second
+order in a turn). Pure functions and a small buffer, no I/O.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+
+from runtime.messages import VehiclePose
+
+
+def extrapolate(pose: VehiclePose, t: float) -> VehiclePose:
+    """The pose at t >= pose.stamp, dead-reckoned; a t before the stamp gives the pose unchanged
+    (re-stamped: a pose from the future is clock skew, not motion to undo)."""
+    dt = t - pose.stamp
+    if dt <= 0.0:
+        return pose.model_copy(update={"stamp": t})
+    mid = pose.heading + 0.5 * pose.yaw_rate * dt
+    return pose.model_copy(
+        update={
+            "stamp": t,
+            "x": pose.x + pose.speed * dt * math.cos(mid),
+            "y": pose.y + pose.speed * dt * math.sin(mid),
+            "heading": math.remainder(pose.heading + pose.yaw_rate * dt, math.tau),
+        }
+    )
+
+
+def interpolate(a: VehiclePose, b: VehiclePose, t: float) -> VehiclePose:
+    """The pose at t between a.stamp <= t <= b.stamp (the heading along the shorter arc)."""
+    span = b.stamp - a.stamp
+    w = 0.0 if span <= 0.0 else min(max((t - a.stamp) / span, 0.0), 1.0)
+
+    def mix(u: float, v: float) -> float:
+        return u + w * (v - u)
+
+    turn = math.remainder(b.heading - a.heading, math.tau)
+    return a.model_copy(
+        update={
+            "stamp": t,
+            "seq": b.seq if w >= 0.5 else a.seq,
+            "x": mix(a.x, b.x),
+            "y": mix(a.y, b.y),
+            "heading": math.remainder(a.heading + w * turn, math.tau),
+            "speed": mix(a.speed, b.speed),
+            "steering": mix(a.steering, b.steering),
+            "yaw_rate": mix(a.yaw_rate, b.yaw_rate),
+        }
+    )
+
+
+def pose_at(used: tuple[VehiclePose, ...], t: float) -> VehiclePose:
+    """The pose at t from the one or two poses `PoseHistory.at` chose (so that a replay holding the
+    same poses computes the same pose)."""
+    return interpolate(used[0], used[1], t) if len(used) == 2 else extrapolate(used[0], t)
+
+
+class PoseHistory:
+    """The newest poses in stamp order (a pose older than the newest is inserted in place; one with
+    the newest's stamp replaces it)."""
+
+    def __init__(self, maxlen: int = 64) -> None:
+        self._poses: deque[VehiclePose] = deque(maxlen=maxlen)
+
+    def __len__(self) -> int:
+        return len(self._poses)
+
+    def add(self, pose: VehiclePose) -> None:
+        if not self._poses or pose.stamp > self._poses[-1].stamp:
+            self._poses.append(pose)
+            return
+        stamps = [p.stamp for p in self._poses]
+        i = bisect.bisect_left(stamps, pose.stamp)
+        if i < len(stamps) and stamps[i] == pose.stamp:
+            self._poses[i] = pose
+            return
+        if len(self._poses) == self._poses.maxlen:
+            if i == 0:
+                return  # older than every pose kept
+            self._poses.popleft()
+            i -= 1
+        self._poses.insert(i, pose)
+
+    def clear(self) -> None:
+        self._poses.clear()
+
+    def at(self, t: float, max_age: float) -> tuple[VehiclePose, ...] | None:
+        """The poses that give the pose at t (`pose_at`): the two around it, or the newest before
+        it when t is past the newest; None if the nearest pose is more than max_age from t or t is
+        before the oldest (a frame that cannot be placed)."""
+        poses = self._poses
+        if not poses:
+            return None
+        newest = poses[-1]
+        if t >= newest.stamp:
+            return (newest,) if t - newest.stamp <= max_age else None
+        if t < poses[0].stamp:
+            return None
+        stamps = [p.stamp for p in poses]
+        i = bisect.bisect_right(stamps, t)  # poses[i-1].stamp <= t < poses[i].stamp
+        a, b = poses[i - 1], poses[i]
+        if min(t - a.stamp, b.stamp - t) > max_age:
+            return None
+        return (a, b)

@@ -1,0 +1,66 @@
+"""The pose at a given time from the poses received (runtime/nodes/pose_history.py)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from runtime.messages import VehiclePose
+from runtime.nodes.pose_history import PoseHistory, extrapolate, interpolate, pose_at
+
+T0 = 1_800_000_000.0
+
+
+def pose(t: float, x: float = 0.0, heading: float = 0.0, seq: int = 0, **kw) -> VehiclePose:
+    base = {"speed": 1.0, "steering": 0.0, "yaw_rate": 0.0, "y": 0.0}
+    return VehiclePose(stamp=T0 + t, seq=seq, x=x, heading=heading, **{**base, **kw})
+
+
+def test_interpolation_is_linear_and_takes_the_short_way_round():
+    a, b = pose(0.0, x=0.0, heading=3.1, seq=1), pose(0.02, x=0.02, heading=-3.1, seq=2)
+    mid = interpolate(a, b, T0 + 0.01)
+    assert mid.stamp == T0 + 0.01 and mid.x == pytest.approx(0.01)
+    # 3.1 -> -3.1 is 0.083 rad through pi, not 6.2 rad back through 0.
+    assert abs(math.remainder(mid.heading - math.pi, math.tau)) < 1e-9
+    assert interpolate(a, b, T0 - 1.0).x == 0.0 and interpolate(a, b, T0 + 1.0).x == 0.02  # clamped
+
+
+def test_extrapolation_dead_reckons_and_never_runs_backwards():
+    p = pose(0.0, x=1.0, heading=math.pi / 2, speed=2.0)
+    ahead = extrapolate(p, T0 + 0.01)
+    assert (ahead.x, ahead.y, ahead.stamp) == pytest.approx((1.0, 0.02, T0 + 0.01))
+    before = extrapolate(p, T0 - 0.01)
+    assert (before.x, before.y, before.stamp) == (1.0, 0.0, T0 - 0.01)
+    # Heading stays in the payload's (-pi, pi] range through a turn past pi.
+    turning = extrapolate(pose(0.0, heading=3.1, yaw_rate=1.0), T0 + 0.1)
+    assert -math.pi <= turning.heading <= math.pi and turning.heading == pytest.approx(3.2 - math.tau)
+
+
+def test_history_picks_the_poses_around_a_stamp_or_the_newest_before_it():
+    h = PoseHistory()
+    for k in (0, 2, 1, 3):  # one arrives late: it is put in its place
+        h.add(pose(0.02 * k, x=0.02 * k, seq=k))
+    used = h.at(T0 + 0.03, max_age=0.3)
+    assert used is not None and [p.seq for p in used] == [1, 2]
+    assert pose_at(used, T0 + 0.03).x == pytest.approx(0.03)
+    ahead = h.at(T0 + 0.07, max_age=0.3)
+    assert ahead is not None and [p.seq for p in ahead] == [3]
+    assert pose_at(ahead, T0 + 0.07).x == pytest.approx(0.07)
+    assert h.at(T0 + 0.5, max_age=0.3) is None  # the newest is too old for it
+    assert h.at(T0 - 0.01, max_age=0.3) is None  # before every pose kept: cannot be placed
+    assert PoseHistory().at(T0, max_age=1.0) is None
+
+
+def test_history_is_bounded_and_a_repeated_stamp_replaces():
+    h = PoseHistory(maxlen=3)
+    for k in range(5):
+        h.add(pose(0.02 * k, seq=k))
+    assert len(h) == 3
+    h.add(pose(0.0, seq=99))  # older than all it keeps: dropped
+    assert h.at(T0 + 0.0, max_age=0.3) is None
+    h.add(pose(0.05, seq=7))  # between 2 and 3 of the kept 2..4: the oldest goes
+    used = h.at(T0 + 0.055, max_age=0.3)
+    assert used is not None and [p.seq for p in used] == [7, 3]
+    h.add(pose(0.08, x=5.0, seq=8))  # the newest's stamp: replaced
+    assert [p.x for p in h.at(T0 + 0.09, max_age=0.3)] == [5.0]
