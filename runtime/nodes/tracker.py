@@ -5,6 +5,11 @@ Why one process: the predictor consumes every estimate the moment it exists and 
 consumes estimates on the vehicle, so a bus hop between them would add latency to every control
 cycle and buy no isolation (a crash of either stops the same pipeline). The two stay separate
 cores and publish separate keys, so a deployment can still split them.
+
+Each detection is placed with the vehicle's pose at the detection's own stamp, interpolated
+between the poses around it or dead-reckoned past the newest (runtime/nodes/pose_history.py), as
+the lockstep loop places each frame; a frame no pose within `control.pose_timeout_s` brackets or
+precedes is not placed (counted nowhere: the pose watchdog downstream sees the silence).
 """
 
 from __future__ import annotations
