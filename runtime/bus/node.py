@@ -331,6 +331,11 @@ class Node:
 
     # -- accounting --------------------------------------------------------------------------
 
+    def count_drop(self, short: str, reason: str, msg: str) -> None:
+        """A valid payload on `short` that its consumer cannot use (e.g. a detection no pose can
+        place): counted beside the bus's own drops, under the consumer's reason, and logged."""
+        self._drop(short, reason, msg)
+
     def _drop(self, short: str, reason: str, msg: str, *, exc_info: bool = False) -> None:
         with self._lock:
             self._drops[(short, reason)] += 1

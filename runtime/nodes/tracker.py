@@ -9,7 +9,8 @@ cores and publish separate keys, so a deployment can still split them.
 Each detection is placed with the vehicle's pose at the detection's own stamp, interpolated
 between the poses around it or dead-reckoned past the newest (runtime/nodes/pose_history.py), as
 the lockstep loop places each frame; a frame no pose within `control.pose_timeout_s` brackets or
-precedes is not placed (counted nowhere: the pose watchdog downstream sees the silence).
+precedes is not placed: counted on diag/tracker/drops (reason no_pose), and the controller's pose
+watchdog sees the silence.
 """
 
 from __future__ import annotations
@@ -186,11 +187,15 @@ def run(ctx: NodeContext) -> int:
             spans = Spans()
             with lock:
                 used = poses.at(det.stamp, max_pose_age)
-                if used is None:
-                    return  # no trustworthy pose for this frame: the frame cannot be placed
-                # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
-                pose = pose_at(used, det.stamp)
-                pred, finish = core.step_prediction_first(det, pose)
+                if used is not None:
+                    # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
+                    pose = pose_at(used, det.stamp)
+                    pred, finish = core.step_prediction_first(det, pose)
+            if used is None:  # no trustworthy pose for this frame: it cannot be placed
+                node.count_drop(
+                    "perception/detection", "no_pose", f"detection {det.seq}: no pose within {max_pose_age} s"
+                )
+                return
             spans.mark("step")
             # The prediction first: the controller waits for it, nothing on the vehicle for the estimate.
             if pred is not None:
