@@ -424,6 +424,15 @@ def health_key(vehicle_id: str, node: str) -> str:
     return f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/{HEALTH}/{_check_id(node, 'node name')}"
 
 
+def diag_key(vehicle_id: str, node: str, what: str) -> str:
+    """A node's diagnostics document (counters, spans: plain JSON, not a validated payload):
+    `ugv/<vehicle_id>/diag/<node>/<what>`."""
+    return (
+        f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/diag/{_check_id(node, 'node name')}"
+        f"/{_check_id(what, 'diagnostics name')}"
+    )
+
+
 def fleet_key(short: str) -> str:
     """A key expression matching `short` on every vehicle (ground-station tools): `ugv/*/<short>`."""
     if short != HEALTH:

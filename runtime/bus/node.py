@@ -45,6 +45,7 @@ from runtime.messages import (
     PayloadRejected,
     StampGuard,
     decode,
+    diag_key,
     encode,
     health_key,
     key_for,
@@ -221,7 +222,7 @@ class Node:
         log_interval_s: float = 5.0,
     ) -> None:
         self.health_key = health_key(vehicle_id, name)  # validates both names
-        self.drops_key = f"ugv/{vehicle_id}/diag/{name}/drops"  # drop_report()'s, on both transports
+        self.drops_key = diag_key(vehicle_id, name, "drops")  # drop_report()'s, on both transports
         self.name = name
         self.vehicle_id = vehicle_id
         self.session = session

@@ -11,11 +11,9 @@ import logging
 import threading
 from typing import Any
 
+from runtime.messages import diag_key
+
 log = logging.getLogger(__name__)
-
-
-def diag_key(vehicle_id: str, node: str, what: str) -> str:
-    return f"ugv/{vehicle_id}/diag/{node}/{what}"
 
 
 def put(session: Any, vehicle_id: str, node: str, what: str, doc: dict[str, Any]) -> None:

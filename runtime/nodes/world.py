@@ -30,8 +30,6 @@ DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects ont
 START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
 
 
-
-
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
