@@ -29,6 +29,7 @@ from runtime.groundstation.bench import SecureBench, secure_launch
 from runtime.groundstation.connect import GroundLink
 from runtime.launch.supervisor import Supervisor
 from runtime.messages import KEYS
+from tests.node_process import node_process, wait_alive
 
 pytestmark = pytest.mark.slow
 
@@ -173,35 +174,21 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     plain = write_deployment(tmp_path, Ports.pick())  # the run's, without credentials: a bench router
     got: list[Record] = []
-    with open_router(endpoint):
-        tracker = subprocess.Popen(
-            [sys.executable, "-m", "runtime.cli", "node", "tracker", "--config", str(plain),
-             "--connect", endpoint],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-        )  # fmt: skip
-        try:
-            with open_session(NODE_CONFIG, connect=[endpoint]) as session:
-                # Only the outputs (and the truth): the inputs' publishers then match the tracker alone.
-                sub = session.declare_subscriber(
-                    "ugv/ugv1/target/**",
-                    lambda s: got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
-                )
-                up = threading.Event()
-                session.liveliness().declare_subscriber(
-                    "ugv/ugv1/health/tracker", lambda s: up.set(), history=True
-                )
-                assert up.wait(30), "the tracker did not come up"
-                inputs = ("perception/detection", "vehicle/pose")  # the tracker's subscriptions
-                counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS, wait_for=inputs)
-                time.sleep(0.5)  # the last estimates in flight
-                sub.undeclare()
-        finally:
-            os.killpg(tracker.pid, signal.SIGTERM)  # its own process group
-            try:
-                tracker.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(tracker.pid, signal.SIGKILL)
-                tracker.wait()
+    with (
+        open_router(endpoint),
+        node_process("tracker", plain, endpoint),
+        open_session(NODE_CONFIG, connect=[endpoint]) as session,
+    ):
+        # Only the outputs (and the truth): the inputs' publishers then match the tracker alone.
+        sub = session.declare_subscriber(
+            "ugv/ugv1/target/**",
+            lambda s: got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
+        )
+        assert wait_alive(session, "ugv1", "tracker"), "the tracker did not come up"
+        inputs = ("perception/detection", "vehicle/pose")  # the tracker's subscriptions
+        counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS, wait_for=inputs)
+        time.sleep(0.5)  # the last estimates in flight
+        sub.undeclare()
     assert counts["sent"] > 100
     replayed = summarize(to_series(got, "ugv1"))
     a, b = original["estimation_m"], replayed["estimation_m"]
