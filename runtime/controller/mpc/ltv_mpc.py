@@ -215,14 +215,12 @@ class LtvMpcController:
         self.H_const = p.r_increment * np.eye(Nc) + p.r_steer * (self.T.T @ self.T)
         # Steps where the soft corridor is imposed (every corridor_stride-th and the last).
         ks = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
+        # Usually every stride-th step ends on the last: a slice then (a view, not a gather).
+        self._corridor_index: slice | np.ndarray = slice(p.corridor_stride - 1, N, p.corridor_stride)
         if ks[-1] != N - 1:
             ks = np.append(ks, N - 1)
+            self._corridor_index = ks
         self.corridor_steps = ks
-        # Usually every stride-th step up to the last: a slice then (a view, not a gather).
-        regular = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
-        self._corridor_index: slice | np.ndarray = (
-            slice(p.corridor_stride - 1, N, p.corridor_stride) if np.array_equal(ks, regular) else ks
-        )
         nc = len(ks)
         self.nc = nc
         # QP buffers. Rows: N_c steering bounds, then nc lower and nc upper corridor rows.
