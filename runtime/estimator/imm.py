@@ -136,15 +136,13 @@ class Imm(GatedFilter):
         lin = Linearisation.at(odom.pose, self.mount)
         s3, p3 = np.concatenate((x[None], self.s)), np.concatenate((p[None], self.p))
         nu, s_cov, mrm = innovations(s3, p3, z, lin, self.noise.r)
-        (n0, n1), ((a, b), (c, d)) = nu[0].tolist(), s_cov[0].tolist()
-        # nu^T S^-1 nu for the 2x2 S, written out (np.linalg.solve's wrapper costs more than this)
-        nis = (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
+        nis = _nis(nu[0].tolist(), s_cov[0].tolist())
         if self.params.gate_on == "any_model":
             # After a long calm the quiet model carries the combined estimate and its gate is
             # tight; at the onset of a manoeuvre (a hovering drone setting off) it rejected the
             # detections the manoeuvring model was made for, and the estimate fell 0.4 m behind.
-            for (m0, m1), ((ma, mb), (mc, md)) in zip(nu[1:].tolist(), s_cov[1:].tolist(), strict=True):
-                nis = min(nis, (m0 * (md * m0 - mb * m1) + m1 * (ma * m1 - mc * m0)) / (ma * md - mb * mc))
+            for nu_m, s_m in zip(nu[1:].tolist(), s_cov[1:].tolist(), strict=True):
+                nis = min(nis, _nis(nu_m, s_m))
         s_models, p_models = self.s, self.p
         return nis, lambda: self._update(
             update_from_innovations(s_models, p_models, nu[1:], s_cov[1:], mrm[1:], lin)
@@ -160,3 +158,9 @@ class Imm(GatedFilter):
         top = max(log_mu)
         mu0, mu1 = math.exp(log_mu[0] - top), math.exp(log_mu[1] - top)
         self.mu = np.array([mu0 / (mu0 + mu1), mu1 / (mu0 + mu1)])
+
+
+def _nis(nu: list[float], s: list[list[float]]) -> float:
+    """nu^T S^-1 nu for a 2-vector and a 2x2 S, written out (np.linalg.solve's wrapper costs more)."""
+    (n0, n1), ((a, b), (c, d)) = nu, s
+    return (n0 * (d * n0 - b * n1) + n1 * (a * n1 - c * n0)) / (a * d - b * c)
