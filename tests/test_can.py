@@ -105,6 +105,40 @@ def test_command_round_trip(speed: float, steer: float, mode: Mode, counter: int
     assert out.mode is mode and out.counter == counter
 
 
+@settings(max_examples=500, deadline=None)
+@given(
+    speed=st.floats(-3.5, 3.5, allow_nan=False),
+    steer=st.floats(-0.7, 0.7, allow_nan=False),
+    mode=st.sampled_from(Mode),
+    counter=counters,
+)
+def test_command_packer_gives_cantools_bytes(speed: float, steer: float, mode: Mode, counter: int):
+    # The hot path packs UGV_Command itself (codec._IntelPacker); cantools' strict encode is the
+    # reference for every byte, including the clamped edges and the CRC.
+    enc = CODEC.encode_command(speed, steer, mode, counter)
+    msg = CODEC.message("UGV_Command")
+    front = max(-0.6, min(0.6, steer))
+    values = {
+        "SpeedSetpoint": max(-3.0, min(3.0, speed)),
+        "SteerFront": front,
+        "SteerRear": -front,
+        "Mode": int(mode),
+        "Counter": counter,
+        "Checksum": 0,
+    }
+    ref = bytearray(msg.encode(values, scaling=True, padding=False, strict=True))
+    ref[7] = frame_checksum(CMD, bytes(ref), 7)
+    assert enc.frame.data == bytes(ref)
+
+
+def test_command_packer_refuses_what_cantools_refuses():
+    packer = CODEC._packers["UGV_Command"]
+    good = {"SpeedSetpoint": 0.0, "SteerFront": 0.0, "SteerRear": 0.0, "Mode": 1, "Counter": 0, "Checksum": 0}
+    for name, bad in (("SpeedSetpoint", 3.2), ("SteerRear", -0.61), ("Mode", 3), ("Counter", 16)):
+        with pytest.raises(ValueError, match=name):
+            packer.pack({**good, name: bad})
+
+
 @settings(max_examples=300, deadline=None)
 @given(
     speed=st.floats(-4.0, 4.0, allow_nan=False),

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter as _Tally
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag, StrEnum
 from functools import lru_cache
@@ -350,6 +350,9 @@ class CanCodec:
             for s in m.signals
             if s.minimum is not None
         }
+        # The command frame goes out once per control tick on the hot path: packed directly
+        # (cantools' encode is ~10 layers of Python, 0.1-0.2 ms on a cold cache; docs/latency.md).
+        self._packers = {COMMAND: packer} if (packer := _IntelPacker.of(self._messages[COMMAND])) else {}
 
     # -- introspection -------------------------------------------------------------------------
 
@@ -381,7 +384,11 @@ class CanCodec:
                 clamped.append(sig)
             physical[sig] = value
         physical["Checksum"] = 0
-        data = bytearray(msg.encode(physical, scaling=True, padding=False, strict=True))
+        packer = self._packers.get(name)
+        if packer is not None:
+            data = packer.pack(physical)
+        else:
+            data = bytearray(msg.encode(physical, scaling=True, padding=False, strict=True))
         crc_byte = self._crc_byte[msg.frame_id]
         data[crc_byte] = frame_checksum(msg.frame_id, bytes(data), crc_byte)
         return Encoded(Frame(msg.frame_id, bytes(data)), tuple(clamped))
@@ -482,6 +489,55 @@ class CanCodec:
         return StatusFrame(
             float(values["SpeedMeasured"]), float(values["SteerMeasured"]), mode, faults, counter
         )
+
+
+@dataclass(frozen=True)
+class _PackedSignal:
+    name: str
+    start: int
+    mask: int
+    to_raw: Callable[[float], int | float]  # cantools' own conversion: the same rounding
+    minimum: float | None
+    maximum: float | None
+
+
+class _IntelPacker:
+    """`Message.encode(values, scaling=True, padding=False, strict=True)` for a message whose
+    signals are all little-endian integers: the same raw values (cantools' conversion objects),
+    the same range check, shifted into one integer. tests/test_can.py checks it against cantools."""
+
+    def __init__(self, msg: Message, signals: tuple[_PackedSignal, ...]) -> None:
+        self.name, self.length, self.signals = msg.name, msg.length, signals
+
+    @classmethod
+    def of(cls, msg: Message) -> _IntelPacker | None:
+        """The packer, or None when a signal is outside what it handles (cantools then encodes)."""
+        out = []
+        for sig in msg.signals:
+            if sig.byte_order != "little_endian" or sig.conversion.is_float or sig.multiplexer_ids:
+                return None
+            out.append(
+                _PackedSignal(
+                    sig.name,
+                    sig.start,
+                    (1 << sig.length) - 1,
+                    sig.conversion.numeric_scaled_to_raw,
+                    sig.minimum,
+                    sig.maximum,
+                )
+            )
+        return cls(msg, tuple(out))
+
+    def pack(self, values: Mapping[str, float | int]) -> bytearray:
+        word = 0
+        for sig in self.signals:
+            value = values[sig.name]
+            if (sig.minimum is not None and value < sig.minimum) or (
+                sig.maximum is not None and value > sig.maximum
+            ):
+                raise ValueError(f"{self.name}.{sig.name}={value!r} outside [{sig.minimum}, {sig.maximum}]")
+            word |= (int(sig.to_raw(value)) & sig.mask) << sig.start  # two's complement for signed
+        return bytearray(word.to_bytes(self.length, "little"))
 
 
 def _check_counter(counter: int) -> int:
