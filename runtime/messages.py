@@ -47,6 +47,7 @@ __all__ = [
     "example",
     "fleet_key",
     "health_key",
+    "health_keys",
     "json_schema",
     "key_for",
     "parse_key",
@@ -422,6 +423,11 @@ def key_for(vehicle_id: str, short: str) -> str:
 def health_key(vehicle_id: str, node: str) -> str:
     """The liveliness key of a node: `ugv/<vehicle_id>/health/<node>`."""
     return f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/{HEALTH}/{_check_id(node, 'node name')}"
+
+
+def health_keys(vehicle_id: str) -> str:
+    """Every node's liveliness key of a vehicle: `ugv/<vehicle_id>/health/*`."""
+    return f"{ROOT}/{_check_id(vehicle_id, 'vehicle id')}/{HEALTH}/*"
 
 
 def diag_key(vehicle_id: str, node: str, what: str) -> str:

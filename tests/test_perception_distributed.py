@@ -5,6 +5,7 @@ Real processes on free loopback ports (multicast off), ended by their own pid ev
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -46,7 +47,11 @@ def test_world_clouds_reach_the_tracker_as_detections(tmp_path):
     deployment = write_deployment(tmp_path, ports)
     text = deployment.read_text()
     assert 'sensor = "detections"' in text
-    deployment.write_text(text.replace('sensor = "detections"', 'sensor = "points"'))
+    text = text.replace('sensor = "detections"', 'sensor = "points"')
+    # Only the bridge runs beside the world here: t = 0 must not wait for the rest of the vehicle.
+    text = re.sub(r"start_when_up = \[[^]]*\]", 'start_when_up = ["perception"]', text)
+    assert 'start_when_up = ["perception"]' in text
+    deployment.write_text(text)
     endpoint = f"tcp/127.0.0.1:{ports.router}"
     got: list[Detection] = []
     epochs: list[float] = []

@@ -37,6 +37,14 @@ class SimSection(Frozen):
     sensor: Literal["detections", "points"] = Field(
         "detections", description="the world's lidar output: 3-D detections, or point clouds (sensor/points)"
     )
+    start_when_up: tuple[str, ...] = Field(
+        ("perception", "tracker", "controller", "can_driver", "ecu"),
+        description="the world sets t = 0 once these nodes' liveliness tokens are up (a node's start-up:"
+        " imports, compiled kernels, solver set-up, takes 1-3 s), then 1 s later; empty: at once",
+    )
+    start_timeout_s: float = Field(
+        30.0, gt=0, description="longest wait for `start_when_up`; then the world starts anyway and warns"
+    )
 
 
 class CanSection(Frozen):

@@ -12,22 +12,48 @@ odometry noise, at `control.pose_rate_hz`.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 
 import numpy as np
+import zenoh
 
 from runtime.geometry import Pose2D, global_to_turntable
-from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose
+from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose, health_key, health_keys
 from runtime.nodes.pose_history import extrapolate
 from runtime.nodes.settings import NodeContext
 from runtime.scenario.model import load_scenario
 from runtime.sim.lidar import make_schedule, mount_of
 from runtime.sim.world import make_world
 
+log = logging.getLogger(__name__)
 DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects onto the ground plane
 START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
+
+
+def wait_until_up(
+    session: zenoh.Session, vehicle_id: str, nodes: tuple[str, ...], timeout_s: float, stop: threading.Event
+) -> bool:
+    """Wait until every node in `nodes` has its liveliness token up; False (and a warning) on timeout."""
+    wanted = {health_key(vehicle_id, n): n for n in nodes}
+    deadline = time.monotonic() + timeout_s
+    missing = set(wanted)
+    while missing and not stop.is_set():
+        up = {
+            str(r.ok.key_expr) for r in session.liveliness().get(health_keys(vehicle_id), timeout=1.0) if r.ok
+        }
+        missing = set(wanted) - up
+        if not missing:
+            break
+        if time.monotonic() > deadline:
+            log.warning(
+                "starting without %s: not up after %.1f s", sorted(wanted[k] for k in missing), timeout_s
+            )
+            return False
+        stop.wait(0.05)
+    return not missing
 
 
 def run(ctx: NodeContext) -> int:
@@ -42,7 +68,6 @@ def run(ctx: NodeContext) -> int:
     start = scenario.vehicle.start
     lock = threading.Lock()
     truth: list[VehiclePose] = []
-    epoch = time.time() + START_DELAY_S
     rng = np.random.default_rng([seed, 0x90E5])
     veh = scenario.vehicle
     with ctx.open_session() as session, Node("world", ctx.vehicle_id, session) as node:
@@ -57,6 +82,10 @@ def run(ctx: NodeContext) -> int:
             pub_points = session.declare_publisher(key_for(ctx.vehicle_id, KEY))
         pub_pose = node.publisher("vehicle/pose")
         pub_epoch = node.publisher("sim/epoch")
+        # t = 0 once the vehicle's side is up: a detection published before the tracker listens
+        # is lost, and the scenario's first seconds (the acquisition) would run without it.
+        wait_until_up(session, ctx.vehicle_id, dep.sim.start_when_up, dep.sim.start_timeout_s, ctx.stop)
+        epoch = time.time() + START_DELAY_S
 
         def on_truth(p: VehiclePose) -> None:
             with lock:

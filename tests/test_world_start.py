@@ -1,0 +1,38 @@
+"""The world sets t = 0 only once the vehicle's nodes are up (sim.start_when_up), or warns and starts
+after sim.start_timeout_s."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from runtime.bus.router import open_router
+from runtime.bus.session import loopback_config, open_session
+from runtime.demo import Ports
+from runtime.messages import health_key
+from runtime.nodes.world import wait_until_up
+
+
+def test_the_world_waits_for_every_listed_node_and_gives_up_after_its_timeout(caplog):
+    endpoint = f"tcp/127.0.0.1:{Ports.pick().router}"
+    stop = threading.Event()
+    client = loopback_config("client", connect=[endpoint])
+    with open_router(endpoint), open_session(client) as world, open_session(client) as vehicle:
+        tokens = [
+            vehicle.liveliness().declare_token(health_key("ugv1", "tracker"))
+        ]  # held: a dropped one is gone
+        t0 = time.monotonic()
+        # controller is missing: the wait ends at its timeout, with a warning naming it
+        assert not wait_until_up(world, "ugv1", ("tracker", "controller"), 1.5, stop)
+        assert 1.4 < time.monotonic() - t0 < 5.0
+        assert "controller" in caplog.text and "tracker" not in caplog.text.split("without")[-1]
+
+        late = threading.Timer(
+            0.5, lambda: tokens.append(vehicle.liveliness().declare_token(health_key("ugv1", "controller")))
+        )
+        late.start()
+        t0 = time.monotonic()
+        assert wait_until_up(world, "ugv1", ("tracker", "controller"), 20.0, stop)
+        assert 0.4 < time.monotonic() - t0 < 5.0  # it returned once the token came, not at 20 s
+        late.join()
+        assert wait_until_up(world, "ugv1", (), 1.0, stop)  # nothing to wait for
