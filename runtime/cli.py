@@ -101,6 +101,32 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compile(args: argparse.Namespace) -> int:
+    """Build every shipped pipeline's cores once: their numba kernels compile into the cache (or
+    load from it), so that no node compiles at its start on the vehicle."""
+    from runtime.controller import make_controller
+    from runtime.estimator import make_estimator
+    from runtime.geometry import TurntableMount
+    from runtime.predictor import make_predictor
+    from runtime.tracker_config import load_tracker, vehicle_path
+    from runtime.vehicle.params import load_vehicle
+
+    t0 = time.perf_counter()
+    tracker = load_tracker(args.tracker)
+    vehicle = load_vehicle(vehicle_path(tracker))
+    for name, pipe in tracker.tracking.pipelines.items():
+        make_estimator(
+            pipe.estimator,
+            tracker.pipeline_estimator_params(name),
+            TurntableMount(0.0, 0.0, 0.0),
+            tracker.sensor.noise(),
+        )
+        make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+        make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
+    print(f"kernels of {len(tracker.tracking.pipelines)} pipelines ready in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_config_doc(args: argparse.Namespace) -> int:
     from runtime.config_doc import render
 
@@ -479,6 +505,10 @@ def build_parser() -> argparse.ArgumentParser:
     from runtime.groundstation.cli import add_commands as add_groundstation_commands
 
     add_groundstation_commands(sub)  # monitor, record, replay, report
+
+    p = sub.add_parser("compile", help="compile the hot path's kernels into numba's cache (after an install)")
+    p.add_argument("--tracker", type=Path, default=None, help="tracker file (default: deploy/tracker.toml)")
+    p.set_defaults(func=cmd_compile)
 
     config = sub.add_parser("config", help="configuration tools").add_subparsers(dest="config", required=True)
     p = config.add_parser("doc", help="print the configuration reference (docs/config.md)")
