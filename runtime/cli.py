@@ -123,7 +123,13 @@ def cmd_compile(args: argparse.Namespace) -> int:
         )
         make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
         make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
-    print(f"kernels of {len(tracker.tracking.pipelines)} pipelines ready in {time.perf_counter() - t0:.1f} s")
+    from runtime.jit import CACHE_DIR, prune_old_caches
+
+    removed = prune_old_caches()
+    print(
+        f"kernels of {len(tracker.tracking.pipelines)} pipelines ready in {time.perf_counter() - t0:.1f} s"
+        f" (cache {CACHE_DIR}; {len(removed)} older versions removed)"
+    )
     return 0
 
 
