@@ -42,8 +42,12 @@ def inputs(seed: int = 1) -> list[tuple[VehiclePose, TargetPrediction]]:
             stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate
         )
         pred = TargetPrediction(
-            stamp=now, t=tuple(t[:n].tolist()), x=tuple(xy[:n, 0].tolist()), y=tuple(xy[:n, 1].tolist()),
-            method="atp", detection_seq=1,
+            stamp=now,
+            t=tuple(t[:n].tolist()),
+            x=tuple(xy[:n, 0].tolist()),
+            y=tuple(xy[:n, 1].tolist()),
+            method="atp",
+            detection_seq=1,
         )
         out.append((pose, pred))
     return out

@@ -14,8 +14,9 @@ constant-turn assumption of CLAV) for the curvature and for `point`; the foot po
 use the first and last segments extended as straight lines, so lateral and heading errors stay
 consistent with each other however far outside the forecast the vehicle is.
 
-These functions run every control step; they favour few numpy calls over brevity (each call on a
-20-point array costs about as much as the arithmetic in it).
+These functions run every control step: their arithmetic is compiled (runtime.controller.
+reference_kernel); the cores that call them load the kernels when constructed (`load_kernels`).
+`ReferencePath.points` stays numpy: it serves Pure Pursuit's goal point and the MPC's options.
 """
 
 from __future__ import annotations
@@ -25,12 +26,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.controller import reference_kernel as rk
 from runtime.controller.base import VehicleState
+from runtime.controller.reference_kernel import MIN_SEGMENT_M, load_kernels
 from runtime.predictor.base import Forecast
 
-# Points closer than this to their predecessor carry no direction (a hovering target's jitter).
-MIN_SEGMENT_M = 1e-3
-_TWO_PI = 2.0 * math.pi
+__all__ = [
+    "MIN_SEGMENT_M",
+    "Projection",
+    "ReferencePath",
+    "build_path",
+    "forecast_is_usable",
+    "load_kernels",
+    "project",
+    "state_is_usable",
+    "target_at",
+]
 
 
 @dataclass(frozen=True)
@@ -60,12 +71,7 @@ class ReferencePath:
         curvature (exact on a circle): a vehicle near the first point, where it usually is, must
         not see the first chord's direction, which is half a segment ahead.
         """
-        first, last = float(self.s_mid[0]), float(self.s_mid[-1])
-        if s < first:
-            return float(self.heading[0]) + float(self.curvature[0]) * (max(s, 0.0) - first)
-        if s > last:
-            return float(self.heading[-1]) + float(self.curvature[-1]) * (min(s, float(self.s[-1])) - last)
-        return float(np.interp(s, self.s_mid, self.heading))
+        return rk.heading_at(float(s), self.s, self.s_mid, self.heading, self.curvature)
 
     def point(self, s: float) -> np.ndarray:
         """Position at arc length s (see `points`)."""
@@ -115,9 +121,10 @@ def forecast_is_usable(forecast: Forecast) -> str:
         return "forecast t and xy must be numpy arrays"
     if t.ndim != 1 or xy.shape != (t.shape[0], 2) or t.shape[0] < 2:
         return f"forecast shapes t{t.shape} xy{xy.shape}: need (H,), (H, 2), H >= 2"
-    if not math.isfinite(float(t.sum()) + float(xy.sum())):
+    check = rk.forecast_check(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(xy, dtype=float))
+    if check == 1:
         return "forecast has NaN or inf"
-    if not bool((t[1:] > t[:-1]).all()):
+    if check == 2:
         return "forecast times not increasing"
     return ""
 
@@ -154,104 +161,25 @@ def build_path(
     short forecast cannot tell a curve and is taken as (nearly) straight. Exact on a circle for
     either choice; 0: neighbours.
     """
-    xy = np.asarray(forecast.xy, dtype=float)
-    d = xy[1:] - xy[:-1]
-    seg = np.hypot(d[:, 0], d[:, 1])
-    if seg.min() <= MIN_SEGMENT_M:
-        # Rare (a hovering or stopping target): drop the points that do not move away from their
-        # predecessor, so that every segment has a direction.
-        keep = np.concatenate(([True], seg > MIN_SEGMENT_M))
-        if keep.sum() < 2:
-            return None
-        xy = xy[keep]
-        d = xy[1:] - xy[:-1]
-        seg = np.hypot(d[:, 0], d[:, 1])
-    k = len(xy)
-    s = np.zeros(k)
-    seg.cumsum(out=s[1:])  # the array methods: np.cumsum & co. add a Python wrapper
-    s_mid = s[:-1] + 0.5 * seg
-    raw = np.arctan2(d[:, 1], d[:, 0])
-    heading = np.empty(k - 1)
-    heading[0] = raw[0]
-    if k > 2:
-        turn = np.remainder(raw[1:] - raw[:-1] + math.pi, _TWO_PI) - math.pi  # wrapped heading steps
-        turn.cumsum(out=heading[1:])
-        heading[1:] += raw[0]
-        if curvature_window > 0.0:
-            kappa = _windowed_curvature(s, s_mid, heading, curvature_window)  # a fresh array
-            np.minimum(np.maximum(kappa, -max_curvature), max_curvature, out=kappa)
-        else:
-            kappa = np.empty(k)
-            k_mid = turn / (0.5 * (seg[:-1] + seg[1:]))
-            np.minimum(np.maximum(k_mid, -max_curvature), max_curvature, out=kappa[1:-1])
-            kappa[0], kappa[-1] = kappa[1], kappa[-2]
-    else:
-        kappa = np.zeros(k)
+    xy = np.ascontiguousarray(forecast.xy, dtype=float)
+    if xy.shape[0] < 2:  # as np.min of no segments did
+        raise ValueError(f"a path needs at least two points, got {xy.shape[0]}")
+    xy, s, d, seg, s_mid, heading, kappa = rk.path_geometry(xy, float(max_curvature), float(curvature_window))
+    if len(xy) < 2:
+        return None
     return ReferencePath(xy=xy, s=s, d=d, seg=seg, s_mid=s_mid, heading=heading, curvature=kappa)
-
-
-def _windowed_curvature(s: np.ndarray, s_mid: np.ndarray, heading: np.ndarray, window: float) -> np.ndarray:
-    """Curvature from the mean heading over the halves of a window (see `build_path`).
-
-    H(s) is the heading, linear between the segment mid-points; F its integral. The mean heading
-    over [c, c + h] minus that over [c - h, c], divided by h, is (F(c+h) - 2 F(c) + F(c-h)) / h^2:
-    exact where H is linear (a circle), and an average of the segments' noisy headings elsewhere.
-
-    Written for few numpy calls (it runs every control step on ~20 points, where each call costs
-    more than its arithmetic): slices instead of np.diff, minimum/maximum instead of np.clip, the
-    three query sets written into one buffer. The arithmetic is that of the plain formulas.
-    """
-    x, h_mid = s_mid, heading
-    dx = x[1:] - x[:-1]
-    slope = (h_mid[1:] - h_mid[:-1]) / dx
-    f_knot = np.zeros(len(x))
-    (0.5 * (h_mid[:-1] + h_mid[1:]) * dx).cumsum(out=f_knot[1:])
-    lo, hi = float(x[0]), float(x[-1])
-    h = 0.5 * window
-    n = len(s)
-    q = np.empty(3 * n)  # [centre - reach, centre, centre + reach]
-    centre = q[n : 2 * n]
-    if hi - lo >= window:
-        np.minimum(np.maximum(s, lo + h), hi - h, out=centre)
-        reach = h
-    else:  # too short to resolve a curve over the window: its two halves, divided by w / 2
-        reach = 0.5 * (hi - lo)
-        centre.fill(lo + reach)
-    np.subtract(centre, reach, out=q[:n])
-    np.add(centre, reach, out=q[2 * n :])
-    # The segment of each query, clipped to [0, len(slope) - 1]: searching the inner knots only
-    # gives exactly that (x is strictly increasing), in one call.
-    i = x[1:-1].searchsorted(q, side="right")
-    d = q - x[i]
-    f = f_knot[i] + h_mid[i] * d + 0.5 * slope[i] * d * d
-    return (f[2 * n :] - 2.0 * f[n : 2 * n] + f[:n]) / (reach * h) if reach > 0.0 else np.zeros(n)
 
 
 def project(path: ReferencePath, x: float, y: float) -> Projection:
     """Foot point of (x, y) on the polyline (first and last segment extended as lines)."""
-    d, seg = path.d, path.seg
-    rel = np.array([x, y]) - path.xy[:-1]
-    tau = np.add.reduce(rel * d, axis=1) / (seg * seg)  # = .sum(axis=1), without its Python wrapper
-    # Clip to the segments, except that the first extends backwards and the last forwards.
-    lo = tau.copy()
-    np.maximum(tau[1:], 0.0, out=lo[1:])
-    np.minimum(lo[:-1], 1.0, out=lo[:-1])
-    gap = rel - lo[:, None] * d
-    i = int(np.add.reduce(gap * gap, axis=1).argmin())
-    dx, dy = float(d[i, 0]), float(d[i, 1])
-    gx, gy = float(gap[i, 0]), float(gap[i, 1])
-    length = float(seg[i])
-    s = float(path.s[i]) + float(lo[i]) * length
-    return Projection(s=s, lateral=(dx * gy - dy * gx) / length, heading=path.heading_at(s))
+    s, lateral, heading = rk.foot_point(
+        float(x), float(y), path.xy, path.s, path.d, path.seg, path.s_mid, path.heading, path.curvature
+    )
+    return Projection(s=s, lateral=lateral, heading=heading)
 
 
 def target_at(forecast: Forecast, t: float) -> tuple[float, float, float, float]:
     """(x, y, vx, vy) of the target at time t: linear interpolation in the forecast, extrapolated
     along the first/last segment outside it; the velocity is that segment's."""
-    ft = forecast.t
-    i = int(ft.searchsorted(t)) - 1
-    i = min(max(i, 0), len(ft) - 2)
-    t0, t1 = float(ft[i]), float(ft[i + 1])
-    (x0, y0), (x1, y1) = forecast.xy[i].tolist(), forecast.xy[i + 1].tolist()
-    vx, vy = (x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0)
-    return x0 + (t - t0) * vx, y0 + (t - t0) * vy, vx, vy
+    ft = np.ascontiguousarray(forecast.t, dtype=float)
+    return rk.target_state(ft, np.ascontiguousarray(forecast.xy, dtype=float), float(t))

@@ -49,12 +49,14 @@ from pydantic import Field, model_validator
 from runtime.config import Frozen
 from runtime.controller.base import Command, ControlOutput, VehicleState
 from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
 from runtime.controller.mpc.vehicle_model import ErrorModel, make_error_model
 from runtime.controller.reference import (
     ReferencePath,
     build_path,
     forecast_is_usable,
+    load_kernels,
     project,
     state_is_usable,
     target_at,
@@ -182,6 +184,7 @@ class LtvMpcController:
         self.late_solves = 0
         self.bad_states = 0
         self.reset()
+        self._load_kernels()
 
     # -- structure, built once -------------------------------------------------------------------
 
@@ -199,8 +202,8 @@ class LtvMpcController:
         t_mid = (np.arange(N) + 0.5) * p.dt
         self.decay = np.exp(-t_mid / self.vehicle.drive.speed_tau)
         # t_mid increases: the untrusted steps are a tail, zeroed as a slice (not a boolean mask).
-        self._untrusted = (
-            None if p.trust_horizon is None else int(np.searchsorted(t_mid, p.trust_horizon, side="right"))
+        self._straight_from = (
+            N if p.trust_horizon is None else int(np.searchsorted(t_mid, p.trust_horizon, side="right"))
         )
         # Weights of the stacked outputs [e_y,1..N ; e_theta,1..N] (square roots: Z = sqrt(Q) Y).
         profile = (
@@ -215,11 +218,8 @@ class LtvMpcController:
         self.H_const = p.r_increment * np.eye(Nc) + p.r_steer * (self.T.T @ self.T)
         # Steps where the soft corridor is imposed (every corridor_stride-th and the last).
         ks = np.arange(p.corridor_stride - 1, N, p.corridor_stride)
-        # Usually every stride-th step ends on the last: a slice then (a view, not a gather).
-        self._corridor_index: slice | np.ndarray = slice(p.corridor_stride - 1, N, p.corridor_stride)
         if ks[-1] != N - 1:
             ks = np.append(ks, N - 1)
-            self._corridor_index = ks
         self.corridor_steps = ks
         nc = len(ks)
         self.nc = nc
@@ -238,13 +238,24 @@ class LtvMpcController:
         self.x_l = np.concatenate([np.full(Nc, -self.max_increment), [0.0]])
         self.x_u = np.concatenate([np.full(Nc, self.max_increment), [np.inf]])
         self.R = np.zeros((N, n, 1 + Nc))
-        # The discretized horizon (A, B, W), written in place every step.
+        # The horizon's linearisation points and discretization (A, B, W), written every step.
+        self._plan_v, self._advance, self._kappa = np.empty(N), np.empty(N), np.empty(N)
         self._abw = (np.zeros((N, n, n)), np.zeros((N, n)), np.zeros((N, n)))
         self._Z = np.empty((2 * N, 1 + Nc))  # weighted outputs [sqrt(q_y) e_y ; sqrt(q_th) e_theta]
-        # The lateral output is usually one state: a view then, not a contraction.
+        self._none = np.empty(0)  # no offsets, no feed-forward
+        # The lateral output is usually one state: read directly then (-1: the row's contraction).
         row = self.model.lateral_row
         nz_idx = np.flatnonzero(row)
-        self._lateral_index = int(nz_idx[0]) if len(nz_idx) == 1 and row[nz_idx[0]] == 1.0 else None
+        self._lateral_index = int(nz_idx[0]) if len(nz_idx) == 1 and row[nz_idx[0]] == 1.0 else -1
+
+    def _load_kernels(self) -> None:
+        """Compile or load (numba's cache) the step's kernels now, not on the first real step: one
+        step's build on a straight dummy path (the buffers it writes are rewritten every step)."""
+        load_kernels()
+        path = build_path(Forecast(t=np.array([0.0, 1.0]), xy=np.array([[0.0, 0.0], [1.0, 0.0]])), 1.0)
+        assert path is not None
+        self._build(VehicleState(0.0, 0.0, 0.05, 0.0, 1.0, 0.0), path, 1.0, 0.0)
+        self.reset()  # the build may have integrated the curvature bias
 
     def reset(self) -> None:
         """Forget the steering memory, the plan and the integrators (the QP solver is kept)."""
@@ -326,7 +337,7 @@ class LtvMpcController:
     def _build(
         self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
     ) -> tuple[QPProblem, dict[str, float]]:
-        p, Nc = self.params, self.Nc
+        p = self.params
         proj = project(path, state.x, state.y)
         heading = state.heading
         if p.use_course and state.speed > p.min_speed:
@@ -339,69 +350,72 @@ class LtvMpcController:
             ref_heading = self._chord_heading(path, proj.s, proj.heading)
         e_th0 = math.remainder(heading - ref_heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
-        v_lin = speed_cmd + (state.speed - speed_cmd) * self.decay  # the speed plan
-        np.maximum(v_lin, p.min_speed, out=v_lin)
-        advance = v_lin * p.dt
-        # 0.5 (v dt) = (0.5 v) dt exactly (a power of two): one product serves both terms.
-        s_mid = proj.s + advance.cumsum() - 0.5 * advance
-        kappa = path.curvature_at(s_mid)
-        lateral0, offsets = proj.lateral, None
-        bias = 0.0
-        if self._learns_curvature:
-            bias = self._missed_curvature(proj.lateral, state.speed)
-        if self._untrusted is not None:
-            kappa[self._untrusted :] = 0.0
-        if p.nominal == "arc":
+        bias = self._missed_curvature(proj.lateral, state.speed) if self._learns_curvature else 0.0
+        arc = p.nominal == "arc"
+        v_lin, advance, kappa = self._plan_v, self._advance, self._kappa
+        mpc_kernel.speed_plan(
+            proj.s,
+            float(state.speed),
+            float(speed_cmd),
+            self.decay,
+            p.dt,
+            p.min_speed,
+            path.s,
+            path.curvature,
+            self._straight_from,
+            0.0 if arc else bias,
+            v_lin,
+            advance,
+            kappa,
+        )
+        lateral0, offsets = proj.lateral, self._none
+        if arc:  # an option, off by default: numpy (runs only then)
             lateral0, e_th0, offsets = self._arc_offsets(path, proj.s, heading, state, advance, kappa)
             if bias != 0.0:
                 # The missed curvature bends the reference points, not the nominal (which only
                 # carries the linearisation): an arc's offset grows as b s^2 / 2.
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
-        elif bias != 0.0:
-            kappa += bias
         A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
         x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
-        X = condense(A, B, W, x0, u_prev, self.T, out=self.R)  # (N, n, 1 + Nc): X[k] is x_{k+1}
-        if self._lateral_index is not None:
-            ey = X[:, self._lateral_index, :]
-        else:
-            ey = np.einsum("j,kjc->kc", self.model.lateral_row, X)
-        eth = X[:, self.model.heading_index, :]
-        Z, N = self._Z, self.N
-        np.multiply(ey, self._sqrt_q_col[:N], out=Z[:N])
-        ey_free = ey[:, 0]
-        if offsets is not None:  # e_y - offset is the error to the reference point
-            Z[:N, 0] -= self.sqrt_q[:N] * offsets
-            ey_free = ey_free - offsets
-        np.multiply(eth, self._sqrt_q_col[N:], out=Z[N:])
-        Mq, fq = Z[:, 1:], Z[:, 0]
-        H = Mq.T @ Mq + self.H_const
-        f = Mq.T @ fq
-        if p.r_steer > 0:
-            u_ff = self.model.feedforward(kappa)
-            f += p.r_steer * (self.T.T @ (u_prev - u_ff))
-        np.multiply(H, 2.0, out=self.P[:Nc, :Nc])
-        np.multiply(f, 2.0, out=self.c[:Nc])
-        G, h_l, h_u, nc = self.G, self.h_l, self.h_u, self.nc
-        ey_c = ey[self._corridor_index]
-        G[Nc : Nc + nc, :Nc] = ey_c[:, 1:]
-        G[Nc + nc :, :Nc] = ey_c[:, 1:]
-        h_l[:Nc] = -self.max_steer - u_prev
-        h_u[:Nc] = self.max_steer - u_prev
-        ey_c0 = ey_free[self._corridor_index]
-        np.subtract(-p.corridor, ey_c0, out=h_l[Nc : Nc + nc])
-        np.subtract(p.corridor, ey_c0, out=h_u[Nc + nc :])
+        u_ff = self.model.feedforward(kappa) if p.r_steer > 0 else self._none
+        cost_free = mpc_kernel.qp_build(
+            A,
+            B,
+            W,
+            np.ascontiguousarray(x0, dtype=float),
+            float(u_prev),
+            self.T,
+            self.R,
+            self.model.lateral_row,
+            self._lateral_index,
+            self.model.heading_index,
+            self.sqrt_q,
+            offsets,
+            self.corridor_steps,
+            p.corridor,
+            self.max_steer,
+            self.H_const,
+            p.r_steer,
+            u_ff,
+            self._Z,
+            self.P,
+            self.c,
+            self.G,
+            self.h_l,
+            self.h_u,
+        )
         info = {
             "lateral_error": proj.lateral,
             "heading_error": e_th0,
             "curvature": float(kappa[0]),
-            "cost_free": float(fq @ fq),
+            "cost_free": cost_free,
         }
         if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
             info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
-        return QPProblem(P=self.P, c=self.c, G=G, h_l=h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u), info
+        qp = QPProblem(P=self.P, c=self.c, G=self.G, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u)
+        return qp, info
 
     def _arc_offsets(
         self,
@@ -542,31 +556,15 @@ def condense(
     """Stacked predictions of x_{k+1} = A_k x_k + B_k u_k + W_k, u = u_prev + T dU, k = 0..N-1.
 
     Returns X (N, n, 1 + N_c): x_{k+1} = X[k, :, 0] + X[k, :, 1:] @ dU. `out` (same shape) is
-    used as the work buffer when given (no allocation in the control loop).
+    used as the work buffer when given (no allocation in the control loop). The step's own
+    condensing runs inside `mpc_kernel.qp_build`; this is the same kernel on its own.
     """
     N, n = B.shape
     R = np.empty((N, n, 1 + T.shape[1])) if out is None else out
-    np.multiply(B, u_prev, out=R[:, :, 0])
-    R[:, :, 0] += W
-    R[0, :, 0] += A[0] @ x0
-    np.multiply(B[:, :, None], T[:, None, :], out=R[:, :, 1:])
-    return lifted_solve(A, R)
+    f64 = np.ascontiguousarray
+    return mpc_kernel.condense_into(f64(A), f64(B), f64(W), f64(x0, dtype=float), float(u_prev), f64(T), R)
 
 
 def lifted_solve(A: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Solve X_0 = R_0, X_k = A_k X_{k-1} + R_k for all k at once (R is overwritten with X).
-
-    Doubling (a parallel prefix): after the level with stride s, X[k] holds the sum over the last
-    2s terms and P[k] the product A_k ... A_{k-2s+1}. ceil(log2 N) levels of batched matmuls
-    instead of a Python loop over the horizon.
-    """
-    X = R
-    P = A.copy()
-    N = len(A)
-    stride = 1
-    while stride < N:
-        X[stride:] += P[stride:] @ X[:-stride]
-        if 2 * stride < N:
-            P[2 * stride :] = P[2 * stride :] @ P[stride:-stride]
-        stride *= 2
-    return X
+    """Solve X_0 = R_0, X_k = A_k X_{k-1} + R_k for all k (R, C-contiguous, is overwritten with X)."""
+    return mpc_kernel.lifted_solve(np.ascontiguousarray(A), R)

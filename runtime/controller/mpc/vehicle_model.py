@@ -24,12 +24,12 @@ Two models:
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import numpy as np
 
 from runtime.controller.base import VehicleState
+from runtime.controller.mpc.mpc_kernel import discretize_kinematic
 from runtime.vehicle.params import VehicleParams
 
 # The steering lag is a state; a servo with no lag is modelled with this tiny one.
@@ -100,44 +100,34 @@ class KinematicErrorModel:
         dt: float,
         out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """`out`: (A, B, W) buffers of the result's shapes, zeros or filled by an earlier call
-        (the entries that are always zero are not written): the MPC's horizon, every step,
-        without allocating."""
+        """`out`: (A, B, W) buffers of the result's shapes, written in full: the MPC's horizon,
+        every step, without allocating. Compiled (runtime.controller.mpc.mpc_kernel): it runs
+        every control step."""
         v = np.asarray(v, dtype=float)
         kappa = np.asarray(curvature, dtype=float)
         if v.shape != kappa.shape:
             v, kappa = np.broadcast_arrays(v, kappa)
-        tan_r = 0.5 * self.wheelbase * kappa
-        delta_r = np.arctan(tan_r)
-        if np.abs(delta_r).max(initial=0.0) > self.max_steer:
-            delta_r = np.minimum(np.maximum(delta_r, -self.max_steer), self.max_steer)
-            tan_r = np.tan(delta_r)
-        # d(e_theta')/d(delta) at delta_r: 2 v / (L cos^2 delta_r) = 2 v (1 + tan^2) / L.
-        g = (2.0 / self.wheelbase) * v * (1.0 + tan_r * tan_r)
-        # Affine part: e_theta' at the linearisation point minus g delta_r; the first two terms
-        # cancel unless delta_r is clipped at the steering limit (a curve the vehicle cannot follow).
-        w = (2.0 / self.wheelbase) * v * tan_r - v * kappa - g * delta_r
-        a = 1.0 / self.tau
-        alpha = math.exp(-a * dt)
-        phi1 = (1.0 - alpha) / a  # integral of exp(-a t) over the step
-        phi2 = (dt - phi1) / a  # integral of (1 - exp(-a t)) / a over the step
-        vg = v * g
         if out is None:
-            A, B, W = np.zeros((*v.shape, 3, 3)), np.empty((*v.shape, 3)), np.zeros((*v.shape, 3))
-        else:
-            A, B, W = out
-        # Products written straight into the (strided) entries: no temporaries.
-        A[..., 0, 0] = 1.0
-        np.multiply(v, dt, out=A[..., 0, 1])
-        np.multiply(vg, phi2, out=A[..., 0, 2])
-        A[..., 1, 1] = 1.0
-        np.multiply(g, phi1, out=A[..., 1, 2])
-        A[..., 2, 2] = alpha
-        np.multiply(vg, 0.5 * dt * dt - phi2, out=B[..., 0])
-        np.multiply(g, dt - phi1, out=B[..., 1])
-        B[..., 2] = 1.0 - alpha
-        np.multiply((0.5 * dt * dt) * v, w, out=W[..., 0])
-        np.multiply(dt, w, out=W[..., 1])
+            shape = v.shape
+            out = (np.empty((*shape, 3, 3)), np.empty((*shape, 3)), np.empty((*shape, 3)))
+        A, B, W = out
+        views = all(x.flags.c_contiguous for x in out)  # then reshape gives views of the buffers
+        if views:
+            flat = (A.reshape(-1, 3, 3), B.reshape(-1, 3), W.reshape(-1, 3))
+        else:  # written back below
+            flat = (np.empty((v.size, 3, 3)), np.empty((v.size, 3)), np.empty((v.size, 3)))
+        discretize_kinematic(
+            np.ascontiguousarray(v).reshape(-1),
+            np.ascontiguousarray(kappa).reshape(-1),
+            float(dt),
+            self.wheelbase,
+            self.tau,
+            self.max_steer,
+            *flat,
+        )
+        if not views:
+            for x, y in zip(out, flat, strict=True):
+                x[...] = y.reshape(x.shape)
         return A, B, W
 
     def initial_state(
