@@ -16,14 +16,15 @@ while the command saturates (anti-windup) and clamped.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
+import numpy as np
 from pydantic import Field
 
 from runtime.config import Frozen
+from runtime.controller import reference_kernel
 from runtime.controller.base import VehicleState
-from runtime.controller.reference import target_at
+from runtime.controller.cascade_kernel import cascade_law
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
 
@@ -85,7 +86,28 @@ class SpeedCascade:
         self.lead = d.speed_tau if params.feedforward_lead is None else params.feedforward_lead
         if params.min_speed > self.max_speed:
             raise ValueError(f"min_speed {params.min_speed} above max_speed {self.max_speed}")
+        # The law's constants in `cascade_law`'s order, as floats (an int would compile another
+        # specialization of the kernel on the first step).
+        gains = (
+            self.dt,
+            params.direction_speed,
+            params.standoff,
+            params.feedforward_gain,
+            params.integral_band,
+            params.position_gain,
+            params.position_integral_gain,
+            params.position_integral_limit,
+            params.speed_p_gain,
+            params.speed_i_gain,
+            params.speed_integral_limit,
+            params.min_speed,
+            self.max_speed,
+            self.max_accel,
+            self.max_decel,
+        )
+        self._gains = tuple(float(g) for g in gains)
         self.reset()
+        _load_kernels()
 
     def reset(self, speed: float | None = None) -> None:
         self._i_pos = 0.0
@@ -102,51 +124,24 @@ class SpeedCascade:
         return cmd
 
     def step(self, state: VehicleState, forecast: Forecast) -> CascadeOutput:
-        # Scalar math throughout: a handful of floats, called every control step.
-        p, dt = self.params, self.dt
-        x, y, vx, vy = target_at(forecast, state.t)
-        _, _, vx_ahead, vy_ahead = target_at(forecast, state.t + self.lead)
-        speed = math.hypot(vx, vy)
-        hx, hy = math.cos(state.heading), math.sin(state.heading)
-        w = 1.0 if speed >= p.direction_speed else speed / p.direction_speed
-        tx, ty = hx * (1.0 - w), hy * (1.0 - w)
-        if speed > 0.0:
-            tx, ty = tx + w * vx / speed, ty + w * vy / speed
-        norm = math.hypot(tx, ty)
-        if norm < 1e-6:  # the target moves straight against the heading at the blend's midpoint
-            tx, ty = hx, hy
-        else:
-            tx, ty = tx / norm, ty / norm
-        e_s = (x - state.x) * tx + (y - state.y) * ty - p.standoff
-        # The speed along its own path (not projected on today's tangent: in a turn that would
-        # feed forward v cos(omega t_lead) and leave a steady along-track lag).
-        v_target = p.feedforward_gain * math.hypot(vx_ahead, vy_ahead)
-        if vx_ahead * tx + vy_ahead * ty < 0.0:
-            v_target = -v_target  # the target turned back: do not feed forward a chase
-
-        i_pos = self._i_pos
-        if abs(e_s) < p.integral_band:
-            i_pos = _clamp(i_pos + p.position_integral_gain * e_s * dt, p.position_integral_limit)
-        v_sp = v_target + p.position_gain * e_s + i_pos
-        v_sp_clipped = min(max(v_sp, p.min_speed), self.max_speed)
-
-        err_v = v_sp_clipped - state.speed
-        i_speed = self._i_speed
-        if abs(err_v) < p.integral_band:
-            # Conditional integration: during a catch-up the error is large and transient, and
-            # integrating it would only overshoot afterwards.
-            i_speed = _clamp(i_speed + p.speed_i_gain * err_v * dt, p.speed_integral_limit)
-        raw = v_sp_clipped + p.speed_p_gain * err_v + i_speed
-        cmd = min(max(raw, p.min_speed), self.max_speed)
         prev = state.speed if self._prev is None else self._prev
-        cmd = min(max(cmd, prev - self.max_decel * dt), prev + self.max_accel * dt)
-        saturated = abs(cmd - raw) > 1e-9 or abs(v_sp_clipped - v_sp) > 1e-9
-        if not saturated:
-            # Integrate only while nothing clips: a clipped loop would wind the integrators up.
-            self._i_pos, self._i_speed = i_pos, i_speed
+        cmd, setpoint, e_s, v_target, saturated, self._i_pos, self._i_speed = cascade_law(
+            np.ascontiguousarray(forecast.t, dtype=float),
+            np.ascontiguousarray(forecast.xy, dtype=float),
+            float(state.t),
+            float(self.lead),
+            float(state.x),
+            float(state.y),
+            float(state.heading),
+            float(state.speed),
+            float(prev),
+            self._i_pos,
+            self._i_speed,
+            *self._gains,
+        )
         self._prev = cmd
         return CascadeOutput(
-            speed=cmd, setpoint=v_sp_clipped, along_error=e_s, target_speed=v_target, saturated=saturated
+            speed=cmd, setpoint=setpoint, along_error=e_s, target_speed=v_target, saturated=saturated
         )
 
     @property
@@ -154,5 +149,17 @@ class SpeedCascade:
         return self._prev
 
 
-def _clamp(value: float, limit: float) -> float:
-    return min(max(value, -limit), limit)
+_loaded = False
+
+
+def _load_kernels() -> None:
+    """Compile or load the cascade's kernel once per process, when the first cascade is built (not
+    on the first step). The controllers that own a cascade (MPC, Pure Pursuit) also use the
+    reference's kernels: those are loaded here too."""
+    global _loaded
+    if _loaded:
+        return
+    reference_kernel.load_kernels()
+    t, xy = np.array([0.0, 1.0]), np.array([[0.0, 0.0], [1.0, 0.0]])
+    cascade_law(t, xy, *([0.5] * 24))  # 9 floats of the step, then the gains
+    _loaded = True

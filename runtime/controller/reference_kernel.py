@@ -211,15 +211,22 @@ def _windowed_curvature(
     inner = x[1 : m - 1]
     for n in range(len(s)):
         centre = clip(s[n], lo + h, hi - h) if wide else lo + reach
-        f = np.empty(3)
-        for c in range(3):
-            q = centre - reach if c == 0 else (centre if c == 1 else centre + reach)
-            # The segment of the query, clipped to [0, len(slope) - 1]: searching the inner
-            # knots only gives exactly that (x is strictly increasing).
-            i = searchsorted_right(inner, q)
-            dq = q - x[i]
-            f[c] = f_knot[i] + h_mid[i] * dq + 0.5 * slope[i] * dq * dq
-        out[n] = (f[2] - 2.0 * f[1] + f[0]) / (reach * h)
+        f_lo = _heading_integral(centre - reach, inner, x, f_knot, h_mid, slope)
+        f_c = _heading_integral(centre, inner, x, f_knot, h_mid, slope)
+        f_hi = _heading_integral(centre + reach, inner, x, f_knot, h_mid, slope)
+        out[n] = (f_hi - 2.0 * f_c + f_lo) / (reach * h)
+
+
+@kernel
+def _heading_integral(
+    q: float, inner: np.ndarray, x: np.ndarray, f_knot: np.ndarray, h_mid: np.ndarray, slope: np.ndarray
+) -> float:
+    """F(q), the integral of the piecewise-linear heading (see `_windowed_curvature`)."""
+    # The segment of q, clipped to [0, len(slope) - 1]: searching the inner knots only gives
+    # exactly that (x is strictly increasing).
+    i = searchsorted_right(inner, q)
+    dq = q - x[i]
+    return f_knot[i] + h_mid[i] * dq + 0.5 * slope[i] * dq * dq
 
 
 @kernel
@@ -285,6 +292,8 @@ def target_state(ft: np.ndarray, fxy: np.ndarray, t: float) -> tuple[float, floa
     i = min(max(i, 0), len(ft) - 2)
     t0, t1 = ft[i], ft[i + 1]
     x0, y0, x1, y1 = fxy[i, 0], fxy[i, 1], fxy[i + 1, 0], fxy[i + 1, 1]
+    if t1 - t0 == 0.0:  # as Python's float division did (the numpy error model would give inf)
+        raise ZeroDivisionError("float division by zero")
     vx, vy = (x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0)
     return x0 + (t - t0) * vx, y0 + (t - t0) * vy, vx, vy
 

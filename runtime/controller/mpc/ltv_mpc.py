@@ -51,7 +51,7 @@ from runtime.controller.base import Command, ControlOutput, VehicleState
 from runtime.controller.cascade import CascadeParams, SpeedCascade
 from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
-from runtime.controller.mpc.vehicle_model import ErrorModel, make_error_model
+from runtime.controller.mpc.vehicle_model import ErrorModel, KinematicErrorModel, make_error_model
 from runtime.controller.reference import (
     ReferencePath,
     build_path,
@@ -243,6 +243,7 @@ class LtvMpcController:
         self._abw = (np.zeros((N, n, n)), np.zeros((N, n)), np.zeros((N, n)))
         self._Z = np.empty((2 * N, 1 + Nc))  # weighted outputs [sqrt(q_y) e_y ; sqrt(q_th) e_theta]
         self._none = np.empty(0)  # no offsets, no feed-forward
+        self._kinematic = isinstance(self.model, KinematicErrorModel)
         # The lateral output is usually one state: read directly then (-1: the row's contraction).
         row = self.model.lateral_row
         nz_idx = np.flatnonzero(row)
@@ -376,7 +377,12 @@ class LtvMpcController:
                 # carries the linearisation): an arc's offset grows as b s^2 / 2.
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
-        A, B, W = self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
+        A, B, W = self._abw
+        if self._kinematic:  # its kernel straight on the buffers (the seam's method checks shapes)
+            m = self.model
+            mpc_kernel.discretize_kinematic(v_lin, kappa, p.dt, m.wheelbase, m.tau, m.max_steer, A, B, W)
+        else:
+            self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
         x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
         u_ff = self.model.feedforward(kappa) if p.r_steer > 0 else self._none
         cost_free = mpc_kernel.qp_build(
