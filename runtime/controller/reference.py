@@ -132,17 +132,17 @@ def forecast_is_usable(forecast: Forecast) -> str:
 def state_is_usable(state: VehicleState) -> str:
     """'' if the vehicle state is finite, else the reason (a localisation glitch must not reach
     the arithmetic: NaN would propagate into the commands)."""
-    values = (
-        state.t,
-        state.x,
-        state.y,
-        state.heading,
-        state.speed,
-        state.steer,
-        state.yaw_rate,
-        state.lateral_speed,
-    )
-    if not all(math.isfinite(v) for v in values):
+    finite = math.isfinite
+    if not (
+        finite(state.t)
+        and finite(state.x)
+        and finite(state.y)
+        and finite(state.heading)
+        and finite(state.speed)
+        and finite(state.steer)
+        and finite(state.yaw_rate)
+        and finite(state.lateral_speed)
+    ):  # one expression: a generator over the fields cost more than the checks
         return "vehicle state has NaN or inf"
     return ""
 

@@ -237,6 +237,10 @@ class LtvMpcController:
         self.h_u = np.full(m, np.inf)
         self.x_l = np.concatenate([np.full(Nc, -self.max_increment), [0.0]])
         self.x_u = np.concatenate([np.full(Nc, self.max_increment), [np.inf]])
+        # The problem refers to the buffers, which every step rewrites: one object for the life.
+        self._qp = QPProblem(
+            P=self.P, c=self.c, G=self.G, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u
+        )
         self.R = np.zeros((N, n, 1 + Nc))
         # The horizon's linearisation points and discretization (A, B, W), written every step.
         self._plan_v, self._advance, self._kappa = np.empty(N), np.empty(N), np.empty(N)
@@ -420,8 +424,7 @@ class LtvMpcController:
         if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
             info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
-        qp = QPProblem(P=self.P, c=self.c, G=self.G, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u)
-        return qp, info
+        return self._qp, info
 
     def _arc_offsets(
         self,
