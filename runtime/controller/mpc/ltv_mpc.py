@@ -7,13 +7,12 @@ Every control step (docs/control.md, "LTV-MPC"):
    the measured sideslip, when moving: `use_course`);
 2. speed: the cascade gives the speed command; the horizon's speed plan v_k approaches it with the
    ECU's time constant, and the reference point advances s_k = s_0 + sum v_j dt along the path;
-3. linearize: the error model is discretized at (v_k, kappa(s_k)) for k = 0..N_p-1 in one
-   vectorized call (linear time-varying along the predicted reference); beyond `trust_horizon`
-   seconds the reference is taken straight (kappa = 0), if set;
+3. linearize: the error model is discretized at (v_k, kappa(s_k)) for k = 0..N_p-1 (linear
+   time-varying along the predicted reference); beyond `trust_horizon` seconds the reference is
+   taken straight (kappa = 0), if set;
 4. condense: with u_k = u_prev + sum_{j<=min(k, N_c-1)} du_j (incremental form, inputs held after
-   the control horizon), the stacked states are X = X_free + M dU; the lifted recursion
-   X_k = A_{k-1} X_{k-1} + R_k is solved by log2(N_p) doubling steps of batched matmuls (no loop
-   over the horizon);
+   the control horizon), the stacked states are X = X_free + M dU, from the lifted recursion
+   X_k = A_{k-1} X_{k-1} + R_k;
 5. QP over z = [dU (N_c), eps]:
        min  sum_k q_y e_y,k^2 + q_th e_theta,k^2 (x q_T at k = N_p) + r_du |dU|^2 + r_u |U - U_ff|^2
             + rho eps^2 + rho_1 eps
@@ -22,6 +21,10 @@ Every control step (docs/control.md, "LTV-MPC"):
             -c - eps <= e_y,k <= c + eps,  eps >= 0         (soft lateral corridor)
    which is always feasible (dU = 0 with a large enough eps);
 6. apply the first increment: u = u_prev + du_0 (Eq. 20's u_ang(t) = u_ang(t-1) + du(t)).
+
+Steps 2-5 and the reference's geometry run as compiled kernels (mpc_kernel, reference_kernel,
+cascade_kernel: one control step is ~60 small-array operations, each a cold numpy call path at
+10-20 Hz otherwise), loaded when the controller is constructed.
 
 Options beyond Eq. 20 (docs/control.md "Formulation"; off by default): the reference heading from
 a chord (`heading_window`), the errors about a smooth nominal arc with the forecast's points as

@@ -7,7 +7,9 @@ point:
     x_{k+1} = A_k x_k + B_k u_k + W_k,   u_k the commanded front steering angle (rear = -u_k)
 
 `discretize(v, curvature, dt)` is vectorized: v and curvature broadcast to a batch shape S and the
-result is A (*S, n, n), B (*S, n), W (*S, n), so the MPC discretizes its whole horizon in one call.
+result is A (*S, n, n), B (*S, n), W (*S, n), so the MPC discretizes its whole horizon in one call
+(the kinematic model's is a compiled kernel, mpc_kernel.discretize_kinematic, which the MPC calls
+on its buffers directly).
 The errors are taken relative to a reference point that moves along the path at the vehicle's
 speed (lateral error left of the path positive, heading error = vehicle heading - path heading).
 
