@@ -56,6 +56,7 @@ from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
 from runtime.controller.mpc.vehicle_model import ErrorModel, KinematicErrorModel, make_error_model
 from runtime.controller.reference import (
+    Projection,
     ReferencePath,
     build_path,
     forecast_is_usable,
@@ -250,7 +251,38 @@ class LtvMpcController:
         self._abw = (np.zeros((N, n, n)), np.zeros((N, n)), np.zeros((N, n)))
         self._Z = np.empty((2 * N, 1 + Nc))  # weighted outputs [sqrt(q_y) e_y ; sqrt(q_th) e_theta]
         self._none = np.empty(0)  # no offsets, no feed-forward
-        self._kinematic = isinstance(self.model, KinematicErrorModel)
+        # The shipped configuration runs steps 2-5 in one kernel (`kinematic_qp`), its arguments
+        # after the step's own in this order; the other options piece by piece (`_horizon_qp`).
+        self._fused: tuple[object, ...] | None = None
+        if isinstance(self.model, KinematicErrorModel) and p.nominal == "path" and p.r_steer == 0.0:
+            m = self.model
+            self._fused = (
+                self.decay,
+                float(p.dt),
+                float(p.min_speed),
+                self._straight_from,
+                self._plan_v,
+                self._advance,
+                self._kappa,
+                m.wheelbase,
+                m.tau,
+                m.max_steer,
+                *self._abw,
+                np.empty(3),  # x0
+                self.T,
+                self.R,
+                self.sqrt_q,
+                self.corridor_steps,
+                float(p.corridor),
+                float(self.max_steer),
+                self.H_const,
+                self._Z,
+                self.P,
+                self.c,
+                self.G,
+                self.h_l,
+                self.h_u,
+            )
         # The lateral output is usually one state: read directly then (-1: the row's contraction).
         row = self.model.lateral_row
         nz_idx = np.flatnonzero(row)
@@ -359,6 +391,48 @@ class LtvMpcController:
         e_th0 = math.remainder(heading - ref_heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
         bias = self._missed_curvature(proj.lateral, state.speed) if self._learns_curvature else 0.0
+        if self._fused is not None:
+            cost_free = mpc_kernel.kinematic_qp(
+                proj.s,
+                float(state.speed),
+                float(speed_cmd),
+                bias,
+                proj.lateral,
+                e_th0,
+                float(state.steer),
+                float(u_prev),
+                path.s,
+                path.curvature,
+                *self._fused,
+            )
+        else:
+            e_th0, cost_free = self._horizon_qp(state, path, proj, heading, e_th0, bias, speed_cmd, u_prev)
+        kappa = self._kappa
+        info = {
+            "lateral_error": proj.lateral,
+            "heading_error": e_th0,
+            "curvature": float(kappa[0]),
+            "cost_free": cost_free,
+        }
+        if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
+            info["curvature_bias"] = bias
+        # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
+        return self._qp, info
+
+    def _horizon_qp(
+        self,
+        state: VehicleState,
+        path: ReferencePath,
+        proj: Projection,
+        course: float,
+        e_th0: float,
+        bias: float,
+        speed_cmd: float,
+        u_prev: float,
+    ) -> tuple[float, float]:
+        """Steps 2-5 piece by piece: the options that `mpc_kernel.kinematic_qp` leaves out (the
+        dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0, the free cost)."""
+        p = self.params
         arc = p.nominal == "arc"
         v_lin, advance, kappa = self._plan_v, self._advance, self._kappa
         mpc_kernel.speed_plan(
@@ -377,15 +451,15 @@ class LtvMpcController:
             kappa,
         )
         lateral0, offsets = proj.lateral, self._none
-        if arc:  # an option, off by default: numpy (runs only then)
-            lateral0, e_th0, offsets = self._arc_offsets(path, proj.s, heading, state, advance, kappa)
+        if arc:  # numpy: an option, off by default
+            lateral0, e_th0, offsets = self._arc_offsets(path, proj.s, course, state, advance, kappa)
             if bias != 0.0:
                 # The missed curvature bends the reference points, not the nominal (which only
                 # carries the linearisation): an arc's offset grows as b s^2 / 2.
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
         A, B, W = self._abw
-        if self._kinematic:  # its kernel straight on the buffers (the seam's method checks shapes)
+        if isinstance(self.model, KinematicErrorModel):  # its kernel straight on the buffers
             m = self.model
             mpc_kernel.discretize_kinematic(v_lin, kappa, p.dt, m.wheelbase, m.tau, m.max_steer, A, B, W)
         else:
@@ -418,16 +492,7 @@ class LtvMpcController:
             self.h_l,
             self.h_u,
         )
-        info = {
-            "lateral_error": proj.lateral,
-            "heading_error": e_th0,
-            "curvature": float(kappa[0]),
-            "cost_free": cost_free,
-        }
-        if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
-            info["curvature_bias"] = bias
-        # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
-        return self._qp, info
+        return e_th0, cost_free
 
     def _arc_offsets(
         self,

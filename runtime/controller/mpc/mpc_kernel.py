@@ -249,3 +249,71 @@ def qp_build(
         h_l[Nc + r] = -corridor - ey0
         h_u[Nc + nc + r] = corridor - ey0
     return cost_free
+
+
+@kernel
+def kinematic_qp(
+    s0: float,
+    v0: float,
+    v_cmd: float,
+    bias: float,
+    lateral0: float,
+    e_th0: float,
+    steer: float,
+    u_prev: float,
+    path_s: np.ndarray,
+    path_curvature: np.ndarray,
+    decay: np.ndarray,
+    dt: float,
+    min_speed: float,
+    straight_from: int,
+    v_lin: np.ndarray,
+    advance: np.ndarray,
+    kappa: np.ndarray,
+    wheelbase: float,
+    tau: float,
+    model_max_steer: float,
+    A: np.ndarray,
+    B: np.ndarray,
+    W: np.ndarray,
+    x0: np.ndarray,
+    T: np.ndarray,
+    R: np.ndarray,
+    sqrt_q: np.ndarray,
+    corridor_steps: np.ndarray,
+    corridor: float,
+    max_steer: float,
+    H_const: np.ndarray,
+    Z: np.ndarray,
+    P: np.ndarray,
+    c: np.ndarray,
+    G: np.ndarray,
+    h_l: np.ndarray,
+    h_u: np.ndarray,
+) -> float:
+    """The shipped configuration's steps 2-5 in one call: `speed_plan`, `discretize_kinematic`,
+    x0 = [e_y, e_theta, delta] (the kinematic model's state) and `qp_build` without offsets or
+    feed-forward (nominal = "path", r_steer = 0). One kernel entry instead of three: each costs a
+    cold dispatch at the control rate."""
+    speed_plan(
+        s0,
+        v0,
+        v_cmd,
+        decay,
+        dt,
+        min_speed,
+        path_s,
+        path_curvature,
+        straight_from,
+        bias,
+        v_lin,
+        advance,
+        kappa,
+    )
+    discretize_kinematic(v_lin, kappa, dt, wheelbase, tau, model_max_steer, A, B, W)
+    x0[0], x0[1], x0[2] = lateral0, e_th0, steer
+    none = np.empty(0)
+    return qp_build(
+        A, B, W, x0, u_prev, T, R, x0, 0, 1, sqrt_q, none, corridor_steps, corridor, max_steer, H_const, 0.0,
+        none, Z, P, c, G, h_l, h_u,
+    )  # fmt: skip
