@@ -6,7 +6,8 @@ Inputs: the recorded TargetPrediction / VehiclePose sequence of paper.toml seed 
 (tests/data/mpc_paper_io.npz), through the shipped "mpc" pipeline's controller. Three regimes:
 hot (back to back), cold-sleep (50 ms asleep between calls: the node's 10-20 Hz) and cold-touch
 (8 MB of memory walked between calls: caches flushed) and cold-spin (50 ms of busy waiting: the
-CPU never idles). The bare MPC step is timed the same way.
+CPU never idles). The bare MPC step is timed the same way. First the construction time of the
+core: its kernels are loaded (from numba's cache, or compiled) then, not on the first tick.
 Wall time and the thread's CPU time per call: on a shared machine (a soak at real-time priority)
 the wall time includes preemption, the CPU time does not; compare runs on the CPU time.
 """
@@ -110,6 +111,12 @@ def main() -> None:
     ap.add_argument("--hot-repeats", type=int, default=3)
     a = ap.parse_args()
     seq = inputs()
+    t0 = time.perf_counter()
+    make_core()  # the first in the process: numba's start-up and the kernels' load (or compile)
+    t1 = time.perf_counter()
+    make_core()
+    first, nxt = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+    print(f"first core built in {first:.0f} ms (its kernels loaded or compiled), the next in {nxt:.0f} ms")
     for name, fn in (("stage (tick + governor)", time_stage), ("bare MPC step", time_step)):
         hot = [fn(seq, "hot", len(seq)) for _ in range(a.hot_repeats)]
         for mode, (ms, cpu) in (
