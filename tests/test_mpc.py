@@ -180,6 +180,9 @@ def test_piqp_solves_and_reuses_its_solver() -> None:
         lambda p: setattr(p, "c", np.ones(3)),
         lambda p: setattr(p, "x_l", np.array([2.0, -1.0])),
         lambda p: setattr(p, "G", np.ones((1, 3))),
+        lambda p: p.h_l.__setitem__(0, np.inf),
+        lambda p: p.x_u.__setitem__(1, -np.inf),
+        lambda p: setattr(p, "G", np.asfortranarray(np.full((1, 2), np.nan))),
     ],
 )
 def test_bad_problems_are_rejected_before_piqp_sees_them(corrupt) -> None:
