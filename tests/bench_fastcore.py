@@ -8,8 +8,10 @@ docs/latency.md has the stage timings before and after.
 
 The cores: the IMM estimator step as the "mpc" pipeline runs it (deploy/tracker.toml) and ATP's
 predict() with the shipped [predictor.atp] params on a 150-point history and 21 query times, as
-TrackerCore calls them. "Cold" sleeps 60 ms and walks 8 MB between calls, so caches and the branch
-predictor have moved on, as they have between two lidar frames on the vehicle.
+TrackerCore calls them. "imm kernel" is the IMM step's compiled call alone (imm_kernel.imm_step on
+a copy of the estimator's buffer, the same frames): the rest of "imm step" is its Python around.
+"Cold" sleeps 60 ms and walks 8 MB between calls, so caches and the branch predictor have moved
+on, as they have between two lidar frames on the vehicle.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from runtime.estimator import make_estimator
+from runtime.estimator.imm_kernel import imm_step
 from runtime.geometry import TurntableMount
 from runtime.predictor import History, make_predictor
 from runtime.tracker_config import load_tracker
@@ -74,6 +77,16 @@ def bench(n: int) -> dict[str, dict[str, float]]:
             calls[v] = [lambda f=f, o=o, imm=imm: imm.step(f, o) for f, o in frames[20:]]
         for v, us in _time(calls, mode == "cold").items():
             res[f"{v:7s} imm step    {mode}"] = _stats(us)
+        imm = cores["current"][0]
+        buf = imm._buf.copy()
+        kernel_calls = [
+            lambda f=f, o=o, buf=buf: imm_step(
+                buf, 0, 0.1, o.yaw_rate, True, *f.position.tolist(), o.pose.x, o.pose.y, o.pose.heading
+            )
+            for f, o in frames[20:]
+        ]
+        for us in _time({"current": kernel_calls}, mode == "cold").values():
+            res[f"current imm kernel  {mode}"] = _stats(us)
         hists = [atp_history(i) for i in range(n + 20)]
         for v, (_imm, atp, _) in cores.items():
             calls[v] = [

@@ -10,7 +10,6 @@ target, not the sensor). Prediction runs through frames without a target; a gap 
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +20,7 @@ from pydantic import Field
 from runtime.config import Frozen
 from runtime.estimator.base import Estimate, LidarFrame, Odometry
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
-from runtime.estimator.observation import Linearisation, SensorNoise, h, innovation_covariance, invert
+from runtime.estimator.observation import SensorNoise, h, innovation_covariance, invert
 from runtime.geometry import TurntableMount
 
 
@@ -78,79 +77,6 @@ def update(
     return Update(s + k @ nu, i_kh @ p @ i_kh.T + k @ mrm @ k.T, nis, log_l)
 
 
-_EYE2 = np.eye(2)
-
-
-@dataclass(frozen=True)
-class Updates:
-    """`update` of k states at once: arrays with a leading axis of k."""
-
-    s: np.ndarray  # (k, n)
-    p: np.ndarray  # (k, n, n)
-    nis: np.ndarray  # (k,)
-    log_likelihood: np.ndarray  # (k,)
-
-
-def innovations(
-    s: np.ndarray, p: np.ndarray, z: np.ndarray, lin: Linearisation, r: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`innovation` for k states (k, n) and covariances (k, n, n) at once: nu, S and M R M^T.
-
-    The same arithmetic as `innovation`, batched: for the IMM's models every numpy call on a 2x2
-    costs as much as the numbers in it, so one call per quantity instead of one per model.
-    `lin` is `Linearisation.at(odom.pose, mount)`, `r` the sensor's `SensorNoise.r`.
-    """
-    rel = s[:, :2] - lin.position
-    m = np.empty((s.shape[0], 2, 5))
-    m[:, :, :2] = _EYE2
-    m[:, :, 2:4] = -lin.h_x
-    m[:, :, 4] = rel @ lin.a.T  # d_theta of each state
-    mrm = m @ r @ m.transpose(0, 2, 1)
-    s_cov = lin.h_x @ p[:, :2, :2] @ lin.h_x.T + mrm
-    nu = z - (rel @ lin.r_b - lin.offset) @ lin.r_t  # z - h(x), Eq. 6
-    return nu, s_cov, mrm
-
-
-def inv2(s_cov: np.ndarray) -> tuple[np.ndarray, list[float]]:
-    """Inverses and determinants of k 2x2 matrices (k, 2, 2), written out: np.linalg's wrappers
-    cost tens of microseconds a call on a cold cache, the arithmetic a few."""
-    inv, det = [], []
-    for (a, b), (c, d) in s_cov.tolist():
-        det_k = a * d - b * c
-        inv.append([[d / det_k, -b / det_k], [-c / det_k, a / det_k]])
-        det.append(det_k)
-    return np.array(inv), det
-
-
-def update_from_innovations(
-    s: np.ndarray, p: np.ndarray, nu: np.ndarray, s_cov: np.ndarray, mrm: np.ndarray, lin: Linearisation
-) -> Updates:
-    """`update` of k states (k, n) and covariances (k, n, n) at once, given their `innovations`
-    (computed in one call with other states', e.g. the IMM's combined one for its gate)."""
-    s_inv, det = inv2(s_cov)
-    nis = (nu[:, None, :] @ s_inv @ nu[:, :, None])[:, 0, 0]
-    # H is zero beyond the position: K = P[:, :2] H^T S^-1, and I - K H differs from I in two columns.
-    k = p[:, :, :2] @ lin.h_x.T @ s_inv
-    i_kh = _eye(s.shape[1]).repeat(s.shape[0], axis=0)
-    i_kh[:, :, :2] -= k @ lin.h_x
-    log_l = [
-        -0.5 * e - _LOG_2PI - 0.5 * math.log(det_k) for e, det_k in zip(nis.tolist(), det, strict=True)
-    ]
-    p_new = i_kh @ p @ i_kh.transpose(0, 2, 1) + k @ mrm @ k.transpose(0, 2, 1)
-    return Updates(s + (k @ nu[:, :, None])[:, :, 0], p_new, nis, np.array(log_l))
-
-
-@functools.cache
-def _eye(n: int) -> np.ndarray:
-    """(1, n, n) identity, shared: read-only."""
-    e = np.eye(n)[None]
-    e.flags.writeable = False
-    return e
-
-
-_LOG_2PI = math.log(2.0 * math.pi)
-
-
 class GateParams(Frozen):
     initial_speed_std: float = Field(1.0, gt=0, description="prior std of the velocity state, m/s")
     gate_chi2: float = Field(13.8, gt=0, description="chi-square gate, 2 dof (13.8 = 99.9 %)")
@@ -162,7 +88,7 @@ class GatedFilter:
     """The frame loop every gated filter shares: (re)initialise, predict to the frame's stamp with
     the previous frame's input, gate the detection on its NIS, update; counted rejections, and a
     re-initialisation after `max_rejections` in a row. Subclasses give the filter itself:
-    `_initialise`, `_predict`, `_gate` and `_out`."""
+    `_initialise`, `_predict`, `_gate` and `_out` (or `_advance` for the middle two)."""
 
     params: GateParams
     s: np.ndarray | None
@@ -181,27 +107,37 @@ class GatedFilter:
         """The detection's NIS, and the update to apply if it passes the gate."""
         raise NotImplementedError
 
+    def _advance(
+        self, dt: float, prev: Odometry, z: np.ndarray | None, odom: Odometry
+    ) -> tuple[float, Callable[[], None]] | None:
+        """To the frame: predict when dt > 0, with the previous frame's odometry `prev` (Eq. 9
+        propagates with the input U_{k-1}), then `_gate` the detection z if there is one (None:
+        nothing to gate). A filter that does both in one compiled call overrides this instead."""
+        if dt > 0:
+            self._predict(dt, prev)
+        return None if z is None else self._gate(z, odom)
+
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         raise NotImplementedError
 
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         z = frame.position
-        has_z = z is not None and bool(np.all(np.isfinite(z)))
+        # math, not np.isfinite + np.all: two numpy calls cost ~40 us more on a cold cache
+        has_z = z is not None and all(map(math.isfinite, z.tolist()))
         if self.s is None or frame.t - self.t > self.params.max_dt:
             if not has_z:
                 self.s = None
                 return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
             return self._initialise(frame, odom)
         assert self._odom is not None
+        dt, prev = frame.t - self.t, self._odom
         if frame.t > self.t:
-            # Eq. 9 propagates with the previous frame's input U_{k-1}.
-            self._predict(frame.t - self.t, self._odom)
             self.t = frame.t
         self._odom = odom
-        if not has_z:
+        gated = self._advance(dt, prev, z if has_z else None, odom)
+        if gated is None:
             return self._out(frame.t, "predicted")
-        assert z is not None
-        nis, apply_update = self._gate(z, odom)
+        nis, apply_update = gated
         if nis > self.params.gate_chi2:
             self.rejected_total += 1
             self._rejected_in_row += 1
