@@ -28,6 +28,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
+from runtime.predictor import atp_kernel
 from runtime.predictor.common import (
     Output,
     PredictorBase,
@@ -157,7 +158,14 @@ class ATPSteps:
 
 
 class ATP(PredictorBase):
-    """The paper's ATP; see the module docstring for the steps and docs/predictors.md for the choices."""
+    """The paper's ATP; see the module docstring for the steps and docs/predictors.md for the choices.
+
+    The shipped configuration (fit="time", orders up to atp_kernel.MAX_ORDER: normal equations)
+    runs as compiled kernels (runtime/predictor/atp_kernel.py). The y(x) fit and higher orders
+    (lstsq) stay on numpy (`_steps_numpy`, `_predict_numpy`), which also takes the inputs the
+    kernels refuse: a singular Gram matrix (numpy's solve raised, lstsq took over) and an
+    overflow (numpy decides which points are lost, as before).
+    """
 
     Params = ATPParams
     min_points = 2
@@ -165,25 +173,87 @@ class ATP(PredictorBase):
     def __init__(self, params: ATPParams | None = None) -> None:
         super().__init__(params)
         p: ATPParams = self.params  # type: ignore[assignment]
+        self._n_l = p.n_l
         self._h = p.h_eff
         self._j_min = p.j_min_eff
         stride = p.n_p // p.n_x
         self._anchor_idx = np.arange(0, p.n_p + 1, stride)
         self._anchor_t = self._anchor_idx * p.dt
         self._final_order = p.order if p.final_order is None else p.final_order
-        # Eq. 12's weights 1 / (H + k - N_L - i) for the full window, newest last.
+        # Eq. 12's weights 1 / (H + k - N_L - i) for the full window, newest last, and its
+        # H sum(1/d) term for each window length n <= N_L (index n).
         self._inv_d = 1.0 / j_denominators(p.n_l, p.n_l, self._h)
-        self._h_sum = self._h * self._inv_d.sum()  # its H sum (1/d) term, for a full window
+        self._h_sums = [0.0] + [float(self._h * self._inv_d[-n:].sum()) for n in range(1, p.n_l + 1)]
         self._mirrored = -p.dt * np.arange(p.n_p)
+        self._compiled = p.fit == "time" and max(p.order, self._final_order) <= atp_kernel.MAX_ORDER
+        if self._compiled:
+            self._icfg, self._fcfg = atp_kernel.config(
+                order=p.order,
+                final_order=self._final_order,
+                n_p=p.n_p,
+                stride=stride,
+                cv_mirrored=p.cv_velocity == "mirrored",
+                origin_fit=p.origin == "fit",
+                clip_j=p.clip_j,
+                dt=p.dt,
+                residual_unit_m=p.residual_unit_m,
+                j_min=self._j_min,
+                j_max=p.j_max,
+                omega_max=p.omega_max,
+            )
+            atp_kernel.compile_kernels()
+
+    def _warm_up_note(self, n: int) -> tuple[str, ...]:
+        return (f"warm-up: {n} of N_L={self._n_l} estimates",) if n < self._n_l else ()
+
+    def _window(self, tr: np.ndarray, xy: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """The newest min(N_L, n) estimates as the kernels take them: C-contiguous and writable
+        (a read-only or strided array would be a new signature for numba to compile)."""
+        n = min(tr.size, self._n_l)
+        tw, pw = tr[-n:], xy[-n:]
+        if not (tw.flags.c_contiguous and tw.flags.writeable):
+            tw = np.array(tw, dtype=float)
+        if not (pw.flags.c_contiguous and pw.flags.writeable):
+            pw = np.array(pw, dtype=float)
+        return n, tw, pw
 
     def steps(self, tr: np.ndarray, xy: np.ndarray) -> ATPSteps:
         """Eq. 10-18 on clean estimates (times relative to the newest, increasing; finite)."""
+        if self._compiled and tr.size >= 2:
+            n, tw, pw = self._window(tr, xy)
+            try:
+                j, w0, w1, speed, heading, omega, clav, cv, anchors, status = atp_kernel.atp_steps(
+                    tw, pw, self._inv_d, self._h_sums[n], self._icfg, self._fcfg
+                )
+            except np.linalg.LinAlgError:
+                status = atp_kernel.REFUSED
+            if status == atp_kernel.OK:
+                notes = self._warm_up_note(n)
+                return ATPSteps(
+                    j, (w0, w1), self._anchor_t, clav, cv, anchors, speed, heading, omega, "time", notes
+                )
+        return self._steps_numpy(tr, xy)
+
+    def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
+        if self._compiled:  # the template calls with >= min_points = 2 estimates
+            n, tw, pw = self._window(tr, xy)
+            try:
+                out, j, w0, w1, status = atp_kernel.atp_forecast(
+                    tw, pw, qr, self._inv_d, self._h_sums[n], self._icfg, self._fcfg
+                )
+            except np.linalg.LinAlgError:  # a singular or non-finite Gram matrix
+                status = atp_kernel.REFUSED
+            if status == atp_kernel.OK:
+                notes = self._warm_up_note(n)
+                return Output(out, ok=not notes, reason="; ".join(notes), j_score=j, weights=(w0, w1))
+        return self._predict_numpy(tr, xy, qr)
+
+    def _steps_numpy(self, tr: np.ndarray, xy: np.ndarray) -> ATPSteps:
+        """`steps` in numpy, for what the kernels do not take (see the class docstring)."""
         p: ATPParams = self.params  # type: ignore[assignment]
         n = min(tr.size, p.n_l)
         tw, pw = tr[-n:], xy[-n:]
-        notes: list[str] = []
-        if n < p.n_l:
-            notes.append(f"warm-up: {n} of N_L={p.n_l} estimates")
+        notes = list(self._warm_up_note(n))
         mode = p.fit
         if mode == "y_of_x" and float(np.ptp(pw[:, 0])) < p.min_x_span_m:
             # y(x) has no solution when x barely changes (motion along y); degrade to the time
@@ -201,9 +271,7 @@ class ATP(PredictorBase):
             yfit = fit_poly(pw[:, 0], pw[:, 1], p.order, s0=float(pw[-1, 0]))
             r2 = (pw[:, 1] - yfit(pw[:, 0])[:, 0]) ** 2
         # Eq. 12 with precomputed 1/d: sqrt(sum (H + r^2) / d).
-        inv_d = self._inv_d[-n:]
-        h_sum = self._h_sum if n == p.n_l else self._h * inv_d.sum()
-        j = math.sqrt(h_sum + float(r2 @ inv_d) / p.residual_unit_m**2)
+        j = math.sqrt(self._h_sums[n] + float(r2 @ self._inv_d[-n:]) / p.residual_unit_m**2)
         weights = blend_weights(j, self._j_min, p.j_max, p.clip_j)
 
         # Eq. 13-17: recursions from k0, anchors every N_p/N_x steps.
@@ -221,10 +289,10 @@ class ATP(PredictorBase):
             j, weights, self._anchor_t, clav, cv, anchors, speed, heading, omega, mode, tuple(notes)
         )
 
-    def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
-        p: ATPParams = self.params  # type: ignore[assignment]
-        st = self.steps(tr, xy)
-        n = min(tr.size, p.n_l)
+    def _predict_numpy(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
+        """`_predict` in numpy, for what the kernels do not take (see the class docstring)."""
+        st = self._steps_numpy(tr, xy)
+        n = min(tr.size, self._n_l)
         # Eq. 19: one fit through the history window and the anchors.
         t_all = np.concatenate((tr[-n:], st.anchor_t))
         p_all = np.concatenate((xy[-n:], st.anchors))
