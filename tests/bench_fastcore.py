@@ -8,7 +8,8 @@ docs/latency.md has the stage timings before and after.
 
 The cores: the IMM estimator step as the "mpc" pipeline runs it (deploy/tracker.toml) and ATP's
 predict() with the shipped [predictor.atp] params on a 150-point history and 21 query times, as
-TrackerCore calls them. "Cold" sleeps 60 ms and walks 8 MB between calls, so caches and the branch
+TrackerCore calls them; ATP also on its numpy path ("numpy", the code before its kernels), side by
+side. "Cold" sleeps 60 ms and walks 8 MB between calls, so caches and the branch
 predictor have moved on, as they have between two lidar frames on the vehicle.
 """
 
@@ -59,6 +60,14 @@ def make_cores() -> tuple:
     return imm, make_predictor("atp", tracker.predictor["atp"]), mount
 
 
+def numpy_atp():
+    """ATP with the shipped params on its numpy path (the code before its kernels, which it keeps
+    for y(x), lstsq orders and refused inputs), through the template: the "before" of the kernels."""
+    atp = make_predictor("atp", load_tracker().predictor["atp"])
+    atp._compiled = False  # type: ignore[attr-defined]  # what ATP decides for uncompiled options
+    return atp
+
+
 def bench(n: int) -> dict[str, dict[str, float]]:
     cores = {"current": make_cores()}
     mount = TurntableMount(0.0, 0.0, 0.0)
@@ -75,7 +84,9 @@ def bench(n: int) -> dict[str, dict[str, float]]:
         for v, us in _time(calls, mode == "cold").items():
             res[f"{v:7s} imm step    {mode}"] = _stats(us)
         hists = [atp_history(i) for i in range(n + 20)]
-        for v, (_imm, atp, _) in cores.items():
+        calls = {}
+        atps = {v: atp for v, (_imm, atp, _) in cores.items()} | {"numpy": numpy_atp()}
+        for v, atp in atps.items():
             calls[v] = [
                 lambda t=t, xy=xy, atp=atp: atp.predict(History(t, xy), t[-1] + FORECAST_OFFSETS)
                 for t, xy in hists

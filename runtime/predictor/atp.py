@@ -29,11 +29,14 @@ from pydantic import Field, model_validator
 
 from runtime.config import Frozen
 from runtime.predictor import atp_kernel
+from runtime.predictor.base import Forecast, History
 from runtime.predictor.common import (
+    SAME_STAMP_S,
     Output,
     PredictorBase,
     TurnState,
     clav_recursion,
+    clean_query,
     cv_recursion,
     fit_poly,
     fit_poly_vander,
@@ -183,7 +186,7 @@ class ATP(PredictorBase):
         # Eq. 12's weights 1 / (H + k - N_L - i) for the full window, newest last, and its
         # H sum(1/d) term for each window length n <= N_L (index n).
         self._inv_d = 1.0 / j_denominators(p.n_l, p.n_l, self._h)
-        self._h_sums = [0.0] + [float(self._h * self._inv_d[-n:].sum()) for n in range(1, p.n_l + 1)]
+        self._h_sums = np.array([0.0] + [self._h * self._inv_d[-n:].sum() for n in range(1, p.n_l + 1)])
         self._mirrored = -p.dt * np.arange(p.n_p)
         self._compiled = p.fit == "time" and max(p.order, self._final_order) <= atp_kernel.MAX_ORDER
         if self._compiled:
@@ -200,6 +203,7 @@ class ATP(PredictorBase):
                 j_min=self._j_min,
                 j_max=p.j_max,
                 omega_max=p.omega_max,
+                same_stamp_s=SAME_STAMP_S,
             )
             atp_kernel.compile_kernels()
 
@@ -212,10 +216,26 @@ class ATP(PredictorBase):
         n = min(tr.size, self._n_l)
         tw, pw = tr[-n:], xy[-n:]
         if not (tw.flags.c_contiguous and tw.flags.writeable):
-            tw = np.array(tw, dtype=float)
+            tw = np.array(tw, dtype=float, order="C")
         if not (pw.flags.c_contiguous and pw.flags.writeable):
-            pw = np.array(pw, dtype=float)
+            pw = np.array(pw, dtype=float, order="C")
         return n, tw, pw
+
+    def predict(self, history: History, query_t: np.ndarray) -> Forecast:
+        """PredictorBase.predict, its common case (a clean history, finite query times) in one
+        compiled call (atp_kernel.atp_predict), anything else through the template."""
+        if self._compiled and atp_kernel.JIT:
+            q = clean_query(query_t)
+            try:
+                out, j, w0, w1, n, status = atp_kernel.atp_predict(
+                    history.t, history.xy, q, self._inv_d, self._h_sums, self._icfg, self._fcfg
+                )
+            except (TypeError, np.linalg.LinAlgError):  # arrays of an uncompiled type; a singular fit
+                status = atp_kernel.REFUSED
+            if status == atp_kernel.OK:
+                notes = self._warm_up_note(n)
+                return Forecast(q, out, ok=not notes, reason="; ".join(notes), j_score=j, weights=(w0, w1))
+        return super().predict(history, query_t)
 
     def steps(self, tr: np.ndarray, xy: np.ndarray) -> ATPSteps:
         """Eq. 10-18 on clean estimates (times relative to the newest, increasing; finite)."""

@@ -37,12 +37,13 @@ MAX_ORDER = 4
 # Status of a kernel call.
 OK = 0
 NON_FINITE = 1  # J, an anchor or a forecast point is not finite
-REFUSED = 2  # not returned by the kernels: the caller's name for a LinAlgError they raised
+NOT_CLEAN = 2  # atp_predict: the history needs PredictorBase's cleaning, or a query time is not finite
+REFUSED = 3  # not returned by the kernels: the caller's name for an exception they raised
 
 # Layout of the integer configuration array (`config`).
 _I_ORDER, _I_FINAL_ORDER, _I_N_P, _I_STRIDE, _I_MIRRORED, _I_ORIGIN_FIT, _I_CLIP, _I_SIZE = range(8)
 # Layout of the float configuration array.
-_F_DT, _F_UNIT2, _F_J_MIN, _F_J_MAX, _F_OMEGA_MAX, _F_SIZE = range(6)
+_F_DT, _F_UNIT2, _F_J_MIN, _F_J_MAX, _F_OMEGA_MAX, _F_SAME_STAMP, _F_SIZE = range(7)
 
 
 def config(
@@ -59,6 +60,7 @@ def config(
     j_min: float,
     j_max: float,
     omega_max: float,
+    same_stamp_s: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """ATP's parameters as the kernels take them: an int64 and a float64 array (two arguments
     rather than twelve: the dispatcher type-checks every argument of every call)."""
@@ -68,6 +70,8 @@ def config(
     fcfg = np.zeros(_F_SIZE)
     fcfg[_F_DT], fcfg[_F_J_MIN], fcfg[_F_J_MAX], fcfg[_F_OMEGA_MAX] = dt, j_min, j_max, omega_max
     fcfg[_F_UNIT2] = residual_unit_m**2  # Python's float power, as the numpy code's
+    fcfg[_F_SAME_STAMP] = same_stamp_s  # an argument, not an imported constant: numba's cache
+    # would not see it change
     return icfg, fcfg
 
 
@@ -325,22 +329,69 @@ def atp_forecast(
     return out, j, w0, w1, status
 
 
+@kernel
+def atp_predict(
+    t: np.ndarray,
+    xy: np.ndarray,
+    q: np.ndarray,
+    inv_d: np.ndarray,
+    h_sums: np.ndarray,
+    icfg: np.ndarray,
+    fcfg: np.ndarray,
+) -> tuple[np.ndarray, float, float, float, int, int]:
+    """ATP.predict's common case in one call: a history (t, xy) that PredictorBase's cleaning
+    would leave as it is (at least 2 rows, all finite, stamps increasing by more than
+    SAME_STAMP_S) and finite query times q (absolute). Returns (positions (Q, 2), J, CLAV weight,
+    CV weight, window length, status); NOT_CLEAN: nothing computed, the template must run.
+
+    The template's numpy checks and relative times cost as much as ATP itself when cold; here
+    they are loops over the arrays, and the results are the template's (the same subtractions)."""
+    n_all = t.size
+    if n_all < 2 or xy.shape[0] != n_all or xy.shape[1] != 2:
+        return np.empty((0, 2)), math.nan, math.nan, math.nan, 0, NOT_CLEAN
+    min_step = fcfg[_F_SAME_STAMP]
+    for i in range(n_all):
+        if not (math.isfinite(t[i]) and math.isfinite(xy[i, 0]) and math.isfinite(xy[i, 1])):
+            return np.empty((0, 2)), math.nan, math.nan, math.nan, 0, NOT_CLEAN
+        if i > 0 and not t[i] - t[i - 1] > min_step:
+            return np.empty((0, 2)), math.nan, math.nan, math.nan, 0, NOT_CLEAN
+    for i in range(q.size):
+        if not math.isfinite(q[i]):
+            return np.empty((0, 2)), math.nan, math.nan, math.nan, 0, NOT_CLEAN
+    t0 = t[n_all - 1]
+    n = min(n_all, inv_d.size)
+    tw = t[n_all - n :] - t0  # the template's t - t0, for the window only
+    out, j, w0, w1, status = atp_forecast(tw, xy[n_all - n :], q - t0, inv_d, h_sums[n], icfg, fcfg)
+    return out, j, w0, w1, n, status
+
+
 _compiled = False
 
 
 def compile_kernels() -> None:
-    """Compile (or load from numba's cache) both kernels for the argument types ATP passes, once
-    per process: ATP calls this when constructed, so that no frame waits for the compiler."""
+    """Compile (or load from numba's cache) the kernels for the argument types ATP passes, once
+    per process: ATP calls this when constructed, so that no frame waits for the compiler.
+
+    Then atp_predict stops compiling: it takes the caller's arrays as they come, and one of
+    another type (int, read-only, strided) must not stall a frame on the compiler; it raises
+    TypeError instead, and ATP.predict hands such a history to the template."""
     global _compiled
     if _compiled:
         return
     icfg, fcfg = config(
         order=2, final_order=2, n_p=2, stride=1, cv_mirrored=True, origin_fit=False, clip_j=True,
-        dt=0.1, residual_unit_m=0.01, j_min=1.0, j_max=2.0, omega_max=1.0,
+        dt=0.1, residual_unit_m=0.01, j_min=1.0, j_max=2.0, omega_max=1.0, same_stamp_s=1e-9,
     )  # fmt: skip
     tw = np.array([-0.2, -0.1, 0.0])
     pw = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.1]])
     inv_d = np.ones(3)
     atp_steps(tw, pw, inv_d, 3.0, icfg, fcfg)
     atp_forecast(tw, pw, np.zeros(2), inv_d, 3.0, icfg, fcfg)
+    atp_predict(tw, pw, np.zeros(2), inv_d, np.ones(4), icfg, fcfg)
+    if JIT:
+        atp_predict.disable_compile()
     _compiled = True
+
+
+# False under NUMBA_DISABLE_JIT: the kernels are plain Python, which would run on any input.
+JIT = hasattr(atp_predict, "disable_compile")

@@ -50,7 +50,9 @@ def clean_history(history: History) -> Cleaned:
     Never mutates the history's arrays: every step below builds new arrays.
     """
     try:
-        t = np.asarray(history.t, dtype=float).reshape(-1)
+        t = np.asarray(history.t, dtype=float)
+        if t.ndim != 1:
+            t = t.reshape(-1)
         xy = np.asarray(history.xy, dtype=float)
     except (TypeError, ValueError):
         return Cleaned(np.zeros(0), np.zeros((0, 2)), ("history is not numeric",), True)
@@ -88,9 +90,10 @@ def clean_history(history: History) -> Cleaned:
 def clean_query(query_t: np.ndarray) -> np.ndarray:
     """Query times as a 1-D float array (a copy: the caller's array is never touched)."""
     try:
-        return np.array(query_t, dtype=float).reshape(-1)
+        q = np.array(query_t, dtype=float)
     except (TypeError, ValueError):
         return np.zeros(0)
+    return q if q.ndim == 1 else q.reshape(-1)  # reshape is a call of its own: the hot path's q is 1-D
 
 
 class PredictorBase:
