@@ -1,20 +1,25 @@
 """ATP's per-call prediction (paper Eq. 10-19) for fit="time", compiled.
 
 ATP runs once per lidar frame on a handful of points: a cubic fit to 10 estimates, two 30-step
-recursions, a second fit through 17 points, 21 evaluations. In numpy that is some forty calls on
-arrays of 2-30 elements, and after the rest of a frame's work each call pays a cold dispatch path
-(docs/latency.md): ~130 us hot, ~700 us cold. Compiled, the call is a few microseconds.
+recursions, a second fit through 17 points, 21 evaluations. In numpy that was some forty calls on
+arrays of 2-30 elements, each paying a cold dispatch path after the rest of a frame's work
+(docs/latency.md): predict() took ~125 us hot, ~600-700 us cold (tests/bench_fastcore.py). As
+`atp_predict`, one call that also does the template's checks of a clean history, it is ~10 us
+hot and ~180 us cold, most of the cold time in LAPACK's solve and numba's call and return path.
 
 The kernels are the numpy code they replaced (runtime/predictor/common.py's fit, turn and
 recursions as ATP used them), operation by operation: the same elementwise expressions, sums in
 numpy's pairwise order, running sums where numpy's cumsum ran, and the matrix and dot products
-and the normal equations' solve through BLAS and LAPACK (numba calls the OpenBLAS that numpy
-uses) rather than loops. Loops would be a little faster but differ in the last bits, and the
-last bits decide ties: a fitted velocity exactly reversed between two window points (a repeated
-position in a 3-point warm-up window) is a heading step of exactly pi, which the unwrap rounds one
-way or the other. The one known difference: numpy's float64 arctan2 is a SIMD routine on AVX-512
-machines, numba's is libm's; they differ by an ulp in a few percent of calls, which only such a
-tie could turn into more than rounding (numpy alone gives either answer, by machine).
+and the normal equations' solve through BLAS and LAPACK (numba calls the same OpenBLAS build as
+numpy) rather than loops; on the equality tests' inputs the results are numpy's to the bit but
+for arctan2 (below). Loops and a hand-written LU were faster (4 against 6 us hot, ~80 against
+~110 us cold) but differ in the last bits, and the last bits decide ties: a fitted velocity
+exactly reversed between two window points (a repeated position in a 3-point warm-up window, as
+in a recorded lockstep run) is a heading step of exactly pi, which the unwrap rounds one way or
+the other. The one known difference: numpy's float64 arctan2 is a SIMD routine on AVX-512
+machines, numba's is libm's; they differ by an ulp in a few percent of calls (1e-14 in the
+forecast), which only such a tie could turn into more (numpy alone gives either answer, by
+machine).
 
 Not compiled (runtime/predictor/atp.py keeps the numpy code for them): fit="y_of_x", orders above
 `MAX_ORDER` (an SVD least-squares solve), and the inputs the kernels refuse. A Gram matrix that is
@@ -30,9 +35,10 @@ import math
 import numpy as np
 
 from runtime.jit import kernel
+from runtime.predictor.common import _NORMAL_EQ_MAX_ORDER
 
-# The orders solved by normal equations (common._NORMAL_EQ_MAX_ORDER): higher ones take lstsq.
-MAX_ORDER = 4
+# The orders the numpy fit solves by normal equations: higher ones take lstsq, which stays numpy.
+MAX_ORDER = _NORMAL_EQ_MAX_ORDER
 
 # Status of a kernel call.
 OK = 0
