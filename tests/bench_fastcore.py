@@ -10,6 +10,7 @@ The cores: the IMM estimator step as the "mpc" pipeline runs it (deploy/tracker.
 predict() with the shipped [predictor.atp] params on a 150-point history and 21 query times, as
 TrackerCore calls them. "imm kernel" is the IMM step's compiled call alone (imm_kernel.imm_step on
 a copy of the estimator's buffer, the same frames): the rest of "imm step" is its Python around.
+ATP also runs on its numpy path ("numpy", the code before its kernels), side by side.
 "Cold" sleeps 60 ms and walks 8 MB between calls, so caches and the branch predictor have moved
 on, as they have between two lidar frames on the vehicle.
 """
@@ -62,6 +63,14 @@ def make_cores() -> tuple:
     return imm, make_predictor("atp", tracker.predictor["atp"]), mount
 
 
+def numpy_atp():
+    """ATP with the shipped params on its numpy path (the code before its kernels, which it keeps
+    for y(x), lstsq orders and refused inputs), through the template: the "before" of the kernels."""
+    atp = make_predictor("atp", load_tracker().predictor["atp"])
+    atp._compiled = False  # type: ignore[attr-defined]  # what ATP decides for uncompiled options
+    return atp
+
+
 def bench(n: int) -> dict[str, dict[str, float]]:
     cores = {"current": make_cores()}
     mount = TurntableMount(0.0, 0.0, 0.0)
@@ -88,7 +97,9 @@ def bench(n: int) -> dict[str, dict[str, float]]:
         for us in _time({"current": kernel_calls}, mode == "cold").values():
             res[f"current imm kernel  {mode}"] = _stats(us)
         hists = [atp_history(i) for i in range(n + 20)]
-        for v, (_imm, atp, _) in cores.items():
+        calls = {}
+        atps = {v: atp for v, (_imm, atp, _) in cores.items()} | {"numpy": numpy_atp()}
+        for v, atp in atps.items():
             calls[v] = [
                 lambda t=t, xy=xy, atp=atp: atp.predict(History(t, xy), t[-1] + FORECAST_OFFSETS)
                 for t, xy in hists
