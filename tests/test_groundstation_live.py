@@ -179,16 +179,20 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
         node_process("tracker", plain, endpoint),
         open_session(NODE_CONFIG, connect=[endpoint]) as session,
     ):
-        # Only the outputs (and the truth): the inputs' publishers then match the tracker alone.
-        sub = session.declare_subscriber(
-            "ugv/ugv1/target/**",
-            lambda s: got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
-        )
+        # Only the outputs (and the truth), and the replayed epoch: the run's figures start
+        # WARMUP_S after the bench's epoch, and without it the replay's would count from the first
+        # truth (the drone's telemetry runs before the epoch). The inputs' publishers then match
+        # the tracker alone.
+        def keep(s) -> None:
+            got.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), ""))
+
+        subs = [session.declare_subscriber(k, keep) for k in ("ugv/ugv1/target/**", "ugv/ugv1/sim/epoch")]
         assert wait_alive(session, "ugv1", "tracker"), "the tracker did not come up"
         inputs = ("perception/detection", "vehicle/pose")  # the tracker's subscriptions
         counts = replay(session, path, threading.Event(), keys=SENSOR_KEYS, wait_for=inputs)
         time.sleep(0.5)  # the last estimates in flight
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
     assert counts["sent"] > 100
     replayed = summarize(to_series(got, "ugv1"))
     a, b = original["estimation_m"], replayed["estimation_m"]

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
@@ -32,7 +32,12 @@ class ZenohSection(Frozen):
 class SimSection(Frozen):
     scenario: str = Field("scenarios/paper.toml", description="the world's scenario")
     seed: int = Field(1, description="the run's seed (same meaning as in `ugv bench paper`)")
-    epoch_wait_s: float = Field(10.0, gt=0, description="how long sim processes wait for the world's epoch")
+    epoch_wait_s: float = Field(
+        45.0,
+        gt=0,
+        description="how long sim processes wait for the world's epoch; above start_timeout_s + 1 s, for"
+        " the world waits that long for the vehicle's nodes before it sets one",
+    )
     state_rate_hz: float = Field(100.0, gt=0, description="ECU -> world vehicle-state rate")
     sensor: Literal["detections", "points"] = Field(
         "detections", description="the world's lidar output: 3-D detections, or point clouds (sensor/points)"
@@ -45,6 +50,15 @@ class SimSection(Frozen):
     start_timeout_s: float = Field(
         30.0, gt=0, description="longest wait for `start_when_up`; then the world starts anyway and warns"
     )
+
+    @model_validator(mode="after")
+    def _waits_nest(self) -> SimSection:
+        if self.epoch_wait_s <= self.start_timeout_s + 1.0:
+            raise ValueError(
+                f"epoch_wait_s ({self.epoch_wait_s:g}) must exceed start_timeout_s + 1 s"
+                f" ({self.start_timeout_s + 1.0:g}): the drone would give up before the world starts"
+            )
+        return self
 
 
 class CanSection(Frozen):
