@@ -11,12 +11,16 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from runtime.errors import ConfigError
+
+if TYPE_CHECKING:
+    from runtime.nodes.settings import Deployment
 
 console = Console(stderr=True)
 
@@ -103,32 +107,14 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
 
 def cmd_compile(args: argparse.Namespace) -> int:
     """Build every shipped pipeline's cores once: their numba kernels compile into the cache (or
-    load from it), so that no node compiles at its start on the vehicle."""
-    from runtime.controller import make_controller
-    from runtime.estimator import make_estimator
-    from runtime.geometry import TurntableMount
-    from runtime.predictor import make_predictor
-    from runtime.tracker_config import load_tracker, vehicle_path
-    from runtime.vehicle.params import load_vehicle
-
-    t0 = time.perf_counter()
-    tracker = load_tracker(args.tracker)
-    vehicle = load_vehicle(vehicle_path(tracker))
-    for name, pipe in tracker.tracking.pipelines.items():
-        make_estimator(
-            pipe.estimator,
-            tracker.pipeline_estimator_params(name),
-            TurntableMount(0.0, 0.0, 0.0),
-            tracker.sensor.noise(),
-        )
-        make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
-        make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
+    load from it), so that no node compiles at its start on the vehicle (runtime/precompile.py)."""
     from runtime.jit import CACHE_DIR, prune_old_caches
+    from runtime.precompile import compile_pipelines
 
+    n, seconds = compile_pipelines(args.tracker)
     removed = prune_old_caches()
     print(
-        f"kernels of {len(tracker.tracking.pipelines)} pipelines ready in {time.perf_counter() - t0:.1f} s"
-        f" (cache {CACHE_DIR}; {len(removed)} older versions removed)"
+        f"kernels of {n} pipelines ready in {seconds:.1f} s (cache {CACHE_DIR}; {len(removed)} older removed)"
     )
     return 0
 
@@ -156,14 +142,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
 _STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
 
 
-def _wait_promotion() -> bool:
+def _wait_promotion(name: str, deployment: Deployment) -> bool:
     """A warm spare: imports done; wait for SIGUSR1 (promoted: True) or SIGTERM / SIGINT (False)."""
     import importlib
 
     from runtime.launch.supervisor import STANDBY_READY
+    from runtime.precompile import KERNEL_NODES, compile_pipelines
 
     for module in ("runtime.bus.node", "runtime.bus.session", "zenoh"):  # the rest of a start-up
         importlib.import_module(module)
+    if name in KERNEL_NODES:  # its kernels into this process now: a promotion must not compile
+        compile_pipelines(deployment.resolve(deployment.tracker))
 
     print(STANDBY_READY, flush=True)
     sig = signal.sigwait(_STANDBY_SIGNALS)
@@ -187,7 +176,7 @@ def cmd_node(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run = resolve("node", NODES, args.name)
     deployment = load_deployment(args.config)
-    if args.standby and not _wait_promotion():
+    if args.standby and not _wait_promotion(args.name, deployment):
         return 0
     stop = threading.Event()
     ctx = NodeContext(

@@ -183,8 +183,9 @@ def _nis(nu0: float, nu1: float, s: np.ndarray) -> float:
 
 @kernel
 def _linearisation(heading: float, buf: np.ndarray, lin: np.ndarray) -> None:
-    """The frame's parts of h, H and M (observation.Linearisation) into lin[0..3]: R_B, R_T,
-    H = R_T^T R_B^T and A = R_T^T (R_B J)^T, M's heading column being A (X - P_B); lin[4] scratch."""
+    """The frame's parts of h, H and M that depend only on the pose (observation.jacobians) into
+    lin[0..3]: R_B, R_T, H = R_T^T R_B^T and A = R_T^T (R_B J)^T, M's heading column being
+    A (X - P_B); lin[4] scratch."""
     r_b, r_t, h_x, a_th, r_bj = lin[0], lin[1], lin[2], lin[3], lin[4]
     cb, sb = math.cos(heading), math.sin(heading)
     ct, st = math.cos(buf[CFG_MOUNT_YAW]), math.sin(buf[CFG_MOUNT_YAW])

@@ -8,7 +8,6 @@ the innovation covariance instead of being ignored.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -57,33 +56,6 @@ def jacobians(x: np.ndarray, pose: Pose2D, mount: TurntableMount) -> tuple[np.nd
     d_theta = r_t.T @ (r_b @ _J).T @ (x - pose.position)
     m = np.column_stack([np.eye(2), -h_x, d_theta])
     return h_x, m
-
-
-@dataclass(frozen=True)
-class Linearisation:
-    """The parts of h, H and M that depend only on the vehicle's pose: one per frame, any states."""
-
-    position: np.ndarray  # P_B
-    offset: np.ndarray  # ^B P_T
-    r_b: np.ndarray  # R_B
-    r_t: np.ndarray  # R_T
-    h_x: np.ndarray  # H = R_T^T R_B^T
-    a: np.ndarray  # M's heading column is d_theta = A (X - P_B), as in `jacobians`
-
-    @classmethod
-    def at(cls, pose: Pose2D, mount: TurntableMount) -> Linearisation:
-        # rotation() in math floats: numpy's scalar cos/sin cost more than the matrices' arithmetic
-        cb, sb = math.cos(pose.heading), math.sin(pose.heading)
-        ct, st = math.cos(mount.yaw), math.sin(mount.yaw)
-        r_b, r_t = np.array([[cb, -sb], [sb, cb]]), np.array([[ct, -st], [st, ct]])
-        return cls(
-            np.array([pose.x, pose.y]),
-            np.array([mount.x, mount.y]),
-            r_b,
-            r_t,
-            r_t.T @ r_b.T,
-            r_t.T @ (r_b @ _J).T,
-        )
 
 
 def invert(z: np.ndarray, pose: Pose2D, mount: TurntableMount) -> np.ndarray:

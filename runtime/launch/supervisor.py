@@ -140,9 +140,7 @@ class Supervisor:
         with self._lock:
             self.sink(text)
 
-    def _pump(
-        self, child: Child, stream: IO[bytes], log_file: IO[str] | None, spare: bool = False
-    ) -> None:
+    def _pump(self, child: Child, stream: IO[bytes], log_file: IO[str] | None, spare: bool = False) -> None:
         for raw in iter(stream.readline, b""):
             line = raw.decode(errors="replace").rstrip("\n")
             if spare and line == STANDBY_READY:
@@ -212,6 +210,13 @@ class Supervisor:
         return True
 
     def start(self) -> None:
+        # The kernel nodes' kernels into the cache first (runtime/precompile.py): a second when it
+        # is warm; after an update it compiles here once rather than in every node at once.
+        from runtime.precompile import compile_for_launch
+
+        seconds = compile_for_launch(self.spec)
+        if seconds:
+            self._log("launch", f"kernels ready in {seconds:.1f} s")
         for child in self.children:
             child.spare_due = time.monotonic() + self.spare_delay_s  # spares once everyone is up
             self._spawn(child)
