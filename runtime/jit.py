@@ -19,7 +19,10 @@ kernel starts a fresh cache. It sits under `$NUMBA_CACHE_DIR` if set, else
 `$XDG_CACHE_HOME/ugv-runtime/numba` (default `~/.cache/...`); `ugv compile` fills it and removes
 the directories of older versions.
 
-`NUMBA_DISABLE_JIT=1` runs the same functions as plain Python (debugging, coverage).
+`NUMBA_DISABLE_JIT=1` runs the same functions as plain Python (debugging, coverage), with
+Python's error model: a division by zero or a log of a negative raises where the kernels give
+inf/nan (the equality tests pass so; the tests of compiled behaviour and of the kernels' error
+codes do not apply).
 Cores compile (or load) their kernels when constructed, never on the first frame: a node must
 not stall seconds on its first detection.
 """
