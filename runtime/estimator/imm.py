@@ -4,10 +4,12 @@ Crosswind makes the target's acceleration switch between near zero (calm flight)
 A single filter must pick one process noise, trading lag in gusts against noise in calm flight; the
 Interacting Multiple Model estimator (Blom & Bar-Shalom, 1988) runs both and weighs them by how
 well each explains the recent detections. Both models are the same transition model
-(runtime.estimator.motion, by default `RelativeCv`: the paper's Eq. 5 with the relative velocity as
-a state) with two process noises. Switching is a Markov chain whose per-frame probabilities come
-from a mean sojourn time in seconds, so irregular frame intervals are handled. Outliers are gated
-on the combined estimate, as in `GatedEkf`.
+(runtime.estimator.motion: by default `GlobalCv` with its velocity turning with the gyro;
+`frame = "relative"` is `RelativeCv`, the paper's Eq. 5 with the relative velocity as a state)
+with two process noises. Switching is a Markov chain whose per-frame probabilities come from a mean
+sojourn time in seconds, so irregular frame intervals are handled. Outliers are gated on the
+combined estimate, as in `GatedEkf` (`gate_on = "any_model"`: on the most permissive of it and the
+two models').
 
 The per-frame arithmetic is compiled (runtime.estimator.imm_kernel): one kernel call a frame for
 the GlobalCv frames the pipelines run; the `relative` frame mixes in a kernel, predicts its models
