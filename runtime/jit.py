@@ -16,8 +16,8 @@ kernel it calls (in another file) does, so after an update a caller could keep r
 callee's code. Hence every kernel lives in a module named `*_kernel.py` (checked by `kernel`),
 and the cache directory is named by a hash of all of them and of this file: any change to any
 kernel starts a fresh cache. It sits under `$NUMBA_CACHE_DIR` if set, else
-`$XDG_CACHE_HOME/ugv-runtime/numba` (default `~/.cache/...`); `ugv compile` fills it and removes
-the directories of older versions.
+`$XDG_CACHE_HOME/ugv-runtime/numba` (default `~/.cache/...`; a temporary directory when that cannot
+be created); `ugv compile` fills it and removes the directories of older versions.
 
 `NUMBA_DISABLE_JIT=1` runs the same functions as plain Python (debugging, coverage), with
 Python's error model: a division by zero or a log of a negative raises where the kernels give
@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
@@ -65,7 +66,20 @@ def cache_root() -> Path:
     return Path(xdg) / "ugv-runtime" / "numba"
 
 
-CACHE_DIR = cache_root() / _sources_hash()
+def _writable(path: Path) -> Path:
+    """`path`, or the same version's directory under the system's temporary directory when `path`
+    cannot be created (a service user without a home): numba's own fallback, `__pycache__` beside
+    the sources, would lose the version naming above."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    except OSError:
+        fallback = Path(tempfile.gettempdir()) / f"ugv-runtime-numba-{os.getuid()}" / path.name
+        fallback.mkdir(parents=True, exist_ok=True)
+        return fallback
+
+
+CACHE_DIR = _writable(cache_root() / _sources_hash())
 # Read by numba when each kernel is decorated (its cache locator), so set before any kernel module
 # is imported: they all import this module first.
 numba.config.CACHE_DIR = str(CACHE_DIR)

@@ -44,3 +44,10 @@ def test_prune_keeps_only_the_current_version(tmp_path, monkeypatch):
     monkeypatch.setattr(jit, "CACHE_DIR", current)
     assert jit.prune_old_caches() == [old]
     assert current.is_dir() and other.is_dir() and not old.exists()
+
+
+def test_an_unwritable_cache_root_falls_back_to_the_same_version_under_tmp(tmp_path, monkeypatch):
+    monkeypatch.setattr(jit.tempfile, "gettempdir", lambda: str(tmp_path))
+    got = jit._writable(jit.Path("/proc/no-such-home/.cache/ugv-runtime/numba/0123456789abcdef"))
+    assert got.is_dir() and got.name == "0123456789abcdef" and got.is_relative_to(tmp_path)
+    assert jit._writable(tmp_path / "ok" / "v1") == tmp_path / "ok" / "v1"  # a writable path as is
