@@ -271,6 +271,8 @@ def run_demo(
         if bench is not None:
             opened = bench.vehicle_link().open()
         else:
+            # A peer like the nodes (not a client of the router): the recording then has the
+            # arrival order the nodes saw, which a replay into a live tracker reproduces.
             opened = open_session(DEPLOY / "zenoh" / "node.json5", connect=[endpoint])
         with opened as session:
             sub = session.declare_subscriber(f"ugv/{dep.vehicle_id}/**", rec.on_sample)

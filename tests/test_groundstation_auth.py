@@ -91,8 +91,8 @@ def test_ground_station_reads_but_cannot_put_on_control(secured):
 
 
 def _quick(cfg):
-    """A refused client gives up after 1 s instead of the shipped 3 s (keeps the test short)."""
-    cfg.insert_json5("connect/timeout_ms", '{"router": -1, "peer": -1, "client": 1000}')
+    """A refused node or client gives up after 1 s instead of the shipped 3 s (keeps the test short)."""
+    cfg.insert_json5("connect/timeout_ms", '{"router": -1, "peer": 1000, "client": 1000}')
     return cfg
 
 
@@ -114,6 +114,34 @@ def test_clients_without_the_credentials_cannot_connect(secured, tmp_path):
     # And the right ones do connect (the negative results above are not a dead router).
     with _vehicle_session(tcp, secrets.vehicle):
         pass
+
+
+def test_nodes_link_to_each_other_only_with_the_vehicle_credentials(secured, tmp_path):
+    """The nodes are peers linked directly (deploy/zenoh/node.json5); a node's own listener
+    checks the vehicle's credentials too, so the router's auth cannot be bypassed through it."""
+    secrets, tcp, _ = secured
+    node_port = f"tcp/127.0.0.1:{free_port()}"
+    cfg = load_config(DEPLOY / "zenoh" / "node.json5", connect=[tcp], listen=[node_port])
+    with (
+        open_loaded(apply_auth(cfg, credentials=secrets.vehicle)) as node,
+        _vehicle_session(tcp, secrets.vehicle) as other,
+    ):
+        assert _wait(lambda: str(other.info.zid()) in {str(z) for z in node.info.peers_zid()})
+        # Straight to the node's listener, not through the router: no credentials, then wrong ones.
+        wrong = tmp_path / "wrong.credentials"
+        wrong.write_text("vehicle:not-the-password\n")
+        wrong.chmod(0o600)
+        for creds in (None, wrong):
+            direct = load_config(DEPLOY / "zenoh" / "client.json5", connect=[node_port])
+            if creds is not None:
+                apply_auth(direct, credentials=creds)
+            with pytest.raises(BusError):
+                open_loaded(_quick(direct))
+        # The vehicle's credentials do link straight to it (the refusals above are not a dead port).
+        direct = load_config(DEPLOY / "zenoh" / "client.json5", connect=[node_port])
+        with open_loaded(_quick(apply_auth(direct, credentials=secrets.vehicle))) as s:
+            linked = {str(z) for z in s.info.peers_zid()} | {str(z) for z in s.info.routers_zid()}
+            assert str(node.info.zid()) in linked
 
 
 def test_a_node_authenticates_with_its_deployment_credentials(secured):

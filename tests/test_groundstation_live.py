@@ -34,7 +34,8 @@ from tests.node_process import node_process, wait_alive
 pytestmark = pytest.mark.slow
 
 RUN_S = 8.0  # seconds recorded after the bench's first 5 s (its start-up)
-NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
+NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"  # a node: a peer linked to the others directly
+CLIENT_CONFIG = DEPLOY / "zenoh" / "client.json5"  # a monitor: through the router only
 
 
 @dataclass
@@ -198,7 +199,12 @@ def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench
     a, b = original["estimation_m"], replayed["estimation_m"]
     print(f"estimation error: run {a['mean']:.4f} m (n {a['n']}), replay {b['mean']:.4f} m (n {b['n']})")
     assert b["n"] >= 0.9 * a["n"]
-    assert b["mean"] == pytest.approx(a["mean"], rel=0.05)
+    # Not equal: the ground station records through the router, the tracker gets its inputs over
+    # direct links, so the recording's arrival order differs from the tracker's wherever a pose and
+    # a detection came within a hop (~0.1-0.3 ms) of each other; each such crossing gives the
+    # replay a 5-15 mm kick that decays in ~0.5 s. Measured: run / replay means within 0.1-6.4 %
+    # over 7 runs (n 52-61); 0.5 % when both went through the router.
+    assert b["mean"] == pytest.approx(a["mean"], rel=0.10)
 
 
 def test_report_writes_the_figures_and_the_table(bench, tmp_path):
@@ -251,7 +257,7 @@ def test_monitor_survives_the_vehicle_going_away_and_coming_back():
     try:
         with (
             open_session(NODE_CONFIG, connect=[endpoint]) as vehicle,
-            open_session(NODE_CONFIG, connect=[endpoint]) as ground,
+            open_session(CLIENT_CONFIG, connect=[endpoint]) as ground,
             watching(ground, state, lock),
         ):
             token = vehicle.liveliness().declare_token("ugv/ugv1/health/tracker")

@@ -7,9 +7,16 @@ a credentials file (one line `user:password`, the format of zenoh's own dictiona
 to `apply_auth` by path; the deployment names that path (`[zenoh] credentials`), the ground
 station tools take `--credentials`. See docs/deploy.md, "Ground station access".
 
+The vehicle's nodes are peers that link to each other directly (deploy/zenoh/node.json5). usrpwd
+is checked by the side that accepts a link, against its dictionary; so a peer given credentials
+also takes its own credentials file as its dictionary (the file's one `user:password` line is the
+dictionary format), unless its config names one: a node then accepts links only from processes
+that hold the vehicle's password, i.e. the other nodes, and the router checks everyone else.
+
 Checked with eclipse-zenoh 1.10.2: a client with usrpwd set cannot connect to a router without
-auth, so credentials are applied only when given; a TLS root CA in a client's config costs
-nothing on tcp links (it is read when a tls link is opened).
+auth, so credentials are applied only when given; two peers with credentials but no dictionary
+fail to link (and their samples then never meet: the router does not relay between peers); a TLS
+root CA in a client's config costs nothing on tcp links (it is read when a tls link is opened).
 """
 
 from __future__ import annotations
@@ -49,6 +56,13 @@ def check_private(path: str | Path) -> None:
         raise ConfigError(f"{path}: readable by group/others (mode {oct(mode & 0o777)}); chmod 600 it")
 
 
+def _get(cfg: zenoh.Config, key: str) -> object:
+    try:
+        return json.loads(cfg.get_json(key))
+    except zenoh.ZError:
+        return None
+
+
 def apply_auth(
     cfg: zenoh.Config,
     *,
@@ -58,6 +72,8 @@ def apply_auth(
 ) -> zenoh.Config:
     """Insert the user/password of `credentials` and the CA that signs the router's certificate.
 
+    A peer's config also gets `credentials` as its dictionary (see the module's docstring).
+
     Returns `cfg` (changed in place). Nothing is inserted for an argument that is None.
     """
     updates: list[tuple[str, str]] = []
@@ -65,6 +81,8 @@ def apply_auth(
         check_private(credentials)
         user, password = read_credentials(credentials)
         updates += [("transport/auth/usrpwd/user", user), ("transport/auth/usrpwd/password", password)]
+        if _get(cfg, "mode") == "peer" and not _get(cfg, "transport/auth/usrpwd/dictionary_file"):
+            updates.append(("transport/auth/usrpwd/dictionary_file", str(Path(credentials).resolve())))
     if tls_root_ca is not None:
         ca = Path(tls_root_ca)
         if not ca.is_file():

@@ -36,9 +36,12 @@ class SecureBench:
         )
 
     def vehicle_link(self) -> GroundLink:
-        """A vehicle-side client (the demo's own recorder): node.json5 with the nodes' credentials."""
+        """A vehicle-side session (the demo's own recorder): a peer of the nodes, node.json5 with
+        their credentials, so it sees the samples in the order the nodes do."""
         return GroundLink(
-            config=DEPLOY / "zenoh" / "node.json5", connect=(self.endpoint,), credentials=self.secrets.vehicle
+            config=DEPLOY / "zenoh" / "node.json5",
+            connect=(self.endpoint,),
+            credentials=self.secrets.vehicle,
         )
 
 

@@ -3,7 +3,7 @@
 `deploy/zenoh/groundstation.json5` by default (TLS to the vehicle's router, user `groundstation`);
 `--connect` replaces its endpoint, `--credentials` adds the user/password (runtime.bus.auth),
 `--tls-ca` the CA. For the virtual bench's loopback router without auth, pass
-`--zenoh deploy/zenoh/node.json5 --connect @runs/demo/endpoint.txt` (`ugv demo` writes its
+`--zenoh deploy/zenoh/client.json5 --connect @runs/demo/endpoint.txt` (`ugv demo` writes its
 router's endpoint there).
 """
 
