@@ -80,6 +80,20 @@ def make_pose(stamp: float) -> VehiclePose:
 # -- delivery ---------------------------------------------------------------------------------------
 
 
+def test_put_applies_updates_in_the_copy_that_sets_the_seq(client):
+    received: list[Detection] = []
+    with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
+        b.subscribe("perception/detection", received.append)
+        pub = a.publisher("perception/detection")
+        assert pub.wait_matched(DEADLINE_S)
+        now = time.time()
+        det = Detection.hit(now - 0.01, 1.0, 2.0)
+        sent = pub.put(det, sent=now)
+        assert (sent.seq, sent.sent, det.seq, det.sent) == (0, now, 0, None)  # the caller's is untouched
+        assert wait_for(lambda: len(received) == 1)
+        assert received[0] == sent
+
+
 def test_exact_counts_in_order(client):
     received: list[VehiclePose] = []
     with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
@@ -476,6 +490,44 @@ def test_router_process_serves_and_exits_cleanly_on_sigterm():
         for stream in (proc.stdout, proc.stderr):
             if stream:
                 stream.close()
+
+
+def _eventually(cond: Callable[[], bool], timeout_s: float = DEADLINE_S) -> bool:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def test_nodes_link_directly_and_keep_talking_without_the_router():
+    """node.json5's topology: every node links to every other (gossip through the router), so a
+    sample goes node -> node, and the mesh does not need the router once it is built."""
+    node_cfg = REPO / "deploy" / "zenoh" / "node.json5"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(ep)
+    got: list[bytes] = []
+    try:
+        with (
+            open_session(node_cfg, connect=[ep]) as a,
+            open_session(node_cfg, connect=[ep]) as b,
+            open_session(node_cfg, connect=[ep]) as c,
+        ):
+            zids = {s: str(s.info.zid()) for s in (a, b, c)}
+            for s in (a, b, c):  # a full mesh: each node has a link to the two others
+                others = {z for t, z in zids.items() if t is not s}
+                assert _eventually(lambda s=s, o=others: o <= {str(z) for z in s.info.peers_zid()})
+                assert [str(z) for z in s.info.routers_zid()]  # and to the router
+            c.declare_subscriber("test/mesh", lambda smp: got.append(smp.payload.to_bytes()))
+            pub = a.declare_publisher("test/mesh")
+            assert _eventually(lambda: bool(pub.matching_status.matching))
+            router.close()
+            assert _eventually(lambda: not list(a.info.routers_zid()))
+            pub.put(b"after the router")
+            assert _eventually(lambda: b"after the router" in got)
+    finally:
+        router.close()
 
 
 def test_router_refuses_an_unsafe_config(tmp_path):

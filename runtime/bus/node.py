@@ -123,12 +123,16 @@ class TypedPublisher(Generic[P]):
     def next_seq(self) -> int:
         return self._seq
 
-    def put(self, msg: P) -> P:
-        """Publish `msg` with the next seq; returns the payload as sent (with its seq)."""
+    def put(self, msg: P, **updates: Any) -> P:
+        """Publish `msg` with the next seq; returns the payload as sent (with its seq).
+
+        `updates`: fields to replace in the same copy that sets the seq (e.g. the bridge's
+        `sent` stamp): one copy per put instead of two. Not validated again, like the seq.
+        """
         if not isinstance(msg, self.model):
             raise TypeError(f"{self.short} carries {self.model.__name__}, not {type(msg).__name__}")
         with self._lock:  # seq order == put order, even with several producer threads
-            sent = msg.model_copy(update={"seq": self._seq})
+            sent = msg.model_copy(update={**updates, "seq": self._seq})
             data = encode(sent)
             try:
                 self._pub.put(data)

@@ -165,7 +165,7 @@ def run(ctx: NodeContext) -> int:
 
         def publish(det: Detection | None) -> None:
             if det is not None:
-                pub.put(det.model_copy(update={"sent": time.time()}))
+                pub.put(det, sent=time.time())
 
         mailbox = LatestMailbox()
 
