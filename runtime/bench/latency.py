@@ -1,7 +1,8 @@
 """`ugv bench latency`: the virtual bench's pipeline latency beside the Zenoh round-trip floor.
 
-The floor: a client publishes a small payload through the router to a second client that echoes
-it back (both on loopback, the same topology as the nodes); half the round trip is one hop, the
+The floor: a session publishes a small payload to a second one that echoes it back, both opened
+from the nodes' own config (deploy/zenoh/node.json5: peers on loopback that link directly, the
+router for discovery), so the floor has the nodes' topology; half the round trip is one hop, the
 least any bus hop of the pipeline can cost on this machine. Measured twice:
 - back to back (the classic floor: both ends hot, in one process);
 - paced: one ping every `pace_s`, the echo in its own process, so both ends sleep between
