@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import signal
@@ -140,6 +141,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 _STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
+# Nodes whose warm spare runs in the shadow of the active process (subscribed, unannounced, not
+# publishing) instead of waiting before its start: their state takes long to rebuild. The
+# tracker's forecasts are withheld until ATP has N_L estimates (~1 s), longer than the
+# controller's prediction timeout, so a tracker started fresh stops the vehicle.
+SHADOW_NODES = frozenset({"tracker"})
 
 
 def _wait_promotion(name: str, deployment: Deployment) -> bool:
@@ -176,8 +182,12 @@ def cmd_node(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run = resolve("node", NODES, args.name)
     deployment = load_deployment(args.config)
-    if args.standby and not _wait_promotion(args.name, deployment):
-        return 0
+    await_promotion = None
+    if args.standby:
+        if args.name in SHADOW_NODES:  # it runs, unannounced, and waits once subscribed
+            await_promotion = functools.partial(_wait_promotion, args.name, deployment)
+        elif not _wait_promotion(args.name, deployment):
+            return 0
     stop = threading.Event()
     ctx = NodeContext(
         args.name,
@@ -186,6 +196,7 @@ def cmd_node(args: argparse.Namespace) -> int:
         args.connect or [],
         stop,
         realtime_priority=args.realtime,
+        await_promotion=await_promotion,
     )
     from runtime.nodes.diag import start_drop_reporter
 

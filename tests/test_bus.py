@@ -289,6 +289,34 @@ def test_liveliness_token_lives_exactly_as_long_as_the_with_block(client):
         watch.undeclare()
 
 
+def test_an_unannounced_node_subscribes_without_a_token_until_it_announces(client):
+    """A warm spare in the shadow (runtime/nodes/tracker.py): it takes the inputs, unseen."""
+    events: list[tuple[str, str]] = []
+    got: list[VehiclePose] = []
+    observer = client()
+    watch = observer.liveliness().declare_subscriber(
+        f"ugv/{VID}/health/**", lambda s: events.append((kind(s), str(s.key_expr))), history=True
+    )
+    try:
+        with Node("pub", VID, client()) as a, Node("spare", VID, client(), announce=False) as spare:
+            spare.subscribe("vehicle/pose", got.append)
+            pub = a.publisher("vehicle/pose")
+            assert pub.wait_matched(DEADLINE_S)
+            pub.put(make_pose(time.time() - 0.1))
+            assert wait_for(lambda: len(got) == 1)  # subscribed and delivered
+            assert not spare.running
+            assert not wait_for(lambda: ("PUT", health_key(VID, "spare")) in events, timeout=0.3)
+            spare.announce()
+            spare.announce()  # idempotent
+            assert spare.running
+            assert wait_for(lambda: ("PUT", health_key(VID, "spare")) in events)
+        assert wait_for(lambda: ("DELETE", health_key(VID, "spare")) in events)
+        with pytest.raises(RuntimeError, match="not running"):
+            Node("outside", VID, client(), announce=False).announce()
+    finally:
+        watch.undeclare()
+
+
 def test_liveliness_history_and_closed_session(client):
     session = client()
     with Node("controller", VID, session):

@@ -105,6 +105,7 @@ def test_short_fuzz_and_fault_run(tmp_path):
     plan = [
         ("controller", "kill"),
         ("can_driver", "kill"),
+        ("tracker", "kill"),
         ("can_driver", "kill_cold"),
         ("controller", "pause"),
         ("can_driver", "pause"),
@@ -154,6 +155,11 @@ def test_short_fuzz_and_fault_run(tmp_path):
             bridged = d["warm_spare"] and f["recovered_s"] < 0.5
             stopped = f["vehicle_stopped_s"]
             assert bridged or (stopped is not None and stopped < 0.5), faults_detail
+        if f["node"] == "tracker" and d["warm_spare"]:
+            # Its spare ran in the shadow (runtime/nodes/tracker.py): warm filter and history, so
+            # its forecasts go on at once. A tracker started fresh withholds them for ATP's
+            # warm-up, past the controller's prediction timeout: the vehicle stopped (0.61-0.65 s).
+            assert f["vehicle_stopped_s"] is None, faults_detail
     assert faults["router_restart_recovered_s"] is not None and faults["router_restart_recovered_s"] < 5.0
     assert faults["invalid_acted_on"] == 0, faults_detail["findings"]
 

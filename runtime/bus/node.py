@@ -224,6 +224,7 @@ class Node:
         *,
         clock: Callable[[], float] = time.time,
         log_interval_s: float = 5.0,
+        announce: bool = True,
     ) -> None:
         self.health_key = health_key(vehicle_id, name)  # validates both names
         self.drops_key = diag_key(vehicle_id, name, "drops")  # drop_report()'s, on both transports
@@ -239,12 +240,34 @@ class Node:
         self._publishers: list[TypedPublisher[Any]] = []
         self._subscriptions: list[Subscription[Any]] = []
         self._counters_q: Any = None
+        self._announce_on_enter = announce
+        self._entered = False
 
     # -- lifetime --------------------------------------------------------------------------
 
     def __enter__(self) -> Self:
-        if self._token is not None:
+        if self._entered:
             raise RuntimeError(f"node {self.name} is already running")
+        self._entered = True
+        if self._announce_on_enter:
+            try:
+                self.announce()
+            except BaseException:
+                self._entered = False
+                raise
+        return self
+
+    def announce(self) -> None:
+        """Declare the node's liveliness token and counters (idempotent).
+
+        `with Node(...)` does it on entry; `Node(..., announce=False)` defers it, for a warm spare
+        that subscribes and keeps its state warm in the shadow of the active process (invisible:
+        no token, no counters, and it must not publish) until it is promoted.
+        """
+        if not self._entered:
+            raise RuntimeError(f"node {self.name} is not running: use it inside its `with` block")
+        if self._token is not None:
+            return
         try:
             self._token = self.session.liveliness().declare_token(self.health_key)
         except zenoh.ZError as exc:
@@ -257,7 +280,6 @@ class Node:
             log.warning("node %s: no counters queryable: %s", self.name, exc)
         log.info("node %s up on %s", self.name, self.health_key)
         _RUNNING.add(self)
-        return self
 
     def _reply_counters(self, query: zenoh.Query) -> None:
         try:
@@ -288,6 +310,7 @@ class Node:
             _quietly(self._counters_q.undeclare)
             self._counters_q = None
         _RUNNING.discard(self)
+        self._entered = False
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
@@ -295,10 +318,11 @@ class Node:
 
     @property
     def running(self) -> bool:
+        """Announced: its liveliness token is up."""
         return self._token is not None
 
     def _require_running(self) -> None:
-        if self._token is None:
+        if not self._entered:
             raise RuntimeError(f"node {self.name} is not running: use it inside its `with` block")
 
     # -- keys, publishing, subscribing -------------------------------------------------------

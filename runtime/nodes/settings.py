@@ -6,6 +6,7 @@ Sections are per concern; a node reads what it needs. Relative paths resolve aga
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -160,8 +161,11 @@ class NodeContext:
     vehicle_id: str
     connect: list[str]
     stop: threading.Event
-    mode: Literal["client", "peer"] = "client"
     realtime_priority: int | None = None  # SCHED_FIFO once the session is open (the hot path)
+    # A warm spare of a node that keeps its state warm in the shadow of the active process (the
+    # tracker: its filter and history): the node calls it once subscribed, unannounced and not
+    # publishing; it blocks until promoted (True) or told to stop (False). None: not a spare.
+    await_promotion: Callable[[], bool] | None = None
 
     def open_session(self):
         """The node's zenoh session (with the deployment's credentials, if any). Nodes open it

@@ -174,7 +174,18 @@ def run(ctx: NodeContext) -> int:
     max_pose_age = dep.control.pose_timeout_s
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
-    with ctx.open_session() as session, Node("tracker", ctx.vehicle_id, session) as node:
+    # A warm spare runs the same core on the same inputs in the shadow of the active tracker
+    # (unannounced, publishing nothing), so that once promoted its filter and forecast history are
+    # warm: a tracker started fresh withholds forecasts until ATP's warm-up is over, longer than
+    # the controller's prediction timeout, which stops the vehicle.
+    shadow = ctx.await_promotion is not None
+    live = threading.Event()
+    if not shadow:
+        live.set()
+    with (
+        ctx.open_session() as session,
+        Node("tracker", ctx.vehicle_id, session, announce=not shadow) as node,
+    ):
         pub_est = node.publisher("target/estimate")
         pub_pred = node.publisher("target/prediction")
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
@@ -191,6 +202,13 @@ def run(ctx: NodeContext) -> int:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
                     pose = pose_at(used, det.stamp)
                     pred, finish = core.step_prediction_first(det, pose)
+            if not live.is_set():  # the shadow: state only (its drops are the active one's too)
+                if used is not None:
+                    est = finish()
+                    if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
+                        with lock:
+                            core.reset()
+                return
             if used is None:  # no trustworthy pose for this frame: it cannot be placed
                 node.count_drop(
                     "perception/detection", "no_pose", f"detection {det.seq}: no pose within {max_pose_age} s"
@@ -219,6 +237,12 @@ def run(ctx: NodeContext) -> int:
 
         node.subscribe("vehicle/pose", on_pose)
         node.subscribe("perception/detection", on_detection)
+        if ctx.await_promotion is not None:
+            if not ctx.await_promotion():
+                return 0
+            node.announce()
+            live.set()
+            log.info("promoted: the shadow's filter and history carry on")
         while not ctx.stop.wait(span_log.interval_s):
             span_log.flush()
         span_log.flush()
