@@ -520,15 +520,6 @@ def test_router_process_serves_and_exits_cleanly_on_sigterm():
                 stream.close()
 
 
-def _eventually(cond: Callable[[], bool], timeout_s: float = DEADLINE_S) -> bool:
-    end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > end:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def test_nodes_link_directly_and_keep_talking_without_the_router():
     """node.json5's topology: every node links to every other (gossip through the router), so a
     sample goes node -> node, and the mesh does not need the router once it is built."""
@@ -545,15 +536,15 @@ def test_nodes_link_directly_and_keep_talking_without_the_router():
             zids = {s: str(s.info.zid()) for s in (a, b, c)}
             for s in (a, b, c):  # a full mesh: each node has a link to the two others
                 others = {z for t, z in zids.items() if t is not s}
-                assert _eventually(lambda s=s, o=others: o <= {str(z) for z in s.info.peers_zid()})
+                assert wait_for(lambda s=s, o=others: o <= {str(z) for z in s.info.peers_zid()})
                 assert [str(z) for z in s.info.routers_zid()]  # and to the router
             c.declare_subscriber("test/mesh", lambda smp: got.append(smp.payload.to_bytes()))
             pub = a.declare_publisher("test/mesh")
-            assert _eventually(lambda: bool(pub.matching_status.matching))
+            assert wait_for(lambda: bool(pub.matching_status.matching))
             router.close()
-            assert _eventually(lambda: not list(a.info.routers_zid()))
+            assert wait_for(lambda: not list(a.info.routers_zid()))
             pub.put(b"after the router")
-            assert _eventually(lambda: b"after the router" in got)
+            assert wait_for(lambda: b"after the router" in got)
     finally:
         router.close()
 
