@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from runtime.controller.base import Command, VehicleState
 from runtime.controller.mpc.ltv_mpc import LtvMpcController, MpcParams, condense, lifted_solve
@@ -194,6 +196,40 @@ def test_bad_problems_are_rejected_before_piqp_sees_them(corrupt) -> None:
     res = solver.solve(bad)
     assert res.status == "invalid_problem" and not res.ok
     assert solver.solve(small_qp()).ok  # the solver is still usable (and nothing crashed)
+
+
+def _numpy_verdict(p: QPProblem) -> str:
+    """The check as numpy reductions (what the compiled check replaced), for comparison."""
+    if not np.isfinite(p.P.sum() + p.c.sum() + p.G.sum()):
+        return "P, c or G has NaN or inf"
+    for name, lo, hi in (("h", p.h_l, p.h_u), ("x", p.x_l, p.x_u)):
+        if not np.all(lo <= hi):
+            return f"{name} bounds: NaN, or lower above upper"
+        if lo.size and (lo.max() == np.inf or hi.min() == -np.inf):
+            return f"{name} bounds exclude every value (lower +inf or upper -inf)"
+    return ""
+
+
+_SPECIALS = st.sampled_from([0.0, 1.0, -1.0, 1e308, np.inf, -np.inf, np.nan])
+
+
+@given(st.lists(st.tuples(st.integers(0, 6), st.integers(0, 1), _SPECIALS), max_size=4))
+@settings(max_examples=300, deadline=None)
+def test_the_compiled_check_agrees_with_numpy(edits) -> None:
+    p = small_qp()
+    arrays = [p.P, p.c, p.G, p.h_l, p.h_u, p.x_l, p.x_u]
+    for which, index, value in edits:  # a few entries anywhere set to special values
+        a = arrays[which].reshape(-1, order="A")
+        a[index % a.size] = value
+    with np.errstate(all="ignore"):
+        assert validate_problem(p) == _numpy_verdict(p)
+
+
+def test_a_problem_of_another_dtype_is_refused() -> None:
+    p = small_qp()
+    p.c = np.array([1, -1])
+    assert "float64" in validate_problem(p)
+    assert PiqpDenseSolver().solve(p).status == "invalid_problem"
 
 
 def test_an_infeasible_problem_fails_cleanly_and_the_next_one_solves() -> None:

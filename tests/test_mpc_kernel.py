@@ -10,7 +10,7 @@ import pytest
 
 from runtime.controller import cascade_kernel, reference_kernel
 from runtime.controller.base import VehicleState
-from runtime.controller.mpc import mpc_kernel
+from runtime.controller.mpc import mpc_kernel, qp_kernel
 from runtime.controller.mpc.ltv_mpc import LtvMpcController, MpcParams, condense
 from runtime.controller.mpc.vehicle_model import DynamicErrorModel, KinematicErrorModel
 from runtime.controller.pure_pursuit import PurePursuit
@@ -126,7 +126,7 @@ def test_discretize_writes_every_entry_of_reused_buffers(vp: VehicleParams) -> N
 
 def _dispatchers() -> dict[str, object]:
     out = {}
-    for mod in (reference_kernel, mpc_kernel, cascade_kernel):
+    for mod in (reference_kernel, mpc_kernel, cascade_kernel, qp_kernel):
         for name in dir(mod):
             obj = getattr(mod, name)
             if hasattr(obj, "signatures") and getattr(obj, "__module__", "") == mod.__name__:

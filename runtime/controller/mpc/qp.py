@@ -17,7 +17,6 @@ on a solver whose last setup/update received a validated problem.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -26,6 +25,7 @@ import numpy as np
 from pydantic import Field
 
 from runtime.config import Frozen
+from runtime.controller.mpc import qp_kernel
 
 
 @dataclass
@@ -93,22 +93,27 @@ def validate_problem(problem: QPProblem) -> str:
     ):
         if vec.shape != (size,):
             return f"{name} must have shape ({size},), got {vec.shape}"
-    # One reduction per array: a NaN or inf anywhere makes the sum non-finite (a finite sum that
-    # overflows is rejected too, which is right for a problem with entries near 1e308). The ufunc
-    # reductions are called directly: the array methods' Python wrappers cost more than the sums
-    # of these small arrays (this runs every control step).
-    if not math.isfinite(float(_sum(P, None)) + float(_sum(c, None)) + float(_sum(G, None))):
-        return "P, c or G has NaN or inf"
-    for name, lo, hi in (("h", problem.h_l, problem.h_u), ("x", problem.x_l, problem.x_u)):
-        if not _all(_le(lo, hi), None):  # also False where either bound is NaN
-            return f"{name} bounds: NaN, or lower above upper"
-        if lo.size and (float(_max(lo, None)) == math.inf or float(_min(hi, None)) == -math.inf):
-            return f"{name} bounds exclude every value (lower +inf or upper -inf)"
-    return ""
+    # The values, in one compiled call (runtime/controller/mpc/qp_kernel.py): finiteness of P, c
+    # and G, then each pair of bounds in order (NaN fails) and not excluding every value.
+    arrays = (P, c, G, problem.h_l, problem.h_u, problem.x_l, problem.x_u)
+    if any(a.dtype != np.float64 for a in arrays):
+        return "P, c, G and the bounds must be float64 arrays"
+    return _REASONS[qp_kernel.check_problem(*arrays)]
 
 
-_sum, _all, _le = np.add.reduce, np.logical_and.reduce, np.less_equal
-_max, _min = np.maximum.reduce, np.minimum.reduce
+# 2 x 2: a 1-wide array is both C- and Fortran-contiguous, and numba would type G as C-ordered.
+_SMALL = QPProblem(
+    P=np.eye(2), c=np.zeros(2), G=np.ones((2, 2), order="F"), h_l=np.zeros(2), h_u=np.ones(2),
+    x_l=np.zeros(2), x_u=np.ones(2),
+)  # fmt: skip
+_REASONS = {
+    qp_kernel.OK: "",
+    qp_kernel.NON_FINITE: "P, c or G has NaN or inf",
+    qp_kernel.H_ORDER: "h bounds: NaN, or lower above upper",
+    qp_kernel.H_EMPTY: "h bounds exclude every value (lower +inf or upper -inf)",
+    qp_kernel.X_ORDER: "x bounds: NaN, or lower above upper",
+    qp_kernel.X_EMPTY: "x bounds exclude every value (lower +inf or upper -inf)",
+}
 
 
 _STATUS = {
@@ -135,6 +140,9 @@ class PiqpDenseSolver:
         self._ready = False  # True only after setup/update with a validated problem
         self.setups = 0
         self.updates = 0
+        # The problem check's kernel, loaded (or compiled) now for the MPC's layouts (P C-ordered,
+        # G Fortran-ordered), never on a control step.
+        validate_problem(_SMALL)
 
     def reset(self) -> None:
         """Forget the solver; the next solve runs a fresh setup."""
