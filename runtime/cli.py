@@ -355,6 +355,9 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
             t = r[key]
             table.add_row(key, f"{t['p50']:.3f}", f"{t['p99']:.3f}", f"{t['max']:.3f}")
     Console().print(table)
+    if not r.get("cvxpy_ms"):
+        print("cvxpy: not installed (or none of its PIQP/Clarabel/OSQP backends): no modelling-tool column;"
+              " `pip install -e '.[bench]'`")  # fmt: skip
     for name, value in r.get("ratios", {}).items():
         print(f"{name}: {value:.2f}")
     return 0

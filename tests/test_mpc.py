@@ -453,3 +453,17 @@ def test_the_curvature_bias_removes_the_offset_of_an_under_curved_forecast(vp: V
     assert np.abs(np.diff(bias)).max() <= 2.0 * 0.02 * params.dt + 1e-12
     assert bias[-40:].mean() > 0.02
     assert biased.errors[-100:].mean() < 0.5 * plain.errors[-100:].mean()
+
+
+def test_the_side_by_side_benchmark_reports_its_ratios_on_the_same_qps() -> None:
+    """`ugv bench mpc`'s figures (issue 4): our step, piqp bare and cvxpy on the same QPs."""
+    from runtime.controller.timing import bench_mpc, shipped_params
+
+    r = bench_mpc(40, params=shipped_params())
+    assert r["qp_failures"] == 0
+    assert set(r["ratios"]) == {
+        "step_over_piqp_bare_p50", "seam_over_piqp_bare_p50",
+        "cvxpy_over_step_p50", "cvxpy_over_piqp_bare_p50",
+    }  # fmt: skip
+    assert all(math.isfinite(v) and v > 0 for v in r["ratios"].values())
+    assert r["cvxpy_max_solution_diff"] < 1e-4  # the same problems: the same solutions
