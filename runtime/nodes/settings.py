@@ -180,11 +180,16 @@ class NodeContext:
         if z.credentials is not None:
             apply_auth(cfg, credentials=self.deployment.resolve(z.credentials), source=str(path))
         session = open_loaded(cfg, str(path))
+        if self.await_promotion is None:  # a shadow spare stays below the hot path until promoted
+            self.go_realtime()
+        return session
+
+    def go_realtime(self) -> None:
+        """SCHED_FIFO for every thread of the process, if the launcher asked for it."""
         if self.realtime_priority is not None:
             from runtime.launch.priority import make_realtime
 
             make_realtime(self.realtime_priority, f"node {self.name}")
-        return session
 
 
 def mount_of(p: PerceptionSection):

@@ -240,6 +240,7 @@ def run(ctx: NodeContext) -> int:
         if ctx.await_promotion is not None:
             if not ctx.await_promotion():
                 return 0
+            ctx.go_realtime()  # the shadow ran under the default scheduler, below the hot path
             node.announce()
             live.set()
             log.info("promoted: the shadow's filter and history carry on")
