@@ -28,6 +28,7 @@ from pathlib import Path
 
 import zenoh
 
+from runtime.bus.session import config_value
 from runtime.errors import ConfigError
 
 __all__ = ["apply_auth", "read_credentials"]
@@ -56,13 +57,6 @@ def check_private(path: str | Path) -> None:
         raise ConfigError(f"{path}: readable by group/others (mode {oct(mode & 0o777)}); chmod 600 it")
 
 
-def _get(cfg: zenoh.Config, key: str) -> object:
-    try:
-        return json.loads(cfg.get_json(key))
-    except zenoh.ZError:
-        return None
-
-
 def apply_auth(
     cfg: zenoh.Config,
     *,
@@ -81,8 +75,9 @@ def apply_auth(
         check_private(credentials)
         user, password = read_credentials(credentials)
         updates += [("transport/auth/usrpwd/user", user), ("transport/auth/usrpwd/password", password)]
-        if _get(cfg, "mode") == "peer" and not _get(cfg, "transport/auth/usrpwd/dictionary_file"):
-            updates.append(("transport/auth/usrpwd/dictionary_file", str(Path(credentials).resolve())))
+        dictionary = "transport/auth/usrpwd/dictionary_file"
+        if config_value(cfg, "mode") == "peer" and not config_value(cfg, dictionary):
+            updates.append((dictionary, str(Path(credentials).resolve())))
     if tls_root_ca is not None:
         ca = Path(tls_root_ca)
         if not ca.is_file():

@@ -12,7 +12,6 @@ off (runtime.bus.session refuses the config otherwise).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
@@ -24,6 +23,7 @@ from runtime.bus.node import handle_stop_signals
 from runtime.bus.session import (
     BusError,
     ConfigSource,
+    config_value,
     load_config,
     loopback_config,
     open_loaded,
@@ -56,7 +56,7 @@ def open_router(
         return open_session(loopback_config("router", listen=listen or [DEFAULT_LISTEN]))
     source = str(config) if not isinstance(config, Mapping) else "<config mapping>"
     cfg = load_config(config, listen=listen)
-    mode = json.loads(cfg.get_json("mode"))
+    mode = config_value(cfg, "mode")
     if mode != "router":
         raise ConfigError(f"{source}: not a router config (mode {mode!r}); see deploy/zenoh/router.json5")
     return open_loaded(cfg, source)

@@ -27,6 +27,7 @@ __all__ = [
     "BusError",
     "Mode",
     "check_config",
+    "config_value",
     "load_config",
     "loopback_config",
     "open_loaded",
@@ -95,7 +96,8 @@ def _endpoints(values: Sequence[str] | None, what: str) -> list[str] | None:
     return list(values)
 
 
-def _get(cfg: zenoh.Config, key: str) -> Any:
+def config_value(cfg: zenoh.Config, key: str) -> Any:
+    """The value at `key` ("a/b/c") of a loaded config as plain JSON data; None where unset."""
     try:
         return json.loads(cfg.get_json(key))
     except zenoh.ZError:
@@ -149,7 +151,7 @@ def load_config(
 
 def check_config(cfg: zenoh.Config, source: str = "<config>", *, allow_multicast: bool = False) -> None:
     """Refuse a config without multicast scouting explicitly off, a mode, or explicit endpoints."""
-    multicast = _get(cfg, "scouting/multicast/enabled")
+    multicast = config_value(cfg, "scouting/multicast/enabled")
     if multicast is not False and not allow_multicast:
         state = "enabled" if multicast else "not set (zenoh's default: enabled)"
         raise ConfigError(
@@ -157,14 +159,14 @@ def check_config(cfg: zenoh.Config, source: str = "<config>", *, allow_multicast
             "and name the endpoints (these machines allow loopback only; a vehicle gets an "
             "explicit topology)"
         )
-    mode = _get(cfg, "mode")
+    mode = config_value(cfg, "mode")
     if mode not in MODES:
         raise ConfigError(f"{source}: mode not set; set mode to one of {MODES} (zenoh's default is peer)")
     if mode == "client":
-        if not _get(cfg, "connect/endpoints"):
+        if not config_value(cfg, "connect/endpoints"):
             raise ConfigError(f"{source}: a client needs connect.endpoints (e.g. tcp/127.0.0.1:7447)")
         return
-    listen = _get(cfg, "listen/endpoints")
+    listen = config_value(cfg, "listen/endpoints")
     if isinstance(listen, dict):  # zenoh allows one list per mode
         listen = listen.get(mode)
     if listen is None or listen == _IMPLICIT_LISTEN[mode]:
