@@ -194,6 +194,19 @@ def run(ctx: NodeContext) -> int:
             with lock:
                 poses.add(pose)
 
+        def checked_estimate(
+            det: Detection, pose: VehiclePose, finish: Callable[[], TargetEstimate | None]
+        ) -> TargetEstimate | None:
+            """The frame's estimate, or None once the divergence detector resets the estimator."""
+            est = finish()
+            if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
+                if live.is_set():
+                    log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
+                with lock:
+                    core.reset()
+                return None
+            return est
+
         def on_detection(det: Detection) -> None:
             spans = Spans()
             with lock:
@@ -204,10 +217,7 @@ def run(ctx: NodeContext) -> int:
                     pred, finish = core.step_prediction_first(det, pose)
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if used is not None:
-                    est = finish()
-                    if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
-                        with lock:
-                            core.reset()
+                    checked_estimate(det, pose, finish)
                 return
             if used is None:  # no trustworthy pose for this frame: it cannot be placed
                 node.count_drop(
@@ -219,14 +229,9 @@ def run(ctx: NodeContext) -> int:
             if pred is not None:
                 pub_pred.put(pred)
             spans.mark("put_prediction")
-            est = finish()
-            if est is not None and check_estimate(divergence, det, pose, est, mount).diverged:
-                # Checked after the prediction went out (off the hot path): the detector needs
-                # several frames in a row beyond the gate, so one more forecast changes nothing.
-                log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
-                with lock:
-                    core.reset()
-                est = None
+            # Checked after the prediction went out (off the hot path): the detector needs
+            # several frames in a row beyond the gate, so one more forecast changes nothing.
+            est = checked_estimate(det, pose, finish)
             if est is not None:
                 pub_est.put(est)
             spans.mark("put_estimate")
