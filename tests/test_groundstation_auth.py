@@ -96,14 +96,20 @@ def _quick(cfg):
     return cfg
 
 
+def _wrong_credentials(tmp_path):
+    """The vehicle's user with a wrong password, in a file apply_auth accepts (mode 600)."""
+    wrong = tmp_path / "wrong.credentials"
+    wrong.write_text("vehicle:not-the-password\n")
+    wrong.chmod(0o600)
+    return wrong
+
+
 def test_clients_without_the_credentials_cannot_connect(secured, tmp_path):
     secrets, tcp, tls = secured
     node = DEPLOY / "zenoh" / "node.json5"
     with pytest.raises(BusError):
         open_loaded(_quick(load_config(node, connect=[tcp])))  # no credentials at all
-    wrong = tmp_path / "wrong.credentials"
-    wrong.write_text("vehicle:not-the-password\n")
-    wrong.chmod(0o600)
+    wrong = _wrong_credentials(tmp_path)
     with pytest.raises(BusError):
         open_loaded(_quick(apply_auth(load_config(node, connect=[tcp]), credentials=wrong)))
     # The ground station's own credentials over TLS, trusting another CA than the router's.
@@ -128,10 +134,7 @@ def test_nodes_link_to_each_other_only_with_the_vehicle_credentials(secured, tmp
     ):
         assert _wait(lambda: str(other.info.zid()) in {str(z) for z in node.info.peers_zid()})
         # Straight to the node's listener, not through the router: no credentials, then wrong ones.
-        wrong = tmp_path / "wrong.credentials"
-        wrong.write_text("vehicle:not-the-password\n")
-        wrong.chmod(0o600)
-        for creds in (None, wrong):
+        for creds in (None, _wrong_credentials(tmp_path)):
             direct = load_config(DEPLOY / "zenoh" / "client.json5", connect=[node_port])
             if creds is not None:
                 apply_auth(direct, credentials=creds)
