@@ -147,6 +147,39 @@ def test_nodes_link_to_each_other_only_with_the_vehicle_credentials(secured, tmp
             assert str(node.info.zid()) in linked
 
 
+def _open_together(tcp: str, credentials, n: int) -> list:
+    """n vehicle sessions opened at the same moment, one thread each."""
+    sessions: list = [None] * n
+
+    def open_node(i: int) -> None:
+        sessions[i] = _vehicle_session(tcp, credentials)
+
+    threads = [threading.Thread(target=open_node, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return sessions
+
+
+def _meshed(sessions: list) -> bool:
+    zids = {str(s.info.zid()) for s in sessions}
+    return all(zids - {str(s.info.zid())} <= {str(z) for z in s.info.peers_zid()} for s in sessions)
+
+
+def test_nodes_started_together_with_credentials_form_a_full_mesh(secured):
+    """Seven nodes opening their sessions at once, with auth on: every pair linked. With both ends
+    of a pair dialling each other (gossip's "always"), 2 of 8 such rounds left a pair unlinked."""
+    secrets, tcp, _ = secured
+    for _ in range(4):
+        sessions = _open_together(tcp, secrets.vehicle, 7)
+        try:
+            assert _wait(lambda s=sessions: _meshed(s), 5.0)
+        finally:
+            for s in sessions:
+                s.close()
+
+
 def test_a_node_authenticates_with_its_deployment_credentials(secured):
     from runtime.nodes.settings import Deployment, NodeContext
 
