@@ -254,7 +254,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
 
-    result = latency.run(args.duration, Path(args.out), args.ticks)
+    rehearse = None
+    if args.rehearse is not None:
+        rehearse = () if args.rehearse == "none" else tuple(n for n in args.rehearse.split(",") if n)
+    result = latency.run(args.duration, Path(args.out), args.ticks, rehearse)
     f, fp = result["zenoh_floor"], result["zenoh_floor_paced"]
     lat = result["latency_ms"]
     table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
@@ -280,6 +283,12 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
         share = "" if name == "wait" else f"{s['share_of_p50']:.0%}"
         stages.add_row(name, f"{s['p50']:.3f}", f"{s['p99']:.3f}", f"{s['max']:.3f}", share)
     Console().print(stages)
+    rehearsal = lat.get("rehearsal") or {}
+    if rehearsal:
+        parts = [
+            f"{n} {r['ahead_share']:.0%} ahead (by {r['gap_p50_ms']:.2f} ms)" for n, r in rehearsal.items()
+        ]
+        print(f"rehearsals (docs/latency.md): {', '.join(parts)}")
     ticks = result.get("ticks") or {}
     if ticks.get("interval_ms"):
         iv = ticks["interval_ms"]
@@ -445,6 +454,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("phase_locked", "fixed"),
         default=None,
         help="the controller's tick rule (default: the deployment's, phase_locked)",
+    )
+    p.add_argument(
+        "--rehearse",
+        default=None,
+        metavar="NODES",
+        help="comma-separated nodes that rehearse (tracker,controller,can_driver), or 'none' "
+        "(default: the deployment's control.rehearse: all three; docs/latency.md)",
     )
     p.set_defaults(func=cmd_bench_latency)
     p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.latency import stage_rows, stage_table, tick_report
+from runtime.latency import rehearsal_report, stage_rows, stage_table, tick_report
 from runtime.launch.spec import LaunchSpec, load_launch
 from runtime.launch.supervisor import Supervisor
 
@@ -55,11 +55,13 @@ def write_deployment(
     seed: int | None = None,
     sensor: str | None = None,
     tick_schedule: str | None = None,
+    rehearse: tuple[str, ...] | None = None,
 ) -> Path:
     """The sim deployment with these ports and absolute paths, as out/deployment.toml.
 
     sensor: "points" makes the world publish clouds and the perception node detect in them;
-    tick_schedule: the controller's tick rule (control.tick_schedule) instead of the file's.
+    tick_schedule: the controller's tick rule (control.tick_schedule) instead of the file's;
+    rehearse: the nodes that rehearse (control.rehearse) instead of the file's.
     """
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
@@ -73,6 +75,9 @@ def write_deployment(
         text = text.replace('sensor = "detections"', f'sensor = "{sensor}"', 1)
     if tick_schedule is not None:
         text = text.replace("\n[control]\n", f'\n[control]\ntick_schedule = "{tick_schedule}"\n', 1)
+    if rehearse is not None:
+        names = ", ".join(f'"{n}"' for n in rehearse)
+        text = text.replace("\n[control]\n", f"\n[control]\nrehearse = [{names}]\n", 1)
     path = out / "deployment.toml"
     path.write_text(text)
     return path
@@ -220,6 +225,7 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         docs("perception/detection"), spans("diag/tracker/spans"), ctl, docs("diag/can_driver/tx")
     )
     summary["latency_ms"]["stages"] = stage_table(rows)
+    summary["latency_ms"]["rehearsal"] = rehearsal_report(rows)
     summary["ticks"] = tick_report(d for d in ctl if d["t_in"] >= epoch + warmup_s)
     return summary
 
@@ -233,10 +239,11 @@ def run_demo(
     tick_schedule: str | None = None,
     *,
     secure: bool = False,
+    rehearse: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """The bench for `duration_s` (default: the scenario's). `secure`: the vehicle's router instead
     of the loopback one (TLS for the ground station, passwords for everyone: docs/groundstation.md);
-    `sensor`, `tick_schedule`: see `write_deployment`."""
+    `sensor`, `tick_schedule`, `rehearse`: see `write_deployment`."""
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
@@ -249,12 +256,20 @@ def run_demo(
         from runtime.groundstation.bench import secure_launch
 
         bench = secure_launch(
-            out, ports, seed=seed, log_dir=out / "logs", sensor=sensor, tick_schedule=tick_schedule
+            out,
+            ports,
+            seed=seed,
+            log_dir=out / "logs",
+            sensor=sensor,
+            tick_schedule=tick_schedule,
+            rehearse=rehearse,
         )
         deployment_path, spec, endpoint = bench.deployment, bench.spec, bench.endpoint
         (out / "endpoint_tls.txt").write_text(bench.tls_endpoint + "\n")
     else:
-        deployment_path = write_deployment(out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule)
+        deployment_path = write_deployment(
+            out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule, rehearse=rehearse
+        )
         spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
     (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     dep = load_deployment(deployment_path)

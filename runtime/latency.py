@@ -90,8 +90,35 @@ def stage_rows(
             "can_send": tx["send_ms"],
         }
         row["pipeline"] = (tx["t_send"] - sent[dseq]) * 1e3 - (tx.get("wait_ms") or 0.0)
+        # How long before each node's real input its rehearsal ended (runtime/nodes/rehearsal.py).
+        for node, doc in (("tracker", t), ("controller", c), ("can_driver", tx)):
+            ago = doc.get("rehearsed_ms_ago")
+            if ago is not None:
+                row[f"rehearsed_{node}"] = float(ago)
         rows.append(row)
     return rows
+
+
+# A rehearsal that ended longer ago than this before the real input was not this frame's: it ran
+# after the previous frame's input (its cue came late) or was skipped.
+REHEARSAL_AHEAD_MS = 10.0
+
+
+def rehearsal_report(rows: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per rehearsing node, over the pipeline's rows: the share of real steps its rehearsal ran
+    ahead of (ended within REHEARSAL_AHEAD_MS before the input came), and how long before."""
+    out: dict[str, dict[str, float]] = {}
+    for node in ("tracker", "controller", "can_driver"):
+        ago = np.array([r[f"rehearsed_{node}"] for r in rows if f"rehearsed_{node}" in r], dtype=float)
+        if ago.size == 0:
+            continue
+        ahead = ago[(ago >= 0.0) & (ago <= REHEARSAL_AHEAD_MS)]
+        out[node] = {
+            "ahead_share": float(ahead.size / ago.size),
+            "gap_p50_ms": float(np.median(ahead)) if ahead.size else float("nan"),
+            "n": int(ago.size),
+        }
+    return out
 
 
 def stage_table(rows: list[dict[str, float]]) -> dict[str, dict[str, float]]:

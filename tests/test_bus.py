@@ -94,6 +94,39 @@ def test_put_applies_updates_in_the_copy_that_sets_the_seq(client):
         assert received[0] == sent
 
 
+def test_rehearsals_encode_and_decode_without_sending_or_counting(client):
+    """The rehearsal seams (runtime/nodes/rehearsal.py): a publisher's rehearse() encodes exactly what
+    put() would, consumes no seq and sends nothing; a subscription's decodes its last payload again
+    without a callback or a count; a cue fires on any sample, malformed ones included, unread."""
+    received: list[Detection] = []
+    cues: list[int] = []
+    with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
+        sub = b.subscribe("perception/detection", received.append)
+        b.cue("perception/detection", lambda: cues.append(1))
+        pub = a.publisher("perception/detection")
+        assert pub.wait_matched(DEADLINE_S)
+        assert sub.rehearse() is None  # nothing delivered yet
+        now = time.time()
+        det = Detection.hit(now - 0.01, 1.0, 2.0)
+        rehearsed = pub.rehearse(det, sent=now)
+        assert pub.next_seq == 0
+        assert not wait_for(lambda: received or cues, timeout=0.2)  # nothing went out
+        sent = pub.put(det, sent=now)
+        assert rehearsed == encode(sent)  # byte for byte what the put sent
+        assert wait_for(lambda: len(received) == 1 and len(cues) == 1)
+        assert sub.rehearse() == received[0] == sent
+        assert b.delivered_counts() == {"perception/detection": 1}  # the rehearsal counted nothing
+        raw = a.session.declare_publisher(key_for(VID, "perception/detection"))
+        raw.put(b"{not json")
+        assert wait_for(lambda: len(cues) == 2)  # the cue does not read the payload
+        assert wait_for(lambda: b.drop_counts() == {"perception/detection": {"not_json": 1}})
+        assert sub.rehearse() == sent  # the last *delivered* payload
+        assert len(received) == 1
+        raw.undeclare()
+        with pytest.raises(TypeError, match="Detection"):
+            pub.rehearse(make_pose(now))
+
+
 def test_exact_counts_in_order(client):
     received: list[VehiclePose] = []
     with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:

@@ -361,6 +361,24 @@ def test_driver_contract_on_virtual():
         _contract(a, b)
 
 
+def test_a_rehearsed_command_is_the_next_frame_and_nothing_is_sent():
+    channel = f"ugv-{uuid.uuid4().hex}"
+    with _virtual(channel) as bus, _virtual(channel) as listener:
+        drv = CanDriver(bus)
+        drv.send_command(0.5, 0.1, Mode.AUTO)
+        assert listener.recv(1.0) is not None
+        before = drv.stats()
+        rehearsed = drv.rehearse_command(1.2, -0.05, Mode.AUTO)
+        assert listener.recv(0.1) is None  # nothing on the bus
+        assert drv.stats() == before  # no counter, no statistic moved
+        drv.send_command(1.2, -0.05, Mode.AUTO)
+        sent = listener.recv(1.0)
+        assert sent is not None
+        assert (rehearsed.arbitration_id, bytes(rehearsed.data)) == (sent.arbitration_id, bytes(sent.data))
+        with pytest.raises(ValueError):
+            drv.rehearse_command(math.nan, 0.0, Mode.AUTO)
+
+
 def test_driver_counts_rejections_and_never_raises():
     channel = f"ugv-{uuid.uuid4().hex}"
     with _virtual(channel) as bus, _virtual(channel) as injector:

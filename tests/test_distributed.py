@@ -299,6 +299,44 @@ def test_distributed_tracking_agrees_with_lockstep(demo_run):
     assert abs(rms[0] - rms[1]) < RMS_TOL_M, rms
 
 
+def _rehearsal_stats(out, node: str) -> dict:
+    """The counters a node's rehearsal logs when it stops (runtime/nodes/rehearsal.py)."""
+    import ast
+
+    lines = [
+        line
+        for path in (out / "logs").glob("*.log")
+        for line in path.read_text().splitlines()
+        if f"rehearsal {node}: {{" in line
+    ]
+    assert lines, f"no rehearsal counters logged by {node}"
+    return ast.literal_eval(lines[-1].split(f"rehearsal {node}: ", 1)[1])
+
+
+def test_the_controller_rehearses_ahead_of_its_predictions(demo_run):
+    """The shipped default: the controller's twin ticks when the lidar frame arrives, before the
+    prediction computed from it (docs/latency.md "Rehearsal"); it never fails."""
+    out, summary = demo_run
+    report = summary["latency_ms"]["rehearsal"]
+    assert set(report) == {"controller"}
+    assert report["controller"]["ahead_share"] > 0.5 and report["controller"]["gap_p50_ms"] < 5.0
+    stats = _rehearsal_stats(out, "controller")
+    assert stats["errors"] == 0 and stats["runs"] > 40
+
+
+def test_every_node_can_rehearse(tmp_path):
+    """The tracker's and the CAN driver's rehearsals (off by default on two cores) run too, fail
+    never, and change nothing that leaves the vehicle: every CAN frame decodes, tracking holds."""
+    summary = run_demo(6.0, tmp_path, rehearse=("tracker", "controller", "can_driver"))
+    for node in ("tracker", "controller", "can_driver"):
+        stats = _rehearsal_stats(tmp_path, node)
+        assert stats["errors"] == 0 and stats["runs"] > 10, (node, stats)
+        assert node in summary["latency_ms"]["rehearsal"], node
+    assert summary["can"]["rejected"] == 0 and summary["can"]["commands_sent"] > 50
+    assert summary["tracking"]["max_error_m"] < 2.0
+    assert summary["estimation"]["mean_error_m"] < 0.3
+
+
 def test_control_ticks_are_phase_locked_to_the_lidar_at_20_hz(demo_run):
     """Two ticks per lidar frame (arrival + follow-up): 20 Hz on average, fresh detections.
 

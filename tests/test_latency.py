@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from runtime.latency import STAGES, stage_rows, stage_table, tick_report
+from runtime.latency import STAGES, rehearsal_report, stage_rows, stage_table, tick_report
 from runtime.messages import TargetPrediction, VehiclePose
 from runtime.nodes.controller import ControllerCore
 from runtime.nodes.spans import Spans
@@ -73,6 +73,20 @@ def test_stage_rows_skip_detections_with_missing_spans():
     assert len(rows) == 2
     assert stage_rows([], trk, ctl, tx) == []
     assert math.isnan(stage_table([])["pipeline"]["p50"])
+
+
+def test_rehearsal_report_counts_the_rehearsals_that_ran_ahead():
+    dets, trk, ctl, tx = _docs(4)
+    for k, d in enumerate(trk):  # ahead by 0.5 ms, except one that ran after the previous frame
+        d["rehearsed_ms_ago"] = 0.5 if k != 2 else 99.5
+    for d in ctl:
+        d["rehearsed_ms_ago"] = 0.7
+    rows = stage_rows(dets, trk, ctl, tx)
+    report = rehearsal_report(rows)
+    assert set(report) == {"tracker", "controller"}  # the CAN driver did not rehearse
+    assert report["tracker"] == {"ahead_share": 0.75, "gap_p50_ms": 0.5, "n": 4}
+    assert report["controller"] == {"ahead_share": 1.0, "gap_p50_ms": 0.7, "n": 4}
+    assert rehearsal_report(stage_rows(*_docs(2))) == {}  # no rehearsal: no entry
 
 
 def test_tick_report_rate_and_reasons():

@@ -133,13 +133,19 @@ def machine_load() -> tuple[float, float, float] | None:
         return None
 
 
-def run(duration_s: float, out: Path, tick_schedule: str | None = None) -> dict[str, Any]:
+def run(
+    duration_s: float,
+    out: Path,
+    tick_schedule: str | None = None,
+    rehearse: tuple[str, ...] | None = None,
+) -> dict[str, Any]:
     load_before = machine_load()
     floor = zenoh_round_trip()
     paced = paced_round_trip()
-    summary = run_demo(duration_s, out, tick_schedule=tick_schedule)
+    summary = run_demo(duration_s, out, tick_schedule=tick_schedule, rehearse=rehearse)
     return {
         "tick_schedule": tick_schedule or "deployment default",
+        "rehearse": list(rehearse) if rehearse is not None else "deployment default",
         "zenoh_floor": floor,
         "zenoh_floor_paced": paced,
         "latency_ms": summary["latency_ms"],

@@ -141,6 +141,13 @@ class TypedPublisher(Generic[P]):
             self._seq += 1
         return sent
 
+    def rehearse(self, msg: P, **updates: Any) -> bytes:
+        """What `put` does to `msg` before zenoh's put (the copy and the encoding), and nothing
+        else: no seq consumed, nothing sent (runtime/nodes/rehearsal.py)."""
+        if not isinstance(msg, self.model):
+            raise TypeError(f"{self.short} carries {self.model.__name__}, not {type(msg).__name__}")
+        return encode(msg.model_copy(update={**updates, "seq": self._seq}))
+
     def matched(self) -> bool:
         """True when at least one subscriber matches (useful to wait for before a burst)."""
         return bool(self._pub.matching_status.matching)
@@ -173,6 +180,8 @@ class Subscription(Generic[P]):
         self._callback = callback
         self.guard = guard
         self._open = True
+        # The bytes of the last payload delivered: a rehearsal decodes them again (pure).
+        self.last_payload: bytes | None = None
         # A Python callback makes this a "background" subscriber in zenoh-python 1.x: dropping
         # the object does not undeclare it, so close() must.
         self._sub = node.session.declare_subscriber(self.key, self._on_sample)
@@ -188,7 +197,8 @@ class Subscription(Generic[P]):
             size = len(sample.payload)
             if size > MAX_PAYLOAD_BYTES:  # before to_bytes(): never copy a hostile blob
                 raise PayloadRejected(self.short, "too_large", f"{size} bytes > {MAX_PAYLOAD_BYTES}")
-            msg = decode(self.short, sample.payload.to_bytes())
+            data = sample.payload.to_bytes()
+            msg = decode(self.short, data)
             if self.guard is not None:
                 self.guard.admit(msg)
         except PayloadRejected as exc:
@@ -202,7 +212,13 @@ class Subscription(Generic[P]):
         except Exception as exc:
             node._drop(self.short, REASON_CALLBACK, f"{self.short}: callback raised {exc!r}", exc_info=True)
             return
+        self.last_payload = data
         node._delivered(self.short)
+
+    def rehearse(self) -> Any:
+        """Decode the last delivered payload again (no callback, no counting), or None."""
+        data = self.last_payload
+        return None if data is None else decode(self.short, data)
 
     def close(self) -> None:
         if self._open:
@@ -239,6 +255,7 @@ class Node:
         self._token: zenoh.LivelinessToken | None = None
         self._publishers: list[TypedPublisher[Any]] = []
         self._subscriptions: list[Subscription[Any]] = []
+        self._cues: list[Any] = []
         self._counters_q: Any = None
         self._announce_on_enter = announce
         self._entered = False
@@ -304,6 +321,9 @@ class Node:
             _quietly(sub.close)
         for pub in self._publishers:
             _quietly(pub.close)
+        for cue in self._cues:
+            _quietly(cue.undeclare)
+        self._cues.clear()
         self._subscriptions.clear()
         self._publishers.clear()
         if self._counters_q is not None:
@@ -357,6 +377,20 @@ class Node:
         sub: Subscription[Any] = Subscription(self, short, callback, guard)
         self._subscriptions.append(sub)
         return sub
+
+    def cue(self, short: str, callback: Callable[[], Any]) -> None:
+        """Call `callback()` when any sample arrives on `short`, without reading it: the payload
+        is not decoded and not counted (a rehearsal's cue, runtime/nodes/rehearsal.py; the
+        node's own subscription to the key, if any, validates it). Undeclared with the node."""
+        self._require_running()
+
+        def on_sample(_sample: zenoh.Sample) -> None:
+            try:
+                callback()
+            except Exception:  # zenoh's thread: nothing escapes
+                log.exception("node %s: cue on %s failed", self.name, short)
+
+        self._cues.append(self.session.declare_subscriber(self.key(short), on_sample))
 
     # -- accounting --------------------------------------------------------------------------
 

@@ -53,11 +53,14 @@ def secure_launch(
     log_dir: Path | None = None,
     sensor: str | None = None,
     tick_schedule: str | None = None,
+    rehearse: tuple[str, ...] | None = None,
 ) -> SecureBench:
     """The bench's launch spec and deployment in `out`, with the secured router and fresh secrets."""
     out = Path(out).resolve()
     secrets = make_secrets(out / "secrets")
-    deployment = write_deployment(out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule)
+    deployment = write_deployment(
+        out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule, rehearse=rehearse
+    )
     text = deployment.read_text()
     marker = "[zenoh]\n"
     if marker not in text:

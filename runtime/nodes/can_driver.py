@@ -18,6 +18,7 @@ from runtime.drivers.can.driver import CanDriver
 from runtime.errors import DriverError
 from runtime.messages import ControlCommand, VehicleStatus
 from runtime.nodes import diag
+from runtime.nodes.rehearsal import Rehearsal
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import Spans
 
@@ -63,6 +64,8 @@ def run(ctx: NodeContext) -> int:
 
             def on_command(cmd: ControlCommand) -> None:
                 spans = Spans()
+                if rehearsal is not None:
+                    rehearsal.served()
                 try:
                     counter = send(cmd.speed, cmd.steer, _MODES[cmd.mode])
                 except (ValueError, DriverError) as exc:  # NaN/bad mode, or the bus failed
@@ -86,10 +89,25 @@ def run(ctx: NodeContext) -> int:
                         "command_seq": cmd.seq,
                         "t_in": spans.t_in,
                         "send_ms": spans.ms["send"],
+                        **(rehearsal.span_fields(spans.t_in) if rehearsal is not None else {}),
                     },
                 )
 
-            node.subscribe("control/command", on_command, max_age_s=timeout)
+            def rehearse() -> bool:
+                """The next command's decoding, encoding and frame, on the last command: nothing sent."""
+                cmd = cmd_sub.rehearse()
+                if cmd is None:
+                    return False
+                with lock:
+                    driver.rehearse_command(cmd.speed, cmd.steer, _MODES[cmd.mode])
+                return True
+
+            rehearsal = None
+            if "can_driver" in dep.control.rehearse:
+                rehearsal = Rehearsal("can_driver", rehearse, priority=dep.control.rehearsal_priority)
+            cmd_sub = node.subscribe("control/command", on_command, max_age_s=timeout)
+            if rehearsal is not None:  # the controller's input: its command follows in ~0.5 ms
+                node.cue("target/prediction", rehearsal.cue)
 
             def watchdog() -> None:
                 while not ctx.stop.wait(0.05):
@@ -110,6 +128,8 @@ def run(ctx: NodeContext) -> int:
                     next_diag = now + 1.0
                     diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
             diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
+            if rehearsal is not None:
+                rehearsal.close()
     finally:
         bus.shutdown()
     return 0

@@ -20,6 +20,7 @@ from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.pose_history import extrapolate
+from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.tick_schedule import TickSchedule
@@ -146,6 +147,12 @@ def run(ctx: NodeContext) -> int:
     )
     period = float(getattr(controller.params, "dt", 0.05))
     core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
+    twin = None  # the rehearsal's own controller (runtime/nodes/rehearsal.py): never commands
+    if "controller" in dep.control.rehearse:
+        twin_ctl = make_controller(
+            pipe.controller, tracker.controller.get(pipe.controller, {}), load_vehicle(vehicle_path(tracker))
+        )
+        twin = ControllerCore(twin_ctl, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
     schedule = TickSchedule(
         period,
         dep.control.tick_schedule,
@@ -158,6 +165,7 @@ def run(ctx: NodeContext) -> int:
     state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
     governor = SpeedGovernor(dep.safety.governor)
+    twin_governor = SpeedGovernor(dep.safety.governor)
     seen: dict[str, float | None] = {"update": None, "cov": 0.0}
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
@@ -186,9 +194,26 @@ def run(ctx: NodeContext) -> int:
             spans.mark("step")
             sent = pub.put(cmd)
             spans.mark("put")
+            rehearsed = rehearsal.span_fields(arrival) if rehearsal is not None else {}
             span_log.add(
-                spans.doc(reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival)
+                spans.doc(
+                    reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival, **rehearsed
+                )
             )
+            return True
+
+        def rehearse() -> bool:
+            """The arrival tick's work on the twin, on the inputs the node already has."""
+            assert twin is not None
+            with lock:
+                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
+                update, cov = seen["update"], float(seen["cov"] or 0.0)
+            if not isinstance(pose, VehiclePose) or not isinstance(pred, TargetPrediction):
+                return False
+            pred_sub.rehearse()  # the decode and validation of the prediction to come
+            now = time.time()
+            cmd = twin.tick(now, pose, pred, arrival, now)
+            pub.rehearse(govern_command(twin_governor, cmd, update, cov, pose.speed))
             return True
 
         def on_pose(pose: VehiclePose) -> None:
@@ -197,6 +222,8 @@ def run(ctx: NodeContext) -> int:
 
         def on_prediction(pred: TargetPrediction) -> None:
             arrival = time.time()
+            if rehearsal is not None:
+                rehearsal.served()
             with lock:
                 state["pred"], state["arrival"] = pred, arrival
                 schedule.on_prediction(pred.stamp, arrival)
@@ -213,9 +240,16 @@ def run(ctx: NodeContext) -> int:
                     seen["update"] = est.stamp
                 seen["cov"] = est.covariance[0][0] + est.covariance[1][1]
 
+        # Below the tracker's, if it rehearses too: on two cores it waits for the bridge and the
+        # tracker's rehearsal, whose inputs come first (runtime/nodes/rehearsal.py).
+        prio = dep.control.rehearsal_priority - (1 if "tracker" in dep.control.rehearse else 0)
+        rehearsal = Rehearsal("controller", rehearse, priority=prio) if twin is not None else None
         node.subscribe("vehicle/pose", on_pose)
-        node.subscribe("target/prediction", on_prediction)
+        pred_sub = node.subscribe("target/prediction", on_prediction)
         node.subscribe("target/estimate", on_estimate)
+        if rehearsal is not None:
+            for short in FRAME_CUES:  # the lidar frame: the prediction follows in about 1.5 ms
+                node.cue(short, rehearsal.cue)
         while not ctx.stop.is_set():
             with lock:
                 due, _ = schedule.next_tick(time.time())
@@ -230,5 +264,7 @@ def run(ctx: NodeContext) -> int:
                 continue  # re-read the schedule: a prediction may have arrived
             with tick_lock:
                 tick_if_due()  # re-checked under the lock: the callback may have ticked meanwhile
+        if rehearsal is not None:
+            rehearsal.close()
         span_log.flush()
     return 0

@@ -100,6 +100,11 @@ class MavlinkSection(Frozen):
     rate_hz: float = Field(10.0, gt=0, description="sim emulator: position message rate")
 
 
+# The hot-path nodes that rehearse by default (runtime/nodes/rehearsal.py): on two cores only the
+# controller's pays (docs/latency.md, "Rehearsal"); a computer with more cores can add the others.
+REHEARSING_NODES = ("controller",)
+
+
 class ControlSection(Frozen):
     pipeline: str = Field("mpc", description="the tracker file's pipeline (estimator, predictor, controller)")
     pose_rate_hz: float = Field(50.0, gt=0, description="vehicle/pose rate (the world, in sim)")
@@ -120,6 +125,21 @@ class ControlSection(Frozen):
         le=12.5,
         description="phase_locked: follow-up ticks start this early, so their frames carry a detection "
         "about one period old",
+    )
+    rehearse: tuple[Literal["tracker", "controller", "can_driver"], ...] = Field(
+        REHEARSING_NODES,
+        description="hot-path nodes that rehearse their step on a twin when their input is on its way "
+        "(the lidar frame for the tracker and the controller, the prediction for the CAN driver), so "
+        'that the real step runs with warm caches (docs/latency.md, "Rehearsal"); on two cores only '
+        "the controller's pays; empty: none",
+    )
+    rehearsal_priority: int = Field(
+        9,
+        ge=2,
+        le=98,
+        description="SCHED_FIFO priority of the rehearsals when their node is real-time, below the node's "
+        "own (10 in the launch files): only the hot path preempts them; the controller's is one lower "
+        "when the tracker rehearses too",
     )
 
 

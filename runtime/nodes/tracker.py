@@ -26,6 +26,7 @@ from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.pose_history import PoseHistory, pose_at
+from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.predictor import History, make_predictor
@@ -169,6 +170,10 @@ def run(ctx: NodeContext) -> int:
     dep = ctx.deployment
     tracker = load_tracker(dep.resolve(dep.tracker))
     core = TrackerCore(dep, tracker, mount_of(dep.perception))
+    # The rehearsal's own core (runtime/nodes/rehearsal.py), fed each detection once, a frame late.
+    twin = TrackerCore(dep, tracker, mount_of(dep.perception)) if "tracker" in dep.control.rehearse else None
+    # The newest detection and the pose it was placed with; the last one the twin was given.
+    latest: dict[str, object] = {"det": None, "pose": None, "twin_seq": None}
     lock = threading.Lock()
     poses = PoseHistory()
     max_pose_age = dep.control.pose_timeout_s
@@ -204,17 +209,42 @@ def run(ctx: NodeContext) -> int:
                     log.warning("estimator diverged (reset %d): re-initialising", divergence.resets)
                 with lock:
                     core.reset()
+                    if twin is not None:
+                        twin.reset()
                 return None
             return est
 
+        def rehearse() -> bool:
+            """The next frame's work on the twin, with the newest detection the node has."""
+            assert twin is not None
+            if not live.is_set():
+                return False  # a shadow spare needs no warm caches until it is promoted
+            with lock:
+                det, pose = latest["det"], latest["pose"]
+                if not isinstance(det, Detection) or det.seq == latest["twin_seq"]:
+                    return False  # nothing new: the twin must not see a frame twice
+                latest["twin_seq"] = det.seq
+            assert isinstance(pose, VehiclePose)
+            det_sub.rehearse()  # the decode and validation of the detection to come
+            pred, finish = twin.step_prediction_first(det, pose)
+            if pred is not None:
+                pub_pred.rehearse(pred)
+            est = finish()
+            if est is not None:
+                pub_est.rehearse(est)
+            return True
+
         def on_detection(det: Detection) -> None:
             spans = Spans()
+            if rehearsal is not None:
+                rehearsal.served()
             with lock:
                 used = poses.at(det.stamp, max_pose_age)
                 if used is not None:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
                     pose = pose_at(used, det.stamp)
                     pred, finish = core.step_prediction_first(det, pose)
+                    latest["det"], latest["pose"] = det, pose
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if used is not None:
                     checked_estimate(det, pose, finish)
@@ -238,10 +268,16 @@ def run(ctx: NodeContext) -> int:
             stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
             # pose_seqs: the poses the frame was placed with, so that a replay can use the same ones.
             seqs = [p.seq for p in used]
-            span_log.add(spans.doc(detection_seq=det.seq, pose_seqs=seqs, **stages))
+            rehearsed = rehearsal.span_fields(spans.t_in) if rehearsal is not None else {}
+            span_log.add(spans.doc(detection_seq=det.seq, pose_seqs=seqs, **rehearsed, **stages))
 
+        prio = dep.control.rehearsal_priority
+        rehearsal = Rehearsal("tracker", rehearse, priority=prio) if twin is not None else None
         node.subscribe("vehicle/pose", on_pose)
-        node.subscribe("perception/detection", on_detection)
+        det_sub = node.subscribe("perception/detection", on_detection)
+        if rehearsal is not None:
+            for short in FRAME_CUES:  # the bridge's input: its detection follows in ~0.5 ms
+                node.cue(short, rehearsal.cue)
         if ctx.await_promotion is not None:
             if not ctx.await_promotion():
                 return 0
@@ -251,5 +287,7 @@ def run(ctx: NodeContext) -> int:
             log.info("promoted: the shadow's filter and history carry on")
         while not ctx.stop.wait(span_log.interval_s):
             span_log.flush()
+        if rehearsal is not None:
+            rehearsal.close()
         span_log.flush()
     return 0

@@ -152,6 +152,11 @@ class CanDriver(_Endpoint):
         encoded = self.codec.encode_command(speed, steer, mode, self._counter.peek())
         return self._send(encoded)
 
+    def rehearse_command(self, speed: float, steer: float, mode: Mode | int = Mode.AUTO) -> can.Message:
+        """What `send_command` does before the bus write (the encoding, the frame), and nothing
+        else: nothing sent, no counter or statistic changed (runtime/nodes/rehearsal.py)."""
+        return message_from_frame(self.codec.encode_command(speed, steer, mode, self._counter.peek()).frame)
+
     def poll_status(self, timeout: float | None = 0.0) -> Received[StatusFrame] | Rejected | None:
         outcome = self._poll(timeout)
         if isinstance(outcome, Received):
