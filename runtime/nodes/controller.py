@@ -56,7 +56,10 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
 class ControllerCore:
     """One tick's decision, without I/O."""
 
-    def __init__(self, controller, prediction_timeout_s: float, pose_timeout_s: float) -> None:
+    def __init__(
+        self, controller, prediction_timeout_s: float, pose_timeout_s: float, *, name: str = "controller"
+    ) -> None:
+        self.name = name  # in its log records: the node's core, or the rehearsal's twin
         self.controller = controller
         self.prediction_timeout_s = prediction_timeout_s
         self.pose_timeout_s = pose_timeout_s
@@ -110,7 +113,7 @@ class ControllerCore:
         try:
             out = self.controller.step(state, forecast)
         except Exception:  # the core must not raise; if it does, the vehicle stops, the node lives
-            log.exception("controller step failed: stopping")
+            log.exception("%s step failed: commanding standby", self.name)
             return ControlCommand(
                 stamp=now,
                 speed=0.0,
@@ -152,7 +155,12 @@ def run(ctx: NodeContext) -> int:
         twin_ctl = make_controller(
             pipe.controller, tracker.controller.get(pipe.controller, {}), load_vehicle(vehicle_path(tracker))
         )
-        twin = ControllerCore(twin_ctl, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
+        twin = ControllerCore(
+            twin_ctl,
+            dep.control.prediction_timeout_s,
+            dep.control.pose_timeout_s,
+            name="rehearsal twin (its command is discarded)",
+        )
     schedule = TickSchedule(
         period,
         dep.control.tick_schedule,
