@@ -44,7 +44,8 @@ log = logging.getLogger(__name__)
 __all__ = ["FRAME_CUES", "Rehearsal"]
 
 # The raw lidar frame, the perception bridge's input: it reaches every node about a millisecond
-# before the bridge's detection has gone through the tracker.
+# before the bridge's detection has gone through the tracker. (With clouds, a cue's subscriber
+# makes zenoh deliver each cloud to that node too: one more loopback copy per frame, unread.)
 FRAME_CUES = ("sensor/detections", "sensor/points")
 
 
