@@ -98,8 +98,9 @@ def run(ctx: NodeContext) -> int:
                 cmd = cmd_sub.rehearse()
                 if cmd is None:
                     return False
-                with lock:
-                    driver.rehearse_command(cmd.speed, cmd.steer, _MODES[cmd.mode])
+                # Without the send lock: it reads the counter and sends nothing, and must never
+                # make a real command wait.
+                driver.rehearse_command(cmd.speed, cmd.steer, _MODES[cmd.mode])
                 return True
 
             rehearsal = None
