@@ -460,7 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="NODES",
         help="comma-separated nodes that rehearse (tracker,controller,can_driver), or 'none' "
-        "(default: the deployment's control.rehearse: all three; docs/latency.md)",
+        "(default: the deployment's control.rehearse, the controller only; docs/latency.md)",
     )
     p.set_defaults(func=cmd_bench_latency)
     p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")
