@@ -129,11 +129,8 @@ class TypedPublisher(Generic[P]):
         `updates`: fields to replace in the same copy that sets the seq (e.g. the bridge's
         `sent` stamp): one copy per put instead of two. Not validated again, like the seq.
         """
-        if not isinstance(msg, self.model):
-            raise TypeError(f"{self.short} carries {self.model.__name__}, not {type(msg).__name__}")
         with self._lock:  # seq order == put order, even with several producer threads
-            sent = msg.model_copy(update={**updates, "seq": self._seq})
-            data = encode(sent)
+            sent, data = self._encoded(msg, updates)
             try:
                 self._pub.put(data)
             except zenoh.ZError as exc:
@@ -144,9 +141,14 @@ class TypedPublisher(Generic[P]):
     def rehearse(self, msg: P, **updates: Any) -> bytes:
         """What `put` does to `msg` before zenoh's put (the copy and the encoding), and nothing
         else: no seq consumed, nothing sent (runtime/nodes/rehearsal.py)."""
+        return self._encoded(msg, updates)[1]
+
+    def _encoded(self, msg: P, updates: dict[str, Any]) -> tuple[P, bytes]:
+        """The payload with the next seq and `updates`, and its bytes."""
         if not isinstance(msg, self.model):
             raise TypeError(f"{self.short} carries {self.model.__name__}, not {type(msg).__name__}")
-        return encode(msg.model_copy(update={**updates, "seq": self._seq}))
+        sent = msg.model_copy(update={**updates, "seq": self._seq})
+        return sent, encode(sent)
 
     def matched(self) -> bool:
         """True when at least one subscriber matches (useful to wait for before a burst)."""
