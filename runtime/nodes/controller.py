@@ -145,22 +145,17 @@ def run(ctx: NodeContext) -> int:
     dep = ctx.deployment
     tracker = load_tracker(dep.resolve(dep.tracker))
     pipe = tracker.tracking.pipelines[dep.control.pipeline]
-    controller = make_controller(
-        pipe.controller, tracker.controller.get(pipe.controller, {}), load_vehicle(vehicle_path(tracker))
-    )
-    period = float(getattr(controller.params, "dt", 0.05))
-    core = ControllerCore(controller, dep.control.prediction_timeout_s, dep.control.pose_timeout_s)
-    twin = None  # the rehearsal's own controller (runtime/nodes/rehearsal.py): never commands
-    if "controller" in dep.control.rehearse:
-        twin_ctl = make_controller(
-            pipe.controller, tracker.controller.get(pipe.controller, {}), load_vehicle(vehicle_path(tracker))
-        )
-        twin = ControllerCore(
-            twin_ctl,
-            dep.control.prediction_timeout_s,
-            dep.control.pose_timeout_s,
-            name="rehearsal twin (its command is discarded)",
-        )
+    vehicle = load_vehicle(vehicle_path(tracker))
+
+    def new_core(name: str) -> ControllerCore:
+        ctl = make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
+        return ControllerCore(ctl, dep.control.prediction_timeout_s, dep.control.pose_timeout_s, name=name)
+
+    core = new_core("controller")
+    period = float(getattr(core.controller.params, "dt", 0.05))
+    # The rehearsal's own controller (runtime/nodes/rehearsal.py): never commands.
+    rehearsing = "controller" in dep.control.rehearse
+    twin = new_core("rehearsal twin (its command is discarded)") if rehearsing else None
     schedule = TickSchedule(
         period,
         dep.control.tick_schedule,
