@@ -35,6 +35,10 @@ STAGES = (
     "can_send",
 )
 
+# The nodes that can rehearse (runtime/nodes/rehearsal.py), in pipeline order: their spans carry
+# `rehearsed_ms_ago`.
+REHEARSING = ("tracker", "controller", "can_driver")
+
 
 def stats(values: Iterable[float]) -> dict[str, float]:
     a = np.asarray(list(values), dtype=float)
@@ -91,7 +95,7 @@ def stage_rows(
         }
         row["pipeline"] = (tx["t_send"] - sent[dseq]) * 1e3 - (tx.get("wait_ms") or 0.0)
         # How long before each node's real input its rehearsal ended (runtime/nodes/rehearsal.py).
-        for node, doc in (("tracker", t), ("controller", c), ("can_driver", tx)):
+        for node, doc in zip(REHEARSING, (t, c, tx), strict=True):
             ago = doc.get("rehearsed_ms_ago")
             if ago is not None:
                 row[f"rehearsed_{node}"] = float(ago)
@@ -108,7 +112,7 @@ def rehearsal_report(rows: list[dict[str, float]]) -> dict[str, dict[str, float]
     """Per rehearsing node, over the pipeline's rows: the share of real steps its rehearsal ran
     ahead of (ended within REHEARSAL_AHEAD_MS before the input came), and how long before."""
     out: dict[str, dict[str, float]] = {}
-    for node in ("tracker", "controller", "can_driver"):
+    for node in REHEARSING:
         ago = np.array([r[f"rehearsed_{node}"] for r in rows if f"rehearsed_{node}" in r], dtype=float)
         if ago.size == 0:
             continue
