@@ -90,6 +90,26 @@ def test_an_act_with_nothing_to_rehearse_is_not_a_run():
         assert r.runs == 0 and r.last_end == 0.0
 
 
+def test_a_node_that_does_not_rehearse_calls_the_same_methods_and_nothing_runs():
+    cued: list[str] = []
+
+    class FakeNode:
+        def cue(self, short: str, callback: Callable[[], None]) -> None:
+            cued.append(short)
+
+    r = Rehearsal("t", None)
+    r.cue_on(FakeNode(), ("a", "b"))
+    r.cue()
+    r.served()
+    assert not r.enabled and cued == [] and r.span_fields(time.time()) == {}
+    assert not any(t.name == "rehearsal-t" for t in threading.enumerate())
+    r.close()
+    on = Rehearsal("u", lambda: None)
+    on.cue_on(FakeNode(), ("a", "b"))
+    on.close()
+    assert on.enabled and cued == ["a", "b"]
+
+
 def test_close_ends_the_thread():
     r = Rehearsal("t", lambda: None)
     r.close()

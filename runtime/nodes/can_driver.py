@@ -64,8 +64,7 @@ def run(ctx: NodeContext) -> int:
 
             def on_command(cmd: ControlCommand) -> None:
                 spans = Spans()
-                if rehearsal is not None:
-                    rehearsal.served()
+                rehearsal.served()
                 try:
                     counter = send(cmd.speed, cmd.steer, _MODES[cmd.mode])
                 except (ValueError, DriverError) as exc:  # NaN/bad mode, or the bus failed
@@ -89,7 +88,7 @@ def run(ctx: NodeContext) -> int:
                         "command_seq": cmd.seq,
                         "t_in": spans.t_in,
                         "send_ms": spans.ms["send"],
-                        **(rehearsal.span_fields(spans.t_in) if rehearsal is not None else {}),
+                        **rehearsal.span_fields(spans.t_in),
                     },
                 )
 
@@ -103,12 +102,11 @@ def run(ctx: NodeContext) -> int:
                 driver.rehearse_command(cmd.speed, cmd.steer, _MODES[cmd.mode])
                 return True
 
-            rehearsal = None
-            if "can_driver" in dep.control.rehearse:
-                rehearsal = Rehearsal("can_driver", rehearse, priority=dep.control.rehearsal_priority)
+            act = rehearse if "can_driver" in dep.control.rehearse else None
+            rehearsal = Rehearsal("can_driver", act, priority=dep.control.rehearsal_priority)
             cmd_sub = node.subscribe("control/command", on_command, max_age_s=timeout)
-            if rehearsal is not None:  # the controller's input: its command follows in ~0.5 ms
-                node.cue("target/prediction", rehearsal.cue)
+            # The controller's input: its command follows in ~0.5 ms.
+            rehearsal.cue_on(node, ("target/prediction",))
 
             def watchdog() -> None:
                 while not ctx.stop.wait(0.05):
@@ -129,8 +127,7 @@ def run(ctx: NodeContext) -> int:
                     next_diag = now + 1.0
                     diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
             diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
-            if rehearsal is not None:
-                rehearsal.close()
+            rehearsal.close()
     finally:
         bus.shutdown()
     return 0

@@ -197,7 +197,7 @@ def run(ctx: NodeContext) -> int:
             spans.mark("step")
             sent = pub.put(cmd)
             spans.mark("put")
-            rehearsed = rehearsal.span_fields(arrival) if rehearsal is not None else {}
+            rehearsed = rehearsal.span_fields(arrival)
             span_log.add(
                 spans.doc(
                     reason=reason, seq=sent.seq, detection_seq=cmd.detection_seq, arrival=arrival, **rehearsed
@@ -225,8 +225,7 @@ def run(ctx: NodeContext) -> int:
 
         def on_prediction(pred: TargetPrediction) -> None:
             arrival = time.time()
-            if rehearsal is not None:
-                rehearsal.served()
+            rehearsal.served()
             with lock:
                 state["pred"], state["arrival"] = pred, arrival
                 schedule.on_prediction(pred.stamp, arrival)
@@ -246,13 +245,11 @@ def run(ctx: NodeContext) -> int:
         # Below the tracker's, if it rehearses too: on two cores it waits for the bridge and the
         # tracker's rehearsal, whose inputs come first (runtime/nodes/rehearsal.py).
         prio = dep.control.rehearsal_priority - (1 if "tracker" in dep.control.rehearse else 0)
-        rehearsal = Rehearsal("controller", rehearse, priority=prio) if twin is not None else None
+        rehearsal = Rehearsal("controller", rehearse if twin is not None else None, priority=prio)
         node.subscribe("vehicle/pose", on_pose)
         pred_sub = node.subscribe("target/prediction", on_prediction)
         node.subscribe("target/estimate", on_estimate)
-        if rehearsal is not None:
-            for short in FRAME_CUES:  # the lidar frame: the prediction follows in about 1.5 ms
-                node.cue(short, rehearsal.cue)
+        rehearsal.cue_on(node, FRAME_CUES)  # the lidar frame: the prediction follows in ~1.8 ms
         while not ctx.stop.is_set():
             with lock:
                 due, _ = schedule.next_tick(time.time())
@@ -267,7 +264,6 @@ def run(ctx: NodeContext) -> int:
                 continue  # re-read the schedule: a prediction may have arrived
             with tick_lock:
                 tick_if_due()  # re-checked under the lock: the callback may have ticked meanwhile
-        if rehearsal is not None:
-            rehearsal.close()
+        rehearsal.close()
         span_log.flush()
     return 0

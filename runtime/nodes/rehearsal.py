@@ -35,9 +35,9 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from types import TracebackType
-from typing import Self
+from typing import Any, Self
 
 log = logging.getLogger(__name__)
 
@@ -53,13 +53,15 @@ class Rehearsal:
     """Runs `act` in its own thread after each `cue()`; `served()` marks the real input's arrival.
 
     `act` must only touch the twin and pure functions (decoding, encoding without a put); it
-    returns False when it had nothing to rehearse on (counted apart from the runs).
+    returns False when it had nothing to rehearse on (counted apart from the runs). `act=None`:
+    the node does not rehearse (`control.rehearse`); every method is then a no-op and no thread
+    runs, so a node calls them the same way either way.
     """
 
     def __init__(
         self,
         name: str,
-        act: Callable[[], bool | None],
+        act: Callable[[], bool | None] | None,
         *,
         min_interval_s: float = 0.02,
         priority: int = 9,
@@ -84,8 +86,20 @@ class Rehearsal:
         self.errors = 0
         self.last_end = 0.0  # time.time() of the last rehearsal's end (the real step's span reports it)
         self.last_ms = 0.0
-        self._thread = threading.Thread(target=self._loop, name=f"rehearsal-{name}", daemon=True)
-        self._thread.start()
+        self._thread: threading.Thread | None = None
+        if act is not None:
+            self._thread = threading.Thread(target=self._loop, name=f"rehearsal-{name}", daemon=True)
+            self._thread.start()
+
+    @property
+    def enabled(self) -> bool:
+        return self._thread is not None
+
+    def cue_on(self, node: Any, shorts: Iterable[str]) -> None:
+        """Cue this rehearsal on every sample of these keys of `node` (runtime.bus.Node.cue)."""
+        if self.enabled:
+            for short in shorts:
+                node.cue(short, self.cue)
 
     # -- from zenoh's callback threads: cheap, never raise -------------------------------------
 
@@ -105,6 +119,8 @@ class Rehearsal:
     def span_fields(self, t_in: float) -> dict[str, float]:
         """For the real step's span (docs/latency.md): how long before its input (`t_in`, wall
         time) the last rehearsal ended and its cue came, and how long the rehearsal took."""
+        if not self.enabled:
+            return {}
         return {
             "rehearsed_ms_ago": (t_in - self.last_end) * 1e3,
             "cued_ms_ago": (t_in - self.last_cue) * 1e3,
@@ -132,6 +148,7 @@ class Rehearsal:
             self._last_start = now
             self._below_the_hot_path()
             t0 = time.perf_counter()
+            assert self._act is not None
             try:
                 rehearsed = self._act()
             except Exception:
@@ -169,7 +186,7 @@ class Rehearsal:
         return {"runs": self.runs, "skipped": dict(self.skipped), "errors": self.errors}
 
     def close(self) -> None:
-        if self._stop.is_set():
+        if self._thread is None or self._stop.is_set():
             return
         self._stop.set()
         self._cue.set()

@@ -236,8 +236,7 @@ def run(ctx: NodeContext) -> int:
 
         def on_detection(det: Detection) -> None:
             spans = Spans()
-            if rehearsal is not None:
-                rehearsal.served()
+            rehearsal.served()
             with lock:
                 used = poses.at(det.stamp, max_pose_age)
                 if used is not None:
@@ -268,18 +267,17 @@ def run(ctx: NodeContext) -> int:
             stages = {f"{k}_ms": v for k, v in core.last_ms.items()}
             # pose_seqs: the poses the frame was placed with, so that a replay can use the same ones.
             seqs = [p.seq for p in used]
-            rehearsed = rehearsal.span_fields(spans.t_in) if rehearsal is not None else {}
+            rehearsed = rehearsal.span_fields(spans.t_in)
             span_log.add(spans.doc(detection_seq=det.seq, pose_seqs=seqs, **rehearsed, **stages))
 
         prio = dep.control.rehearsal_priority
-        rehearsal = Rehearsal("tracker", rehearse, priority=prio) if twin is not None else None
+        rehearsal = Rehearsal("tracker", rehearse if twin is not None else None, priority=prio)
         node.subscribe("vehicle/pose", on_pose)
         det_sub = node.subscribe("perception/detection", on_detection)
-        if rehearsal is not None:
-            for short in FRAME_CUES:  # the bridge's input: its detection follows in ~0.5 ms
-                node.cue(short, rehearsal.cue)
+        rehearsal.cue_on(node, FRAME_CUES)  # the bridge's input: its detection follows within 1 ms
         if ctx.await_promotion is not None:
             if not ctx.await_promotion():
+                rehearsal.close()
                 return 0
             ctx.go_realtime()  # the shadow ran under the default scheduler, below the hot path
             node.announce()
@@ -287,7 +285,6 @@ def run(ctx: NodeContext) -> int:
             log.info("promoted: the shadow's filter and history carry on")
         while not ctx.stop.wait(span_log.interval_s):
             span_log.flush()
-        if rehearsal is not None:
-            rehearsal.close()
+        rehearsal.close()
         span_log.flush()
     return 0
