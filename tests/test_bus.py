@@ -26,6 +26,7 @@ from runtime.bus.node import RateLimitedLog
 from runtime.bus.session import check_config, load_config
 from runtime.errors import ConfigError
 from runtime.messages import Detection, VehiclePose, encode, example, health_key, key_for
+from tests.waiting import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 VID = "t1"
@@ -36,15 +37,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = DEADLINE_S) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 @pytest.fixture(scope="module")

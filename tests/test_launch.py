@@ -8,13 +8,13 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import pytest
 
 from runtime.errors import ConfigError
 from runtime.launch.spec import LaunchSpec, ProcessSpec, load_launch
 from runtime.launch.supervisor import Supervisor
+from tests.waiting import wait_for
 
 
 def alive(pid: int) -> bool:
@@ -40,15 +40,6 @@ def run_in_thread(sup: Supervisor) -> tuple[threading.Thread, threading.Event, l
     th = threading.Thread(target=lambda: result.append(sup.run(stop)), daemon=True)
     th.start()
     return th, stop, result
-
-
-def wait_for(cond, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_logs_are_prefixed_and_collected(tmp_path):
@@ -91,7 +82,7 @@ def test_stop_terminates_children_and_their_children():
     sup = Supervisor(spec(ProcessSpec(name="parent", command=py(code))), sink=lines.append)
     th, stop, result = run_in_thread(sup)
     try:
-        assert wait_for(lambda: any("grandchild" in line for line in lines))
+        assert wait_for(lambda: any("grandchild" in line for line in lines), 10.0)
         child_pid = sup.pids()["parent"]
         grand_pid = int(next(line for line in lines if "grandchild" in line).split()[-1])
         stop.set()
@@ -115,7 +106,7 @@ def test_sigterm_ignoring_child_is_killed():
     sup = Supervisor(spec(stubborn), sink=lines.append)
     th, stop, _ = run_in_thread(sup)
     try:
-        assert wait_for(lambda: any("ready" in line for line in lines))
+        assert wait_for(lambda: any("ready" in line for line in lines), 10.0)
         pid = sup.pids()["stubborn"]
         stop.set()
         th.join(timeout=10)

@@ -11,15 +11,7 @@ import numpy as np
 import pytest
 
 from runtime.nodes.rehearsal import Rehearsal
-
-
-def wait_for(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.002)
-    return True
+from tests.waiting import wait_for
 
 
 def test_a_cue_runs_the_act_in_its_own_thread():
