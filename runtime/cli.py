@@ -253,12 +253,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
+    from runtime.demo import Overrides
 
     rehearse = None
     if args.rehearse is not None:
         rehearse = () if args.rehearse == "none" else tuple(n for n in args.rehearse.split(",") if n)
-    result = latency.run(args.duration, Path(args.out), args.ticks, rehearse)
-    f, fp = result["zenoh_floor"], result["zenoh_floor_paced"]
+    hold = None if args.cpu_latency is None else args.cpu_latency == "hold"
+    overrides = Overrides(tick_schedule=args.ticks, rehearse=rehearse, cpu_latency_hold=hold)
+    result = latency.run(args.duration, Path(args.out), overrides)
+    f, fp, fq = result["zenoh_floor"], result["zenoh_floor_paced"], result["zenoh_floor_paced_polling"]
     lat = result["latency_ms"]
     table = Table(title="latency (ms): the pipeline beside the zenoh floor, measured in one run")
     for col in ("figure", "p50", "p99", "max"):
@@ -272,6 +275,13 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
         f"{fp['hop_p99_ms']:.3f}",
         "",
     )
+    if fq is not None:
+        table.add_row(
+            "  the same, CPUs polling (CPU latency request held)",
+            f"{fq['hop_p50_ms']:.3f}",
+            f"{fq['hop_p99_ms']:.3f}",
+            "",
+        )
     for name in ("pipeline", "detection_age", "detection_age_first_frame"):
         s = lat[name]
         table.add_row(name, f"{s['p50']:.2f}", f"{s['p99']:.2f}", f"{s['max']:.2f}")
@@ -461,6 +471,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NODES",
         help="comma-separated nodes that rehearse (tracker,controller,can_driver), or 'none' "
         "(default: the deployment's control.rehearse, the controller only; docs/latency.md)",
+    )
+    p.add_argument(
+        "--cpu-latency",
+        choices=("hold", "off"),
+        default=None,
+        help="whether the perception bridge holds the CPU latency request, keeping idle CPUs out of deep "
+        'idle states (default: the deployment\'s cpu_latency.hold, true; docs/latency.md "CPU idle states")',
     )
     p.set_defaults(func=cmd_bench_latency)
     p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")

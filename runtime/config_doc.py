@@ -99,6 +99,7 @@ def render() -> str:
         ("[control]", ns.ControlSection),
         ("[safety.governor]", GovernorParams),
         ("[safety.divergence]", DivergenceParams),
+        ("[cpu_latency]", ns.CpuLatencyConfig),
     ):
         out += model_table(title, model)
     out += ["## Vehicle file (`deploy/vehicle/*.toml`)", ""]

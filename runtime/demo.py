@@ -12,6 +12,7 @@ that detection, minus the deliberate wait for the control tick) and the detectio
 from __future__ import annotations
 
 import json
+import re
 import socket
 import threading
 import time
@@ -48,20 +49,46 @@ class Ports:
         return cls(free_port(), free_port(), free_port(socket.SOCK_DGRAM))
 
 
+@dataclass(frozen=True)
+class Overrides:
+    """Settings of the sim deployment that a bench changes; None keeps the file's."""
+
+    tick_schedule: str | None = None  # control.tick_schedule: the controller's tick rule
+    rehearse: tuple[str, ...] | None = None  # control.rehearse: the nodes that rehearse
+    cpu_latency_hold: bool | None = None  # cpu_latency.hold: the bridge holds the CPU latency request
+
+    def apply(self, text: str) -> str:
+        """The deployment file's text with these settings (the file leaves them commented out)."""
+        if self.tick_schedule is not None:
+            text = _set(text, "control", "tick_schedule", f'"{self.tick_schedule}"')
+        if self.rehearse is not None:
+            text = _set(text, "control", "rehearse", "[" + ", ".join(f'"{n}"' for n in self.rehearse) + "]")
+        if self.cpu_latency_hold is not None:
+            text = _set(text, "cpu_latency", "hold", "true" if self.cpu_latency_hold else "false")
+        return text
+
+
+def _set(text: str, section: str, key: str, value: str) -> str:
+    """`key = value` first in `[section]` (its header may carry a comment), or in a new section."""
+    header = re.compile(rf"^\[{re.escape(section)}\][ \t]*(#[^\n]*)?\n", re.MULTILINE)
+    line = f"{key} = {value}\n"
+    if header.search(text) is None:
+        return f"{text.rstrip()}\n\n[{section}]\n{line}"
+    return header.sub(lambda m: m.group(0) + line, text, count=1)
+
+
 def write_deployment(
     out: Path,
     ports: Ports,
     *,
     seed: int | None = None,
     sensor: str | None = None,
-    tick_schedule: str | None = None,
-    rehearse: tuple[str, ...] | None = None,
+    overrides: Overrides | None = None,
 ) -> Path:
     """The sim deployment with these ports and absolute paths, as out/deployment.toml.
 
     sensor: "points" makes the world publish clouds and the perception node detect in them;
-    tick_schedule: the controller's tick rule (control.tick_schedule) instead of the file's;
-    rehearse: the nodes that rehearse (control.rehearse) instead of the file's.
+    overrides: the settings a bench changes (`Overrides`).
     """
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
@@ -73,11 +100,8 @@ def write_deployment(
         text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
     if sensor is not None:  # "points": the world publishes clouds, the perception node detects
         text = text.replace('sensor = "detections"', f'sensor = "{sensor}"', 1)
-    if tick_schedule is not None:
-        text = text.replace("\n[control]\n", f'\n[control]\ntick_schedule = "{tick_schedule}"\n', 1)
-    if rehearse is not None:
-        names = ", ".join(f'"{n}"' for n in rehearse)
-        text = text.replace("\n[control]\n", f"\n[control]\nrehearse = [{names}]\n", 1)
+    if overrides is not None:
+        text = overrides.apply(text)
     path = out / "deployment.toml"
     path.write_text(text)
     return path
@@ -236,14 +260,13 @@ def run_demo(
     progress=None,
     seed: int | None = None,
     sensor: str | None = None,
-    tick_schedule: str | None = None,
     *,
     secure: bool = False,
-    rehearse: tuple[str, ...] | None = None,
+    overrides: Overrides | None = None,
 ) -> dict[str, Any]:
     """The bench for `duration_s` (default: the scenario's). `secure`: the vehicle's router instead
     of the loopback one (TLS for the ground station, passwords for everyone: docs/groundstation.md);
-    `sensor`, `tick_schedule`, `rehearse`: see `write_deployment`."""
+    `sensor`, `overrides`: see `write_deployment`."""
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
     from runtime.scenario.model import load_scenario
@@ -261,15 +284,12 @@ def run_demo(
             seed=seed,
             log_dir=out / "logs",
             sensor=sensor,
-            tick_schedule=tick_schedule,
-            rehearse=rehearse,
+            overrides=overrides,
         )
         deployment_path, spec, endpoint = bench.deployment, bench.spec, bench.endpoint
         (out / "endpoint_tls.txt").write_text(bench.tls_endpoint + "\n")
     else:
-        deployment_path = write_deployment(
-            out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule, rehearse=rehearse
-        )
+        deployment_path = write_deployment(out, ports, seed=seed, sensor=sensor, overrides=overrides)
         spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
     (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     dep = load_deployment(deployment_path)

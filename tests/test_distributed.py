@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from runtime.demo import DEPLOY, Ports, run_demo, write_deployment
+from runtime.demo import DEPLOY, Overrides, Ports, run_demo, write_deployment
 from runtime.messages import KEYS
 
 pytestmark = pytest.mark.slow
@@ -62,6 +62,17 @@ def test_summary_contract_and_sane_figures(demo_run):
     assert on_disk["tracking"]["max_error_m"] < 2.0
     for name in ("pipeline", "detection_age"):
         assert {"p50", "p99", "max"} <= on_disk["latency_ms"][name].keys()
+
+
+def test_the_bridge_holds_the_cpu_latency_request(demo_run):
+    """The perception bridge holds it (deploy/config/sim.toml: cpu_latency.hold) where the device is
+    writable, and says it is off where it is not (runtime/launch/cpu_latency.py)."""
+    out, _ = demo_run
+    log = (out / "logs" / "perception.log").read_text()
+    if os.access("/dev/cpu_dma_latency", os.W_OK):
+        assert "cpu latency request on /dev/cpu_dma_latency: idle CPUs wake within 0 us" in log
+    else:
+        assert "cpu latency request off: cannot open /dev/cpu_dma_latency" in log
 
 
 def test_launcher_leaves_no_child_behind(demo_run):
@@ -327,7 +338,7 @@ def test_the_controller_rehearses_ahead_of_its_predictions(demo_run):
 def test_every_node_can_rehearse(tmp_path):
     """The tracker's and the CAN driver's rehearsals (off by default on two cores) run too, fail
     never, and change nothing that leaves the vehicle: every CAN frame decodes, tracking holds."""
-    summary = run_demo(6.0, tmp_path, rehearse=("tracker", "controller", "can_driver"))
+    summary = run_demo(6.0, tmp_path, overrides=Overrides(rehearse=("tracker", "controller", "can_driver")))
     for node in ("tracker", "controller", "can_driver"):
         stats = _rehearsal_stats(tmp_path, node)
         assert stats["errors"] == 0 and stats["runs"] > 3, (node, stats)  # the CAN driver's is often late

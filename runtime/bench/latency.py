@@ -8,6 +8,8 @@ least any bus hop of the pipeline can cost on this machine. Measured twice:
 - paced: one ping every `pace_s`, the echo in its own process, so both ends sleep between
   messages like the nodes do between lidar frames. Each hop then pays the wake-up of a sleeping
   process; that, not the back-to-back figure, is what each of the pipeline's hops can approach.
+  Measured again with the CPU latency request held (idle CPUs poll instead of sleeping), as the
+  perception bridge holds it for the hot path by default (runtime/launch/cpu_latency.py).
 The pipeline has three hops (bridge -> tracker -> controller -> CAN driver) plus the cores' work;
 summary.json's latency_ms.stages says where each millisecond goes (runtime/latency.py).
 """
@@ -23,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from runtime.demo import DEPLOY, free_port, run_demo
+from runtime.demo import DEPLOY, Overrides, free_port, run_demo
+from runtime.launch.cpu_latency import CpuLatencyConfig, held_request
 
 
 def zenoh_round_trip(n: int = 500, payload_bytes: int = 200) -> dict[str, float]:
@@ -133,21 +136,28 @@ def machine_load() -> tuple[float, float, float] | None:
         return None
 
 
-def run(
-    duration_s: float,
-    out: Path,
-    tick_schedule: str | None = None,
-    rehearse: tuple[str, ...] | None = None,
-) -> dict[str, Any]:
+def run(duration_s: float, out: Path, overrides: Overrides | None = None) -> dict[str, Any]:
+    """The zenoh floors, then the virtual bench for `duration_s` with `overrides` (the bench's knobs).
+
+    The paced floor is measured twice: idle CPUs sleeping, and with the CPU latency request held
+    by this process (runtime/launch/cpu_latency.py), as the perception bridge holds it by default."""
+    o = overrides or Overrides()
     load_before = machine_load()
     floor = zenoh_round_trip()
     paced = paced_round_trip()
-    summary = run_demo(duration_s, out, tick_schedule=tick_schedule, rehearse=rehearse)
+    polling = None  # the same with idle CPUs polling, if this process may hold the request
+    with held_request(CpuLatencyConfig(hold=True)) as request:
+        if request.held:
+            polling = paced_round_trip()
+    summary = run_demo(duration_s, out, overrides=o)
+    default = "deployment default"
     return {
-        "tick_schedule": tick_schedule or "deployment default",
-        "rehearse": list(rehearse) if rehearse is not None else "deployment default",
+        "tick_schedule": o.tick_schedule or default,
+        "rehearse": list(o.rehearse) if o.rehearse is not None else default,
+        "cpu_latency_hold": o.cpu_latency_hold if o.cpu_latency_hold is not None else default,
         "zenoh_floor": floor,
         "zenoh_floor_paced": paced,
+        "zenoh_floor_paced_polling": polling,
         "latency_ms": summary["latency_ms"],
         "ticks": summary.get("ticks", {}),
         "control_period_ms": 50.0,

@@ -13,7 +13,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from runtime.demo import DEPLOY, Ports, free_port, sim_launch, write_deployment
+from runtime.demo import DEPLOY, Overrides, Ports, free_port, sim_launch, write_deployment
 from runtime.groundstation.connect import GroundLink
 from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
 from runtime.launch.spec import LaunchSpec, RouterSpec
@@ -52,15 +52,12 @@ def secure_launch(
     seed: int | None = None,
     log_dir: Path | None = None,
     sensor: str | None = None,
-    tick_schedule: str | None = None,
-    rehearse: tuple[str, ...] | None = None,
+    overrides: Overrides | None = None,
 ) -> SecureBench:
     """The bench's launch spec and deployment in `out`, with the secured router and fresh secrets."""
     out = Path(out).resolve()
     secrets = make_secrets(out / "secrets")
-    deployment = write_deployment(
-        out, ports, seed=seed, sensor=sensor, tick_schedule=tick_schedule, rehearse=rehearse
-    )
+    deployment = write_deployment(out, ports, seed=seed, sensor=sensor, overrides=overrides)
     text = deployment.read_text()
     marker = "[zenoh]\n"
     if marker not in text:

@@ -155,12 +155,19 @@ def run(ctx: NodeContext) -> int:
     import zenoh
 
     from runtime.bus.node import Node, RateLimitedLog
+    from runtime.launch.cpu_latency import held_request
     from runtime.messages import key_for
 
     section = ctx.deployment.perception
     adapter = BridgeAdapter(section)
     rate_log = RateLimitedLog(log)
-    with ctx.open_session() as session, Node("perception", ctx.vehicle_id, session) as node:
+    with (
+        ctx.open_session() as session,
+        Node("perception", ctx.vehicle_id, session) as node,
+        # Idle CPUs kept out of deep idle states while the hot path runs: a frame's code would
+        # otherwise run cold on every CPU it wakes (runtime/launch/cpu_latency.py).
+        held_request(ctx.deployment.cpu_latency),
+    ):
         pub = node.publisher("perception/detection")
 
         def publish(det: Detection | None) -> None:
@@ -199,6 +206,7 @@ def run(ctx: NodeContext) -> int:
 
         worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
         worker.start()
+
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
         node.subscribe("target/estimate", adapter.on_estimate)
         node.subscribe("vehicle/pose", adapter.on_pose)

@@ -15,6 +15,7 @@ from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
+from runtime.launch.cpu_latency import CpuLatencyConfig
 from runtime.perception.detector import DetectorConfig
 from runtime.perception.transform import SensorExtrinsic
 from runtime.safety.divergence import DivergenceParams
@@ -160,6 +161,11 @@ class Deployment(Frozen):
     perception: PerceptionSection = Field(default_factory=PerceptionSection)
     control: ControlSection = Field(default_factory=ControlSection)
     safety: SafetySection = Field(default_factory=SafetySection)
+    cpu_latency: CpuLatencyConfig = Field(
+        default_factory=CpuLatencyConfig,
+        description="the CPU latency QoS request the perception bridge holds, keeping idle CPUs out of deep "
+        'idle states (runtime/launch/cpu_latency.py; docs/latency.md "CPU idle states")',
+    )
     source_dir: str = "."
 
     def resolve(self, relative: str) -> Path:
