@@ -91,8 +91,8 @@ class CpuLatencyRequest:
             self._fd = os.open(self.device, os.O_WRONLY | os.O_CLOEXEC)
         except OSError as exc:
             log.warning(
-                "cpu latency request off: cannot open %s (%s): idle CPUs sleep between frames and every "
-                "hop of the hot path waits for one to wake (docs/latency.md, docs/deploy.md)",
+                "cpu latency request off: cannot open %s (%s): idle CPUs may sleep deeply between frames "
+                "and the hot path's code then runs cold (docs/latency.md, docs/deploy.md)",
                 self.device,
                 exc.strerror or exc,
             )
