@@ -238,3 +238,42 @@ def test_nodes_get_realtime_as_an_argument_not_at_exec():
     assert argv["tracker"][-2:] == ["--realtime", "9"]
     assert argv["router"][-2:] == ["--realtime", "7"]
     assert all(c.spec.realtime_priority is None for c in sup.children if c.spec.name == "router")
+
+
+def test_stop_last_processes_outlive_the_others_stop(tmp_path):
+    """A `stop_last` process (the simulated CAN bus) gets its SIGTERM only once every other process
+    has exited, so their last frames still reach it; the router, if any, after that."""
+    journal = tmp_path / "journal"
+    code = """
+        import signal, sys, time
+        name, linger = sys.argv[1], float(sys.argv[2])
+        def on_term(*_):
+            time.sleep(linger)  # a node draining: its last frames go to the bus
+            with open(sys.argv[3], "a") as f:
+                f.write(f"{name} {time.monotonic()}\\n")
+            sys.exit(0)
+        signal.signal(signal.SIGTERM, on_term)
+        print("ready", flush=True)
+        time.sleep(60)
+    """
+
+    def proc(name: str, linger: float, **kw) -> ProcessSpec:
+        return ProcessSpec(name=name, command=py(code), args=[name, str(linger), str(journal)], **kw)
+
+    lines: list[str] = []
+    sup = Supervisor(
+        spec(proc("bus", 0.0, stop_last=True), proc("driver", 0.4), proc("ecu", 0.2)), sink=lines.append
+    )
+    th, stop, result = run_in_thread(sup)
+    try:
+        assert wait_for(lambda: sum("ready" in line for line in lines) == 3, 10.0)
+        stop.set()
+        th.join(timeout=15)
+        assert result == [0]
+        exits = dict(line.split() for line in journal.read_text().splitlines())
+        assert set(exits) == {"bus", "driver", "ecu"}
+        # The bus exits at once on its SIGTERM: after the slowest other process, not before.
+        assert float(exits["bus"]) > float(exits["driver"]) > float(exits["ecu"])
+    finally:
+        stop.set()
+        sup.shutdown()

@@ -51,6 +51,11 @@ class ProcessSpec(Frozen):
     backoff_max_s: float = Field(5.0, gt=0)
     required: bool = Field(True, description="if it keeps failing, the launcher stops everything and exits 1")
     stop_timeout_s: float = Field(3.0, gt=0, description="SIGTERM, then SIGKILL after this")
+    stop_last: bool = Field(
+        False,
+        description="on shutdown, SIGTERM it only once every other process has exited (the router still "
+        "after it): a bus the others write to while they stop, like the simulated CAN bus",
+    )
     standby: bool = Field(
         False,
         description="keep a warm spare (a node process with its imports done, waiting) that takes over "

@@ -288,23 +288,30 @@ class Supervisor:
         return 0
 
     def shutdown(self) -> None:
-        """SIGTERM every process group (nodes first, the router last), then SIGKILL stragglers."""
+        """Stop every process group in three waves, each SIGTERMed at once and waited for (SIGKILL
+        after its stop timeout): the processes, then the `stop_last` ones (a bus the others still
+        write to while they stop: their last frames, e.g. the CAN driver's stop frame, arrive), then
+        the router."""
         for child in self.children:  # spares first: they hold no session, nothing to drain
             spare, child.spare = child.spare, None
             if spare is not None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(spare.pid, signal.SIGKILL)
                 spare.wait(timeout=5)
-        order = [c for c in self.children if c.spec.name != "router"] + [
-            c for c in self.children if c.spec.name == "router"
-        ]
-        for child in order:
+        router = [c for c in self.children if c.spec.name == "router"]
+        last = [c for c in self.children if c.spec.stop_last and c not in router]
+        first = [c for c in self.children if c not in router and c not in last]
+        for wave in (first, last, router):
+            self._stop_wave(wave)
+
+    def _stop_wave(self, wave: list[Child]) -> None:
+        for child in wave:
             proc = child.proc
             if proc is None or proc.poll() is not None:
                 continue
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, signal.SIGTERM)
-        for child in order:
+        for child in wave:
             proc = child.proc
             if proc is None:
                 continue
