@@ -111,3 +111,18 @@ def test_the_kernel_applies_the_request_while_it_is_held():
         assert req.held
         assert effective() == 0
     assert effective() == NO_CONSTRAINT_US  # ended with the file
+
+
+def test_the_udev_rule_grants_the_services_user_the_device():
+    """deploy/udev's rule names the device the deployments hold and the group the units run as."""
+    rule = next(
+        line
+        for line in Path("deploy/udev/90-ugv-cpu-latency.rules").read_text().splitlines()
+        if line and not line.startswith("#")
+    )
+    pairs = (part.strip().replace('"', "") for part in rule.split(","))
+    fields = dict(p.split("==" if "==" in p else "=") for p in pairs)
+    assert "/dev/" + fields["KERNEL"] == DEVICE
+    assert fields["MODE"] == "0660"
+    unit = Path("deploy/systemd/ugv-node@.service").read_text()
+    assert f"User={fields['GROUP']}" in unit
