@@ -135,7 +135,9 @@ def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
     n_nonfinite = int(n - np.count_nonzero(finite))
     z = pts[:, 2]
     floor = cfg.ground_z_m + cfg.min_height_m
-    with np.errstate(invalid="ignore"):  # NaN rows fail every comparison: already counted
+    # NaN rows fail every comparison (already counted); a float32 coordinate past ~1.8e19 m squares
+    # to inf, which is beyond the range anyway: neither is worth a warning.
+    with np.errstate(invalid="ignore", over="ignore"):
         keep = (
             finite
             & (z >= floor)
