@@ -467,3 +467,36 @@ def test_the_side_by_side_benchmark_reports_its_ratios_on_the_same_qps() -> None
     }  # fmt: skip
     assert all(math.isfinite(v) and v > 0 for v in r["ratios"].values())
     assert r["cvxpy_max_solution_diff"] < 1e-4  # the same problems: the same solutions
+
+
+def test_the_tail_curvature_bends_the_untrusted_horizon_with_a_persisting_curve(vp: VehicleParams) -> None:
+    """tail_curvature_tau: beyond the trust horizon the reference keeps the forecasts' low-passed
+    curvature (a steady curve's), instead of going straight; off by default."""
+    radius = 5.0
+    base = {"trust_horizon": 0.3, "curvature_window": 0.5}
+    plain = LtvMpcController(MpcParams(**base), vp)
+    bent = LtvMpcController(MpcParams(**base, tail_curvature_tau=0.5), vp)
+    run_plain = closed_loop(plain, circle(radius, 1.0), vp, seconds=6.0)
+    run_bent = closed_loop(bent, circle(radius, 1.0), vp, seconds=6.0)
+    tail = bent._straight_from
+    assert 0 < tail < bent.N
+    assert np.all(plain._kappa[tail:] == 0.0)  # straight beyond the trust horizon
+    # After 6 s (12 time constants) on the circle the tail is the circle's curvature, within the
+    # path's own curvature estimate (0.5 m window), and turns the same way (left).
+    assert bent._kappa[tail:] == pytest.approx(np.full(bent.N - tail, 1.0 / radius), rel=0.1)
+    # And the bent reference tracks the circle at least as well as the straight one.
+    assert run_bent.errors[-40:].mean() <= run_plain.errors[-40:].mean() + 1e-3
+
+
+def test_the_tail_curvature_forgets_a_wobble(vp: VehicleParams) -> None:
+    """A forecast whose curvature alternates in sign every step averages to ~0 in the tail."""
+    mpc = LtvMpcController(MpcParams(trust_horizon=0.3, tail_curvature_tau=2.0), vp)
+    state = VehicleState(0.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+    t = np.arange(31) * 0.1
+    tails = []
+    for k in range(60):
+        sign = 1.0 if k % 2 else -1.0
+        fc = Forecast(t + k * 0.05, np.column_stack([t, sign * 0.1 * t * t]))
+        mpc.step(state, fc)
+        tails.append(mpc._tail)
+    assert abs(tails[-1]) < 0.1 * 0.2  # the alternating curvature is +-0.2 /m at the start

@@ -162,7 +162,8 @@ def test_the_options_off_by_default_still_build_and_solve(vp: VehicleParams, tra
     t = np.arange(16) * 0.1
     fc = Forecast(t, np.column_stack([t, 0.2 * t * t]))
     state = VehicleState(0.0, 0.02, -0.05, 0.05, 1.0, 0.0)
-    for extra in ({}, {"nominal": "arc", "heading_window": 0.3, "curvature_gain": 0.5}, {"model": "dynamic"}):
+    options = ({"nominal": "arc", "heading_window": 0.3, "curvature_gain": 0.5}, {"model": "dynamic"})
+    for extra in ({}, *options, {"tail_curvature_tau": 2.0}, {"tail_curvature_tau": 2.0, "model": "dynamic"}):
         mpc = LtvMpcController(MpcParams(**{**tracker.controller["mpc"], **extra}), vp)
         out = mpc.step(state, fc)
         assert out.status == "ok" and out.diagnostics["qp_ok"] == 1.0, extra

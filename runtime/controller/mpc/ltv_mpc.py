@@ -141,6 +141,13 @@ class MpcParams(Frozen):
         description="the bias is not integrated while |e_y| exceeds this, m: a gust's excursion, "
         "not a curve's steady offset (None: always)",
     )
+    tail_curvature_tau: float | None = Field(
+        None,
+        gt=0,
+        description="beyond the trust horizon the reference bends with the forecasts' curvature over "
+        "the trusted part, low-passed with this time constant (s): a curve persists, a gust's wobble "
+        "averages out (None: straight)",
+    )
     curvature_bias_max: float = Field(
         0.15, gt=0, description="anti-windup bound of the integrated curvature bias, 1/m"
     )
@@ -304,6 +311,7 @@ class LtvMpcController:
         self._plan_age = 0
         self._fallback_steps = 0
         self._curvature_bias = 0.0
+        self._tail = 0.0
         self.cascade.reset()
 
     # -- the control step ------------------------------------------------------------------------
@@ -391,12 +399,14 @@ class LtvMpcController:
         e_th0 = math.remainder(heading - ref_heading, 2.0 * math.pi)
         # Horizon: speed plan, the reference point's progress, the linearisation points.
         bias = self._missed_curvature(proj.lateral, state.speed) if self._learns_curvature else 0.0
+        tail = self._tail_curvature(path, proj.s, state.speed)
         if self._fused is not None:
             cost_free = mpc_kernel.kinematic_qp(
                 proj.s,
                 float(state.speed),
                 float(speed_cmd),
                 bias,
+                tail,
                 proj.lateral,
                 e_th0,
                 float(state.steer),
@@ -406,7 +416,9 @@ class LtvMpcController:
                 *self._fused,
             )
         else:
-            e_th0, cost_free = self._horizon_qp(state, path, proj, heading, e_th0, bias, speed_cmd, u_prev)
+            e_th0, cost_free = self._horizon_qp(
+                state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev
+            )
         kappa = self._kappa
         info = {
             "lateral_error": proj.lateral,
@@ -427,6 +439,7 @@ class LtvMpcController:
         course: float,
         e_th0: float,
         bias: float,
+        tail: float,
         speed_cmd: float,
         u_prev: float,
     ) -> tuple[float, float]:
@@ -446,6 +459,7 @@ class LtvMpcController:
             path.curvature,
             self._straight_from,
             0.0 if arc else bias,
+            tail,
             v_lin,
             advance,
             kappa,
@@ -541,6 +555,18 @@ class LtvMpcController:
         kappa = float(path.curvature_at(np.array([0.5 * (s + centre)]))[0])
         chord = math.atan2(y1 - y0, x1 - x0) + kappa * (s - centre)
         return local + math.remainder(chord - local, 2.0 * math.pi)
+
+    def _tail_curvature(self, path: ReferencePath, s0: float, speed: float) -> float:
+        """The curvature the reference keeps beyond the trust horizon: 0, or the mean curvature of
+        the trusted stretch of each forecast, low-passed over `tail_curvature_tau`."""
+        p = self.params
+        if p.tail_curvature_tau is None or p.trust_horizon is None:
+            return 0.0
+        end = s0 + max(speed, p.min_speed) * p.trust_horizon
+        now = float(np.interp(0.5 * (s0 + end), path.s, path.curvature))
+        if now == now:  # a NaN path is the seam's to catch, not the filter's to keep
+            self._tail += min(1.0, p.dt / p.tail_curvature_tau) * (now - self._tail)
+        return self._tail
 
     def _missed_curvature(self, lateral: float, speed: float) -> float:
         """The curvature the forecast misses, integrated from the lateral error (offset-free MPC).

@@ -35,6 +35,7 @@ def speed_plan(
     path_curvature: np.ndarray,
     straight_from: int,
     bias: float,
+    tail: float,
     v_lin: np.ndarray,
     advance: np.ndarray,
     kappa: np.ndarray,
@@ -43,8 +44,9 @@ def speed_plan(
 
     v_k approaches the command with the ECU's lag (`decay` = exp(-t_k / tau), floored at
     min_speed); the reference point advances by v_k dt and kappa_k is the path's curvature at
-    mid-step, zero from step `straight_from` on (the trust horizon), plus `bias` (the learnt
-    curvature bias; 0 when off or applied as offsets instead)."""
+    mid-step, `tail` from step `straight_from` on (the trust horizon: 0, or the forecasts'
+    filtered curvature), plus `bias` (the learnt curvature bias; 0 when off or applied as offsets
+    instead)."""
     travelled = 0.0
     for k in range(len(decay)):
         v = v_cmd + (v0 - v_cmd) * decay[k]
@@ -55,7 +57,7 @@ def speed_plan(
         advance[k] = a
         travelled += a
         # 0.5 (v dt) = (0.5 v) dt exactly (a power of two): one product serves both terms.
-        kappa[k] = interp(s0 + travelled - 0.5 * a, path_s, path_curvature) if k < straight_from else 0.0
+        kappa[k] = interp(s0 + travelled - 0.5 * a, path_s, path_curvature) if k < straight_from else tail
         if bias != 0.0:
             kappa[k] += bias
 
@@ -257,6 +259,7 @@ def kinematic_qp(
     v0: float,
     v_cmd: float,
     bias: float,
+    tail: float,
     lateral0: float,
     e_th0: float,
     steer: float,
@@ -306,6 +309,7 @@ def kinematic_qp(
         path_curvature,
         straight_from,
         bias,
+        tail,
         v_lin,
         advance,
         kappa,
