@@ -557,8 +557,8 @@ class LtvMpcController:
         return local + math.remainder(chord - local, 2.0 * math.pi)
 
     def _tail_curvature(self, path: ReferencePath, s0: float, speed: float) -> float:
-        """The curvature the reference keeps beyond the trust horizon: 0, or the mean curvature of
-        the trusted stretch of each forecast, low-passed over `tail_curvature_tau`."""
+        """The curvature the reference keeps beyond the trust horizon: 0, or the path's curvature
+        in the middle of each forecast's trusted stretch, low-passed over `tail_curvature_tau`."""
         p = self.params
         if p.tail_curvature_tau is None or p.trust_horizon is None:
             return 0.0
