@@ -206,7 +206,6 @@ def run(ctx: NodeContext) -> int:
 
         worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
         worker.start()
-
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
         node.subscribe("target/estimate", adapter.on_estimate)
         node.subscribe("vehicle/pose", adapter.on_pose)
