@@ -44,9 +44,32 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
             row = results["estimation"][name][stage]
             assert {"mean_error_m", "rmse_m", "max_error_m"} <= row.keys()
             assert row["mean_error_m"] > 0
-    assert (out / "results.md").read_text().startswith("# Bench")
+    for name in ("mpc", "pp"):
+        for stage in ("disturbed", "smooth", "overall"):
+            row = results["tracking"][name][stage]
+            assert row["rms_steer_rate_rad_s"] > 0 and row["rms_steer_command_rate_rad_s"] > 0
+    md = (out / "results.md").read_text()
+    assert md.startswith("# Bench")
+    assert "Steering activity" in md and "| mpc | " in md.split("Steering activity")[1]
     assert (out / "fig4_estimation.png").stat().st_size > 10_000
     assert "wall time" in capsys.readouterr().out
+
+
+def test_tracking_report_says_higher_for_a_negative_cut():
+    from runtime.bench.paper import render_tracking
+
+    def row(rms: float) -> dict:
+        stage = {"rms_error_m": rms, "max_error_m": 2 * rms, "rms_lateral_m": rms}
+        stage |= {"worst_seed_max_error_m": 3 * rms}
+        stage |= {"rms_steer_rate_rad_s": 0.5, "rms_steer_command_rate_rad_s": 0.7}
+        smooth = stage | {"rms_error_m": 2 * rms}
+        return {"disturbed": stage, "smooth": smooth, "overall": stage, "qp_failures": 0}
+
+    mpc, pp = row(0.1), row(0.2)
+    mpc["smooth"] = mpc["smooth"] | {"rms_error_m": 0.5}  # pp's smooth RMS is 0.4: mpc 25 % above it
+    text = "\n".join(render_tracking({"tracking": {"mpc": mpc, "pp": pp}}))
+    assert "50.0 % lower (disturbed), 25.0 % higher (smooth)" in text
+    assert "| mpc | 0.500 / 0.700 | 0.500 / 0.700 |" in text
 
 
 def test_bench_on_a_scenario_without_stages(tmp_path):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from runtime.bench import tune_control
-from runtime.bench.tracking import run_pipeline, tracking_stats
+from runtime.bench.tracking import run_pipeline, steer_rates, tracking_stats
 from runtime.cli import main
 from runtime.controller import CASCADE_GRID, TUNING_GRID, make_controller
 from runtime.scenario.model import Scenario, load_scenario
@@ -65,6 +65,26 @@ def test_shipped_pipelines_track_the_short_scenario(short_scenario: Scenario, tr
         st = tracking_stats([run_pipeline(short_scenario, tracker, 2, name)], tracker.tracking.warmup_s)
         assert st["disturbed"]["rms_error_m"] < 0.25, (name, st)
         assert st["qp_failures"] == 0
+
+
+def test_steering_rates_are_tick_to_tick_and_bounded_by_the_servo(
+    short_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    vp = load_vehicle(vehicle_path(tracker))
+    run = run_pipeline(short_scenario, tracker, 2, "pp")
+    actual, commanded = steer_rates(run)
+    k = len(run.t) // 2
+    dt = run.t[k] - run.t[k - 1]
+    assert actual[0] == commanded[0] == 0.0
+    assert actual[k] == pytest.approx((run.vehicle[k, 4] - run.vehicle[k - 1, 4]) / dt)
+    assert commanded[k] == pytest.approx((run.command[k, 1] - run.command[k - 1, 1]) / dt)
+    # The wheels follow the servo's rate limit; Pure Pursuit's command has none (it jumps).
+    assert np.abs(actual).max() <= vp.steering.max_rate + 1e-6
+    assert np.abs(actual).max() > 0.2 * vp.steering.max_rate  # not vacuous: the wheels do turn
+    st = tracking_stats([run], tracker.tracking.warmup_s)
+    for stage in ("disturbed", "smooth", "overall"):
+        assert 0.0 < st[stage]["rms_steer_rate_rad_s"] <= vp.steering.max_rate
+        assert st[stage]["rms_steer_command_rate_rad_s"] > 0.0
 
 
 def test_shipped_rows_compare_controllers_on_one_upstream(tracker: TrackerConfig) -> None:

@@ -370,6 +370,27 @@ def _tracking_table(stats: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _lower(cut: float) -> str:
+    """A relative cut as words: a negative cut is an increase."""
+    return f"{100 * abs(cut):.1f} % " + ("lower" if cut >= 0 else "higher")
+
+
+def _steering_table(stats: dict[str, Any]) -> list[str]:
+    lines = [
+        "| pipeline | dist. steer rate RMS, actual / commanded | smooth steer rate RMS, actual / commanded |",
+        "|---|---|---|",
+    ]
+    for name, st in stats.items():
+        d, s = st["disturbed"], st["smooth"]
+        if "rms_steer_rate_rad_s" not in d:  # results.json written before the rates were recorded
+            continue
+        lines.append(
+            f"| {name} | {d['rms_steer_rate_rad_s']:.3f} / {d['rms_steer_command_rate_rad_s']:.3f} | "
+            f"{s['rms_steer_rate_rad_s']:.3f} / {s['rms_steer_command_rate_rad_s']:.3f} |"
+        )
+    return lines
+
+
 def render_tracking(results: dict[str, Any]) -> list[str]:
     trk = results["tracking"]
     lines = [
@@ -389,9 +410,18 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
         }
         lines += [
             "",
-            f"MPC's RMS error against Pure Pursuit's: {100 * cut['disturbed']:.1f} % lower (disturbed), "
-            f"{100 * cut['smooth']:.1f} % lower (smooth); paper: 41.0 % and 52.7 %.",
+            f"MPC's RMS error against Pure Pursuit's: {_lower(cut['disturbed'])} (disturbed), "
+            f"{_lower(cut['smooth'])} (smooth); paper: 41.0 % and 52.7 % lower.",
             f"MPC's overall max error {trk['mpc']['overall']['max_error_m']:.3f} m (paper: within 0.346 m).",
+        ]
+    steering = _steering_table(trk)
+    if len(steering) > 2:
+        lines += [
+            "",
+            "Steering activity (the paper: with its increment bound MPC has \"smaller motion mutations\"",
+            "than PP): RMS of the steering angle's rate tick to tick, rad/s, the wheels' and the command's.",
+            "",
+            *steering,
         ]
     floor = results.get("tracking_true_forecast", {})
     if floor:

@@ -4,6 +4,11 @@ Tracking error: Euclidean distance from the UGV's reference point (mid-wheelbase
 true ground position at every control tick after the acquisition warm-up; lateral: its signed
 component across the drone's path (the paper's Fig. 6(b) plots an error "in Y", which on its
 mostly-x track is close to this lateral error).
+
+Steering activity (the paper's second claim: "with the characteristics of control increment
+limiting, UGV in MPC has smaller motion mutations than PP"): the RMS over a stage of the rate of
+the wheels' actual steering angle and of the commanded one, tick to tick, rad/s. The servo's rate
+limit bounds the first; the second shows how hard the steering law itself jerks.
 """
 
 from __future__ import annotations
@@ -70,6 +75,18 @@ def run_pipeline(
     )
 
 
+def steer_rates(run: TrackingRun) -> tuple[np.ndarray, np.ndarray]:
+    """(actual, commanded) steering rate at every tick from the previous one, rad/s; 0 at the
+    first tick."""
+    dt = np.diff(run.t)
+    out = []
+    for steer in (run.vehicle[:, 4], run.command[:, 1]):
+        rate = np.zeros(len(run.t))
+        rate[1:] = np.diff(steer) / np.where(dt > 0, dt, np.inf)
+        out.append(rate)
+    return out[0], out[1]
+
+
 def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, float | dict]:
     per_stage: dict[str, dict[str, float]] = {}
     for stage in STAGES:
@@ -77,12 +94,23 @@ def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, fl
         for r in runs:
             mask = stage_masks(r.stage)[stage] & (r.t >= warmup_s)
             e, lat = r.error[mask], r.lateral[mask]
-            rows.append([np.sqrt(np.mean(e**2)), e.max(), np.sqrt(np.mean(lat**2))])
+            actual, commanded = (rate[mask] for rate in steer_rates(r))
+            rows.append(
+                [
+                    np.sqrt(np.mean(e**2)),
+                    e.max(),
+                    np.sqrt(np.mean(lat**2)),
+                    np.sqrt(np.mean(actual**2)),
+                    np.sqrt(np.mean(commanded**2)),
+                ]
+            )
         m = np.mean(rows, axis=0)
         per_stage[stage] = {
             "rms_error_m": float(m[0]),
             "max_error_m": float(m[1]),
             "rms_lateral_m": float(m[2]),
+            "rms_steer_rate_rad_s": float(m[3]),
+            "rms_steer_command_rate_rad_s": float(m[4]),
         }
         per_stage[stage]["worst_seed_max_error_m"] = float(np.max([r[1] for r in rows]))
     return {
