@@ -18,6 +18,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from runtime.config import parse_assignments
 from runtime.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -45,12 +46,25 @@ def progress_bars() -> Iterator[Callable[[str, int], Callable[[], None]]]:
         yield make
 
 
+def add_set_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set a tracker-file value before validation: a dotted KEY, a TOML VALUE (repeatable; e.g. "
+        "--set predictor.atp.omega_max=0.25); recorded with the results",
+    )
+
+
 def cmd_bench_paper(args: argparse.Namespace) -> int:
     from runtime.bench import paper
 
     t0 = time.perf_counter()
     with progress_bars() as make:
-        results = paper.run(args.scenario, args.tracker, args.seeds, Path(args.out), make)
+        results = paper.run(
+            args.scenario, args.tracker, args.seeds, Path(args.out), make, parse_assignments(args.set)
+        )
     table = Table(title=f"estimation, scenario {results['scenario']}, seeds {results['seeds']}")
     for col in ("estimator", "disturbed mean (m)", "smooth mean (m)", "overall RMSE (m)"):
         table.add_column(col)
@@ -74,8 +88,15 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
-    tracker = load_tracker(args.tracker)
+    tracker = load_tracker(args.tracker, parse_assignments(args.set))
     seeds = tune.tuning_seeds(scenario, args.seeds)
+    grids = None
+    if args.grid:
+        if args.family != "controller":
+            raise ConfigError(f"--grid {args.grid}: grid files are read for --family controller only")
+        from runtime.bench.tune_control import read_grids
+
+        grids = read_grids(args.grid)
     with progress_bars() as make:
         if args.family == "estimator":
             result = tune.tune_estimators(
@@ -84,9 +105,9 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         elif args.family == "controller":
             from runtime.bench import tune_control
 
-            names = args.only or tune_control.DEFAULT_NAMES
-            bar = make("tuning", tune_control.n_runs(names, len(seeds)))
-            result = tune_control.tune_controllers(scenario, tracker, seeds, names, bar)
+            names = args.only or (list(grids) if grids else tune_control.DEFAULT_NAMES)
+            bar = make("tuning", tune_control.n_runs(names, len(seeds), grids))
+            result = tune_control.tune_controllers(scenario, tracker, seeds, names, bar, grids)
         else:
             from runtime.predictor import TUNING_GRID
 
@@ -101,7 +122,10 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         Console().print(table)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"seeds": seeds, args.family: result}, indent=2) + "\n")
+        record = {"seeds": seeds, "tracker_overrides": parse_assignments(args.set), args.family: result}
+        if args.grid:
+            record["grid_file"] = args.grid
+        Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
     print(f"tuning seeds {seeds}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -434,6 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
     p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     p.add_argument("--out", required=True, help="output directory")
+    add_set_option(p)
     p.set_defaults(func=cmd_bench_paper)
 
     p = bench.add_parser("perception", help="the bridge from simulated point clouds vs direct detections")
@@ -493,6 +518,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="*", help="method names (default: all with a grid)")
     p.add_argument("--top", type=int, default=5, help="rows shown per method")
     p.add_argument("--json", help="write the full tables here")
+    add_set_option(p)
+    p.add_argument(
+        "--grid",
+        metavar="FILE",
+        help="TOML of grids to search instead of the shipped ones, a table per controller (or cascade) "
+        "of parameter = [values] (--family controller; docs/control.md \"Tuning grids\")",
+    )
     p.set_defaults(func=cmd_bench_tune)
     p = sub.add_parser("demo", help="the virtual bench end to end as separate processes")
     p.add_argument("--duration", type=float, help="seconds (default: the scenario's duration)")

@@ -9,12 +9,14 @@ built, and `check()` validates them all at load so a typo fails early with file 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import Field
 
 from runtime.config import Frozen, load
+from runtime.errors import ConfigError
 from runtime.estimator.observation import SensorNoise
 
 
@@ -109,10 +111,20 @@ class TrackerConfig(Frozen):
 DEFAULT_TRACKER = Path(__file__).resolve().parents[1] / "deploy" / "tracker.toml"
 
 
-def load_tracker(path: str | Path | None = None) -> TrackerConfig:
+def load_tracker(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> TrackerConfig:
+    """The tracker file (default deploy/tracker.toml); `overrides`: dotted keys set before
+    validation (the benches' `--set`, e.g. {"predictor.atp.omega_max": 0.25})."""
     path = Path(path) if path else DEFAULT_TRACKER
-    cfg = load(TrackerConfig, path, {"source": str(path)})
-    check(cfg)
+    if overrides and "source" in overrides:
+        raise ConfigError(f"{path}: source: set by the loader (the file's path), not overridable")
+    try:
+        cfg = load(TrackerConfig, path, {**(overrides or {}), "source": str(path)})
+        check(cfg)
+    except ConfigError as exc:
+        if not overrides:
+            raise
+        # The file may be fine and an override the culprit: say which were applied.
+        raise ConfigError(f"{exc}\n  (overridden: {', '.join(sorted(overrides))})") from exc
     return cfg
 
 

@@ -35,8 +35,11 @@ def test_mean_filter_error_is_of_the_papers_order(table_i):
 
 def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
     out = tmp_path / "bench"
-    assert main(["bench", "paper", "--seeds", "2", "--out", str(out)]) == 0
+    # An override equal to the shipped value: the figures stay the shipped ones, the record says it.
+    argv = ["bench", "paper", "--seeds", "2", "--out", str(out), "--set", "predictor.atp.omega_max=0.1"]
+    assert main(argv) == 0
     results = json.loads((out / "results.json").read_text())
+    assert results["tracker_overrides"] == {"predictor.atp.omega_max": 0.1}
     assert results["scenario"] == "paper"
     assert results["seeds"] == [1, 2]
     for name in ("mean_filter", "ekf", "imm"):
@@ -49,7 +52,7 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
             row = results["tracking"][name][stage]
             assert row["rms_steer_rate_rad_s"] > 0 and row["rms_steer_command_rate_rad_s"] > 0
     md = (out / "results.md").read_text()
-    assert md.startswith("# Bench")
+    assert md.startswith("# Bench") and "`predictor.atp.omega_max = 0.1`" in md
     assert "Steering activity" in md and "| mpc | " in md.split("Steering activity")[1]
     assert (out / "fig4_estimation.png").stat().st_size > 10_000
     assert "wall time" in capsys.readouterr().out

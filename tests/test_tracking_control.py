@@ -12,6 +12,7 @@ from runtime.bench import tune_control
 from runtime.bench.tracking import run_pipeline, steer_rates, tracking_stats
 from runtime.cli import main
 from runtime.controller import CASCADE_GRID, TUNING_GRID, make_controller
+from runtime.errors import ConfigError
 from runtime.scenario.model import Scenario, load_scenario
 from runtime.tracker_config import TrackerConfig, vehicle_path
 from runtime.vehicle.params import load_vehicle
@@ -190,3 +191,57 @@ def test_cli_tunes_the_controller_family(
     assert result["seeds"] == [1001]
     assert len(result["controller"]["pp"]["table"]) == 2
     assert "tuning seeds [1001]" in capsys.readouterr().out
+
+
+def test_cli_tunes_a_grid_file_with_a_tracker_override(tmp_path: Path, tracker: TrackerConfig) -> None:
+    scen = tmp_path / "plain.toml"
+    scen.write_text('name = "plain"\nduration_s = 5.0\nseed = 1\n[track]\nkind = "sine"\n')
+    grid_file = tmp_path / "grid.toml"
+    grid_file.write_text("[pp]\nlookahead_time = [0.5, 1.0]\ncascade.position_gain = [1.2]\n")
+    out = tmp_path / "tune.json"
+    argv = ["bench", "tune", "--family", "controller", "--seeds", "1", "--scenario", str(scen)]
+    argv += ["--grid", str(grid_file), "--set", "predictor.atp.omega_max=0.25", "--json", str(out)]
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["tracker_overrides"] == {"predictor.atp.omega_max": 0.25}
+    assert result["grid_file"] == str(grid_file)
+    assert list(result["controller"]) == ["pp"]  # the file's controllers, not the shipped grids
+    points = [p for p, _ in result["controller"]["pp"]["table"]]
+    assert sorted(p["lookahead_time"] for p in points) == [0.5, 1.0]
+    assert all(p["cascade.position_gain"] == 1.2 for p in points)
+    # The override reached the closed loop: the best point's score differs from the shipped ATP's.
+    best = result["controller"]["pp"]["best"]
+    sc = load_scenario(scen)
+    params = tune_control.merge_params(tracker.controller["pp"], best)
+    shipped = tune_control.evaluate(sc, tracker, "pp", [params], [1001], workers=1)[0]["score"]
+    assert result["controller"]["pp"]["score"] != pytest.approx(shipped, rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("", "no grid"),
+        ("[ppx]\na = [1]\n", "[ppx]: not a controller"),
+        ("pp = 3\n", "[pp]: a table of parameter"),
+        ("[pp]\nlookahead_time = 0.5\n", "pp.lookahead_time: a grid axis is a non-empty list"),
+        ("[pp]\ncascade.position_gain = []\n", "pp.cascade.position_gain: a grid axis"),
+    ],
+)
+def test_a_bad_grid_file_names_the_file_and_the_key(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "grid.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        tune_control.read_grids(path)
+    assert str(path) in str(err.value) and message in str(err.value)
+
+
+def test_a_grid_without_a_valid_point_or_for_another_controller_is_an_error(
+    tiny_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    typo = {"pp": {"lookahead_tim": [1]}}
+    with pytest.raises(ConfigError) as err:
+        tune_control.tune_controllers(tiny_scenario, tracker, [1001], ["pp"], grids=typo)
+    assert "no valid point" in str(err.value) and "lookahead_tim" in str(err.value)
+    only_pp = {"pp": {"lookahead_time": [1]}}
+    with pytest.raises(ConfigError, match="no tuning grid for mpc"):
+        tune_control.tune_controllers(tiny_scenario, tracker, [1001], ["mpc"], grids=only_pp)

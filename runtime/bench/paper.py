@@ -11,7 +11,7 @@ import json
 import multiprocessing
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,10 +36,12 @@ def run(
     n_seeds: int,
     out: Path,
     progress: Callable[[str, int], Callable[[], None]] | None = None,
+    tracker_overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """`tracker_overrides`: dotted keys set in the tracker file (`--set`), kept in the results."""
     t_start = time.perf_counter()
     scenario = load_scenario(scenario_path)
-    tracker = load_tracker(tracker_path)
+    tracker = load_tracker(tracker_path, tracker_overrides)
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
     reference = tracker.tracking.reference_pipeline
@@ -54,6 +56,7 @@ def run(
     results: dict[str, Any] = {
         "scenario": scenario.name,
         "seeds": seeds,
+        "tracker_overrides": dict(tracker_overrides or {}),
         "estimation_source": source,
         "estimation": estimation.estimation_stats(runs),
     }
@@ -157,7 +160,9 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
     lines = [
         f"# Bench `paper` on scenario `{scenario.name}`",
         "",
-        f"Seeds {results['seeds']}; tracker file `{tracker.source}`; wall time {results['wall_time_s']} s.",
+        f"Seeds {results['seeds']}; tracker file `{tracker.source}`"
+        + "".join(f", `{k} = {v!r}`" for k, v in results.get("tracker_overrides", {}).items())
+        + f"; wall time {results['wall_time_s']} s.",
         f"Estimation data: {results['estimation_source']}; all estimators see the same frames and odometry.",
         "Errors are averaged over seeds; each seed's error is taken at every lidar frame (dropped frames",
         "included: an estimator must say where the target is even when the frame has no detection).",

@@ -20,6 +20,7 @@ import multiprocessing
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -143,15 +144,54 @@ def _valid_points(
     from runtime.controller import params_model
 
     points, full = [], []
+    first_error: ConfigError | None = None
     for point in grid({k: list(v) for k, v in space.items()}):
         params = merge_params(base, point)
         try:
             validate(params_model(name), params, f"tuning grid of {name}")
-        except ConfigError:
+        except ConfigError as exc:
+            first_error = first_error or exc
             continue
         points.append(point)
         full.append(params)
+    if not points:
+        raise ConfigError(f"tuning grid of {name}: no valid point; the first one: {first_error}")
     return points, full
+
+
+def read_grids(path: str | Path) -> dict[str, dict[str, list[Any]]]:
+    """A grid file: a table per controller name (or "cascade"), each of parameter = [values];
+    nested parameters as TOML dotted keys (`cascade.position_gain = [1.2, 2.4]`), flattened to the
+    dotted grid keys of `TUNING_GRID`. The parameters themselves are checked when the grid is
+    expanded: a point the controller's model rejects is skipped, a grid with no valid point is an
+    error."""
+    from runtime.config import read_toml
+    from runtime.controller import CONTROLLERS
+
+    def axes(table: Mapping[str, Any], prefix: str) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in table.items():
+            if isinstance(value, dict):
+                out |= axes(value, f"{prefix}{key}.")
+            else:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    data = read_toml(path)
+    if not data:
+        raise ConfigError(f"{path}: no grid: add a table per controller, e.g. [pp] lookahead_time = [0.5, 1]")
+    known = [*CONTROLLERS, "cascade"]
+    grids: dict[str, dict[str, list[Any]]] = {}
+    for name, table in data.items():
+        if name not in known:
+            raise ConfigError(f"{path}: [{name}]: not a controller (known: {', '.join(known)})")
+        if not isinstance(table, dict) or not table:
+            raise ConfigError(f"{path}: [{name}]: a table of parameter = [values]")
+        grids[name] = axes(table, "")
+        for key, values in grids[name].items():
+            if not isinstance(values, list) or not values:
+                raise ConfigError(f"{path}: {name}.{key}: a grid axis is a non-empty list of values")
+    return grids
 
 
 def _ranked(points: Sequence[dict[str, Any]], stats: Sequence[dict[str, Any]]) -> list[tuple[dict, dict]]:
@@ -237,6 +277,9 @@ def tune_controllers(
 
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
     names = list(names or grids)
+    missing = [n for n in names if n not in grids]
+    if missing:
+        raise ConfigError(f"no tuning grid for {', '.join(missing)} (grids: {', '.join(grids)})")
     lateral = [n for n in names if n != "cascade"]
     out: dict[str, dict[str, Any]] = {}
     if "cascade" in names:
