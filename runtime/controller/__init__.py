@@ -46,7 +46,7 @@ CONTROLLERS: dict[str, str] = {
 TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "pp": {
         "lookahead_distance": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6],
-        "lookahead_time": [0.0, 0.3, 0.5, 0.7, 1.0],
+        "lookahead_time": [0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
         "lookahead_min": [0.3, 0.6],
     },
     # The integrated curvature bias (gain, the clip of the error it integrates, the error above
