@@ -33,7 +33,11 @@ from tests.node_process import node_process, wait_alive
 
 pytestmark = pytest.mark.slow
 
-RUN_S = 8.0  # seconds recorded after the bench's first 5 s (its start-up)
+# Seconds recorded after the bench's first 5 s. What the figures get of it: the simulation's epoch
+# comes 2-3 s after the launch here, the metrics skip its first 2 s, the killed-node test costs ~1.3 s
+# of estimates and a prediction counts once the truth covers its 2 s horizon. With 8 s the
+# estimation figure had 28-35 samples against the 30 asked (it failed 4 runs in 5 on 2026-12-18).
+RUN_S = 12.0
 NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"  # a node: a peer linked to the others directly
 CLIENT_CONFIG = DEPLOY / "zenoh" / "client.json5"  # a monitor: through the router only
 
