@@ -2,14 +2,16 @@
 
 tests/data/mpc_paper_io.npz holds every MPC step's inputs (vehicle state, forecast) and outputs
 (command, status, diagnostics) of the lockstep loop of paper.toml, seeds 1 and 2 (recorded by
-tests/record_controller_io.py). First recorded with the code before the speed work (commit
-4b8bfb0): the speed work passed against that recording. Re-recorded since only for deliberate
-changes of results, each in its own commit, never to make a refactoring pass: the cascade's
-along-track axis blending towards the UGV's heading for a slow target (docs/control.md), and the
-closed-loop pipelines' IMM gate (`gate_on = "any_model"`, docs/estimators.md), which changes the
-whole run the last test compares. The replay goes through the current MPC and through the node's
-ControllerCore.tick from payloads: every command, QP objective, slack and piqp iteration count
-must agree to 1e-12 (iterations exactly).
+tests/record_controller_io.py). First recorded with the code before the speed work (commit 4b8bfb0):
+the speed work passed against that recording. Re-recorded since only for deliberate changes of
+results, each in its own commit, never to make a refactoring pass: the cascade's along-track axis
+blending towards the UGV's heading for a slow target (docs/control.md), and the closed-loop
+pipelines' IMM gate (`gate_on = "any_model"`, docs/estimators.md), which changes the whole run the
+last test compares, and the MPC's retuning of 2026-12-18 (q_lateral 400, q_terminal 10, r_increment
+100, the tail curvature on; deploy/tracker.toml), whose kernel path with the tail is checked against
+the plain formulas in tests/test_mpc_kernel.py. The replay goes through the current MPC and through
+the node's ControllerCore.tick from payloads: every command, QP objective, slack and piqp iteration
+count must agree to 1e-12 (iterations exactly).
 """
 
 from __future__ import annotations
