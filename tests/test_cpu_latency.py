@@ -52,6 +52,31 @@ def test_held_request_holds_from_entry_to_exit(tmp_path):
     assert not req.active
 
 
+@pytest.mark.parametrize(
+    ("driver", "says"), [("none", "no cpuidle driver"), ("haltpoll", "wake within 3 us")]
+)
+def test_the_log_says_whether_the_kernel_has_idle_states_to_constrain(
+    tmp_path, monkeypatch, caplog, driver, says
+):
+    import runtime.launch.cpu_latency as cpu_latency
+
+    sysfs = tmp_path / "cpuidle"
+    sysfs.mkdir()
+    (sysfs / "current_driver").write_text(driver + "\n")
+    monkeypatch.setattr(cpu_latency, "CPUIDLE_DIR", str(sysfs))
+    assert cpu_latency.cpuidle_driver() == driver
+    caplog.set_level("INFO", logger="runtime.launch.cpu_latency")
+    with held_request(CpuLatencyConfig(device=str(fake_device(tmp_path)), max_us=3)) as req:
+        assert req.held  # held either way: the same file runs on kernels that have the states
+    assert says in caplog.text
+
+
+def test_an_unreadable_cpuidle_directory_is_no_driver_known(tmp_path):
+    from runtime.launch.cpu_latency import cpuidle_driver
+
+    assert cpuidle_driver(str(tmp_path / "missing")) is None
+
+
 def test_hold_false_never_opens_the_device(tmp_path):
     dev = fake_device(tmp_path)
     with held_request(CpuLatencyConfig(device=str(dev), hold=False)) as req:

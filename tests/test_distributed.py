@@ -69,7 +69,11 @@ def test_the_bridge_holds_the_cpu_latency_request(demo_run):
     writable, and says it is off where it is not (runtime/launch/cpu_latency.py)."""
     out, _ = demo_run
     log = (out / "logs" / "perception.log").read_text()
-    if os.access("/dev/cpu_dma_latency", os.W_OK):
+    from runtime.launch.cpu_latency import cpuidle_driver
+
+    if os.access("/dev/cpu_dma_latency", os.W_OK) and cpuidle_driver() == "none":
+        assert "request on /dev/cpu_dma_latency held, but this kernel has no cpuidle driver" in log
+    elif os.access("/dev/cpu_dma_latency", os.W_OK):
         assert "cpu latency request on /dev/cpu_dma_latency: idle CPUs wake within 0 us" in log
     else:
         assert "cpu latency request off: cannot open /dev/cpu_dma_latency" in log

@@ -24,6 +24,11 @@ sleep before it. So the request is held or not, with no window.
 
 The device is root's (mode 600): on a vehicle a udev rule gives the service's group access
 (docs/deploy.md). Without access the request is off and the node says so once, in its log.
+
+The request constrains cpuidle, so it does nothing on a kernel without a cpuidle driver
+(/sys/devices/system/cpu/cpuidle/current_driver reads "none": every idle CPU runs the
+architecture's default idle, a plain halt on x86). It is held all the same, and the log says that
+it holds nothing here (seen on 2026-12-18: these machines' kernel changed, docs/latency.md).
 """
 
 from __future__ import annotations
@@ -40,11 +45,21 @@ from runtime.config import Frozen
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CpuLatencyConfig", "CpuLatencyRequest", "held_request"]
+__all__ = ["CpuLatencyConfig", "CpuLatencyRequest", "cpuidle_driver", "held_request"]
 
 # The kernel's "no constraint" value (PM_QOS_CPU_LATENCY_DEFAULT_VALUE, 2000 s in microseconds):
 # what a request is worth until something is written to it, and what the device reads with none.
 NO_CONSTRAINT_US = 2_000_000_000
+CPUIDLE_DIR = "/sys/devices/system/cpu/cpuidle"
+
+
+def cpuidle_driver(root: str | None = None) -> str | None:
+    """The kernel's cpuidle driver ("none" when it has none), or None when that cannot be read."""
+    try:
+        with open(os.path.join(root or CPUIDLE_DIR, "current_driver")) as fh:
+            return fh.read().strip() or None
+    except OSError:
+        return None
 
 
 class CpuLatencyConfig(Frozen):
@@ -129,7 +144,16 @@ def held_request(config: CpuLatencyConfig) -> Iterator[CpuLatencyRequest]:
     if config.hold and request.open():
         request.hold()
         if request.held:
-            log.info("cpu latency request on %s: idle CPUs wake within %d us", config.device, config.max_us)
+            if cpuidle_driver() == "none":
+                log.info(
+                    "cpu latency request on %s held, but this kernel has no cpuidle driver: idle CPUs run "
+                    "the default idle and the request constrains nothing here (docs/latency.md)",
+                    config.device,
+                )
+            else:
+                log.info(
+                    "cpu latency request on %s: idle CPUs wake within %d us", config.device, config.max_us
+                )
     try:
         yield request
     finally:
