@@ -88,7 +88,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     scenario = load_scenario(args.scenario)
-    tracker = load_tracker(args.tracker, parse_assignments(args.set))
+    overrides = parse_assignments(args.set)
+    tracker = load_tracker(args.tracker, overrides)
     seeds = tune.tuning_seeds(scenario, args.seeds)
     grids = None
     if args.grid:
@@ -122,7 +123,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         Console().print(table)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        record = {"seeds": seeds, "tracker_overrides": parse_assignments(args.set), args.family: result}
+        record = {"seeds": seeds, "tracker_overrides": overrides, args.family: result}
         if args.grid:
             record["grid_file"] = args.grid
         Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
