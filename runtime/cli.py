@@ -331,6 +331,10 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
             f"control ticks: {ticks['rate_hz']:.2f} Hz, interval p1 / p50 / p99 "
             f"{iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} ms, by reason {ticks['reasons']}"
         )
+    driver = result.get("cpuidle_driver")
+    if driver is not None:
+        note = " (no idle states: the CPU latency request constrains nothing)" if driver == "none" else ""
+        print(f"cpuidle driver: {driver}{note}")
     load = result["load_avg"]
     if load["before"]:
         print(

@@ -187,3 +187,27 @@ def test_detection_age_counts_only_while_the_sensor_runs():
         age["n"] == 20 + 1
     )  # the 20 commands of the frames, and the first coast tick (within a frame interval)
     assert age["max"] == pytest.approx(100.0, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("driver", "says"), [("none", "constrains nothing"), ("haltpoll", "cpuidle driver: haltpoll")]
+)
+def test_bench_latency_reports_the_cpuidle_driver(tmp_path, monkeypatch, capsys, driver, says):
+    """The figures depend on what the CPU latency request can act on: the bench records the
+    kernel's cpuidle driver beside them (the floors and the virtual bench are stubbed here)."""
+    import json
+
+    from runtime.bench import latency
+    from runtime.cli import main
+
+    hop = {"hop_p50_ms": 0.2, "hop_p99_ms": 0.3, "pace_ms": 50.0}
+    stat = {"p50": 1.0, "p99": 2.0, "max": 3.0}
+    lat = {"pipeline": stat, "detection_age": stat, "detection_age_first_frame": stat, "stages": {}}
+    summary = {"latency_ms": lat, "ticks": {}, "tracking": {}}
+    monkeypatch.setattr(latency, "zenoh_round_trip", lambda: hop)
+    monkeypatch.setattr(latency, "paced_round_trip", lambda: hop)
+    monkeypatch.setattr(latency, "run_demo", lambda *a, **k: summary)
+    monkeypatch.setattr(latency, "cpuidle_driver", lambda: driver)
+    assert main(["bench", "latency", "--duration", "1", "--out", str(tmp_path)]) == 0
+    assert says in capsys.readouterr().out
+    assert json.loads((tmp_path / "latency.json").read_text())["cpuidle_driver"] == driver

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.demo import DEPLOY, Overrides, free_port, run_demo
-from runtime.launch.cpu_latency import CpuLatencyConfig, held_request
+from runtime.launch.cpu_latency import CpuLatencyConfig, cpuidle_driver, held_request
 
 
 def zenoh_round_trip(n: int = 500, payload_bytes: int = 200) -> dict[str, float]:
@@ -162,6 +162,9 @@ def run(duration_s: float, out: Path, overrides: Overrides | None = None) -> dic
         "ticks": summary.get("ticks", {}),
         "control_period_ms": 50.0,
         "load_avg": {"before": load_before, "after": machine_load()},
+        # What the CPU latency request can act on: "none" (no idle states to constrain) makes the
+        # held and the unheld runs alike (docs/latency.md "On a kernel without a cpuidle driver").
+        "cpuidle_driver": cpuidle_driver(),
         "tracking": summary.get("tracking", {}),
     }
 
