@@ -387,8 +387,6 @@ def _steering_table(stats: dict[str, Any]) -> list[str]:
     ]
     for name, st in stats.items():
         d, s = st["disturbed"], st["smooth"]
-        if "rms_steer_rate_rad_s" not in d:  # results.json written before the rates were recorded
-            continue
         lines.append(
             f"| {name} | {d['rms_steer_rate_rad_s']:.3f} / {d['rms_steer_command_rate_rad_s']:.3f} | "
             f"{s['rms_steer_rate_rad_s']:.3f} / {s['rms_steer_command_rate_rad_s']:.3f} |"
@@ -419,14 +417,13 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
             f"{_lower(cut['smooth'])} (smooth); paper: 41.0 % and 52.7 % lower.",
             f"MPC's overall max error {trk['mpc']['overall']['max_error_m']:.3f} m (paper: within 0.346 m).",
         ]
-    steering = _steering_table(trk)
-    if len(steering) > 2:
+    if trk:
         lines += [
             "",
             "Steering activity (the paper: with its increment bound MPC has \"smaller motion mutations\"",
             "than PP): RMS of the steering angle's rate tick to tick, rad/s, the wheels' and the command's.",
             "",
-            *steering,
+            *_steering_table(trk),
         ]
     floor = results.get("tracking_true_forecast", {})
     if floor:

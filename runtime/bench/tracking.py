@@ -77,24 +77,23 @@ def run_pipeline(
 
 def steer_rates(run: TrackingRun) -> tuple[np.ndarray, np.ndarray]:
     """(actual, commanded) steering rate at every tick from the previous one, rad/s; 0 at the
-    first tick."""
+    first tick (the ticks strictly increase: runtime.sim.closed_loop checks them)."""
     dt = np.diff(run.t)
-    out = []
-    for steer in (run.vehicle[:, 4], run.command[:, 1]):
-        rate = np.zeros(len(run.t))
-        rate[1:] = np.diff(steer) / np.where(dt > 0, dt, np.inf)
-        out.append(rate)
-    return out[0], out[1]
+    actual, commanded = np.zeros(len(run.t)), np.zeros(len(run.t))
+    actual[1:] = np.diff(run.vehicle[:, 4]) / dt
+    commanded[1:] = np.diff(run.command[:, 1]) / dt
+    return actual, commanded
 
 
 def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, float | dict]:
     per_stage: dict[str, dict[str, float]] = {}
+    rates = [steer_rates(r) for r in runs]  # once per run, not per stage
     for stage in STAGES:
         rows = []
-        for r in runs:
+        for r, (all_actual, all_commanded) in zip(runs, rates, strict=True):
             mask = stage_masks(r.stage)[stage] & (r.t >= warmup_s)
             e, lat = r.error[mask], r.lateral[mask]
-            actual, commanded = (rate[mask] for rate in steer_rates(r))
+            actual, commanded = all_actual[mask], all_commanded[mask]
             rows.append(
                 [
                     np.sqrt(np.mean(e**2)),
