@@ -163,6 +163,14 @@ def test_launch_file_validation(tmp_path):
     dup.write_text('[[process]]\nname = "x"\nnode = "a"\n[[process]]\nname = "x"\nnode = "b"\n')
     with pytest.raises(ConfigError, match="duplicate"):
         load_launch(dup)
+    # The launcher's router takes this name (its log prefix, its pid, its stop wave after the rest).
+    taken = tmp_path / "taken.toml"
+    taken.write_text('[router]\n[[process]]\nname = "router"\ncommand = ["true"]\n')
+    with pytest.raises(ConfigError, match=r"(?s)taken\.toml.*'router' is the \[router\]'s"):
+        load_launch(taken)
+    # Without a [router] the name is free.
+    taken.write_text('[[process]]\nname = "router"\ncommand = ["true"]\n')
+    assert [p.name for p in load_launch(taken).process] == ["router"]
 
 
 def _fifo_allowed() -> bool:

@@ -38,7 +38,10 @@ class RouterSpec(Frozen):
 
 
 class ProcessSpec(Frozen):
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", description="prefix of its log lines and log file")
+    name: str = Field(
+        pattern=r"^[A-Za-z0-9_.-]+$",
+        description='prefix of its log lines and log file; unique, and not "router" beside a [router]',
+    )
     node: str | None = Field(None, description="a runtime node: `ugv node <node>`")
     command: list[str] | None = Field(None, description="or a raw command; {python} is this interpreter")
     config: str | None = Field(None, description="the node's config file, relative to this file")
@@ -72,6 +75,10 @@ class ProcessSpec(Frozen):
         return self
 
 
+# The name the launcher gives the [router] it starts (log prefix, `Supervisor.pids`).
+ROUTER_NAME = "router"
+
+
 class LaunchSpec(Frozen):
     name: str = "launch"
     vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
@@ -86,6 +93,9 @@ class LaunchSpec(Frozen):
         dupes = {n for n in names if names.count(n) > 1}
         if dupes:
             raise ValueError(f"duplicate process names: {sorted(dupes)}")
+        if self.router is not None and ROUTER_NAME in names:
+            # The launcher's own router runs under this name: its logs, its pid and its stop wave.
+            raise ValueError(f"process name {ROUTER_NAME!r} is the [router]'s: rename the process")
         return self
 
     def resolve(self, relative: str) -> Path:

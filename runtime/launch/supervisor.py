@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from runtime.launch.spec import LaunchSpec, ProcessSpec
+from runtime.launch.spec import ROUTER_NAME, LaunchSpec, ProcessSpec
 
 _PR_SET_PDEATHSIG = 1
 STANDBY_READY = "ugv-node-standby-ready"  # the line a spare prints once it waits for SIGUSR1
@@ -118,8 +118,11 @@ class Supervisor:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
             if spec.router.realtime_priority is not None:
                 argv += ["--realtime", str(spec.router.realtime_priority)]
-            router = ProcessSpec(name="router", command=argv, max_restarts=1000, backoff_s=0.1)
-            self.children.append(Child(router, argv))
+            router = ProcessSpec(name=ROUTER_NAME, command=argv, max_restarts=1000, backoff_s=0.1)
+            self.router: Child | None = Child(router, argv)
+            self.children.append(self.router)
+        else:
+            self.router = None
         for p in spec.process:
             self.children.append(Child(p, self._argv(p)))
         self.failed: str | None = None
@@ -222,8 +225,8 @@ class Supervisor:
         for child in self.children:
             child.spare_due = time.monotonic() + self.spare_delay_s  # spares once everyone is up
             self._spawn(child)
-            is_router = child.spec.name == "router" and self.router_endpoint
-            if is_router and not wait_listening(str(self.router_endpoint), 10.0):
+            listening = child is not self.router or not self.router_endpoint
+            if not listening and not wait_listening(str(self.router_endpoint), 10.0):
                 self.failed = "router did not start listening"
                 return
 
@@ -298,7 +301,7 @@ class Supervisor:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(spare.pid, signal.SIGKILL)
                 spare.wait(timeout=5)
-        router = [c for c in self.children if c.spec.name == "router"]
+        router = [self.router] if self.router is not None else []
         last = [c for c in self.children if c.spec.stop_last and c not in router]
         first = [c for c in self.children if c not in router and c not in last]
         for wave in (first, last, router):
