@@ -98,6 +98,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         from runtime.bench.tune_control import read_grids
 
         grids = read_grids(args.grid)
+    if args.pipeline and args.family != "controller":
+        raise ConfigError(f"--pipeline {args.pipeline}: tunes a pipeline's controller (--family controller)")
     with progress_bars() as make:
         if args.family == "estimator":
             result = tune.tune_estimators(
@@ -106,9 +108,14 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         elif args.family == "controller":
             from runtime.bench import tune_control
 
-            names = args.only or (list(grids) if grids else tune_control.DEFAULT_NAMES)
+            if args.pipeline:
+                names = tune_control.pipeline_names(tracker, args.pipeline, args.only)
+            else:
+                names = args.only or (list(grids) if grids else tune_control.DEFAULT_NAMES)
             bar = make("tuning", tune_control.n_runs(names, len(seeds), grids))
-            result = tune_control.tune_controllers(scenario, tracker, seeds, names, bar, grids)
+            result = tune_control.tune_controllers(
+                scenario, tracker, seeds, names, bar, grids, pipeline=args.pipeline
+            )
         else:
             from runtime.predictor import TUNING_GRID
 
@@ -126,6 +133,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         record = {"seeds": seeds, "tracker_overrides": overrides, args.family: result}
         if args.grid:
             record["grid_file"] = args.grid
+        if args.pipeline:
+            record["pipeline"] = args.pipeline
         Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
     print(f"tuning seeds {seeds}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
@@ -529,6 +538,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="TOML of grids to search instead of the shipped ones, a table per controller (or cascade) "
         "of parameter = [values] (--family controller; docs/control.md \"Tuning grids\")",
+    )
+    p.add_argument(
+        "--pipeline",
+        metavar="NAME",
+        help="tune this tracking pipeline's controller on it (--family controller; e.g. pp_paper): its "
+        "best goes into [tracking.pipelines.NAME] controller_params",
     )
     p.set_defaults(func=cmd_bench_tune)
     p = sub.add_parser("demo", help="the virtual bench end to end as separate processes")

@@ -36,7 +36,7 @@ def compile_pipelines(tracker_path: str | Path | None = None) -> tuple[int, floa
     for name, pipe in tracker.tracking.pipelines.items():
         make_estimator(pipe.estimator, tracker.pipeline_estimator_params(name), mount, tracker.sensor.noise())
         make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
-        make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
+        make_controller(pipe.controller, tracker.pipeline_controller_params(name), vehicle)
     return len(tracker.tracking.pipelines), time.perf_counter() - t0
 
 

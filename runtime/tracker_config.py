@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from runtime.config import Frozen, load
 from runtime.errors import ConfigError
@@ -60,6 +60,20 @@ class Pipeline(Frozen):
         description="overrides of [estimator.<estimator>] for this pipeline only (e.g. a closed-loop "
         "choice that differs from the open-loop table's)",
     )
+    controller_params: dict[str, Any] = Field(
+        default_factory=dict,
+        description="overrides of [controller.<controller>] for this pipeline only: its steering law "
+        "tuned on this pipeline's upstream (`ugv bench tune --pipeline`); lateral parameters only, "
+        "the cascade is shared",
+    )
+
+    @field_validator("controller_params")
+    @classmethod
+    def _shared_cascade(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # One longitudinal loop for every steering law, so that it cannot tilt the comparison.
+        if any(k == "cascade" or k.startswith("cascade.") for k in v):
+            raise ValueError("the cascade is shared: set it in [controller.<controller>.cascade]")
+        return v
 
 
 class TrackingSettings(Frozen):
@@ -107,6 +121,11 @@ class TrackerConfig(Frozen):
         pipe = self.tracking.pipelines[pipeline]
         return {**self.estimator.get(pipe.estimator, {}), **pipe.estimator_params}
 
+    def pipeline_controller_params(self, pipeline: str) -> dict[str, Any]:
+        """The controller parameters a pipeline runs with: its method's section, then its overrides."""
+        pipe = self.tracking.pipelines[pipeline]
+        return {**self.controller.get(pipe.controller, {}), **pipe.controller_params}
+
 
 DEFAULT_TRACKER = Path(__file__).resolve().parents[1] / "deploy" / "tracker.toml"
 
@@ -149,6 +168,13 @@ def check(cfg: TrackerConfig) -> None:
 
     for name, params in cfg.controller.items():
         validate(controller_params(name), params, f"{cfg.source}: controller.{name}")
+    for name, pipe in cfg.tracking.pipelines.items():
+        if pipe.controller_params:
+            validate(
+                controller_params(pipe.controller),
+                cfg.pipeline_controller_params(name),
+                f"{cfg.source}: tracking.pipelines.{name}.controller_params",
+            )
 
 
 def vehicle_path(cfg: TrackerConfig) -> Path:

@@ -71,8 +71,13 @@ def test_tracking_report_says_higher_for_a_negative_cut():
     mpc, pp = row(0.1), row(0.2)
     mpc["smooth"] = mpc["smooth"] | {"rms_error_m": 0.5}  # pp's smooth RMS is 0.4: mpc 25 % above it
     text = "\n".join(render_tracking({"tracking": {"mpc": mpc, "pp": pp}}))
-    assert "50.0 % lower (disturbed), 25.0 % higher (smooth)" in text
+    assert "50.0 % lower (disturbed), 25.0 % higher (smooth); paper: 41.0 % lower and 52.7 % lower" in text
     assert "| mpc | 0.500 / 0.700 | 0.500 / 0.700 |" in text
+    assert "paper's upstream" not in text  # without its rows
+    # The paper's literal upstream is compared on its own rows, the same way.
+    rows = {"mpc": mpc, "pp": pp, "mpc_paper": row(0.3), "pp_paper": row(0.4)}
+    text = "\n".join(render_tracking({"tracking": rows}))
+    assert "upstream (its EKF -> ATP), mpc_paper's RMS error against pp_paper's: 25.0 % lower (disturbed)" in text
 
 
 def test_bench_on_a_scenario_without_stages(tmp_path):

@@ -245,3 +245,92 @@ def test_a_grid_without_a_valid_point_or_for_another_controller_is_an_error(
     only_pp = {"pp": {"lookahead_time": [1]}}
     with pytest.raises(ConfigError, match="no tuning grid for mpc"):
         tune_control.tune_controllers(tiny_scenario, tracker, [1001], ["mpc"], grids=only_pp)
+
+
+def _with_pipeline_params(tracker: TrackerConfig, pipeline: str, params: dict) -> TrackerConfig:
+    pipes = dict(tracker.tracking.pipelines)
+    pipes[pipeline] = pipes[pipeline].model_copy(update={"controller_params": params})
+    return tracker.model_copy(update={"tracking": tracker.tracking.model_copy(update={"pipelines": pipes})})
+
+
+def test_a_pipelines_controller_params_reach_its_closed_loop_only(
+    tiny_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    own = {"lookahead_distance": 0.6, "lookahead_time": 0.3}
+    tuned = _with_pipeline_params(tracker, "pp_paper", own)
+    assert tuned.pipeline_controller_params("pp_paper") == {**tracker.controller["pp"], **own}
+    assert tuned.pipeline_controller_params("pp") == tracker.controller["pp"]  # the other rows keep theirs
+    with_own = run_pipeline(tiny_scenario, tuned, 1001, "pp_paper")
+    explicit = run_pipeline(tiny_scenario, tracker, 1001, "pp_paper", {**tracker.controller["pp"], **own})
+    section = run_pipeline(tiny_scenario, tracker, 1001, "pp_paper")
+    assert np.array_equal(with_own.command, explicit.command)
+    assert not np.array_equal(with_own.command, section.command)
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ("{ lookahead_time = -1.0 }", "lookahead_time"),
+        ("{ lookahead_tim = 1.0 }", "lookahead_tim"),
+        ("{ cascade = { position_gain = 2.0 } }", "the cascade is shared"),
+        ('{ "cascade.position_gain" = 2.0 }', "the cascade is shared"),
+    ],
+)
+def test_a_bad_pipeline_controller_override_names_its_field(
+    tmp_path: Path, repo: Path, params: str, message: str
+) -> None:
+    from runtime.tracker_config import load_tracker
+
+    shipped = (repo / "deploy" / "tracker.toml").read_text()
+    head = "[tracking.pipelines.pp_paper]\n"
+    assert head in shipped
+    bad = tmp_path / "tracker.toml"
+    bad.write_text(shipped.replace(head, f"{head}controller_params = {params}\n"))
+    with pytest.raises(ConfigError) as err:
+        load_tracker(bad)
+    text = str(err.value)
+    assert str(bad) in text and "tracking.pipelines.pp_paper.controller_params" in text and message in text
+
+
+def test_cli_tunes_a_pipelines_controller_from_the_parameters_it_runs_with(
+    tmp_path: Path, tracker: TrackerConfig
+) -> None:
+    scen = tmp_path / "plain.toml"
+    scen.write_text('name = "plain"\nduration_s = 5.0\nseed = 1\n[track]\nkind = "sine"\n')
+    grid_file = tmp_path / "grid.toml"
+    grid_file.write_text("[pp]\nlookahead_time = [0.5, 1.0]\n")
+    out = tmp_path / "tune.json"
+    argv = ["bench", "tune", "--family", "controller", "--seeds", "1", "--scenario", str(scen)]
+    argv += ["--grid", str(grid_file), "--pipeline", "pp_paper", "--json", str(out)]
+    # The pipeline's own override of a parameter the grid does not search is kept in every point.
+    argv += ["--set", "tracking.pipelines.pp_paper.controller_params.lookahead_min=0.9"]
+    assert main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["pipeline"] == "pp_paper" and result["controller"]["pp"]["pipeline"] == "pp_paper"
+    best = result["controller"]["pp"]["best"]
+    tuned = _with_pipeline_params(tracker, "pp_paper", {"lookahead_min": 0.9})
+    params = tune_control.merge_params(tuned.pipeline_controller_params("pp_paper"), best)
+    rerun = tune_control.evaluate(load_scenario(scen), tracker, "pp_paper", [params], [1001], workers=1)
+    assert result["controller"]["pp"]["score"] == pytest.approx(rerun[0]["score"], rel=1e-12)
+    # Not the same loop as the pp row's (another upstream), nor without the pipeline's override.
+    for pipeline, base in (("pp", tracker.controller["pp"]), ("pp_paper", tracker.controller["pp"])):
+        other = tune_control.merge_params(base, best)
+        score = tune_control.evaluate(load_scenario(scen), tracker, pipeline, [other], [1001], workers=1)[0]
+        assert score["score"] != pytest.approx(rerun[0]["score"], rel=1e-6), pipeline
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--pipeline", "nope"], "no tracking pipeline 'nope'"),
+        (["--pipeline", "pp_paper", "--only", "mpc"], "runs controller 'pp'"),
+        (["--pipeline", "pp_paper", "--only", "cascade"], "the cascade is shared"),
+        (["--pipeline", "pp_paper", "--family", "predictor"], "--family controller"),
+    ],
+)
+def test_cli_refuses_a_pipeline_it_cannot_tune(
+    extra: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["bench", "tune", "--family", "controller", "--seeds", "1", *extra]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err

@@ -406,17 +406,20 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
         "",
     ]
     lines += _tracking_table(trk)
-    if "mpc" in trk and "pp" in trk:
-        cut = {
-            stage: 1.0 - trk["mpc"][stage]["rms_error_m"] / trk["pp"][stage]["rms_error_m"]
-            for stage in ("disturbed", "smooth")
-        }
-        lines += [
-            "",
-            f"MPC's RMS error against Pure Pursuit's: {_lower(cut['disturbed'])} (disturbed), "
-            f"{_lower(cut['smooth'])} (smooth); paper: 41.0 % and 52.7 % lower.",
-            f"MPC's overall max error {trk['mpc']['overall']['max_error_m']:.3f} m (paper: within 0.346 m).",
-        ]
+    paper = tracking.PAPER_TRACKING
+    paper_cut = paper["mpc_vs_pp_rms_cut"]
+    claim = f"paper: {_lower(paper_cut['disturbed'])} and {_lower(paper_cut['smooth'])}"
+    comparisons = (("mpc", "pp", ""), ("mpc_paper", "pp_paper", "On the paper's upstream (its EKF -> ATP), "))
+    for mpc, pp, where in comparisons:
+        if mpc in trk and pp in trk:
+            cut = {s: 1.0 - trk[mpc][s]["rms_error_m"] / trk[pp][s]["rms_error_m"] for s in paper_cut}
+            lines += [
+                "",
+                f"{where}{mpc}'s RMS error against {pp}'s: {_lower(cut['disturbed'])} (disturbed), "
+                f"{_lower(cut['smooth'])} (smooth); {claim}.",
+                f"{mpc}'s overall max error {trk[mpc]['overall']['max_error_m']:.3f} m "
+                f"(paper: within {paper['max_error_m']:.3f} m).",
+            ]
     if trk:
         lines += [
             "",

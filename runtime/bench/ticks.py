@@ -56,7 +56,7 @@ def compare(
 ) -> dict[str, Any]:
     scenario = load_scenario(scenario_path)
     tracker = load_tracker(tracker_path)
-    params = tracker.controller.get(tracker.tracking.pipelines[pipeline].controller, {})
+    params = tracker.pipeline_controller_params(pipeline)
     period = float(params.get("dt", 0.05))
     out: dict[str, Any] = {"seeds": list(seeds), "lag_ms": lag_s * 1e3, "lead_ms": lead_s * 1e3}
     runs: dict[str, list] = {"fixed": [], "phase_locked": []}

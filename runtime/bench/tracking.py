@@ -56,9 +56,7 @@ def run_pipeline(
         if true_forecast
         else make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
     )
-    params = (
-        controller_params if controller_params is not None else tracker.controller.get(pipe.controller, {})
-    )
+    params = controller_params if controller_params is not None else tracker.pipeline_controller_params(name)
     return run_tracking(
         scenario,
         seed,

@@ -66,6 +66,22 @@ def pipeline_for(tracker: TrackerConfig, controller: str) -> str:
     raise ConfigError(f"no tracking pipeline uses controller {controller!r}: add one to [tracking.pipelines]")
 
 
+def pipeline_names(tracker: TrackerConfig, pipeline: str, names: Sequence[str] | None) -> list[str]:
+    """The one controller tuned on `pipeline` (`tune_controllers(pipeline=...)`), checked against
+    the names asked for."""
+    pipes = tracker.tracking.pipelines
+    if pipeline not in pipes:
+        known = ", ".join(pipes)
+        raise ConfigError(f"{tracker.source}: no tracking pipeline {pipeline!r} (pipelines: {known})")
+    controller = pipes[pipeline].controller
+    if names and list(names) != [controller]:
+        raise ConfigError(
+            f"pipeline {pipeline!r} runs controller {controller!r}: only it can be tuned on it, "
+            f"not {', '.join(names)} (the cascade is shared: tuned on the controllers' own pipelines)"
+        )
+    return [controller]
+
+
 def _run_job(job: tuple) -> tuple[int, dict[str, Any]]:
     """One closed-loop run, reduced to its statistics in the worker (a run's arrays are large)."""
     index, scenario, tracker, seed, pipeline, params, warmup = job
@@ -219,12 +235,13 @@ def tune_cascade(
     per_controller: dict[str, list[dict[str, Any]]] = {}
     points: list[dict[str, Any]] = []
     for name in controllers:
-        pts, full = _valid_points(name, tracker.controller.get(name, {}), cascade_space)
+        pipeline = pipeline_for(tracker, name)
+        pts, full = _valid_points(name, tracker.pipeline_controller_params(pipeline), cascade_space)
         if points and pts != points:
             raise ConfigError(f"cascade grid is valid for some controllers only ({name})")
         points = pts
         per_controller[name] = evaluate(
-            scenario, tracker, pipeline_for(tracker, name), full, seeds, workers=workers, progress=progress
+            scenario, tracker, pipeline, full, seeds, workers=workers, progress=progress
         )
     combined = []
     for i in range(len(points)):
@@ -265,10 +282,15 @@ def tune_controllers(
     progress: Callable[[], None] | None = None,
     grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
     workers: int | None = None,
+    pipeline: str | None = None,
 ) -> dict[str, dict[str, Any]]:
     """{name: {"best": params, "score": x, "stages": {...}, "pipeline": p, "table": [(params,
     score), ...]}} for each name's grid (default `runtime.controller.TUNING_GRID`, and
     `CASCADE_GRID` for the name "cascade").
+
+    Each controller is tuned on its own pipeline (`pipeline_for`), or on `pipeline` if given: then
+    only that pipeline's controller, from the parameters it runs with (its section and its
+    `controller_params`); its best belongs in that pipeline's `controller_params`.
 
     "cascade" (if named) is tuned first, for all the controllers named with it (all if none),
     and its best is then used while the controllers' own grids are searched: one pass of
@@ -276,6 +298,8 @@ def tune_controllers(
     from runtime.controller import CASCADE_GRID, TUNING_GRID
 
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
+    if pipeline is not None:
+        names = pipeline_names(tracker, pipeline, names)
     names = list(names or grids)
     missing = [n for n in names if n not in grids]
     if missing:
@@ -289,13 +313,13 @@ def tune_controllers(
         )
         tracker = with_cascade(tracker, out["cascade"]["best"], controllers)
     for name in lateral:
-        pipeline = pipeline_for(tracker, name)
-        points, full = _valid_points(name, tracker.controller.get(name, {}), grids[name])
-        stats = evaluate(scenario, tracker, pipeline, full, seeds, workers=workers, progress=progress)
+        on = pipeline or pipeline_for(tracker, name)
+        points, full = _valid_points(name, tracker.pipeline_controller_params(on), grids[name])
+        stats = evaluate(scenario, tracker, on, full, seeds, workers=workers, progress=progress)
         rows = _ranked(points, stats)
         best_point, best = rows[0]
         out[name] = {
-            "pipeline": pipeline,
+            "pipeline": on,
             "best": best_point,
             "score": best["score"],
             "stages": {s: best[s]["rms_error_m"] for s in STAGE_KEYS},

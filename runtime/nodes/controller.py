@@ -145,10 +145,11 @@ def run(ctx: NodeContext) -> int:
     dep = ctx.deployment
     tracker = load_tracker(dep.resolve(dep.tracker))
     pipe = tracker.tracking.pipelines[dep.control.pipeline]
+    params = tracker.pipeline_controller_params(dep.control.pipeline)
     vehicle = load_vehicle(vehicle_path(tracker))
 
     def new_core(name: str) -> ControllerCore:
-        ctl = make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vehicle)
+        ctl = make_controller(pipe.controller, params, vehicle)
         return ControllerCore(ctl, dep.control.prediction_timeout_s, dep.control.pose_timeout_s, name=name)
 
     core = new_core("controller")
