@@ -77,7 +77,8 @@ def test_tracking_report_says_higher_for_a_negative_cut():
     # The paper's literal upstream is compared on its own rows, the same way.
     rows = {"mpc": mpc, "pp": pp, "mpc_paper": row(0.3), "pp_paper": row(0.4)}
     text = "\n".join(render_tracking({"tracking": rows}))
-    assert "upstream (its EKF -> ATP), mpc_paper's RMS error against pp_paper's: 25.0 % lower (disturbed)" in text
+    line = "upstream (its EKF -> ATP), mpc_paper's RMS error against pp_paper's: 25.0 % lower (disturbed)"
+    assert line in text
 
 
 def test_bench_on_a_scenario_without_stages(tmp_path):

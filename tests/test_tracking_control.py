@@ -94,6 +94,9 @@ def test_shipped_rows_compare_controllers_on_one_upstream(tracker: TrackerConfig
     assert (pipes["mpc"].estimator, pipes["mpc"].predictor) == (pipes["pp"].estimator, pipes["pp"].predictor)
     for name, ctrl in (("mpc_paper", "mpc"), ("pp_paper", "pp")):
         assert (pipes[name].controller, pipes[name].estimator, pipes[name].predictor) == (ctrl, "ekf", "atp")
+        # Each law at its own best on the paper's upstream, not with the IMM upstream's tuning.
+        assert pipes[name].controller_params
+        assert tracker.pipeline_controller_params(name) != tracker.controller[ctrl]
     # The longitudinal cascade is shared: tuned once, the same numbers for both controllers.
     assert tracker.controller["mpc"].get("cascade") == tracker.controller["pp"].get("cascade")
 
@@ -282,10 +285,11 @@ def test_a_bad_pipeline_controller_override_names_its_field(
     from runtime.tracker_config import load_tracker
 
     shipped = (repo / "deploy" / "tracker.toml").read_text()
-    head = "[tracking.pipelines.pp_paper]\n"
-    assert head in shipped
+    before, section = shipped.split("[tracking.pipelines.pp_paper]\n")
+    own = next(line for line in section.splitlines() if line.startswith("controller_params = "))
     bad = tmp_path / "tracker.toml"
-    bad.write_text(shipped.replace(head, f"{head}controller_params = {params}\n"))
+    section = section.replace(own, f"controller_params = {params}", 1)
+    bad.write_text(before + "[tracking.pipelines.pp_paper]\n" + section)
     with pytest.raises(ConfigError) as err:
         load_tracker(bad)
     text = str(err.value)
