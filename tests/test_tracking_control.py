@@ -196,14 +196,22 @@ def test_cli_tunes_the_controller_family(
     assert "tuning seeds [1001]" in capsys.readouterr().out
 
 
-def test_cli_tunes_a_grid_file_with_a_tracker_override(tmp_path: Path, tracker: TrackerConfig) -> None:
+def _tune_grid_file(tmp_path: Path, grid: str) -> tuple[list[str], Path, Path, Path]:
+    """`ugv bench tune` arguments for a grid file on a short plain scenario, one seed: (argv,
+    scenario, grid file, --json output)."""
     scen = tmp_path / "plain.toml"
     scen.write_text('name = "plain"\nduration_s = 5.0\nseed = 1\n[track]\nkind = "sine"\n')
     grid_file = tmp_path / "grid.toml"
-    grid_file.write_text("[pp]\nlookahead_time = [0.5, 1.0]\ncascade.position_gain = [1.2]\n")
+    grid_file.write_text(grid)
     out = tmp_path / "tune.json"
     argv = ["bench", "tune", "--family", "controller", "--seeds", "1", "--scenario", str(scen)]
-    argv += ["--grid", str(grid_file), "--set", "predictor.atp.omega_max=0.25", "--json", str(out)]
+    return [*argv, "--grid", str(grid_file), "--json", str(out)], scen, grid_file, out
+
+
+def test_cli_tunes_a_grid_file_with_a_tracker_override(tmp_path: Path, tracker: TrackerConfig) -> None:
+    grid = "[pp]\nlookahead_time = [0.5, 1.0]\ncascade.position_gain = [1.2]\n"
+    argv, scen, grid_file, out = _tune_grid_file(tmp_path, grid)
+    argv += ["--set", "predictor.atp.omega_max=0.25"]
     assert main(argv) == 0
     result = json.loads(out.read_text())
     assert result["tracker_overrides"] == {"predictor.atp.omega_max": 0.25}
@@ -299,13 +307,8 @@ def test_a_bad_pipeline_controller_override_names_its_field(
 def test_cli_tunes_a_pipelines_controller_from_the_parameters_it_runs_with(
     tmp_path: Path, tracker: TrackerConfig
 ) -> None:
-    scen = tmp_path / "plain.toml"
-    scen.write_text('name = "plain"\nduration_s = 5.0\nseed = 1\n[track]\nkind = "sine"\n')
-    grid_file = tmp_path / "grid.toml"
-    grid_file.write_text("[pp]\nlookahead_time = [0.5, 1.0]\n")
-    out = tmp_path / "tune.json"
-    argv = ["bench", "tune", "--family", "controller", "--seeds", "1", "--scenario", str(scen)]
-    argv += ["--grid", str(grid_file), "--pipeline", "pp_paper", "--json", str(out)]
+    argv, scen, _, out = _tune_grid_file(tmp_path, "[pp]\nlookahead_time = [0.5, 1.0]\n")
+    argv += ["--pipeline", "pp_paper"]
     # The pipeline's own override of a parameter the grid does not search is kept in every point.
     argv += ["--set", "tracking.pipelines.pp_paper.controller_params.lookahead_min=0.9"]
     assert main(argv) == 0
