@@ -51,6 +51,15 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
         for stage in ("disturbed", "smooth", "overall"):
             row = results["tracking"][name][stage]
             assert row["rms_steer_rate_rad_s"] > 0 and row["rms_steer_command_rate_rad_s"] > 0
+    # The paper's comparison as data, on both upstreams: 1 - MPC / PP RMS per stage.
+    comparison = results["tracking_comparison"]
+    assert set(comparison) == {"mpc_vs_pp", "mpc_paper_vs_pp_paper"}
+    for c in comparison.values():
+        mpc, pp = (results["tracking"][row] for row in c["rows"])
+        for stage in ("disturbed", "smooth"):
+            cut = 1 - mpc[stage]["rms_error_m"] / pp[stage]["rms_error_m"]
+            assert c["rms_cut"][stage] == pytest.approx(cut)
+        assert c["mpc_max_error_m"] == mpc["overall"]["max_error_m"]
     md = (out / "results.md").read_text()
     assert md.startswith("# Bench") and "`predictor.atp.omega_max = 0.1`" in md
     assert "Steering activity" in md and "| mpc | " in md.split("Steering activity")[1]

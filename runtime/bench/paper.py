@@ -77,6 +77,7 @@ def run(
             for n, r in tracking_runs.items()
             if not n.endswith(TRUE_SUFFIX)
         }
+        results["tracking_comparison"] = tracking.comparisons(results["tracking"])
         floor = {
             n.removesuffix(TRUE_SUFFIX): tracking.tracking_stats(r, warm)
             for n, r in tracking_runs.items()
@@ -409,17 +410,16 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
     paper = tracking.PAPER_TRACKING
     paper_cut = paper["mpc_vs_pp_rms_cut"]
     claim = f"paper: {_lower(paper_cut['disturbed'])} and {_lower(paper_cut['smooth'])}"
-    comparisons = (("mpc", "pp", ""), ("mpc_paper", "pp_paper", "On the paper's upstream (its EKF -> ATP), "))
-    for mpc, pp, where in comparisons:
-        if mpc in trk and pp in trk:
-            cut = {s: 1.0 - trk[mpc][s]["rms_error_m"] / trk[pp][s]["rms_error_m"] for s in paper_cut}
-            lines += [
-                "",
-                f"{where}{mpc}'s RMS error against {pp}'s: {_lower(cut['disturbed'])} (disturbed), "
-                f"{_lower(cut['smooth'])} (smooth); {claim}.",
-                f"{mpc}'s overall max error {trk[mpc]['overall']['max_error_m']:.3f} m "
-                f"(paper: within {paper['max_error_m']:.3f} m).",
-            ]
+    for c in tracking.comparisons(trk).values():
+        mpc, pp = c["rows"]
+        where = "" if c["upstream"] == "ours" else f"On {c['upstream']}, "
+        lines += [
+            "",
+            f"{where}{mpc}'s RMS error against {pp}'s: {_lower(c['rms_cut']['disturbed'])} (disturbed), "
+            f"{_lower(c['rms_cut']['smooth'])} (smooth); {claim}.",
+            f"{mpc}'s overall max error {c['mpc_max_error_m']:.3f} m "
+            f"(paper: within {paper['max_error_m']:.3f} m).",
+        ]
     if trk:
         lines += [
             "",

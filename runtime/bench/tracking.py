@@ -13,7 +13,8 @@ limit bounds the first; the second shows how hard the steering law itself jerks.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +30,25 @@ from runtime.tracker_config import TrackerConfig, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
 PAPER_TRACKING = {"mpc_vs_pp_rms_cut": {"disturbed": 0.410, "smooth": 0.527}, "max_error_m": 0.346}
+# The row pairs the paper's comparison is made on, and whose upstream each pair shares.
+COMPARED_ROWS = (("mpc", "pp", "ours"), ("mpc_paper", "pp_paper", "the paper's upstream (its EKF -> ATP)"))
+
+
+def comparisons(table: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """{"<mpc row>_vs_<pp row>": {"rows", "upstream", "rms_cut": {stage: 1 - mpc / pp RMS},
+    "mpc_max_error_m"}} for each pair of COMPARED_ROWS in the tracking table (a positive cut: the
+    MPC's error is lower)."""
+    out = {}
+    for mpc, pp, upstream in COMPARED_ROWS:
+        if mpc in table and pp in table:
+            rms = {r: {s: table[r][s]["rms_error_m"] for s in ("disturbed", "smooth")} for r in (mpc, pp)}
+            out[f"{mpc}_vs_{pp}"] = {
+                "rows": [mpc, pp],
+                "upstream": upstream,
+                "rms_cut": {s: 1.0 - rms[mpc][s] / rms[pp][s] for s in rms[mpc]},
+                "mpc_max_error_m": table[mpc]["overall"]["max_error_m"],
+            }
+    return out
 
 
 def run_pipeline(
