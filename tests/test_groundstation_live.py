@@ -11,6 +11,7 @@ with the run's.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -26,18 +27,24 @@ import zenoh
 
 from runtime.demo import DEPLOY, Ports, free_port, write_deployment
 from runtime.groundstation.bench import SecureBench, secure_launch
-from runtime.groundstation.connect import GroundLink
+from runtime.groundstation.connect import GroundLink, open_with_retry
+from runtime.groundstation.mcapfile import Record
 from runtime.launch.supervisor import Supervisor
 from runtime.messages import KEYS
 from tests.node_process import node_process, wait_alive
 
 pytestmark = pytest.mark.slow
 
-# Seconds recorded after the bench's first 5 s. What the figures get of it: the simulation's epoch
-# comes 2-3 s after the launch here, the metrics skip its first 2 s, the killed-node test costs ~1.3 s
-# of estimates and a prediction counts once the truth covers its 2 s horizon. With 8 s the
-# estimation figure had 28-35 samples against the 30 asked (it failed 4 runs in 5 on 2026-12-18).
-RUN_S = 12.0
+# The recording runs until the figures the tests below read have these many samples (counted live
+# on the ground link, as the recorder gets them), at most MAX_RUN_S. What they get of the run: the
+# simulation's epoch comes 2-3 s after the launch here, the metrics skip its first 2 s, the
+# killed-node test costs ~1.3 s of estimates and a prediction counts once the truth covers its 2 s
+# horizon. (A fixed 8 s gave the estimation figure 28-35 samples against the 30 asked: it failed
+# 4 runs in 5 on 2026-12-18.)
+SAMPLES_NEEDED = {"estimation_m": 40, "prediction_final_m": 15, "tracking_m": 15}
+MAX_RUN_S = 60.0
+# What the live count reads (runtime.groundstation.metrics.to_series).
+COUNTED_KEYS = ("sim/epoch", "target/truth", "target/estimate", "target/prediction", "vehicle/pose")
 NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"  # a node: a peer linked to the others directly
 CLIENT_CONFIG = DEPLOY / "zenoh" / "client.json5"  # a monitor: through the router only
 
@@ -53,6 +60,7 @@ class Bench:
     stop_recording: threading.Event
     recorder: threading.Thread
     started: float
+    live: list  # Records of COUNTED_KEYS as they arrive on the ground link
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +79,22 @@ def bench(tmp_path_factory):
     link = setup.ground_link()
     rec = threading.Thread(target=record, args=(link, rec_path, stop_rec), name="recorder", daemon=True)
     rec.start()
+    live: list = []
     try:
-        yield Bench(out, setup, link, setup.deployment, sup, rec_path, stop_rec, rec, time.monotonic())
+        with contextlib.ExitStack() as stack:
+            # As the recorder does: the router may not listen yet.
+            session = open_with_retry(link, stop, deadline_s=30.0)
+            assert session is not None, "the bench's router never answered"
+            stack.enter_context(session)
+            for short in COUNTED_KEYS:
+                sub = session.declare_subscriber(
+                    f"ugv/ugv1/{short}",
+                    lambda s: live.append(Record(time.time(), str(s.key_expr), s.payload.to_bytes(), "")),
+                )
+                stack.callback(sub.undeclare)
+            yield Bench(
+                out, setup, link, setup.deployment, sup, rec_path, stop_rec, rec, time.monotonic(), live
+            )
     finally:
         stop_rec.set()
         rec.join(timeout=10)
@@ -159,7 +181,19 @@ def test_killed_node_is_shown_down_within_2s_and_back_after_restart(bench):
 
 
 def _recorded(bench: Bench) -> Path:
-    _wait_for_run(bench, 5.0 + RUN_S)
+    """The run's recording, stopped once the figures have SAMPLES_NEEDED (the first call)."""
+    from runtime.groundstation.metrics import summarize, to_series
+
+    while not bench.stop_recording.is_set():
+        assert not bench.supervisor.failed, bench.supervisor.failed
+        figures = summarize(to_series(list(bench.live), "ugv1"))
+        have = {k: figures[k]["n"] for k in SAMPLES_NEEDED}
+        if all(have[k] >= n for k, n in SAMPLES_NEEDED.items()):
+            time.sleep(0.5)  # the recorder's copy of the last of them
+            print(f"recorded {time.monotonic() - bench.started:.1f} s of the run: {have}")
+            break
+        assert time.monotonic() - bench.started < MAX_RUN_S, have
+        time.sleep(1.0)
     bench.stop_recording.set()
     bench.recorder.join(timeout=10)
     assert bench.recording.exists()
@@ -169,7 +203,7 @@ def _recorded(bench: Bench) -> Path:
 def test_record_replay_into_a_live_tracker_reproduces_the_estimation_error(bench, tmp_path):
     from runtime.bus.router import open_router
     from runtime.bus.session import open_session
-    from runtime.groundstation.mcapfile import Record, read_records
+    from runtime.groundstation.mcapfile import read_records
     from runtime.groundstation.metrics import summarize, to_series
     from runtime.groundstation.replay import SENSOR_KEYS, replay
 
