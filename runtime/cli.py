@@ -128,6 +128,11 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         for params, score in r["table"][: args.top]:
             table.add_row(json.dumps(params), f"{score:.5f}")
         Console().print(table)
+    if args.pipeline:
+        from runtime.bench.tune_control import pipeline_override
+
+        (best,) = (r["best"] for r in result.values())
+        print(f"to ship it, in {tracker.source}:\n  {pipeline_override(tracker, args.pipeline, best)}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         record = {"seeds": seeds, "tracker_overrides": overrides, args.family: result}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -305,7 +306,7 @@ def test_a_bad_pipeline_controller_override_names_its_field(
 
 
 def test_cli_tunes_a_pipelines_controller_from_the_parameters_it_runs_with(
-    tmp_path: Path, tracker: TrackerConfig
+    tmp_path: Path, tracker: TrackerConfig, capsys: pytest.CaptureFixture[str]
 ) -> None:
     argv, scen, _, out = _tune_grid_file(tmp_path, "[pp]\nlookahead_time = [0.5, 1.0]\n")
     argv += ["--pipeline", "pp_paper"]
@@ -315,6 +316,12 @@ def test_cli_tunes_a_pipelines_controller_from_the_parameters_it_runs_with(
     result = json.loads(out.read_text())
     assert result["pipeline"] == "pp_paper" and result["controller"]["pp"]["pipeline"] == "pp_paper"
     best = result["controller"]["pp"]["best"]
+    # It prints the line that ships the best: the row's override with the tuned values over it.
+    line = capsys.readouterr().out.split("to ship it, in ")[1].splitlines()[1].strip()
+    header, table = line.split(" controller_params = ")
+    assert header == "[tracking.pipelines.pp_paper]"
+    shipped = tracker.tracking.pipelines["pp_paper"].controller_params
+    assert tomllib.loads(f"v = {table}")["v"] == {**shipped, "lookahead_min": 0.9, **best}
     tuned = _with_pipeline_params(tracker, "pp_paper", {"lookahead_min": 0.9})
     params = tune_control.merge_params(tuned.pipeline_controller_params("pp_paper"), best)
     rerun = tune_control.evaluate(load_scenario(scen), tracker, "pp_paper", [params], [1001], workers=1)
@@ -341,3 +348,17 @@ def test_cli_refuses_a_pipeline_it_cannot_tune(
     argv = ["bench", "tune", "--family", "controller", "--seeds", "1", *extra]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_printed_override_is_toml_and_leaves_none_to_the_section(tracker: TrackerConfig) -> None:
+    best = {"q_lateral": 50.0, "horizon": 40, "curvature_error_gate": None}
+    best |= {"nominal": "arc", "use_course": False}
+    line = tune_control.pipeline_override(tracker, "mpc_paper", best)
+    header, table = line.split(" controller_params = ")
+    assert header == "[tracking.pipelines.mpc_paper]"
+    parsed = tomllib.loads(f"v = {table}")["v"]
+    shipped = tracker.tracking.pipelines["mpc_paper"].controller_params
+    assert parsed == {**shipped, "q_lateral": 50.0, "horizon": 40, "nominal": "arc", "use_course": False}
+    # What it prints is what the tracker file accepts for that row.
+    merged = {**tracker.controller["mpc"], **parsed}
+    make_controller("mpc", merged, load_vehicle(vehicle_path(tracker)))

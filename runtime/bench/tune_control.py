@@ -16,6 +16,7 @@ grid searches around what is configured, not around the code's defaults.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -80,6 +81,23 @@ def pipeline_names(tracker: TrackerConfig, pipeline: str, names: Sequence[str] |
             f"not {', '.join(names)} (the cascade is shared: tuned on the controllers' own pipelines)"
         )
     return [controller]
+
+
+def pipeline_override(tracker: TrackerConfig, pipeline: str, best: Mapping[str, Any]) -> str:
+    """The tracker-file line that ships `best` for `pipeline` (`tune_controllers(pipeline=...)`):
+    its `controller_params` with the tuned values over what it had, as a TOML inline table. A None
+    (the parameter's "off") is left out: the controller's section then decides it."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        return repr(v)
+
+    params = {**tracker.tracking.pipelines[pipeline].controller_params, **best}
+    body = ", ".join(f"{k} = {value(v)}" for k, v in params.items() if v is not None)
+    return f"[tracking.pipelines.{pipeline}] controller_params = {{ {body} }}"
 
 
 def _run_job(job: tuple) -> tuple[int, dict[str, Any]]:
