@@ -85,18 +85,11 @@ def pipeline_names(tracker: TrackerConfig, pipeline: str, names: Sequence[str] |
 
 def pipeline_override(tracker: TrackerConfig, pipeline: str, best: Mapping[str, Any]) -> str:
     """The tracker-file line that ships `best` for `pipeline` (`tune_controllers(pipeline=...)`):
-    its `controller_params` with the tuned values over what it had, as a TOML inline table. A None
-    (the parameter's "off") is left out: the controller's section then decides it."""
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        return repr(v)
-
+    its `controller_params` with the tuned values over what it had, as a TOML inline table (a JSON
+    number, string, boolean or list is a TOML value too). A None (the parameter's "off") is left
+    out: the controller's section then decides it."""
     params = {**tracker.tracking.pipelines[pipeline].controller_params, **best}
-    body = ", ".join(f"{k} = {value(v)}" for k, v in params.items() if v is not None)
+    body = ", ".join(f"{k} = {json.dumps(v)}" for k, v in params.items() if v is not None)
     return f"[tracking.pipelines.{pipeline}] controller_params = {{ {body} }}"
 
 
