@@ -53,6 +53,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from runtime.config import Frozen
+from runtime.predictor import bt_blend_kernel
 from runtime.predictor.common import Output, PredictorBase
 
 
@@ -208,6 +209,23 @@ class BacktestBlend(PredictorBase):
         self._floor2 = p.floor_m**2
         self._longest = max(m.window for m in p.models)
         self._is_ct = np.array([m.kind == "ct" for m in p.models])
+        self._kinds = np.array(
+            [bt_blend_kernel.KIND_CT if m.kind == "ct" else bt_blend_kernel.KIND_CV for m in p.models],
+            dtype=np.int64,
+        )
+        self._windows = np.array([m.window for m in p.models], dtype=np.int64)
+        self._orders = np.array([m.order for m in p.models], dtype=np.int64)
+        self._icfg, self._fcfg = bt_blend_kernel.config(
+            n_backtest=p.n_backtest,
+            stride=p.stride,
+            combine=p.combine,
+            half_life_s=p.half_life_s,
+            omega_max=p.omega_max,
+            floor_m=p.floor_m,
+            power=p.power,
+            correlation_shrink=p.correlation_shrink,
+        )
+        bt_blend_kernel.compile_kernels()
 
     def _member(
         self, spec: ModelSpec, tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, cap: int
@@ -222,6 +240,33 @@ class BacktestBlend(PredictorBase):
         return cv_state(coef, span), cv_eval
 
     def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
+        """The compiled forecast (bt_blend_kernel), or the numpy one for what it refuses."""
+        if bt_blend_kernel.JIT:
+            try:
+                out, w, n_have, status = bt_blend_kernel.btb_forecast(
+                    np.ascontiguousarray(tr, dtype=float),
+                    np.ascontiguousarray(xy, dtype=float),
+                    np.ascontiguousarray(qr, dtype=float),
+                    self._kinds, self._windows, self._orders, self._lags, self._icfg, self._fcfg,
+                )  # fmt: skip
+            except TypeError:  # arrays of a type the kernel was not compiled for
+                status = bt_blend_kernel.REFUSED
+            if status != bt_blend_kernel.REFUSED:
+                return self._kernel_output(tr.size, out, w, n_have, status)
+        return self._predict_numpy(tr, xy, qr)
+
+    def _kernel_output(self, n: int, out: np.ndarray, w: np.ndarray, n_have: int, status: int) -> Output:
+        """The kernel's result with the numpy path's notes and flags."""
+        notes = [f"warm-up: {n} of {self._longest} estimates, windows capped"] if n < self._longest else []
+        if status == bt_blend_kernel.NO_BACKTEST:
+            notes.append("no backtest yet: equal weights")
+            return Output(out, ok=False, reason="; ".join(notes), weights=self._split(w))
+        ok = n_have == self._lags.size
+        if not ok:
+            notes.append(f"backtest at {n_have} of {self._lags.size} lags")
+        return Output(out, ok=ok, reason="; ".join(notes), weights=self._split(w))
+
+    def _predict_numpy(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
         n = tr.size
         ok, notes = True, []
