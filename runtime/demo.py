@@ -303,6 +303,11 @@ def run_demo(
     th.start()
     rec = Recorder(dep.vehicle_id)
     try:
+        # The launcher compiles the kernels before it spawns anything: seconds with a warm cache,
+        # minutes after an update without `ugv compile`. Connect once the router is up.
+        while not sup.started.wait(0.1):
+            if sup.failed or not th.is_alive():
+                raise RuntimeError("the virtual bench did not start: see " + str(out / "logs"))
         if bench is not None:
             opened = bench.vehicle_link().open()
         else:

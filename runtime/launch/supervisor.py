@@ -126,6 +126,10 @@ class Supervisor:
         for p in spec.process:
             self.children.append(Child(p, self._argv(p)))
         self.failed: str | None = None
+        # Set once every process has been spawned (the router listening): a client of the launch
+        # waits for it, since the kernels' compile before the spawns can take minutes after an
+        # update (runtime/precompile.py), longer than any connect timeout.
+        self.started = threading.Event()
 
     def _argv(self, p: ProcessSpec) -> list[str]:
         if p.command is not None:
@@ -229,6 +233,7 @@ class Supervisor:
             if not listening and not wait_listening(str(self.router_endpoint), 10.0):
                 self.failed = "router did not start listening"
                 return
+        self.started.set()
 
     def pids(self) -> dict[str, int]:
         return {c.spec.name: c.proc.pid for c in self.children if c.proc and c.proc.poll() is None}
