@@ -38,6 +38,14 @@ def _blend(params) -> BacktestBlend:
     return blend
 
 
+def _kernel(blend: BacktestBlend, tr: np.ndarray, xy: np.ndarray) -> tuple:
+    """One kernel call without a memo."""
+    return K.btb_forecast(
+        tr, xy, QUERY, blend._kinds, blend._windows, blend._orders, blend._lags, blend._icfg, blend._fcfg,
+        *K.empty_memo(blend._kinds.size),
+    )  # fmt: skip
+
+
 def _histories(n_hist: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     """Clean histories (times relative to the newest): irregular stamps, a target that turns and
     drifts under detection noise, from 2 estimates to 16 s."""
@@ -102,9 +110,7 @@ def test_a_refused_fit_takes_the_numpy_path() -> None:
     blend = _blend({"models": [{"kind": "ct", "window": 4, "order": 2}]})
     tr = np.zeros(6)
     xy = np.zeros((6, 2))
-    *_, status = K.btb_forecast(
-        tr, xy, QUERY, blend._kinds, blend._windows, blend._orders, blend._lags, blend._icfg, blend._fcfg
-    )
+    status = _kernel(blend, tr, xy)[3]
     assert status == K.REFUSED
     with pytest.raises(np.linalg.LinAlgError):
         blend._predict(tr, xy, QUERY)
@@ -116,8 +122,57 @@ def test_arrays_of_another_type_take_the_numpy_path() -> None:
     tr = np.arange(-60, 1, dtype=np.int64)
     xy = np.column_stack((tr, np.zeros_like(tr)))
     with pytest.raises(TypeError):
-        K.btb_forecast(
-            tr, xy, QUERY, blend._kinds, blend._windows, blend._orders, blend._lags, blend._icfg, blend._fcfg
-        )
+        _kernel(blend, tr, xy)
     out = blend._predict(tr * 0.1, xy * 0.1, QUERY)  # the wrapper converts: float64 goes through
     assert out.ok
+
+
+def _track(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = 500.0 + np.cumsum(rng.uniform(0.07, 0.13, n))
+    xy = np.column_stack((t, 2.0 * np.sin(0.1 * t) + 0.2 * np.sin(0.7 * t)))
+    return t, xy + rng.normal(0.0, 0.015, (n, 2))
+
+
+@pytest.mark.parametrize("params", [None, CONFIGS[3]])
+def test_the_memo_changes_nothing_but_the_cost(params) -> None:
+    """A blend fed a sliding history (as the tracker feeds it: one estimate more per frame, the
+    ring dropping the oldest, the same history again at a control tick in between, a jump to
+    another track) gives what a fresh blend and the numpy path give, and reuses the states whose
+    windows are unchanged."""
+    blend = _blend(params)
+    t_all, xy_all = _track(400, 5)
+    t_other, xy_other = _track(200, 6)
+    reused = []
+    for k in range(2, 400, 1):
+        lo = max(0, k - 150)
+        t, xy = (t_all[lo:k], xy_all[lo:k]) if k != 300 else (t_other[:150], xy_other[:150])
+        tr = t - t[-1]
+        repeat = k % 7 == 0
+        for _ in range(2 if repeat else 1):
+            memo_before = blend._memo
+            got = blend._predict(tr, xy, QUERY)
+        fresh = _blend(params)._predict(tr, xy, QUERY)
+        ref = blend._predict_numpy(tr, xy, QUERY)
+        np.testing.assert_allclose(got.xy, fresh.xy, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(got.xy, ref.xy, rtol=1e-12, atol=1e-9)
+        assert (got.ok, got.reason) == (ref.ok, ref.reason)
+        shift, n_same = K._shift(tr, xy, memo_before[0], memo_before[1])
+        reused.append(n_same)
+        if k == 300:  # another track: nothing of the previous history is reused
+            assert shift == -1
+    assert min(reused[200:290]) >= 148  # a full ring slid by one: all but the newest estimate
+
+
+def test_a_revised_estimate_is_not_reused() -> None:
+    """A history whose past changed (one estimate moved by 1 um) shares no memo with the call
+    before: the forecast is the fresh one."""
+    blend = _blend(None)
+    t, xy = _track(150, 7)
+    tr = t - t[-1]
+    blend._predict(tr, xy, QUERY)
+    xy2 = xy.copy()
+    xy2[20, 1] += 1e-6
+    assert K._shift(tr, xy2, blend._memo[0], blend._memo[1]) == (-1, 0)
+    got = blend._predict(tr, xy2, QUERY)
+    np.testing.assert_array_equal(got.xy, _blend(None)._predict(tr, xy2, QUERY).xy)

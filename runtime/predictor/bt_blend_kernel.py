@@ -259,6 +259,32 @@ def _combine(gram: np.ndarray, icfg: np.ndarray, fcfg: np.ndarray) -> np.ndarray
 
 
 @kernel
+def _shift(tr: np.ndarray, xy: np.ndarray, memo_tr: np.ndarray, memo_xy: np.ndarray) -> tuple[int, int]:
+    """Where this history's oldest estimates sit in the previous call's: (s, m) with
+    xy[:m] == memo_xy[s:s + m] exactly and the same stamps (relative times differ by one constant,
+    the newest estimate's advance, to 1 ns), m the whole rest of the previous history; (-1, 0)
+    when there is no such overlap (another track, a reset, a revised estimate)."""
+    n, k = tr.size, memo_tr.size
+    for s in range(k):
+        if xy[0, 0] != memo_xy[s, 0] or xy[0, 1] != memo_xy[s, 1]:
+            continue
+        m = min(n, k - s)
+        d0 = memo_tr[s] - tr[0]
+        same = True
+        for i in range(m):
+            if (
+                xy[i, 0] != memo_xy[s + i, 0]
+                or xy[i, 1] != memo_xy[s + i, 1]
+                or abs(memo_tr[s + i] - tr[i] - d0) > 1e-9
+            ):
+                same = False
+                break
+        if same:
+            return s, m
+    return -1, 0
+
+
+@kernel
 def btb_forecast(
     tr: np.ndarray,
     xy: np.ndarray,
@@ -269,11 +295,19 @@ def btb_forecast(
     lags: np.ndarray,
     icfg: np.ndarray,
     fcfg: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, int, int]:
+    memo_tr: np.ndarray,
+    memo_xy: np.ndarray,
+    memo_state: np.ndarray,
+    memo_win: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray, np.ndarray]:
     """The blend's forecast at the query offsets qr, on clean estimates (times tr relative to the
     newest, increasing). Returns (forecast (Q, 2), the members' weights at the last query (M,),
-    the lags with a backtest, status); with NO_BACKTEST the members are blended equally, with
-    REFUSED nothing is meaningful."""
+    the lags with a backtest, status, the members' states (M, n, 5) and windows (M, n) by origin);
+    with NO_BACKTEST the members are blended equally, with REFUSED nothing is meaningful.
+
+    memo_*: the previous call's history and states (`_shift`); a state whose whole window is
+    unchanged since is taken from there instead of fitted again. Fed back each call, they turn the
+    ~160 fits of a call into the few at the new estimates."""
     n = tr.size
     n_models = kinds.size
     n_lags = lags.size
@@ -306,7 +340,9 @@ def btb_forecast(
     # Every member at the newest estimate (the forecast) and at each backtest origin.
     now = np.empty((n_models, q, 2))
     bt = np.empty((nb, n_models, 2))
-    state = np.empty(5)
+    states = np.empty((n_models, n, 5))
+    wins = np.zeros((n_models, n), np.int64)  # the window each state was fitted on; 0: none
+    shift, n_same = _shift(tr, xy, memo_tr, memo_xy)
     coef = np.empty((5, 2))
     fit_a = np.empty((5, 5))  # scratch of the fits and turn states
     fit_b = np.empty((5, 2))
@@ -317,23 +353,25 @@ def btb_forecast(
         order = min(orders[mi], window - 1)
         is_ct = kinds[mi] == KIND_CT and order >= 2
         c = coef[: order + 1]
-        last_org = -1
         for b in range(-1, nb):
             o = n - 1 if b < 0 else pair_org[b]
-            if o != last_org:  # the lags' pairs share most origins: fit each run of equal ones once
-                span = _fit(tr, xy, o, window, order, c, fit_a, fit_b, fit_pw)
-                if span < 0.0:
-                    return now[0], np.zeros(n_models), 0, REFUSED
-                if is_ct:
-                    _ct_state(tr, o, window, c, span, fcfg[_F_OMEGA_MAX], state, work)
+            state = states[mi, o]
+            if wins[mi, o] != window:  # not yet this call
+                if shift >= 0 and o < n_same and memo_win[mi, o + shift] == window:
+                    state[:] = memo_state[mi, o + shift]  # its window's estimates are unchanged
                 else:
-                    state[0], state[1] = c[0, 0], c[0, 1]
-                    state[2], state[3] = c[1, 0] / span, c[1, 1] / span
-                last_org = o
+                    span = _fit(tr, xy, o, window, order, c, fit_a, fit_b, fit_pw)
+                    if span < 0.0:
+                        return now[0], np.zeros(n_models), 0, REFUSED, states, wins
+                    if is_ct:
+                        _ct_state(tr, o, window, c, span, fcfg[_F_OMEGA_MAX], state, work)
+                    else:
+                        state[0], state[1] = c[0, 0], c[0, 1]
+                        state[2], state[3] = c[1, 0] / span, c[1, 1] / span
+                wins[mi, o] = window
             if b < 0:
                 for j in range(q):
                     now[mi, j, 0], now[mi, j, 1] = _extrapolate(state, is_ct, qr[j])
-                last_org = -1  # the forecast's origin is not a backtest origin's run
             else:
                 bt[b, mi, 0], bt[b, mi, 1] = _extrapolate(state, is_ct, tr[pair_tgt[b]] - tr[o])
     if nb == 0:  # nothing to judge the members by yet: equal weights
@@ -343,7 +381,7 @@ def btb_forecast(
             for j in range(q):
                 out[j, 0] += eq[mi] * now[mi, j, 0]
                 out[j, 1] += eq[mi] * now[mi, j, 1]
-        return out, eq, 0, NO_BACKTEST
+        return out, eq, 0, NO_BACKTEST, states, wins
 
     # Per lag, the age-weighted error Gram matrix G_ij = mean <e_i, e_j>.
     gram = np.zeros((n_lags, n_models, n_models))
@@ -368,7 +406,7 @@ def btb_forecast(
             have_lags[n_have] = lags[li]
             n_have += 1
     if n_have == 0:  # every backtest weight underflowed: the numpy path decides
-        return now[0], np.zeros(n_models), 0, REFUSED
+        return now[0], np.zeros(n_models), 0, REFUSED, states, wins
 
     # Weights interpolated over the query offset (held outside the lags), then the blend.
     out = np.zeros((q, 2))
@@ -382,8 +420,13 @@ def btb_forecast(
             w_last[mi] = wq[q - 1]
     for j in range(q):
         if not (math.isfinite(out[j, 0]) and math.isfinite(out[j, 1])):
-            return out, w_last, n_have, REFUSED
-    return out, w_last, n_have, OK
+            return out, w_last, n_have, REFUSED, states, wins
+    return out, w_last, n_have, OK, states, wins
+
+
+def empty_memo(n_models: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The memo arguments of a first call: no history, no states."""
+    return np.empty(0), np.empty((0, 2)), np.empty((n_models, 0, 5)), np.empty((n_models, 0), np.int64)
 
 
 _compiled = False
@@ -405,7 +448,8 @@ def compile_kernels() -> None:
     xy = np.column_stack((tr, 0.1 * tr * tr))
     kinds = np.array([KIND_CV, KIND_CT], dtype=np.int64)
     windows, orders = np.array([3, 3]), np.array([1, 2])
-    btb_forecast(tr, xy, np.array([0.1]), kinds, windows, orders, np.array([0.1]), icfg, fcfg)
+    memo = empty_memo(2)
+    btb_forecast(tr, xy, np.array([0.1]), kinds, windows, orders, np.array([0.1]), icfg, fcfg, *memo)
     if JIT:
         btb_forecast.disable_compile()
     _compiled = True

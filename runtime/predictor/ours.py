@@ -225,6 +225,10 @@ class BacktestBlend(PredictorBase):
             power=p.power,
             correlation_shrink=p.correlation_shrink,
         )
+        # The previous call's history and member states: the next call refits only the origins
+        # whose windows changed (bt_blend_kernel.btb_forecast). A cache, not a state: with or
+        # without it the forecast is the same to rounding.
+        self._memo = bt_blend_kernel.empty_memo(len(p.models))
         bt_blend_kernel.compile_kernels()
 
     def _member(
@@ -242,17 +246,20 @@ class BacktestBlend(PredictorBase):
     def _predict(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
         """The compiled forecast (bt_blend_kernel), or the numpy one for what it refuses."""
         if bt_blend_kernel.JIT:
+            tr = np.array(tr, dtype=float)  # copies: the memo must not alias the caller's arrays
+            xy = np.array(xy, dtype=float)
             try:
-                out, w, n_have, status = bt_blend_kernel.btb_forecast(
-                    np.ascontiguousarray(tr, dtype=float),
-                    np.ascontiguousarray(xy, dtype=float),
-                    np.ascontiguousarray(qr, dtype=float),
+                out, w, n_have, status, states, wins = bt_blend_kernel.btb_forecast(
+                    tr, xy, np.ascontiguousarray(qr, dtype=float),
                     self._kinds, self._windows, self._orders, self._lags, self._icfg, self._fcfg,
+                    *self._memo,
                 )  # fmt: skip
             except TypeError:  # arrays of a type the kernel was not compiled for
                 status = bt_blend_kernel.REFUSED
             if status != bt_blend_kernel.REFUSED:
+                self._memo = (tr, xy, states, wins)
                 return self._kernel_output(tr.size, out, w, n_have, status)
+            self._memo = bt_blend_kernel.empty_memo(len(self._kinds))
         return self._predict_numpy(tr, xy, qr)
 
     def _kernel_output(self, n: int, out: np.ndarray, w: np.ndarray, n_have: int, status: int) -> Output:
