@@ -144,7 +144,7 @@ def _tracker_core():
 def test_estimator_coasts_through_a_one_second_dropout_with_growing_covariance():
     _dep, core = _tracker_core()
     pose = lambda t: VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)  # noqa: E731
-    traces, preds = [], 0
+    traces, got = [], []
     for k in range(60):  # 6 s at 10 Hz, the target walks along x at 1 m/s, 3 m ahead
         t = 100.0 + 0.1 * k
         seen = not (30 <= k < 40)  # frames 30-39: a 1 s dropout
@@ -152,14 +152,16 @@ def test_estimator_coasts_through_a_one_second_dropout_with_growing_covariance()
         est, pred = core.step(det.model_copy(update={"seq": k}), pose(t))
         assert est is not None
         traces.append(est.covariance[0][0] + est.covariance[1][1])
-        preds += pred is not None
+        got.append(pred is not None)
         if not seen:
             assert est.status == "predicted"
     coast = traces[29:40]
     assert all(b > a for a, b in itertools.pairwise(coast)), coast  # grows while coasting
     assert traces[45] < traces[39]  # and shrinks once the target is back
-    # A prediction for every frame once the predictor is warm (N_L estimates), dropout or not.
-    assert preds == 60 - (core.predictor.params.n_l - 1)
+    # A prediction for every frame once the predictor is warm (within the first second: the
+    # blend's first backtest, ATP's N_L estimates), dropout or not.
+    first = got.index(True)
+    assert first <= 10 and all(got[first:]), got
 
 
 def test_divergence_detector_resets_an_estimator_locked_out_of_its_target():
@@ -378,19 +380,30 @@ def test_closed_loop_long_loss_ends_in_a_controlled_stop_then_reacquires():
 
 
 def test_the_tracker_withholds_forecasts_its_predictor_calls_unfit() -> None:
-    # ATP's warm-up forecasts (fewer than N_L estimates) are not ok: nothing is published, so the
-    # controller sees silence (standby) instead of a two-point extrapolation; estimates still flow.
-    _dep, core = _tracker_core()
+    # A warm-up forecast that the predictor calls not ok (the blend's before its first backtest,
+    # ATP's with fewer than N_L estimates) is not published, so the controller sees silence
+    # (standby) instead of a two-point extrapolation; estimates still flow. Published exactly when
+    # the predictor, fed the same estimates, says ok.
+    from runtime.predictor import History, make_predictor
+    from runtime.tracker_config import load_tracker
+
+    dep, core = _tracker_core()
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    name = tracker.tracking.pipelines[dep.control.pipeline].predictor
+    shadow = make_predictor(name, tracker.predictor.get(name, {}))
     pose = VehiclePose(stamp=100.0, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
-    got = []
+    got, fit, stamps, xy = [], [], [], []
     for k in range(15):
         t = 100.0 + 0.1 * k
         est, pred = core.step(Detection.hit(t, 3.0 + 0.1 * k, 0.0).model_copy(update={"seq": k}), pose)
         assert est is not None
         got.append(pred is not None)
-    n_l = core.predictor.params.n_l
-    assert not any(got[: n_l - 1]) and all(got[n_l:]), got
-    assert core.withheld >= n_l - 1
+        stamps.append(t)
+        xy.append((est.x, est.y))
+        fc = shadow.predict(History(np.array(stamps), np.array(xy)), t + np.array([0.5, 1.0]))
+        fit.append(fc.ok)
+    assert got == fit and not got[0] and got[-1], (got, fit)
+    assert core.withheld == got.count(False) >= 1
 
 
 def test_a_prediction_silent_for_minutes_stops_the_vehicle_without_failing_the_node() -> None:
