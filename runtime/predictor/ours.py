@@ -41,6 +41,12 @@ can check; with none, equal weights (ok=False, reason "no backtest yet").
 
 Forecast.weights reports (sum of ct weights, sum of cv weights) at the largest query offset, in
 the (turning, straight) order of ATP's (CLAV, CV).
+
+The closed loop's main rows and the vehicle's tracker run this predictor, so its call is compiled
+(runtime/predictor/bt_blend_kernel.py: the same steps, equal to this module's numpy code to
+rounding), with a memo of the previous call's member states that the next call reuses where a
+window's estimates are unchanged. `_predict_numpy` is the reference and takes what the kernel
+refuses.
 """
 
 from __future__ import annotations
