@@ -25,6 +25,7 @@ CONFIGS = [
     {},  # the params model's defaults
     {"combine": "inverse_mse", "power": 1.0, "lags_s": [0.3, 1.0]},
     {"lags_s": [0.2, 0.5, 1.0], "n_backtest": 10, "stride": 3, "half_life_s": None},
+    {"min_window": 10},  # a longer warm-up window
     {"correlation_shrink": 0.5, "omega_max": 0.4, "models": [{"kind": "ct", "window": 5, "order": 2}]},
     {"models": [{"kind": "cv", "window": 3, "order": 2}, {"kind": "ct", "window": 30, "order": 4}]},
 ]

@@ -1,15 +1,18 @@
 """The backtest blend's per-call forecast (runtime/predictor/ours.py), compiled.
 
-In numpy one call is some sixty array operations on a few dozen small fits: ~0.4 ms hot and
-more cold, after a frame's other work (docs/latency.md), which the pipeline's 2 ms budget cannot
-carry. Here it is one call of loops over the members, the backtest origins and their windows.
+In numpy one call of the shipped bank is some sixty array operations on ~160 small fits: 1.4 ms
+hot, after a frame's other work (docs/latency.md), which the pipeline's 2 ms budget cannot carry.
+Here it is one call of loops over the members, the backtest origins and their windows (0.18 ms),
+and with the memo (`btb_forecast`'s memo_* arguments: the previous call's states, reused where a
+window's estimates are unchanged) the tracker's sliding history costs 0.05 ms a frame.
 
 The kernel is the numpy code's arithmetic, not its evaluation order: sums run left to right
-(numpy's are pairwise) and each fit's normal equations are solved by a Cholesky factorisation
-written out (numpy's LAPACK solve pivots), so results agree with the numpy path to rounding
-(tests/test_bt_blend_kernel.py), not to the bit. That numpy path stays for what the kernel
-refuses: a normal matrix that is not positive definite (numpy raises or solves it) and anything
-non-finite.
+(numpy's are pairwise), each fit's normal equations are solved by a Cholesky factorisation written
+out (numpy's LAPACK solve pivots), a small heading step is an atan series rather than the
+difference of two arctan2 (`_turn`), and a memoised state was fitted in the previous call's
+relative times; so results agree with the numpy path to rounding (tests/test_bt_blend_kernel.py),
+not to the bit. That numpy path stays for what the kernel refuses: a normal matrix that is not
+positive definite (numpy raises or solves it) and anything non-finite.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ KIND_CV, KIND_CT = 0, 1
 COMBINE_MIN_VARIANCE, COMBINE_INVERSE_MSE = 0, 1
 
 # Layout of the integer and float configuration arrays (`config`).
-_I_N_BACKTEST, _I_STRIDE, _I_COMBINE, _I_HALF_LIFE, _I_SIZE = range(5)
+_I_N_BACKTEST, _I_STRIDE, _I_COMBINE, _I_HALF_LIFE, _I_MIN_WINDOW, _I_SIZE = range(6)
 _F_OMEGA_MAX, _F_HALF_LIFE, _F_FLOOR2, _F_POWER, _F_SHRINK, _F_SIZE = range(6)
 
 
@@ -36,6 +39,7 @@ def config(
     *,
     n_backtest: int,
     stride: int,
+    min_window: int,
     combine: str,
     half_life_s: float | None,
     omega_max: float,
@@ -45,7 +49,7 @@ def config(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The blend's scalar parameters as the kernel takes them: an int64 and a float64 array."""
     icfg = np.zeros(_I_SIZE, dtype=np.int64)
-    icfg[_I_N_BACKTEST], icfg[_I_STRIDE] = n_backtest, stride
+    icfg[_I_N_BACKTEST], icfg[_I_STRIDE], icfg[_I_MIN_WINDOW] = n_backtest, stride, min_window
     icfg[_I_COMBINE] = COMBINE_MIN_VARIANCE if combine == "min_variance" else COMBINE_INVERSE_MSE
     icfg[_I_HALF_LIFE] = half_life_s is not None
     fcfg = np.zeros(_F_SIZE)
@@ -318,7 +322,7 @@ def btb_forecast(
     dt = float(np.median(np.diff(tr))) if n > 1 else 0.1
     lag_pts = math.ceil(lags.max() / max(dt, 1e-3)) + 1
     n_bt, stride = icfg[_I_N_BACKTEST], icfg[_I_STRIDE]
-    cap = max(min(n, 3), n - (stride * n_bt + lag_pts))
+    cap = max(min(n, icfg[_I_MIN_WINDOW]), n - (stride * n_bt + lag_pts))
     need = min(longest, n, cap) - 1
 
     # Backtest pairs, lag-major as in the numpy code: the target is one of the newest estimates,
@@ -441,8 +445,8 @@ def compile_kernels() -> None:
     if _compiled:
         return
     icfg, fcfg = config(
-        n_backtest=2, stride=1, combine="min_variance", half_life_s=1.0, omega_max=0.1, floor_m=0.01,
-        power=2.0, correlation_shrink=0.0,
+        n_backtest=2, stride=1, min_window=3, combine="min_variance", half_life_s=1.0, omega_max=0.1,
+        floor_m=0.01, power=2.0, correlation_shrink=0.0,
     )  # fmt: skip
     tr = np.arange(-0.5, 0.01, 0.1)
     xy = np.column_stack((tr, 0.1 * tr * tr))

@@ -91,6 +91,13 @@ class BacktestBlendParams(Frozen):
         20, ge=1, le=500, description="backtest targets per lag (the newest estimates), points"
     )
     stride: int = Field(1, ge=1, le=50, description="spacing of the backtest targets, points")
+    min_window: int = Field(
+        3,
+        ge=2,
+        le=500,
+        description="warm-up: the fewest estimates a member's window is capped to while the history "
+        "is too short for its window and the backtest, points",
+    )
     half_life_s: float | None = Field(
         1.0,
         gt=0.0,
@@ -224,6 +231,7 @@ class BacktestBlend(PredictorBase):
         self._icfg, self._fcfg = bt_blend_kernel.config(
             n_backtest=p.n_backtest,
             stride=p.stride,
+            min_window=p.min_window,
             combine=p.combine,
             half_life_s=p.half_life_s,
             omega_max=p.omega_max,
@@ -293,7 +301,7 @@ class BacktestBlend(PredictorBase):
         # a backtest nothing would say so).
         dt = float(np.median(np.diff(tr))) if n > 1 else 0.1
         lag_pts = int(np.ceil(float(self._lags.max()) / max(dt, 1e-3))) + 1
-        cap = max(min(n, 3), n - (p.stride * p.n_backtest + lag_pts))
+        cap = max(min(n, p.min_window), n - (p.stride * p.n_backtest + lag_pts))
         need = min(self._longest, n, cap) - 1  # the oldest index at which every window fits
 
         # Backtest pairs (origin, target): the target is one of the newest estimates, the origin
