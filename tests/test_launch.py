@@ -285,3 +285,30 @@ def test_stop_last_processes_outlive_the_others_stop(tmp_path):
     finally:
         stop.set()
         sup.shutdown()
+
+
+def test_started_is_set_once_every_process_is_spawned():
+    # A client of the launch (the demo's recorder) waits for `started`: the kernels' compile before
+    # the spawns can outlast its connect timeout. Not before the spawns, and not when start fails.
+    proc = ProcessSpec(name="sleeper", command=py("import time; time.sleep(30)"), restart="never")
+    sup = Supervisor(spec(proc), sink=lambda _: None)
+    assert not sup.started.is_set()
+    th, stop, result = run_in_thread(sup)
+    try:
+        assert sup.started.wait(30.0)
+        assert "sleeper" in sup.pids()
+    finally:
+        stop.set()
+        th.join(30.0)
+    assert result == [0]
+
+    # A router that never listens: start fails, `started` stays clear, run returns 1 (after the
+    # supervisor's 10 s wait for the router).
+    from runtime.demo import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    silent = Supervisor(spec(proc), router_endpoint=endpoint, sink=lambda _: None)
+    silent.router = silent.children[0]  # the "router" is the sleeper: it never listens there
+    assert silent.run(threading.Event()) == 1
+    assert not silent.started.is_set() and silent.failed == "router did not start listening"
+    assert all(c.proc is None or c.proc.poll() is not None for c in silent.children)  # stopped
