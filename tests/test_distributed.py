@@ -274,7 +274,8 @@ def test_distributed_estimates_replay_through_the_lockstep_core(demo_run):
 # distributed agree"): after the 2 s acquisition the distributed vehicle's true path stays within
 # PATH_TOL_M of the lockstep run's on the same scenario, seed, pipeline and tick times, and the two
 # tracking RMS errors differ by at most RMS_TOL_M. Measured on a quiet machine (36 s demo): path gap
-# p50 0.023 / max 0.15 m (0.07 m in the first 8 s), RMS 0.102 vs 0.090 m. The distributed loop has
+# p50 0.023 / max 0.15 m (0.07 m in the first 8 s), RMS 0.102 vs 0.090 m (ATP); with bt_blend
+# (session 10) gap p50 0.019 / max 0.16 m, RMS 0.093 vs 0.077 m. The distributed loop has
 # what lockstep does not: real transport and compute latency, the ECU's CAN round trip, wall-clock
 # jitter; a controller that misbehaves in only one of them (the hover drive-off, 0.5 m) fails it.
 PATH_TOL_M = 0.2
