@@ -316,9 +316,7 @@ def btb_forecast(
     n_models = kinds.size
     n_lags = lags.size
     q = qr.size
-    longest = 0
-    for mi in range(n_models):
-        longest = max(longest, windows[mi])
+    longest = windows.max()
     dt = float(np.median(np.diff(tr))) if n > 1 else 0.1
     lag_pts = math.ceil(lags.max() / max(dt, 1e-3)) + 1
     n_bt, stride = icfg[_I_N_BACKTEST], icfg[_I_STRIDE]
@@ -391,16 +389,18 @@ def btb_forecast(
     gram = np.zeros((n_lags, n_models, n_models))
     wsum = np.zeros(n_lags)
     half_life = fcfg[_F_HALF_LIFE]
+    err = np.empty((n_models, 2))
     for b in range(nb):
         tgt = pair_tgt[b]
         aw = 0.5 ** (-tr[tgt] / half_life) if icfg[_I_HALF_LIFE] else 1.0
         li = pair_lag[b]
         wsum[li] += aw
         for i in range(n_models):
-            ex = bt[b, i, 0] - xy[tgt, 0]
-            ey = bt[b, i, 1] - xy[tgt, 1]
+            err[i, 0] = bt[b, i, 0] - xy[tgt, 0]
+            err[i, 1] = bt[b, i, 1] - xy[tgt, 1]
+        for i in range(n_models):
             for j in range(n_models):
-                gram[li, i, j] += aw * (ex * (bt[b, j, 0] - xy[tgt, 0]) + ey * (bt[b, j, 1] - xy[tgt, 1]))
+                gram[li, i, j] += aw * (err[i, 0] * err[j, 0] + err[i, 1] * err[j, 1])
     n_have = 0
     have_lags = np.empty(n_lags)
     w_lag = np.empty((n_lags, n_models))

@@ -221,11 +221,11 @@ class BacktestBlend(PredictorBase):
         self._lags = np.asarray(p.lags_s, dtype=float)
         self._floor2 = p.floor_m**2
         self._longest = max(m.window for m in p.models)
-        self._is_ct = np.array([m.kind == "ct" for m in p.models])
         self._kinds = np.array(
             [bt_blend_kernel.KIND_CT if m.kind == "ct" else bt_blend_kernel.KIND_CV for m in p.models],
             dtype=np.int64,
         )
+        self._is_ct = self._kinds == bt_blend_kernel.KIND_CT
         self._windows = np.array([m.window for m in p.models], dtype=np.int64)
         self._orders = np.array([m.order for m in p.models], dtype=np.int64)
         self._icfg, self._fcfg = bt_blend_kernel.config(
@@ -272,12 +272,15 @@ class BacktestBlend(PredictorBase):
                 status = bt_blend_kernel.REFUSED
             if status != bt_blend_kernel.REFUSED:
                 self._memo = (tr, xy, states, wins)
-                return self._kernel_output(tr.size, out, w, n_have, status)
+                return self._output(tr.size, out, w, n_have, status)
             self._memo = bt_blend_kernel.empty_memo(len(self._kinds))
         return self._predict_numpy(tr, xy, qr)
 
-    def _kernel_output(self, n: int, out: np.ndarray, w: np.ndarray, n_have: int, status: int) -> Output:
-        """The kernel's result with the numpy path's notes and flags."""
+    def _output(self, n: int, out: np.ndarray, w: np.ndarray, n_have: int, status: int) -> Output:
+        """Either path's forecast with its notes and flags: `n` estimates, the members' weights `w`,
+        `n_have` lags with a backtest, status OK or NO_BACKTEST (bt_blend_kernel's codes)."""
+        # The warm-up is a note, not a failure: the capped members are backtested like the others,
+        # so the blend is as fit to act on as its backtest says (the controller may use it).
         notes = [f"warm-up: {n} of {self._longest} estimates, windows capped"] if n < self._longest else []
         if status == bt_blend_kernel.NO_BACKTEST:
             notes.append("no backtest yet: equal weights")
@@ -290,11 +293,6 @@ class BacktestBlend(PredictorBase):
     def _predict_numpy(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
         n = tr.size
-        ok, notes = True, []
-        if n < self._longest:
-            # A note, not a failure: the capped members below are backtested like the others, so
-            # the blend is as fit to act on as its backtest says (the controller may use it).
-            notes.append(f"warm-up: {n} of {self._longest} estimates, windows capped")
         # While the history is short, every window is capped so that the members can still be
         # backtested: a long-window member then runs as a shorter one instead of blending in
         # blind (at a start from hover, a 10 s line through the hover is badly wrong, and without
@@ -327,11 +325,8 @@ class BacktestBlend(PredictorBase):
         now = np.stack(now_list)  # (n_models, Q, 2)
 
         if nb == 0:
-            notes.append("no backtest yet: equal weights")
             w = np.full(len(now_list), 1.0 / len(now_list))
-            return Output(
-                np.tensordot(w, now, axes=1), ok=False, reason="; ".join(notes), weights=self._split(w)
-            )
+            return self._output(n, np.tensordot(w, now, axes=1), w, 0, bt_blend_kernel.NO_BACKTEST)
 
         truth = xy[tgt_all]
         # tr <= 0 is each target's age: older backtest errors fade with the half-life.
@@ -346,15 +341,12 @@ class BacktestBlend(PredictorBase):
         gram = np.zeros((n_lags, len(now_list), len(now_list)))
         np.add.at(gram, lag_of, cross)
         gram = gram[have] / wsum[have][:, None, None]
-        if not have.all():
-            ok = False
-            notes.append(f"backtest at {int(have.sum())} of {have.size} lags")
         w_lag = self._combine(gram).T  # (n_models, n_lags with data)
         lags = self._lags[have]
         w_q = np.stack([np.interp(qr, lags, wl) for wl in w_lag])  # (n_models, Q)
         out = np.einsum("mq,mqd->qd", w_q, now)
         w_rep = w_q[:, -1] if qr.size else w_lag[:, -1]
-        return Output(out, ok=ok, reason="; ".join(notes), weights=self._split(w_rep))
+        return self._output(n, out, w_rep, int(have.sum()), bt_blend_kernel.OK)
 
     def _combine(self, gram: np.ndarray) -> np.ndarray:
         """Weights per lag (n_lags, M) from the error Gram matrices (n_lags, M, M).
