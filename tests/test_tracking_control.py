@@ -15,7 +15,7 @@ from runtime.cli import main
 from runtime.controller import CASCADE_GRID, TUNING_GRID, make_controller
 from runtime.errors import ConfigError
 from runtime.scenario.model import Scenario, load_scenario
-from runtime.tracker_config import TrackerConfig, vehicle_path
+from runtime.tracker_config import TrackerConfig, load_tracker, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
 
@@ -111,7 +111,6 @@ def test_pipelines_share_one_estimator_configuration(tracker: TrackerConfig) -> 
 
 def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> None:
     from runtime.errors import ConfigError
-    from runtime.tracker_config import load_tracker
 
     shipped = (repo / "deploy" / "tracker.toml").read_text()
     assert 'frame = "global",' in shipped  # the text the test breaks
@@ -261,17 +260,11 @@ def test_a_grid_without_a_valid_point_or_for_another_controller_is_an_error(
         tune_control.tune_controllers(tiny_scenario, tracker, [1001], ["mpc"], grids=only_pp)
 
 
-def _with_pipeline_params(tracker: TrackerConfig, pipeline: str, params: dict) -> TrackerConfig:
-    pipes = dict(tracker.tracking.pipelines)
-    pipes[pipeline] = pipes[pipeline].model_copy(update={"controller_params": params})
-    return tracker.model_copy(update={"tracking": tracker.tracking.model_copy(update={"pipelines": pipes})})
-
-
 def test_a_pipelines_controller_params_reach_its_closed_loop_only(
     tiny_scenario: Scenario, tracker: TrackerConfig
 ) -> None:
     own = {"lookahead_distance": 0.6, "lookahead_time": 0.3}
-    tuned = _with_pipeline_params(tracker, "pp_paper", own)
+    tuned = load_tracker(tracker.source, {"tracking.pipelines.pp_paper.controller_params": own})
     assert tuned.pipeline_controller_params("pp_paper") == {**tracker.controller["pp"], **own}
     assert tuned.pipeline_controller_params("pp") == tracker.controller["pp"]  # the other rows keep theirs
     with_own = run_pipeline(tiny_scenario, tuned, 1001, "pp_paper")
@@ -293,8 +286,6 @@ def test_a_pipelines_controller_params_reach_its_closed_loop_only(
 def test_a_bad_pipeline_controller_override_names_its_field(
     tmp_path: Path, repo: Path, params: str, message: str
 ) -> None:
-    from runtime.tracker_config import load_tracker
-
     shipped = (repo / "deploy" / "tracker.toml").read_text()
     before, section = shipped.split("[tracking.pipelines.pp_paper]\n")
     own = next(line for line in section.splitlines() if line.startswith("controller_params = "))
@@ -324,7 +315,8 @@ def test_cli_tunes_a_pipelines_controller_from_the_parameters_it_runs_with(
     assert header == "[tracking.pipelines.pp_paper]"
     shipped = tracker.tracking.pipelines["pp_paper"].controller_params
     assert tomllib.loads(f"v = {table}")["v"] == {**shipped, "lookahead_min": 0.9, **best}
-    tuned = _with_pipeline_params(tracker, "pp_paper", {"lookahead_min": 0.9})
+    override = {"tracking.pipelines.pp_paper.controller_params.lookahead_min": 0.9}
+    tuned = load_tracker(tracker.source, override)
     params = tune_control.merge_params(tuned.pipeline_controller_params("pp_paper"), best)
     rerun = tune_control.evaluate(load_scenario(scen), tracker, "pp_paper", [params], [1001], workers=1)
     assert result["controller"]["pp"]["score"] == pytest.approx(rerun[0]["score"], rel=1e-12)
