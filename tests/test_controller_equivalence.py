@@ -10,7 +10,9 @@ pipelines' IMM gate (`gate_on = "any_model"`, docs/estimators.md), which changes
 last test compares, and the MPC's retuning of 2026-12-18 (q_lateral 400, q_terminal 10, r_increment
 100, the tail curvature on; deploy/tracker.toml), whose kernel path with the tail is checked against
 the plain formulas in tests/test_mpc_kernel.py, and the main rows' upstream of session 10 (ATP ->
-bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s). The replay goes
+bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s), and the blend's
+warm-up of session 11 (a cv/3 member, windows floored at 7: docs/predictors.md "Warm-up"), which
+changes the whole run (the per-step replays passed on the old recording). The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
 """

@@ -104,3 +104,39 @@ def test_history_needed_is_documented_by_the_defaults() -> None:
     # With 15 s of history (150 estimates at 10 Hz) the defaults run without degradation.
     p = BacktestBlend(BacktestBlendParams())
     assert p.predict(History(T, circle(T)), np.array([T[-1] + 1.0])).ok
+
+
+def _hover_then_set_off(rng: np.random.Generator, n: int = 50) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stamps, true and measured positions: 2 s of hover, then 1 m/s^2 up to 1 m/s along x."""
+    t = 0.1 * np.arange(n) + rng.uniform(-0.01, 0.01, n)
+    s = np.clip(t - 2.0, 0.0, None)
+    xy = np.column_stack((np.where(s < 1.0, 0.5 * s**2, s - 0.5), np.zeros(n))) + np.array([3.0, 1.0])
+    return t, xy, xy + rng.normal(0.0, 0.015, xy.shape)
+
+
+def test_the_shipped_warm_up_holds_a_hover_and_still_follows_the_set_off() -> None:
+    # The shipped bank floors the warm-up windows at 7 estimates and adds a never-capped line on
+    # 3 (docs/predictors.md "Warm-up"): against session 10's floor of 3 (every member a fit on
+    # 3 noisy points), its 1 s forecasts of a hovering target wander less, and it follows the
+    # set-off nearly as fast. Measured: hover 0.117 against 0.169 m, set-off 0.322 against 0.305.
+    from runtime.tracker_config import load_tracker
+
+    shipped = dict(load_tracker().predictor["bt_blend"])
+    assert shipped["min_window"] > 3 and min(m["window"] for m in shipped["models"]) < shipped["min_window"]
+    floor3 = {**shipped, "models": [m for m in shipped["models"] if m["window"] >= 10], "min_window": 3}
+    rms = {}
+    for name, params in (("shipped", shipped), ("floor3", floor3)):
+        rng = np.random.default_rng(1)
+        hover, set_off = [], []
+        for _ in range(20):
+            t, _, meas = _hover_then_set_off(rng)
+            blend = make_predictor("bt_blend", params)
+            for k in range(7, 48):
+                q = t[k - 1] + 1.0
+                fc = blend.predict(History(t[:k], meas[:k]), np.array([q]))
+                s = max(q - 2.0, 0.0)
+                true_q = np.array([3.0 + (0.5 * s**2 if s < 1.0 else s - 0.5), 1.0])
+                (hover if q < 2.0 else set_off).append(float(np.hypot(*(fc.xy[0] - true_q))))
+        rms[name] = (np.sqrt(np.mean(np.square(hover))), np.sqrt(np.mean(np.square(set_off))))
+    assert rms["shipped"][0] < 0.8 * rms["floor3"][0]
+    assert rms["shipped"][1] < 1.15 * rms["floor3"][1]
