@@ -140,3 +140,19 @@ def test_the_shipped_warm_up_holds_a_hover_and_still_follows_the_set_off() -> No
         rms[name] = (np.sqrt(np.mean(np.square(hover))), np.sqrt(np.mean(np.square(set_off))))
     assert rms["shipped"][0] < 0.8 * rms["floor3"][0]
     assert rms["shipped"][1] < 1.15 * rms["floor3"][1]
+
+
+def test_the_shipped_warm_up_acts_within_a_second_of_the_first_estimate() -> None:
+    # The floor's price (docs/predictors.md "Warm-up"): the first backtest, and so the first forecast
+    # the tracker publishes, needs 7-point windows; at 10 Hz it comes with the 11th estimate, as
+    # ATP's with its 10th. Later would keep the vehicle in standby longer at every (re)acquisition.
+    from runtime.tracker_config import load_tracker
+
+    blend = make_predictor("bt_blend", load_tracker().predictor["bt_blend"])
+    rng = np.random.default_rng(0)
+    t = 0.1 * np.arange(30)
+    xy = np.column_stack((t, np.zeros_like(t))) + rng.normal(0.0, 0.01, (30, 2))
+    oks = [blend.predict(History(t[:k], xy[:k]), np.array([t[k - 1] + 1.0])).ok for k in range(2, 30)]
+    first = 2 + oks.index(True)
+    assert first <= 11
+    assert all(oks[first - 2 :])  # and it stays fit to act on
