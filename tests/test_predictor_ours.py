@@ -10,6 +10,7 @@ from runtime.errors import ConfigError
 from runtime.predictor import History, make_predictor
 from runtime.predictor.common import fit_poly
 from runtime.predictor.ours import BacktestBlend, BacktestBlendParams, batched_fits
+from runtime.tracker_config import load_tracker
 
 T = 0.1 * np.arange(150)
 
@@ -119,8 +120,6 @@ def test_the_shipped_warm_up_holds_a_hover_and_still_follows_the_set_off() -> No
     # 3 (docs/predictors.md "Warm-up"): against session 10's floor of 3 (every member a fit on
     # 3 noisy points), its 1 s forecasts of a hovering target wander less, and it follows the
     # set-off nearly as fast. Measured: hover 0.117 against 0.169 m, set-off 0.322 against 0.305.
-    from runtime.tracker_config import load_tracker
-
     shipped = dict(load_tracker().predictor["bt_blend"])
     assert shipped["min_window"] > 3 and min(m["window"] for m in shipped["models"]) < shipped["min_window"]
     floor3 = {**shipped, "models": [m for m in shipped["models"] if m["window"] >= 10], "min_window": 3}
@@ -128,8 +127,8 @@ def test_the_shipped_warm_up_holds_a_hover_and_still_follows_the_set_off() -> No
     for name, params in (("shipped", shipped), ("floor3", floor3)):
         rng = np.random.default_rng(1)
         hover, set_off = [], []
-        for _ in range(20):
-            t, _, meas = _hover_then_set_off(rng)
+        for _run in range(20):
+            t, _truth, meas = _hover_then_set_off(rng)
             blend = make_predictor("bt_blend", params)
             for k in range(7, 48):
                 q = t[k - 1] + 1.0
@@ -146,8 +145,6 @@ def test_the_shipped_warm_up_acts_within_a_second_of_the_first_estimate() -> Non
     # The floor's price (docs/predictors.md "Warm-up"): the first backtest, and so the first forecast
     # the tracker publishes, needs 7-point windows; at 10 Hz it comes with the 11th estimate, as
     # ATP's with its 10th. Later would keep the vehicle in standby longer at every (re)acquisition.
-    from runtime.tracker_config import load_tracker
-
     blend = make_predictor("bt_blend", load_tracker().predictor["bt_blend"])
     rng = np.random.default_rng(0)
     t = 0.1 * np.arange(30)
