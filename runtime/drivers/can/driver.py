@@ -69,21 +69,28 @@ class SendStats:
 
 
 class _Endpoint:
-    """Shared plumbing: one bus, one codec, a counter for what we send, a receiver for the rest."""
+    """Shared plumbing: one bus, one codec, a counter for what we send, a receiver for the rest.
+
+    Each end receives the other's message: `_receives` names the codec's id attribute of it.
+    """
+
+    _receives: str
 
     def __init__(
         self,
         bus: can.BusABC,
-        codec: CanCodec,
-        receive_id: int,
+        codec: CanCodec | None = None,
         *,
-        max_counter_delta: int,
-        strict: bool,
-        send_timeout_s: float,
+        max_counter_delta: int = 2,
+        strict: bool = False,
+        send_timeout_s: float = 0.01,
     ) -> None:
+        codec = codec or CanCodec()
         self.bus = bus
         self.codec = codec
-        self.receiver = FrameReceiver(codec, [receive_id], max_counter_delta=max_counter_delta, strict=strict)
+        self.receiver = FrameReceiver(
+            codec, [getattr(codec, self._receives)], max_counter_delta=max_counter_delta, strict=strict
+        )
         self.send_timeout_s = send_timeout_s
         self._counter = RollingCounter()
         self._sent = 0
@@ -126,25 +133,8 @@ class CanDriver(_Endpoint):
     its outcome: ``Received[StatusFrame]``, a counted ``Rejected``, or None on timeout.
     """
 
-    def __init__(
-        self,
-        bus: can.BusABC,
-        codec: CanCodec | None = None,
-        *,
-        max_counter_delta: int = 2,
-        strict: bool = False,
-        send_timeout_s: float = 0.01,
-    ) -> None:
-        codec = codec or CanCodec()
-        super().__init__(
-            bus,
-            codec,
-            codec.status_id,
-            max_counter_delta=max_counter_delta,
-            strict=strict,
-            send_timeout_s=send_timeout_s,
-        )
-        self.last_status: Received[StatusFrame] | None = None
+    _receives = "status_id"
+    last_status: Received[StatusFrame] | None = None  # set by poll_status, per instance
 
     def send_command(self, speed: float, steer: float, mode: Mode | int = Mode.AUTO) -> int:
         """Send one command; returns the counter it carried. ValueError on NaN/inf or a bad mode
@@ -192,24 +182,7 @@ class CanDriver(_Endpoint):
 class EcuCanDriver(_Endpoint):
     """The vehicle's end of the same protocol (the simulated ECU node uses it)."""
 
-    def __init__(
-        self,
-        bus: can.BusABC,
-        codec: CanCodec | None = None,
-        *,
-        max_counter_delta: int = 2,
-        strict: bool = False,
-        send_timeout_s: float = 0.01,
-    ) -> None:
-        codec = codec or CanCodec()
-        super().__init__(
-            bus,
-            codec,
-            codec.command_id,
-            max_counter_delta=max_counter_delta,
-            strict=strict,
-            send_timeout_s=send_timeout_s,
-        )
+    _receives = "command_id"
 
     def poll_command(self, timeout: float | None = 0.0) -> Received[CommandFrame] | Rejected | None:
         return self._poll(timeout)
