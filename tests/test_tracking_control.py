@@ -125,7 +125,8 @@ def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> 
 def test_the_true_future_is_the_controllers_floor(short_scenario: Scenario, tracker: TrackerConfig) -> None:
     # With the truth as its forecast the same loop must track closer than with its predictor. The
     # short run's gusts are mostly the set-off after the hover, which the truth does not shorten
-    # much (the cascade's, shared): seed 3, 0.080 against 0.096 m with bt_blend; 0.9 there.
+    # much (the cascade's, shared): seed 3, 0.080 against 0.091 m with bt_blend (session 11's warm-up;
+    # 0.096 with session 10's); 0.9 there.
     warm = tracker.tracking.warmup_s
     real = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc")], warm)
     true = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc", true_forecast=True)], warm)
