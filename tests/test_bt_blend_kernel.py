@@ -177,3 +177,97 @@ def test_a_revised_estimate_is_not_reused() -> None:
     assert K._shift(tr, xy2, blend._memo[0], blend._memo[1]) == (-1, 0)
     got = blend._predict(tr, xy2, QUERY)
     np.testing.assert_array_equal(got.xy, _blend(None)._predict(tr, xy2, QUERY).xy)
+
+
+def _same_forecast(a, b) -> None:
+    """Bit-identical: the clean path does the template's arithmetic, only in one call."""
+    np.testing.assert_array_equal(a.t, b.t)
+    np.testing.assert_array_equal(a.xy, b.xy)
+    assert (a.ok, a.reason, a.j_score, a.weights) == (b.ok, b.reason, b.j_score, b.weights)
+
+
+def _template(blend: BacktestBlend, history: History, query) -> object:
+    """The template's path (PredictorBase.predict), which the clean path must equal."""
+    return super(BacktestBlend, blend).predict(history, query)
+
+
+@pytest.mark.parametrize("params", [None, CONFIGS[2], CONFIGS[3]])
+def test_the_clean_path_is_the_templates_forecast(params) -> None:
+    """predict() on the tracker's kind of history (absolute stamps, a sliding ring, the same
+    history twice, a jump to another track, warm-up from two estimates) gives, to the bit, the
+    template's forecast from a blend fed the same sequence, and takes the one-call path."""
+    fast, slow = _blend(params), _blend(params)
+    t_all, xy_all = _track(300, 8)
+    t_other, xy_other = _track(200, 9)
+    calls = []
+    real = K.btb_predict
+
+    def spy(*args):
+        out = real(*args)
+        calls.append(out[4])
+        return out
+
+    K.btb_predict = spy
+    try:
+        for k in range(2, 300):
+            lo = max(0, k - 150)
+            t, xy = (t_all[lo:k], xy_all[lo:k]) if k != 250 else (t_other[:150], xy_other[:150])
+            h = History(t.copy(), xy.copy())
+            q = t[-1] + QUERY
+            for _ in range(2 if k % 7 == 0 else 1):
+                got = fast.predict(h, q)
+                ref = _template(slow, h, q)
+                _same_forecast(got, ref)
+            np.testing.assert_array_equal(h.t, t)  # the caller's arrays are left as they were
+            np.testing.assert_array_equal(h.xy, xy)
+    finally:
+        K.btb_predict = real
+    assert set(calls) <= {K.OK, K.NO_BACKTEST} and calls.count(K.OK) > 250
+
+
+@pytest.mark.parametrize(
+    "case",
+    ["one estimate", "nan estimate", "inf stamp", "repeated stamp", "out of order", "nan query", "list",
+     "int arrays", "strided", "2-d stamps", "three columns", "empty query"],
+)  # fmt: skip
+def test_what_the_clean_path_leaves_to_the_template(case) -> None:
+    """Every history or query the template would clean, convert or flag gives the template's
+    forecast, to the bit (the clean path declines it)."""
+    t, xy = _track(120, 10)
+    q = t[-1] + QUERY
+    if case == "one estimate":
+        t, xy = t[-1:], xy[-1:]
+    elif case == "nan estimate":
+        xy = xy.copy()
+        xy[60, 0] = np.nan
+    elif case == "inf stamp":
+        t = t.copy()
+        t[10] = np.inf
+    elif case == "repeated stamp":
+        t = t.copy()
+        t[50] = t[49]
+    elif case == "out of order":
+        t = t.copy()
+        t[[30, 31]] = t[[31, 30]]
+    elif case == "nan query":
+        q = q.copy()
+        q[3] = np.nan
+    elif case == "list":
+        t, xy = t.tolist(), xy.tolist()
+    elif case == "int arrays":
+        t, xy = np.round(t * 10).astype(np.int64), np.round(xy * 10).astype(np.int64)
+        q = np.round(q * 10).astype(np.int64)
+    elif case == "strided":
+        wide = np.empty((len(t), 4))
+        wide[:, 0], wide[:, 2] = xy[:, 0], xy[:, 1]
+        xy = wide[:, ::2]
+    elif case == "2-d stamps":
+        t = t[:, None]
+    elif case == "three columns":
+        xy = np.column_stack((xy, xy[:, 0]))
+    elif case == "empty query":
+        q = np.zeros(0)
+    got = _blend(None).predict(History(t, xy), q)
+    ref = _template(_blend(None), History(t, xy), q)
+    np.testing.assert_array_equal(got.xy, ref.xy)
+    assert (got.ok, got.reason, got.weights) == (ref.ok, ref.reason, ref.weights)

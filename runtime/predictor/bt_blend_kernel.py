@@ -26,6 +26,7 @@ from runtime.jit import kernel
 OK = 0
 REFUSED = 1  # a fit's normal matrix is not positive definite, or a value is not finite
 NO_BACKTEST = 2  # no backtest pair yet: the members blended with equal weights
+NOT_CLEAN = 3  # btb_predict: the history or the query needs the template's cleaning and checks
 
 KIND_CV, KIND_CT = 0, 1
 COMBINE_MIN_VARIANCE, COMBINE_INVERSE_MSE = 0, 1
@@ -57,6 +58,18 @@ def config(
     fcfg[_F_HALF_LIFE] = 1.0 if half_life_s is None else half_life_s
     fcfg[_F_SHRINK] = correlation_shrink
     return icfg, fcfg
+
+
+def spec(
+    kinds: np.ndarray, windows: np.ndarray, orders: np.ndarray, lags: np.ndarray, icfg: np.ndarray,
+    fcfg: np.ndarray, same_stamp_s: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """btb_predict's constant arguments in two arrays (a compiled call's cold cost grows with
+    its array arguments, docs/latency.md): ints [icfg | kinds | windows | orders], floats
+    [fcfg | same_stamp_s | lags]."""
+    ispec = np.concatenate((icfg, kinds, windows, orders)).astype(np.int64)
+    fspec = np.concatenate((fcfg, np.array([same_stamp_s]), lags)).astype(np.float64)
+    return ispec, fspec
 
 
 @kernel
@@ -428,6 +441,73 @@ def btb_forecast(
     return out, w_last, n_have, OK, states, wins
 
 
+@kernel
+def _nothing(
+    m: int, status: int
+) -> tuple[np.ndarray, np.ndarray, float, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """btb_predict's answer when it has none: empty arrays and the status."""
+    return (
+        np.empty(0), np.empty((0, 2)), 0.0, 0, status, np.empty((m, 0, 5)), np.empty((m, 0), np.int64),
+        np.empty(0), np.empty((0, 2)),
+    )  # fmt: skip
+
+
+@kernel
+def btb_predict(
+    t: np.ndarray,
+    xy: np.ndarray,
+    q: np.ndarray,
+    ispec: np.ndarray,
+    fspec: np.ndarray,
+    memo_tr: np.ndarray,
+    memo_xy: np.ndarray,
+    memo_state: np.ndarray,
+    memo_win: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, float, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """btb_forecast on the history and query as given (absolute times), for the common case in
+    which the predictor template (runtime/predictor/common.py) would change nothing: at least two
+    estimates, every value finite, stamps increasing by more than same_stamp_s, every query time
+    finite, and a finite forecast. The template's dozen array calls cost more than the forecast
+    itself after a frame's other work (docs/latency.md); here they are loops in the same call.
+
+    Returns (query times, forecast (Q, 2), the turn members' share of the weights at the last
+    query, the lags with a backtest, status, states, windows, and the relative times and
+    positions for the memo: copies, never the caller's arrays). Status NOT_CLEAN or REFUSED: the
+    caller takes the template's path, which decides as before."""
+    n = t.size
+    m = (ispec.size - _I_SIZE) // 3
+    nothing = _nothing(m, NOT_CLEAN)
+    if n < 2 or xy.shape[0] != n or xy.shape[1] != 2:
+        return nothing
+    same = fspec[_F_SIZE]
+    for i in range(n):
+        if not (math.isfinite(t[i]) and math.isfinite(xy[i, 0]) and math.isfinite(xy[i, 1])):
+            return nothing
+        if i and not t[i] - t[i - 1] > same:
+            return nothing
+    for j in range(q.size):
+        if not math.isfinite(q[j]):
+            return nothing
+    t0 = t[n - 1]
+    tr = t - t0
+    xyc = xy.copy()
+    kinds = ispec[_I_SIZE : _I_SIZE + m]
+    out, w, n_have, status, states, wins = btb_forecast(
+        tr, xyc, q - t0, kinds, ispec[_I_SIZE + m : _I_SIZE + 2 * m], ispec[_I_SIZE + 2 * m :],
+        fspec[_F_SIZE + 1 :], ispec[:_I_SIZE], fspec[:_F_SIZE], memo_tr, memo_xy, memo_state, memo_win,
+    )  # fmt: skip
+    if status == REFUSED:
+        return _nothing(m, REFUSED)
+    for j in range(q.size):  # NO_BACKTEST's equal blend is not checked by btb_forecast
+        if not (math.isfinite(out[j, 0]) and math.isfinite(out[j, 1])):
+            return nothing
+    w_ct = 0.0
+    for i in range(m):
+        if kinds[i] == KIND_CT:
+            w_ct += w[i]
+    return q.copy(), out, w_ct, n_have, status, states, wins, tr, xyc
+
+
 def empty_memo(n_models: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The memo arguments of a first call: no history, no states."""
     return np.empty(0), np.empty((0, 2)), np.empty((n_models, 0, 5)), np.empty((n_models, 0), np.int64)
@@ -454,8 +534,11 @@ def compile_kernels() -> None:
     windows, orders = np.array([3, 3]), np.array([1, 2])
     memo = empty_memo(2)
     btb_forecast(tr, xy, np.array([0.1]), kinds, windows, orders, np.array([0.1]), icfg, fcfg, *memo)
+    ispec, fspec = spec(kinds, windows, orders, np.array([0.1]), icfg, fcfg, 1e-9)
+    btb_predict(tr, xy, np.array([0.1]), ispec, fspec, *memo)
     if JIT:
         btb_forecast.disable_compile()
+        btb_predict.disable_compile()
     _compiled = True
 
 

@@ -46,12 +46,15 @@ The closed loop's main rows and the vehicle's tracker run this predictor, so its
 (runtime/predictor/bt_blend_kernel.py: the same steps, equal to this module's numpy code to
 rounding), with a memo of the previous call's member states that the next call reuses where a
 window's estimates are unchanged. `_predict_numpy` is the reference and takes what the kernel
-refuses.
+refuses. A clean history (the tracker's, every frame) skips the template's cleaning as well:
+`predict` hands the raw arrays to one kernel that checks what the template would and answers
+only when the template would have changed nothing (bt_blend_kernel.btb_predict).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 from typing import Literal
 
@@ -60,7 +63,8 @@ from pydantic import Field, field_validator
 
 from runtime.config import Frozen
 from runtime.predictor import bt_blend_kernel
-from runtime.predictor.common import Output, PredictorBase
+from runtime.predictor.base import Forecast, History
+from runtime.predictor.common import SAME_STAMP_S, Output, PredictorBase
 
 
 class ModelSpec(Frozen):
@@ -243,7 +247,25 @@ class BacktestBlend(PredictorBase):
         # whose windows changed (bt_blend_kernel.btb_forecast). A cache, not a state: with or
         # without it the forecast is the same to rounding.
         self._memo = bt_blend_kernel.empty_memo(len(p.models))
+        self._ispec, self._fspec = bt_blend_kernel.spec(
+            self._kinds, self._windows, self._orders, self._lags, self._icfg, self._fcfg, SAME_STAMP_S
+        )
         bt_blend_kernel.compile_kernels()
+
+    def predict(self, history: History, query_t: np.ndarray) -> Forecast:
+        """The template's forecast (PredictorBase.predict); a clean history in one compiled call."""
+        if bt_blend_kernel.JIT and self.min_points <= 2:
+            try:
+                q, out, w_ct, n_have, status, states, wins, tr, xy = bt_blend_kernel.btb_predict(
+                    history.t, history.xy, query_t, self._ispec, self._fspec, *self._memo
+                )
+            except TypeError:  # not float arrays of the compiled layout: the template converts them
+                status = bt_blend_kernel.NOT_CLEAN
+            if status == bt_blend_kernel.OK or status == bt_blend_kernel.NO_BACKTEST:
+                self._memo = (tr, xy, states, wins)
+                o = self._output(tr.size, out, None, n_have, status, w_ct)
+                return Forecast(q, out, ok=o.ok, reason=o.reason, weights=o.weights)
+        return super().predict(history, query_t)
 
     def _member(
         self, spec: ModelSpec, tr: np.ndarray, xy: np.ndarray, origins: np.ndarray, cap: int
@@ -276,19 +298,25 @@ class BacktestBlend(PredictorBase):
             self._memo = bt_blend_kernel.empty_memo(len(self._kinds))
         return self._predict_numpy(tr, xy, qr)
 
-    def _output(self, n: int, out: np.ndarray, w: np.ndarray, n_have: int, status: int) -> Output:
-        """Either path's forecast with its notes and flags: `n` estimates, the members' weights `w`,
-        `n_have` lags with a backtest, status OK or NO_BACKTEST (bt_blend_kernel's codes)."""
+    def _output(
+        self, n: int, out: np.ndarray, w: np.ndarray | None, n_have: int, status: int, w_ct: float = 0.0
+    ) -> Output:
+        """Either path's forecast with its notes and flags: `n` estimates, the members' weights `w`
+        (or, None, the turn members' share `w_ct`), `n_have` lags with a backtest, status OK or
+        NO_BACKTEST (bt_blend_kernel's codes)."""
         # The warm-up is a note, not a failure: the capped members are backtested like the others,
         # so the blend is as fit to act on as its backtest says (the controller may use it).
         notes = [f"warm-up: {n} of {self._longest} estimates, windows capped"] if n < self._longest else []
+        weights = self._split(w) if w is not None else (w_ct, 1.0 - w_ct)
+        if not (math.isfinite(weights[0]) and math.isfinite(weights[1])):
+            weights = None  # as the template drops them
         if status == bt_blend_kernel.NO_BACKTEST:
             notes.append("no backtest yet: equal weights")
-            return Output(out, ok=False, reason="; ".join(notes), weights=self._split(w))
+            return Output(out, ok=False, reason="; ".join(notes), weights=weights)
         ok = n_have == self._lags.size
         if not ok:
             notes.append(f"backtest at {n_have} of {self._lags.size} lags")
-        return Output(out, ok=ok, reason="; ".join(notes), weights=self._split(w))
+        return Output(out, ok=ok, reason="; ".join(notes), weights=weights)
 
     def _predict_numpy(self, tr: np.ndarray, xy: np.ndarray, qr: np.ndarray) -> Output:
         p: BacktestBlendParams = self.params  # type: ignore[assignment]
