@@ -48,7 +48,8 @@ rounding), with a memo of the previous call's member states that the next call r
 window's estimates are unchanged. `_predict_numpy` is the reference and takes what the kernel
 refuses. A clean history (the tracker's, every frame) skips the template's cleaning as well:
 `predict` hands the raw arrays to one kernel that checks what the template would and answers
-only when the template would have changed nothing (bt_blend_kernel.btb_predict).
+only when the template would have changed nothing (bt_blend_kernel.btb_predict, as ATP's
+atp_predict).
 """
 
 from __future__ import annotations
