@@ -228,7 +228,7 @@ def test_the_clean_path_is_the_templates_forecast(params) -> None:
 @pytest.mark.parametrize(
     "case",
     ["one estimate", "nan estimate", "inf stamp", "repeated stamp", "out of order", "nan query", "list",
-     "int arrays", "strided", "2-d stamps", "three columns", "empty query"],
+     "int arrays", "strided", "read-only", "2-d stamps", "three columns", "empty query"],
 )  # fmt: skip
 def test_what_the_clean_path_leaves_to_the_template(case) -> None:
     """Every history or query the template would clean, convert or flag gives the template's
@@ -261,13 +261,30 @@ def test_what_the_clean_path_leaves_to_the_template(case) -> None:
         wide = np.empty((len(t), 4))
         wide[:, 0], wide[:, 2] = xy[:, 0], xy[:, 1]
         xy = wide[:, ::2]
+    elif case == "read-only":
+        t, xy = t.copy(), xy.copy()
+        t.flags.writeable = xy.flags.writeable = False
     elif case == "2-d stamps":
         t = t[:, None]
     elif case == "three columns":
         xy = np.column_stack((xy, xy[:, 0]))
     elif case == "empty query":
         q = np.zeros(0)
-    got = _blend(None).predict(History(t, xy), q)
+    answered = []
+    real = K.btb_predict
+
+    def spy(*args):
+        out = real(*args)  # raises TypeError for a type it was not compiled for
+        answered.append(out[4] in (K.OK, K.NO_BACKTEST))
+        return out
+
+    K.btb_predict = spy
+    try:
+        got = _blend(None).predict(History(t, xy), q)
+    finally:
+        K.btb_predict = real
     ref = _template(_blend(None), History(t, xy), q)
     np.testing.assert_array_equal(got.xy, ref.xy)
     assert (got.ok, got.reason, got.weights) == (ref.ok, ref.reason, ref.weights)
+    # Declined, except an empty query: nothing in it to clean, so the kernel answers (with nothing).
+    assert not any(answered) or case == "empty query"
