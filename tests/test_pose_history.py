@@ -7,7 +7,7 @@ import math
 import pytest
 
 from runtime.messages import VehiclePose
-from runtime.nodes.pose_history import PoseHistory, extrapolate, interpolate, pose_at
+from runtime.nodes.pose_history import PoseHistory, dead_reckoned, extrapolate, interpolate, pose_at
 
 T0 = 1_800_000_000.0
 
@@ -35,6 +35,15 @@ def test_extrapolation_dead_reckons_and_never_runs_backwards():
     # Heading stays in the payload's (-pi, pi] range through a turn past pi.
     turning = extrapolate(pose(0.0, heading=3.1, yaw_rate=1.0), T0 + 0.1)
     assert -math.pi <= turning.heading <= math.pi and turning.heading == pytest.approx(3.2 - math.tau)
+
+
+@pytest.mark.parametrize("dt", [-0.01, 0.0, 0.004, 0.02, 0.3])
+def test_dead_reckoned_is_the_extrapolated_poses_position_and_heading(dt):
+    """The controller's tick takes the numbers without the payload (runtime/nodes/controller.py
+    state_at): the same ones, to the bit."""
+    p = pose(0.0, x=1.0, heading=3.0, speed=1.5, yaw_rate=0.8, y=-0.4)
+    q = extrapolate(p, T0 + dt)
+    assert dead_reckoned(p, T0 + dt) == (q.x, q.y, q.heading)
 
 
 def test_history_picks_the_poses_around_a_stamp_or_the_newest_before_it():

@@ -22,21 +22,28 @@ from collections import deque
 from runtime.messages import VehiclePose
 
 
-def extrapolate(pose: VehiclePose, t: float) -> VehiclePose:
-    """The pose at t >= pose.stamp, dead-reckoned; a t before the stamp gives the pose unchanged
-    (re-stamped: a pose from the future is clock skew, not motion to undo)."""
+def dead_reckoned(pose: VehiclePose, t: float) -> tuple[float, float, float]:
+    """(x, y, heading) at t >= pose.stamp, dead-reckoned at the pose's speed and yaw rate; a t
+    before the stamp gives the pose's own (a pose from the future is clock skew, not motion to
+    undo). `extrapolate` without building a payload: the controller's tick needs only the numbers,
+    and a payload's copy costs ~50 us on a cold frame (docs/latency.md)."""
     dt = t - pose.stamp
     if dt <= 0.0:
-        return pose.model_copy(update={"stamp": t})
+        return pose.x, pose.y, pose.heading
     mid = pose.heading + 0.5 * pose.yaw_rate * dt
-    return pose.model_copy(
-        update={
-            "stamp": t,
-            "x": pose.x + pose.speed * dt * math.cos(mid),
-            "y": pose.y + pose.speed * dt * math.sin(mid),
-            "heading": math.remainder(pose.heading + pose.yaw_rate * dt, math.tau),
-        }
+    return (
+        pose.x + pose.speed * dt * math.cos(mid),
+        pose.y + pose.speed * dt * math.sin(mid),
+        math.remainder(pose.heading + pose.yaw_rate * dt, math.tau),
     )
+
+
+def extrapolate(pose: VehiclePose, t: float) -> VehiclePose:
+    """The pose at t, re-stamped, at `dead_reckoned`'s position and heading."""
+    if t - pose.stamp <= 0.0:
+        return pose.model_copy(update={"stamp": t})
+    x, y, heading = dead_reckoned(pose, t)
+    return pose.model_copy(update={"stamp": t, "x": x, "y": y, "heading": heading})
 
 
 def interpolate(a: VehiclePose, b: VehiclePose, t: float) -> VehiclePose:

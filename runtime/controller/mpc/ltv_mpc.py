@@ -41,6 +41,7 @@ command is held (status "fallback"); all are counted in the diagnostics (`bad_st
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import replace
@@ -50,6 +51,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
+from runtime.controller import reference_kernel as rk
 from runtime.controller.base import Command, ControlOutput, VehicleState
 from runtime.controller.cascade import CascadeParams, SpeedCascade
 from runtime.controller.mpc import mpc_kernel
@@ -307,7 +309,7 @@ class LtvMpcController:
     def reset(self) -> None:
         """Forget the steering memory, the plan and the integrators (the QP solver is kept)."""
         self._u_prev: float | None = None
-        self._plan: np.ndarray | None = None
+        self._plan: list[float] | None = None  # the inputs of the last plan's N_c increments
         self._plan_age = 0
         self._fallback_steps = 0
         self._curvature_bias = 0.0
@@ -356,7 +358,9 @@ class LtvMpcController:
             assert result.x is not None
             du = result.x[: self.Nc]
             u = min(max(u_prev + float(du[0]), -self.max_steer), self.max_steer)
-            self._remember(u, u_prev + self.T @ du)
+            # The plan's inputs while the increments last (a fallback reads no further): the
+            # running sums in Python, since T @ du costs ~40 us on a cold tick (docs/latency.md).
+            self._remember(u, list(itertools.accumulate(du.tolist(), initial=u_prev))[1:])
             self._fallback_steps = 0
             status, fallback = "ok", FALLBACK_NONE
             diag["slack"] = float(result.x[self.Nc])
@@ -563,7 +567,7 @@ class LtvMpcController:
         if p.tail_curvature_tau is None or p.trust_horizon is None:
             return 0.0
         end = s0 + max(speed, p.min_speed) * p.trust_horizon
-        now = float(np.interp(0.5 * (s0 + end), path.s, path.curvature))
+        now = rk.interp(0.5 * (s0 + end), path.s, path.curvature)  # np.interp's arithmetic, compiled
         if now == now:  # a NaN path is the seam's to catch, not the filter's to keep
             self._tail += min(1.0, p.dt / p.tail_curvature_tau) * (now - self._tail)
         return self._tail
@@ -618,7 +622,7 @@ class LtvMpcController:
         diag.update(self._timing(t0, None))
         return ControlOutput(Command(speed, u), "fallback", diag)
 
-    def _remember(self, u: float, plan: np.ndarray | None) -> None:
+    def _remember(self, u: float, plan: list[float] | None) -> None:
         self._u_prev = u
         self._plan = plan
         self._plan_age = 0

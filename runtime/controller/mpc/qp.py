@@ -17,6 +17,7 @@ on a solver whose last setup/update received a validated problem.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -200,7 +201,8 @@ class PiqpDenseSolver:
                 setup=did_setup,
                 reason=f"piqp: {name}",
             )
-        if x.shape != (problem.shape[0],) or not np.isfinite(x).all():
+        # math.isfinite over the values: np.isfinite(x).all() costs ~35 us on a cold tick (docs/latency.md)
+        if x.shape != (problem.shape[0],) or not all(map(math.isfinite, x.tolist())):
             self._ready = False
             return QPResult(
                 status="bad_solution",
