@@ -7,7 +7,7 @@ import math
 import pytest
 
 from runtime.messages import VehiclePose
-from runtime.nodes.pose_history import PoseHistory, dead_reckoned, extrapolate, interpolate, pose_at
+from runtime.nodes.pose_history import PoseHistory, dead_reckoned, extrapolate, interpolate, pose_at, state_at
 
 T0 = 1_800_000_000.0
 
@@ -44,6 +44,19 @@ def test_dead_reckoned_is_the_extrapolated_poses_position_and_heading(dt):
     p = pose(0.0, x=1.0, heading=3.0, speed=1.5, yaw_rate=0.8, y=-0.4)
     q = extrapolate(p, T0 + dt)
     assert dead_reckoned(p, T0 + dt) == (q.x, q.y, q.heading)
+
+
+@pytest.mark.parametrize("dt", [-0.01, 0.0, 0.007, 0.02, 0.05])
+def test_state_at_is_pose_at_without_the_payload(dt):
+    """The tracker places a frame with state_at's numbers: pose_at's, to the bit, between two
+    poses (through +-pi) and dead-reckoned from one."""
+    a = pose(0.0, x=1.0, heading=3.1, speed=1.2, steering=0.1, yaw_rate=0.6, seq=1)
+    b = pose(0.02, x=1.03, heading=-3.1, speed=1.25, steering=0.12, yaw_rate=0.7, seq=2)
+    for used in ((a, b), (b,)):
+        p, s = pose_at(used, T0 + dt), state_at(used, T0 + dt)
+        assert (s.t, s.x, s.y, s.heading, s.speed, s.steer, s.yaw_rate) == (
+            p.stamp, p.x, p.y, p.heading, p.speed, p.steering, p.yaw_rate
+        )
 
 
 def test_history_picks_the_poses_around_a_stamp_or_the_newest_before_it():

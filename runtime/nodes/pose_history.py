@@ -19,6 +19,7 @@ import bisect
 import math
 from collections import deque
 
+from runtime.controller.base import VehicleState
 from runtime.messages import VehiclePose
 
 
@@ -46,25 +47,47 @@ def extrapolate(pose: VehiclePose, t: float) -> VehiclePose:
     return pose.model_copy(update={"stamp": t, "x": x, "y": y, "heading": heading})
 
 
-def interpolate(a: VehiclePose, b: VehiclePose, t: float) -> VehiclePose:
-    """The pose at t between a.stamp <= t <= b.stamp (the heading along the shorter arc)."""
+def _weight(a: VehiclePose, b: VehiclePose, t: float) -> float:
+    """b's share at t, clamped to [0, 1]."""
     span = b.stamp - a.stamp
-    w = 0.0 if span <= 0.0 else min(max((t - a.stamp) / span, 0.0), 1.0)
+    return 0.0 if span <= 0.0 else min(max((t - a.stamp) / span, 0.0), 1.0)
+
+
+def interpolated(a: VehiclePose, b: VehiclePose, t: float) -> VehicleState:
+    """The state at t between a.stamp <= t <= b.stamp (the heading along the shorter arc), as
+    numbers: `interpolate` without building a payload (the tracker's hot path: a payload's copy
+    costs ~50 us on a cold frame, docs/latency.md)."""
+    w = _weight(a, b, t)
 
     def mix(u: float, v: float) -> float:
         return u + w * (v - u)
 
     turn = math.remainder(b.heading - a.heading, math.tau)
+    return VehicleState(
+        t,
+        mix(a.x, b.x),
+        mix(a.y, b.y),
+        math.remainder(a.heading + w * turn, math.tau),
+        mix(a.speed, b.speed),
+        mix(a.steering, b.steering),
+        mix(a.yaw_rate, b.yaw_rate),
+    )
+
+
+def interpolate(a: VehiclePose, b: VehiclePose, t: float) -> VehiclePose:
+    """The pose at t between a.stamp <= t <= b.stamp: `interpolated`'s numbers, with the seq of
+    the nearer of the two."""
+    s = interpolated(a, b, t)
     return a.model_copy(
         update={
             "stamp": t,
-            "seq": b.seq if w >= 0.5 else a.seq,
-            "x": mix(a.x, b.x),
-            "y": mix(a.y, b.y),
-            "heading": math.remainder(a.heading + w * turn, math.tau),
-            "speed": mix(a.speed, b.speed),
-            "steering": mix(a.steering, b.steering),
-            "yaw_rate": mix(a.yaw_rate, b.yaw_rate),
+            "seq": b.seq if _weight(a, b, t) >= 0.5 else a.seq,
+            "x": s.x,
+            "y": s.y,
+            "heading": s.heading,
+            "speed": s.speed,
+            "steering": s.steer,
+            "yaw_rate": s.yaw_rate,
         }
     )
 
@@ -73,6 +96,15 @@ def pose_at(used: tuple[VehiclePose, ...], t: float) -> VehiclePose:
     """The pose at t from the one or two poses `PoseHistory.at` chose (so that a replay holding the
     same poses computes the same pose)."""
     return interpolate(used[0], used[1], t) if len(used) == 2 else extrapolate(used[0], t)
+
+
+def state_at(used: tuple[VehiclePose, ...], t: float) -> VehicleState:
+    """`pose_at`'s numbers, without the payload (the same values, to the bit)."""
+    if len(used) == 2:
+        return interpolated(used[0], used[1], t)
+    p = used[0]
+    x, y, heading = dead_reckoned(p, t)
+    return VehicleState(t, x, y, heading, p.speed, p.steering, p.yaw_rate)
 
 
 class PoseHistory:

@@ -22,10 +22,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
-from runtime.nodes.pose_history import PoseHistory, pose_at
+from runtime.nodes.pose_history import PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
@@ -97,13 +98,13 @@ class TrackerCore:
         self.history.clear()
 
     def step(
-        self, det: Detection, pose: VehiclePose
+        self, det: Detection, pose: VehiclePose | VehicleState
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
         prediction, finish = self.step_prediction_first(det, pose)
         return finish(), prediction
 
     def step_prediction_first(
-        self, det: Detection, pose: VehiclePose
+        self, det: Detection, pose: VehiclePose | VehicleState
     ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
         """`step` for the node's hot path: the prediction, and a function that builds the estimate.
 
@@ -200,7 +201,7 @@ def run(ctx: NodeContext) -> int:
                 poses.add(pose)
 
         def checked_estimate(
-            det: Detection, pose: VehiclePose, finish: Callable[[], TargetEstimate | None]
+            det: Detection, pose: VehicleState, finish: Callable[[], TargetEstimate | None]
         ) -> TargetEstimate | None:
             """The frame's estimate, or None once the divergence detector resets the estimator."""
             est = finish()
@@ -224,7 +225,7 @@ def run(ctx: NodeContext) -> int:
                 if not isinstance(det, Detection) or det.seq == latest["twin_seq"]:
                     return False  # nothing new: the twin must not see a frame twice
                 latest["twin_seq"] = det.seq
-            assert isinstance(pose, VehiclePose)
+            assert isinstance(pose, VehicleState)
             det_sub.rehearse()  # the decode and validation of the detection to come
             pred, finish = twin.step_prediction_first(det, pose)
             if pred is not None:
@@ -241,7 +242,7 @@ def run(ctx: NodeContext) -> int:
                 used = poses.at(det.stamp, max_pose_age)
                 if used is not None:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
-                    pose = pose_at(used, det.stamp)
+                    pose = state_at(used, det.stamp)
                     pred, finish = core.step_prediction_first(det, pose)
                     latest["det"], latest["pose"] = det, pose
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)

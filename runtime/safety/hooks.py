@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from runtime.controller.base import VehicleState
 from runtime.geometry import Pose2D, TurntableMount, turntable_to_global
 from runtime.messages import ControlCommand, Detection, TargetEstimate, VehiclePose
 from runtime.safety.divergence import DivergenceDetector, Verdict
@@ -29,7 +30,11 @@ def govern_command(
 
 
 def check_estimate(
-    det: DivergenceDetector, frame: Detection, pose: VehiclePose, est: TargetEstimate, mount: TurntableMount
+    det: DivergenceDetector,
+    frame: Detection,
+    pose: VehiclePose | VehicleState,
+    est: TargetEstimate,
+    mount: TurntableMount,
 ) -> Verdict:
     """The detector on one published estimate and the detection it was made from."""
     z = None
