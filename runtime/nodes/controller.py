@@ -19,7 +19,7 @@ import numpy as np
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
-from runtime.nodes.pose_history import dead_reckoned
+from runtime.nodes import pose_history
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
@@ -49,8 +49,7 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
     """The vehicle's state at time t, dead-reckoned from its pose (runtime/nodes/pose_history.py):
     the pose comes at 50 Hz over a hop and is 1-25 ms old at a tick, and the lockstep loop gives
     its controller the state at the tick."""
-    x, y, heading = dead_reckoned(pose, t)
-    return VehicleState(t, x, y, heading, pose.speed, pose.steering, pose.yaw_rate)
+    return pose_history.state_at((pose,), t)
 
 
 class ControllerCore:
