@@ -18,6 +18,7 @@ Sigma_G unless the model says otherwise (the detection is in the turntable frame
 from __future__ import annotations
 
 import math
+import operator
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -289,7 +290,8 @@ class TargetPrediction(Payload):
     def _check(self) -> TargetPrediction:
         if not len(self.t) == len(self.x) == len(self.y):
             raise ValueError(f"t, x, y lengths differ: {len(self.t)}, {len(self.x)}, {len(self.y)}")
-        if any(b <= a for a, b in zip(self.t, self.t[1:], strict=False)):
+        # map(operator.lt, ...) iterates in C: the generator cost twice as much on a cold frame
+        if not all(map(operator.lt, self.t, self.t[1:])):
             raise ValueError("t must be strictly increasing")
         return self
 
