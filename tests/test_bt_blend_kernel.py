@@ -288,3 +288,34 @@ def test_what_the_clean_path_leaves_to_the_template(case) -> None:
     assert (got.ok, got.reason, got.weights) == (ref.ok, ref.reason, ref.weights)
     # Declined, except an empty query: nothing in it to clean, so the kernel answers (with nothing).
     assert not any(answered) or case == "empty query"
+
+
+def test_the_trackers_history_takes_the_clean_path() -> None:
+    """The tracker node's core hands the blend its history as the kernel takes it (float64,
+    C-contiguous, writable copies): every frame from the second goes through btb_predict, not
+    the template (a layout change would silently cost the pipeline ~0.15 ms: docs/latency.md)."""
+    from runtime.messages import Detection, VehiclePose
+    from runtime.nodes.settings import Deployment, mount_of
+    from runtime.nodes.tracker import TrackerCore
+
+    dep, tracker = Deployment(), load_tracker()
+    core = TrackerCore(dep, tracker, mount_of(dep.perception))
+    assert isinstance(core.predictor, BacktestBlend)  # the vehicle's default pipeline
+    answered = []
+    real = K.btb_predict
+
+    def spy(*args):
+        out = real(*args)
+        answered.append(out[4] in (K.OK, K.NO_BACKTEST))
+        return out
+
+    K.btb_predict = spy
+    try:
+        for k in range(60):
+            t = 100.0 + 0.1 * k
+            det = Detection.hit(t, 2.0 + 0.05 * k, 0.3 * np.sin(0.2 * k)).model_copy(update={"seq": k})
+            core.step(det, VehiclePose(stamp=t, x=0.1 * k, y=0.0, heading=0.0, speed=1.0, steering=0.0))
+    finally:
+        K.btb_predict = real
+    # The first frame's single estimate is the template's to hold; every later one is the kernel's.
+    assert len(answered) == 60 and not answered[0] and all(answered[1:])
