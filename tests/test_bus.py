@@ -86,6 +86,27 @@ def test_put_applies_updates_in_the_copy_that_sets_the_seq(client):
         assert received[0] == sent
 
 
+def test_a_payload_built_with_the_next_seq_is_sent_uncopied(client):
+    """The hot path's producers build their payloads with `next_seq` (no copy at the put); a
+    payload with any other seq, or with updates, is copied with the right one."""
+    received: list[VehiclePose] = []
+    with Node("pub", VID, client()) as a, Node("sub", VID, client()) as b:
+        b.subscribe("vehicle/pose", received.append)
+        pub = a.publisher("vehicle/pose")
+        assert pub.wait_matched(DEADLINE_S)
+        now = time.time()
+        first = make_pose(now).model_copy(update={"seq": pub.next_seq})
+        assert pub.put(first) is first and pub.next_seq == 1
+        stale = make_pose(now + 0.01)  # seq 0: not the publisher's next
+        sent = pub.put(stale)
+        assert sent is not stale and (sent.seq, stale.seq) == (1, 0)
+        third = make_pose(now + 0.02).model_copy(update={"seq": pub.next_seq})
+        sent = pub.put(third, stamp=now + 0.03)  # updates: always the copy
+        assert sent is not third and (sent.seq, sent.stamp) == (2, now + 0.03)
+        assert wait_for(lambda: len(received) == 3)
+        assert [p.seq for p in received] == [0, 1, 2] and received[0] == first
+
+
 def test_rehearsals_encode_and_decode_without_sending_or_counting(client):
     """The rehearsal seams (runtime/nodes/rehearsal.py): a publisher's rehearse() encodes exactly what
     put() would, consumes no seq and sends nothing; a subscription's decodes its last payload again

@@ -128,9 +128,15 @@ class TypedPublisher(Generic[P]):
 
         `updates`: fields to replace in the same copy that sets the seq (e.g. the bridge's
         `sent` stamp): one copy per put instead of two. Not validated again, like the seq.
+        A payload built with this publisher's `next_seq` and no updates is sent as it is: the
+        copy costs as much as the encoding on a cold frame (docs/latency.md), and the hot path's
+        producers build their payloads with it.
         """
         with self._lock:  # seq order == put order, even with several producer threads
-            sent, data = self._encoded(msg, updates)
+            if not updates and isinstance(msg, self.model) and msg.seq == self._seq:
+                sent, data = msg, encode(msg)
+            else:
+                sent, data = self._encoded(msg, updates)
             try:
                 self._pub.put(data)
             except zenoh.ZError as exc:

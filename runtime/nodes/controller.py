@@ -70,9 +70,12 @@ class ControllerCore:
         pred: TargetPrediction | None,
         pred_arrival: float,
         due: float | None = None,
+        seq: int = 0,
     ) -> ControlCommand:
         """`due`: when the schedule wanted this tick. Only the wait until then is deliberate
-        (wait_ms); a late start (a thread wake-up, a busy core) counts as pipeline latency."""
+        (wait_ms); a late start (a thread wake-up, a busy core) counts as pipeline latency.
+        `seq`: the command's number, the publisher's next_seq in the node (then put sends it
+        uncopied)."""
         stale = (
             pose is None
             or pred is None
@@ -99,6 +102,7 @@ class ControllerCore:
                 mode="standby",
                 qp_status="stale",
                 solve_ms=0.0,
+                seq=seq,
                 **detection,
                 **wait,
             )
@@ -120,6 +124,7 @@ class ControllerCore:
                 mode="standby",
                 qp_status="error",
                 solve_ms=0.0,
+                seq=seq,
                 **detection,
                 **wait,
             )
@@ -133,6 +138,7 @@ class ControllerCore:
             mode=mode,
             qp_status=status,
             solve_ms=float(min(d.get("mpc_step_ms", 0.0), 1000.0)),
+            seq=seq,
             **detection,
             **wait,
         )
@@ -185,7 +191,7 @@ def run(ctx: NodeContext) -> int:
                 update, cov = seen["update"], float(seen["cov"] or 0.0)
                 schedule.ticked(spans.t_in, reason)
             try:
-                cmd = core.tick(spans.t_in, pose, pred, arrival, due)  # type: ignore[arg-type]
+                cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq)  # type: ignore[arg-type]
                 # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
                 measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
                 cmd = govern_command(governor, cmd, update, cov, measured)

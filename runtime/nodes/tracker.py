@@ -104,12 +104,13 @@ class TrackerCore:
         return finish(), prediction
 
     def step_prediction_first(
-        self, det: Detection, pose: VehiclePose | VehicleState
+        self, det: Detection, pose: VehiclePose | VehicleState, seq: int = 0
     ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
         """`step` for the node's hot path: the prediction, and a function that builds the estimate.
 
         The controller waits for the prediction; nothing on the vehicle waits for the estimate, so
-        its payload is built after the prediction is published (`finish()`, pure).
+        its payload is built after the prediction is published (`finish()`, pure). `seq`: the
+        prediction's number, the publisher's next_seq in the node (then put sends it uncopied).
         """
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
@@ -142,6 +143,7 @@ class TrackerCore:
             weights=fc.weights,
             method=self.method,
             detection_seq=det.seq,
+            seq=seq,
         )
         self.last_ms.update(
             history=(t2 - t1) * 1e3,
@@ -243,7 +245,7 @@ def run(ctx: NodeContext) -> int:
                 if used is not None:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
                     pose = state_at(used, det.stamp)
-                    pred, finish = core.step_prediction_first(det, pose)
+                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq)
                     latest["det"], latest["pose"] = det, pose
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if used is not None:
