@@ -264,7 +264,7 @@ class BacktestBlend(PredictorBase):
                 status = bt_blend_kernel.NOT_CLEAN
             if status == bt_blend_kernel.OK or status == bt_blend_kernel.NO_BACKTEST:
                 self._memo = (tr, xy, states, wins)
-                o = self._output(tr.size, out, None, n_have, status, w_ct)
+                o = self._output(tr.size, out, w_ct, n_have, status)
                 return Forecast(q, out, ok=o.ok, reason=o.reason, weights=o.weights)
         return super().predict(history, query_t)
 
@@ -295,22 +295,19 @@ class BacktestBlend(PredictorBase):
                 status = bt_blend_kernel.REFUSED
             if status != bt_blend_kernel.REFUSED:
                 self._memo = (tr, xy, states, wins)
-                return self._output(tr.size, out, w, n_have, status)
+                return self._output(tr.size, out, self._ct_share(w), n_have, status)
             self._memo = bt_blend_kernel.empty_memo(len(self._kinds))
         return self._predict_numpy(tr, xy, qr)
 
-    def _output(
-        self, n: int, out: np.ndarray, w: np.ndarray | None, n_have: int, status: int, w_ct: float = 0.0
-    ) -> Output:
-        """Either path's forecast with its notes and flags: `n` estimates, the members' weights `w`
-        (or, None, the turn members' share `w_ct`), `n_have` lags with a backtest, status OK or
-        NO_BACKTEST (bt_blend_kernel's codes)."""
+    def _output(self, n: int, out: np.ndarray, w_ct: float, n_have: int, status: int) -> Output:
+        """Either path's forecast with its notes and flags: `n` estimates, the turn members' share
+        of the weights `w_ct`, `n_have` lags with a backtest, status OK or NO_BACKTEST
+        (bt_blend_kernel's codes)."""
         # The warm-up is a note, not a failure: the capped members are backtested like the others,
         # so the blend is as fit to act on as its backtest says (the controller may use it).
         notes = [f"warm-up: {n} of {self._longest} estimates, windows capped"] if n < self._longest else []
-        weights = self._split(w) if w is not None else (w_ct, 1.0 - w_ct)
-        if not (math.isfinite(weights[0]) and math.isfinite(weights[1])):
-            weights = None  # as the template drops them
+        # (turning, straight), as ATP's (CLAV, CV); a non-finite share is dropped, as the template does
+        weights = (w_ct, 1.0 - w_ct) if math.isfinite(w_ct) else None
         if status == bt_blend_kernel.NO_BACKTEST:
             notes.append("no backtest yet: equal weights")
             return Output(out, ok=False, reason="; ".join(notes), weights=weights)
@@ -355,7 +352,8 @@ class BacktestBlend(PredictorBase):
 
         if nb == 0:
             w = np.full(len(now_list), 1.0 / len(now_list))
-            return self._output(n, np.tensordot(w, now, axes=1), w, 0, bt_blend_kernel.NO_BACKTEST)
+            out = np.tensordot(w, now, axes=1)
+            return self._output(n, out, self._ct_share(w), 0, bt_blend_kernel.NO_BACKTEST)
 
         truth = xy[tgt_all]
         # tr <= 0 is each target's age: older backtest errors fade with the half-life.
@@ -375,7 +373,7 @@ class BacktestBlend(PredictorBase):
         w_q = np.stack([np.interp(qr, lags, wl) for wl in w_lag])  # (n_models, Q)
         out = np.einsum("mq,mqd->qd", w_q, now)
         w_rep = w_q[:, -1] if qr.size else w_lag[:, -1]
-        return self._output(n, out, w_rep, int(have.sum()), bt_blend_kernel.OK)
+        return self._output(n, out, self._ct_share(w_rep), int(have.sum()), bt_blend_kernel.OK)
 
     def _combine(self, gram: np.ndarray) -> np.ndarray:
         """Weights per lag (n_lags, M) from the error Gram matrices (n_lags, M, M).
@@ -401,6 +399,6 @@ class BacktestBlend(PredictorBase):
         a = np.where(total > 0, a / np.where(total > 0, total, 1.0), 1.0 / m)
         return a
 
-    def _split(self, w: np.ndarray) -> tuple[float, float]:
-        ct = float(w[self._is_ct].sum())
-        return ct, 1.0 - ct
+    def _ct_share(self, w: np.ndarray) -> float:
+        """The turn members' share of the weights `w` (the members' order)."""
+        return float(w[self._is_ct].sum())
