@@ -476,18 +476,17 @@ def btb_predict(
     caller takes the template's path, which decides as before."""
     n = t.size
     m = (ispec.size - _I_SIZE) // 3
-    nothing = _nothing(m, NOT_CLEAN)
     if n < 2 or xy.shape[0] != n or xy.shape[1] != 2:
-        return nothing
+        return _nothing(m, NOT_CLEAN)
     same = fspec[_F_SIZE]
     for i in range(n):
         if not (math.isfinite(t[i]) and math.isfinite(xy[i, 0]) and math.isfinite(xy[i, 1])):
-            return nothing
+            return _nothing(m, NOT_CLEAN)
         if i and not t[i] - t[i - 1] > same:
-            return nothing
+            return _nothing(m, NOT_CLEAN)
     for j in range(q.size):
         if not math.isfinite(q[j]):
-            return nothing
+            return _nothing(m, NOT_CLEAN)
     t0 = t[n - 1]
     tr = t - t0
     xyc = xy.copy()
@@ -500,7 +499,7 @@ def btb_predict(
         return _nothing(m, REFUSED)
     for j in range(q.size):  # NO_BACKTEST's equal blend is not checked by btb_forecast
         if not (math.isfinite(out[j, 0]) and math.isfinite(out[j, 1])):
-            return nothing
+            return _nothing(m, NOT_CLEAN)
     w_ct = 0.0
     for i in range(m):
         if kinds[i] == KIND_CT:
