@@ -186,43 +186,50 @@ def _same_forecast(a, b) -> None:
     assert (a.ok, a.reason, a.j_score, a.weights) == (b.ok, b.reason, b.j_score, b.weights)
 
 
+ANSWERED = (K.OK, K.NO_BACKTEST)  # btb_predict's statuses with a forecast; else it declines
+
+
+@pytest.fixture
+def clean_path(monkeypatch) -> list[int]:
+    """The status of each btb_predict call, in call order (a call that raises TypeError, a type
+    it was not compiled for, records nothing)."""
+    statuses: list[int] = []
+    real = K.btb_predict
+
+    def spy(*args):
+        out = real(*args)
+        statuses.append(out[4])
+        return out
+
+    monkeypatch.setattr(K, "btb_predict", spy)
+    return statuses
+
+
 def _template(blend: BacktestBlend, history: History, query) -> object:
     """The template's path (PredictorBase.predict), which the clean path must equal."""
     return super(BacktestBlend, blend).predict(history, query)
 
 
 @pytest.mark.parametrize("params", [None, CONFIGS[2], CONFIGS[3]])
-def test_the_clean_path_is_the_templates_forecast(params) -> None:
+def test_the_clean_path_is_the_templates_forecast(params, clean_path) -> None:
     """predict() on the tracker's kind of history (absolute stamps, a sliding ring, the same
     history twice, a jump to another track, warm-up from two estimates) gives, to the bit, the
     template's forecast from a blend fed the same sequence, and takes the one-call path."""
     fast, slow = _blend(params), _blend(params)
     t_all, xy_all = _track(300, 8)
     t_other, xy_other = _track(200, 9)
-    calls = []
-    real = K.btb_predict
-
-    def spy(*args):
-        out = real(*args)
-        calls.append(out[4])
-        return out
-
-    K.btb_predict = spy
-    try:
-        for k in range(2, 300):
-            lo = max(0, k - 150)
-            t, xy = (t_all[lo:k], xy_all[lo:k]) if k != 250 else (t_other[:150], xy_other[:150])
-            h = History(t.copy(), xy.copy())
-            q = t[-1] + QUERY
-            for _ in range(2 if k % 7 == 0 else 1):
-                got = fast.predict(h, q)
-                ref = _template(slow, h, q)
-                _same_forecast(got, ref)
-            np.testing.assert_array_equal(h.t, t)  # the caller's arrays are left as they were
-            np.testing.assert_array_equal(h.xy, xy)
-    finally:
-        K.btb_predict = real
-    assert set(calls) <= {K.OK, K.NO_BACKTEST} and calls.count(K.OK) > 250
+    for k in range(2, 300):
+        lo = max(0, k - 150)
+        t, xy = (t_all[lo:k], xy_all[lo:k]) if k != 250 else (t_other[:150], xy_other[:150])
+        h = History(t.copy(), xy.copy())
+        q = t[-1] + QUERY
+        for _ in range(2 if k % 7 == 0 else 1):
+            got = fast.predict(h, q)
+            ref = _template(slow, h, q)
+            _same_forecast(got, ref)
+        np.testing.assert_array_equal(h.t, t)  # the caller's arrays are left as they were
+        np.testing.assert_array_equal(h.xy, xy)
+    assert set(clean_path) <= set(ANSWERED) and clean_path.count(K.OK) > 250
 
 
 @pytest.mark.parametrize(
@@ -230,7 +237,7 @@ def test_the_clean_path_is_the_templates_forecast(params) -> None:
     ["one estimate", "nan estimate", "inf stamp", "repeated stamp", "out of order", "nan query", "list",
      "int arrays", "strided", "read-only", "2-d stamps", "three columns", "empty query"],
 )  # fmt: skip
-def test_what_the_clean_path_leaves_to_the_template(case) -> None:
+def test_what_the_clean_path_leaves_to_the_template(case, clean_path) -> None:
     """Every history or query the template would clean, convert or flag gives the template's
     forecast, to the bit (the clean path declines it)."""
     t, xy = _track(120, 10)
@@ -270,27 +277,15 @@ def test_what_the_clean_path_leaves_to_the_template(case) -> None:
         xy = np.column_stack((xy, xy[:, 0]))
     elif case == "empty query":
         q = np.zeros(0)
-    answered = []
-    real = K.btb_predict
-
-    def spy(*args):
-        out = real(*args)  # raises TypeError for a type it was not compiled for
-        answered.append(out[4] in (K.OK, K.NO_BACKTEST))
-        return out
-
-    K.btb_predict = spy
-    try:
-        got = _blend(None).predict(History(t, xy), q)
-    finally:
-        K.btb_predict = real
+    got = _blend(None).predict(History(t, xy), q)
     ref = _template(_blend(None), History(t, xy), q)
     np.testing.assert_array_equal(got.xy, ref.xy)
     assert (got.ok, got.reason, got.weights) == (ref.ok, ref.reason, ref.weights)
     # Declined, except an empty query: nothing in it to clean, so the kernel answers (with nothing).
-    assert not any(answered) or case == "empty query"
+    assert not any(st in ANSWERED for st in clean_path) or case == "empty query"
 
 
-def test_the_trackers_history_takes_the_clean_path() -> None:
+def test_the_trackers_history_takes_the_clean_path(clean_path) -> None:
     """The tracker node's core hands the blend its history as the kernel takes it (float64,
     C-contiguous, writable copies): every frame from the second goes through btb_predict, not
     the template (a layout change would silently cost the pipeline ~0.15 ms: docs/latency.md)."""
@@ -301,21 +296,10 @@ def test_the_trackers_history_takes_the_clean_path() -> None:
     dep, tracker = Deployment(), load_tracker()
     core = TrackerCore(dep, tracker, mount_of(dep.perception))
     assert isinstance(core.predictor, BacktestBlend)  # the vehicle's default pipeline
-    answered = []
-    real = K.btb_predict
-
-    def spy(*args):
-        out = real(*args)
-        answered.append(out[4] in (K.OK, K.NO_BACKTEST))
-        return out
-
-    K.btb_predict = spy
-    try:
-        for k in range(60):
-            t = 100.0 + 0.1 * k
-            det = Detection.hit(t, 2.0 + 0.05 * k, 0.3 * np.sin(0.2 * k)).model_copy(update={"seq": k})
-            core.step(det, VehiclePose(stamp=t, x=0.1 * k, y=0.0, heading=0.0, speed=1.0, steering=0.0))
-    finally:
-        K.btb_predict = real
+    for k in range(60):
+        t = 100.0 + 0.1 * k
+        det = Detection.hit(t, 2.0 + 0.05 * k, 0.3 * np.sin(0.2 * k)).model_copy(update={"seq": k})
+        core.step(det, VehiclePose(stamp=t, x=0.1 * k, y=0.0, heading=0.0, speed=1.0, steering=0.0))
     # The first frame's single estimate is the template's to hold; every later one is the kernel's.
+    answered = [st in ANSWERED for st in clean_path]
     assert len(answered) == 60 and not answered[0] and all(answered[1:])
