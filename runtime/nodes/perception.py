@@ -6,8 +6,10 @@ the target's (x, y) in the turntable frame, or an explicit miss. Inputs (docs/pe
 - sensor/points: binary clouds of the bus layout (runtime.perception.cloud);
 - optionally `perception.ros_topic`: ROS 2 PointCloud2 in CDR from zenoh-bridge-ros2dds.
 Candidates are gated against the tracker's target/estimate (carried to the frame's stamp and seen
-from the latest vehicle/pose); a malformed cloud is counted per reason and dropped (no frame is
-published: not even its stamp can be trusted); losing the target is logged when it happens.
+from the latest vehicle/pose); a malformed cloud, or one stamped in the future or out of order, is
+counted per reason in the node's drops report (diag/perception/drops, under the key it came on)
+and dropped (no frame is published: not even its stamp can be trusted); losing the target is
+logged when it happens.
 """
 
 from __future__ import annotations
@@ -17,13 +19,14 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from runtime.estimator.base import Estimate
 from runtime.geometry import Pose2D
 from runtime.messages import (
+    MAX_RANGE_M,
     Detection,
     PayloadRejected,
     SensorDetections,
@@ -34,11 +37,20 @@ from runtime.messages import (
 from runtime.nodes.settings import NodeContext, PerceptionSection, mount_of
 from runtime.perception.bridge import BridgeOutput, PerceptionBridge, prediction_from_estimate
 from runtime.perception.cloud import KEY as POINTS_KEY
-from runtime.perception.cloud import PointCloud, decode_cloud
-from runtime.perception.pointcloud2 import decode_pointcloud2
+from runtime.perception.cloud import MAX_CLOUD_BYTES, PointCloud, decode_cloud
+from runtime.perception.pointcloud2 import MAX_POINTCLOUD2_BYTES, decode_pointcloud2
 from runtime.perception.target import Prediction
 
+if TYPE_CHECKING:
+    from runtime.bus.node import RateLimitedLog
+
 log = logging.getLogger(__name__)
+
+DETECTION_KEY = "perception/detection"
+# The largest payload of each cloud kind: checked on zenoh's length before the payload is copied.
+MAX_BYTES = {"points": MAX_CLOUD_BYTES, "ros": MAX_POINTCLOUD2_BYTES}
+# Where a drop is counted: (key, reason, message), e.g. Node.count_drop.
+DropSink = Callable[[str, str, str], None]
 
 
 def to_detection(frame: SensorDetections, min_score: float) -> Detection:
@@ -56,25 +68,47 @@ def as_detection(out: BridgeOutput) -> Detection:
     return Detection.hit(r.stamp, float(r.position[0]), float(r.position[1]))
 
 
+def _publishable(position: np.ndarray) -> bool:
+    """Whether perception/detection can carry this Sigma_T position (Detection's x, y range)."""
+    return bool(np.all(np.isfinite(position)) and np.all(np.abs(position) <= MAX_RANGE_M))
+
+
 class BridgeAdapter:
     """The node's state around the core: the latest estimate and pose, drop counts, loss events.
 
     Thread-safe: zenoh calls each subscription from its own thread; one lock serialises frames.
+    `clock` is the stamps' timebase (the future check, as the bus's StampGuard on sensor/detections);
+    `on_drop` also counts each drop where the node reports them (Node.count_drop): clouds arrive
+    on raw zenoh subscribers, which the node's own drop counting never sees. `drops` keeps
+    "kind:reason" counts for the shutdown log and for tools without a node.
     """
 
-    def __init__(self, section: PerceptionSection, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        section: PerceptionSection,
+        clock: Callable[[], float] = time.time,
+        on_drop: DropSink | None = None,
+    ) -> None:
         self.section = section
         self.bridge = PerceptionBridge(section.detector, section.extrinsic, section.min_score)
         self.mount = mount_of(section)
         self.clock = clock
         self.lock = threading.Lock()
+        # Drops have their own lock: zenoh's callback thread counts an oversized cloud without
+        # waiting for the frame the detector thread holds `lock` for. Order: lock, then this.
+        self._drops_lock = threading.Lock()
         self.estimate: TargetEstimate | None = None
         self.pose: VehiclePose | None = None
         self.drops: Counter[str] = Counter()
         self.outcomes: Counter[str] = Counter()
         self.losses = 0
         self._was_lost = False
-        self._guards = {k: StampGuard(key=k) for k in ("points", "ros")}
+        self.on_drop = on_drop
+        # The key each kind arrives on, which its drops are counted under in the drops report.
+        self.keys = {"points": POINTS_KEY, "ros": section.ros_topic or "pointcloud2"}
+        # The same future limit as sensor/detections (StampGuard's default, Node.subscribe's): a
+        # far-future stamp accepted once would make every later genuine cloud look out of order.
+        self._guards = {k: StampGuard(key=key) for k, key in self.keys.items()}
 
     def on_estimate(self, msg: TargetEstimate) -> None:
         with self.lock:
@@ -92,7 +126,38 @@ class BridgeAdapter:
         e = Estimate(est.stamp, np.array([est.x, est.y]), np.array(est.covariance), vel)
         return prediction_from_estimate(e, stamp, Pose2D(pose.x, pose.y, pose.heading), self.mount)
 
+    def _count(self, kind: str, key: str, reason: str, detail: str) -> None:
+        with self._drops_lock:
+            self.drops[f"{kind}:{reason}"] += 1
+        if self.on_drop is not None:
+            self.on_drop(key, reason, f"{key}: {reason}: {detail}")
+
+    def drop(self, kind: str, reason: str, detail: str) -> None:
+        """Count one dropped cloud of `kind` ('points', 'ros') under `reason` (a fixed set)."""
+        self._count(kind, self.keys[kind], reason, detail)
+
+    def admit_size(self, kind: str, size: int) -> bool:
+        """False (and a too_large drop) for a cloud larger than its kind's limit: checked on the
+        payload's length, before anything copies it."""
+        limit = MAX_BYTES[kind]
+        if size <= limit:
+            return True
+        self.drop(kind, "too_large", f"{size} bytes > {limit}")
+        return False
+
     def _finish(self, out: BridgeOutput) -> Detection:
+        r = out.result
+        if r.position is not None and not _publishable(r.position):
+            # The core keeps candidates within max_range_m <= MAX_RANGE_M, so this is a last
+            # defence: a frame always gives a result, here an explicit miss, and the hit is counted.
+            self._count(
+                "detection",
+                DETECTION_KEY,
+                "out_of_range",
+                f"{r.position.tolist()} beyond +-{MAX_RANGE_M:g} m",
+            )
+            self.outcomes["out_of_range"] += 1
+            return Detection.miss(r.stamp)
         self.outcomes[out.result.reason] += 1
         if out.result.lost and not self._was_lost:
             self.losses += 1
@@ -113,11 +178,11 @@ class BridgeAdapter:
         try:
             cloud: PointCloud = decode_cloud(data) if kind == "points" else decode_pointcloud2(data)
             with self.lock:
-                self._guards[kind].check(cloud.stamp, cloud.seq if kind == "points" else None)
+                seq = cloud.seq if kind == "points" else None
+                self._guards[kind].check(cloud.stamp, seq, now=self.clock())
                 return self._finish(self.bridge.from_cloud(cloud, self._prediction(cloud.stamp)))
         except PayloadRejected as exc:
-            with self.lock:
-                self.drops[f"{kind}:{exc.reason}"] += 1
+            self.drop(kind, exc.reason, exc.detail)
             return None
 
 
@@ -151,15 +216,32 @@ class LatestMailbox:
             return item
 
 
-def run(ctx: NodeContext) -> int:
-    import zenoh
+def cloud_callback(
+    adapter: BridgeAdapter, mailbox: LatestMailbox, kind: str, rate_log: RateLimitedLog
+) -> Callable[[Any], None]:
+    """The raw subscriber's callback of one cloud kind: size check, copy, into the mailbox."""
 
+    def on_sample(sample: Any) -> None:
+        try:  # zenoh's callback thread: nothing may escape, and nothing slow runs here
+            # len() of a ZBytes copies nothing (zenoh-python 1.x): a huge cloud is refused
+            # before to_bytes() copies it, as the bus's Subscription does for JSON payloads.
+            if not adapter.admit_size(kind, len(sample.payload)):
+                return
+            if mailbox.put((sample.payload.to_bytes(), kind)):
+                rate_log.warning("overrun", f"perception: fell behind, skipped clouds: {mailbox.overruns}")
+        except Exception as exc:
+            adapter.drop(kind, "invalid", repr(exc))
+            rate_log.warning(f"{kind}:invalid", f"perception: cloud failed: {exc!r}", exc_info=True)
+
+    return on_sample
+
+
+def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node, RateLimitedLog
     from runtime.launch.cpu_latency import held_request
     from runtime.messages import key_for
 
     section = ctx.deployment.perception
-    adapter = BridgeAdapter(section)
     rate_log = RateLimitedLog(log)
     with (
         ctx.open_session() as session,
@@ -168,26 +250,15 @@ def run(ctx: NodeContext) -> int:
         # otherwise run cold on every CPU it wakes (runtime/launch/cpu_latency.py).
         held_request(ctx.deployment.cpu_latency),
     ):
-        pub = node.publisher("perception/detection")
+        # Cloud drops go to the node's drops report (it logs them, rate-limited per key).
+        adapter = BridgeAdapter(section, on_drop=node.count_drop)
+        pub = node.publisher(DETECTION_KEY)
 
         def publish(det: Detection | None) -> None:
             if det is not None:
                 pub.put(det, sent=time.time())
 
         mailbox = LatestMailbox()
-
-        def raw(kind: str) -> Callable[[Any], None]:
-            def on_sample(sample: zenoh.Sample) -> None:
-                try:  # zenoh's callback thread: nothing may escape, and nothing slow runs here
-                    if mailbox.put((sample.payload.to_bytes(), kind)):
-                        rate_log.warning(
-                            "overrun", f"perception: fell behind, skipped clouds: {mailbox.overruns}"
-                        )
-                except Exception as exc:
-                    adapter.drops[f"{kind}:invalid"] += 1
-                    rate_log.warning(kind, f"perception: cloud failed: {exc!r}", exc_info=True)
-
-            return on_sample
 
         def detect_loop() -> None:
             while not ctx.stop.is_set():
@@ -196,22 +267,27 @@ def run(ctx: NodeContext) -> int:
                     continue
                 data, kind = item
                 try:
-                    before = sum(adapter.drops.values())
                     publish(adapter.on_cloud_bytes(data, kind))
-                    if sum(adapter.drops.values()) > before:
-                        rate_log.warning(kind, f"perception: dropped a cloud; drops {dict(adapter.drops)}")
-                except Exception as exc:
-                    adapter.drops[f"{kind}:invalid"] += 1
-                    rate_log.warning(kind, f"perception: cloud failed: {exc!r}", exc_info=True)
+                except Exception as exc:  # a bug of ours: counted, and its traceback logged
+                    adapter.drop(kind, "invalid", repr(exc))
+                    rate_log.warning(f"{kind}:invalid", f"perception: cloud failed: {exc!r}", exc_info=True)
 
         worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
         worker.start()
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
         node.subscribe("target/estimate", adapter.on_estimate)
         node.subscribe("vehicle/pose", adapter.on_pose)
-        subs = [session.declare_subscriber(key_for(ctx.vehicle_id, POINTS_KEY), raw("points"))]
+        subs = [
+            session.declare_subscriber(
+                key_for(ctx.vehicle_id, POINTS_KEY), cloud_callback(adapter, mailbox, "points", rate_log)
+            )
+        ]
         if section.ros_topic:
-            subs.append(session.declare_subscriber(section.ros_topic, raw("ros")))
+            subs.append(
+                session.declare_subscriber(
+                    section.ros_topic, cloud_callback(adapter, mailbox, "ros", rate_log)
+                )
+            )
         ctx.stop.wait()
         for s in subs:
             s.undeclare()

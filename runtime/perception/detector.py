@@ -22,6 +22,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from runtime.config import Frozen
+from runtime.messages import MAX_RANGE_M
 
 # The 13 "forward" neighbours of a cell; with their mirrors they make the 26-neighbourhood.
 _OFFSETS = np.array(
@@ -39,7 +40,11 @@ class DetectorConfig(Frozen):
     ground_z_m: float = Field(-0.8, allow_inf_nan=False, description="the ground's z in Sigma_T, m")
     min_height_m: float = Field(1.0, ge=0, allow_inf_nan=False, description="band floor above ground, m")
     max_height_m: float = Field(15.0, gt=0, allow_inf_nan=False, description="band ceiling above ground, m")
-    max_range_m: float = Field(40.0, gt=0, allow_inf_nan=False, description="planar range kept, m")
+    # At most what perception/detection can carry (its x and y are within +-MAX_RANGE_M): a
+    # candidate inside this range is always a publishable hit, never a frame without a result.
+    max_range_m: float = Field(
+        40.0, gt=0, le=MAX_RANGE_M, allow_inf_nan=False, description="planar range kept, m"
+    )
     cluster_eps_m: float = Field(
         0.3, gt=0, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
     )

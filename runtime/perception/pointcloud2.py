@@ -30,6 +30,9 @@ DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4
 NUMPY_TO_DATATYPE = {v: k for k, v in DATATYPES.items()}
 _MAX_FIELDS = 64
 _MAX_STRING = 1024
+# The largest serialized message taken: a PointCloud2 row may carry more than x y z intensity
+# (ring, time, padding), so twice the bus layout's limit for the same number of points.
+MAX_POINTCLOUD2_BYTES = 2 * MAX_CLOUD_BYTES
 
 
 def _bad(detail: str) -> CloudRejected:
@@ -82,9 +85,9 @@ class _Reader:
 
 def decode_pointcloud2(data: bytes | bytearray | memoryview) -> PointCloud:
     """A serialized PointCloud2 -> PointCloud (x, y, z float32 and intensity if present)."""
+    if len(data) > MAX_POINTCLOUD2_BYTES:  # before the copy below: never copy a hostile blob
+        raise CloudRejected("pointcloud2", "too_large", f"{len(data)} bytes > {MAX_POINTCLOUD2_BYTES}")
     data = bytes(data)
-    if len(data) > MAX_CLOUD_BYTES * 2:  # a PointCloud2 row may carry more than x y z i
-        raise CloudRejected("pointcloud2", "too_large", f"{len(data)} bytes")
     if len(data) < 4 or data[0] != 0 or data[1] not in (0, 1):
         raise _bad(f"not a CDR encapsulation header: {data[:4].hex()}")
     r = _Reader(data, little=data[1] == 1)
