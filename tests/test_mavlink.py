@@ -68,7 +68,8 @@ def wire(mav2: Any, msg: Any, system: int = 1, component: int = 1, mavlink1: boo
 def gpi(mav2: Any, t_ms: int, origin: GeodeticOrigin, x: float, y: float, z: float, system: int = 1) -> Any:
     lat, lon, alt = pymap3d.enu2geodetic(x, y, z, origin.lat, origin.lon, origin.alt)
     m = mav2.MAVLink_global_position_int_message(
-        t_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), round(z * 1e3), 0, 0, 0, 65535)
+        t_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), round(z * 1e3), 0, 0, 0, 65535
+    )
     return wire(mav2, m, system)
 
 
@@ -85,8 +86,9 @@ def heartbeat(mav2: Any, base_mode: int, system: int = 1, mav_type: int = 2, aut
 # Frames
 
 
-@pytest.mark.parametrize("origin", [SIM_ORIGIN, GeodeticOrigin(-35.363261, 149.165230, 584.0),
-                                    GeodeticOrigin(0.0, 179.9999, 0.0)])
+@pytest.mark.parametrize(
+    "origin", [SIM_ORIGIN, GeodeticOrigin(-35.363261, 149.165230, 584.0), GeodeticOrigin(0.0, 179.9999, 0.0)]
+)
 def test_geodetic_round_trip(origin: GeodeticOrigin) -> None:
     # Across the dateline too (the last origin): east of it is lon -179.99...
     pts = [(0.0, 0.0, 0.0), (25.0, -40.0, 3.0), (-1500.0, 800.0, 120.0), (0.3, 0.0, 0.0)]
@@ -125,8 +127,9 @@ def test_global_position_int_decodes_within_its_resolution(mav2: Any) -> None:
         s = decode_global_position_int(gpi(mav2, 100, o, x, y, z), o)
         assert math.dist((s.x, s.y, s.z), (x, y, z)) < GPI_TOL_M
     # Velocity: NED cm/s -> ENU m/s.
-    m = wire(mav2, mav2.MAVLink_global_position_int_message(0, 473977420, 85455940, 488000, 0,
-                                                            150, -250, 30, 0))
+    m = wire(
+        mav2, mav2.MAVLink_global_position_int_message(0, 473977420, 85455940, 488000, 0, 150, -250, 30, 0)
+    )
     s = decode_global_position_int(m, o)
     assert (s.vx, s.vy, s.vz) == pytest.approx((-2.5, 1.5, -0.3))
 
@@ -156,8 +159,15 @@ def test_decoder_rejects_wrong_system_and_absurd_positions(mav2: Any) -> None:
         gpi(mav2, 700, o, 1.1, 2.0, 3.0),  # fix again: nothing above changed the state
     ]
     results = feed_all(dec, msgs)
-    assert reasons(results) == ["fix", "wrong_system", "no_fix", "out_of_range", "out_of_range",
-                                "bad_message", "fix"]
+    assert reasons(results) == [
+        "fix",
+        "wrong_system",
+        "no_fix",
+        "out_of_range",
+        "out_of_range",
+        "bad_message",
+        "fix",
+    ]
     c = dec.counters
     assert (c.fixes, c.wrong_system, c.no_fix, c.out_of_range, c.bad_message) == (2, 1, 1, 2, 1)
     assert c.rejected == 5
@@ -193,9 +203,104 @@ def test_decoder_rejects_time_going_backwards_but_follows_a_reboot(mav2: Any) ->
         gpi(mav2, 500, o, 40.0, 0.0, 0.0),  # 9.6 s back: the autopilot rebooted (and was moved)
         gpi(mav2, 600, o, 40.1, 0.0, 0.0),
     ]
-    assert reasons(feed_all(dec, msgs)) == ["fix", "fix", "time_backwards", "time_backwards", "fix",
-                                            "fix", "fix"]
+    assert reasons(feed_all(dec, msgs)) == [
+        "fix",
+        "fix",
+        "time_backwards",
+        "time_backwards",
+        "fix",
+        "fix",
+        "fix",
+    ]
     assert (dec.counters.time_backwards, dec.counters.reboots) == (2, 1)
+
+
+def test_decoder_refuses_what_target_truth_cannot_carry(mav2: Any) -> None:
+    # 15 km straight up is within max_range_m (20 km) but beyond target/truth's |z| <= 10 km: the
+    # bridge used to build the payload, fail its validation, and end. Horizontally, a max_range_m
+    # set beyond the payload's 100 km must not let a fix through either.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    results = feed_all(
+        dec,
+        [
+            gpi(mav2, 100, o, 0.0, 0.0, 15_000.0),
+            gpi(mav2, 200, o, 0.0, 0.0, -12_000.0),
+            gpi(mav2, 300, o, 1.0, 2.0, 9_000.0),
+        ],
+    )
+    assert reasons(results) == ["out_of_range", "out_of_range", "fix"]
+    assert "target/truth" in results[0].detail  # type: ignore[union-attr]
+    wide = TruthDecoder(o, 1, max_range_m=500_000.0)
+    assert reasons([wide.feed(gpi(mav2, 100, o, 150_000.0, 0.0, 3.0), 0.0)]) == ["out_of_range"]
+    assert dec.counters.out_of_range == 2 and wide.counters.out_of_range == 1
+
+
+def test_a_late_datagram_is_not_a_reboot(mav2: Any) -> None:
+    # Fixes up to time_boot 600.9 s, then a replayed or late datagram of 597 s, 10 m away, 0.1 s
+    # later: it used to pass as a "reboot" (step back > 2 s), skip the jump check and be published.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    live = [
+        (dec.feed(gpi(mav2, 600_000 + 100 * k, o, 0.01 * k, 0.0, 3.0), now=1000.0 + 0.1 * k))
+        for k in range(10)
+    ]
+    assert reasons(live) == ["fix"] * 10
+    late = dec.feed(gpi(mav2, 597_000, o, 10.0, 0.0, 3.0), now=1001.0)
+    assert isinstance(late, Rejection) and late.reason is RejectReason.TIME_BACKWARDS
+    assert "too late a time for a reboot" in late.detail
+    # The stream goes on, its history untouched.
+    assert isinstance(dec.feed(gpi(mav2, 601_000, o, 0.1, 0.0, 3.0), now=1001.1), TruthFix)
+    # A real reboot: time_boot restarts near 0 after at least as long a silence (the example log:
+    # 18.9 s after 18.8 s). Accepted without a jump check (the new boot's altitude datum may differ).
+    fix = dec.feed(gpi(mav2, 8_000, o, 40.0, 0.0, 0.2), now=1010.0)
+    assert isinstance(fix, TruthFix) and fix.source_time_s == 8.0
+    assert (dec.counters.reboots, dec.counters.time_backwards) == (1, 1)
+    # A boot older than the silence since the last fix allows (+ 2 s of slack) is no reboot either.
+    older = dec.feed(gpi(mav2, 5_000, o, 40.0, 0.0, 0.2), now=1011.0)
+    assert isinstance(older, Rejection) and older.reason is RejectReason.TIME_BACKWARDS
+
+
+def test_a_reboot_seen_through_a_stepped_back_clock_is_followed(mav2: Any) -> None:
+    # The receiver's clock stepped back while the drone rebooted: the new boot's times look too
+    # late for a reboot. Five in a row, each after the previous, and the decoder follows it rather
+    # than refuse the new boot until its time_boot passes the old one's.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    assert isinstance(dec.feed(gpi(mav2, 300_000, o, 0.0, 0.0, 3.0), now=5000.0), TruthFix)
+    boot = [gpi(mav2, 30_000 + 100 * k, o, 0.0, 0.0, 3.0) for k in range(6)]
+    results = [dec.feed(m, now=4000.0 + 0.1 * k) for k, m in enumerate(boot)]
+    assert reasons(results) == ["time_backwards"] * 4 + ["fix", "fix"]
+    assert dec.counters.reboots == 1
+    # Step-backs out of order among themselves do not add up to a reboot.
+    dec2 = TruthDecoder(o, 1, max_speed_mps=5.0)
+    dec2.feed(gpi(mav2, 300_000, o, 0.0, 0.0, 3.0), now=5000.0)
+    times = [30_000, 29_000, 31_000, 28_000, 32_000, 27_000, 33_000]
+    back = [dec2.feed(gpi(mav2, t, o, 0.0, 0.0, 3.0), now=5000.1) for t in times]
+    assert reasons(back) == ["time_backwards"] * len(times) and dec2.counters.reboots == 0
+
+
+def test_the_deployment_checks_its_mavlink_section(tmp_path: Path) -> None:
+    # The [mavlink] section takes the same checked types as MavlinkParams: a bad value fails when
+    # the file is loaded, naming the file and the field, not later in the bridge's run().
+    from runtime.nodes.settings import load_deployment
+
+    cases = [
+        ('connection = "/bin/sh"', "mavlink.connection", "not one of"),
+        ('connection = "udpin:127.0.0.1:99999"', "mavlink.connection", "not one of"),
+        ("origin = [95.0, 8.0, 400.0]", "mavlink.origin", "lat must be in"),
+        ("origin = [47.0, 8.0, nan]", "mavlink.origin", ""),
+    ]
+    for line, field, why in cases:
+        f = tmp_path / "deployment.toml"
+        f.write_text(f"[mavlink]\n{line}\n")
+        with pytest.raises(ConfigError) as info:
+            load_deployment(f)
+        text = str(info.value)
+        assert str(f) in text and field in text and why in text, text
+    f.write_text('[mavlink]\nconnection = "udpin:0.0.0.0:14550"\norigin = [-35.36, 149.16, 584]\n')
+    m = load_deployment(f).mavlink
+    assert m.connection == "udpin:0.0.0.0:14550" and m.origin == (-35.36, 149.16, 584.0)
 
 
 def test_decoder_sources_and_local_offset(mav2: Any) -> None:
@@ -315,8 +420,12 @@ def test_emulator_to_receiver_fixes_match_the_truth(receiver: MavlinkReceiver, m
     t_wall = time.time()
     with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0, mavlink1=mavlink1) as emu:
         emu.start()
-        fixes = collect(receiver, lambda f: count(FixSource.GLOBAL_POSITION_INT, 8)(f)
-                        and count(FixSource.LOCAL_POSITION_NED, 8)(f))
+        fixes = collect(
+            receiver,
+            lambda f: (
+                count(FixSource.GLOBAL_POSITION_INT, 8)(f) and count(FixSource.LOCAL_POSITION_NED, 8)(f)
+            ),
+        )
     check_against_truth(fixes, circle)
     assert all(t_wall <= f.stamp <= time.time() and f.system_id == 1 for f in fixes)
     times = [f.source_time_s for f in fixes if f.source is FixSource.GLOBAL_POSITION_INT]
@@ -347,20 +456,25 @@ def test_bad_crc_frames_are_counted_and_ignored(receiver: MavlinkReceiver, mav2:
     # the CRC were not checked, the jump rule might still catch it; with it, it never gets there.
     enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
     lat, lon, alt = SIM_ORIGIN.to_geodetic(900.0, 900.0, 3.0)
-    good = mav2.MAVLink_global_position_int_message(50, round(lat * 1e7), round(lon * 1e7),
-                                                    round(alt * 1e3), 3000, 0, 0, 0, 0).pack(enc)
+    good = mav2.MAVLink_global_position_int_message(
+        50, round(lat * 1e7), round(lon * 1e7), round(alt * 1e3), 3000, 0, 0, 0, 0
+    ).pack(enc)
     corrupt = bytearray(good)
     corrupt[-1] ^= 0x5A
     n_bad = 5
-    with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as emu, \
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as inject:
+    with (
+        DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as emu,
+        socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as inject,
+    ):
         emu.start()
         collect(receiver, count(FixSource.GLOBAL_POSITION_INT, 2))
         for _ in range(n_bad):
             inject.sendto(bytes(corrupt), ("127.0.0.1", port))
         inject.sendto(b"\x00\x01not mavlink\x02", ("127.0.0.1", port))  # no start marker at all
-        after = collect(receiver, lambda f: receiver.counters.bad_crc == n_bad
-                        and count(FixSource.GLOBAL_POSITION_INT, 5)(f))
+        after = collect(
+            receiver,
+            lambda f: receiver.counters.bad_crc == n_bad and count(FixSource.GLOBAL_POSITION_INT, 5)(f),
+        )
     c = receiver.counters
     assert c.bad_crc == n_bad and c.bad_data >= 1
     assert c.decoder.rejected == 0  # nothing bad reached the decoder
@@ -368,8 +482,10 @@ def test_bad_crc_frames_are_counted_and_ignored(receiver: MavlinkReceiver, mav2:
 
 
 def test_second_system_is_rejected(receiver: MavlinkReceiver) -> None:
-    with DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as ours, \
-            DroneEmulator(target(receiver), 2, SIM_ORIGIN, elsewhere, rate_hz=25.0) as theirs:
+    with (
+        DroneEmulator(target(receiver), 1, SIM_ORIGIN, circle, rate_hz=25.0) as ours,
+        DroneEmulator(target(receiver), 2, SIM_ORIGIN, elsewhere, rate_hz=25.0) as theirs,
+    ):
         ours.start()
         theirs.start()
         fixes = collect(receiver, lambda f: len(f) >= 20 and receiver.counters.decoder.wrong_system >= 10)
@@ -395,9 +511,20 @@ def test_poll_timeout_and_close(receiver: MavlinkReceiver) -> None:
 
 
 def _emulator_cmd(rx: MavlinkReceiver, *extra: str) -> list[str]:
-    return [sys.executable, "-m", "runtime.sim.drone_emulator", "--connect", target(rx),
-            "--scenario", str(REPO / "deploy" / "scenarios" / "paper.toml"), "--seed", "1",
-            "--rate", "10", *extra]
+    return [
+        sys.executable,
+        "-m",
+        "runtime.sim.drone_emulator",
+        "--connect",
+        target(rx),
+        "--scenario",
+        str(REPO / "deploy" / "scenarios" / "paper.toml"),
+        "--seed",
+        "1",
+        "--rate",
+        "10",
+        *extra,
+    ]
 
 
 def _end(proc: subprocess.Popen[bytes]) -> None:
@@ -435,8 +562,9 @@ def test_emulator_process_sends_the_scenario_truth_and_stops_on_sigterm(
 
 
 def test_emulator_process_ends_after_its_duration(receiver: MavlinkReceiver) -> None:
-    proc = subprocess.Popen(_emulator_cmd(receiver, "--duration", "0.5"), cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        _emulator_cmd(receiver, "--duration", "0.5"), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
     try:
         _, err = proc.communicate(timeout=10.0)
         assert proc.returncode == 0, err.decode()

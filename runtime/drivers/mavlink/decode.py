@@ -30,6 +30,8 @@ from typing import Any, Protocol
 
 import pymap3d
 
+from runtime.messages import MAX_ALTITUDE_M, MAX_POSITION_M
+
 #: MAV_MODE_FLAG_SAFETY_ARMED (common.xml): bit 7 of HEARTBEAT.base_mode.
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 #: MAV_TYPE_GCS: ground stations send heartbeats too; they say nothing about the drone.
@@ -44,11 +46,20 @@ HDG_UNKNOWN = 65535
 #: the number to the channel; on 1 Hz RF links "four or five missed heartbeats" is the convention
 #: (mavlink.io, heartbeat protocol), and dronekit warns after 5 s too.
 DEFAULT_HEARTBEAT_TIMEOUT_S = 5.0
-#: time_boot_ms stepping back by more than this is an autopilot reboot (its clock restarted at 0),
-#: not a late copy of an old message: the fix is accepted and the source's history is reset.
-#: A smaller step back (two telemetry links, a reordered datagram) is rejected. Same figure as the
-#: tlog reader (runtime/scenario/recorded.py), which sees both on the example log.
+#: time_boot_ms stepping back by more than this may be an autopilot reboot (its clock restarted at
+#: 0); a smaller step back (two telemetry links, a reordered datagram) is always rejected. Same
+#: figure as the tlog reader (runtime/scenario/recorded.py), which sees both on the example log.
 REBOOT_BACKSTEP_S = 2.0
+#: A larger step back is a reboot only if the new boot can have started after our last fix of the
+#: source: its time_boot at most the receive time since that fix plus this slack (the two fixes'
+#: link latencies differ). A late or replayed datagram of the same boot (time_boot 597 s after
+#: fixes up to 600.9 s, a second later) fails it and is `time_backwards`. The example log's reboot:
+#: time_boot 18.9 s after an 18.8 s silence.
+REBOOT_CLOCK_SLACK_S = 2.0
+#: ... unless this many step-back fixes in a row, each after the previous one, say otherwise: the
+#: receiver's clock was stepped back (NTP) while the drone rebooted, and the new boot would be
+#: refused until its time_boot passed the old one's. The same escape as JUMP_REANCHOR_AFTER's.
+REBOOT_CONFIRM_AFTER = 5
 #: After this many consecutive jump rejections, the reference fix is taken to be the bad one and
 #: the decoder re-anchors on the current fix; otherwise one glitch would reject every later fix.
 JUMP_REANCHOR_AFTER = 5
@@ -119,7 +130,9 @@ class FixSource(StrEnum):
 class RejectReason(StrEnum):
     WRONG_SYSTEM = "wrong_system"  # source system id is not the configured drone's
     NO_FIX = "no_fix"  # lat = lon = 0: the autopilot's "no position yet"
-    OUT_OF_RANGE = "out_of_range"  # lat/lon off the globe, or farther than max_range_m from the origin
+    # lat/lon off the globe, farther than max_range_m from the origin, or beyond target/truth's
+    # bounds (|x|, |y| <= MAX_POSITION_M, |z| <= MAX_ALTITUDE_M: a fix must be publishable)
+    OUT_OF_RANGE = "out_of_range"
     JUMP = "jump"  # moved farther than max_speed_mps allows since the last fix of the source
     TIME_BACKWARDS = "time_backwards"  # time_boot_ms not after the source's last fix (copy, reordering)
     BAD_MESSAGE = "bad_message"  # a field is missing, not a number, or not finite
@@ -203,7 +216,7 @@ class TruthCounters:
     fixes: int = 0
     heartbeats: int = 0
     ignored: int = 0  # other message types, heartbeats of non-autopilot components, disabled sources
-    reboots: int = 0  # time_boot_ms restarted: the source's history was reset (the fix was kept)
+    reboots: int = 0  # time_boot_ms restarted (a new boot): the source's history was reset, fix kept
     reanchors: int = 0  # the jump reference was replaced after JUMP_REANCHOR_AFTER jumps in a row
     wrong_system: int = 0
     no_fix: int = 0
@@ -270,11 +283,15 @@ def decode_local_position_ned(msg: Any) -> LocalSample:
 
 @dataclass
 class _SourceTrack:
-    """Per-source memory: the last accepted fix (time, position) and the current run of jumps."""
+    """Per-source memory: the last in-order fix (its time_boot and receive time), the jump
+    reference, the current run of jumps, and the current run of reboot-like step-backs."""
 
     last_t: float | None = None
+    last_now: float = 0.0  # receive time of the message that set last_t
     ref: tuple[float, float, float, float] | None = None  # (t, x, y, z) of the jump reference
     jump_run: int = 0
+    back_t: float | None = None  # time_boot of the last step-back rejected as not a reboot
+    back_run: int = 0  # such step-backs in a row, each after the previous
 
 
 class TruthDecoder:
@@ -380,18 +397,20 @@ class TruthDecoder:
             return self._reject(now, err.reason, err.detail, mtype, system_id)
         track = self._tracks[source]
         t = sample.time_boot_s
-        if track.last_t is not None and t < track.last_t - self.reboot_backstep_s:
-            # The autopilot restarted: its clock and its EKF start afresh, so must our history.
-            self._counts["reboots"] += 1
-            self._tracks[source] = track = _SourceTrack()
-        elif track.last_t is not None and t <= track.last_t:
-            return self._reject(
-                now,
-                RejectReason.TIME_BACKWARDS,
-                f"time_boot {t:.3f} s not after the last fix's {track.last_t:.3f} s",
-                mtype,
-                system_id,
-            )
+        if track.last_t is not None and t <= track.last_t:
+            if self._rebooted(track, t, now):
+                # The autopilot restarted: its clock and its EKF start afresh, so must our history.
+                # No jump check against the old boot's fix: the new boot's altitude datum can differ
+                # (ArduPilot: height above home until its EKF origin has a GPS altitude; the example
+                # log steps 590 m -> 0.2 m at its reboot), and the clock rule above already refused
+                # an old datagram. The new boot's fixes are checked against each other as usual.
+                self._counts["reboots"] += 1
+                self._tracks[source] = track = _SourceTrack()
+            else:
+                detail = f"time_boot {t:.3f} s not after the last fix's {track.last_t:.3f} s"
+                if t < track.last_t - self.reboot_backstep_s:
+                    detail += f", {now - track.last_now:.1f} s ago (too late a time for a reboot)"
+                return self._reject(now, RejectReason.TIME_BACKWARDS, detail, mtype, system_id)
         if track.ref is not None:
             t0, x0, y0, z0 = track.ref
             dist = math.dist((sample.x, sample.y, sample.z), (x0, y0, z0))
@@ -400,7 +419,8 @@ class TruthDecoder:
                 if track.jump_run < JUMP_REANCHOR_AFTER:
                     track.jump_run += 1
                     # last_t still advances: the message is in time order, only its position is bad.
-                    track.last_t = t
+                    track.last_t, track.last_now = t, now
+                    track.back_run = 0
                     return self._reject(
                         now,
                         RejectReason.JUMP,
@@ -411,15 +431,30 @@ class TruthDecoder:
                     )
                 # Several jumps in a row agree with each other, not with the reference: re-anchor.
                 self._counts["reanchors"] += 1
-        track.last_t = t
+        track.last_t, track.last_now = t, now
         track.ref = (t, sample.x, sample.y, sample.z)
-        track.jump_run = 0
+        track.jump_run = track.back_run = 0
         self._counts["fixes"] += 1
         return TruthFix(
             now, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz
         )
 
     # -- internals ---------------------------------------------------------------------------
+
+    def _rebooted(self, track: _SourceTrack, t: float, now: float) -> bool:
+        """Whether time_boot `t`, not after the track's last fix, starts a new boot (see
+        REBOOT_BACKSTEP_S, REBOOT_CLOCK_SLACK_S, REBOOT_CONFIRM_AFTER)."""
+        assert track.last_t is not None
+        if t >= track.last_t - self.reboot_backstep_s:
+            return False  # a duplicate or a reordered datagram
+        if t <= now - track.last_now + REBOOT_CLOCK_SLACK_S:
+            return True  # the new boot began after the last fix arrived
+        # Too late a time for a reboot: most likely an old datagram. Several in a row, in order
+        # among themselves, are a new boot seen through a clock that was stepped back.
+        run_goes_on = track.back_t is not None and track.back_run > 0 and t > track.back_t
+        track.back_run = track.back_run + 1 if run_goes_on else 1
+        track.back_t = t
+        return track.back_run >= REBOOT_CONFIRM_AFTER
 
     def _decode(self, msg: Any, source: FixSource) -> LocalSample:
         if source is FixSource.GLOBAL_POSITION_INT:
@@ -432,6 +467,15 @@ class TruthDecoder:
         if r > self.max_range_m:
             raise DecodeError(
                 RejectReason.OUT_OF_RANGE, f"{r:.0f} m from the origin (max_range_m {self.max_range_m:g})"
+            )
+        # target/truth's own bounds, which max_range_m (20 km by default, any size if configured)
+        # does not imply: z within +-10 km. A fix that passed here and failed there would end the
+        # bridge instead of being counted.
+        if max(abs(s.x), abs(s.y)) > MAX_POSITION_M or abs(s.z) > MAX_ALTITUDE_M:
+            raise DecodeError(
+                RejectReason.OUT_OF_RANGE,
+                f"({s.x:.0f}, {s.y:.0f}, {s.z:.0f}) m is beyond target/truth's bounds"
+                f" (|x|, |y| <= {MAX_POSITION_M:g} m, |z| <= {MAX_ALTITUDE_M:g} m)",
             )
         return s
 

@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import AfterValidator, Field
 
 from runtime.config import Frozen
 from runtime.drivers.mavlink.decode import (
@@ -31,6 +31,7 @@ from runtime.drivers.mavlink.decode import (
     GeodeticOrigin,
     HeartbeatState,
     Rejection,
+    RejectReason,
     TruthCounters,
     TruthDecoder,
     TruthFix,
@@ -55,6 +56,9 @@ LOG_INTERVAL_S = 5.0
 #: poll() returns after this many messages even if more are waiting, so that a flood (fuzzing, a
 #: babbling radio) cannot keep the caller from its other work.
 MAX_MESSAGES_PER_POLL = 1000
+#: Every reason the receiver hands its `on_drop` sink: the decoder's rejections and the link's own.
+#: A closed set, so that per-reason drop counters stay bounded whatever arrives.
+DROP_REASONS = (*(r.value for r in RejectReason), "bad_crc", "bad_data", "unknown", "read_error")
 
 
 def check_connection_string(connection: str) -> str:
@@ -166,6 +170,9 @@ class MavlinkReceiver:
 
     `clock` gives the receive stamps (`TruthFix.stamp`, heartbeat times): wall time by default, so
     that stamps compare across the runtime's processes. Timeouts use a monotonic clock.
+
+    `on_drop(reason, detail)`, if given, is called for every message dropped (reason one of
+    DROP_REASONS), beside the counters and the throttled log: e.g. a node's `count_drop`.
     """
 
     def __init__(
@@ -178,9 +185,11 @@ class MavlinkReceiver:
         baud: int = 57600,
         heartbeat_timeout_s: float = DEFAULT_HEARTBEAT_TIMEOUT_S,
         clock: Callable[[], float] = time.time,
+        on_drop: Callable[[str, str], None] | None = None,
     ) -> None:
         self.connection = connection
         self.decoder = decoder
+        self._on_drop = on_drop
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self._clock = clock
         self._throttle = _Throttle(LOG_INTERVAL_S)
@@ -191,7 +200,13 @@ class MavlinkReceiver:
         )
 
     @classmethod
-    def from_params(cls, params: MavlinkParams, *, clock: Callable[[], float] = time.time) -> MavlinkReceiver:
+    def from_params(
+        cls,
+        params: MavlinkParams,
+        *,
+        clock: Callable[[], float] = time.time,
+        on_drop: Callable[[str, str], None] | None = None,
+    ) -> MavlinkReceiver:
         decoder = TruthDecoder(
             GeodeticOrigin(*params.origin),
             params.system_id,
@@ -207,6 +222,7 @@ class MavlinkReceiver:
             baud=params.baud,
             heartbeat_timeout_s=params.heartbeat_timeout_s,
             clock=clock,
+            on_drop=on_drop,
         )
 
     # -- lifetime ----------------------------------------------------------------------------
@@ -294,7 +310,7 @@ class MavlinkReceiver:
             raise DriverError(f"MAVLink connection {self.connection!r}: {exc}") from exc
         except Exception as exc:  # a reader bug on some odd frame must not stop the link: count, skip
             self._read_errors += 1
-            self._log("read_error", f"reader raised {type(exc).__name__}: {exc}")
+            self._dropped("read_error", f"reader raised {type(exc).__name__}: {exc}")
             return None
 
     def _handle(self, msg: Any) -> TruthFix | None:
@@ -305,21 +321,28 @@ class MavlinkReceiver:
             reason = str(getattr(msg, "reason", ""))
             if "CRC" in reason:  # pymavlink: "invalid MAVLink CRC in msgID ..."
                 self._bad_crc += 1
-                self._log("bad_crc", reason)
+                self._dropped("bad_crc", reason)
             else:
                 self._bad_data += 1
-                self._log("bad_data", reason)
+                self._dropped("bad_data", reason)
             return None
         if mtype.startswith("UNKNOWN_"):
             self._unknown += 1
+            if self._on_drop is not None:  # counted, not logged: autopilot chatter, not a fault
+                self._on_drop("unknown", mtype)
             return None
         result = self.decoder.feed(msg, now)
         if isinstance(result, Rejection):
             self.last_rejection = result
             what = f"{result.msg_type} from system {result.system_id}: {result.detail}"
-            self._log(result.reason.value, what)
+            self._dropped(result.reason.value, what)
             return None
         return result
+
+    def _dropped(self, reason: str, text: str) -> None:
+        if self._on_drop is not None:
+            self._on_drop(reason, text)
+        self._log(reason, text)
 
     def _log(self, key: str, text: str) -> None:
         suppressed = self._throttle(key, time.monotonic())
@@ -331,17 +354,35 @@ class MavlinkReceiver:
 # --------------------------------------------------------------------------------------------
 # Config
 
+
+def _valid_connection(value: str) -> str:
+    try:
+        return check_connection_string(value)
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _valid_origin(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    GeodeticOrigin(*value)  # raises ValueError with the reason
+    return value
+
+
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+#: A connection string of CONNECTION_FORMS. Shared with the deployment's [mavlink] section
+#: (runtime/nodes/settings.py), so a bad one fails when the file is loaded, naming it.
+ConnectionString = Annotated[str, AfterValidator(_valid_connection)]
+#: (lat deg, lon deg, alt m) that GeodeticOrigin accepts; shared likewise.
+OriginLatLonAlt = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], AfterValidator(_valid_origin)]
 
 
 class MavlinkParams(Frozen):
     """The MAVLink bridge's configuration (one table of a node's config file)."""
 
-    connection: str = Field(
+    connection: ConnectionString = Field(
         description="pymavlink connection string: vehicle udpin:0.0.0.0:14550, sim udpin:127.0.0.1:P"
     )
     system_id: int = Field(1, ge=1, le=255, description="the drone's MAVLink system id; others are rejected")
-    origin: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(
+    origin: OriginLatLonAlt = Field(
         description="geodetic origin of the global frame: lat deg, lon deg, alt m (AMSL, as MAVLink's alt)"
     )
     max_speed_mps: float = Field(
@@ -375,26 +416,15 @@ class MavlinkParams(Frozen):
     )
     baud: int = Field(57600, gt=0, description="serial connections only: baud rate")
 
-    @field_validator("connection")
-    @classmethod
-    def _connection(cls, value: str) -> str:
-        try:
-            return check_connection_string(value)
-        except ConfigError as exc:
-            raise ValueError(str(exc)) from None
-
-    @field_validator("origin")
-    @classmethod
-    def _origin(cls, value: tuple[float, float, float]) -> tuple[float, float, float]:
-        GeodeticOrigin(*value)  # raises ValueError with the reason
-        return value
-
 
 __all__ = [
     "CONNECTION_FORMS",
+    "DROP_REASONS",
+    "ConnectionString",
     "LinkCounters",
     "MavlinkParams",
     "MavlinkReceiver",
+    "OriginLatLonAlt",
     "check_connection_string",
     "open_connection",
 ]
