@@ -2,10 +2,15 @@
 
 One explicit file plus explicit overrides; no environment variables, no home-directory files.
 A bad file fails with a ConfigError that names the file, the field and the reason.
+
+Validation is strict, as TOML's values are typed: `true` is not 1.0, "yes" is not a bool, 1.0 is
+not an int (an int is a float, and an array a tuple). NaN and infinity, which TOML can spell, are
+refused in every field: a timeout of `inf` would disable the stop it sets.
 """
 
 from __future__ import annotations
 
+import json
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -19,9 +24,10 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class Frozen(BaseModel):
-    """Base of every config model: immutable, unknown keys rejected (a typo is an error)."""
+    """Base of every config model: immutable, unknown keys rejected (a typo is an error), only
+    finite numbers."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 def format_validation_error(source: str, err: ValidationError) -> str:
@@ -39,13 +45,28 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+
+
+def _plain(value: Any) -> Any:
+    # numpy scalars from a tuning grid's overrides; anything else (a TOML date) is no config value
+    if hasattr(value, "item"):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not a config value")
 
 
 def validate(model: type[M], data: Mapping[str, Any], source: str) -> M:
+    # Through JSON so that strict mode judges the file's own types (an array is a tuple there,
+    # while in Python mode strict refuses a list for a tuple field).
     try:
-        return model.model_validate(data)
+        text = json.dumps(data, default=_plain)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    try:
+        return model.model_validate_json(text, strict=True)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(source, exc)) from exc
 

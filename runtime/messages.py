@@ -24,7 +24,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from runtime.errors import PayloadError
 
@@ -171,6 +171,14 @@ class Payload(BaseModel):
     schema_version: int
     stamp: Stamp
     seq: Seq = 0
+
+    @field_validator("schema_version", mode="before")
+    @classmethod
+    def _version_is_an_int(cls, value: object) -> object:
+        # A Literal matches by equality even in strict mode, and true == 1 == 1.0.
+        if type(value) is not int:
+            raise ValueError(f"schema_version must be an integer, not {type(value).__name__}")
+        return value
 
 
 def _both_or_neither(a: object, b: object, names: str) -> None:

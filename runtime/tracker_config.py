@@ -9,11 +9,11 @@ built, and `check()` validates them all at load so a typo fails early with file 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import BaseModel, Field, field_validator
 
 from runtime.config import Frozen, load
 from runtime.errors import ConfigError
@@ -116,6 +116,18 @@ class TrackerConfig(Frozen):
     controller: dict[str, dict[str, Any]] = Field(default_factory=dict, description="name -> params")
     source: str = Field("<defaults>", description="set by the loader: the file it came from")
 
+    def pipeline(self, name: str, asked_by: str = "control.pipeline") -> Pipeline:
+        """The pipeline `name`, which a deployment's `asked_by` names; a ConfigError naming this
+        file if it has none of that name (a typo in the deployment, found at the node's start)."""
+        try:
+            return self.tracking.pipelines[name]
+        except KeyError:
+            known = ", ".join(sorted(self.tracking.pipelines))
+            raise ConfigError(
+                f"{self.source}: tracking.pipelines has no {name!r} (the deployment's {asked_by});"
+                f" known: {known}"
+            ) from None
+
     def pipeline_estimator_params(self, pipeline: str) -> dict[str, Any]:
         """The estimator parameters a pipeline runs with: its method's section, then its overrides."""
         pipe = self.tracking.pipelines[pipeline]
@@ -148,32 +160,43 @@ def load_tracker(path: str | Path | None = None, overrides: Mapping[str, Any] | 
 
 
 def check(cfg: TrackerConfig) -> None:
-    """Validate every named section against its method's parameter model (ConfigError if bad)."""
+    """Validate every method name and named section against its method's parameter model
+    (ConfigError naming the file and the field if bad): a typo fails at load, not in a node."""
     from runtime.config import validate
-    from runtime.estimator import params_model
-
-    for name, params in cfg.estimator.items():
-        validate(params_model(name), params, f"{cfg.source}: estimator.{name}")
-    for name, pipe in cfg.tracking.pipelines.items():
-        validate(
-            params_model(pipe.estimator),
-            cfg.pipeline_estimator_params(name),
-            f"{cfg.source}: tracking.pipelines.{name}.estimator_params",
-        )
+    from runtime.controller import params_model as controller_params
+    from runtime.estimator import params_model as estimator_params
     from runtime.predictor import params_model as predictor_params
 
-    for name, params in cfg.predictor.items():
-        validate(predictor_params(name), params, f"{cfg.source}: predictor.{name}")
-    from runtime.controller import params_model as controller_params
+    def model(lookup: Callable[[str], type[BaseModel]], name: str, field: str) -> type[BaseModel]:
+        try:
+            return lookup(name)
+        except ConfigError as exc:
+            raise ConfigError(f"{cfg.source}: {field}: {exc}") from None
 
+    for name, params in cfg.estimator.items():
+        validate(
+            model(estimator_params, name, f"estimator.{name}"), params, f"{cfg.source}: estimator.{name}"
+        )
+    for name, params in cfg.predictor.items():
+        validate(
+            model(predictor_params, name, f"predictor.{name}"), params, f"{cfg.source}: predictor.{name}"
+        )
     for name, params in cfg.controller.items():
-        validate(controller_params(name), params, f"{cfg.source}: controller.{name}")
+        validate(
+            model(controller_params, name, f"controller.{name}"), params, f"{cfg.source}: controller.{name}"
+        )
     for name, pipe in cfg.tracking.pipelines.items():
+        where = f"tracking.pipelines.{name}"
+        validate(
+            model(estimator_params, pipe.estimator, f"{where}.estimator"),
+            cfg.pipeline_estimator_params(name),
+            f"{cfg.source}: {where}.estimator_params",
+        )
+        model(predictor_params, pipe.predictor, f"{where}.predictor")
+        controller = model(controller_params, pipe.controller, f"{where}.controller")
         if pipe.controller_params:
             validate(
-                controller_params(pipe.controller),
-                cfg.pipeline_controller_params(name),
-                f"{cfg.source}: tracking.pipelines.{name}.controller_params",
+                controller, cfg.pipeline_controller_params(name), f"{cfg.source}: {where}.controller_params"
             )
 
 

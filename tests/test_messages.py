@@ -195,6 +195,9 @@ def test_extra_missing_and_version(short):
     # A newer writer adds fields: the version is the reason reported, not the extra field.
     assert rejected(short, {**raw(short, schema_version=2), "new_field": 0}).reason == "version"
     assert rejected(short, raw(short, schema_version="1")).reason == "version"
+    # Equal to 1 but not the integer 1 (a Literal alone lets both through, strict or not).
+    assert rejected(short, raw(short, schema_version=True)).reason == "version"
+    assert rejected(short, raw(short, schema_version=1.0)).reason == "version"
 
 
 @pytest.mark.parametrize("short", sorted(DESIGN_KEYS))

@@ -15,11 +15,16 @@ from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
+from runtime.drivers.mavlink.link import ConnectionString, OriginLatLonAlt
 from runtime.launch.cpu_latency import CpuLatencyConfig
 from runtime.perception.detector import DetectorConfig
 from runtime.perception.transform import SensorExtrinsic
 from runtime.safety.divergence import DivergenceParams
 from runtime.safety.governor import GovernorParams
+
+# The longest any stale-input stop may wait: at the vehicle's 2.5 m/s a 2 s timeout is 5 m driven
+# blind, and a larger figure is more likely a unit slip (ms for s) than a wish.
+MAX_STOP_TIMEOUT_S = 2.0
 
 
 class ZenohSection(Frozen):
@@ -69,7 +74,9 @@ class CanSection(Frozen):
         description="python-can bus: socketcan can0 on a vehicle, the simulated socketcand bus in sim",
     )
     dbc: str = Field("can/ugv.dbc", description="the frames' DBC file")
-    command_timeout_s: float = Field(0.2, gt=0, description="ECU: stop when valid commands stop this long")
+    command_timeout_s: float = Field(
+        0.2, gt=0, le=MAX_STOP_TIMEOUT_S, description="ECU: stop when valid commands stop this long"
+    )
     status_rate_hz: float = Field(50.0, gt=0, description="ECU status frame rate")
     sim_port: int = Field(29536, ge=1, le=65535, description="sim: the simulated CAN bus server's port")
 
@@ -93,9 +100,11 @@ class PerceptionSection(Frozen):
 
 
 class MavlinkSection(Frozen):
-    connection: str = Field("udpin:127.0.0.1:14550", description="pymavlink connection string")
+    # The same checked types as MavlinkParams (runtime/drivers/mavlink/link.py), so that a bad
+    # connection or origin fails here, naming the file and the field, not in the bridge's run().
+    connection: ConnectionString = Field("udpin:127.0.0.1:14550", description="pymavlink connection string")
     system_id: int = Field(1, ge=1, le=255, description="the drone's MAVLink system id")
-    origin: tuple[float, float, float] = Field(
+    origin: OriginLatLonAlt = Field(
         (47.397742, 8.545594, 488.0), description="lat, lon, alt of the local frame's origin"
     )
     rate_hz: float = Field(10.0, gt=0, description="sim emulator: position message rate")
@@ -109,9 +118,13 @@ REHEARSING_NODES = ("controller",)
 class ControlSection(Frozen):
     pipeline: str = Field("mpc", description="the tracker file's pipeline (estimator, predictor, controller)")
     pose_rate_hz: float = Field(50.0, gt=0, description="vehicle/pose rate (the world, in sim)")
-    prediction_timeout_s: float = Field(0.5, gt=0, description="older prediction: command a stop")
-    pose_timeout_s: float = Field(0.3, gt=0, description="older pose: command a stop")
-    command_timeout_s: float = Field(0.25, gt=0, description="CAN driver: older command -> send stop")
+    prediction_timeout_s: float = Field(
+        0.5, gt=0, le=MAX_STOP_TIMEOUT_S, description="older prediction: command a stop"
+    )
+    pose_timeout_s: float = Field(0.3, gt=0, le=MAX_STOP_TIMEOUT_S, description="older pose: command a stop")
+    command_timeout_s: float = Field(
+        0.25, gt=0, le=MAX_STOP_TIMEOUT_S, description="CAN driver: older command -> send stop"
+    )
     tick_schedule: Literal["phase_locked", "fixed"] = Field(
         "phase_locked",
         description="controller ticks: on each prediction's arrival + follow-ups (20 Hz on average), "
