@@ -211,6 +211,15 @@ def test_decode_rejections_are_typed():
     data = bytearray(good.data)
     data[4:6] = (1000).to_bytes(2, "little", signed=True)
     assert _reason(_frame(CMD, _with_crc(CMD, data))) is RejectReason.INCONSISTENT
+    # One LSB off (a sender rounding each axle on its own) is within the DBC's rule; two are not.
+    front = int.from_bytes(good.data[2:4], "little", signed=True)  # 0.1 rad: 1000 LSB
+    for off, ok in ((1, True), (-1, True), (2, False), (-2, False)):
+        data = bytearray(good.data)
+        data[4:6] = (-front + off).to_bytes(2, "little", signed=True)
+        got = CODEC.decode(_frame(CMD, _with_crc(CMD, data)))
+        assert isinstance(got, Rejected) is not ok, (off, got)
+        if ok:
+            assert got.steer_rear == pytest.approx(-0.1 + off * 1e-4)
 
 
 @settings(max_examples=200, deadline=None)

@@ -63,3 +63,66 @@ def test_the_tick_acts_on_the_state_at_the_tick_not_at_the_pose():
     assert cmd.mode == "auto"
     assert ctl.states[-1].t == T0 + 0.018
     assert ctl.states[-1].x == pytest.approx(2.018)
+
+
+def _shipped_core(pipeline: str = "mpc") -> tuple[ControllerCore, float]:
+    from runtime.controller import make_controller
+    from runtime.tracker_config import load_tracker, vehicle_path
+    from runtime.vehicle.params import load_vehicle
+
+    tracker = load_tracker()
+    vehicle = load_vehicle(vehicle_path(tracker))
+    ctl = make_controller(
+        tracker.pipeline(pipeline).controller, tracker.pipeline_controller_params(pipeline), vehicle
+    )
+    return ControllerCore(ctl, prediction_timeout_s=0.5, pose_timeout_s=0.3), vehicle.drive.max_accel
+
+
+def _moving_target(t: float, x0: float, speed: float = 2.0) -> TargetPrediction:
+    return TargetPrediction(
+        stamp=t,
+        t=tuple(t + 0.1 * k for k in range(21)),
+        x=tuple(x0 + speed * 0.1 * k for k in range(21)),
+        y=(0.0,) * 21,
+        method="atp",
+    )
+
+
+def _at(t: float, x: float, speed: float) -> VehiclePose:
+    return VehiclePose(stamp=t, x=x, y=0.0, heading=0.0, speed=speed, steering=0.0)
+
+
+@pytest.mark.parametrize("pipeline", ["mpc", "pp"])
+def test_after_a_stale_stop_the_vehicle_sets_off_from_the_speed_it_has(pipeline: str) -> None:
+    """The stop cleared the controller's memory and lowered the governor's cap: the first fresh
+    command is one acceleration step above standstill, not the 2.5 m/s it had before."""
+    from runtime.safety import SpeedGovernor
+    from runtime.safety.hooks import govern_command
+
+    core, max_accel = _shipped_core(pipeline)
+    gov = SpeedGovernor()
+    t, x = T0, 0.0
+    for _ in range(60):  # chasing a target that runs away at 2 m/s: full speed
+        cmd = govern_command(gov, core.tick(t, _at(t, x, 2.0), _moving_target(t, x + 1.5), t), t, 1e-3, 2.0)
+        x, t = x + 0.1, t + 0.05
+    assert cmd.mode == "auto" and cmd.speed > 2.0
+    old = _moving_target(t, x + 1.5)
+    for _ in range(60):  # 3 s without predictions: standby; the ECU brings the vehicle to rest
+        cmd = govern_command(gov, core.tick(t, _at(t, x, 0.0), old, t), t, 1e-3, 0.0)
+        t += 0.05
+    assert (cmd.mode, cmd.qp_status, core.resets) == ("standby", "stale", 1)
+    cmd = govern_command(gov, core.tick(t, _at(t, x, 0.0), _moving_target(t, x + 1.5), t), t, 1e-3, 0.0)
+    assert cmd.mode == "auto"
+    assert 0.0 < cmd.speed <= max_accel * 0.05 + 1e-9
+
+
+@pytest.mark.parametrize(
+    ("shift", "mode"), [(0.0, "auto"), (-30.0, "standby"), (30.0, "standby"), (-2.5, "standby")]
+)
+def test_a_fresh_prediction_whose_times_miss_the_tick_is_stale(shift: float, mode: str) -> None:
+    core, _ = _shipped_core()
+    pred = _moving_target(T0, 1.0, speed=1.0)
+    moved = pred.model_copy(update={"t": tuple(s + shift for s in pred.t)})  # the stamp stays fresh
+    cmd = core.tick(T0 + 0.05, _at(T0 + 0.05, 0.0, 1.0), moved, T0)
+    assert cmd.mode == mode
+    assert cmd.qp_status == ("solved" if mode == "auto" else "stale")

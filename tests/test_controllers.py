@@ -9,7 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -324,3 +324,32 @@ def test_a_non_finite_state_never_makes_a_non_finite_command(name: str, vp: Vehi
         out = ctrl.step(VehicleState(0.05, bad, 0.0, 0.0, 1.0, 0.0), target(0.05))
         assert out.status == "fallback"
         assert math.isfinite(out.command.speed) and math.isfinite(out.command.steer)
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize("field", ["steer", "speed"])
+def test_a_non_finite_state_on_the_first_step_makes_a_finite_command(
+    name: str, field: str, vp: VehicleParams
+) -> None:
+    """Without memory (the first step, after a reset) the measured steering and speed are where
+    the rate limits start: a NaN there must not pass through min/max into the command."""
+    target = line(1.0)
+    for forecast in (target(0.0), Forecast(np.array([0.0]), np.array([[np.nan, 0.0]]))):  # good, unusable
+        ctrl = make_controller(name, None, vp)
+        state = VehicleState(0.0, -1.0, 0.0, 0.0, 1.0, 0.0)
+        out = ctrl.step(replace(state, **{field: float("nan")}), forecast)
+        assert math.isfinite(out.command.speed) and math.isfinite(out.command.steer), out
+
+
+@pytest.mark.parametrize(("measured", "lo", "hi"), [(-1.0, 0.0, 2.5), (2.4, 0.0, 1.0), (5.0, 0.0, 2.5)])
+def test_the_first_speed_command_keeps_the_speed_range(measured: float, lo: float, hi: float, vp) -> None:
+    """The rate limit starts from the measured speed when there is no previous command; the
+    command must stay in [min_speed, max_speed] even when the vehicle is outside it."""
+    casc = SpeedCascade(CascadeParams(max_speed=hi if hi < vp.drive.max_speed else None), vp, 0.05)
+    for x in (-3.0, 0.0, 3.0):  # behind, on, ahead of the target
+        casc.reset()
+        out = casc.step(VehicleState(1.0, x, 0.0, 0.0, measured, 0.0), line(1.0)(1.0))
+        assert lo <= out.speed <= min(hi, vp.drive.max_speed)
+        casc.reset()
+        held = casc.hold(VehicleState(1.0, x, 0.0, 0.0, measured, 0.0))
+        assert lo <= held <= min(hi, vp.drive.max_speed)

@@ -65,6 +65,28 @@ def test_governor_stops_after_a_long_loss_then_resumes_smoothly():
     assert back[-1].speed == pytest.approx(1.0)
 
 
+def test_governor_after_a_pause_in_auto_rises_from_the_measured_speed():
+    """Ticks that commanded standby (stale inputs) are not governed, but they tell the governor:
+    its cap follows the braking vehicle down, so the first governed tick after a 3 s pause is one
+    resume step above standstill, not the cap plus resume_accel times the pause."""
+    from runtime.messages import ControlCommand
+    from runtime.safety.hooks import govern_command
+
+    p = GovernorParams()
+    gov = SpeedGovernor(p)
+
+    def cmd(t: float, mode: str, speed: float) -> ControlCommand:
+        return ControlCommand(stamp=t, speed=speed, steer=0.0, mode=mode, qp_status="none", solve_ms=0.0)
+
+    for k in range(40):
+        out = govern_command(gov, cmd(0.05 * k, "auto", 2.0), 0.05 * k, 0.001, 2.0)
+    assert out.speed == 2.0
+    for k in range(40, 100):  # 3 s of standby while the vehicle brakes to rest
+        govern_command(gov, cmd(0.05 * k, "standby", 0.0), 0.05 * k, 0.001, max(0.0, 2.0 - 0.1 * (k - 40)))
+    out = govern_command(gov, cmd(5.0, "auto", 2.0), 5.0, 0.001, 0.0)
+    assert out.mode == "auto" and out.speed <= p.resume_accel * 0.05 + 1e-9
+
+
 def test_governor_slows_on_a_wide_covariance_and_refuses_nonsense():
     p = GovernorParams()
     gov = SpeedGovernor(p)

@@ -15,6 +15,7 @@ from runtime.chaos.bench import read_counters
 from runtime.demo import DEPLOY, Ports, free_port, write_deployment
 from runtime.messages import Detection, VehiclePose, encode, key_for
 from tests.node_process import node_process, wait_alive
+from tests.waiting import wait_for
 
 NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
 
@@ -40,20 +41,23 @@ def test_a_detection_without_a_pose_is_counted_not_placed(tmp_path):
         now = time.time()
         det.put(encode(Detection(stamp=now, seq=1, detected=True, x=2.0, y=0.0)))  # no pose yet
 
-        def no_pose() -> int:
+        def dropped(key: str, reason: str) -> int:
             drops = read_counters(session, "ugv1").get("tracker", {}).get("dropped", {})
-            return drops.get("perception/detection", {}).get("no_pose", 0)
+            return drops.get(key, {}).get(reason, 0)
 
-        deadline = time.monotonic() + 10
-        while no_pose() < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert no_pose() == 1 and not estimates
-        # With a pose the next detection is placed and estimated.
-        pose.put(encode(VehiclePose(stamp=now + 0.1, seq=1, x=0.0, y=0.0, heading=0.0, speed=0.0,
+        wait_for(lambda: dropped("perception/detection", "no_pose") >= 1, timeout=10, poll_s=0.05)
+        assert dropped("perception/detection", "no_pose") == 1 and not estimates
+        # A pose from the future (0.1 s: a glitch, not a clock sync's error) is refused, so it
+        # cannot hold back the genuine ones; with a pose stamped as it is published, like a
+        # localisation's, the next detection is placed and estimated.
+        pose.put(encode(VehiclePose(stamp=time.time() + 0.1, seq=1, x=5.0, y=0.0, heading=0.0, speed=0.0,
+                                    steering=0.0)))  # fmt: skip
+        wait_for(lambda: dropped("vehicle/pose", "future") >= 1, timeout=10, poll_s=0.05)
+        assert dropped("vehicle/pose", "future") == 1
+        now = time.time()
+        pose.put(encode(VehiclePose(stamp=now, seq=1, x=0.0, y=0.0, heading=0.0, speed=0.0,
                                     steering=0.0)))  # fmt: skip
         time.sleep(0.2)  # the pose's delivery before the detection's
-        det.put(encode(Detection(stamp=now + 0.11, seq=2, detected=True, x=2.0, y=0.0)))
-        deadline = time.monotonic() + 10
-        while not estimates and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert estimates and no_pose() == 1
+        det.put(encode(Detection(stamp=now + 0.01, seq=2, detected=True, x=2.0, y=0.0)))
+        wait_for(lambda: estimates, timeout=10, poll_s=0.05)
+        assert estimates and dropped("perception/detection", "no_pose") == 1

@@ -7,6 +7,7 @@ solve: they fall back, and say so in the output's status and diagnostics.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -38,6 +39,12 @@ class ControlOutput:
     command: Command
     status: str = "ok"  # "ok" | "fallback" | "stop"
     diagnostics: dict[str, float] = field(default_factory=dict)
+
+
+def steering_memory(measured: float) -> float:
+    """The steering a controller without memory starts from: the measured angle, or straight
+    ahead when that is not a number (a glitch must not become a NaN command)."""
+    return measured if math.isfinite(measured) else 0.0
 
 
 class Controller(Protocol):

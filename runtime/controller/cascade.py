@@ -16,6 +16,7 @@ while the command saturates (anti-windup) and clamped.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -114,9 +115,19 @@ class SpeedCascade:
         self._i_speed = 0.0
         self._prev: float | None = speed
 
+    def _previous(self, measured: float) -> float:
+        """The command the rate limits start from: the last one, or without one the measured
+        speed, kept finite and in [min_speed, max_speed] (the limits hold from the first step;
+        a command within them never leaves them by its rate limit)."""
+        if self._prev is not None:
+            return self._prev
+        if not math.isfinite(measured):
+            return 0.0
+        return min(max(measured, self.params.min_speed), self.max_speed)
+
     def hold(self, state: VehicleState) -> float:
         """Ramp the command to a stop at the deceleration limit (no reference to follow)."""
-        prev = state.speed if self._prev is None else self._prev
+        prev = self._previous(state.speed)
         step = self.max_decel * self.dt
         cmd = max(prev - step, 0.0) if prev > 0 else min(prev + step, 0.0)
         self._prev = cmd
@@ -124,7 +135,7 @@ class SpeedCascade:
         return cmd
 
     def step(self, state: VehicleState, forecast: Forecast) -> CascadeOutput:
-        prev = state.speed if self._prev is None else self._prev
+        prev = self._previous(state.speed)
         cmd, setpoint, e_s, v_target, saturated, self._i_pos, self._i_speed = cascade_law(
             np.ascontiguousarray(forecast.t, dtype=float),
             np.ascontiguousarray(forecast.xy, dtype=float),

@@ -21,7 +21,7 @@ from dataclasses import replace
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
-from runtime.controller.base import Command, ControlOutput, VehicleState
+from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
 from runtime.controller.cascade import CascadeParams, SpeedCascade
 from runtime.controller.reference import build_path, forecast_is_usable, project, state_is_usable, target_at
 from runtime.predictor.base import Forecast
@@ -74,7 +74,7 @@ class PurePursuit:
 
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
-        held = self._steer if self._steer is not None else state.steer
+        held = self._steer if self._steer is not None else steering_memory(state.steer)
         if forecast_is_usable(reference):
             speed = self.cascade.hold(state)
             self._steer = held

@@ -3,9 +3,13 @@
 Ticks follow runtime/nodes/tick_schedule.py (docs/latency.md): one as each prediction arrives,
 in the subscriber's callback, and the follow-ups and coast ticks from the main loop.
 
-Watchdog: when the newest prediction or pose is older than its timeout the node commands a stop
-(speed 0, mode standby) instead of steering on stale data; the ECU stops by itself as well when
-commands stop coming. A controller exception never escapes: the tick commands a stop.
+Watchdog: when the newest prediction or pose is older than its timeout, or the prediction's
+times do not cover the tick (a re-stamped old forecast, a predictor's time-base slip), the node
+commands a stop (speed 0, mode standby) instead of steering on stale data; the ECU stops by
+itself as well when commands stop coming. A controller exception never escapes: the tick commands
+a stop. Once a tick has stopped the vehicle, the controller's memory is cleared (and the speed
+governor's cap lowered to the measured speed), so that the vehicle sets off again from the speed
+it has, under the acceleration limits, not from the command it had before the stop.
 """
 
 from __future__ import annotations
@@ -31,6 +35,10 @@ from runtime.tracker_config import load_tracker, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
 log = logging.getLogger(__name__)
+
+# How far a forecast's first time may lie after the tick: a prediction is stamped with its
+# detection, which the subscription admits up to 0.25 s ahead of the clock (runtime/messages.py).
+FORECAST_START_SLACK_S = 0.25
 
 
 def standby_command(now: float, pose: VehiclePose | None) -> ControlCommand | None:
@@ -62,6 +70,15 @@ class ControllerCore:
         self.controller = controller
         self.prediction_timeout_s = prediction_timeout_s
         self.pose_timeout_s = pose_timeout_s
+        self.engaged = False  # the last tick commanded auto: the controller's memory is of motion
+        self.resets = 0  # memories cleared after a stop (diagnostics)
+
+    def _disengaged(self, cmd: ControlCommand) -> ControlCommand:
+        if self.engaged:
+            self.controller.reset()
+            self.resets += 1
+            self.engaged = False
+        return cmd
 
     def tick(
         self,
@@ -81,6 +98,10 @@ class ControllerCore:
             or pred is None
             or now - pose.stamp > self.pose_timeout_s
             or now - pred.stamp > self.prediction_timeout_s
+            # The forecast must cover the tick: one that ends before it would be extrapolated
+            # for its speed feed-forward, one that starts well after it is not about now.
+            or pred.t[-1] < now
+            or pred.t[0] > now + FORECAST_START_SLACK_S
         )
         detection = (
             {"detection_stamp": pred.stamp, "detection_seq": pred.detection_seq}
@@ -95,16 +116,18 @@ class ControllerCore:
         wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if fresh else {}
         if stale:
             steer = pose.steering if pose is not None else 0.0
-            return ControlCommand(
-                stamp=now,
-                speed=0.0,
-                steer=steer,
-                mode="standby",
-                qp_status="stale",
-                solve_ms=0.0,
-                seq=seq,
-                **detection,
-                **wait,
+            return self._disengaged(
+                ControlCommand(
+                    stamp=now,
+                    speed=0.0,
+                    steer=steer,
+                    mode="standby",
+                    qp_status="stale",
+                    solve_ms=0.0,
+                    seq=seq,
+                    **detection,
+                    **wait,
+                )
             )
         assert pose is not None and pred is not None
         state = state_at(pose, now)
@@ -117,21 +140,23 @@ class ControllerCore:
             out = self.controller.step(state, forecast)
         except Exception:  # the core must not raise; if it does, the vehicle stops, the node lives
             log.exception("%s step failed: commanding standby", self.name)
-            return ControlCommand(
-                stamp=now,
-                speed=0.0,
-                steer=pose.steering,
-                mode="standby",
-                qp_status="error",
-                solve_ms=0.0,
-                seq=seq,
-                **detection,
-                **wait,
+            return self._disengaged(
+                ControlCommand(
+                    stamp=now,
+                    speed=0.0,
+                    steer=pose.steering,
+                    mode="standby",
+                    qp_status="error",
+                    solve_ms=0.0,
+                    seq=seq,
+                    **detection,
+                    **wait,
+                )
             )
         d = out.diagnostics
         status = "none" if "qp_ok" not in d else ("solved" if d["qp_ok"] else "failed")
         mode = "auto" if out.status != "stop" else "standby"
-        return ControlCommand(
+        cmd = ControlCommand(
             stamp=now,
             speed=float(min(max(out.command.speed, -3.0), 3.0)),  # = np.clip, NaN kept; no ufunc call
             steer=float(out.command.steer),
@@ -142,6 +167,10 @@ class ControllerCore:
             **detection,
             **wait,
         )
+        if mode != "auto":
+            return self._disengaged(cmd)
+        self.engaged = True
+        return cmd
 
 
 def run(ctx: NodeContext) -> int:
@@ -149,7 +178,7 @@ def run(ctx: NodeContext) -> int:
 
     dep = ctx.deployment
     tracker = load_tracker(dep.resolve(dep.tracker))
-    pipe = tracker.tracking.pipelines[dep.control.pipeline]
+    pipe = tracker.pipeline(dep.control.pipeline)
     params = tracker.pipeline_controller_params(dep.control.pipeline)
     vehicle = load_vehicle(vehicle_path(tracker))
 
@@ -252,7 +281,7 @@ def run(ctx: NodeContext) -> int:
         # tracker's rehearsal, whose inputs come first (runtime/nodes/rehearsal.py).
         prio = dep.control.rehearsal_priority - (1 if "tracker" in dep.control.rehearse else 0)
         rehearsal = Rehearsal("controller", rehearse if twin is not None else None, priority=prio)
-        node.subscribe("vehicle/pose", on_pose)
+        node.subscribe("vehicle/pose", on_pose, max_future_s=pose_history.POSE_MAX_FUTURE_S)
         pred_sub = node.subscribe("target/prediction", on_prediction)
         node.subscribe("target/estimate", on_estimate)
         rehearsal.cue_on(node, FRAME_CUES)  # the lidar frame: the prediction follows in ~1.8 ms

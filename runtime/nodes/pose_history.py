@@ -22,6 +22,12 @@ from collections import deque
 from runtime.controller.base import VehicleState
 from runtime.messages import VehiclePose
 
+# A pose is stamped on the vehicle's clock as it is published, so one ahead of a subscriber's
+# clock by more than a clock sync's error is a glitch; admitted, it would hold back every genuine
+# pose until then (out of order) while the node used it frozen (no dead reckoning backwards). The
+# subscriptions of the tracker and the controller admit at most this much (the default: 0.25 s).
+POSE_MAX_FUTURE_S = 0.05
+
 
 def dead_reckoned(pose: VehiclePose, t: float) -> tuple[float, float, float]:
     """(x, y, heading) at t >= pose.stamp, dead-reckoned at the pose's speed and yaw rate; a t

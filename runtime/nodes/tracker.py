@@ -26,7 +26,7 @@ from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
-from runtime.nodes.pose_history import PoseHistory, state_at
+from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
@@ -76,7 +76,7 @@ class TrackerCore:
     """The node's logic without I/O: a detection and the latest pose in, two payloads out."""
 
     def __init__(self, ctx_deployment, tracker, mount) -> None:
-        pipe = tracker.tracking.pipelines[ctx_deployment.control.pipeline]
+        pipe = tracker.pipeline(ctx_deployment.control.pipeline)
         noise = tracker.sensor.noise()
         from runtime.estimator import make_estimator
 
@@ -275,7 +275,7 @@ def run(ctx: NodeContext) -> int:
 
         prio = dep.control.rehearsal_priority
         rehearsal = Rehearsal("tracker", rehearse if twin is not None else None, priority=prio)
-        node.subscribe("vehicle/pose", on_pose)
+        node.subscribe("vehicle/pose", on_pose, max_future_s=POSE_MAX_FUTURE_S)
         det_sub = node.subscribe("perception/detection", on_detection)
         rehearsal.cue_on(node, FRAME_CUES)  # the bridge's input: its detection follows within 1 ms
         if ctx.await_promotion is not None:

@@ -114,5 +114,14 @@ class SpeedGovernor:
         self.last = GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
         return self.last
 
+    def disengaged(self, now: float, measured: float) -> None:
+        """A tick that commanded no motion (stale inputs, the controller's own stop): the vehicle
+        is braking, so the cap follows its measured speed down, and on the next governed tick it
+        rises from there at `resume_accel` (not by `resume_accel` times the whole pause)."""
+        if self._cap is None or not (math.isfinite(now) and math.isfinite(measured)):
+            return  # never governed yet (the start): the controller's own limits apply
+        self._cap = min(self._cap, abs(measured))
+        self._t = now
+
     def reset(self) -> None:
         self._cap = self._t = self._stop = None

@@ -20,8 +20,10 @@ def govern_command(
     cov_trace: float,
     measured: float,
 ) -> ControlCommand:
-    """The controller's command with the governor's speed cap (only Auto commands are governed)."""
+    """The controller's command with the governor's speed cap (only Auto commands are governed;
+    any other tells the governor the vehicle is stopping)."""
     if cmd.mode != "auto":
+        gov.disengaged(cmd.stamp, measured)
         return cmd
     st = gov.step(cmd.stamp, last_update, cov_trace, cmd.speed, measured)
     if st.standby:

@@ -52,7 +52,7 @@ from pydantic import Field, model_validator
 
 from runtime.config import Frozen
 from runtime.controller import reference_kernel as rk
-from runtime.controller.base import Command, ControlOutput, VehicleState
+from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
 from runtime.controller.cascade import CascadeParams, SpeedCascade
 from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
@@ -320,7 +320,7 @@ class LtvMpcController:
 
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
-        u_prev = self._u_prev if self._u_prev is not None else state.steer
+        u_prev = self._u_prev if self._u_prev is not None else steering_memory(state.steer)
         u_prev = min(max(u_prev, -self.max_steer), self.max_steer)
         if forecast_is_usable(reference):
             return self._stop(state, u_prev, t0)

@@ -477,7 +477,9 @@ class CanCodec:
         counter = int(values["Counter"])
         if msg.name == COMMAND:
             front, rear = float(values["SteerFront"]), float(values["SteerRear"])
-            if abs(front + rear) > 0.5 * self._ranges[(COMMAND, "SteerRear")].scale:
+            # One LSB apart is allowed (the DBC's rule): a sender that rounds each axle's angle
+            # on its own may land there; two LSB is not a rounding.
+            if abs(front + rear) > 1.5 * self._ranges[(COMMAND, "SteerRear")].scale:
                 return Rejected(
                     RejectReason.INCONSISTENT, fid, f"SteerRear={rear:g} is not -SteerFront={-front:g}"
                 )
