@@ -1,4 +1,8 @@
+import re
+import tomllib
+
 from runtime.config_doc import render
+from runtime.nodes.settings import Deployment
 
 
 def test_config_reference_is_current(repo):
@@ -14,3 +18,16 @@ def test_readme_quick_start_is_two_make_targets(repo):
     makefile = (repo / "Makefile").read_text()
     assert "\ndemo:" in makefile and "\ntest:" in makefile
     assert "make test" in (repo / ".ci" / "run").read_text()
+
+
+def test_deployment_snippets_in_the_docs_load(repo):
+    # A reader pastes these into a deployment file; the loader forbids unknown keys, so a snippet
+    # with a section one level off is rejected on the vehicle, not here, unless checked.
+    checked = []
+    for doc in [*sorted((repo / "docs").glob("*.md")), repo / "README.md"]:
+        for block in re.findall(r"```toml\n(.*?)```", doc.read_text(), re.S):
+            data = tomllib.loads(block)
+            if set(data) <= set(Deployment.model_fields):
+                Deployment.model_validate(data)
+                checked.append(doc.name)
+    assert checked.count("can.md") >= 2
