@@ -86,6 +86,27 @@ def test_the_simulator_hot_path_agrees_with_the_model_functions(vp: VehicleParam
     assert got[7] == pytest.approx(wheel_speed_rate(1.15, 1.4, vp))
 
 
+@pytest.mark.parametrize(
+    ("wheel", "command", "limit"),
+    [
+        (1.0, 2.5, "max_accel"),  # forward, speeding up
+        (1.0, -2.5, "max_decel"),  # forward, braking (and beyond: towards reverse)
+        (-1.0, -2.5, "max_accel"),  # reverse, speeding up backwards
+        (-1.0, 2.5, "max_decel"),  # reverse, braking towards standstill
+        (0.0, -2.5, "max_accel"),  # setting off backwards
+        (0.0, 2.5, "max_accel"),  # setting off forwards
+    ],
+)
+def test_the_speed_response_limits_acceleration_and_braking_of_the_magnitude(
+    wheel: float, command: float, limit: str, vp: VehicleParams
+) -> None:
+    rate = wheel_speed_rate(wheel, command, vp)
+    assert abs(rate) == pytest.approx(getattr(vp.drive, limit))
+    sim = VehicleSim(vp, at_rest(speed=wheel))
+    state = [0.0, 0.0, 0.0, wheel, 0.0, 0.0, 0.0, wheel]
+    assert sim._rates(state, 0.0, command, 0.002)[7] == pytest.approx(rate)
+
+
 # -- actuators -------------------------------------------------------------------------------------
 
 

@@ -89,10 +89,14 @@ def steering_rate(steer: float, command: float, p: VehicleParams, min_tau: float
 
 
 def wheel_speed_rate(wheel_speed: float, command: float, p: VehicleParams) -> float:
-    """Drive ECU: first-order speed response, acceleration clipped."""
+    """Drive ECU: first-order speed response, acceleration clipped. Acceleration and braking are
+    of the speed's magnitude: in reverse, speeding up backwards is limited by max_accel and
+    braking towards standstill by max_decel."""
     d = p.drive
     target = min(max(command, -d.max_speed), d.max_speed)
     rate = (target - wheel_speed) / d.speed_tau
+    if wheel_speed < 0.0 or (wheel_speed == 0.0 and rate < 0.0):
+        return min(max(rate, -d.max_accel), d.max_decel)
     return min(max(rate, -d.max_decel), d.max_accel)
 
 
@@ -249,7 +253,11 @@ class VehicleSim:
         target = min(max(steer_cmd, -c_.steer_max), c_.steer_max)
         ddelta = min(max((target - delta) / max(c_.steer_tau, h), -c_.steer_rate), c_.steer_rate)
         target = min(max(speed_cmd, -c_.speed_max), c_.speed_max)
-        duw = min(max((target - uw) / c_.speed_tau, -c_.decel), c_.accel)
+        duw = (target - uw) / c_.speed_tau
+        if uw < 0.0 or (uw == 0.0 and duw < 0.0):  # in reverse (wheel_speed_rate)
+            duw = min(max(duw, -c_.accel), c_.decel)
+        else:
+            duw = min(max(duw, -c_.decel), c_.accel)
         c, sn = math.cos(theta), math.sin(theta)
         if self._dynamic:
             u, v, r = s[U], s[V], s[R]
