@@ -434,3 +434,11 @@ def test_a_sole_classified_object_is_taken_whatever_the_gate_says():
     two = np.array([[2.0, 0.5, 1.0], [6.1, 0.0, 1.0]])
     r2 = sel.select(0.1, two, far, classified=True)
     assert r2.reason == "tracked" and np.allclose(r2.position, [6.1, 0.0])
+
+
+def test_a_voxel_too_fine_for_the_cell_keys_is_a_config_error():
+    from pydantic import ValidationError
+
+    DetectorConfig(cluster_eps_m=0.01, max_range_m=500.0)  # 5e4 cells per axis: the keys hold 1e6
+    with pytest.raises(ValidationError, match="cluster_eps_m"):
+        DetectorConfig(cluster_eps_m=1e-5)

@@ -45,8 +45,11 @@ class DetectorConfig(Frozen):
     max_range_m: float = Field(
         40.0, gt=0, le=MAX_RANGE_M, allow_inf_nan=False, description="planar range kept, m"
     )
+    # At least 1 cm (finer than any lidar's range noise): the cells across max_range_m must fit
+    # the cell keys' _BITS per axis (500 m / 1 cm = 5e4 of the 1e6), or distant clusters would
+    # alias onto one key and merge.
     cluster_eps_m: float = Field(
-        0.3, gt=0, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
+        0.3, ge=0.01, allow_inf_nan=False, description="voxel size: points of touching cells cluster, m"
     )
     min_points: int = Field(2, ge=1, description="a target cluster has at least this many returns")
     max_points: int = Field(400, ge=1, description="... and at most this many (larger: a structure)")
