@@ -11,21 +11,32 @@ between the poses around it or dead-reckoned past the newest (runtime/nodes/pose
 the lockstep loop places each frame; a frame no pose within `control.pose_timeout_s` brackets or
 precedes is not placed: counted on diag/tracker/drops (reason no_pose), and the controller's pose
 watchdog sees the silence.
+
+The forecast history is of one track: when the estimator re-initialises on its own (status
+"init": after rejections in a row, or a gap longer than its max_dt) it is cleared, as after a
+divergence reset, and the forecasts are withheld until the predictor is warm again (the
+controller stops meanwhile): fitted across the jump, a target standing still was forecast 2 km
+away. A payload the core cannot build (a forecast or an estimate beyond the bus's bounds) is
+withheld and counted in `refused`, never raised into the node's callback, which would lose the
+frame's other payload too.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
+from pydantic import ValidationError
 
 from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
-from runtime.messages import Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.messages import MAX_SPEED_MPS, Detection, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
@@ -36,6 +47,11 @@ from runtime.safety.hooks import check_estimate
 from runtime.tracker_config import load_tracker
 
 log = logging.getLogger(__name__)
+
+# A forecast whose end lies farther from the estimate than the fastest target the bus carries
+# (MAX_SPEED_MPS) covers in the horizon, plus this, is a predictor's wild extrapolation, not a
+# forecast: withheld like one that is not ok.
+FORECAST_SLACK_M = 10.0
 
 
 class _History:
@@ -91,6 +107,9 @@ class TrackerCore:
         self.history = _History(tracker.prediction.history_len)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
+        # Payloads withheld because they cannot or must not be built, by reason (diagnostics):
+        # prediction_invalid, prediction_implausible, estimate_invalid, velocity_implausible.
+        self.refused: Counter[str] = Counter()
 
     def reset(self) -> None:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
@@ -120,7 +139,13 @@ class TrackerCore:
         self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
             return None, lambda: None
+        if est.status == "init":  # a new track (module docstring): the old estimates are of another
+            self.history.clear()
         self.history.append(det.stamp, est.position)
+
+        def finish() -> TargetEstimate | None:
+            return self._estimate_payload(det, est)
+
         t, xy = self.history.arrays()
         t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
@@ -132,39 +157,64 @@ class TrackerCore:
             # past the hovering drone on a two-point extrapolation.
             self.withheld += 1
             self.last_ms.update(history=(t2 - t1) * 1e3, predictor=(t3 - t2) * 1e3)
-            return None, lambda: self._estimate_payload(det, est)
-        prediction = TargetPrediction(
-            stamp=det.stamp,
-            # tolist(): the same Python floats as float(v) per element, in one C call per axis
-            t=tuple(fc.t.tolist()),
-            x=tuple(fc.xy[:, 0].tolist()),
-            y=tuple(fc.xy[:, 1].tolist()),
-            j_score=fc.j_score,
-            weights=fc.weights,
-            method=self.method,
-            detection_seq=det.seq,
-            seq=seq,
-        )
+            return None, finish
+        x, y = fc.xy[:, 0].tolist(), fc.xy[:, 1].tolist()  # the same floats as float(v), one C call
+        reach = MAX_SPEED_MPS * (float(fc.t[-1]) - det.stamp) + FORECAST_SLACK_M
+        if not math.hypot(x[-1] - float(est.position[0]), y[-1] - float(est.position[1])) <= reach:
+            self._refuse("prediction_implausible", det, f"its end at ({x[-1]:.0f}, {y[-1]:.0f}) m")
+            return None, finish
+        try:
+            prediction = TargetPrediction(
+                stamp=det.stamp,
+                t=tuple(fc.t.tolist()),
+                x=tuple(x),
+                y=tuple(y),
+                j_score=fc.j_score,
+                weights=fc.weights,
+                method=self.method,
+                detection_seq=det.seq,
+                seq=seq,
+            )
+        except ValidationError as exc:
+            self._refuse("prediction_invalid", det, str(exc.errors()[0]["msg"]))
+            return None, finish
         self.last_ms.update(
             history=(t2 - t1) * 1e3,
             predictor=(t3 - t2) * 1e3,
             prediction_msg=(time.perf_counter() - t3) * 1e3,
         )
 
-        return prediction, lambda: self._estimate_payload(det, est)
+        return prediction, finish
 
-    @staticmethod
-    def _estimate_payload(det: Detection, est) -> TargetEstimate:
+    def _refuse(self, reason: str, det: Detection, detail: str) -> None:
+        """Count a payload withheld for `reason`; logged at the 1st, 10th, 100th and every 1000th."""
+        self.refused[reason] += 1
+        if self.refused[reason] in (1, 10, 100) or self.refused[reason] % 1000 == 0:
+            log.warning(
+                "tracker: %s for detection %d (%s); %d so far", reason, det.seq, detail, self.refused[reason]
+            )
+
+    def _estimate_payload(self, det: Detection, est) -> TargetEstimate | None:
         cov, vel = est.covariance, est.velocity
-        return TargetEstimate(
-            stamp=det.stamp,
-            x=float(est.position[0]),
-            y=float(est.position[1]),
-            vx=None if vel is None else float(vel[0]),
-            vy=None if vel is None else float(vel[1]),
-            covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
-            status=est.status if est.status != "waiting" else "predicted",
-        )
+        if vel is not None and not math.hypot(float(vel[0]), float(vel[1])) <= MAX_SPEED_MPS:
+            # Faster than any target the bus carries (a relative-frame filter's first frames
+            # report the vehicle's turn as the target's motion): the position is still good.
+            self._refuse(
+                "velocity_implausible", det, f"|v| {math.hypot(float(vel[0]), float(vel[1])):.1f} m/s"
+            )
+            vel = None
+        try:
+            return TargetEstimate(
+                stamp=det.stamp,
+                x=float(est.position[0]),
+                y=float(est.position[1]),
+                vx=None if vel is None else float(vel[0]),
+                vy=None if vel is None else float(vel[1]),
+                covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[0, 1]), float(cov[1, 1]))),
+                status=est.status if est.status != "waiting" else "predicted",
+            )
+        except ValidationError as exc:
+            return self._refuse("estimate_invalid", det, str(exc.errors()[0]["msg"]))
 
 
 def run(ctx: NodeContext) -> int:

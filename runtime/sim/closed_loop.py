@@ -120,6 +120,9 @@ def run_tracking(
             est = estimator.step(frame, odom)
             est_rec.record_frame(frame_i, frame, odom, true.pose, mount, shadows)
             if est.valid:
+                if est.status == "init":  # a new track: the tracker node clears its history too
+                    hist_t.clear()
+                    hist_xy.clear()
                 hist_t.append(est.t)
                 hist_xy.append(est.position)
                 lo = max(0, len(hist_t) - history_len)
