@@ -3,7 +3,12 @@
 Same code on socketcan (a vehicle's can0, or vcan0) and on the simulated bus: only the [can.bus]
 section of the deployment differs. A command is sent the moment it arrives (no extra wait). If
 commands stop for longer than `control.command_timeout_s`, the driver itself sends Standby frames
-with speed 0 (a second watchdog in front of the ECU's own timeout).
+with speed 0 (a second watchdog in front of the ECU's own timeout). When it is stopped, its last
+frames are stop frames (speed 0), so the vehicle stops at once rather than at the ECU's timeout.
+
+A bus that refuses every send for a while (`LinkWatch`: a dead simulated-bus server, a CAN adapter
+gone) ends the node with exit code 1 for the launcher to restart it with a fresh bus: python-can's
+socketcand client never notices a closed server while receiving, so the sends are what tell.
 """
 
 from __future__ import annotations
@@ -11,10 +16,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from runtime.drivers.can.bus import open_bus
 from runtime.drivers.can.codec import CanCodec, Fault, Mode, StatusFrame
-from runtime.drivers.can.driver import CanDriver
+from runtime.drivers.can.driver import CanDriver, LinkWatch
 from runtime.errors import DriverError
 from runtime.messages import ControlCommand, VehicleStatus
 from runtime.nodes import diag
@@ -30,6 +36,16 @@ _FAULT_NAMES = {
     Fault.CMD_INVALID: "cmd_invalid",
     Fault.LIMITED: "limited",
 }
+# The link is lost after this many failed sends in a row over at least this long (LinkWatch). Sends
+# go out at 20 Hz at least (commands, else the watchdog's Standby frames), so that is ~10 sends: a
+# burst of ENOBUFS or a bus-off restart (restart-ms 100, docs/can.md) is ridden out, a dead bus
+# ends the node well within a second. The ECU has stopped the vehicle by then (its 0.2 s timeout).
+LINK_LOST_FAILURES = 3
+LINK_LOST_S = 0.5
+STOP_FRAMES = 2  # the second one covers a first that the ECU rejected
+# Status frames (50 Hz) that flowed and then stopped for this long: warn (status_lost counts only
+# the frames missing between two received ones, so a silent ECU shows nowhere else in this node).
+STATUS_SILENT_S = 1.0
 
 
 def status_payload(frame: StatusFrame, stamp: float) -> VehicleStatus:
@@ -44,31 +60,98 @@ def status_payload(frame: StatusFrame, stamp: float) -> VehicleStatus:
     )
 
 
+class CommandSender:
+    """The node's one way onto the bus: sends in order, watches the link, ends with stop frames.
+
+    Sends from the command callback and from the watchdog thread are serialised (the counter must
+    be in send order), and each outcome feeds a :class:`LinkWatch`: ``lost`` is set once the link
+    is gone. After :meth:`stop` nothing more is sent, so the stop frames are the last frames of the
+    process even when a command callback is still running.
+    """
+
+    def __init__(
+        self,
+        driver: CanDriver,
+        watch: LinkWatch | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.driver = driver
+        self.watch = watch or LinkWatch(LINK_LOST_FAILURES, LINK_LOST_S)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self.lost = threading.Event()
+        self.last_mode: Mode | None = None  # of the last frame that left
+        self.last_error: DriverError | None = None
+        self._stopped = False
+
+    def send(self, speed: float, steer: float, mode: Mode) -> int | None:
+        """Send one command and return its counter; None once stopped (nothing sent). Raises as
+        ``CanDriver.send_command`` does: ValueError (NaN, bad mode), DriverError (counted here)."""
+        with self._lock:
+            if self._stopped:
+                return None
+            try:
+                counter = self.driver.send_command(speed, steer, mode)
+            except DriverError as exc:
+                self.last_error = exc
+                if self.watch.failed(self._clock()):
+                    self.lost.set()
+                raise
+            self.watch.sent(self._clock())
+            self.last_mode = Mode(mode)
+            return counter
+
+    def stop_mode(self) -> Mode:
+        """The mode of a frame that stops the vehicle: Standby, or Estop after an Estop (a Standby
+        frame releases the ECU's e-stop latch, which only a deliberate Standby command may do)."""
+        return Mode.ESTOP if self.last_mode is Mode.ESTOP else Mode.STANDBY
+
+    def stop(self, frames: int = STOP_FRAMES) -> int:
+        """Send the stop frames, speed 0, and nothing after them; returns how many left (0 on a
+        second call). Standby, or Estop after an Estop: a Standby frame releases the ECU's e-stop
+        latch, and a stopping node must not be what lets the vehicle drive again. A failed send
+        ends it quietly: on a gone bus there is nothing more to do."""
+        with self._lock:
+            if self._stopped:
+                return 0
+            self._stopped = True
+            mode = self.stop_mode()
+            for sent in range(frames):
+                try:
+                    self.driver.send_command(0.0, 0.0, mode)
+                except DriverError:
+                    return sent
+            return frames
+
+
 def run(ctx: NodeContext) -> int:
-    from runtime.bus.node import Node
+    from runtime.bus.node import Node, RateLimitedLog
 
     dep = ctx.deployment
     codec = CanCodec(str(dep.resolve(dep.can.dbc)))
     bus = open_bus(dep.can.bus)
     driver = CanDriver(bus, codec)
-    lock = threading.Lock()
+    sender = CommandSender(driver)
+    # A failing bus fails every send (20-40 a second): one line per kind per 5 s, with the count.
+    rate_log = RateLimitedLog(log)
     last_command = [0.0]
     timeout = dep.control.command_timeout_s
     try:
         with ctx.open_session() as session, Node("can_driver", ctx.vehicle_id, session) as node:
             pub_status = node.publisher("vehicle/status")
 
-            def send(speed: float, steer: float, mode: Mode) -> int:
-                with lock:  # one writer at a time: the counter must be in send order
-                    return driver.send_command(speed, steer, mode)
-
             def on_command(cmd: ControlCommand) -> None:
                 spans = Spans()
                 rehearsal.served()
                 try:
-                    counter = send(cmd.speed, cmd.steer, _MODES[cmd.mode])
-                except (ValueError, DriverError) as exc:  # NaN/bad mode, or the bus failed
-                    log.warning("command not sent: %s", exc)
+                    counter = sender.send(cmd.speed, cmd.steer, _MODES[cmd.mode])
+                except ValueError as exc:  # NaN or a bad mode: nothing sent, the bus is fine
+                    rate_log.warning("invalid", f"command not sent: {exc}")
+                    return
+                except DriverError as exc:  # the bus failed: counted by the sender's LinkWatch
+                    rate_log.warning("send", f"command not sent: {exc}")
+                    return
+                if counter is None:  # stopping: the stop frames have gone, they stay the last
                     return
                 spans.mark("send")
                 t_send = spans.wall_now()
@@ -109,25 +192,49 @@ def run(ctx: NodeContext) -> int:
             rehearsal.cue_on(node, ("target/prediction",))
 
             def watchdog() -> None:
-                while not ctx.stop.wait(0.05):
+                while not ctx.stop.wait(0.05) and not sender.lost.is_set():
                     if time.time() - last_command[0] > timeout:
-                        try:
-                            send(0.0, 0.0, Mode.STANDBY)
-                        except Exception:  # a bus error must not kill the watchdog
-                            log.exception("watchdog stop frame failed")
+                        try:  # held in Estop after one: commands that stop do not release the latch
+                            sender.send(0.0, 0.0, sender.stop_mode())
+                        except Exception as exc:  # a bus error must not kill the watchdog
+                            rate_log.warning("watchdog", f"watchdog stop frame not sent: {exc}")
 
             threading.Thread(target=watchdog, name="can-watchdog", daemon=True).start()
+            last_status: float | None = None  # monotonic, of the last accepted status frame
+            started = time.monotonic()
+
+            def stats() -> dict[str, object]:
+                age = time.monotonic() - (started if last_status is None else last_status)
+                return {**driver.stats(), "status_age_s": round(age, 3)}
+
             next_diag = 0.0
-            while not ctx.stop.is_set():
+            while not ctx.stop.is_set() and not sender.lost.is_set():
                 got = driver.poll_status(timeout=0.05)
                 if got is not None and hasattr(got, "frame"):
                     pub_status.put(status_payload(got.frame, time.time()))
+                    last_status = time.monotonic()
+                elif last_status is not None and time.monotonic() - last_status > STATUS_SILENT_S:
+                    silent = time.monotonic() - last_status
+                    rate_log.warning("status", f"no UGV_Status frame for {silent:.1f} s (ECU or bus gone?)")
                 now = time.time()
                 if now >= next_diag:
                     next_diag = now + 1.0
-                    diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
-            diag.put(session, ctx.vehicle_id, "can_driver", "stats", driver.stats())
+                    diag.put(session, ctx.vehicle_id, "can_driver", "stats", stats())
+            # At once, before the session closes: commands still arriving are refused from here on.
+            sender.stop()
+            diag.put(session, ctx.vehicle_id, "can_driver", "stats", stats())
             rehearsal.close()
     finally:
+        sender.stop()  # on an error path too (a no-op when sent above)
         bus.shutdown()
+    if sender.lost.is_set():
+        failing = sender.watch.failing_for(time.monotonic())
+        log.error(
+            "CAN link lost: %d sends failed in a row over %.2f s (last: %s); exiting for the launcher "
+            "to restart the node",
+            sender.watch.failures,
+            failing,
+            sender.last_error,
+        )
+        return 1
     return 0

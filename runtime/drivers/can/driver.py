@@ -11,7 +11,8 @@ only with ``strict=True``); a bus that fails to send or receive raises ``DriverE
 node must know its link is gone (it stops and lets the launcher restart it). On the simulated bus
 a vanished server shows up on the second send after it went (python-can's socketcand client does
 not notice end-of-stream while receiving: its ``recv`` just returns None), so a node that sends
-every tick learns it within two ticks.
+every tick learns it within two ticks. :class:`LinkWatch` decides when failed sends mean the link
+is gone (the CAN driver node, runtime/nodes/can_driver.py, then exits non-zero).
 
 Threads: sending and receiving may run in two different threads (one each); they share no
 mutable state besides their own counters.
@@ -66,6 +67,45 @@ class SendStats:
     sent: int
     clamped: int
     errors: int
+
+
+class LinkWatch:
+    """When a run of failed sends means the link is gone (pure: explicit times, no I/O).
+
+    The node that owns the bus reports every send: ``sent(now)`` after one that left,
+    ``failed(now)`` after one that raised ``DriverError``. The link is lost once sends have failed
+    ``max_failures`` times in a row *and* the run of failures has lasted ``timeout_s``: one failed
+    send is not a lost link (a real bus under a burst fills its transmit queue, ENOBUFS, and a
+    bus-off interface restarts within ``restart-ms``, docs/can.md), but a bus that refuses every
+    frame for that long will not come back on its own; the node then exits and the launcher
+    restarts it with a fresh bus. Lost stays lost: nothing on a dead socket succeeds again.
+    """
+
+    def __init__(self, max_failures: int = 3, timeout_s: float = 0.5) -> None:
+        if max_failures < 1 or timeout_s < 0:
+            raise ValueError(f"need max_failures >= 1 and timeout_s >= 0, got {max_failures}, {timeout_s}")
+        self.max_failures = max_failures
+        self.timeout_s = timeout_s
+        self.failures = 0  # in a row
+        self._since: float | None = None  # first failure of the current run
+        self.lost = False
+
+    def sent(self, now: float) -> None:
+        if not self.lost:
+            self.failures, self._since = 0, None
+
+    def failed(self, now: float) -> bool:
+        """Count one failed send; True once the link is lost."""
+        self.failures += 1
+        if self._since is None:
+            self._since = now
+        if self.failures >= self.max_failures and now - self._since >= self.timeout_s:
+            self.lost = True
+        return self.lost
+
+    def failing_for(self, now: float) -> float:
+        """Seconds since the first failure of the current run (0 while sends succeed)."""
+        return 0.0 if self._since is None else now - self._since
 
 
 class _Endpoint:

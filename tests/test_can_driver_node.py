@@ -1,0 +1,199 @@
+"""The CAN driver node: it ends when its bus is gone, and its last frames are stop frames.
+
+The node's `run` runs in a thread of the test, against an in-process simulated bus (SimBusThread)
+and an in-process zenoh router on a free loopback port (multicast scouting off:
+deploy/zenoh/node.json5); the test sets the node's stop event whatever happens.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import can
+import pytest
+
+from runtime.bus.node import Node
+from runtime.bus.router import open_router
+from runtime.bus.session import open_session
+from runtime.demo import DEPLOY, free_port
+from runtime.drivers.can import BusConfig, CanCodec, CanDriver, CommandFrame, Mode, open_bus, sim_bus_config
+from runtime.drivers.can.driver import LinkWatch, frame_from_message
+from runtime.drivers.can.simbus import SimBusThread
+from runtime.errors import DriverError
+from runtime.messages import ControlCommand
+from runtime.nodes.can_driver import LINK_LOST_S, CommandSender, run
+from runtime.nodes.settings import CanSection, Deployment, NodeContext
+from tests.node_process import wait_alive
+
+NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
+CODEC = CanCodec()
+CMD = CODEC.command_id
+
+
+def _commands(bus: can.BusABC, wait_s: float = 0.2) -> list[CommandFrame]:
+    """Every command frame waiting on `bus`, decoded, until it stays quiet for `wait_s`."""
+    out = []
+    while (msg := bus.recv(wait_s)) is not None:
+        if msg.arbitration_id == CMD:
+            decoded = CODEC.decode(frame_from_message(msg))
+            assert isinstance(decoded, CommandFrame), decoded
+            out.append(decoded)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The pure parts
+
+
+def test_link_watch_needs_a_run_of_failures_that_lasts():
+    watch = LinkWatch(max_failures=3, timeout_s=0.5)
+    assert not watch.failed(0.0) and not watch.failed(0.1)
+    assert not watch.failed(0.2)  # three in a row, but over 0.2 s only: a burst, ridden out
+    watch.sent(0.3)  # one that left resets the run
+    assert watch.failures == 0 and watch.failing_for(0.3) == 0.0
+    assert not watch.failed(1.0)
+    assert not watch.failed(1.6)  # long enough, but two failures only
+    assert watch.failed(1.7) and watch.lost
+    watch.sent(1.8)
+    assert watch.lost  # lost stays lost: the node exits
+    with pytest.raises(ValueError):
+        LinkWatch(max_failures=0)
+
+
+def test_the_stop_frames_are_the_last_frames_and_keep_an_estop():
+    channel = f"ugv-{uuid.uuid4().hex}"
+    for last, stop_mode in ((Mode.AUTO, Mode.STANDBY), (Mode.ESTOP, Mode.ESTOP)):
+        with (
+            open_bus(BusConfig(interface="virtual", channel=channel)) as bus,
+            open_bus(BusConfig(interface="virtual", channel=channel)) as ecu,
+        ):
+            sender = CommandSender(CanDriver(bus))
+            assert sender.send(1.0, 0.1, last) == 0
+            assert sender.stop() == 2
+            assert sender.send(1.0, 0.1, Mode.AUTO) is None  # after the stop: nothing more
+            assert sender.stop() == 0
+            frames = _commands(ecu, 0.05)
+            assert [(f.mode, f.speed) for f in frames] == [(last, 1.0), (stop_mode, 0.0), (stop_mode, 0.0)]
+            assert [f.counter for f in frames] == [0, 1, 2]  # in order: the ECU accepts both
+
+
+def test_a_gone_bus_server_sets_lost_within_the_timeout():
+    with SimBusThread() as hub:
+        bus = open_bus(sim_bus_config(hub.port))
+    with bus:
+        sender = CommandSender(CanDriver(bus))
+        t0, errors = time.monotonic(), 0
+        while not sender.lost.is_set() and time.monotonic() - t0 < 3.0:
+            try:
+                sender.send(0.0, 0.0, Mode.STANDBY)
+            except DriverError:
+                errors += 1
+            time.sleep(0.05)
+        assert sender.lost.is_set(), f"{errors} failed sends, link not lost"
+        assert LINK_LOST_S <= time.monotonic() - t0 < LINK_LOST_S + 1.0
+        assert sender.stop() == 0  # nothing goes on a gone bus, and nothing raises
+
+
+# ---------------------------------------------------------------------------------------------
+# The node
+
+
+@contextmanager
+def _node(
+    port: int, endpoint: str, vehicle: str
+) -> Iterator[tuple[threading.Thread, list[int], NodeContext]]:
+    dep = Deployment(source_dir=str(DEPLOY), can=CanSection(bus=sim_bus_config(port)))
+    ctx = NodeContext("can_driver", dep, vehicle, [endpoint], threading.Event())
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(run(ctx)), name="can-driver-node", daemon=True)
+    thread.start()
+    try:
+        yield thread, result, ctx
+    finally:
+        ctx.stop.set()
+        thread.join(10)
+
+
+def test_the_node_sends_stop_frames_when_stopped():
+    vehicle = f"t{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_router(endpoint),
+        SimBusThread() as hub,
+        open_bus(sim_bus_config(hub.port)) as ecu,
+        _node(hub.port, endpoint, vehicle) as (thread, result, ctx),
+        open_session(NODE_CONFIG, connect=[endpoint]) as session,
+        Node("controller", vehicle, session) as controller,
+    ):
+        assert wait_alive(session, vehicle, "can_driver", timeout_s=15), "the CAN driver did not come up"
+        pub = controller.publisher("control/command")
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:  # Auto commands at 20 Hz right up to the stop
+            pub.put(
+                ControlCommand(
+                    stamp=time.time(), seq=pub.next_seq, speed=1.0, steer=0.05, mode="auto",
+                    qp_status="solved", solve_ms=1.0,
+                )
+            )  # fmt: skip
+            time.sleep(0.05)
+        ctx.stop.set()
+        thread.join(5)
+        assert result == [0]
+        frames = _commands(ecu)
+        assert any(f.mode is Mode.AUTO and f.speed == pytest.approx(1.0) for f in frames)
+        assert [(f.mode, f.speed) for f in frames[-2:]] == [(Mode.STANDBY, 0.0)] * 2
+
+
+def test_the_node_exits_non_zero_when_its_bus_server_goes():
+    vehicle = f"t{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    hub = SimBusThread().start()
+    try:
+        with open_router(endpoint), _node(hub.port, endpoint, vehicle) as (thread, result, _):
+            with open_session(NODE_CONFIG, connect=[endpoint]) as session:
+                assert wait_alive(session, vehicle, "can_driver", timeout_s=15), (
+                    "the CAN driver did not come up"
+                )
+            time.sleep(0.3)  # the watchdog's Standby frames flow
+            hub.stop()
+            thread.join(LINK_LOST_S + 2.5)  # the watchdog sends at 20 Hz: lost after LINK_LOST_S
+            assert not thread.is_alive(), "the node lives on without its bus"
+            assert result == [1]
+    finally:
+        hub.stop()
+
+
+def test_the_watchdog_keeps_an_estop_when_commands_stop():
+    """The watchdog's frames stop the vehicle as Standby, except after an Estop: a Standby frame
+    would release the ECU's latch, which only a deliberate Standby command may do."""
+    vehicle = f"t{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        open_router(endpoint),
+        SimBusThread() as hub,
+        open_bus(sim_bus_config(hub.port)) as ecu,
+        _node(hub.port, endpoint, vehicle) as (thread, result, ctx),
+        open_session(NODE_CONFIG, connect=[endpoint]) as session,
+        Node("controller", vehicle, session) as controller,
+    ):
+        assert wait_alive(session, vehicle, "can_driver", timeout_s=15), "the CAN driver did not come up"
+        pub = controller.publisher("control/command")
+        for _ in range(6):
+            pub.put(
+                ControlCommand(
+                    stamp=time.time(), seq=pub.next_seq, speed=0.0, steer=0.0, mode="estop",
+                    qp_status="none", solve_ms=0.0,
+                )
+            )  # fmt: skip
+            time.sleep(0.05)
+        time.sleep(0.6)  # commands stopped: the watchdog sends after control.command_timeout_s
+        ctx.stop.set()
+        thread.join(5)
+        assert result == [0]
+        modes = [f.mode for f in _commands(ecu)]
+        assert Mode.ESTOP in modes and len(modes) >= 10  # the Estops, the watchdog's, the stop frames
+        assert set(modes) == {Mode.ESTOP}, modes
