@@ -1,9 +1,21 @@
 """The supervisor: start processes, prefix and collect their logs, restart with backoff, stop cleanly.
 
-Each child runs in its own session (process group), so a stop reaches whatever it spawned, and asks
-the kernel to SIGTERM it if the launcher itself dies (PR_SET_PDEATHSIG): no orphans even on a
-SIGKILL of the launcher. Restarts back off exponentially; a required process that keeps failing
-(more than `max_restarts` within `restart_window_s`) stops the whole launch with exit code 1.
+Each child runs in its own session (process group). When it exits (before any restart) or is stopped,
+the launcher SIGKILLs its group, so whatever it spawned goes with it. If the launcher itself dies,
+SIGKILL included, the kernel SIGTERMs its direct children (PR_SET_PDEATHSIG) and the guardian
+(runtime/launch/guardian.py: a small process in a session of its own, reading a pipe from the
+launcher that closes however the launcher ends) SIGTERMs every child's group, then SIGKILLs what
+is left after the longest stop timeout: the children's own children go too. What can still
+outlive the launcher: a descendant that left its child's group (setsid: a daemon), and everything
+if the guardian is killed with the launcher (a `kill -9` of both); under systemd,
+KillMode=control-group covers those.
+
+Restarts back off exponentially; a process that cannot be started (a missing executable) counts
+as one that failed at once. A required process that keeps failing (more than `max_restarts`
+within `restart_window_s`) stops the whole launch with exit code 1, as does a `log_dir` that cannot
+be created (checked before anything starts). A child's output is read to its end whatever becomes
+of the lines: a log file that fails (a full disk) is given up, a launcher output that fails (a
+closed pipe: `ugv launch ... | head`) drops them, and the child never blocks on a full pipe.
 
 Warm spares (`standby = true` on a node process): a second copy of the node is started with
 `--standby`; it does its imports (most of a Python node's start-up: numpy, pydantic, zenoh, the
@@ -59,6 +71,55 @@ def _child_setup(realtime_priority: int | None) -> Callable[[], None]:
     return setup
 
 
+def _exited(proc: subprocess.Popen[bytes]) -> bool:
+    """Whether `proc` has exited, without reaping it: until `proc.wait()` its zombie keeps its pid, and
+    so its process group's id, from being reused, and a SIGKILL to the group cannot hit a stranger."""
+    if proc.returncode is not None:
+        return True
+    try:
+        return os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:  # reaped meanwhile by a `poll` in another thread (pids(), a harness)
+        return proc.poll() is not None
+
+
+def _wait_exited(proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
+    """`_exited` within `timeout_s`; False if it is still running then."""
+    deadline = time.monotonic() + timeout_s
+    while not _exited(proc):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+def _kill_group(pgid: int, sig: int = signal.SIGKILL) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):  # an empty group: nothing left
+        os.killpg(pgid, sig)
+
+
+def _print_line(line: str) -> None:
+    """The default sink: the launcher's stdout."""
+    try:
+        print(line, flush=True)
+    except BrokenPipeError:
+        # The reader is gone for good (`ugv launch ... | head`): stdout goes to /dev/null, so that
+        # neither the later lines nor the interpreter's flush at exit fail on the pipe again.
+        with contextlib.suppress(OSError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
+        raise
+
+
+def _warn_stderr(msg: str) -> None:
+    with contextlib.suppress(Exception):  # stderr may be the same closed pipe
+        print(f"[launch] warning: {msg}", file=sys.stderr, flush=True)
+
+
+# The guardian (see the module's docstring), a script of the standard library only.
+_GUARDIAN = Path(__file__).with_name("guardian.py")
+
+
 def endpoint_host_port(endpoint: str) -> tuple[str, int]:
     """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
     _, _, addr = endpoint.partition("/")
@@ -86,6 +147,7 @@ class Child:
     backoff: float = 0.0
     done: bool = False
     last_rc: int | None = None
+    start_error: str | None = None  # why the last start failed (Popen's OSError), for the failure message
     pump: threading.Thread | None = None
     spare: subprocess.Popen[bytes] | None = None  # warm spare (standby = true)
     spare_ready: bool = False
@@ -105,10 +167,14 @@ class Supervisor:
     ) -> None:
         self.spec = spec
         self.router_endpoint = router_endpoint or (spec.router.listen if spec.router else None)
-        self.sink = sink or (lambda line: print(line, flush=True))
+        self.sink = sink or _print_line
         self.log_dir = log_dir or (spec.resolve(spec.log_dir) if spec.log_dir else None)
         self.spare_delay_s = spare_delay_s
         self._lock = threading.Lock()
+        self._guardian: subprocess.Popen[bytes] | None = None
+        self._warned: set[str] = set()  # each warning about lost lines once
+        # Lines that could not be written, by destination ("output", "<name>.log"): reported at the end.
+        self.lost_lines: dict[str, int] = {}
         self.children: list[Child] = []
         if spec.router is not None:
             argv = [sys.executable, "-m", "runtime.bus.router", "--listen", self.router_endpoint or ""]
@@ -145,40 +211,125 @@ class Supervisor:
 
     # -- logging ---------------------------------------------------------------------------
     def _log(self, name: str, line: str) -> None:
+        """A line to the sink; never raises (a pump that died would leave its child's pipe full)."""
         text = f"[{name}] {line}"
         with self._lock:
-            self.sink(text)
+            try:
+                self.sink(text)
+                return
+            except Exception as exc:  # a closed stdout (`ugv launch ... | head`), a sink's own failure
+                self.lost_lines["output"] = self.lost_lines.get("output", 0) + 1
+                error = None if "output" in self._warned else repr(exc)
+                self._warned.add("output")
+        if error is not None:
+            _warn_stderr(f"cannot write to the launcher's output ({error}): its lines are dropped")
 
     def _pump(self, child: Child, stream: IO[bytes], log_file: IO[str] | None, spare: bool = False) -> None:
+        # Read to the end whatever becomes of the lines: a child whose pipe nobody reads blocks on
+        # its next write once the pipe is full (64 KiB), while it looks alive (no restart, its
+        # liveliness token up).
+        name, lost = child.spec.name, 0
         for raw in iter(stream.readline, b""):
             line = raw.decode(errors="replace").rstrip("\n")
             if spare and line == STANDBY_READY:
                 child.spare_ready = True
-            self._log(child.spec.name, line)
-            if log_file:
+            self._log(name, line)
+            if log_file is None:
+                lost += self.log_dir is not None  # given up below, or never opened
+                continue
+            try:
                 log_file.write(line + "\n")
                 log_file.flush()
-        stream.close()
-        if log_file:
-            log_file.close()
+            except (OSError, ValueError) as exc:  # a full disk: the file is given up, never the pipe
+                lost += 1
+                with contextlib.suppress(OSError, ValueError):
+                    log_file.close()  # flushes again and fails again, but closes
+                log_file = None
+                self._warn_once(
+                    f"{name}.log", f"{name}: its log file failed ({exc}): lines go only to the output"
+                )
+        with contextlib.suppress(OSError):
+            stream.close()
+        if log_file is not None:
+            with contextlib.suppress(OSError, ValueError):
+                log_file.close()
+        if lost:
+            with self._lock:
+                self.lost_lines[f"{name}.log"] = self.lost_lines.get(f"{name}.log", 0) + lost
+
+    def _warn_once(self, key: str, msg: str) -> None:
+        with self._lock:
+            if key in self._warned:
+                return
+            self._warned.add(key)
+        self._log("launch", f"warning: {msg}")
+
+    # -- the guardian ----------------------------------------------------------------------
+    def _start_guardian(self) -> None:
+        grace = max((c.spec.stop_timeout_s for c in self.children), default=3.0)
+        try:
+            self._guardian = subprocess.Popen(
+                [sys.executable, "-I", str(_GUARDIAN), str(grace)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                start_new_session=True,  # neither the terminal's signals nor a kill of our group reach it
+            )
+        except OSError as exc:
+            msg = (
+                f"no guardian ({exc}): a SIGKILL of the launcher would leave the processes' children running"
+            )
+            self._log("launch", f"warning: {msg}")
+
+    def _guard(self, op: str, pgid: int) -> None:
+        guardian = self._guardian
+        if guardian is None or guardian.stdin is None:
+            return
+        try:
+            guardian.stdin.write(f"{op}{pgid}\n".encode())
+            guardian.stdin.flush()
+        except (OSError, ValueError) as exc:  # it died: the launch goes on without
+            self._guardian = None
+            self._log("launch", f"warning: the guardian is gone ({exc!r})")
+
+    def _stop_guardian(self) -> None:
+        guardian, self._guardian = self._guardian, None
+        if guardian is None:
+            return
+        with contextlib.suppress(OSError, ValueError):
+            if guardian.stdin is not None:
+                guardian.stdin.close()  # its EOF: every group is gone already, it exits at once
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            guardian.wait(timeout=2)
 
     # -- lifecycle -------------------------------------------------------------------------
-    def _spawn(self, child: Child, *, spare: bool = False) -> None:
+    def _spawn(self, child: Child, *, spare: bool = False) -> bool:
+        """Start the process (or its warm spare); False if it could not be started."""
         env = {**os.environ, **child.spec.env, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen(
-            [*child.argv, "--standby"] if spare else child.argv,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=env,
-            start_new_session=True,
-            # Nodes get --realtime instead (they switch once up); only raw commands at exec.
-            preexec_fn=_child_setup(child.spec.realtime_priority if child.spec.command else None),
-        )
+        try:
+            proc = subprocess.Popen(
+                [*child.argv, "--standby"] if spare else child.argv,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+                # Nodes get --realtime instead (they switch once up); only raw commands at exec.
+                preexec_fn=_child_setup(child.spec.realtime_priority if child.spec.command else None),
+            )
+        except (OSError, subprocess.SubprocessError) as exc:  # a missing executable, a full process table
+            self._log("launch", f"cannot start {'a warm spare of ' if spare else ''}{child.spec.name}: {exc}")
+            if spare:
+                child.spare_due = time.monotonic() + child.spec.backoff_max_s
+            else:
+                child.starts.append(time.monotonic())  # counts as a start that failed at once
+                child.start_error = str(exc)
+            return False
+        self._guard("+", proc.pid)
         if spare:
             child.spare, child.spare_ready = proc, False
         else:
-            child.proc = proc
+            child.proc, child.start_error = proc, None
             child.starts.append(time.monotonic())
         if child.spec.command and child.spec.realtime_priority is not None:
             with contextlib.suppress(OSError):  # it may have exited already
@@ -190,8 +341,13 @@ class Supervisor:
                     )
         log_file = None
         if self.log_dir:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            log_file = (self.log_dir / f"{child.spec.name}.log").open("a")
+            try:
+                log_file = (self.log_dir / f"{child.spec.name}.log").open("a")
+            except OSError as exc:  # the directory was checked at start: removed since, or full
+                name = child.spec.name
+                self._warn_once(
+                    f"{name}.log", f"{name}: cannot open its log file ({exc}): lines go only to the output"
+                )
         assert proc.stdout is not None
         pump = threading.Thread(target=self._pump, args=(child, proc.stdout, log_file, spare), daemon=True)
         pump.start()
@@ -201,11 +357,19 @@ class Supervisor:
         else:
             child.pump = pump
             self._log("launch", f"started {child.spec.name} (pid {proc.pid})")
+        return True
+
+    def _reap(self, proc: subprocess.Popen[bytes]) -> int:
+        """An exited process: SIGKILL what is left of its group (what it spawned), then reap it."""
+        _kill_group(proc.pid)  # before the reap: the zombie still holds the group's id
+        rc = proc.wait()
+        self._guard("-", proc.pid)
+        return rc
 
     def _promote(self, child: Child) -> bool:
         """Hand the role to the ready spare (SIGUSR1); False if there is none."""
         spare = child.spare
-        if spare is None or not child.spare_ready or spare.poll() is not None:
+        if spare is None or not child.spare_ready or _exited(spare):
             return False
         try:
             os.kill(spare.pid, signal.SIGUSR1)
@@ -218,7 +382,19 @@ class Supervisor:
         self._log("launch", f"promoted the warm spare of {child.spec.name} (pid {spare.pid})")
         return True
 
-    def start(self) -> None:
+    def start(self, stop: threading.Event | None = None) -> None:
+        """Spawn every process (the router first, listening); `stop` set meanwhile spawns no more."""
+        if self.log_dir is not None:
+            # Checked before anything starts (and before the compile): else the first process runs
+            # while the launch fails on the second one's log file.
+            try:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                self.failed = f"log_dir: cannot create {self.log_dir}: {exc}"
+                return
+            if not os.access(self.log_dir, os.W_OK | os.X_OK):
+                self.failed = f"log_dir: {self.log_dir} is not writable"
+                return
         # The kernel nodes' kernels into the cache first (runtime/precompile.py): a second when it
         # is warm; after an update it compiles here once rather than in every node at once.
         from runtime.precompile import compile_for_launch
@@ -226,9 +402,20 @@ class Supervisor:
         seconds = compile_for_launch(self.spec)
         if seconds:
             self._log("launch", f"kernels ready in {seconds:.1f} s")
+        if stop is not None and stop.is_set():  # a SIGTERM during the compile (it may take minutes)
+            self._log("launch", "stopped before any process was started")
+            return
+        self._start_guardian()
         for child in self.children:
+            if stop is not None and stop.is_set():
+                return
             child.spare_due = time.monotonic() + self.spare_delay_s  # spares once everyone is up
-            self._spawn(child)
+            if not self._spawn(child):
+                if child is self.router:
+                    self.failed = f"cannot start the router: {child.start_error}"
+                    return
+                self._ended(child, time.monotonic(), None)  # its restart, as for a crash
+                continue
             listening = child is not self.router or not self.router_endpoint
             if not listening and not wait_listening(str(self.router_endpoint), 10.0):
                 self.failed = "router did not start listening"
@@ -236,7 +423,7 @@ class Supervisor:
         self.started.set()
 
     def pids(self) -> dict[str, int]:
-        return {c.spec.name: c.proc.pid for c in self.children if c.proc and c.proc.poll() is None}
+        return {c.spec.name: c.proc.pid for c in self.children if c.proc and not _exited(c.proc)}
 
     def poll(self) -> None:
         """Reap exited children and restart them per their policy."""
@@ -245,51 +432,66 @@ class Supervisor:
             if child.done:
                 continue
             if child.spec.standby and now >= child.spare_due:
-                if child.spare is not None and child.spare.poll() is not None:
+                if child.spare is not None and _exited(child.spare):
+                    self._reap(child.spare)
                     child.spare = None  # a spare that dies is replaced, but not in a tight loop
                     child.spare_due = now + child.spec.backoff_max_s
                 elif child.spare is None:
                     self._spawn(child, spare=True)
-            if child.proc is not None and child.proc.poll() is None:
-                continue
-            if child.proc is not None:  # it has just exited
-                rc = child.proc.returncode
+            if child.proc is not None:
+                if not _exited(child.proc):
+                    continue
+                rc = self._reap(child.proc)  # it has just exited
                 child.last_rc, child.proc = rc, None
                 self._log("launch", f"{child.spec.name} exited with {rc}")
-                policy = child.spec.restart
-                if policy == "never" or (policy == "on-failure" and rc == 0):
-                    child.done = True
-                    continue
-                recent = [s for s in child.starts if now - s < child.spec.restart_window_s]
-                if len(recent) > child.spec.max_restarts:
-                    child.done = True
-                    window = child.spec.restart_window_s
-                    msg = f"{child.spec.name} keeps failing ({len(recent)} starts in {window} s)"
-                    self._log("launch", msg)
-                    if child.spec.required:
-                        self.failed = msg
-                    continue
-                child.backoff = min(
-                    child.spec.backoff_max_s, child.backoff * 2 if child.backoff else child.spec.backoff_s
-                )
-                # A child that ran well for a while starts its backoff afresh.
-                if child.starts and now - child.starts[-1] > 10 * child.spec.backoff_max_s:
-                    child.backoff = child.spec.backoff_s
-                child.next_start = now + child.backoff
-                if self._promote(child):
-                    continue
-                self._log("launch", f"restarting {child.spec.name} in {child.backoff:.1f} s")
-            if now >= child.next_start:
-                self._spawn(child)
+                self._ended(child, now, rc)
+                continue
+            if now >= child.next_start and not self._spawn(child):
+                self._ended(child, now, None)
+
+    def _ended(self, child: Child, now: float, rc: int | None) -> None:
+        """The restart policy for a process that has exited with `rc`, or could not start (None)."""
+        policy = child.spec.restart
+        if policy == "never" or (policy == "on-failure" and rc == 0):
+            child.done = True
+            return
+        recent = [s for s in child.starts if now - s < child.spec.restart_window_s]
+        if len(recent) > child.spec.max_restarts:
+            child.done = True
+            window = child.spec.restart_window_s
+            msg = f"{child.spec.name} keeps failing ({len(recent)} starts in {window} s)"
+            if rc is None:
+                msg += f": cannot start it: {child.start_error}"
+            self._log("launch", msg)
+            if child.spec.required:
+                self.failed = msg
+            return
+        child.backoff = min(
+            child.spec.backoff_max_s, child.backoff * 2 if child.backoff else child.spec.backoff_s
+        )
+        # A child that ran well for a while starts its backoff afresh.
+        if child.starts and now - child.starts[-1] > 10 * child.spec.backoff_max_s:
+            child.backoff = child.spec.backoff_s
+        child.next_start = now + child.backoff
+        if self._promote(child):
+            return
+        self._log("launch", f"restarting {child.spec.name} in {child.backoff:.1f} s")
 
     def run(self, stop: threading.Event) -> int:
-        self.start()
-        while not stop.is_set() and self.failed is None:
-            self.poll()
-            if all(c.done for c in self.children):
-                break
-            stop.wait(0.05)
-        self.shutdown()
+        try:
+            self.start(stop)
+            while not stop.is_set() and self.failed is None:
+                self.poll()
+                if all(c.done for c in self.children):
+                    break
+                stop.wait(0.05)
+        finally:
+            # Also when something raises (a bug, KeyboardInterrupt): the processes, and what they
+            # spawned, are stopped before it propagates.
+            self.shutdown()
+        if self.lost_lines:
+            lost = ", ".join(f"{n} to {where}" for where, n in sorted(self.lost_lines.items()))
+            _warn_stderr(f"lines that could not be written: {lost}")
         if self.failed:
             self._log("launch", f"failed: {self.failed}")
             return 1
@@ -299,43 +501,52 @@ class Supervisor:
         """Stop every process group in three waves, each SIGTERMed at once and waited for (SIGKILL
         after its stop timeout): the processes, then the `stop_last` ones (a bus the others still
         write to while they stop: their last frames, e.g. the CAN driver's stop frame, arrive), then
-        the router."""
+        the router. Goes through every wave whatever one process does (one stuck in the kernel)."""
         for child in self.children:  # spares first: they hold no session, nothing to drain
             spare, child.spare = child.spare, None
-            if spare is not None:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(spare.pid, signal.SIGKILL)
-                spare.wait(timeout=5)
+            if spare is not None and spare.returncode is None:
+                _kill_group(spare.pid)
+                if _wait_exited(spare, 5.0):
+                    spare.wait()
+                    self._guard("-", spare.pid)
         router = [self.router] if self.router is not None else []
         last = [c for c in self.children if c.spec.stop_last and c not in router]
         first = [c for c in self.children if c not in router and c not in last]
         for wave in (first, last, router):
             self._stop_wave(wave)
+        self._stop_guardian()
 
     def _stop_wave(self, wave: list[Child]) -> None:
         for child in wave:
             proc = child.proc
-            if proc is None or proc.poll() is not None:
+            if proc is None or _exited(proc):
                 continue
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
+            _kill_group(proc.pid, signal.SIGTERM)
         for child in wave:
-            proc = child.proc
-            if proc is None:
-                continue
             try:
-                proc.wait(timeout=child.spec.stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5)
-            # Descendants left in the group (a node's own children) go too.
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)
+                self._stop_child(child)
+            except Exception as exc:  # the next waves (the bus, the router) must still stop
+                self._log("launch", f"warning: stopping {child.spec.name}: {exc!r}")
             child.done = True
-        for child in self.children:
+        for child in wave:  # their last lines, before the next wave's
             if child.pump:
                 child.pump.join(timeout=2)
+
+    def _stop_child(self, child: Child) -> None:
+        proc = child.proc
+        if proc is None or proc.returncode is not None:  # reaped already: its group with it
+            return
+        _wait_exited(proc, child.spec.stop_timeout_s)
+        # The group: the process itself if it outlived its stop timeout, and what it spawned.
+        _kill_group(proc.pid)
+        if not _wait_exited(proc, 5.0):
+            self._log(
+                "launch",
+                f"warning: {child.spec.name} (pid {proc.pid}) outlives its SIGKILL (stuck in the kernel)",
+            )
+            return
+        proc.wait()
+        self._guard("-", proc.pid)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
