@@ -51,8 +51,12 @@ def read_credentials(path: str | Path) -> tuple[str, str]:
 
 
 def check_private(path: str | Path) -> None:
-    """Refuse a credentials file readable by group or others (a password on a shared machine)."""
-    mode = os.stat(path).st_mode
+    """Refuse a credentials file readable by group or others (a password on a shared machine);
+    ConfigError naming the file, also when it is missing or unreadable."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the credentials file: {exc.strerror}") from None
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise ConfigError(f"{path}: readable by group/others (mode {oct(mode & 0o777)}); chmod 600 it")
 

@@ -119,7 +119,8 @@ def _connection_flags(p: argparse.ArgumentParser, default: str) -> None:
 
 
 def _bus_errors(fn):
-    """A router that never answered, or an unreadable recording: a message and exit code 1."""
+    """A router that never answered, an unreadable recording or a file that cannot be written
+    (the report's directory, an @FILE endpoint): one line and exit code 1."""
 
     def wrapped(args: argparse.Namespace) -> int:
         from runtime.bus.session import BusError
@@ -129,6 +130,10 @@ def _bus_errors(fn):
             return fn(args)
         except (BusError, TimeoutError, RecordingError) as exc:
             print(f"ugv {args.command}: {exc}", file=sys.stderr)
+            return 1
+        except OSError as exc:
+            what = f"{exc.filename}: {exc.strerror}" if exc.filename and exc.strerror else str(exc)
+            print(f"ugv {args.command}: {what}", file=sys.stderr)
             return 1
 
     return wrapped
@@ -163,7 +168,10 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
     p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
     p.add_argument(
-        "--wait-for", nargs="*", metavar="KEY", help="start once these short keys have a subscriber "
+        "--wait-for",
+        nargs="*",
+        metavar="KEY",
+        help="start once these short keys have a subscriber "
         "(e.g. perception/detection vehicle/pose: a live tracker is listening); up to 30 s",
     )
     p.set_defaults(func=_bus_errors(cmd_replay))
@@ -180,4 +188,3 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--vehicle", help="vehicle id (default: the first in the recording)")
     p.add_argument("--scenario", help="the run's scenario file: figures per stage (disturbed, smooth)")
     p.set_defaults(func=_bus_errors(cmd_report))
-

@@ -10,11 +10,14 @@ Definitions (the same as `ugv demo`'s summary, so the two agree on one run):
   "error in Y");
 - MPC solve time and QP status from control/command.
 Times in the series are seconds from the epoch (the bench's t = 0; else the first truth).
+
+Every record of those keys is validated as the bus validates it (runtime.messages.decode): one
+that fails (a field missing, an empty prediction, another schema version) is skipped and counted
+per key in `Series.invalid` (the summary's "invalid"), never a crash of the whole report.
 """
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -23,10 +26,24 @@ from typing import Any
 import numpy as np
 
 from runtime.groundstation.mcapfile import Record
+from runtime.messages import (
+    ControlCommand,
+    PayloadRejected,
+    SimEpoch,
+    TargetEstimate,
+    TargetPrediction,
+    TargetTruth,
+    VehiclePose,
+    decode,
+)
 
 __all__ = ["Series", "error_series", "summarize", "to_series"]
 
 WARMUP_S = 2.0  # as runtime.demo.summarize: the estimator's first frames are not the figure
+# The keys the series are made of (diagnostics, liveliness and the rest are counted only).
+_READ = frozenset(
+    {"sim/epoch", "target/truth", "target/estimate", "vehicle/pose", "target/prediction", "control/command"}
+)
 
 
 @dataclass
@@ -40,7 +57,8 @@ class Series:
     poses: np.ndarray = field(default_factory=lambda: np.empty((0, 4)))  # stamp, x, y, heading
     predictions: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)  # stamp, t, xy
     commands: list[dict[str, Any]] = field(default_factory=list)
-    counts: dict[str, int] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)  # records per short key
+    invalid: dict[str, int] = field(default_factory=dict)  # of those, refused by the bus's validation
 
 
 def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
@@ -48,6 +66,7 @@ def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
     rows: dict[str, list] = {"truth": [], "est": [], "pose": []}
     s: Series | None = None
     counts: Counter[str] = Counter()
+    invalid: Counter[str] = Counter()
     for r in records:
         parts = r.key.split("/")
         if len(parts) < 3 or parts[0] != "ugv":
@@ -60,30 +79,33 @@ def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
             s = Series(vehicle)
         short = r.short
         counts[short] += 1
-        if short.startswith(("diag/", "health/")):
+        if short not in _READ:
             continue
         try:
-            d = json.loads(r.data)
-        except ValueError:
+            msg = decode(short, r.data)
+        except PayloadRejected:
+            invalid[short] += 1
             continue
-        if short == "sim/epoch" and s.epoch is None:
-            s.epoch = float(d["epoch"])
-        elif short == "target/truth":
-            rows["truth"].append((d["stamp"], d["x"], d["y"]))
-        elif short == "target/estimate":
-            rows["est"].append((d["stamp"], d["x"], d["y"]))
-        elif short == "vehicle/pose":
-            rows["pose"].append((d["stamp"], d["x"], d["y"], d["heading"]))
-        elif short == "target/prediction":
-            s.predictions.append((d["stamp"], np.asarray(d["t"]), np.column_stack([d["x"], d["y"]])))
-        elif short == "control/command":
-            s.commands.append(d)
+        if isinstance(msg, SimEpoch):
+            if s.epoch is None:
+                s.epoch = msg.epoch
+        elif isinstance(msg, TargetTruth):
+            rows["truth"].append((msg.stamp, msg.x, msg.y))
+        elif isinstance(msg, TargetEstimate):
+            rows["est"].append((msg.stamp, msg.x, msg.y))
+        elif isinstance(msg, VehiclePose):
+            rows["pose"].append((msg.stamp, msg.x, msg.y, msg.heading))
+        elif isinstance(msg, TargetPrediction):  # decode refuses an empty one or unequal lengths
+            s.predictions.append((msg.stamp, np.asarray(msg.t), np.column_stack([msg.x, msg.y])))
+        elif isinstance(msg, ControlCommand):
+            s.commands.append(msg.model_dump())
     if s is None:
         return Series(vehicle or "")
     s.truth = np.asarray(sorted(rows["truth"]), dtype=float).reshape(-1, 3)
     s.estimates = np.asarray(rows["est"], dtype=float).reshape(-1, 3)
     s.poses = np.asarray(rows["pose"], dtype=float).reshape(-1, 4)
     s.counts = dict(counts)
+    s.invalid = dict(invalid)
     if s.epoch is None and s.truth.size:
         s.epoch = float(s.truth[0, 0])
     return s
@@ -169,7 +191,7 @@ def summarize(
     """The summary table's figures (m; ms for solve times). `stage_of(t)` (t from the epoch, e.g.
     `Scenario.stage_kind`) adds the figures per stage ("disturbed", "smooth")."""
     e = error_series(s, warmup_s)
-    out: dict[str, Any] = {"vehicle": s.vehicle, "counts": s.counts}
+    out: dict[str, Any] = {"vehicle": s.vehicle, "counts": s.counts, "invalid": s.invalid}
     out["estimation_m"] = _stats(e.get("estimation", np.empty(0)))
     out["prediction_final_m"] = _stats(e.get("prediction", np.empty(0)))
     out["prediction_all_m"] = _stats(e.get("prediction_all", np.empty(0)))

@@ -21,7 +21,7 @@ import zenoh
 from runtime.groundstation.connect import GroundLink, open_with_retry
 from runtime.groundstation.state import GroundState
 
-__all__ = ["render", "run_monitor", "snapshot_once", "watching"]
+__all__ = ["render", "run_monitor", "snapshot_once", "view", "watching"]
 
 
 def _prefix(vehicle: str) -> str:
@@ -173,6 +173,17 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
     return Group(*parts)
 
 
+def view(state: GroundState, status: str = "") -> Any:
+    """The state's snapshot, rendered; or the error as text: the live view must outlive a snapshot
+    it cannot take or draw (a bug of ours, since the state validates what it stores)."""
+    try:
+        return render(state.snapshot(time.time()), status)
+    except Exception as exc:
+        from rich.text import Text
+
+        return Text(f"{status}\nthe view failed: {type(exc).__name__}: {exc}", style="bold red")
+
+
 def run_monitor(
     link: GroundLink,
     state: GroundState,
@@ -187,22 +198,22 @@ def run_monitor(
     console = Console()
     lock = threading.Lock()
     status = ["connecting..."]
-    with Live(render(state.snapshot(time.time()), status[0]), console=console, auto_refresh=False) as live:
+    with Live(view(state, status[0]), console=console, auto_refresh=False) as live:
 
         def waiting(msg: str) -> None:
             status[0] = f"waiting for the router: {msg[:100]}"
-            live.update(render(state.snapshot(time.time()), status[0]), refresh=True)
+            live.update(view(state, status[0]), refresh=True)
 
         session = open_with_retry(link, stop, on_wait=waiting)
         if session is None:
             return 0
         with session, watching(session, state, lock):
             while not stop.wait(1.0 / refresh_hz):
-                with lock:
-                    snap = state.snapshot(time.time())
                 routers = len(list(session.info.routers_zid()))
                 status[0] = "connected" if routers else "router lost: reconnecting (zenoh retries, <= 1 s)"
-                live.update(render(snap, status[0]), refresh=True)
+                with lock:
+                    drawn = view(state, status[0])
+                live.update(drawn, refresh=True)
     return 0
 
 

@@ -3,6 +3,11 @@
 Samples are written from zenoh's callback threads as they arrive (McapRecorder locks); the
 liveliness tokens' appearances and disappearances are recorded too, so a replayed recording shows
 which nodes were up. The file is finished (summary, index) on the way out, also on SIGINT.
+
+The file is created before the wait for the router, so a path that cannot be written fails at
+once (RecordingError), not after the connect timeout; it is deleted again if no router answers.
+The first write error (a full disk) ends the recording with a RecordingError: what was written
+before it stays readable (read_records streams a file without its footer).
 """
 
 from __future__ import annotations
@@ -30,13 +35,21 @@ def record(
     duration_s: float | None = None,
     connect_timeout_s: float | None = 30.0,
 ) -> dict[str, int]:
-    """Record until `stop` or `duration_s` (from the first connection); returns the counts."""
-    session = open_with_retry(link, stop, deadline_s=connect_timeout_s)
-    if session is None:
-        raise TimeoutError(f"no router answered within {connect_timeout_s} s")
+    """Record until `stop` or `duration_s` (from the first connection); returns the counts.
+
+    RecordingError when the file cannot be created or a write fails (see the module's doc)."""
     prefix = "ugv" if vehicle == "*" else f"ugv/{vehicle}"
     meta = {"recorder": f"ugv-runtime {getattr(runtime, '__version__', '')}".strip(), "keys": f"{prefix}/**"}
-    with session, McapRecorder(path, meta) as rec:
+    rec = McapRecorder(path, meta)
+    try:
+        session = open_with_retry(link, stop, deadline_s=connect_timeout_s)
+    except BaseException:
+        rec.discard()
+        raise
+    if session is None:
+        rec.discard()
+        raise TimeoutError(f"no router answered within {connect_timeout_s} s")
+    with session, rec:
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
@@ -53,10 +66,15 @@ def record(
         sub = session.declare_subscriber(f"{prefix}/**", on_sample)
         health = "ugv/*/health/*" if vehicle == "*" else f"{prefix}/health/*"
         tokens = session.liveliness().declare_subscriber(health, on_token, history=True)
+        end = None if duration_s is None else time.monotonic() + duration_s
         try:
-            stop.wait(duration_s)
+            # Polled: a failed write (rec.failed, set from zenoh's thread) must end the wait too.
+            while not rec.failed.is_set():
+                left = 0.1 if end is None else min(0.1, end - time.monotonic())
+                if left <= 0 or stop.wait(left):
+                    break
         finally:
             for s in (tokens, sub):
                 with suppress(zenoh.ZError):
                     s.undeclare()
-        return {"written": rec.written, "skipped": rec.skipped}
+        return {"written": rec.written, "skipped": rec.skipped}  # rec.close() raises on a failed write

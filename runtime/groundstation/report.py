@@ -3,7 +3,8 @@
 Writes DIR/paths.png (the drone's truth, the estimate, the UGV, and the predicted horizons' end
 points), DIR/errors.png (estimation, prediction at the horizon's end, and tracking errors over
 time), DIR/summary.json and DIR/summary.md. Figures as in runtime.bench.figures: matplotlib with
-the Agg backend, nothing shown.
+the Agg backend, nothing shown. The summary says what the figures leave out: the records skipped
+as invalid ("invalid") and the warnings of a cut-off or damaged recording ("warnings").
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def _figures(s: Series, out: Path) -> list[Path]:
     ax.set_ylabel("y (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    if ax.lines:  # matplotlib warns of a legend without lines (a recording without these keys)
+        ax.legend(loc="best", fontsize=8)
     ax.set_title(f"paths, vehicle {s.vehicle}")
     fig.tight_layout()
     written.append(out / "paths.png")
@@ -120,6 +122,11 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         figures = f"p50 {solve['p50']:.2f}, p99 {solve['p99']:.2f}, max {solve['max']:.2f}"
         lines += ["", f"MPC solve time (ms): {figures}"]
     lines += ["", "QP status: " + ", ".join(f"{k} {v}" for k, v in sorted(summary["qp_status"].items()))]
+    if invalid := summary.get("invalid"):
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(invalid.items()))
+        lines += ["", f"Records skipped, invalid payloads (the bus's validation): {skipped}"]
+    for warning in summary.get("warnings", []):
+        lines += ["", f"WARNING: {warning}"]
     lines += [
         "",
         "Lateral error is signed (mean signed, max of |e|); the others are distances. Errors are taken",
@@ -137,13 +144,15 @@ def make_report(
     0 is the bench's epoch (sim/epoch), so it applies to recordings of the virtual bench."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    s = to_series(read_records(path), vehicle)
+    warnings: list[str] = []  # a cut-off recording's: the figures cover only what it recovered
+    s = to_series(read_records(path, warn=warnings.append), vehicle)
     stage_of = None
     if scenario is not None:
         from runtime.scenario.model import load_scenario
 
         stage_of = load_scenario(scenario).stage_kind
     summary = summarize(s, stage_of=stage_of)
+    summary["warnings"] = warnings
     summary["figures"] = [str(p) for p in _figures(s, out)]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "summary.md").write_text(summary_markdown(summary))

@@ -62,6 +62,23 @@ def lateral_error(pose_xy: np.ndarray, heading: float, target_xy: np.ndarray) ->
     return float(-math.sin(heading) * d[0] + math.cos(heading) * d[1])
 
 
+def _count(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _drops_ok(doc: dict[str, Any]) -> bool:
+    """A drops document as runtime.bus.node's drop_report() makes it: {"dropped": {short: {reason:
+    n}}, "delivered": {short: n}}. The snapshot sums its counts, so another shape (a node of
+    another version, a bug) must be refused here, not crash every snapshot after it."""
+    dropped, delivered = doc.get("dropped", {}), doc.get("delivered", {})
+    return (
+        isinstance(dropped, dict)
+        and all(isinstance(r, dict) and all(map(_count, r.values())) for r in dropped.values())
+        and isinstance(delivered, dict)
+        and all(map(_count, delivered.values()))
+    )
+
+
 @dataclass
 class _Node:
     alive: bool
@@ -131,7 +148,7 @@ class GroundState:
                 doc = json.loads(data)
             except ValueError:
                 doc = None
-            if not isinstance(doc, dict):
+            if not isinstance(doc, dict) or (short.endswith("/drops") and not _drops_ok(doc)):
                 self._invalid[key] = self._invalid.get(key, 0) + 1
                 return
             meter.add(t)

@@ -1,0 +1,327 @@
+"""The ground station's tools against bad input: malformed documents and records, damaged, cut-off
+and unwritable recordings, a missing credentials file. Loopback only (an in-process router on a
+free port, multicast scouting off); the child processes end by themselves, under a timeout."""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.bus.auth import apply_auth, check_private
+from runtime.bus.session import load_config
+from runtime.demo import DEPLOY, free_port
+from runtime.errors import ConfigError
+from runtime.groundstation.connect import GroundLink
+from runtime.groundstation.mcapfile import CHUNK_SIZE, McapRecorder, RecordingError, read_records
+from runtime.groundstation.monitor import render, view
+from runtime.groundstation.state import GroundState
+from runtime.messages import encode, example
+
+CLIENT = DEPLOY / "zenoh" / "client.json5"  # a client of the router named by --connect; no multicast
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _text(renderable) -> str:
+    from rich.console import Console
+
+    out = io.StringIO()
+    Console(file=out, width=200).print(renderable)
+    return out.getvalue()
+
+
+def _recording(path: Path, n: int = 600) -> int:
+    """n frames of five contract keys (valid payloads, stamps 0.02 s apart); returns the count."""
+    with McapRecorder(path) as rec:
+        for k in range(n):
+            t = 1000.0 + 0.02 * k
+            for short in ("target/truth", "target/estimate", "vehicle/pose", "control/command"):
+                assert rec.write(f"ugv/u/{short}", encode(example(short, t)), t)
+        return rec.written
+
+
+# -- monitor ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"dropped": {"vehicle/pose": 3}},
+        {"dropped": [1, 2]},
+        {"dropped": None},
+        {"dropped": {"k": {"r": "x"}}},
+        {"dropped": {"k": {"r": True}}},
+        {"dropped": {}, "delivered": {"k": "many"}},
+    ],
+)
+def test_monitor_counts_a_malformed_drops_document_as_invalid(doc):
+    state = GroundState("*")
+    state.on_liveliness("ugv/ugv1/health/tracker", True, 1.0)
+    good = {"dropped": {"vehicle/pose": {"stale": 2}}, "delivered": {"vehicle/pose": 10}}
+    state.on_sample("ugv/ugv1/diag/tracker/drops", json.dumps(good).encode(), 1.0)
+    state.on_sample("ugv/ugv1/diag/tracker/drops", json.dumps(doc).encode(), 1.5)
+    snap = json.loads(json.dumps(state.snapshot(2.0)))  # the --json path: it used to raise here
+    node = snap["nodes"]["tracker"]
+    assert node["dropped"] == good["dropped"] and node["dropped_total"] == 2  # the last good one stays
+    assert snap["keys"]["ugv/ugv1/diag/tracker/drops"]["invalid"] == 1
+    assert "vehicle/pose: 2" in _text(render(snap))
+
+
+def test_live_view_survives_a_state_it_cannot_draw():
+    state = GroundState("*")
+
+    def broken(now: float):
+        raise TypeError("a bug")
+
+    state.snapshot = broken  # type: ignore[method-assign]
+    assert "the view failed: TypeError: a bug" in _text(view(state, "connected"))
+
+
+# -- report -------------------------------------------------------------------------------------
+
+
+def test_report_skips_and_counts_records_the_bus_would_refuse(tmp_path):
+    from runtime.groundstation.report import make_report
+
+    path = tmp_path / "bad.mcap"
+    with McapRecorder(path) as rec:
+        for k in range(60):
+            t = 1.0 + 0.1 * k  # example() builds a command 0.03 s before its stamp: not at 0
+            rec.write("ugv/u/target/truth", encode(example("target/truth", t)), t)
+            est = example("target/estimate", t).model_copy(update={"x": 4.03})
+            rec.write("ugv/u/target/estimate", encode(est), t)
+        truth = json.loads(encode(example("target/truth", 7.0)))
+        del truth["x"]
+        rec.write("ugv/u/target/truth", json.dumps(truth).encode(), 7.0)
+        command = json.loads(encode(example("control/command", 7.0)))
+        del command["solve_ms"]
+        rec.write("ugv/u/control/command", json.dumps(command).encode(), 7.0)
+        pred = json.loads(encode(example("target/prediction", 7.0))) | {"t": [], "x": [], "y": []}
+        rec.write("ugv/u/target/prediction", json.dumps(pred).encode(), 7.0)
+    summary = make_report(path, tmp_path / "report")
+    assert summary["invalid"] == {"target/truth": 1, "control/command": 1, "target/prediction": 1}
+    assert summary["estimation_m"]["n"] == 40 and summary["estimation_m"]["mean"] == pytest.approx(0.03)
+    assert summary["qp_status"] == {} and summary["prediction_final_m"] == {"n": 0}
+    assert "invalid payloads" in (tmp_path / "report" / "summary.md").read_text()
+
+
+# -- reading recordings -------------------------------------------------------------------------
+
+
+def test_a_cut_off_recording_gives_the_messages_before_the_cut_and_a_warning(tmp_path):
+    from mcap.reader import make_reader
+
+    full = tmp_path / "full.mcap"
+    n = _recording(full)
+    data = full.read_bytes()
+    with full.open("rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(chunks) >= 4
+    cut = tmp_path / "cut.mcap"
+    last = n
+    for c in (chunks[-1], chunks[len(chunks) // 2], chunks[1]):  # cut in the middle of each
+        cut.write_bytes(data[: c.chunk_start_offset + c.chunk_length // 2])
+        warnings: list[str] = []
+        records = list(read_records(cut, warn=warnings.append))
+        assert 0 < len(records) < last  # the complete chunks before the cut, no more
+        assert [r.t for r in records] == sorted(r.t for r in records)
+        assert len(warnings) == 1 and "no footer" in warnings[0]
+        assert f"the {len(records)} messages" in warnings[0]
+        last = len(records)
+
+
+def test_damage_is_an_error_or_a_warning_never_a_silently_shorter_recording(tmp_path):
+    path = tmp_path / "r.mcap"
+    n = _recording(path)
+    intact = [(r.t, r.key, r.data) for r in read_records(path)]
+    assert len(intact) == n
+    data = path.read_bytes()
+    rng = random.Random(7)
+    seen = set()
+    for trial in range(40):
+        b = bytearray(data)
+        at = rng.randrange(len(b) - 64)
+        b[at : at + 16] = rng.randbytes(16)
+        bad = tmp_path / f"bad{trial}.mcap"
+        bad.write_bytes(b)
+        warnings: list[str] = []
+        try:
+            got = [(r.t, r.key, r.data) for r in read_records(bad, warn=warnings.append)]
+        except RecordingError as exc:
+            assert str(bad) in str(exc)
+            seen.add("error")
+            continue
+        if got == intact:
+            seen.add("intact")  # the damage hit bytes the reader does not use (message indexes)
+        else:
+            assert warnings, f"trial {trial}: {len(got)} of {n} messages without a word"
+            assert set(got) <= set(intact)
+            seen.add("warned")
+    assert "error" in seen
+
+
+def test_a_damaged_summary_is_read_by_streaming(tmp_path):
+    path = tmp_path / "r.mcap"
+    n = _recording(path)
+    data = bytearray(path.read_bytes())
+    data[-100] ^= 0xFF  # inside the summary (the footer is the last 37 bytes)
+    path.write_bytes(data)
+    warnings: list[str] = []
+    assert len(list(read_records(path, warn=warnings.append))) == n
+    assert "summary" in warnings[0] and f"all {n} messages" in warnings[0]
+
+
+# -- writing recordings -------------------------------------------------------------------------
+
+
+def _child(code: str, timeout_s: float = 60.0) -> dict:
+    """Run `code` in a child python (it ends by itself; killed by its own pid on the timeout)."""
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=True
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_killed_recorder_loses_at_most_its_last_chunk(tmp_path):
+    path = tmp_path / "killed.mcap"
+    code = f"""
+import json, os
+from runtime.groundstation.mcapfile import McapRecorder
+from runtime.messages import encode, example
+rec = McapRecorder({str(path)!r})
+size = 0
+for k in range(3000):
+    data = encode(example("vehicle/pose", 1000.0 + 0.02 * k))
+    rec.write("ugv/u/vehicle/pose", data, 1000.0 + 0.02 * k)
+    size += len(data)
+print(json.dumps({{"written": rec.written, "size": len(data)}}), flush=True)
+os._exit(0)  # as SIGKILL: no finish, nothing flushed
+"""
+    child = _child(code)
+    warnings: list[str] = []
+    got = list(read_records(path, warn=warnings.append))
+    assert "no footer" in warnings[0]
+    assert child["written"] - len(got) <= CHUNK_SIZE // child["size"] + 1
+    assert len(got) > 0.8 * child["written"]
+
+
+def test_a_failed_write_ends_the_recording_with_an_error_and_keeps_what_was_written(tmp_path):
+    path = tmp_path / "full-disk.mcap"
+    code = f"""
+import json, resource, signal
+from runtime.groundstation.mcapfile import McapRecorder, RecordingError
+from runtime.messages import encode, example
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # over the limit, write() fails with EFBIG instead
+resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, resource.RLIM_INFINITY))
+rec = McapRecorder({str(path)!r})
+k = 0
+while not rec.failed.is_set() and k < 100_000:
+    rec.write("ugv/u/vehicle/pose", encode(example("vehicle/pose", 1000.0 + 0.02 * k)), 1000.0 + 0.02 * k)
+    k += 1
+late = rec.write("ugv/u/vehicle/pose", encode(example("vehicle/pose", 5000.0)), 5000.0)
+try:
+    rec.close()
+    error = None
+except RecordingError as exc:
+    error = str(exc)
+print(json.dumps({{"written": rec.written, "tried": k, "late": late, "error": error}}), flush=True)
+"""
+    child = _child(code)
+    assert child["tried"] < 100_000 and child["late"] is False
+    assert child["error"].startswith(f"{path}: writing failed after {child['written']} messages")
+    warnings: list[str] = []
+    got = list(read_records(path, warn=warnings.append))
+    assert 0 < len(got) <= child["written"] and warnings
+
+
+def test_record_refuses_an_unwritable_path_before_connecting(tmp_path):
+    from runtime.groundstation.record import record
+
+    (tmp_path / "afile").write_text("")
+    link = GroundLink(config=CLIENT, connect=(f"tcp/127.0.0.1:{free_port()}",))
+    start = time.monotonic()
+    with pytest.raises(RecordingError, match="afile"):
+        record(link, tmp_path / "afile" / "r.mcap", threading.Event(), connect_timeout_s=30.0)
+    if Path("/dev/full").exists():
+        with pytest.raises(RecordingError, match="No space left"):
+            record(link, "/dev/full", threading.Event(), connect_timeout_s=30.0)
+    assert time.monotonic() - start < 2.0  # not after the connect timeout
+
+
+def test_record_without_a_router_leaves_no_file(tmp_path):
+    from runtime.groundstation.record import record
+
+    link = GroundLink(config=CLIENT, connect=(f"tcp/127.0.0.1:{free_port()}",))
+    with pytest.raises(TimeoutError):
+        record(link, tmp_path / "r.mcap", threading.Event(), connect_timeout_s=0.1)
+    assert not (tmp_path / "r.mcap").exists()
+
+
+def test_record_stops_at_the_first_failed_write(tmp_path, monkeypatch):
+    import zenoh
+
+    from runtime.bus.router import open_router
+    from runtime.groundstation import mcapfile
+    from runtime.groundstation.record import record
+
+    calls = [0]
+    add = mcapfile.Writer.add_message
+
+    def filling(self, *args, **kwargs):  # the disk fills at the 20th message
+        calls[0] += 1
+        if calls[0] >= 20:
+            raise OSError(28, "No space left on device")
+        return add(self, *args, **kwargs)
+
+    monkeypatch.setattr(mcapfile.Writer, "add_message", filling)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    path = tmp_path / "r.mcap"
+    result: list[BaseException | dict] = []
+
+    def run() -> None:
+        try:
+            result.append(record(GroundLink(config=CLIENT, connect=(endpoint,)), path, threading.Event()))
+        except BaseException as exc:
+            result.append(exc)
+
+    with open_router(endpoint), zenoh.open(load_config(CLIENT, connect=[endpoint])) as pub_session:
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        pose = encode(example("vehicle/pose"))
+        end = time.monotonic() + 10.0
+        while th.is_alive() and time.monotonic() < end:
+            pub_session.put("ugv/u/vehicle/pose", pose)
+            time.sleep(0.005)
+        th.join(5.0)
+    assert not th.is_alive(), "record() kept waiting after the failed write"
+    assert isinstance(result[0], RecordingError) and "No space left on device" in str(result[0])
+    assert "after 19 messages" in str(result[0])
+
+
+def test_cli_reports_os_errors_in_one_line(tmp_path, capsys):
+    from runtime.cli import main
+
+    path = tmp_path / "r.mcap"
+    _recording(path, 10)
+    (tmp_path / "afile").write_text("")
+    assert main(["report", str(path), "--out", str(tmp_path / "afile" / "out")]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ugv report: ") and "afile" in err and "\n" not in err
+
+
+# -- credentials --------------------------------------------------------------------------------
+
+
+def test_a_missing_credentials_file_is_a_config_error_naming_it(tmp_path):
+    missing = tmp_path / "nope.credentials"
+    with pytest.raises(ConfigError, match=r"nope\.credentials"):
+        check_private(missing)
+    with pytest.raises(ConfigError, match=r"nope\.credentials"):
+        apply_auth(load_config(CLIENT), credentials=missing)
