@@ -12,6 +12,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import can
 import pytest
@@ -118,7 +119,10 @@ def _node(
         thread.join(10)
 
 
-def test_the_node_sends_stop_frames_when_stopped():
+@contextmanager
+def _running_node() -> Iterator[tuple[can.BusABC, Any, threading.Thread, list[int], NodeContext]]:
+    """The node on a simulated bus behind a router, a controller's publisher on its input, and an
+    ECU's view of the bus: (ecu bus, command publisher, node thread, its result, its context)."""
     vehicle = f"t{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with (
@@ -130,15 +134,28 @@ def test_the_node_sends_stop_frames_when_stopped():
         Node("controller", vehicle, session) as controller,
     ):
         assert wait_alive(session, vehicle, "can_driver", timeout_s=15), "the CAN driver did not come up"
-        pub = controller.publisher("control/command")
+        yield ecu, controller.publisher("control/command"), thread, result, ctx
+
+
+def _command(pub: Any, mode: str, speed: float) -> None:
+    pub.put(
+        ControlCommand(
+            stamp=time.time(),
+            seq=pub.next_seq,
+            speed=speed,
+            steer=0.0,
+            mode=mode,
+            qp_status="none",
+            solve_ms=0.0,
+        )
+    )
+
+
+def test_the_node_sends_stop_frames_when_stopped():
+    with _running_node() as (ecu, pub, thread, result, ctx):
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline:  # Auto commands at 20 Hz right up to the stop
-            pub.put(
-                ControlCommand(
-                    stamp=time.time(), seq=pub.next_seq, speed=1.0, steer=0.05, mode="auto",
-                    qp_status="solved", solve_ms=1.0,
-                )
-            )  # fmt: skip
+            _command(pub, "auto", 1.0)
             time.sleep(0.05)
         ctx.stop.set()
         thread.join(5)
@@ -170,30 +187,17 @@ def test_the_node_exits_non_zero_when_its_bus_server_goes():
 def test_the_watchdog_keeps_an_estop_when_commands_stop():
     """The watchdog's frames stop the vehicle as Standby, except after an Estop: a Standby frame
     would release the ECU's latch, which only a deliberate Standby command may do."""
-    vehicle = f"t{uuid.uuid4().hex[:8]}"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with (
-        open_router(endpoint),
-        SimBusThread() as hub,
-        open_bus(sim_bus_config(hub.port)) as ecu,
-        _node(hub.port, endpoint, vehicle) as (thread, result, ctx),
-        open_session(NODE_CONFIG, connect=[endpoint]) as session,
-        Node("controller", vehicle, session) as controller,
-    ):
-        assert wait_alive(session, vehicle, "can_driver", timeout_s=15), "the CAN driver did not come up"
-        pub = controller.publisher("control/command")
+    with _running_node() as (ecu, pub, thread, result, ctx):
         for _ in range(6):
-            pub.put(
-                ControlCommand(
-                    stamp=time.time(), seq=pub.next_seq, speed=0.0, steer=0.0, mode="estop",
-                    qp_status="none", solve_ms=0.0,
-                )
-            )  # fmt: skip
+            _command(pub, "estop", 0.0)
             time.sleep(0.05)
         time.sleep(0.6)  # commands stopped: the watchdog sends after control.command_timeout_s
         ctx.stop.set()
         thread.join(5)
         assert result == [0]
         modes = [f.mode for f in _commands(ecu)]
-        assert Mode.ESTOP in modes and len(modes) >= 10  # the Estops, the watchdog's, the stop frames
-        assert set(modes) == {Mode.ESTOP}, modes
+        assert Mode.ESTOP in modes
+        # Before the first command the watchdog's frames are Standby; from the first Estop on:
+        # the Estops, the watchdog's while the commands are silent, the stop frames.
+        since = modes[modes.index(Mode.ESTOP) :]
+        assert len(since) >= 10 and set(since) == {Mode.ESTOP}, modes

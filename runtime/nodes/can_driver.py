@@ -135,6 +135,7 @@ def run(ctx: NodeContext) -> int:
     # A failing bus fails every send (20-40 a second): one line per kind per 5 s, with the count.
     rate_log = RateLimitedLog(log)
     last_command = [0.0]
+    receive_error: DriverError | None = None
     timeout = dep.control.command_timeout_s
     try:
         with ctx.open_session() as session, Node("can_driver", ctx.vehicle_id, session) as node:
@@ -209,7 +210,13 @@ def run(ctx: NodeContext) -> int:
 
             next_diag = 0.0
             while not ctx.stop.is_set() and not sender.lost.is_set():
-                got = driver.poll_status(timeout=0.05)
+                try:
+                    got = driver.poll_status(timeout=0.05)
+                except DriverError as exc:
+                    # The socket itself failed (a reset connection, an interface gone): no
+                    # transient burst, so the link is lost at once, as after failed sends.
+                    receive_error = exc
+                    break
                 if got is not None and hasattr(got, "frame"):
                     pub_status.put(status_payload(got.frame, time.time()))
                     last_status = time.monotonic()
@@ -227,6 +234,9 @@ def run(ctx: NodeContext) -> int:
     finally:
         sender.stop()  # on an error path too (a no-op when sent above)
         bus.shutdown()
+    if receive_error is not None:
+        log.error("CAN link lost: %s; exiting for the launcher to restart the node", receive_error)
+        return 1
     if sender.lost.is_set():
         failing = sender.watch.failing_for(time.monotonic())
         log.error(
