@@ -126,3 +126,14 @@ def test_a_fresh_prediction_whose_times_miss_the_tick_is_stale(shift: float, mod
     cmd = core.tick(T0 + 0.05, _at(T0 + 0.05, 0.0, 1.0), moved, T0)
     assert cmd.mode == mode
     assert cmd.qp_status == ("solved" if mode == "auto" else "stale")
+
+
+def test_a_forecast_horizon_within_the_prediction_timeout_is_a_config_error() -> None:
+    from runtime.errors import ConfigError
+    from runtime.nodes.controller import check_forecast_covers_timeout
+    from runtime.tracker_config import load_tracker
+
+    check_forecast_covers_timeout(load_tracker(), 0.5)  # the shipped 2 s horizon
+    short = load_tracker(overrides={"tracking.forecast_horizon_s": 0.3})
+    with pytest.raises(ConfigError, match=r"tracking.forecast_horizon_s \(0.3 s\) must exceed"):
+        check_forecast_covers_timeout(short, 0.5)

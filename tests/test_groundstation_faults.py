@@ -196,19 +196,19 @@ import json, os
 from runtime.groundstation.mcapfile import McapRecorder
 from runtime.messages import encode, example
 rec = McapRecorder({str(path)!r})
-size = 0
 for k in range(3000):
     data = encode(example("vehicle/pose", 1000.0 + 0.02 * k))
     rec.write("ugv/u/vehicle/pose", data, 1000.0 + 0.02 * k)
-    size += len(data)
-print(json.dumps({{"written": rec.written, "size": len(data)}}), flush=True)
+print(json.dumps({{"written": rec.written, "payload_bytes": len(data)}}), flush=True)
 os._exit(0)  # as SIGKILL: no finish, nothing flushed
 """
     child = _child(code)
     warnings: list[str] = []
     got = list(read_records(path, warn=warnings.append))
     assert "no footer" in warnings[0]
-    assert child["written"] - len(got) <= CHUNK_SIZE // child["size"] + 1
+    # At most one unfinished chunk lost: fewer messages than its size in payloads alone (each
+    # message record adds its own header on top, so the true bound is tighter still).
+    assert child["written"] - len(got) <= CHUNK_SIZE // child["payload_bytes"] + 1
     assert len(got) > 0.8 * child["written"]
 
 
@@ -325,3 +325,28 @@ def test_a_missing_credentials_file_is_a_config_error_naming_it(tmp_path):
         check_private(missing)
     with pytest.raises(ConfigError, match=r"nope\.credentials"):
         apply_auth(load_config(CLIENT), credentials=missing)
+
+
+def test_a_record_that_times_out_leaves_an_earlier_recording_as_it_was(tmp_path):
+    """No router answers: a new file is removed again, an existing one at the path is untouched."""
+    from runtime.groundstation.record import record
+
+    old = tmp_path / "old.mcap"
+    old.write_bytes(b"an earlier recording")
+    link = GroundLink(config=CLIENT, connect=(f"tcp/127.0.0.1:{free_port()}",))
+    for path in (old, tmp_path / "new.mcap"):
+        with pytest.raises(TimeoutError):
+            record(link, path, threading.Event(), connect_timeout_s=0.2)
+    assert old.read_bytes() == b"an earlier recording"
+    assert not (tmp_path / "new.mcap").exists()
+
+
+def test_a_discarded_recording_never_deletes_what_it_did_not_create(tmp_path):
+    # (What the recorder did not create may be a device such as /dev/null: not tried here.)
+    there = tmp_path / "there.mcap"
+    there.write_bytes(b"")
+    McapRecorder(there).discard()
+    assert there.exists()
+    made = tmp_path / "made.mcap"
+    McapRecorder(made).discard()
+    assert not made.exists()

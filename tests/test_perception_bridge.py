@@ -26,6 +26,7 @@ from runtime.perception.detector import DetectorConfig
 from runtime.perception.pointcloud2 import MAX_POINTCLOUD2_BYTES, decode_pointcloud2, encode_pointcloud2
 from runtime.perception.target import TargetResult
 from runtime.perception.transform import SensorExtrinsic
+from tests.waiting import wait_for
 
 NOW = 1000.0
 
@@ -234,18 +235,12 @@ def test_the_node_reports_cloud_drops_and_a_future_stamp_does_not_block_later_cl
             drops = read_counters(session, "ugv1").get("perception", {}).get("dropped", {})
             return drops.get("sensor/points", {})
 
-        def wait_for(ok) -> bool:
-            deadline = time.monotonic() + 10
-            while not ok() and time.monotonic() < deadline:
-                time.sleep(0.05)
-            return ok()
-
         # One at a time: the node's one-slot mailbox would skip a cloud put before it took the last.
         points.put(encode_cloud(9.9e9, drone(), seq=1))
-        assert wait_for(lambda: dropped().get("future") == 1), dropped()
+        assert wait_for(lambda: dropped().get("future") == 1, timeout=10), dropped()
         points.put(b"garbage")
-        assert wait_for(lambda: dropped().get("truncated") == 1), dropped()
+        assert wait_for(lambda: dropped().get("truncated") == 1, timeout=10), dropped()
         stamp = time.time()
         points.put(encode_cloud(stamp, drone(), seq=2))
-        assert wait_for(lambda: bool(got)), dropped()
+        assert wait_for(lambda: bool(got), timeout=10), dropped()
         assert got == [pytest.approx(stamp)] and dropped() == {"future": 1, "truncated": 1}

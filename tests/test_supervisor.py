@@ -154,7 +154,9 @@ def test_an_exited_child_takes_what_it_spawned_with_it():
         grandchildren = [int(line.split()[-1]) for line in lines if line.startswith("[wrapper] grandchild")]
         assert len(grandchildren) == 3
         assert wait_for(lambda: not any(alive(pid) for pid in grandchildren), 2.0)
-        assert elapsed < 3.0, elapsed  # three 0.2 s runs and their backoff; no 2 s waits on a pipe
+        # Three 0.2 s runs and their backoff take ~1 s; the stop used to wait 2 s on each log
+        # reader a leaked grandchild kept open (6-8 s). A wide margin for a loaded machine.
+        assert elapsed < 5.0, elapsed
     finally:
         kill_pids(*grandchildren)
         end_children(sup)
@@ -260,7 +262,7 @@ def test_an_exception_in_the_launcher_still_stops_the_processes():
 # -- 3. shutdown goes through every wave ------------------------------------------------------------
 
 
-def test_shutdown_goes_through_every_wave_when_a_process_wont_go():
+def test_shutdown_goes_through_every_wave_when_a_process_wont_go(monkeypatch):
     ready = py("import time; print('ready', flush=True); time.sleep(30)")
     lines: list[str] = []
     sup = Supervisor(
@@ -280,12 +282,18 @@ def test_shutdown_goes_through_every_wave_when_a_process_wont_go():
         def never(*args: object, **kwargs: object) -> int:  # a process stuck in the kernel
             raise subprocess.TimeoutExpired("stuck", 5)
 
-        sup.children[0].proc.wait = never  # type: ignore[union-attr, method-assign]
+        stuck = sup.children[0].proc
+        stuck.wait = never  # type: ignore[union-attr, method-assign]
+        import runtime.launch.supervisor as supervisor
+
+        waited = supervisor._wait_exited
+        # ... and that outlives its SIGKILL: the stop gives up on it, warns, and goes on.
+        monkeypatch.setattr(supervisor, "_wait_exited", lambda p, t: False if p is stuck else waited(p, t))
         stop.set()
-        th.join(timeout=15)
+        th.join(timeout=20)
         assert result == [0]
         assert wait_for(lambda: not alive(pids["bus"]) and not alive(pids["rtr"]), 3.0)
-        assert any("warning: stopping stuck" in line for line in lines)
+        assert any("stuck (pid" in line and "outlives its SIGKILL" in line for line in lines), lines
     finally:
         stop.set()
         th.join(timeout=10)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from runtime.estimator.base import Estimate
-from runtime.messages import Detection, VehiclePose
+from runtime.messages import MAX_SPEED_MPS, Detection, VehiclePose
 from runtime.nodes.tracker import FORECAST_SLACK_M, TrackerCore
 from runtime.predictor.base import Forecast
 
@@ -59,14 +59,18 @@ class _Wild:
 def test_an_implausible_forecast_is_withheld_and_the_estimate_still_goes_out() -> None:
     core = _core()
     core.predictor = _Wild()
+    counted: list[tuple[str, str]] = []
+    core.on_refuse = lambda key, reason, msg: counted.append((key, reason))
     for k in range(3):
         det = Detection.hit(T0 + 0.1 * k, 3.0, 0.0).model_copy(update={"seq": k})
         pred, finish = core.step_prediction_first(det, _still(det.stamp))
         assert pred is None
         assert finish() is not None
     assert core.refused["prediction_implausible"] == 3
-    # The bound: the fastest target the bus carries, over the horizon, plus the slack.
-    assert 20.0 * 2.0 + FORECAST_SLACK_M < 5e4
+    assert counted == [("target/prediction", "implausible")] * 3  # the node's drops report
+    # What a forecast may reach: the fastest target the bus carries over the horizon, plus slack.
+    reach = MAX_SPEED_MPS * float(core.offsets[-1]) + FORECAST_SLACK_M
+    assert reach < 5e4 and core.refused["prediction_invalid"] == 0
 
 
 class _Turning:
@@ -87,4 +91,4 @@ def test_an_estimate_with_an_implausible_velocity_goes_out_without_it() -> None:
     est = finish()
     assert est is not None and (est.x, est.y) == (3.0, 0.0)
     assert est.vx is None and est.vy is None
-    assert core.refused["velocity_implausible"] == 1
+    assert core.refused["estimate_velocity_implausible"] == 1

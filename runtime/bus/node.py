@@ -402,15 +402,17 @@ class Node:
 
     # -- accounting --------------------------------------------------------------------------
 
-    def count_drop(self, short: str, reason: str, msg: str) -> None:
+    def count_drop(self, short: str, reason: str, msg: str, *, log: bool = True) -> None:
         """A valid payload on `short` that its consumer cannot use (e.g. a detection no pose can
-        place): counted beside the bus's own drops, under the consumer's reason, and logged."""
-        self._drop(short, reason, msg)
+        place): counted beside the bus's own drops, under the consumer's reason, and logged
+        (`log=False`: a driver that logs its own drops, with its own throttle)."""
+        self._drop(short, reason, msg, log=log)
 
-    def _drop(self, short: str, reason: str, msg: str, *, exc_info: bool = False) -> None:
+    def _drop(self, short: str, reason: str, msg: str, *, exc_info: bool = False, log: bool = True) -> None:
         with self._lock:
             self._drops[(short, reason)] += 1
-        self._log.warning(short, f"node {self.name}: dropped {msg}", exc_info=exc_info)
+        if log:  # throttled per key and reason: one noisy reason must not hide another's first line
+            self._log.warning(f"{short}:{reason}", f"node {self.name}: dropped {msg}", exc_info=exc_info)
 
     def _delivered(self, short: str) -> None:
         with self._lock:

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.demo import DEPLOY, Ports, sim_launch, write_deployment
-from runtime.launch.supervisor import Supervisor
+from runtime.launch.supervisor import Supervisor, has_exited
 
 CHAOS = b"chaos"  # attachment of every harness put
 CHAOS_SCENARIO = DEPLOY / "scenarios" / "chaos.toml"
@@ -299,7 +299,9 @@ class Bench:
 
     def spare_pid(self, name: str) -> int | None:
         for c in self.sup.children:
-            if c.spec.name == name and c.spare is not None and c.spare.poll() is None:
+            # Without reaping it (the supervisor must reap its own children: runtime/launch/supervisor.py
+            # has_exited), so that the group's id cannot be reused before the supervisor kills it.
+            if c.spec.name == name and c.spare is not None and not has_exited(c.spare):
                 return c.spare.pid
         return None
 

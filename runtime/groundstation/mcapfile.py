@@ -107,6 +107,8 @@ class McapRecorder:
             raise RecordingError(
                 f"{self.path}: cannot create its directory {self.path.parent}: {exc.strerror}"
             ) from None
+        # Only a file this recorder made may be deleted by `discard` (never a device: /dev/null).
+        self._created = not self.path.exists()
         try:
             self._fh: IO[bytes] = self.path.open("wb")
         except OSError as exc:
@@ -202,13 +204,15 @@ class McapRecorder:
             )
 
     def discard(self) -> None:
-        """Close and delete the file, unfinished: nothing was recorded (no router answered)."""
+        """Close the file, unfinished, and delete it if this recorder created it: nothing was
+        recorded (no router answered)."""
         with self._lock:
             self._closed = True
             with suppress(OSError):
                 self._fh.close()
-            with suppress(OSError):
-                self.path.unlink()
+            if self._created and self.path.is_file():
+                with suppress(OSError):
+                    self.path.unlink()
 
     def __enter__(self) -> McapRecorder:
         return self
@@ -346,12 +350,13 @@ def read_records(path: str | Path, *, warn: Callable[[str], None] | None = None)
     except OSError as exc:
         raise RecordingError(f"{path}: cannot open the recording: {exc.strerror}") from None
     with fh:
+        size = 0
         try:
             size = fh.seek(0, io.SEEK_END)
             fh.seek(0)
             SeekingReader(fh)  # reads the leading magic: a file that is not MCAP at all is refused
         except (InvalidMagic, *_DAMAGE, OSError) as exc:
-            raise RecordingError(f"{path}: not an MCAP recording: {exc or f'{size} bytes'}") from None
+            raise RecordingError(f"{path}: not an MCAP recording: {str(exc) or f'{size} bytes'}") from None
         footer = _footer(fh, size)
         why = "no footer: the recorder did not finish it" if footer is None else None
         summary = None

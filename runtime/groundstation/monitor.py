@@ -173,11 +173,17 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
     return Group(*parts)
 
 
-def view(state: GroundState, status: str = "") -> Any:
+def view(state: GroundState, status: str = "", lock: threading.Lock | None = None) -> Any:
     """The state's snapshot, rendered; or the error as text: the live view must outlive a snapshot
-    it cannot take or draw (a bug of ours, since the state validates what it stores)."""
+    it cannot take or draw (a bug of ours, since the state validates what it stores). `lock`: the
+    one zenoh's callbacks update the state under, held for the snapshot only, not the drawing."""
     try:
-        return render(state.snapshot(time.time()), status)
+        if lock is None:
+            snap = state.snapshot(time.time())
+        else:
+            with lock:
+                snap = state.snapshot(time.time())
+        return render(snap, status)
     except Exception as exc:
         from rich.text import Text
 
@@ -211,9 +217,7 @@ def run_monitor(
             while not stop.wait(1.0 / refresh_hz):
                 routers = len(list(session.info.routers_zid()))
                 status[0] = "connected" if routers else "router lost: reconnecting (zenoh retries, <= 1 s)"
-                with lock:
-                    drawn = view(state, status[0])
-                live.update(drawn, refresh=True)
+                live.update(view(state, status[0], lock), refresh=True)
     return 0
 
 

@@ -4,14 +4,17 @@ Samples are written from zenoh's callback threads as they arrive (McapRecorder l
 liveliness tokens' appearances and disappearances are recorded too, so a replayed recording shows
 which nodes were up. The file is finished (summary, index) on the way out, also on SIGINT.
 
-The file is created before the wait for the router, so a path that cannot be written fails at
+A new file is created before the wait for the router, so a path that cannot be written fails at
 once (RecordingError), not after the connect timeout; it is deleted again if no router answers.
+An existing file (an earlier recording) is checked for writing before the wait and replaced only
+once connected: a timeout leaves it as it was.
 The first write error (a full disk) ends the recording with a RecordingError: what was written
 before it stays readable (read_records streams a file without its footer).
 """
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from contextlib import suppress
@@ -21,7 +24,7 @@ import zenoh
 
 import runtime
 from runtime.groundstation.connect import GroundLink, open_with_retry
-from runtime.groundstation.mcapfile import McapRecorder
+from runtime.groundstation.mcapfile import McapRecorder, RecordingError
 
 __all__ = ["record"]
 
@@ -40,15 +43,29 @@ def record(
     RecordingError when the file cannot be created or a write fails (see the module's doc)."""
     prefix = "ugv" if vehicle == "*" else f"ugv/{vehicle}"
     meta = {"recorder": f"ugv-runtime {getattr(runtime, '__version__', '')}".strip(), "keys": f"{prefix}/**"}
-    rec = McapRecorder(path, meta)
+    # A new file is created before connecting (a bad path fails at once, not after the wait) and
+    # removed again if no router answers. An existing one, an earlier recording perhaps, is only
+    # checked before: it is replaced once there is something to record, never lost to a timeout.
+    target = Path(path)
+    rec = None if target.is_file() else McapRecorder(target, meta)
+    if rec is None and not os.access(target, os.W_OK):
+        raise RecordingError(f"{target}: cannot replace it: not writable")
     try:
         session = open_with_retry(link, stop, deadline_s=connect_timeout_s)
     except BaseException:
-        rec.discard()
+        if rec is not None:
+            rec.discard()
         raise
     if session is None:
-        rec.discard()
+        if rec is not None:
+            rec.discard()
         raise TimeoutError(f"no router answered within {connect_timeout_s} s")
+    if rec is None:
+        try:
+            rec = McapRecorder(target, meta)
+        except BaseException:
+            session.close()
+            raise
     with session, rec:
 
         def on_sample(sample: zenoh.Sample) -> None:

@@ -62,7 +62,7 @@ def lateral_error(pose_xy: np.ndarray, heading: float, target_xy: np.ndarray) ->
     return float(-math.sin(heading) * d[0] + math.cos(heading) * d[1])
 
 
-def _count(v: object) -> bool:
+def _is_count(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
@@ -73,9 +73,9 @@ def _drops_ok(doc: dict[str, Any]) -> bool:
     dropped, delivered = doc.get("dropped", {}), doc.get("delivered", {})
     return (
         isinstance(dropped, dict)
-        and all(isinstance(r, dict) and all(map(_count, r.values())) for r in dropped.values())
+        and all(isinstance(r, dict) and all(map(_is_count, r.values())) for r in dropped.values())
         and isinstance(delivered, dict)
-        and all(map(_count, delivered.values()))
+        and all(map(_is_count, delivered.values()))
     )
 
 

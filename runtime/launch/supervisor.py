@@ -71,21 +71,21 @@ def _child_setup(realtime_priority: int | None) -> Callable[[], None]:
     return setup
 
 
-def _exited(proc: subprocess.Popen[bytes]) -> bool:
+def has_exited(proc: subprocess.Popen[bytes]) -> bool:
     """Whether `proc` has exited, without reaping it: until `proc.wait()` its zombie keeps its pid, and
     so its process group's id, from being reused, and a SIGKILL to the group cannot hit a stranger."""
     if proc.returncode is not None:
         return True
     try:
         return os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
-    except ChildProcessError:  # reaped meanwhile by a `poll` in another thread (pids(), a harness)
+    except ChildProcessError:  # reaped meanwhile by a `poll` in another thread (a harness)
         return proc.poll() is not None
 
 
 def _wait_exited(proc: subprocess.Popen[bytes], timeout_s: float) -> bool:
-    """`_exited` within `timeout_s`; False if it is still running then."""
+    """`has_exited` within `timeout_s`; False if it is still running then."""
     deadline = time.monotonic() + timeout_s
-    while not _exited(proc):
+    while not has_exited(proc):
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.01)
@@ -97,11 +97,17 @@ def _kill_group(pgid: int, sig: int = signal.SIGKILL) -> None:
         os.killpg(pgid, sig)
 
 
+_OUTPUT_GONE = threading.Event()  # the default sink's reader is gone: its lines go nowhere
+
+
 def _print_line(line: str) -> None:
-    """The default sink: the launcher's stdout."""
+    """The default sink: the launcher's stdout (once its reader is gone, every line is lost)."""
+    if _OUTPUT_GONE.is_set():
+        raise BrokenPipeError("the launcher's output is closed")
     try:
         print(line, flush=True)
     except BrokenPipeError:
+        _OUTPUT_GONE.set()
         # The reader is gone for good (`ugv launch ... | head`): stdout goes to /dev/null, so that
         # neither the later lines nor the interpreter's flush at exit fail on the pipe again.
         with contextlib.suppress(OSError):
@@ -361,7 +367,10 @@ class Supervisor:
 
     def _reap(self, proc: subprocess.Popen[bytes]) -> int:
         """An exited process: SIGKILL what is left of its group (what it spawned), then reap it."""
-        _kill_group(proc.pid)  # before the reap: the zombie still holds the group's id
+        if proc.returncode is None:  # not reaped yet: its zombie still holds the group's id
+            _kill_group(proc.pid)
+        # Reaped elsewhere already (a `poll` from another thread): its pid may be anyone's now,
+        # so no signal; what it spawned stays with the guardian, which stops its group at exit.
         rc = proc.wait()
         self._guard("-", proc.pid)
         return rc
@@ -369,7 +378,7 @@ class Supervisor:
     def _promote(self, child: Child) -> bool:
         """Hand the role to the ready spare (SIGUSR1); False if there is none."""
         spare = child.spare
-        if spare is None or not child.spare_ready or _exited(spare):
+        if spare is None or not child.spare_ready or has_exited(spare):
             return False
         try:
             os.kill(spare.pid, signal.SIGUSR1)
@@ -423,7 +432,7 @@ class Supervisor:
         self.started.set()
 
     def pids(self) -> dict[str, int]:
-        return {c.spec.name: c.proc.pid for c in self.children if c.proc and not _exited(c.proc)}
+        return {c.spec.name: c.proc.pid for c in self.children if c.proc and not has_exited(c.proc)}
 
     def poll(self) -> None:
         """Reap exited children and restart them per their policy."""
@@ -432,14 +441,14 @@ class Supervisor:
             if child.done:
                 continue
             if child.spec.standby and now >= child.spare_due:
-                if child.spare is not None and _exited(child.spare):
+                if child.spare is not None and has_exited(child.spare):
                     self._reap(child.spare)
                     child.spare = None  # a spare that dies is replaced, but not in a tight loop
                     child.spare_due = now + child.spec.backoff_max_s
                 elif child.spare is None:
                     self._spawn(child, spare=True)
             if child.proc is not None:
-                if not _exited(child.proc):
+                if not has_exited(child.proc):
                     continue
                 rc = self._reap(child.proc)  # it has just exited
                 child.last_rc, child.proc = rc, None
@@ -519,7 +528,7 @@ class Supervisor:
     def _stop_wave(self, wave: list[Child]) -> None:
         for child in wave:
             proc = child.proc
-            if proc is None or _exited(proc):
+            if proc is None or has_exited(proc):
                 continue
             _kill_group(proc.pid, signal.SIGTERM)
         for child in wave:

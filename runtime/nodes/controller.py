@@ -22,6 +22,7 @@ import numpy as np
 
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
+from runtime.errors import ConfigError
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes import pose_history
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
@@ -31,7 +32,7 @@ from runtime.nodes.tick_schedule import TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
 from runtime.safety.hooks import UPDATED, govern_command
-from runtime.tracker_config import load_tracker, vehicle_path
+from runtime.tracker_config import TrackerConfig, load_tracker, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
 log = logging.getLogger(__name__)
@@ -78,6 +79,7 @@ class ControllerCore:
             self.controller.reset()
             self.resets += 1
             self.engaged = False
+            log.info("%s: stopped (%s): memory cleared, %d so far", self.name, cmd.qp_status, self.resets)
         return cmd
 
     def tick(
@@ -173,11 +175,24 @@ class ControllerCore:
         return cmd
 
 
+def check_forecast_covers_timeout(tracker: TrackerConfig, prediction_timeout_s: float) -> None:
+    """ConfigError unless the forecast reaches past the prediction timeout: a tick on a forecast
+    that ended is stale, so a shorter horizon would stop the vehicle between predictions."""
+    horizon = tracker.tracking.forecast_horizon_s
+    if horizon <= prediction_timeout_s:
+        raise ConfigError(
+            f"{tracker.source}: tracking.forecast_horizon_s ({horizon:g} s) must exceed the deployment's"
+            f" control.prediction_timeout_s ({prediction_timeout_s:g} s): a forecast must cover the ticks"
+            " until its prediction is stale"
+        )
+
+
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
     dep = ctx.deployment
     tracker = load_tracker(dep.resolve(dep.tracker))
+    check_forecast_covers_timeout(tracker, dep.control.prediction_timeout_s)
     pipe = tracker.pipeline(dep.control.pipeline)
     params = tracker.pipeline_controller_params(dep.control.pipeline)
     vehicle = load_vehicle(vehicle_path(tracker))

@@ -55,17 +55,15 @@ def run(ctx: NodeContext) -> int:
     params = MavlinkParams(
         connection=m.connection, system_id=m.system_id, origin=m.origin, sources=["global_position_int"]
     )
-
-    def on_drop(reason: str, detail: str) -> None:
-        # `node` is bound below: the port opens first (a port that cannot be opened fails before
-        # the node shows up on the bus), and the receiver reads, so drops, only in the loop.
-        node.count_drop(DROPS_KEY, reason, detail)
-
     with (
-        MavlinkReceiver.from_params(params, on_drop=on_drop) as rx,
+        # The port first: one that cannot be opened fails before the node shows up on the bus.
+        MavlinkReceiver.from_params(params) as rx,
         ctx.open_session() as session,
         Node("mavlink", ctx.vehicle_id, session) as node,
     ):
+        # Drops counted in the node's report, not logged there: the receiver logs them per reason.
+        # Attached before the loop, the first read: the receiver drops nothing before it reads.
+        rx.on_drop = lambda reason, detail: node.count_drop(DROPS_KEY, reason, detail, log=False)
         pub = node.publisher("target/truth")
         published = 0
         next_stats = 0.0

@@ -107,9 +107,14 @@ class TrackerCore:
         self.history = _History(tracker.prediction.history_len)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
-        # Payloads withheld because they cannot or must not be built, by reason (diagnostics):
-        # prediction_invalid, prediction_implausible, estimate_invalid, velocity_implausible.
+        # Payloads withheld because they cannot or must not be built, by reason: prediction_invalid,
+        # prediction_implausible, estimate_invalid, estimate_velocity_implausible (sent without
+        # the velocity). `on_refuse(key, reason, message)` also counts each where the node reports
+        # drops (Node.count_drop, under the output key); `quiet`: neither that nor a log line (the
+        # rehearsal's twin, whose refusals repeat the core's).
         self.refused: Counter[str] = Counter()
+        self.on_refuse: Callable[[str, str, str], None] | None = None
+        self.quiet = False
 
     def reset(self) -> None:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
@@ -189,6 +194,11 @@ class TrackerCore:
     def _refuse(self, reason: str, det: Detection, detail: str) -> None:
         """Count a payload withheld for `reason`; logged at the 1st, 10th, 100th and every 1000th."""
         self.refused[reason] += 1
+        if self.quiet:
+            return
+        key, _, why = reason.partition("_")
+        if self.on_refuse is not None:
+            self.on_refuse(f"target/{key}", why, f"{key} of detection {det.seq}: {why}: {detail}")
         if self.refused[reason] in (1, 10, 100) or self.refused[reason] % 1000 == 0:
             log.warning(
                 "tracker: %s for detection %d (%s); %d so far", reason, det.seq, detail, self.refused[reason]
@@ -196,12 +206,11 @@ class TrackerCore:
 
     def _estimate_payload(self, det: Detection, est) -> TargetEstimate | None:
         cov, vel = est.covariance, est.velocity
-        if vel is not None and not math.hypot(float(vel[0]), float(vel[1])) <= MAX_SPEED_MPS:
+        speed = None if vel is None else math.hypot(float(vel[0]), float(vel[1]))
+        if speed is not None and not speed <= MAX_SPEED_MPS:
             # Faster than any target the bus carries (a relative-frame filter's first frames
             # report the vehicle's turn as the target's motion): the position is still good.
-            self._refuse(
-                "velocity_implausible", det, f"|v| {math.hypot(float(vel[0]), float(vel[1])):.1f} m/s"
-            )
+            self._refuse("estimate_velocity_implausible", det, f"|v| {speed:.1f} m/s")
             vel = None
         try:
             return TargetEstimate(
@@ -214,7 +223,8 @@ class TrackerCore:
                 status=est.status if est.status != "waiting" else "predicted",
             )
         except ValidationError as exc:
-            return self._refuse("estimate_invalid", det, str(exc.errors()[0]["msg"]))
+            self._refuse("estimate_invalid", det, str(exc.errors()[0]["msg"]))
+            return None
 
 
 def run(ctx: NodeContext) -> int:
@@ -225,6 +235,8 @@ def run(ctx: NodeContext) -> int:
     core = TrackerCore(dep, tracker, mount_of(dep.perception))
     # The rehearsal's own core (runtime/nodes/rehearsal.py), fed each detection once, a frame late.
     twin = TrackerCore(dep, tracker, mount_of(dep.perception)) if "tracker" in dep.control.rehearse else None
+    if twin is not None:
+        twin.quiet = True
     # The newest detection and the pose it was placed with; the last one the twin was given.
     latest: dict[str, object] = {"det": None, "pose": None, "twin_seq": None}
     lock = threading.Lock()
@@ -245,6 +257,8 @@ def run(ctx: NodeContext) -> int:
         Node("tracker", ctx.vehicle_id, session, announce=not shadow) as node,
     ):
         pub_est = node.publisher("target/estimate")
+        # Withheld payloads in the drops report, under their own key (the core logs them, throttled).
+        core.on_refuse = lambda key, reason, msg: node.count_drop(key, reason, msg, log=False)
         pub_pred = node.publisher("target/prediction")
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 

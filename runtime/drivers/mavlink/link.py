@@ -189,7 +189,7 @@ class MavlinkReceiver:
     ) -> None:
         self.connection = connection
         self.decoder = decoder
-        self._on_drop = on_drop
+        self.on_drop = on_drop
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self._clock = clock
         self._throttle = _Throttle(LOG_INTERVAL_S)
@@ -328,8 +328,8 @@ class MavlinkReceiver:
             return None
         if mtype.startswith("UNKNOWN_"):
             self._unknown += 1
-            if self._on_drop is not None:  # counted, not logged: autopilot chatter, not a fault
-                self._on_drop("unknown", mtype)
+            if self.on_drop is not None:  # autopilot chatter, not a fault: counted, never logged
+                self.on_drop("unknown", mtype)
             return None
         result = self.decoder.feed(msg, now)
         if isinstance(result, Rejection):
@@ -340,8 +340,8 @@ class MavlinkReceiver:
         return result
 
     def _dropped(self, reason: str, text: str) -> None:
-        if self._on_drop is not None:
-            self._on_drop(reason, text)
+        if self.on_drop is not None:
+            self.on_drop(reason, text)
         self._log(reason, text)
 
     def _log(self, key: str, text: str) -> None:
