@@ -369,8 +369,9 @@ class Supervisor:
         """An exited process: SIGKILL what is left of its group (what it spawned), then reap it."""
         if proc.returncode is None:  # not reaped yet: its zombie still holds the group's id
             _kill_group(proc.pid)
-        # Reaped elsewhere already (a `poll` from another thread): its pid may be anyone's now,
-        # so no signal; what it spawned stays with the guardian, which stops its group at exit.
+        # Reaped elsewhere already (a `poll` from another thread; our own code uses has_exited):
+        # its pid may be anyone's now, so no signal, here or by the guardian, and what it spawned
+        # is left running. Nothing in the runtime reaps a supervisor's child but the supervisor.
         rc = proc.wait()
         self._guard("-", proc.pid)
         return rc
