@@ -328,17 +328,16 @@ def test_a_missing_credentials_file_is_a_config_error_naming_it(tmp_path):
 
 
 def test_a_record_that_times_out_leaves_an_earlier_recording_as_it_was(tmp_path):
-    """No router answers: a new file is removed again, an existing one at the path is untouched."""
+    """No router answers: an existing file at the path is untouched (a new one is removed again:
+    test_record_without_a_router_leaves_no_file)."""
     from runtime.groundstation.record import record
 
     old = tmp_path / "old.mcap"
     old.write_bytes(b"an earlier recording")
     link = GroundLink(config=CLIENT, connect=(f"tcp/127.0.0.1:{free_port()}",))
-    for path in (old, tmp_path / "new.mcap"):
-        with pytest.raises(TimeoutError):
-            record(link, path, threading.Event(), connect_timeout_s=0.2)
+    with pytest.raises(TimeoutError):
+        record(link, old, threading.Event(), connect_timeout_s=0.2)
     assert old.read_bytes() == b"an earlier recording"
-    assert not (tmp_path / "new.mcap").exists()
 
 
 def test_a_discarded_recording_never_deletes_what_it_did_not_create(tmp_path):
