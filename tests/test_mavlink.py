@@ -619,3 +619,38 @@ def test_real_flight_log_decodes_to_plausible_speeds() -> None:
     # README: segment medians 0.8-3.5 m/s, 8 m/s at most; the log also has minutes on the ground.
     assert np.median(s) < 3.5 and 4.0 < s.max() < 10.0
     assert max(math.hypot(f.vx, f.vy) for f in fixes) < 10.0  # the autopilot's own velocity field
+
+
+def test_a_datagram_of_the_previous_boot_after_a_reboot_is_refused(mav2: Any) -> None:
+    # After a reboot the old boot's late copies have later time_boots than the new boot's fixes,
+    # so they look in order; their epoch (receive time - time_boot) gives them away: they were
+    # sent before the new boot began.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    for k in range(10):  # the old boot, up to time_boot 600.9 s
+        assert isinstance(
+            dec.feed(gpi(mav2, 600_000 + 100 * k, o, 0.01 * k, 0.0, 3.0), now=1000.0 + 0.1 * k), TruthFix
+        )
+    new = [
+        dec.feed(gpi(mav2, 19_000 + 100 * k, o, 40.0, 0.1 * k, 0.2), now=1020.0 + 0.1 * k) for k in range(3)
+    ]
+    assert reasons(new) == ["fix"] * 3 and dec.counters.reboots == 1
+    late = dec.feed(gpi(mav2, 600_500, o, 0.05, 0.0, 3.0), now=1020.35)
+    assert isinstance(late, Rejection) and late.reason is RejectReason.TIME_BACKWARDS
+    assert "before this boot began" in late.detail
+    # The new boot goes on as if nothing had come.
+    assert isinstance(dec.feed(gpi(mav2, 19_400, o, 40.0, 0.4, 0.2), now=1020.4), TruthFix)
+    assert dec.counters.reboots == 1
+
+
+def test_fixes_in_order_through_a_clock_stepped_back_are_followed(mav2: Any) -> None:
+    # The receiver's clock steps back 10 s: in-order fixes now look sent before the boot began.
+    # REBOOT_CONFIRM_AFTER in a row, and the decoder re-anchors the boot's epoch.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    for k in range(5):
+        assert isinstance(
+            dec.feed(gpi(mav2, 100_000 + 100 * k, o, 0.0, 0.0, 3.0), now=2000.0 + 0.1 * k), TruthFix
+        )
+    after = [dec.feed(gpi(mav2, 100_500 + 100 * k, o, 0.0, 0.0, 3.0), now=1990.5 + 0.1 * k) for k in range(7)]
+    assert reasons(after) == ["time_backwards"] * 4 + ["fix"] * 3

@@ -60,6 +60,12 @@ REBOOT_CLOCK_SLACK_S = 2.0
 #: receiver's clock was stepped back (NTP) while the drone rebooted, and the new boot would be
 #: refused until its time_boot passed the old one's. The same escape as JUMP_REANCHOR_AFTER's.
 REBOOT_CONFIRM_AFTER = 5
+#: A boot's epoch (receive time - time_boot: when it began, plus the link's latency) only grows
+#: with latency. A datagram in time order whose epoch lies more than this before the boot's
+#: earliest is from an earlier boot (a late copy arriving after a reboot: its time_boot is later
+#: than the new boot's) and is `time_backwards`. REBOOT_CONFIRM_AFTER in a row re-anchor the
+#: epoch instead: the receiver's clock was stepped back. 2 s covers hours of a crystal's drift.
+BOOT_EPOCH_SLACK_S = 2.0
 #: After this many consecutive jump rejections, the reference fix is taken to be the bad one and
 #: the decoder re-anchors on the current fix; otherwise one glitch would reject every later fix.
 JUMP_REANCHOR_AFTER = 5
@@ -292,6 +298,8 @@ class _SourceTrack:
     jump_run: int = 0
     back_t: float | None = None  # time_boot of the last step-back rejected as not a reboot
     back_run: int = 0  # such step-backs in a row, each after the previous
+    epoch: float | None = None  # the boot's earliest receive time - time_boot (BOOT_EPOCH_SLACK_S)
+    early_run: int = 0  # datagrams in a row rejected as from before the boot's epoch
 
 
 class TruthDecoder:
@@ -397,6 +405,22 @@ class TruthDecoder:
             return self._reject(now, err.reason, err.detail, mtype, system_id)
         track = self._tracks[source]
         t = sample.time_boot_s
+        if (
+            track.epoch is not None
+            and t > (track.last_t or 0.0)
+            and now - t < track.epoch - BOOT_EPOCH_SLACK_S
+        ):
+            track.early_run += 1
+            if track.early_run < REBOOT_CONFIRM_AFTER:
+                return self._reject(
+                    now,
+                    RejectReason.TIME_BACKWARDS,
+                    f"time_boot {t:.3f} s: sent {track.epoch - (now - t):.1f} s before this boot began"
+                    " (a datagram of an earlier boot)",
+                    mtype,
+                    system_id,
+                )
+            track.epoch = now - t  # our clock was stepped back: the boot goes on from here
         if track.last_t is not None and t <= track.last_t:
             if self._rebooted(track, t, now):
                 # The autopilot restarted: its clock and its EKF start afresh, so must our history.
@@ -432,8 +456,9 @@ class TruthDecoder:
                 # Several jumps in a row agree with each other, not with the reference: re-anchor.
                 self._counts["reanchors"] += 1
         track.last_t, track.last_now = t, now
+        track.epoch = now - t if track.epoch is None else min(track.epoch, now - t)
         track.ref = (t, sample.x, sample.y, sample.z)
-        track.jump_run = track.back_run = 0
+        track.jump_run = track.back_run = track.early_run = 0
         self._counts["fixes"] += 1
         return TruthFix(
             now, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz
