@@ -365,16 +365,28 @@ class Supervisor:
             self._log("launch", f"started {child.spec.name} (pid {proc.pid})")
         return True
 
+    def _kill_and_reap(self, proc: subprocess.Popen[bytes]) -> bool:
+        """SIGKILL `proc`'s group (it, and what it spawned), then reap it and strike it from the
+        guardian's list; False, left unreaped, if it outlives the SIGKILL by 5 s (stuck in the
+        kernel). Only for a process not reaped yet: its zombie holds the group's id until then."""
+        _kill_group(proc.pid)
+        if not _wait_exited(proc, 5.0):
+            return False
+        proc.wait()
+        self._guard("-", proc.pid)
+        return True
+
     def _reap(self, proc: subprocess.Popen[bytes]) -> int:
         """An exited process: SIGKILL what is left of its group (what it spawned), then reap it."""
-        if proc.returncode is None:  # not reaped yet: its zombie still holds the group's id
-            _kill_group(proc.pid)
-        # Reaped elsewhere already (a `poll` from another thread; our own code uses has_exited):
-        # its pid may be anyone's now, so no signal, here or by the guardian, and what it spawned
-        # is left running. Nothing in the runtime reaps a supervisor's child but the supervisor.
-        rc = proc.wait()
-        self._guard("-", proc.pid)
-        return rc
+        if proc.returncode is None:
+            self._kill_and_reap(proc)  # exited: reaped at once
+        else:
+            # Reaped elsewhere already (a `poll` from another thread; our own code uses
+            # has_exited): its pid may be anyone's now, so no signal, here or by the guardian, and
+            # what it spawned is left running. Nothing in the runtime reaps a supervisor's child
+            # but the supervisor.
+            self._guard("-", proc.pid)
+        return proc.wait()
 
     def _promote(self, child: Child) -> bool:
         """Hand the role to the ready spare (SIGUSR1); False if there is none."""
@@ -515,10 +527,7 @@ class Supervisor:
         for child in self.children:  # spares first: they hold no session, nothing to drain
             spare, child.spare = child.spare, None
             if spare is not None and spare.returncode is None:
-                _kill_group(spare.pid)
-                if _wait_exited(spare, 5.0):
-                    spare.wait()
-                    self._guard("-", spare.pid)
+                self._kill_and_reap(spare)
         router = [self.router] if self.router is not None else []
         last = [c for c in self.children if c.spec.stop_last and c not in router]
         first = [c for c in self.children if c not in router and c not in last]
@@ -548,15 +557,11 @@ class Supervisor:
             return
         _wait_exited(proc, child.spec.stop_timeout_s)
         # The group: the process itself if it outlived its stop timeout, and what it spawned.
-        _kill_group(proc.pid)
-        if not _wait_exited(proc, 5.0):
+        if not self._kill_and_reap(proc):
             self._log(
                 "launch",
                 f"warning: {child.spec.name} (pid {proc.pid}) outlives its SIGKILL (stuck in the kernel)",
             )
-            return
-        proc.wait()
-        self._guard("-", proc.pid)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:
