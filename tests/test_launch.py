@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -33,6 +34,16 @@ def spec(*procs: ProcessSpec) -> LaunchSpec:
 
 def py(code: str) -> list[str]:
     return ["{python}", "-c", textwrap.dedent(code)]
+
+
+def launcher(launch: Path, stderr: int = subprocess.STDOUT) -> subprocess.Popen[str]:
+    """`ugv launch FILE` as a child process, its output a text pipe (stderr with it, or PIPE)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "runtime.cli", "launch", str(launch)],
+        stdout=subprocess.PIPE,
+        stderr=stderr,
+        text=True,
+    )
 
 
 def run_in_thread(sup: Supervisor) -> tuple[threading.Thread, threading.Event, list]:
@@ -128,12 +139,7 @@ def test_launcher_process_sigterm_leaves_no_orphans(tmp_path):
             """
         )
     )
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", "launch", str(launch)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = launcher(launch)
     child_pid = None
     try:
         assert proc.stdout is not None

@@ -10,7 +10,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 
@@ -18,7 +17,7 @@ import pytest
 
 from runtime.launch.spec import ProcessSpec
 from runtime.launch.supervisor import Supervisor
-from tests.test_launch import alive, py, run_in_thread, spec
+from tests.test_launch import alive, launcher, py, run_in_thread, spec
 from tests.waiting import wait_for
 
 # 1500 lines of ~110 bytes: more than a pipe holds (64 KiB), so a child nobody drains blocks.
@@ -103,12 +102,7 @@ def test_launcher_output_piped_to_head_keeps_draining(tmp_path):
     launch.write_text(
         f'name = "head"\n[[process]]\nname = "noisy"\ncommand = {json.dumps(["{python}", "-c", code])}\n'
     )
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", "launch", str(launch)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = launcher(launch, stderr=subprocess.PIPE)
     child_pid = None
     try:
         assert proc.stdout is not None
@@ -167,12 +161,7 @@ def test_launcher_sigkill_leaves_no_grandchildren(tmp_path):
     launch = tmp_path / "l.toml"
     command = json.dumps(["sh", "-c", WRAPPER + "wait"])
     launch.write_text(f'name = "sigkill"\n[[process]]\nname = "wrapper"\ncommand = {command}\n')
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "runtime.cli", "launch", str(launch)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = launcher(launch)
     shell = grandchild = None
     try:
         assert proc.stdout is not None
