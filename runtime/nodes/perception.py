@@ -22,11 +22,11 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from runtime.estimator.base import Estimate
 from runtime.geometry import Pose2D
 from runtime.messages import (
-    MAX_RANGE_M,
     Detection,
     PayloadRejected,
     SensorDetections,
@@ -66,11 +66,6 @@ def as_detection(out: BridgeOutput) -> Detection:
     if r.position is None:
         return Detection.miss(r.stamp)
     return Detection.hit(r.stamp, float(r.position[0]), float(r.position[1]))
-
-
-def _publishable(position: np.ndarray) -> bool:
-    """Whether perception/detection can carry this Sigma_T position (Detection's x, y range)."""
-    return bool(np.all(np.isfinite(position)) and np.all(np.abs(position) <= MAX_RANGE_M))
 
 
 class BridgeAdapter:
@@ -147,15 +142,13 @@ class BridgeAdapter:
 
     def _finish(self, out: BridgeOutput) -> Detection:
         r = out.result
-        if r.position is not None and not _publishable(r.position):
-            # The core keeps candidates within max_range_m <= MAX_RANGE_M, so this is a last
-            # defence: a frame always gives a result, here an explicit miss, and the hit is counted.
-            self._count(
-                "detection",
-                DETECTION_KEY,
-                "out_of_range",
-                f"{r.position.tolist()} beyond +-{MAX_RANGE_M:g} m",
-            )
+        try:
+            det = as_detection(out)
+        except ValidationError as exc:
+            # A position perception/detection cannot carry (not finite, beyond +-MAX_RANGE_M). The
+            # core keeps candidates within max_range_m <= MAX_RANGE_M, so this is a last defence:
+            # a frame always gives a result, here an explicit miss, and the hit is counted.
+            self._count("detection", DETECTION_KEY, "out_of_range", f"{r.position}: {exc.errors()[0]['msg']}")
             self.outcomes["out_of_range"] += 1
             return Detection.miss(r.stamp)
         self.outcomes[out.result.reason] += 1
@@ -165,7 +158,7 @@ class BridgeAdapter:
         elif self._was_lost and not out.result.lost:
             log.info("target re-acquired")
         self._was_lost = out.result.lost
-        return as_detection(out)
+        return det
 
     def on_objects(self, frame: SensorDetections) -> Detection:
         with self.lock:
