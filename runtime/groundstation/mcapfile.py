@@ -285,12 +285,10 @@ def _record(schema: Schema | None, channel: Channel, message: Message) -> Record
     return Record(t, channel.topic, bytes(message.data), schema.name if schema else "", published)
 
 
-def _seeking(path: Path, fh: IO[bytes], expected: int | None) -> Iterator[Record]:
+def _seeking(path: Path, reader: SeekingReader, expected: int | None) -> Iterator[Record]:
     """Through the index, in log-time order; any damage is a RecordingError."""
     n = 0
     try:
-        fh.seek(0)
-        reader = SeekingReader(fh, validate_crcs=True)
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             yield _record(schema, channel, message)
             n += 1
@@ -354,7 +352,8 @@ def read_records(path: str | Path, *, warn: Callable[[str], None] | None = None)
         try:
             size = fh.seek(0, io.SEEK_END)
             fh.seek(0)
-            SeekingReader(fh)  # reads the leading magic: a file that is not MCAP at all is refused
+            # It reads the leading magic: a file that is not MCAP at all is refused here.
+            reader = SeekingReader(fh, validate_crcs=True)
         except (InvalidMagic, *_DAMAGE, OSError) as exc:
             raise RecordingError(f"{path}: not an MCAP recording: {str(exc) or f'{size} bytes'}") from None
         footer = _footer(fh, size)
@@ -362,12 +361,11 @@ def read_records(path: str | Path, *, warn: Callable[[str], None] | None = None)
         summary = None
         if footer is not None and (why := _summary_damage(fh, size, footer)) is None:
             try:
-                fh.seek(0)  # the reader checks the magic where the file stands
-                summary = SeekingReader(fh, validate_crcs=True).get_summary()
+                summary = reader.get_summary()  # kept by the reader for its index below
             except _DAMAGE as exc:
                 why = f"its summary is unreadable ({type(exc).__name__}: {exc})"
         if summary is not None and summary.chunk_indexes:
             expected = summary.statistics.message_count if summary.statistics is not None else None
-            yield from _seeking(path, fh, expected)
+            yield from _seeking(path, reader, expected)
         else:  # no footer, a damaged summary, or no index at all (a file of another writer)
             yield from _streaming(path, fh, why, say)
