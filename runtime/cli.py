@@ -406,10 +406,15 @@ def cmd_bench_predictors(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_mpc(args: argparse.Namespace) -> int:
-    from runtime.controller.timing import bench_mpc
+    from runtime.controller.timing import bench_mpc, shipped_params
 
-    r = bench_mpc(args.steps)
-    table = Table(title=f"MPC step vs piqp bare vs cvxpy, the same {args.steps} QPs (ms)")
+    params = shipped_params(args.tracker)  # time what ships, not the model's defaults
+    r = bench_mpc(args.steps, params=params)
+    table = Table(
+        title=f"MPC step vs piqp bare vs cvxpy, the same {args.steps} QPs (ms): \\[controller.mpc] of "
+        f"{args.tracker or 'deploy/tracker.toml'}, horizon {params.horizon}, "
+        f"control horizon {params.control_horizon}"
+    )
     for col in ("what", "p50", "p99", "max"):
         table.add_column(col)
     for key in ("mpc_step_ms", "qp_solve_ms", "piqp_bare_ms", "cvxpy_ms"):
@@ -417,6 +422,8 @@ def cmd_bench_mpc(args: argparse.Namespace) -> int:
             t = r[key]
             table.add_row(key, f"{t['p50']:.3f}", f"{t['p99']:.3f}", f"{t['max']:.3f}")
     Console().print(table)
+    if "cvxpy_compile_ms" in r:
+        print(f"cvxpy's first solve (its compile, not in cvxpy_ms): {r['cvxpy_compile_ms']:.1f} ms")
     if not r.get("cvxpy_ms"):
         print("cvxpy: not installed (or none of its PIQP/Clarabel/OSQP backends): no modelling-tool column;"
               " `pip install -e '.[bench]'`")  # fmt: skip
@@ -492,6 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = bench.add_parser("mpc", help="our MPC step beside piqp's bare solve and cvxpy, same QPs")
     p.add_argument("--steps", type=int, default=400)
+    p.add_argument(
+        "--tracker", help="tracker file whose [controller.mpc] is timed (default: the shipped one)"
+    )
     p.set_defaults(func=cmd_bench_mpc)
 
     p = bench.add_parser("predictors", help="each predictor's per-call time (median, p99)")
@@ -542,7 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--grid",
         metavar="FILE",
         help="TOML of grids to search instead of the shipped ones, a table per controller (or cascade) "
-        "of parameter = [values] (--family controller; docs/control.md \"Tuning grids\")",
+        'of parameter = [values] (--family controller; docs/control.md "Tuning grids")',
     )
     p.add_argument(
         "--pipeline",

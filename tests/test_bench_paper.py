@@ -72,7 +72,7 @@ def test_tracking_report_says_higher_for_a_negative_cut():
 
     def row(rms: float) -> dict:
         stage = {"rms_error_m": rms, "max_error_m": 2 * rms, "rms_lateral_m": rms}
-        stage |= {"worst_seed_max_error_m": 3 * rms}
+        stage |= {"mean_seed_max_error_m": 1.5 * rms}
         stage |= {"rms_steer_rate_rad_s": 0.5, "rms_steer_command_rate_rad_s": 0.7}
         smooth = stage | {"rms_error_m": 2 * rms}
         return {"disturbed": stage, "smooth": smooth, "overall": stage, "qp_failures": 0}

@@ -144,3 +144,32 @@ def test_lidar_schedule_is_irregular_with_dropouts(paper_scenario):
     assert dt.std() > 0.005  # frame-rate fluctuation
     assert 0.03 < (~sch.detected).mean() < 0.25
     assert np.all(dt > 0)
+
+
+def test_a_hover_at_the_start_has_the_tracks_heading(tmp_path):
+    # Before the first moving sample the heading is the first moving sample's, not atan2(0, 0) = 0.
+    text = MINIMAL + "heading_deg = 90.0\nhold_s = 2.0\n"
+    track = build_track(load_scenario(write(tmp_path, text)))
+    assert np.degrees(track.heading(np.array([0.0, 1.0, 1.99, 2.5, 5.0]))) == pytest.approx([90.0] * 5)
+
+
+def test_a_time_outside_every_stage_counts_in_overall_only(tmp_path, paper_scenario):
+    text = (
+        MINIMAL
+        + """
+[[stages]]
+kind = "disturbed"
+start_s = 0.0
+end_s = 4.0
+[[stages]]
+kind = "smooth"
+start_s = 6.0
+end_s = 10.0
+"""
+    )
+    sc = load_scenario(write(tmp_path, text))
+    assert [sc.stage_kind(t) for t in (3.9, 4.0, 5.9, 6.0, 10.0)] == [
+        "disturbed", "unstaged", "unstaged", "smooth", "unstaged"
+    ]  # fmt: skip
+    assert paper_scenario.stage_kind(paper_scenario.duration_s) == "unstaged"
+    assert load_scenario(write(tmp_path, MINIMAL, "plain.toml")).stage_kind(5.0) == "overall"

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from runtime.bench.metrics import STAGES, average, error_stats, stage_masks
+from runtime.bench.metrics import STAGES, average, error_stats, seed_max, stage_masks
 from runtime.estimator import make_estimator
 from runtime.scenario.model import Scenario
 from runtime.sim.lidar import mount_of
@@ -35,7 +35,8 @@ def run_error(run: EstimationRun, name: str) -> np.ndarray:
 
 
 def estimation_stats(runs: Sequence[EstimationRun]) -> dict[str, dict[str, dict[str, float]]]:
-    """{estimator: {stage: {mean_error_m, rmse_m, max_error_m, detected_mean_error_m}}}, seed-averaged."""
+    """{estimator: {stage: {mean_error_m, rmse_m, max_error_m, mean_seed_max_error_m,
+    detected_mean_error_m}}}: seed-averaged, but the max the largest over every seed."""
     out: dict[str, dict[str, dict[str, float]]] = {}
     for name in runs[0].estimates:
         per_stage: dict[str, dict[str, float]] = {}
@@ -56,7 +57,7 @@ def estimation_stats(runs: Sequence[EstimationRun]) -> dict[str, dict[str, dict[
                         "detected_mean_error_m": error_stats(err[detected])["mean"],
                     }
                 )
-            per_stage[stage] = average(rows)
+            per_stage[stage] = average(rows) | seed_max(rows, "max_error_m")
         out[name] = per_stage
     return out
 

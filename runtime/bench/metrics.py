@@ -32,3 +32,10 @@ def average(per_seed: list[dict[str, float]]) -> dict[str, float]:
     """Average each statistic over seeds."""
     keys = per_seed[0].keys()
     return {k: float(np.nanmean([d[k] for d in per_seed])) for k in keys}
+
+
+def seed_max(per_seed: list[dict[str, float]], key: str) -> dict[str, float]:
+    """`key` as the largest over the seeds and `mean_seed_<key>` as their mean: a max is a bound
+    (the paper's "within 0.346 m"), which the mean of the seeds' maxima would understate."""
+    values = [d[key] for d in per_seed]
+    return {key: float(np.nanmax(values)), f"mean_seed_{key}": float(np.nanmean(values))}

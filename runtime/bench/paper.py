@@ -45,6 +45,7 @@ def run(
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
     reference = tracker.tracking.reference_pipeline
+    load_before = list(os.getloadavg())  # the timing's context: other load inflates its tail
     tracking_runs = _tracking(scenario, tracker, seeds, progress) if tracker.tracking.pipelines else {}
     closed = [r.estimation for r in tracking_runs.get(reference, [])]
     tick = progress("estimation", len(seeds)) if progress else None
@@ -86,8 +87,16 @@ def run(
         if floor:
             results["tracking_true_forecast"] = floor
         tracking_runs = {n: r for n, r in tracking_runs.items() if not n.endswith(TRUE_SUFFIX)}
-        mpc_runs = [r for runs_ in tracking_runs.values() for r in runs_ if r.step_ms]
-        results.setdefault("timing", {}).update(tracking.timing_stats(mpc_runs))
+        # The contract's mpc_step_ms / qp_solve_ms are the reference pipeline's (the shipped MPC);
+        # every MPC pipeline's own, beside them: two MPCs differ in their QPs.
+        per_pipeline = {
+            n: tracking.timing_stats(r) for n, r in tracking_runs.items() if any(x.step_ms for x in r)
+        }
+        shipped = per_pipeline.get(reference) or next(iter(per_pipeline.values()), {})
+        results.setdefault("timing", {}).update(shipped)
+        if per_pipeline:
+            results["timing_per_pipeline"] = per_pipeline
+        results["load_average"] = {"before_tracking": load_before, "after_tracking": list(os.getloadavg())}
         figures.append(tracking_figure(tracking_runs, warm, out).name)
     results["figures"] = figures
     results["wall_time_s"] = round(time.perf_counter() - t_start, 2)
@@ -165,8 +174,11 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
         + "".join(f", `{k} = {v!r}`" for k, v in results.get("tracker_overrides", {}).items())
         + f"; wall time {results['wall_time_s']} s.",
         f"Estimation data: {results['estimation_source']}; all estimators see the same frames and odometry.",
-        "Errors are averaged over seeds; each seed's error is taken at every lidar frame (dropped frames",
+        "Errors are averaged over seeds, the max the largest over every seed (results.json has the mean",
+        "of the seeds' maxima too); each seed's error is taken at every lidar frame (dropped frames",
         "included: an estimator must say where the target is even when the frame has no detection).",
+        "Every frame from the first counts (the hover too): acquiring the target is the estimator's job;",
+        "the prediction and tracking tables start later, after their own warm-ups.",
         "",
         "## Table I: positioning error (m)",
         "",
@@ -289,7 +301,8 @@ def render_prediction(results: dict[str, Any]) -> list[str]:
         f"## Table II: prediction error (mm) at horizon h = {h} s",
         "",
         "Error: Euclidean distance from the position predicted for t + h to the true drone position at",
-        "t + h, over every prediction (one per lidar frame after the warm-up). bias: its signed lateral",
+        "t + h, over every prediction (one per lidar frame after the warm-up), averaged over seeds; max:",
+        "the largest over every seed. bias: its signed lateral",
         "component, left of the target's motion (the paper's signed \"average error\" is of this kind).",
         "The paper does not state its horizon.",
         "",
@@ -363,7 +376,7 @@ def ordering_checks(pred: dict[str, Any]) -> list[str]:
 def _tracking_table(stats: dict[str, Any]) -> list[str]:
     lines = [
         "| pipeline | dist. RMS | dist. max | dist. lateral RMS | smooth RMS | smooth max"
-        " | smooth lateral RMS | overall max | worst max | QP failures |",
+        " | smooth lateral RMS | overall max | mean seed max | QP failures |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, st in stats.items():
@@ -371,7 +384,7 @@ def _tracking_table(stats: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {name} | {d['rms_error_m']:.3f} | {d['max_error_m']:.3f} | {d['rms_lateral_m']:.3f} | "
             f"{s['rms_error_m']:.3f} | {s['max_error_m']:.3f} | {s['rms_lateral_m']:.3f} | "
-            f"{o['max_error_m']:.3f} | {o['worst_seed_max_error_m']:.3f} | {st['qp_failures']} |"
+            f"{o['max_error_m']:.3f} | {o['mean_seed_max_error_m']:.3f} | {st['qp_failures']} |"
         )
     return lines
 
@@ -403,7 +416,8 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
         "",
         "Distance: UGV reference point (mid-wheelbase) to the drone's true ground position, every control",
         "tick after the acquisition warm-up; lateral: its component across the drone's path.",
-        "Averaged over seeds (max: the mean of per-seed maxima; worst: the largest over seeds).",
+        "RMS averaged over seeds; max: the largest over every seed (mean seed max: the mean of the",
+        "seeds' maxima).",
         "",
     ]
     lines += _tracking_table(trk)
@@ -417,13 +431,14 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
             "",
             f"{where}{mpc}'s RMS error against {pp}'s: {_lower(c['rms_cut']['disturbed'])} (disturbed), "
             f"{_lower(c['rms_cut']['smooth'])} (smooth); {claim}.",
-            f"{mpc}'s overall max error {c['mpc_max_error_m']:.3f} m "
+            f"{mpc}'s overall max error {c['mpc_max_error_m']:.3f} m over every seed, "
+            f"{c['mpc_mean_seed_max_error_m']:.3f} m the mean of the seeds' maxima "
             f"(paper: within {paper['max_error_m']:.3f} m).",
         ]
     if trk:
         lines += [
             "",
-            "Steering activity (the paper: with its increment bound MPC has \"smaller motion mutations\"",
+            'Steering activity (the paper: with its increment bound MPC has "smaller motion mutations"',
             "than PP): RMS of the steering angle's rate tick to tick, rad/s, the wheels' and the command's.",
             "",
             *_steering_table(trk),
@@ -437,9 +452,25 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
             "",
         ]
         lines += _tracking_table(floor)
-    timing = results.get("timing", {})
-    for key in ("mpc_step_ms", "qp_solve_ms"):
-        if key in timing:
-            t = timing[key]
-            lines.append(f"- {key}: p50 {t['p50']:.3f}, p99 {t['p99']:.3f}, max {t['max']:.3f}")
+    per_pipeline = results.get("timing_per_pipeline", {})
+    if per_pipeline:
+        load = results.get("load_average", {})
+        lines += [
+            "",
+            "MPC step (cascade, path, linearisation, QP build and solve) and its QP solve per pipeline, ms:"
+            " wall time, and the controller call's thread CPU time (one closed loop per core: a wall"
+            " time's tail is partly the machine's). Load average (1 / 5 / 15 min) before and after: "
+            + " -> ".join(" / ".join(f"{x:.2f}" for x in load.get(k, [])) for k in load)
+            + ".",
+            "",
+            "| pipeline | quantity | n | p50 | p99 | max |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, timing in per_pipeline.items():
+            for key in ("mpc_step_ms", "mpc_step_cpu_ms", "qp_solve_ms"):
+                if key in timing:
+                    t = timing[key]
+                    lines.append(
+                        f"| {name} | {key} | {t['n']} | {t['p50']:.3f} | {t['p99']:.3f} | {t['max']:.3f} |"
+                    )
     return lines

@@ -91,7 +91,8 @@ def run_predictions(
 
 
 def prediction_stats(runs: Sequence[PredictionRun], horizon: float) -> dict[str, dict[str, dict[str, float]]]:
-    """{predictor: {stage: {mean_error_mm, rmse_mm, max_error_mm, bias_mm}}} at one horizon."""
+    """{predictor: {stage: {mean_error_mm, rmse_mm, max_error_mm, mean_seed_max_error_mm, bias_mm}}}
+    at one horizon: seed-averaged, but the max the largest over every seed."""
     out: dict[str, dict[str, dict[str, float]]] = {}
     for name in runs[0].errors:
         out[name] = {}
@@ -116,7 +117,8 @@ def prediction_stats(runs: Sequence[PredictionRun], horizon: float) -> dict[str,
             out[name][stage] = {
                 "mean_error_mm": float(m[0]),
                 "rmse_mm": float(m[1]),
-                "max_error_mm": float(m[2]),
+                "max_error_mm": float(np.max([r[2] for r in rows])),  # over every seed: a bound
+                "mean_seed_max_error_mm": float(m[2]),
                 "bias_mm": float(m[3]),
                 "non_finite": int(sum(r[4] for r in rows)),
             }

@@ -36,8 +36,8 @@ COMPARED_ROWS = (("mpc", "pp", "ours"), ("mpc_paper", "pp_paper", "the paper's u
 
 def comparisons(table: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """{"<mpc row>_vs_<pp row>": {"rows", "upstream", "rms_cut": {stage: 1 - mpc / pp RMS},
-    "mpc_max_error_m"}} for each pair of COMPARED_ROWS in the tracking table (a positive cut: the
-    MPC's error is lower)."""
+    "mpc_max_error_m", "mpc_mean_seed_max_error_m"}} for each pair of COMPARED_ROWS in the tracking
+    table (a positive cut: the MPC's error is lower)."""
     out = {}
     for mpc, pp, upstream in COMPARED_ROWS:
         if mpc in table and pp in table:
@@ -47,6 +47,7 @@ def comparisons(table: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, A
                 "upstream": upstream,
                 "rms_cut": {s: 1.0 - rms[mpc][s] / rms[pp][s] for s in rms[mpc]},
                 "mpc_max_error_m": table[mpc]["overall"]["max_error_m"],
+                "mpc_mean_seed_max_error_m": table[mpc]["overall"]["mean_seed_max_error_m"],
             }
     return out
 
@@ -103,33 +104,50 @@ def steer_rates(run: TrackingRun) -> tuple[np.ndarray, np.ndarray]:
     return actual, commanded
 
 
+def tick_weights(t: np.ndarray) -> np.ndarray:
+    """The time each tick stands for: half the gap to each neighbour (the first and last tick: half
+    their one gap), so an RMS over irregular ticks (the phase-locked clock of `ugv bench ticks`) is
+    a time average; on a fixed clock every weight is the same."""
+    if t.size < 2:
+        return np.ones(t.shape)
+    gaps = np.diff(t)
+    w = np.empty(t.shape)
+    w[0], w[-1] = gaps[0] / 2.0, gaps[-1] / 2.0
+    w[1:-1] = (gaps[:-1] + gaps[1:]) / 2.0
+    return w
+
+
+def _rms(x: np.ndarray, weights: np.ndarray) -> float:
+    return float(np.sqrt(np.average(x**2, weights=weights)))
+
+
 def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, float | dict]:
+    """Per stage, each seed's time-weighted RMS figures averaged over the seeds, and the largest
+    error over every seed (`max_error_m`) beside the mean of the seeds' maxima."""
     per_stage: dict[str, dict[str, float]] = {}
     rates = [steer_rates(r) for r in runs]  # once per run, not per stage
+    weights = [tick_weights(r.t) for r in runs]
     for stage in STAGES:
         rows = []
-        for r, (all_actual, all_commanded) in zip(runs, rates, strict=True):
+        for r, (all_actual, all_commanded), all_w in zip(runs, rates, weights, strict=True):
             mask = stage_masks(r.stage)[stage] & (r.t >= warmup_s)
-            e, lat = r.error[mask], r.lateral[mask]
+            e, lat, w = r.error[mask], r.lateral[mask], all_w[mask]
             actual, commanded = all_actual[mask], all_commanded[mask]
-            rows.append(
-                [
-                    np.sqrt(np.mean(e**2)),
-                    e.max(),
-                    np.sqrt(np.mean(lat**2)),
-                    np.sqrt(np.mean(actual**2)),
-                    np.sqrt(np.mean(commanded**2)),
-                ]
-            )
+            if not mask.any():  # a stage this run has no tick in (after the warm-up)
+                rows.append([np.nan] * 5)
+                continue
+            rows.append([_rms(e, w), e.max(), _rms(lat, w), _rms(actual, w), _rms(commanded, w)])
         m = np.mean(rows, axis=0)
+        # The max is the largest over every seed: the paper's figure is a bound ("within 0.346 m"),
+        # which a mean of the seeds' maxima would understate (0.305 against 0.360 m, session 14).
         per_stage[stage] = {
             "rms_error_m": float(m[0]),
-            "max_error_m": float(m[1]),
+            "max_error_m": float(np.max([r[1] for r in rows])),
+            "mean_seed_max_error_m": float(m[1]),
             "rms_lateral_m": float(m[2]),
             "rms_steer_rate_rad_s": float(m[3]),
             "rms_steer_command_rate_rad_s": float(m[4]),
         }
-        per_stage[stage]["worst_seed_max_error_m"] = float(np.max([r[1] for r in rows]))
     return {
         **per_stage,
         "qp_failures": int(sum(r.qp_failures for r in runs)),
@@ -138,13 +156,17 @@ def tracking_stats(runs: Sequence[TrackingRun], warmup_s: float) -> dict[str, fl
 
 
 def timing_stats(runs: Sequence[TrackingRun]) -> dict[str, dict[str, float]]:
+    """p50 / p99 / max and the sample count `n` of the MPC step (wall and thread CPU time) and of
+    its QP solve, over the runs given: pass one pipeline's runs (two MPCs differ in their QPs)."""
     out = {}
-    for key, attr in (("mpc_step_ms", "step_ms"), ("qp_solve_ms", "qp_ms")):
-        vals = np.concatenate([np.asarray(getattr(r, attr)) for r in runs]) if runs else np.array([])
+    keys = (("mpc_step_ms", "step_ms"), ("mpc_step_cpu_ms", "step_cpu_ms"), ("qp_solve_ms", "qp_ms"))
+    for key, attr in keys:
+        vals = np.concatenate([np.asarray(getattr(r, attr), dtype=float) for r in runs] or [np.array([])])
         if vals.size:
             out[key] = {
                 "p50": float(np.percentile(vals, 50)),
                 "p99": float(np.percentile(vals, 99)),
                 "max": float(vals.max()),
+                "n": int(vals.size),
             }
     return out

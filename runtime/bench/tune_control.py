@@ -107,10 +107,8 @@ def _combine(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for stage in ("disturbed", "smooth", "overall"):
         rows = [s[stage] for s in per_seed]
-        out[stage] = {
-            k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "worst_seed_max_error_m"
-        }
-        out[stage]["worst_seed_max_error_m"] = float(max(r["worst_seed_max_error_m"] for r in rows))
+        out[stage] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "max_error_m"}
+        out[stage]["max_error_m"] = float(max(r["max_error_m"] for r in rows))
     out["qp_failures"] = int(sum(s["qp_failures"] for s in per_seed))
     out["fallback_steps"] = int(sum(s["fallback_steps"] for s in per_seed))
     steps = np.concatenate([s["step_ms"] for s in per_seed])

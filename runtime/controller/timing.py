@@ -8,7 +8,7 @@ path, perfect forecast, VehicleSim plant), the same QPs are timed three ways:
 - piqp bare: the same QPs through one piqp.DenseSolver, `update` + `solve` only;
 - cvxpy (if importable): the same QPs as a parametrized cvxpy problem compiled once, solved with
   piqp through cvxpy (else the first available of Clarabel/OSQP), so the ratio isolates what a
-  general modelling layer costs.
+  general modelling layer costs; its first solve (the compile) is timed apart (`cvxpy_compile_ms`).
 
 Figures are milliseconds: p50, p99, max over the steps. `bench_mpc` returns plain dicts and floats.
 """
@@ -137,7 +137,8 @@ def _time_cvxpy(problems: list[QPProblem]) -> dict[str, Any] | None:
         [G_l @ z >= h_l, G_u @ z <= h_u, z[vars_l] >= x_l, z[vars_u] <= x_u],
     )
     times, solver_times, sols = [], [], []
-    for p in problems:
+    compile_s = math.nan
+    for i, p in enumerate(problems):
         Lt.value = np.linalg.cholesky(p.P + 1e-12 * np.eye(n)).T
         c.value = p.c
         G = np.asarray(p.G)
@@ -146,11 +147,23 @@ def _time_cvxpy(problems: list[QPProblem]) -> dict[str, Any] | None:
         x_l.value, x_u.value = p.x_l[vars_l], p.x_u[vars_u]
         t0 = time.perf_counter()
         prob.solve(solver=name)
+        if i == 0:
+            # The first solve compiles the problem (DPP canonicalisation): a one-off, not a solve's
+            # cost; timed apart, and the first QP solved again for its time.
+            compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            prob.solve(solver=name)
         times.append(time.perf_counter() - t0)
         stats = prob.solver_stats
         solver_times.append(stats.solve_time if stats and stats.solve_time else math.nan)
         sols.append(None if z.value is None else np.array(z.value))
-    return {"solver": name, "times": times, "solver_times": solver_times, "solutions": sols}
+    return {
+        "solver": name,
+        "times": times,
+        "solver_times": solver_times,
+        "solutions": sols,
+        "compile_s": compile_s,
+    }
 
 
 def bench_mpc(
@@ -206,6 +219,7 @@ def bench_mpc(
     if cv is not None:
         result["cvxpy_solver"] = cv["solver"]
         result["cvxpy_ms"] = _stats(cv["times"])
+        result["cvxpy_compile_ms"] = cv["compile_s"] * 1e3
         reported = [t for t in cv["solver_times"] if math.isfinite(t)]
         if reported:  # not every solver interface reports its own time
             result["cvxpy_solver_ms"] = _stats(reported)

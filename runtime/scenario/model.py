@@ -204,11 +204,13 @@ class Scenario(Frozen):
         return p if p.is_absolute() else Path(self.source_dir) / p
 
     def stage_kind(self, t: float) -> str:
-        """The table column a time counts in; outside every stage: 'smooth' if stages exist."""
+        """The table column a time counts in; outside every stage (a gap between stages, the
+        scenario's last instant): 'unstaged', counted in `overall` only, not in a stage it is not
+        part of; without stages: 'overall'."""
         for s in self.stages:
             if s.start_s <= t < s.end_s:
                 return s.kind
-        return "smooth" if self.stages else "overall"
+        return "unstaged" if self.stages else "overall"
 
     @property
     def heading_rad(self) -> float:

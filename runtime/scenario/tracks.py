@@ -36,7 +36,10 @@ class NominalTrack:
         h = np.arctan2(d[:, 1], d[:, 0])
         moving = np.hypot(d[:, 0], d[:, 1]) > 1e-6
         if moving.any():
-            idx = np.maximum.accumulate(np.where(moving, np.arange(len(h)), 0))
+            # At rest the heading is the last moving sample's; before the first one (a hover at the
+            # start) the first moving sample's, not atan2(0, 0) = 0 whatever the track's heading.
+            first = int(np.argmax(moving))
+            idx = np.maximum.accumulate(np.where(moving, np.arange(len(h)), first))
             h = h[idx]
         return np.interp(t, self.t, np.unwrap(h))
 

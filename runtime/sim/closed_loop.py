@@ -43,6 +43,7 @@ class TrackingRun:
     status: list[str] = field(default_factory=list)
     step_ms: list[float] = field(default_factory=list)
     qp_ms: list[float] = field(default_factory=list)
+    step_cpu_ms: list[float] = field(default_factory=list)  # the MPC step's thread CPU time
     predict_ms: list[float] = field(default_factory=list)
     qp_failures: int = 0
     fallbacks: int = 0
@@ -100,6 +101,7 @@ def run_tracking(
     run_status: list[str] = []
     step_ms: list[float] = []
     qp_ms: list[float] = []
+    step_cpu_ms: list[float] = []
     predict_ms: list[float] = []
     qp_failures = fallbacks = 0
     frame_i, now = 0, 0.0
@@ -138,11 +140,16 @@ def run_tracking(
         if forecast is None:
             command, status = Command(0.0, st.steer), "waiting"
         else:
+            c0 = time.thread_time()
             out = controller.step(st, forecast)
+            cpu_ms = (time.thread_time() - c0) * 1e3
             command, status = out.command, out.status
             d = out.diagnostics
             if "mpc_step_ms" in d:
                 step_ms.append(d["mpc_step_ms"])
+                # Beside the wall time: the benches run one closed loop per core, and a wall
+                # time's tail is partly the other processes' (CPU time is what the step costs).
+                step_cpu_ms.append(cpu_ms)
             if "qp_solve_ms" in d:
                 qp_ms.append(d["qp_solve_ms"])
             qp_failures = int(d.get("qp_failures", qp_failures))
@@ -164,6 +171,7 @@ def run_tracking(
         status=run_status,
         step_ms=step_ms,
         qp_ms=qp_ms,
+        step_cpu_ms=step_cpu_ms,
         predict_ms=predict_ms,
         qp_failures=qp_failures,
         fallbacks=fallbacks,
