@@ -12,7 +12,8 @@ last test compares, and the MPC's retuning of 2026-12-18 (q_lateral 400, q_termi
 the plain formulas in tests/test_mpc_kernel.py, and the main rows' upstream of session 10 (ATP ->
 bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s), and the blend's
 warm-up of session 11 (a cv/3 member, windows floored at 7: docs/predictors.md "Warm-up"), which
-changes the whole run (the per-step replays passed on the old recording). The replay goes
+changes the whole run (the per-step replays passed on the old recording), and the lockstep
+controller's state seen through the localisation noise (session 14). The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
 """
@@ -140,8 +141,12 @@ def test_controller_core_ticks_match_the_reference(tracker, seed):
             stamp=now, x=x, y=y, heading=heading, speed=speed, steering=steer, yaw_rate=yaw_rate
         )
         pred = TargetPrediction(
-            stamp=now, t=tuple(t.tolist()), x=tuple(xy[:, 0].tolist()), y=tuple(xy[:, 1].tolist()),
-            method="atp", detection_seq=i,
+            stamp=now,
+            t=tuple(t.tolist()),
+            x=tuple(xy[:, 0].tolist()),
+            y=tuple(xy[:, 1].tolist()),
+            method="atp",
+            detection_seq=i,
         )
         cmd = core.tick(now, pose, pred, now - 0.003, now - 0.001)
         ref = _reference_tick(ref_ctl, now, pose, pred, now - 0.003, now - 0.001)

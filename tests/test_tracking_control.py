@@ -126,11 +126,13 @@ def test_the_true_future_is_the_controllers_floor(short_scenario: Scenario, trac
     # With the truth as its forecast the same loop must track closer than with its predictor. The
     # short run's gusts are mostly the set-off after the hover, which the truth does not shorten
     # much (the cascade's, shared): seed 3, 0.080 against 0.091 m with bt_blend (session 11's warm-up;
-    # 0.096 with session 10's); 0.9 there.
+    # 0.096 with session 10's); since session 14 the controller sees the vehicle through its noisy
+    # localisation, a floor the truth does not lower: 0.085 against 0.090 (0.94; the whole paper
+    # scenario: 0.053 against 0.115).
     warm = tracker.tracking.warmup_s
     real = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc")], warm)
     true = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc", true_forecast=True)], warm)
-    for stage, margin in (("disturbed", 0.9), ("smooth", 0.8)):
+    for stage, margin in (("disturbed", 0.96), ("smooth", 0.8)):
         assert true[stage]["rms_error_m"] < margin * real[stage]["rms_error_m"], (stage, true, real)
 
 
@@ -357,3 +359,38 @@ def test_the_printed_override_is_toml_and_leaves_none_to_the_section(tracker: Tr
     # What it prints is what the tracker file accepts for that row.
     merged = {**tracker.controller["mpc"], **parsed}
     make_controller("mpc", merged, load_vehicle(vehicle_path(tracker)))
+
+
+def test_the_controller_sees_the_vehicle_through_its_localisation(
+    tiny_scenario: Scenario, tracker: TrackerConfig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # As the distributed controller does (the world node's noisy poses); the errors are measured
+    # from the true vehicle. Every tick of a lockstep run draws its own localisation error.
+    import runtime.sim.closed_loop as closed_loop
+
+    seen: list = []
+    original = closed_loop.make_controller
+
+    def recording(*args, **kwargs):
+        ctl = original(*args, **kwargs)
+        step = ctl.step
+
+        def wrapped(state, forecast):
+            seen.append(state)
+            return step(state, forecast)
+
+        ctl.step = wrapped
+        return ctl
+
+    monkeypatch.setattr(closed_loop, "make_controller", recording)
+    run = run_pipeline(tiny_scenario, tracker, 1, "pp")
+    index = {float(t): k for k, t in enumerate(run.t)}
+    rows = np.array([index[s.t] for s in seen])
+    dx = np.array([s.x for s in seen]) - run.vehicle[rows, 0]
+    dv = np.array([s.speed for s in seen]) - run.vehicle[rows, 3]
+    veh = tiny_scenario.vehicle
+    assert np.std(dx) == pytest.approx(veh.pose_noise_m, rel=0.3)
+    assert np.std(dv) == pytest.approx(veh.speed_noise_mps, rel=0.3)
+    assert all(s.lateral_speed == 0.0 for s in seen)  # a pose carries none
+    # The wheels' angle is measured, not estimated: as the vehicle holds it.
+    assert np.array([s.steer for s in seen]) == pytest.approx(run.vehicle[rows, 4])

@@ -5,7 +5,9 @@ estimator and predictor on every frame, the controller every control period, the
 in fixed sub-steps inside `VehicleSim.step`. Events are merged in time order; the vehicle is
 integrated exactly up to each event, so a lidar frame sees the vehicle where it really is at the
 frame's stamp. The controller acts on the newest forecast (absolute-time points, so it needs no
-resampling when it runs between frames).
+resampling when it runs between frames) and on the vehicle as its localisation sees it (the
+scenario's pose, speed and yaw-rate noise, as the distributed controller's poses carry it); the
+errors are measured from the true vehicle.
 """
 
 from __future__ import annotations
@@ -53,6 +55,39 @@ class TrackingRun:
     estimation: EstimationRun | None = None
 
 
+def _localisation_noise(scenario: Scenario, seed: int, n_ticks: int) -> np.ndarray:
+    """Per tick (dx, dy, dheading, dspeed, dyaw_rate): the localisation errors the controller's
+    state carries, the scenario's noise like the distributed world node's poses; drawn up front
+    from the seed (its own stream), so every controller sees the same errors."""
+    veh = scenario.vehicle
+    std = np.array(
+        [
+            veh.pose_noise_m,
+            veh.pose_noise_m,
+            np.radians(veh.heading_noise_deg),
+            veh.speed_noise_mps,
+            np.radians(veh.yaw_rate_noise_dps),
+        ]
+    )
+    return std * np.random.default_rng([seed, 0xC7A1]).standard_normal((n_ticks, 5))
+
+
+def _measured_state(true: VehicleState, noise: np.ndarray) -> VehicleState:
+    """What the controller knows of the vehicle: its localisation, as the distributed controller
+    gets it from a pose (noisy position, heading, speed and yaw rate; the wheels' steering angle
+    as measured; no lateral speed: a pose does not carry one)."""
+    dx, dy, dh, dv, dw = (float(v) for v in noise)
+    return VehicleState(
+        true.t,
+        true.x + dx,
+        true.y + dy,
+        true.heading + dh,
+        true.speed + dv,
+        true.steer,
+        true.yaw_rate + dw,
+    )
+
+
 def run_tracking(
     scenario: Scenario,
     seed: int,
@@ -96,6 +131,7 @@ def run_tracking(
         if ticks.ndim != 1 or np.any(np.diff(ticks) <= 0) or not np.all(np.isfinite(ticks)):
             raise ValueError("tick_times must be finite and strictly increasing")
     n_ticks = int(ticks.size)
+    localisation = _localisation_noise(scenario, seed, n_ticks)
     rec_vehicle = np.zeros((n_ticks, 5))
     rec_command = np.zeros((n_ticks, 2))
     run_status: list[str] = []
@@ -141,7 +177,7 @@ def run_tracking(
             command, status = Command(0.0, st.steer), "waiting"
         else:
             c0 = time.thread_time()
-            out = controller.step(st, forecast)
+            out = controller.step(_measured_state(st, localisation[k]), forecast)
             cpu_ms = (time.thread_time() - c0) * 1e3
             command, status = out.command, out.status
             d = out.diagnostics
