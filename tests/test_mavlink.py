@@ -50,6 +50,9 @@ GPI_TOL_M = 0.01
 LPN_TOL_M = 1e-4
 #: GLOBAL_POSITION_INT velocities are whole cm/s: 0.5 cm/s rounding per axis.
 GPI_VEL_TOL = 0.01
+#: Both position messages, as in simulation: the emulator's EKF origin is the geodetic origin, so
+#: LOCAL_POSITION_NED's offset is zero (and must be said: the decoder has no default for it).
+BOTH_SOURCES: dict[str, Any] = {"sources": frozenset(FixSource), "local_offset": (0.0, 0.0, 0.0)}
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +151,7 @@ def reasons(results: list[TruthFix | Rejection | None]) -> list[str]:
 
 def test_decoder_rejects_wrong_system_and_absurd_positions(mav2: Any) -> None:
     o = SIM_ORIGIN
-    dec = TruthDecoder(o, expected_system_id=1, max_speed_mps=5.0)
+    dec = TruthDecoder(o, expected_system_id=1, max_speed_mps=5.0, **BOTH_SOURCES)
     msgs = [
         gpi(mav2, 100, o, 1.0, 2.0, 3.0),  # fix
         gpi(mav2, 200, o, 1.0, 2.0, 3.0, system=2),  # another system
@@ -192,7 +195,7 @@ def test_decoder_rejects_jumps_and_reanchors(mav2: Any) -> None:
 
 def test_decoder_rejects_time_going_backwards_but_follows_a_reboot(mav2: Any) -> None:
     o = SIM_ORIGIN
-    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0, **BOTH_SOURCES)
     msgs = [
         gpi(mav2, 10_000, o, 0.0, 0.0, 0.0),
         gpi(mav2, 10_100, o, 0.1, 0.0, 0.0),
@@ -307,10 +310,33 @@ def test_decoder_sources_and_local_offset(mav2: Any) -> None:
     only_global = TruthDecoder(SIM_ORIGIN, 1, sources=frozenset({FixSource.GLOBAL_POSITION_INT}))
     assert only_global.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0) is None
     assert only_global.counters.ignored == 1
-    shifted = TruthDecoder(SIM_ORIGIN, 1, local_offset=(10.0, 20.0, 0.0))
+    shifted = TruthDecoder(SIM_ORIGIN, 1, local_offset=(10.0, 20.0, 0.0), sources=frozenset(FixSource))
     fix = shifted.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0)
     assert isinstance(fix, TruthFix) and (fix.x, fix.y, fix.z) == pytest.approx((12.0, 21.0, 3.0))
     assert fix.source is FixSource.LOCAL_POSITION_NED
+
+
+def test_local_position_ned_is_off_by_default_and_needs_its_offset(mav2: Any) -> None:
+    # LOCAL_POSITION_NED is around the autopilot's EKF origin, which on a vehicle is not ours: with
+    # both sources on by default and a zero offset, the truth alternated between two places (6 m
+    # apart on the example log). Off by default, and refused without an explicit offset.
+    from runtime.config import validate
+
+    dec = TruthDecoder(SIM_ORIGIN, 1)
+    assert dec.sources == {FixSource.GLOBAL_POSITION_INT} and dec.local_offset is None
+    assert dec.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0) is None and dec.counters.ignored == 1
+    with pytest.raises(ValueError, match="local_offset is not set"):
+        TruthDecoder(SIM_ORIGIN, 1, sources=frozenset(FixSource))
+    base = {"connection": "udpin:127.0.0.1:0", "origin": [47.0, 8.0, 400.0]}
+    assert validate(MavlinkParams, base, "node.toml").sources == ["global_position_int"]
+    both = {**base, "sources": ["global_position_int", "local_position_ned"]}
+    with pytest.raises(ConfigError) as info:
+        validate(MavlinkParams, both, "node.toml")
+    text = str(info.value)
+    assert "node.toml" in text and "sources" in text and "local_offset is not set" in text, text
+    p = validate(MavlinkParams, {**both, "local_offset": [0.0, 0.0, 0.0]}, "node.toml")
+    with MavlinkReceiver.from_params(p) as rx:
+        assert rx.decoder.sources == frozenset(FixSource) and rx.decoder.local_offset == (0.0, 0.0, 0.0)
 
 
 def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
@@ -373,7 +399,7 @@ def elsewhere(t: float) -> tuple[float, float, float]:
 
 @pytest.fixture
 def receiver() -> Iterator[MavlinkReceiver]:
-    rx = MavlinkReceiver("udpin:127.0.0.1:0", TruthDecoder(SIM_ORIGIN, 1, max_speed_mps=5.0))
+    rx = MavlinkReceiver("udpin:127.0.0.1:0", TruthDecoder(SIM_ORIGIN, 1, max_speed_mps=5.0, **BOTH_SOURCES))
     try:
         yield rx
     finally:
@@ -580,23 +606,44 @@ def test_emulator_process_ends_after_its_duration(receiver: MavlinkReceiver) -> 
 # A real flight log through the same decoder
 
 
-@pytest.mark.skipif(not TLOG.is_file(), reason=f"{TLOG} not present")
-def test_real_flight_log_decodes_to_plausible_speeds() -> None:
+needs_tlog = pytest.mark.skipif(not TLOG.is_file(), reason=f"{TLOG} not present")
+Tlog = tuple[list[Any], GeodeticOrigin]
+
+
+@pytest.fixture(scope="module")
+def tlog() -> Tlog:
+    """The log's positions (both messages) and heartbeats in order, and an origin on the flight."""
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(TLOG), robust_parsing=True)
     try:
         msgs = []
-        while (m := conn.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"])) is not None:
+        types = ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT"]
+        while (m := conn.recv_match(type=types)) is not None:
             msgs.append(m)
     finally:
         conn.close()
     # Origin: the log's last fix (ArduPilot reports alt as height above home until its EKF origin
     # has a GPS altitude, then AMSL: a late fix has the real datum).
     last = next(m for m in reversed(msgs) if m.get_type() == "GLOBAL_POSITION_INT")
-    origin = GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
+    return msgs, GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
+
+
+def tlog_fixes(dec: TruthDecoder, msgs: list[Any]) -> list[TruthFix]:
+    """The log through `dec`, each message received at its log stamp."""
+    return [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+
+
+def boots(fixes: list[TruthFix]) -> np.ndarray:
+    """Each fix's boot index (time_boot steps back at a reboot)."""
+    return np.concatenate([[0], np.cumsum(np.diff([f.source_time_s for f in fixes]) < 0)])
+
+
+@needs_tlog
+def test_real_flight_log_decodes_to_plausible_speeds(tlog: Tlog) -> None:
+    msgs, origin = tlog
     dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+    fixes = tlog_fixes(dec, msgs)
     c = dec.counters
     # The log (shared/data/README.md): ~2800 positions at ~3 Hz; fixes of lat = lon = 0 before the
     # first GPS lock; one autopilot reboot; the ground station's heartbeats (system 255) ignored.
@@ -608,7 +655,7 @@ def test_real_flight_log_decodes_to_plausible_speeds() -> None:
     assert (c.jump, c.reanchors) == (10, 2)
     t = np.array([f.source_time_s for f in fixes])
     xy = np.array([(f.x, f.y) for f in fixes])
-    boot = np.concatenate([[0], np.cumsum(np.diff(t) < 0)])
+    boot = boots(fixes)
     speeds = []
     for b in np.unique(boot):  # ground speed over >= 2 s windows: GPS noise averages out
         tb, pb = t[boot == b], xy[boot == b]
@@ -619,6 +666,26 @@ def test_real_flight_log_decodes_to_plausible_speeds() -> None:
     # README: segment medians 0.8-3.5 m/s, 8 m/s at most; the log also has minutes on the ground.
     assert np.median(s) < 3.5 and 4.0 < s.max() < 10.0
     assert max(math.hypot(f.vx, f.vy) for f in fixes) < 10.0  # the autopilot's own velocity field
+
+
+@needs_tlog
+def test_real_flight_log_default_sources_make_one_track(tlog: Tlog) -> None:
+    # The log carries LOCAL_POSITION_NED too, around the autopilot's EKF origin, not ours: with
+    # both sources on by default and a zero local_offset the two sat 6 m apart and the truth
+    # alternated between them (step speeds: median 7 m/s, max 528 m/s). The default is now
+    # GLOBAL_POSITION_INT only, and LOCAL_POSITION_NED cannot be enabled without its offset.
+    msgs, origin = tlog
+    assert any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    assert {f.source for f in fixes} == {FixSource.GLOBAL_POSITION_INT}
+    t = np.array([f.source_time_s for f in fixes])
+    d = np.hypot(*np.diff([(f.x, f.y) for f in fixes], axis=0).T)
+    step = np.diff(t) > 0  # within a boot
+    speed = d[step] / np.diff(t)[step]
+    assert np.median(speed) < 1.0 and speed.max() < 15.0  # GPS noise between 3 Hz fixes: 13 m/s at most
+    with pytest.raises(ValueError, match="local_offset"):
+        TruthDecoder(origin, 1, sources=frozenset(FixSource))
 
 
 def test_a_datagram_of_the_previous_boot_after_a_reboot_is_refused(mav2: Any) -> None:

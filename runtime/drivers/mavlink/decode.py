@@ -70,6 +70,14 @@ BOOT_EPOCH_SLACK_S = 2.0
 #: the decoder re-anchors on the current fix; otherwise one glitch would reject every later fix.
 JUMP_REANCHOR_AFTER = 5
 
+#: Why LOCAL_POSITION_NED needs an explicit local_offset (TruthDecoder and MavlinkParams say it).
+LOCAL_OFFSET_REQUIRED = (
+    "sources has local_position_ned but local_offset is not set: LOCAL_POSITION_NED is around the"
+    " autopilot's EKF origin (where it first had GPS), not the configured origin, so give its ENU"
+    " position in the global frame as local_offset ((0, 0, 0) only in simulation), or use"
+    ' sources = ["global_position_int"]'
+)
+
 #: The simulation's geodetic origin: PX4 SITL's default home (Zurich, 488 m AMSL). Any fixed point
 #: works; a well-known one makes sim logs open at a recognisable place in ground-station tools.
 SIM_ORIGIN_LAT_LON_ALT = (47.397742, 8.545594, 488.0)
@@ -318,8 +326,12 @@ class TruthDecoder:
             position noise between closely spaced fixes (GPS: decimetres) is not a "jump".
         max_range_m: farthest plausible distance from the origin; beyond it a position is absurd
             (and a tangent plane is no longer a good map of the ground).
-        local_offset: ENU position (m) of the autopilot's LOCAL_POSITION_NED origin in Sigma_G.
-        sources: which position messages produce fixes.
+        sources: which position messages produce fixes. GLOBAL_POSITION_INT only by default:
+            LOCAL_POSITION_NED is around the autopilot's EKF origin, which on a vehicle is not ours.
+        local_offset: ENU position (m) of the autopilot's LOCAL_POSITION_NED origin in Sigma_G;
+            required when `sources` has LOCAL_POSITION_NED (ValueError otherwise), as no default
+            is right: (0, 0, 0) holds only in simulation, and on the example log puts the two
+            sources 6 m apart, so the published track alternated between them.
         reboot_backstep_s: see REBOOT_BACKSTEP_S.
     """
 
@@ -331,8 +343,8 @@ class TruthDecoder:
         *,
         jump_slack_m: float = 0.5,
         max_range_m: float = 20_000.0,
-        local_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        sources: frozenset[FixSource] = frozenset(FixSource),
+        local_offset: tuple[float, float, float] | None = None,
+        sources: frozenset[FixSource] = frozenset({FixSource.GLOBAL_POSITION_INT}),
         reboot_backstep_s: float = REBOOT_BACKSTEP_S,
     ) -> None:
         if not 1 <= expected_system_id <= 255:
@@ -346,15 +358,22 @@ class TruthDecoder:
                 raise ValueError(f"{name} must be a positive number, got {value}")
         if not (math.isfinite(jump_slack_m) and jump_slack_m >= 0):
             raise ValueError(f"jump_slack_m must be >= 0, got {jump_slack_m}")
-        if len(local_offset) != 3 or not all(math.isfinite(v) for v in local_offset):
+        sources = frozenset(FixSource(s) for s in sources)
+        if not sources:
+            raise ValueError("sources must name at least one position message")
+        if local_offset is not None and (
+            len(local_offset) != 3 or not all(math.isfinite(v) for v in local_offset)
+        ):
             raise ValueError(f"local_offset must be 3 finite numbers, got {local_offset}")
+        if FixSource.LOCAL_POSITION_NED in sources and local_offset is None:
+            raise ValueError(LOCAL_OFFSET_REQUIRED)
         self.origin = origin
         self.expected_system_id = expected_system_id
         self.max_speed_mps = max_speed_mps
         self.jump_slack_m = jump_slack_m
         self.max_range_m = max_range_m
-        self.local_offset = tuple(float(v) for v in local_offset)
-        self.sources = frozenset(FixSource(s) for s in sources)
+        self.local_offset = None if local_offset is None else tuple(float(v) for v in local_offset)
+        self.sources = sources
         self.reboot_backstep_s = reboot_backstep_s
         self._tracks = {s: _SourceTrack() for s in FixSource}
         self._counts: Counter[str] = Counter()
@@ -486,6 +505,7 @@ class TruthDecoder:
             s = decode_global_position_int(msg, self.origin)
         else:
             raw = decode_local_position_ned(msg)
+            assert self.local_offset is not None  # __init__ requires it with this source
             ox, oy, oz = self.local_offset
             s = LocalSample(raw.time_boot_s, raw.x + ox, raw.y + oy, raw.z + oz, raw.vx, raw.vy, raw.vz)
         r = math.sqrt(s.x * s.x + s.y * s.y + s.z * s.z)
@@ -548,6 +568,7 @@ _SOURCES = {s.name: s for s in FixSource}
 
 __all__ = [
     "DEFAULT_HEARTBEAT_TIMEOUT_S",
+    "LOCAL_OFFSET_REQUIRED",
     "SIM_ORIGIN",
     "DecodeError",
     "FixSource",

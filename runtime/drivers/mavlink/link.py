@@ -22,11 +22,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, Field
+from pydantic import AfterValidator, Field, ValidationInfo, field_validator
 
 from runtime.config import Frozen
 from runtime.drivers.mavlink.decode import (
     DEFAULT_HEARTBEAT_TIMEOUT_S,
+    LOCAL_OFFSET_REQUIRED,
     FixSource,
     GeodeticOrigin,
     HeartbeatState,
@@ -400,11 +401,12 @@ class MavlinkParams(Frozen):
     max_range_m: float = Field(
         20_000.0, gt=0, allow_inf_nan=False, description="farthest plausible distance from the origin, m"
     )
-    local_offset: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(
-        (0.0, 0.0, 0.0), description="ENU position of the autopilot's LOCAL_POSITION_NED origin, m"
+    local_offset: tuple[FiniteFloat, FiniteFloat, FiniteFloat] | None = Field(
+        None,
+        description="ENU position of the autopilot's LOCAL_POSITION_NED origin, m; required with that source",
     )
     sources: list[Literal["global_position_int", "local_position_ned"]] = Field(
-        default_factory=lambda: ["global_position_int", "local_position_ned"],
+        default_factory=lambda: ["global_position_int"],
         min_length=1,
         description="position messages that produce fixes",
     )
@@ -415,6 +417,16 @@ class MavlinkParams(Frozen):
         description="link counts as lost after this long without heartbeat, s",
     )
     baud: int = Field(57600, gt=0, description="serial connections only: baud rate")
+
+    @field_validator("sources")
+    @classmethod
+    def _local_needs_its_offset(cls, value: list[str], info: ValidationInfo) -> list[str]:
+        # At load time, naming the field, rather than when the bridge builds its decoder. A
+        # local_offset that failed its own validation is absent from info.data: reported there.
+        offset = info.data.get("local_offset", ())
+        if "local_position_ned" in value and offset is None:
+            raise ValueError(LOCAL_OFFSET_REQUIRED)
+        return value
 
 
 __all__ = [
