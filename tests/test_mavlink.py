@@ -339,6 +339,27 @@ def test_local_position_ned_is_off_by_default_and_needs_its_offset(mav2: Any) ->
         assert rx.decoder.sources == frozenset(FixSource) and rx.decoder.local_offset == (0.0, 0.0, 0.0)
 
 
+def test_an_altitude_datum_step_is_not_a_jump(mav2: Any) -> None:
+    # ArduPilot's alt switches from height above home to AMSL once its EKF origin has a GPS
+    # altitude: +588 m at once on the example log, no horizontal motion. Checked in 3-D, the next
+    # 5 (correct) fixes were jumps. Truth is used in the plane: the jump rule is horizontal, and a
+    # vertical step only counted.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    zs = [0.2] * 4 + [588.2] * 6
+    steps = [dec.feed(gpi(mav2, 100 * k, o, 0.1 * k, 0.0, z), now=10.0 + 0.1 * k) for k, z in enumerate(zs)]
+    assert reasons(steps) == ["fix"] * 10
+    assert steps[4].z == pytest.approx(588.2, abs=0.01)  # type: ignore[union-attr]
+    c = dec.counters
+    assert (c.jump, c.reanchors, c.altitude_steps) == (0, 0, 1)
+    # A horizontal glitch is still a jump, whatever the altitude does.
+    glitch = dec.feed(gpi(mav2, 1000, o, 100.0, 0.0, 588.2), now=11.0)
+    assert isinstance(glitch, Rejection) and glitch.reason is RejectReason.JUMP
+    assert "horizontally" in glitch.detail
+    assert isinstance(dec.feed(gpi(mav2, 1100, o, 1.1, 0.0, 300.0), now=11.1), TruthFix)
+    assert (dec.counters.jump, dec.counters.altitude_steps) == (1, 2)
+
+
 def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
     dec = TruthDecoder(SIM_ORIGIN, 1)
     assert dec.heartbeat is None and not dec.link_alive(0.0)
@@ -650,9 +671,6 @@ def test_real_flight_log_decodes_to_plausible_speeds(tlog: Tlog) -> None:
     assert len(fixes) == c.fixes > 2500
     assert c.no_fix > 100 and c.reboots == 1 and c.wrong_system == 0 and c.bad_message == 0
     assert c.heartbeats > 1000 and c.ignored > 1000
-    # The altitude datum switch (about +588 m, once per boot) is the only "jump": 5 fixes
-    # rejected each time, then the decoder re-anchors.
-    assert (c.jump, c.reanchors) == (10, 2)
     t = np.array([f.source_time_s for f in fixes])
     xy = np.array([(f.x, f.y) for f in fixes])
     boot = boots(fixes)
@@ -666,6 +684,23 @@ def test_real_flight_log_decodes_to_plausible_speeds(tlog: Tlog) -> None:
     # README: segment medians 0.8-3.5 m/s, 8 m/s at most; the log also has minutes on the ground.
     assert np.median(s) < 3.5 and 4.0 < s.max() < 10.0
     assert max(math.hypot(f.vx, f.vy) for f in fixes) < 10.0  # the autopilot's own velocity field
+
+
+@needs_tlog
+def test_real_flight_log_altitude_datum_switch_loses_no_fix(tlog: Tlog) -> None:
+    # ArduPilot reports alt as height above home until its EKF origin has a GPS altitude, then
+    # AMSL: about +588 m at once, once per boot, with no horizontal motion. A 3-D jump check
+    # rejected the first 5 correct fixes after it each time (2-2.6 s of truth per boot), then
+    # re-anchored. Checked horizontally, the step is counted and nothing is lost.
+    msgs, origin = tlog
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    c = dec.counters
+    assert (c.jump, c.reanchors, c.altitude_steps) == (0, 0, 2)
+    positions = sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)
+    assert c.fixes + c.no_fix == positions  # every position with a GPS fix became a truth
+    z = np.array([f.z for f in fixes])
+    assert sum(abs(np.diff(z)) > 500.0) == 3  # the two switches, and the reboot back to the old datum
 
 
 @needs_tlog

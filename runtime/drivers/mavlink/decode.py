@@ -147,7 +147,7 @@ class RejectReason(StrEnum):
     # lat/lon off the globe, farther than max_range_m from the origin, or beyond target/truth's
     # bounds (|x|, |y| <= MAX_POSITION_M, |z| <= MAX_ALTITUDE_M: a fix must be publishable)
     OUT_OF_RANGE = "out_of_range"
-    JUMP = "jump"  # moved farther than max_speed_mps allows since the last fix of the source
+    JUMP = "jump"  # moved farther (horizontally) than max_speed_mps allows since the source's last fix
     TIME_BACKWARDS = "time_backwards"  # time_boot_ms not after the source's last fix (copy, reordering)
     BAD_MESSAGE = "bad_message"  # a field is missing, not a number, or not finite
 
@@ -232,6 +232,9 @@ class TruthCounters:
     ignored: int = 0  # other message types, heartbeats of non-autopilot components, disabled sources
     reboots: int = 0  # time_boot_ms restarted (a new boot): the source's history was reset, fix kept
     reanchors: int = 0  # the jump reference was replaced after JUMP_REANCHOR_AFTER jumps in a row
+    # accepted fixes that moved farther vertically than max_speed_mps allows (horizontally they
+    # did not): the autopilot's altitude datum switching (ArduPilot: +588 m on the example log)
+    altitude_steps: int = 0
     wrong_system: int = 0
     no_fix: int = 0
     out_of_range: int = 0
@@ -321,7 +324,8 @@ class TruthDecoder:
     Parameters:
         origin: geodetic origin of Sigma_G.
         expected_system_id: the drone's MAVLink system id (1..255); anything else is rejected.
-        max_speed_mps: the fastest the drone can move (3D); a jump implying more is rejected.
+        max_speed_mps: the fastest the drone can move; a horizontal jump implying more is
+            rejected, a vertical one only counted (`altitude_steps`: see `feed`).
         jump_slack_m: distance always allowed between fixes on top of max_speed * dt, so that
             position noise between closely spaced fixes (GPS: decimetres) is not a "jump".
         max_range_m: farthest plausible distance from the origin; beyond it a position is absurd
@@ -443,10 +447,10 @@ class TruthDecoder:
         if track.last_t is not None and t <= track.last_t:
             if self._rebooted(track, t, now):
                 # The autopilot restarted: its clock and its EKF start afresh, so must our history.
-                # No jump check against the old boot's fix: the new boot's altitude datum can differ
-                # (ArduPilot: height above home until its EKF origin has a GPS altitude; the example
-                # log steps 590 m -> 0.2 m at its reboot), and the clock rule above already refused
-                # an old datagram. The new boot's fixes are checked against each other as usual.
+                # No jump check against the old boot's fix: time_boot restarted, so the old fix's
+                # time bounds nothing (the drone may have been carried elsewhere during the
+                # silence), and the clock rule above already refused an old datagram. The new
+                # boot's fixes are checked against each other as usual.
                 self._counts["reboots"] += 1
                 self._tracks[source] = track = _SourceTrack()
             else:
@@ -454,10 +458,18 @@ class TruthDecoder:
                 if t < track.last_t - self.reboot_backstep_s:
                     detail += f", {now - track.last_now:.1f} s ago (too late a time for a reboot)"
                 return self._reject(now, RejectReason.TIME_BACKWARDS, detail, mtype, system_id)
+        vertical_step = False
         if track.ref is not None:
+            # Horizontal distance only: the truth is used in the plane (the tracker, the ground
+            # station's errors), and the autopilot's altitude can step with no motion at all:
+            # ArduPilot reports height above home until its EKF origin has a GPS altitude, then
+            # AMSL, +588 m once per boot on the example log. A 3-D check rejected the first 5
+            # correct fixes after it (2-2.6 s of truth per boot), then re-anchored. The vertical
+            # step is counted (`altitude_steps`) and the fix kept: its horizontal position is good.
             t0, x0, y0, z0 = track.ref
-            dist = math.dist((sample.x, sample.y, sample.z), (x0, y0, z0))
+            dist = math.hypot(sample.x - x0, sample.y - y0)
             allowed = self.max_speed_mps * (t - t0) + self.jump_slack_m
+            vertical_step = abs(sample.z - z0) > allowed
             if dist > allowed:
                 if track.jump_run < JUMP_REANCHOR_AFTER:
                     track.jump_run += 1
@@ -467,13 +479,15 @@ class TruthDecoder:
                     return self._reject(
                         now,
                         RejectReason.JUMP,
-                        f"{dist:.1f} m in {t - t0:.3f} s (allowed {allowed:.1f} m at "
+                        f"{dist:.1f} m horizontally in {t - t0:.3f} s (allowed {allowed:.1f} m at "
                         f"{self.max_speed_mps:g} m/s)",
                         mtype,
                         system_id,
                     )
                 # Several jumps in a row agree with each other, not with the reference: re-anchor.
                 self._counts["reanchors"] += 1
+        if vertical_step:
+            self._counts["altitude_steps"] += 1
         track.last_t, track.last_now = t, now
         track.epoch = now - t if track.epoch is None else min(track.epoch, now - t)
         track.ref = (t, sample.x, sample.y, sample.z)
