@@ -243,13 +243,26 @@ class VehicleStatus(Payload):
 
 
 class TargetTruth(Payload):
-    """target/truth: the drone's own position from its telemetry, in Sigma_G (ground truth)."""
+    """target/truth: the drone's own position from its telemetry, in Sigma_G (ground truth).
+
+    `stamp` is the instant the drone measured it (its autopilot's clock mapped onto ours: the
+    MAVLink bridge's BootClock); `received`, when the bridge received it. Optional, and added
+    without a version bump (docs/bus.md, "Versioning"), so that recordings made before it still
+    validate.
+    """
 
     schema_version: Literal[1] = 1
     x: GlobalM
     y: GlobalM
     z: Annotated[float, Field(ge=-MAX_ALTITUDE_M, le=MAX_ALTITUDE_M)] | None = None  # m, up
     source: Literal["mavlink"] = "mavlink"
+    received: Stamp | None = None  # s, receiver's clock: stamp + the link's lag beyond its least
+
+    @model_validator(mode="after")
+    def _check(self) -> TargetTruth:
+        if self.received is not None and self.received < self.stamp:
+            raise ValueError("received before stamp: a truth cannot arrive before it was measured")
+        return self
 
 
 class TargetEstimate(Payload):

@@ -7,6 +7,7 @@ runs as a subprocess that each test ends by its own pid, also when the test fail
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import socket
@@ -35,6 +36,7 @@ from runtime.drivers.mavlink import (
     decode_local_position_ned,
     open_connection,
 )
+from runtime.drivers.mavlink.decode import CLOCK_WINDOW_S
 from runtime.drivers.mavlink.link import check_connection_string
 from runtime.errors import ConfigError, DriverError
 from runtime.sim.drone_emulator import DroneEmulator
@@ -358,6 +360,51 @@ def test_an_altitude_datum_step_is_not_a_jump(mav2: Any) -> None:
     assert "horizontally" in glitch.detail
     assert isinstance(dec.feed(gpi(mav2, 1100, o, 1.1, 0.0, 300.0), now=11.1), TruthFix)
     assert (dec.counters.jump, dec.counters.altitude_steps) == (1, 2)
+
+
+def test_fixes_are_stamped_at_their_sample_instant_not_on_receipt(mav2: Any) -> None:
+    # The boot began at 1000 s on our clock; 2 Hz fixes, a link whose least latency is 0.05 s and
+    # whose datagrams mostly wait longer (a radio's buffering). Stamped on receipt, each truth
+    # carried its own datagram's wait; mapped by the boot's clock offset, every fix from the first
+    # 0.05 s one on is stamped at its sample instant + 0.05 s, whatever its own wait.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    waits = [0.45, 0.3, 0.05, 0.5, 0.4, 0.05, 0.5, 0.2, 0.45, 0.05]
+    fixes = []
+    for k, wait in enumerate(waits):
+        t = 10.0 + 0.5 * k
+        fix = dec.feed(gpi(mav2, round(t * 1000), o, 0.1 * k, 0.0, 3.0), now=1000.0 + t + wait)
+        assert isinstance(fix, TruthFix)
+        fixes.append(fix)
+    assert [f.received for f in fixes] == pytest.approx([1010.0 + 0.5 * k + w for k, w in enumerate(waits)])
+    for f in fixes[2:]:
+        assert f.stamp == pytest.approx(1000.05 + f.source_time_s, abs=1e-9)
+    # Before it, the least latency seen so far: never later than the receipt.
+    assert fixes[0].stamp == fixes[0].received and fixes[1].stamp == pytest.approx(1000.3 + 10.5)
+    assert all(f.stamp <= f.received for f in fixes)
+    assert all(a.stamp < b.stamp for a, b in itertools.pairwise(fixes))
+
+
+def test_stamps_follow_a_receiver_clock_stepped_forward(mav2: Any) -> None:
+    # NTP steps the receiver's clock 30 s forward (a computer without a battery-backed clock
+    # setting its time after boot): every later datagram seems to take 30 s more. The offset is the
+    # least over CLOCK_WINDOW_S, not over the whole boot, so the stamps follow once the window has
+    # passed rather than stay on the old clock for the rest of the flight; never backwards.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    fixes = []
+    for k in range(200):  # 1 Hz for 200 s, a constant 0.1 s latency, the step at t = 50 s
+        now = 500.1 + k + (30.0 if k >= 50 else 0.0)
+        fix = dec.feed(gpi(mav2, 1000 * k, o, 0.0, 0.0, 3.0), now=now)
+        assert isinstance(fix, TruthFix)
+        fixes.append(fix)
+    lag = np.array([f.received - f.stamp for f in fixes])
+    t = np.array([f.source_time_s for f in fixes])
+    assert np.allclose(lag[t < 50], 0.0)
+    # Meanwhile the old clock's, for one window: the price of remembering the least latency.
+    assert np.allclose(lag[(t >= 50) & (t < 50 + CLOCK_WINDOW_S - 10.0)], 30.0)
+    assert np.allclose(lag[t >= 50 + CLOCK_WINDOW_S], 0.0)
+    assert np.all(np.diff([f.stamp for f in fixes]) > 0)
 
 
 def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
@@ -723,6 +770,30 @@ def test_real_flight_log_default_sources_make_one_track(tlog: Tlog) -> None:
         TruthDecoder(origin, 1, sources=frozenset(FixSource))
 
 
+@needs_tlog
+def test_real_flight_log_truth_is_stamped_at_its_sample_instant(tlog: Tlog) -> None:
+    # The log's receive stamps lag the autopilot's time_boot by the radio link's latency, which
+    # varies by up to 2.2 s beyond its least: stamped on receipt, the truth was misplaced in time
+    # (p95 0.8 / 1.0 s, i.e. 0.6 / 2.4 m at the drone's speed). Mapped by the boot's clock offset,
+    # a fix is stamped at its sample instant plus the link's least latency.
+    msgs, origin = tlog
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    assert {f.received for f in fixes} <= {m._timestamp for m in msgs}
+    boot = boots(fixes)
+    for b in np.unique(boot):
+        fb = [f for f, k in zip(fixes, boot, strict=True) if k == b]
+        tb = np.array([f.source_time_s for f in fb])
+        stamp, rx = np.array([f.stamp for f in fb]), np.array([f.received for f in fb])
+        least = np.min(rx - tb)
+        lag_before, lag_after = rx - tb - least, stamp - tb - least
+        assert np.percentile(lag_before, 95) > 0.7  # the log's jitter (the figures above)
+        assert np.percentile(lag_after, 95) < 0.2 and lag_after.max() < 0.35, np.percentile(lag_after, 95)
+        assert np.all(stamp <= rx) and np.all(np.diff(stamp) > 0)
+    stamps = [f.stamp for f in fixes]
+    assert stamps == sorted(stamps)  # across the reboot too
+
+
 def test_a_datagram_of_the_previous_boot_after_a_reboot_is_refused(mav2: Any) -> None:
     # After a reboot the old boot's late copies have later time_boots than the new boot's fixes,
     # so they look in order; their epoch (receive time - time_boot) gives them away: they were
@@ -756,3 +827,5 @@ def test_fixes_in_order_through_a_clock_stepped_back_are_followed(mav2: Any) -> 
         )
     after = [dec.feed(gpi(mav2, 100_500 + 100 * k, o, 0.0, 0.0, 3.0), now=1990.5 + 0.1 * k) for k in range(7)]
     assert reasons(after) == ["time_backwards"] * 4 + ["fix"] * 3
+    # The stamps follow the receiver's clock back at once (a constant latency: stamp = receipt).
+    assert all(f.stamp == pytest.approx(f.received) for f in after[4:])  # type: ignore[union-attr]

@@ -19,7 +19,7 @@ import pytest
 
 from runtime.bus import loopback_config, open_router, open_session
 from runtime.drivers.mavlink import SIM_ORIGIN, FixSource, TruthFix
-from runtime.messages import TargetTruth, decode, diag_key, key_for
+from runtime.messages import PayloadRejected, TargetTruth, decode, diag_key, key_for
 from runtime.nodes import mavlink_bridge
 from runtime.nodes.settings import Deployment, NodeContext
 from tests.waiting import wait_for
@@ -153,6 +153,8 @@ def test_a_fix_target_truth_cannot_carry_does_not_end_the_bridge(bridge: Bridge,
     assert wait_for(lambda: bridge.truths, DEADLINE_S), bridge.stats[-1:]
     t = bridge.truths[0]
     assert (t.x, t.y, t.z) == pytest.approx((1.0, 2.0, 3.0), abs=0.01)
+    # Loopback: the stamp is the sample instant mapped onto our clock, at most the receive time.
+    assert t.received is not None and t.stamp <= t.received
     assert wait_for(lambda: bridge.stats[-1]["published"] == 1, DEADLINE_S)
     assert bridge.stats[-1]["decoder"]["out_of_range"] == 1
     assert bridge.drops()["dropped"] == {"mavlink": {"out_of_range": 1}}
@@ -166,8 +168,24 @@ def test_a_fix_the_payload_refuses_is_dropped_not_raised() -> None:
     # Behind the decoder's own bounds check: whatever TargetTruth refuses becomes None (counted as
     # `invalid` by the bridge), never an exception out of its loop.
     def fix(z: float) -> TruthFix:
-        return TruthFix(1.0, 1.0, 2.0, z, FixSource.GLOBAL_POSITION_INT, 0.1, 1, 0.0, 0.0, 0.0)
+        return TruthFix(1.0, 1.0, 2.0, z, FixSource.GLOBAL_POSITION_INT, 0.1, 1, 0.0, 0.0, 0.0, 1.4)
 
     assert mavlink_bridge.truth_payload(fix(15_000.0)) is None
     ok = mavlink_bridge.truth_payload(fix(3.0))
     assert ok is not None and (ok.x, ok.y, ok.z) == (1.0, 2.0, 3.0)
+
+
+def test_the_truth_carries_its_sample_instant_and_its_receive_time() -> None:
+    # The ground station matches truth to estimates by `stamp`: the sample instant on our clock,
+    # not the receipt (which lagged by the link's jitter: up to 2.2 s on the example log).
+    fix = TruthFix(100.25, 1.0, 2.0, 3.0, FixSource.GLOBAL_POSITION_INT, 12.5, 1, 0.0, 0.0, 0.0, 100.9)
+    msg = mavlink_bridge.truth_payload(fix)
+    assert msg is not None and (msg.stamp, msg.received) == (100.25, 100.9)
+    assert decode("target/truth", msg.model_dump_json().encode()) == msg
+    # A payload without `received` (a recording made before it) still validates: same version.
+    old = b'{"schema_version": 1, "stamp": 5.0, "seq": 3, "x": 1.0, "y": 2.0, "source": "mavlink"}'
+    assert decode("target/truth", old).received is None
+    # One received before it was measured is nonsense, refused as such.
+    with pytest.raises(PayloadRejected) as info:
+        decode("target/truth", msg.model_copy(update={"received": 100.0}).model_dump_json().encode())
+    assert info.value.reason == "inconsistent"

@@ -1,12 +1,13 @@
 """MAVLink bridge: the drone's own telemetry (pymavlink) in, target/truth out.
 
 One target/truth per accepted GLOBAL_POSITION_INT (its local-frame position around the configured
-origin). Every message dropped on the way (wrong system, absurd fixes, bad CRC, ...) is counted
-twice: by reason in the node's drops document (diag/mavlink/drops, under the key "mavlink"), and
-in the receiver's link counters, which go out on diag/mavlink/stats every STATS_PERIOD_S whether
-fixes arrive or not: a link on which everything is refused (the likeliest misconfiguration: the
-wrong system id) must be as visible as a working one. The channel is optional: the tracker never
-needs it.
+origin), stamped with the autopilot's sample instant mapped onto our clock (the receive time goes
+along as `received`). Every message dropped on the way (wrong system, absurd fixes, bad CRC, ...)
+is counted twice: by reason in the node's drops document (diag/mavlink/drops, under the key
+"mavlink"), and in the receiver's link counters, which go out on diag/mavlink/stats every
+STATS_PERIOD_S whether fixes arrive or not: a link on which everything is refused (the likeliest
+misconfiguration: the wrong system id) must be as visible as a working one. The channel is
+optional: the tracker never needs it.
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ REASON_INVALID = "invalid"
 def truth_payload(fix: TruthFix) -> TargetTruth | None:
     """The target/truth of `fix`, or None when the payload refuses it (see REASON_INVALID)."""
     try:
-        return TargetTruth(stamp=fix.stamp, x=fix.x, y=fix.y, z=fix.z)
+        # stamp: the sample instant on our clock (the ground station matches truth to estimates by
+        # it); received: when it arrived, so that the link's lag stays measurable downstream.
+        return TargetTruth(stamp=fix.stamp, received=fix.received, x=fix.x, y=fix.y, z=fix.z)
     except ValidationError:
         return None
 

@@ -16,6 +16,11 @@ system, an absurd position, a jump faster than the drone can fly or a time going
 typed `Rejection`, counted by reason; a caller logs and drops it and keeps running. It also tracks
 the drone's HEARTBEAT (armed flag, last time seen) for link health.
 
+A fix is stamped with the instant the autopilot measured it, on the receiver's clock: its
+time_boot mapped by the boot's clock offset (`BootClock`), not with its receive time, which lags
+by the link's latency and its jitter (on the example log up to 2.2 s beyond its minimum). The
+receive time is kept beside it (`TruthFix.received`).
+
 Nothing here imports pymavlink: messages are duck-typed (`MavMessage`), so the cores and their
 tests stay light, and any object with the same attributes (a replayed log, a hand-built fake) works.
 """
@@ -23,8 +28,8 @@ tests stay light, and any object with the same attributes (a replayed log, a han
 from __future__ import annotations
 
 import math
-from collections import Counter
-from dataclasses import dataclass, fields
+from collections import Counter, deque
+from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from typing import Any, Protocol
 
@@ -69,6 +74,17 @@ BOOT_EPOCH_SLACK_S = 2.0
 #: After this many consecutive jump rejections, the reference fix is taken to be the bad one and
 #: the decoder re-anchors on the current fix; otherwise one glitch would reject every later fix.
 JUMP_REANCHOR_AFTER = 5
+#: A fix's stamp is time_boot + the smallest (receive time - time_boot) of the boot's fixes over
+#: about this long (`BootClock`): the sample instant plus the link's least latency. Not the
+#: smallest of the whole boot, so that a receiver clock stepped forward (NTP on a computer without
+#: a battery-backed clock) or a drone crystal slower than ours is followed within this window
+#: rather than never. On the example log's two boots the stamps' lag beyond the link's least
+#: latency is p95 0.06 / 0.17 s with 120 s (the whole boot's minimum: 0.06 / 0.14 s; 60 s:
+#: 0.06 / 0.18 s; 30 s: 0.08 / 0.21 s; the receive time: 0.80 / 0.97 s).
+CLOCK_WINDOW_S = 120.0
+#: The window is kept as per-bucket minima (by time_boot): memory stays CLOCK_WINDOW_S /
+#: CLOCK_BUCKET_S entries whatever the message rate, and the window is 110-120 s long.
+CLOCK_BUCKET_S = 10.0
 
 #: Why LOCAL_POSITION_NED needs an explicit local_offset (TruthDecoder and MavlinkParams say it).
 LOCAL_OFFSET_REQUIRED = (
@@ -178,10 +194,12 @@ class LocalSample:
 class TruthFix:
     """The drone's position from its own telemetry, in Sigma_G.
 
-    `stamp` is the receive time on the receiver's clock (what the rest of the runtime compares
-    against); `source_time_s` is the autopilot's time_boot_ms, exact sample spacing but on the
-    drone's clock. On loopback the two differ by well under a millisecond; over a radio the receive
-    stamp lags by the link latency (tens to hundreds of ms).
+    Three times: `source_time_s` is the autopilot's time_boot_ms (the sample instant, on the
+    drone's clock); `stamp` is that instant on the receiver's clock (what the rest of the runtime
+    compares against: `BootClock`), i.e. the measurement time plus the link's least latency;
+    `received` is when the message arrived, on the receiver's clock. `stamp <= received` always;
+    the difference is the latency beyond the link's least (0 on loopback, up to 2.2 s on the
+    example log's radio link).
     """
 
     stamp: float
@@ -194,6 +212,7 @@ class TruthFix:
     vx: float
     vy: float
     vz: float
+    received: float
 
 
 @dataclass(frozen=True)
@@ -298,6 +317,37 @@ def decode_local_position_ned(msg: Any) -> LocalSample:
 # The validating decoder
 
 
+class BootClock:
+    """Maps one boot's time_boot onto the receiver's clock: stamp = time_boot + offset.
+
+    The offset is the smallest receive time - time_boot seen over the last CLOCK_WINDOW_S of
+    time_boot: when the boot began plus the link's least latency. Every fix's stamp is then its
+    sample instant plus that least latency, whatever the latency of its own datagram; the receive
+    time would add the jitter (on the example log p95 0.8 / 1.0 s). Pure, O(1) memory.
+
+    Stamps never exceed the receive time (the offset includes the current fix's), and they
+    increase with time_boot as long as the receiver's clock does: the offset only decreases when
+    the current fix sets it, and then the stamp is that fix's receive time, after every earlier
+    stamp. A receiver clock stepped forward is followed once the window has passed.
+    """
+
+    def __init__(self) -> None:
+        self._buckets: deque[tuple[int, float]] = deque()  # (time_boot // CLOCK_BUCKET_S, least offset)
+
+    def stamp(self, time_boot_s: float, received: float) -> float:
+        """Take one fix (in time_boot order) into the offset and return its stamp."""
+        k = math.floor(time_boot_s / CLOCK_BUCKET_S)
+        offset = received - time_boot_s
+        b = self._buckets
+        if b and b[-1][0] >= k:  # same bucket (time_boot only grows within a boot)
+            b[-1] = (b[-1][0], min(b[-1][1], offset))
+        else:
+            b.append((k, offset))
+        while b[0][0] <= k - round(CLOCK_WINDOW_S / CLOCK_BUCKET_S):
+            b.popleft()
+        return time_boot_s + min(o for _, o in b)
+
+
 @dataclass
 class _SourceTrack:
     """Per-source memory: the last in-order fix (its time_boot and receive time), the jump
@@ -311,6 +361,9 @@ class _SourceTrack:
     back_run: int = 0  # such step-backs in a row, each after the previous
     epoch: float | None = None  # the boot's earliest receive time - time_boot (BOOT_EPOCH_SLACK_S)
     early_run: int = 0  # datagrams in a row rejected as from before the boot's epoch
+    # Stamps. Apart from `epoch`: that one is the whole boot's minimum, so that a late datagram
+    # of an earlier boot is told apart however long ago; this one forgets, to follow the clocks.
+    clock: BootClock = field(default_factory=BootClock)
 
 
 class TruthDecoder:
@@ -446,11 +499,11 @@ class TruthDecoder:
             track.epoch = now - t  # our clock was stepped back: the boot goes on from here
         if track.last_t is not None and t <= track.last_t:
             if self._rebooted(track, t, now):
-                # The autopilot restarted: its clock and its EKF start afresh, so must our history.
-                # No jump check against the old boot's fix: time_boot restarted, so the old fix's
-                # time bounds nothing (the drone may have been carried elsewhere during the
-                # silence), and the clock rule above already refused an old datagram. The new
-                # boot's fixes are checked against each other as usual.
+                # The autopilot restarted: its clock and its EKF start afresh, so must our history
+                # (the clock offset of the stamps too). No jump check against the old boot's fix:
+                # time_boot restarted, so the old fix's time bounds nothing (the drone may have been
+                # carried elsewhere during the silence), and the clock rule above already refused
+                # an old datagram. The new boot's fixes are checked against each other as usual.
                 self._counts["reboots"] += 1
                 self._tracks[source] = track = _SourceTrack()
             else:
@@ -493,8 +546,9 @@ class TruthDecoder:
         track.ref = (t, sample.x, sample.y, sample.z)
         track.jump_run = track.back_run = track.early_run = 0
         self._counts["fixes"] += 1
+        stamp = track.clock.stamp(t, now)
         return TruthFix(
-            now, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz
+            stamp, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz, now
         )
 
     # -- internals ---------------------------------------------------------------------------
@@ -581,9 +635,11 @@ class TruthDecoder:
 _SOURCES = {s.name: s for s in FixSource}
 
 __all__ = [
+    "CLOCK_WINDOW_S",
     "DEFAULT_HEARTBEAT_TIMEOUT_S",
     "LOCAL_OFFSET_REQUIRED",
     "SIM_ORIGIN",
+    "BootClock",
     "DecodeError",
     "FixSource",
     "GeodeticOrigin",

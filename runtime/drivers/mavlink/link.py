@@ -169,8 +169,9 @@ class _Throttle:
 class MavlinkReceiver:
     """Reads a MAVLink link and returns validated truth fixes (see module docstring).
 
-    `clock` gives the receive stamps (`TruthFix.stamp`, heartbeat times): wall time by default, so
-    that stamps compare across the runtime's processes. Timeouts use a monotonic clock.
+    `clock` gives the receive times (`TruthFix.received`, heartbeat times), onto which the decoder
+    maps the autopilot's time_boot for `TruthFix.stamp`: wall time by default, so that stamps
+    compare across the runtime's processes. Timeouts use a monotonic clock.
 
     `on_drop(reason, detail)`, if given, is called for every message dropped (reason one of
     DROP_REASONS), beside the counters and the throttled log: e.g. a node's `count_drop`.
