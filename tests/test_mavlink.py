@@ -7,6 +7,7 @@ runs as a subprocess that each test ends by its own pid, also when the test fail
 
 from __future__ import annotations
 
+import itertools
 import math
 import signal
 import socket
@@ -35,6 +36,7 @@ from runtime.drivers.mavlink import (
     decode_local_position_ned,
     open_connection,
 )
+from runtime.drivers.mavlink.decode import CLOCK_WINDOW_S
 from runtime.drivers.mavlink.link import check_connection_string
 from runtime.errors import ConfigError, DriverError
 from runtime.sim.drone_emulator import DroneEmulator
@@ -50,6 +52,9 @@ GPI_TOL_M = 0.01
 LPN_TOL_M = 1e-4
 #: GLOBAL_POSITION_INT velocities are whole cm/s: 0.5 cm/s rounding per axis.
 GPI_VEL_TOL = 0.01
+#: Both position messages, as in simulation: the emulator's EKF origin is the geodetic origin, so
+#: LOCAL_POSITION_NED's offset is zero (and must be said: the decoder has no default for it).
+BOTH_SOURCES: dict[str, Any] = {"sources": frozenset(FixSource), "local_offset": (0.0, 0.0, 0.0)}
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +153,7 @@ def reasons(results: list[TruthFix | Rejection | None]) -> list[str]:
 
 def test_decoder_rejects_wrong_system_and_absurd_positions(mav2: Any) -> None:
     o = SIM_ORIGIN
-    dec = TruthDecoder(o, expected_system_id=1, max_speed_mps=5.0)
+    dec = TruthDecoder(o, expected_system_id=1, max_speed_mps=5.0, **BOTH_SOURCES)
     msgs = [
         gpi(mav2, 100, o, 1.0, 2.0, 3.0),  # fix
         gpi(mav2, 200, o, 1.0, 2.0, 3.0, system=2),  # another system
@@ -192,7 +197,7 @@ def test_decoder_rejects_jumps_and_reanchors(mav2: Any) -> None:
 
 def test_decoder_rejects_time_going_backwards_but_follows_a_reboot(mav2: Any) -> None:
     o = SIM_ORIGIN
-    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0, **BOTH_SOURCES)
     msgs = [
         gpi(mav2, 10_000, o, 0.0, 0.0, 0.0),
         gpi(mav2, 10_100, o, 0.1, 0.0, 0.0),
@@ -307,10 +312,99 @@ def test_decoder_sources_and_local_offset(mav2: Any) -> None:
     only_global = TruthDecoder(SIM_ORIGIN, 1, sources=frozenset({FixSource.GLOBAL_POSITION_INT}))
     assert only_global.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0) is None
     assert only_global.counters.ignored == 1
-    shifted = TruthDecoder(SIM_ORIGIN, 1, local_offset=(10.0, 20.0, 0.0))
+    shifted = TruthDecoder(SIM_ORIGIN, 1, local_offset=(10.0, 20.0, 0.0), sources=frozenset(FixSource))
     fix = shifted.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0)
     assert isinstance(fix, TruthFix) and (fix.x, fix.y, fix.z) == pytest.approx((12.0, 21.0, 3.0))
     assert fix.source is FixSource.LOCAL_POSITION_NED
+
+
+def test_local_position_ned_is_off_by_default_and_needs_its_offset(mav2: Any) -> None:
+    # LOCAL_POSITION_NED is around the autopilot's EKF origin, which on a vehicle is not ours: with
+    # both sources on by default and a zero offset, the truth alternated between two places (6 m
+    # apart on the example log). Off by default, and refused without an explicit offset.
+    from runtime.config import validate
+
+    dec = TruthDecoder(SIM_ORIGIN, 1)
+    assert dec.sources == {FixSource.GLOBAL_POSITION_INT} and dec.local_offset is None
+    assert dec.feed(lpn(mav2, 0, 1.0, 2.0, -3.0), 0.0) is None and dec.counters.ignored == 1
+    with pytest.raises(ValueError, match="local_offset is not set"):
+        TruthDecoder(SIM_ORIGIN, 1, sources=frozenset(FixSource))
+    base = {"connection": "udpin:127.0.0.1:0", "origin": [47.0, 8.0, 400.0]}
+    assert validate(MavlinkParams, base, "node.toml").sources == ["global_position_int"]
+    both = {**base, "sources": ["global_position_int", "local_position_ned"]}
+    with pytest.raises(ConfigError) as info:
+        validate(MavlinkParams, both, "node.toml")
+    text = str(info.value)
+    assert "node.toml" in text and "sources" in text and "local_offset is not set" in text, text
+    p = validate(MavlinkParams, {**both, "local_offset": [0.0, 0.0, 0.0]}, "node.toml")
+    with MavlinkReceiver.from_params(p) as rx:
+        assert rx.decoder.sources == frozenset(FixSource) and rx.decoder.local_offset == (0.0, 0.0, 0.0)
+
+
+def test_an_altitude_datum_step_is_not_a_jump(mav2: Any) -> None:
+    # ArduPilot's alt switches from height above home to AMSL once its EKF origin has a GPS
+    # altitude: +588 m at once on the example log, no horizontal motion. Checked in 3-D, the next
+    # 5 (correct) fixes were jumps. Truth is used in the plane: the jump rule is horizontal, and a
+    # vertical step only counted.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    zs = [0.2] * 4 + [588.2] * 6
+    steps = [dec.feed(gpi(mav2, 100 * k, o, 0.1 * k, 0.0, z), now=10.0 + 0.1 * k) for k, z in enumerate(zs)]
+    assert reasons(steps) == ["fix"] * 10
+    assert steps[4].z == pytest.approx(588.2, abs=0.01)  # type: ignore[union-attr]
+    c = dec.counters
+    assert (c.jump, c.reanchors, c.altitude_steps) == (0, 0, 1)
+    # A horizontal glitch is still a jump, whatever the altitude does.
+    glitch = dec.feed(gpi(mav2, 1000, o, 100.0, 0.0, 588.2), now=11.0)
+    assert isinstance(glitch, Rejection) and glitch.reason is RejectReason.JUMP
+    assert "horizontally" in glitch.detail
+    assert isinstance(dec.feed(gpi(mav2, 1100, o, 1.1, 0.0, 300.0), now=11.1), TruthFix)
+    assert (dec.counters.jump, dec.counters.altitude_steps) == (1, 2)
+
+
+def test_fixes_are_stamped_at_their_sample_instant_not_on_receipt(mav2: Any) -> None:
+    # The boot began at 1000 s on our clock; 2 Hz fixes, a link whose least latency is 0.05 s and
+    # whose datagrams mostly wait longer (a radio's buffering). Stamped on receipt, each truth
+    # carried its own datagram's wait; mapped by the boot's clock offset, every fix from the first
+    # 0.05 s one on is stamped at its sample instant + 0.05 s, whatever its own wait.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    waits = [0.45, 0.3, 0.05, 0.5, 0.4, 0.05, 0.5, 0.2, 0.45, 0.05]
+    fixes = []
+    for k, wait in enumerate(waits):
+        t = 10.0 + 0.5 * k
+        fix = dec.feed(gpi(mav2, round(t * 1000), o, 0.1 * k, 0.0, 3.0), now=1000.0 + t + wait)
+        assert isinstance(fix, TruthFix)
+        fixes.append(fix)
+    assert [f.received for f in fixes] == pytest.approx([1010.0 + 0.5 * k + w for k, w in enumerate(waits)])
+    for f in fixes[2:]:
+        assert f.stamp == pytest.approx(1000.05 + f.source_time_s, abs=1e-9)
+    # Before it, the least latency seen so far: never later than the receipt.
+    assert fixes[0].stamp == fixes[0].received and fixes[1].stamp == pytest.approx(1000.3 + 10.5)
+    assert all(f.stamp <= f.received for f in fixes)
+    assert all(a.stamp < b.stamp for a, b in itertools.pairwise(fixes))
+
+
+def test_stamps_follow_a_receiver_clock_stepped_forward(mav2: Any) -> None:
+    # NTP steps the receiver's clock 30 s forward (a computer without a battery-backed clock
+    # setting its time after boot): every later datagram seems to take 30 s more. The offset is the
+    # least over CLOCK_WINDOW_S, not over the whole boot, so the stamps follow once the window has
+    # passed rather than stay on the old clock for the rest of the flight; never backwards.
+    o = SIM_ORIGIN
+    dec = TruthDecoder(o, 1, max_speed_mps=5.0)
+    fixes = []
+    for k in range(200):  # 1 Hz for 200 s, a constant 0.1 s latency, the step at t = 50 s
+        now = 500.1 + k + (30.0 if k >= 50 else 0.0)
+        fix = dec.feed(gpi(mav2, 1000 * k, o, 0.0, 0.0, 3.0), now=now)
+        assert isinstance(fix, TruthFix)
+        fixes.append(fix)
+    lag = np.array([f.received - f.stamp for f in fixes])
+    t = np.array([f.source_time_s for f in fixes])
+    assert np.allclose(lag[t < 50], 0.0)
+    # Meanwhile the old clock's, for one window: the price of remembering the least latency.
+    assert np.allclose(lag[(t >= 50) & (t < 50 + CLOCK_WINDOW_S - 10.0)], 30.0)
+    assert np.allclose(lag[t >= 50 + CLOCK_WINDOW_S], 0.0)
+    assert np.all(np.diff([f.stamp for f in fixes]) > 0)
 
 
 def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
@@ -373,7 +467,7 @@ def elsewhere(t: float) -> tuple[float, float, float]:
 
 @pytest.fixture
 def receiver() -> Iterator[MavlinkReceiver]:
-    rx = MavlinkReceiver("udpin:127.0.0.1:0", TruthDecoder(SIM_ORIGIN, 1, max_speed_mps=5.0))
+    rx = MavlinkReceiver("udpin:127.0.0.1:0", TruthDecoder(SIM_ORIGIN, 1, max_speed_mps=5.0, **BOTH_SOURCES))
     try:
         yield rx
     finally:
@@ -580,35 +674,53 @@ def test_emulator_process_ends_after_its_duration(receiver: MavlinkReceiver) -> 
 # A real flight log through the same decoder
 
 
-@pytest.mark.skipif(not TLOG.is_file(), reason=f"{TLOG} not present")
-def test_real_flight_log_decodes_to_plausible_speeds() -> None:
+needs_tlog = pytest.mark.skipif(not TLOG.is_file(), reason=f"{TLOG} not present")
+Tlog = tuple[list[Any], GeodeticOrigin]
+
+
+@pytest.fixture(scope="module")
+def tlog() -> Tlog:
+    """The log's positions (both messages) and heartbeats in order, and an origin on the flight."""
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(TLOG), robust_parsing=True)
     try:
         msgs = []
-        while (m := conn.recv_match(type=["GLOBAL_POSITION_INT", "HEARTBEAT"])) is not None:
+        types = ["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "HEARTBEAT"]
+        while (m := conn.recv_match(type=types)) is not None:
             msgs.append(m)
     finally:
         conn.close()
     # Origin: the log's last fix (ArduPilot reports alt as height above home until its EKF origin
     # has a GPS altitude, then AMSL: a late fix has the real datum).
     last = next(m for m in reversed(msgs) if m.get_type() == "GLOBAL_POSITION_INT")
-    origin = GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
+    return msgs, GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
+
+
+def tlog_fixes(dec: TruthDecoder, msgs: list[Any]) -> list[TruthFix]:
+    """The log through `dec`, each message received at its log stamp."""
+    return [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+
+
+def boots(fixes: list[TruthFix]) -> np.ndarray:
+    """Each fix's boot index (time_boot steps back at a reboot)."""
+    return np.concatenate([[0], np.cumsum(np.diff([f.source_time_s for f in fixes]) < 0)])
+
+
+@needs_tlog
+def test_real_flight_log_decodes_to_plausible_speeds(tlog: Tlog) -> None:
+    msgs, origin = tlog
     dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+    fixes = tlog_fixes(dec, msgs)
     c = dec.counters
     # The log (shared/data/README.md): ~2800 positions at ~3 Hz; fixes of lat = lon = 0 before the
     # first GPS lock; one autopilot reboot; the ground station's heartbeats (system 255) ignored.
     assert len(fixes) == c.fixes > 2500
     assert c.no_fix > 100 and c.reboots == 1 and c.wrong_system == 0 and c.bad_message == 0
     assert c.heartbeats > 1000 and c.ignored > 1000
-    # The altitude datum switch (about +588 m, once per boot) is the only "jump": 5 fixes
-    # rejected each time, then the decoder re-anchors.
-    assert (c.jump, c.reanchors) == (10, 2)
     t = np.array([f.source_time_s for f in fixes])
     xy = np.array([(f.x, f.y) for f in fixes])
-    boot = np.concatenate([[0], np.cumsum(np.diff(t) < 0)])
+    boot = boots(fixes)
     speeds = []
     for b in np.unique(boot):  # ground speed over >= 2 s windows: GPS noise averages out
         tb, pb = t[boot == b], xy[boot == b]
@@ -619,6 +731,67 @@ def test_real_flight_log_decodes_to_plausible_speeds() -> None:
     # README: segment medians 0.8-3.5 m/s, 8 m/s at most; the log also has minutes on the ground.
     assert np.median(s) < 3.5 and 4.0 < s.max() < 10.0
     assert max(math.hypot(f.vx, f.vy) for f in fixes) < 10.0  # the autopilot's own velocity field
+
+
+@needs_tlog
+def test_real_flight_log_altitude_datum_switch_loses_no_fix(tlog: Tlog) -> None:
+    # ArduPilot reports alt as height above home until its EKF origin has a GPS altitude, then
+    # AMSL: about +588 m at once, once per boot, with no horizontal motion. A 3-D jump check
+    # rejected the first 5 correct fixes after it each time (2-2.6 s of truth per boot), then
+    # re-anchored. Checked horizontally, the step is counted and nothing is lost.
+    msgs, origin = tlog
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    c = dec.counters
+    assert (c.jump, c.reanchors, c.altitude_steps) == (0, 0, 2)
+    positions = sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)
+    assert c.fixes + c.no_fix == positions  # every position with a GPS fix became a truth
+    z = np.array([f.z for f in fixes])
+    assert sum(abs(np.diff(z)) > 500.0) == 3  # the two switches, and the reboot back to the old datum
+
+
+@needs_tlog
+def test_real_flight_log_default_sources_make_one_track(tlog: Tlog) -> None:
+    # The log carries LOCAL_POSITION_NED too, around the autopilot's EKF origin, not ours: with
+    # both sources on by default and a zero local_offset the two sat 6 m apart and the truth
+    # alternated between them (step speeds: median 7 m/s, max 528 m/s). The default is now
+    # GLOBAL_POSITION_INT only, and LOCAL_POSITION_NED cannot be enabled without its offset.
+    msgs, origin = tlog
+    assert any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    assert {f.source for f in fixes} == {FixSource.GLOBAL_POSITION_INT}
+    t = np.array([f.source_time_s for f in fixes])
+    d = np.hypot(*np.diff([(f.x, f.y) for f in fixes], axis=0).T)
+    step = np.diff(t) > 0  # within a boot
+    speed = d[step] / np.diff(t)[step]
+    assert np.median(speed) < 1.0 and speed.max() < 15.0  # GPS noise between 3 Hz fixes: 13 m/s at most
+    with pytest.raises(ValueError, match="local_offset"):
+        TruthDecoder(origin, 1, sources=frozenset(FixSource))
+
+
+@needs_tlog
+def test_real_flight_log_truth_is_stamped_at_its_sample_instant(tlog: Tlog) -> None:
+    # The log's receive stamps lag the autopilot's time_boot by the radio link's latency, which
+    # varies by up to 2.2 s beyond its least: stamped on receipt, the truth was misplaced in time
+    # (p95 0.8 / 1.0 s, i.e. 0.6 / 2.4 m at the drone's speed). Mapped by the boot's clock offset,
+    # a fix is stamped at its sample instant plus the link's least latency.
+    msgs, origin = tlog
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    fixes = tlog_fixes(dec, msgs)
+    assert {f.received for f in fixes} <= {m._timestamp for m in msgs}
+    boot = boots(fixes)
+    for b in np.unique(boot):
+        fb = [f for f, k in zip(fixes, boot, strict=True) if k == b]
+        tb = np.array([f.source_time_s for f in fb])
+        stamp, rx = np.array([f.stamp for f in fb]), np.array([f.received for f in fb])
+        least = np.min(rx - tb)
+        lag_before, lag_after = rx - tb - least, stamp - tb - least
+        assert np.percentile(lag_before, 95) > 0.7  # the log's jitter (the figures above)
+        assert np.percentile(lag_after, 95) < 0.2 and lag_after.max() < 0.35, np.percentile(lag_after, 95)
+        assert np.all(stamp <= rx) and np.all(np.diff(stamp) > 0)
+    stamps = [f.stamp for f in fixes]
+    assert stamps == sorted(stamps)  # across the reboot too
 
 
 def test_a_datagram_of_the_previous_boot_after_a_reboot_is_refused(mav2: Any) -> None:
@@ -654,3 +827,5 @@ def test_fixes_in_order_through_a_clock_stepped_back_are_followed(mav2: Any) -> 
         )
     after = [dec.feed(gpi(mav2, 100_500 + 100 * k, o, 0.0, 0.0, 3.0), now=1990.5 + 0.1 * k) for k in range(7)]
     assert reasons(after) == ["time_backwards"] * 4 + ["fix"] * 3
+    # The stamps follow the receiver's clock back at once (a constant latency: stamp = receipt).
+    assert all(f.stamp == pytest.approx(f.received) for f in after[4:])  # type: ignore[union-attr]

@@ -16,6 +16,11 @@ system, an absurd position, a jump faster than the drone can fly or a time going
 typed `Rejection`, counted by reason; a caller logs and drops it and keeps running. It also tracks
 the drone's HEARTBEAT (armed flag, last time seen) for link health.
 
+A fix is stamped with the instant the autopilot measured it, on the receiver's clock: its
+time_boot mapped by the boot's clock offset (`BootClock`), not with its receive time, which lags
+by the link's latency and its jitter (on the example log up to 2.2 s beyond its minimum). The
+receive time is kept beside it (`TruthFix.received`).
+
 Nothing here imports pymavlink: messages are duck-typed (`MavMessage`), so the cores and their
 tests stay light, and any object with the same attributes (a replayed log, a hand-built fake) works.
 """
@@ -23,8 +28,8 @@ tests stay light, and any object with the same attributes (a replayed log, a han
 from __future__ import annotations
 
 import math
-from collections import Counter
-from dataclasses import dataclass, fields
+from collections import Counter, deque
+from dataclasses import dataclass, field, fields
 from enum import StrEnum
 from typing import Any, Protocol
 
@@ -69,6 +74,25 @@ BOOT_EPOCH_SLACK_S = 2.0
 #: After this many consecutive jump rejections, the reference fix is taken to be the bad one and
 #: the decoder re-anchors on the current fix; otherwise one glitch would reject every later fix.
 JUMP_REANCHOR_AFTER = 5
+#: A fix's stamp is time_boot + the smallest (receive time - time_boot) of the boot's fixes over
+#: about this long (`BootClock`): the sample instant plus the link's least latency. Not the
+#: smallest of the whole boot, so that a receiver clock stepped forward (NTP on a computer without
+#: a battery-backed clock) or a drone crystal slower than ours is followed within this window
+#: rather than never. On the example log's two boots the stamps' lag beyond the link's least
+#: latency is p95 0.06 / 0.17 s with 120 s (the whole boot's minimum: 0.06 / 0.14 s; 60 s:
+#: 0.06 / 0.18 s; 30 s: 0.08 / 0.21 s; the receive time: 0.80 / 0.97 s).
+CLOCK_WINDOW_S = 120.0
+#: The window is kept as per-bucket minima (by time_boot): memory stays CLOCK_WINDOW_S /
+#: CLOCK_BUCKET_S entries whatever the message rate, and the window is 110-120 s long.
+CLOCK_BUCKET_S = 10.0
+
+#: Why LOCAL_POSITION_NED needs an explicit local_offset (TruthDecoder and MavlinkParams say it).
+LOCAL_OFFSET_REQUIRED = (
+    "sources has local_position_ned but local_offset is not set: LOCAL_POSITION_NED is around the"
+    " autopilot's EKF origin (where it first had GPS), not the configured origin, so give its ENU"
+    " position in the global frame as local_offset ((0, 0, 0) only in simulation), or use"
+    ' sources = ["global_position_int"]'
+)
 
 #: The simulation's geodetic origin: PX4 SITL's default home (Zurich, 488 m AMSL). Any fixed point
 #: works; a well-known one makes sim logs open at a recognisable place in ground-station tools.
@@ -139,7 +163,7 @@ class RejectReason(StrEnum):
     # lat/lon off the globe, farther than max_range_m from the origin, or beyond target/truth's
     # bounds (|x|, |y| <= MAX_POSITION_M, |z| <= MAX_ALTITUDE_M: a fix must be publishable)
     OUT_OF_RANGE = "out_of_range"
-    JUMP = "jump"  # moved farther than max_speed_mps allows since the last fix of the source
+    JUMP = "jump"  # moved farther (horizontally) than max_speed_mps allows since the source's last fix
     TIME_BACKWARDS = "time_backwards"  # time_boot_ms not after the source's last fix (copy, reordering)
     BAD_MESSAGE = "bad_message"  # a field is missing, not a number, or not finite
 
@@ -170,10 +194,12 @@ class LocalSample:
 class TruthFix:
     """The drone's position from its own telemetry, in Sigma_G.
 
-    `stamp` is the receive time on the receiver's clock (what the rest of the runtime compares
-    against); `source_time_s` is the autopilot's time_boot_ms, exact sample spacing but on the
-    drone's clock. On loopback the two differ by well under a millisecond; over a radio the receive
-    stamp lags by the link latency (tens to hundreds of ms).
+    Three times: `source_time_s` is the autopilot's time_boot_ms (the sample instant, on the
+    drone's clock); `stamp` is that instant on the receiver's clock (what the rest of the runtime
+    compares against: `BootClock`), i.e. the measurement time plus the link's least latency;
+    `received` is when the message arrived, on the receiver's clock. `stamp <= received` always;
+    the difference is the latency beyond the link's least (0 on loopback, up to 2.2 s on the
+    example log's radio link).
     """
 
     stamp: float
@@ -186,6 +212,7 @@ class TruthFix:
     vx: float
     vy: float
     vz: float
+    received: float
 
 
 @dataclass(frozen=True)
@@ -224,6 +251,9 @@ class TruthCounters:
     ignored: int = 0  # other message types, heartbeats of non-autopilot components, disabled sources
     reboots: int = 0  # time_boot_ms restarted (a new boot): the source's history was reset, fix kept
     reanchors: int = 0  # the jump reference was replaced after JUMP_REANCHOR_AFTER jumps in a row
+    # accepted fixes that moved farther vertically than max_speed_mps allows (horizontally they
+    # did not): the autopilot's altitude datum switching (ArduPilot: +588 m on the example log)
+    altitude_steps: int = 0
     wrong_system: int = 0
     no_fix: int = 0
     out_of_range: int = 0
@@ -287,6 +317,37 @@ def decode_local_position_ned(msg: Any) -> LocalSample:
 # The validating decoder
 
 
+class BootClock:
+    """Maps one boot's time_boot onto the receiver's clock: stamp = time_boot + offset.
+
+    The offset is the smallest receive time - time_boot seen over the last CLOCK_WINDOW_S of
+    time_boot: when the boot began plus the link's least latency. Every fix's stamp is then its
+    sample instant plus that least latency, whatever the latency of its own datagram; the receive
+    time would add the jitter (on the example log p95 0.8 / 1.0 s). Pure, O(1) memory.
+
+    Stamps never exceed the receive time (the offset includes the current fix's), and they
+    increase with time_boot as long as the receiver's clock does: the offset only decreases when
+    the current fix sets it, and then the stamp is that fix's receive time, after every earlier
+    stamp. A receiver clock stepped forward is followed once the window has passed.
+    """
+
+    def __init__(self) -> None:
+        self._buckets: deque[tuple[int, float]] = deque()  # (time_boot // CLOCK_BUCKET_S, least offset)
+
+    def stamp(self, time_boot_s: float, received: float) -> float:
+        """Take one fix (in time_boot order) into the offset and return its stamp."""
+        k = math.floor(time_boot_s / CLOCK_BUCKET_S)
+        offset = received - time_boot_s
+        b = self._buckets
+        if b and b[-1][0] >= k:  # same bucket (time_boot only grows within a boot)
+            b[-1] = (b[-1][0], min(b[-1][1], offset))
+        else:
+            b.append((k, offset))
+        while b[0][0] <= k - round(CLOCK_WINDOW_S / CLOCK_BUCKET_S):
+            b.popleft()
+        return time_boot_s + min(o for _, o in b)
+
+
 @dataclass
 class _SourceTrack:
     """Per-source memory: the last in-order fix (its time_boot and receive time), the jump
@@ -300,6 +361,9 @@ class _SourceTrack:
     back_run: int = 0  # such step-backs in a row, each after the previous
     epoch: float | None = None  # the boot's earliest receive time - time_boot (BOOT_EPOCH_SLACK_S)
     early_run: int = 0  # datagrams in a row rejected as from before the boot's epoch
+    # Stamps. Apart from `epoch`: that one is the whole boot's minimum, so that a late datagram
+    # of an earlier boot is told apart however long ago; this one forgets, to follow the clocks.
+    clock: BootClock = field(default_factory=BootClock)
 
 
 class TruthDecoder:
@@ -313,13 +377,18 @@ class TruthDecoder:
     Parameters:
         origin: geodetic origin of Sigma_G.
         expected_system_id: the drone's MAVLink system id (1..255); anything else is rejected.
-        max_speed_mps: the fastest the drone can move (3D); a jump implying more is rejected.
+        max_speed_mps: the fastest the drone can move; a horizontal jump implying more is
+            rejected, a vertical one only counted (`altitude_steps`: see `feed`).
         jump_slack_m: distance always allowed between fixes on top of max_speed * dt, so that
             position noise between closely spaced fixes (GPS: decimetres) is not a "jump".
         max_range_m: farthest plausible distance from the origin; beyond it a position is absurd
             (and a tangent plane is no longer a good map of the ground).
-        local_offset: ENU position (m) of the autopilot's LOCAL_POSITION_NED origin in Sigma_G.
-        sources: which position messages produce fixes.
+        sources: which position messages produce fixes. GLOBAL_POSITION_INT only by default:
+            LOCAL_POSITION_NED is around the autopilot's EKF origin, which on a vehicle is not ours.
+        local_offset: ENU position (m) of the autopilot's LOCAL_POSITION_NED origin in Sigma_G;
+            required when `sources` has LOCAL_POSITION_NED (ValueError otherwise), as no default
+            is right: (0, 0, 0) holds only in simulation, and on the example log puts the two
+            sources 6 m apart, so the published track alternated between them.
         reboot_backstep_s: see REBOOT_BACKSTEP_S.
     """
 
@@ -331,8 +400,8 @@ class TruthDecoder:
         *,
         jump_slack_m: float = 0.5,
         max_range_m: float = 20_000.0,
-        local_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        sources: frozenset[FixSource] = frozenset(FixSource),
+        local_offset: tuple[float, float, float] | None = None,
+        sources: frozenset[FixSource] = frozenset({FixSource.GLOBAL_POSITION_INT}),
         reboot_backstep_s: float = REBOOT_BACKSTEP_S,
     ) -> None:
         if not 1 <= expected_system_id <= 255:
@@ -346,15 +415,22 @@ class TruthDecoder:
                 raise ValueError(f"{name} must be a positive number, got {value}")
         if not (math.isfinite(jump_slack_m) and jump_slack_m >= 0):
             raise ValueError(f"jump_slack_m must be >= 0, got {jump_slack_m}")
-        if len(local_offset) != 3 or not all(math.isfinite(v) for v in local_offset):
+        sources = frozenset(FixSource(s) for s in sources)
+        if not sources:
+            raise ValueError("sources must name at least one position message")
+        if local_offset is not None and (
+            len(local_offset) != 3 or not all(math.isfinite(v) for v in local_offset)
+        ):
             raise ValueError(f"local_offset must be 3 finite numbers, got {local_offset}")
+        if FixSource.LOCAL_POSITION_NED in sources and local_offset is None:
+            raise ValueError(LOCAL_OFFSET_REQUIRED)
         self.origin = origin
         self.expected_system_id = expected_system_id
         self.max_speed_mps = max_speed_mps
         self.jump_slack_m = jump_slack_m
         self.max_range_m = max_range_m
-        self.local_offset = tuple(float(v) for v in local_offset)
-        self.sources = frozenset(FixSource(s) for s in sources)
+        self.local_offset = None if local_offset is None else tuple(float(v) for v in local_offset)
+        self.sources = sources
         self.reboot_backstep_s = reboot_backstep_s
         self._tracks = {s: _SourceTrack() for s in FixSource}
         self._counts: Counter[str] = Counter()
@@ -423,10 +499,10 @@ class TruthDecoder:
             track.epoch = now - t  # our clock was stepped back: the boot goes on from here
         if track.last_t is not None and t <= track.last_t:
             if self._rebooted(track, t, now):
-                # The autopilot restarted: its clock and its EKF start afresh, so must our history.
-                # No jump check against the old boot's fix: the new boot's altitude datum can differ
-                # (ArduPilot: height above home until its EKF origin has a GPS altitude; the example
-                # log steps 590 m -> 0.2 m at its reboot), and the clock rule above already refused
+                # The autopilot restarted: its clock and its EKF start afresh, so must our history
+                # (the clock offset of the stamps too). No jump check against the old boot's fix:
+                # time_boot restarted, so the old fix's time bounds nothing (the drone may have been
+                # carried elsewhere during the silence), and the clock rule above already refused
                 # an old datagram. The new boot's fixes are checked against each other as usual.
                 self._counts["reboots"] += 1
                 self._tracks[source] = track = _SourceTrack()
@@ -435,10 +511,18 @@ class TruthDecoder:
                 if t < track.last_t - self.reboot_backstep_s:
                     detail += f", {now - track.last_now:.1f} s ago (too late a time for a reboot)"
                 return self._reject(now, RejectReason.TIME_BACKWARDS, detail, mtype, system_id)
+        vertical_step = False
         if track.ref is not None:
+            # Horizontal distance only: the truth is used in the plane (the tracker, the ground
+            # station's errors), and the autopilot's altitude can step with no motion at all:
+            # ArduPilot reports height above home until its EKF origin has a GPS altitude, then
+            # AMSL, +588 m once per boot on the example log. A 3-D check rejected the first 5
+            # correct fixes after it (2-2.6 s of truth per boot), then re-anchored. The vertical
+            # step is counted (`altitude_steps`) and the fix kept: its horizontal position is good.
             t0, x0, y0, z0 = track.ref
-            dist = math.dist((sample.x, sample.y, sample.z), (x0, y0, z0))
+            dist = math.hypot(sample.x - x0, sample.y - y0)
             allowed = self.max_speed_mps * (t - t0) + self.jump_slack_m
+            vertical_step = abs(sample.z - z0) > allowed
             if dist > allowed:
                 if track.jump_run < JUMP_REANCHOR_AFTER:
                     track.jump_run += 1
@@ -448,20 +532,23 @@ class TruthDecoder:
                     return self._reject(
                         now,
                         RejectReason.JUMP,
-                        f"{dist:.1f} m in {t - t0:.3f} s (allowed {allowed:.1f} m at "
+                        f"{dist:.1f} m horizontally in {t - t0:.3f} s (allowed {allowed:.1f} m at "
                         f"{self.max_speed_mps:g} m/s)",
                         mtype,
                         system_id,
                     )
                 # Several jumps in a row agree with each other, not with the reference: re-anchor.
                 self._counts["reanchors"] += 1
+        if vertical_step:
+            self._counts["altitude_steps"] += 1
         track.last_t, track.last_now = t, now
         track.epoch = now - t if track.epoch is None else min(track.epoch, now - t)
         track.ref = (t, sample.x, sample.y, sample.z)
         track.jump_run = track.back_run = track.early_run = 0
         self._counts["fixes"] += 1
+        stamp = track.clock.stamp(t, now)
         return TruthFix(
-            now, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz
+            stamp, sample.x, sample.y, sample.z, source, t, system_id, sample.vx, sample.vy, sample.vz, now
         )
 
     # -- internals ---------------------------------------------------------------------------
@@ -486,6 +573,7 @@ class TruthDecoder:
             s = decode_global_position_int(msg, self.origin)
         else:
             raw = decode_local_position_ned(msg)
+            assert self.local_offset is not None  # __init__ requires it with this source
             ox, oy, oz = self.local_offset
             s = LocalSample(raw.time_boot_s, raw.x + ox, raw.y + oy, raw.z + oz, raw.vx, raw.vy, raw.vz)
         r = math.sqrt(s.x * s.x + s.y * s.y + s.z * s.z)
@@ -547,8 +635,11 @@ class TruthDecoder:
 _SOURCES = {s.name: s for s in FixSource}
 
 __all__ = [
+    "CLOCK_WINDOW_S",
     "DEFAULT_HEARTBEAT_TIMEOUT_S",
+    "LOCAL_OFFSET_REQUIRED",
     "SIM_ORIGIN",
+    "BootClock",
     "DecodeError",
     "FixSource",
     "GeodeticOrigin",
