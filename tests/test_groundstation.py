@@ -68,6 +68,27 @@ def test_state_snapshot_contract_liveliness_errors_and_invalid():
     assert state.ignored == 1
 
 
+def test_tracking_error_meets_truth_that_arrives_a_radio_links_delay_late():
+    # Truth is stamped at its sample instant and arrives up to ~2.2 s later on the real flight log's
+    # link: the poses it is matched to must still be there.
+    from runtime.messages import VehiclePose
+
+    state = GroundState("ugv1", expected_rates(), window_s=2.0)
+    for k in range(200):  # 4 s of 50 Hz poses at x = t - 100, 0.3 m behind a drone at x = t - 99.7
+        t = 100.0 + 0.02 * k
+        _put(
+            state,
+            "vehicle/pose",
+            VehiclePose(stamp=t, x=t - 100.0, y=0.0, heading=0.0, speed=1.0, steering=0.0),
+            t,
+        )
+    for k in range(6):  # truth of 100.0-100.5 s, received at 104 s: 3.5-4 s late
+        t = 100.0 + 0.1 * k
+        _put(state, "target/truth", TargetTruth(stamp=t, x=t - 99.7, y=0.0), 104.0)
+    errors = state.snapshot(104.0)["vehicles"]["ugv1"]["errors"]
+    assert errors["tracking_m"] == pytest.approx(0.3, abs=1e-9)
+
+
 def test_state_names_nodes_by_vehicle_once_several_are_seen():
     state = GroundState("*")
     state.on_liveliness("ugv/a/health/tracker", True, 0.0)

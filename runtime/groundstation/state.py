@@ -177,7 +177,9 @@ class GroundState:
         elif isinstance(msg, VehiclePose) and short == "vehicle/pose":
             veh.pose = msg
             veh.poses.append((msg.stamp, msg.x, msg.y, msg.heading))
-            while veh.poses and veh.poses[0][0] < msg.stamp - 2.0:  # the truth lags by < 2 s
+            # Truth is stamped at its sample instant and arrives a radio link's delay later (up to
+            # 2.2 s on the real flight log): keep the poses as long as the truth it meets.
+            while veh.poses and veh.poses[0][0] < msg.stamp - TRUTH_HISTORY_S:
                 veh.poses.popleft()
         elif isinstance(msg, ControlCommand):
             veh.command = msg
