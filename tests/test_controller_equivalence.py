@@ -12,7 +12,10 @@ last test compares, and the MPC's retuning of 2026-12-18 (q_lateral 400, q_termi
 the plain formulas in tests/test_mpc_kernel.py, and the main rows' upstream of session 10 (ATP ->
 bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s), and the blend's
 warm-up of session 11 (a cv/3 member, windows floored at 7: docs/predictors.md "Warm-up"), which
-changes the whole run (the per-step replays passed on the old recording). The replay goes
+changes the whole run (the per-step replays passed on the old recording), and the simulator's
+tyres of session 14 (slip angles from the wheels' velocity directions, forces resolved by the
+wheel angle: the steady turn is Eq. 2's), which changes the plant (the per-step replays passed
+on the old recording). The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
 """

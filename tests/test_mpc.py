@@ -77,21 +77,63 @@ def test_discretize_is_vectorized_over_the_horizon(vp: VehicleParams) -> None:
         np.testing.assert_allclose(W[i], Wi)
 
 
-def test_dynamic_error_model_is_eq8_about_the_path(vp: VehicleParams) -> None:
-    """A_c x + B_c u + W_c equals Eq. 8 (via the simulator's rates) rewritten in path errors."""
-    model = DynamicErrorModel.from_vehicle(vp)
-    v, kappa = 1.5, 0.2
-    A, B, W = model.continuous_matrices(np.array(v), np.array(kappa))
-    rng = np.random.default_rng(3)
-    for _ in range(5):
-        e_y, e_y_rate, e_th, e_th_rate, delta = rng.normal(0, [0.1, 0.05, 0.05, 0.05, 0.1])
+def _dynamic_error_flow(vp: VehicleParams, v: float, kappa: float, tau: float):
+    """Eq. 8 (the simulator's rates) rewritten in path errors, x = [e_y, e_y', e_th, e_th', delta]."""
+
+    def f(x: np.ndarray, u: float) -> np.ndarray:
+        _, e_y_rate, e_th, e_th_rate, delta = x
         # Small-angle error kinematics: e_y' = v_y + v e_theta, e_theta' = r - v kappa.
         v_y, r = e_y_rate - v * e_th, e_th_rate + v * kappa
         _, dv_y, dr = dynamic_rates(v, v_y, r, delta, v, vp)
-        expected = np.array([e_y_rate, dv_y + v * e_th_rate, e_th_rate, dr])
-        x = np.array([e_y, e_y_rate, e_th, e_th_rate, delta])
-        np.testing.assert_allclose((A @ x + W)[:4], expected, atol=1e-9)
+        return np.array([e_y_rate, dv_y + v * e_th_rate, e_th_rate, dr, (u - delta) / tau])
+
+    return f
+
+
+@pytest.mark.parametrize(("v", "kappa"), [(1.5, 0.0), (1.5, 0.2), (1.0, -0.5), (2.0, 0.9)])
+def test_dynamic_error_model_is_eq8_linearized_at_the_reference_turn(
+    vp: VehicleParams, v: float, kappa: float
+) -> None:
+    """A_c, B_c are the Jacobian of Eq. 8 (via the simulator's rates) in path errors at the steady
+    turn on the path (e = 0, delta_r = atan(kappa L / 2)), and A_c x* + B_c u + W_c reproduces the
+    rates there. The small-angle form (linear in delta and kappa) was its Jacobian at kappa = 0
+    only: 23 % too stiff in the tyre terms and 8 % short of Eq. 2's steering at kappa = 0.9."""
+    model = DynamicErrorModel.from_vehicle(vp)
+    A, B, W = model.continuous_matrices(np.array(v), np.array(kappa))
+    f = _dynamic_error_flow(vp, v, kappa, model.tau)
+    delta_r = math.atan(0.5 * vp.geometry.wheelbase * kappa)
+    x_star = np.array([0.0, 0.0, 0.0, 0.0, delta_r])
+    eps = 1e-6
+    J = np.column_stack(
+        [(f(x_star + eps * e, delta_r) - f(x_star - eps * e, delta_r)) / (2 * eps) for e in np.eye(5)]
+    )
+    np.testing.assert_allclose(A, J, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(A @ x_star + B * delta_r + W, f(x_star, delta_r), atol=1e-9)
     assert B[4] == pytest.approx(1.0 / vp.steering.tau)
+    assert model.feedforward(np.array(kappa)) == pytest.approx(delta_r)
+
+
+@pytest.mark.parametrize(("v", "steer"), [(1.0, 0.3), (1.0, 0.5), (2.0, 0.3)])
+def test_the_dynamic_error_model_predicts_the_simulated_steady_turn(
+    vp: VehicleParams, v: float, steer: float
+) -> None:
+    """On the circle the simulated vehicle drives at a constant steering, from its measured
+    state (body heading: the model has the lateral velocity), the prediction stays on it over
+    the 1.5 s horizon. The small-angle model predicted 16 / 76 / 56 mm outwards."""
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, v, steer))
+    for _ in range(100):
+        st = sim.step(Command(v, steer), 0.05)
+    beta = math.atan2(st.lateral_speed, st.speed)
+    kappa = st.yaw_rate / math.hypot(st.speed, st.lateral_speed)  # of the mid-point's path
+    model = DynamicErrorModel.from_vehicle(vp)
+    n, dt = 30, 0.05
+    A, B, W = model.discretize(np.full(n, st.speed), np.full(n, kappa), dt)
+    x = model.initial_state(0.0, -beta, kappa, st)  # on the circle, along it
+    worst = 0.0
+    for k in range(n):
+        x = A[k] @ x + B[k] * steer + W[k]
+        worst = max(worst, abs(float(model.lateral_row @ x)))
+    assert worst < 0.004  # 0.5 / 0.1 / 2.7 mm
 
 
 def test_dynamic_discretization_is_the_exact_zero_order_hold(vp: VehicleParams) -> None:

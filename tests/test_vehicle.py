@@ -60,13 +60,18 @@ def test_kinematic_yaw_rate_is_eq2_counter_phase() -> None:
     assert yaw_rate == pytest.approx(2 * 1.5 * math.tan(0.2) / 1.2)
 
 
-def test_dynamic_model_steady_turn_matches_kinematic_at_low_lateral_acceleration(vp: VehicleParams) -> None:
-    # A neutral-steer vehicle (symmetric axles and tyres) turns at Eq. 2's rate (small angles).
-    sim = VehicleSim(vp, at_rest(speed=1.0, steer=0.1))
-    states = drive(sim, Command(1.0, 0.1), 8.0)
+@pytest.mark.parametrize("steer", [0.1, 0.3, 0.5])
+def test_dynamic_model_steady_turn_matches_kinematic_at_low_lateral_acceleration(
+    vp: VehicleParams, steer: float
+) -> None:
+    # A neutral-steer vehicle (symmetric axles and tyres) turns at Eq. 2's rate 2 v tan(delta) / L,
+    # up to the steering lock: the slip angles are the wheels' velocity directions. (The
+    # small-angle form turned at 2 v delta / L: 3 % / 8.5 % slower at 0.3 / 0.5 rad.)
+    sim = VehicleSim(vp, at_rest(speed=1.0, steer=steer))
+    states = drive(sim, Command(1.0, steer), 8.0)
     assert sim.dynamic_active
     r = states[-1].yaw_rate
-    assert r == pytest.approx(2 * 1.0 * 0.1 / vp.geometry.wheelbase, rel=0.02)
+    assert r == pytest.approx(2 * 1.0 * math.tan(steer) / vp.geometry.wheelbase, rel=1e-3)
     # Tyres slip: the body has a small sideslip (lateral speed) that the kinematic model lacks.
     assert 0 < abs(states[-1].lateral_speed) < 0.02
 
@@ -163,15 +168,23 @@ def test_low_speed_uses_the_kinematic_model_and_stays_finite(vp: VehicleParams) 
 
 
 def test_switching_between_models_is_continuous(vp: VehicleParams) -> None:
-    sim = VehicleSim(vp, at_rest(steer=0.2))
+    # At the steering lock, in 1 ms steps: accelerating (1 m/s^2) and braking (2 m/s^2) change the
+    # yaw rate by <= 0.002 rad/s per step. At the switch down, the kinematic model takes the wheel
+    # speed for the body's: the driven wheels' slip while braking, ~0.005 m/s at 0.25 m/s, moves
+    # the yaw rate by 0.005 rad/s. The small-angle tyres' steady turn (2 v delta / L) differed
+    # from Eq. 2's by 8.5 % here: a 0.007 rad/s step up, 0.015 down.
+    sim = VehicleSim(vp, at_rest(steer=0.5))
     modes, states = [], []
-    for cmd in [1.0] * 100 + [0.0] * 150:  # accelerate through the switch speed, then stop
-        states.append(sim.step(Command(cmd, 0.2), 0.02))
+    for cmd in [1.0] * 2000 + [0.0] * 3000:  # accelerate through the switch speed, then stop
+        states.append(sim.step(Command(cmd, 0.5), 0.001))
         modes.append(sim.dynamic_active)
     assert not modes[0] and any(modes) and not modes[-1]
     yaw = np.array([s.yaw_rate for s in states])
     assert np.all(np.isfinite(yaw))
-    assert np.abs(np.diff(yaw)).max() < 0.05  # no jump at either switch
+    switches = np.flatnonzero(np.diff(modes))
+    assert len(switches) == 2
+    assert np.abs(np.diff(yaw)).max() < 0.007  # no jump at either switch
+    assert np.abs(np.diff(yaw)[switches[0]]) < 1e-3  # up: the kinematic state is a steady turn
     assert states[-1].speed == pytest.approx(0.0, abs=1e-3)
 
 

@@ -8,21 +8,30 @@ Kinematic model, Eq. 2 (reference point P_B at the middle of the wheelbase; the 
 Dynamic bicycle model, Eq. 8 (body velocities u = x'_B, v = y'_B at the CG, yaw rate r, rear
 steer -delta, linear tyres, stiffnesses per tyre):
 
-    alpha_f = delta - (v + l_f r) / u              front slip angle
-    alpha_r = -delta - (v - l_r r) / u             rear slip angle
-    F_yf = 2 C_cf alpha_f,  F_yr = 2 C_cr alpha_r  axle lateral forces
+    alpha_f = delta - atan2(v + l_f r, u)          front slip angle
+    alpha_r = -delta - atan2(v - l_r r, u)         rear slip angle
+    F_yf = 2 C_cf alpha_f,  F_yr = 2 C_cr alpha_r  axle lateral forces (in the wheels' frames)
     F_x  = 2 (C_lf + C_lr) s,  s = (u_w - u) / max(u_w, u)   slip of the driven wheels
-    v' = -u r + (F_yf + F_yr) / m
-    r' = (l_f F_yf - l_r F_yr) / I_z
+    v' = -u r + (F_yf + F_yr) cos(delta) / m
+    r' = (l_f F_yf - l_r F_yr) cos(delta) / I_z
     u' = v r + (F_x - F_yf sin(delta) + F_yr sin(delta)) / m
 
-Two decisions on reading Eq. 8 (docs/control.md, "Vehicle models"):
+Three decisions on reading Eq. 8 (docs/control.md, "Vehicle models"):
 - The rear slip angle is written in the paper as -delta - (l_r r - v) / u. With that sign the rear
   tyre force grows with the lateral velocity, which feeds v back positively (no physical tyre does
   that); the book the paper cites ([25]) and every textbook has -delta - (v - l_r r) / u, used here.
-- In u' the paper adds C_cf alpha_f delta and subtracts C_cr alpha_r delta; a lateral tyre force on a
-  wheel steered by delta has a body-x component -F_y sin(delta) (cornering drag), used here. With
-  counter-phase steering and a symmetric vehicle both terms cancel in a steady turn anyway.
+- Eq. 8 is the small-angle form: slip angles (v + l_f r) / u and the tyre forces taken as body-y
+  forces. Its steady turn at low lateral acceleration is r = 2 u delta / L, not Eq. 2's
+  2 u tan(delta) / L (8.5 % less yaw rate at the 0.5 rad lock), so the simulator's yaw rate jumped
+  when it switched to the kinematic model, and the kinematic MPC, Pure Pursuit and the curvature
+  bound all assumed a vehicle other than the simulated one. Here the slip angles are the wheels'
+  velocity directions (atan2) and each lateral force is resolved in the body frame by the angle of
+  its wheel: body-y component F_y cos(delta) on both axles (the rear wheel is at -delta).
+- In u' the paper adds C_cf alpha_f delta and subtracts C_cr alpha_r delta; the body-x component of
+  the same wheel forces is -F_yf sin(delta) + F_yr sin(delta) (cornering drag), used here. With
+  counter-phase steering and a symmetric vehicle both terms cancel in a steady turn anyway. The
+  drive force F_x stays along the body's x axis, as in Eq. 8: its slip is taken on the body speed
+  (the ECU's speed loop), and in a steady turn F_x ~ 0, so its sin(delta) part would be noise.
 
 Actuators: the steering servo follows its command with a first-order lag `tau`, its rate clipped to
 `max_rate`; the command is clipped to `max_angle`. The drive's ECU makes the wheel speed u_w follow
@@ -58,10 +67,12 @@ def kinematic_rates(
 
 
 def tyre_forces(u: float, v: float, r: float, steer: float, p: VehicleParams) -> tuple[float, float]:
-    """Axle lateral forces (F_yf, F_yr) of Eq. 8 at body velocities (u, v, r); u must be > 0."""
+    """Axle lateral forces (F_yf, F_yr) of Eq. 8 at body velocities (u, v, r), each across its own
+    wheel (steered by +delta in front, -delta at the rear); u must be > 0."""
     g, t = p.geometry, p.tyres
-    alpha_f = steer - (v + g.l_f * r) / u
-    alpha_r = -steer - (v - g.l_r * r) / u
+    # The wheels' velocity directions, not their small-angle form: the steady turn is then Eq. 2's.
+    alpha_f = steer - math.atan2(v + g.l_f * r, u)
+    alpha_r = -steer - math.atan2(v - g.l_r * r, u)
     return 2.0 * t.c_cf * alpha_f, 2.0 * t.c_cr * alpha_r
 
 
@@ -73,10 +84,11 @@ def dynamic_rates(
     f_yf, f_yr = tyre_forces(u, v, r, steer, p)
     slip = (wheel_speed - u) / max(abs(wheel_speed), abs(u))
     f_x = 2.0 * (p.tyres.c_lf + p.tyres.c_lr) * slip
-    sin_d = math.sin(steer)
+    # Each force is across its wheel: body components (-sin, cos) in front, (sin, cos) at the rear.
+    sin_d, cos_d = math.sin(steer), math.cos(steer)
     du = v * r + (f_x - f_yf * sin_d + f_yr * sin_d) / m
-    dv = -u * r + (f_yf + f_yr) / m
-    dr = (p.geometry.l_f * f_yf - p.geometry.l_r * f_yr) / iz
+    dv = -u * r + (f_yf + f_yr) * cos_d / m
+    dr = (p.geometry.l_f * f_yf - p.geometry.l_r * f_yr) * cos_d / iz
     return du, dv, dr
 
 
@@ -261,13 +273,13 @@ class VehicleSim:
         c, sn = math.cos(theta), math.sin(theta)
         if self._dynamic:
             u, v, r = s[U], s[V], s[R]
-            f_yf = c_.k_f * (delta - (v + c_.l_f * r) / u)
-            f_yr = c_.k_r * (-delta - (v - c_.l_r * r) / u)
+            f_yf = c_.k_f * (delta - math.atan2(v + c_.l_f * r, u))
+            f_yr = c_.k_r * (-delta - math.atan2(v - c_.l_r * r, u))
             f_x = c_.k_x * (uw - u) / max(abs(uw), abs(u))
-            sin_d = math.sin(delta)
+            sin_d, cos_d = math.sin(delta), math.cos(delta)
             du = v * r + (f_x - f_yf * sin_d + f_yr * sin_d) * c_.inv_m
-            dv = -u * r + (f_yf + f_yr) * c_.inv_m
-            dr = (c_.l_f * f_yf - c_.l_r * f_yr) * c_.inv_iz
+            dv = -u * r + (f_yf + f_yr) * cos_d * c_.inv_m
+            dr = (c_.l_f * f_yf - c_.l_r * f_yr) * cos_d * c_.inv_iz
             v_mid = v - r * self._d
             return [u * c - v_mid * sn, u * sn + v_mid * c, r, du, dv, dr, ddelta, duw]
         dtheta = 2.0 * uw * math.tan(delta) / c_.wheelbase

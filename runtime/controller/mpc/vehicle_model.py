@@ -20,8 +20,9 @@ Two models:
   linearized at e = 0, delta = delta_r = atan(kappa L / 2) (the steering that drives the path's
   curvature), discretized exactly (zero-order hold, closed form: the matrix is triangular).
 - `DynamicErrorModel`: Eq. 8 about the path (Rajamani's lateral error dynamics, for the
-  counter-phase rear axle), x = [e_y, e_y', e_theta, e_theta', delta] at the CG; discretized
-  exactly (matrix exponential per distinct speed: the tyre modes are stiff at low speed).
+  counter-phase rear axle), x = [e_y, e_y', e_theta, e_theta', delta] at the CG, linearized at the
+  reference's steady turn (delta_r = atan(kappa L / 2)); discretized exactly (matrix exponential
+  per distinct speed and curvature: the tyre modes are stiff at low speed).
 """
 
 from __future__ import annotations
@@ -144,11 +145,22 @@ class DynamicErrorModel:
     x = [e_y, e_y', e_theta, e_theta', delta] with e_y the CG's lateral error; the reference point
     (mid-wheelbase) is d = l_r - L/2 behind the CG, so its lateral error is e_y - d e_theta.
     Speeds below `min_speed` are raised to it: Eq. 8 divides by the speed.
+
+    The simulator's Eq. 8 takes the slip angles from the wheels' velocity directions (atan2) and
+    resolves each lateral force by its wheel's angle (runtime/vehicle/models.py), so its steady
+    turn is Eq. 2's, 2 v tan(delta) / L. This model is its Jacobian about the reference's steady
+    turn (e = 0: the CG on the path without sideslip, r = v kappa, delta = delta_r =
+    atan(kappa L / 2)), not about a straight line: the small-angle form, linear in delta and
+    kappa, predicted 8.5 % less yaw rate than the vehicle makes at the 0.5 rad lock (drifting
+    outwards).
+    The tyre terms then depend on kappa (the wheels' velocity angles atan(l kappa) and cos(delta_r)
+    scale them), so a matrix exponential is taken per distinct (speed, curvature), both rounded.
     """
 
     nx = 5
     state_names = ("e_y", "e_y_rate", "e_theta", "e_theta_rate", "delta")
     SPEED_QUANTUM = 0.05  # m/s: speeds this close share one matrix exponential
+    CURVATURE_QUANTUM = 0.01  # 1/m: so do curvatures this close (the affine term takes the exact one)
     heading_index = 2
     steer_index = 4
 
@@ -169,41 +181,51 @@ class DynamicErrorModel:
         return cls(p)
 
     def feedforward(self, curvature: np.ndarray) -> np.ndarray:
-        """Steady-state steering on a curve: kinematic part plus the understeer term of Eq. 8."""
-        kappa = np.asarray(curvature)
-        # Steady state of Eq. 8 with counter-phase steer: delta = kappa L / 2 + K_us v^2 kappa; the
-        # speed-dependent term is left to the feedback (it vanishes for a neutral-steer vehicle).
-        return np.clip(0.5 * self.wheelbase * kappa, -self.max_steer, self.max_steer)
+        """delta_r: the steady-turn steering at low lateral acceleration, Eq. 2's atan(kappa L / 2)
+        (also the linearisation point). The speed-dependent understeer term is left to the
+        feedback (it vanishes for a neutral-steer vehicle)."""
+        return np.clip(
+            np.arctan(0.5 * self.wheelbase * np.asarray(curvature)), -self.max_steer, self.max_steer
+        )
 
     def continuous_matrices(
         self, v: np.ndarray, curvature: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A_c, B_c, W_c of the linear error dynamics (exact in the tyres' linear range)."""
+        """A_c, B_c, W_c: the Jacobian of the error dynamics at the reference's steady turn and the
+        affine term that makes A_c x + B_c u + W_c exact there (first order about it)."""
         v, kappa = np.broadcast_arrays(np.asarray(v, dtype=float), np.asarray(curvature, dtype=float))
         v = np.maximum(v, self.min_speed)
         kf, kr, lf, lr, m, iz = self.k_f, self.k_r, self.l_f, self.l_r, self.m, self.i_z
+        # Error kinematics (small error angles): v_y = e_y' - v e_theta, r = e_theta' + v kappa;
+        #   alpha_f = delta - atan2(v_y + l_f r, v),  alpha_r = -delta - atan2(v_y - l_r r, v)
+        #   e_y''     = -v^2 kappa + (F_yf + F_yr) cos(delta) / m
+        #   e_theta'' = (l_f F_yf - l_r F_yr) cos(delta) / I_z
+        # At the reference the wheels' velocity angles are atan(l_f kappa) and -atan(l_r kappa);
+        # d atan2(y, v) / dy there is cos^2 of that angle over v (c_f, c_r below).
+        delta0 = self.feedforward(kappa)
+        c_f = 1.0 / (1.0 + (lf * kappa) ** 2)
+        c_r = 1.0 / (1.0 + (lr * kappa) ** 2)
+        f0 = kf * (delta0 - np.arctan(lf * kappa))  # the axle forces at the linearisation point
+        r0 = kr * (-delta0 + np.arctan(lr * kappa))
+        cos0, sin0 = np.cos(delta0), np.sin(delta0)
         shape = v.shape
         A = np.zeros((*shape, 5, 5))
-        # alpha_f = delta - e_y'/v + e_theta - l_f e_theta'/v - l_f kappa
-        # alpha_r = -delta - e_y'/v + e_theta + l_r e_theta'/v + l_r kappa
-        # e_y''     = -v^2 kappa + (kf alpha_f + kr alpha_r) / m
-        # e_theta'' = (lf kf alpha_f - lr kr alpha_r) / iz
         A[..., 0, 1] = 1.0
-        A[..., 1, 1] = -(kf + kr) / (m * v)
-        A[..., 1, 2] = (kf + kr) / m
-        A[..., 1, 3] = (-lf * kf + lr * kr) / (m * v)
-        A[..., 1, 4] = (kf - kr) / m
+        A[..., 1, 1] = -cos0 * (kf * c_f + kr * c_r) / (m * v)
+        A[..., 1, 2] = cos0 * (kf * c_f + kr * c_r) / m
+        A[..., 1, 3] = cos0 * (-lf * kf * c_f + lr * kr * c_r) / (m * v)
+        A[..., 1, 4] = (cos0 * (kf - kr) - sin0 * (f0 + r0)) / m
         A[..., 2, 3] = 1.0
-        A[..., 3, 1] = -(lf * kf - lr * kr) / (iz * v)
-        A[..., 3, 2] = (lf * kf - lr * kr) / iz
-        A[..., 3, 3] = -(lf * lf * kf + lr * lr * kr) / (iz * v)
-        A[..., 3, 4] = (lf * kf + lr * kr) / iz
+        A[..., 3, 1] = cos0 * (-lf * kf * c_f + lr * kr * c_r) / (iz * v)
+        A[..., 3, 2] = cos0 * (lf * kf * c_f - lr * kr * c_r) / iz
+        A[..., 3, 3] = -cos0 * (lf * lf * kf * c_f + lr * lr * kr * c_r) / (iz * v)
+        A[..., 3, 4] = (cos0 * (lf * kf + lr * kr) - sin0 * (lf * f0 - lr * r0)) / iz
         A[..., 4, 4] = -1.0 / self.tau
         B = np.zeros((*shape, 5))
         B[..., 4] = 1.0 / self.tau
         W = np.zeros((*shape, 5))
-        W[..., 1] = -v * v * kappa + (-kf * lf * kappa + kr * lr * kappa) / m
-        W[..., 3] = (-lf * lf * kf * kappa - lr * lr * kr * kappa) / iz
+        W[..., 1] = -v * v * kappa + cos0 * (f0 + r0) / m - A[..., 1, 4] * delta0
+        W[..., 3] = cos0 * (lf * f0 - lr * r0) / iz - A[..., 3, 4] * delta0
         return A, B, W
 
     def discretize(
@@ -215,8 +237,8 @@ class DynamicErrorModel:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact zero-order hold. The tyre modes (~ -4 C / (m v)) are far faster than a control
         period, where a bilinear transform would turn them into ringing discrete poles; the matrix
-        exponential is computed once per distinct speed (speeds rounded to SPEED_QUANTUM), the
-        curvature only enters the affine term."""
+        exponential is computed once per distinct (speed, curvature) (rounded to SPEED_QUANTUM and
+        CURVATURE_QUANTUM); the affine term is taken at the exact curvature."""
         from scipy.linalg import expm  # only this (optional) model needs scipy
 
         v = np.asarray(v, dtype=float)
@@ -224,10 +246,11 @@ class DynamicErrorModel:
         if v.shape != kappa.shape:
             v, kappa = np.broadcast_arrays(v, kappa)
         q = np.maximum(np.round(v / self.SPEED_QUANTUM) * self.SPEED_QUANTUM, self.min_speed)
-        speeds, inverse = np.unique(q, return_inverse=True)
-        A_c, B_c, _ = self.continuous_matrices(speeds, np.zeros_like(speeds))
+        qk = np.round(kappa / self.CURVATURE_QUANTUM) * self.CURVATURE_QUANTUM
+        points, inverse = np.unique(np.stack([q.ravel(), qk.ravel()], axis=1), axis=0, return_inverse=True)
+        A_c, B_c, _ = self.continuous_matrices(points[:, 0], points[:, 1])
         # [[A, B, I], [0, 0, 0]] -> [[Phi, Gamma B, Gamma], ...], Gamma = int_0^dt exp(A s) ds.
-        M = np.zeros((len(speeds), 11, 11))
+        M = np.zeros((len(points), 11, 11))
         M[:, :5, :5] = A_c
         M[:, :5, 5] = B_c
         M[:, :5, 6:] = np.eye(5)
