@@ -136,6 +136,29 @@ def test_the_dynamic_error_model_predicts_the_simulated_steady_turn(
     assert worst < 0.004  # 0.5 / 0.1 / 2.7 mm
 
 
+@pytest.mark.parametrize(("v", "steer"), [(1.0, 0.3), (2.0, 0.3)])
+def test_the_dynamic_mpc_counts_the_sideslip_once(vp: VehicleParams, v: float, steer: float) -> None:
+    """The MPC's own free prediction (steering held) for a vehicle in a steady turn on the circle
+    it drives: the dynamic model holds the lateral velocity, so the initial heading error must be
+    the body's. With the course's (use_course, which the kinematic model needs) the sideslip was
+    counted twice: 12 / 92 mm outside the turn after 1.5 s (now 0.6 / 3.6 mm; kinematic 0.1 / 1.9)."""
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, v, steer))
+    for _ in range(100):
+        st = sim.step(Command(v, steer), 0.05)
+    beta = math.atan2(st.lateral_speed, st.speed)
+    radius = math.hypot(st.speed, st.lateral_speed) / st.yaw_rate
+    # The vehicle at the origin, its course along +x: on circle(radius)'s start, along it.
+    state = VehicleState(0.0, 0.0, 0.0, -beta, st.speed, st.steer, st.yaw_rate, st.lateral_speed)
+    fc = circle(radius, v)(0.0)
+    for model in ("dynamic", "kinematic"):
+        mpc = LtvMpcController(MpcParams(model=model, horizon=30, control_horizon=4), vp)
+        path = build_path(fc, vp.max_curvature, mpc.params.curvature_window)
+        assert path is not None
+        mpc._build(state, path, v, st.steer)
+        free = mpc.R[:, :, 0] @ mpc.model.lateral_row  # e_y of the reference point, steps 1..N
+        assert np.abs(free).max() < 0.006, model
+
+
 def test_dynamic_discretization_is_the_exact_zero_order_hold(vp: VehicleParams) -> None:
     from scipy.linalg import expm
 

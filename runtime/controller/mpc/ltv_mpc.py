@@ -3,8 +3,9 @@
 Every control step (docs/control.md, "LTV-MPC"):
 
 1. reference: the forecast as a path (arc length, heading, curvature); the vehicle's foot point on
-   it gives the lateral error e_y and the heading error e_theta (of the course, i.e. heading plus
-   the measured sideslip, when moving: `use_course`);
+   it gives the lateral error e_y and the heading error e_theta (for the kinematic model the
+   course's, i.e. heading plus the measured sideslip, when moving: `use_course`; the dynamic
+   model holds the lateral velocity and takes the body's);
 2. speed: the cascade gives the speed command; the horizon's speed plan v_k approaches it with the
    ECU's time constant, and the reference point advances s_k = s_0 + sum v_j dt along the path;
 3. linearize: the error model is discretized at (v_k, kappa(s_k)) for k = 0..N_p-1 (linear
@@ -155,7 +156,8 @@ class MpcParams(Frozen):
     )
     use_course: bool = Field(
         True,
-        description="heading error from the course (heading + sideslip at the reference point) when moving",
+        description="heading error from the course (heading + sideslip at the reference point) when "
+        "moving; the kinematic model only (the dynamic one has the lateral velocity as a state)",
     )
     deadline_ms: float | None = Field(
         None, gt=0, description="skip the solve if the build already took this long (None: never; lockstep)"
@@ -392,10 +394,12 @@ class LtvMpcController:
         p = self.params
         proj = project(path, state.x, state.y)
         heading = state.heading
-        if p.use_course and state.speed > p.min_speed:
+        if p.use_course and not self.model.has_sideslip and state.speed > p.min_speed:
             # The lateral error grows with the direction of the velocity, not of the body: on a
             # real (slipping) vehicle the two differ by the sideslip angle, which the kinematic
             # model does not have. Using the course keeps its prediction unbiased in a curve.
+            # The dynamic model holds the lateral velocity itself (e_y' = v_y + v e_theta): given
+            # the course too, it would count the sideslip twice.
             heading += math.atan2(state.lateral_speed, state.speed)
         ref_heading = proj.heading
         if p.heading_window > 0.0:

@@ -22,7 +22,8 @@ Two models:
 - `DynamicErrorModel`: Eq. 8 about the path (Rajamani's lateral error dynamics, for the
   counter-phase rear axle), x = [e_y, e_y', e_theta, e_theta', delta] at the CG, linearized at the
   reference's steady turn (delta_r = atan(kappa L / 2)); discretized exactly (matrix exponential
-  per distinct speed and curvature: the tyre modes are stiff at low speed).
+  per distinct speed and curvature: the tyre modes are stiff at low speed). It holds the lateral
+  velocity, so it takes the body's heading error, not the course's.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ class ErrorModel(Protocol):
     heading_index: int
     steer_index: int
     lateral_row: np.ndarray  # (nx,): lateral error of the reference point (mid-wheelbase) = row @ x
+    # True if the state holds the lateral velocity: the initial heading error is then the body's;
+    # a model without it is given the course's (heading + sideslip, MpcParams.use_course).
+    has_sideslip: bool
 
     def discretize(
         self,
@@ -68,6 +72,7 @@ class KinematicErrorModel:
     state_names = ("e_y", "e_theta", "delta")
     heading_index = 1
     steer_index = 2
+    has_sideslip = False
 
     def __init__(self, wheelbase: float, steer_tau: float, max_steer: float) -> None:
         self.wheelbase = float(wheelbase)
@@ -163,6 +168,9 @@ class DynamicErrorModel:
     CURVATURE_QUANTUM = 0.01  # 1/m: so do curvatures this close (the affine term takes the exact one)
     heading_index = 2
     steer_index = 4
+    # The lateral velocity is a state: the initial heading error is the body's, not the course's
+    # (the course would count the sideslip twice).
+    has_sideslip = True
 
     def __init__(self, p: VehicleParams, min_speed: float = 0.3) -> None:
         g, t = p.geometry, p.tyres
