@@ -791,7 +791,8 @@ def test_ecu_stops_after_its_command_timeout_and_resumes():
         sp = ecu.setpoint(t)
         assert sp.stopping and Fault.CMD_TIMEOUT in sp.faults and sp.mode is Mode.STANDBY
         assert sp.steer_front == 0.1  # steering held while braking
-        assert sp.speed == pytest.approx(max(1.0 - 4.0 * (t - onset), 0.0))
+        ramp = 1.0 - 4.0 * (t - onset)
+        assert sp.speed == (pytest.approx(ramp) if ramp > p.hold_speed else 0.0)  # then brake-to-hold
         speeds.append(sp.speed)
     assert speeds == sorted(speeds, reverse=True) and speeds[-1] == 0.0
     assert ecu.status(onset + 0.3).faults & Fault.CMD_TIMEOUT
@@ -809,7 +810,7 @@ def test_ecu_stop_does_not_depend_on_the_call_rate():
     for k in range(1, 301):
         fast.setpoint(0.001 * k)
     assert fast.setpoint(0.3).speed == pytest.approx(slow.setpoint(0.3).speed)
-    assert slow.setpoint(0.3).speed == pytest.approx(1.0 - 4.0 * 0.1)
+    assert slow.setpoint(0.3).speed == pytest.approx(1.0 - slow.params.stop_decel * 0.1)
 
 
 def test_ecu_ramps_from_the_measured_speed():
@@ -817,7 +818,7 @@ def test_ecu_ramps_from_the_measured_speed():
     ecu.command(_cmd(2.0), 0.0)
     ecu.setpoint(0.0)
     ecu.measure(0.8, 0.1)  # the vehicle has not reached its setpoint yet
-    assert ecu.setpoint(0.25).speed == pytest.approx(0.8 - 4.0 * 0.05)
+    assert ecu.setpoint(0.25).speed == pytest.approx(0.8 - ecu.params.stop_decel * 0.05)
     assert ecu.status(0.25).speed == 0.8  # the status carries what is measured
 
 
@@ -830,7 +831,7 @@ def test_ecu_estop_latches_until_standby():
         sp = ecu.setpoint(t)
         assert sp.stopping and sp.mode is Mode.ESTOP and Fault.ESTOP in sp.faults
         assert Fault.CMD_TIMEOUT not in sp.faults
-    assert ecu.setpoint(1.0).speed == 0.0  # 1 m/s at 4 m/s^2: at rest 0.25 s after the e-stop
+    assert ecu.setpoint(1.0).speed == 0.0  # 1 m/s at 5 m/s^2, held below 0.2: at rest after 0.16 s
     ecu.command(_cmd(0.0, mode=Mode.STANDBY), 1.05)
     sp = ecu.setpoint(1.05)
     assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE
@@ -866,6 +867,11 @@ def test_ecu_params_from_the_vehicle_file():
     p = EcuParams.from_vehicle(vehicle, command_timeout_s=0.15)
     assert p.max_speed == vehicle.drive.max_speed and p.max_steer == vehicle.steering.max_angle
     assert p.command_timeout_s == 0.15
+    # The stop ramp is the vehicle's brake, and only the vehicle file changes it.
+    assert (p.stop_decel, p.hold_speed) == (vehicle.drive.brake_decel, vehicle.drive.hold_speed)
+    assert (EcuParams().stop_decel, EcuParams().hold_speed) == (p.stop_decel, p.hold_speed)
+    with pytest.raises(ValueError, match=r"stop_decel.*drive\.brake_decel"):
+        EcuParams.from_vehicle(vehicle, stop_decel=4.0)
 
 
 def test_ecu_standby_ramps_from_its_first_frame():
@@ -875,7 +881,7 @@ def test_ecu_standby_ramps_from_its_first_frame():
     ecu.command(_cmd(1.0, mode=Mode.STANDBY), 0.55)
     sp = ecu.setpoint(0.6)
     assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE
-    assert sp.speed == pytest.approx(1.0 - 4.0 * 0.1)
+    assert sp.speed == pytest.approx(1.0 - ecu.params.stop_decel * 0.1)
 
 
 def test_ecu_estop_without_latch_resumes_on_auto():

@@ -265,6 +265,35 @@ def test_vehicle_at_rest_within_half_a_second_of_the_last_command(v0):
     assert t - t_kill <= budget + 0.03 and t - t_kill < 0.5
 
 
+@pytest.mark.parametrize("v0", [0.5, 1.0, 2.0])
+def test_the_ecu_stop_ramp_is_what_the_vehicle_does(v0):
+    """During a stop the vehicle's wheels do the ECU's stop ramp (its setpoint: the same
+    deceleration and hold), delayed by less than a tick: the ramp starts at the stop's exact
+    onset, the vehicle brakes from the first tick that sees it. Both are at rest within a tick.
+    (The body's speed follows the wheels through the tyres' slip, ~0.05 m/s per m/s at 5 m/s^2.)
+    The ECU's own ramp was 4 m/s^2 down to 0 against the vehicle's brake, 5 m/s^2 and a hold below
+    0.2 m/s: the wheels were up to 0.3 m/s below the setpoint."""
+    vp = load_vehicle()
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    dt, eps = 0.01, 2e-3  # eps: the ramp starts from the body's speed, the wheels from theirs
+    t = _cruise(v0, sim, ecu, 0.0, dt)
+    ticks, previous, rest = 0, v0, {}
+    while t < 10.0 and len(rest) < 2:
+        sp = ecu.setpoint(t)
+        if sp.stopping:
+            ticks += 1
+            assert sp.speed - eps <= sim.wheel_speed <= previous + eps, (t, sp.speed, sim.wheel_speed)
+            previous = sp.speed
+            for name, v in (("ecu", sp.speed), ("vehicle", sim.wheel_speed)):
+                if v == 0.0:
+                    rest.setdefault(name, ticks)
+        sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(sim.state.speed, sim.state.steer)
+        t += dt
+    assert ticks > 5 and rest["vehicle"] - rest["ecu"] in (0, 1) and sim.state.speed == 0.0
+
+
 def test_brake_is_what_makes_the_stop_short():
     vp = load_vehicle()
 

@@ -51,7 +51,8 @@ def run(ctx: NodeContext) -> int:
                         ecu.reject(got.reason, time.time())
                 now = time.time()
                 sp = ecu.setpoint(now)
-                # A safety stop brakes (firm decel, then hold) instead of following the comfort ramp.
+                # A safety stop brakes (firm decel, then hold: the ECU's stop ramp, whose figures
+                # EcuParams.from_vehicle took from the vehicle) instead of following the speed loop.
                 st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last), brake=sp.stopping)
                 last = now
                 ecu.measure(st.speed, st.steer)

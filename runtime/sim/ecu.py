@@ -17,7 +17,12 @@ What it does, in order of priority:
 
 A stop ramps the speed setpoint to 0 at ``stop_decel`` from the speed at its onset (the measured
 speed when :meth:`Ecu.measure` has been fed, else the last setpoint), never faster and never
-accelerating; steering holds its last value so the path stays predictable while braking.
+accelerating, and to 0 at once below ``hold_speed`` (brake-to-hold); steering holds its last value
+so the path stays predictable while braking. This is the vehicle's safety brake:
+:meth:`EcuParams.from_vehicle` takes both figures from the vehicle file (``drive.brake_decel``,
+``drive.hold_speed``), and the simulated vehicle brakes by them when told a stop is on
+(``VehicleSim.step(..., brake=Setpoint.stopping)``), so during a stop the setpoint is what the
+vehicle does (to within a tick: it brakes from the first tick that sees the stop).
 
 Rejected frames (:meth:`Ecu.reject`) never change the setpoint; they set CMD_INVALID for
 ``invalid_hold_s`` so the controller's side can see that its frames are being refused.
@@ -54,7 +59,10 @@ from pydantic import Field
 
 from runtime.config import Frozen
 from runtime.drivers.can.codec import CommandFrame, Fault, Mode, RejectReason
-from runtime.vehicle.params import VehicleParams
+from runtime.vehicle.params import Drive, VehicleParams
+
+# The stop ramp's defaults are the default vehicle's brake (one figure, not two).
+_BRAKE = Drive()
 
 
 class EcuParams(Frozen):
@@ -64,10 +72,16 @@ class EcuParams(Frozen):
         0.2, gt=0, le=5.0, description="stop when no valid command for this long, s"
     )
     stop_decel: float = Field(
-        4.0,
+        _BRAKE.brake_decel,
         gt=0,
-        description="deceleration of a safety stop, m/s^2 (harder than the comfort ramp: from 1 m/s the "
-        "vehicle is at rest 0.2 + 0.25 s after the last command)",
+        description="deceleration of a safety stop, m/s^2: the vehicle's drive.brake_decel (harder than "
+        "the comfort ramp: from 1 m/s the vehicle is at rest 0.2 + 0.16 s after the last command)",
+    )
+    hold_speed: float = Field(
+        _BRAKE.hold_speed,
+        ge=0,
+        description="a stop's setpoint is 0 below this speed (brake-to-hold), m/s: the vehicle's "
+        "drive.hold_speed",
     )
     max_speed: float = Field(2.5, gt=0, description="|speed| limit applied to commands, m/s")
     max_steer: float = Field(0.5, gt=0, lt=math.pi / 2, description="|front steering| limit, rad")
@@ -82,10 +96,19 @@ class EcuParams(Frozen):
 
     @classmethod
     def from_vehicle(cls, vehicle: VehicleParams, **overrides: object) -> EcuParams:
-        """Limits from a vehicle file (deploy/vehicle/*.toml), the rest from defaults or overrides."""
+        """Limits and the safety brake from a vehicle file (deploy/vehicle/*.toml), the rest from
+        defaults or overrides. The brake's figures are not overridable here: the vehicle brakes by
+        its own, and a stop ramp other than that would report a stop the vehicle does not make."""
+        brake = {"stop_decel": vehicle.drive.brake_decel, "hold_speed": vehicle.drive.hold_speed}
+        if clash := sorted(brake.keys() & overrides.keys()):
+            raise ValueError(
+                f"{', '.join(clash)}: the ECU's stop ramp is the vehicle's brake "
+                "(drive.brake_decel, drive.hold_speed in the vehicle file); change it there"
+            )
         values: dict[str, object] = {
             "max_speed": vehicle.drive.max_speed,
             "max_steer": vehicle.steering.max_angle,
+            **brake,
         }
         values.update(overrides)
         return cls.model_validate(values)
@@ -227,7 +250,9 @@ class Ecu:
                 self._stop_onset(t), self._onset_speed(), self._steer, timeout=self._timed_out(t)
             )
         elapsed = max(0.0, t - self._stop.onset)
-        magnitude = max(abs(self._stop.v0) - self.params.stop_decel * elapsed, 0.0)
+        magnitude = abs(self._stop.v0) - self.params.stop_decel * elapsed
+        if magnitude <= self.params.hold_speed:
+            magnitude = 0.0  # the brakes clamp the wheels (VehicleSim's brake-to-hold)
         self._out_speed = math.copysign(magnitude, self._stop.v0)
         return Setpoint(self._out_speed, self._stop.steer, mode, self._faults(t), stopping=True)
 

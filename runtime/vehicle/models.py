@@ -185,6 +185,12 @@ class VehicleSim:
             self._make_kinematic()
 
     @property
+    def wheel_speed(self) -> float:
+        """u_w, m/s: what the drive (speed loop or safety brake) makes the wheels do; the body's
+        speed follows it through the tyres' longitudinal slip."""
+        return self._x[UW]
+
+    @property
     def dynamic_active(self) -> bool:
         """True while the dynamic model (Eq. 8) is integrated, False in the low-speed fallback."""
         return self._dynamic
@@ -206,7 +212,8 @@ class VehicleSim:
     def step(self, command: Command, dt: float, *, brake: bool = False) -> VehicleState:
         """Advance by dt. `brake`: a safety stop (the ECU says so): the speed command is ignored,
         the wheels decelerate at `drive.brake_decel` and are held at rest below `drive.hold_speed`
-        (the speed loop's first-order tail would otherwise take ~5 tau to settle)."""
+        (the speed loop's first-order tail would otherwise take ~5 tau to settle). The simulated
+        ECU's stop ramp is this one (runtime/sim/ecu.py, `EcuParams.from_vehicle`)."""
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
         steer_cmd, speed_cmd = float(command.steer), float(command.speed)
@@ -228,15 +235,17 @@ class VehicleSim:
         return self.state
 
     def _brake(self, h: float) -> None:
-        """One sub-step of a safety stop on the wheel speed: constant deceleration, then hold."""
+        """One sub-step of a safety stop on the wheel speed: constant deceleration, then hold. The
+        hold clamps as soon as the ramp reaches `hold_speed`, the rule of the ECU's stop ramp."""
         s, c_ = self._x, self._c
         uw = s[UW]
-        if abs(uw) <= c_.hold_speed:
+        magnitude = abs(uw) - c_.brake_decel * h
+        if magnitude <= c_.hold_speed:
             s[UW] = 0.0
             if not self._dynamic:
                 s[U] = 0.0
             return
-        s[UW] = math.copysign(max(abs(uw) - c_.brake_decel * h, 0.0), uw)
+        s[UW] = math.copysign(magnitude, uw)
 
     # -- internals ---------------------------------------------------------------------------
 
