@@ -9,11 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from runtime.controller import make_controller
 from runtime.controller.base import Command, VehicleState
 from runtime.controller.mpc.ltv_mpc import LtvMpcController, MpcParams, condense, lifted_solve
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, validate_problem
 from runtime.controller.mpc.vehicle_model import DynamicErrorModel, KinematicErrorModel
 from runtime.controller.reference import build_path
+from runtime.errors import ConfigError
 from runtime.predictor.base import Forecast
 from runtime.vehicle import VehicleParams, load_vehicle
 from runtime.vehicle.models import VehicleSim, dynamic_rates
@@ -157,6 +159,14 @@ def test_the_dynamic_mpc_counts_the_sideslip_once(vp: VehicleParams, v: float, s
         mpc._build(state, path, v, st.steer)
         free = mpc.R[:, :, 0] @ mpc.model.lateral_row  # e_y of the reference point, steps 1..N
         assert np.abs(free).max() < 0.006, model
+
+
+def test_the_mpc_refuses_a_reversing_cascade(vp: VehicleParams) -> None:
+    """The speed plan is floored at +min_speed for the linearisation: with a negative cascade
+    min_speed the MPC would predict forward motion while reversing. A config error names it."""
+    with pytest.raises(ConfigError, match=r"cascade: .*cascade\.min_speed = -0\.5: the MPC does not"):
+        make_controller("mpc", {"cascade": {"min_speed": -0.5}}, vp)
+    make_controller("mpc", {"cascade": {"min_speed": 0.0}}, vp)  # a standstill floor is fine
 
 
 def test_dynamic_discretization_is_the_exact_zero_order_hold(vp: VehicleParams) -> None:

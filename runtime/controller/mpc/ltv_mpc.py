@@ -49,7 +49,7 @@ from dataclasses import replace
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen
 from runtime.controller import reference_kernel as rk
@@ -164,6 +164,19 @@ class MpcParams(Frozen):
     )
     solver: PiqpSettings = Field(default_factory=PiqpSettings)
     cascade: CascadeParams = Field(default_factory=CascadeParams)
+
+    @field_validator("cascade")
+    @classmethod
+    def _forward_only(cls, cascade: CascadeParams) -> CascadeParams:
+        # The MPC does not reverse: the speed plan is floored at +min_speed (the linearisation's
+        # speed) and the error models are written for forward motion, so a reversing vehicle would
+        # be predicted to drive forwards and steered the wrong way.
+        if cascade.min_speed < 0:
+            raise ValueError(
+                f"cascade.min_speed = {cascade.min_speed}: the MPC does not drive in reverse (its "
+                "prediction assumes forward motion); set it >= 0"
+            )
+        return cascade
 
     @model_validator(mode="after")
     def _horizons(self) -> MpcParams:
