@@ -12,7 +12,7 @@ from runtime.errors import ConfigError
 from runtime.estimator import ESTIMATORS, make_estimator
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.estimator.observation import SensorNoise, h, jacobians
-from runtime.geometry import Pose2D, TurntableMount
+from runtime.geometry import Pose2D, TurntableMount, global_to_turntable
 
 ORIGIN = Odometry(Pose2D(0.0, 0.0, 0.0))
 NO_MOUNT = TurntableMount()
@@ -106,6 +106,36 @@ def test_dropped_frames_grow_covariance_and_coast(name):
         assert np.all(np.diff(traces) > 0), traces
         # Coasting keeps the motion: after 0.5 s the estimate is near where the target went.
         assert abs(positions[-1][0] - (1.0 + t + 0.5)) < 0.15
+
+
+@pytest.mark.parametrize("dropout_frames", [50, 100, 300])
+@pytest.mark.parametrize("hovers", [True, False])
+def test_paper_ekf_reacquires_after_a_long_dropout_without_swinging_away(dropout_frames, hovers):
+    # The target flies 1 m/s for 10 s, then is not seen for `dropout_frames` frames (hovering, or
+    # flying on); the vehicle is parked. The coast drifts (by the velocity the EKF last fitted) and
+    # the first detection pulls the estimate back. With the coasted frames in the ^T v_D window that
+    # pull-back was read as a velocity: 0.53 / 1.11 / 3.33 m worst error within 2 s of hovering
+    # after 50 / 100 / 300 frames. With the coast's predictions leaving the window when the
+    # detection comes (D1): ~0.06 m.
+    mount = TurntableMount(0.3, 0.0, 0.0)
+    noise = SensorNoise(0.015, 0.01, math.radians(0.2), 0.02, math.radians(0.5))
+    ekf = make_estimator("ekf", {"velocity_window": 12, "rel_velocity_std": 0.15}, mount, noise)
+    pose = Pose2D(0.0, -2.0, 0.0)
+    odom, rng, lost = Odometry(pose), np.random.default_rng(1), 100
+    errors = []
+    for k in range(lost + dropout_frames + 20):
+        t = 0.1 * k
+        truth = np.array([(min(t, 0.1 * lost) if hovers else t) - 5.0, 0.0])
+        seen = not lost <= k < lost + dropout_frames
+        z = global_to_turntable(truth, pose, mount) + rng.normal(0.0, 0.015, 2) if seen else None
+        out = ekf.step(frame(t, z), odom)
+        assert out.status == ("init" if k == 0 else "updated" if seen else "predicted")
+        errors.append(float(np.hypot(*(out.position - truth))))
+    after = np.array(errors[lost + dropout_frames :])
+    # The first update's own error is the measurement against a prior metres off (K < 1): ~0.2 m
+    # when hovering; it must shrink from there, never grow by a spurious fitted velocity.
+    assert after[1:].max() < 0.1, after.round(3)
+    assert after[-1] < 0.02, after.round(3)
 
 
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))

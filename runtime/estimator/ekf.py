@@ -5,7 +5,11 @@ Process model, Eq. 5 discretised over the frame interval dt:
 where ^T v_D is the target's velocity relative to the turntable (Eq. 3) and J the 90-degree
 rotation. Nothing measures ^T v_D, so (docs/decisions.md, D1) it is the least-squares slope of the
 last `velocity_window` posterior estimates seen in Sigma_T: the literal model fed by differences of
-recent estimates. The noise xi = [xi_xB, xi_yB, xi_thetaB, xi_Tvx, xi_Tvy] enters through
+recent estimates. On a frame without a detection Eq. 9's posterior is the prediction, and it enters
+the window as such; the detection that ends the dropout supersedes that coast's predictions, which
+then leave it. Kept, the pull-back from the coast to the detection was fitted as a velocity (~0.385
+m/s per metre of correction with 12 points) and, after seconds unseen, threw the filter metres away.
+The noise xi = [xi_xB, xi_yB, xi_thetaB, xi_Tvx, xi_Tvy] enters through
 L = df/dxi (Eq. 9); the observation (Eq. 6) carries the detection noise and the vehicle's pose noise
 through M. Missing frames are prediction-only steps; dt is the sensor's own stamp difference.
 The covariance update is Joseph's form with M R M^T (Eq. 9 prints K R K^T, which only matches when
@@ -58,13 +62,18 @@ class PaperEkf:
         self.e = np.eye(2)
         self.t = 0.0
         self._odom: Odometry | None = None
+        # (stamp, estimate in Sigma_T): the detected frames' posteriors, and the predictions of the
+        # frames since the last detection (the coast under way); the fit takes the newest
+        # `velocity_window` of the two in order (D1)
         self._rel: deque[tuple[float, np.ndarray]] = deque(maxlen=self.params.velocity_window)
+        self._coast: deque[tuple[float, np.ndarray]] = deque(maxlen=self.params.velocity_window)
 
     def _relative_velocity(self) -> np.ndarray:
-        if len(self._rel) < 2:
+        window = [*self._rel, *self._coast][-self.params.velocity_window :]
+        if len(window) < 2:
             return np.zeros(2)
-        t = np.array([a for a, _ in self._rel])
-        p = np.array([b for _, b in self._rel])
+        t = np.array([a for a, _ in window])
+        p = np.array([b for _, b in window])
         tc = t - t.mean()
         denom = float(tc @ tc)
         return (tc @ (p - p.mean(axis=0))) / denom if denom > 1e-9 else np.zeros(2)
@@ -90,6 +99,7 @@ class PaperEkf:
         self.e = h_inv @ mrm @ h_inv.T
         self.t, self._odom = frame.t, odom
         self._rel.clear()
+        self._coast.clear()
         self._rel.append((frame.t, np.asarray(frame.position, dtype=float)))
         return Estimate(frame.t, self.x.copy(), self.e.copy(), status="init")
 
@@ -116,5 +126,12 @@ class PaperEkf:
             i_kh = np.eye(2) - k @ h_x
             self.e = i_kh @ self.e @ i_kh.T + k @ mrm @ k.T
             status = "updated"
-        self._rel.append((frame.t, h(self.x, odom.pose, self.mount)))
+        estimate = (frame.t, h(self.x, odom.pose, self.mount))
+        if has_z:
+            # The coast is over and the detection showed how far off its predictions were: they
+            # leave the window, or the step back to the detection would be fitted as a velocity
+            self._coast.clear()
+            self._rel.append(estimate)
+        else:
+            self._coast.append(estimate)
         return Estimate(frame.t, self.x.copy(), self.e.copy(), status=status)
