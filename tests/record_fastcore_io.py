@@ -7,6 +7,16 @@ verbatim under tests/legacy_fastcore until this recording replaced them. It was 
     .venv/bin/python -m tests.record_fastcore_io tests/data/fastcore_io.npz
 
 (to record again: `git checkout 638f78b -- tests/legacy_fastcore` first, and delete it after).
+Since then deploy/tracker.toml has parameters the old code lacks (the IMM's gate_on), so `main`
+can no longer record; a deliberate change of an estimator's results, made in the cores and in the
+legacy copy alike, re-records that estimator's cases on the recording's own inputs with
+`--replay PATH ESTIMATOR...` (`replay_estimates`). Done once, session 14, for the IMM's mode
+transition over dt (the two-mode chain's exp(G dt), stay = (1 + exp(-2 dt / sojourn)) / 2, where
+it had been exp(-dt / sojourn)): the legacy imm.py's `stay` changed likewise, then
+
+    python -m tests.record_fastcore_io --replay tests/data/fastcore_io.npz imm
+
+(estimates moved by up to 0.11 mm, velocities 0.7 mm/s, mu_manoeuvre 0.005; statuses unchanged).
 The cases are the side-by-side test's: the IMM (4 parameter sets x 2 mounts) and the three gated
 EKFs on simulated tracker frames that visit every branch, ATP (5 parameter sets) on 151 histories
 (tests/fastcore_inputs.py; the test regenerates these inputs from their seeds), and two lockstep
@@ -311,6 +321,50 @@ def _commit() -> str:
     return head + ("+uncommitted" if git("status", "--porcelain", "runtime", "tests").strip() else "")
 
 
+def replay_estimates(path: str, estimators: list[str]) -> None:
+    """Record the estimates of the cases of `estimators` (lockstep runs are "imm") again, in place,
+    on the recording's own cases: each
+    case's recorded parameters, mount and noise, its frames (regenerated from their seeds, or a
+    lockstep run's recorded inputs), through the current estimator and the legacy one (asserted
+    equal to 1e-12, as `main` does). Everything else is kept: the ATP cases, and the lockstep runs'
+    inputs and forecasts, which are ATP's (its recorded histories replay on their own). For a
+    deliberate change of an estimator's results made in both the cores and tests/legacy_fastcore;
+    `main` can no longer make the recording: deploy/tracker.toml has parameters the old code lacks.
+    The other estimators' cases stay as recorded (numpy's last bits have moved since: replayed, they
+    agree with their recording to ~0.7 of the 1e-12 tolerance, not bit for bit)."""
+    from runtime.estimator.observation import SensorNoise
+    from runtime.geometry import Pose2D
+
+    with np.load(path) as npz:
+        data = dict(npz)
+    cases = json.loads(str(data["cases"]))
+    for case, spec in sorted(cases.items()):
+        if spec["family"] not in ("imm", "ekf", "lockstep") or spec["estimator"] not in estimators:
+            continue
+        mount = TurntableMount(*spec["mount"])
+        pair = RecordingEstimator(
+            make_estimator(spec["estimator"], spec["params"], mount, SensorNoise(**spec["noise"])),
+            _legacy_estimator(spec["estimator"], spec["params"], mount, spec["noise"]),
+        )
+        if spec["family"] == "lockstep":
+            pair.reset()  # as run_tracking does
+            p = f"{case}_in_"
+            z_none, z, odom = data[p + "frame_z_none"], data[p + "frame_z"], data[p + "odom"]
+            for i, t in enumerate(data[p + "frame_t"]):
+                x, y, heading, speed, yaw_rate = (float(v) for v in odom[i])
+                frame = LidarFrame(float(t), None if z_none[i] else z[i].copy())
+                pair.step(frame, Odometry(Pose2D(x, y, heading), speed, yaw_rate))
+        else:
+            for frame, odom in tracker_frames(**spec["frames"], mount=mount):
+                pair.step(frame, odom)
+        new = pair.encode()
+        assert {k for k in data if k.startswith(f"{case}_est_")} == {f"{case}_{k}" for k in new}, case
+        data.update({f"{case}_{k}": v for k, v in new.items()})
+    data["about"] = np.array(f"{data['about']}; {' '.join(estimators)} re-recorded (--replay) at {_commit()}")
+    np.savez_compressed(path, **data)
+    print(f"rewrote the estimates of {path}: {data['about']}")
+
+
 def main(path: str) -> None:
     tracker = load_tracker(REPO / "deploy" / "tracker.toml")
     cases: dict[str, dict] = {}
@@ -328,4 +382,4 @@ def main(path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    replay_estimates(sys.argv[2], sys.argv[3:]) if sys.argv[1] == "--replay" else main(sys.argv[1])

@@ -12,7 +12,9 @@ last test compares, and the MPC's retuning of 2026-12-18 (q_lateral 400, q_termi
 the plain formulas in tests/test_mpc_kernel.py, and the main rows' upstream of session 10 (ATP ->
 bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s), and the blend's
 warm-up of session 11 (a cv/3 member, windows floored at 7: docs/predictors.md "Warm-up"), which
-changes the whole run (the per-step replays passed on the old recording). The replay goes
+changes the whole run (the per-step replays passed on the old recording), and the IMM's mode
+transition over dt of session 14 (docs/estimators.md; commands moved by up to 1.2e-3 m/s and
+6.4e-4 rad), which changes the whole run likewise. The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
 """

@@ -8,6 +8,7 @@ inputs of two full closed-loop lockstep runs of deploy/scenarios/paper.toml as t
 ran them, replayed here open loop. Each case's parameters come from the recording, not from
 deploy/tracker.toml. The recording stands for the old code: it is never re-recorded to make a
 change pass; a deliberate change of the cores' results needs a new reference, in its own commit.
+Re-recorded so once: the IMM's mode transition over dt (session 14; the recorder's docstring).
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.linalg import expm
 
 from runtime.estimator import imm_kernel as ker
 from runtime.estimator import make_estimator
@@ -85,3 +86,33 @@ def test_nan_input_behaves_as_before():
     out = est.step(LidarFrame(0.2, np.array([2.0, 0.0])), Odometry(Pose2D(np.nan, 0.0, 0.0)))
     assert out.status == "updated" and np.isnan(out.extras["nis"])
     assert np.isnan(out.position).all() and np.isnan(out.extras["mu_manoeuvre"])
+
+
+@pytest.mark.parametrize("dt", [0.1, 1.4, 5.5, 30.0])
+def test_mode_probabilities_after_dt_are_the_continuous_time_chains(dt):
+    """Mixing over dt moves mu by exp(G dt), G the two-mode generator of a mean holding time
+    `sojourn_s`: towards the stationary [0.5, 0.5], never past it. The old stay = exp(-dt/sojourn)
+    (no switch at all) swapped the beliefs beyond dt = 0.69 sojourn: [0.99, 0.01] -> [0.01, 0.99]
+    after 30 s."""
+    sojourn = 8.0
+    buf = _imm(sojourn_s=sojourn, frame="relative")._buf.copy()
+    _, _, mu, _, _ = ker.slot(buf, 0)
+    mu[:] = 0.99, 0.01
+    ker.imm_mix(buf, 0, dt)
+    expected = np.array([0.99, 0.01]) @ expm(np.array([[-1.0, 1.0], [1.0, -1.0]]) / sojourn * dt)
+    np.testing.assert_allclose(mu, expected, rtol=0, atol=1e-14)
+    assert 0.5 <= mu[0] < 0.99 and mu.sum() == pytest.approx(1.0, abs=1e-15)
+
+
+def test_a_silent_gap_relaxes_the_mode_belief_towards_even_odds_without_reversing_it():
+    """A hover seen for 6 s (the quiet model favoured), then 1.4 s without a frame, inside max_dt:
+    with sojourn 1 s the old transition (stay 0.25) turned mu_manoeuvre 0.24 into 0.63."""
+    est = _imm(sojourn_s=1.0)
+    rng = np.random.default_rng(0)
+    for k in range(60):
+        out = est.step(LidarFrame(0.1 * k, np.array([2.0, 0.0]) + rng.normal(0.0, 0.015, 2)), ORIGIN)
+    before = out.extras["mu_manoeuvre"]
+    after = est.step(LidarFrame(5.9 + 1.4, None), ORIGIN).extras["mu_manoeuvre"]
+    assert before < 0.3
+    assert after == pytest.approx(0.5 - (0.5 - before) * np.exp(-2.0 * 1.4 / 1.0), abs=1e-12)
+    assert before < after < 0.5

@@ -6,8 +6,9 @@ Interacting Multiple Model estimator (Blom & Bar-Shalom, 1988) runs both and wei
 well each explains the recent detections. Both models are the same transition model
 (runtime.estimator.motion: by default `GlobalCv` with its velocity turning with the gyro;
 `frame = "relative"` is `RelativeCv`, the paper's Eq. 5 with the relative velocity as a state)
-with two process noises. Switching is a Markov chain whose per-frame probabilities come from a mean
-sojourn time in seconds, so irregular frame intervals are handled. Outliers are gated on the
+with two process noises. Switching is a continuous-time Markov chain, a mode's mean holding time
+`sojourn_s` in seconds; its transition probabilities over each frame's interval are exact
+(imm_kernel._mix), so irregular frame intervals and long gaps are handled. Outliers are gated on the
 combined estimate, as in `GatedEkf` (`gate_on = "any_model"`: on the most permissive of it and the
 two models').
 

@@ -118,9 +118,17 @@ def _mix(
     p_mix: np.ndarray,
 ) -> None:
     """Markov mixing: s_mix[j], p_mix[j] model j's mixed prior; mu becomes the predicted mode
-    probabilities c = mu @ trans, with trans = [[stay, move], [move, stay]] for a mean sojourn."""
-    stay = math.exp(-dt / sojourn)
-    move = 1.0 - stay
+    probabilities c = mu @ trans, with trans = [[stay, move], [move, stay]] for a mean sojourn.
+
+    The modes are a continuous-time chain: `sojourn` is a mode's mean holding time, so it is left
+    at rate 1/sojourn (for M modes, to each other one at 1/((M-1) sojourn)). Over dt the chain may
+    switch and switch back: trans = exp(G dt), whose diagonal is 1/M + (1-1/M) exp(-M dt/((M-1)
+    sojourn)) and whose off-diagonal spreads the rest evenly; for two modes stay = (1 + exp(-2 dt /
+    sojourn)) / 2 >= 1/2. exp(-dt / sojourn), used before, is the probability of no switch at all:
+    the same to first order in dt, but it tends to 0, and below 1/2 (dt > 0.69 sojourn) it swapped
+    the beliefs ([0.99, 0.01] after 30 s with sojourn 8 became [0.01, 0.99], not [0.5, 0.5])."""
+    move = -0.5 * math.expm1(-2.0 * dt / sojourn)  # expm1: 1 - exp would lose digits at a frame's dt
+    stay = 1.0 - move
     mu0, mu1 = mu[0], mu[1]
     c0, c1 = mu0 * stay + mu1 * move, mu0 * move + mu1 * stay
     d0, d1 = _py_max(c0, _TINY), _py_max(c1, _TINY)
