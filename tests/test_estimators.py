@@ -138,6 +138,41 @@ def test_paper_ekf_reacquires_after_a_long_dropout_without_swinging_away(dropout
     assert after[-1] < 0.02, after.round(3)
 
 
+@pytest.mark.parametrize("tau", [0.5, 2.0])
+@pytest.mark.parametrize("dt_over_tau", [0.2, 3.0, 10.0, 40.0, 80.0, 400.0])
+def test_singer_discretisation_is_exact_and_positive_semidefinite_at_any_dt(tau, dt_over_tau):
+    # Van Loan's block exponential over the whole dt lost Q's positive semi-definiteness beyond
+    # ~36 tau (min eigenvalue -7.8 at 40 tau, -4e19 at 80 tau). The reference: F = exp(A dt) and Q
+    # the integral of exp(A s) G q G^T exp(A s)^T, which only involves decaying exponentials.
+    from scipy.integrate import quad_vec
+    from scipy.linalg import expm
+
+    from runtime.estimator.motion import SingerCa
+
+    sigma_a, dt = 0.3, dt_over_tau * tau
+    f, q = SingerCa(sigma_a, tau)._discrete(dt)
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau]])
+    g = np.array([[0.0], [0.0], [1.0]]) * math.sqrt(2.0 * sigma_a**2 / tau)
+    q_ref = quad_vec(lambda u: expm(a * u) @ g @ g.T @ expm(a * u).T, 0.0, dt, epsrel=1e-13)[0]
+    np.testing.assert_allclose(f, np.kron(expm(a * dt), np.eye(2)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(q, np.kron(q_ref, np.eye(2)), rtol=1e-9, atol=1e-12 * np.abs(q_ref).max())
+    assert np.linalg.eigvalsh(q).min() > 0.0
+
+
+def test_singer_ekf_coasts_a_long_gap_with_a_positive_covariance():
+    """max_dt has no upper bound: a 40 s gap (80 tau) is a prediction, and the belief stays a belief."""
+    est = make_estimator("singer_ekf", {"tau": 0.5, "max_dt": 60.0}, NO_MOUNT, SensorNoise(0.05))
+    for k in range(20):
+        est.step(frame(0.1 * k, [1.0 + 0.1 * k, 0.0]), ORIGIN)
+    coast = est.step(frame(1.9 + 40.0), ORIGIN)
+    assert coast.status == "predicted"
+    assert np.linalg.eigvalsh(coast.covariance).min() > 0.0
+    back = est.step(frame(2.0 + 40.0, [5.0, 1.0]), ORIGIN)
+    assert back.status == "updated" and np.all(np.isfinite(back.position))
+    assert np.abs(back.position - [5.0, 1.0]).max() < 0.01  # the prior is wide: the detection wins
+    assert np.linalg.eigvalsh(back.covariance).min() > 0.0
+
+
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
 def test_contract_every_estimator(name):
     est = make_estimator(name, {}, TurntableMount(0.3, 0.0, 0.0), SensorNoise(0.05, 0.01, 0.003))

@@ -136,14 +136,22 @@ class SingerCa:
     a' = -a / tau + w, with w white of PSD 2 sigma_a^2 / tau, so the acceleration has standard
     deviation sigma_a and correlation time tau. A crosswind gust pushes the drone with an
     acceleration that persists for seconds: white acceleration (CV) forgets it at once, constant
-    acceleration never does; Singer's model sits between. Discretised exactly (Van Loan).
+    acceleration never does; Singer's model sits between. Discretised exactly: Van Loan over a step
+    of at most `VAN_LOAN_MAX_TAUS` tau, doubled up to dt.
     """
 
     accel_std: float  # sigma_a, m/s^2
     tau: float  # correlation time, s
     dim = 6
+    # The longest step Van Loan takes, in tau: its exponential holds exp(+h/tau) (the -A block)
+    # beside an O(1) result and loses digits to the cancellation as h/tau grows. Q relative to an
+    # integral of the model: ~5e-15 at 3 tau, 2e-9 at 20 tau; beyond ~36 tau it was no longer
+    # positive semi-definite (min eigenvalue -7.8 at 40 tau, -4e19 at 80 tau), which max_dt >= 36 tau
+    # (a short tau or a long max_dt) reached
+    VAN_LOAN_MAX_TAUS = 4.0
 
-    def _discrete(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _van_loan(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """One axis' F and (unsymmetrised) Q over h, both 3x3 (pos, vel, acc)."""
         a1 = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / self.tau]])
         q1 = np.zeros((3, 3))
         q1[2, 2] = 2.0 * self.accel_std**2 / self.tau
@@ -151,9 +159,21 @@ class SingerCa:
         big[:3, :3] = -a1
         big[:3, 3:] = q1
         big[3:, 3:] = a1.T
-        e = _expm(big * dt)
+        e = _expm(big * h)
         f1 = e[3:, 3:].T
-        qd1 = f1 @ e[:3, 3:]
+        return f1, f1 @ e[:3, 3:]
+
+    def _discrete(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        # Past VAN_LOAN_MAX_TAUS, Van Loan over dt / 2^k, then doubled k times: the noise of
+        # [0, 2h] is that of [h, 2h] plus that of [0, h] carried over h, Q(2h) = F(h) Q(h) F(h)^T +
+        # Q(h), exact and a sum of PSD terms: nothing cancels, whatever dt (a gap is bounded only
+        # by max_dt, which has no upper bound). At dt <= 4 tau this is Van Loan's single step
+        ratio = dt / (self.VAN_LOAN_MAX_TAUS * self.tau)
+        k = math.ceil(math.log2(ratio)) if ratio > 1.0 else 0
+        f1, qd1 = self._van_loan(dt / 2.0**k)
+        for _ in range(k):
+            qd1 = f1 @ qd1 @ f1.T + qd1
+            f1 = f1 @ f1
         # One axis' (pos, vel, acc) blocks, applied to x and y alike: state order (x, y, vx, vy, ax, ay).
         return np.kron(f1, np.eye(2)), np.kron(0.5 * (qd1 + qd1.T), np.eye(2))
 
