@@ -13,10 +13,10 @@ the plain formulas in tests/test_mpc_kernel.py, and the main rows' upstream of s
 bt_blend, the MPC retuned on it: trust_horizon 0.6 s, tail_curvature_tau 4 s), and the blend's
 warm-up of session 11 (a cv/3 member, windows floored at 7: docs/predictors.md "Warm-up"), which
 changes the whole run (the per-step replays passed on the old recording), and, in session 14,
-the lockstep controller's state seen through the localisation noise and the simulator's tyres
-(slip angles from the wheels' velocity directions, forces resolved by the wheel angle: the steady
-turn is Eq. 2's), which change the whole run and the plant (the per-step replays passed on the
-old recording). The replay goes
+the lockstep controller's state seen through the localisation noise, the simulator's tyres (slip
+angles from the wheels' velocity directions, forces resolved by the wheel angle: the steady turn
+is Eq. 2's) and the IMM's mode transition over dt (docs/estimators.md), which change the whole run
+and the plant (the per-step replays passed on the old recording). The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).
 """

@@ -12,7 +12,7 @@ from runtime.errors import ConfigError
 from runtime.estimator import ESTIMATORS, make_estimator
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.estimator.observation import SensorNoise, h, jacobians
-from runtime.geometry import Pose2D, TurntableMount
+from runtime.geometry import Pose2D, TurntableMount, global_to_turntable
 
 ORIGIN = Odometry(Pose2D(0.0, 0.0, 0.0))
 NO_MOUNT = TurntableMount()
@@ -106,6 +106,71 @@ def test_dropped_frames_grow_covariance_and_coast(name):
         assert np.all(np.diff(traces) > 0), traces
         # Coasting keeps the motion: after 0.5 s the estimate is near where the target went.
         assert abs(positions[-1][0] - (1.0 + t + 0.5)) < 0.15
+
+
+@pytest.mark.parametrize("dropout_frames", [50, 100, 300])
+@pytest.mark.parametrize("hovers", [True, False])
+def test_paper_ekf_reacquires_after_a_long_dropout_without_swinging_away(dropout_frames, hovers):
+    # The target flies 1 m/s for 10 s, then is not seen for `dropout_frames` frames (hovering, or
+    # flying on); the vehicle is parked. The coast drifts (by the velocity the EKF last fitted) and
+    # the first detection pulls the estimate back. With the coasted frames in the ^T v_D window that
+    # pull-back was read as a velocity: 0.53 / 1.11 / 3.33 m worst error within 2 s of hovering
+    # after 50 / 100 / 300 frames. With the coast's predictions leaving the window when the
+    # detection comes (D1): ~0.06 m.
+    mount = TurntableMount(0.3, 0.0, 0.0)
+    noise = SensorNoise(0.015, 0.01, math.radians(0.2), 0.02, math.radians(0.5))
+    ekf = make_estimator("ekf", {"velocity_window": 12, "rel_velocity_std": 0.15}, mount, noise)
+    pose = Pose2D(0.0, -2.0, 0.0)
+    odom, rng, lost = Odometry(pose), np.random.default_rng(1), 100
+    errors = []
+    for k in range(lost + dropout_frames + 20):
+        t = 0.1 * k
+        truth = np.array([(min(t, 0.1 * lost) if hovers else t) - 5.0, 0.0])
+        seen = not lost <= k < lost + dropout_frames
+        z = global_to_turntable(truth, pose, mount) + rng.normal(0.0, 0.015, 2) if seen else None
+        out = ekf.step(frame(t, z), odom)
+        assert out.status == ("init" if k == 0 else "updated" if seen else "predicted")
+        errors.append(float(np.hypot(*(out.position - truth))))
+    after = np.array(errors[lost + dropout_frames :])
+    # The first update's own error is the measurement against a prior metres off (K < 1): ~0.2 m
+    # when hovering; it must shrink from there, never grow by a spurious fitted velocity.
+    assert after[1:].max() < 0.1, after.round(3)
+    assert after[-1] < 0.02, after.round(3)
+
+
+@pytest.mark.parametrize("tau", [0.5, 2.0])
+@pytest.mark.parametrize("dt_over_tau", [0.2, 3.0, 10.0, 40.0, 80.0, 400.0])
+def test_singer_discretisation_is_exact_and_positive_semidefinite_at_any_dt(tau, dt_over_tau):
+    # Van Loan's block exponential over the whole dt lost Q's positive semi-definiteness beyond
+    # ~36 tau (min eigenvalue -7.8 at 40 tau, -4e19 at 80 tau). The reference: F = exp(A dt) and Q
+    # the integral of exp(A s) G q G^T exp(A s)^T, which only involves decaying exponentials.
+    from scipy.integrate import quad_vec
+    from scipy.linalg import expm
+
+    from runtime.estimator.motion import SingerCa
+
+    sigma_a, dt = 0.3, dt_over_tau * tau
+    f, q = SingerCa(sigma_a, tau)._discrete(dt)
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / tau]])
+    g = np.array([[0.0], [0.0], [1.0]]) * math.sqrt(2.0 * sigma_a**2 / tau)
+    q_ref = quad_vec(lambda u: expm(a * u) @ g @ g.T @ expm(a * u).T, 0.0, dt, epsrel=1e-13)[0]
+    np.testing.assert_allclose(f, np.kron(expm(a * dt), np.eye(2)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(q, np.kron(q_ref, np.eye(2)), rtol=1e-9, atol=1e-12 * np.abs(q_ref).max())
+    assert np.linalg.eigvalsh(q).min() > 0.0
+
+
+def test_singer_ekf_coasts_a_long_gap_with_a_positive_covariance():
+    """max_dt has no upper bound: a 40 s gap (80 tau) is a prediction, and the belief stays a belief."""
+    est = make_estimator("singer_ekf", {"tau": 0.5, "max_dt": 60.0}, NO_MOUNT, SensorNoise(0.05))
+    for k in range(20):
+        est.step(frame(0.1 * k, [1.0 + 0.1 * k, 0.0]), ORIGIN)
+    coast = est.step(frame(1.9 + 40.0), ORIGIN)
+    assert coast.status == "predicted"
+    assert np.linalg.eigvalsh(coast.covariance).min() > 0.0
+    back = est.step(frame(2.0 + 40.0, [5.0, 1.0]), ORIGIN)
+    assert back.status == "updated" and np.all(np.isfinite(back.position))
+    assert np.abs(back.position - [5.0, 1.0]).max() < 0.01  # the prior is wide: the detection wins
+    assert np.linalg.eigvalsh(back.covariance).min() > 0.0
 
 
 @pytest.mark.parametrize("name", sorted(ESTIMATORS))
