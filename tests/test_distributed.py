@@ -140,8 +140,8 @@ def test_ecu_stops_the_vehicle_after_its_command_timeout(tmp_path):
             moving = latest_status(0.1)
             assert moving is not None and moving.speed > 0.5
             # Commands stop. The ECU flags the timeout once 0.2 s pass without a valid command and
-            # ramps its setpoint to zero; the vehicle's speed loop (first order, tau 0.35 s, 2 m/s^2
-            # braking) follows.
+            # ramps its setpoint to zero; the vehicle brakes on the same ramp (drive.brake_decel,
+            # held at rest below drive.hold_speed: EcuParams.from_vehicle).
             stopped_at = time.monotonic()
             flagged = slow = None
             while time.monotonic() - stopped_at < 3.0 and slow is None:
