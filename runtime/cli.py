@@ -27,6 +27,13 @@ if TYPE_CHECKING:
 console = Console(stderr=True)
 
 
+def vehicle_id(value: str) -> str:
+    """argparse type: runtime.messages.vehicle_id (imported when used: `ugv --help` stays light)."""
+    from runtime import messages
+
+    return messages.vehicle_id(value)
+
+
 @contextmanager
 def progress_bars() -> Iterator[Callable[[str, int], Callable[[], None]]]:
     """Yields make(label, total) -> tick(); bars draw on stderr (plain lines when not a terminal)."""
@@ -576,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("node", help="run one node of the distributed runtime")
     p.add_argument("name", help="perception, tracker, controller, can_driver, mavlink, world, ecu, drone")
     p.add_argument("--config", required=True, help="the deployment file (e.g. deploy/config/sim.toml)")
-    p.add_argument("--vehicle", help="vehicle id (default: the deployment's)")
+    p.add_argument("--vehicle", type=vehicle_id, help="vehicle id (default: the deployment's)")
     p.add_argument("--connect", action="append", help="zenoh endpoint(s) of the router")
     p.add_argument(
         "--standby", action="store_true", help="a warm spare: load, then wait for SIGUSR1 (the launcher's)"

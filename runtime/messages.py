@@ -2,7 +2,8 @@
 
 Every payload carries
 - `schema_version`: a Literal of the model's current version. Readers accept exactly their own
-  version; any change to a model bumps it (docs/bus.md, "Versioning").
+  version (TargetTruth: also its version 1); any change to a model bumps it (docs/bus.md,
+  "Versioning").
 - `stamp`: float seconds on the source's clock (the sensor's frame time, the estimate's time...),
   not the time of publication, so that latency and staleness are measured from the source.
 - `seq`: a counter per publisher (runtime.bus.node assigns it), for duplicate/replay detection.
@@ -73,7 +74,9 @@ MAX_SOLVE_MS = 60_000.0
 MAX_FAULTS = 32
 
 _IDENT = r"^[a-z][a-z0-9_]{0,31}$"  # method, QP status and fault names: registry-style identifiers
-_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # vehicle ids and node names (one key chunk each)
+# Vehicle ids and node names (one key chunk each); matched whole (fullmatch: `$` admits a final
+# newline, and "ugv1\n" would run a node under another vehicle's keys).
+_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 Stamp = Annotated[float, Field(ge=0.0, le=MAX_STAMP_S, description="source time, s")]
 Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]
@@ -246,12 +249,13 @@ class TargetTruth(Payload):
     """target/truth: the drone's own position from its telemetry, in Sigma_G (ground truth).
 
     `stamp` is the instant the drone measured it (its autopilot's clock mapped onto ours: the
-    MAVLink bridge's BootClock); `received`, when the bridge received it. Optional, and added
-    without a version bump (docs/bus.md, "Versioning"), so that recordings made before it still
-    validate.
+    MAVLink bridge's BootClock); `received`, when the bridge received it. Version 2 added
+    `received`; version 1 (the same without it: its stamp was the receive time) is still read, so
+    that recordings made before it replay (docs/bus.md, "Versioning"), and a reader older than
+    version 2 refuses a new truth as `version`, not as an unknown field.
     """
 
-    schema_version: Literal[1] = 1
+    schema_version: Literal[1, 2] = 2
     x: GlobalM
     y: GlobalM
     z: Annotated[float, Field(ge=-MAX_ALTITUDE_M, le=MAX_ALTITUDE_M)] | None = None  # m, up
@@ -262,6 +266,8 @@ class TargetTruth(Payload):
     def _check(self) -> TargetTruth:
         if self.received is not None and self.received < self.stamp:
             raise ValueError("received before stamp: a truth cannot arrive before it was measured")
+        if self.schema_version == 1 and self.received is not None:
+            raise ValueError("received is a field of version 2")
         return self
 
 
@@ -420,9 +426,20 @@ HEALTH = "health"
 
 
 def _check_id(value: str, what: str) -> str:
-    if not isinstance(value, str) or not _ID_RE.match(value):
+    if not isinstance(value, str) or not _ID_RE.fullmatch(value):
         raise ValueError(f"invalid {what} {value!r}: use 1-64 characters of [A-Za-z0-9_-]")
     return value
+
+
+def vehicle_id(value: str) -> str:
+    """`value` if it is a vehicle id (one key chunk: 1-64 of [A-Za-z0-9_-]), else ValueError; an
+    argparse `type` (its error names the option)."""
+    return _check_id(value, "vehicle id")
+
+
+def vehicle_id_or_all(value: str) -> str:
+    """A vehicle id, or '*' for every vehicle (the ground station's selections)."""
+    return value if value == "*" else vehicle_id(value)
 
 
 def _spec(short: str) -> KeySpec:
@@ -472,10 +489,10 @@ def fleet_key(short: str) -> str:
 def parse_key(key: str) -> tuple[str, str]:
     """`ugv/<id>/<short>` -> (vehicle_id, short); short is a key of KEYS or `health/<node>`."""
     parts = str(key).split("/")
-    if len(parts) < 3 or parts[0] != ROOT or not _ID_RE.match(parts[1]):
+    if len(parts) < 3 or parts[0] != ROOT or not _ID_RE.fullmatch(parts[1]):
         raise ValueError(f"not a ugv/<vehicle_id>/... key: {key!r}")
     short = "/".join(parts[2:])
-    if short in KEYS or (len(parts) == 4 and parts[2] == HEALTH and _ID_RE.match(parts[3])):
+    if short in KEYS or (len(parts) == 4 and parts[2] == HEALTH and _ID_RE.fullmatch(parts[3])):
         return parts[1], short
     raise ValueError(f"unknown key {short!r} in {key!r}")
 
@@ -568,9 +585,12 @@ class StampGuard:
       with a newer stamp is accepted: that is a restarted publisher, not a replay.
 
     Now-based checks need a time: `check(..., now=t)` or a `clock` given at construction
-    (`admit`). Without one, only the ordering checks run. The state advances only on acceptance,
-    so a rejected payload never changes what is accepted next. Not thread-safe: one guard per
-    subscription (zenoh calls one subscription's callback from one thread).
+    (`admit`). Without one, only the ordering checks run. With one, a last accepted stamp more
+    than `max_future_s` ahead of now means the clock was stepped back: the memory is dropped
+    (`clock_steps`), so the stream resumes at once instead of after the step. The state advances
+    only on acceptance, so a rejected payload never changes what is accepted next. Not
+    thread-safe: one guard per subscription (zenoh calls one subscription's callback from one
+    thread).
     """
 
     def __init__(
@@ -591,10 +611,17 @@ class StampGuard:
         self._clock = clock
         self.last_stamp: float | None = None
         self.last_seq: int | None = None
+        self.clock_steps = 0  # times the memory was dropped because the clock went back past it
 
     def check(self, stamp: float, seq: int | None = None, now: float | None = None) -> None:
         """Accept (and remember) `stamp`, or raise PayloadRejected. Pure apart from that memory."""
         if now is not None:
+            if self.last_stamp is not None and self.last_stamp > now + self.max_future_s:
+                # The last accepted stamp lies in our future: the clock was stepped back (NTP).
+                # Every genuine stamp is now older than it; kept, it would refuse them all as
+                # out of order for the length of the step. Forget it (counted: `clock_steps`).
+                self.clock_steps += 1
+                self.last_stamp = self.last_seq = None
             if stamp > now + self.max_future_s:
                 raise PayloadRejected(self.key, "future", f"stamp {stamp:.6f} > now {now:.6f}")
             if self.max_age_s is not None and now - stamp > self.max_age_s:

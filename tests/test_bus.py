@@ -196,7 +196,9 @@ def test_malformed_payloads_are_counted_and_never_delivered(client):
             pub.put(data)
             # One at a time: each is through the guard before the next is sent.
             assert wait_for(lambda r=reason: r in node.drop_counts().get("perception/detection", {})), (
-                reason, node.drop_counts())
+                reason,
+                node.drop_counts(),
+            )
         pub.put(encode(good))  # the same message again: a replay
         pub.put(encode(example("perception/detection", stamp=t0 - 1)))  # older than the last
         pub.put(encode(example("perception/detection", stamp=t0 - 60)))  # too old for max_age_s
@@ -410,6 +412,10 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
             'mode: "peer", listen: {endpoints: {peer: ["tcp/[::]:0"]}}, MCAST_OFF',
             "explicit listen.endpoints",
         ),
+        # Not zenoh's default list, but every interface all the same.
+        ('mode: "router", listen: {endpoints: ["tcp/[::]:7447", EP]}, MCAST_OFF', "every interface"),
+        ('mode: "router", listen: {endpoints: ["tcp/0.0.0.0:7447"]}, MCAST_OFF', "every interface"),
+        ('mode: "peer", listen: {endpoints: ["tcp/0.0.0.0:0"]}, MCAST_OFF', "every interface"),
         ('mode: "router", bogus: 1', "not a valid zenoh config"),
         ("mode: ", "not a valid zenoh config"),
     ],

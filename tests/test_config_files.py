@@ -45,6 +45,23 @@ def test_a_bad_value_is_refused_with_file_and_field(tmp_path: Path, text: str, f
     assert str(path) in str(err.value) and f"{field}: Input should be a {says}" in str(err.value)
 
 
+@pytest.mark.parametrize(
+    "text",
+    [
+        '[perception]\nros_topic = "**"\n',  # every sample on the bus into the detector's mailbox
+        '[perception]\nros_topic = "rt/*"\n',
+        '[perception]\nros_topic = "rt//points"\n',
+        '[vehicle]\nvehicle_id = "ugv/1"\n',
+    ],
+)
+def test_a_key_that_is_not_one_topic_is_refused(tmp_path: Path, text: str) -> None:
+    path = _deployment(tmp_path, text.replace("[vehicle]\n", ""))
+    with pytest.raises(ConfigError) as err:
+        load_deployment(path)
+    assert str(path) in str(err.value)
+    assert ("perception.ros_topic" in str(err.value)) or ("vehicle_id" in str(err.value))
+
+
 def test_typed_values_still_load_an_int_as_a_float_and_an_array_as_a_tuple(tmp_path: Path) -> None:
     path = _deployment(
         tmp_path,

@@ -38,6 +38,8 @@ from runtime.messages import (
     json_schema,
     key_for,
     parse_key,
+    vehicle_id,
+    vehicle_id_or_all,
 )
 
 DESIGN_KEYS = {
@@ -191,9 +193,10 @@ def test_extra_missing_and_version(short):
     assert rejected(short, {**raw(short), "extra": 1}).reason == "extra_field"
     assert rejected(short, raw(short, stamp=None)).reason == "missing_field"
     assert rejected(short, raw(short, schema_version=None)).reason == "version"
-    assert rejected(short, raw(short, schema_version=2)).reason == "version"
+    newer = KEYS[short].model.model_fields["schema_version"].default + 1
+    assert rejected(short, raw(short, schema_version=newer)).reason == "version"
     # A newer writer adds fields: the version is the reason reported, not the extra field.
-    assert rejected(short, {**raw(short, schema_version=2), "new_field": 0}).reason == "version"
+    assert rejected(short, {**raw(short, schema_version=newer), "new_field": 0}).reason == "version"
     assert rejected(short, raw(short, schema_version="1")).reason == "version"
     # Equal to 1 but not the integer 1 (a Literal alone lets both through, strict or not).
     assert rejected(short, raw(short, schema_version=True)).reason == "version"
@@ -502,6 +505,44 @@ def test_guard_age_and_future_with_explicit_now():
     assert reason(g, 10.65, 3, now=10.7) is None
 
 
+def test_guard_resumes_at_once_after_the_clock_steps_back():
+    # NTP steps the clock back 5 s: every genuine stamp is then older than the last one accepted.
+    # Kept, that memory refused the stream as out of order for the 5 s (the CAN driver forwarded
+    # no command, and its watchdog saw none missing).
+    g = StampGuard(max_age_s=0.25, max_future_s=0.1, key="control/command")
+    for k in range(5):
+        assert reason(g, 100.0 + 0.05 * k, k, now=100.0 + 0.05 * k + 0.001) is None
+    assert reason(g, 95.25, 5, now=95.251) is None  # the first message after the step
+    assert g.clock_steps == 1 and g.last_stamp == 95.25
+    assert reason(g, 95.2, 6, now=95.3) == "out_of_order"  # ordering holds again from there
+    # A stamp the clock has not reached yet is still refused as from the future, not a step.
+    assert reason(g, 96.0, 7, now=95.3) == "future" and g.clock_steps == 1
+
+
+def test_truth_of_version_1_still_reads_and_version_2_carries_its_receive_time():
+    old = (
+        b'{"schema_version": 1, "seq": 0, "stamp": 10.0, "x": 1.0, "y": 2.0, "z": null, "source": "mavlink"}'
+    )
+    assert decode("target/truth", old).received is None  # a recording made before version 2
+    new = encode(TargetTruth(stamp=10.0, received=10.4, x=1.0, y=2.0))
+    assert json.loads(new)["schema_version"] == 2 and decode("target/truth", new).received == 10.4
+    for bad in (
+        old.replace(b'"source"', b'"received": 10.4, "source"'),  # a version 1 field set it has not
+        encode(TargetTruth(stamp=10.0, x=1.0, y=2.0)).replace(b'"received":null', b'"received":9.0'),
+    ):
+        with pytest.raises(PayloadRejected):
+            decode("target/truth", bad)
+
+
+@pytest.mark.parametrize("bad", ["ugv1\n", "ugv/1", "*", "", "a" * 65])
+def test_a_vehicle_id_is_one_whole_key_chunk(bad: str) -> None:
+    with pytest.raises(ValueError):
+        key_for(bad, "control/command")
+    with pytest.raises(ValueError):
+        vehicle_id(bad)
+    assert vehicle_id_or_all("*") == "*" and vehicle_id("ugv-1_a") == "ugv-1_a"
+
+
 def test_guard_admit_uses_its_clock():
     now = [100.0]
     g = StampGuard(max_age_s=1.0, clock=lambda: now[0], key="k")
@@ -542,3 +583,15 @@ def test_docs_key_table_matches_keys():
         if len(cells) == 5 and cells[0] in KEYS:
             rows[cells[0]] = (cells[1].strip("`"), float(cells[2]))
     assert rows == {k: (spec.model.__name__, spec.rate_hz) for k, spec in KEYS.items()}
+
+
+def test_the_command_lines_take_and_refuse_vehicle_ids() -> None:
+    from runtime.cli import vehicle_id as node_vehicle
+    from runtime.groundstation.cli import vehicle_id_or_all as station_vehicle
+
+    assert node_vehicle("ugv1") == "ugv1" and station_vehicle("*") == "*" and station_vehicle("u2") == "u2"
+    for bad in ("ugv1\n", "a/b"):
+        with pytest.raises(ValueError):
+            node_vehicle(bad)
+        with pytest.raises(ValueError):
+            station_vehicle(bad)

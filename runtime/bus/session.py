@@ -174,6 +174,20 @@ def check_config(cfg: zenoh.Config, source: str = "<config>", *, allow_multicast
             f"{source}: a {mode} needs explicit listen.endpoints (zenoh's default {_IMPLICIT_LISTEN[mode]} "
             "listens on every interface), e.g. tcp/127.0.0.1:7447"
         )
+    if wild := [ep for ep in listen if _listens_everywhere(ep)]:
+        raise ConfigError(
+            f"{source}: listen endpoint(s) {wild} listen on every interface; name the interface's "
+            "address (tcp/127.0.0.1:7447 on this machine, the vehicle network's address on a vehicle)"
+        )
+
+
+def _listens_everywhere(endpoint: object) -> bool:
+    """A listen endpoint on a wildcard address (tcp/0.0.0.0:7447, tcp/[::]:0): every interface."""
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        return False
+    address = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
+    host = address.rsplit(":", 1)[0].strip("[]")
+    return host in ("0.0.0.0", "::", "")
 
 
 def open_session(

@@ -13,6 +13,20 @@ from typing import Any
 from rich.console import Console
 
 
+def vehicle_id(value: str) -> str:
+    """argparse type: runtime.messages.vehicle_id (imported when used: `ugv --help` stays light)."""
+    from runtime import messages
+
+    return messages.vehicle_id(value)
+
+
+def vehicle_id_or_all(value: str) -> str:
+    """argparse type: runtime.messages.vehicle_id_or_all (imported when used)."""
+    from runtime import messages
+
+    return messages.vehicle_id_or_all(value)
+
+
 def _link(args: argparse.Namespace, default: Path | None = None):
     from runtime.groundstation.connect import DEFAULT_CONFIG, GroundLink
 
@@ -143,7 +157,9 @@ def add_commands(sub: Any) -> None:
     """Register the ground station's commands on `ugv`'s subparsers."""
     p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
-    p.add_argument("--vehicle", default="*", help="vehicle id, or '*' for every vehicle (default)")
+    p.add_argument(
+        "--vehicle", default="*", type=vehicle_id_or_all, help="vehicle id, or '*': every vehicle (default)"
+    )
     p.add_argument("--config", help="the vehicle's deployment file: expected rates from its settings")
     p.add_argument("--once", action="store_true", help="print one snapshot after --window seconds")
     p.add_argument("--json", action="store_true", help="with --once: the snapshot as JSON")
@@ -155,7 +171,7 @@ def add_commands(sub: Any) -> None:
     p = sub.add_parser("record", help="record every key under ugv/** into an MCAP file")
     p.add_argument("file")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
-    p.add_argument("--vehicle", default="*", help="vehicle id, or '*' (default)")
+    p.add_argument("--vehicle", default="*", type=vehicle_id_or_all, help="vehicle id, or '*' (default)")
     p.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
     p.set_defaults(func=_bus_errors(cmd_record))
 
@@ -185,6 +201,6 @@ def add_commands(sub: Any) -> None:
     p = sub.add_parser("report", help="paper-style figures and a summary table from a recording")
     p.add_argument("file")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--vehicle", help="vehicle id (default: the first in the recording)")
+    p.add_argument("--vehicle", type=vehicle_id, help="vehicle id (default: the first in the recording)")
     p.add_argument("--scenario", help="the run's scenario file: figures per stage (disturbed, smooth)")
     p.set_defaults(func=_bus_errors(cmd_report))

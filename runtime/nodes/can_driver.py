@@ -134,7 +134,7 @@ def run(ctx: NodeContext) -> int:
     sender = CommandSender(driver)
     # A failing bus fails every send (20-40 a second): one line per kind per 5 s, with the count.
     rate_log = RateLimitedLog(log)
-    last_command = [0.0]
+    last_command = [0.0]  # time.monotonic() of the last command sent
     receive_error: DriverError | None = None
     timeout = dep.control.command_timeout_s
     try:
@@ -156,7 +156,9 @@ def run(ctx: NodeContext) -> int:
                     return
                 spans.mark("send")
                 t_send = spans.wall_now()
-                last_command[0] = t_send
+                # The watchdog's clock is monotonic: a wall clock stepped back (NTP) would hold
+                # `now - last` below the timeout for the length of the step, and no stop frame go.
+                last_command[0] = time.monotonic()
                 diag.put(
                     session,
                     ctx.vehicle_id,
@@ -194,7 +196,7 @@ def run(ctx: NodeContext) -> int:
 
             def watchdog() -> None:
                 while not ctx.stop.wait(0.05) and not sender.lost.is_set():
-                    if time.time() - last_command[0] > timeout:
+                    if time.monotonic() - last_command[0] > timeout:
                         try:  # held in Estop after one: commands that stop do not release the latch
                             sender.send(0.0, 0.0, sender.stop_mode())
                         except Exception as exc:  # a bus error must not kill the watchdog

@@ -40,21 +40,30 @@ def run(ctx: NodeContext) -> int:
     try:
         with ctx.open_session() as session, Node("ecu", ctx.vehicle_id, session) as node:
             pub = node.publisher("sim/vehicle_truth")
-            last, next_status, next_diag = time.time(), 0.0, 0.0
+            # The ECU's timeouts and the simulation run on the monotonic clock: a wall clock
+            # stepped back (NTP) would hold a command fresh for the length of the step, the
+            # vehicle driving on at its last setpoint. Wall time only stamps what goes on the bus.
+            last, next_status, next_diag = time.monotonic(), 0.0, 0.0
             next_tick = time.monotonic()
             while not ctx.stop.is_set():
-                # Drain every frame that arrived; each carries its own arrival stamp.
+                # Drain every frame that arrived; each carries its own arrival stamp (wall time).
+                frames = []
                 while (got := driver.poll_command(timeout=0.0)) is not None:
+                    frames.append(got)
+                mono, now = time.monotonic(), time.time()
+                for got in frames:
                     if hasattr(got, "frame"):
-                        ecu.command(got.frame, got.stamp)
+                        # Its age on the wall clock, bounded: a step between its arrival and now
+                        # must not make it look a second old, or from the future.
+                        age = min(max(now - got.stamp, 0.0), 1.0)
+                        ecu.command(got.frame, mono - age)
                     else:
-                        ecu.reject(got.reason, time.time())
-                now = time.time()
-                sp = ecu.setpoint(now)
+                        ecu.reject(got.reason, mono)
+                sp = ecu.setpoint(mono)
                 # A safety stop brakes (firm decel, then hold: the ECU's stop ramp, whose figures
                 # EcuParams.from_vehicle took from the vehicle) instead of following the speed loop.
-                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, now - last), brake=sp.stopping)
-                last = now
+                st = sim.step(Command(sp.speed, sp.steer_front), max(1e-4, mono - last), brake=sp.stopping)
+                last = mono
                 ecu.measure(st.speed, st.steer)
                 pub.put(
                     VehiclePose(
@@ -67,14 +76,14 @@ def run(ctx: NodeContext) -> int:
                         yaw_rate=st.yaw_rate,
                     )
                 )
-                if now >= next_diag:  # counters for the ground station and `ugv chaos`
-                    next_diag = now + 1.0
+                if mono >= next_diag:  # counters for the ground station and `ugv chaos`
+                    next_diag = mono + 1.0
                     diag.put(session, ctx.vehicle_id, "ecu", "stats", driver.stats())
-                if now >= next_status:
+                if mono >= next_status:
                     # On a schedule, not `now + period`: that would add a part of a tick to every
                     # period (45 Hz instead of 50 on a loaded machine, measured by `ugv monitor`).
-                    next_status = max(next_status + status_period, now - status_period)
-                    s = ecu.status(now)
+                    next_status = max(next_status + status_period, mono - status_period)
+                    s = ecu.status(mono)
                     driver.send_status(s.speed, s.steer, s.mode, s.faults)
                 # Absolute deadlines, so the work and the wake-up delay do not stretch the period;
                 # after a pause (behind by more than a tick) it skips ahead rather than bursting.

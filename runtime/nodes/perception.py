@@ -34,6 +34,7 @@ from runtime.messages import (
     TargetEstimate,
     VehiclePose,
 )
+from runtime.nodes.pose_history import POSE_MAX_FUTURE_S
 from runtime.nodes.settings import NodeContext, PerceptionSection, mount_of
 from runtime.perception.bridge import BridgeOutput, PerceptionBridge, prediction_from_estimate
 from runtime.perception.cloud import KEY as POINTS_KEY
@@ -269,7 +270,8 @@ def run(ctx: NodeContext) -> int:
         worker.start()
         node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
         node.subscribe("target/estimate", adapter.on_estimate)
-        node.subscribe("vehicle/pose", adapter.on_pose)
+        # As the tracker's and the controller's: a pose glitched ahead would freeze the gating's.
+        node.subscribe("vehicle/pose", adapter.on_pose, max_future_s=POSE_MAX_FUTURE_S)
         subs = [
             session.declare_subscriber(
                 key_for(ctx.vehicle_id, POINTS_KEY), cloud_callback(adapter, mailbox, "points", rate_log)

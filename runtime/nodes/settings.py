@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
@@ -98,6 +98,15 @@ class PerceptionSection(Frozen):
         1.0, gt=0, description="gate on target/estimate only while it is younger than this"
     )
 
+    @field_validator("ros_topic")
+    @classmethod
+    def _one_topic(cls, v: str | None) -> str | None:
+        # A wildcard would feed every matching sample on the bus into the detector's one-slot
+        # mailbox, evicting the real clouds; an empty chunk is not a key expression.
+        if v is not None and (not v or any(c in v for c in "*$?#") or "" in v.split("/")):
+            raise ValueError(f"{v!r}: one topic's zenoh key (chunks separated by '/', no wildcards)")
+        return v
+
 
 class MavlinkSection(Frozen):
     # The same checked types as MavlinkParams (runtime/drivers/mavlink/link.py), so that a bad
@@ -165,7 +174,7 @@ class SafetySection(Frozen):
 
 
 class Deployment(Frozen):
-    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
+    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]{1,64}$")  # one key chunk (messages.vehicle_id)
     tracker: str = Field("tracker.toml", description="the tracker file (algorithms, tuning)")
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
     sim: SimSection = Field(default_factory=SimSection)
