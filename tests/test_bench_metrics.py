@@ -56,3 +56,25 @@ def test_timing_counts_its_samples_per_pipeline() -> None:
     assert out["mpc_step_ms"]["n"] == 3 and out["mpc_step_ms"]["max"] == 3.0
     assert set(out) == {"mpc_step_ms", "mpc_step_cpu_ms", "qp_solve_ms"}
     assert timing_stats([made_up_run(t, np.zeros(4))]) == {}  # Pure Pursuit: no MPC step
+
+
+def test_warm_up_forecasts_are_scored_on_the_common_frames_and_counted() -> None:
+    # poly5's window (100 estimates, 10 s at 10 Hz) is not full for its first frames: those
+    # forecasts say not ok (the tracker withholds them); the table scores every method on the same
+    # frames and counts them.
+    from runtime.bench.estimation import build_estimators
+    from runtime.bench.prediction import prediction_stats, run_predictions
+    from runtime.scenario.model import load_scenario
+    from runtime.sim.lockstep import run_estimation
+    from runtime.tracker_config import load_tracker
+
+    tracker = load_tracker(None)
+    scenario = load_scenario(None, {"duration_s": 14.0})
+    run = run_estimation(scenario, 1, build_estimators(scenario, tracker, ["ekf"]))
+    predictors = {"poly5": tracker.predictor["poly5"], "cv": tracker.predictor["cv"]}
+    pr = run_predictions(run, tracker, predictors)
+    assert pr.ok["poly5"].size == pr.t.size and not pr.ok["poly5"][0] and pr.ok["poly5"][-1]
+    assert pr.ok["cv"][5:].all()
+    st = prediction_stats([pr], tracker.prediction.horizon_s)
+    counted = st["poly5"]["disturbed"]["not_ok"] + st["poly5"]["smooth"]["not_ok"]
+    assert counted == int((~pr.ok["poly5"]).sum()) > 0

@@ -359,6 +359,16 @@ def ordering_checks(pred: dict[str, Any]) -> list[str]:
     if "poly5" in pred:
         r = pred["poly5"]["disturbed"]["max_error_mm"] / atp["disturbed"]["max_error_mm"]
         lines.append(f"- poly5's disturbed max error is {r:.1f}x ATP's (unstable under disturbance).")
+    not_ok = {
+        n: st["disturbed"]["not_ok"] + st["smooth"]["not_ok"] for n, st in pred.items() if n != "horizon_s"
+    }
+    if any(not_ok.values()):
+        lines.append(
+            "- Scored although flagged not ok (a warm-up: the tracker withholds them), so that every"
+            " method is judged on the same frames: "
+            + ", ".join(f"{n} {k}" for n, k in not_ok.items() if k)
+            + " predictions (results.json: `not_ok`)."
+        )
     ours = [n for n in pred if n not in ("horizon_s", "atp", "stationary", *baselines)]
     for n in ours:
         beats = all(

@@ -42,6 +42,11 @@ class PredictionRun:
     errors: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, H, 2)
     lateral: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (K, H) signed, left +
     call_s: dict[str, list[float]] = field(default_factory=dict)  # name -> per-call seconds
+    # name -> (K,) whether the forecast was fit to act on (`Forecast.ok`). The tracker withholds
+    # the others (a warm-up, a failure); the tables still score them, so that every method is
+    # judged on the same frames (excluded, a longer warm-up would skip the take-off: KF's tuning
+    # moved to window 40 that way, 147.7 -> 132.4 mm), and count them (`not_ok`).
+    ok: dict[str, np.ndarray] = field(default_factory=dict)
     snapshots: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
 
@@ -72,6 +77,7 @@ def run_predictions(
     idx_in_valid = np.searchsorted(t_valid, run.t[frames])
     for name, core in cores.items():
         pred = np.empty((frames.size, horizons.size, 2))
+        ok = np.ones(frames.size, dtype=bool)
         calls = []
         for k, j in enumerate(idx_in_valid):
             lo = max(0, j + 1 - settings.history_len)
@@ -80,6 +86,7 @@ def run_predictions(
             forecast = core.predict(history, run.t[frames[k]] + horizons)
             calls.append(time.perf_counter() - t0)
             pred[k] = forecast.xy
+            ok[k] = forecast.ok
             if k == snap_k:
                 snap = core.predict(history, run.t[frames[k]] + snap_offsets)
                 out.snapshots[name] = (snap.xy, history.xy)
@@ -87,6 +94,7 @@ def run_predictions(
         out.errors[name] = err
         out.lateral[name] = lateral_component(err, heading)
         out.call_s[name] = calls
+        out.ok[name] = ok
     return out
 
 
@@ -101,18 +109,16 @@ def prediction_stats(runs: Sequence[PredictionRun], horizon: float) -> dict[str,
             for r in runs:
                 h = int(np.argmin(np.abs(r.horizons - horizon)))
                 mask = stage_masks(r.stage)[stage]
+                ok = r.ok[name][mask] if name in r.ok else np.ones(int(mask.sum()), dtype=bool)
                 dist = np.hypot(*r.errors[name][mask, h].T) * 1000.0
                 lat = r.lateral[name][mask, h] * 1000.0
                 finite = np.isfinite(dist)
-                rows.append(
-                    [
-                        dist[finite].mean(),
-                        np.sqrt(np.mean(dist[finite] ** 2)),
-                        dist[finite].max(),
-                        lat[finite].mean(),
-                        float((~finite).sum()),
-                    ]
-                )
+                counts = [float((~finite).sum()), float((~ok).sum())]
+                if not finite.any():  # a stage without a (finite) prediction in this run
+                    rows.append([np.nan] * 4 + counts)
+                    continue
+                d, lf = dist[finite], lat[finite]
+                rows.append([d.mean(), np.sqrt(np.mean(d**2)), d.max(), lf.mean(), *counts])
             m = np.mean(rows, axis=0)
             out[name][stage] = {
                 "mean_error_mm": float(m[0]),
@@ -121,6 +127,7 @@ def prediction_stats(runs: Sequence[PredictionRun], horizon: float) -> dict[str,
                 "mean_seed_max_error_mm": float(m[2]),
                 "bias_mm": float(m[3]),
                 "non_finite": int(sum(r[4] for r in rows)),
+                "not_ok": int(sum(r[5] for r in rows)),  # scored, but the tracker withholds them
             }
     return out
 

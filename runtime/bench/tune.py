@@ -1,7 +1,8 @@
 """`ugv bench tune`: a documented grid search giving every method its own best on a scenario.
 
-Each method is scored by the mean of its per-stage mean errors (disturbed and smooth weigh the
-same), averaged over tuning seeds that are disjoint from the bench's evaluation seeds, so the
+Each method is scored by the mean of its disturbed and smooth figure (they weigh the same) of its
+own table: estimators by the mean error (Table I), predictors by the RMSE at the horizon (Table
+II), averaged over tuning seeds that are disjoint from the bench's evaluation seeds, so the
 tables are never measured on the seeds the parameters were picked on.
 """
 
