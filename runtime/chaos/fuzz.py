@@ -96,7 +96,7 @@ _BAD_VALUE: Mapping[str, tuple[Any, ...]] = {
     "status": ("bogus", ""),
     "source": ("gps",),
     "faults": (["Not An Ident"],),
-    "schema_version": (0, 2, 99),
+    "schema_version": (0, 3, 99),  # no model reads these (TargetTruth reads 1 and 2)
 }
 _NON_FINITE = ("NaN", "Infinity", "-Infinity", "1e999", "-1e999")
 
@@ -279,7 +279,7 @@ class FuzzGenerator:
         elif short == "control/command":
             doc["detection_seq"] = None  # a detection stamp without its seq
         else:
-            doc["schema_version"] = 2
+            doc["schema_version"] = 99
         return None
 
     def _wrong_shape(self, short: str, doc: dict[str, Any]) -> None:
