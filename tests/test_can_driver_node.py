@@ -82,6 +82,27 @@ def test_the_stop_frames_are_the_last_frames_and_keep_an_estop():
             assert [f.counter for f in frames] == [0, 1, 2]  # in order: the ECU accepts both
 
 
+def test_the_watchdog_frame_goes_only_after_a_silence_and_keeps_an_estop():
+    channel = f"ugv-{uuid.uuid4().hex}"
+    now = [100.0]
+    with (
+        open_bus(BusConfig(interface="virtual", channel=channel)) as bus,
+        open_bus(BusConfig(interface="virtual", channel=channel)) as ecu,
+    ):
+        sender = CommandSender(CanDriver(bus), clock=lambda: now[0])
+        assert sender.send_stop_if_silent(0.25)  # no command yet: the vehicle is held
+        sender.send(0.0, 0.0, Mode.ESTOP)
+        now[0] += 0.2
+        assert not sender.send_stop_if_silent(0.25)  # a command left 0.2 s ago
+        now[0] += 0.1
+        assert sender.send_stop_if_silent(0.25)  # 0.3 s of silence
+        sender.stop()
+        assert not sender.send_stop_if_silent(0.25)  # after the stop frames: nothing
+        modes = [f.mode for f in _commands(ecu, 0.05)]
+        # Standby before the first command; from the Estop on, Estop (a Standby releases the latch)
+        assert modes == [Mode.STANDBY, Mode.ESTOP, Mode.ESTOP, Mode.ESTOP, Mode.ESTOP]
+
+
 def test_a_gone_bus_server_sets_lost_within_the_timeout():
     with SimBusThread() as hub:
         bus = open_bus(sim_bus_config(hub.port))
@@ -201,3 +222,34 @@ def test_the_watchdog_keeps_an_estop_when_commands_stop():
         # the Estops, the watchdog's while the commands are silent, the stop frames.
         since = modes[modes.index(Mode.ESTOP) :]
         assert len(since) >= 10 and set(since) == {Mode.ESTOP}, modes
+
+
+def test_the_watchdog_stops_the_vehicle_through_a_wall_clock_stepped_back(monkeypatch):
+    """NTP steps the wall clock back 5 s as the commands stop: the watchdog's timeout runs on the
+    monotonic clock, so its stop frames still go (on wall time, now - last stayed below the
+    timeout for the step's length, and the ECU's own timeout was the only stop)."""
+    import runtime.nodes.can_driver as node_module
+
+    class SteppedBack:  # the node's view of the clock module: wall time 5 s behind
+        def __getattr__(self, name: str) -> Any:
+            return getattr(time, name)
+
+        @staticmethod
+        def time() -> float:
+            return time.time() - 5.0
+
+    monkeypatch.setattr(node_module, "time", SteppedBack())
+    with _running_node() as (ecu, pub, thread, result, ctx):
+        for _ in range(6):
+            _command(pub, "auto", 1.0)
+            time.sleep(0.05)
+        time.sleep(0.6)  # commands stopped: the watchdog sends after control.command_timeout_s
+        ctx.stop.set()
+        thread.join(5)
+        assert result == [0]
+        frames = _commands(ecu)
+        modes = [f.mode for f in frames]
+        assert Mode.AUTO in modes
+        after = frames[len(modes) - modes[::-1].index(Mode.AUTO) :]
+        # ~0.35 s of the watchdog's Standby frames at 20 Hz, then the two stop frames
+        assert len(after) >= 5 and {f.mode for f in after} == {Mode.STANDBY}, modes

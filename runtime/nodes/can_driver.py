@@ -14,6 +14,7 @@ socketcand client never notices a closed server while receiving, so the sends ar
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -82,6 +83,7 @@ class CommandSender:
         self.lost = threading.Event()
         self.last_mode: Mode | None = None  # of the last frame that left
         self.last_error: DriverError | None = None
+        self.last_command_t = -math.inf  # the clock's time of the last command that left
         self._stopped = False
 
     def send(self, speed: float, steer: float, mode: Mode) -> int | None:
@@ -90,16 +92,32 @@ class CommandSender:
         with self._lock:
             if self._stopped:
                 return None
-            try:
-                counter = self.driver.send_command(speed, steer, mode)
-            except DriverError as exc:
-                self.last_error = exc
-                if self.watch.failed(self._clock()):
-                    self.lost.set()
-                raise
-            self.watch.sent(self._clock())
-            self.last_mode = Mode(mode)
+            counter = self._send_locked(speed, steer, mode)
+            self.last_command_t = self._clock()
             return counter
+
+    def send_stop_if_silent(self, timeout: float) -> bool:
+        """The watchdog's frame: speed 0 in `stop_mode`, if no command has left for `timeout` s
+        (on this sender's monotonic clock). Decided and sent under the send lock: decided outside
+        it, a watchdog that read the silence and the mode just before an Estop command went sent
+        its Standby right after it, releasing the ECU's latch. Raises as `send`."""
+        with self._lock:
+            if self._stopped or self._clock() - self.last_command_t <= timeout:
+                return False
+            self._send_locked(0.0, 0.0, self.stop_mode())
+            return True
+
+    def _send_locked(self, speed: float, steer: float, mode: Mode) -> int:
+        try:
+            counter = self.driver.send_command(speed, steer, mode)
+        except DriverError as exc:
+            self.last_error = exc
+            if self.watch.failed(self._clock()):
+                self.lost.set()
+            raise
+        self.watch.sent(self._clock())
+        self.last_mode = Mode(mode)
+        return counter
 
     def stop_mode(self) -> Mode:
         """The mode of a frame that stops the vehicle: Standby, or Estop after an Estop (a Standby
@@ -134,7 +152,6 @@ def run(ctx: NodeContext) -> int:
     sender = CommandSender(driver)
     # A failing bus fails every send (20-40 a second): one line per kind per 5 s, with the count.
     rate_log = RateLimitedLog(log)
-    last_command = [0.0]  # time.monotonic() of the last command sent
     receive_error: DriverError | None = None
     timeout = dep.control.command_timeout_s
     try:
@@ -156,9 +173,6 @@ def run(ctx: NodeContext) -> int:
                     return
                 spans.mark("send")
                 t_send = spans.wall_now()
-                # The watchdog's clock is monotonic: a wall clock stepped back (NTP) would hold
-                # `now - last` below the timeout for the length of the step, and no stop frame go.
-                last_command[0] = time.monotonic()
                 diag.put(
                     session,
                     ctx.vehicle_id,
@@ -195,12 +209,13 @@ def run(ctx: NodeContext) -> int:
             rehearsal.cue_on(node, ("target/prediction",))
 
             def watchdog() -> None:
+                # The sender's clock is monotonic: a wall clock stepped back (NTP) would hold
+                # `now - last` below the timeout for the length of the step, and no stop frame go.
                 while not ctx.stop.wait(0.05) and not sender.lost.is_set():
-                    if time.monotonic() - last_command[0] > timeout:
-                        try:  # held in Estop after one: commands that stop do not release the latch
-                            sender.send(0.0, 0.0, sender.stop_mode())
-                        except Exception as exc:  # a bus error must not kill the watchdog
-                            rate_log.warning("watchdog", f"watchdog stop frame not sent: {exc}")
+                    try:  # held in Estop after one: commands that stop do not release the latch
+                        sender.send_stop_if_silent(timeout)
+                    except Exception as exc:  # a bus error must not kill the watchdog
+                        rate_log.warning("watchdog", f"watchdog stop frame not sent: {exc}")
 
             threading.Thread(target=watchdog, name="can-watchdog", daemon=True).start()
             last_status: float | None = None  # monotonic, of the last accepted status frame
