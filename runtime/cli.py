@@ -34,6 +34,13 @@ def vehicle_id(value: str) -> str:
     return messages.vehicle_id(value)
 
 
+def vehicle_id_or_all(value: str) -> str:
+    """argparse type: runtime.messages.vehicle_id_or_all, '*' or one vehicle (imported when used)."""
+    from runtime import messages
+
+    return messages.vehicle_id_or_all(value)
+
+
 @contextmanager
 def progress_bars() -> Iterator[Callable[[str, int], Callable[[], None]]]:
     """Yields make(label, total) -> tick(); bars draw on stderr (plain lines when not a terminal)."""

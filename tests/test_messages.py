@@ -587,7 +587,7 @@ def test_docs_key_table_matches_keys():
 
 def test_the_command_lines_take_and_refuse_vehicle_ids() -> None:
     from runtime.cli import vehicle_id as node_vehicle
-    from runtime.groundstation.cli import vehicle_id_or_all as station_vehicle
+    from runtime.cli import vehicle_id_or_all as station_vehicle
 
     assert node_vehicle("ugv1") == "ugv1" and station_vehicle("*") == "*" and station_vehicle("u2") == "u2"
     for bad in ("ugv1\n", "a/b"):

@@ -13,20 +13,6 @@ from typing import Any
 from rich.console import Console
 
 
-def vehicle_id(value: str) -> str:
-    """argparse type: runtime.messages.vehicle_id (imported when used: `ugv --help` stays light)."""
-    from runtime import messages
-
-    return messages.vehicle_id(value)
-
-
-def vehicle_id_or_all(value: str) -> str:
-    """argparse type: runtime.messages.vehicle_id_or_all (imported when used)."""
-    from runtime import messages
-
-    return messages.vehicle_id_or_all(value)
-
-
 def _link(args: argparse.Namespace, default: Path | None = None):
     from runtime.groundstation.connect import DEFAULT_CONFIG, GroundLink
 
@@ -155,6 +141,8 @@ def _bus_errors(fn):
 
 def add_commands(sub: Any) -> None:
     """Register the ground station's commands on `ugv`'s subparsers."""
+    from runtime.cli import vehicle_id, vehicle_id_or_all  # the command line's argument types
+
     p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
     p.add_argument(
