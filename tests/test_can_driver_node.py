@@ -205,23 +205,29 @@ def test_the_node_exits_non_zero_when_its_bus_server_goes():
         hub.stop()
 
 
-def test_the_watchdog_keeps_an_estop_when_commands_stop():
-    """The watchdog's frames stop the vehicle as Standby, except after an Estop: a Standby frame
-    would release the ECU's latch, which only a deliberate Standby command may do."""
+def _commands_then_silence(mode: str, speed: float) -> list[Any]:
+    """Six commands at 20 Hz, 0.6 s without (the watchdog sends after control.command_timeout_s),
+    then the node stopped: every command frame the ECU saw."""
     with _running_node() as (ecu, pub, thread, result, ctx):
         for _ in range(6):
-            _command(pub, "estop", 0.0)
+            _command(pub, mode, speed)
             time.sleep(0.05)
-        time.sleep(0.6)  # commands stopped: the watchdog sends after control.command_timeout_s
+        time.sleep(0.6)
         ctx.stop.set()
         thread.join(5)
         assert result == [0]
-        modes = [f.mode for f in _commands(ecu)]
-        assert Mode.ESTOP in modes
-        # Before the first command the watchdog's frames are Standby; from the first Estop on:
-        # the Estops, the watchdog's while the commands are silent, the stop frames.
-        since = modes[modes.index(Mode.ESTOP) :]
-        assert len(since) >= 10 and set(since) == {Mode.ESTOP}, modes
+        return _commands(ecu)
+
+
+def test_the_watchdog_keeps_an_estop_when_commands_stop():
+    """The watchdog's frames stop the vehicle as Standby, except after an Estop: a Standby frame
+    would release the ECU's latch, which only a deliberate Standby command may do."""
+    modes = [f.mode for f in _commands_then_silence("estop", 0.0)]
+    assert Mode.ESTOP in modes
+    # Before the first command the watchdog's frames are Standby; from the first Estop on:
+    # the Estops, the watchdog's while the commands are silent, the stop frames.
+    since = modes[modes.index(Mode.ESTOP) :]
+    assert len(since) >= 10 and set(since) == {Mode.ESTOP}, modes
 
 
 def test_the_watchdog_stops_the_vehicle_through_a_wall_clock_stepped_back(monkeypatch):
@@ -239,17 +245,9 @@ def test_the_watchdog_stops_the_vehicle_through_a_wall_clock_stepped_back(monkey
             return time.time() - 5.0
 
     monkeypatch.setattr(node_module, "time", SteppedBack())
-    with _running_node() as (ecu, pub, thread, result, ctx):
-        for _ in range(6):
-            _command(pub, "auto", 1.0)
-            time.sleep(0.05)
-        time.sleep(0.6)  # commands stopped: the watchdog sends after control.command_timeout_s
-        ctx.stop.set()
-        thread.join(5)
-        assert result == [0]
-        frames = _commands(ecu)
-        modes = [f.mode for f in frames]
-        assert Mode.AUTO in modes
-        after = frames[len(modes) - modes[::-1].index(Mode.AUTO) :]
-        # ~0.35 s of the watchdog's Standby frames at 20 Hz, then the two stop frames
-        assert len(after) >= 5 and {f.mode for f in after} == {Mode.STANDBY}, modes
+    frames = _commands_then_silence("auto", 1.0)
+    modes = [f.mode for f in frames]
+    assert Mode.AUTO in modes
+    after = frames[len(modes) - modes[::-1].index(Mode.AUTO) :]
+    # ~0.35 s of the watchdog's Standby frames at 20 Hz, then the two stop frames
+    assert len(after) >= 5 and {f.mode for f in after} == {Mode.STANDBY}, modes
