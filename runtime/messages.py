@@ -75,8 +75,11 @@ MAX_FAULTS = 32
 
 _IDENT = r"^[a-z][a-z0-9_]{0,31}$"  # method, QP status and fault names: registry-style identifiers
 # Vehicle ids and node names (one key chunk each); matched whole (fullmatch: `$` admits a final
-# newline, and "ugv1\n" would run a node under another vehicle's keys).
-_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+# newline, and "ugv1\n" would run a node under another vehicle's keys). The config files' vehicle
+# ids are validated by the same pattern (ID_FIELD_PATTERN: pydantic's regex ends at `$`).
+ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
+ID_FIELD_PATTERN = f"^{ID_PATTERN}$"
+_ID_RE = re.compile(ID_PATTERN)
 
 Stamp = Annotated[float, Field(ge=0.0, le=MAX_STAMP_S, description="source time, s")]
 Seq = Annotated[int, Field(ge=0, le=MAX_SEQ)]

@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
+from runtime.messages import ID_FIELD_PATTERN
 
 # SCHED_FIFO priority for a process once it is up (the hot path; a raw command from exec); needs
 # CAP_SYS_NICE, else a warning and the default scheduler (runtime/launch/priority.py).
@@ -81,7 +82,7 @@ ROUTER_NAME = "router"
 
 class LaunchSpec(Frozen):
     name: str = "launch"
-    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]+$")
+    vehicle_id: str = Field("ugv1", pattern=ID_FIELD_PATTERN)  # one key chunk
     log_dir: str | None = Field(None, description="where per-process logs go (default: none)")
     router: RouterSpec | None = None
     process: list[ProcessSpec] = Field(default_factory=list)

@@ -17,6 +17,7 @@ from runtime.config import Frozen, load
 from runtime.drivers.can.bus import BusConfig
 from runtime.drivers.mavlink.link import ConnectionString, OriginLatLonAlt
 from runtime.launch.cpu_latency import CpuLatencyConfig
+from runtime.messages import ID_FIELD_PATTERN
 from runtime.perception.detector import DetectorConfig
 from runtime.perception.transform import SensorExtrinsic
 from runtime.safety.divergence import DivergenceParams
@@ -174,7 +175,7 @@ class SafetySection(Frozen):
 
 
 class Deployment(Frozen):
-    vehicle_id: str = Field("ugv1", pattern=r"^[A-Za-z0-9_-]{1,64}$")  # one key chunk (messages.vehicle_id)
+    vehicle_id: str = Field("ugv1", pattern=ID_FIELD_PATTERN)  # one key chunk
     tracker: str = Field("tracker.toml", description="the tracker file (algorithms, tuning)")
     zenoh: ZenohSection = Field(default_factory=ZenohSection)
     sim: SimSection = Field(default_factory=SimSection)
