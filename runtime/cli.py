@@ -69,6 +69,14 @@ def add_set_option(p: argparse.ArgumentParser) -> None:
         help="set a tracker-file value before validation: a dotted KEY, a TOML VALUE (repeatable; e.g. "
         "--set predictor.atp.omega_max=0.25); recorded with the results",
     )
+    p.add_argument(
+        "--scenario-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the same for the scenario file (e.g. --scenario-set stage_blend=glide); recorded with "
+        "the results",
+    )
 
 
 def cmd_bench_paper(args: argparse.Namespace) -> int:
@@ -77,7 +85,13 @@ def cmd_bench_paper(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     with progress_bars() as make:
         results = paper.run(
-            args.scenario, args.tracker, args.seeds, Path(args.out), make, parse_assignments(args.set)
+            args.scenario,
+            args.tracker,
+            args.seeds,
+            Path(args.out),
+            make,
+            parse_assignments(args.set),
+            parse_assignments(args.scenario_set, "--scenario-set"),
         )
     table = Table(title=f"estimation, scenario {results['scenario']}, seeds {results['seeds']}")
     for col in ("estimator", "disturbed mean (m)", "smooth mean (m)", "overall RMSE (m)"):
@@ -101,7 +115,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
     from runtime.tracker_config import load_tracker
 
     t0 = time.perf_counter()
-    scenario = load_scenario(args.scenario)
+    scenario_overrides = parse_assignments(args.scenario_set, "--scenario-set")
+    scenario = load_scenario(args.scenario, scenario_overrides)
     overrides = parse_assignments(args.set)
     tracker = load_tracker(args.tracker, overrides)
     seeds = tune.tuning_seeds(scenario, args.seeds)
@@ -149,7 +164,12 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         print(f"to ship it, in {tracker.source}:\n  {pipeline_override(tracker, args.pipeline, best)}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        record = {"seeds": seeds, "tracker_overrides": overrides, args.family: result}
+        record = {
+            "seeds": seeds,
+            "tracker_overrides": overrides,
+            "scenario_overrides": scenario_overrides,
+            args.family: result,
+        }
         if args.grid:
             record["grid_file"] = args.grid
         if args.pipeline:

@@ -37,9 +37,11 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
     out = tmp_path / "bench"
     # An override equal to the shipped value: the figures stay the shipped ones, the record says it.
     argv = ["bench", "paper", "--seeds", "2", "--out", str(out), "--set", "predictor.atp.omega_max=0.1"]
+    argv += ["--scenario-set", "stage_blend=crossfade"]
     assert main(argv) == 0
     results = json.loads((out / "results.json").read_text())
     assert results["tracker_overrides"] == {"predictor.atp.omega_max": 0.1}
+    assert results["scenario_overrides"] == {"stage_blend": "crossfade"}
     assert results["scenario"] == "paper"
     assert results["seeds"] == [1, 2]
     for name in ("mean_filter", "ekf", "imm"):
@@ -62,6 +64,7 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
         assert c["mpc_max_error_m"] == mpc["overall"]["max_error_m"]
     md = (out / "results.md").read_text()
     assert md.startswith("# Bench") and "`predictor.atp.omega_max = 0.1`" in md
+    assert "scenario `stage_blend = 'crossfade'`" in md
     assert "Steering activity" in md and "| mpc | " in md.split("Steering activity")[1]
     assert (out / "fig4_estimation.png").stat().st_size > 10_000
     assert "wall time" in capsys.readouterr().out

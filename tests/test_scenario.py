@@ -137,6 +137,47 @@ def test_disturbance_matches_stage_figures(paper_scenario):
     assert np.abs(world.drift[smooth]).max() < 0.05
 
 
+# Bernstein's inequality bounds a band-limited drift's speed, |d'| <= 2 pi f_max max|d|: 0.31 m/s for
+# the strongest window's 0.33 m within 0.15 Hz. A stage's scale may change over the 1 s cross-fade
+# as well, from 0.15 to 0.33 m: at most (0.33 - 0.15) pi / 2 = 0.28 m/s more.
+_GUST_SPEED_BOUND = 2 * np.pi * 0.15 * 0.33 + (0.33 - 0.15) * np.pi / 2
+_SEEDS = (1, 2, 3, 4, 5, 1001, 1002, 1003, 1004, 1005, 1006, 1007, 1008)
+
+
+def _drift_speed(world) -> float:
+    return float(np.max(np.abs(np.gradient(world.drift, world.t))))
+
+
+def test_the_glided_drift_moves_no_faster_than_its_band_and_scale_allow(paper_scenario):
+    glide = paper_scenario.model_copy(update={"stage_blend": "glide"})
+    speeds = [_drift_speed(make_world(glide, s)) for s in _SEEDS]
+    assert max(speeds) < _GUST_SPEED_BOUND, speeds
+    # The cross-fade of independent signals sweeps the drone sideways faster than that at a stage
+    # boundary (0.75 m/s on seed 1004): why "glide" exists (docs/decisions.md D8).
+    assert max(_drift_speed(make_world(paper_scenario, s)) for s in _SEEDS) > _GUST_SPEED_BOUND
+
+
+def test_the_glided_disturbance_keeps_each_stages_figures(paper_scenario):
+    world = make_world(paper_scenario.model_copy(update={"stage_blend": "glide"}), 1)
+    gust = (world.t >= 8.75) & (world.t < 16.05)
+    assert abs(np.abs(world.drift[gust]).max() - 0.33) < 0.02
+    assert np.abs(world.drift[world.t > 22.0]).max() < 0.05
+    # The jitter: 5 mm std per axis inside a window, where no neighbour's scale bleeds in.
+    jitter = world.xy - world.nominal.xy - world.drift[:, None] * np.stack(
+        [-np.sin(world.nominal.heading(world.t)), np.cos(world.nominal.heading(world.t))], -1
+    )
+    inner = (world.t >= 9.5) & (world.t < 15.5)
+    assert np.std(jitter[inner], axis=0) == pytest.approx([0.005, 0.005], rel=0.15)
+    # One process: the drift and its speed are continuous across the boundaries.
+    assert np.max(np.abs(np.diff(world.drift))) < 0.01 and np.max(np.abs(np.diff(world.drift, 2))) < 1e-3
+
+
+def test_the_stage_blend_is_named_in_the_scenario_file(tmp_path):
+    assert load_scenario(write(tmp_path, MINIMAL)).stage_blend == "crossfade"  # sessions 1-14's truth
+    with pytest.raises(ConfigError, match="stage_blend"):
+        load_scenario(write(tmp_path, 'stage_blend = "blend"\n' + MINIMAL))
+
+
 def test_lidar_schedule_is_irregular_with_dropouts(paper_scenario):
     sch = make_schedule(paper_scenario, 1)
     dt = np.diff(sch.t)

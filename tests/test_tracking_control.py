@@ -217,9 +217,11 @@ def test_cli_tunes_a_grid_file_with_a_tracker_override(tmp_path: Path, tracker: 
     grid = "[pp]\nlookahead_time = [0.5, 1.0]\ncascade.position_gain = [1.2]\n"
     argv, scen, grid_file, out = _tune_grid_file(tmp_path, grid)
     argv += ["--set", "predictor.bt_blend.omega_max=0.3"]  # the pp pipeline's predictor
+    argv += ["--scenario-set", "stage_blend=glide"]  # no stages: recorded, and changes no figure
     assert main(argv) == 0
     result = json.loads(out.read_text())
     assert result["tracker_overrides"] == {"predictor.bt_blend.omega_max": 0.3}
+    assert result["scenario_overrides"] == {"stage_blend": "glide"}
     assert result["grid_file"] == str(grid_file)
     assert list(result["controller"]) == ["pp"]  # the file's controllers, not the shipped grids
     points = [p for p, _ in result["controller"]["pp"]["table"]]

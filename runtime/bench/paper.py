@@ -37,10 +37,12 @@ def run(
     out: Path,
     progress: Callable[[str, int], Callable[[], None]] | None = None,
     tracker_overrides: Mapping[str, Any] | None = None,
+    scenario_overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """`tracker_overrides`: dotted keys set in the tracker file (`--set`), kept in the results."""
+    """`tracker_overrides` / `scenario_overrides`: dotted keys set in the tracker / scenario file
+    (`--set`, `--scenario-set`), kept in the results."""
     t_start = time.perf_counter()
-    scenario = load_scenario(scenario_path)
+    scenario = load_scenario(scenario_path, dict(scenario_overrides or {}))
     tracker = load_tracker(tracker_path, tracker_overrides)
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
@@ -58,6 +60,7 @@ def run(
         "scenario": scenario.name,
         "seeds": seeds,
         "tracker_overrides": dict(tracker_overrides or {}),
+        "scenario_overrides": dict(scenario_overrides or {}),
         "estimation_source": source,
         "estimation": estimation.estimation_stats(runs),
     }
@@ -172,6 +175,7 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
         "",
         f"Seeds {results['seeds']}; tracker file `{tracker.source}`"
         + "".join(f", `{k} = {v!r}`" for k, v in results.get("tracker_overrides", {}).items())
+        + "".join(f", scenario `{k} = {v!r}`" for k, v in results.get("scenario_overrides", {}).items())
         + f"; wall time {results['wall_time_s']} s.",
         f"Estimation data: {results['estimation_source']}; all estimators see the same frames and odometry.",
         "Errors are averaged over seeds, the max the largest over every seed (results.json has the mean",

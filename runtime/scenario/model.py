@@ -187,6 +187,12 @@ class Scenario(Frozen):
     seed: int = Field(0, description="base seed; bench runs use seed, seed+1, ...")
     track: TrackSpec
     stages: list[Stage] = Field(default_factory=list)
+    stage_blend: Literal["crossfade", "glide"] = Field(
+        "crossfade",
+        description="how the disturbance passes from stage to stage: 'crossfade' (each stage its own "
+        "signals, cross-faded over 1 s; a boundary can sweep the drone sideways faster than the "
+        "stages' bands allow) or 'glide' (one signal whose band and scale follow the stages)",
+    )
     lidar: LidarSpec = Field(default_factory=LidarSpec)
     vehicle: VehicleSpec = Field(default_factory=VehicleSpec)
     source_dir: str = Field(".", description="set by the loader: where relative paths resolve")
