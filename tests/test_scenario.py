@@ -163,9 +163,9 @@ def test_the_glided_disturbance_keeps_each_stages_figures(paper_scenario):
     assert abs(np.abs(world.drift[gust]).max() - 0.33) < 0.02
     assert np.abs(world.drift[world.t > 22.0]).max() < 0.05
     # The jitter: 5 mm std per axis inside a window, where no neighbour's scale bleeds in.
-    jitter = world.xy - world.nominal.xy - world.drift[:, None] * np.stack(
-        [-np.sin(world.nominal.heading(world.t)), np.cos(world.nominal.heading(world.t))], -1
-    )
+    heading = world.nominal.heading(world.t)
+    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
+    jitter = world.xy - world.nominal.xy - world.drift[:, None] * normal
     inner = (world.t >= 9.5) & (world.t < 15.5)
     assert np.std(jitter[inner], axis=0) == pytest.approx([0.005, 0.005], rel=0.15)
     # One process: the drift and its speed are continuous across the boundaries.
