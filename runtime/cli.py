@@ -129,6 +129,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         grids = read_grids(args.grid)
     if args.pipeline and args.family != "controller":
         raise ConfigError(f"--pipeline {args.pipeline}: tunes a pipeline's controller (--family controller)")
+    if args.true_forecast and args.family != "controller":
+        raise ConfigError("--true-forecast: drives the controllers' closed loops (--family controller)")
     with progress_bars() as make:
         if args.family == "estimator":
             result = tune.tune_estimators(
@@ -143,7 +145,14 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
                 names = args.only or (list(grids) if grids else tune_control.DEFAULT_NAMES)
             bar = make("tuning", tune_control.n_runs(names, len(seeds), grids))
             result = tune_control.tune_controllers(
-                scenario, tracker, seeds, names, bar, grids, pipeline=args.pipeline
+                scenario,
+                tracker,
+                seeds,
+                names,
+                bar,
+                grids,
+                pipeline=args.pipeline,
+                true_forecast=args.true_forecast,
             )
         else:
             from runtime.predictor import TUNING_GRID
@@ -174,6 +183,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
             record["grid_file"] = args.grid
         if args.pipeline:
             record["pipeline"] = args.pipeline
+        if args.true_forecast:
+            record["true_forecast"] = args.true_forecast
         Path(args.json).write_text(json.dumps(record, indent=2) + "\n")
     print(f"tuning seeds {seeds}; wall time {time.perf_counter() - t0:.1f} s")
     return 0
@@ -593,6 +604,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="tune this tracking pipeline's controller on it (--family controller; e.g. pp_paper): its "
         "best goes into [tracking.pipelines.NAME] controller_params",
+    )
+    p.add_argument(
+        "--true-forecast",
+        nargs="?",
+        const="truth",
+        choices=("truth", "drift"),
+        help="drive every closed loop by the true future instead of its predictor (--family controller): "
+        "each law's own best when the forecast is perfect; 'drift': without the drone's high-frequency "
+        "jitter (default 'truth')",
     )
     p.set_defaults(func=cmd_bench_tune)
     p = sub.add_parser("demo", help="the virtual bench end to end as separate processes")

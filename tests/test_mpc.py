@@ -187,6 +187,29 @@ def test_dynamic_discretization_is_the_exact_zero_order_hold(vp: VehicleParams) 
     assert np.all(np.abs(np.linalg.eigvals(Ad)) <= 1.0 + 1e-9)
 
 
+def test_the_dynamic_discretization_reuses_its_exponentials_unchanged(
+    vp: VehicleParams, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The memo of matrix exponentials gives what a fresh model computes, to the bit, and stays
+    within its bound."""
+    import runtime.controller.mpc.vehicle_model as vm
+
+    rng = np.random.default_rng(3)
+    kept = DynamicErrorModel.from_vehicle(vp)
+    for _ in range(20):  # horizons sharing some rounded points with the ones before, not all
+        v = rng.uniform(0.8, 1.2, 30)
+        kappa = rng.uniform(-0.3, 0.3, 30)
+        got = kept.discretize(v, kappa, 0.05)
+        fresh = DynamicErrorModel.from_vehicle(vp).discretize(v, kappa, 0.05)
+        for a, b in zip(got, fresh, strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert 0 < len(kept._expm_memo) <= 9 * 61  # speeds 0.8-1.2 by 0.05, curvatures by 0.01
+    monkeypatch.setattr(vm, "_EXPM_MEMO_SIZE", 40)
+    for _ in range(5):
+        kept.discretize(rng.uniform(0.3, 3.0, 30), rng.uniform(-0.9, 0.9, 30), 0.05)
+        assert len(kept._expm_memo) <= 40
+
+
 # -- condensing ------------------------------------------------------------------------------------
 
 

@@ -136,6 +136,25 @@ def test_the_true_future_is_the_controllers_floor(short_scenario: Scenario, trac
         assert true[stage]["rms_error_m"] < margin * real[stage]["rms_error_m"], (stage, true, real)
 
 
+def test_the_drift_future_is_the_truth_without_its_jitter(paper_scenario: Scenario) -> None:
+    from runtime.predictor.base import History
+    from runtime.sim.true_future import TrueFuture
+    from runtime.sim.world import make_world
+
+    world = make_world(paper_scenario, 1)
+    t = np.arange(5.0, 30.0, 0.1)
+    empty = History(np.zeros(0), np.zeros((0, 2)))
+    truth = TrueFuture(world).predict(empty, t).xy
+    drift = TrueFuture(world, "drift").predict(empty, t).xy
+    heading = world.nominal.heading(t)
+    lateral = np.interp(t, world.t, world.drift)
+    on_track = np.stack([np.interp(t, world.t, world.nominal.xy[:, i]) for i in (0, 1)], -1)
+    expected = on_track + lateral[:, None] * np.stack([-np.sin(heading), np.cos(heading)], -1)
+    np.testing.assert_allclose(drift, expected, atol=1e-3)  # interpolation of the heading's normal
+    # What is left out is the jitter: 5 mm std per axis on paper.toml.
+    assert np.std(truth - drift, axis=0) == pytest.approx([0.005, 0.005], rel=0.3)
+
+
 def test_merge_params_reaches_into_nested_models() -> None:
     base = {"horizon": 20, "cascade": {"position_gain": 1.2, "speed_p_gain": 0.3}}
     out = tune_control.merge_params(base, {"horizon": 30, "cascade.position_gain": 2.0})
@@ -233,6 +252,26 @@ def test_cli_tunes_a_grid_file_with_a_tracker_override(tmp_path: Path, tracker: 
     params = tune_control.merge_params(tracker.controller["pp"], best)
     shipped = tune_control.evaluate(sc, tracker, "pp", [params], [1001], workers=1)[0]["score"]
     assert result["controller"]["pp"]["score"] != pytest.approx(shipped, rel=1e-6)
+
+
+def test_cli_tunes_on_the_true_future(tmp_path: Path, tracker: TrackerConfig) -> None:
+    argv, scen, _, out = _tune_grid_file(tmp_path, "[pp]\nlookahead_time = [0.5]\n")
+    assert main([*argv, "--true-forecast"]) == 0
+    result = json.loads(out.read_text())
+    assert result["true_forecast"] == "truth"
+    sc = load_scenario(scen)
+    params = tune_control.merge_params(tracker.controller["pp"], result["controller"]["pp"]["best"])
+    on_truth, on_forecast = (
+        tune_control.evaluate(sc, tracker, "pp", [params], [1001], workers=1, true_forecast=flag)[0]["score"]
+        for flag in (True, False)
+    )
+    assert result["controller"]["pp"]["score"] == pytest.approx(on_truth, rel=1e-9)
+    assert on_truth < on_forecast  # the truth is the better forecast: the flag reached the loop
+
+
+def test_the_true_future_drives_controllers_only(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "tune", "--family", "predictor", "--true-forecast"]) == 2
+    assert "--true-forecast: drives the controllers' closed loops" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

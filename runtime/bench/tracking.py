@@ -24,7 +24,7 @@ from runtime.predictor import make_predictor
 from runtime.scenario.model import Scenario
 from runtime.sim.closed_loop import TrackingRun, run_tracking
 from runtime.sim.lidar import mount_of
-from runtime.sim.true_future import TrueFuture
+from runtime.sim.true_future import TrueFuture, TrueFutureKind
 from runtime.sim.world import make_world
 from runtime.tracker_config import TrackerConfig, vehicle_path
 from runtime.vehicle.params import load_vehicle
@@ -59,11 +59,12 @@ def run_pipeline(
     name: str,
     controller_params: dict | None = None,
     shadows: dict | None = None,
-    true_forecast: bool = False,
+    true_forecast: bool | TrueFutureKind = False,
     tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
     """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the truth
-    (`runtime.sim.true_future`): the controller's own floor on the same loop."""
+    (`runtime.sim.true_future`): the controller's own floor on the same loop. True is "truth";
+    "drift" leaves the drone's jitter out of that future."""
     pipe = tracker.tracking.pipelines[name]
     est = make_estimator(
         pipe.estimator,
@@ -73,7 +74,7 @@ def run_pipeline(
         f"{tracker.source}: tracking.pipelines.{name}",
     )
     pred = (
-        TrueFuture(make_world(scenario, seed))
+        TrueFuture(make_world(scenario, seed), "truth" if true_forecast is True else true_forecast)
         if true_forecast
         else make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
     )

@@ -30,6 +30,7 @@ from runtime.bench.tracking import run_pipeline, tracking_stats
 from runtime.bench.tune import grid
 from runtime.errors import ConfigError
 from runtime.scenario.model import Scenario
+from runtime.sim.true_future import TrueFutureKind
 from runtime.tracker_config import TrackerConfig
 
 STAGE_KEYS = ("disturbed", "smooth")
@@ -95,8 +96,8 @@ def pipeline_override(tracker: TrackerConfig, pipeline: str, best: Mapping[str, 
 
 def _run_job(job: tuple) -> tuple[int, dict[str, Any]]:
     """One closed-loop run, reduced to its statistics in the worker (a run's arrays are large)."""
-    index, scenario, tracker, seed, pipeline, params, warmup = job
-    run = run_pipeline(scenario, tracker, seed, pipeline, params)
+    index, scenario, tracker, seed, pipeline, params, warmup, true_forecast = job
+    run = run_pipeline(scenario, tracker, seed, pipeline, params, true_forecast=true_forecast)
     stats = tracking_stats([run], warmup)
     stats["step_ms"] = np.asarray(run.step_ms, dtype=float)
     return index, stats
@@ -126,12 +127,15 @@ def evaluate(
     *,
     workers: int | None = None,
     progress: Callable[[], None] | None = None,
+    true_forecast: bool | TrueFutureKind = False,
 ) -> list[dict[str, Any]]:
     """Closed-loop statistics of each full parameter set in `candidates` on `pipeline`, over
-    `seeds`; one entry per candidate (seed-averaged, `tracking_stats` form, plus "score")."""
+    `seeds`; one entry per candidate (seed-averaged, `tracking_stats` form, plus "score"). With
+    `true_forecast` ("truth", "drift": `run_pipeline`) the pipeline's predictor is replaced by the
+    truth: a law's own best with nothing left to the forecast."""
     warmup = tracker.tracking.warmup_s
     jobs = [
-        (i, scenario, tracker, seed, pipeline, dict(params), warmup)
+        (i, scenario, tracker, seed, pipeline, dict(params), warmup, true_forecast)
         for i, params in enumerate(candidates)
         for seed in seeds
     ]
@@ -232,6 +236,7 @@ def tune_cascade(
     space: Mapping[str, Sequence[Any]] | None = None,
     progress: Callable[[], None] | None = None,
     workers: int | None = None,
+    true_forecast: bool | TrueFutureKind = False,
 ) -> dict[str, Any]:
     """The shared longitudinal cascade, tuned once for every controller: each grid point is run
     with each controller (its lateral parameters as in the tracker file) on that controller's
@@ -250,7 +255,14 @@ def tune_cascade(
             raise ConfigError(f"cascade grid is valid for some controllers only ({name})")
         points = pts
         per_controller[name] = evaluate(
-            scenario, tracker, pipeline, full, seeds, workers=workers, progress=progress
+            scenario,
+            tracker,
+            pipeline,
+            full,
+            seeds,
+            workers=workers,
+            progress=progress,
+            true_forecast=true_forecast,
         )
     combined = []
     for i in range(len(points)):
@@ -292,6 +304,7 @@ def tune_controllers(
     grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
     workers: int | None = None,
     pipeline: str | None = None,
+    true_forecast: bool | TrueFutureKind = False,
 ) -> dict[str, dict[str, Any]]:
     """{name: {"best": params, "score": x, "stages": {...}, "pipeline": p, "table": [(params,
     score), ...]}} for each name's grid (default `runtime.controller.TUNING_GRID`, and
@@ -303,7 +316,8 @@ def tune_controllers(
 
     "cascade" (if named) is tuned first, for all the controllers named with it (all if none),
     and its best is then used while the controllers' own grids are searched: one pass of
-    coordinate descent, longitudinal then lateral."""
+    coordinate descent, longitudinal then lateral. `true_forecast`: every run is driven by the
+    true future instead of its pipeline's predictor (`evaluate`)."""
     from runtime.controller import CASCADE_GRID, TUNING_GRID
 
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
@@ -318,13 +332,22 @@ def tune_controllers(
     if "cascade" in names:
         controllers = lateral or [n for n in grids if n != "cascade"]
         out["cascade"] = tune_cascade(
-            scenario, tracker, seeds, controllers, grids["cascade"], progress, workers
+            scenario, tracker, seeds, controllers, grids["cascade"], progress, workers, true_forecast
         )
         tracker = with_cascade(tracker, out["cascade"]["best"], controllers)
     for name in lateral:
         on = pipeline or pipeline_for(tracker, name)
         points, full = _valid_points(name, tracker.pipeline_controller_params(on), grids[name])
-        stats = evaluate(scenario, tracker, on, full, seeds, workers=workers, progress=progress)
+        stats = evaluate(
+            scenario,
+            tracker,
+            on,
+            full,
+            seeds,
+            workers=workers,
+            progress=progress,
+            true_forecast=true_forecast,
+        )
         rows = _ranked(points, stats)
         best_point, best = rows[0]
         out[name] = {

@@ -9,10 +9,26 @@ is the forecast's.
 
 from __future__ import annotations
 
+from dataclasses import replace
+from typing import Literal
+
 import numpy as np
 
 from runtime.predictor.base import Forecast, History
 from runtime.sim.world import World
+
+#: "truth": the drone's positions; "drift": without the high-frequency jitter (the nominal track
+#: and the crosswind drift), the most any forecast could know: the jitter's 1-2 Hz wobble of
+#: 5 mm bends the true path by up to ~0.4 /m, which a controller that trusts the path's curvature
+#: chases (the MPC's steering then oscillates at the jitter's frequency).
+TrueFutureKind = Literal["truth", "drift"]
+
+
+def without_jitter(world: World) -> World:
+    """`world` with the drone on its nominal track plus the drift: the jitter taken out."""
+    heading = world.nominal.heading(world.t)
+    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
+    return replace(world, xy=world.nominal.xy + world.drift[:, None] * normal)
 
 
 class TrueFuture:
@@ -20,8 +36,8 @@ class TrueFuture:
 
     name = "true_future"
 
-    def __init__(self, world: World) -> None:
-        self.world = world
+    def __init__(self, world: World, kind: TrueFutureKind = "truth") -> None:
+        self.world = world if kind == "truth" else without_jitter(world)
 
     def predict(self, history: History, query_t: np.ndarray) -> Forecast:
         t = np.asarray(query_t, dtype=float)

@@ -144,6 +144,11 @@ class KinematicErrorModel:
         return np.array([lateral, heading_error, state.steer])
 
 
+# Entries of DynamicErrorModel's memo of matrix exponentials (11 x 11 each, ~1 kB): the speeds and
+# curvatures a vehicle reaches, rounded, are a few thousand at most.
+_EXPM_MEMO_SIZE = 20_000
+
+
 class DynamicErrorModel:
     """Eq. 8 about the reference path (linear tyres, counter-phase rear steer); see the module doc.
 
@@ -183,6 +188,11 @@ class DynamicErrorModel:
         self.min_speed = float(min_speed)
         self.d = g.cg_ahead_of_mid
         self.lateral_row = np.array([1.0, 0.0, -self.d, 0.0, 0.0])
+        # The matrix exponentials already taken, by (dt, rounded speed, rounded curvature): a
+        # horizon's points took up to 30 of them a step, and the same points recur from step to
+        # step (the MPC's step p50 / p99 1.97 / 2.71 ms without, 0.81 / 2.20 with; the kinematic
+        # model's 0.22 / 0.29, the same run).
+        self._expm_memo: dict[tuple[float, float, float], np.ndarray] = {}
 
     @classmethod
     def from_vehicle(cls, p: VehicleParams) -> DynamicErrorModel:
@@ -246,7 +256,8 @@ class DynamicErrorModel:
         """Exact zero-order hold. The tyre modes (~ -4 C / (m v)) are far faster than a control
         period, where a bilinear transform would turn them into ringing discrete poles; the matrix
         exponential is computed once per distinct (speed, curvature) (rounded to SPEED_QUANTUM and
-        CURVATURE_QUANTUM); the affine term is taken at the exact curvature."""
+        CURVATURE_QUANTUM) and kept for the steps after; the affine term is taken at the exact
+        curvature."""
         from scipy.linalg import expm  # only this (optional) model needs scipy
 
         v = np.asarray(v, dtype=float)
@@ -256,13 +267,20 @@ class DynamicErrorModel:
         q = np.maximum(np.round(v / self.SPEED_QUANTUM) * self.SPEED_QUANTUM, self.min_speed)
         qk = np.round(kappa / self.CURVATURE_QUANTUM) * self.CURVATURE_QUANTUM
         points, inverse = np.unique(np.stack([q.ravel(), qk.ravel()], axis=1), axis=0, return_inverse=True)
-        A_c, B_c, _ = self.continuous_matrices(points[:, 0], points[:, 1])
-        # [[A, B, I], [0, 0, 0]] -> [[Phi, Gamma B, Gamma], ...], Gamma = int_0^dt exp(A s) ds.
-        M = np.zeros((len(points), 11, 11))
-        M[:, :5, :5] = A_c
-        M[:, :5, 5] = B_c
-        M[:, :5, 6:] = np.eye(5)
-        E = expm(M * dt)
+        keys = [(float(dt), float(a), float(b)) for a, b in points]
+        missing = [i for i, key in enumerate(keys) if key not in self._expm_memo]
+        if missing:
+            if len(self._expm_memo) + len(missing) > _EXPM_MEMO_SIZE:
+                self._expm_memo.clear()  # a bound, never reached at a vehicle's speeds and curvatures
+            A_c, B_c, _ = self.continuous_matrices(points[missing, 0], points[missing, 1])
+            # [[A, B, I], [0, 0, 0]] -> [[Phi, Gamma B, Gamma], ...], Gamma = int_0^dt exp(A s) ds.
+            M = np.zeros((len(missing), 11, 11))
+            M[:, :5, :5] = A_c
+            M[:, :5, 5] = B_c
+            M[:, :5, 6:] = np.eye(5)
+            for i, e in zip(missing, expm(M * dt), strict=True):
+                self._expm_memo[keys[i]] = e
+        E = np.stack([self._expm_memo[key] for key in keys])
         inverse = inverse.reshape(q.shape)
         _, _, W_c = self.continuous_matrices(q, kappa)
         A = E[inverse, :5, :5]
