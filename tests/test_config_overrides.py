@@ -1,4 +1,4 @@
-"""Command-line overrides of a config file (`--set KEY=VALUE`): parsing, applying, errors."""
+"""Command-line overrides of a config file (`--set`, `--scenario-set`): parsing, applying, errors."""
 
 from __future__ import annotations
 
@@ -57,3 +57,18 @@ def test_tracker_overrides_reach_the_sections_and_bad_ones_are_named() -> None:
     assert "tracker.toml" in text and "omega_max" in text and "overridden: predictor.atp.omega_max" in text
     with pytest.raises(ConfigError, match="source: set by the loader"):
         load_tracker(None, {"source": 3})
+
+
+def test_scenario_overrides_reach_the_scenario_and_bad_ones_are_named() -> None:
+    from runtime.scenario.model import load_scenario
+
+    base = load_scenario()
+    sc = load_scenario(None, {"stage_blend": "glide", "lidar.rate_hz": 20.0})
+    assert (sc.stage_blend, sc.lidar.rate_hz) == ("glide", 20.0) and base.stage_blend == "crossfade"
+    assert sc.source_dir == base.source_dir  # relative paths still resolve beside the file
+    with pytest.raises(ConfigError) as err:
+        load_scenario(None, {"stage_blend": "blend"})
+    text = str(err.value)
+    assert "paper.toml" in text and "stage_blend" in text and "overridden: stage_blend" in text
+    with pytest.raises(ConfigError, match="source_dir: set by the loader"):
+        load_scenario(None, {"source_dir": "/"})

@@ -15,6 +15,7 @@ from typing import Annotated, Literal
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
+from runtime.errors import ConfigError
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -227,7 +228,15 @@ DEFAULT_SCENARIO = Path(__file__).resolve().parents[2] / "deploy" / "scenarios" 
 
 
 def load_scenario(path: str | Path | None = None, overrides: dict | None = None) -> Scenario:
-    """Load and validate a scenario file (default: deploy/scenarios/paper.toml)."""
+    """Load and validate a scenario file (default: deploy/scenarios/paper.toml); `overrides`:
+    dotted keys set before validation (the benches' `--scenario-set`, e.g. {"stage_blend": "glide"})."""
     path = Path(path) if path else DEFAULT_SCENARIO
-    merged = {"source_dir": str(path.resolve().parent), **(overrides or {})}
-    return load(Scenario, path, merged)
+    if overrides and "source_dir" in overrides:
+        raise ConfigError(f"{path}: source_dir: set by the loader (the file's folder), not overridable")
+    try:
+        return load(Scenario, path, {**(overrides or {}), "source_dir": str(path.resolve().parent)})
+    except ConfigError as exc:
+        if not overrides:
+            raise
+        # The file may be fine and an override the culprit: say which were applied.
+        raise ConfigError(f"{exc}\n  (overridden: {', '.join(sorted(overrides))})") from exc
