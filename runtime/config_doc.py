@@ -49,7 +49,7 @@ def render() -> str:
         "",
         "Generated from the pydantic models by `ugv config doc` (a test keeps it in step).",
         "Unknown keys are errors; every error names the file and the field. Values are typed strictly, as",
-        "TOML writes them: `true` is not 1.0, `\"yes\"` is not a boolean, 1.0 is not an integer (an integer",
+        'TOML writes them: `true` is not 1.0, `"yes"` is not a boolean, 1.0 is not an integer (an integer',
         "is a float, an array a tuple); NaN and infinity are refused everywhere.",
         "",
         "## Scenario file (`deploy/scenarios/*.toml`)",
@@ -79,10 +79,11 @@ def render() -> str:
         out += model_table(f"[predictor.{name}]", predictor_params(name))
     from runtime.controller import CONTROLLERS
     from runtime.controller import params_model as controller_params
-    from runtime.tracker_config import PredictionSettings, TrackingSettings
+    from runtime.tracker_config import Pipeline, PredictionSettings, TrackingSettings
 
     out += model_table("[prediction]", PredictionSettings)
     out += model_table("[tracking]", TrackingSettings)
+    out += model_table("[tracking.pipelines.<name>] (a table row)", Pipeline)
     for name in CONTROLLERS:
         out += model_table(f"[controller.{name}]", controller_params(name))
     from runtime.launch.spec import LaunchSpec, ProcessSpec, RouterSpec

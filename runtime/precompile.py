@@ -35,7 +35,7 @@ def compile_pipelines(tracker_path: str | Path | None = None) -> tuple[int, floa
     mount = TurntableMount(0.0, 0.0, 0.0)  # the kernels do not depend on the calibration's values
     for name, pipe in tracker.tracking.pipelines.items():
         make_estimator(pipe.estimator, tracker.pipeline_estimator_params(name), mount, tracker.sensor.noise())
-        make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+        make_predictor(pipe.predictor, tracker.pipeline_predictor_params(name))
         make_controller(pipe.controller, tracker.pipeline_controller_params(name), vehicle)
     return len(tracker.tracking.pipelines), time.perf_counter() - t0
 

@@ -52,13 +52,18 @@ class PredictionSettings(Frozen):
 class Pipeline(Frozen):
     """One closed-loop configuration of the tracking table: which estimator, predictor, controller."""
 
-    controller: str
-    estimator: str = "ekf"
-    predictor: str = "atp"
+    controller: str = Field(description="the steering law: a [controller.<name>] (mpc, pp)")
+    estimator: str = Field("ekf", description="the estimator: a [estimator.<name>]")
+    predictor: str = Field("atp", description="the predictor: a [predictor.<name>]")
     estimator_params: dict[str, Any] = Field(
         default_factory=dict,
         description="overrides of [estimator.<estimator>] for this pipeline only (e.g. a closed-loop "
         "choice that differs from the open-loop table's)",
+    )
+    predictor_params: dict[str, Any] = Field(
+        default_factory=dict,
+        description="overrides of [predictor.<predictor>] for this pipeline only: the closed loop's "
+        "forecast where it differs from the prediction table's (tuned on Table II's objective)",
     )
     controller_params: dict[str, Any] = Field(
         default_factory=dict,
@@ -133,6 +138,11 @@ class TrackerConfig(Frozen):
         pipe = self.tracking.pipelines[pipeline]
         return {**self.estimator.get(pipe.estimator, {}), **pipe.estimator_params}
 
+    def pipeline_predictor_params(self, pipeline: str) -> dict[str, Any]:
+        """The predictor parameters a pipeline runs with: its method's section, then its overrides."""
+        pipe = self.tracking.pipelines[pipeline]
+        return {**self.predictor.get(pipe.predictor, {}), **pipe.predictor_params}
+
     def pipeline_controller_params(self, pipeline: str) -> dict[str, Any]:
         """The controller parameters a pipeline runs with: its method's section, then its overrides."""
         pipe = self.tracking.pipelines[pipeline]
@@ -192,7 +202,11 @@ def check(cfg: TrackerConfig) -> None:
             cfg.pipeline_estimator_params(name),
             f"{cfg.source}: {where}.estimator_params",
         )
-        model(predictor_params, pipe.predictor, f"{where}.predictor")
+        validate(
+            model(predictor_params, pipe.predictor, f"{where}.predictor"),
+            cfg.pipeline_predictor_params(name),
+            f"{cfg.source}: {where}.predictor_params",
+        )
         controller = model(controller_params, pipe.controller, f"{where}.controller")
         if pipe.controller_params:
             validate(

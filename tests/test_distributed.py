@@ -91,6 +91,16 @@ def test_launcher_leaves_no_child_behind(demo_run):
     assert not [p for p in pids if alive(p)]
 
 
+def _status_within(driver, timeout_s: float) -> bool:
+    """Whether a UGV_Status frame arrives within `timeout_s`."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        got = driver.poll_status(timeout=0.05)
+        if got is not None and hasattr(got, "frame"):
+            return True
+    return False
+
+
 def test_ecu_stops_the_vehicle_after_its_command_timeout(tmp_path):
     from runtime.bus.router import open_router
     from runtime.drivers.can.bus import open_bus
@@ -132,6 +142,9 @@ def test_ecu_stops_the_vehicle_after_its_command_timeout(tmp_path):
                         last = got.frame
                 return last
 
+            # The node is up once it reports (its start under a loaded machine took most of the
+            # 2 s drive below: the vehicle had not reached 0.5 m/s when the commands stopped).
+            assert _status_within(driver, 15.0), "the ECU node sent no status"
             # Drive at 1 m/s for 2 s with 20 Hz commands.
             start = time.monotonic()
             while time.monotonic() - start < 2.0:

@@ -120,7 +120,7 @@ def test_the_shipped_warm_up_holds_a_hover_and_still_follows_the_set_off() -> No
     # 3 (docs/predictors.md "Warm-up"): against session 10's floor of 3 (every member a fit on
     # 3 noisy points), its 1 s forecasts of a hovering target wander less, and it follows the
     # set-off nearly as fast. Measured: hover 0.117 against 0.169 m, set-off 0.322 against 0.305.
-    shipped = dict(load_tracker().predictor["bt_blend"])
+    shipped = dict(load_tracker().pipeline_predictor_params("mpc"))  # the tracker's (the vehicle's)
     assert shipped["min_window"] > 3 and min(m["window"] for m in shipped["models"]) < shipped["min_window"]
     floor3 = {**shipped, "models": [m for m in shipped["models"] if m["window"] >= 10], "min_window": 3}
     rms = {}
@@ -145,7 +145,7 @@ def test_the_shipped_warm_up_acts_within_a_second_of_the_first_estimate() -> Non
     # The floor's price (docs/predictors.md "Warm-up"): the first backtest, and so the first forecast
     # the tracker publishes, needs 7-point windows; at 10 Hz it comes with the 11th estimate, as
     # ATP's with its 10th. Later would keep the vehicle in standby longer at every (re)acquisition.
-    blend = make_predictor("bt_blend", load_tracker().predictor["bt_blend"])
+    blend = make_predictor("bt_blend", load_tracker().pipeline_predictor_params("mpc"))  # the tracker's
     rng = np.random.default_rng(0)
     t = 0.1 * np.arange(30)
     xy = np.column_stack((t, np.zeros_like(t))) + rng.normal(0.0, 0.01, (30, 2))

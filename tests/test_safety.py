@@ -441,7 +441,7 @@ def test_the_tracker_withholds_forecasts_its_predictor_calls_unfit() -> None:
     dep, core = _tracker_core()
     tracker = load_tracker(dep.resolve(dep.tracker))
     name = tracker.tracking.pipelines[dep.control.pipeline].predictor
-    shadow = make_predictor(name, tracker.predictor.get(name, {}))
+    shadow = make_predictor(name, tracker.pipeline_predictor_params(dep.control.pipeline))
     pose = VehiclePose(stamp=100.0, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
     got, fit, stamps, xy = [], [], [], []
     for k in range(15):

@@ -109,6 +109,31 @@ def test_pipelines_share_one_estimator_configuration(tracker: TrackerConfig) -> 
     assert merged == {**tracker.estimator["imm"], **tracker.tracking.pipelines["mpc"].estimator_params}
 
 
+def test_a_pipelines_predictor_params_reach_its_closed_loop_only(
+    short_scenario: Scenario, tracker: TrackerConfig
+) -> None:
+    """`predictor_params` override the predictor's section for one row: the row's forecast
+    changes, the section (Table II's) and the other rows do not."""
+    from runtime.nodes.settings import ControlSection, Deployment
+    from runtime.nodes.tracker import TrackerCore
+    from runtime.sim.lidar import mount_of
+
+    override = {"tracking.pipelines.pp.predictor_params": {"half_life_s": 3.0}}
+    changed = load_tracker(None, override)
+    assert changed.pipeline_predictor_params("pp")["half_life_s"] == 3.0
+    assert changed.pipeline_predictor_params("mpc") == tracker.pipeline_predictor_params("mpc")
+    assert changed.predictor["bt_blend"] == tracker.predictor["bt_blend"]
+    before = run_pipeline(short_scenario, tracker, 2, "pp")
+    after = run_pipeline(short_scenario, changed, 2, "pp")
+    assert not np.array_equal(before.vehicle, after.vehicle)
+    # The vehicle's tracker node runs the row's forecast too.
+    dep = Deployment(control=ControlSection(pipeline="pp"))
+    core = TrackerCore(dep, changed, mount_of(short_scenario.lidar))
+    assert core.predictor.params.half_life_s == 3.0
+    with pytest.raises(ConfigError, match=r"tracking\.pipelines\.pp\.predictor_params"):
+        load_tracker(None, {"tracking.pipelines.pp.predictor_params": {"half_life_s": -1.0}})
+
+
 def test_a_bad_pipeline_override_names_its_field(tmp_path: Path, repo: Path) -> None:
     from runtime.errors import ConfigError
 

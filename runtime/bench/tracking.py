@@ -76,7 +76,7 @@ def run_pipeline(
     pred = (
         TrueFuture(make_world(scenario, seed), "truth" if true_forecast is True else true_forecast)
         if true_forecast
-        else make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+        else make_predictor(pipe.predictor, tracker.pipeline_predictor_params(name))
     )
     params = controller_params if controller_params is not None else tracker.pipeline_controller_params(name)
     return run_tracking(

@@ -100,7 +100,9 @@ class TrackerCore:
             pipe.estimator, tracker.pipeline_estimator_params(ctx_deployment.control.pipeline), mount, noise
         )
         self.method = pipe.predictor
-        self.predictor = make_predictor(pipe.predictor, tracker.predictor.get(pipe.predictor, {}))
+        self.predictor = make_predictor(
+            pipe.predictor, tracker.pipeline_predictor_params(ctx_deployment.control.pipeline)
+        )
         self.offsets = np.arange(
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )

@@ -57,7 +57,7 @@ def _ct(window: int, order: int) -> dict[str, Any]:
 # not errors: `make_predictor` raises ConfigError for them and the search skips them.
 TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "atp": {
-        "n_l": [10, 20, 30, 45, 90],
+        "n_l": [10, 15, 20, 30, 45, 90],
         "order": [1, 2, 3],
         "j_max": [12.0, 18.0, 25.0, 40.0, 100.0, 1000.0],
         "omega_max": [0.05, 0.1, 0.15, 0.3, 1.5],
@@ -70,13 +70,15 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     },
     "cv": {"window": [3, 5, 10, 20, 30, 40, 60, 80, 100, 150], "order": [1, 2]},
     "clav": {
-        "window": [10, 20, 30, 40, 60, 80, 100, 150],
+        "window": [10, 15, 20, 30, 40, 60, 80, 100, 150],
         "order": [2, 3],
         "omega_max": [0.05, 0.1, 0.15, 0.3, 1.5],
     },
     "stationary": {"window": [1, 3, 5]},
     "bt_blend": {
         "models": [
+            # the shipped bank (sessions 10-11: tuned in the closed loop and for the warm-up)
+            [_cv(100), _ct(10, 3), _ct(20, 3), _ct(40, 3), _cv(3)],
             [_cv(100), _ct(20, 3), _ct(40, 3)],
             [_cv(100), _ct(20, 3)],
             [_cv(60), _ct(20, 3), _ct(40, 3)],
@@ -84,7 +86,7 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
         ],
         "lags_s": [[0.2], [0.3], [0.5], [0.5, 1.0, 2.0]],
         "combine": ["min_variance", "inverse_mse"],
-        "half_life_s": [1.0, 3.0, 6.0],
+        "half_life_s": [0.5, 1.0, 3.0, 6.0],
         "omega_max": [0.1, 0.15],
     },
 }
