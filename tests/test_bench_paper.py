@@ -65,6 +65,9 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
     md = (out / "results.md").read_text()
     assert md.startswith("# Bench") and "`predictor.atp.omega_max = 0.1`" in md
     assert "scenario `stage_blend = 'crossfade'`" in md
+    # Where each table starts scoring, as the tracker file says (docs/decisions.md D7).
+    assert (results["prediction_warmup_s"], results["tracking_warmup_s"]) == (5.0, 2.0)
+    assert "one per lidar frame from 5 s" in md and "tick from 2 s (acquisition before it)" in md
     assert "Steering activity" in md and "| mpc | " in md.split("Steering activity")[1]
     assert (out / "fig4_estimation.png").stat().st_size > 10_000
     assert "wall time" in capsys.readouterr().out

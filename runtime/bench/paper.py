@@ -61,6 +61,9 @@ def run(
         "seeds": seeds,
         "tracker_overrides": dict(tracker_overrides or {}),
         "scenario_overrides": dict(scenario_overrides or {}),
+        # Where each table starts scoring (docs/decisions.md D7): Table I at every frame.
+        "prediction_warmup_s": tracker.prediction.warmup_s,
+        "tracking_warmup_s": tracker.tracking.warmup_s,
         "estimation_source": source,
         "estimation": estimation.estimation_stats(runs),
     }
@@ -297,15 +300,21 @@ def _prediction_table(stats: dict[str, Any], with_paper: bool) -> list[str]:
     return lines
 
 
+def _from(warmup_s: float | None) -> str:
+    """A scoring start as results.md says it (a results.json without it: an older run's)."""
+    return "the end of the warm-up" if warmup_s is None else f"{warmup_s:g} s"
+
+
 def render_prediction(results: dict[str, Any]) -> list[str]:
     pred = results["prediction"]
     h = pred["horizon_s"]
+    start = _from(results.get("prediction_warmup_s"))
     lines = [
         "",
         f"## Table II: prediction error (mm) at horizon h = {h} s",
         "",
         "Error: Euclidean distance from the position predicted for t + h to the true drone position at",
-        "t + h, over every prediction (one per lidar frame after the warm-up), averaged over seeds; max:",
+        f"t + h, over every prediction (one per lidar frame from {start}), averaged over seeds; max:",
         "the largest over every seed. bias: its signed lateral",
         "component, left of the target's motion (the paper's signed \"average error\" is of this kind).",
         "The paper does not state its horizon.",
@@ -429,7 +438,8 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
         "## Tracking (closed loop)",
         "",
         "Distance: UGV reference point (mid-wheelbase) to the drone's true ground position, every control",
-        "tick after the acquisition warm-up; lateral: its component across the drone's path.",
+        f"tick from {_from(results.get('tracking_warmup_s'))} (acquisition before it); lateral: its",
+        "component across the drone's path.",
         "RMS averaged over seeds; max: the largest over every seed (mean seed max: the mean of the",
         "seeds' maxima).",
         "",
