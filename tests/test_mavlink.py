@@ -697,9 +697,12 @@ def tlog() -> Tlog:
     return msgs, GeodeticOrigin(last.lat * 1e-7, last.lon * 1e-7, last.alt * 1e-3)
 
 
-def tlog_fixes(dec: TruthDecoder, msgs: list[Any]) -> list[TruthFix]:
-    """The log through `dec`, each message received at its log stamp."""
-    return [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
+def decode_tlog(tlog: Tlog) -> tuple[TruthDecoder, list[TruthFix]]:
+    """The log through a decoder of the drone's system (id 1), each message received at its log
+    stamp: the decoder (its counters) and the fixes."""
+    msgs, origin = tlog
+    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
+    return dec, [r for m in msgs if isinstance(r := dec.feed(m, m._timestamp), TruthFix)]
 
 
 def boots(fixes: list[TruthFix]) -> np.ndarray:
@@ -709,9 +712,7 @@ def boots(fixes: list[TruthFix]) -> np.ndarray:
 
 @needs_tlog
 def test_real_flight_log_decodes_to_plausible_speeds(tlog: Tlog) -> None:
-    msgs, origin = tlog
-    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = tlog_fixes(dec, msgs)
+    dec, fixes = decode_tlog(tlog)
     c = dec.counters
     # The log (shared/data/README.md): ~2800 positions at ~3 Hz; fixes of lat = lon = 0 before the
     # first GPS lock; one autopilot reboot; the ground station's heartbeats (system 255) ignored.
@@ -739,9 +740,8 @@ def test_real_flight_log_altitude_datum_switch_loses_no_fix(tlog: Tlog) -> None:
     # AMSL: about +588 m at once, once per boot, with no horizontal motion. A 3-D jump check
     # rejected the first 5 correct fixes after it each time (2-2.6 s of truth per boot), then
     # re-anchored. Checked horizontally, the step is counted and nothing is lost.
-    msgs, origin = tlog
-    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = tlog_fixes(dec, msgs)
+    msgs, _ = tlog
+    dec, fixes = decode_tlog(tlog)
     c = dec.counters
     assert (c.jump, c.reanchors, c.altitude_steps) == (0, 0, 2)
     positions = sum(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)
@@ -758,8 +758,7 @@ def test_real_flight_log_default_sources_make_one_track(tlog: Tlog) -> None:
     # GLOBAL_POSITION_INT only, and LOCAL_POSITION_NED cannot be enabled without its offset.
     msgs, origin = tlog
     assert any(m.get_type() == "LOCAL_POSITION_NED" for m in msgs)
-    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = tlog_fixes(dec, msgs)
+    _, fixes = decode_tlog(tlog)
     assert {f.source for f in fixes} == {FixSource.GLOBAL_POSITION_INT}
     t = np.array([f.source_time_s for f in fixes])
     d = np.hypot(*np.diff([(f.x, f.y) for f in fixes], axis=0).T)
@@ -776,9 +775,8 @@ def test_real_flight_log_truth_is_stamped_at_its_sample_instant(tlog: Tlog) -> N
     # varies by up to 2.2 s beyond its least: stamped on receipt, the truth was misplaced in time
     # (p95 0.8 / 1.0 s, i.e. 0.6 / 2.4 m at the drone's speed). Mapped by the boot's clock offset,
     # a fix is stamped at its sample instant plus the link's least latency.
-    msgs, origin = tlog
-    dec = TruthDecoder(origin, expected_system_id=1, max_speed_mps=25.0)
-    fixes = tlog_fixes(dec, msgs)
+    msgs, _ = tlog
+    _, fixes = decode_tlog(tlog)
     assert {f.received for f in fixes} <= {m._timestamp for m in msgs}
     boot = boots(fixes)
     for b in np.unique(boot):
