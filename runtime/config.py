@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import json
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -106,3 +107,18 @@ def load(model: type[M], path: str | Path, overrides: Mapping[str, Any] | None =
     data = read_toml(path)
     apply_overrides(data, overrides or {}, str(path))
     return validate(model, data, str(path))
+
+
+@contextmanager
+def naming_overrides(path: Path, overrides: Mapping[str, Any] | None, loader_key: str) -> Iterator[None]:
+    """Around loading `path` with command-line `overrides`: refuse one of `loader_key` (the loader
+    sets it), and add the overrides applied to a ConfigError raised inside, since the file may be
+    fine and an override the culprit."""
+    if overrides and loader_key in overrides:
+        raise ConfigError(f"{path}: {loader_key}: set by the loader, not overridable")
+    try:
+        yield
+    except ConfigError as exc:
+        if not overrides:
+            raise
+        raise ConfigError(f"{exc}\n  (overridden: {', '.join(sorted(overrides))})") from exc

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field, field_validator
 
-from runtime.config import Frozen, load
+from runtime.config import Frozen, load, naming_overrides
 from runtime.errors import ConfigError
 from runtime.estimator.observation import SensorNoise
 
@@ -156,16 +156,9 @@ def load_tracker(path: str | Path | None = None, overrides: Mapping[str, Any] | 
     """The tracker file (default deploy/tracker.toml); `overrides`: dotted keys set before
     validation (the benches' `--set`, e.g. {"predictor.atp.omega_max": 0.25})."""
     path = Path(path) if path else DEFAULT_TRACKER
-    if overrides and "source" in overrides:
-        raise ConfigError(f"{path}: source: set by the loader (the file's path), not overridable")
-    try:
+    with naming_overrides(path, overrides, "source"):
         cfg = load(TrackerConfig, path, {**(overrides or {}), "source": str(path)})
         check(cfg)
-    except ConfigError as exc:
-        if not overrides:
-            raise
-        # The file may be fine and an override the culprit: say which were applied.
-        raise ConfigError(f"{exc}\n  (overridden: {', '.join(sorted(overrides))})") from exc
     return cfg
 
 

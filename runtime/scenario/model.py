@@ -14,8 +14,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from runtime.config import Frozen, load
-from runtime.errors import ConfigError
+from runtime.config import Frozen, load, naming_overrides
 
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
@@ -231,12 +230,5 @@ def load_scenario(path: str | Path | None = None, overrides: dict | None = None)
     """Load and validate a scenario file (default: deploy/scenarios/paper.toml); `overrides`:
     dotted keys set before validation (the benches' `--scenario-set`, e.g. {"stage_blend": "glide"})."""
     path = Path(path) if path else DEFAULT_SCENARIO
-    if overrides and "source_dir" in overrides:
-        raise ConfigError(f"{path}: source_dir: set by the loader (the file's folder), not overridable")
-    try:
+    with naming_overrides(path, overrides, "source_dir"):
         return load(Scenario, path, {**(overrides or {}), "source_dir": str(path.resolve().parent)})
-    except ConfigError as exc:
-        if not overrides:
-            raise
-        # The file may be fine and an override the culprit: say which were applied.
-        raise ConfigError(f"{exc}\n  (overridden: {', '.join(sorted(overrides))})") from exc
