@@ -7,7 +7,7 @@ from runtime.errors import ConfigError
 from runtime.scenario.model import load_scenario
 from runtime.scenario.tracks import build_track
 from runtime.sim.lidar import make_schedule
-from runtime.sim.world import make_world
+from runtime.sim.world import drifted_track, make_world
 
 MINIMAL = """
 name = "t"
@@ -163,9 +163,7 @@ def test_the_glided_disturbance_keeps_each_stages_figures(paper_scenario):
     assert abs(np.abs(world.drift[gust]).max() - 0.33) < 0.02
     assert np.abs(world.drift[world.t > 22.0]).max() < 0.05
     # The jitter: 5 mm std per axis inside a window, where no neighbour's scale bleeds in.
-    heading = world.nominal.heading(world.t)
-    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
-    jitter = world.xy - world.nominal.xy - world.drift[:, None] * normal
+    jitter = world.xy - drifted_track(world.nominal, world.drift)
     inner = (world.t >= 9.5) & (world.t < 15.5)
     assert np.std(jitter[inner], axis=0) == pytest.approx([0.005, 0.005], rel=0.15)
     # One process: the drift and its speed are continuous across the boundaries.

@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 
 from runtime.predictor.base import Forecast, History
-from runtime.sim.world import World
+from runtime.sim.world import World, drifted_track
 
 #: "truth": the drone's positions; "drift": without the high-frequency jitter (the nominal track
 #: and the crosswind drift), the most any forecast could know: the jitter's 1-2 Hz wobble of
@@ -26,9 +26,7 @@ TrueFutureKind = Literal["truth", "drift"]
 
 def without_jitter(world: World) -> World:
     """`world` with the drone on its nominal track plus the drift: the jitter taken out."""
-    heading = world.nominal.heading(world.t)
-    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
-    return replace(world, xy=world.nominal.xy + world.drift[:, None] * normal)
+    return replace(world, xy=drifted_track(world.nominal, world.drift))
 
 
 class TrueFuture:

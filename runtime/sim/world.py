@@ -133,11 +133,16 @@ def _crossfaded(
     return drift, jitter
 
 
+def drifted_track(nominal: NominalTrack, drift: np.ndarray) -> np.ndarray:
+    """The nominal track moved across itself by `drift` (left of the motion positive), sampled as
+    the track: the truth without its jitter."""
+    heading = nominal.heading(nominal.t)
+    return nominal.xy + drift[:, None] * np.stack([-np.sin(heading), np.cos(heading)], -1)
+
+
 def make_world(scenario: Scenario, seed: int, dt: float = 0.01) -> World:
     nominal = build_track(scenario, dt)
     t = nominal.t
-    heading = nominal.heading(t)
-    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
     rng = np.random.default_rng([seed, 0xD21F7])
     drift = np.zeros_like(t)
     jitter = np.zeros_like(nominal.xy)
@@ -146,5 +151,4 @@ def make_world(scenario: Scenario, seed: int, dt: float = 0.01) -> World:
         drift, jitter = _glided(rng, t, stages)
     elif stages:
         drift, jitter = _crossfaded(rng, t, stages)
-    xy = nominal.xy + drift[:, None] * normal + jitter
-    return World(scenario, nominal, t, xy, drift)
+    return World(scenario, nominal, t, drifted_track(nominal, drift) + jitter, drift)
