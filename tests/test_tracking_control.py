@@ -156,7 +156,7 @@ def test_the_true_future_is_the_controllers_floor(short_scenario: Scenario, trac
     # scenario: 0.053 against 0.115).
     warm = tracker.tracking.warmup_s
     real = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc")], warm)
-    true = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc", true_forecast=True)], warm)
+    true = tracking_stats([run_pipeline(short_scenario, tracker, 3, "mpc", true_forecast="truth")], warm)
     for stage, margin in (("disturbed", 0.96), ("smooth", 0.8)):
         assert true[stage]["rms_error_m"] < margin * real[stage]["rms_error_m"], (stage, true, real)
 
@@ -178,6 +178,8 @@ def test_the_drift_future_is_the_truth_without_its_jitter(paper_scenario: Scenar
     np.testing.assert_allclose(drift, expected, atol=1e-3)  # interpolation of the heading's normal
     # What is left out is the jitter: 5 mm std per axis on paper.toml.
     assert np.std(truth - drift, axis=0) == pytest.approx([0.005, 0.005], rel=0.3)
+    with pytest.raises(ValueError, match="true future kind True: one of truth, drift"):
+        TrueFuture(world, True)  # type: ignore[arg-type]  # a flag is not a kind (it ran the drift)
 
 
 def test_merge_params_reaches_into_nested_models() -> None:
@@ -288,7 +290,7 @@ def test_cli_tunes_on_the_true_future(tmp_path: Path, tracker: TrackerConfig) ->
     params = tune_control.merge_params(tracker.controller["pp"], result["controller"]["pp"]["best"])
     on_truth, on_forecast = (
         tune_control.evaluate(sc, tracker, "pp", [params], [1001], workers=1, true_forecast=flag)[0]["score"]
-        for flag in (True, False)
+        for flag in ("truth", None)
     )
     assert result["controller"]["pp"]["score"] == pytest.approx(on_truth, rel=1e-9)
     assert on_truth < on_forecast  # the truth is the better forecast: the flag reached the loop

@@ -20,6 +20,7 @@ from typing import Any
 from runtime.bench import estimation, prediction, tracking
 from runtime.bench.figures import estimation_figure, prediction_figure, tracking_figure
 from runtime.scenario.model import Scenario, load_scenario
+from runtime.sim.true_future import TrueFutureKind
 from runtime.tracker_config import TrackerConfig, load_tracker
 
 
@@ -139,7 +140,7 @@ def _tracking_job(job: tuple) -> Any:
     scenario, tracker, seed, name, with_shadows, true_forecast = job
     shadows = estimation.build_estimators(scenario, tracker) if with_shadows else None
     run = tracking.run_pipeline(scenario, tracker, seed, name, shadows=shadows, true_forecast=true_forecast)
-    return name + (TRUE_SUFFIX if true_forecast else ""), run
+    return name + (TRUE_SUFFIX if true_forecast is not None else ""), run
 
 
 def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], progress) -> dict[str, list]:
@@ -147,16 +148,16 @@ def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], prog
     `true_forecast_pipelines` once more with the true future as their forecast."""
     ref = tracker.tracking.reference_pipeline
     pipes = tracker.tracking.pipelines
-    variants = [(name, False) for name in pipes] + [
-        (name, True) for name in tracker.tracking.true_forecast_pipelines if name in pipes
+    variants: list[tuple[str, TrueFutureKind | None]] = [(name, None) for name in pipes] + [
+        (name, "truth") for name in tracker.tracking.true_forecast_pipelines if name in pipes
     ]
     jobs = [
-        (scenario, tracker, seed, name, name == ref and not true, true)
+        (scenario, tracker, seed, name, name == ref and true is None, true)
         for name, true in variants
         for seed in seeds
     ]
     tick = progress("tracking", len(jobs)) if progress else None
-    out: dict[str, list] = {name + (TRUE_SUFFIX if true else ""): [] for name, true in variants}
+    out: dict[str, list] = {name + (TRUE_SUFFIX if true is not None else ""): [] for name, true in variants}
     workers = min(len(jobs), os.cpu_count() or 1)
     ctx = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:

@@ -59,12 +59,12 @@ def run_pipeline(
     name: str,
     controller_params: dict | None = None,
     shadows: dict | None = None,
-    true_forecast: bool | TrueFutureKind = False,
+    true_forecast: TrueFutureKind | None = None,
     tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
-    """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the truth
-    (`runtime.sim.true_future`): the controller's own floor on the same loop. True is "truth";
-    "drift" leaves the drone's jitter out of that future."""
+    """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the true
+    future (`runtime.sim.true_future`): the controller's own floor on the same loop. "truth" is
+    the drone's path; "drift" leaves the drone's jitter out of it."""
     pipe = tracker.tracking.pipelines[name]
     est = make_estimator(
         pipe.estimator,
@@ -74,8 +74,8 @@ def run_pipeline(
         f"{tracker.source}: tracking.pipelines.{name}",
     )
     pred = (
-        TrueFuture(make_world(scenario, seed), "truth" if true_forecast is True else true_forecast)
-        if true_forecast
+        TrueFuture(make_world(scenario, seed), true_forecast)
+        if true_forecast is not None
         else make_predictor(pipe.predictor, tracker.pipeline_predictor_params(name))
     )
     params = controller_params if controller_params is not None else tracker.pipeline_controller_params(name)

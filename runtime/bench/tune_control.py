@@ -127,7 +127,7 @@ def evaluate(
     *,
     workers: int | None = None,
     progress: Callable[[], None] | None = None,
-    true_forecast: bool | TrueFutureKind = False,
+    true_forecast: TrueFutureKind | None = None,
 ) -> list[dict[str, Any]]:
     """Closed-loop statistics of each full parameter set in `candidates` on `pipeline`, over
     `seeds`; one entry per candidate (seed-averaged, `tracking_stats` form, plus "score"). With
@@ -236,7 +236,7 @@ def tune_cascade(
     space: Mapping[str, Sequence[Any]] | None = None,
     progress: Callable[[], None] | None = None,
     workers: int | None = None,
-    true_forecast: bool | TrueFutureKind = False,
+    true_forecast: TrueFutureKind | None = None,
 ) -> dict[str, Any]:
     """The shared longitudinal cascade, tuned once for every controller: each grid point is run
     with each controller (its lateral parameters as in the tracker file) on that controller's
@@ -304,7 +304,7 @@ def tune_controllers(
     grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
     workers: int | None = None,
     pipeline: str | None = None,
-    true_forecast: bool | TrueFutureKind = False,
+    true_forecast: TrueFutureKind | None = None,
 ) -> dict[str, dict[str, Any]]:
     """{name: {"best": params, "score": x, "stages": {...}, "pipeline": p, "table": [(params,
     score), ...]}} for each name's grid (default `runtime.controller.TUNING_GRID`, and

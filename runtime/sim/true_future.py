@@ -10,7 +10,7 @@ is the forecast's.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -35,6 +35,8 @@ class TrueFuture:
     name = "true_future"
 
     def __init__(self, world: World, kind: TrueFutureKind = "truth") -> None:
+        if kind not in get_args(TrueFutureKind):
+            raise ValueError(f"true future kind {kind!r}: one of {', '.join(get_args(TrueFutureKind))}")
         self.world = world if kind == "truth" else without_jitter(world)
 
     def predict(self, history: History, query_t: np.ndarray) -> Forecast:
