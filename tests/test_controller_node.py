@@ -137,3 +137,35 @@ def test_a_forecast_horizon_within_the_prediction_timeout_is_a_config_error() ->
     short = load_tracker(overrides={"tracking.forecast_horizon_s": 0.3})
     with pytest.raises(ConfigError, match=r"tracking.forecast_horizon_s \(0.3 s\) must exceed"):
         check_forecast_covers_timeout(short, 0.5)
+
+
+def test_a_vehicle_beyond_what_the_command_frame_carries_is_a_config_error() -> None:
+    from runtime.drivers.can.codec import CanCodec
+    from runtime.errors import ConfigError
+    from runtime.nodes.controller import check_vehicle_fits_can
+    from runtime.vehicle.params import load_vehicle
+
+    codec = CanCodec()  # deploy/can/ugv.dbc: steering +-0.6 rad, speed +-3 m/s
+    check_vehicle_fits_can(load_vehicle(), "ugv.toml", codec)  # the shipped 0.5 rad, 2.5 m/s
+    wide = load_vehicle(overrides={"steering.max_angle": 0.8})
+    with pytest.raises(
+        ConfigError, match=r"ugv.toml: steering.max_angle \(0.8\) exceeds .* UGV_Command.SteerFront"
+    ):
+        check_vehicle_fits_can(wide, "ugv.toml", codec)
+    fast = load_vehicle(overrides={"drive.max_speed": 4.0})
+    with pytest.raises(ConfigError, match=r"drive.max_speed \(4\) exceeds .* UGV_Command.SpeedSetpoint"):
+        check_vehicle_fits_can(fast, "ugv.toml", codec)
+
+
+def test_a_vehicle_steering_beyond_the_bus_bound_is_refused_at_load() -> None:
+    # A limit above control/command's bound (1 rad) made every tick of a tight turn raise in the
+    # controller node (the command message refused the steer) and the vehicle went to standby.
+    from runtime.errors import ConfigError
+    from runtime.vehicle.params import load_vehicle
+
+    with pytest.raises(
+        ConfigError, match=r"ugv.toml: 1 invalid.*\n  steering.max_angle: Input should be less"
+    ):
+        load_vehicle(overrides={"steering.max_angle": 1.2})
+    with pytest.raises(ConfigError, match=r"drive.max_speed: Input should be less"):
+        load_vehicle(overrides={"drive.max_speed": 25.0})

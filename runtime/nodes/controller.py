@@ -22,6 +22,7 @@ import numpy as np
 
 from runtime.controller import make_controller
 from runtime.controller.base import VehicleState
+from runtime.drivers.can.codec import COMMAND, CanCodec
 from runtime.errors import ConfigError
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes import pose_history
@@ -33,7 +34,7 @@ from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
 from runtime.safety.hooks import UPDATED, govern_command
 from runtime.tracker_config import TrackerConfig, load_tracker, vehicle_path
-from runtime.vehicle.params import load_vehicle
+from runtime.vehicle.params import VehicleParams, load_vehicle
 
 log = logging.getLogger(__name__)
 
@@ -187,6 +188,25 @@ def check_forecast_covers_timeout(tracker: TrackerConfig, prediction_timeout_s: 
         )
 
 
+def check_vehicle_fits_can(vehicle: VehicleParams, vehicle_source: str, codec: CanCodec) -> None:
+    """ConfigError unless the command frame carries the vehicle's whole steering and speed range:
+    the CAN driver clamps a command to the DBC's range (and counts it), so a vehicle file whose
+    limits exceed it would have the controller plan with steering the wheels are never sent."""
+    checks = (
+        ("steering.max_angle", vehicle.steering.max_angle, "SteerFront"),
+        ("steering.max_angle", vehicle.steering.max_angle, "SteerRear"),
+        ("drive.max_speed", vehicle.drive.max_speed, "SpeedSetpoint"),
+    )
+    for field, limit, signal in checks:
+        rng = codec.range(COMMAND, signal)
+        if not rng.contains(limit) or not rng.contains(-limit):
+            raise ConfigError(
+                f"{vehicle_source}: {field} ({limit:g}) exceeds what {codec.dbc_path} carries in"
+                f" {COMMAND}.{signal} ([{rng.minimum:g}, {rng.maximum:g}]): the CAN driver would clamp"
+                " the controller's commands"
+            )
+
+
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
@@ -196,6 +216,7 @@ def run(ctx: NodeContext) -> int:
     pipe = tracker.pipeline(dep.control.pipeline)
     params = tracker.pipeline_controller_params(dep.control.pipeline)
     vehicle = load_vehicle(vehicle_path(tracker))
+    check_vehicle_fits_can(vehicle, str(vehicle_path(tracker)), CanCodec(str(dep.resolve(dep.can.dbc))))
 
     def new_core(name: str) -> ControllerCore:
         ctl = make_controller(pipe.controller, params, vehicle)

@@ -13,6 +13,7 @@ from pathlib import Path
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
+from runtime.messages import MAX_SPEED_MPS, MAX_STEER_RAD
 
 
 class Geometry(Frozen):
@@ -45,8 +46,13 @@ class Tyres(Frozen):
 
 
 class Steering(Frozen):
+    # At most what a control/command message may carry (runtime.messages): a larger limit would
+    # let the controller compute commands that its own bus refuses, every tick of a tight turn.
     max_angle: float = Field(
-        0.5, gt=0, lt=math.pi / 2, description="|delta| limit (front; rear = -front), rad"
+        0.5,
+        gt=0,
+        le=MAX_STEER_RAD,
+        description=f"|delta| limit (front; rear = -front), rad; at most {MAX_STEER_RAD:g} (the bus's bound)",
     )
     max_rate: float = Field(1.2, gt=0, description="|d delta / dt| limit of the steering motor, rad/s")
     tau: float = Field(0.1, ge=0, description="first-order lag of the steering servo, s (0: rate limit only)")
@@ -54,7 +60,12 @@ class Steering(Frozen):
 
 class Drive(Frozen):
     speed_tau: float = Field(0.35, gt=0, description="first-order time constant of the speed response, s")
-    max_speed: float = Field(2.5, gt=0, description="forward speed limit, m/s")
+    max_speed: float = Field(
+        2.5,
+        gt=0,
+        le=MAX_SPEED_MPS,
+        description=f"forward speed limit, m/s; at most {MAX_SPEED_MPS:g} (the bus's bound)",
+    )
     max_accel: float = Field(1.0, gt=0, description="acceleration limit, m/s^2")
     max_decel: float = Field(2.0, gt=0, description="deceleration limit (a positive number), m/s^2")
     # A safety stop (the ECU's command timeout, Standby, E-stop) bypasses the comfort speed loop:
