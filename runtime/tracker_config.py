@@ -13,11 +13,12 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, ValidationInfo, field_validator
 
 from runtime.config import Frozen, load, naming_overrides
 from runtime.errors import ConfigError
 from runtime.estimator.observation import SensorNoise
+from runtime.messages import MAX_PREDICTION_POINTS
 
 
 class SensorModel(Frozen):
@@ -110,6 +111,22 @@ class TrackingSettings(Frozen):
     warmup_s: float = Field(2.0, ge=0, description="acquisition: tracking errors are counted after this, s")
     forecast_horizon_s: float = Field(2.0, gt=0, description="how far the controller's forecast reaches, s")
     forecast_step_s: float = Field(0.1, gt=0, description="spacing of the forecast's points, s")
+
+    @field_validator("forecast_step_s")
+    @classmethod
+    def _forecast_fits_a_message(cls, step: float, info: ValidationInfo) -> float:
+        # The tracker publishes the forecast as one target/prediction message: a finer grid than
+        # the message holds loaded, and then every prediction was withheld as invalid.
+        horizon = info.data.get("forecast_horizon_s")
+        if horizon is None:  # itself invalid: reported on its own
+            return step
+        points = math.floor((horizon + 1e-9) / step) + 1
+        if points > MAX_PREDICTION_POINTS:
+            raise ValueError(
+                f"{points} forecast points over forecast_horizon_s {horizon:g} s; a target/prediction"
+                f" message carries at most {MAX_PREDICTION_POINTS}"
+            )
+        return step
 
 
 class TrackerConfig(Frozen):

@@ -92,3 +92,27 @@ def test_an_estimate_with_an_implausible_velocity_goes_out_without_it() -> None:
     assert est is not None and (est.x, est.y) == (3.0, 0.0)
     assert est.vx is None and est.vy is None
     assert core.refused["estimate_velocity_implausible"] == 1
+
+
+def test_a_forecast_grid_finer_than_a_message_holds_is_refused_at_load() -> None:
+    """The tracker publishes its forecast as one target/prediction message: a grid of more points
+    than the message carries loaded, and then every prediction was withheld as invalid."""
+    import pytest
+
+    from runtime.errors import ConfigError
+    from runtime.messages import MAX_PREDICTION_POINTS
+    from runtime.tracker_config import load_tracker
+
+    edge = 2.0 / (MAX_PREDICTION_POINTS - 1)  # the shipped 2 s horizon in exactly 500 points
+    cfg = load_tracker(overrides={"tracking.forecast_step_s": edge})
+    core = _core()
+    core.offsets = np.arange(0.0, cfg.tracking.forecast_horizon_s + 1e-9, edge)
+    assert core.offsets.size == MAX_PREDICTION_POINTS
+    for k in range(20):  # the largest grid the file allows goes out
+        det = Detection.hit(T0 + 0.1 * k, 3.0, 0.0).model_copy(update={"seq": k})
+        pred, finish = core.step_prediction_first(det, _still(det.stamp))
+        finish()
+    assert pred is not None and len(pred.t) == MAX_PREDICTION_POINTS
+    assert core.refused["prediction_invalid"] == 0
+    with pytest.raises(ConfigError, match=r"tracking.forecast_step_s: .*572 forecast points .* at most 500"):
+        load_tracker(overrides={"tracking.forecast_step_s": 0.0035})
