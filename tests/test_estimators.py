@@ -194,6 +194,37 @@ def test_contract_every_estimator(name):
     assert not est.step(frame(10.0), ORIGIN).valid
 
 
+@pytest.mark.parametrize("stamp", [math.nan, math.inf, -math.inf])
+def test_a_frame_with_a_non_finite_stamp_is_refused_where_it_is_made(stamp):
+    # Inside a filter a stamp of inf froze its clock for good: no later frame was newer than it.
+    with pytest.raises(ValueError, match=r"lidar frame stamp .* is not finite"):
+        LidarFrame(stamp, np.array([1.0, 0.0]))
+
+
+@pytest.mark.parametrize("position", [[1.0], 1.0, [[1.0], [0.0]], [1.0, 0.0, 0.0]])
+def test_a_frame_whose_position_is_not_two_numbers_is_refused(position):
+    # The paper EKF took a one-element position, broadcast to both axes, as a detection.
+    with pytest.raises(ValueError, match="position must be 2 numbers"):
+        LidarFrame(1.0, position)
+    assert LidarFrame(1.0, [1.0, 2.0]).position.tolist() == [1.0, 2.0]  # a sequence is converted
+
+
+@pytest.mark.parametrize("name", sorted(set(ESTIMATORS) - {"mean_filter"}))  # it has no motion to restart
+def test_a_frame_older_than_the_belief_starts_a_new_track(name):
+    """What reaches an estimator older than its belief is a clock stepped back (the node's stamp
+    guard drops late frames and forgets its last stamp when the clock steps back): the stamps no
+    longer compare, so the track restarts there. Fused as current, a frame 1 s old and 5 m off
+    moved the paper EKF's estimate 1.5 m."""
+    est = make_estimator(name, {}, NO_MOUNT, SensorNoise(0.05, 0.01, 0.003))
+    for k in range(20):
+        est.step(frame(10.0 + 0.1 * k, [1.0 + 0.1 * k, 0.0]), ORIGIN)
+    late = est.step(frame(11.0, [8.0, 0.0]), ORIGIN)
+    assert late.status == "init" and late.position.tolist() == pytest.approx([8.0, 0.0])
+    after = est.step(frame(11.1, [8.1, 0.0]), ORIGIN)
+    assert after.status == "updated"
+    assert not est.step(frame(5.0), ORIGIN).valid  # older and nothing seen: waiting, not a coast
+
+
 def test_unknown_estimator_and_bad_params():
     with pytest.raises(ConfigError, match=r"known: .*ekf"):
         make_estimator("kalman9000", {}, NO_MOUNT, SensorNoise(0.05))

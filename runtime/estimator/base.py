@@ -7,6 +7,7 @@ still a call: the estimator predicts through it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -26,10 +27,25 @@ class Odometry:
 
 @dataclass(frozen=True)
 class LidarFrame:
-    """One lidar frame: the sensor's stamp and the target in Sigma_T, or None when not detected."""
+    """One lidar frame: the sensor's stamp and the target in Sigma_T, or None when not detected.
+
+    A frame is checked where it is made: a non-finite stamp or a position that is not two numbers
+    is a ValueError. Inside an estimator the first froze the filter's clock for good (a stamp of
+    inf: no frame after it is ever newer), and the paper EKF took a one-element position broadcast
+    to both axes as a detection. A NaN or infinite coordinate is a frame without a detection, as
+    before: the estimators predict through it."""
 
     t: float
     position: np.ndarray | None  # (2,) metres in the turntable frame
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.t):
+            raise ValueError(f"lidar frame stamp {self.t!r} is not finite")
+        if self.position is not None:
+            position = np.asarray(self.position, dtype=float)
+            if position.shape != (2,):
+                raise ValueError(f"lidar frame position must be 2 numbers (x, y), got shape {position.shape}")
+            object.__setattr__(self, "position", position)
 
 
 @dataclass(frozen=True)

@@ -106,7 +106,8 @@ class PaperEkf:
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         z = frame.position
         has_z = z is not None and bool(np.all(np.isfinite(z)))
-        if self.x is None or frame.t - self.t > self.params.max_dt:
+        # A frame older than the belief starts a new track, as a long gap does (GatedFilter.step)
+        if self.x is None or frame.t - self.t > self.params.max_dt or frame.t < self.t:
             if not has_z:
                 self.x = None
                 return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")

@@ -124,7 +124,11 @@ class GatedFilter:
         z = frame.position
         # math, not np.isfinite + np.all: two numpy calls cost ~40 us more on a cold cache
         has_z = z is not None and all(map(math.isfinite, z.tolist()))
-        if self.s is None or frame.t - self.t > self.params.max_dt:
+        # A frame older than the belief starts a new track, as a long gap does. The tracker node's
+        # StampGuard drops late frames, so what reaches here older is a clock stepped back (the
+        # guard forgets its last stamp then): fused as current, a late detection moved the
+        # estimate to where the target had been, and the track's stamps no longer compare.
+        if self.s is None or frame.t - self.t > self.params.max_dt or frame.t < self.t:
             if not has_z:
                 self.s = None
                 return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
