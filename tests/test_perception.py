@@ -207,6 +207,21 @@ def test_malformed_pointcloud2_is_rejected():
     assert exc.value.reason == "layout"
 
 
+def test_a_pointcloud2_point_step_beyond_any_layout_is_rejected():
+    # From 2^31 bytes a point numpy's dtype raised its own ValueError ("integer won't fit into a
+    # C int"), which escaped the bridge uncounted; an empty cloud reached it with any point_step.
+    wide = encode_pointcloud2(1.0, np.zeros((2, 3)), point_step=5000)
+    empty = encode_pointcloud2(1.0, np.zeros((0, 3)), point_step=5000)
+    step = (5000).to_bytes(4, "little")
+    assert empty.count(step) == 1  # the point_step field (row_step is 0)
+    huge = empty.replace(step, (2**31).to_bytes(4, "little"))
+    for data in (wide, empty, huge):
+        with pytest.raises(CloudRejected) as exc:
+            decode_pointcloud2(data)
+        assert exc.value.reason == "layout" and "point_step" in exc.value.detail
+    assert len(decode_pointcloud2(encode_pointcloud2(1.0, np.zeros((2, 3)), point_step=4096))) == 2
+
+
 # -- clustering, selection, loss -------------------------------------------------------------
 
 

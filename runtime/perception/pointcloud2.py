@@ -29,6 +29,7 @@ from runtime.perception.cloud import MAX_CLOUD_BYTES, MAX_CLOUD_POINTS, CloudRej
 DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 NUMPY_TO_DATATYPE = {v: k for k, v in DATATYPES.items()}
 _MAX_FIELDS = 64
+_MAX_POINT_STEP = 4096  # bytes a point: real layouts are 16-64 (numpy's dtype refuses 2^31 and up)
 _MAX_STRING = 1024
 # The largest serialized message taken: a PointCloud2 row may carry more than x y z intensity
 # (ring, time, padding), so twice the bus layout's limit for the same number of points.
@@ -118,6 +119,8 @@ def decode_pointcloud2(data: bytes | bytearray | memoryview) -> PointCloud:
             f"{len(payload)} data bytes for {height} x {width} points, point_step {point_step}, "
             f"row_step {row_step}",
         )
+    if point_step > _MAX_POINT_STEP:
+        raise CloudRejected("pointcloud2", "layout", f"point_step {point_step} > {_MAX_POINT_STEP} bytes")
     missing = [c for c in "xyz" if c not in fields]
     if missing:
         raise CloudRejected("pointcloud2", "layout", f"no field {', '.join(missing)}")
