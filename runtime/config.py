@@ -59,13 +59,31 @@ def _plain(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not a config value")
 
 
+def _where_unplain(value: Any, at: str = "") -> str | None:
+    """The dotted key of the first value JSON cannot carry (a TOML date or time), or None."""
+    if isinstance(value, Mapping):
+        for key, item in value.items():
+            found = _where_unplain(item, f"{at}.{key}" if at else str(key))
+            if found is not None:
+                return found
+    elif isinstance(value, list | tuple):
+        for i, item in enumerate(value):
+            found = _where_unplain(item, f"{at}[{i}]")
+            if found is not None:
+                return found
+    elif not isinstance(value, str | int | float | bool | type(None)) and not hasattr(value, "item"):
+        return at
+    return None
+
+
 def validate(model: type[M], data: Mapping[str, Any], source: str) -> M:
     # Through JSON so that strict mode judges the file's own types (an array is a tuple there,
     # while in Python mode strict refuses a list for a tuple field).
     try:
         text = json.dumps(data, default=_plain)
     except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{source}: {exc}") from None
+        where = _where_unplain(data)
+        raise ConfigError(f"{source}: {where}: {exc}" if where else f"{source}: {exc}") from None
     try:
         return model.model_validate_json(text, strict=True)
     except ValidationError as exc:

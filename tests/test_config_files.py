@@ -4,6 +4,7 @@ file and the field, at load, before a node starts."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -43,6 +44,20 @@ def test_a_bad_value_is_refused_with_file_and_field(tmp_path: Path, text: str, f
     with pytest.raises(ConfigError) as err:
         load_deployment(path)
     assert str(path) in str(err.value) and f"{field}: Input should be a {says}" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("[control]\nprediction_timeout_s = 1979-05-27\n", "control.prediction_timeout_s"),
+        ("[perception]\nmount_x = 07:32:00\n", "perception.mount_x"),
+        ('[sim]\nstart_when_up = ["tracker", 1979-05-27T07:32:00Z]\n', "sim.start_when_up[1]"),
+    ],
+)
+def test_a_toml_date_or_time_is_refused_with_file_and_field(tmp_path: Path, text: str, field: str) -> None:
+    path = _deployment(tmp_path, text)
+    with pytest.raises(ConfigError, match=re.escape(f"{path}: {field}: ") + r"\w+ is not a config value$"):
+        load_deployment(path)
 
 
 @pytest.mark.parametrize(
