@@ -212,3 +212,25 @@ end_s = 10.0
     ]  # fmt: skip
     assert paper_scenario.stage_kind(paper_scenario.duration_s) == "unstaged"
     assert load_scenario(write(tmp_path, MINIMAL, "plain.toml")).stage_kind(5.0) == "overall"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "says"),
+    [
+        # Files that validated, then asked the track for more samples than the machine holds:
+        # a MemoryError (1.9 TiB, 782 GiB) and, for a radius of 5e-324, an OverflowError.
+        (
+            {"track.kind": "sine", "track.wavelength_m": 1e-3},
+            r"path points .*track.amplitude_m / track.wavelength_m",
+        ),
+        ({"duration_s": 1e9}, r"1e\+11 time samples \(at most 2e\+07\): see duration_s"),
+        (
+            {"track.kind": "figure_eight", "track.radius_m": 5e-324},
+            r"track.radius_m: Input should be greater",
+        ),
+    ],
+)
+def test_a_track_beyond_what_a_machine_holds_is_a_config_error(overrides: dict, says: str) -> None:
+    with pytest.raises(ConfigError, match=says):
+        build_track(load_scenario(None, overrides))
+    assert build_track(load_scenario(None, {"track.kind": "figure_eight", "track.radius_m": 0.1})).t.size > 0

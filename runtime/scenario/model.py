@@ -44,7 +44,9 @@ class TrackSpec(Frozen):
     heading_deg: FiniteFloat = Field(0.0, description="initial direction (recorded tracks: rotation)")
     # arc: a straight lead-in, then a circle
     lead_in_m: NonNegFloat = Field(0.0, description="arc: straight length before the turn, m")
-    radius_m: PositiveFloat = Field(10.0, description="arc / figure_eight: radius, m")
+    radius_m: float = Field(
+        10.0, ge=0.1, allow_inf_nan=False, description="arc / figure_eight: radius, m (at least 0.1)"
+    )
     turn: Literal["left", "right"] = Field("left", description="arc: direction of the turn")
     # sine
     amplitude_m: NonNegFloat = Field(2.0, description="sine: lateral amplitude, m")

@@ -16,6 +16,7 @@ from runtime.errors import ConfigError
 from runtime.geometry import rotation
 from runtime.scenario.model import Scenario, TrackSpec
 
+_MAX_SAMPLES = 20_000_000  # a track's samples or polyline points: ~55 h at 1 m/s; 160 MB an array
 _POLYLINE_STEP_M = 0.01  # chord sag on a 5 m radius at this step is 2.5e-6 m: far below any noise
 
 
@@ -49,9 +50,22 @@ class NominalTrack:
         return np.stack([np.interp(t, self.t, d[:, 0]), np.interp(t, self.t, d[:, 1])], -1)
 
 
-def _shape_polyline(spec: TrackSpec, length: float) -> np.ndarray:
+def _bounded(n: float, what: str, fields: str, scenario: str) -> int:
+    """`n` samples as an int, or a ConfigError naming the scenario fields that set it: a file that
+    validates can still ask for more samples than a machine holds (MemoryError, OverflowError)."""
+    if not n <= _MAX_SAMPLES:
+        raise ConfigError(
+            f"scenario {scenario!r}: the track needs {n:.3g} {what} (at most {_MAX_SAMPLES:g}): see {fields}"
+        )
+    return int(n)
+
+
+def _shape_polyline(spec: TrackSpec, length: float, scenario: str) -> np.ndarray:
     """A dense polyline of the shape in its own frame (start at the origin, heading +x)."""
-    n = max(2, math.ceil(length / _POLYLINE_STEP_M) + 1)
+    n = max(
+        2,
+        _bounded(math.ceil(length / _POLYLINE_STEP_M) + 1, "path points", _PATH_FIELDS[spec.kind], scenario),
+    )
     s = np.linspace(0.0, length, n)
     if spec.kind == "straight":
         return np.stack([s, np.zeros_like(s)], -1)
@@ -104,10 +118,20 @@ def _place(xy: np.ndarray, spec: TrackSpec) -> np.ndarray:
     return xy @ rotation(math.radians(spec.heading_deg)).T + np.array([spec.start.x, spec.start.y])
 
 
+_PATH_FIELDS = {
+    "straight": "duration_s, track.speed_mps",
+    "arc": "duration_s, track.speed_mps",
+    "sine": "duration_s, track.speed_mps, track.amplitude_m / track.wavelength_m",
+    "figure_eight": "duration_s, track.speed_mps",
+    "waypoints": "duration_s, track.speed_mps",
+}
+
+
 def build_track(scenario: Scenario, dt: float = 0.01) -> NominalTrack:
     """The scenario's nominal track, sampled every dt seconds over its duration (plus a margin)."""
     spec = scenario.track
     duration = scenario.duration_s + 5.0  # predictions look ahead past the end
+    _bounded(duration / dt, "time samples", "duration_s", scenario.name)
     if spec.kind in ("csv", "tlog"):
         from runtime.scenario import recorded
 
@@ -124,5 +148,5 @@ def build_track(scenario: Scenario, dt: float = 0.01) -> NominalTrack:
     length = spec.speed_mps * duration * 1.05 + 1.0
     if spec.kind == "sine":
         length *= 1.0 + (2.0 * np.pi * spec.amplitude_m / spec.wavelength_m) ** 2
-    track = _walk(_shape_polyline(spec, length), spec, duration, dt)
+    track = _walk(_shape_polyline(spec, length, scenario.name), spec, duration, dt)
     return NominalTrack(track.t, _place(track.xy, spec))
