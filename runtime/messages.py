@@ -370,8 +370,8 @@ KEYS: Mapping[str, KeySpec] = {
     "vehicle/pose": KeySpec(VehiclePose, 50.0, "localization (sim: world)", "pose of the UGV"),
     "vehicle/status": KeySpec(VehicleStatus, 50.0, "CAN driver", "one per ECU status frame"),
     "target/truth": KeySpec(TargetTruth, 10.0, "MAVLink bridge", "one per GLOBAL_POSITION_INT"),
-    "target/estimate": KeySpec(TargetEstimate, 10.0, "estimator", "one per lidar frame"),
-    "target/prediction": KeySpec(TargetPrediction, 10.0, "predictor", "one per estimate"),
+    "target/estimate": KeySpec(TargetEstimate, 10.0, "tracker", "one per lidar frame"),
+    "target/prediction": KeySpec(TargetPrediction, 10.0, "tracker", "one per estimate"),
     "control/command": KeySpec(ControlCommand, 20.0, "controller", "one per control tick (dt 0.05 s)"),
 }
 
