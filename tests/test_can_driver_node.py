@@ -103,6 +103,39 @@ def test_the_watchdog_frame_goes_only_after_a_silence_and_keeps_an_estop():
         assert modes == [Mode.STANDBY, Mode.ESTOP, Mode.ESTOP, Mode.ESTOP, Mode.ESTOP]
 
 
+def test_an_auto_after_an_estop_does_not_make_the_stop_frames_release_the_latch():
+    """Estop, then Auto (the latched ECU ignores it): the watchdog's and the stop's frames stay
+    Estop until a deliberate Standby command. They followed the last frame's mode: a Standby
+    watchdog frame released the ECU's latch and the next Auto drove at 1 m/s."""
+    channel = f"ugv-{uuid.uuid4().hex}"
+    now = [100.0]
+    with (
+        open_bus(BusConfig(interface="virtual", channel=channel)) as bus,
+        open_bus(BusConfig(interface="virtual", channel=channel)) as ecu,
+    ):
+        sender = CommandSender(CanDriver(bus), clock=lambda: now[0])
+        sender.send(0.0, 0.0, Mode.ESTOP)
+        sender.send(1.0, 0.0, Mode.AUTO)
+        now[0] += 0.3
+        assert sender.send_stop_if_silent(0.25) and sender.stop_mode() is Mode.ESTOP
+        sender.send(0.0, 0.0, Mode.STANDBY)  # the deliberate release
+        assert sender.stop_mode() is Mode.STANDBY
+        sender.send(0.0, 0.0, Mode.ESTOP)
+        sender.send(1.0, 0.0, Mode.AUTO)
+        assert sender.stop() == 2
+        modes = [f.mode for f in _commands(ecu, 0.05)]
+        assert modes == [
+            Mode.ESTOP,
+            Mode.AUTO,
+            Mode.ESTOP,
+            Mode.STANDBY,
+            Mode.ESTOP,
+            Mode.AUTO,
+            Mode.ESTOP,
+            Mode.ESTOP,
+        ]
+
+
 def test_a_gone_bus_server_sets_lost_within_the_timeout():
     with SimBusThread() as hub:
         bus = open_bus(sim_bus_config(hub.port))

@@ -82,6 +82,9 @@ class CommandSender:
         self._lock = threading.Lock()
         self.lost = threading.Event()
         self.last_mode: Mode | None = None  # of the last frame that left
+        # The ECU's e-stop latch as this sender left it: set by an Estop frame, released only by a
+        # deliberate Standby command (`send`), not by an Auto the latched ECU ignores
+        self.estop_latched = False
         self.last_error: DriverError | None = None
         self.last_command_t = -math.inf  # the clock's time of the last command that left
         self._stopped = False
@@ -93,6 +96,8 @@ class CommandSender:
             if self._stopped:
                 return None
             counter = self._send_locked(speed, steer, mode)
+            if Mode(mode) is Mode.STANDBY:
+                self.estop_latched = False
             self.last_command_t = self._clock()
             return counter
 
@@ -117,12 +122,17 @@ class CommandSender:
             raise
         self.watch.sent(self._clock())
         self.last_mode = Mode(mode)
+        if self.last_mode is Mode.ESTOP:
+            self.estop_latched = True
         return counter
 
     def stop_mode(self) -> Mode:
-        """The mode of a frame that stops the vehicle: Standby, or Estop after an Estop (a Standby
-        frame releases the ECU's e-stop latch, which only a deliberate Standby command may do)."""
-        return Mode.ESTOP if self.last_mode is Mode.ESTOP else Mode.STANDBY
+        """The mode of a frame that stops the vehicle: Standby, or Estop once an Estop has left
+        and no Standby command since (a Standby frame releases the ECU's e-stop latch, which only
+        a deliberate Standby command may do). Not the last frame's mode: after Estop, Auto (which
+        the latched ECU ignores) and a silence, a Standby watchdog frame released the latch and
+        the next Auto drove."""
+        return Mode.ESTOP if self.estop_latched else Mode.STANDBY
 
     def stop(self, frames: int = STOP_FRAMES) -> int:
         """Send the stop frames, speed 0, and nothing after them; returns how many left (0 on a
