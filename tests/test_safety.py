@@ -87,6 +87,30 @@ def test_governor_after_a_pause_in_auto_rises_from_the_measured_speed():
     assert out.mode == "auto" and out.speed <= p.resume_accel * 0.05 + 1e-9
 
 
+@pytest.mark.parametrize("step_back_s", [1.4, 7.0])
+def test_governor_a_wall_clock_stepped_back_does_not_end_a_stop(step_back_s):
+    """Lost since t = 0 and stopped at 3 s; then `now` steps back. `now - last_update` fell to 0
+    (or the stop's ramp ran backwards) and the stopped vehicle resumed at full speed (7 s back)
+    or crept at 0.35 m/s (1.4 s back) with the target still unseen."""
+    gov = SpeedGovernor()
+    measured = 1.0
+    for k in range(61):
+        st = gov.step(0.05 * k, 0.0, 0.001, 1.0, measured)
+        measured = abs(st.speed)
+    assert st.standby and st.speed == 0.0
+    back = [gov.step(3.0 - step_back_s + 0.05 * k, 0.0, 0.001, 1.0, 0.0) for k in range(1, 61)]
+    assert all(b.speed == 0.0 and b.standby for b in back), back[-1]
+    assert back[-1].lost_s == pytest.approx(3.0 + 59 * 0.05)  # the loss went on (the step's tick: 0)
+    now = 3.0 - step_back_s + 0.05 * 61
+    resumed = gov.step(now, now - 0.05, 0.001, 1.0, 0.0)  # a detection at last: rejoined smoothly
+    assert resumed.reason == "ok" and 0.0 < resumed.speed <= 0.05 + 1e-9
+
+
+def test_governor_a_non_finite_last_update_is_a_lost_target():
+    gov = SpeedGovernor()
+    assert gov.step(0.0, math.nan, 0.001, 1.0, 1.0).lost_s == math.inf  # it read as "seen now"
+
+
 def test_governor_slows_on_a_wide_covariance_and_refuses_nonsense():
     p = GovernorParams()
     gov = SpeedGovernor(p)

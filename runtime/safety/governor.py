@@ -70,7 +70,12 @@ class SpeedGovernor:
         self.params = params or GovernorParams()
         self._cap: float | None = None  # last |speed| cap handed out
         self._t: float | None = None
-        self._stop: tuple[float, float] | None = None  # (onset time, |speed| at onset)
+        self._stop: tuple[float, float] | None = None  # (onset on _elapsed, |speed| at onset)
+        # Time as the governor has lived it: `now`'s forward steps summed, so that a wall clock
+        # stepped back neither restarts the stop's ramp nor shortens a loss (below)
+        self._elapsed = 0.0
+        self._seen: float | None = None  # the last_update of the previous tick
+        self._lost = math.inf  # lost_s of the previous tick
         self.stops = 0  # controlled stops begun (for diagnostics)
         self.last: GovernorState | None = None  # the latest decision (for diagnostics)
 
@@ -81,16 +86,26 @@ class SpeedGovernor:
         for name, value in (("now", now), ("speed", speed), ("measured", measured)):
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value!r}")
-        lost_s = math.inf if last_update is None else max(0.0, now - last_update)
         dt = 0.0 if self._t is None else max(0.0, now - self._t)
         self._t = now
+        self._elapsed += dt
+        if last_update is None or not math.isfinite(last_update):
+            lost_s = math.inf  # never seen, or a stamp that says nothing: lost (NaN read as "now")
+        else:
+            lost_s = max(0.0, now - last_update)
+            if last_update == self._seen:
+                # No new detection since the last tick: the loss only grows. A wall clock stepped
+                # back took `now - last_update` to 0, and a stopped vehicle resumed at full speed.
+                lost_s = max(lost_s, self._lost + dt)
+        self._seen, self._lost = last_update, lost_s
         want = abs(speed)
         if lost_s > p.stop_after_s:
             if self._stop is None:
-                self._stop = (now, abs(measured) if self._cap is None else min(self._cap, abs(measured)))
+                v0 = abs(measured) if self._cap is None else min(self._cap, abs(measured))
+                self._stop = (self._elapsed, v0)
                 self.stops += 1
             onset, v0 = self._stop
-            cap = max(0.0, v0 - p.stop_decel * (now - onset))
+            cap = max(0.0, v0 - p.stop_decel * (self._elapsed - onset))
             self._cap = min(cap, want)
             at_rest = cap == 0.0 and abs(measured) < p.at_rest_mps
             reason = "lost" if at_rest else "stopping"
@@ -121,7 +136,10 @@ class SpeedGovernor:
         if self._cap is None or not (math.isfinite(now) and math.isfinite(measured)):
             return  # never governed yet (the start): the controller's own limits apply
         self._cap = min(self._cap, abs(measured))
+        if self._t is not None:
+            self._elapsed += max(0.0, now - self._t)
         self._t = now
 
     def reset(self) -> None:
-        self._cap = self._t = self._stop = None
+        self._cap = self._t = self._stop = self._seen = None
+        self._elapsed, self._lost = 0.0, math.inf
