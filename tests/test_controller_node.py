@@ -128,6 +128,26 @@ def test_a_fresh_prediction_whose_times_miss_the_tick_is_stale(shift: float, mod
     assert cmd.qp_status == ("solved" if mode == "auto" else "stale")
 
 
+@pytest.mark.parametrize(("pose_ahead", "pred_ahead"), [(5.0, 0.0), (0.0, 5.0)])
+def test_inputs_stamped_ahead_of_the_clock_are_stale(pose_ahead: float, pred_ahead: float) -> None:
+    """A wall clock stepped back leaves the last pose (or prediction) stamped in the future. Such
+    a pose never aged past the timeout: with no pose after it, every tick for 5 s was auto, the
+    vehicle dead-reckoned as standing still, and the cascade drove up to 2.5 m/s."""
+    core, _ = _shipped_core()
+    modes = []
+    for k in range(100):
+        t = T0 + 0.05 * k
+        pred = _moving_target(t, 1.5, speed=1.0)
+        if pred_ahead:
+            pred = pred.model_copy(update={"stamp": T0 + pred_ahead})
+        modes.append(core.tick(t, _at(T0 + pose_ahead if pose_ahead else t, 0.0, 1.0), pred, t).mode)
+    assert modes == ["standby"] * 100
+    t = T0 + 0.05 * 100
+    assert core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t).mode == "auto"
+    near = core.tick(t, _at(t + 0.04, 0.0, 1.0), _moving_target(t + 0.2, 1.5, speed=1.0), t)
+    assert near.mode == "auto"  # within what the subscriptions admit (0.05 s, 0.25 s ahead)
+
+
 def test_a_forecast_horizon_within_the_prediction_timeout_is_a_config_error() -> None:
     from runtime.errors import ConfigError
     from runtime.nodes.controller import check_forecast_covers_timeout

@@ -101,6 +101,11 @@ class ControllerCore:
             or pred is None
             or now - pose.stamp > self.pose_timeout_s
             or now - pred.stamp > self.prediction_timeout_s
+            # Stamped ahead of the clock by more than their subscriptions admit: a wall clock that
+            # stepped back. Such a pose never aged: the controller dead-reckoned a vehicle that
+            # did not move from it and drove on a pose that was never refreshed.
+            or pose.stamp - now > pose_history.POSE_MAX_FUTURE_S
+            or pred.stamp - now > FORECAST_START_SLACK_S
             # The forecast must cover the tick: one that ends before it would be extrapolated
             # for its speed feed-forward, one that starts well after it is not about now.
             or pred.t[-1] < now
