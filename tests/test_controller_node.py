@@ -135,17 +135,57 @@ def test_inputs_stamped_ahead_of_the_clock_are_stale(pose_ahead: float, pred_ahe
     vehicle dead-reckoned as standing still, and the cascade drove up to 2.5 m/s."""
     core, _ = _shipped_core()
     modes = []
-    for k in range(100):
+    for k in range(90):  # until each is 0.55 s ahead, beyond the subscriptions' 0.05 and 0.25 s
         t = T0 + 0.05 * k
         pred = _moving_target(t, 1.5, speed=1.0)
         if pred_ahead:
             pred = pred.model_copy(update={"stamp": T0 + pred_ahead})
         modes.append(core.tick(t, _at(T0 + pose_ahead if pose_ahead else t, 0.0, 1.0), pred, t).mode)
-    assert modes == ["standby"] * 100
+    assert modes == ["standby"] * 90
     t = T0 + 0.05 * 100
     assert core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t).mode == "auto"
     near = core.tick(t, _at(t + 0.04, 0.0, 1.0), _moving_target(t + 0.2, 1.5, speed=1.0), t)
     assert near.mode == "auto"  # within what the subscriptions admit (0.05 s, 0.25 s ahead)
+
+
+def test_a_stop_the_governor_makes_clears_the_controller_memory() -> None:
+    """5 s with the target lost: the governor holds the vehicle in standby, the wheels at 0. The
+    MPC's steering memory went on from the commands it computed (0.39 rad), and the first command
+    after reacquisition jumped there against its 0.06 rad increment bound."""
+    from runtime.safety import SpeedGovernor
+
+    core, _ = _shipped_core("mpc")
+    gov = SpeedGovernor()
+
+    def beside(t: float) -> TargetPrediction:  # 2 m ahead, 1.5 m to the left, moving at 1 m/s
+        return TargetPrediction(
+            stamp=t, t=tuple(t + 0.1 * k for k in range(21)), x=tuple(2.0 + 0.1 * k for k in range(21)),
+            y=(1.5,) * 21, method="atp",
+        )  # fmt: skip
+
+    for k in range(100):  # the last real detection at T0
+        t = T0 + 0.05 * k
+        cmd = core.governed(gov, core.tick(t, _at(t, 0.0, 0.0), beside(t), t), T0, 1e-3, 0.0)
+    assert cmd.mode == "standby" and not core.engaged and core.resets == 1
+    t += 0.05  # reacquired, the wheels still at 0
+    cmd = core.governed(gov, core.tick(t, _at(t, 0.0, 0.0), beside(t), t), t, 1e-3, 0.0)
+    assert cmd.mode == "auto" and 0.0 < cmd.steer <= core.controller.max_increment + 1e-9
+
+
+def test_a_non_finite_command_is_a_stop_that_clears_the_memory() -> None:
+    """A forecast the bus admits that overflows the cascade (1e5 m in 5e-324 s: an infinite target
+    speed): the NaN command raised out of the tick, and the cascade kept NaN as its last command,
+    so the next tick's rate limit let the speed jump from 0 to 2.5 m/s."""
+    core, _ = _shipped_core("mpc")
+    far = _moving_target(0.0, 10.0, speed=2.0)
+    assert core.tick(0.0, _at(0.0, 0.0, 0.0), far, 0.0).mode == "auto"
+    bad = TargetPrediction(
+        stamp=0.0, t=(0.0, 5e-324, 0.3), x=(1.0, 1e5, 1.5), y=(0.0, -1e5, 0.0), method="atp"
+    )
+    cmd = core.tick(0.0, _at(0.0, 0.0, 0.0), bad, 0.0)
+    assert (cmd.mode, cmd.qp_status, core.resets) == ("standby", "error", 1)
+    nxt = core.tick(0.05, _at(0.05, 0.0, 0.0), _moving_target(0.05, 10.0, speed=2.0), 0.05)
+    assert nxt.mode == "auto" and 0.0 < nxt.speed <= 5.0 * 0.05 + 1e-9  # the cascade's own 5 m/s^2
 
 
 def test_a_forecast_horizon_within_the_prediction_timeout_is_a_config_error() -> None:

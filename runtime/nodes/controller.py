@@ -15,6 +15,7 @@ it has, under the acceleration limits, not from the command it had before the st
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 
@@ -74,14 +75,44 @@ class ControllerCore:
         self.pose_timeout_s = pose_timeout_s
         self.engaged = False  # the last tick commanded auto: the controller's memory is of motion
         self.resets = 0  # memories cleared after a stop (diagnostics)
+        self._held = False  # the speed governor holds the vehicle stopped (`governed`)
 
-    def _disengaged(self, cmd: ControlCommand) -> ControlCommand:
+    def disengage(self, cmd: ControlCommand) -> ControlCommand:
+        """`cmd`, a command that stops the vehicle, after forgetting the controller's memory of
+        motion (once per stop). The node calls it too when the speed governor turned the tick's
+        command into a stop: the core did not see that stop, and the MPC's steering memory went
+        on from commands the held wheels never followed (0.39 rad after 5 s, and the first
+        command after reacquisition jumped there against a 0.06 rad increment bound)."""
         if self.engaged:
             self.controller.reset()
             self.resets += 1
             self.engaged = False
             log.info("%s: stopped (%s): memory cleared, %d so far", self.name, cmd.qp_status, self.resets)
         return cmd
+
+    def governed(
+        self,
+        governor: SpeedGovernor,
+        cmd: ControlCommand,
+        last_update: float | None,
+        cov_trace: float,
+        measured: float,
+    ) -> ControlCommand:
+        """The tick's command under the speed governor (runtime.safety.hooks.govern_command); a
+        stop the governor makes disengages the controller as the core's own stops do, counted
+        once per stop. The core's tick does not see that stop and computes on: the memory is
+        cleared again at every tick the governor holds, or it would drift from commands the held
+        wheels never follow."""
+        cmd = govern_command(governor, cmd, last_update, cov_trace, measured)
+        if cmd.mode == "auto":
+            self._held = False
+            return cmd
+        if self._held and self.engaged:  # the same stop, held: forget quietly
+            self.controller.reset()
+            self.engaged = False
+            return cmd
+        self._held = True
+        return self.disengage(cmd)
 
     def tick(
         self,
@@ -124,7 +155,7 @@ class ControllerCore:
         wait = {"wait_ms": max(0.0, (until - pred_arrival) * 1e3)} if fresh else {}
         if stale:
             steer = pose.steering if pose is not None else 0.0
-            return self._disengaged(
+            return self.disengage(
                 ControlCommand(
                     stamp=now,
                     speed=0.0,
@@ -146,9 +177,14 @@ class ControllerCore:
         forecast = Forecast(np.asarray(pred.t), xy)
         try:
             out = self.controller.step(state, forecast)
+            if not (math.isfinite(out.command.speed) and math.isfinite(out.command.steer)):
+                # A forecast the bus admits can still overflow the arithmetic (a 1e5 m step in
+                # 5e-324 s: an infinite target speed): the command message refused the NaN out of
+                # the core, and the cascade kept it as its last command, with no rate limit after.
+                raise FloatingPointError(f"non-finite command {out.command}")
         except Exception:  # the core must not raise; if it does, the vehicle stops, the node lives
             log.exception("%s step failed: commanding standby", self.name)
-            return self._disengaged(
+            return self.disengage(
                 ControlCommand(
                     stamp=now,
                     speed=0.0,
@@ -176,7 +212,7 @@ class ControllerCore:
             **wait,
         )
         if mode != "auto":
-            return self._disengaged(cmd)
+            return self.disengage(cmd)
         self.engaged = True
         return cmd
 
@@ -264,12 +300,16 @@ def run(ctx: NodeContext) -> int:
                 cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq)  # type: ignore[arg-type]
                 # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
                 measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
-                cmd = govern_command(governor, cmd, update, cov, measured)
+                cmd = core.governed(governor, cmd, update, cov, measured)
             except Exception:  # never out of the node: a bug here must stop the vehicle, not the node
                 log.exception("controller tick failed: commanding standby")
                 cmd = standby_command(spans.t_in, pose)  # type: ignore[arg-type]
                 if cmd is None:
                     return True  # nothing valid to send: the CAN driver's watchdog stops the vehicle
+                try:
+                    core.disengage(cmd)  # what the failed tick left in the controller is not kept
+                except Exception:
+                    log.exception("controller reset failed")
             spans.mark("step")
             sent = pub.put(cmd)
             spans.mark("put")
@@ -292,7 +332,7 @@ def run(ctx: NodeContext) -> int:
             pred_sub.rehearse()  # the decode and validation of the prediction to come
             now = time.time()
             cmd = twin.tick(now, pose, pred, arrival, now)
-            pub.rehearse(govern_command(twin_governor, cmd, update, cov, pose.speed))
+            pub.rehearse(twin.governed(twin_governor, cmd, update, cov, pose.speed))
             return True
 
         def on_pose(pose: VehiclePose) -> None:
