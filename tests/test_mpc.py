@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -379,6 +380,11 @@ def test_fallback_uses_the_previous_plan_then_holds(vp: VehicleParams) -> None:
     for o in outs[nc - 1 :]:
         assert o.diagnostics["fallback"] == 2.0
         assert o.command.steer == held
+    # A held steering is not driven on: the speed ramps down at the deceleration limit from the
+    # last command (with the QP failing for good the vehicle circled on its last angle, at speed).
+    step = mpc.cascade.max_decel * mpc.params.dt
+    speeds = [o.command.speed for o in outs[nc - 2 :]]
+    assert all(b == pytest.approx(max(a - step, 0.0)) for a, b in itertools.pairwise(speeds)), speeds
     solver.fail = False
     back = mpc.step(moving_state(0.6, y=0.4), fc(0.6))
     assert back.status == "ok" and back.diagnostics["fallback"] == 0.0

@@ -125,6 +125,11 @@ class SpeedCascade:
             return 0.0
         return min(max(measured, self.params.min_speed), self.max_speed)
 
+    def withdraw(self, previous: float | None) -> None:
+        """Take back this step's command: the next rate limit starts from `previous` (the
+        `previous_command` before the step; None: the measured speed) again."""
+        self._prev = previous
+
     def hold(self, state: VehicleState) -> float:
         """Ramp the command to a stop at the deceleration limit (no reference to follow)."""
         prev = self._previous(state.speed)

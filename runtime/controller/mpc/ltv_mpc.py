@@ -36,8 +36,9 @@ Fallback (never an exception): if the reference is unusable the vehicle brakes t
 its steering (status "stop"). If the vehicle state is not finite (the speed then ramps down), or
 the QP is invalid, fails, or the optional deadline is already missed before solving, the previous
 plan's input for this step is used while that plan is at most N_c steps old, else the previous
-command is held (status "fallback"); all are counted in the diagnostics (`bad_states`,
-`qp_failures`, `qp_late`, `fallback`, `fallback_steps`) and still obey the bounds.
+command is held and the speed ramps down at the deceleration limit (status "fallback"); all are
+counted in the diagnostics (`bad_states`, `qp_failures`, `qp_late`, `fallback`, `fallback_steps`)
+and still obey the bounds.
 """
 
 from __future__ import annotations
@@ -341,6 +342,7 @@ class LtvMpcController:
             return self._stop(state, u_prev, t0)
         if state_is_usable(state):
             return self._bad_state(state, u_prev, t0)
+        speed_before = self.cascade.previous_command
         casc = self.cascade.step(state, reference)
         diag: dict[str, float] = {
             "along_track_error": casc.along_error,
@@ -385,6 +387,14 @@ class LtvMpcController:
             u, fallback = self._fallback_input(u_prev)
             self._fallback_steps += 1
             status = "fallback"
+            if fallback == FALLBACK_HOLD:
+                # No plan left: the steering is held, not steered, so the vehicle brakes rather
+                # than drive on at the cascade's speed (with the QP failing for good it circled
+                # on its last angle at up to 2.5 m/s). A solve that succeeds again sets off anew.
+                self.cascade.withdraw(speed_before)
+                speed = self.cascade.hold(state)
+                casc = replace(casc, speed=speed)
+                diag["speed_command"] = speed
         diag.update(
             {
                 "steer_increment": u - u_prev,
