@@ -391,6 +391,25 @@ def test_fallback_uses_the_previous_plan_then_holds(vp: VehicleParams) -> None:
     assert abs(back.command.steer - held) <= mpc.max_increment + 1e-9
 
 
+@pytest.mark.parametrize("gap_periods", [0.25, 0.5, 0.0])
+def test_steps_sooner_than_a_period_keep_the_steering_rate(vp: VehicleParams, gap_periods: float) -> None:
+    """The distributed controller's phase-locked ticks may come a quarter period apart: the
+    per-period increment bound, applied per tick, commanded 4.8 rad/s against the servo's 1.2."""
+    mpc = LtvMpcController(MpcParams(), vp)
+    fc = line(1.0)
+    dt = mpc.params.dt
+    first = mpc.step(moving_state(0.0, y=0.8), fc(0.0)).command.steer  # far off: steers at the bound
+    t, u = 0.0, first
+    for _ in range(8):
+        t += gap_periods * dt
+        nxt = mpc.step(moving_state(t, y=0.8), fc(t)).command.steer
+        assert abs(nxt - u) <= mpc.max_increment * gap_periods + 1e-12
+        u = nxt
+    assert abs(u - first) > 0 or gap_periods == 0.0  # it still steers, at the rate it may
+    later = mpc.step(moving_state(t + dt, y=0.8), fc(t + dt)).command.steer
+    assert abs(later - u) <= mpc.max_increment + 1e-9  # a whole period: the QP's own bound
+
+
 def test_a_nan_state_falls_back_without_exception_or_crash(vp: VehicleParams) -> None:
     mpc = LtvMpcController(MpcParams(), vp)
     fc = line(1.0)

@@ -330,12 +330,15 @@ class LtvMpcController:
         self._fallback_steps = 0
         self._curvature_bias = 0.0
         self._tail = 0.0
+        self._t_prev: float | None = None  # the previous step's time
+        self._increment = self.max_increment  # this step's bound on the applied increment
         self.cascade.reset()
 
     # -- the control step ------------------------------------------------------------------------
 
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
+        self._increment = self._increment_bound(state.t)
         u_prev = self._u_prev if self._u_prev is not None else steering_memory(state.steer)
         u_prev = min(max(u_prev, -self.max_steer), self.max_steer)
         if forecast_is_usable(reference):
@@ -375,6 +378,8 @@ class LtvMpcController:
             assert result.x is not None
             du = result.x[: self.Nc]
             u = min(max(u_prev + float(du[0]), -self.max_steer), self.max_steer)
+            if self._increment < self.max_increment:  # sooner than a period: the QP bounds a period
+                u = min(max(u, u_prev - self._increment), u_prev + self._increment)
             # The plan's inputs while the increments last (a fallback reads no further): the
             # running sums in Python, since T @ du costs ~40 us on a cold tick (docs/latency.md).
             self._remember(u, list(itertools.accumulate(du.tolist(), initial=u_prev))[1:])
@@ -627,10 +632,23 @@ class LtvMpcController:
         else:
             u, kind = u_prev, FALLBACK_HOLD
         # The plan was feasible when made; the bounds are applied again against the current memory.
-        u = min(max(u, u_prev - self.max_increment), u_prev + self.max_increment)
+        u = min(max(u, u_prev - self._increment), u_prev + self._increment)
         u = min(max(u, -self.max_steer), self.max_steer)
         self._u_prev = u
         return u, kind
+
+    def _increment_bound(self, t: float) -> float:
+        """The applied increment's bound for a step at `t`: the QP's per-period bound, scaled down
+        when this step comes sooner than a period after the last (the distributed controller's
+        phase-locked ticks may come a quarter period apart: the per-tick bound then commanded
+        4.8 rad/s against the servo's 1.2). A step at the same time again changes nothing."""
+        prev, self._t_prev = self._t_prev, t if math.isfinite(t) else self._t_prev
+        if prev is None or not math.isfinite(t):
+            return self.max_increment
+        gap = t - prev
+        if gap >= self.params.dt * (1.0 - 1e-9):  # a period's float rounding is a period
+            return self.max_increment
+        return self.max_increment * max(gap, 0.0) / self.params.dt
 
     def _bad_state(self, state: VehicleState, u_prev: float, t0: float) -> ControlOutput:
         """A non-finite vehicle state: steer as on a QP failure, ramp the speed down."""
