@@ -167,6 +167,32 @@ def test_damage_is_an_error_or_a_warning_never_a_silently_shorter_recording(tmp_
     assert "error" in seen
 
 
+def test_a_chunk_length_flipped_to_exabytes_is_damage_not_a_crash(tmp_path):
+    """One bit of a chunk's records length asked the reader for 2^56 bytes in one read: a
+    MemoryError out of `ugv report`, with a traceback."""
+    import struct
+
+    path = tmp_path / "r.mcap"
+    n = _recording(path, 100)
+    data = bytearray(path.read_bytes())
+    at = 8  # after the magic: opcode, u64 length, content; the first chunk (opcode 0x06)
+    while data[at] != 0x06:
+        at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
+    content = at + 9  # start, end, uncompressed size (u64 each), CRC (u32), then the compression
+    compression = content + 28
+    records_length = compression + 4 + struct.unpack_from("<I", data, compression)[0]
+    data[records_length + 7] ^= 0x01  # the length's top byte
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    warnings: list[str] = []
+    try:
+        got = list(read_records(bad, warn=warnings.append))
+    except RecordingError as exc:
+        assert "damaged recording" in str(exc) and str(bad) in str(exc)
+    else:
+        assert warnings and len(got) < n
+
+
 def test_a_damaged_summary_is_read_by_streaming(tmp_path):
     path = tmp_path / "r.mcap"
     n = _recording(path)
@@ -349,3 +375,26 @@ def test_a_discarded_recording_never_deletes_what_it_did_not_create(tmp_path):
     made = tmp_path / "made.mcap"
     McapRecorder(made).discard()
     assert not made.exists()
+
+
+def test_a_replay_skips_what_zenoh_cannot_carry_and_liveliness_that_is_not_ours():
+    """A recording from another writer: a ROS topic ("/tf") raised zenoh's key error out of the
+    replay, a liveliness body that is not {"alive": bool} an AttributeError or a JSON error."""
+    from runtime.groundstation.mcapfile import Record
+    from runtime.groundstation.replay import playable
+
+    pose = encode(example("vehicle/pose"))
+    good = [
+        Record(1.0, "ugv/u/vehicle/pose", pose, "ugv.VehiclePose"),
+        Record(1.1, "ugv/u/health/world", b'{"alive": true}', "ugv.Liveliness"),
+        Record(1.2, "ugv/u/health/world", b'{"alive": false}', "ugv.Liveliness"),
+    ]
+    bad = [
+        Record(1.3, "/tf", pose, "tf2_msgs/TFMessage"),
+        Record(1.4, "ugv//pose", pose, "ugv.VehiclePose"),
+        Record(1.5, "ugv/u/health/x", b"[true]", "ugv.Liveliness"),
+        Record(1.6, "ugv/u/health/x", b"alive", "ugv.Liveliness"),
+        Record(1.7, "ugv/u/health/x", b'{"alive": 1}', "ugv.Liveliness"),
+    ]
+    kept, skipped = playable([good[0], bad[0], good[1], *bad[1:], good[2]])
+    assert kept == good and skipped == len(bad)

@@ -87,7 +87,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     with handle_stop_signals(stop), link.open() as session:
         counts = replay(session, args.file, stop, keys=keys, speed=args.speed, wait_for=args.wait_for or ())
     late = counts["max_late_ms"]
-    print(f"replayed {counts['sent']} of {counts['records']} messages (at most {late} ms late)")
+    skipped = f"; {counts['skipped']} skipped (not replayable)" if counts["skipped"] else ""
+    print(f"replayed {counts['sent']} of {counts['records']} messages (at most {late} ms late){skipped}")
     return 0
 
 

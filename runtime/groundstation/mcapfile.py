@@ -245,9 +245,11 @@ class RecordingError(RuntimeErrorBase):
 
 # What the mcap library and its decompressor raise on a damaged file: its own errors (EndOfFile
 # at a cut), a chunk's CRC mismatch (a ValueError), zstandard's, and what its record parsers raise
-# on garbage (strings that are not UTF-8, lengths that overflow, ids that no record declared).
+# on garbage (strings that are not UTF-8, lengths that overflow, ids that no record declared), and
+# a MemoryError: one flipped bit in a record's length asks the reader for exabytes in one read.
 _DAMAGE: tuple[type[BaseException], ...] = (
     McapError, EOFError, ValueError, OverflowError, KeyError, IndexError, struct.error, zstandard.ZstdError,
+    MemoryError,
 )  # fmt: skip
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
 _MAGIC_BYTES = 8

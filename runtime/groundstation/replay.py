@@ -24,6 +24,7 @@ router's access control refuses every put of the ground station's identity anywa
 from __future__ import annotations
 
 import fnmatch
+import logging
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -34,7 +35,9 @@ import zenoh
 
 from runtime.groundstation.mcapfile import Record, read_records
 
-__all__ = ["SENSOR_KEYS", "replay", "select"]
+log = logging.getLogger(__name__)
+
+__all__ = ["SENSOR_KEYS", "playable", "replay", "select"]
 
 # What the vehicle's sensors and the bench produce, i.e. everything upstream of the tracker.
 SENSOR_KEYS: tuple[str, ...] = (
@@ -55,6 +58,37 @@ def select(records: Iterable[Record], keys: Sequence[str] | None) -> list[Record
     return out
 
 
+def _alive(r: Record) -> bool | None:
+    """A liveliness record's state, None when it is not one of ours ({"alive": true or false})."""
+    try:
+        doc = r.doc()
+    except ValueError:  # not JSON, not UTF-8
+        return None
+    alive = doc.get("alive") if isinstance(doc, dict) else None
+    return alive if isinstance(alive, bool) else None
+
+
+def playable(records: Iterable[Record]) -> tuple[list[Record], int]:
+    """The records a replay can put back, and how many it skips: a key that is no zenoh key
+    expression (a ROS topic such as "/tf", from another writer) or a liveliness record that is
+    not ours. Each raised out of the replay (zenoh's error, an AttributeError, a JSON error)."""
+    out, skipped = [], 0
+    for r in records:
+        if r.schema == "ugv.Liveliness":
+            ok = _alive(r) is not None
+        else:
+            try:
+                zenoh.KeyExpr(r.key)
+                ok = True
+            except zenoh.ZError:
+                ok = False
+        if ok:
+            out.append(r)
+        else:
+            skipped += 1
+    return out, skipped
+
+
 def replay(
     session: zenoh.Session,
     path: str | Path,
@@ -71,7 +105,9 @@ def replay(
     (waited for up to `wait_timeout_s`; TimeoutError after)."""
     if not speed > 0:
         raise ValueError(f"speed must be positive, got {speed}")
-    records = select(read_records(path), keys)
+    records, skipped = playable(select(read_records(path), keys))
+    if skipped:
+        log.warning("%s: %d records skipped (not a key zenoh carries, or not our liveliness)", path, skipped)
     pubs: dict[str, zenoh.Publisher] = {}
     tokens: dict[str, zenoh.LivelinessToken] = {}
     sent = lateness_ms = 0
@@ -88,7 +124,7 @@ def replay(
         if stop.wait(0.01):
             break
     if stop.wait(lead_s) or not records:
-        return {"sent": 0, "records": len(records), "max_late_ms": 0}
+        return {"sent": 0, "records": len(records), "max_late_ms": 0, "skipped": skipped}
     t0, start = records[0].t, time.monotonic()
     try:
         for r in records:
@@ -98,7 +134,7 @@ def replay(
                 break
             lateness_ms = max(lateness_ms, int((time.monotonic() - due) * 1e3))
             if r.schema == "ugv.Liveliness":
-                alive = bool(r.doc().get("alive"))
+                alive = _alive(r)
                 if alive and r.key not in tokens:
                     tokens[r.key] = session.liveliness().declare_token(r.key)
                 elif not alive and r.key in tokens:
@@ -110,4 +146,4 @@ def replay(
         for obj in [*pubs.values(), *tokens.values()]:
             with suppress(zenoh.ZError):
                 obj.undeclare()
-    return {"sent": sent, "records": len(records), "max_late_ms": lateness_ms}
+    return {"sent": sent, "records": len(records), "max_late_ms": lateness_ms, "skipped": skipped}
