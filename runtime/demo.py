@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from runtime.groundstation.state import covered_truth
 from runtime.latency import rehearsal_report, stage_rows, stage_table, tick_report
 from runtime.launch.spec import LaunchSpec, load_launch
 from runtime.launch.supervisor import Supervisor
@@ -179,9 +180,10 @@ def summarize(rec: Recorder, warmup_s: float = 2.0) -> dict[str, Any]:
         tx, ty = np.array([d["x"] for d in truth]), np.array([d["y"] for d in truth])
 
         def err(stamp: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-            inside = (stamp >= tt[0]) & (stamp <= tt[-1]) & (stamp >= epoch + warmup_s)
-            gx, gy = np.interp(stamp, tt, tx), np.interp(stamp, tt, ty)
-            return np.hypot(x - gx, y - gy)[inside]
+            # As `ugv report` (runtime/groundstation/metrics.py): never across a truth outage
+            covered, g = covered_truth(stamp, tt, np.column_stack([tx, ty]))
+            inside = covered & (stamp >= epoch + warmup_s)
+            return np.hypot(x - g[:, 0], y - g[:, 1])[inside]
 
         poses = docs("vehicle/pose")
         if poses:

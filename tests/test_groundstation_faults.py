@@ -74,6 +74,34 @@ def test_monitor_counts_a_malformed_drops_document_as_invalid(doc):
     assert "vehicle/pose: 2" in _text(render(snap))
 
 
+def test_monitor_refuses_a_truth_from_far_ahead_and_a_late_one():
+    """One truth stamped 9.9e9 s blanked the errors for good (every later truth was older) and
+    stopped the truth's trimming; a truth 3 s late raised the estimation error 70-fold."""
+    from runtime.messages import TargetTruth
+
+    state = GroundState("*")
+
+    def truth(stamp: float, x: float | None = None) -> bytes:
+        return encode(TargetTruth(stamp=stamp, x=stamp if x is None else x, y=0.0))
+
+    def estimate(stamp: float) -> bytes:
+        return encode(example("target/estimate").model_copy(update={"stamp": stamp, "x": stamp, "y": 0.0}))
+
+    for k in range(50):
+        t = 1000.0 + 0.1 * k
+        state.on_sample("ugv/u/target/truth", truth(t), t)
+        if k == 20:
+            state.on_sample("ugv/u/target/truth", truth(9.9e9, 0.0), t)
+        if k == 40:
+            state.on_sample("ugv/u/target/truth", truth(t - 3.0), t)
+        state.on_sample("ugv/u/target/estimate", estimate(t - 0.05), t)
+    snap = state.snapshot(1005.0)
+    errors = snap["vehicles"]["u"]["errors"]
+    assert errors["estimation_m"] == pytest.approx(0.0, abs=1e-9)
+    assert errors["estimation_mean_m"] == pytest.approx(0.0, abs=1e-9)
+    assert snap["keys"]["ugv/u/target/truth"]["invalid"] == 2
+
+
 def test_live_view_survives_a_state_it_cannot_draw():
     state = GroundState("*")
 
@@ -398,3 +426,32 @@ def test_a_replay_skips_what_zenoh_cannot_carry_and_liveliness_that_is_not_ours(
     ]
     kept, skipped = playable([good[0], bad[0], good[1], *bad[1:], good[2]])
     assert kept == good and skipped == len(bad)
+
+
+def test_report_neither_interpolates_across_a_truth_outage_nor_counts_a_sample_twice(tmp_path):
+    """A drone circling (radius 5 m, 1 m/s) with a perfect estimator and its truth silent from
+    20 to 40 s: the report interpolated the truth straight across the circle (mean 1.87 m, max
+    7.71 m, no warning). And the last 50 estimates recorded twice weighed double in the mean."""
+    import math
+
+    from runtime.groundstation.metrics import summarize, to_series
+    from runtime.messages import TargetTruth
+
+    def on_circle(t: float) -> tuple[float, float]:
+        return 5.0 * math.cos(t / 5.0), 5.0 * math.sin(t / 5.0)
+
+    path = tmp_path / "gap.mcap"
+    with McapRecorder(path) as rec:
+        for k in range(600):
+            t = 0.1 * k
+            x, y = on_circle(t)
+            if not 20.0 <= t <= 40.0:
+                rec.write("ugv/u/target/truth", encode(TargetTruth(stamp=t, x=x, y=y)), t)
+            est = example("target/estimate").model_copy(update={"stamp": t, "x": x, "y": y, "seq": k})
+            rec.write("ugv/u/target/estimate", encode(est), t)
+            if k >= 550:
+                rec.write("ugv/u/target/estimate", encode(est), t + 0.01)
+    s = summarize(to_series(read_records(path)), stage_of=lambda t: "smooth")
+    assert s["estimation_m"]["max"] == pytest.approx(0.0, abs=0.003)  # the chord's sag within a step
+    assert s["estimation_m"]["n"] == 600 - 20 - 201  # the 2 s warm-up, the estimates inside the outage
+    assert s["duplicates"] == {"target/estimate": 50}

@@ -2,7 +2,8 @@
 
 Definitions (the same as `ugv demo`'s summary, so the two agree on one run):
 - estimation error: |estimate - truth| at the estimate's stamp (truth interpolated, never
-  extrapolated), for estimates from `warmup_s` after the bench's epoch (or the first truth);
+  extrapolated nor across an outage of more than 1 s: `MAX_TRUTH_GAP_S`), for estimates from
+  `warmup_s` after the bench's epoch (or the first truth);
 - prediction error: for each prediction, |predicted point - truth| at the point's time, at the
   last point of the horizon ("final") and over every point ("all");
 - tracking error: the Euclidean distance from the UGV's pose to the drone's ground position
@@ -13,7 +14,9 @@ Times in the series are seconds from the epoch (the bench's t = 0; else the firs
 
 Every record of those keys is validated as the bus validates it (runtime.messages.decode): one
 that fails (a field missing, an empty prediction, another schema version) is skipped and counted
-per key in `Series.invalid` (the summary's "invalid"), never a crash of the whole report.
+per key in `Series.invalid` (the summary's "invalid"), never a crash of the whole report; a
+sample recorded twice (the same key, stamp and seq) is counted once and the repeat in
+`Series.duplicates` (the summary's "duplicates").
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from runtime.groundstation.mcapfile import Record
+from runtime.groundstation.state import covered_truth
 from runtime.messages import (
     ControlCommand,
     PayloadRejected,
@@ -59,6 +63,7 @@ class Series:
     commands: list[dict[str, Any]] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)  # records per short key
     invalid: dict[str, int] = field(default_factory=dict)  # of those, refused by the bus's validation
+    duplicates: dict[str, int] = field(default_factory=dict)  # of those, a (stamp, seq) again: skipped
 
 
 def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
@@ -67,6 +72,8 @@ def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
     s: Series | None = None
     counts: Counter[str] = Counter()
     invalid: Counter[str] = Counter()
+    duplicates: Counter[str] = Counter()
+    seen: set[tuple[str, float, int]] = set()
     for r in records:
         parts = r.key.split("/")
         if len(parts) < 3 or parts[0] != "ugv":
@@ -86,6 +93,12 @@ def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
         except PayloadRejected:
             invalid[short] += 1
             continue
+        # The same sample twice (a recorder fed by two routes, a merged file): the bus's stamp
+        # guard refuses it as a duplicate; counted twice it weighed 50 frames double in a mean.
+        if (short, msg.stamp, msg.seq) in seen:
+            duplicates[short] += 1
+            continue
+        seen.add((short, msg.stamp, msg.seq))
         if isinstance(msg, SimEpoch):
             if s.epoch is None:
                 s.epoch = msg.epoch
@@ -106,19 +119,16 @@ def to_series(records: Iterable[Record], vehicle: str | None = None) -> Series:
     s.poses = np.asarray(rows["pose"], dtype=float).reshape(-1, 4)
     s.counts = dict(counts)
     s.invalid = dict(invalid)
+    s.duplicates = dict(duplicates)
     if s.epoch is None and s.truth.size:
         s.epoch = float(s.truth[0, 0])
     return s
 
 
 def _truth_at(s: Series, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(inside mask, truth xy at t): interpolation inside the truth's span only."""
-    tt = s.truth[:, 0]
-    if tt.size < 2:
-        return np.zeros(t.shape, bool), np.zeros((*t.shape, 2))
-    inside = (t >= tt[0]) & (t <= tt[-1])
-    xy = np.stack([np.interp(t, tt, s.truth[:, 1]), np.interp(t, tt, s.truth[:, 2])], axis=-1)
-    return inside, xy
+    """(covered mask, truth xy at t): interpolation inside the truth's span, not across an outage
+    (runtime.groundstation.state.covered_truth)."""
+    return covered_truth(t, s.truth[:, 0], s.truth[:, 1:3])
 
 
 def error_series(s: Series, warmup_s: float = WARMUP_S) -> dict[str, np.ndarray]:
@@ -191,7 +201,12 @@ def summarize(
     """The summary table's figures (m; ms for solve times). `stage_of(t)` (t from the epoch, e.g.
     `Scenario.stage_kind`) adds the figures per stage ("disturbed", "smooth")."""
     e = error_series(s, warmup_s)
-    out: dict[str, Any] = {"vehicle": s.vehicle, "counts": s.counts, "invalid": s.invalid}
+    out: dict[str, Any] = {
+        "vehicle": s.vehicle,
+        "counts": s.counts,
+        "invalid": s.invalid,
+        "duplicates": s.duplicates,
+    }
     out["estimation_m"] = _stats(e.get("estimation", np.empty(0)))
     out["prediction_final_m"] = _stats(e.get("prediction", np.empty(0)))
     out["prediction_all_m"] = _stats(e.get("prediction_all", np.empty(0)))

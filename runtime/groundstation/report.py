@@ -125,6 +125,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
     if invalid := summary.get("invalid"):
         skipped = ", ".join(f"{k} {v}" for k, v in sorted(invalid.items()))
         lines += ["", f"Records skipped, invalid payloads (the bus's validation): {skipped}"]
+    if duplicates := summary.get("duplicates"):
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(duplicates.items()))
+        lines += ["", f"Records skipped, recorded twice (same stamp and seq): {skipped}"]
     for warning in summary.get("warnings", []):
         lines += ["", f"WARNING: {warning}"]
     lines += [

@@ -33,6 +33,7 @@ from runtime.messages import (
     KEYS,
     ControlCommand,
     PayloadRejected,
+    StampGuard,
     TargetEstimate,
     TargetPrediction,
     TargetTruth,
@@ -40,20 +41,42 @@ from runtime.messages import (
     decode,
 )
 
-__all__ = ["GroundState", "lateral_error", "truth_at"]
+__all__ = ["MAX_TRUTH_GAP_S", "GroundState", "covered_truth", "lateral_error", "truth_at"]
 
 TRUTH_HISTORY_S = 10.0  # how much truth is kept to interpolate estimates and poses against
+# How far ahead of the ground station's clock a stamp may be: the ground station is another
+# machine, its clock may be off the vehicle's by seconds to minutes; a stamp beyond is nonsense
+# (one truth stamped 9.9e9 s blanked the errors for good and stopped the truth's trimming).
+MAX_CLOCK_OFFSET_S = 300.0
+
+
+# Truth samples farther apart than this are a truth outage, not a path to interpolate along (a
+# drone circling through a 20 s silence of its telemetry made a perfect estimator's error 1.9 m)
+MAX_TRUTH_GAP_S = 1.0
+
+
+def covered_truth(t: np.ndarray, times: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(covered mask, truth xy at each t): interpolated between the two samples around t when they
+    are at most MAX_TRUTH_GAP_S apart (or t is a sample's own stamp), never extrapolated."""
+    t = np.asarray(t, dtype=float)
+    if times.size < 2:
+        return np.zeros(t.shape, bool), np.zeros((*t.shape, 2))
+    hi = np.clip(np.searchsorted(times, t), 1, times.size - 1)
+    gap = times[hi] - times[hi - 1]
+    exact = (times[hi] == t) | (times[hi - 1] == t)
+    covered = (t >= times[0]) & (t <= times[-1]) & ((gap <= MAX_TRUTH_GAP_S) | exact)
+    g = np.stack([np.interp(t, times, xy[:, 0]), np.interp(t, times, xy[:, 1])], axis=-1)
+    return covered, g
 
 
 def truth_at(t: float, times: np.ndarray, xy: np.ndarray) -> np.ndarray | None:
-    """The truth interpolated at t; None outside its span.
+    """The truth interpolated at t; None outside its span or inside an outage (`covered_truth`).
 
     Never extrapolated: the truth arrives on its own link and often a little after the estimate
     of the same instant, and at 1 m/s a 0.1 s extrapolation would be a 0.1 m error of its own.
     """
-    if times.size < 2 or t < times[0] or t > times[-1]:
-        return None
-    return np.array([np.interp(t, times, xy[:, 0]), np.interp(t, times, xy[:, 1])])
+    covered, g = covered_truth(np.array(t), times, xy)
+    return g if bool(covered) else None
 
 
 def lateral_error(pose_xy: np.ndarray, heading: float, target_xy: np.ndarray) -> float:
@@ -116,6 +139,9 @@ class GroundState:
         self.tolerance = tolerance
         self._rates: dict[str, RateMeter] = {}
         self._invalid: dict[str, int] = {}
+        # Per key, the bus's own ordering rules: a late or repeated sample is refused, counted in
+        # `invalid` (a late truth appended to the history broke its interpolation)
+        self._guards: dict[str, StampGuard] = {}
         self._nodes: dict[tuple[str, str], _Node] = {}
         self._vehicles: dict[str, _Vehicle] = {}
         self.ignored = 0  # samples outside ugv/<id>/... or of another vehicle
@@ -159,6 +185,10 @@ class GroundState:
             return  # a key of a newer version of the table: rated, not interpreted
         try:
             msg = decode(short, data)
+            guard = self._guards.get(key)
+            if guard is None:
+                guard = self._guards[key] = StampGuard(max_future_s=MAX_CLOCK_OFFSET_S, key=short)
+            guard.check(msg.stamp, msg.seq, now=t)
         except PayloadRejected:
             self._invalid[key] = self._invalid.get(key, 0) + 1
             return
