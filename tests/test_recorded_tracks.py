@@ -257,6 +257,41 @@ def test_tlog_corrupted_copy_loads_and_counts_bad_data(tmp_path: Path, flight: T
         assert np.all(np.diff(track.t) > 0) and np.all(np.isfinite(track.xy))
 
 
+@needs_tlog
+def test_tlog_frames_with_a_damaged_start_byte_are_counted(tmp_path: Path, flight: TlogFlight) -> None:
+    """The indexed reader finds frames by their start byte: with it damaged in every tenth
+    position frame, 295 fixes were lost and 18 bad frames counted. A log with damage is read
+    again sequentially, which loses exactly the damaged frames and counts them."""
+    data = bytearray(TLOG.read_bytes())
+    frames = [m.start() for m in re.finditer(rb"\xfe\x1c.\x01\x01\x21", bytes(data), re.DOTALL)]
+    for ofs in frames[::10]:
+        data[ofs] ^= 0x01  # 0xFE -> 0xFF
+    path = tmp_path / "magic.tlog"
+    path.write_bytes(bytes(data))
+    s = read_tlog(path).stats
+    assert s.position_messages == flight.stats.position_messages - len(frames[::10])
+    assert s.bad_messages >= len(frames[::10]) and s.fallback_reader
+
+
+@needs_tlog
+def test_tlog_a_late_copy_of_an_old_fix_is_not_a_reboot(tmp_path: Path, flight: TlogFlight) -> None:
+    """One position message from 10 s earlier, as a second telemetry link delivers it, inside the
+    longest flight: it counted as a reboot, split the flight in two and shifted every later
+    segment's index (the default track became a 73 s piece of it)."""
+    data = TLOG.read_bytes()
+    frames = [m.start() for m in re.finditer(rb"\xfe\x1c.\x01\x01\x21", data, re.DOTALL)]
+    stamps = [int.from_bytes(data[ofs - 8 : ofs], "big") / 1e6 for ofs in frames]
+    at = next(i for i, t in enumerate(stamps) if t - stamps[0] > 650)  # mid segment 1
+    old = next(i for i, t in enumerate(stamps) if t - stamps[0] > 640)
+    late = data[frames[at] - 8 : frames[at]] + data[frames[old] : frames[old] + 36]  # now's stamp, old fix
+    path = tmp_path / "late.tlog"
+    path.write_bytes(data[: frames[at] + 36] + late + data[frames[at] + 36 :])
+    copy = read_tlog(path)
+    assert copy.stats.reboots == flight.stats.reboots == 1
+    assert copy.stats.duplicates == flight.stats.duplicates + 1
+    assert [g.path_length_m for g in copy.segments] == [g.path_length_m for g in flight.segments]
+
+
 def test_tlog_garbage_and_missing_files(tmp_path: Path) -> None:
     junk = tmp_path / "junk.tlog"
     junk.write_bytes(np.random.default_rng(3).integers(0, 256, 20000, dtype=np.uint8).tobytes())

@@ -408,6 +408,19 @@ def _read_messages(path: Path) -> tuple[_Raw, dict[str, Any]]:
         _drain(conn, raw, counts, path)
     finally:
         conn.close()
+    if (counts["bad"] or counts["errors"]) and not counts["fallback"]:
+        # Damage seen through the index: it finds frames by their start byte, so a frame whose
+        # start byte is damaged is lost without a word (every tenth damaged: 295 fixes lost,
+        # 18 counted). The sequential reader resynchronises on every byte and counts each one.
+        log.warning("%s: damaged frames in the log; reading it again sequentially to count them", path)
+        counts = {"bad": 0, "errors": 0, "fallback": True}
+        conn = mavutil.mavlogfile(os.fspath(path), robust_parsing=True)
+        conn.message_hooks.append(on_message)
+        raw = _Raw()
+        try:
+            _drain(conn, raw, counts, path)
+        finally:
+            conn.close()
     return raw, counts
 
 
@@ -464,7 +477,11 @@ def _build_flight(
     duplicates = reboots = 0
     last: float | None = None
     for i, tb in enumerate(tboot):
-        if last is not None and tb < last - REBOOT_BACKSTEP_MS:
+        # A reboot's clock goes on from its new value; a late copy of an old message (a second
+        # telemetry link) is followed by the current boot's clock again. Taken for a reboot, one
+        # late copy split a flight in two and shifted every later segment's index.
+        late_copy = i + 1 < len(tboot) and tboot[i + 1] >= (last or 0.0) - REBOOT_BACKSTEP_MS
+        if last is not None and tb < last - REBOOT_BACKSTEP_MS and not late_copy:
             reboots += 1
         elif last is not None and tb <= last:
             duplicates += 1
