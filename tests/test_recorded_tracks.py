@@ -80,6 +80,7 @@ def test_csv_with_byte_order_mark(tmp_path: Path) -> None:
         ("t,x,y\n# nothing\n", 2, "0 data row(s)"),
         ("# only a comment\n", 1, "no header line"),
         ("", 1, "no header line"),
+        ("t,x,y\n-1e308,0,0\n1e308,1,0\n", 3, "not finite"),  # a bare ValueError, no line
     ],
 )
 def test_csv_bad_files(tmp_path: Path, text: str, line: int, reason: str) -> None:
@@ -202,6 +203,8 @@ def test_tlog_segment_choice_and_origin(flight: TlogFlight) -> None:
     np.testing.assert_allclose(offset, np.broadcast_to(offset[0], offset.shape), atol=0.01)
     with pytest.raises(ConfigError, match="origin"):
         flight.track(0, origin=(95.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match=r"lat deg in \(-90, 90\)"):
+        flight.track(0, origin=(90.0, 0.0, 0.0))  # a pole: it placed fixes 4471 km off
 
 
 @needs_tlog

@@ -187,7 +187,13 @@ def load_csv_track(path: str | Path) -> RecordedTrack:
         end = len(lines) if lines else header_line
         raise fail(end, f"{len(rows)} data row(s) after the header on line {header_line}; need at least 2")
     data = np.array(rows)
-    return RecordedTrack(t=data[:, 0] - data[0, 0], xy=data[:, 1:], source=str(path), t0=float(data[0, 0]))
+    with np.errstate(over="ignore"):  # checked below
+        t = data[:, 0] - data[0, 0]
+    if not np.all(np.isfinite(t)):  # each t finite, their span not (-1e308 to 1e308)
+        raise fail(
+            last_t[1] if last_t else 1, f"the times span {t[-1]:g} s from t = {data[0, 0]:g}: not finite"
+        )
+    return RecordedTrack(t=t, xy=data[:, 1:], source=str(path), t0=float(data[0, 0]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -340,8 +346,9 @@ def read_tlog(
         raw, counts = _read_messages(path)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc}") from exc
-    return _build_flight(str(path), raw, counts, gap_s=gap_s, min_rel_alt=min_rel_alt,
-                         require_armed=require_armed)
+    return _build_flight(
+        str(path), raw, counts, gap_s=gap_s, min_rel_alt=min_rel_alt, require_armed=require_armed
+    )
 
 
 def tlog_segments(path: str | Path, *, gap_s: float = 5.0) -> list[SegmentInfo]:
@@ -514,8 +521,9 @@ def _build_flight(
     idx = np.flatnonzero(keep)
     if idx.size:
         # Horizontal distances in one tangent plane around the first fix: a few km of flight.
-        e, n, _ = pymap3d.geodetic2enu(lat[idx], lon[idx], alt_mm[idx] * 1e-3,
-                                       lat[idx[0]], lon[idx[0]], alt_mm[idx[0]] * 1e-3)
+        e, n, _ = pymap3d.geodetic2enu(
+            lat[idx], lon[idx], alt_mm[idx] * 1e-3, lat[idx[0]], lon[idx[0]], alt_mm[idx[0]] * 1e-3
+        )
         ref, run = 0, 0
         for k in range(1, idx.size):
             dt = t[idx[k]] - t[idx[ref]]
@@ -568,8 +576,14 @@ def _build_flight(
 
     segments: list[SegmentInfo] = []
     for i, sl in enumerate(slices):
-        e, n, _ = pymap3d.geodetic2enu(flight_lat[sl], flight_lon[sl], flight_alt[sl],
-                                       flight_lat[sl.start], flight_lon[sl.start], flight_alt[sl.start])
+        e, n, _ = pymap3d.geodetic2enu(
+            flight_lat[sl],
+            flight_lon[sl],
+            flight_alt[sl],
+            flight_lat[sl.start],
+            flight_lon[sl.start],
+            flight_alt[sl.start],
+        )
         step = np.hypot(np.diff(e), np.diff(n))
         # Speed over a SPEED_WINDOW_S window, not per step: at ~0.4 s steps decimetre GPS noise
         # alone makes per-step "speeds" of 10+ m/s on this kind of log.
@@ -653,8 +667,13 @@ def _check_origin(source: str, origin: tuple[float, float, float]) -> tuple[floa
         lat0, lon0, alt0 = (float(v) for v in origin)
     except (TypeError, ValueError):
         raise ConfigError(f"{source}: origin must be (lat deg, lon deg, alt m), got {origin!r}") from None
-    if not (math.isfinite(alt0) and abs(lat0) <= 90 and abs(lon0) <= 180):
-        raise ConfigError(f"{source}: origin {origin!r} is not a valid (lat deg, lon deg, alt m)")
+    # The poles excluded, as GeodeticOrigin's: east and north are undefined there (an origin at
+    # 90 deg placed a flight's fixes up to 4471 km from it)
+    if not (math.isfinite(alt0) and abs(lat0) < 90 and abs(lon0) <= 180):
+        raise ConfigError(
+            f"{source}: origin {origin!r} is not a valid"
+            " (lat deg in (-90, 90), lon deg in [-180, 180], alt m)"
+        )
     return (lat0, lon0, alt0)
 
 
