@@ -59,6 +59,8 @@ def _recording(path: Path, n: int = 600) -> int:
         {"dropped": {"k": {"r": "x"}}},
         {"dropped": {"k": {"r": True}}},
         {"dropped": {}, "delivered": {"k": "many"}},
+        '{"dropped": {}, "delivered": {"k": NaN}}',  # not JSON: `--json` printed it
+        '{"dropped": {}, "rate": Infinity}',
     ],
 )
 def test_monitor_counts_a_malformed_drops_document_as_invalid(doc):
@@ -66,7 +68,9 @@ def test_monitor_counts_a_malformed_drops_document_as_invalid(doc):
     state.on_liveliness("ugv/ugv1/health/tracker", True, 1.0)
     good = {"dropped": {"vehicle/pose": {"stale": 2}}, "delivered": {"vehicle/pose": 10}}
     state.on_sample("ugv/ugv1/diag/tracker/drops", json.dumps(good).encode(), 1.0)
-    state.on_sample("ugv/ugv1/diag/tracker/drops", json.dumps(doc).encode(), 1.5)
+    state.on_sample(
+        "ugv/ugv1/diag/tracker/drops", (doc if isinstance(doc, str) else json.dumps(doc)).encode(), 1.5
+    )
     snap = json.loads(json.dumps(state.snapshot(2.0)))  # the --json path: it used to raise here
     node = snap["nodes"]["tracker"]
     assert node["dropped"] == good["dropped"] and node["dropped_total"] == 2  # the last good one stays
@@ -138,6 +142,22 @@ def test_report_skips_and_counts_records_the_bus_would_refuse(tmp_path):
     assert summary["estimation_m"]["n"] == 40 and summary["estimation_m"]["mean"] == pytest.approx(0.03)
     assert summary["qp_status"] == {} and summary["prediction_final_m"] == {"n": 0}
     assert "invalid payloads" in (tmp_path / "report" / "summary.md").read_text()
+
+
+def test_a_report_of_nothing_is_an_error_that_names_what_there_is(tmp_path):
+    """A mistyped vehicle id and an empty recording both gave an all-zero report and exit 0."""
+    from runtime.groundstation.report import make_report
+
+    path = tmp_path / "r.mcap"
+    _recording(path, 5)
+    with pytest.raises(RecordingError, match=r"no records of vehicle 'nosuch' \(the recording has u\)"):
+        make_report(path, tmp_path / "report", "nosuch")
+    empty = tmp_path / "empty.mcap"
+    with McapRecorder(empty):
+        pass
+    with pytest.raises(RecordingError, match=r"no ugv/<vehicle>/\.\.\. records in 0 messages"):
+        make_report(empty, tmp_path / "report2")
+    assert make_report(path, tmp_path / "report3", "u")["vehicle"] == "u"
 
 
 # -- reading recordings -------------------------------------------------------------------------

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.groundstation.mcapfile import read_records
+from runtime.groundstation.mcapfile import RecordingError, read_records
 from runtime.groundstation.metrics import Series, error_series, summarize, to_series
 
 __all__ = ["make_report", "summary_markdown"]
@@ -148,7 +148,18 @@ def make_report(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     warnings: list[str] = []  # a cut-off recording's: the figures cover only what it recovered
-    s = to_series(read_records(path, warn=warnings.append), vehicle)
+    records = list(read_records(path, warn=warnings.append))
+    # A report of nothing is an error, not a summary of zeros (a vehicle id mistyped, an empty file)
+    vehicles = sorted(
+        {parts[1] for r in records if len(parts := r.key.split("/")) >= 3 and parts[0] == "ugv"}
+    )
+    if not vehicles:
+        raise RecordingError(f"{path}: no ugv/<vehicle>/... records in {len(records)} messages")
+    if vehicle is not None and vehicle not in vehicles:
+        raise RecordingError(
+            f"{path}: no records of vehicle {vehicle!r} (the recording has {', '.join(vehicles)})"
+        )
+    s = to_series(records, vehicle)
     stage_of = None
     if scenario is not None:
         from runtime.scenario.model import load_scenario

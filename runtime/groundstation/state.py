@@ -85,6 +85,12 @@ def lateral_error(pose_xy: np.ndarray, heading: float, target_xy: np.ndarray) ->
     return float(-math.sin(heading) * d[0] + math.cos(heading) * d[1])
 
 
+def _no_constant(name: str) -> float:
+    """json's NaN, Infinity and -Infinity are not JSON: a document with one is invalid (kept, it
+    made `ugv monitor --json` print them, which no JSON reader takes)."""
+    raise ValueError(f"{name} is not JSON")
+
+
 def _is_count(v: object) -> bool:
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
@@ -171,7 +177,7 @@ class GroundState:
         meter = self._rates.setdefault(key, RateMeter(self.window_s))
         if short.startswith("diag/"):
             try:
-                doc = json.loads(data)
+                doc = json.loads(data, parse_constant=_no_constant)
             except ValueError:
                 doc = None
             if not isinstance(doc, dict) or (short.endswith("/drops") and not _drops_ok(doc)):
