@@ -475,3 +475,18 @@ def test_report_neither_interpolates_across_a_truth_outage_nor_counts_a_sample_t
     assert s["estimation_m"]["max"] == pytest.approx(0.0, abs=0.003)  # the chord's sag within a step
     assert s["estimation_m"]["n"] == 600 - 20 - 201  # the 2 s warm-up, the estimates inside the outage
     assert s["duplicates"] == {"target/estimate": 50}
+
+
+def test_the_recorder_clock_does_not_step_back_with_the_wall_clock():
+    """Log times order a recording; on the wall clock a step back of 60 s mid-recording put the
+    minute after it before the minute ahead of it."""
+    from runtime.groundstation.record import arrival_clock
+
+    wall, mono = [1000.0], [5.0]
+    now = arrival_clock(lambda: wall[0], lambda: mono[0])
+    stamps = []
+    for k in range(10):
+        mono[0] += 0.1
+        wall[0] += 0.1 if k != 5 else -60.0  # NTP steps the wall clock back
+        stamps.append(now())
+    assert stamps == pytest.approx([1000.1 + 0.1 * k for k in range(10)])

@@ -10,6 +10,11 @@ An existing file (an earlier recording) is checked for writing before the wait a
 once connected: a timeout leaves it as it was.
 The first write error (a full disk) ends the recording with a RecordingError: what was written
 before it stays readable (read_records streams a file without its footer).
+
+Log times (arrival at the recorder) are wall-clock seconds from the recorder's monotonic clock,
+anchored to the wall clock once at the start (`arrival_clock`): readers order a recording by log
+time, and on the wall clock itself a step back mid-recording (NTP) put the minute after the step
+before the minute ahead of it, and a replay played them so.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections.abc import Callable
 from contextlib import suppress
 from pathlib import Path
 
@@ -27,6 +33,14 @@ from runtime.groundstation.connect import GroundLink, open_with_retry
 from runtime.groundstation.mcapfile import McapRecorder, RecordingError
 
 __all__ = ["record"]
+
+
+def arrival_clock(
+    wall: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic
+) -> Callable[[], float]:
+    """Wall-clock seconds that never step: `wall()` read once, then `monotonic()`'s advance."""
+    wall0, mono0 = wall(), monotonic()
+    return lambda: wall0 + (monotonic() - mono0)
 
 
 def record(
@@ -67,16 +81,17 @@ def record(
             session.close()
             raise
     with session, rec:
+        now = arrival_clock()
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                rec.write(str(sample.key_expr), sample.payload.to_bytes(), time.time())
+                rec.write(str(sample.key_expr), sample.payload.to_bytes(), now())
             except Exception:  # never into zenoh's thread; counted in `skipped`
                 rec.skip()
 
         def on_token(sample: zenoh.Sample) -> None:
             try:
-                rec.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time())
+                rec.liveliness(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, now())
             except Exception:
                 rec.skip()
 
