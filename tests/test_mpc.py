@@ -391,7 +391,7 @@ def test_fallback_uses_the_previous_plan_then_holds(vp: VehicleParams) -> None:
     assert abs(back.command.steer - held) <= mpc.max_increment + 1e-9
 
 
-@pytest.mark.parametrize("gap_periods", [0.25, 0.5, 0.0])
+@pytest.mark.parametrize("gap_periods", [0.25, 0.5, 0.1])
 def test_steps_sooner_than_a_period_keep_the_steering_rate(vp: VehicleParams, gap_periods: float) -> None:
     """The distributed controller's phase-locked ticks may come a quarter period apart: the
     per-period increment bound, applied per tick, commanded 4.8 rad/s against the servo's 1.2."""
@@ -405,7 +405,7 @@ def test_steps_sooner_than_a_period_keep_the_steering_rate(vp: VehicleParams, ga
         nxt = mpc.step(moving_state(t, y=0.8), fc(t)).command.steer
         assert abs(nxt - u) <= mpc.max_increment * gap_periods + 1e-12
         u = nxt
-    assert abs(u - first) > 0 or gap_periods == 0.0  # it still steers, at the rate it may
+    assert abs(u - first) > 0  # it still steers, at the rate it may
     later = mpc.step(moving_state(t + dt, y=0.8), fc(t + dt)).command.steer
     assert abs(later - u) <= mpc.max_increment + 1e-9  # a whole period: the QP's own bound
 

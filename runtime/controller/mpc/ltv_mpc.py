@@ -641,14 +641,15 @@ class LtvMpcController:
         """The applied increment's bound for a step at `t`: the QP's per-period bound, scaled down
         when this step comes sooner than a period after the last (the distributed controller's
         phase-locked ticks may come a quarter period apart: the per-tick bound then commanded
-        4.8 rad/s against the servo's 1.2). A step at the same time again changes nothing."""
+        4.8 rad/s against the servo's 1.2). A time that is not after the last (a repeated call,
+        a clock stepped back) says nothing of the elapsed time: the QP's bound."""
         prev, self._t_prev = self._t_prev, t if math.isfinite(t) else self._t_prev
         if prev is None or not math.isfinite(t):
             return self.max_increment
         gap = t - prev
-        if gap >= self.params.dt * (1.0 - 1e-9):  # a period's float rounding is a period
+        if gap <= 0.0 or gap >= self.params.dt * (1.0 - 1e-9):  # a period's float rounding is a period
             return self.max_increment
-        return self.max_increment * max(gap, 0.0) / self.params.dt
+        return self.max_increment * gap / self.params.dt
 
     def _bad_state(self, state: VehicleState, u_prev: float, t0: float) -> ControlOutput:
         """A non-finite vehicle state: steer as on a QP failure, ramp the speed down."""
