@@ -158,3 +158,42 @@ def test_closed_loop_refuses_bad_tick_times():
         run_pipeline(
             scenario, load_tracker(DEPLOY / "tracker.toml"), 1, "mpc", tick_times=np.array([0.1, 0.1])
         )
+
+
+def test_a_clock_stepped_back_is_a_new_start_not_a_stall():
+    """After a wall clock stepped back 100 s the next tick was due at the old clock's time and
+    every new prediction was older than the last one seen: no tick for 100 s."""
+    sched = TickSchedule(PERIOD)
+    stamps = 1000.0 + 0.1 * np.arange(40)
+    simulate_ticks(sched, stamps, stamps + 0.003, until=stamps[-1] + 0.01)
+    back = stamps[-1] - 100.0 + 0.1 * np.arange(1, 6)  # the new clock's predictions
+    due, reason = sched.next_tick(back[0] - 0.05)
+    assert (due, reason) == (back[0] - 0.05, "clock")  # at once
+    sched.ticked(due, reason)
+    sched.on_prediction(float(back[0]), float(back[0]) + 0.003)
+    due, reason = sched.next_tick(float(back[0]) + 0.003)
+    assert reason == "arrival" and due == pytest.approx(back[0] + 0.003)
+
+
+def test_a_stamp_jump_queues_a_bounded_number_of_follow_ups():
+    from runtime.nodes.tick_schedule import MAX_FOLLOW_UPS
+
+    sched = TickSchedule(PERIOD)
+    sched.on_prediction(1.0, 1.0)
+    sched.ticked(1.0, "arrival")
+    sched.on_prediction(1.0 + 1e5, 1.0 + 1e5)  # its median frame period: 1e5 s (2e6 follow-ups)
+    assert len(sched._follow) == MAX_FOLLOW_UPS - 1
+
+
+@pytest.mark.parametrize("ahead", [0.1, 0.2])
+def test_stamps_ahead_of_the_clock_keep_the_rate_and_the_gaps(ahead: float):
+    """Detections stamped ahead of the controller's clock (the bus admits 0.25 s): the follow-ups
+    sat a period after the stamp, out of reach: 10 Hz instead of 20, gaps of 0.25 s (beyond the
+    ECU's 0.2 s timeout) when predictions stopped."""
+    stamps = lidar(200)
+    ticks, _, _ = simulate_ticks(TickSchedule(PERIOD), stamps + ahead, stamps + 0.003, until=stamps[-1] + 1)
+    t = np.array(ticks)
+    inside = (t > stamps[20]) & (t < stamps[-1])
+    rate = (inside.sum() - 1) / (t[inside][-1] - t[inside][0])
+    assert rate == pytest.approx(2 / np.mean(np.diff(stamps)), rel=0.03)
+    assert np.diff(t).max() <= 2.0 * PERIOD + 1e-9  # coast_after periods at most

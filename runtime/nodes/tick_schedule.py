@@ -18,7 +18,15 @@ next tick. The phase-locked rule instead:
 
 A follow-up is never less than `min_gap` periods after the previous tick, nor an arrival tick
 less than `min_gap` periods after the previous one (a burst of predictions cannot burst
-commands). `fixed` mode is the plain clock: a tick every period, prediction arrivals ignored.
+commands), nor more than `coast_after` periods after it (a prediction stamped ahead of the
+clock, which the bus admits by up to 0.25 s, put its follow-ups 0.25 s out). A frame has at most
+MAX_FOLLOW_UPS follow-ups (a stamp jump of 1e4 s made its median frame period and queued 2e5).
+`fixed` mode is the plain clock: a tick every period, prediction arrivals ignored.
+
+A clock stepped back (NTP) is a new start: a `now` more than `coast_after` periods before the last
+tick, or a prediction stamped that much before the newest, drops the schedule's memory. Kept,
+the next tick was due at the old clock's time (100 s back: no tick for 100 s) and every new
+prediction was older than the last one seen.
 
 A pure core: explicit float times (any clock, the same for stamps and arrivals), no I/O, no threads.
 """
@@ -32,6 +40,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 TickMode = Literal["phase_locked", "fixed"]
+MAX_FOLLOW_UPS = 20  # follow-up ticks of one frame: a 1 s frame period at 20 Hz
 TickReason = Literal["arrival", "follow", "coast", "clock"]
 
 
@@ -75,12 +84,23 @@ class TickSchedule:
         """A new prediction made from the detection stamped `stamp` arrived at `arrival`."""
         if self.mode == "fixed" or not (math.isfinite(stamp) and math.isfinite(arrival)):
             return
+        if self._stamps and stamp < self._stamps[-1] - self.coast_after * self.period:
+            self._forget()  # the clock was stepped back: the stamps no longer compare
         if self._stamps and stamp <= self._stamps[-1]:
             return  # not newer than the last one: nothing new to act on
         self._stamps.append(stamp)
         self._arrival = arrival
-        n = self.ticks_per_frame()
-        self._follow = deque(stamp + k * self.period - self.lead for k in range(1, n))
+        n = min(self.ticks_per_frame(), MAX_FOLLOW_UPS)
+        # From the detection's stamp, or the arrival if that is earlier: a stamp ahead of our clock
+        # (a sensor's clock a little ahead: the bus admits 0.25 s) would put them out of reach
+        base = min(stamp, arrival)
+        self._follow = deque(base + k * self.period - self.lead for k in range(1, n))
+        self._coasting = False
+
+    def _forget(self) -> None:
+        self._stamps.clear()
+        self._last_tick = self._arrival = None
+        self._follow.clear()
         self._coasting = False
 
     def ticked(self, at: float, reason: TickReason) -> None:
@@ -112,6 +132,9 @@ class TickSchedule:
     def next_tick(self, now: float) -> tuple[float, TickReason]:
         """The time of the next tick (maybe already past: tick at once) and its reason."""
         last = self._last_tick
+        if last is not None and now < last - self.coast_after * self.period:
+            self._forget()  # the clock was stepped back: a new start
+            last = None
         if last is None:
             return now, "clock"
         gap = self.min_gap * self.period
@@ -122,7 +145,7 @@ class TickSchedule:
         if self._arrival is not None:
             return max(self._arrival, last + gap), "arrival"
         if self._follow:
-            return max(self._follow[0], last + gap), "follow"
+            return max(min(self._follow[0], last + self.coast_after * self.period), last + gap), "follow"
         return last + (self.period if self._coasting else self.coast_after * self.period), "coast"
 
 
