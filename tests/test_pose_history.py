@@ -55,7 +55,13 @@ def test_state_at_is_pose_at_without_the_payload(dt):
     for used in ((a, b), (b,)):
         p, s = pose_at(used, T0 + dt), state_at(used, T0 + dt)
         assert (s.t, s.x, s.y, s.heading, s.speed, s.steer, s.yaw_rate) == (
-            p.stamp, p.x, p.y, p.heading, p.speed, p.steering, p.yaw_rate
+            p.stamp,
+            p.x,
+            p.y,
+            p.heading,
+            p.speed,
+            p.steering,
+            p.yaw_rate,
         )
 
 
@@ -72,6 +78,21 @@ def test_history_picks_the_poses_around_a_stamp_or_the_newest_before_it():
     assert h.at(T0 + 0.5, max_age=0.3) is None  # the newest is too old for it
     assert h.at(T0 - 0.01, max_age=0.3) is None  # before every pose kept: cannot be placed
     assert PoseHistory().at(T0, max_age=1.0) is None
+
+
+def test_history_starts_anew_on_the_poses_of_a_clock_stepped_back():
+    """A wall clock stepped back 60 s: the stamp guard forgets and admits the new clock's poses,
+    which a full history dropped as older than every pose kept: no detection had a pose."""
+    h = PoseHistory(maxlen=64)
+    for k in range(100):
+        h.add(pose(0.02 * k, x=0.02 * k, seq=k))
+    for k in range(50):
+        h.add(pose(-60.0 + 0.02 * k, x=100.0 + 0.02 * k, seq=100 + k))
+    used = h.at(T0 - 60.0 + 0.5, max_age=0.3)
+    assert used is not None and pose_at(used, T0 - 60.0 + 0.5).x == pytest.approx(100.5)
+    assert len(h) == 50 and h.at(float("nan"), max_age=0.3) is None
+    h.add(pose(-60.0 + 0.99 - 0.5, seq=999))  # a reordering within the new clock: put in its place
+    assert len(h) == 51
 
 
 def test_history_is_bounded_and_a_repeated_stamp_replaces():

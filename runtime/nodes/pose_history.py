@@ -113,6 +113,11 @@ def state_at(used: tuple[VehiclePose, ...], t: float) -> VehicleState:
     return VehicleState(t, x, y, heading, p.speed, p.steering, p.yaw_rate)
 
 
+# A pose this much older than the newest kept is of a clock stepped back, not a reordering (poses
+# come at 50 Hz; a reordered one is milliseconds late): the history starts anew with it.
+CLOCK_STEP_S = 1.0
+
+
 class PoseHistory:
     """The newest poses in stamp order (a pose older than the newest is inserted in place; one with
     the newest's stamp replaces it)."""
@@ -125,6 +130,13 @@ class PoseHistory:
 
     def add(self, pose: VehiclePose) -> None:
         if not self._poses or pose.stamp > self._poses[-1].stamp:
+            self._poses.append(pose)
+            return
+        if pose.stamp < self._poses[-1].stamp - CLOCK_STEP_S:
+            # Of a clock stepped back: the subscription's stamp guard forgets its last stamp and
+            # admits the new clock's poses, and kept among the old ones they were older than every
+            # pose of a full history and dropped (every detection then had no pose for the step)
+            self._poses.clear()
             self._poses.append(pose)
             return
         stamps = [p.stamp for p in self._poses]
@@ -147,7 +159,7 @@ class PoseHistory:
         it when t is past the newest; None if the nearest pose is more than max_age from t or t is
         before the oldest (a frame that cannot be placed)."""
         poses = self._poses
-        if not poses:
+        if not poses or not math.isfinite(t):
             return None
         newest = poses[-1]
         if t >= newest.stamp:
