@@ -116,3 +116,28 @@ def test_a_forecast_grid_finer_than_a_message_holds_is_refused_at_load() -> None
     assert core.refused["prediction_invalid"] == 0
     with pytest.raises(ConfigError, match=r"tracking.forecast_step_s: .*572 forecast points .* at most 500"):
         load_tracker(overrides={"tracking.forecast_step_s": 0.0035})
+
+
+class _Broken:
+    """An estimator whose belief went non-finite (a numerical failure)."""
+
+    def __init__(self) -> None:
+        self.resets = 0
+
+    def step(self, frame, odom):
+        return Estimate(frame.t, np.array([np.nan, 0.0]), np.eye(2), status="updated")
+
+    def reset(self) -> None:
+        self.resets += 1
+
+
+def test_a_non_finite_estimate_resets_the_estimator():
+    """Its payload was refused before the divergence detector ran, so nothing reset the estimator
+    and the tracker stayed silent for good."""
+    core = _core()
+    core.estimator = _Broken()
+    for k in range(5):
+        det = Detection.hit(T0 + 0.1 * k, 3.0, 0.0).model_copy(update={"seq": k})
+        pred, finish = core.step_prediction_first(det, _still(det.stamp))
+        assert pred is None and finish() is None
+    assert core.estimator.resets == 5 and core.refused["estimate_non_finite"] == 5

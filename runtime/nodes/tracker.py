@@ -146,6 +146,12 @@ class TrackerCore:
         self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
             return None, lambda: None
+        if not (np.isfinite(est.position).all() and np.isfinite(est.covariance).all()):
+            # A belief that is not a number does not recover by itself, and its payload is refused
+            # before the divergence detector could see it: reset here, the next detection starts anew
+            self._refuse("estimate_non_finite", det, f"position {est.position.tolist()}: estimator reset")
+            self.reset()
+            return None, lambda: None
         if est.status == "init":  # a new track (module docstring): the old estimates are of another
             self.history.clear()
         self.history.append(det.stamp, est.position)
