@@ -2,7 +2,7 @@
 
 Definitions (the same as `ugv demo`'s summary, so the two agree on one run):
 - estimation error: |estimate - truth| at the estimate's stamp (truth interpolated, never
-  extrapolated nor across an outage of more than 1 s: `MAX_TRUTH_GAP_S`), for estimates from
+  extrapolated nor across an outage of more than 1.5 s: `MAX_TRUTH_GAP_S`), for estimates from
   `warmup_s` after the bench's epoch (or the first truth);
 - prediction error: for each prediction, |predicted point - truth| at the point's time, at the
   last point of the horizon ("final") and over every point ("all");

@@ -51,8 +51,9 @@ MAX_CLOCK_OFFSET_S = 300.0
 
 
 # Truth samples farther apart than this are a truth outage, not a path to interpolate along (a
-# drone circling through a 20 s silence of its telemetry made a perfect estimator's error 1.9 m)
-MAX_TRUTH_GAP_S = 1.0
+# drone circling through a 20 s silence of its telemetry made a perfect estimator's error 1.9 m).
+# Above the example flight log's longest interval between positions (1.13 s; median 0.40 s).
+MAX_TRUTH_GAP_S = 1.5
 
 
 def covered_truth(t: np.ndarray, times: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
