@@ -82,14 +82,20 @@ def test_the_stop_frames_are_the_last_frames_and_keep_an_estop():
             assert [f.counter for f in frames] == [0, 1, 2]  # in order: the ECU accepts both
 
 
-def test_the_watchdog_frame_goes_only_after_a_silence_and_keeps_an_estop():
+@contextmanager
+def _clocked_sender(now: list[float]) -> Iterator[tuple[CommandSender, object]]:
+    """A sender on `now[0]`'s clock and the ECU's end of its virtual bus."""
     channel = f"ugv-{uuid.uuid4().hex}"
-    now = [100.0]
     with (
         open_bus(BusConfig(interface="virtual", channel=channel)) as bus,
         open_bus(BusConfig(interface="virtual", channel=channel)) as ecu,
     ):
-        sender = CommandSender(CanDriver(bus), clock=lambda: now[0])
+        yield CommandSender(CanDriver(bus), clock=lambda: now[0]), ecu
+
+
+def test_the_watchdog_frame_goes_only_after_a_silence_and_keeps_an_estop():
+    now = [100.0]
+    with _clocked_sender(now) as (sender, ecu):
         assert sender.send_stop_if_silent(0.25)  # no command yet: the vehicle is held
         sender.send(0.0, 0.0, Mode.ESTOP)
         now[0] += 0.2
@@ -107,13 +113,8 @@ def test_an_auto_after_an_estop_does_not_make_the_stop_frames_release_the_latch(
     """Estop, then Auto (the latched ECU ignores it): the watchdog's and the stop's frames stay
     Estop until a deliberate Standby command. They followed the last frame's mode: a Standby
     watchdog frame released the ECU's latch and the next Auto drove at 1 m/s."""
-    channel = f"ugv-{uuid.uuid4().hex}"
     now = [100.0]
-    with (
-        open_bus(BusConfig(interface="virtual", channel=channel)) as bus,
-        open_bus(BusConfig(interface="virtual", channel=channel)) as ecu,
-    ):
-        sender = CommandSender(CanDriver(bus), clock=lambda: now[0])
+    with _clocked_sender(now) as (sender, ecu):
         sender.send(0.0, 0.0, Mode.ESTOP)
         sender.send(1.0, 0.0, Mode.AUTO)
         now[0] += 0.3

@@ -409,25 +409,24 @@ def _read_messages(path: Path) -> tuple[_Raw, dict[str, Any]]:
         conn.close()
         kind = type(conn).__name__
         raise ConfigError(f"{path}: not a MAVLink telemetry log (pymavlink opened it as {kind})")
-    conn.message_hooks.append(on_message)
-    raw = _Raw()
-    try:
-        _drain(conn, raw, counts, path)
-    finally:
-        conn.close()
-    if (counts["bad"] or counts["errors"]) and not counts["fallback"]:
-        # Damage seen through the index: it finds frames by their start byte, so a frame whose
-        # start byte is damaged is lost without a word (every tenth damaged: 295 fixes lost,
-        # 18 counted). The sequential reader resynchronises on every byte and counts each one.
-        log.warning("%s: damaged frames in the log; reading it again sequentially to count them", path)
-        counts = {"bad": 0, "errors": 0, "fallback": True}
-        conn = mavutil.mavlogfile(os.fspath(path), robust_parsing=True)
+
+    def read(conn: Any) -> _Raw:
         conn.message_hooks.append(on_message)
         raw = _Raw()
         try:
             _drain(conn, raw, counts, path)
         finally:
             conn.close()
+        return raw
+
+    raw = read(conn)
+    if (counts["bad"] or counts["errors"]) and not counts["fallback"]:
+        # Damage seen through the index: it finds frames by their start byte, so a frame whose
+        # start byte is damaged is lost without a word (every tenth damaged: 295 fixes lost,
+        # 18 counted). The sequential reader resynchronises on every byte and counts each one.
+        log.warning("%s: damaged frames in the log; reading it again sequentially to count them", path)
+        counts.update(bad=0, errors=0, fallback=True)
+        raw = read(mavutil.mavlogfile(os.fspath(path), robust_parsing=True))
     return raw, counts
 
 
