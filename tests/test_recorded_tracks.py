@@ -295,6 +295,22 @@ def test_tlog_a_late_copy_of_an_old_fix_is_not_a_reboot(tmp_path: Path, flight: 
     assert [g.path_length_m for g in copy.segments] == [g.path_length_m for g in flight.segments]
 
 
+@needs_tlog
+def test_tlog_a_flipped_bit_in_the_first_stamp_does_not_shift_the_segments(
+    tmp_path: Path, flight: TlogFlight
+) -> None:
+    """A tlog's 8-byte receive stamp lies outside the frame's CRC: one flipped bit in the first
+    position message's shifted every segment's start and end by 1e6 s, uncounted."""
+    data = bytearray(TLOG.read_bytes())
+    first = re.search(rb"\xfe\x1c.\x01\x01\x21", bytes(data), re.DOTALL)
+    assert first is not None
+    data[first.start() - 8 + 2] ^= 0x01  # bit 40 of the big-endian microseconds: ~1.1e6 s
+    path = tmp_path / "stamp.tlog"
+    path.write_bytes(bytes(data))
+    got = read_tlog(path).segments
+    assert [g.start_s for g in got] == pytest.approx([g.start_s for g in flight.segments], abs=3.0)
+
+
 def test_tlog_garbage_and_missing_files(tmp_path: Path) -> None:
     junk = tmp_path / "junk.tlog"
     junk.write_bytes(np.random.default_rng(3).integers(0, 256, 20000, dtype=np.uint8).tobytes())

@@ -36,6 +36,9 @@ MAX_PLAUSIBLE_SPEED_M_S = 50.0
 #: time_boot_ms going back by more than this (ms) is an autopilot reboot; a smaller step back is
 #: a duplicate or a late copy of an old message (two telemetry links), which is dropped.
 REBOOT_BACKSTEP_MS = 2000
+#: A receive stamp further than this from its fix's anchored time is corrupt, not a link's delay
+#: (the example log's delays: up to ~2.2 s).
+MAX_STAMP_DELAY_S = 10.0
 #: After this many consecutive fixes rejected as jumps, the reference fix itself is taken to be
 #: the bad one and the filter re-anchors on the current fix (otherwise one glitch at the start
 #: would reject the whole log).
@@ -507,9 +510,12 @@ def _build_flight(
             t_last = t[i]
     keep &= order_ok
     # Segment times count from the first position message's receive stamp, so that they match the
-    # timeline other tlog tools show; the anchored time stands in if that stamp is unusable.
+    # timeline other tlog tools show; the anchored time stands in if that stamp is unusable: not
+    # finite, or off its anchored time by more than any link delay (a tlog's 8-byte stamp is
+    # outside the frame's CRC: one flipped bit in it shifted every segment by up to 1e6 s).
     first = int(np.flatnonzero(keep)[0])
-    t_log0 = float(ts[first]) if math.isfinite(ts[first]) else float(t[first])
+    usable = math.isfinite(ts[first]) and abs(ts[first] - t[first]) <= MAX_STAMP_DELAY_S
+    t_log0 = float(ts[first]) if usable else float(t[first])
 
     # 2. Absurd fixes.
     lat, lon = lat_i * 1e-7, lon_i * 1e-7
