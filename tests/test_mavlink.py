@@ -428,11 +428,34 @@ def test_heartbeat_armed_flag_and_link_health(mav2: Any) -> None:
     assert (c.heartbeats, c.ignored, c.wrong_system) == (2, 1, 1)
 
 
+def test_a_regular_file_under_dev_is_no_serial_port() -> None:
+    """pymavlink reads a regular file as a log, or runs it: a serial port is a character device."""
+    import os
+    import uuid
+
+    from runtime.drivers.mavlink.link import open_connection
+
+    if not os.path.isdir("/dev/shm") or not os.access("/dev/shm", os.W_OK):
+        pytest.skip("no writable /dev/shm to place a regular file under /dev")
+    target = f"/dev/shm/ugv-test-{uuid.uuid4().hex}"
+    with open(target, "w") as fh:
+        fh.write("x")
+    try:
+        with pytest.raises(ConfigError, match="is a regular file, not a serial port"):
+            open_connection(target)
+    finally:
+        os.unlink(target)
+
+
 def test_connection_strings_are_checked() -> None:
     for ok in ["udpin:0.0.0.0:14550", "udpout:127.0.0.1:14550", "tcp:127.0.0.1:5760", "/dev/ttyUSB0,57600"]:
         assert check_connection_string(ok) == ok
     # A bare path would make pymavlink read a log, or execute a program under /bin/.
     for bad in ["/bin/ls", "flight.tlog", "udp:127.0.0.1:14550", "udpin:14550", "udpin:127.0.0.1:x"]:
+        with pytest.raises(ConfigError, match="not one of"):
+            check_connection_string(bad)
+    # Under /dev/ as written only: "/dev/../tmp/x/bin/p" passed the prefix and pymavlink ran it.
+    for bad in ["/dev/../tmp/p/bin/marker", "/dev//../bin/sh", "/dev/x/bin/y", "/dev/fw.elf,57600"]:
         with pytest.raises(ConfigError, match="not one of"):
             check_connection_string(bad)
     with pytest.raises(ConfigError):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -70,7 +71,11 @@ def check_connection_string(connection: str) -> str:
         if host and port.isdigit() and 0 <= int(port) <= 65535:
             return connection
     elif connection.startswith("/dev/") and len(connection) > 5:
-        return connection
+        device = connection.split(",", 1)[0]
+        # Only a path that stays under /dev/ as written: "/dev/../tmp/x/bin/p" passed the prefix
+        # and pymavlink ran the file (a regular file with "/bin/" in its path is run, not opened)
+        if os.path.normpath(device) == device and "/bin/" not in device and not device.endswith(".elf"):
+            return connection
     forms = "; ".join(f"{k} ({v})" for k, v in CONNECTION_FORMS.items())
     raise ConfigError(f"MAVLink connection {connection!r} is not one of: {forms}")
 
@@ -104,6 +109,10 @@ def open_connection(
     connection string outside CONNECTION_FORMS, DriverError when the port cannot be opened.
     """
     check_connection_string(connection)
+    device = connection.split(",", 1)[0]
+    if device.startswith("/dev/") and os.path.isfile(device):
+        # A serial port is a character device; pymavlink reads a regular file as a log (or runs it)
+        raise ConfigError(f"MAVLink connection {connection!r}: {device} is a regular file, not a serial port")
     mavlink2 = _dialect()
     from pymavlink import mavutil
 
