@@ -416,6 +416,10 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
         ('mode: "router", listen: {endpoints: ["tcp/[::]:7447", EP]}, MCAST_OFF', "every interface"),
         ('mode: "router", listen: {endpoints: ["tcp/0.0.0.0:7447"]}, MCAST_OFF', "every interface"),
         ('mode: "peer", listen: {endpoints: ["tcp/0.0.0.0:0"]}, MCAST_OFF', "every interface"),
+        # Other spellings of the unspecified address, each bound every interface
+        ('mode: "peer", listen: {endpoints: ["tcp/[::0]:0"]}, MCAST_OFF', "every interface"),
+        ('mode: "peer", listen: {endpoints: ["tcp/[0:0:0:0:0:0:0:0]:0"]}, MCAST_OFF', "every interface"),
+        ('mode: "peer", listen: {endpoints: ["tcp/0:0"]}, MCAST_OFF', "every interface"),
         ('mode: "router", bogus: 1', "not a valid zenoh config"),
         ("mode: ", "not a valid zenoh config"),
     ],

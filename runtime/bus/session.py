@@ -14,7 +14,9 @@ other environment variables are never read.
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import socket
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -187,7 +189,16 @@ def _listens_everywhere(endpoint: object) -> bool:
         return False
     address = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
     host = address.rsplit(":", 1)[0].strip("[]")
-    return host in ("0.0.0.0", "::", "")
+    if host == "":
+        return True
+    try:  # every spelling of the unspecified address: "[::0]" and "[0:0:0:0:0:0:0:0]" bound every interface
+        return ipaddress.ip_address(host).is_unspecified
+    except ValueError:
+        pass
+    try:  # and the resolver's short IPv4 forms ("0": 0.0.0.0)
+        return socket.inet_aton(host) == b"\0\0\0\0"
+    except OSError:
+        return False
 
 
 def open_session(
