@@ -318,3 +318,26 @@ def test_started_is_set_once_every_process_is_spawned():
     assert silent.run(threading.Event()) == 1
     assert not silent.started.is_set() and silent.failed == "router did not start listening"
     assert all(c.proc is None or c.proc.poll() is not None for c in silent.children)  # stopped
+
+
+def test_a_router_port_already_taken_fails_the_launch_before_any_process():
+    """Another launch's router held the port: ours failed to bind and was retried for ever, while
+    the nodes, finding the port open, joined that other vehicle's bus (its commands too)."""
+    import socket
+
+    from runtime.launch.spec import RouterSpec
+
+    holder = socket.socket()
+    holder.bind(("127.0.0.1", 0))
+    holder.listen()
+    try:
+        endpoint = f"tcp/127.0.0.1:{holder.getsockname()[1]}"
+        proc = ProcessSpec(name="sleeper", command=py("import time; time.sleep(30)"), restart="never")
+        sup = Supervisor(
+            LaunchSpec(name="t", router=RouterSpec(listen=endpoint), process=[proc]), sink=lambda _: None
+        )
+        assert sup.run(threading.Event()) == 1
+        assert sup.failed is not None and "is already in use" in sup.failed
+        assert all(c.proc is None and not c.starts for c in sup.children)  # nothing was started
+    finally:
+        holder.close()

@@ -134,13 +134,15 @@ def endpoint_host_port(endpoint: str) -> tuple[str, int]:
 
 
 def wait_listening(endpoint: str, timeout_s: float) -> bool:
+    """Whether something accepts connections on `endpoint` within `timeout_s` (0: one try now)."""
     host, port = endpoint_host_port(endpoint)
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while True:
         with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
             return True
+        if time.monotonic() >= deadline:
+            return False
         time.sleep(0.05)
-    return False
 
 
 @dataclass
@@ -426,6 +428,17 @@ class Supervisor:
             self._log("launch", f"kernels ready in {seconds:.1f} s")
         if stop is not None and stop.is_set():  # a SIGTERM during the compile (it may take minutes)
             self._log("launch", "stopped before any process was started")
+            return
+        if (
+            self.router is not None
+            and self.router_endpoint
+            and wait_listening(str(self.router_endpoint), 0.0)
+        ):
+            # Something listens there already (another launch's router): ours would fail to bind,
+            # and the nodes, finding the port open, would join that other vehicle's bus.
+            self.failed = (
+                f"router: {self.router_endpoint} is already in use (another router or launch listens there)"
+            )
             return
         self._start_guardian()
         for child in self.children:
