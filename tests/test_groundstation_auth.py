@@ -204,3 +204,6 @@ def test_credentials_files_are_checked(tmp_path):
     f.write_text("no colon\n")
     with pytest.raises(ConfigError, match="user:password"):
         read_credentials(f)
+    f.write_bytes(b"\xff\xfe:\x00\n")  # a UnicodeDecodeError traceback, also out of `ugv monitor`
+    with pytest.raises(ConfigError, match="is not UTF-8 text"):
+        read_credentials(f)

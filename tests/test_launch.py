@@ -166,7 +166,9 @@ def test_launch_file_validation(tmp_path):
     with pytest.raises(ConfigError, match="exactly one of"):
         load_launch(bad)
     dup = tmp_path / "dup.toml"
-    dup.write_text('[[process]]\nname = "x"\nnode = "a"\n[[process]]\nname = "x"\nnode = "b"\n')
+    dup.write_text(
+        '[[process]]\nname = "x"\nnode = "tracker"\n[[process]]\nname = "x"\nnode = "controller"\n'
+    )
     with pytest.raises(ConfigError, match="duplicate"):
         load_launch(dup)
     # The launcher's router takes this name (its log prefix, its pid, its stop wave after the rest).
@@ -177,6 +179,18 @@ def test_launch_file_validation(tmp_path):
     # Without a [router] the name is free.
     taken.write_text('[[process]]\nname = "router"\ncommand = ["true"]\n')
     assert [p.name for p in load_launch(taken).process] == ["router"]
+    # A node name the runtime lacks: it was run and retried for 14 s before "keeps failing".
+    typo = tmp_path / "typo.toml"
+    typo.write_text('[[process]]\nname = "t"\nnode = "trackr"\n')
+    with pytest.raises(
+        ConfigError, match=r"(?s)typo\.toml.*process\.0.*unknown node 'trackr'; known: can_driver"
+    ):
+        load_launch(typo)
+    # A backoff cap below the first delay made every delay the cap (39 restarts in 5 s).
+    storm = tmp_path / "storm.toml"
+    storm.write_text('[[process]]\nname = "s"\ncommand = ["false"]\nbackoff_s = 10\nbackoff_max_s = 0.01\n')
+    with pytest.raises(ConfigError, match=r"backoff_max_s \(0.01\) is below backoff_s \(10\)"):
+        load_launch(storm)
 
 
 def _fifo_allowed() -> bool:

@@ -38,9 +38,11 @@ def read_credentials(path: str | Path) -> tuple[str, str]:
     """(user, password) from a one-line `user:password` file; ConfigError naming the file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the credentials file: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: the credentials file is not UTF-8 text") from None
     lines = [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
     if len(lines) != 1 or ":" not in lines[0]:
         raise ConfigError(f"{path}: expected one line `user:password`")

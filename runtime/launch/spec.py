@@ -14,6 +14,7 @@ from pydantic import Field, model_validator
 
 from runtime.config import Frozen, load
 from runtime.messages import ID_FIELD_PATTERN
+from runtime.nodes import NODES
 
 # SCHED_FIFO priority for a process once it is up (the hot path; a raw command from exec); needs
 # CAP_SYS_NICE, else a warning and the default scheduler (runtime/launch/priority.py).
@@ -73,6 +74,19 @@ class ProcessSpec(Frozen):
             raise ValueError("give exactly one of `node` or `command`")
         if self.standby and self.node is None:
             raise ValueError("`standby` needs a `node` process (a raw command cannot wait to be promoted)")
+        if self.node is not None and self.node not in NODES:
+            # Else a typo ran `ugv node trackr` six times over 14 s before "keeps failing"
+            raise ValueError(f"unknown node {self.node!r}; known: {', '.join(sorted(NODES))}")
+        return self
+
+    @model_validator(mode="after")
+    def _backoff_grows(self) -> ProcessSpec:
+        # A cap below the first delay made every delay the cap: backoff_s 10 over backoff_max_s
+        # 0.01 restarted a failing process 39 times in 5 s
+        if self.backoff_max_s < self.backoff_s:
+            raise ValueError(
+                f"backoff_max_s ({self.backoff_max_s:g}) is below backoff_s ({self.backoff_s:g})"
+            )
         return self
 
 
