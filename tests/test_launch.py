@@ -81,6 +81,43 @@ def test_optional_process_failing_does_not_stop_the_launch():
     assert sup.run(threading.Event()) == 0
 
 
+def test_a_required_process_that_fails_without_restarts_fails_the_launch():
+    """restart = never: the launch returned 0 with the rest running on without it."""
+    lines: list[str] = []
+    once = ProcessSpec(name="once", command=py("raise SystemExit(3)"), restart="never")
+    sleeper = ProcessSpec(name="sleeper", command=py("import time; time.sleep(30)"), restart="never")
+    sup = Supervisor(spec(once, sleeper), sink=lines.append)
+    assert sup.run(threading.Event()) == 1
+    assert sup.failed == "once exited with 3 (restart = never)"
+    assert all(c.proc is None or c.proc.poll() is not None for c in sup.children)  # the rest stopped
+    ok = ProcessSpec(name="job", command=py("raise SystemExit(0)"), restart="never")
+    assert Supervisor(spec(ok), sink=lambda _: None).run(threading.Event()) == 0  # a one-shot job
+
+
+def test_the_router_is_restarted_whatever_its_exit_code():
+    """A router stopped from outside exits 0; under on-failure it stayed down and the launch ran
+    on without the bus."""
+    from runtime.demo import free_port
+    from runtime.launch.spec import RouterSpec
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sleeper = ProcessSpec(name="sleeper", command=py("import time; time.sleep(30)"), restart="never")
+    sup = Supervisor(
+        LaunchSpec(name="t", router=RouterSpec(listen=endpoint), process=[sleeper]), sink=lambda _: None
+    )
+    th, stop, result = run_in_thread(sup)
+    try:
+        assert sup.started.wait(60.0)
+        first = sup.pids()["router"]
+        os.kill(first, signal.SIGTERM)
+        assert wait_for(lambda: sup.pids().get("router") not in (None, first), 15.0)
+        assert sup.failed is None
+    finally:
+        stop.set()
+        th.join(30.0)
+    assert result == [0]
+
+
 def test_stop_terminates_children_and_their_children():
     # The child spawns a grandchild and both sleep; stopping the launch must leave neither behind.
     code = """

@@ -192,7 +192,11 @@ class Supervisor:
                 argv += ["--config", str(spec.resolve(spec.router.config))]
             if spec.router.realtime_priority is not None:
                 argv += ["--realtime", str(spec.router.realtime_priority)]
-            router = ProcessSpec(name=ROUTER_NAME, command=argv, max_restarts=1000, backoff_s=0.1)
+            # Restarted whatever its exit code: a router stopped from outside exits 0, and the
+            # launch ran on without the bus its nodes talk over
+            router = ProcessSpec(
+                name=ROUTER_NAME, command=argv, restart="always", max_restarts=1000, backoff_s=0.1
+            )
             self.router: Child | None = Child(router, argv)
             self.children.append(self.router)
         else:
@@ -489,6 +493,12 @@ class Supervisor:
         policy = child.spec.restart
         if policy == "never" or (policy == "on-failure" and rc == 0):
             child.done = True
+            if policy == "never" and rc != 0 and child.spec.required:
+                # A required process that failed, and will not be restarted: the launch has failed
+                # (it returned 0 with the rest running on without it)
+                why = f"exited with {rc}" if rc is not None else f"cannot start it: {child.start_error}"
+                self.failed = f"{child.spec.name} {why} (restart = never)"
+                self._log("launch", self.failed)
             return
         recent = [s for s in child.starts if now - s < child.spec.restart_window_s]
         if len(recent) > child.spec.max_restarts:
