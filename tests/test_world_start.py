@@ -36,3 +36,16 @@ def test_the_world_waits_for_every_listed_node_and_gives_up_after_its_timeout(ca
         assert 0.4 < time.monotonic() - t0 < 5.0  # it returned once the token came, not at 20 s
         late.join()
         assert wait_until_up(world, "ugv1", (), 1.0, stop)  # nothing to wait for
+
+
+def test_the_world_gives_no_pose_once_the_vehicle_state_is_stale():
+    """The ECU's state comes at 100 Hz. When it stopped, the world dead-reckoned the last state on
+    and published fresh poses of a vehicle driving at its last speed (x = 6.96 m 3 s later), so
+    the controller's stale-pose stop never fired."""
+    from runtime.messages import VehiclePose
+    from runtime.nodes.world import TRUTH_STALE_S, fresh_truth
+
+    state = VehiclePose(stamp=100.0, x=1.0, y=0.0, heading=0.0, speed=2.0, steering=0.0)
+    assert fresh_truth(state, 100.0 + 0.01) is state
+    assert fresh_truth(state, 100.0 + TRUTH_STALE_S + 0.01) is None
+    assert fresh_truth(state, 100.0 + 7200.0) is None  # 2 h old: its extrapolation killed the pose thread

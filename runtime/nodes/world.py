@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
 from runtime.geometry import Pose2D, global_to_turntable
 from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose, health_key, health_keys
@@ -31,6 +32,11 @@ from runtime.sim.world import make_world
 log = logging.getLogger(__name__)
 DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects onto the ground plane
 START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
+# The simulated ECU publishes the vehicle's state at 100 Hz: older than this, the physics has
+# stopped (the ECU node died or hangs), and a localisation without a vehicle to measure gives no
+# pose. Dead-reckoned on, the world published fresh poses of a vehicle driving on at its last
+# speed, which kept the controller's stale-pose stop from ever firing.
+TRUTH_STALE_S = 0.25
 
 
 def wait_until_up(
@@ -56,8 +62,13 @@ def wait_until_up(
     return not missing
 
 
+def fresh_truth(state: VehiclePose, now: float) -> VehiclePose | None:
+    """The vehicle's true state if the physics is running (at most TRUTH_STALE_S old), else None."""
+    return state if now - state.stamp <= TRUTH_STALE_S else None
+
+
 def run(ctx: NodeContext) -> int:
-    from runtime.bus.node import Node
+    from runtime.bus.node import Node, RateLimitedLog
 
     dep = ctx.deployment
     scenario = load_scenario(dep.resolve(dep.sim.scenario))
@@ -70,6 +81,7 @@ def run(ctx: NodeContext) -> int:
     truth: list[VehiclePose] = []
     rng = np.random.default_rng([seed, 0x90E5])
     veh = scenario.vehicle
+    stale = RateLimitedLog(log)  # what the world could not publish, once per 5 s per key
     with ctx.open_session() as session, Node("world", ctx.vehicle_id, session) as node:
         pub_det = node.publisher("sensor/detections")
         clouds = None
@@ -100,6 +112,9 @@ def run(ctx: NodeContext) -> int:
             heading = math.radians(start.heading_deg)
             return VehiclePose(stamp=now, x=start.x, y=start.y, heading=heading, speed=0.0, steering=0.0)
 
+        def fresh_state(now: float) -> VehiclePose | None:
+            return fresh_truth(true_state(now), now)
+
         def true_pose_at(t: float) -> Pose2D:
             """The true pose at t: the ECU's last state (100 Hz, over a hop) dead-reckoned to t."""
             p = extrapolate(true_state(t), t)
@@ -118,16 +133,20 @@ def run(ctx: NodeContext) -> int:
                 elif delay > 0 and ctx.stop.wait(delay):
                     break
                 now = time.time()
+                state = fresh_state(now)
+                if state is None:
+                    stale.warning("vehicle/pose", f"no vehicle state for {TRUTH_STALE_S} s: no pose")
+                    continue
                 # A localisation stamps its pose when it holds: the truth carried to `now` (the
                 # ECU's last state is up to 10 ms old, plus its hop).
-                p = extrapolate(true_state(now), now)
+                p = extrapolate(state, now)
                 dx, dy = veh.pose_noise_m * rng.standard_normal(2)
                 x, y = p.x + dx, p.y + dy
                 heading = math.remainder(
                     p.heading + math.radians(veh.heading_noise_deg) * rng.standard_normal(), math.tau
                 )
-                pub_pose.put(
-                    VehiclePose(
+                try:
+                    pose = VehiclePose(
                         stamp=now,
                         x=float(x),
                         y=float(y),
@@ -137,7 +156,10 @@ def run(ctx: NodeContext) -> int:
                         yaw_rate=p.yaw_rate
                         + math.radians(veh.yaw_rate_noise_dps) * float(rng.standard_normal()),
                     )
-                )
+                except ValidationError as exc:  # a state the bus cannot carry: counted, the loop lives
+                    stale.warning("vehicle/pose", f"not a valid pose: {exc.errors()[0]['msg']}")
+                    continue
+                pub_pose.put(pose)
 
         def epoch_loop() -> None:
             while not ctx.stop.is_set():
@@ -156,11 +178,14 @@ def run(ctx: NodeContext) -> int:
                 pub_points.put(encode_cloud(t_frame, cloud.points, cloud.intensity, seq=k))
                 continue
             objects: tuple[Detection3D, ...] = ()
-            if schedule.detected[k]:
+            if schedule.detected[k] and fresh_state(t_frame) is not None:
                 pose = true_pose_at(t_frame)
                 p_t = global_to_turntable(world.drone_position(float(schedule.t[k])), pose, mount)
                 p_t = p_t + schedule.noise[k]
-                objects = (Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=0.9),)
+                try:
+                    objects = (Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=0.9),)
+                except ValidationError as exc:  # beyond the sensor's range: a frame without the target
+                    stale.warning("sensor/detections", f"not a valid detection: {exc.errors()[0]['msg']}")
             pub_det.put(SensorDetections(stamp=t_frame, objects=objects))
         ctx.stop.wait()
     return 0
