@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import os
 import signal
 import sys
@@ -519,6 +520,22 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     return chaos_cli.main(args)
 
 
+def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    """An argparse type: a finite number above 0 (a rate of 0 divided by zero after the bench had
+    started, a count of -5 reported -5 payloads sent and passed)."""
+
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number above 0")
+        return value
+
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ugv", description="UGV dynamic-tracking runtime")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -649,19 +666,19 @@ def build_parser() -> argparse.ArgumentParser:
     chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
     chaos_sub = chaos.add_subparsers(dest="chaos", required=True)
     p = chaos_sub.add_parser("fuzz", help="N seeded malformed payloads on every key -> DIR/fuzz.json")
-    p.add_argument("--count", type=int, default=10_000)
+    p.add_argument("--count", type=_positive(int), default=10_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--rate", type=float, default=800.0, help="payloads per second (default 800)")
+    p.add_argument("--rate", type=_positive(float), default=800.0, help="payloads per second (default 800)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("faults", help="kill / pause each node, restart the router -> DIR/faults.json")
     p.add_argument("--only", nargs="*", help="node names (default: every node, then the router)")
-    p.add_argument("--pause", type=float, default=1.5, help="SIGSTOP duration, s (default 1.5)")
+    p.add_argument("--pause", type=_positive(float), default=1.5, help="SIGSTOP duration, s (default 1.5)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
-    p.add_argument("--minutes", type=float, default=30.0)
-    p.add_argument("--sample", type=float, default=5.0, help="sampling period, s (default 5)")
+    p.add_argument("--minutes", type=_positive(float), default=30.0)
+    p.add_argument("--sample", type=_positive(float), default=5.0, help="sampling period, s (default 5)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_chaos)
 

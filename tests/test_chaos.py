@@ -170,3 +170,30 @@ def test_standby_needs_a_node_process():
     assert ProcessSpec(name="c", node="controller", standby=True).standby
     with pytest.raises(ValueError, match="standby"):
         ProcessSpec(name="x", command=["true"], standby=True)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["fuzz", "--count", "-5"],  # reported -5 payloads sent and passed
+        ["fuzz", "--rate", "0"],  # divided by zero once the bench was up
+        ["faults", "--pause", "nan"],  # raised right after SIGSTOP
+        ["faults", "--pause", "-1"],
+        ["soak", "--minutes", "0"],
+    ],
+)
+def test_chaos_numbers_are_checked_before_any_bench(argv, tmp_path, capsys):
+    from runtime.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["chaos", *argv, "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2 and "must be a finite number above 0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_chaos_faults_refuses_a_node_the_plan_lacks(tmp_path):
+    from runtime.cli import main
+
+    with pytest.raises(SystemExit, match="--only controler: not in the plan"):  # an empty plan passed
+        main(["chaos", "faults", "--only", "controler", "--out", str(tmp_path / "out")])
+    assert not (tmp_path / "out").exists()

@@ -28,6 +28,12 @@ def main(args: argparse.Namespace) -> int:
         ok = result["invalid_acted_on"] == 0 and all(result["nodes_alive"].values())
         return 0 if ok else 1
     if args.chaos == "faults":
+        known = sorted({node for node, _ in FULL_PLAN})
+        unknown = sorted(set(args.only or ()) - set(known))
+        if unknown:  # an empty plan ran and passed
+            raise SystemExit(
+                f"ugv chaos faults: --only {' '.join(unknown)}: not in the plan ({', '.join(known)})"
+            )
         plan = [f for f in FULL_PLAN if not args.only or f[0] in args.only]
         with Bench(out) as bench:
             result, detail = run_faults(bench, plan, pause_s=args.pause, progress=_progress)
