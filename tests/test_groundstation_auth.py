@@ -75,7 +75,15 @@ def test_ground_station_reads_but_cannot_put_on_control(secured):
         pub = controller.declare_publisher("ugv/ugv1/control/command")
         # The vehicle's own traffic reaches both the vehicle and the ground station.
         assert _wait(lambda: (pub.put(b'{"n": 1}'), bool(pub.matching_status.matching))[1])
-        assert _wait(lambda: any(k == "ugv/ugv1/control/command" for k, _ in at_ground))
+
+        def at_the_ground() -> bool:
+            # Matching may be the vehicle's direct link alone while the ground's subscription still
+            # travels the router: keep the traffic coming until it arrives (a full run missed it)
+            pub.put(b'{"n": 1}')
+            with lock:
+                return any(k == "ugv/ugv1/control/command" for k, _ in at_ground)
+
+        assert _wait(at_the_ground)
         assert _wait(lambda: "ugv/ugv1/health/controller" in tokens)
         # The ground station's puts go nowhere: on the control key, and on any other.
         ground.put("ugv/ugv1/control/command", b'{"from": "ground"}')
