@@ -41,8 +41,10 @@ class LidarFrame:
     def __post_init__(self) -> None:
         if not math.isfinite(self.t):
             raise ValueError(f"lidar frame stamp {self.t!r} is not finite")
-        if self.position is not None:
-            position = np.asarray(self.position, dtype=float)
+        p = self.position
+        # The hot path's frames (a float (2,) array) pass without a numpy call
+        if p is not None and not (isinstance(p, np.ndarray) and p.shape == (2,) and p.dtype == np.float64):
+            position = np.asarray(p, dtype=float)
             if position.shape != (2,):
                 raise ValueError(f"lidar frame position must be 2 numbers (x, y), got shape {position.shape}")
             object.__setattr__(self, "position", position)

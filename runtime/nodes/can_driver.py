@@ -81,7 +81,6 @@ class CommandSender:
         self._clock = clock
         self._lock = threading.Lock()
         self.lost = threading.Event()
-        self.last_mode: Mode | None = None  # of the last frame that left
         # The ECU's e-stop latch as this sender left it: set by an Estop frame, released only by a
         # deliberate Standby command (`send`), not by an Auto the latched ECU ignores
         self.estop_latched = False
@@ -121,8 +120,7 @@ class CommandSender:
                 self.lost.set()
             raise
         self.watch.sent(self._clock())
-        self.last_mode = Mode(mode)
-        if self.last_mode is Mode.ESTOP:
+        if Mode(mode) is Mode.ESTOP:
             self.estop_latched = True
         return counter
 

@@ -146,7 +146,8 @@ class TrackerCore:
         self.last_ms = {"estimator": (t1 - t0) * 1e3}
         if not est.valid:
             return None, lambda: None
-        if not (np.isfinite(est.position).all() and np.isfinite(est.covariance).all()):
+        # math on the floats, not np.isfinite: two numpy calls cost tens of us on a cold cache
+        if not all(map(math.isfinite, [*est.position.tolist(), *est.covariance.ravel().tolist()])):
             # A belief that is not a number does not recover by itself, and its payload is refused
             # before the divergence detector could see it: reset here, the next detection starts anew
             self._refuse("estimate_non_finite", det, f"position {est.position.tolist()}: estimator reset")
