@@ -16,20 +16,24 @@ from pathlib import Path
 
 from runtime.launch.spec import LaunchSpec
 
-# The nodes whose cores are compiled kernels (the tracker's estimator and predictor, the controller).
-KERNEL_NODES = frozenset({"tracker", "controller"})
+# The nodes whose cores are compiled kernels (the perception bridge's clustering, the tracker's
+# estimator and predictor, the controller).
+KERNEL_NODES = frozenset({"perception", "tracker", "controller"})
 
 
 def compile_pipelines(tracker_path: str | Path | None = None) -> tuple[int, float]:
-    """Build every pipeline's cores of a tracker file once; (pipelines, seconds)."""
+    """Build every pipeline's cores of a tracker file once, and the detector's kernel (it does not
+    depend on any file); (pipelines, seconds)."""
     from runtime.controller import make_controller
     from runtime.estimator import make_estimator
     from runtime.geometry import TurntableMount
+    from runtime.perception.detector import warm_detector
     from runtime.predictor import make_predictor
     from runtime.tracker_config import load_tracker, vehicle_path
     from runtime.vehicle.params import load_vehicle
 
     t0 = time.perf_counter()
+    warm_detector()
     tracker = load_tracker(tracker_path)
     vehicle = load_vehicle(vehicle_path(tracker))
     mount = TurntableMount(0.0, 0.0, 0.0)  # the kernels do not depend on the calibration's values

@@ -8,6 +8,8 @@ import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from runtime.geometry import Pose2D, TurntableMount, global_to_turntable
 from runtime.messages import Detection3D, PayloadRejected, SensorDetections, decode
@@ -234,6 +236,37 @@ def test_voxel_clusters_split_separated_blobs_and_join_chains():
     assert len(set(voxel_clusters(chain, 0.3))) == 1  # points 0.2 m apart: one cluster
 
 
+def _cloud_strategy():
+    # Few distinct cells on a small grid: touching, diagonal and separate cells all occur, and
+    # negative indices (the keys' bias) too.
+    cell = st.tuples(*(st.integers(-4, 4),) * 3)
+    return st.lists(cell, min_size=1, max_size=60)
+
+
+@settings(max_examples=300, deadline=None)
+@given(cells=_cloud_strategy(), eps=st.sampled_from([0.01, 0.3, 1.7]), seed=st.integers(0, 2**16))
+def test_voxel_clusters_equal_the_pairwise_components(cells, eps, seed):
+    """Every 26-neighbourhood, numbered like scipy's components of the all-pairs graph."""
+    from tests.voxel_reference import pairwise_voxel_clusters
+
+    rng = np.random.default_rng(seed)
+    base = np.asarray(cells, dtype=np.float64)
+    # Points strictly inside their cells (a point on a cell's edge is floor's to decide, in both).
+    pts = ((base + rng.uniform(0.05, 0.95, base.shape)) * eps).astype(np.float32)
+    pts = np.vstack([pts, pts[rng.integers(0, len(pts), 5)]])  # repeated cells
+    got = voxel_clusters(pts, eps)
+    np.testing.assert_array_equal(got, pairwise_voxel_clusters(pts, eps))
+
+
+def test_voxel_clusters_equal_the_searchsorted_reference_on_large_clouds():
+    from tests.voxel_reference import searchsorted_voxel_clusters
+
+    rng = np.random.default_rng(11)
+    band = np.column_stack([rng.uniform(-40, 40, (60_000, 2)), rng.uniform(0.2, 14, 60_000)])
+    for pts in (band.astype(np.float32), scene(rng, n_ground=20_000)):
+        np.testing.assert_array_equal(voxel_clusters(pts, 0.3), searchsorted_voxel_clusters(pts, 0.3))
+
+
 def test_clutter_and_decoy_do_not_capture_the_track():
     rng = np.random.default_rng(4)
     cands = find_candidates(scene(rng), CFG)
@@ -359,8 +392,6 @@ def test_cloud_header_struct_is_32_bytes():
 
 # -- robustness: whatever arrives, a clean rejection or a valid cloud ----------------------------
 
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 
 _GOOD_ROS = encode_pointcloud2(2.0, np.ones((6, 3)), np.ones(6), height=2)
 _GOOD_BUS = encode_cloud(2.0, np.ones((6, 3)), np.ones(6))

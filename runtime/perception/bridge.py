@@ -16,7 +16,7 @@ from runtime.geometry import Pose2D, TurntableMount
 from runtime.messages import Detection3D
 from runtime.perception.cloud import PointCloud
 from runtime.perception.detections import object_candidates
-from runtime.perception.detector import Candidates, DetectorConfig, find_candidates
+from runtime.perception.detector import Candidates, DetectorConfig, find_candidates, warm_detector
 from runtime.perception.target import Prediction, TargetResult, TargetSelector
 from runtime.perception.transform import SensorExtrinsic, predicted_in_turntable
 
@@ -47,6 +47,7 @@ class PerceptionBridge:
         self.min_score = min_score
         self.extrinsic = extrinsic or SensorExtrinsic()
         self.selector = TargetSelector(cfg)
+        warm_detector()
 
     def reset(self) -> None:
         self.selector.reset()

@@ -4,9 +4,10 @@ Steps (docs/perception.md, "Detector"), each vectorised over the frame:
 1. drop non-finite rows (counted: a ROS cloud with is_dense false marks "no return" with NaN);
 2. keep the height band above the ground (`ground_z_m` is the ground's z in Sigma_T) and the range;
 3. voxel clustering: points fall into cubic cells of `cluster_eps_m`; occupied cells that touch
-   (26-neighbourhood) form one cluster. Cells are found by sorted-key search, so the cost is
-   O(M log M) in the M band points, independent of how dense a cluster is (a k-d tree's pair
-   query explodes on a dense canopy);
+   (26-neighbourhood) form one cluster. The cells are sorted keys, their neighbours found by merge
+   walks and joined by union-find (runtime.perception.voxel_kernel), so the cost is O(M log M) in
+   the M band points, independent of how dense a cluster is (a k-d tree's pair query explodes on
+   a dense canopy);
 4. target-like clusters: few enough points, small extent, not cut by the band's floor (a pole or
    a tree trunk rising from the ground is cut there and so rejected).
 Selection among the candidates (gating against the tracker's prediction) is `runtime.perception.target`.
@@ -18,20 +19,18 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field, model_validator
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 from runtime.config import Frozen
 from runtime.messages import MAX_RANGE_M
+from runtime.perception.voxel_kernel import cell_labels
 
-# The 13 "forward" neighbours of a cell; with their mirrors they make the 26-neighbourhood.
-_OFFSETS = np.array(
-    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
-    dtype=np.int64,
-)
 _BITS = 21  # cell index bits per axis: +-1M cells of 0.3 m = +-300 km, beyond any range
 _BIAS = 1 << (_BITS - 1)
-_OFFSET_KEYS = (_OFFSETS[:, 0] << (2 * _BITS)) + (_OFFSETS[:, 1] << _BITS) + _OFFSETS[:, 2]
+# The 13 "forward" neighbours of a cell (with their mirrors the 26-neighbourhood): the next cell
+# up, and the columns (dx, dy) below, three cells each. Keys are additive in the biased cell
+# coordinates, so a column's cells are key + offset + (0, 1, 2), offset taken at dz = -1.
+_FORWARD_COLUMNS = np.array([(0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
+_COLUMN_OFFSETS = (_FORWARD_COLUMNS[:, 0] << (2 * _BITS)) + (_FORWARD_COLUMNS[:, 1] << _BITS) - 1
 
 
 class DetectorConfig(Frozen):
@@ -114,23 +113,13 @@ def voxel_clusters(points: np.ndarray, eps: float) -> np.ndarray:
     if points.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     cells = np.floor(points / eps).astype(np.int64)
-    keys = _cell_keys(cells)
-    uniq, inverse = np.unique(keys, return_inverse=True)
-    rows, cols = [], []
-    # Keys are additive in the biased cell coordinates, so a neighbour's key is key + a constant,
-    # and the shifted array stays sorted (searchsorted of sorted queries is cache-friendly).
-    for off in _OFFSET_KEYS:
-        nk = uniq + off
-        j = np.searchsorted(uniq, nk)
-        j = np.minimum(j, uniq.size - 1)
-        hit = uniq[j] == nk
-        rows.append(np.nonzero(hit)[0])
-        cols.append(j[hit])
-    r = np.concatenate(rows)
-    c = np.concatenate(cols)
-    graph = csr_matrix((np.ones(r.size, dtype=np.int8), (r, c)), shape=(uniq.size, uniq.size))
-    _, cell_label = connected_components(graph, directed=False)
-    return cell_label[inverse.ravel()]
+    uniq, inverse = np.unique(_cell_keys(cells), return_inverse=True)
+    return cell_labels(uniq, _COLUMN_OFFSETS)[inverse.ravel()]
+
+
+def warm_detector() -> None:
+    """Compile (or load) the clustering kernel now: a node must not stall on its first cloud."""
+    voxel_clusters(np.zeros((2, 3), dtype=np.float32), 0.3)
 
 
 def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
