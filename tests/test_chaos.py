@@ -197,3 +197,10 @@ def test_chaos_faults_refuses_a_node_the_plan_lacks(tmp_path):
     with pytest.raises(SystemExit, match="--only controler: not in the plan"):  # an empty plan passed
         main(["chaos", "faults", "--only", "controler", "--out", str(tmp_path / "out")])
     assert not (tmp_path / "out").exists()
+
+
+def test_bench_process_env_must_name_processes_of_the_launch(tmp_path):
+    from runtime.chaos.bench import Bench
+
+    with pytest.raises(ValueError, match="nope"):
+        Bench(tmp_path, process_env={"controller": {"X": "1"}, "nope": {"X": "1"}})

@@ -229,3 +229,20 @@ def test_a_vehicle_steering_beyond_the_bus_bound_is_refused_at_load() -> None:
         load_vehicle(overrides={"steering.max_angle": 1.2})
     with pytest.raises(ConfigError, match=r"drive.max_speed: Input should be less"):
         load_vehicle(overrides={"drive.max_speed": 25.0})
+
+
+@pytest.mark.parametrize("which", ["pose", "prediction"])
+def test_inputs_held_beyond_their_timeout_are_stale_whatever_their_stamps_say(which: str) -> None:
+    """A wall clock stepped back by 5 s: 5 s later it re-reaches the last stamps before the step,
+    which then read as fresh though the node has held them for 5 s (the whole bench with its clock
+    stepped: tests/test_clock_step.py). The monotonic holding time decides too."""
+    core, _ = _shipped_core()
+    t = T0 + 1.0
+    fresh = core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t, held_s=(0.01, 0.01))
+    assert fresh.mode == "auto"
+    held = (5.0, 0.01) if which == "pose" else (0.01, 5.0)
+    cmd = core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t, held_s=held)
+    assert (cmd.mode, cmd.speed, cmd.qp_status) == ("standby", 0.0, "stale")
+    # Within each timeout (shipped: pose 0.3 s, prediction 0.5 s): still auto.
+    ok = core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t, held_s=(0.2, 0.2))
+    assert ok.mode == "auto"

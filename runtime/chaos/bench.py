@@ -22,6 +22,7 @@ import signal
 import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,6 +104,7 @@ class Bench:
         keep: frozenset[str] | None = None,
         can_tap: bool = True,
         standby: bool = True,
+        process_env: Mapping[str, Mapping[str, str]] | None = None,
     ) -> None:
         from runtime.nodes.settings import load_deployment
 
@@ -115,6 +117,15 @@ class Bench:
         spec, self.endpoint = sim_launch(self.deployment_path, self.ports, self.out / "logs")
         if standby:  # warm spares for every node: a killed node is replaced without its imports
             procs = [p.model_copy(update={"standby": True}) if p.node else p for p in spec.process]
+            spec = spec.model_copy(update={"process": procs})
+        if process_env:  # extra environment per process name (e.g. a faked clock for some of them)
+            unknown = set(process_env) - {p.name for p in spec.process}
+            if unknown:
+                raise ValueError(f"process_env names no process of the launch: {sorted(unknown)}")
+            procs = [
+                p.model_copy(update={"env": {**p.env, **process_env[p.name]}}) if p.name in process_env else p
+                for p in spec.process
+            ]
             spec = spec.model_copy(update={"process": procs})
         self.log_lines: list[str] = []
         self.sup = Supervisor(spec, router_endpoint=self.endpoint, sink=self.log_lines.append)

@@ -63,6 +63,12 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
     return pose_history.state_at((pose,), t)
 
 
+def _held(state: dict[str, object]) -> tuple[float, float]:
+    """How long the node has held its pose and prediction (ControllerCore.tick's held_s)."""
+    mono = time.monotonic()
+    return mono - float(state["pose_mono"]), mono - float(state["pred_mono"])  # type: ignore[arg-type]
+
+
 class ControllerCore:
     """One tick's decision, without I/O."""
 
@@ -122,16 +128,23 @@ class ControllerCore:
         pred_arrival: float,
         due: float | None = None,
         seq: int = 0,
+        held_s: tuple[float, float] = (0.0, 0.0),
     ) -> ControlCommand:
         """`due`: when the schedule wanted this tick. Only the wait until then is deliberate
         (wait_ms); a late start (a thread wake-up, a busy core) counts as pipeline latency.
         `seq`: the command's number, the publisher's next_seq in the node (then put sends it
-        uncopied)."""
+        uncopied). `held_s`: how long the node has held the pose and the prediction, on the
+        monotonic clock: their timeouts hold on it too. The stamps' ages alone are the wall
+        clock's: after it stepped back by 5 s, the last prediction before the step became fresh
+        again once the clock re-reached its stamp, and the vehicle drove off on it, 5 s old."""
+        pose_held, pred_held = held_s
         stale = (
             pose is None
             or pred is None
             or now - pose.stamp > self.pose_timeout_s
             or now - pred.stamp > self.prediction_timeout_s
+            or pose_held > self.pose_timeout_s
+            or pred_held > self.prediction_timeout_s
             # Stamped ahead of the clock by more than their subscriptions admit: a wall clock that
             # stepped back. Such a pose never aged: the controller dead-reckoned a vehicle that
             # did not move from it and drove on a pose that was never refreshed.
@@ -277,7 +290,14 @@ def run(ctx: NodeContext) -> int:
     lock = threading.Lock()  # the shared inputs and the schedule
     tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
-    state: dict[str, object] = {"pose": None, "pred": None, "arrival": 0.0}
+    # "pose_mono", "pred_mono": when each arrived on the monotonic clock (ControllerCore.tick's held_s).
+    state: dict[str, object] = {
+        "pose": None,
+        "pred": None,
+        "arrival": 0.0,
+        "pose_mono": 0.0,
+        "pred_mono": 0.0,
+    }
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
     governor = SpeedGovernor(dep.safety.governor)
     twin_governor = SpeedGovernor(dep.safety.governor)
@@ -294,10 +314,11 @@ def run(ctx: NodeContext) -> int:
                 if due > spans.t_in:
                     return False
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
+                held = _held(state)
                 update, cov = seen["update"], float(seen["cov"] or 0.0)
                 schedule.ticked(spans.t_in, reason)
             try:
-                cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq)  # type: ignore[arg-type]
+                cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq, held)  # type: ignore[arg-type]
                 # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
                 measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
                 cmd = core.governed(governor, cmd, update, cov, measured)
@@ -326,24 +347,26 @@ def run(ctx: NodeContext) -> int:
             assert twin is not None
             with lock:
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
+                held = _held(state)
                 update, cov = seen["update"], float(seen["cov"] or 0.0)
             if not isinstance(pose, VehiclePose) or not isinstance(pred, TargetPrediction):
                 return False
             pred_sub.rehearse()  # the decode and validation of the prediction to come
             now = time.time()
-            cmd = twin.tick(now, pose, pred, arrival, now)
+            cmd = twin.tick(now, pose, pred, arrival, now, held_s=held)
             pub.rehearse(twin.governed(twin_governor, cmd, update, cov, pose.speed))
             return True
 
         def on_pose(pose: VehiclePose) -> None:
+            mono = time.monotonic()
             with lock:
-                state["pose"] = pose
+                state["pose"], state["pose_mono"] = pose, mono
 
         def on_prediction(pred: TargetPrediction) -> None:
-            arrival = time.time()
+            arrival, mono = time.time(), time.monotonic()
             rehearsal.served()
             with lock:
-                state["pred"], state["arrival"] = pred, arrival
+                state["pred"], state["arrival"], state["pred_mono"] = pred, arrival, mono
                 schedule.on_prediction(pred.stamp, arrival)
             # The arrival tick runs right here, in zenoh's callback thread: handing it to the main
             # thread would add a thread wake-up (~0.1 ms, more on a loaded machine) to every

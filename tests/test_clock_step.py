@@ -1,0 +1,184 @@
+"""The whole virtual bench with its wall clock stepped: every node at once, and the vehicle's
+computer against its sensors.
+
+Every process of the bench runs under libfaketime (LD_PRELOAD; the `libfaketime` package ships
+the library), reading its clock offset from a file; the monotonic clock is left alone, as NTP or
+chrony leave it. Two files: one for the simulated world (CAN bus, ECU, world, drone: the vehicle's
+hardware and its sensors' clocks), one for the vehicle's computer (MAVLink, perception, tracker,
+controller, CAN driver). libfaketime re-reads the file at the first clock read after each whole
+second (FAKETIME_CACHE_DURATION=0), so a step written late in a second lands at the next one in
+every process within a tick. The test's own process keeps the real clock: its tape
+of the bus is the judge.
+
+The per-core tests step `now` in one core; this one finds what only the processes together show
+(session 17: the controller drove for ~0.5 s on a prediction 5 s old, which read as fresh again
+once the stepped-back clock re-reached its stamp).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+HARDWARE = ("simbus", "ecu", "world", "drone")  # the simulated world: its clock is the sensors'
+COMPUTER = ("mavlink", "perception", "tracker", "controller", "can_driver")
+STEP_S = 3.0
+# An auto command must follow a prediction that arrived within the controller's timeout (0.5 s,
+# deploy/config/sim.toml) plus the delivery of both to this process on a loaded machine.
+MAX_COMMAND_AFTER_PREDICTION_S = 0.5 + 0.3
+
+
+def _library() -> Path | None:
+    try:
+        import libfaketime
+    except ImportError:
+        return None
+    so = Path(libfaketime.__file__).parent / "vendor" / "libfaketime" / "src" / "libfaketime.so.1"
+    return so if so.is_file() else None
+
+
+def _env(so: Path, offset_file: Path) -> dict[str, str]:
+    return {
+        "LD_PRELOAD": str(so),
+        "FAKETIME_TIMESTAMP_FILE": str(offset_file),
+        "FAKETIME_CACHE_DURATION": "0",
+        "FAKETIME_DONT_FAKE_MONOTONIC": "1",
+    }
+
+
+def _fakes_the_clock(so: Path, tmp: Path) -> bool:
+    """The library loads here and moves time.time() by the file's offset, and only it."""
+    f = tmp / "probe"
+    f.write_text("-100\n")
+    code = "import time; print(time.time(), time.monotonic())"
+    try:
+        out = subprocess.run(
+            [sys.executable, "-c", code],
+            env={**os.environ, **_env(so, f)},
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=True,
+        ).stdout.split()
+    except (subprocess.SubprocessError, OSError):
+        return False
+    wall, mono = float(out[0]), float(out[1])
+    return abs(time.time() - 100.0 - wall) < 5.0 and abs(time.monotonic() - mono) < 5.0
+
+
+def _step(files: dict[str, Path], offsets: dict[str, float]) -> float:
+    """Write the offsets late in a second; the real time at which they land (the next second).
+    Late: each process reads the file at its first clock read of a second (every process here
+    reads the clock within 0.1 s), so a write early in the second reached the ones that read
+    late at once and the rest a second later."""
+    while not 0.85 <= time.time() % 1.0 < 0.93:
+        time.sleep(0.005)
+    lands = math.floor(time.time()) + 1.0
+    for name, offset in offsets.items():
+        files[name].write_text(f"{offset:+.0f}\n")
+    return lands
+
+
+def _wait_speed(bench, below: float, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = bench.speed()
+        if v is not None and abs(v) < below:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _late_auto_commands(samples) -> list[tuple[float, float]]:
+    """(time, seconds since its prediction arrived) of every auto command sent too long after the
+    prediction it was computed from (the command names its detection, as the prediction does).
+    Matched by detection, not by order: this process's callbacks for two keys can run in either
+    order, so the first command after a blackout can reach the tape before its prediction."""
+    arrived: dict[int, float] = {}
+    for s in samples:
+        if s.short == "target/prediction" and not s.chaos:
+            seq = json.loads(s.data).get("detection_seq")
+            if seq is not None:
+                arrived.setdefault(seq, s.t)
+    late = []
+    for s in samples:
+        if s.short != "control/command" or s.chaos:
+            continue
+        cmd = json.loads(s.data)
+        if cmd["mode"] != "auto":
+            continue
+        t_pred = arrived.get(cmd.get("detection_seq"))
+        gap = math.inf if t_pred is None else s.t - t_pred
+        if gap > MAX_COMMAND_AFTER_PREDICTION_S:
+            late.append((s.t, gap))
+    return late
+
+
+@pytest.mark.skipif(platform.system() != "Linux", reason="libfaketime preloads on Linux only")
+def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_again(tmp_path):
+    from runtime.chaos.bench import Bench
+
+    so = _library()
+    if so is None or not _fakes_the_clock(so, tmp_path):
+        pytest.skip("libfaketime is not installed or does not fake the clock on this machine")
+    files = {"hardware": tmp_path / "clock_hardware", "computer": tmp_path / "clock_computer"}
+    for f in files.values():
+        f.write_text("+0\n")
+    env = {name: _env(so, files["hardware"]) for name in HARDWARE}
+    env.update({name: _env(so, files["computer"]) for name in COMPUTER})
+    keep = frozenset({"target/prediction", "control/command", "target/truth", "sim/vehicle_truth"})
+    phases: dict[str, float] = {}
+    with Bench(tmp_path / "bench", process_env=env, standby=False, keep=keep) as bench:
+        assert bench.wait_moving(60.0), "the vehicle never moved"
+        time.sleep(2.0)
+
+        # 1. The whole machine's clock steps back: the world's lidar waits out the step (its frames
+        # are scheduled on the wall clock), the vehicle stops on the stale prediction, then follows.
+        phases["all_back"] = _step(files, {"hardware": -STEP_S, "computer": -STEP_S})
+        time.sleep(STEP_S + 1.0)
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped back"
+
+        # 2. The computer's clock steps back against its sensors': every detection is stamped 3 s
+        # ahead of it, refused as from the future; nothing fresh arrives, so the vehicle stops.
+        phases["computer_back"] = _step(files, {"computer": -2 * STEP_S})
+        assert _wait_speed(bench, 0.05, 5.0), "the vehicle did not stop on sensors 3 s ahead of its clock"
+        time.sleep(2.0 * STEP_S)  # beyond the step: the last data before it reads fresh again
+        assert abs(bench.speed() or 0.0) < 0.05, (
+            "the vehicle moved while its clock disagreed with its sensors"
+        )
+
+        # 3. The clocks agree again (the computer steps forward): it tracks again.
+        phases["computer_forward"] = _step(files, {"computer": -STEP_S})
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the clocks agreed again"
+
+        # 4. The whole machine's clock steps forward: the world publishes the frames it owes at
+        # once, stamped in the past; they are dropped as stale and the tracking goes on.
+        phases["all_forward"] = _step(files, {"hardware": 0.0, "computer": 0.0})
+        time.sleep(2.0)
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped forward"
+        time.sleep(2.0)
+
+        starts = {name: bench.starts(name) for name in HARDWARE + COMPUTER}
+        with bench.tape.lock:
+            samples = list(bench.tape.samples)
+    assert starts == dict.fromkeys(HARDWARE + COMPUTER, 1), f"a process restarted: {starts}"
+    late = _late_auto_commands(samples)
+    assert not late, (
+        f"auto commands long after the prediction they were computed from (phases {phases}): {late[:5]}"
+    )
+    end = max(s.t for s in samples)
+    truth = [s.t for s in samples if s.short == "target/truth" and s.t > end - 2.0]
+    assert len(truth) >= 10, "the MAVLink truth stopped after the clock steps"
+    logs = tmp_path / "bench" / "logs"
+    for log in sorted(logs.glob("*.log")):
+        assert "Traceback" not in log.read_text(errors="replace"), f"{log.name} has a traceback"
