@@ -106,6 +106,27 @@ def test_governor_a_wall_clock_stepped_back_does_not_end_a_stop(step_back_s):
     assert resumed.reason == "ok" and 0.0 < resumed.speed <= 0.05 + 1e-9
 
 
+def test_governor_on_the_monotonic_clock_a_loss_spans_a_stop_and_a_step_back():
+    """Coasting at full speed (0.2 s since the last detection), then the controller stops on its
+    own for 2 s (stale inputs: `disengaged`) while the wall clock steps back 3 s. With no new
+    detection the loss is 2.25 s of monotonic time: beyond stop_after_s, so the next auto tick
+    stops. The loss used to grow only at governed ticks: it read 0.25 s (the wall clock's
+    `now - last_update` 3 s short) and the vehicle drove on. Without a monotonic clock the stop's
+    ticks still count, on the wall clock: all but the step's tick."""
+    p = GovernorParams()
+    for mono in (True, False):
+        gov = SpeedGovernor(p)
+        for k in range(5):  # t 0..0.2, the last detection at 0
+            st = gov.step(0.05 * k, 0.0, 0.001, 1.0, 1.0, mono=0.05 * k if mono else None)
+        assert st.reason == "ok"
+        for k in range(1, 41):  # 2 s stopped by the controller; the wall clock 3 s back from 0.5 s
+            wall = 0.2 + 0.05 * k - (3.0 if k >= 6 else 0.0)
+            gov.disengaged(wall, 1.0, mono=0.2 + 0.05 * k if mono else None)
+        wall, m = 0.2 + 0.05 * 41 - 3.0, 0.2 + 0.05 * 41
+        st = gov.step(wall, 0.0, 0.001, 1.0, 1.0, mono=m if mono else None)
+        assert st.lost_s == pytest.approx(2.25 if mono else 2.2) and st.reason == "stopping"
+
+
 def test_governor_a_non_finite_last_update_is_a_lost_target():
     gov = SpeedGovernor()
     assert gov.step(0.0, math.nan, 0.001, 1.0, 1.0).lost_s == math.inf  # it read as "seen now"

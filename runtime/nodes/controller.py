@@ -103,13 +103,14 @@ class ControllerCore:
         last_update: float | None,
         cov_trace: float,
         measured: float,
+        mono: float | None = None,
     ) -> ControlCommand:
         """The tick's command under the speed governor (runtime.safety.hooks.govern_command); a
         stop the governor makes disengages the controller as the core's own stops do, counted
         once per stop. The core's tick does not see that stop and computes on: the memory is
         cleared again at every tick the governor holds, or it would drift from commands the held
         wheels never follow."""
-        cmd = govern_command(governor, cmd, last_update, cov_trace, measured)
+        cmd = govern_command(governor, cmd, last_update, cov_trace, measured, mono)
         if cmd.mode == "auto":
             self._held = False
             return cmd
@@ -321,7 +322,7 @@ def run(ctx: NodeContext) -> int:
                 cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq, held)  # type: ignore[arg-type]
                 # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
                 measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
-                cmd = core.governed(governor, cmd, update, cov, measured)
+                cmd = core.governed(governor, cmd, update, cov, measured, time.monotonic())
             except Exception:  # never out of the node: a bug here must stop the vehicle, not the node
                 log.exception("controller tick failed: commanding standby")
                 cmd = standby_command(spans.t_in, pose)  # type: ignore[arg-type]
@@ -354,7 +355,7 @@ def run(ctx: NodeContext) -> int:
             pred_sub.rehearse()  # the decode and validation of the prediction to come
             now = time.time()
             cmd = twin.tick(now, pose, pred, arrival, now, held_s=held)
-            pub.rehearse(twin.governed(twin_governor, cmd, update, cov, pose.speed))
+            pub.rehearse(twin.governed(twin_governor, cmd, update, cov, pose.speed, time.monotonic()))
             return True
 
         def on_pose(pose: VehiclePose) -> None:

@@ -4,6 +4,9 @@ Inputs per control tick (all floats, one clock):
 - `now`, and `last_update`: the stamp of the newest estimate that used a real detection (status
   "updated" or "init"; None before the first). `lost_s = now - last_update` is how long the
   estimator has been predicting through a dropout.
+- `mono` (optional): the monotonic clock at the tick. Given, the time between ticks is its (a
+  wall clock stepped back makes none), and a loss without a new detection grows by it, also
+  through the ticks the controller itself stopped (`disengaged`).
 - `cov_trace`: trace of the newest estimate's position covariance, m^2 (it grows while coasting).
 - `speed`: the speed the controller wants; `measured`: the vehicle's speed.
 
@@ -70,6 +73,7 @@ class SpeedGovernor:
         self.params = params or GovernorParams()
         self._cap: float | None = None  # last |speed| cap handed out
         self._t: float | None = None
+        self._mono: float | None = None  # the previous tick's monotonic clock, when given
         self._stop: tuple[float, float] | None = None  # (onset on _elapsed, |speed| at onset)
         # Time as the governor has lived it: `now`'s forward steps summed, so that a wall clock
         # stepped back neither restarts the stop's ramp nor shortens a loss (below)
@@ -79,16 +83,32 @@ class SpeedGovernor:
         self.stops = 0  # controlled stops begun (for diagnostics)
         self.last: GovernorState | None = None  # the latest decision (for diagnostics)
 
+    def _advance(self, now: float, mono: float | None) -> float:
+        """The time since the previous tick (>= 0): the monotonic clock's when given, else now's."""
+        if mono is not None and math.isfinite(mono) and self._mono is not None:
+            dt = max(0.0, mono - self._mono)
+        else:
+            dt = 0.0 if self._t is None else max(0.0, now - self._t)
+        self._t = now
+        if mono is not None and math.isfinite(mono):
+            self._mono = mono
+        self._elapsed += dt
+        return dt
+
     def step(
-        self, now: float, last_update: float | None, cov_trace: float, speed: float, measured: float
+        self,
+        now: float,
+        last_update: float | None,
+        cov_trace: float,
+        speed: float,
+        measured: float,
+        mono: float | None = None,
     ) -> GovernorState:
         p = self.params
         for name, value in (("now", now), ("speed", speed), ("measured", measured)):
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value!r}")
-        dt = 0.0 if self._t is None else max(0.0, now - self._t)
-        self._t = now
-        self._elapsed += dt
+        dt = self._advance(now, mono)
         if last_update is None or not math.isfinite(last_update):
             lost_s = math.inf  # never seen, or a stamp that says nothing: lost (NaN read as "now")
         else:
@@ -129,17 +149,20 @@ class SpeedGovernor:
         self.last = GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
         return self.last
 
-    def disengaged(self, now: float, measured: float) -> None:
+    def disengaged(self, now: float, measured: float, mono: float | None = None) -> None:
         """A tick that commanded no motion (stale inputs, the controller's own stop): the vehicle
         is braking, so the cap follows its measured speed down, and on the next governed tick it
-        rises from there at `resume_accel` (not by `resume_accel` times the whole pause)."""
+        rises from there at `resume_accel` (not by `resume_accel` times the whole pause). The
+        loss grows through it: without a new detection it is only longer at the next tick (the
+        wall clock's `now - last_update` says so too, unless the clock stepped back meanwhile)."""
         if self._cap is None or not (math.isfinite(now) and math.isfinite(measured)):
             return  # never governed yet (the start): the controller's own limits apply
         self._cap = min(self._cap, abs(measured))
         if self._t is not None:
-            self._elapsed += max(0.0, now - self._t)
-        self._t = now
+            self._lost += self._advance(now, mono)
+        else:
+            self._t = now
 
     def reset(self) -> None:
-        self._cap = self._t = self._stop = self._seen = None
+        self._cap = self._t = self._mono = self._stop = self._seen = None
         self._elapsed, self._lost = 0.0, math.inf

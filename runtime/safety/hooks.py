@@ -19,13 +19,15 @@ def govern_command(
     last_update: float | None,
     cov_trace: float,
     measured: float,
+    mono: float | None = None,
 ) -> ControlCommand:
     """The controller's command with the governor's speed cap (only Auto commands are governed;
-    any other tells the governor the vehicle is stopping)."""
+    any other tells the governor the vehicle is stopping). `mono`: the monotonic clock at the
+    tick (SpeedGovernor.step)."""
     if cmd.mode != "auto":
-        gov.disengaged(cmd.stamp, measured)
+        gov.disengaged(cmd.stamp, measured, mono)
         return cmd
-    st = gov.step(cmd.stamp, last_update, cov_trace, cmd.speed, measured)
+    st = gov.step(cmd.stamp, last_update, cov_trace, cmd.speed, measured, mono)
     if st.standby:
         return cmd.model_copy(update={"speed": 0.0, "mode": "standby"})
     return cmd if st.speed == cmd.speed else cmd.model_copy(update={"speed": st.speed})
