@@ -99,6 +99,11 @@ def _wait_speed(bench, below: float, timeout_s: float) -> bool:
     return False
 
 
+def _stale_detections(bench) -> int:
+    counters = bench.counters().get("perception", {})
+    return int(counters.get("dropped", {}).get("sensor/detections", {}).get("stale", 0))
+
+
 def _late_auto_commands(samples) -> list[tuple[float, float]]:
     """(time, seconds since its prediction arrived) of every auto command sent too long after the
     prediction it was computed from (the command names its detection, as the prediction does).
@@ -161,11 +166,19 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
         phases["computer_forward"] = _step(files, {"computer": -STEP_S})
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the clocks agreed again"
 
-        # 4. The whole machine's clock steps forward: the world publishes the frames it owes at
-        # once, stamped in the past; they are dropped as stale and the tracking goes on.
-        phases["all_forward"] = _step(files, {"hardware": 0.0, "computer": 0.0})
+        # 4. The computer's clock steps forward against its sensors': every frame arrives 3 s old,
+        # beyond perception.sensor_max_age_s (2 s): dropped there as stale, and the vehicle stops.
+        stale_before = _stale_detections(bench)
+        phases["computer_ahead"] = _step(files, {"computer": 0.0})
+        assert _wait_speed(bench, 0.05, 5.0), "the vehicle did not stop on sensors 3 s behind its clock"
+        time.sleep(1.0)
+        assert _stale_detections(bench) - stale_before >= 10, "perception did not count the stale frames"
+
+        # 5. The sensors' clock steps forward too (the clocks agree): the world publishes the
+        # frames it owes at once, stamped in the past; the tracking goes on.
+        phases["hardware_forward"] = _step(files, {"hardware": 0.0})
         time.sleep(2.0)
-        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped forward"
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the sensors' clock stepped forward"
         time.sleep(2.0)
 
         starts = {name: bench.starts(name) for name in HARDWARE + COMPUTER}

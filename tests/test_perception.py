@@ -321,7 +321,7 @@ def test_nan_points_are_dropped_and_counted():
 def test_malformed_payloads_are_counted_and_dropped_by_the_node_adapter():
     from runtime.nodes.perception import BridgeAdapter
 
-    ad = BridgeAdapter(PerceptionSection())
+    ad = BridgeAdapter(PerceptionSection(), clock=lambda: 10.5)  # the frames' clock: none is stale
     rng = np.random.default_rng(6)
     assert ad.on_cloud_bytes(b"garbage", "points") is None
     assert ad.on_cloud_bytes(b"\x00\x01\x00\x00\xff", "ros") is None
@@ -420,8 +420,11 @@ def test_node_adapter_and_lockstep_bridge_agree():
 
     rng = np.random.default_rng(8)
     clouds = [scene(rng, drone=(0.2 + 0.05 * k, 0.1, 2.2) if k % 4 else None) for k in range(12)]
-    ad, core = BridgeAdapter(PerceptionSection()), PerceptionBridge(DetectorConfig())
+    now = [0.0]  # the frames' clock, each frame 10 ms old on arrival
+    ad = BridgeAdapter(PerceptionSection(), clock=lambda: now[0])
+    core = PerceptionBridge(DetectorConfig())
     for k, pts in enumerate(clouds):
+        now[0] = k + 0.01
         det = ad.on_cloud_bytes(encode_cloud(float(k), pts, seq=k), "points")
         res = core.from_cloud(decode_cloud(encode_cloud(float(k), pts))).result
         assert det is not None and det.detected == res.detected

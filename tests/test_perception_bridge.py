@@ -77,6 +77,22 @@ def test_a_future_cloud_is_refused_and_later_genuine_clouds_still_pass(kind):
     assert ad.drops == {f"{kind}:future": 2}
 
 
+@pytest.mark.parametrize("kind", ["points", "ros"])
+def test_a_cloud_older_than_the_sensor_age_limit_is_a_counted_stale_drop(kind):
+    """The sensor's clock 100 s behind this computer's (a step on one side): every frame was
+    detected and published, and only the controller's stop said something was wrong."""
+    sink = Sink()
+    ad = adapter(sink, ros_topic="points")
+    assert ad.on_cloud_bytes(encode(kind, NOW - 100.0, 1), kind) is None
+    assert ad.on_cloud_bytes(encode(kind, NOW - 2.5, 2), kind) is None  # the default 2 s limit
+    det = ad.on_cloud_bytes(encode(kind, NOW - 1.5, 3), kind)
+    assert det is not None and det.detected
+    key = {"points": "sensor/points", "ros": "points"}[kind]
+    assert sink.drops == [(key, "stale"), (key, "stale")]
+    replay = adapter(Sink(), ros_topic="points", sensor_max_age_s=None)  # a replay's recorded stamps
+    assert replay.on_cloud_bytes(encode(kind, NOW - 100.0, 1), kind) is not None
+
+
 # -- drop accounting ---------------------------------------------------------------------------
 
 

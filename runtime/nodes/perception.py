@@ -104,7 +104,7 @@ class BridgeAdapter:
         self.keys = {"points": POINTS_KEY, "ros": section.ros_topic or "pointcloud2"}
         # The same future limit as sensor/detections (StampGuard's default, Node.subscribe's): a
         # far-future stamp accepted once would make every later genuine cloud look out of order.
-        self._guards = {k: StampGuard(key=key) for k, key in self.keys.items()}
+        self._guards = {k: StampGuard(section.sensor_max_age_s, key=key) for k, key in self.keys.items()}
 
     def on_estimate(self, msg: TargetEstimate) -> None:
         with self.lock:
@@ -268,7 +268,9 @@ def run(ctx: NodeContext) -> int:
 
         worker = threading.Thread(target=detect_loop, name="detector", daemon=True)
         worker.start()
-        node.subscribe("sensor/detections", lambda f: publish(adapter.on_objects(f)))
+        node.subscribe(
+            "sensor/detections", lambda f: publish(adapter.on_objects(f)), max_age_s=section.sensor_max_age_s
+        )
         node.subscribe("target/estimate", adapter.on_estimate)
         # As the tracker's and the controller's: a pose glitched ahead would freeze the gating's.
         node.subscribe("vehicle/pose", adapter.on_pose, max_future_s=POSE_MAX_FUTURE_S)

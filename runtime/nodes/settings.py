@@ -98,6 +98,15 @@ class PerceptionSection(Frozen):
     estimate_max_age_s: float = Field(
         1.0, gt=0, description="gate on target/estimate only while it is younger than this"
     )
+    # A frame arrives within milliseconds (load spikes: 0.3-0.5 s). One much older says the
+    # sensor's clock and this computer's disagree (a clock stepped on one side): dropped here and
+    # counted as stale, where the vehicle's stop would otherwise be the controller's only word.
+    sensor_max_age_s: float | None = Field(
+        2.0,
+        gt=0,
+        description="a lidar frame (detections or cloud) older than this on arrival is dropped as stale, s;"
+        " None: no limit (a replay that keeps its recorded stamps)",
+    )
 
     @field_validator("ros_topic")
     @classmethod
