@@ -129,21 +129,48 @@ def _late_auto_commands(samples) -> list[tuple[float, float]]:
     return late
 
 
-@pytest.mark.skipif(platform.system() != "Linux", reason="libfaketime preloads on Linux only")
-def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_again(tmp_path):
-    from runtime.chaos.bench import Bench
+KEEP = frozenset({"target/prediction", "control/command", "target/truth", "sim/vehicle_truth"})
 
+
+def _clocks(
+    tmp_path: Path, computer_offset_s: float = 0.0
+) -> tuple[dict[str, Path], dict[str, dict[str, str]]]:
+    """The two offset files and every process's environment; skips where libfaketime cannot run."""
     so = _library()
     if so is None or not _fakes_the_clock(so, tmp_path):
         pytest.skip("libfaketime is not installed or does not fake the clock on this machine")
     files = {"hardware": tmp_path / "clock_hardware", "computer": tmp_path / "clock_computer"}
-    for f in files.values():
-        f.write_text("+0\n")
+    files["hardware"].write_text("+0\n")
+    files["computer"].write_text(f"{computer_offset_s:+.0f}\n")
     env = {name: _env(so, files["hardware"]) for name in HARDWARE}
     env.update({name: _env(so, files["computer"]) for name in COMPUTER})
-    keep = frozenset({"target/prediction", "control/command", "target/truth", "sim/vehicle_truth"})
+    return files, env
+
+
+def _verdict(bench, tmp_path: Path, phases: dict[str, float]) -> None:
+    """What holds after any run: no restart, no late auto command, truth flowing, no traceback."""
+    starts = {name: bench.starts(name) for name in HARDWARE + COMPUTER}
+    with bench.tape.lock:
+        samples = list(bench.tape.samples)
+    assert starts == dict.fromkeys(HARDWARE + COMPUTER, 1), f"a process restarted: {starts}"
+    late = _late_auto_commands(samples)
+    assert not late, (
+        f"auto commands long after the prediction they were computed from (phases {phases}): {late[:5]}"
+    )
+    end = max(s.t for s in samples)
+    truth = [s.t for s in samples if s.short == "target/truth" and s.t > end - 2.0]
+    assert len(truth) >= 10, "the MAVLink truth stopped after the clock steps"
+    for log in sorted((tmp_path / "bench" / "logs").glob("*.log")):
+        assert "Traceback" not in log.read_text(errors="replace"), f"{log.name} has a traceback"
+
+
+@pytest.mark.skipif(platform.system() != "Linux", reason="libfaketime preloads on Linux only")
+def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_again(tmp_path):
+    from runtime.chaos.bench import Bench
+
+    files, env = _clocks(tmp_path)
     phases: dict[str, float] = {}
-    with Bench(tmp_path / "bench", process_env=env, standby=False, keep=keep) as bench:
+    with Bench(tmp_path / "bench", process_env=env, standby=False, keep=KEEP) as bench:
         assert bench.wait_moving(60.0), "the vehicle never moved"
         time.sleep(2.0)
 
@@ -181,17 +208,22 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the sensors' clock stepped forward"
         time.sleep(2.0)
 
-        starts = {name: bench.starts(name) for name in HARDWARE + COMPUTER}
-        with bench.tape.lock:
-            samples = list(bench.tape.samples)
-    assert starts == dict.fromkeys(HARDWARE + COMPUTER, 1), f"a process restarted: {starts}"
-    late = _late_auto_commands(samples)
-    assert not late, (
-        f"auto commands long after the prediction they were computed from (phases {phases}): {late[:5]}"
-    )
-    end = max(s.t for s in samples)
-    truth = [s.t for s in samples if s.short == "target/truth" and s.t > end - 2.0]
-    assert len(truth) >= 10, "the MAVLink truth stopped after the clock steps"
-    logs = tmp_path / "bench" / "logs"
-    for log in sorted(logs.glob("*.log")):
-        assert "Traceback" not in log.read_text(errors="replace"), f"{log.name} has a traceback"
+    _verdict(bench, tmp_path, phases)  # after the bench ended: its logs are complete
+
+
+@pytest.mark.skipif(platform.system() != "Linux", reason="libfaketime preloads on Linux only")
+def test_a_computer_booted_years_behind_stays_stopped_until_its_clock_is_set_then_tracks(tmp_path):
+    """A vehicle computer without a real-time clock boots at an old time (here 6.3 years behind
+    its sensors, which keep theirs), and NTP or GPS sets it later by one step forward."""
+    from runtime.chaos.bench import Bench
+
+    files, env = _clocks(tmp_path, computer_offset_s=-2.0e8)
+    with Bench(tmp_path / "bench", process_env=env, standby=False, keep=KEEP) as bench:
+        time.sleep(6.0)  # every frame from 2026 is from the future for a computer in 2020
+        assert abs(bench.speed() or 0.0) < 0.05, "the vehicle moved before its clock was set"
+        future = bench.counters().get("perception", {}).get("dropped", {}).get("sensor/detections", {})
+        assert future.get("future", 0) >= 10, "perception did not count the frames from the future"
+        phases = {"clock_set": _step(files, {"computer": 0.0})}
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the clock was set"
+        time.sleep(2.0)
+    _verdict(bench, tmp_path, phases)  # after the bench ended: its logs are complete
