@@ -33,9 +33,13 @@ pytestmark = pytest.mark.slow
 HARDWARE = ("simbus", "ecu", "world", "drone")  # the simulated world: its clock is the sensors'
 COMPUTER = ("mavlink", "perception", "tracker", "controller", "can_driver")
 STEP_S = 3.0
-# An auto command must follow a prediction that arrived within the controller's timeout (0.5 s,
-# deploy/config/sim.toml) plus the delivery of both to this process on a loaded machine.
-MAX_COMMAND_AFTER_PREDICTION_S = 0.5 + 0.3
+# An auto command must follow the prediction it was computed from within the controller's timeout
+# (0.5 s, deploy/config/sim.toml) plus the delivery of both to this process: judged on this
+# process's tape, a stall of its delivery counts too (commands computed over 0.25 s arrived
+# together 0.86 s after their prediction once, here), so 1 s of slack. What this guards against
+# has the step's signature: a prediction taken as fresh once the clock re-reached its stamp is a
+# step old (2.75-3 s with 3 s steps, on the code before the controller's monotonic timeouts).
+MAX_COMMAND_AFTER_PREDICTION_S = 0.5 + 1.0
 
 
 def _library() -> Path | None:
@@ -174,10 +178,12 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
         assert bench.wait_moving(60.0), "the vehicle never moved"
         time.sleep(2.0)
 
-        # 1. The whole machine's clock steps back: the world's lidar waits out the step (its frames
-        # are scheduled on the wall clock), the vehicle stops on the stale prediction, then follows.
+        # 1. The whole machine's clock steps back (NTP on the vehicle's one computer): the lidar's
+        # frames keep coming, their stamps 3 s back with every reader's clock; the stamp guards
+        # drop their memory of the future, the tracker starts anew on a frame older than its
+        # belief, and the vehicle follows on.
         phases["all_back"] = _step(files, {"hardware": -STEP_S, "computer": -STEP_S})
-        time.sleep(STEP_S + 1.0)
+        time.sleep(1.0)
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped back"
 
         # 2. The computer's clock steps back against its sensors': every detection is stamped 3 s
@@ -201,11 +207,15 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
         time.sleep(1.0)
         assert _stale_detections(bench) - stale_before >= 10, "perception did not count the stale frames"
 
-        # 5. The sensors' clock steps forward too (the clocks agree): the world publishes the
-        # frames it owes at once, stamped in the past; the tracking goes on.
+        # 5. The sensors' clock steps forward too (the clocks agree): it tracks again.
         phases["hardware_forward"] = _step(files, {"hardware": 0.0})
-        time.sleep(2.0)
+        time.sleep(1.0)
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the sensors' clock stepped forward"
+
+        # 6. The whole machine's clock steps forward: every stamp 3 s on with every reader's clock.
+        phases["all_forward"] = _step(files, {"hardware": STEP_S, "computer": STEP_S})
+        time.sleep(1.0)
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped forward"
         time.sleep(2.0)
 
     _verdict(bench, tmp_path, phases)  # after the bench ended: its logs are complete

@@ -2,7 +2,9 @@
 
 Real time: t = 0 is the epoch it publishes on sim/epoch (the drone emulator uses it, so the MAVLink
 truth and the lidar see the same drone). Lidar frames follow the seeded schedule of the lockstep
-simulator (`make_schedule`): same stamps, dropouts and noise for the same seed. Each frame is seen
+simulator (`make_schedule`): same times, dropouts and noise for the same seed, due on the
+monotonic clock and stamped with the wall clock at their instant (epoch + t while the wall clock
+is not stepped). Each frame is seen
 from the vehicle's true pose, which the simulated ECU publishes on sim/vehicle_truth; the world
 extrapolates it to the frame's stamp. With `sim.sensor = "points"` the frames are point clouds
 (runtime.sim.pointcloud, the same schedule) on sensor/points instead of 3-D detections.
@@ -98,6 +100,17 @@ def run(ctx: NodeContext) -> int:
         # is lost, and the scenario's first seconds (the acquisition) would run without it.
         wait_until_up(session, ctx.vehicle_id, dep.sim.start_when_up, dep.sim.start_timeout_s, ctx.stop)
         epoch = time.time() + START_DELAY_S
+        # The lidar's frames are due on the monotonic clock (mono_epoch + t) and stamped with the
+        # wall clock at that instant, as a lidar driver on the vehicle's computer stamps them: a
+        # wall clock stepped under the bench steps the stamps, not the sensor's rate. Scheduled on
+        # the wall clock, a step back was a lidar blackout as long as the step and a step forward
+        # a burst of every frame owed (tests/test_clock_step.py). The drone's time stays the
+        # world's (the emulator's clock is monotonic from an offset taken at its start).
+        mono_epoch = time.monotonic() + START_DELAY_S
+
+        def wall_at(mono: float) -> float:
+            """The wall clock's reading at monotonic time `mono` (now's offset between the two)."""
+            return time.time() - (time.monotonic() - mono)
 
         def on_truth(p: VehiclePose) -> None:
             with lock:
@@ -169,12 +182,13 @@ def run(ctx: NodeContext) -> int:
         threading.Thread(target=pose_loop, name="pose", daemon=True).start()
         threading.Thread(target=epoch_loop, name="epoch", daemon=True).start()
         for k in range(len(schedule)):
-            t_frame = epoch + float(schedule.t[k])
-            if ctx.stop.wait(max(0.0, t_frame - time.time())):
+            due = mono_epoch + float(schedule.t[k])
+            if ctx.stop.wait(max(0.0, due - time.monotonic())):
                 break
+            t_frame = wall_at(due)
             if clouds is not None:
                 cloud = clouds.frame(k, true_pose_at(t_frame), mount)
-                # The sensor's stamp on the bench clock (epoch + sim time), as for detections.
+                # The sensor's stamp: the wall clock at the frame's instant, as for detections.
                 pub_points.put(encode_cloud(t_frame, cloud.points, cloud.intensity, seq=k))
                 continue
             objects: tuple[Detection3D, ...] = ()
