@@ -39,6 +39,9 @@ START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
 # pose. Dead-reckoned on, the world published fresh poses of a vehicle driving on at its last
 # speed, which kept the controller's stale-pose stop from ever firing.
 TRUTH_STALE_S = 0.25
+# The lidar's stamps follow the wall clock once it parts from the monotonic clock by more than
+# this (two clock reads are ~1-2 us apart, far below it).
+CLOCK_STEP_S = 1e-3
 
 
 def wait_until_up(
@@ -107,10 +110,17 @@ def run(ctx: NodeContext) -> int:
         # a burst of every frame owed (tests/test_clock_step.py). The drone's time stays the
         # world's (the emulator's clock is monotonic from an offset taken at its start).
         mono_epoch = time.monotonic() + START_DELAY_S
+        # Wall minus monotonic, as the stamps use it: kept while the clocks agree with it to
+        # CLOCK_STEP_S (a stamp is then exactly epoch + t, the lockstep schedule's), re-measured
+        # once they part by more (a step, or a slew that has added up).
+        offset = [epoch - mono_epoch]
 
         def wall_at(mono: float) -> float:
-            """The wall clock's reading at monotonic time `mono` (now's offset between the two)."""
-            return time.time() - (time.monotonic() - mono)
+            """The wall clock's reading at monotonic time `mono`."""
+            now_offset = time.time() - time.monotonic()
+            if abs(now_offset - offset[0]) > CLOCK_STEP_S:
+                offset[0] = now_offset
+            return mono + offset[0]
 
         def on_truth(p: VehiclePose) -> None:
             with lock:
