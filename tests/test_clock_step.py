@@ -7,11 +7,11 @@ chrony leave it. Two files: one for the simulated world (CAN bus, ECU, world, dr
 hardware and its sensors' clocks), one for the vehicle's computer (MAVLink, perception, tracker,
 controller, CAN driver). libfaketime re-reads the file at the first clock read after each whole
 second (FAKETIME_CACHE_DURATION=0), so a step written late in a second lands at the next one in
-every process within a tick. The test's own process keeps the real clock: its tape
-of the bus is the judge.
+every process within a tick. The test's own process keeps the real clock: its tape of the bus is
+the judge. docs/reliability.md "Wall clock steps" has the phases and what they found.
 
 The per-core tests step `now` in one core; this one finds what only the processes together show
-(session 17: the controller drove for ~0.5 s on a prediction 5 s old, which read as fresh again
+(session 17: the controller drove for ~0.5 s on a prediction a step old, which read as fresh again
 once the stepped-back clock re-reached its stamp).
 """
 
@@ -38,7 +38,7 @@ STEP_S = 3.0
 # process's tape, a stall of its delivery counts too (commands computed over 0.25 s arrived
 # together 0.86 s after their prediction once, here), so 1 s of slack. What this guards against
 # has the step's signature: a prediction taken as fresh once the clock re-reached its stamp is a
-# step old (2.75-3 s with 3 s steps, on the code before the controller's monotonic timeouts).
+# step old (2.75-3.3 s with 3 s steps, on the code before the controller's monotonic timeouts).
 MAX_COMMAND_AFTER_PREDICTION_S = 0.5 + 1.0
 
 
