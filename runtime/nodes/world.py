@@ -4,12 +4,11 @@ Real time: t = 0 is the epoch it publishes on sim/epoch (the drone emulator uses
 truth and the lidar see the same drone). Lidar frames follow the seeded schedule of the lockstep
 simulator (`make_schedule`): same times, dropouts and noise for the same seed, due on the
 monotonic clock and stamped with the wall clock at their instant (epoch + t while the wall clock
-is not stepped). Each frame is seen
-from the vehicle's true pose, which the simulated ECU publishes on sim/vehicle_truth; the world
-extrapolates it to the frame's stamp. With `sim.sensor = "points"` the frames are point clouds
-(runtime.sim.pointcloud, the same schedule) on sensor/points instead of 3-D detections.
-vehicle/pose is the vehicle's localisation: the true pose plus the scenario's localisation and
-odometry noise, at `control.pose_rate_hz`.
+is not stepped). Each frame is seen from the vehicle's true pose, which the simulated ECU
+publishes on sim/vehicle_truth; the world extrapolates it to the frame's stamp. With
+`sim.sensor = "points"` the frames are point clouds (runtime.sim.pointcloud, the same schedule)
+on sensor/points instead of 3-D detections. vehicle/pose is the vehicle's localisation: the true
+pose plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`.
 """
 
 from __future__ import annotations
