@@ -103,9 +103,10 @@ def _wait_speed(bench, below: float, timeout_s: float) -> bool:
     return False
 
 
-def _stale_detections(bench) -> int:
+def _dropped_detections(bench, reason: str) -> int:
+    """Perception's count of sensor/detections dropped for `reason`, from its drops report."""
     counters = bench.counters().get("perception", {})
-    return int(counters.get("dropped", {}).get("sensor/detections", {}).get("stale", 0))
+    return int(counters.get("dropped", {}).get("sensor/detections", {}).get(reason, 0))
 
 
 def _late_auto_commands(samples) -> list[tuple[float, float]]:
@@ -201,11 +202,13 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
 
         # 4. The computer's clock steps forward against its sensors': every frame arrives 3 s old,
         # beyond perception.sensor_max_age_s (2 s): dropped there as stale, and the vehicle stops.
-        stale_before = _stale_detections(bench)
+        stale_before = _dropped_detections(bench, "stale")
         phases["computer_ahead"] = _step(files, {"computer": 0.0})
         assert _wait_speed(bench, 0.05, 5.0), "the vehicle did not stop on sensors 3 s behind its clock"
         time.sleep(1.0)
-        assert _stale_detections(bench) - stale_before >= 10, "perception did not count the stale frames"
+        assert _dropped_detections(bench, "stale") - stale_before >= 10, (
+            "perception did not count the stale frames"
+        )
 
         # 5. The sensors' clock steps forward too (the clocks agree): it tracks again.
         phases["hardware_forward"] = _step(files, {"hardware": 0.0})
@@ -231,8 +234,9 @@ def test_a_computer_booted_years_behind_stays_stopped_until_its_clock_is_set_the
     with Bench(tmp_path / "bench", process_env=env, standby=False, keep=KEEP) as bench:
         time.sleep(6.0)  # every frame from 2026 is from the future for a computer in 2020
         assert abs(bench.speed() or 0.0) < 0.05, "the vehicle moved before its clock was set"
-        future = bench.counters().get("perception", {}).get("dropped", {}).get("sensor/detections", {})
-        assert future.get("future", 0) >= 10, "perception did not count the frames from the future"
+        assert _dropped_detections(bench, "future") >= 10, (
+            "perception did not count the frames from the future"
+        )
         phases = {"clock_set": _step(files, {"computer": 0.0})}
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the clock was set"
         time.sleep(2.0)

@@ -16,9 +16,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from runtime.perception.detector import _cell_keys
+from runtime.perception.detector import _BITS, _cell_keys
 
-_BITS = 21
 _FORWARD = np.array(
     [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
     dtype=np.int64,

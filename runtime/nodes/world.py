@@ -40,7 +40,7 @@ START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
 TRUTH_STALE_S = 0.25
 # The lidar's stamps follow the wall clock once it parts from the monotonic clock by more than
 # this (two clock reads are ~1-2 us apart, far below it).
-CLOCK_STEP_S = 1e-3
+STAMP_OFFSET_SLACK_S = 1e-3
 
 
 def wait_until_up(
@@ -110,14 +110,14 @@ def run(ctx: NodeContext) -> int:
         # world's (the emulator's clock is monotonic from an offset taken at its start).
         mono_epoch = time.monotonic() + START_DELAY_S
         # Wall minus monotonic, as the stamps use it: kept while the clocks agree with it to
-        # CLOCK_STEP_S (a stamp is then exactly epoch + t, the lockstep schedule's), re-measured
+        # STAMP_OFFSET_SLACK_S (a stamp is then exactly epoch + t, the lockstep schedule's), re-measured
         # once they part by more (a step, or a slew that has added up).
         offset = [epoch - mono_epoch]
 
         def wall_at(mono: float) -> float:
             """The wall clock's reading at monotonic time `mono`."""
             now_offset = time.time() - time.monotonic()
-            if abs(now_offset - offset[0]) > CLOCK_STEP_S:
+            if abs(now_offset - offset[0]) > STAMP_OFFSET_SLACK_S:
                 offset[0] = now_offset
             return mono + offset[0]
 
