@@ -17,6 +17,7 @@ once the stepped-back clock re-reached its stamp).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -40,6 +41,9 @@ STEP_S = 3.0
 # has the step's signature: a prediction taken as fresh once the clock re-reached its stamp is a
 # step old (2.75-3.3 s with 3 s steps, on the code before the controller's monotonic timeouts).
 MAX_COMMAND_AFTER_PREDICTION_S = 0.5 + 1.0
+# How long after a step of the whole machine's clock the vehicle is watched for a stop, a new track
+# or a pause in the forecasts (the next step comes after it).
+CARRIED_S = 2.0
 
 
 def _library() -> Path | None:
@@ -134,7 +138,27 @@ def _late_auto_commands(samples) -> list[tuple[float, float]]:
     return late
 
 
-KEEP = frozenset({"target/prediction", "control/command", "target/truth", "sim/vehicle_truth"})
+KEEP = frozenset(
+    {"target/estimate", "target/prediction", "control/command", "target/truth", "sim/vehicle_truth"}
+)
+
+
+def _carried_through(samples, lands: float) -> None:
+    """Through a step of the whole machine's clock the tracker keeps its track (the step told from
+    a gap, runtime/nodes/stamp_step.py): no new track, forecasts flowing within the controller's
+    timeout, the vehicle never stopped (it stood ~1 s at each such step before)."""
+    window = [s for s in samples if lands - 0.5 <= s.t < lands + CARRIED_S and not s.chaos]
+    inits = [
+        s.t - lands for s in window if s.short == "target/estimate" and json.loads(s.data)["status"] == "init"
+    ]
+    assert not inits, f"the step started a new track ({inits} s after it)"
+    preds = [s.t for s in window if s.short == "target/prediction"]
+    gaps = [b - a for a, b in itertools.pairwise(preds)]
+    assert preds and max(gaps) < 0.5, f"forecasts paused {max(gaps, default=math.inf):.2f} s at the step"
+    speeds = [json.loads(s.data)["speed"] for s in window if s.short == "sim/vehicle_truth" and s.t >= lands]
+    assert speeds and min(speeds) > 0.2, (
+        f"the vehicle slowed to {min(speeds, default=0.0):.2f} m/s at the step"
+    )
 
 
 def _clocks(
@@ -181,47 +205,51 @@ def test_clock_steps_stop_the_vehicle_on_what_they_make_stale_and_it_tracks_agai
 
         # 1. The whole machine's clock steps back (NTP on the vehicle's one computer): the lidar's
         # frames keep coming, their stamps 3 s back with every reader's clock; the stamp guards
-        # drop their memory of the future, the tracker starts anew on a frame older than its
-        # belief, and the vehicle follows on.
+        # drop their memory of the future, the tracker moves its track's times by the step, and
+        # the vehicle follows on without stopping (checked on the tape at the end: `_carried_through`).
         phases["all_back"] = _step(files, {"hardware": -STEP_S, "computer": -STEP_S})
-        time.sleep(1.0)
-        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped back"
+        time.sleep(CARRIED_S)
 
-        # 2. The computer's clock steps back against its sensors': every detection is stamped 3 s
+        # 2. The whole machine's clock steps forward again: every stamp 3 s on with every reader's
+        # clock; the vehicle follows on as through the step back.
+        phases["all_forward"] = _step(files, {"hardware": 0.0, "computer": 0.0})
+        time.sleep(CARRIED_S)
+        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped"
+
+        # 3. The computer's clock steps back against its sensors': every detection is stamped 3 s
         # ahead of it, refused as from the future; nothing fresh arrives, so the vehicle stops.
-        phases["computer_back"] = _step(files, {"computer": -2 * STEP_S})
+        phases["computer_back"] = _step(files, {"computer": -STEP_S})
         assert _wait_speed(bench, 0.05, 5.0), "the vehicle did not stop on sensors 3 s ahead of its clock"
         time.sleep(2.0 * STEP_S)  # beyond the step: the last data before it reads fresh again
         assert abs(bench.speed() or 0.0) < 0.05, (
             "the vehicle moved while its clock disagreed with its sensors"
         )
 
-        # 3. The clocks agree again (the computer steps forward): it tracks again.
-        phases["computer_forward"] = _step(files, {"computer": -STEP_S})
+        # 4. The clocks agree again (the computer steps forward): it tracks again.
+        phases["computer_forward"] = _step(files, {"computer": 0.0})
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the clocks agreed again"
 
-        # 4. The computer's clock steps forward against its sensors': every frame arrives 3 s old,
+        # 5. The computer's clock steps forward against its sensors': every frame arrives 3 s old,
         # beyond perception.sensor_max_age_s (2 s): dropped there as stale, and the vehicle stops.
         stale_before = _dropped_detections(bench, "stale")
-        phases["computer_ahead"] = _step(files, {"computer": 0.0})
+        phases["computer_ahead"] = _step(files, {"computer": STEP_S})
         assert _wait_speed(bench, 0.05, 5.0), "the vehicle did not stop on sensors 3 s behind its clock"
         time.sleep(1.0)
         assert _dropped_detections(bench, "stale") - stale_before >= 10, (
             "perception did not count the stale frames"
         )
 
-        # 5. The sensors' clock steps forward too (the clocks agree): it tracks again.
-        phases["hardware_forward"] = _step(files, {"hardware": 0.0})
+        # 6. The sensors' clock steps forward too (the clocks agree): it tracks again.
+        phases["hardware_forward"] = _step(files, {"hardware": STEP_S})
         time.sleep(1.0)
         assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the sensors' clock stepped forward"
-
-        # 6. The whole machine's clock steps forward: every stamp 3 s on with every reader's clock.
-        phases["all_forward"] = _step(files, {"hardware": STEP_S, "computer": STEP_S})
-        time.sleep(1.0)
-        assert bench.wait_moving(15.0, min_speed=0.3), "no tracking after the whole clock stepped forward"
         time.sleep(2.0)
 
     _verdict(bench, tmp_path, phases)  # after the bench ended: its logs are complete
+    with bench.tape.lock:
+        samples = list(bench.tape.samples)
+    for phase in ("all_back", "all_forward"):
+        _carried_through(samples, phases[phase])
 
 
 @pytest.mark.skipif(platform.system() != "Linux", reason="libfaketime preloads on Linux only")

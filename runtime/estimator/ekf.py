@@ -103,6 +103,13 @@ class PaperEkf:
         self._rel.append((frame.t, np.asarray(frame.position, dtype=float)))
         return Estimate(frame.t, self.x.copy(), self.e.copy(), status="init")
 
+    def shift_clock(self, dt: float) -> None:
+        self.t += dt
+        for window in (self._rel, self._coast):  # the velocity fit's stamps
+            shifted = [(t + dt, p) for t, p in window]
+            window.clear()
+            window.extend(shifted)
+
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         z = frame.position
         has_z = z is not None and bool(np.all(np.isfinite(z)))

@@ -120,6 +120,9 @@ class GatedFilter:
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         raise NotImplementedError
 
+    def shift_clock(self, dt: float) -> None:
+        self.t += dt
+
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         z = frame.position
         # math, not np.isfinite + np.all: two numpy calls cost ~40 us more on a cold cache

@@ -29,6 +29,9 @@ class MeanFilter:
     def reset(self) -> None:
         self._points.clear()
 
+    def shift_clock(self, dt: float) -> None:
+        """Nothing to move: the mean keeps no times."""
+
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         status = "predicted"
         if frame.position is not None and np.all(np.isfinite(frame.position)):

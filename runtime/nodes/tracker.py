@@ -16,9 +16,11 @@ The forecast history is of one track: when the estimator re-initialises on its o
 "init": after rejections in a row, or a gap longer than its max_dt) it is cleared, as after a
 divergence reset, and the forecasts are withheld until the predictor is warm again (the
 controller stops meanwhile): fitted across the jump, a target standing still was forecast 2 km
-away. A payload the core cannot build (a forecast or an estimate beyond the bus's bounds) is
-withheld and counted in `refused`, never raised into the node's callback, which would lose the
-frame's other payload too.
+away. A step of the frames' clock is not a new track: told from a gap by the monotonic time
+between arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with
+it and the track carries on. A payload the core cannot build (a forecast or an estimate beyond
+the bus's bounds) is withheld and counted in `refused`, never raised into the node's callback,
+which would lose the frame's other payload too.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
+from runtime.nodes.stamp_step import Arrival, StampStep
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -83,6 +86,10 @@ class _History:
     def clear(self) -> None:
         self._end = 0
 
+    def shift(self, dt: float) -> None:
+        """Every stamp by dt (the frames' clock stepped)."""
+        self._t[: self._end] += dt
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         start = max(0, self._end - self.maxlen)
         return self._t[start : self._end].copy(), self._xy[start : self._end].copy()
@@ -107,6 +114,7 @@ class TrackerCore:
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
         self.history = _History(tracker.prediction.history_len)
+        self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
         # Payloads withheld because they cannot or must not be built, by reason: prediction_invalid,
@@ -123,6 +131,11 @@ class TrackerCore:
         self.estimator.reset()
         self.history.clear()
 
+    def shift_clock(self, dt: float) -> None:
+        """The frames' clock stepped by dt: the belief and the forecast history move with it."""
+        self.estimator.shift_clock(dt)
+        self.history.shift(dt)
+
     def step(
         self, det: Detection, pose: VehiclePose | VehicleState
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
@@ -130,14 +143,26 @@ class TrackerCore:
         return finish(), prediction
 
     def step_prediction_first(
-        self, det: Detection, pose: VehiclePose | VehicleState, seq: int = 0
+        self, det: Detection, pose: VehiclePose | VehicleState, seq: int = 0, arrived: Arrival | None = None
     ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
         """`step` for the node's hot path: the prediction, and a function that builds the estimate.
 
         The controller waits for the prediction; nothing on the vehicle waits for the estimate, so
         its payload is built after the prediction is published (`finish()`, pure). `seq`: the
         prediction's number, the publisher's next_seq in the node (then put sends it uncopied).
+        `arrived`: when the detection arrived, to tell a step of the frames' clock from a gap
+        (None: the stamps are taken as they come, as the lockstep loop takes them).
         """
+        if arrived is not None:
+            step = self.stamp_step.observe(det.stamp, arrived)
+            if step:
+                self.shift_clock(step)
+                if not self.quiet:
+                    log.warning(
+                        "tracker: the detections' clock stepped by %+.3f s at detection %d (%d so far): "
+                        "the track's times moved with it",
+                        step, det.seq, self.stamp_step.steps,
+                    )  # fmt: skip
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
         t0 = time.perf_counter()
@@ -247,7 +272,7 @@ def run(ctx: NodeContext) -> int:
     if twin is not None:
         twin.quiet = True
     # The newest detection and the pose it was placed with; the last one the twin was given.
-    latest: dict[str, object] = {"det": None, "pose": None, "twin_seq": None}
+    latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
     lock = threading.Lock()
     poses = PoseHistory()
     max_pose_age = dep.control.pose_timeout_s
@@ -296,13 +321,13 @@ def run(ctx: NodeContext) -> int:
             if not live.is_set():
                 return False  # a shadow spare needs no warm caches until it is promoted
             with lock:
-                det, pose = latest["det"], latest["pose"]
+                det, pose, arrived = latest["det"], latest["pose"], latest["arrived"]
                 if not isinstance(det, Detection) or det.seq == latest["twin_seq"]:
                     return False  # nothing new: the twin must not see a frame twice
                 latest["twin_seq"] = det.seq
-            assert isinstance(pose, VehicleState)
+            assert isinstance(pose, VehicleState) and isinstance(arrived, Arrival)
             det_sub.rehearse()  # the decode and validation of the detection to come
-            pred, finish = twin.step_prediction_first(det, pose)
+            pred, finish = twin.step_prediction_first(det, pose, arrived=arrived)
             if pred is not None:
                 pub_pred.rehearse(pred)
             est = finish()
@@ -312,14 +337,15 @@ def run(ctx: NodeContext) -> int:
 
         def on_detection(det: Detection) -> None:
             spans = Spans()
+            arrived = Arrival(time.monotonic(), spans.t_in)  # t_in: the wall clock at arrival
             rehearsal.served()
             with lock:
                 used = poses.at(det.stamp, max_pose_age)
                 if used is not None:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
                     pose = state_at(used, det.stamp)
-                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq)
-                    latest["det"], latest["pose"] = det, pose
+                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived)
+                    latest["det"], latest["pose"], latest["arrived"] = det, pose, arrived
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if used is not None:
                     checked_estimate(det, pose, finish)

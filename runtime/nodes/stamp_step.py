@@ -1,0 +1,62 @@
+"""Tells a step of a stream's clock from a gap in it, by the monotonic time between arrivals.
+
+Why: when the whole machine's wall clock steps (NTP or GPS setting it on the vehicle's one
+computer), the lidar's frames keep coming at 10 Hz but their stamps jump by the step, and so do
+the reader's clock and every other stamp: nothing is stale, yet a filter sees a frame older than
+its belief (a step back) or a gap longer than its max_dt (forward) and starts a new track; with
+the forecasts withheld until the predictor is warm again, the vehicle stood for ~1 s at every
+step (docs/reliability.md "Wall clock steps"). The monotonic clock does not step: between two
+frames the stamps advance by the monotonic time between their arrivals, give or take the
+difference of their delivery latencies. What is beyond that is the step, to move the belief by.
+
+A gap (frames lost, the target unseen) advances both alike: no step. A delivery stall shows as
+the two frames' latency difference (up to ~0.5 s under load here), so only a difference beyond
+MIN_STEP_S is a step; a smaller step is left to the estimator's own rules (a new track). And
+only a step onto the reader's clock counts (the frame after it within MIN_STEP_S of the wall
+clock at its arrival): a replay's stamps, hours old and sent faster or slower than recorded,
+jump against the monotonic clock at every recorded gap without any clock stepping.
+Pure: the arrival times are given.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+# Below this a stamp jump between two arrivals is not told apart from a delivery stall (0.3-0.5 s
+# seen under load) and is no step; the pose history's CLOCK_STEP_S (1 s) draws the same line.
+MIN_STEP_S = 1.0
+
+
+class Arrival(NamedTuple):
+    """When a frame arrived: on the monotonic clock, and on the wall clock its stamps are read
+    against."""
+
+    mono: float
+    wall: float
+
+
+class StampStep:
+    """`observe(stamp, arrival)` for each frame in arrival order: the step of the stamps' clock
+    since the previous frame (0.0 for none)."""
+
+    def __init__(self, min_step_s: float = MIN_STEP_S) -> None:
+        if not (math.isfinite(min_step_s) and min_step_s > 0):
+            raise ValueError(f"min_step_s must be a positive number, got {min_step_s!r}")
+        self.min_step_s = min_step_s
+        self.steps = 0  # steps seen
+        self._last: tuple[float, float] | None = None  # (stamp, monotonic arrival)
+
+    def observe(self, stamp: float, arrival: Arrival) -> float:
+        last, self._last = self._last, (stamp, arrival.mono)
+        if last is None:
+            return 0.0
+        step = (stamp - last[0]) - (arrival.mono - last[1])
+        # not ... > : NaN is no step either (a frame's stamp is checked finite upstream)
+        if not abs(step) > self.min_step_s or not abs(arrival.wall - stamp) < self.min_step_s:
+            return 0.0
+        self.steps += 1
+        return step
+
+    def reset(self) -> None:
+        self._last = None

@@ -1,0 +1,152 @@
+"""A step of the detections' clock told from a gap (runtime/nodes/stamp_step.py), and the track
+carried through it: every estimator's `shift_clock`, the tracker core's rebase."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from runtime.estimator import ESTIMATORS, make_estimator
+from runtime.estimator.base import LidarFrame, Odometry
+from runtime.estimator.observation import SensorNoise
+from runtime.geometry import Pose2D, TurntableMount
+from runtime.messages import Detection, VehiclePose
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep
+
+T0 = 1_800_000_000.0
+STEP_S = -3.0
+
+
+def _at(mono: float, offset: float = T0 - 100.0) -> Arrival:
+    """An arrival at `mono`, the wall clock `offset` ahead of the monotonic one."""
+    return Arrival(mono, mono + offset)
+
+
+def test_a_step_is_the_stamps_jump_beyond_the_monotonic_time_between_arrivals() -> None:
+    s = StampStep()
+    assert s.observe(T0, _at(100.0)) == 0.0  # the first frame: nothing to compare with
+    assert s.observe(T0 + 0.1, _at(100.1)) == 0.0
+    back = _at(100.2, T0 - 103.0)  # the machine's clock, stamps and reader alike, 3 s back
+    assert s.observe(T0 + 0.2 - 3.0, back) == pytest.approx(-3.0)
+    assert s.observe(T0 + 0.3 - 3.0, _at(100.3, T0 - 103.0)) == 0.0  # on the new clock: no more
+    assert s.observe(T0 + 0.4 + 2.5, _at(100.4, T0 - 97.5)) == pytest.approx(5.5)  # forward past it
+    assert s.steps == 2
+
+
+def test_a_gap_or_a_delivery_stall_is_no_step() -> None:
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    assert s.observe(T0 + 30.0, _at(130.0)) == 0.0  # 30 s without a frame: the stamps kept time
+    # A frame delivered 0.6 s late, then one on time: their latencies differ, the clock did not step.
+    assert s.observe(T0 + 30.1, _at(130.7)) == 0.0
+    assert s.observe(T0 + 30.2, _at(130.2)) == 0.0
+    assert s.steps == 0
+
+
+def test_a_replay_is_no_step_nor_a_step_away_from_the_readers_clock() -> None:
+    """A recording an hour old replayed at twice its speed: a recorded 4 s gap passes in 2 s, a
+    2 s jump against the monotonic clock, and no clock stepped. Nor is a jump of the sensors'
+    clock away from the reader's (frames then stale or from the future, refused upstream)."""
+    s = StampStep()
+    s.observe(T0 - 3600.0, _at(100.0))
+    assert s.observe(T0 - 3600.0 + 4.0, _at(102.0)) == 0.0
+    s.reset()
+    s.observe(T0, _at(100.0))
+    assert s.observe(T0 + 0.1 + 3.0, _at(100.1)) == 0.0  # the sensors 3 s ahead of the reader
+    assert s.steps == 0
+
+
+@given(
+    gap=st.floats(0.0, 1e4),
+    latencies=st.tuples(st.floats(0.0, 0.45), st.floats(0.0, 0.45)),
+    step=st.floats(-1e9, 1e9).filter(lambda v: abs(v) > MIN_STEP_S + 1.0),
+)
+def test_a_step_is_measured_to_the_latencies_difference_and_only_a_step_counts(gap, latencies, step) -> None:
+    (l0, l1), s = latencies, StampStep()
+    s.observe(T0, _at(100.0 + l0))
+    assert s.observe(T0 + gap, _at(100.0 + gap + l1)) == 0.0
+    s.reset()
+    s.observe(T0, _at(100.0 + l0))
+    measured = s.observe(T0 + gap + step, _at(100.0 + gap + l1, T0 - 100.0 + step))
+    assert abs(measured - step) <= abs(l1 - l0) + 1e-6 * max(1.0, abs(step), gap)
+
+
+def test_min_step_must_be_positive() -> None:
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="min_step_s"):
+            StampStep(bad)
+
+
+def _run(name: str, shift: bool | None) -> list[tuple[str, np.ndarray]]:
+    """An estimator on 60 frames of a target crossing at 1 m/s (every 5th frame dropped) past a
+    vehicle driving and turning; from frame 30 the stamps are STEP_S back (shift None: no step;
+    True: `shift_clock` told; False: not told)."""
+    rng = np.random.default_rng(7)
+    est = make_estimator(name, None, TurntableMount(x=0.3), SensorNoise(detection_std_m=0.02))
+    out = []
+    for k in range(60):
+        t = T0 + 0.1 * k
+        if shift is not None and k >= 30:
+            t += STEP_S
+            if shift and k == 30:
+                est.shift_clock(STEP_S)
+        odom = Odometry(Pose2D(0.05 * k, 0.0, 0.01 * k), speed=0.5, yaw_rate=0.1)
+        z = None if k % 5 == 4 else np.array([3.0 - 0.1 * k, 1.0]) + rng.normal(0.0, 0.02, 2)
+        e = est.step(LidarFrame(t, z), odom)
+        out.append((e.status, e.position))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_an_estimator_told_of_the_step_carries_on_as_if_there_was_none(name: str) -> None:
+    plain, told, untold = _run(name, None), _run(name, True), _run(name, False)
+    assert [s for s, _ in told] == [s for s, _ in plain]
+    for (_, a), (_, b) in zip(told, plain, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)  # epoch stamps: dt differs in the 7th decimal
+    if name != "mean_filter":  # the mean keeps no times: a step changes nothing there
+        assert untold[30][0] == "init"  # not told: a frame older than the belief, a new track
+
+
+def _core():
+    from runtime.demo import SIM_DEPLOYMENT
+    from runtime.nodes.settings import load_deployment, mount_of
+    from runtime.nodes.tracker import TrackerCore
+    from runtime.tracker_config import load_tracker
+
+    dep = load_deployment(SIM_DEPLOYMENT)
+    return TrackerCore(dep, load_tracker(dep.resolve(dep.tracker)), mount_of(dep.perception))
+
+
+def _track(arrivals: bool) -> list[tuple[str | None, object]]:
+    """The shipped tracker core on a target crossing at 1 m/s, the clock stepped back 3 s at frame
+    60 (stamps and poses together, as on a machine whose clock stepped): (estimate status,
+    prediction) per frame; `arrivals`: the node's monotonic arrival times given."""
+    core, out = _core(), []
+    for k in range(100):
+        t = T0 + 0.1 * k + (STEP_S if k >= 60 else 0.0)
+        det = Detection.hit(t, 4.0, -2.0 + 0.1 * k).model_copy(update={"seq": k})
+        pose = VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+        arrival = Arrival(50.0 + 0.1 * k, t + 0.003)  # the reader's clock steps with the stamps
+        pred, finish = core.step_prediction_first(det, pose, arrived=arrival if arrivals else None)
+        est = finish()
+        out.append((None if est is None else est.status, pred))
+    return out
+
+
+def test_the_tracker_keeps_its_track_and_forecasts_through_a_clock_step() -> None:
+    carried, restarted = _track(arrivals=True), _track(arrivals=False)
+    assert carried[59][1] is not None, "the track was not forecast before the step"
+    assert all(s != "init" for s, _ in carried[1:]), "the step started a new track"
+    assert all(p is not None for _, p in carried[59:]), "forecasts withheld through the step"
+    # The forecast after the step is on the new clock and where the target will be.
+    pred = carried[60][1]
+    assert pred.stamp == pytest.approx(T0 + 6.0 + STEP_S)
+    y_end = -2.0 + 0.1 * 60 + (pred.t[-1] - pred.stamp)  # the target's y at the horizon's end
+    assert abs(pred.y[-1] - y_end) < 0.15 and abs(pred.x[-1] - 4.3) < 0.15  # 0.3: the mount
+    # Without the arrival times (the lockstep loop's way) the step starts a new track, and its
+    # forecasts are withheld while the predictor warms up: what the vehicle stopped for.
+    assert restarted[60][0] == "init" and restarted[60][1] is None
