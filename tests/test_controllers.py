@@ -233,6 +233,23 @@ def test_cascade_does_not_drive_off_towards_a_hovering_target_beside_it(vp: Vehi
 # -- Pure Pursuit ----------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+@pytest.mark.parametrize(
+    "start", [(0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi), (-5.0, 0.0, math.pi)]
+)
+def test_a_target_found_behind_is_rejoined(name: str, start, vp: VehicleParams) -> None:
+    """A vehicle that lost its target and finds it again far behind it (facing away, at rest):
+    it turns back and rejoins. Pure Pursuit's arc through a goal behind is flat (2 sin(alpha) / l
+    -> 0 at 180 deg): facing away it drove straight on, 64 m off after 36 s in the lockstep loop."""
+    ctrl = make_controller(name, None, vp)
+    run = closed_loop(ctrl, line(1.0), vp, seconds=25.0, start=start, speed=0.0)
+    joined = run.t[np.nonzero(run.errors >= 0.5)[0][-1]]
+    assert joined < 15.0, (
+        f"{name} from {start}: still {run.errors[-1]:.2f} m off, last above 0.5 m at {joined:.1f} s"
+    )
+    assert run.errors.max() < 12.0, f"{name} from {start}: drove {run.errors.max():.1f} m off"
+
+
 def test_pure_pursuit_lookahead_is_clipped(vp: VehicleParams) -> None:
     pp = PurePursuit(PurePursuitParams(lookahead_distance=0.2, lookahead_time=1.0, lookahead_max=1.5), vp)
     assert pp.lookahead(0.0) == pytest.approx(0.3)  # lookahead_min
@@ -248,6 +265,15 @@ def test_pure_pursuit_steers_the_counter_phase_arc_through_the_goal(vp: VehicleP
     alpha, dist = math.atan2(0.5, 1.0), math.hypot(1.0, 0.5)
     expected = math.atan(0.5 * (2 * math.sin(alpha) / dist) * vp.geometry.wheelbase)
     assert out.command.steer == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(("side", "sign"), [(0.3, -1.0), (-0.3, 1.0)])
+def test_pure_pursuit_turns_as_tightly_as_it_can_towards_a_goal_behind(side, sign, vp) -> None:
+    pp = PurePursuit(PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0), vp)
+    # Facing -x at (3, -side) on a path along +x: the goal (4, 0) is behind, on the vehicle's
+    # right for a positive side (north of a vehicle facing west): a right turn, negative steering.
+    out = pp.step(VehicleState(0.0, 3.0, -side, math.pi, 0.0, 0.0), line(1.0)(0.0))
+    assert out.command.steer == pytest.approx(sign * vp.steering.max_angle)
 
 
 # -- the reference path ----------------------------------------------------------------------------

@@ -9,7 +9,8 @@ The goal point lies L_d ahead of the vehicle's foot point along the forecast pat
 extended past its end, see runtime.controller.reference). With alpha the goal's bearing in the body
 frame and l its distance, the arc through it has curvature kappa = 2 sin(alpha) / l; the
 counter-phase vehicle drives curvature 2 tan(delta) / L (Eq. 2), so delta = atan(kappa L / 2),
-clipped to the steering limit. No increment bound: the servo's own rate limit applies.
+clipped to the steering limit; a goal behind (|alpha| > 90 deg) takes the steering limit towards
+its side. No increment bound: the servo's own rate limit applies.
 """
 
 from __future__ import annotations
@@ -106,9 +107,16 @@ class PurePursuit:
         if dist < ARRIVED_M:
             steer = held
         else:
-            alpha = math.atan2(ry, rx) - state.heading
-            kappa = 2.0 * math.sin(alpha) / dist
-            steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
+            alpha = math.remainder(math.atan2(ry, rx) - state.heading, math.tau)
+            if abs(alpha) > 0.5 * math.pi:
+                # The goal behind (a vehicle that lost its target and finds it behind or far
+                # beside it): the arc through it bends back, and the flatter the farther behind
+                # (2 sin(alpha) / l -> 0 at 180 deg): facing away, the vehicle drove straight on
+                # and never came back (64 m off in 36 s). Turn towards it as tightly as it can.
+                steer = math.copysign(self.max_steer, alpha)
+            else:
+                kappa = 2.0 * math.sin(alpha) / dist
+                steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
         steer = min(max(steer, -self.max_steer), self.max_steer)
         self._steer = steer
         diag.update(
