@@ -434,6 +434,38 @@ def cmd_bench_ticks(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_rejoin(args: argparse.Namespace) -> int:
+    from runtime.bench.rejoin import STARTS, compare
+
+    kwargs: dict[str, object] = {"pipelines": args.pipelines}
+    if args.scenario:
+        kwargs["scenario_path"] = Path(args.scenario)
+    if args.tracker:
+        kwargs["tracker_path"] = Path(args.tracker)
+    seeds = list(range(1, args.seeds + 1))
+    r = compare(seeds, starts=args.starts or tuple(STARTS), **kwargs)
+    table = Table(
+        title=f"rejoin: the vehicle started at rest off the drone (runtime/bench/rejoin.py STARTS), seeds "
+        f"1-{args.seeds}; joined: the error below {r['join_m']} m from then on, s into the run (the drone "
+        f"moves from {r['from_s']:g} s)"
+    )
+    table.add_column("start", no_wrap=True)
+    for pipe in args.pipelines:
+        table.add_column(f"{pipe} joined, mean / worst s")
+        table.add_column(f"{pipe} max m")
+    for name, row in r["starts"].items():
+        cells = [name]
+        for pipe in args.pipelines:
+            f = row[pipe]
+            when = "" if f["join_s_mean"] is None else f" {f['join_s_mean']:.1f} / {f['join_s_max']:.1f}"
+            cells += [f"{f['joined']}/{len(seeds)}{when}", f"{f['max_error_m']:.2f}"]
+        table.add_row(*cells)
+    Console().print(table)
+    if args.json:
+        Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
+    return 0
+
+
 def cmd_bench_predictors(args: argparse.Namespace) -> int:
     from runtime.predictor import PREDICTORS
     from runtime.predictor.timing import time_predictors
@@ -600,6 +632,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
     p.add_argument("--json", default=None, help="also write the figures to this file")
     p.set_defaults(func=cmd_bench_ticks)
+
+    p = bench.add_parser("rejoin", help="the closed loop started at rest off the drone (lockstep)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
+    p.add_argument("--starts", nargs="*", help="start names (default: all; runtime/bench/rejoin.py STARTS)")
+    p.add_argument(
+        "--pipelines", nargs="+", default=["mpc", "pp"], help="tracker-file pipelines (default mpc pp)"
+    )
+    p.add_argument("--scenario")
+    p.add_argument("--tracker")
+    p.add_argument("--json", default=None, help="also write the figures to this file")
+    p.set_defaults(func=cmd_bench_rejoin)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario")
