@@ -174,7 +174,9 @@ class BridgeAdapter:
             with self.lock:
                 seq = cloud.seq if kind == "points" else None
                 self._guards[kind].check(cloud.stamp, seq, now=self.clock())
-                return self._finish(self.bridge.from_cloud(cloud, self._prediction(cloud.stamp)))
+                pose = None if self.pose is None else Pose2D(self.pose.x, self.pose.y, self.pose.heading)
+                out = self.bridge.from_cloud(cloud, self._prediction(cloud.stamp), pose, self.mount)
+                return self._finish(out)
         except PayloadRejected as exc:
             self.drop(kind, exc.reason, exc.detail)
             return None

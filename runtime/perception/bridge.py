@@ -8,11 +8,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from runtime.estimator.base import Estimate
-from runtime.geometry import Pose2D, TurntableMount
+from runtime.geometry import Pose2D, TurntableMount, turntable_to_global
 from runtime.messages import Detection3D
 from runtime.perception.cloud import PointCloud
 from runtime.perception.detections import object_candidates
@@ -52,10 +53,23 @@ class PerceptionBridge:
     def reset(self) -> None:
         self.selector.reset()
 
-    def from_cloud(self, cloud: PointCloud, prediction: Prediction | None = None) -> BridgeOutput:
+    def from_cloud(
+        self,
+        cloud: PointCloud,
+        prediction: Prediction | None = None,
+        pose: Pose2D | None = None,
+        mount: TurntableMount | None = None,
+    ) -> BridgeOutput:
+        """`pose` and `mount`: where the turntable was (the re-acquisition follows candidates in
+        Sigma_G; without them in Sigma_T, right for a vehicle at rest)."""
         pts = self.extrinsic.to_turntable(cloud.points)
         cands = find_candidates(pts, self.cfg)
-        return BridgeOutput(self.selector.select(cloud.stamp, cands.centers, prediction), cands)
+        to_fixed = (
+            None if pose is None else partial(turntable_to_global, pose=pose, mount=mount or TurntableMount())
+        )
+        return BridgeOutput(
+            self.selector.select(cloud.stamp, cands.centers, prediction, to_fixed=to_fixed), cands
+        )
 
     def from_objects(
         self, stamp: float, objects: Sequence[Detection3D], prediction: Prediction | None = None

@@ -75,6 +75,19 @@ class DetectorConfig(Frozen):
     lost_after_frames: int = Field(
         10, ge=1, description="consecutive frames without the target: report it lost"
     )
+    reacquire_after_frames: int = Field(
+        30,
+        ge=0,
+        description="clouds: after this many frames without the target, the one target-like cluster"
+        " that moves (below) is taken wherever it is (0: never; docs/perception.md)",
+    )
+    reacquire_frames: int = Field(10, ge=2, description="... seen through this many frames (Sigma_G) ...")
+    reacquire_motion_m: float = Field(
+        0.3, gt=0, allow_inf_nan=False, description="... going at least this far over them, straight on, m"
+    )
+    reacquire_range_m: float = Field(
+        15.0, gt=0, allow_inf_nan=False, description="... and within this of the sensor, m"
+    )
 
     @model_validator(mode="after")
     def _order(self) -> DetectorConfig:

@@ -9,20 +9,24 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
 - without one, the selector's own last position, the gate grown by the distance the target can
   fly since (MAX_SPEED_MPS), until the target is lost (`lost_after_frames` misses in a row);
 - with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
-  sensor (the UGV starts under the drone and follows it, so the target is the one close by).
+  sensor (the UGV starts under the drone and follows it, so the target is the one close by);
+- after `reacquire_after_frames` misses in a row, whatever the gates say: the one target-like
+  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is.
 A frame without the target is a result with `position=None` and a reason; `lost` says when the
 misses have lasted long enough to distrust any prediction.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from runtime.perception.detector import DetectorConfig
+from runtime.perception.reacquire import MotionReacquirer
 
-REASONS = ("tracked", "acquired", "sole_object", "no_candidate", "gated_out", "not_acquired")
+REASONS = ("tracked", "acquired", "sole_object", "reacquired", "no_candidate", "gated_out", "not_acquired")
 MAX_SPEED_MPS = 5.0  # the selector's own coasting gate: a small quadrotor's top ground speed
 
 
@@ -57,12 +61,15 @@ class TargetSelector:
 
     def __init__(self, cfg: DetectorConfig) -> None:
         self.cfg = cfg
+        # A frame's gap beyond which a candidate's track ends: a few dropped frames (at 10 Hz).
+        self._reacquirer = MotionReacquirer(cfg.reacquire_frames, cfg.reacquire_motion_m, MAX_SPEED_MPS, 0.35)
         self.reset()
 
     def reset(self) -> None:
         self._last: np.ndarray | None = None
         self._last_t = 0.0
         self.misses = 0
+        self._reacquirer.reset()
 
     @property
     def lost(self) -> bool:
@@ -86,8 +93,13 @@ class TargetSelector:
         prediction: Prediction | None = None,
         *,
         classified: bool = False,
+        to_fixed: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> TargetResult:
         """centers: (C, 3) target-like candidates of the frame in Sigma_T.
+
+        `to_fixed`: (C, 2) Sigma_T -> a frame fixed to the ground (Sigma_G, with the vehicle's
+        pose), where a re-acquisition tells moving candidates from static ones (None: Sigma_T
+        itself, right for a vehicle at rest).
 
         `classified`: the candidates are an external detector's objects (already classified as
         the target, not clusters of a cloud). A sole one is then taken whatever the gate says:
@@ -117,8 +129,28 @@ class TargetSelector:
             reason = "acquired" if ok else ("not_acquired" if len(centers) else "no_candidate")
         if ok:
             self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
+            self._reacquirer.reset()
             return TargetResult(
                 stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate
             )
         self.misses += 1
+        if cfg.reacquire_after_frames > 0 and not classified:
+            # Followed through the whole loss, so that the tracks are warm when the wait is over.
+            near = np.nonzero(np.hypot(centers[:, 0], centers[:, 1]) <= cfg.reacquire_range_m)[0]
+            xy = centers[near, :2]
+            k = self._reacquirer.observe(stamp, xy if to_fixed is None or not len(xy) else to_fixed(xy))
+            j = None if k is None else int(near[k])
+            if j is not None and self.misses > cfg.reacquire_after_frames:
+                self._last, self._last_t, self.misses = centers[j, :2].copy(), stamp, 0
+                self._reacquirer.reset()
+                return TargetResult(
+                    stamp,
+                    centers[j, :2].copy(),
+                    float(centers[j, 2]),
+                    "reacquired",
+                    False,
+                    0,
+                    len(centers),
+                    gate,
+                )
         return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)

@@ -51,7 +51,7 @@ class CloudChain:
         cloud = self.sim.frame(i, true_pose, self.mount)
         prediction = prediction_from_estimate(previous, cloud.stamp, odom.pose, self.mount)
         t0 = time.perf_counter()
-        out = self.bridge.from_cloud(cloud, prediction)
+        out = self.bridge.from_cloud(cloud, prediction, odom.pose, self.mount)
         dt = time.perf_counter() - t0
         r = self.record
         r.present.append(self.sim.last_target_returns > 0)

@@ -1,0 +1,127 @@
+"""Re-acquisition from clouds after a long loss: the one target-like candidate that moves like a
+drone (runtime/perception/reacquire.py, TargetSelector)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.geometry import Pose2D, TurntableMount, global_to_turntable, turntable_to_global
+from runtime.perception.bridge import PerceptionBridge
+from runtime.perception.detector import DetectorConfig
+from runtime.perception.reacquire import MotionReacquirer
+from runtime.perception.target import MAX_SPEED_MPS, TargetSelector
+
+DT = 0.1
+
+
+def _reacquirer() -> MotionReacquirer:
+    return MotionReacquirer(frames=10, motion_m=0.3, max_speed_mps=MAX_SPEED_MPS, max_gap_s=0.35)
+
+
+def _feed(r: MotionReacquirer, frames: list[np.ndarray]) -> list[int | None]:
+    return [r.observe(k * DT, f) for k, f in enumerate(frames)]
+
+
+def test_the_one_candidate_that_flies_on_is_taken_once_seen_through_the_window() -> None:
+    static = np.array([3.0, 4.0])
+    frames = [np.array([static, [8.0 + 1.0 * k * DT, 2.0]]) for k in range(15)]
+    taken = _feed(_reacquirer(), frames)
+    assert taken[:9] == [None] * 9  # not yet seen through 10 frames
+    assert set(taken[9:]) == {1}  # the mover, never the static one
+
+
+def test_static_jittering_or_flickering_candidates_are_never_taken() -> None:
+    rng = np.random.default_rng(3)
+    jitter = [np.array([[5.0, 5.0]]) + rng.normal(0.0, 0.25, (1, 2)) for _ in range(40)]
+    assert _feed(_reacquirer(), jitter) == [None] * 40  # a canopy fragment's centroid jumps about
+    still = [np.array([[5.0, 5.0]]) + rng.normal(0.0, 0.01, (1, 2)) for _ in range(40)]
+    assert _feed(_reacquirer(), still) == [None] * 40
+    # Flying on, but seen in 6 of every 10 frames: a flicker, not the drone.
+    flicker = [np.array([[1.0 * k * DT, 0.0]]) if k % 5 in (0, 1, 2) else np.zeros((0, 2)) for k in range(40)]
+    assert _feed(_reacquirer(), flicker) == [None] * 40
+
+
+def test_two_movers_are_ambiguous_and_neither_is_taken() -> None:
+    frames = [np.array([[1.0 * k * DT, 0.0], [0.0, 5.0 + 0.8 * k * DT]]) for k in range(30)]
+    assert _feed(_reacquirer(), frames) == [None] * 30
+
+
+def _cfg(**kw) -> DetectorConfig:
+    return DetectorConfig(**{"reacquire_after_frames": 30, **kw})
+
+
+def _lost_then(sel: TargetSelector, frames: int, where, to_fixed=None) -> list[str]:
+    """`frames` frames with one candidate at where(k) (Sigma_T, z 2 m), nothing acquired before."""
+    out = []
+    for k in range(frames):
+        xy = where(k)
+        out.append(sel.select(k * DT, np.array([[xy[0], xy[1], 2.0]]), None, to_fixed=to_fixed).reason)
+    return out
+
+
+def test_the_selector_reacquires_a_drone_far_off_only_after_the_wait() -> None:
+    sel = TargetSelector(_cfg())
+    reasons = _lost_then(sel, 40, lambda k: (6.0 + 1.0 * k * DT, 3.0))  # 6.7 m off: beyond acquisition
+    assert reasons[:30] == ["not_acquired"] * 30
+    assert reasons[30] == "reacquired"  # the 31st miss: seen through the window long before
+    assert reasons[31:] == ["tracked"] * 9  # then the gate follows it
+    assert not sel.lost
+
+
+def test_no_reacquisition_when_off_or_from_a_detectors_objects() -> None:
+    sel = TargetSelector(_cfg(reacquire_after_frames=0))
+    assert "reacquired" not in _lost_then(sel, 60, lambda k: (6.0 + 1.0 * k * DT, 3.0))
+    sel = TargetSelector(_cfg())
+    centers = lambda k: np.array([[6.0 + k * DT, 3.0, 2.0], [0.0, 9.0 + k * DT, 2.0]])  # noqa: E731
+    reasons = [sel.select(k * DT, centers(k), None, classified=True).reason for k in range(60)]
+    assert "reacquired" not in reasons  # two classified objects: the gates choose, as before
+
+
+def test_a_static_object_seen_from_a_moving_vehicle_stays_static_in_sigma_g() -> None:
+    """The vehicle drives by a sign at 1 m/s: in Sigma_T the sign moves, in Sigma_G it does not."""
+    mount, sign = TurntableMount(x=0.3), np.array([10.0, 4.0])
+    poses = [Pose2D(1.0 * k * DT, 0.0, 0.0) for k in range(60)]
+    seen = lambda k: global_to_turntable(sign, poses[k], mount)  # noqa: E731
+    fixed = [lambda xy, p=p: turntable_to_global(xy, p, mount) for p in poses]
+    sel = TargetSelector(_cfg())
+    reasons = [
+        sel.select(k * DT, np.array([[*seen(k), 2.0]]), None, to_fixed=fixed[k]).reason for k in range(60)
+    ]
+    assert "reacquired" not in reasons
+    # Without the vehicle's pose the sign would have been taken for the drone.
+    assert "reacquired" in _lost_then(TargetSelector(_cfg()), 60, seen)
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_simulated_clouds_a_drone_8_m_off_is_reacquired_and_followed(seed: int) -> None:
+    """The paper scenario's clouds (ground, poles, trees, airborne noise; its decoy left out) seen
+    from a vehicle parked 8 m beside the drone's start: nothing within the acquisition range, the
+    drone flies off after its 2 s hover and is taken back, and only it."""
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+    from runtime.sim.lidar import make_schedule, mount_of
+    from runtime.sim.pointcloud import PointCloudSim
+    from runtime.sim.world import make_world
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    sc = load_scenario(deploy / "scenarios" / "paper.toml")
+    points = sc.lidar.points.model_copy(update={"decoy": None})
+    sc = sc.model_copy(update={"lidar": sc.lidar.model_copy(update={"points": points})})
+    world, schedule = make_world(sc, seed), make_schedule(sc, seed)
+    sim, mount = PointCloudSim(sc, seed, world, schedule), mount_of(sc.lidar)
+    bridge = PerceptionBridge(load_deployment(deploy / "config" / "sim.toml").perception.detector)
+    pose, first, errors = Pose2D(2.0, -8.0, 0.0), None, []
+    for k in range(100):  # 10 s
+        cloud = sim.frame(k, pose, mount)
+        r = bridge.from_cloud(cloud, None, pose, mount).result
+        if r.position is None:
+            continue
+        first = first or (r.reason, cloud.stamp - schedule.t[0])
+        truth = global_to_turntable(np.asarray(world.drone_position(cloud.stamp))[:2], pose, mount)
+        errors.append(float(np.hypot(*(r.position - truth))))
+    assert first is not None and first[0] == "reacquired" and first[1] < 7.0, first
+    assert max(errors) < 0.3, f"a detection {max(errors):.2f} m off the drone"
+    assert len(errors) > 30  # followed from then on
