@@ -11,14 +11,14 @@ import pytest
 from runtime.geometry import Pose2D, TurntableMount, global_to_turntable, turntable_to_global
 from runtime.perception.bridge import PerceptionBridge
 from runtime.perception.detector import DetectorConfig
-from runtime.perception.reacquire import MotionReacquirer
+from runtime.perception.reacquire import TRACK_GAP_S, MotionReacquirer
 from runtime.perception.target import MAX_SPEED_MPS, TargetSelector
 
 DT = 0.1
 
 
 def _reacquirer() -> MotionReacquirer:
-    return MotionReacquirer(frames=10, motion_m=0.3, max_speed_mps=MAX_SPEED_MPS, max_gap_s=0.35)
+    return MotionReacquirer(frames=10, motion_m=0.3, max_speed_mps=MAX_SPEED_MPS, max_gap_s=TRACK_GAP_S)
 
 
 def _feed(r: MotionReacquirer, frames: list[np.ndarray]) -> list[int | None]:

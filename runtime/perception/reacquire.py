@@ -28,6 +28,8 @@ import numpy as np
 # A candidate's track continues to the nearest candidate of the next frame within this plus the
 # distance the fastest drone flies in between; a near drone's centroid jitters by centimetres.
 ASSOCIATE_M = 0.3
+# A candidate's track ends when nothing continued it for this long: a few dropped frames at 10 Hz.
+TRACK_GAP_S = 0.35
 # Of the window's frames a track must have been seen in this share: the drone is seen in nearly
 # every frame (its dropouts are bursts of a few), the fragments at a canopy's sparse edge flicker
 # (in 50-90 % of frames on the paper scenario's trees, 30-38 m off).

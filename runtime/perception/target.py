@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from runtime.perception.detector import DetectorConfig
-from runtime.perception.reacquire import MotionReacquirer
+from runtime.perception.reacquire import TRACK_GAP_S, MotionReacquirer
 
 REASONS = ("tracked", "acquired", "sole_object", "reacquired", "no_candidate", "gated_out", "not_acquired")
 MAX_SPEED_MPS = 5.0  # the selector's own coasting gate: a small quadrotor's top ground speed
@@ -61,8 +61,9 @@ class TargetSelector:
 
     def __init__(self, cfg: DetectorConfig) -> None:
         self.cfg = cfg
-        # A frame's gap beyond which a candidate's track ends: a few dropped frames (at 10 Hz).
-        self._reacquirer = MotionReacquirer(cfg.reacquire_frames, cfg.reacquire_motion_m, MAX_SPEED_MPS, 0.35)
+        self._reacquirer = MotionReacquirer(
+            cfg.reacquire_frames, cfg.reacquire_motion_m, MAX_SPEED_MPS, TRACK_GAP_S
+        )
         self.reset()
 
     def reset(self) -> None:
