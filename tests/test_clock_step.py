@@ -145,8 +145,9 @@ KEEP = frozenset(
 
 def _carried_through(samples, lands: float) -> None:
     """Through a step of the whole machine's clock the tracker keeps its track (the step told from
-    a gap, runtime/nodes/stamp_step.py): no new track, forecasts flowing within the controller's
-    timeout, the vehicle never stopped (it stood ~1 s at each such step before)."""
+    a gap, runtime/nodes/stamp_step.py) and the controller its inputs (restamped onto its new
+    clock): no new track, forecasts flowing within the controller's timeout, every command auto,
+    the vehicle never stopped (it stood ~1 s at each such step before)."""
     window = [s for s in samples if lands - 0.5 <= s.t < lands + CARRIED_S and not s.chaos]
     inits = [
         s.t - lands for s in window if s.short == "target/estimate" and json.loads(s.data)["status"] == "init"
@@ -155,6 +156,9 @@ def _carried_through(samples, lands: float) -> None:
     preds = [s.t for s in window if s.short == "target/prediction"]
     gaps = [b - a for a, b in itertools.pairwise(preds)]
     assert preds and max(gaps) < 0.5, f"forecasts paused {max(gaps, default=math.inf):.2f} s at the step"
+    after = [(s.t - lands, json.loads(s.data)) for s in window if s.t >= lands]
+    standby = [round(t, 3) for t, d in after if "mode" in d and d["mode"] != "auto"]
+    assert not standby, f"commands not auto {standby} s after the step (the held prediction read stale)"
     speeds = [json.loads(s.data)["speed"] for s in window if s.short == "sim/vehicle_truth" and s.t >= lands]
     assert speeds and min(speeds) > 0.2, (
         f"the vehicle slowed to {min(speeds, default=0.0):.2f} m/s at the step"

@@ -15,6 +15,10 @@ MIN_STEP_S is a step; a smaller step is left to the estimator's own rules (a new
 only a step onto the reader's clock counts (the frame after it within MIN_STEP_S of the wall
 clock at its arrival): a replay's stamps, hours old and sent faster or slower than recorded,
 jump against the monotonic clock at every recorded gap without any clock stepping.
+`wall_step` is the other side, for a node that holds what it received (the controller): how far
+its own wall clock stepped since, against the monotonic one, so that what it holds can be
+restamped onto the new clock instead of reading 3 s ahead of it (or behind) and stopping the
+vehicle for a tick.
 Pure: the arrival times are given.
 """
 
@@ -34,6 +38,13 @@ class Arrival(NamedTuple):
 
     mono: float
     wall: float
+
+
+def wall_step(since: Arrival, now: Arrival) -> float:
+    """How far the wall clock stepped between two instants beyond the monotonic clock's advance
+    (0.0 for no step: NTP's slewing moves it by milliseconds, far below MIN_STEP_S)."""
+    step = (now.wall - now.mono) - (since.wall - since.mono)
+    return step if abs(step) > MIN_STEP_S else 0.0
 
 
 class StampStep:
