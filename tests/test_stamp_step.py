@@ -181,3 +181,62 @@ def test_the_controller_restamps_what_it_holds_onto_its_stepped_clock() -> None:
     # Once moved, the same clock is no new step.
     assert restamped(state, seen, Arrival(100.07, T0 + 0.072 - 3.0)) == 0.0
     assert state["pred"].stamp == pytest.approx(T0 - 3.0)
+
+
+def test_a_step_under_a_second_is_one_when_the_readers_own_clock_moved_as_much() -> None:
+    """ntpd steps from 128 ms, systemd-timesyncd from 0.4 s: below MIN_STEP_S a jump of the
+    stamps alone is a stall, with the reader's clock moving as much it is the machine's step."""
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    # Stamped, and read, on the clock 0.4 s back: the reader's own step, exactly.
+    assert s.observe(T0 + 0.1 - 0.4, _at(100.103, T0 - 100.4)) == pytest.approx(-0.4)
+    # Stamped before the step, arrived after it: no jump yet, the next frame shows it.
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    assert s.observe(T0 + 0.1, _at(100.103, T0 - 100.4)) == 0.0
+    assert s.observe(T0 + 0.2 - 0.4, _at(100.203, T0 - 100.4)) == pytest.approx(-0.4)
+    # The reader stepped and the stamps jumped, by different amounts: not one clock, no step.
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    assert s.observe(T0 + 0.1 - 0.7, _at(100.1, T0 - 100.4)) == 0.0
+    # The reader's step matched once only: a stall two frames on is no second step.
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    s.observe(T0 + 0.1, _at(100.1, T0 - 100.4))
+    s.observe(T0 + 0.2, _at(100.2, T0 - 100.4))
+    assert s.observe(T0 + 0.3 - 0.4, _at(100.7, T0 - 100.4)) == 0.0
+    assert s.steps == 0
+
+
+def test_the_pose_history_moves_with_the_clock() -> None:
+    from runtime.nodes.pose_history import PoseHistory
+
+    h = PoseHistory()
+    for k in range(10):
+        h.add(VehiclePose(stamp=T0 + 0.02 * k, x=0.02 * k, y=0.0, heading=0.0, speed=1.0, steering=0.0))
+    h.shift(-0.4)
+    # The new clock's poses follow on after the old ones instead of landing among them.
+    h.add(VehiclePose(stamp=T0 + 0.2 - 0.4, x=0.2, y=0.0, heading=0.0, speed=1.0, steering=0.0))
+    used = h.at(T0 + 0.19 - 0.4, 0.05)
+    assert used is not None and [p.x for p in used] == pytest.approx([0.18, 0.2])
+
+
+def test_a_frame_just_older_than_the_track_is_dropped_and_the_next_one_matches_the_step() -> None:
+    """The sender's clock stepped 0.4 s back a moment before the tracker's (the bench's processes
+    step within a tick of each other): its first frame is older than the track, with no step of
+    the tracker's clock yet. Dropped (not a new track); at the next frame the tracker's own step
+    matches the jump, the track moves by it and carries on."""
+    core = _core()
+    out = []
+    for k in range(80):
+        t = T0 + 0.1 * k - (0.4 if k >= 60 else 0.0)
+        wall = t + 0.003 + (0.4 if k == 60 else 0.0)  # the tracker's clock steps a frame later
+        det = Detection.hit(t, 4.0, -2.0 + 0.1 * k).model_copy(update={"seq": k})
+        pose = VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+        pred, finish = core.step_prediction_first(det, pose, arrived=Arrival(50.0 + 0.1 * k, wall))
+        est = finish()
+        out.append((None if est is None else est.status, pred))
+    assert out[60] == (None, None) and core.behind_track == 1  # dropped, not a new track
+    assert core.stamp_step.steps == 1
+    assert all(s not in ("init", None) for s, _ in out[61:]) and all(p is not None for _, p in out[61:])
+    assert out[61][1].stamp == pytest.approx(T0 + 6.1 - 0.4)

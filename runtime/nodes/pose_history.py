@@ -154,6 +154,15 @@ class PoseHistory:
     def clear(self) -> None:
         self._poses.clear()
 
+    def shift(self, dt: float) -> None:
+        """Every pose's stamp by dt: the wall clock they were stamped on stepped (the reader's
+        own, runtime/nodes/stamp_step.py). Kept as they were, a step back under CLOCK_STEP_S put
+        the new clock's poses among the old ones, and a detection was placed between the two
+        (0.4 m off at 1 m/s after a 0.4 s step: rejected by the filter's gate)."""
+        self._poses = deque(
+            (p.model_copy(update={"stamp": p.stamp + dt}) for p in self._poses), self._poses.maxlen
+        )
+
     def at(self, t: float, max_age: float) -> tuple[VehiclePose, ...] | None:
         """The poses that give the pose at t (`pose_at`): the two around it, or the newest before
         it when t is past the newest; None if the nearest pose is more than max_age from t or t is

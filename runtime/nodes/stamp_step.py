@@ -10,11 +10,17 @@ frames the stamps advance by the monotonic time between their arrivals, give or 
 difference of their delivery latencies. What is beyond that is the step, to move the belief by.
 
 A gap (frames lost, the target unseen) advances both alike: no step. A delivery stall shows as
-the two frames' latency difference (up to ~0.5 s under load here), so only a difference beyond
-MIN_STEP_S is a step; a smaller step is left to the estimator's own rules (a new track). And
-only a step onto the reader's clock counts (the frame after it within MIN_STEP_S of the wall
-clock at its arrival): a replay's stamps, hours old and sent faster or slower than recorded,
-jump against the monotonic clock at every recorded gap without any clock stepping.
+the two frames' latency difference (up to ~0.5 s under load here), so a jump alone is a step only
+beyond MIN_STEP_S, and only onto the reader's clock (the frame after it within MIN_STEP_S of the
+wall clock at its arrival: a replay's stamps, hours old and sent faster or slower than recorded,
+jump against the monotonic clock at every recorded gap without any clock stepping). Below that it
+is a step when the reader's own wall clock moved as much (within AGREE_S) at that frame or one
+frame apart (a frame stamped before the step may arrive after it; a sender may step a moment
+before the reader): the stream and the reader on one machine's clock, as ntpd steps it from
+128 ms and systemd-timesyncd from 0.4 s; the reader's own move is then the exact step. A frame
+that shows such a jump back before the reader's own step is older than the track: the tracker
+drops it (`behind_track`) rather than start a new track on it, and the next frame matches.
+
 `wall_step` is the other side, for a node that holds what it received (the controller): how far
 its own wall clock stepped since, against the monotonic one, so that what it holds can be
 restamped onto the new clock instead of reading 3 s ahead of it (or behind) and stopping the
@@ -27,9 +33,16 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-# Below this a stamp jump between two arrivals is not told apart from a delivery stall (0.3-0.5 s
-# seen under load) and is no step; the pose history's CLOCK_STEP_S (1 s) draws the same line.
+# Below this a stamp jump between two arrivals alone is not told apart from a delivery stall
+# (0.3-0.5 s seen under load); the pose history's CLOCK_STEP_S (1 s) draws the same line.
 MIN_STEP_S = 1.0
+# The reader's own wall clock moving this much against the monotonic clock between two arrivals
+# is a step: slewing moves it by at most 0.5 ms/s (ntpd) or 83 ms/s (chrony's ceiling), a few
+# milliseconds between frames; over a long gap the slew itself, which the stamps then share.
+MIN_WALL_STEP_S = 0.1
+# A jump of the stamps and the reader's own step agree within this: consecutive frames' latencies
+# differ by milliseconds, short of a stall.
+AGREE_S = 0.1
 
 
 class Arrival(NamedTuple):
@@ -42,9 +55,9 @@ class Arrival(NamedTuple):
 
 def wall_step(since: Arrival, now: Arrival) -> float:
     """How far the wall clock stepped between two instants beyond the monotonic clock's advance
-    (0.0 for no step: NTP's slewing moves it by milliseconds, far below MIN_STEP_S)."""
+    (0.0 for less than MIN_WALL_STEP_S: slewing)."""
     step = (now.wall - now.mono) - (since.wall - since.mono)
-    return step if abs(step) > MIN_STEP_S else 0.0
+    return step if abs(step) > MIN_WALL_STEP_S else 0.0
 
 
 class StampStep:
@@ -56,18 +69,33 @@ class StampStep:
             raise ValueError(f"min_step_s must be a positive number, got {min_step_s!r}")
         self.min_step_s = min_step_s
         self.steps = 0  # steps seen
-        self._last: tuple[float, float] | None = None  # (stamp, monotonic arrival)
+        self._last: tuple[float, Arrival] | None = None  # the previous frame's stamp and arrival
+        # At the previous frame, unmatched: the reader's own step, and the stamps' jump.
+        self._own = 0.0
+        self._jump = 0.0
 
     def observe(self, stamp: float, arrival: Arrival) -> float:
-        last, self._last = self._last, (stamp, arrival.mono)
+        last, self._last = self._last, (stamp, arrival)
         if last is None:
             return 0.0
-        step = (stamp - last[0]) - (arrival.mono - last[1])
-        # not ... > : NaN is no step either (a frame's stamp is checked finite upstream)
-        if not abs(step) > self.min_step_s or not abs(arrival.wall - stamp) < self.min_step_s:
+        jump = (stamp - last[0]) - (arrival.mono - last[1].mono)
+        own = wall_step(last[1], arrival)
+        # The reader's step and the stamps' jump at this frame, or one of them at the frame
+        # before: a frame stamped before the step may arrive after it (the jump comes a frame
+        # after the reader's step), and a sender may step before the reader (the jump a frame
+        # before). `not ... >`: NaN is no step.
+        for o, j in ((own, jump), (self._own, jump), (own, self._jump)):
+            if o and abs(j) > MIN_WALL_STEP_S and abs(j - o) <= AGREE_S:
+                self._own = self._jump = 0.0
+                self.steps += 1
+                return o
+        self._own, self._jump = own, jump
+        if not abs(jump) > self.min_step_s or not abs(arrival.wall - stamp) < self.min_step_s:
             return 0.0
+        self._own = self._jump = 0.0
         self.steps += 1
-        return step
+        return jump
 
     def reset(self) -> None:
         self._last = None
+        self._own = self._jump = 0.0

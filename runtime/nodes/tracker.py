@@ -43,7 +43,7 @@ from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import Arrival, StampStep
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep, wall_step
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -115,6 +115,8 @@ class TrackerCore:
         )
         self.history = _History(tracker.prediction.history_len)
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
+        self.last_stamp: float | None = None  # the newest frame stepped
+        self.behind_track = 0  # frames dropped as older than the track (below)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
         # Payloads withheld because they cannot or must not be built, by reason: prediction_invalid,
@@ -135,6 +137,8 @@ class TrackerCore:
         """The frames' clock stepped by dt: the belief and the forecast history move with it."""
         self.estimator.shift_clock(dt)
         self.history.shift(dt)
+        if self.last_stamp is not None:
+            self.last_stamp += dt
 
     def step(
         self, det: Detection, pose: VehiclePose | VehicleState
@@ -163,6 +167,15 @@ class TrackerCore:
                         "the track's times moved with it",
                         step, det.seq, self.stamp_step.steps,
                     )  # fmt: skip
+            last = self.last_stamp
+            if last is not None and 0.0 < last - det.stamp < MIN_STEP_S:
+                # Older than the track by less than a step tells from a stall: a sender's clock a
+                # moment ahead of ours in stepping back (runtime/nodes/stamp_step.py), or a late
+                # frame past the stamp guard. Started anew on it the track stood ~1 s; dropped,
+                # the next frame matches the step or carries on.
+                self.behind_track += 1
+                return None, lambda: None
+        self.last_stamp = det.stamp  # a frame older than that by more is a new track's first
         odom = Odometry(Pose2D(pose.x, pose.y, pose.heading), pose.speed, pose.yaw_rate)
         z = np.array([det.x, det.y]) if det.detected else None
         t0 = time.perf_counter()
@@ -272,7 +285,14 @@ def run(ctx: NodeContext) -> int:
     if twin is not None:
         twin.quiet = True
     # The newest detection and the pose it was placed with; the last one the twin was given.
-    latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
+    # "pose_clock": the clocks at the last pose's arrival (the pose history moves with a step).
+    latest: dict[str, object] = {
+        "det": None,
+        "pose": None,
+        "arrived": None,
+        "twin_seq": None,
+        "pose_clock": None,
+    }
     lock = threading.Lock()
     poses = PoseHistory()
     max_pose_age = dep.control.pose_timeout_s
@@ -297,7 +317,13 @@ def run(ctx: NodeContext) -> int:
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
         def on_pose(pose: VehiclePose) -> None:
+            arrived = Arrival(time.monotonic(), time.time())
             with lock:
+                held = latest["pose_clock"]
+                step = wall_step(held, arrived) if isinstance(held, Arrival) else 0.0
+                if step:  # this machine's clock stepped: the poses held are of the old one
+                    poses.shift(step)
+                latest["pose_clock"] = arrived
                 poses.add(pose)
 
         def checked_estimate(
@@ -341,11 +367,13 @@ def run(ctx: NodeContext) -> int:
             rehearsal.served()
             with lock:
                 used = poses.at(det.stamp, max_pose_age)
+                behind = core.behind_track
                 if used is not None:
                     # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
                     pose = state_at(used, det.stamp)
                     pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived)
                     latest["det"], latest["pose"], latest["arrived"] = det, pose, arrived
+                behind = core.behind_track - behind
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if used is not None:
                     checked_estimate(det, pose, finish)
@@ -353,6 +381,11 @@ def run(ctx: NodeContext) -> int:
             if used is None:  # no trustworthy pose for this frame: it cannot be placed
                 node.count_drop(
                     "perception/detection", "no_pose", f"detection {det.seq}: no pose within {max_pose_age} s"
+                )
+                return
+            if behind:  # older than the track (TrackerCore.step_prediction_first)
+                node.count_drop(
+                    "perception/detection", "behind_track", f"detection {det.seq}: older than the track"
                 )
                 return
             spans.mark("step")
