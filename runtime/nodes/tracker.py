@@ -316,14 +316,18 @@ def run(ctx: NodeContext) -> int:
         pub_pred = node.publisher("target/prediction")
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
+        def follow_clock(now: Arrival) -> None:
+            """Move the poses held with this machine's clock if it stepped since (caller holds lock)."""
+            held = latest["pose_clock"]
+            step = wall_step(held, now) if isinstance(held, Arrival) else 0.0
+            if step:  # the poses held are stamped on the old clock
+                poses.shift(step)
+            latest["pose_clock"] = now
+
         def on_pose(pose: VehiclePose) -> None:
             arrived = Arrival(time.monotonic(), time.time())
             with lock:
-                held = latest["pose_clock"]
-                step = wall_step(held, arrived) if isinstance(held, Arrival) else 0.0
-                if step:  # this machine's clock stepped: the poses held are of the old one
-                    poses.shift(step)
-                latest["pose_clock"] = arrived
+                follow_clock(arrived)
                 poses.add(pose)
 
         def checked_estimate(
@@ -366,6 +370,7 @@ def run(ctx: NodeContext) -> int:
             arrived = Arrival(time.monotonic(), spans.t_in)  # t_in: the wall clock at arrival
             rehearsal.served()
             with lock:
+                follow_clock(arrived)  # a detection may come first after a step: place it on the new clock
                 used = poses.at(det.stamp, max_pose_age)
                 behind = core.behind_track
                 if used is not None:
