@@ -129,11 +129,7 @@ class TargetSelector:
             ok = i >= 0 and d[i] <= cfg.acquire_range_m
             reason = "acquired" if ok else ("not_acquired" if len(centers) else "no_candidate")
         if ok:
-            self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
-            self._reacquirer.reset()
-            return TargetResult(
-                stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate
-            )
+            return self._take(stamp, centers, i, reason, gate)
         self.misses += 1
         if cfg.reacquire_after_frames > 0 and not classified:
             # Followed through the whole loss, so that the tracks are warm when the wait is over.
@@ -142,16 +138,15 @@ class TargetSelector:
             k = self._reacquirer.observe(stamp, xy if to_fixed is None or not len(xy) else to_fixed(xy))
             j = None if k is None else int(near[k])
             if j is not None and self.misses > cfg.reacquire_after_frames:
-                self._last, self._last_t, self.misses = centers[j, :2].copy(), stamp, 0
-                self._reacquirer.reset()
-                return TargetResult(
-                    stamp,
-                    centers[j, :2].copy(),
-                    float(centers[j, 2]),
-                    "reacquired",
-                    False,
-                    0,
-                    len(centers),
-                    gate,
-                )
+                return self._take(stamp, centers, j, "reacquired", gate)
         return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)
+
+    def _take(
+        self, stamp: float, centers: np.ndarray, i: int, reason: str, gate: float | None
+    ) -> TargetResult:
+        """Candidate i of a cloud's frame is the target: the selector's memory follows it."""
+        self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
+        self._reacquirer.reset()
+        return TargetResult(
+            stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate
+        )
