@@ -165,21 +165,24 @@ def test_the_wall_clocks_own_step_is_what_it_moved_beyond_the_monotonic_one() ->
 def test_the_controller_restamps_what_it_holds_onto_its_stepped_clock() -> None:
     from runtime.messages import TargetPrediction
     from runtime.nodes.controller import restamped
+    from runtime.nodes.stamp_step import WallClockWatch
 
     pose = VehiclePose(stamp=T0, x=1.0, y=2.0, heading=0.0, speed=1.0, steering=0.0)
     pred = TargetPrediction(stamp=T0, t=(T0, T0 + 0.1), x=(1.0, 1.1), y=(0.0, 0.0), method="bt_blend")
-    state = {"pose": pose, "pred": pred, "arrival": T0 + 0.002, "held_clock": Arrival(100.0, T0 + 0.002)}
+    state = {"pose": pose, "pred": pred, "arrival": T0 + 0.002}
     seen = {"update": T0, "cov": 0.01}
-    assert restamped(state, seen, Arrival(100.05, T0 + 0.052)) == 0.0  # no step: nothing moves
+    clock = WallClockWatch()
+    clock.mark(Arrival(100.0, T0 + 0.002))
+    assert restamped(state, seen, clock, Arrival(100.05, T0 + 0.052)) == 0.0  # no step: nothing moves
     assert state["pred"] is pred and seen["update"] == T0
-    step = restamped(state, seen, Arrival(100.06, T0 + 0.062 - 3.0))  # the machine's clock 3 s back
+    step = restamped(state, seen, clock, Arrival(100.06, T0 + 0.062 - 3.0))  # the machine's clock 3 s back
     assert step == pytest.approx(-3.0)
     assert state["pose"].stamp == pytest.approx(T0 - 3.0) and state["pose"].x == 1.0
     assert state["pred"].stamp == pytest.approx(T0 - 3.0)
     assert state["pred"].t == pytest.approx((T0 - 3.0, T0 - 2.9))
     assert state["arrival"] == pytest.approx(T0 + 0.002 - 3.0) and seen["update"] == pytest.approx(T0 - 3.0)
     # Once moved, the same clock is no new step.
-    assert restamped(state, seen, Arrival(100.07, T0 + 0.072 - 3.0)) == 0.0
+    assert restamped(state, seen, clock, Arrival(100.07, T0 + 0.072 - 3.0)) == 0.0
     assert state["pred"].stamp == pytest.approx(T0 - 3.0)
 
 

@@ -30,7 +30,7 @@ from runtime.nodes import pose_history
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import Arrival, wall_step
+from runtime.nodes.stamp_step import Arrival, WallClockWatch
 from runtime.nodes.tick_schedule import TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
@@ -64,7 +64,9 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
     return pose_history.state_at((pose,), t)
 
 
-def restamped(state: dict[str, object], seen: dict[str, float | None], now: Arrival) -> float:
+def restamped(
+    state: dict[str, object], seen: dict[str, float | None], clock: WallClockWatch, now: Arrival
+) -> float:
     """Move what the node holds onto its wall clock's new time if that stepped since it arrived
     (runtime/nodes/stamp_step.py): the pose, the prediction (stamp and forecast times), the
     prediction's arrival and the last update the governor counts from. The step, or 0.0.
@@ -73,10 +75,7 @@ def restamped(state: dict[str, object], seen: dict[str, float | None], now: Arri
     the new clock (or behind it), stale for one tick: a standby command, the ECU braking for it.
     What was held is as old as the monotonic clock says whichever clock stepped; restamped, it is
     judged by that. What arrives after the step carries its sender's clock, judged as before."""
-    held = state["held_clock"]
-    if not isinstance(held, Arrival):
-        return 0.0
-    step = wall_step(held, now)
+    step = clock.step(now)
     if not step:
         return 0.0
     pose, pred = state["pose"], state["pred"]
@@ -89,7 +88,6 @@ def restamped(state: dict[str, object], seen: dict[str, float | None], now: Arri
     update = seen["update"]
     if update is not None:
         seen["update"] = update + step
-    state["held_clock"] = Arrival(held.mono, held.wall + step)
     return step
 
 
@@ -322,15 +320,14 @@ def run(ctx: NodeContext) -> int:
     tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
     # "pose_mono", "pred_mono": when each arrived on the monotonic clock (ControllerCore.tick's held_s).
-    # "held_clock": the wall and monotonic clocks when the newest of them arrived (`restamped`).
     state: dict[str, object] = {
         "pose": None,
         "pred": None,
         "arrival": 0.0,
         "pose_mono": 0.0,
         "pred_mono": 0.0,
-        "held_clock": None,
     }
+    held_clock = WallClockWatch()  # the clock the newest of them arrived on (`restamped`)
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
     governor = SpeedGovernor(dep.safety.governor)
     twin_governor = SpeedGovernor(dep.safety.governor)
@@ -346,7 +343,7 @@ def run(ctx: NodeContext) -> int:
                 due, reason = schedule.next_tick(spans.t_in)
                 if due > spans.t_in:
                     return False
-                restamped(state, seen, Arrival(time.monotonic(), spans.t_in))
+                restamped(state, seen, held_clock, Arrival(time.monotonic(), spans.t_in))
                 pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
                 held = _held(state)
                 update, cov = seen["update"], float(seen["cov"] or 0.0)
@@ -394,16 +391,17 @@ def run(ctx: NodeContext) -> int:
         def on_pose(pose: VehiclePose) -> None:
             mono, wall = time.monotonic(), time.time()
             with lock:
-                restamped(state, seen, Arrival(mono, wall))  # what is held, onto the clock of what comes
-                state["pose"], state["pose_mono"], state["held_clock"] = pose, mono, Arrival(mono, wall)
+                restamped(state, seen, held_clock, Arrival(mono, wall))  # onto the clock of what comes
+                state["pose"], state["pose_mono"] = pose, mono
+                held_clock.mark(Arrival(mono, wall))
 
         def on_prediction(pred: TargetPrediction) -> None:
             arrival, mono = time.time(), time.monotonic()
             rehearsal.served()
             with lock:
-                restamped(state, seen, Arrival(mono, arrival))
+                restamped(state, seen, held_clock, Arrival(mono, arrival))
                 state["pred"], state["arrival"], state["pred_mono"] = pred, arrival, mono
-                state["held_clock"] = Arrival(mono, arrival)
+                held_clock.mark(Arrival(mono, arrival))
                 schedule.on_prediction(pred.stamp, arrival)
             # The arrival tick runs right here, in zenoh's callback thread: handing it to the main
             # thread would add a thread wake-up (~0.1 ms, more on a loaded machine) to every
@@ -414,7 +412,7 @@ def run(ctx: NodeContext) -> int:
 
         def on_estimate(est: TargetEstimate) -> None:
             with lock:
-                restamped(state, seen, Arrival(time.monotonic(), time.time()))
+                restamped(state, seen, held_clock, Arrival(time.monotonic(), time.time()))
                 if est.status in UPDATED:
                     seen["update"] = est.stamp
                 seen["cov"] = est.covariance[0][0] + est.covariance[1][1]

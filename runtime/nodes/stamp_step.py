@@ -60,6 +60,27 @@ def wall_step(since: Arrival, now: Arrival) -> float:
     return step if abs(step) > MIN_WALL_STEP_S else 0.0
 
 
+class WallClockWatch:
+    """What a node holds, and the wall clock it was stamped on: `mark(now)` when something
+    arrives, `step(now)` for how far the wall clock stepped since (`wall_step`; 0.0 for none, or
+    nothing marked), after which the watch reads the new clock."""
+
+    def __init__(self) -> None:
+        self._since: Arrival | None = None
+
+    def mark(self, now: Arrival) -> None:
+        self._since = now
+
+    def step(self, now: Arrival) -> float:
+        since = self._since
+        if since is None:
+            return 0.0
+        step = wall_step(since, now)
+        if step:
+            self._since = Arrival(since.mono, since.wall + step)
+        return step
+
+
 class StampStep:
     """`observe(stamp, arrival)` for each frame in arrival order: the step of the stamps' clock
     since the previous frame (0.0 for none)."""

@@ -43,7 +43,7 @@ from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep, wall_step
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep, WallClockWatch
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -285,16 +285,10 @@ def run(ctx: NodeContext) -> int:
     if twin is not None:
         twin.quiet = True
     # The newest detection and the pose it was placed with; the last one the twin was given.
-    # "pose_clock": the clocks at the last pose's arrival (the pose history moves with a step).
-    latest: dict[str, object] = {
-        "det": None,
-        "pose": None,
-        "arrived": None,
-        "twin_seq": None,
-        "pose_clock": None,
-    }
+    latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
     lock = threading.Lock()
     poses = PoseHistory()
+    pose_clock = WallClockWatch()  # the clock the poses held are stamped on
     max_pose_age = dep.control.pose_timeout_s
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
@@ -318,11 +312,10 @@ def run(ctx: NodeContext) -> int:
 
         def follow_clock(now: Arrival) -> None:
             """Move the poses held with this machine's clock if it stepped since (caller holds lock)."""
-            held = latest["pose_clock"]
-            step = wall_step(held, now) if isinstance(held, Arrival) else 0.0
+            step = pose_clock.step(now)
             if step:  # the poses held are stamped on the old clock
                 poses.shift(step)
-            latest["pose_clock"] = now
+            pose_clock.mark(now)
 
         def on_pose(pose: VehiclePose) -> None:
             arrived = Arrival(time.monotonic(), time.time())
