@@ -12,7 +12,7 @@ from runtime.geometry import Pose2D, TurntableMount, global_to_turntable, turnta
 from runtime.perception.bridge import PerceptionBridge
 from runtime.perception.detector import DetectorConfig
 from runtime.perception.reacquire import TRACK_GAP_S, MotionReacquirer
-from runtime.perception.target import MAX_SPEED_MPS, TargetSelector
+from runtime.perception.target import MAX_SPEED_MPS, Prediction, TargetSelector
 
 DT = 0.1
 
@@ -49,6 +49,43 @@ def test_two_movers_are_ambiguous_and_neither_is_taken() -> None:
     assert _feed(_reacquirer(), frames) == [None] * 30
 
 
+def test_a_drone_missed_now_and_then_is_followed_through_its_dropouts_and_taken() -> None:
+    """Missed in one frame of every five (seen in 8 of 10, MIN_FILL): its track lives through the
+    gap (TRACK_GAP_S). Ended at its first miss, this drone was never taken."""
+    static = np.array([3.0, 4.0])
+    frames = [
+        np.array([static]) if k % 5 == 4 else np.array([static, [8.0 + 1.0 * k * DT, 2.0]]) for k in range(40)
+    ]
+    taken = _feed(_reacquirer(), frames)
+    assert taken[:10] == [None] * 10  # k = 9 is a miss: only from k = 10 seen in 8 of the last 10
+    # From then on the drone whenever it is in the frame; a frame without it gives nothing.
+    assert taken[10:] == [None if k % 5 == 4 else 1 for k in range(10, 40)]
+
+
+def test_two_movers_stay_ambiguous_through_a_frame_that_misses_one() -> None:
+    """The second mover missed in single frames: it is still a mover within the track gap, so the
+    first is not "the one" then. Before, the first was taken from the second's first miss on."""
+    frames = [
+        np.array([[1.0 * k * DT, 0.0]] + ([] if k in (20, 26) else [[0.0, 5.0 + 0.8 * k * DT]]))
+        for k in range(40)
+    ]
+    assert _feed(_reacquirer(), frames) == [None] * 40
+
+
+@pytest.mark.parametrize("missed", [2, 3])
+def test_a_burst_of_misses_within_the_track_gap_is_bridged_a_longer_one_ends_the_track(missed: int) -> None:
+    """Seen from k = 0, missed in `missed` frames from k = 12: 2 (0.3 s between sightings, within
+    TRACK_GAP_S) keep the track and it is taken at once; 3 (0.4 s) end it, and the new track must
+    be followed through a whole window first."""
+    frames = [
+        np.zeros((0, 2)) if 12 <= k < 12 + missed else np.array([[1.0 * k * DT, 0.0]]) for k in range(40)
+    ]
+    taken = _feed(_reacquirer(), frames)
+    back = 12 + missed
+    assert taken[:12] == [None] * 9 + [0] * 3
+    assert taken[back:] == ([0] * (40 - back) if missed == 2 else [None] * 9 + [0] * (40 - back - 9))
+
+
 def _cfg(**kw) -> DetectorConfig:
     return DetectorConfig(**{"reacquire_after_frames": 30, **kw})
 
@@ -69,6 +106,52 @@ def test_the_selector_reacquires_a_drone_far_off_only_after_the_wait() -> None:
     assert reasons[30] == "reacquired"  # the 31st miss: seen through the window long before
     assert reasons[31:] == ["tracked"] * 9  # then the gate follows it
     assert not sel.lost
+
+
+def test_after_a_reacquisition_the_target_is_followed_until_the_trackers_prediction_comes_to_it() -> None:
+    """The tracker coasts on the old track for a few frames after the re-acquisition (its
+    chi-square gate rejects the first detections): gated on that prediction, the drone was a miss
+    again the next frame and taken once per wait (3.1 s)."""
+    sel = TargetSelector(_cfg())
+    stale = Prediction(np.array([-4.0, -4.0]), std_m=5.0)  # a gate of 2 m far from the drone
+    drone = lambda k: np.array([6.0 + 1.0 * k * DT, 3.0])  # noqa: E731
+    results = []
+    for k in range(80):
+        prediction = stale if k < 34 else Prediction(drone(k), 0.1)  # the tracker takes it at k = 34
+        results.append(sel.select(k * DT, np.array([[*drone(k), 2.0]]), prediction))
+    assert [r.reason for r in results[:31]] == ["gated_out"] * 30 + ["reacquired"]
+    assert [r.reason for r in results[31:]] == ["tracked"] * 49
+    # Gated on the selector's own memory (0.5 m + 0.1 s at 5 m/s) until then, on the prediction after.
+    assert [r.gate_m for r in results[31:34]] == pytest.approx([1.0] * 3)
+    assert [r.gate_m for r in results[34:]] == pytest.approx([0.5] * 46)
+
+
+def test_after_a_reacquisition_the_deployed_estimator_is_fed_the_drone_at_once() -> None:
+    """The selector in the loop with the deployment's own estimator (as the lockstep cloud chain
+    and the distributed nodes chain them): the drone tracked, hidden 4 s while it turns off the
+    path the estimate coasts on, then seen again 5 m and more from that. Before, 11 of the 80
+    frames after it came back gave it to the estimator (one re-acquisition per 3.1 s wait until
+    the estimator's rejections re-initialised it), now every frame from the re-acquisition on."""
+    from runtime.estimator import make_estimator
+    from runtime.estimator.base import LidarFrame, Odometry
+    from runtime.perception.bridge import prediction_from_estimate
+    from runtime.tracker_config import load_tracker
+
+    tracker, mount, pose = load_tracker(), TurntableMount(0.3, 0.0, 0.0), Pose2D(0.0, 0.0, 0.0)
+    params = tracker.pipeline_estimator_params("mpc")
+    est = make_estimator(tracker.pipeline("mpc").estimator, params, mount, tracker.sensor.noise())
+    sel, rng, previous, reasons = TargetSelector(_cfg()), np.random.default_rng(1), None, []
+    for k in range(150):
+        t = k * DT
+        xy = np.array([0.5 + t, 0.0]) if t < 3.0 else np.array([3.5, t - 3.0])  # Sigma_G
+        seen = global_to_turntable(xy, pose, mount) + rng.normal(0.0, 0.01, 2)
+        centers = np.zeros((0, 3)) if 3.0 <= t < 7.0 else np.array([[*seen, 2.0]])
+        r = sel.select(t, centers, prediction_from_estimate(previous, t, pose, mount))
+        reasons.append(r.reason)
+        previous = est.step(LidarFrame(t, r.position), Odometry(pose, 0.0, 0.0))
+    back = reasons.index("reacquired")
+    assert 70 < back < 90  # the drone back at k = 70; the wait was over long before
+    assert reasons[back + 1 :] == ["tracked"] * (149 - back)
 
 
 def test_no_reacquisition_when_off_or_from_a_detectors_objects() -> None:
@@ -112,11 +195,12 @@ def test_simulated_clouds_a_drone_8_m_off_is_reacquired_and_followed(seed: int) 
     sc = sc.model_copy(update={"lidar": sc.lidar.model_copy(update={"points": points})})
     world, schedule = make_world(sc, seed), make_schedule(sc, seed)
     sim, mount = PointCloudSim(sc, seed, world, schedule), mount_of(sc.lidar)
-    bridge = PerceptionBridge(load_deployment(deploy / "config" / "sim.toml").perception.detector)
+    detector = load_deployment(deploy / "config" / "sim.toml").perception.detector
+    bridge = PerceptionBridge(detector, mount=mount)
     pose, first, errors = Pose2D(2.0, -8.0, 0.0), None, []
     for k in range(100):  # 10 s
         cloud = sim.frame(k, pose, mount)
-        r = bridge.from_cloud(cloud, None, pose, mount).result
+        r = bridge.from_cloud(cloud, None, pose).result
         if r.position is None:
             continue
         first = first or (r.reason, cloud.stamp - schedule.t[0])

@@ -86,8 +86,8 @@ class BridgeAdapter:
         on_drop: DropSink | None = None,
     ) -> None:
         self.section = section
-        self.bridge = PerceptionBridge(section.detector, section.extrinsic, section.min_score)
         self.mount = mount_of(section)
+        self.bridge = PerceptionBridge(section.detector, section.extrinsic, section.min_score, self.mount)
         self.clock = clock
         self.lock = threading.Lock()
         # Drops have their own lock: zenoh's callback thread counts an oversized cloud without
@@ -175,7 +175,7 @@ class BridgeAdapter:
                 seq = cloud.seq if kind == "points" else None
                 self._guards[kind].check(cloud.stamp, seq, now=self.clock())
                 pose = None if self.pose is None else Pose2D(self.pose.x, self.pose.y, self.pose.heading)
-                out = self.bridge.from_cloud(cloud, self._prediction(cloud.stamp), pose, self.mount)
+                out = self.bridge.from_cloud(cloud, self._prediction(cloud.stamp), pose)
                 return self._finish(out)
         except PayloadRejected as exc:
             self.drop(kind, exc.reason, exc.detail)

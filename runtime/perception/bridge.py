@@ -42,11 +42,17 @@ def prediction_from_estimate(
 
 class PerceptionBridge:
     def __init__(
-        self, cfg: DetectorConfig, extrinsic: SensorExtrinsic | None = None, min_score: float = 0.0
+        self,
+        cfg: DetectorConfig,
+        extrinsic: SensorExtrinsic | None = None,
+        min_score: float = 0.0,
+        mount: TurntableMount | None = None,
     ) -> None:
+        """`mount`: where the turntable sits on the vehicle, to follow candidates in Sigma_G."""
         self.cfg = cfg
         self.min_score = min_score
         self.extrinsic = extrinsic or SensorExtrinsic()
+        self.mount = mount or TurntableMount()
         self.selector = TargetSelector(cfg)
         warm_detector()
 
@@ -58,15 +64,12 @@ class PerceptionBridge:
         cloud: PointCloud,
         prediction: Prediction | None = None,
         pose: Pose2D | None = None,
-        mount: TurntableMount | None = None,
     ) -> BridgeOutput:
-        """`pose` and `mount`: where the turntable was (the re-acquisition follows candidates in
-        Sigma_G; without them in Sigma_T, right for a vehicle at rest)."""
+        """`pose`: where the vehicle was (the re-acquisition follows candidates in Sigma_G; without
+        one in Sigma_T, right for a vehicle at rest)."""
         pts = self.extrinsic.to_turntable(cloud.points)
         cands = find_candidates(pts, self.cfg)
-        to_fixed = (
-            None if pose is None else partial(turntable_to_global, pose=pose, mount=mount or TurntableMount())
-        )
+        to_fixed = None if pose is None else partial(turntable_to_global, pose=pose, mount=self.mount)
         return BridgeOutput(
             self.selector.select(cloud.stamp, cands.centers, prediction, to_fixed=to_fixed), cands
         )

@@ -70,7 +70,9 @@ class MotionReacquirer:
         The index of the one to take as the target, or None."""
         self._frame += 1
         positions = np.asarray(positions, dtype=float).reshape(-1, 2)
-        live = [tr for tr in self._tracks if stamp - tr.t[-1] <= self.max_gap_s]
+        # A track stamped after this frame is of a clock that stepped back: its times no longer
+        # compare, so it ends (as the estimator starts anew on a frame older than its belief).
+        live = [tr for tr in self._tracks if 0.0 <= stamp - tr.t[-1] <= self.max_gap_s]
         owner: list[_Track | None] = [None] * len(positions)
         # Greedy nearest pairs, each track and each candidate used once.
         pairs = sorted(
@@ -86,7 +88,11 @@ class MotionReacquirer:
             if d <= ASSOCIATE_M + self.max_speed_mps * (stamp - tr.t[-1]):
                 owner[ci] = tr
                 used.add(ti)
-        tracks = [tr for ti, tr in enumerate(live) if ti in used]
+        # A track nothing continued in this frame lives on until TRACK_GAP_S: the drone's dropouts
+        # are bursts of a few frames, which MIN_FILL allows for. Ended at its first miss, a drone
+        # missed once in every five frames was never taken, and of two movers the one seen in a
+        # frame where the other was missed was taken as "the one".
+        tracks = list(live)
         for ci, p in enumerate(positions):
             tr = owner[ci]
             if tr is None:
@@ -95,16 +101,20 @@ class MotionReacquirer:
             tr.frame.append(self._frame)
             tr.t.append(stamp)
             tr.xy.append(p.copy())
-            del tr.frame[: -self.frames], tr.t[: -self.frames], tr.xy[: -self.frames]  # the window
-        self._tracks = tracks
-        moving = [ci for ci, tr in enumerate(owner) if tr is not None and self._moving(tr)]
-        return moving[0] if len(moving) == 1 else None
+        for tr in tracks:  # the window: the points of the last `frames` frames
+            k = next((i for i, f in enumerate(tr.frame) if f > self._frame - self.frames), len(tr.frame))
+            del tr.frame[:k], tr.t[:k], tr.xy[:k]
+        self._tracks = [tr for tr in tracks if tr.frame]
+        # Ambiguous while any other live track moves too, seen in this frame or not.
+        moving = [tr for tr in self._tracks if self._moving(tr)]
+        if len(moving) != 1:
+            return None
+        return next((ci for ci, tr in enumerate(owner) if tr is moving[0]), None)
 
     def _moving(self, tr: _Track) -> bool:
         if self._frame - tr.born + 1 < self.frames:
             return False  # not followed through a whole window yet
-        seen = sum(1 for f in tr.frame if f > self._frame - self.frames)
-        if seen < MIN_FILL * self.frames:
+        if len(tr.frame) < MIN_FILL * self.frames:
             return False
         xy = np.asarray(tr.xy)
         net = float(np.hypot(*(xy[-1] - xy[0])))

@@ -11,7 +11,9 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
 - with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
   sensor (the UGV starts under the drone and follows it, so the target is the one close by);
 - after `reacquire_after_frames` misses in a row, whatever the gates say: the one target-like
-  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is.
+  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is. From then
+  on the selector's own gate follows it until the tracker's prediction has come to it (the
+  tracker rejects the first detections far from where it coasted).
 A frame without the target is a result with `position=None` and a reason; `lost` says when the
 misses have lasted long enough to distrust any prediction.
 """
@@ -70,6 +72,9 @@ class TargetSelector:
         self._last: np.ndarray | None = None
         self._last_t = 0.0
         self.misses = 0
+        # After a re-acquisition the selector follows the target by its own memory until the
+        # tracker's prediction has come to it (_gate).
+        self._own_track = False
         self._reacquirer.reset()
 
     @property
@@ -78,13 +83,23 @@ class TargetSelector:
 
     def _gate(self, stamp: float, prediction: Prediction | None) -> tuple[np.ndarray | None, float | None]:
         cfg = self.cfg
+        own = None
+        if self._last is not None and not self.lost:
+            own = min(cfg.gate_m + MAX_SPEED_MPS * max(0.0, stamp - self._last_t), cfg.max_gate_m)
         if prediction is not None:
             # Even once lost: the tracker's covariance grows while it coasts, and so does the gate.
             gate = min(max(cfg.gate_m, cfg.gate_sigma * prediction.std_m), cfg.max_gate_m)
-            return np.asarray(prediction.position, dtype=float), gate
-        if self._last is not None and not self.lost:
-            gate = min(cfg.gate_m + MAX_SPEED_MPS * max(0.0, stamp - self._last_t), cfg.max_gate_m)
-            return self._last, gate
+            centre = np.asarray(prediction.position, dtype=float)
+            if self._own_track and own is not None and self._last is not None:
+                if float(np.hypot(*(centre - self._last))) > max(gate, own):
+                    # The tracker still coasts on the old track (it takes the re-acquired target
+                    # only after a few detections, its chi-square gate's rejections): gated on
+                    # that, the target was a miss again the next frame and taken once per wait.
+                    return self._last, own
+                self._own_track = False  # the tracker is on the target: its prediction gates again
+            return centre, gate
+        if own is not None:
+            return self._last, own
         return None, None
 
     def select(
@@ -131,6 +146,8 @@ class TargetSelector:
         if ok:
             return self._take(stamp, centers, i, reason, gate)
         self.misses += 1
+        if self.lost:
+            self._own_track = False  # its memory is too old to gate on: the prediction's turn
         if cfg.reacquire_after_frames > 0 and not classified:
             # Followed through the whole loss, so that the tracks are warm when the wait is over.
             near = np.nonzero(np.hypot(centers[:, 0], centers[:, 1]) <= cfg.reacquire_range_m)[0]
@@ -146,6 +163,9 @@ class TargetSelector:
     ) -> TargetResult:
         """Candidate i of a cloud's frame is the target: the selector's memory follows it."""
         self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
+        # A hit gated on the selector's own memory keeps following it; on the prediction, the
+        # tracker is with it again (_gate cleared the flag).
+        self._own_track = reason == "reacquired" or (reason == "tracked" and self._own_track)
         self._reacquirer.reset()
         return TargetResult(
             stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate

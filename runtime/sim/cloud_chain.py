@@ -42,7 +42,7 @@ class CloudChain:
     ) -> None:
         self.sim = PointCloudSim(scenario, seed, world, schedule)
         self.mount = mount_of(scenario.lidar)
-        self.bridge = PerceptionBridge(cfg)
+        self.bridge = PerceptionBridge(cfg, mount=self.mount)
         self.record = ChainRecord()
 
     def frame(
@@ -51,7 +51,7 @@ class CloudChain:
         cloud = self.sim.frame(i, true_pose, self.mount)
         prediction = prediction_from_estimate(previous, cloud.stamp, odom.pose, self.mount)
         t0 = time.perf_counter()
-        out = self.bridge.from_cloud(cloud, prediction, odom.pose, self.mount)
+        out = self.bridge.from_cloud(cloud, prediction, odom.pose)
         dt = time.perf_counter() - t0
         r = self.record
         r.present.append(self.sim.last_target_returns > 0)
