@@ -27,6 +27,33 @@ def test_a_start_is_placed_in_the_tracks_own_frame() -> None:
     assert sc.track == track and sc.lidar == base.lidar  # nothing else moves
 
 
+def test_a_start_is_placed_along_the_drones_first_direction_of_motion() -> None:
+    """`track.heading_deg` is the first direction of a straight or an arc only: a waypoint track
+    leaves along its first leg (a figure eight at 45 deg, a recorded track wherever it flew). The
+    starts were placed by heading_deg: "ahead" of a drone setting off north was 6 m east of it."""
+    base = load_scenario(DEPLOY / "scenarios" / "paper.toml")
+    track = base.track.model_copy(
+        update={
+            "kind": "waypoints",
+            "points": [(0.0, 0.0), (0.0, 10.0), (10.0, 10.0)],  # north first, then east
+            "heading_deg": 0.0,
+            "start": base.track.start.model_copy(update={"x": 1.0, "y": 2.0}),
+        }
+    )
+    sc = started_at(base.model_copy(update={"track": track}), "ahead")  # 6 m along, facing along
+    start = sc.vehicle.start
+    assert (start.x, start.y) == pytest.approx((1.0, 8.0))
+    assert start.heading_deg == pytest.approx(90.0)
+
+
+def test_a_run_with_no_tick_to_judge_is_a_clear_error() -> None:
+    """No tick from `from_s` on (a run shorter than the hover): "never left" reported a join at
+    `from_s`, then numpy's reduction failed on the empty window."""
+    t = np.arange(0.0, 10.0, 1.0)
+    with pytest.raises(ValueError, match=r"no tick from 20 s on \(the run spans 0-9 s\)"):
+        rejoin_figures(t, np.full(t.shape, 0.1), 20.0)
+
+
 def test_the_join_is_when_the_error_stays_below_the_bound() -> None:
     t = np.arange(0.0, 10.0, 1.0)
     e = np.array([3.0, 2.0, 0.4, 0.6, 0.3, 0.2, 0.2, 0.1, 0.1, 0.1])

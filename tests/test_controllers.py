@@ -276,6 +276,85 @@ def test_pure_pursuit_turns_as_tightly_as_it_can_towards_a_goal_behind(side, sig
     assert out.command.steer == pytest.approx(sign * vp.steering.max_angle)
 
 
+def test_pure_pursuit_keeps_turning_its_way_for_a_goal_just_past_dead_behind(vp: VehicleParams) -> None:
+    """Near dead behind, the goal's side flips with the forecast's noise and as the turn sweeps the
+    vehicle's tail past it: each flip sent the command from lock to lock in the middle of a turn.
+    While moving, a goal up to 45 deg past dead behind keeps the side the vehicle turns to."""
+    params = PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0)
+    limit = vp.steering.max_angle
+
+    def behind(pp: PurePursuit, y: float, speed: float) -> float:
+        # Facing -x at (3, y) on a path along +x: the goal (4, 0) is behind, on the vehicle's left
+        # for y > 0 (alpha = 180 deg - atan(y)), on its right for y < 0.
+        return pp.step(VehicleState(0.0, 3.0, y, math.pi, speed, 0.0), line(1.0)(0.0)).command.steer
+
+    pp = PurePursuit(params, vp)
+    assert behind(pp, -0.1, 1.0) == pytest.approx(-limit)  # right behind, turning right
+    assert behind(pp, 0.1, 1.0) == pytest.approx(-limit)  # 5.7 deg past dead behind: keep turning right
+    assert behind(pp, 0.9, 1.0) == pytest.approx(-limit)  # 42 deg past
+    assert behind(pp, 2.0, 1.0) == pytest.approx(limit)  # 63 deg past: the goal's side
+    # At rest no turn is under way: the goal's side, whatever the wheels were set to.
+    pp = PurePursuit(params, vp)
+    assert behind(pp, -0.1, 0.0) == pytest.approx(-limit)
+    assert behind(pp, 0.1, 0.0) == pytest.approx(limit)
+
+
+@pytest.mark.parametrize("start", [(0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi)])
+def test_turning_round_on_a_jittered_forecast_never_slams_the_steering_across(start, vp) -> None:
+    """A forecast with 2 cm of jitter on each point, the target far behind a vehicle facing away:
+    the command went lock to lock 2 and 9 times while the vehicle was turning round (seed 0)."""
+    rng = np.random.default_rng(0)
+    exact = line(1.0)
+
+    class Jittered(Target):
+        def __call__(self, t: float) -> Forecast:
+            f = exact(t)
+            return Forecast(f.t, f.xy + rng.normal(0.0, 0.02, f.xy.shape))
+
+    run = closed_loop(make_controller("pp", None, vp), Jittered(exact.position, 1.0), vp, 20.0, start, 0.0)
+    steer = np.array([o.command.steer for o in run.outputs])
+    moving = np.array([s.speed for s in run.states])[:-1] > 0.1
+    slams = np.abs(np.diff(steer)) >= 0.9
+    assert not (slams & moving).any(), f"lock to lock at {run.t[1:][slams & moving]} s"
+    assert run.errors[-1] < 0.5
+
+
+def test_pure_pursuit_waiting_past_the_forecasts_end_aims_along_its_line(vp: VehicleParams) -> None:
+    """A vehicle ahead of the whole forecast (waiting for the target to come by) has its foot
+    point on the last segment's straight extension; the goal was on the end arc, s - length + L_d
+    along it: 4 m past the end of a forecast curving at 0.5 /m that put it 4.6 m off, 129 deg round
+    behind the vehicle, and the steering at its lock."""
+    params = PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0)
+    forecast = circle(2.0, 1.0)(0.0)  # 2 m of a circle of radius 2 m
+    path = build_path(forecast, vp.max_curvature)
+    assert path is not None
+    chord = path.d[-1] / path.seg[-1]
+    x, y = path.xy[-1] + 4.0 * chord
+    heading = math.atan2(chord[1], chord[0])
+    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.0, 0.0), forecast)
+    assert out.status == "ok"
+    assert out.command.steer == pytest.approx(0.0, abs=1e-9)  # the goal 1 m straight ahead
+    # Where the foot point is still on the forecast, the goal past its end is on the end arc.
+    x, y = path.xy[-1]
+    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.0, 0.0), forecast)
+    gx, gy = path.point(path.length + 1.0)
+    alpha = math.atan2(gy - y, gx - x) - heading
+    expected = math.atan(0.5 * (2 * math.sin(alpha) / math.hypot(gx - x, gy - y)) * vp.geometry.wheelbase)
+    assert out.command.steer == pytest.approx(min(expected, vp.steering.max_angle))
+    assert out.command.steer > 0.1
+
+
+def test_pure_pursuit_refuses_to_reverse(vp: VehicleParams) -> None:
+    """Its law is a forward-driving vehicle's: with a negative cascade min_speed it reversed on
+    it and drove off (a line target at 0.3 m/s, the vehicle 3 m ahead of it: 7.7 m off after 15 s).
+    A config error names it, as for the MPC."""
+    with pytest.raises(
+        ConfigError, match=r"cascade\.min_speed = -0\.5: Pure Pursuit does not drive in reverse"
+    ):
+        make_controller("pp", {"cascade": {"min_speed": -0.5}}, vp)
+    make_controller("pp", {"cascade": {"min_speed": 0.0}}, vp)
+
+
 # -- the reference path ----------------------------------------------------------------------------
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from runtime.bench.tracking import run_pipeline
 from runtime.scenario.model import Scenario, load_scenario
+from runtime.scenario.tracks import build_track
 from runtime.tracker_config import load_tracker
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
@@ -45,14 +46,19 @@ STARTS: dict[str, tuple[float, float, float]] = {
 
 
 def started_at(scenario: Scenario, name: str) -> Scenario:
-    """The scenario with the vehicle at rest at start `name` (STARTS)."""
+    """The scenario with the vehicle at rest at start `name` (STARTS), placed in the frame of the
+    drone's nominal track as it sets off: its start and its first direction of motion. That is
+    `track.heading_deg` only for a shape that leaves along +x in its own frame; a waypoint
+    track's first leg, a figure eight (45 deg), a sine (its slope) or a recorded track
+    (heading_deg rotates the recording) leave elsewhere."""
     along, left, rel_deg = STARTS[name]
-    track = scenario.track
-    h = math.radians(track.heading_deg)
-    x = track.start.x + along * math.cos(h) - left * math.sin(h)
-    y = track.start.y + along * math.sin(h) + left * math.cos(h)
+    nominal = build_track(scenario)
+    x0, y0 = (float(v) for v in nominal.position(0.0))
+    h = float(nominal.heading(0.0))  # the first moving sample's while the drone hovers
+    x = x0 + along * math.cos(h) - left * math.sin(h)
+    y = y0 + along * math.sin(h) + left * math.cos(h)
     start = scenario.vehicle.start.model_copy(
-        update={"x": x, "y": y, "heading_deg": track.heading_deg + rel_deg}
+        update={"x": x, "y": y, "heading_deg": math.degrees(h) + rel_deg}
     )
     return scenario.model_copy(update={"vehicle": scenario.vehicle.model_copy(update={"start": start})})
 
@@ -61,6 +67,10 @@ def rejoin_figures(t: np.ndarray, error: np.ndarray, from_s: float) -> dict[str,
     """From `from_s` on: the time from which the error stays below JOIN_M (`from_s` if it never
     left; None if it is not below at the run's end), and the largest error."""
     keep = t >= from_s
+    if not keep.any():
+        # Nothing to judge: "never left" would report a join the run never showed.
+        span = f"{t[0]:g}-{t[-1]:g} s" if t.size else "no ticks"
+        raise ValueError(f"no tick from {from_s:g} s on (the run spans {span}): nothing to judge a rejoin on")
     t, e = t[keep], error[keep]
     off = np.nonzero(~(e < JOIN_M))[0]  # NaN counts as off
     if off.size == 0:

@@ -6,11 +6,14 @@ distance, lookahead_distance = 0 a pure time lookahead):
     L_d = clip(lookahead_distance + lookahead_time * v, lookahead_min, lookahead_max)
 
 The goal point lies L_d ahead of the vehicle's foot point along the forecast path (the path is
-extended past its end, see runtime.controller.reference). With alpha the goal's bearing in the body
-frame and l its distance, the arc through it has curvature kappa = 2 sin(alpha) / l; the
-counter-phase vehicle drives curvature 2 tan(delta) / L (Eq. 2), so delta = atan(kappa L / 2),
-clipped to the steering limit; a goal behind (|alpha| > 90 deg) takes the steering limit towards
-its side. No increment bound: the servo's own rate limit applies.
+extended past its end along its end arc, see runtime.controller.reference; a foot point already
+past the end lies on the last segment's straight extension, and the goal then on that line). With
+alpha the goal's bearing in the body frame and l its distance, the arc through it has curvature
+kappa = 2 sin(alpha) / l; the counter-phase vehicle drives curvature 2 tan(delta) / L (Eq. 2), so
+delta = atan(kappa L / 2), clipped to the steering limit; a goal behind (|alpha| > 90 deg) takes
+the steering limit towards its side, and while the vehicle moves it keeps the side it turns to
+until the goal is more than BEHIND_HYSTERESIS past dead behind. No increment bound: the servo's own
+rate limit applies.
 """
 
 from __future__ import annotations
@@ -19,17 +22,28 @@ import math
 import time
 from dataclasses import replace
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
 from runtime.controller.cascade import CascadeParams, SpeedCascade
-from runtime.controller.reference import build_path, forecast_is_usable, project, state_is_usable, target_at
+from runtime.controller.reference import (
+    ReferencePath,
+    build_path,
+    forecast_is_usable,
+    project,
+    state_is_usable,
+    target_at,
+)
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
 
 MIN_PATH_M = 0.05
 ARRIVED_M = 0.15
+# The goal-behind rule's hysteresis: while the vehicle moves (above TURNING_MPS), a goal up to
+# this far past dead behind on the other side keeps the side it already turns to.
+BEHIND_HYSTERESIS = math.radians(45.0)
+TURNING_MPS = 0.1
 
 
 class PurePursuitParams(Frozen):
@@ -45,6 +59,20 @@ class PurePursuitParams(Frozen):
         " it shapes the path's extension past the forecast's end",
     )
     cascade: CascadeParams = Field(default_factory=CascadeParams)
+
+    @field_validator("cascade")
+    @classmethod
+    def _forward_only(cls, cascade: CascadeParams) -> CascadeParams:
+        # The law is written for forward motion: its goal is ahead of the foot point, the arc's
+        # sense and the goal-behind rule are a forward-driving vehicle's, and the lookahead takes
+        # the speed as positive. Reversing on it turned the vehicle round and drove it away from
+        # the target (a line target at 0.3 m/s, the vehicle 3 m ahead: 7.7 m off after 15 s).
+        if cascade.min_speed < 0:
+            raise ValueError(
+                f"cascade.min_speed = {cascade.min_speed}: Pure Pursuit does not drive in reverse (its "
+                "steering law is for forward motion); set it >= 0"
+            )
+        return cascade
 
     @model_validator(mode="after")
     def _clip_order(self) -> PurePursuitParams:
@@ -73,6 +101,24 @@ class PurePursuit:
             max(p.lookahead_distance + p.lookahead_time * max(speed, 0.0), p.lookahead_min), p.lookahead_max
         )
 
+    @staticmethod
+    def _goal(path: ReferencePath, s_foot: float, l_d: float) -> tuple[float, float]:
+        """The goal l_d along the path from the foot point at arc length s_foot.
+
+        Past the forecast's end the path's points continue on its end arc, but a foot point past
+        the end lies on the last segment's straight extension (`project`). For a vehicle already
+        there (one waiting ahead of the target) the arc put the goal s_foot - length + l_d along
+        it, not l_d: metres from the vehicle, and on a noisy end curvature curled round behind
+        it (the steering went lock to lock while it waited). The goal stays on the foot point's
+        line instead."""
+        if s_foot <= path.length:
+            x, y = path.point(s_foot + l_d).tolist()
+            return x, y
+        k = len(path.seg) - 1
+        u = (s_foot + l_d - path.length) / float(path.seg[k])  # in last-segment lengths past the end
+        end = path.xy[k + 1]
+        return float(end[0] + u * path.d[k, 0]), float(end[1] + u * path.d[k, 1])
+
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
         held = self._steer if self._steer is not None else steering_memory(state.steer)
@@ -100,7 +146,7 @@ class PurePursuit:
             lateral = 0.0
         else:
             proj = project(path, state.x, state.y)
-            gx, gy = path.point(proj.s + l_d).tolist()
+            gx, gy = self._goal(path, proj.s, l_d)
             lateral = proj.lateral
         rx, ry = gx - state.x, gy - state.y
         dist = math.hypot(rx, ry)
@@ -113,7 +159,15 @@ class PurePursuit:
                 # beside it): the arc through it bends back, and the flatter the farther behind
                 # (2 sin(alpha) / l -> 0 at 180 deg): facing away, the vehicle drove straight on
                 # and never came back (64 m off in 36 s). Turn towards it as tightly as it can.
-                steer = math.copysign(self.max_steer, alpha)
+                side = math.copysign(1.0, alpha)
+                turning_the_other_way = state.speed > TURNING_MPS and held * side < 0.0
+                if turning_the_other_way and math.pi - abs(alpha) < BEHIND_HYSTERESIS:
+                    # Near dead behind the side flips with the forecast's noise and as the turn
+                    # sweeps the vehicle's tail past the goal: each flip sent the command from
+                    # lock to lock (the servo needs 0.8 s for it) in the middle of a turn.
+                    # Keep turning the way it already does.
+                    side = -side
+                steer = side * self.max_steer
             else:
                 kappa = 2.0 * math.sin(alpha) / dist
                 steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
