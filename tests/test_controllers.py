@@ -203,6 +203,61 @@ def test_cascade_limits_and_feed_forward(vp: VehicleParams) -> None:
     assert out.speed == 0.0 and out.along_error < 0
 
 
+def test_cascade_keeps_a_turn_within_the_lateral_acceleration_limit(vp: VehicleParams) -> None:
+    """At the steering lock the command comes down, at the deceleration limit, to the speed whose
+    v^2 * 2 tan(delta) / L is the vehicle's max_lateral_accel; straight on it reaches the speed
+    limit. Without the bound, turning round towards a target found behind asked for 2.5 m/s at the
+    lock (4-5.5 m/s^2)."""
+    dt, lock = 0.05, vp.steering.max_angle
+    cap = math.sqrt(vp.drive.max_lateral_accel * vp.geometry.wheelbase / (2.0 * math.tan(lock)))
+    assert cap < vp.drive.max_speed - 0.5  # the case is one the bound decides
+    target = line(1.0)
+    casc = SpeedCascade(CascadeParams(), vp, dt)
+    prev = vp.drive.max_speed
+    casc.reset(prev)
+    for k in range(60):  # far behind the target, at the lock: the gap asks for the speed limit
+        out = casc.step(VehicleState(k * dt, -20.0, 0.0, 0.0, prev, lock), target(k * dt))
+        assert prev - out.speed <= vp.drive.max_decel * dt + 1e-12
+        assert out.speed <= max(cap, prev - vp.drive.max_decel * dt) + 1e-12  # above it only ramping down
+        prev = out.speed
+    assert prev == pytest.approx(cap)
+    assert casc.turn_speed_limit(-lock) == pytest.approx(cap)
+    # The bound reads the angle the law gives (its last command, still on its way) when larger.
+    casc.reset(cap)
+    out = casc.step(VehicleState(0.0, -20.0, 0.0, 0.0, cap, 0.0), target(0.0), steer=lock)
+    assert out.speed == pytest.approx(cap)
+    casc.reset(cap)
+    out = casc.step(VehicleState(0.0, -20.0, 0.0, 0.0, cap, 0.0), target(0.0))
+    assert out.speed == pytest.approx(cap + vp.drive.max_accel * dt)  # straight: free to speed up
+    assert casc.turn_speed_limit(0.0) == vp.drive.max_speed
+    assert casc.turn_speed_limit(float("nan")) == 0.0
+    # A vehicle file may raise it: 10 m/s^2 leaves the lock free up to the speed limit here.
+    lax = vp.model_copy(update={"drive": vp.drive.model_copy(update={"max_lateral_accel": 10.0})})
+    assert SpeedCascade(CascadeParams(), lax, dt).turn_speed_limit(lock) == lax.drive.max_speed
+
+
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+def test_turning_round_stays_near_the_lateral_acceleration_limit(name: str, vp: VehicleParams) -> None:
+    """Facing away from a target behind, at rest: the vehicle turns round and rejoins, its body's
+    lateral acceleration (speed x yaw rate) near the limit (the speed loop lags the command by
+    speed_tau: a transient above it); with the bound lifted the same run reaches 4-5 m/s^2."""
+
+    def turn(params: VehicleParams) -> tuple[float, Run]:
+        ctrl = make_controller(name, None, params)
+        run = closed_loop(ctrl, line(1.0), params, 25.0, start=(-5.0, 0.0, math.pi), speed=0.0)
+        v = np.array([s.speed for s in run.states])
+        r = np.gradient(np.unwrap([s.heading for s in run.states]), run.t)
+        return float(np.abs(v * r).max()), run
+
+    limit = vp.drive.max_lateral_accel
+    bounded, run = turn(vp)
+    lax = vp.model_copy(update={"drive": vp.drive.model_copy(update={"max_lateral_accel": 100.0})})
+    free, _ = turn(lax)
+    assert free > 2.0 * limit, f"{name}: {free:.2f} m/s^2 unbounded: the case does not test the bound"
+    assert bounded < 1.5 * limit, f"{name}: {bounded:.2f} m/s^2 against a limit of {limit:g}"
+    assert run.errors[-20:].max() < 0.5, f"{name}: not rejoined ({run.errors[-1]:.2f} m off at the end)"
+
+
 def test_cascade_feeds_forward_the_speed_in_a_turn(vp: VehicleParams) -> None:
     casc = SpeedCascade(CascadeParams(), vp, 0.05)
     target = circle(2.0, 1.5)

@@ -4,6 +4,16 @@
     v_sp  = k_ff v_target(t + t_lead) + k_p e_s + k_i int(e_s)   position loop -> speed setpoint
     u_vel = v_sp + k_pv (v_sp - v) + k_iv int(v_sp - v)     speed loop (PI) around the ECU's own
     u_vel clipped to [min_speed, max_speed], rate-limited to the acceleration limits
+    max_speed at most sqrt(a_lat / |kappa|), kappa = 2 tan(delta) / L of the steering measured
+
+The last bound is the vehicle's lateral acceleration limit (`drive.max_lateral_accel`): turning
+round at the lock towards a target found behind, the gap asked for the speed limit (2.1 m/s on the
+1.1 m radius of the lock, 4 m/s^2; up to 5.5 m/s^2 over `ugv bench rejoin`'s starts), where the
+paper's runs stay below 1.6 m/s^2. It reads the larger of the steering measured and the law's
+last command, which the servo is still turning to, not the one about to be commanded (the MPC
+needs the speed before it plans the steering); the command comes down to it at the deceleration
+limit and the ECU's speed loop lags that (speed_tau), so in a sudden turn at speed the vehicle
+passes the limit for a moment.
 
 t_hat is the target's direction of motion from the forecast, blended towards the UGV's heading as
 the target's speed falls below `direction_speed`: a hovering drone's velocity is its jitter, and
@@ -28,6 +38,10 @@ from runtime.controller.base import VehicleState
 from runtime.controller.cascade_kernel import cascade_law
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
+
+# Where max_speed sits among `cascade_law`'s constants (SpeedCascade._gains): the turn's bound
+# replaces it for a step.
+_MAX_SPEED = 12
 
 
 class CascadeParams(Frozen):
@@ -85,6 +99,8 @@ class SpeedCascade:
         self.max_accel = params.max_accel or d.max_accel
         self.max_decel = params.max_decel or d.max_decel
         self.lead = d.speed_tau if params.feedforward_lead is None else params.feedforward_lead
+        self.max_lateral_accel = d.max_lateral_accel
+        self.wheelbase = vehicle.geometry.wheelbase
         if params.min_speed > self.max_speed:
             raise ValueError(f"min_speed {params.min_speed} above max_speed {self.max_speed}")
         # The law's constants in `cascade_law`'s order, as floats (an int would compile another
@@ -102,7 +118,7 @@ class SpeedCascade:
             params.speed_i_gain,
             params.speed_integral_limit,
             params.min_speed,
-            self.max_speed,
+            self.max_speed,  # at _MAX_SPEED
             self.max_accel,
             self.max_decel,
         )
@@ -139,8 +155,23 @@ class SpeedCascade:
         self._i_pos = self._i_speed = 0.0
         return cmd
 
-    def step(self, state: VehicleState, forecast: Forecast) -> CascadeOutput:
+    def turn_speed_limit(self, steer: float) -> float:
+        """The highest speed command the steering angle allows (module doc), at most max_speed."""
+        kappa = 2.0 * abs(math.tan(steer)) / self.wheelbase
+        if not math.isfinite(kappa):
+            return 0.0  # an angle not known allows no speed (the controllers refuse such a state first)
+        if kappa * self.max_speed**2 <= self.max_lateral_accel:
+            return self.max_speed
+        return math.sqrt(self.max_lateral_accel / kappa)
+
+    def step(self, state: VehicleState, forecast: Forecast, steer: float | None = None) -> CascadeOutput:
+        """`steer`: the angle the turn's bound reads (the laws give the larger of the measured and
+        their last command, which the servo is still turning to); None: the measured."""
         prev = self._previous(state.speed)
+        gains = self._gains
+        cap = self.turn_speed_limit(state.steer if steer is None else steer)
+        if cap < self.max_speed:
+            gains = (*gains[:_MAX_SPEED], cap, *gains[_MAX_SPEED + 1 :])
         cmd, setpoint, e_s, v_target, saturated, self._i_pos, self._i_speed = cascade_law(
             np.ascontiguousarray(forecast.t, dtype=float),
             np.ascontiguousarray(forecast.xy, dtype=float),
@@ -153,7 +184,7 @@ class SpeedCascade:
             float(prev),
             self._i_pos,
             self._i_speed,
-            *self._gains,
+            *gains,
         )
         self._prev = cmd
         return CascadeOutput(

@@ -131,7 +131,7 @@ class PurePursuit:
             prev = self.cascade.previous_command
             speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
             return ControlOutput(Command(speed, held), "fallback", {"speed_command": speed, "bad_state": 1.0})
-        casc = self.cascade.step(state, reference)
+        casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(held)))
         diag = {
             "along_track_error": casc.along_error,
             "speed_setpoint": casc.setpoint,

@@ -68,6 +68,13 @@ class Drive(Frozen):
     )
     max_accel: float = Field(1.0, gt=0, description="acceleration limit, m/s^2")
     max_decel: float = Field(2.0, gt=0, description="deceleration limit (a positive number), m/s^2")
+    max_lateral_accel: float = Field(
+        2.0,
+        gt=0,
+        description="lateral acceleration limit in a turn, m/s^2: the speed command is kept below"
+        " sqrt(limit / |curvature|) of the steering (the larger of the angle measured and the"
+        " controller's last command)",
+    )
     # A safety stop (the ECU's command timeout, Standby, E-stop) bypasses the comfort speed loop:
     # the brakes decelerate at `brake_decel` and hold the vehicle once it is below `hold_speed`.
     brake_decel: float = Field(

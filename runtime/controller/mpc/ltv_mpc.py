@@ -346,7 +346,7 @@ class LtvMpcController:
         if state_is_usable(state):
             return self._bad_state(state, u_prev, t0)
         speed_before = self.cascade.previous_command
-        casc = self.cascade.step(state, reference)
+        casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(u_prev)))
         diag: dict[str, float] = {
             "along_track_error": casc.along_error,
             "speed_setpoint": casc.setpoint,
