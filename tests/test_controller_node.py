@@ -1,14 +1,18 @@
-"""The controller node's core without I/O: the state it hands the controller at a tick."""
+"""The controller node without I/O: the state its core hands the controller at a tick, and what the node
+holds (and its tick schedule) through wall clock steps."""
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from runtime.controller.base import Command, ControlOutput, VehicleState
-from runtime.messages import TargetPrediction, VehiclePose
-from runtime.nodes.controller import ControllerCore, state_at
+from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes.controller import RESTAMP_FROM_S, ControllerCore, HeldInputs, state_at
+from runtime.nodes.stamp_step import Arrival
+from runtime.nodes.tick_schedule import TickSchedule
 
 T0 = 1_800_000_000.0
 
@@ -246,3 +250,204 @@ def test_inputs_held_beyond_their_timeout_are_stale_whatever_their_stamps_say(wh
     # Within each timeout (shipped: pose 0.3 s, prediction 0.5 s): still auto.
     ok = core.tick(t, _at(t, 0.0, 1.0), _moving_target(t, 1.5, speed=1.0), t, held_s=(0.2, 0.2))
     assert ok.mode == "auto"
+
+
+# -- wall clock steps: what the node holds and its schedule (HeldInputs) --------------------------
+
+MONO = 100.0  # the monotonic clock when the wall clock reads T0 (before any step)
+
+
+def _clocks(mono: float, step: float = 0.0) -> Arrival:
+    """An instant on both clocks; `step`: how far the wall clock has stepped by then."""
+    return Arrival(mono, T0 + (mono - MONO) + step)
+
+
+def _pred(stamp: float) -> TargetPrediction:
+    """A prediction made from the frame stamped `stamp`: 2 s of forecast, 0.1 s apart."""
+    return TargetPrediction(
+        stamp=stamp, t=tuple(stamp + 0.1 * k for k in range(21)), x=tuple(3.0 + 0.1 * k for k in range(21)),
+        y=(-1.0,) * 21, method="atp", detection_seq=1,
+    )  # fmt: skip
+
+
+def _estimate(stamp: float) -> TargetEstimate:
+    cov = ((0.001, 0.0), (0.0, 0.001))
+    return TargetEstimate(stamp=stamp, x=3.0, y=-1.0, vx=1.0, vy=0.0, covariance=cov, status="updated")
+
+
+def _core() -> ControllerCore:
+    return ControllerCore(_Capture(), prediction_timeout_s=0.5, pose_timeout_s=0.3)
+
+
+def _tick_on(core: ControllerCore, held: HeldInputs, now: Arrival) -> ControlCommand:
+    """A tick at `now` on what the node holds (the schedule aside)."""
+    pose_, pred, arrival, held_s, _, _ = held.inputs(now)
+    return core.tick(now.wall, pose_, pred, arrival, now.wall, 0, held_s)
+
+
+@pytest.mark.parametrize("step", [-0.065, -0.08])
+def test_a_pose_held_across_a_small_step_back_is_restamped_not_read_from_the_future(step: float) -> None:
+    """The machine's clock 65-80 ms back between a pose and the next prediction's arrival. The node
+    restamped only from 0.1 s: the pose read 55-70 ms ahead of the new clock, beyond the 50 ms its
+    subscription admits, which the tick takes for a pose that never aged: standby at the arrival
+    tick, the ECU braking for it."""
+    core, held = _core(), HeldInputs(TickSchedule(0.05))
+    held.on_pose(pose(T0 + 0.020), _clocks(MONO + 0.021))
+    now = _clocks(MONO + 0.030, step)  # the step at MONO + 0.025; the prediction of the frame at T0 arrives
+    held.on_prediction(_pred(T0), now)
+    assert held.inputs(now).pose.stamp == pytest.approx(T0 + 0.020 + step, abs=1e-9)
+    cmd = _tick_on(core, held, now)
+    assert (cmd.mode, cmd.qp_status) == ("auto", "none")  # not "stale"
+
+
+@pytest.mark.parametrize("step", [0.5, 1.0, 3.0, 1e5])
+def test_what_was_stamped_just_before_a_step_forward_is_as_fresh_after_it(step: float) -> None:
+    """The machine's clock steps forward between a lidar frame's stamp and the arrival of the
+    prediction made from it (~30 ms), and a pose published just before the step arrives just after
+    it. Read on the new clock each was a step old: the arrival tick and its follow-up commanded
+    standby (at 9 of 25 step instants within a frame, for any step from 0.5 s). Stamped on the clock
+    before the step, they are restamped with what was held then."""
+    core, held = _core(), HeldInputs(TickSchedule(0.05))
+    held.on_pose(pose(T0 - 0.001), _clocks(MONO))  # the node's clock read before the step
+    # Published at MONO + 0.009, the step at MONO + 0.0095, arrived at MONO + 0.010:
+    held.on_pose(pose(T0 + 0.009), _clocks(MONO + 0.010, step))
+    now = _clocks(MONO + 0.035, step)
+    held.on_prediction(_pred(T0 + 0.005), now)  # the frame stamped between the read and the step
+    got = held.inputs(now)
+    assert got.pose.stamp == pytest.approx(T0 + 0.009 + step, abs=1e-6)
+    assert got.pred.stamp == pytest.approx(T0 + 0.005 + step, abs=1e-6)
+    assert got.pred.t[-1] == pytest.approx(T0 + 2.005 + step, abs=1e-6)
+    assert got.arrival == now.wall
+    assert _tick_on(core, held, now).mode == "auto"
+    assert _tick_on(core, held, _clocks(MONO + 0.05, step)).mode == "auto"  # the follow-up
+    # What is stamped on the new clock after the step is judged by its stamps as before.
+    held.on_prediction(_pred(T0 + 0.1 + step), _clocks(MONO + 0.13, step))
+    assert held.inputs(_clocks(MONO + 0.13, step)).pred.stamp == T0 + 0.1 + step
+
+
+@pytest.mark.parametrize("step", [-1e5, -3.0, -0.4, 0.4, 3.0, 1e5])
+def test_what_a_step_makes_stale_stays_stale_when_restamped(step: float) -> None:
+    """Restamping keeps each input's age on the monotonic clock: a pose and a prediction held 2 s
+    are 2 s old after the step, whichever way it went."""
+    core, held = _core(), HeldInputs(TickSchedule(0.05))
+    held.on_pose(pose(T0), _clocks(MONO))
+    held.on_prediction(_pred(T0 - 0.03), _clocks(MONO))
+    assert _tick_on(core, held, _clocks(MONO + 0.01)).mode == "auto"
+    held.on_estimate(_estimate(T0 + 0.5), _clocks(MONO + 0.5))  # estimates come on, the rest does not
+    now = _clocks(MONO + 2.0, step)  # the step at MONO + 1
+    got = held.inputs(now)
+    assert now.wall - got.pose.stamp == pytest.approx(2.0, abs=1e-5)
+    assert now.wall - got.pred.stamp == pytest.approx(2.03, abs=1e-5)
+    assert now.wall - got.update == pytest.approx(1.5, abs=1e-5)
+    cmd = _tick_on(core, held, now)
+    assert (cmd.mode, cmd.speed, cmd.qp_status) == ("standby", 0.0, "stale")
+
+
+@pytest.mark.parametrize("step", [3.0, 0.6])
+def test_a_step_of_this_computer_alone_still_stops_on_its_senders_stamps(step: float) -> None:
+    """The computer's clock steps forward, its sensors' does not: what they stamp after the step
+    reads `step` old, stale; what they stamped before the read that saw the step is on the clock
+    before it, as fresh as it is."""
+    core, held = _core(), HeldInputs(TickSchedule(0.05))
+    held.on_pose(pose(T0), _clocks(MONO + 0.001))
+    held.on_prediction(_pred(T0 - 0.03), _clocks(MONO + 0.001))
+    # The step at MONO + 0.01; the sensors' stamps stay on the old clock (T0 at MONO).
+    held.on_pose(pose(T0 + 0.02), _clocks(MONO + 0.021, step))  # the first read after the step
+    assert _tick_on(core, held, _clocks(MONO + 0.022, step)).mode == "auto"
+    held.on_pose(pose(T0 + 0.04), _clocks(MONO + 0.041, step))
+    cmd = _tick_on(core, held, _clocks(MONO + 0.042, step))
+    assert (cmd.mode, cmd.qp_status) == ("standby", "stale")
+    held.on_prediction(_pred(T0 + 0.07), _clocks(MONO + 0.1, step))
+    held.on_pose(pose(T0 + 0.1), _clocks(MONO + 0.101, step))
+    assert _tick_on(core, held, _clocks(MONO + 0.102, step)).mode == "standby"
+
+
+@pytest.mark.parametrize("pose_first", [False, True])
+def test_a_step_back_after_a_step_forward_leaves_new_stamps_as_they_are(pose_first: bool) -> None:
+    """1 s forward, then 3 s back 0.45 s later: a frame stamped on the clock stepped back to, read
+    against the step forward, looked made before it and was restamped 2 s old."""
+    core, held = _core(), HeldInputs(TickSchedule(0.05))
+    held.on_pose(pose(T0), _clocks(MONO))
+    held.on_pose(pose(T0 + 1.02), _clocks(MONO + 0.021, 1.0))  # the step forward at MONO + 0.01
+    if pose_first:  # the step back seen first by a pose, else by the prediction
+        held.on_pose(pose(T0 + 0.46 - 2.0), _clocks(MONO + 0.461, -2.0))
+    now = _clocks(MONO + 0.53, -2.0)
+    held.on_prediction(_pred(T0 + 0.5 - 2.0), now)  # the frame stamped at MONO + 0.5
+    held.on_pose(pose(T0 + 0.529 - 2.0), now)
+    assert held.inputs(now).pred.stamp == T0 + 0.5 - 2.0
+    assert _tick_on(core, held, now).mode == "auto"
+
+
+def test_steps_under_the_threshold_add_up_on_what_is_held() -> None:
+    """Two steps back of 20 ms, each under RESTAMP_FROM_S, with a pose between them: one watch
+    marked at every pose forgot each, while the prediction held across both read 40 ms ahead of
+    the clock (its forecast taken 40 ms early). Each input's own clock counts both."""
+    held = HeldInputs(TickSchedule(0.05))
+    assert 0.02 < RESTAMP_FROM_S < 0.04
+    held.on_prediction(_pred(T0 - 0.03), _clocks(MONO))
+    held.on_pose(pose(T0 + 0.01 - 0.02), _clocks(MONO + 0.011, -0.02))  # the first step at MONO + 0.005
+    held.on_pose(pose(T0 + 0.03 - 0.04), _clocks(MONO + 0.031, -0.04))  # the second at MONO + 0.02
+    got = held.inputs(_clocks(MONO + 0.04, -0.04))
+    assert got.pred.stamp == pytest.approx(T0 - 0.07, abs=1e-9)
+    assert got.pose.stamp == T0 - 0.01  # stamped on the clock it is read on
+
+
+def _node_ticks(held: HeldInputs, step_at: float, step: float, until: float) -> list[float]:
+    """The monotonic times of the node's ticks, driven as run() drives HeldInputs: a pose every
+    20 ms, 1 ms after its stamp; a prediction 30 ms after its frame at 10 Hz, with the arrival tick
+    in its callback; the main loop waking when the schedule says (at most 0.1 s on) or after a
+    prediction. The wall clock steps by `step` at `step_at` (monotonic), the stamps with it."""
+
+    def wall(mono: float) -> float:
+        return _clocks(mono, step if mono >= step_at else 0.0).wall
+
+    ticks: list[float] = []
+    wake_at, res = MONO, 0.0005
+    for k in range(round((until - MONO) / res)):
+        mono = MONO + k * res
+        now, woken = Arrival(mono, wall(mono)), False
+        if k % 40 == 2:
+            held.on_pose(pose(wall(mono - 0.001)), now)
+        if k % 200 == 60:
+            held.on_prediction(_pred(wall(mono - 0.03)), now)
+            if held.take(now) is not None:  # the arrival tick, in the callback
+                ticks.append(mono)
+            woken = True
+        while woken or mono >= wake_at - 1e-12:
+            woken = False
+            due = held.next_tick(now)[0]
+            if due > now.wall:
+                wake_at = mono + min(due - now.wall, 0.1)
+            elif held.take(now) is not None:
+                ticks.append(mono)
+    return ticks
+
+
+def test_the_tick_schedule_keeps_its_time_through_a_small_step_back() -> None:
+    """0.15 s back just after a follow-up tick. Too small for the schedule to tell from jitter,
+    its next tick was due on the old clock, 0.15 s late, and the next prediction (stamped 0.05 s
+    before the newest it had seen) was no news to it: 0.18 s between two commands, beside the
+    ECU's 0.2 s timeout. Moved with the node's clock, it ticks within 2 periods throughout."""
+    held = HeldInputs(TickSchedule(0.05, lead=0.003))
+    ticks = _node_ticks(held, MONO + 0.86, -0.15, MONO + 1.6)  # follow-ups at 0.047 past each 0.1 s
+    gaps = np.diff([t for t in ticks if t > MONO + 0.5])
+    assert len(gaps) >= 20 and gaps.max() <= 2 * 0.05 + 1e-6
+    assert held.schedule.ticks_per_frame() == 2  # the frame period kept: 20 Hz on
+
+
+def test_a_holding_time_that_says_nothing_is_stale() -> None:
+    core = _core()
+    pred = _pred(T0)
+    for held_s in ((math.nan, 0.0), (0.0, math.nan), (math.inf, 0.0)):
+        cmd = core.tick(T0 + 0.01, pose(T0), pred, T0, held_s=held_s)
+        assert (cmd.mode, cmd.qp_status) == ("standby", "stale")
+
+
+@pytest.mark.parametrize("now", [math.nan, math.inf])
+def test_a_tick_time_that_is_no_number_raises_before_the_controller_steps(now: float) -> None:
+    """It stepped the controller with NaN time, then the command refused the stamp."""
+    ctl = _Capture()
+    core = ControllerCore(ctl, prediction_timeout_s=0.5, pose_timeout_s=0.3)
+    with pytest.raises(ValueError, match="tick's time must be finite"):
+        core.tick(now, pose(T0), _pred(T0), T0)
+    assert ctl.states == []

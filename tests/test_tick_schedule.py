@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -197,3 +199,44 @@ def test_stamps_ahead_of_the_clock_keep_the_rate_and_the_gaps(ahead: float):
     rate = (inside.sum() - 1) / (t[inside][-1] - t[inside][0])
     assert rate == pytest.approx(2 / np.mean(np.diff(stamps)), rel=0.03)
     assert np.diff(t).max() <= 2.0 * PERIOD + 1e-9  # coast_after periods at most
+
+
+def test_a_prediction_first_after_a_new_start_is_ticked_once():
+    """The clock 0.4 s back, seen first by a prediction (stamped before the newest): the new start
+    ticked it as "clock", its arrival stayed pending, and it was ticked again 12.5 ms later."""
+    sched = TickSchedule(PERIOD, lead=0.003)
+    stamps = 100.0 + 0.1 * np.arange(10)
+    simulate_ticks(sched, stamps, stamps + 0.03, until=stamps[-1] + 0.06)
+    stamp = stamps[-1] + 0.1 - 0.4
+    sched.on_prediction(stamp, stamp + 0.03)
+    ticks = []
+    for now in stamp + 0.03 + 0.0005 * np.arange(180):  # 90 ms
+        due, reason = sched.next_tick(float(now))
+        if due <= now:
+            sched.ticked(float(now), reason)
+            ticks.append(reason)
+    assert ticks == ["arrival"]
+
+
+def test_a_shift_moves_the_schedule_with_its_clock():
+    """A step the caller measured (the controller node): the next tick is due when it was, the
+    frame period and the follow-ups kept, and the next prediction on the new clock is news."""
+    sched, plain = TickSchedule(PERIOD, lead=0.003), TickSchedule(PERIOD, lead=0.003)
+    stamps = 100.0 + 0.1 * np.arange(20)
+    for s in (sched, plain):
+        simulate_ticks(s, stamps[:-1], stamps[:-1] + 0.03, until=stamps[-2] + 0.06)
+        s.on_prediction(stamps[-1], stamps[-1] + 0.03)
+        s.ticked(stamps[-1] + 0.03, "arrival")
+    due, reason = plain.next_tick(stamps[-1] + 0.035)
+    assert reason == "follow"
+    sched.shift(-0.15)
+    assert sched.next_tick(stamps[-1] + 0.035 - 0.15) == (pytest.approx(due - 0.15), "follow")
+    assert sched.frame_period() == pytest.approx(0.1) and sched.ticks_per_frame() == 2
+    stamp = stamps[-1] + 0.1 - 0.15  # the next frame, on the new clock
+    sched.on_prediction(stamp, stamp + 0.03)
+    assert sched.next_tick(stamp + 0.03) == (pytest.approx(stamp + 0.03), "arrival")
+    plain.on_prediction(stamp, stamp + 0.03)  # unshifted: older than the newest it saw, no news
+    assert plain.next_tick(stamp + 0.03)[1] != "arrival"
+    for bad in (math.nan, math.inf, 0.0):
+        sched.shift(bad)  # nothing to move by
+    assert sched.frame_period() == pytest.approx(0.1)

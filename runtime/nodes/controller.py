@@ -10,6 +10,11 @@ itself as well when commands stop coming. A controller exception never escapes: 
 a stop. Once a tick has stopped the vehicle, the controller's memory is cleared (and the speed
 governor's cap lowered to the measured speed), so that the vehicle sets off again from the speed
 it has, under the acceleration limits, not from the command it had before the stop.
+
+Wall clock steps: what the node holds (pose, prediction, the estimate's last update) and its tick
+schedule follow its own wall clock's steps against the monotonic one (`HeldInputs`), and what
+arrives after a step forward stamped before it is put on the new clock with them
+(docs/reliability.md "Wall clock steps").
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import logging
 import math
 import threading
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,7 +37,7 @@ from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.stamp_step import Arrival, WallClockWatch
-from runtime.nodes.tick_schedule import TickSchedule
+from runtime.nodes.tick_schedule import TickReason, TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
 from runtime.safety.hooks import UPDATED, govern_command
@@ -64,37 +70,236 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
     return pose_history.state_at((pose,), t)
 
 
+# The controller restamps what it holds once its wall clock moved this far against the monotonic
+# one since it was stamped (stamp_step's MIN_WALL_STEP_S, 0.1 s, is too coarse here): a pose held
+# across a step back it does not restamp reads that much ahead of the new clock, and the tick takes
+# a pose more than POSE_MAX_FUTURE_S ahead for one that never aged (0.065-0.08 s back: a standby
+# tick on the pose received just before the step). Slewing moves the clock by at most 83 ms/s
+# (chrony's ceiling): ~2 ms in a pose's or a prediction's holding.
+RESTAMP_FROM_S = 0.5 * pose_history.POSE_MAX_FUTURE_S
+
+
+def read_clocks(tries: int = 3) -> Arrival:
+    """Both clocks at one instant: the wall clock read between two monotonic reads, again when
+    those lie more than 1 ms apart. Why: a thread preempted between the two reads sees the clocks
+    that far apart, a step to the node, which restamps from RESTAMP_FROM_S."""
+    m0 = wall = m1 = 0.0
+    for _ in range(tries):
+        m0 = time.monotonic()
+        wall = time.time()
+        m1 = time.monotonic()
+        if m1 - m0 <= 1e-3:
+            break
+    return Arrival(0.5 * (m0 + m1), wall)
+
+
+def _offset(at: Arrival) -> float:
+    """Where the wall clock stood against the monotonic one at `at`."""
+    return at.wall - at.mono
+
+
+class HeldClock:
+    """The wall clock one input the node holds is stamped on: WallClockWatch's contract (`mark`
+    the clock it arrived on, `step(now)` for how far the node's clock moved since, after which it
+    reads the new clock), from RESTAMP_FROM_S. One per input, so that a step is measured from that
+    input's own clock: with one watch marked at every pose, the steps under the threshold between
+    poses were forgotten at each while the prediction held across them moved by all of them."""
+
+    def __init__(self) -> None:
+        self._on: Arrival | None = None
+
+    def mark(self, on: Arrival) -> None:
+        self._on = on
+
+    def step(self, now: Arrival) -> float:
+        on = self._on
+        if on is None:
+            return 0.0
+        step = _offset(now) - _offset(on)
+        if not abs(step) > RESTAMP_FROM_S:  # `not >`: a clock that reads NaN is no step
+            return 0.0
+        self._on = Arrival(on.mono, on.wall + step)
+        return step
+
+
+class HeldClocks:
+    """A HeldClock for each input the node holds (the pose, the prediction, the estimate's last
+    update), and the node's own clock as it reads it at every call (`read`): its steps, and the
+    clock an input arriving after a step forward was stamped on (`stamped_on`)."""
+
+    def __init__(self) -> None:
+        self.pose, self.pred, self.update = HeldClock(), HeldClock(), HeldClock()
+        self._read: Arrival | None = None  # the previous read
+        # The latest step, if forward: the last read before it and the read that saw it.
+        self._forward: tuple[Arrival, Arrival] | None = None
+
+    def stamped_on(self, stamp: float, now: Arrival) -> Arrival:
+        """The clock `stamp`, arriving at `now`, was made on: the one before the latest step
+        forward of the node's clock if it was made before that step, else now's.
+
+        Why: a lidar frame stamped just before the machine's clock stepped forward reaches the
+        controller after it, as a prediction stamped with the frame (~30 ms before), and a pose
+        published then arrives a millisecond later: each read a step old, stale (a step of
+        0.5-2 s, which perception lets through: two standby commands, the ECU braking, at 9 of 25
+        instants within a frame). Stamped on the clock before the step, it is restamped as what was
+        held then. The step came between two reads, `before` and `after`: a stamp made before it
+        on the old clock is no later than `after` on that clock; one made after it on the new clock
+        lies after `before` on the new clock, which a stamp earlier than `before` + step on the old
+        clock cannot. A step back needs nothing: what was stamped before it reads from the future,
+        refused by the subscriptions beyond what they admit (the held prediction goes on, restamped)."""
+        window = self._forward
+        read = self._read
+        if read is not None and abs(_offset(now) - _offset(read)) > RESTAMP_FROM_S:
+            # Stepped since the previous read, which `read(now)` is yet to record.
+            window = (read, now) if _offset(now) > _offset(read) else None
+        if window is None:
+            return now
+        before, after = window
+        step = _offset(after) - _offset(before)
+        return before if stamp <= after.wall - step and stamp < before.wall + step else now
+
+    def read(self, now: Arrival) -> float:
+        """The node's clock at `now`; how far it stepped since the previous read (0.0 for no more
+        than RESTAMP_FROM_S)."""
+        before, self._read = self._read, now
+        if before is None:
+            return 0.0
+        step = _offset(now) - _offset(before)
+        if not abs(step) > RESTAMP_FROM_S:
+            return 0.0
+        # A step back after it ends what the step forward tells: a stamp on the clock stepped back
+        # to could read as made before the step forward (1 s forward then 3 s back: 2 s old).
+        self._forward = (before, now) if step > 0.0 else None
+        return step
+
+
 def restamped(
-    state: dict[str, object], seen: dict[str, float | None], clock: WallClockWatch, now: Arrival
+    state: dict[str, object],
+    seen: dict[str, float | None],
+    clock: HeldClocks | WallClockWatch,
+    now: Arrival,
 ) -> float:
-    """Move what the node holds onto its wall clock's new time if that stepped since it arrived
-    (runtime/nodes/stamp_step.py): the pose, the prediction (stamp and forecast times), the
-    prediction's arrival and the last update the governor counts from. The step, or 0.0.
+    """Move what the node holds onto its wall clock's new time if that stepped since it was
+    stamped: the pose, the prediction (stamp and forecast times) with its arrival, and the last
+    update the governor counts from. `clock`: a HeldClock for each (the node's), or one watch for
+    all of them (runtime/nodes/stamp_step.py). The largest step moved by, or 0.0.
 
     Why: through a step of the whole machine's clock (NTP) the held prediction read 3 s ahead of
     the new clock (or behind it), stale for one tick: a standby command, the ECU braking for it.
     What was held is as old as the monotonic clock says whichever clock stepped; restamped, it is
-    judged by that. What arrives after the step carries its sender's clock, judged as before."""
-    step = clock.step(now)
-    if not step:
-        return 0.0
-    pose, pred = state["pose"], state["pred"]
-    if isinstance(pose, VehiclePose):
-        state["pose"] = pose.model_copy(update={"stamp": pose.stamp + step})
-    if isinstance(pred, TargetPrediction):
-        t = tuple(v + step for v in pred.t)
-        state["pred"] = pred.model_copy(update={"stamp": pred.stamp + step, "t": t})
-    state["arrival"] = float(state["arrival"]) + step  # type: ignore[arg-type]
-    update = seen["update"]
-    if update is not None:
-        seen["update"] = update + step
-    return step
+    judged by that. What arrives after the step carries its sender's clock (`HeldClocks.stamped_on`)."""
+    if isinstance(clock, HeldClocks):
+        pose_step, pred_step, update_step = clock.pose.step(now), clock.pred.step(now), clock.update.step(now)
+    else:
+        pose_step = pred_step = update_step = clock.step(now)
+    pose, pred, update = state["pose"], state["pred"], seen["update"]
+    if pose_step and isinstance(pose, VehiclePose):
+        state["pose"] = pose.model_copy(update={"stamp": pose.stamp + pose_step})
+    if pred_step:
+        if isinstance(pred, TargetPrediction):
+            t = tuple(v + pred_step for v in pred.t)
+            state["pred"] = pred.model_copy(update={"stamp": pred.stamp + pred_step, "t": t})
+        state["arrival"] = float(state["arrival"]) + pred_step  # type: ignore[arg-type]
+    if update_step and update is not None:
+        seen["update"] = update + update_step
+    return max((pose_step, pred_step, update_step), key=abs)
 
 
-def _held(state: dict[str, object]) -> tuple[float, float]:
-    """How long the node has held its pose and prediction (ControllerCore.tick's held_s)."""
-    mono = time.monotonic()
-    return mono - float(state["pose_mono"]), mono - float(state["pred_mono"])  # type: ignore[arg-type]
+class Inputs(NamedTuple):
+    """What a tick decides on (ControllerCore.tick, the governor hook)."""
+
+    pose: VehiclePose | None
+    pred: TargetPrediction | None
+    arrival: float  # the prediction's, on the tick's clock
+    held_s: tuple[float, float]  # how long the pose and the prediction have been held (monotonic)
+    update: float | None  # the newest estimate from a detection (the governor's last_update)
+    cov: float  # its position covariance's trace
+
+
+class HeldInputs:
+    """What the controller node holds between ticks, and the tick schedule, kept on the node's own
+    wall clock: every call gives the instant it runs at (an Arrival: both clocks), and what is held
+    follows that clock's steps (`restamped`, `TickSchedule.shift`) before it is used. Not
+    thread-safe: the node calls it under one lock.
+
+    Why the schedule too: it holds wall times (the last tick, the follow-ups, the frame stamps),
+    and after a step back of 0.12-0.18 s, too small for it to tell from jitter, its next tick was
+    due that much late: 0.18-0.19 s between two commands, beside the ECU's 0.2 s timeout (0.37 s
+    through a series of steps back of 0.045-0.09 s)."""
+
+    def __init__(self, schedule: TickSchedule) -> None:
+        self.schedule = schedule
+        self.clocks = HeldClocks()
+        # "pose_mono", "pred_mono": when each arrived on the monotonic clock (ControllerCore.tick's held_s).
+        self.state: dict[str, object] = {
+            "pose": None,
+            "pred": None,
+            "arrival": 0.0,
+            "pose_mono": 0.0,
+            "pred_mono": 0.0,
+        }
+        self.seen: dict[str, float | None] = {"update": None, "cov": 0.0}
+        self.steps = 0  # steps of the node's clock seen (diagnostics)
+
+    def _follow(self, now: Arrival) -> None:
+        """Onto now's clock: each input by its clock's move since it was stamped, the schedule by
+        the step since the previous call."""
+        restamped(self.state, self.seen, self.clocks, now)
+        step = self.clocks.read(now)
+        if step:
+            self.schedule.shift(step)
+            self.steps += 1
+            log.info("controller: the wall clock stepped by %+.3f s (%d so far): restamped", step, self.steps)
+
+    def on_pose(self, pose: VehiclePose, now: Arrival) -> None:
+        self.clocks.pose.mark(self.clocks.stamped_on(pose.stamp, now))
+        self.state["pose"], self.state["pose_mono"] = pose, now.mono
+        self._follow(now)
+
+    def on_prediction(self, pred: TargetPrediction, now: Arrival) -> None:
+        on = self.clocks.stamped_on(pred.stamp, now)
+        self.clocks.pred.mark(on)
+        # The arrival on the prediction's clock, so that they move together onto now's.
+        self.state["pred"], self.state["arrival"] = pred, now.mono + _offset(on)
+        self.state["pred_mono"] = now.mono
+        self._follow(now)
+        held = self.state["pred"]
+        assert isinstance(held, TargetPrediction)
+        self.schedule.on_prediction(held.stamp, float(self.state["arrival"]))  # type: ignore[arg-type]
+
+    def on_estimate(self, est: TargetEstimate, now: Arrival) -> None:
+        if est.status in UPDATED:
+            self.clocks.update.mark(self.clocks.stamped_on(est.stamp, now))
+            self.seen["update"] = est.stamp
+        self.seen["cov"] = est.covariance[0][0] + est.covariance[1][1]
+        self._follow(now)
+
+    def next_tick(self, now: Arrival) -> tuple[float, TickReason]:
+        """The schedule's next tick (TickSchedule.next_tick), on now's clock."""
+        self._follow(now)
+        return self.schedule.next_tick(now.wall)
+
+    def inputs(self, now: Arrival) -> Inputs:
+        """What is held, on now's clock."""
+        self._follow(now)
+        st, seen = self.state, self.seen
+        held = (now.mono - float(st["pose_mono"]), now.mono - float(st["pred_mono"]))  # type: ignore[arg-type]
+        return Inputs(
+            st["pose"],  # type: ignore[arg-type]
+            st["pred"],  # type: ignore[arg-type]
+            float(st["arrival"]),  # type: ignore[arg-type]
+            held,
+            seen["update"],
+            float(seen["cov"] or 0.0),
+        )
+
+    def take(self, now: Arrival) -> tuple[float, TickReason, Inputs] | None:
+        """The tick due by now (when it was due, why, its inputs), recorded as ticked; None if none is."""
+        due, reason = self.next_tick(now)
+        if due > now.wall:
+            return None
+        self.schedule.ticked(now.wall, reason)
+        return due, reason, self.inputs(now)
 
 
 class ControllerCore:
@@ -165,15 +370,20 @@ class ControllerCore:
         uncopied). `held_s`: how long the node has held the pose and the prediction, on the
         monotonic clock: their timeouts hold on it too. The stamps' ages alone are the wall
         clock's: after it stepped back by 5 s, the last prediction before the step became fresh
-        again once the clock re-reached its stamp, and the vehicle drove off on it, 5 s old."""
+        again once the clock re-reached its stamp, and the vehicle drove off on it, 5 s old.
+        A `now` that is not a number raises ValueError before the controller sees it (no command
+        can be stamped with it)."""
+        if not math.isfinite(now):
+            raise ValueError(f"{self.name}: the tick's time must be finite, got {now!r}")
         pose_held, pred_held = held_s
         stale = (
             pose is None
             or pred is None
             or now - pose.stamp > self.pose_timeout_s
             or now - pred.stamp > self.prediction_timeout_s
-            or pose_held > self.pose_timeout_s
-            or pred_held > self.prediction_timeout_s
+            # `not <=`: a holding time that says nothing (NaN) is no evidence of freshness
+            or not pose_held <= self.pose_timeout_s
+            or not pred_held <= self.prediction_timeout_s
             # Stamped ahead of the clock by more than their subscriptions admit: a wall clock that
             # stepped back. Such a pose never aged: the controller dead-reckoned a vehicle that
             # did not move from it and drove on a pose that was never refreshed.
@@ -316,40 +526,29 @@ def run(ctx: NodeContext) -> int:
         coast_after=dep.control.coast_after_periods,
         lead=dep.control.follow_lead_ms / 1e3,
     )
-    lock = threading.Lock()  # the shared inputs and the schedule
+    held = HeldInputs(schedule)  # the inputs and the schedule, on the node's own clock
+    lock = threading.Lock()  # held
     tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
-    # "pose_mono", "pred_mono": when each arrived on the monotonic clock (ControllerCore.tick's held_s).
-    state: dict[str, object] = {
-        "pose": None,
-        "pred": None,
-        "arrival": 0.0,
-        "pose_mono": 0.0,
-        "pred_mono": 0.0,
-    }
-    held_clock = WallClockWatch()  # the clock the newest of them arrived on (`restamped`)
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
     governor = SpeedGovernor(dep.safety.governor)
     twin_governor = SpeedGovernor(dep.safety.governor)
-    seen: dict[str, float | None] = {"update": None, "cov": 0.0}
+
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")
         span_log = SpanBuffer(session, ctx.vehicle_id, "controller")
 
         def tick_if_due() -> bool:
             """Tick now if the schedule says so (the caller holds tick_lock); True if it ticked."""
-            spans = Spans()
+            now = read_clocks()  # t_in on both clocks, before the lock (a wait between them reads as a step)
+            spans = Spans(now.wall)
             with lock:
-                due, reason = schedule.next_tick(spans.t_in)
-                if due > spans.t_in:
-                    return False
-                restamped(state, seen, held_clock, Arrival(time.monotonic(), spans.t_in))
-                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-                held = _held(state)
-                update, cov = seen["update"], float(seen["cov"] or 0.0)
-                schedule.ticked(spans.t_in, reason)
+                taken = held.take(now)
+            if taken is None:
+                return False
+            due, reason, (pose, pred, arrival, held_s, update, cov) = taken
             try:
-                cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq, held)  # type: ignore[arg-type]
+                cmd = core.tick(spans.t_in, pose, pred, arrival, due, pub.next_seq, held_s)
                 # Safety hook (runtime/safety): the governor caps the speed while the target is unseen.
                 measured = pose.speed if isinstance(pose, VehiclePose) else 0.0
                 cmd = core.governed(governor, cmd, update, cov, measured, time.monotonic())
@@ -376,33 +575,27 @@ def run(ctx: NodeContext) -> int:
         def rehearse() -> bool:
             """The arrival tick's work on the twin, on the inputs the node already has."""
             assert twin is not None
+            at = read_clocks()
             with lock:
-                pose, pred, arrival = state["pose"], state["pred"], float(state["arrival"])
-                held = _held(state)
-                update, cov = seen["update"], float(seen["cov"] or 0.0)
-            if not isinstance(pose, VehiclePose) or not isinstance(pred, TargetPrediction):
+                pose, pred, arrival, held_s, update, cov = held.inputs(at)
+            if pose is None or pred is None:
                 return False
             pred_sub.rehearse()  # the decode and validation of the prediction to come
-            now = time.time()
-            cmd = twin.tick(now, pose, pred, arrival, now, held_s=held)
+            now = at.wall
+            cmd = twin.tick(now, pose, pred, arrival, now, held_s=held_s)
             pub.rehearse(twin.governed(twin_governor, cmd, update, cov, pose.speed, time.monotonic()))
             return True
 
         def on_pose(pose: VehiclePose) -> None:
-            mono, wall = time.monotonic(), time.time()
+            now = read_clocks()
             with lock:
-                restamped(state, seen, held_clock, Arrival(mono, wall))  # onto the clock of what comes
-                state["pose"], state["pose_mono"] = pose, mono
-                held_clock.mark(Arrival(mono, wall))
+                held.on_pose(pose, now)
 
         def on_prediction(pred: TargetPrediction) -> None:
-            arrival, mono = time.time(), time.monotonic()
+            now = read_clocks()
             rehearsal.served()
             with lock:
-                restamped(state, seen, held_clock, Arrival(mono, arrival))
-                state["pred"], state["arrival"], state["pred_mono"] = pred, arrival, mono
-                held_clock.mark(Arrival(mono, arrival))
-                schedule.on_prediction(pred.stamp, arrival)
+                held.on_prediction(pred, now)
             # The arrival tick runs right here, in zenoh's callback thread: handing it to the main
             # thread would add a thread wake-up (~0.1 ms, more on a loaded machine) to every
             # detection's latency. It blocks this subscriber for one tick (~1 ms) at the lidar rate.
@@ -411,11 +604,9 @@ def run(ctx: NodeContext) -> int:
             wake.set()  # the main loop re-reads the schedule (follow-ups, or a deferred arrival)
 
         def on_estimate(est: TargetEstimate) -> None:
+            now = read_clocks()
             with lock:
-                restamped(state, seen, held_clock, Arrival(time.monotonic(), time.time()))
-                if est.status in UPDATED:
-                    seen["update"] = est.stamp
-                seen["cov"] = est.covariance[0][0] + est.covariance[1][1]
+                held.on_estimate(est, now)
 
         # Below the tracker's, if it rehearses too: on two cores it waits for the bridge and the
         # tracker's rehearsal, whose inputs come first (runtime/nodes/rehearsal.py).
@@ -427,7 +618,7 @@ def run(ctx: NodeContext) -> int:
         rehearsal.cue_on(node, FRAME_CUES)  # the lidar frame: the prediction follows in ~1.8 ms
         while not ctx.stop.is_set():
             with lock:
-                due, _ = schedule.next_tick(time.time())
+                due, _ = held.next_tick(read_clocks())
             delay = due - time.time()
             if delay > 0.01 and span_log.due():  # an idle moment: nothing downstream is running
                 span_log.flush()

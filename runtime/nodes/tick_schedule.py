@@ -23,10 +23,14 @@ clock, which the bus admits by up to 0.25 s, put its follow-ups 0.25 s out). A f
 MAX_FOLLOW_UPS follow-ups (a stamp jump of 1e4 s made its median frame period and queued 2e5).
 `fixed` mode is the plain clock: a tick every period, prediction arrivals ignored.
 
-A clock stepped back (NTP) is a new start: a `now` more than `coast_after` periods before the last
+A clock step the caller sees (the controller node, by its monotonic clock) moves every time the
+schedule holds (`shift`), so that it keeps its phase and frame period through it. Unseen, a clock
+stepped back (NTP) is a new start: a `now` more than `coast_after` periods before the last
 tick, or a prediction stamped that much before the newest, drops the schedule's memory. Kept,
 the next tick was due at the old clock's time (100 s back: no tick for 100 s) and every new
-prediction was older than the last one seen.
+prediction was older than the last one seen. A smaller step back is not told from jitter here:
+it delays the next tick by the step (0.15 s back: 0.18 s between two commands, beside the ECU's
+0.2 s timeout), which is why the node shifts the schedule.
 
 A pure core: explicit float times (any clock, the same for stamps and arrivals), no I/O, no threads.
 """
@@ -97,6 +101,18 @@ class TickSchedule:
         self._follow = deque(base + k * self.period - self.lead for k in range(1, n))
         self._coasting = False
 
+    def shift(self, dt: float) -> None:
+        """The clock of every time held moved by dt (a wall clock step the caller measured): they
+        move with it, so the next tick is due when it was, not `dt` later or earlier."""
+        if not math.isfinite(dt) or dt == 0.0:
+            return
+        self._stamps = deque((s + dt for s in self._stamps), maxlen=self._stamps.maxlen)
+        self._follow = deque(f + dt for f in self._follow)
+        if self._last_tick is not None:
+            self._last_tick += dt
+        if self._arrival is not None:
+            self._arrival += dt
+
     def _forget(self) -> None:
         self._stamps.clear()
         self._last_tick = self._arrival = None
@@ -136,7 +152,9 @@ class TickSchedule:
             self._forget()  # the clock was stepped back: a new start
             last = None
         if last is None:
-            return now, "clock"
+            # A prediction that came first after a new start is this tick's: reported as "clock",
+            # its arrival stayed pending and it was ticked again min_gap later.
+            return now, ("clock" if self._arrival is None else "arrival")
         gap = self.min_gap * self.period
         if self.mode == "fixed":
             due = last + self.period
