@@ -75,10 +75,90 @@ def test_a_step_is_measured_to_the_latencies_difference_and_only_a_step_counts(g
     assert abs(measured - step) <= abs(l1 - l0) + 1e-6 * max(1.0, abs(step), gap)
 
 
-def test_min_step_must_be_positive() -> None:
+def test_settle_must_be_positive() -> None:
     for bad in (0.0, -1.0, math.nan, math.inf):
-        with pytest.raises(ValueError, match="min_step_s"):
+        with pytest.raises(ValueError, match="settle_s"):
             StampStep(bad)
+
+
+@pytest.mark.parametrize("late_s", [1.05, 1.2, 1.3])
+def test_a_frame_out_late_and_its_backlog_replaced_is_no_step(late_s: float) -> None:
+    """The perception bridge's one-slot mailbox: a frame held `late_s` by a stall, the frames
+    behind it replaced by the newest. The stamps then run ahead of the monotonic time by the
+    stall with no clock stepped; taken for a step forward (a jump over 1 s onto the reader's
+    clock), it moved the belief 1.2 s on and the track was lost."""
+    s = StampStep()
+    for k in range(10):
+        assert s.observe(T0 + 0.1 * k, _at(100.0 + 0.1 * k + 0.003)) == 0.0
+    assert s.observe(T0 + 1.0, _at(101.0 + late_s)) == 0.0  # frame 10, out late
+    k = 10 + int(late_s / 0.1) + 1  # the newest when the bridge resumed: on time
+    assert s.observe(T0 + 0.1 * k, _at(100.0 + 0.1 * k + 0.003)) == 0.0
+    assert s.observe(T0 + 0.1 * (k + 1), _at(100.0 + 0.1 * (k + 1) + 0.003)) == 0.0
+    assert s.steps == 0 and not s.early and s.lag == 0.0
+
+
+def test_a_step_waits_for_the_stamps_through_a_stall_or_frames_in_flight() -> None:
+    """The reader's step (0.4 s forward, exact) and a frame delivered 0.3 s late after it: the
+    stamps' jump is 0.1 s, not within 0.1 s of the step, and the step was missed for good (the
+    belief 0.4 s off, a new track). Now each frame is of the clock on which it needs the smaller
+    plausible latency."""
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    s.observe(T0 + 0.1, _at(100.1))
+    fwd = T0 - 100.0 + 0.4
+    assert s.observe(T0 + 0.2 + 0.4, _at(100.5, fwd)) == pytest.approx(0.4)  # 0.3 s late
+    assert s.observe(T0 + 0.3 + 0.4, _at(100.5, fwd)) == 0.0  # the burst behind it: no second step
+    assert s.steps == 1
+    # Back 0.4 s, two frames in flight across it (stamped before, out 0.3 s late in a burst), then
+    # the new clock's: the two are of the old clock, `lag` places them on the reader's; the third
+    # steps (before: the step was looked for at the first frame after it and the next only).
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    back = T0 - 100.0 - 0.4
+    assert s.observe(T0 + 0.1, _at(100.4, back)) == 0.0 and s.lag == pytest.approx(-0.4)
+    assert s.observe(T0 + 0.2, _at(100.4, back)) == 0.0 and s.lag == pytest.approx(-0.4)
+    assert s.lag_of(T0 + 0.3 - 0.4, _at(100.4, back)) == 0.0  # what placing asks, observing nothing
+    assert s.observe(T0 + 0.3 - 0.4, _at(100.4, back)) == pytest.approx(-0.4)
+    assert s.lag == 0.0 and s.steps == 1
+    back = T0 - 100.0 - 0.15
+    # A step the stamps never show (a sender on another machine's clock) is forgotten once every
+    # frame stamped before it has come: the frames after are no step, nor placed by it.
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    for k in range(1, 5):
+        assert s.observe(T0 + 0.1 * k, _at(100.0 + 0.1 * k, back)) == 0.0
+        assert s.lag == pytest.approx(-0.15)
+    for k in range(7, 10):
+        assert s.observe(T0 + 0.1 * k, _at(100.0 + 0.1 * k, back)) == 0.0 and s.lag == 0.0
+    assert s.steps == 0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_a_stamp_not_a_number_is_no_step_and_hides_none_after_it(bad: float) -> None:
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    assert s.observe(bad, _at(100.1)) == 0.0 and not s.early and s.lag == 0.0
+    assert s.observe(T0 + 0.2, _at(100.2)) == 0.0
+    assert s.observe(T0 + 0.3 - 3.0, _at(100.3, T0 - 103.0)) == pytest.approx(-3.0)
+    assert s.steps == 1
+
+
+def test_a_frame_ahead_of_the_reader_by_its_jump_is_early() -> None:
+    """A sender that stepped forward (0.2 s, within the stamp guard's 0.25 s) a frame before the
+    reader: that frame is from the reader's future by its jump (`early`), and the reader's own
+    step at the next frame matches the jump. A stall's burst (jumps of a frame period, on time)
+    is not early."""
+    s = StampStep()
+    s.observe(T0, _at(100.0))
+    assert s.observe(T0 + 0.1 + 0.2, _at(100.103)) == 0.0 and s.early
+    assert s.observe(T0 + 0.2 + 0.2, _at(100.203, T0 - 100.0 + 0.2)) == pytest.approx(0.2)
+    assert not s.early and s.steps == 1
+    s = StampStep()
+    s.observe(T0, _at(100.0 + 0.5))  # out 0.5 s late, the next ones behind it in a burst
+    for k in range(1, 6):
+        s.observe(T0 + 0.1 * k + 0.004, _at(100.5 + 0.001 * k))  # a sender 4 ms ahead
+        assert not s.early
+    assert s.steps == 0
 
 
 def _run(name: str, shift: bool | None) -> list[tuple[str, np.ndarray]]:
@@ -202,13 +282,17 @@ def test_a_step_under_a_second_is_one_when_the_readers_own_clock_moved_as_much()
     s = StampStep()
     s.observe(T0, _at(100.0))
     assert s.observe(T0 + 0.1 - 0.7, _at(100.1, T0 - 100.4)) == 0.0
-    # The reader's step matched once only: a stall two frames on is no second step.
+    # Two frames stamped before the step arrived after it, then one of the new clock a stall
+    # late: the step waits for the stamps and is taken once, when they show it; a stall after
+    # that is no second step.
     s = StampStep()
     s.observe(T0, _at(100.0))
-    s.observe(T0 + 0.1, _at(100.1, T0 - 100.4))
-    s.observe(T0 + 0.2, _at(100.2, T0 - 100.4))
-    assert s.observe(T0 + 0.3 - 0.4, _at(100.7, T0 - 100.4)) == 0.0
-    assert s.steps == 0
+    assert s.observe(T0 + 0.1, _at(100.1, T0 - 100.4)) == 0.0
+    assert s.observe(T0 + 0.2, _at(100.2, T0 - 100.4)) == 0.0
+    assert s.observe(T0 + 0.3 - 0.4, _at(100.7, T0 - 100.4)) == pytest.approx(-0.4)
+    assert s.observe(T0 + 0.4 - 0.4, _at(100.71, T0 - 100.4)) == 0.0
+    assert s.observe(T0 + 0.5 - 0.4, _at(101.3, T0 - 100.4)) == 0.0
+    assert s.steps == 1
 
 
 def test_the_pose_history_moves_with_the_clock() -> None:
@@ -243,3 +327,57 @@ def test_a_frame_just_older_than_the_track_is_dropped_and_the_next_one_matches_t
     assert core.stamp_step.steps == 1
     assert all(s not in ("init", None) for s, _ in out[61:]) and all(p is not None for _, p in out[61:])
     assert out[61][1].stamp == pytest.approx(T0 + 6.1 - 0.4)
+
+
+def _carry(stamp_of, arrival_of, n: int = 100):
+    """The shipped tracker core on a target crossing at 1 m/s past a vehicle standing still,
+    frame k stamped `stamp_of(k)` and arriving at `arrival_of(k)` (None: lost): (estimate
+    status, prediction) per frame that arrived, and the core."""
+    core, out = _core(), {}
+    for k in range(n):
+        arrival = arrival_of(k)
+        if arrival is None:
+            continue
+        t = stamp_of(k)
+        det = Detection.hit(t, 4.0, -2.0 + 0.1 * k).model_copy(update={"seq": k})
+        pose = VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0)
+        pred, finish = core.step_prediction_first(det, pose, arrived=arrival)
+        est = finish()
+        out[k] = (None if est is None else est.status, pred)
+    return out, core
+
+
+def test_the_track_carries_through_a_step_with_the_next_frame_out_late() -> None:
+    """The machine's clock 0.4 s forward at frame 60, the first frame after it out 0.3 s late
+    and two more behind it in a burst. Before, the step was missed (the stamps' jump 0.1 s, not
+    within 0.1 s of the reader's 0.4 s): the belief was predicted 0.4 s too far, two detections
+    were rejected and a new track began, its forecasts withheld (the vehicle stopped)."""
+
+    def arrival(k: int) -> Arrival:
+        mono = 50.0 + 0.1 * k + 0.003 + (0.3 if k == 60 else 0.2 if k == 61 else 0.1 if k == 62 else 0.0)
+        return Arrival(mono, mono - 50.0 + T0 + (0.4 if k >= 60 else 0.0))
+
+    out, core = _carry(lambda k: T0 + 0.1 * k + (0.4 if k >= 60 else 0.0), arrival)
+    assert core.stamp_step.steps == 1
+    assert all(s not in ("init", None) for k, (s, _) in out.items() if k > 0), "a new track"
+    assert all(p is not None for k, (_, p) in out.items() if k >= 59), "forecasts withheld"
+    pred = out[70][1]  # on the new clock and where the target will be
+    y_end = -2.0 + 0.1 * 70 + (pred.t[-1] - pred.stamp)
+    assert abs(pred.y[-1] - y_end) < 0.15 and abs(pred.x[-1] - 4.3) < 0.15
+
+
+def test_a_sender_that_steps_forward_first_is_dropped_once_and_the_step_taken_once() -> None:
+    """The sender's clock 0.2 s forward a frame before the tracker's (the bench's processes step
+    milliseconds apart; 0.2 s passes the stamp guard's 0.25 s). Fused, that frame took the jump
+    into the track (here rejected), and the tracker's own step at the next frame moved the track
+    by it again: the next frame was older than the track, dropped (with the vehicle moving, in
+    the scratch rehearsal of the node: two dropped, two rejected, then a new track)."""
+    out, core = _carry(
+        lambda k: T0 + 0.1 * k + (0.2 if k >= 60 else 0.0),
+        lambda k: Arrival(50.0 + 0.1 * k + 0.003, T0 + 0.1 * k + 0.003 + (0.2 if k >= 61 else 0.0)),
+    )
+    assert out[60] == (None, None) and core.ahead_of_clock == 1  # dropped, counted once
+    assert core.stamp_step.steps == 1 and core.behind_track == 0
+    assert all(s not in ("init", "rejected", None) for k, (s, _) in out.items() if k > 60)
+    assert all(p is not None for k, (_, p) in out.items() if k > 60)
+    assert out[61][1].stamp == pytest.approx(T0 + 6.1 + 0.2)

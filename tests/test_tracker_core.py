@@ -141,3 +141,80 @@ def test_a_non_finite_estimate_resets_the_estimator():
         pred, finish = core.step_prediction_first(det, _still(det.stamp))
         assert pred is None and finish() is None
     assert core.estimator.resets == 5 and core.refused["estimate_non_finite"] == 5
+
+
+def test_a_frame_out_late_and_its_backlog_replaced_keep_the_track() -> None:
+    """No clock stepped: frame 40 out 1.2 s late (a stall of the perception bridge), the frames
+    behind it replaced in its one-slot mailbox by the newest. The stamps ran 1.2 s ahead of the
+    monotonic time, which was taken for a step forward: the belief moved 1.2 s on, the next
+    detections were rejected 1.7 m off and a new track began."""
+    from runtime.nodes.stamp_step import Arrival
+
+    core, statuses, last = _core(), {}, None
+    for k in [*range(41), *range(52, 70)]:
+        t = T0 + 0.1 * k
+        mono = 50.0 + 0.1 * k + 0.003 + (1.2 if k == 40 else 0.0)
+        det = Detection.hit(t, 4.0, -2.0 + 0.1 * k).model_copy(update={"seq": k})
+        _pred, finish = core.step_prediction_first(det, _still(t), arrived=Arrival(mono, mono - 50.0 + T0))
+        last = finish()
+        statuses[k] = None if last is None else last.status
+    assert core.stamp_step.steps == 0
+    assert all(s not in ("init", "rejected", None) for k, s in statuses.items() if k > 0), statuses
+    assert last is not None and math.dist((last.x, last.y), (4.3, -2.0 + 0.1 * 69)) < 0.05  # 0.3: the mount
+
+
+def _machine(step_s: float, step_at: float) -> list[tuple[float, float, str | None]]:
+    """The tracker node's frame path (FramePlacer, TrackerCore) on one machine whose wall clock
+    steps by step_s at step_at (real seconds): the vehicle driving at 1 m/s, its poses at 50 Hz
+    and the lidar's frames at 10 Hz stamped on that clock, delivered 1 ms and 4 ms later; a
+    target crossing at 1 m/s. Per detection: (real time, placement error m, estimate status)."""
+    from runtime.estimator.observation import h
+    from runtime.geometry import Pose2D
+    from runtime.nodes.stamp_step import Arrival
+    from runtime.nodes.tracker import FramePlacer
+
+    core = _core()
+    placer = FramePlacer(core.stamp_step, 0.3)
+
+    def wall(r: float) -> float:
+        return T0 + r + (step_s if r >= step_at else 0.0)
+
+    events = [(0.02 * j + 0.001, 0.02 * j, "pose") for j in range(500)]
+    events += [(0.1 * k + 0.005 + 0.004, 0.1 * k + 0.005, "det") for k in range(100)]
+    out = []
+    for arrive, r, kind in sorted(events):
+        arrived = Arrival(50.0 + arrive, wall(arrive))
+        if kind == "pose":
+            placer.add(VehiclePose(stamp=wall(r), x=r, y=0.0, heading=0.0, speed=1.0, steering=0.0), arrived)
+            continue
+        z = h(np.array([r + 5.0, -3.0 + r]), Pose2D(r, 0.0, 0.0), core.estimator.mount)
+        det = Detection.hit(wall(r), float(z[0]), float(z[1])).model_copy(update={"seq": round(r * 10)})
+        placed = placer.place(det, arrived)
+        if placed is None:
+            out.append((r, math.inf, None))
+            continue
+        _pred, finish = core.step_prediction_first(det, placed[1], arrived=arrived)
+        est = finish()
+        out.append((r, abs(placed[1].x - r), None if est is None else est.status))
+    return out
+
+
+def test_a_detection_stamped_before_a_step_is_placed_with_the_pose_at_its_instant() -> None:
+    """The clock steps between a lidar frame's stamp and its arrival, no pose in between: the
+    poses held move with the clock at the frame's arrival, and the frame, stamped on the old
+    clock, was placed at its stamp among them, with the vehicle the step's time off: 0.12-0.4 m
+    after steps of 0.12-0.4 s, rejected by the gate here (with noisy detections, in the scratch
+    rehearsal of the node, 0.12 s back was fused and the estimate went 0.22 m off); after 3 s no
+    pose that far, dropped. Now it is placed at its instant on the new clock."""
+    for step_s in (-0.12, 0.15, 0.4, 3.0):
+        out = _machine(step_s, step_at=6.007)  # frame 60 stamped at 6.005, arriving at 6.009
+        assert all(math.isfinite(err) for r, err, _ in out if r > 1.0), (
+            f"{step_s:+} s: a frame without a pose"
+        )
+        placed = [(r, err, s) for r, err, s in out if r > 1.0 and s is not None]
+        assert any(abs(r - 6.005) < 1e-6 for r, _, _ in placed), f"{step_s}: frame 60 not placed"
+        worst = max(placed, key=lambda row: row[1])
+        assert worst[1] < 0.005, f"{step_s:+} s: placed {worst[1]:.3f} m off at {worst[0]:.3f} s"
+        assert all(s == "updated" for _, _, s in placed), (
+            f"{step_s:+} s: {[row for row in placed if row[2] != 'updated']}"
+        )

@@ -61,3 +61,56 @@ def test_a_detection_without_a_pose_is_counted_not_placed(tmp_path):
         det.put(encode(Detection(stamp=now + 0.01, seq=2, detected=True, x=2.0, y=0.0)))
         wait_for(lambda: estimates, timeout=10, poll_s=0.05)
         assert estimates and dropped("perception/detection", "no_pose") == 1
+
+
+def test_a_detection_ahead_of_the_clock_by_its_jump_is_counted_once_and_the_next_is_placed(tmp_path):
+    """A sender whose clock stepped 0.2 s forward before the tracker's (within the stamp guard's
+    0.25 s): its first frame is from the tracker's future by its jump, dropped and counted as
+    ahead_of_clock (fused, the track would take the step in and again when the tracker's clock
+    steps, runtime/nodes/stamp_step.py); the frames after it, no jump, are estimated."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    deployment = write_deployment(tmp_path, Ports.pick())
+    with (
+        open_router(endpoint),
+        node_process("tracker", deployment, endpoint),
+        open_session(NODE_CONFIG, connect=[endpoint]) as session,
+    ):
+        assert wait_alive(session, "ugv1", "tracker"), "the tracker did not come up"
+        estimates: list[float] = []
+        session.declare_subscriber(
+            key_for("ugv1", "target/estimate"), lambda s: estimates.append(decode_stamp(s.payload.to_bytes()))
+        )
+        det = session.declare_publisher(key_for("ugv1", "perception/detection"))
+        pose = session.declare_publisher(key_for("ugv1", "vehicle/pose"))
+        deadline = time.monotonic() + 10
+        while not det.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+        def dropped(reason: str) -> int:
+            drops = read_counters(session, "ugv1").get("tracker", {}).get("dropped", {})
+            return drops.get("perception/detection", {}).get(reason, 0)
+
+        def frame(seq: int, ahead_s: float) -> float:
+            now = time.time()
+            pose.put(encode(VehiclePose(stamp=now, seq=seq, x=0.0, y=0.0, heading=0.0, speed=0.0,
+                                        steering=0.0)))  # fmt: skip
+            time.sleep(0.05)  # the pose's delivery before the detection's
+            stamp = time.time() + ahead_s
+            det.put(encode(Detection(stamp=stamp, seq=seq, detected=True, x=2.0, y=0.0)))
+            return stamp
+
+        first = frame(1, 0.0)
+        assert wait_for(lambda: first in estimates, timeout=10, poll_s=0.05), "the first frame not estimated"
+        time.sleep(0.05)
+        early = frame(2, 0.2)
+        assert wait_for(lambda: dropped("ahead_of_clock") >= 1, timeout=10, poll_s=0.05), "not counted"
+        later = [frame(3 + k, 0.2) for k in range(3)]
+        assert wait_for(lambda: all(t in estimates for t in later), timeout=10, poll_s=0.05), estimates
+        assert dropped("ahead_of_clock") == 1 and early not in estimates
+        assert dropped("behind_track") == 0 and dropped("no_pose") == 0
+
+
+def decode_stamp(payload: bytes) -> float:
+    from runtime.messages import decode
+
+    return decode("target/estimate", payload).stamp

@@ -9,17 +9,33 @@ step (docs/reliability.md "Wall clock steps"). The monotonic clock does not step
 frames the stamps advance by the monotonic time between their arrivals, give or take the
 difference of their delivery latencies. What is beyond that is the step, to move the belief by.
 
-A gap (frames lost, the target unseen) advances both alike: no step. A delivery stall shows as
-the two frames' latency difference (up to ~0.5 s under load here), so a jump alone is a step only
-beyond MIN_STEP_S, and only onto the reader's clock (the frame after it within MIN_STEP_S of the
-wall clock at its arrival: a replay's stamps, hours old and sent faster or slower than recorded,
-jump against the monotonic clock at every recorded gap without any clock stepping). Below that it
-is a step when the reader's own wall clock moved as much (within AGREE_S) at that frame or one
-frame apart (a frame stamped before the step may arrive after it; a sender may step a moment
-before the reader): the stream and the reader on one machine's clock, as ntpd steps it from
-128 ms and systemd-timesyncd from 0.4 s; the reader's own move is then the exact step. A frame
-that shows such a jump back before the reader's own step is older than the track: the tracker
-drops it (`behind_track`) rather than start a new track on it, and the next frame matches.
+A step is the reader's own: its wall clock moving against the monotonic one between two arrivals
+(`wall_step`, exact), which the stamps then show, the stream and the reader on one machine's
+clock. A jump of the stamps alone is never one: a gap (frames lost, the target unseen) advances
+both alike, and a delivery stall shows as the latency difference of two frames, which the
+perception bridge's one-slot mailbox makes as large as the stall (a frame out 1.2 s late, the
+backlog replaced by the newest: the stamps 1.2 s ahead of the monotonic time, taken for a step
+forward, moved the belief 1.2 s on and the track was lost). Nor is a replay's jump (hours-old
+stamps sent faster or slower than recorded), nor a sender's clock stepping away from the reader's.
+
+Which frames are on the new clock: a frame stamped before the step may arrive after it (in
+flight, or stalled), and shows no jump. The reader's step waits (`pending`) until every frame
+stamped before it has come (`settle_s`, a stall) for the stamps to show it. Each frame meanwhile
+is judged by the delivery latency it would have had on either clock beyond the least-delayed of
+the last second's frames (a latency not much below that, LEAN_S, nor beyond a stall, STALL_S,
+and the frame not before the previous one: frames come in stamp order): on time on one clock
+(within LEAN_S), of that one; late on both, of the one a misjudgement costs least on, a frame
+dropped as older than the track (back, the old clock; forward, the new); if neither fits, of
+none. A frame of the old clock is placed by `lag`: how far its stamp is behind the reader's
+clock, to place it among poses held on the new one. A stall at the step then no longer hides it
+(0.4 s forward with the next frame 0.3 s late: matched to 0.1 s at that frame or the next, it
+was missed, the belief a step off and a new track), nor do two frames in flight. A frame late by
+about the step is not told by arrival times from one on time on the other clock (docs).
+A sender may step a moment before the reader (processes that read one offset file, the bench):
+the jump then comes a frame before the reader's step and matches it there. Such a frame forward
+is from the reader's future by its jump (`early`: the tracker drops it, so that what it holds is
+all of the old clock when the step comes, not moved by the step twice; back, older than the
+track, it drops it as `behind_track`).
 
 `wall_step` is the other side, for a node that holds what it received (the controller): how far
 its own wall clock stepped since, against the monotonic one, so that what it holds can be
@@ -31,18 +47,32 @@ Pure: the arrival times are given.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NamedTuple
 
-# Below this a stamp jump between two arrivals alone is not told apart from a delivery stall
-# (0.3-0.5 s seen under load); the pose history's CLOCK_STEP_S (1 s) draws the same line.
+# A frame this much older than the track is of another track or another clock, not a late frame
+# (late frames: 0.3-0.5 s under load); the pose history's CLOCK_STEP_S (1 s) draws the same line.
 MIN_STEP_S = 1.0
 # The reader's own wall clock moving this much against the monotonic clock between two arrivals
 # is a step: slewing moves it by at most 0.5 ms/s (ntpd) or 83 ms/s (chrony's ceiling), a few
 # milliseconds between frames; over a long gap the slew itself, which the stamps then share.
 MIN_WALL_STEP_S = 0.1
-# A jump of the stamps and the reader's own step agree within this: consecutive frames' latencies
-# differ by milliseconds, short of a stall.
+# A jump of the stamps and the reader's own step agree within this, a frame apart: consecutive
+# frames' latencies differ by milliseconds, short of a stall.
 AGREE_S = 0.1
+# The longest delivery stall told apart from a step (0.3-0.5 s seen under load), and the most a
+# step waits for the stamps to show it (frames in flight or stalled across it arrive by then).
+STALL_S = 0.5
+SETTLE_S = STALL_S
+# How much faster than the least-delayed recent frame a frame may have been delivered, and how
+# late it may be and still be on time: latency jitter between unstalled frames is milliseconds.
+LEAN_S = 0.05
+# Stamps in arrival order may tie to this, not go back (rounding of epoch seconds).
+ORDER_SLACK_S = 1e-3
+# Latencies are judged against the least of the last this many frames' (1 s at 10 Hz): the last
+# frame before a step may itself have come late, at the tail of a burst after a stall (0.1 s late,
+# a step of 0.6 s back was missed and the track lost).
+FLOOR_FRAMES = 10
 
 
 class Arrival(NamedTuple):
@@ -81,42 +111,134 @@ class WallClockWatch:
         return step
 
 
+class _Pending(NamedTuple):
+    """The reader's own step the stamps have not shown yet."""
+
+    step: float
+    stamp: float  # the last frame before it: its stamp and arrival
+    mono: float
+    since: float  # the monotonic time it was seen
+
+
+class _Verdict(NamedTuple):
+    step: float
+    lag: float
+    early: bool
+    pending: _Pending | None  # after the frame
+    jump: float  # to remember, unmatched
+    before: bool = False  # the step came a frame before (a sender first): that frame is of the new clock
+
+
 class StampStep:
     """`observe(stamp, arrival)` for each frame in arrival order: the step of the stamps' clock
-    since the previous frame (0.0 for none)."""
+    since the previous frame (0.0 for none); after it `lag` (the frame's stamp is that far behind
+    the reader's clock, stamped before its step: its instant on the reader's clock is stamp + lag)
+    and `early` (the frame jumped ahead of the reader by a step the reader has not made yet).
+    `lag_of(stamp, arrival)`: the `lag` that observing the frame would give, observing nothing."""
 
-    def __init__(self, min_step_s: float = MIN_STEP_S) -> None:
-        if not (math.isfinite(min_step_s) and min_step_s > 0):
-            raise ValueError(f"min_step_s must be a positive number, got {min_step_s!r}")
-        self.min_step_s = min_step_s
+    def __init__(self, settle_s: float = SETTLE_S) -> None:
+        if not (math.isfinite(settle_s) and settle_s > 0):
+            raise ValueError(f"settle_s must be a positive number, got {settle_s!r}")
+        self.settle_s = settle_s
         self.steps = 0  # steps seen
+        self.lag = 0.0
+        self.early = False
         self._last: tuple[float, Arrival] | None = None  # the previous frame's stamp and arrival
-        # At the previous frame, unmatched: the reader's own step, and the stamps' jump.
-        self._own = 0.0
-        self._jump = 0.0
+        self._jump = 0.0  # the previous frame's jump, unmatched
+        self._pending: _Pending | None = None
+        # stamp - arrival.mono of the last frames on the clock the stamps were last known on: the
+        # largest is the least-delayed frame's
+        self._offsets: deque[float] = deque(maxlen=FLOOR_FRAMES)
 
     def observe(self, stamp: float, arrival: Arrival) -> float:
-        last, self._last = self._last, (stamp, arrival)
+        v = self._judge(stamp, arrival)
+        step, self.lag, self.early, self._pending, self._jump = v.step, v.lag, v.early, v.pending, v.jump
+        self._last = (stamp, arrival)
+        if step:
+            self.steps += 1
+            # onto the new clock; a sender's early frame, the newest, was on it already
+            old = list(self._offsets)[:-1] if v.before else list(self._offsets)
+            moved = [o + step for o in old] + list(self._offsets)[len(old) :]
+            self._offsets = deque(moved, maxlen=FLOOR_FRAMES)
+        offset = stamp - arrival.mono
+        # the clock of the frames kept (a stamp not a number would be every later frame's floor)
+        if (step or self._pending is None or self.lag) and math.isfinite(offset):
+            self._offsets.append(offset)
+        return step
+
+    def lag_of(self, stamp: float, arrival: Arrival) -> float:
+        return self._judge(stamp, arrival).lag
+
+    def _judge(self, stamp: float, arrival: Arrival) -> _Verdict:
+        """What observing the frame gives; pure."""
+        last = self._last
         if last is None:
-            return 0.0
+            return _Verdict(0.0, 0.0, False, None, 0.0)
         jump = (stamp - last[0]) - (arrival.mono - last[1].mono)
         own = wall_step(last[1], arrival)
-        # The reader's step and the stamps' jump at this frame, or one of them at the frame
-        # before: a frame stamped before the step may arrive after it (the jump comes a frame
-        # after the reader's step), and a sender may step before the reader (the jump a frame
-        # before). `not ... >`: NaN is no step.
-        for o, j in ((own, jump), (self._own, jump), (own, self._jump)):
-            if o and abs(j) > MIN_WALL_STEP_S and abs(j - o) <= AGREE_S:
-                self._own = self._jump = 0.0
-                self.steps += 1
-                return o
-        self._own, self._jump = own, jump
-        if not abs(jump) > self.min_step_s or not abs(arrival.wall - stamp) < self.min_step_s:
-            return 0.0
-        self._own = self._jump = 0.0
-        self.steps += 1
-        return jump
+        pending = self._pending
+        if own and pending is not None and self._late(pending, arrival):
+            pending = None  # a new step: the last one's frames are all in
+        if own and pending is None:
+            # A sender that stepped a moment before the reader: the jump came a frame before.
+            # `not ... >`: NaN is no step.
+            if abs(self._jump) > MIN_WALL_STEP_S and abs(self._jump - own) <= AGREE_S:
+                return _Verdict(own, 0.0, False, None, 0.0, before=True)
+            pending = _Pending(own, last[0], last[1].mono, arrival.mono)
+        elif own:
+            pending = pending._replace(step=pending.step + own)  # stepped again before the stamps did
+        if pending is not None:
+            p = pending.step
+            if not abs(p) > MIN_WALL_STEP_S:
+                return _Verdict(0.0, 0.0, False, None, 0.0)  # stepped back where it was
+            # Its latency beyond the least of the last frames', if of the new clock or the old;
+            # None where its instant would come before the previous frame's (frames come in
+            # order), or for the old clock once a frame stamped on it would have arrived.
+            floor = max(self._offsets, default=pending.stamp - pending.mono)
+            shown = (stamp - arrival.mono) - floor
+            late = self._late(pending, arrival)
+            on_new = p - shown if stamp - p >= last[0] - ORDER_SLACK_S else None
+            on_old = -shown if stamp >= last[0] - ORDER_SLACK_S and not late else None
+            new = _likelier(on_new, on_old, p > 0, wide=last[1].mono == pending.mono)
+            if new:
+                return _Verdict(p, 0.0, False, None, 0.0)
+            if new is None and late:
+                return _Verdict(0.0, 0.0, False, None, 0.0)  # the stamps did not follow: another clock's
+            return _Verdict(0.0, p if new is False else 0.0, False, pending, 0.0)
+        # Ahead of the reader by its jump: its sender stepped forward first (no stall makes a
+        # frame younger than zero on one clock; a burst after one, from a sender a few ms ahead,
+        # is as many ms in the future, not LEAN_S).
+        early = MIN_WALL_STEP_S < jump < math.inf and stamp - arrival.wall >= max(jump - AGREE_S, LEAN_S)
+        return _Verdict(0.0, 0.0, early, None, jump)
+
+    def _late(self, pending: _Pending, arrival: Arrival) -> bool:
+        """Past the time by which every frame stamped before the step has arrived."""
+        return not arrival.mono - pending.since <= self.settle_s
 
     def reset(self) -> None:
         self._last = None
-        self._own = self._jump = 0.0
+        self._jump = 0.0
+        self._pending = None
+        self._offsets.clear()
+        self.lag = 0.0
+        self.early = False
+
+
+def _likelier(on_new: float | None, on_old: float | None, forward: bool, wide: bool) -> bool | None:
+    """True for the new clock, False for the old, None for neither, from the frame's latency
+    beyond the least recent one's on each (None: not on that clock). On time on one (within
+    LEAN_S): that one. Else the one a misjudgement costs least on, if its latency is plausible
+    (not much below the least, at most a stall): back, the old (a frame of the new clock taken for
+    one of the old is older than the track, dropped); forward, the new (one of the old taken for
+    the new is older than the moved track, dropped); else the other. `wide` (the successor of the
+    last frame before the step): within a stall either way if neither fits, that frame may have
+    been the late one."""
+    for v, is_new in ((on_old, False), (on_new, True)):
+        if v is not None and abs(v) <= LEAN_S:
+            return is_new
+    order = ((on_new, True), (on_old, False)) if forward else ((on_old, False), (on_new, True))
+    for floor in (-LEAN_S, -STALL_S) if wide else (-LEAN_S,):
+        for v, is_new in order:
+            if v is not None and floor <= v <= STALL_S:
+                return is_new
+    return None

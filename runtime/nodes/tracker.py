@@ -117,6 +117,7 @@ class TrackerCore:
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
         self.behind_track = 0  # frames dropped as older than the track (below)
+        self.ahead_of_clock = 0  # frames dropped as ahead of this machine's clock by a step (below)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
         # Payloads withheld because they cannot or must not be built, by reason: prediction_invalid,
@@ -167,6 +168,12 @@ class TrackerCore:
                         "the track's times moved with it",
                         step, det.seq, self.stamp_step.steps,
                     )  # fmt: skip
+            if self.stamp_step.early:
+                # Its sender stepped forward a moment before us (runtime/nodes/stamp_step.py):
+                # fused, the track took in the step once and then again when our clock made it,
+                # and stood ~1 s; dropped, the next frame matches the step and all held moves.
+                self.ahead_of_clock += 1
+                return None, lambda: None
             last = self.last_stamp
             if last is not None and 0.0 < last - det.stamp < MIN_STEP_S:
                 # Older than the track by less than a step tells from a stall: a sender's clock a
@@ -274,6 +281,42 @@ class TrackerCore:
             return None
 
 
+class FramePlacer:
+    """The vehicle's poses held, on this machine's wall clock, and the pose a detection is placed
+    with: the one at the detection's instant on that clock (the node's lock held around each call).
+
+    When the clock steps, the poses held move with it (`PoseHistory.shift`), at the first pose or
+    detection after the step. A detection stamped before the step and arriving after it (in
+    flight or stalled) is on the old clock: the core's StampStep says by how much (`lag_of`), and
+    it is placed at its stamp plus that; placed at its stamp, the pose was the step's time off
+    (0.12 m at 1 m/s after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m forward).
+    """
+
+    def __init__(self, stamps: StampStep, max_age_s: float) -> None:
+        self.poses = PoseHistory()
+        self.max_age_s = max_age_s
+        self._stamps = stamps
+        self._clock = WallClockWatch()  # the clock the poses held are stamped on
+
+    def follow_clock(self, now: Arrival) -> None:
+        step = self._clock.step(now)
+        if step:  # the poses held are stamped on the old clock
+            self.poses.shift(step)
+        self._clock.mark(now)
+
+    def add(self, pose: VehiclePose, arrived: Arrival) -> None:
+        self.follow_clock(arrived)
+        self.poses.add(pose)
+
+    def place(self, det: Detection, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
+        """The poses used and the vehicle's state at the detection's instant; None when no pose
+        within max_age_s of it (the frame cannot be placed)."""
+        self.follow_clock(arrived)  # a detection may come first after a step
+        t = det.stamp + self._stamps.lag_of(det.stamp, arrived)
+        used = self.poses.at(t, self.max_age_s)
+        return None if used is None else (used, state_at(used, t))
+
+
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
@@ -287,9 +330,8 @@ def run(ctx: NodeContext) -> int:
     # The newest detection and the pose it was placed with; the last one the twin was given.
     latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
     lock = threading.Lock()
-    poses = PoseHistory()
-    pose_clock = WallClockWatch()  # the clock the poses held are stamped on
     max_pose_age = dep.control.pose_timeout_s
+    placer = FramePlacer(core.stamp_step, max_pose_age)
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
     # A warm spare runs the same core on the same inputs in the shadow of the active tracker
@@ -310,18 +352,10 @@ def run(ctx: NodeContext) -> int:
         pub_pred = node.publisher("target/prediction")
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
-        def follow_clock(now: Arrival) -> None:
-            """Move the poses held with this machine's clock if it stepped since (caller holds lock)."""
-            step = pose_clock.step(now)
-            if step:  # the poses held are stamped on the old clock
-                poses.shift(step)
-            pose_clock.mark(now)
-
         def on_pose(pose: VehiclePose) -> None:
             arrived = Arrival(time.monotonic(), time.time())
             with lock:
-                follow_clock(arrived)
-                poses.add(pose)
+                placer.add(pose, arrived)
 
         def checked_estimate(
             det: Detection, pose: VehicleState, finish: Callable[[], TargetEstimate | None]
@@ -363,20 +397,19 @@ def run(ctx: NodeContext) -> int:
             arrived = Arrival(time.monotonic(), spans.t_in)  # t_in: the wall clock at arrival
             rehearsal.served()
             with lock:
-                follow_clock(arrived)  # a detection may come first after a step: place it on the new clock
-                used = poses.at(det.stamp, max_pose_age)
-                behind = core.behind_track
-                if used is not None:
-                    # The pose at the frame's own stamp (runtime/nodes/pose_history.py), as lockstep.
-                    pose = state_at(used, det.stamp)
+                # The pose at the frame's own instant (runtime/nodes/pose_history.py), as lockstep.
+                placed = placer.place(det, arrived)
+                behind, ahead = core.behind_track, core.ahead_of_clock
+                if placed is not None:
+                    used, pose = placed
                     pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived)
                     latest["det"], latest["pose"], latest["arrived"] = det, pose, arrived
-                behind = core.behind_track - behind
+                behind, ahead = core.behind_track - behind, core.ahead_of_clock - ahead
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
-                if used is not None:
+                if placed is not None:
                     checked_estimate(det, pose, finish)
                 return
-            if used is None:  # no trustworthy pose for this frame: it cannot be placed
+            if placed is None:  # no trustworthy pose for this frame: it cannot be placed
                 node.count_drop(
                     "perception/detection", "no_pose", f"detection {det.seq}: no pose within {max_pose_age} s"
                 )
@@ -384,6 +417,13 @@ def run(ctx: NodeContext) -> int:
             if behind:  # older than the track (TrackerCore.step_prediction_first)
                 node.count_drop(
                     "perception/detection", "behind_track", f"detection {det.seq}: older than the track"
+                )
+                return
+            if ahead:  # ahead of this machine's clock by a step it has not made yet (the same)
+                node.count_drop(
+                    "perception/detection",
+                    "ahead_of_clock",
+                    f"detection {det.seq}: ahead of this machine's clock by a step",
                 )
                 return
             spans.mark("step")
