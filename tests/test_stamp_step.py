@@ -244,15 +244,15 @@ def test_the_wall_clocks_own_step_is_what_it_moved_beyond_the_monotonic_one() ->
 
 def test_the_controller_restamps_what_it_holds_onto_its_stepped_clock() -> None:
     from runtime.messages import TargetPrediction
-    from runtime.nodes.controller import restamped
-    from runtime.nodes.stamp_step import WallClockWatch
+    from runtime.nodes.controller import HeldClocks, restamped
 
     pose = VehiclePose(stamp=T0, x=1.0, y=2.0, heading=0.0, speed=1.0, steering=0.0)
     pred = TargetPrediction(stamp=T0, t=(T0, T0 + 0.1), x=(1.0, 1.1), y=(0.0, 0.0), method="bt_blend")
     state = {"pose": pose, "pred": pred, "arrival": T0 + 0.002}
     seen = {"update": T0, "cov": 0.01}
-    clock = WallClockWatch()
-    clock.mark(Arrival(100.0, T0 + 0.002))
+    clock = HeldClocks()
+    for watch in (clock.pose, clock.pred, clock.update):
+        watch.mark(Arrival(100.0, T0 + 0.002))
     assert restamped(state, seen, clock, Arrival(100.05, T0 + 0.052)) == 0.0  # no step: nothing moves
     assert state["pred"] is pred and seen["update"] == T0
     step = restamped(state, seen, clock, Arrival(100.06, T0 + 0.062 - 3.0))  # the machine's clock 3 s back

@@ -98,37 +98,16 @@ def _offset(at: Arrival) -> float:
     return at.wall - at.mono
 
 
-class HeldClock:
-    """The wall clock one input the node holds is stamped on: WallClockWatch's contract (`mark`
-    the clock it arrived on, `step(now)` for how far the node's clock moved since, after which it
-    reads the new clock), from RESTAMP_FROM_S. One per input, so that a step is measured from that
-    input's own clock: with one watch marked at every pose, the steps under the threshold between
-    poses were forgotten at each while the prediction held across them moved by all of them."""
-
-    def __init__(self) -> None:
-        self._on: Arrival | None = None
-
-    def mark(self, on: Arrival) -> None:
-        self._on = on
-
-    def step(self, now: Arrival) -> float:
-        on = self._on
-        if on is None:
-            return 0.0
-        step = _offset(now) - _offset(on)
-        if not abs(step) > RESTAMP_FROM_S:  # `not >`: a clock that reads NaN is no step
-            return 0.0
-        self._on = Arrival(on.mono, on.wall + step)
-        return step
-
-
 class HeldClocks:
-    """A HeldClock for each input the node holds (the pose, the prediction, the estimate's last
-    update), and the node's own clock as it reads it at every call (`read`): its steps, and the
-    clock an input arriving after a step forward was stamped on (`stamped_on`)."""
+    """The wall clock each input the node holds (the pose, the prediction, the estimate's last
+    update) is stamped on, a WallClockWatch from RESTAMP_FROM_S each, and the node's own clock as
+    it reads it at every call (`read`): its steps, and the clock an input arriving after a step
+    forward was stamped on (`stamped_on`). One watch per input, so that a step is measured from
+    that input's own clock: with one watch marked at every pose, the steps under the threshold
+    between poses were forgotten at each while the prediction held across them moved by all."""
 
     def __init__(self) -> None:
-        self.pose, self.pred, self.update = HeldClock(), HeldClock(), HeldClock()
+        self.pose, self.pred, self.update = (WallClockWatch(RESTAMP_FROM_S) for _ in range(3))
         self._read: Arrival | None = None  # the previous read
         # The latest step, if forward: the last read before it and the read that saw it.
         self._forward: tuple[Arrival, Arrival] | None = None
@@ -174,24 +153,18 @@ class HeldClocks:
 
 
 def restamped(
-    state: dict[str, object],
-    seen: dict[str, float | None],
-    clock: HeldClocks | WallClockWatch,
-    now: Arrival,
+    state: dict[str, object], seen: dict[str, float | None], clock: HeldClocks, now: Arrival
 ) -> float:
     """Move what the node holds onto its wall clock's new time if that stepped since it was
     stamped: the pose, the prediction (stamp and forecast times) with its arrival, and the last
-    update the governor counts from. `clock`: a HeldClock for each (the node's), or one watch for
-    all of them (runtime/nodes/stamp_step.py). The largest step moved by, or 0.0.
+    update the governor counts from, each by its own watch in `clock`. The largest step moved by,
+    or 0.0.
 
     Why: through a step of the whole machine's clock (NTP) the held prediction read 3 s ahead of
     the new clock (or behind it), stale for one tick: a standby command, the ECU braking for it.
     What was held is as old as the monotonic clock says whichever clock stepped; restamped, it is
     judged by that. What arrives after the step carries its sender's clock (`HeldClocks.stamped_on`)."""
-    if isinstance(clock, HeldClocks):
-        pose_step, pred_step, update_step = clock.pose.step(now), clock.pred.step(now), clock.update.step(now)
-    else:
-        pose_step = pred_step = update_step = clock.step(now)
+    pose_step, pred_step, update_step = clock.pose.step(now), clock.pred.step(now), clock.update.step(now)
     pose, pred, update = state["pose"], state["pred"], seen["update"]
     if pose_step and isinstance(pose, VehiclePose):
         state["pose"] = pose.model_copy(update={"stamp": pose.stamp + pose_step})

@@ -92,10 +92,11 @@ def wall_step(since: Arrival, now: Arrival) -> float:
 
 class WallClockWatch:
     """What a node holds, and the wall clock it was stamped on: `mark(now)` when something
-    arrives, `step(now)` for how far the wall clock stepped since (`wall_step`; 0.0 for none, or
-    nothing marked), after which the watch reads the new clock."""
+    arrives, `step(now)` for how far the wall clock stepped since (as `wall_step`, from
+    `min_step_s`; 0.0 for none, or nothing marked), after which the watch reads the new clock."""
 
-    def __init__(self) -> None:
+    def __init__(self, min_step_s: float = MIN_WALL_STEP_S) -> None:
+        self.min_step_s = min_step_s
         self._since: Arrival | None = None
 
     def mark(self, now: Arrival) -> None:
@@ -105,9 +106,10 @@ class WallClockWatch:
         since = self._since
         if since is None:
             return 0.0
-        step = wall_step(since, now)
-        if step:
-            self._since = Arrival(since.mono, since.wall + step)
+        step = (now.wall - now.mono) - (since.wall - since.mono)
+        if not abs(step) > self.min_step_s:  # `not >`: a clock that reads NaN is no step
+            return 0.0
+        self._since = Arrival(since.mono, since.wall + step)
         return step
 
 
