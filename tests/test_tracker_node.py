@@ -1,4 +1,5 @@
-"""The tracker node as a process: a detection no pose can place is a counted drop (no_pose).
+"""The tracker node as a process: a detection no pose can place is a counted drop (no_pose), and
+one ahead of its clock by a step it has not made yet too (ahead_of_clock).
 
 Hermetic: an in-process router on a free loopback port, the node as a child process in its own
 process group (tests/node_process.py ends it by its pid whatever happens), multicast scouting off
@@ -8,6 +9,10 @@ process group (tests/node_process.py ends it by its pid whatever happens), multi
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
 
 from runtime.bus.router import open_router
 from runtime.bus.session import open_session
@@ -20,7 +25,10 @@ from tests.waiting import wait_for
 NODE_CONFIG = DEPLOY / "zenoh" / "node.json5"
 
 
-def test_a_detection_without_a_pose_is_counted_not_placed(tmp_path):
+@contextmanager
+def tracker_bench(tmp_path: Path, on_estimate: Callable[[bytes], None]) -> Iterator[tuple[Any, Any, Any]]:
+    """A router, the tracker node and a session that feeds it: (session, detection publisher,
+    pose publisher), the detections' matched; every target/estimate payload to `on_estimate`."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     deployment = write_deployment(tmp_path, Ports.pick())
     with (
@@ -29,15 +37,20 @@ def test_a_detection_without_a_pose_is_counted_not_placed(tmp_path):
         open_session(NODE_CONFIG, connect=[endpoint]) as session,
     ):
         assert wait_alive(session, "ugv1", "tracker"), "the tracker did not come up"
-        estimates: list[bytes] = []
         session.declare_subscriber(
-            key_for("ugv1", "target/estimate"), lambda s: estimates.append(s.payload.to_bytes())
+            key_for("ugv1", "target/estimate"), lambda s: on_estimate(s.payload.to_bytes())
         )
         det = session.declare_publisher(key_for("ugv1", "perception/detection"))
         pose = session.declare_publisher(key_for("ugv1", "vehicle/pose"))
         deadline = time.monotonic() + 10
         while not det.matching_status.matching and time.monotonic() < deadline:
             time.sleep(0.01)
+        yield session, det, pose
+
+
+def test_a_detection_without_a_pose_is_counted_not_placed(tmp_path):
+    estimates: list[bytes] = []
+    with tracker_bench(tmp_path, estimates.append) as (session, det, pose):
         now = time.time()
         det.put(encode(Detection(stamp=now, seq=1, detected=True, x=2.0, y=0.0)))  # no pose yet
 
@@ -68,23 +81,12 @@ def test_a_detection_ahead_of_the_clock_by_its_jump_is_counted_once_and_the_next
     0.25 s): its first frame is from the tracker's future by its jump, dropped and counted as
     ahead_of_clock (fused, the track would take the step in and again when the tracker's clock
     steps, runtime/nodes/stamp_step.py); the frames after it, no jump, are estimated."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    deployment = write_deployment(tmp_path, Ports.pick())
-    with (
-        open_router(endpoint),
-        node_process("tracker", deployment, endpoint),
-        open_session(NODE_CONFIG, connect=[endpoint]) as session,
-    ):
-        assert wait_alive(session, "ugv1", "tracker"), "the tracker did not come up"
-        estimates: list[float] = []
-        session.declare_subscriber(
-            key_for("ugv1", "target/estimate"), lambda s: estimates.append(decode_stamp(s.payload.to_bytes()))
-        )
-        det = session.declare_publisher(key_for("ugv1", "perception/detection"))
-        pose = session.declare_publisher(key_for("ugv1", "vehicle/pose"))
-        deadline = time.monotonic() + 10
-        while not det.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.01)
+    estimates: list[float] = []
+
+    def on_estimate(payload: bytes) -> None:
+        estimates.append(decode_stamp(payload))
+
+    with tracker_bench(tmp_path, on_estimate) as (session, det, pose):
 
         def dropped(reason: str) -> int:
             drops = read_counters(session, "ugv1").get("tracker", {}).get("dropped", {})
