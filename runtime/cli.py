@@ -23,6 +23,7 @@ from runtime.config import parse_assignments
 from runtime.errors import ConfigError
 
 if TYPE_CHECKING:
+    from runtime.launch.spec import LaunchSpec
     from runtime.nodes.settings import Deployment
 
 console = Console(stderr=True)
@@ -219,10 +220,31 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from runtime.launch.supervisor import Supervisor, install_stop_handlers
 
     spec = load_launch(args.file)
+    if args.check:
+        return _preflight(spec, args.file)
     stop = threading.Event()
     install_stop_handlers(stop)
     sup = Supervisor(spec, router_endpoint=args.router, log_dir=Path(args.log_dir) if args.log_dir else None)
     return sup.run(stop)
+
+
+def _preflight(spec: LaunchSpec, source: str) -> int:
+    """`ugv launch FILE --check`: the preflight table; 1 if any check fails (nothing started)."""
+    from runtime.launch.preflight import preflight
+
+    checks = preflight(spec)
+    style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
+    table = Table(title=f"preflight: {source}")
+    for col in ("check", "status", "detail"):
+        table.add_column(col, overflow="fold")
+    for c in checks:
+        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", c.detail)
+    Console().print(table)
+    failed = sum(c.status == "fail" for c in checks)
+    warned = sum(c.status == "warn" for c in checks)
+    verdict = ": not ready to launch" if failed else ""
+    print(f"{len(checks)} checks: {failed} failed, {warned} warnings{verdict}")
+    return 1 if failed else 0
 
 
 _STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
@@ -704,6 +726,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="launch TOML (e.g. deploy/launch/sim.toml)")
     p.add_argument("--router", help="override the router endpoint (tcp/127.0.0.1:PORT)")
     p.add_argument("--log-dir", help="write each process's log here")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="preflight: check the files, the clock, the CAN interface, ports and permissions; start nothing",
+    )
     p.set_defaults(func=cmd_launch)
 
     chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
