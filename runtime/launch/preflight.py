@@ -88,12 +88,21 @@ def _can_interface(channel: str) -> str | None:
         return None
 
 
+CAP_SYS_NICE = 23  # linux/capability.h
+
+
 def _realtime_allowed() -> bool:
-    """Whether this process may take SCHED_FIFO (root, CAP_SYS_NICE or an RLIMIT_RTPRIO)."""
+    """Whether this process may take SCHED_FIFO: CAP_SYS_NICE in its effective set (root has it;
+    a unit may grant it, AmbientCapabilities=) or an RLIMIT_RTPRIO above 0."""
     import resource
 
-    if os.geteuid() == 0:
-        return True
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("CapEff:") and int(line.split()[1], 16) >> CAP_SYS_NICE & 1:
+                return True
+    except (OSError, ValueError, IndexError):
+        if os.geteuid() == 0:
+            return True
     soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
     return soft == resource.RLIM_INFINITY or soft > 0
 
