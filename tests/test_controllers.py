@@ -237,14 +237,20 @@ def test_cascade_keeps_a_turn_within_the_lateral_acceleration_limit(vp: VehicleP
 
 
 @pytest.mark.parametrize("name", ["mpc", "pp"])
-def test_turning_round_stays_near_the_lateral_acceleration_limit(name: str, vp: VehicleParams) -> None:
-    """Facing away from a target behind, at rest: the vehicle turns round and rejoins, its body's
-    lateral acceleration (speed x yaw rate) near the limit (the speed loop lags the command by
-    speed_tau: a transient above it); with the bound lifted the same run reaches 4-5 m/s^2."""
+@pytest.mark.parametrize(
+    "start", [(-5.0, 0.0, math.pi), (0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi)]
+)
+def test_turning_round_stays_within_the_lateral_acceleration_limit(
+    name: str, start: tuple[float, float, float], vp: VehicleParams
+) -> None:
+    """Facing away from a target behind or beside, at rest: the vehicle turns round and rejoins,
+    its body's lateral acceleration (speed x yaw rate) within the limit: the speed for the
+    steering, and the steering for the speed (with the speed's bound alone the ECU's lag let it
+    reach 2.1-3.2 m/s^2); with the bound lifted the same runs reach 2.7-5.4 m/s^2."""
 
     def turn(params: VehicleParams) -> tuple[float, Run]:
         ctrl = make_controller(name, None, params)
-        run = closed_loop(ctrl, line(1.0), params, 25.0, start=(-5.0, 0.0, math.pi), speed=0.0)
+        run = closed_loop(ctrl, line(1.0), params, 25.0, start=start, speed=0.0)
         v = np.array([s.speed for s in run.states])
         r = np.gradient(np.unwrap([s.heading for s in run.states]), run.t)
         return float(np.abs(v * r).max()), run
@@ -253,9 +259,36 @@ def test_turning_round_stays_near_the_lateral_acceleration_limit(name: str, vp: 
     bounded, run = turn(vp)
     lax = vp.model_copy(update={"drive": vp.drive.model_copy(update={"max_lateral_accel": 100.0})})
     free, _ = turn(lax)
-    assert free > 2.0 * limit, f"{name}: {free:.2f} m/s^2 unbounded: the case does not test the bound"
-    assert bounded < 1.5 * limit, f"{name}: {bounded:.2f} m/s^2 against a limit of {limit:g}"
+    assert free > 1.3 * limit, f"{name}: {free:.2f} m/s^2 unbounded: the case does not test the bound"
+    assert bounded < 1.03 * limit, f"{name}: {bounded:.2f} m/s^2 against a limit of {limit:g}"
     assert run.errors[-20:].max() < 0.5, f"{name}: not rejoined ({run.errors[-1]:.2f} m off at the end)"
+
+
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+def test_the_steering_grows_only_within_what_the_speed_allows(name: str, vp: VehicleParams) -> None:
+    """At 2.5 m/s beside a target's path 4 m to the left, the law asks for a sharp turn; the
+    lateral limit allows 0.19 rad there. Every command's steering beyond the last one's stays
+    within the bound of the speed (commanded or measured), and the speed comes down so that the
+    turn can tighten: both sides of the limit, fed back as a vehicle that does what it is told."""
+    ctl = make_controller(name, None, vp)
+    target = line(1.0, 0.0)
+    x, y, heading, speed, steer = 0.0, -4.0, 0.0, vp.drive.max_speed, 0.0
+    casc = SpeedCascade(CascadeParams(), vp, 0.05)  # its bound, for the check
+    wheelbase = vp.geometry.wheelbase
+    grew, slowest, tightest = 0, speed, 0.0
+    for k in range(40):
+        t = k * 0.05
+        out = ctl.step(VehicleState(t, x, y, heading, speed, steer), target(t))
+        v, d = out.command.speed, out.command.steer
+        if abs(d) > abs(steer) + 1e-12:
+            grew += 1
+            assert abs(d) <= casc.turn_steer_limit(max(v, speed)) + 1e-9, (k, v, d)
+        x, y = x + speed * 0.05 * math.cos(heading), y + speed * 0.05 * math.sin(heading)
+        heading += speed * 2.0 * math.tan(steer) / wheelbase * 0.05
+        speed, steer = v, d
+        slowest, tightest = min(slowest, v), max(tightest, abs(d))
+    assert grew > 3, "the steering never grew: the case does not test the bound"
+    assert slowest < 1.0 and tightest > 1.2 * casc.turn_steer_limit(vp.drive.max_speed)
 
 
 def test_cascade_feeds_forward_the_speed_in_a_turn(vp: VehicleParams) -> None:

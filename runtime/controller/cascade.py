@@ -8,12 +8,13 @@
 
 The last bound is the vehicle's lateral acceleration limit (`drive.max_lateral_accel`): turning
 round at the lock towards a target found behind, the gap asked for the speed limit (2.1 m/s on the
-1.1 m radius of the lock, 4 m/s^2; up to 5.5 m/s^2 over `ugv bench rejoin`'s starts), where the
-paper's runs stay below 1.6 m/s^2. It reads the larger of the steering measured and the law's
-last command, which the servo is still turning to, not the one about to be commanded (the MPC
-needs the speed before it plans the steering); the command comes down to it at the deceleration
-limit and the ECU's speed loop lags that (speed_tau), so in a sudden turn at speed the vehicle
-passes the limit for a moment.
+1.1 m radius of the lock, 4 m/s^2; up to 5.6 m/s^2 over `ugv bench rejoin`'s starts), where the
+paper's runs stay below 1.6 m/s^2. `step(steer=...)` reads the steering the law wants (Pure
+Pursuit: this step's; the MPC, which needs the speed before it plans: its last command, one
+increment more while its plan presses on the bound), and the laws bound the steering by the speed
+commanded or measured in turn (`turn_steer_limit`): a turn tightens only as the speed comes down,
+at the deceleration limit. With the speed's side alone the ECU's lag let the vehicle pass the
+limit (3.2 m/s^2 turning round); with both, 2.0.
 
 t_hat is the target's direction of motion from the forecast, blended towards the UGV's heading as
 the target's speed falls below `direction_speed`: a hovering drone's velocity is its jitter, and
@@ -163,6 +164,14 @@ class SpeedCascade:
         if kappa * self.max_speed**2 <= self.max_lateral_accel:
             return self.max_speed
         return math.sqrt(self.max_lateral_accel / kappa)
+
+    def turn_steer_limit(self, speed: float) -> float:
+        """The largest steering angle whose curvature the lateral limit allows at `speed`,
+        atan(a_lat L / (2 v^2)) (pi / 2 at rest): the other side of `turn_speed_limit`."""
+        v2 = speed * speed
+        if not v2 > 0.0:
+            return 0.5 * math.pi if v2 == 0.0 else 0.0  # `not >`: NaN allows no angle
+        return math.atan(0.5 * self.max_lateral_accel * self.wheelbase / v2)
 
     def step(self, state: VehicleState, forecast: Forecast, steer: float | None = None) -> CascadeOutput:
         """`steer`: the angle the turn's bound reads (the laws give the larger of the measured and

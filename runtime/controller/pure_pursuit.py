@@ -131,23 +131,15 @@ class PurePursuit:
             prev = self.cascade.previous_command
             speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
             return ControlOutput(Command(speed, held), "fallback", {"speed_command": speed, "bad_state": 1.0})
-        casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(held)))
-        diag = {
-            "along_track_error": casc.along_error,
-            "speed_setpoint": casc.setpoint,
-            "speed_command": casc.speed,
-            "target_speed": casc.target_speed,
-        }
         path = build_path(reference, self.vehicle.max_curvature, self.params.curvature_window)
         l_d = self.lookahead(state.speed)
         if path is None or path.length < MIN_PATH_M:
             gx, gy, _, _ = target_at(reference, state.t)  # a hovering target: aim at it
-            diag["reference_degenerate"] = 1.0
-            lateral = 0.0
+            lateral, degenerate = 0.0, True
         else:
             proj = project(path, state.x, state.y)
             gx, gy = self._goal(path, proj.s, l_d)
-            lateral = proj.lateral
+            lateral, degenerate = proj.lateral, False
         rx, ry = gx - state.x, gy - state.y
         dist = math.hypot(rx, ry)
         if dist < ARRIVED_M:
@@ -172,8 +164,26 @@ class PurePursuit:
                 kappa = 2.0 * math.sin(alpha) / dist
                 steer = math.atan(0.5 * kappa * self.vehicle.geometry.wheelbase)
         steer = min(max(steer, -self.max_steer), self.max_steer)
+        # The lateral acceleration limit (runtime/controller/cascade.py) from both sides: the speed
+        # for the steering the law wants (it comes down at the deceleration limit), and the
+        # steering for the speed commanded: a turn grows only as the speed comes down, not beyond
+        # (turning round at the lock from 2.5 m/s: 3 m/s^2 with the speed's bound alone). The
+        # steering held is never unwound for it: the speed comes down instead.
+        casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(steer)))
+        limit = self.cascade.turn_steer_limit(max(casc.speed, state.speed))
+        bound = max(min(self.max_steer, limit), abs(held))
+        steer = min(max(steer, -bound), bound)
         self._steer = steer
-        diag.update(
-            {"lateral_error": lateral, "lookahead": l_d, "pp_step_ms": (time.perf_counter() - t0) * 1e3}
-        )
+        diag = {
+            "along_track_error": casc.along_error,
+            "speed_setpoint": casc.setpoint,
+            "speed_command": casc.speed,
+            "target_speed": casc.target_speed,
+            "lateral_error": lateral,
+            "lookahead": l_d,
+            "steer_bound": bound,
+            "pp_step_ms": (time.perf_counter() - t0) * 1e3,
+        }
+        if degenerate:
+            diag["reference_degenerate"] = 1.0
         return ControlOutput(Command(casc.speed, steer), "ok", diag)

@@ -71,9 +71,9 @@ class Drive(Frozen):
     max_lateral_accel: float = Field(
         2.0,
         gt=0,
-        description="lateral acceleration limit in a turn, m/s^2: the speed command is kept below"
-        " sqrt(limit / |curvature|) of the steering (the larger of the angle measured and the"
-        " controller's last command)",
+        description="lateral acceleration limit in a turn, m/s^2: the controllers bound the speed by the"
+        " steering they want and the steering by the speed, so that v^2 |curvature| stays within it"
+        ' (docs/control.md "Longitudinal cascade")',
     )
     # A safety stop (the ECU's command timeout, Standby, E-stop) bypasses the comfort speed loop:
     # the brakes decelerate at `brake_decel` and hold the vehicle once it is below `hold_speed`.

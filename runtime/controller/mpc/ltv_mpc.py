@@ -279,6 +279,7 @@ class LtvMpcController:
         # The shipped configuration runs steps 2-5 in one kernel (`kinematic_qp`), its arguments
         # after the step's own in this order; the other options piece by piece (`_horizon_qp`).
         self._fused: tuple[object, ...] | None = None
+        self._fused_tail: tuple[object, ...] = ()  # after the steering bound, which each step gives
         if isinstance(self.model, KinematicErrorModel) and p.nominal == "path" and p.r_steer == 0.0:
             m = self.model
             self._fused = (
@@ -299,15 +300,8 @@ class LtvMpcController:
                 self.sqrt_q,
                 self.corridor_steps,
                 float(p.corridor),
-                float(self.max_steer),
-                self.H_const,
-                self._Z,
-                self.P,
-                self.c,
-                self.G,
-                self.h_l,
-                self.h_u,
             )
+            self._fused_tail = (self.H_const, self._Z, self.P, self.c, self.G, self.h_l, self.h_u)
         # The lateral output is usually one state: read directly then (-1: the row's contraction).
         row = self.model.lateral_row
         nz_idx = np.flatnonzero(row)
@@ -332,6 +326,7 @@ class LtvMpcController:
         self._tail = 0.0
         self._t_prev: float | None = None  # the previous step's time
         self._increment = self.max_increment  # this step's bound on the applied increment
+        self._pressing = False  # the last plan pressed on the turn's steering bound (`step`)
         self.cascade.reset()
 
     # -- the control step ------------------------------------------------------------------------
@@ -346,7 +341,18 @@ class LtvMpcController:
         if state_is_usable(state):
             return self._bad_state(state, u_prev, t0)
         speed_before = self.cascade.previous_command
-        casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(u_prev)))
+        # The lateral acceleration limit from both sides (runtime/controller/cascade.py): the speed
+        # for the steering (measured, or the last command), and the steering for the speed
+        # (commanded or measured, the larger): a turn grows only as the speed comes down. The
+        # bound never unwinds the steering held (the QP stays feasible: increments from u_prev);
+        # a plan pressing on it asks for the speed of one increment more, so that the speed comes
+        # down as far as the turn wants (3.2 m/s^2 turning round with the speed's bound alone).
+        wanted = max(abs(state.steer), abs(u_prev))
+        if self._pressing:
+            wanted = min(wanted + self.max_increment, self.max_steer)
+        casc = self.cascade.step(state, reference, steer=wanted)
+        limit = self.cascade.turn_steer_limit(max(casc.speed, state.speed))
+        bound = max(min(self.max_steer, limit), abs(u_prev))
         diag: dict[str, float] = {
             "along_track_error": casc.along_error,
             "speed_setpoint": casc.setpoint,
@@ -362,7 +368,7 @@ class LtvMpcController:
                 diag.update(self._timing(t0, None))
                 return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
 
-        problem, info = self._build(state, path, casc.speed, u_prev)
+        problem, info = self._build(state, path, casc.speed, u_prev, bound)
         cost_free = info.pop("cost_free")  # the constant part of the cost, for the objective
         diag.update(info)
         late = (
@@ -377,7 +383,8 @@ class LtvMpcController:
         if result.ok:
             assert result.x is not None
             du = result.x[: self.Nc]
-            u = min(max(u_prev + float(du[0]), -self.max_steer), self.max_steer)
+            u = min(max(u_prev + float(du[0]), -bound), bound)
+            self._pressing = bound < self.max_steer and abs(u) >= bound - 1e-6
             if self._increment < self.max_increment:  # sooner than a period: the QP bounds a period
                 u = min(max(u, u_prev - self._increment), u_prev + self._increment)
             # The plan's inputs while the increments last (a fallback reads no further): the
@@ -417,8 +424,16 @@ class LtvMpcController:
     # -- pieces ----------------------------------------------------------------------------------
 
     def _build(
-        self, state: VehicleState, path: ReferencePath, speed_cmd: float, u_prev: float
+        self,
+        state: VehicleState,
+        path: ReferencePath,
+        speed_cmd: float,
+        u_prev: float,
+        bound: float | None = None,
     ) -> tuple[QPProblem, dict[str, float]]:
+        """The step's QP; `bound`: its steering bound (at most max_steer, at least |u_prev|;
+        None: max_steer)."""
+        bound = self.max_steer if bound is None else bound
         p = self.params
         proj = project(path, state.x, state.y)
         heading = state.heading
@@ -450,10 +465,12 @@ class LtvMpcController:
                 path.s,
                 path.curvature,
                 *self._fused,
+                float(bound),
+                *self._fused_tail,
             )
         else:
             e_th0, cost_free = self._horizon_qp(
-                state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev
+                state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev, bound
             )
         kappa = self._kappa
         info = {
@@ -478,6 +495,7 @@ class LtvMpcController:
         tail: float,
         speed_cmd: float,
         u_prev: float,
+        bound: float,
     ) -> tuple[float, float]:
         """Steps 2-5 piece by piece: the options that `mpc_kernel.kinematic_qp` leaves out (the
         dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0, the free cost)."""
@@ -531,7 +549,7 @@ class LtvMpcController:
             offsets,
             self.corridor_steps,
             p.corridor,
-            self.max_steer,
+            bound,
             self.H_const,
             p.r_steer,
             u_ff,
