@@ -13,7 +13,8 @@ kappa = 2 sin(alpha) / l; the counter-phase vehicle drives curvature 2 tan(delta
 delta = atan(kappa L / 2), clipped to the steering limit; a goal behind (|alpha| > 90 deg) takes
 the steering limit towards its side, and while the vehicle moves it keeps the side it turns to
 until the goal is more than BEHIND_HYSTERESIS past dead behind. No increment bound: the servo's own
-rate limit applies.
+rate limit applies. The lateral acceleration limit bounds the steering by the speed and the speed
+by the steering (runtime/controller/cascade.py).
 """
 
 from __future__ import annotations
@@ -166,9 +167,9 @@ class PurePursuit:
         steer = min(max(steer, -self.max_steer), self.max_steer)
         # The lateral acceleration limit (runtime/controller/cascade.py) from both sides: the speed
         # for the steering the law wants (it comes down at the deceleration limit), and the
-        # steering for the speed commanded: a turn grows only as the speed comes down, not beyond
-        # (turning round at the lock from 2.5 m/s: 3 m/s^2 with the speed's bound alone). The
-        # steering held is never unwound for it: the speed comes down instead.
+        # steering for the speed, commanded or measured: a turn grows only as the speed comes
+        # down, not beyond (turning round at the lock from 2.5 m/s: 2.6 m/s^2 with the speed's
+        # bound alone). The steering held is never unwound for it: the speed comes down instead.
         casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(steer)))
         limit = self.cascade.turn_steer_limit(max(casc.speed, state.speed))
         bound = max(min(self.max_steer, limit), abs(held))
