@@ -209,3 +209,93 @@ def test_simulated_clouds_a_drone_8_m_off_is_reacquired_and_followed(seed: int) 
     assert first is not None and first[0] == "reacquired" and first[1] < 7.0, first
     assert max(errors) < 0.3, f"a detection {max(errors):.2f} m off the drone"
     assert len(errors) > 30  # followed from then on
+
+
+# -- the drone's own position as a cue (reacquire_cue = "truth") -----------------------------------
+
+
+def _hover_and_decoy(sel: TargetSelector, frames: int, cue=lambda k: None) -> list[str]:
+    """A drone hovering 7 m off (Sigma_T = Sigma_G here) and a decoy flying by 4 m from it."""
+    out = []
+    for k in range(frames):
+        centers = np.array([[7.0, 3.0, 2.0], [2.0 + 1.0 * k * DT, 6.0, 2.0]])
+        out.append(sel.select(k * DT, centers, None, cue=cue(k)).reason)
+    return out
+
+
+def test_with_the_drones_position_a_hovering_drone_is_taken_not_the_decoy() -> None:
+    """The motion rule takes the decoy flying by while the drone hovers (the documented limit);
+    with the drone's own position (its telemetry, 0.4 m off) the drone is taken, once the wait is
+    over, and the gate follows it."""
+    assert _hover_and_decoy(TargetSelector(_cfg()), 40)[30] == "reacquired"  # the decoy: index 1
+    sel = TargetSelector(_cfg(reacquire_cue="truth"))
+    reasons = _hover_and_decoy(sel, 40, cue=lambda k: np.array([7.3, 3.3]))
+    assert reasons[:30] == ["not_acquired"] * 30 and reasons[30] == "cued"
+    assert reasons[31:] == ["tracked"] * 9
+    assert sel._last is not None and np.allclose(sel._last, [7.0, 3.0])  # the drone, not the decoy
+
+
+def test_a_cue_far_from_every_candidate_takes_none_of_them() -> None:
+    """The drone says it is elsewhere (out of the lidar's sight): the decoy moving is not it."""
+    sel = TargetSelector(_cfg(reacquire_cue="truth"))
+    reasons = _hover_and_decoy(sel, 60, cue=lambda k: np.array([-5.0, -5.0]))
+    assert set(reasons) == {"not_acquired"}
+
+
+def test_without_a_fresh_cue_the_motion_rule_stands_and_a_cue_is_ignored_unless_asked_for() -> None:
+    sel = TargetSelector(_cfg(reacquire_cue="truth"))
+    assert _hover_and_decoy(sel, 40)[30] == "reacquired"  # no telemetry: the motion rule
+    sel = TargetSelector(_cfg())  # reacquire_cue = "none"
+    assert _hover_and_decoy(sel, 40, cue=lambda k: np.array([7.0, 3.0]))[30] == "reacquired"
+
+
+def test_the_node_gives_the_cue_only_when_asked_for_and_fresh() -> None:
+    from runtime.messages import TargetTruth
+    from runtime.nodes.perception import BridgeAdapter
+    from runtime.nodes.settings import PerceptionSection
+
+    truth = TargetTruth(stamp=100.0, x=7.0, y=3.0)
+    off = BridgeAdapter(PerceptionSection())
+    off.on_truth(truth)
+    assert off._cue(100.0) is None  # reacquire_cue = "none" by default
+    on = BridgeAdapter(PerceptionSection(detector=DetectorConfig(reacquire_cue="truth")))
+    assert on._cue(100.0) is None  # nothing received yet
+    on.on_truth(truth)
+    assert np.allclose(on._cue(100.3), [7.0, 3.0]) and np.allclose(on._cue(99.6), [7.0, 3.0])
+    assert on._cue(100.6) is None and on._cue(99.4) is None  # beyond reacquire_cue_max_age_s (0.5)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 4])
+def test_simulated_clouds_with_the_decoy_the_cue_takes_the_drone(seed: int) -> None:
+    """The paper scenario's clouds with its decoy, from a vehicle parked 8 m beside the drone's
+    start: the motion rule takes the decoy back (1.4-1.6 m off the drone, docs/perception.md Known
+    limits); with the drone's own position (here its true one) the drone. (Afterwards, without a
+    tracker's prediction here, the selector's own gate may still pass to the decoy where it flies
+    within it: the gate's limit, not the re-acquisition's.)"""
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+    from runtime.sim.lidar import make_schedule, mount_of
+    from runtime.sim.pointcloud import PointCloudSim
+    from runtime.sim.world import make_world
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    sc = load_scenario(deploy / "scenarios" / "paper.toml")
+    assert sc.lidar.points.decoy is not None
+    world, schedule = make_world(sc, seed), make_schedule(sc, seed)
+    detector = load_deployment(deploy / "config" / "sim.toml").perception.detector
+    pose = Pose2D(2.0, -8.0, 0.0)
+    first = {}
+    for cue in ("none", "truth"):
+        sim, mount = PointCloudSim(sc, seed, world, schedule), mount_of(sc.lidar)
+        bridge = PerceptionBridge(detector.model_copy(update={"reacquire_cue": cue}), mount=mount)
+        for k in range(100):  # 10 s
+            cloud = sim.frame(k, pose, mount)
+            drone = np.asarray(world.drone_position(cloud.stamp))[:2]
+            r = bridge.from_cloud(cloud, None, pose, drone).result
+            if r.reason in ("reacquired", "cued"):
+                assert r.position is not None
+                error = float(np.hypot(*(r.position - global_to_turntable(drone, pose, mount))))
+                first[cue] = (r.reason, error, cloud.stamp - schedule.t[0])
+                break
+    assert first["none"][0] == "reacquired" and first["none"][1] > 1.0, first  # the decoy
+    assert first["truth"][0] == "cued" and first["truth"][1] < 0.3 and first["truth"][2] < 4.0, first

@@ -32,6 +32,7 @@ from runtime.messages import (
     SensorDetections,
     StampGuard,
     TargetEstimate,
+    TargetTruth,
     VehiclePose,
 )
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S
@@ -95,6 +96,7 @@ class BridgeAdapter:
         self._drops_lock = threading.Lock()
         self.estimate: TargetEstimate | None = None
         self.pose: VehiclePose | None = None
+        self.truth: TargetTruth | None = None  # the drone's own position (reacquire_cue = "truth")
         self.drops: Counter[str] = Counter()
         self.outcomes: Counter[str] = Counter()
         self.losses = 0
@@ -113,6 +115,20 @@ class BridgeAdapter:
     def on_pose(self, msg: VehiclePose) -> None:
         with self.lock:
             self.pose = msg
+
+    def on_truth(self, msg: TargetTruth) -> None:
+        with self.lock:
+            self.truth = msg
+
+    def _cue(self, stamp: float) -> np.ndarray | None:
+        """The drone's own position for the re-acquisition, if the config asks for it and it is
+        fresh at the frame's stamp (either side: the telemetry and the lidar run apart)."""
+        truth, cfg = self.truth, self.section.detector
+        if cfg.reacquire_cue != "truth" or truth is None:
+            return None
+        if not abs(stamp - truth.stamp) <= cfg.reacquire_cue_max_age_s:
+            return None
+        return np.array([truth.x, truth.y])
 
     def _prediction(self, stamp: float) -> Prediction | None:
         est, pose = self.estimate, self.pose
@@ -157,7 +173,7 @@ class BridgeAdapter:
             self.losses += 1
             log.warning("target lost: %d frames without it (%s)", out.result.misses, out.result.reason)
         elif self._was_lost and not out.result.lost:
-            log.info("target re-acquired")
+            log.info("target re-acquired (%s)", out.result.reason)
         self._was_lost = out.result.lost
         return det
 
@@ -175,7 +191,9 @@ class BridgeAdapter:
                 seq = cloud.seq if kind == "points" else None
                 self._guards[kind].check(cloud.stamp, seq, now=self.clock())
                 pose = None if self.pose is None else Pose2D(self.pose.x, self.pose.y, self.pose.heading)
-                out = self.bridge.from_cloud(cloud, self._prediction(cloud.stamp), pose)
+                out = self.bridge.from_cloud(
+                    cloud, self._prediction(cloud.stamp), pose, self._cue(cloud.stamp)
+                )
                 return self._finish(out)
         except PayloadRejected as exc:
             self.drop(kind, exc.reason, exc.detail)
@@ -276,6 +294,8 @@ def run(ctx: NodeContext) -> int:
         node.subscribe("target/estimate", adapter.on_estimate)
         # As the tracker's and the controller's: a pose glitched ahead would freeze the gating's.
         node.subscribe("vehicle/pose", adapter.on_pose, max_future_s=POSE_MAX_FUTURE_S)
+        if section.detector.reacquire_cue == "truth":  # the drone's telemetry, for a re-acquisition
+            node.subscribe("target/truth", adapter.on_truth)
         subs = [
             session.declare_subscriber(
                 key_for(ctx.vehicle_id, POINTS_KEY), cloud_callback(adapter, mailbox, "points", rate_log)

@@ -64,14 +64,17 @@ class PerceptionBridge:
         cloud: PointCloud,
         prediction: Prediction | None = None,
         pose: Pose2D | None = None,
+        cue: np.ndarray | None = None,
     ) -> BridgeOutput:
         """`pose`: where the vehicle was (the re-acquisition follows candidates in Sigma_G; without
-        one in Sigma_T, right for a vehicle at rest)."""
+        one in Sigma_T, right for a vehicle at rest). `cue`: the drone's own position in Sigma_G,
+        fresh (TargetSelector.select); used only with a pose, which puts the candidates there."""
         pts = self.extrinsic.to_turntable(cloud.points)
         cands = find_candidates(pts, self.cfg)
         to_fixed = None if pose is None else partial(turntable_to_global, pose=pose, mount=self.mount)
+        cue = cue if pose is not None else None
         return BridgeOutput(
-            self.selector.select(cloud.stamp, cands.centers, prediction, to_fixed=to_fixed), cands
+            self.selector.select(cloud.stamp, cands.centers, prediction, to_fixed=to_fixed, cue=cue), cands
         )
 
     def from_objects(

@@ -16,6 +16,7 @@ Selection among the candidates (gating against the tracker's prediction) is `run
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -87,6 +88,23 @@ class DetectorConfig(Frozen):
     )
     reacquire_range_m: float = Field(
         15.0, gt=0, allow_inf_nan=False, description="... and within this of the sensor, m"
+    )
+    reacquire_cue: Literal["none", "truth"] = Field(
+        "none",
+        description="after the same wait, with the drone's own position fresh (target/truth, MAVLink):"
+        " the target-like cluster nearest it within reacquire_cue_radius_m, moving or hovering, and no"
+        " other; without a fresh one the motion rule ('none': the motion rule only; docs/perception.md)",
+    )
+    reacquire_cue_radius_m: float = Field(
+        1.0,
+        gt=0,
+        le=10.0,
+        allow_inf_nan=False,
+        description="... within this of the drone's reported position, m (its GNSS error and the"
+        " vehicle's localisation error together; the decoys it must tell apart are farther)",
+    )
+    reacquire_cue_max_age_s: float = Field(
+        0.5, gt=0, le=5.0, allow_inf_nan=False, description="... a report at most this old, s"
     )
 
     @model_validator(mode="after")

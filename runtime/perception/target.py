@@ -11,9 +11,10 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
 - with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
   sensor (the UGV starts under the drone and follows it, so the target is the one close by);
 - after `reacquire_after_frames` misses in a row, whatever the gates say: the one target-like
-  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is. From then
-  on the selector's own gate follows it until the tracker's prediction has come to it (the
-  tracker rejects the first detections far from where it coasted).
+  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is; or, with
+  `reacquire_cue = "truth"` and the drone's own position fresh, the candidate nearest that
+  (`cued`). From then on the selector's own gate follows it until the tracker's prediction has
+  come to it (the tracker rejects the first detections far from where it coasted).
 A frame without the target is a result with `position=None` and a reason; `lost` says when the
 misses have lasted long enough to distrust any prediction.
 """
@@ -28,7 +29,16 @@ import numpy as np
 from runtime.perception.detector import DetectorConfig
 from runtime.perception.reacquire import TRACK_GAP_S, MotionReacquirer
 
-REASONS = ("tracked", "acquired", "sole_object", "reacquired", "no_candidate", "gated_out", "not_acquired")
+REASONS = (
+    "tracked",
+    "acquired",
+    "sole_object",
+    "reacquired",
+    "cued",
+    "no_candidate",
+    "gated_out",
+    "not_acquired",
+)
 MAX_SPEED_MPS = 5.0  # the selector's own coasting gate: a small quadrotor's top ground speed
 
 
@@ -110,12 +120,19 @@ class TargetSelector:
         *,
         classified: bool = False,
         to_fixed: Callable[[np.ndarray], np.ndarray] | None = None,
+        cue: np.ndarray | None = None,
     ) -> TargetResult:
         """centers: (C, 3) target-like candidates of the frame in Sigma_T.
 
         `to_fixed`: (C, 2) Sigma_T -> a frame fixed to the ground (Sigma_G, with the vehicle's
         pose), where a re-acquisition tells moving candidates from static ones (None: Sigma_T
         itself, right for a vehicle at rest).
+
+        `cue`: (2,) the target's own position in that frame, fresh (the drone's telemetry; the
+        caller checks its age), for `reacquire_cue = "truth"`: after the wait, the candidate
+        nearest it within `reacquire_cue_radius_m` is taken (`cued`), hovering or not, and no
+        other; the motion rule only without one. Why: the motion rule cannot tell a hovering
+        drone from a static object, and while the drone hovers it takes a decoy flying by.
 
         `classified`: the candidates are an external detector's objects (already classified as
         the target, not clusters of a cloud). A sole one is then taken whatever the gate says:
@@ -152,10 +169,18 @@ class TargetSelector:
             # Followed through the whole loss, so that the tracks are warm when the wait is over.
             near = np.nonzero(np.hypot(centers[:, 0], centers[:, 1]) <= cfg.reacquire_range_m)[0]
             xy = centers[near, :2]
-            k = self._reacquirer.observe(stamp, xy if to_fixed is None or not len(xy) else to_fixed(xy))
-            j = None if k is None else int(near[k])
-            if j is not None and self.misses > cfg.reacquire_after_frames:
-                return self._take(stamp, centers, j, "reacquired", gate)
+            fixed = xy if to_fixed is None or not len(xy) else to_fixed(xy)
+            k = self._reacquirer.observe(stamp, fixed)
+            waited = self.misses > cfg.reacquire_after_frames
+            if cfg.reacquire_cue == "truth" and cue is not None:
+                # The target says where it is: the nearest candidate to that, or none (a mover
+                # elsewhere is not it).
+                dist = np.hypot(*(fixed - np.asarray(cue, dtype=float)).T) if len(fixed) else np.zeros(0)
+                c = int(np.argmin(dist)) if dist.size else -1
+                if waited and c >= 0 and dist[c] <= cfg.reacquire_cue_radius_m:
+                    return self._take(stamp, centers, int(near[c]), "cued", gate)
+            elif k is not None and waited:
+                return self._take(stamp, centers, int(near[k]), "reacquired", gate)
         return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)
 
     def _take(
@@ -165,7 +190,7 @@ class TargetSelector:
         self._last, self._last_t, self.misses = centers[i, :2].copy(), stamp, 0
         # A hit gated on the selector's own memory keeps following it; on the prediction, the
         # tracker is with it again (_gate cleared the flag).
-        self._own_track = reason == "reacquired" or (reason == "tracked" and self._own_track)
+        self._own_track = reason in ("reacquired", "cued") or (reason == "tracked" and self._own_track)
         self._reacquirer.reset()
         return TargetResult(
             stamp, centers[i, :2].copy(), float(centers[i, 2]), reason, False, 0, len(centers), gate
