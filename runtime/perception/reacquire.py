@@ -13,7 +13,8 @@ candidate within `reacquire_range_m` has been seen through `reacquire_frames` fr
 flickering fragment of a canopy's edge jumps about). Two moving candidates are ambiguous and
 neither is taken. What it cannot tell: a hovering drone from a static object, so while the drone
 hovers a decoy flying by (another drone, a bird) is the one mover and is taken; two small drones
-cannot be told apart by a lidar alone (a cue would: MAVLink truth, an operator).
+cannot be told apart by a lidar alone (the drone's own position can: `reacquire_cue = "truth"`,
+TargetSelector).
 `reacquire_after_frames = 0` turns it off.
 
 Pure: positions and stamps in, the index of the candidate to take (or None) out.
