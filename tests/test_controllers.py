@@ -432,6 +432,29 @@ def test_pure_pursuit_waiting_past_the_forecasts_end_aims_along_its_line(vp: Veh
     assert out.command.steer > 0.1
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_pure_pursuit_keeps_the_angle_held_on_its_own_side_only(sign: float, vp: VehicleParams) -> None:
+    """Taking over at 2 m/s with the wheels at the lock on one side (the angle held) and the goal
+    close ahead on the other: the turn the other way is a new one, within the speed's bound
+    (0.29 rad at 2 m/s). The held angle's magnitude bounded both sides, and the command went to
+    0.40 rad the other way (2.85 m/s^2 at the speed). On the held side the angle is kept."""
+    q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+    other_side = Forecast(q, np.stack([0.5 + q, np.full_like(q, -1.5 * sign)], -1))
+    lock, speed = sign * vp.steering.max_angle, 2.0
+    pp = PurePursuit(PurePursuitParams(), vp)
+    out = pp.step(VehicleState(0.0, 0.0, 0.0, 0.0, speed, lock), other_side)
+    limit = pp.cascade.turn_steer_limit(max(out.command.speed, speed))
+    assert limit < 0.3
+    assert out.command.steer * sign < 0.0  # it does turn the other way
+    assert abs(out.command.steer) <= limit + 1e-12, (out.command.steer, limit)
+    # A goal behind on the held side asks for the lock: the angle is kept, not unwound to the
+    # speed's bound.
+    pp.reset()
+    same_side = Forecast(q, np.stack([0.5 - q, np.full_like(q, 1.5 * sign)], -1))
+    out = pp.step(VehicleState(0.0, 0.0, 0.0, 0.0, speed, lock), same_side)
+    assert out.command.steer == pytest.approx(lock)
+
+
 def test_pure_pursuit_refuses_to_reverse(vp: VehicleParams) -> None:
     """Its law is a forward-driving vehicle's: with a negative cascade min_speed it reversed on
     it and drove off (a line target at 0.3 m/s, the vehicle 3 m ahead of it: 7.7 m off after 15 s).

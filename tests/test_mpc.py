@@ -443,6 +443,37 @@ def test_a_real_solver_failure_is_a_fallback(vp: VehicleParams) -> None:
     assert out.diagnostics["fallback"] == 2.0  # no plan yet: hold the measured steering
 
 
+def test_a_fallback_on_the_last_plan_keeps_the_turns_steering_bound(vp: VehicleParams) -> None:
+    """10 m behind a line target and 2 m to its side, speeding up at the acceleration limit (a
+    vehicle that does what it is told) while the plan turns in at the lateral limit's steering
+    bound; the QP then fails for three steps. The last plan's inputs were bounded at its own
+    speed; the speed has risen since, and played back unbounded they steered up to 0.042 rad
+    beyond this step's bound (2.28 m/s^2 against the limit of 2)."""
+    wheelbase, dt = vp.geometry.wheelbase, 0.05
+    solver = FailingSolver()
+    mpc = LtvMpcController(MpcParams(), vp, solver=solver)
+    fc = line(1.0)
+    x, y, heading, speed, steer = -10.0, -2.0, 0.0, 1.2, 0.0
+    fallbacks, beyond = 0, 0
+    for k in range(40):
+        t = k * dt
+        solver.fail = 25 <= k < 28
+        plan, age = mpc._plan, mpc._plan_age + 1
+        out = mpc.step(VehicleState(t, x, y, heading, speed, steer), fc(t))
+        v, u = out.command.speed, out.command.steer
+        bound = max(min(mpc.max_steer, mpc.cascade.turn_steer_limit(max(v, speed))), abs(steer))
+        assert abs(u) <= bound + 1e-9, (k, out.status, u, bound)
+        if out.status == "fallback":
+            assert out.diagnostics["fallback"] == 1.0  # on the last plan, not holding
+            fallbacks += 1
+            beyond += plan is not None and abs(plan[age]) > bound + 1e-3
+        x, y = x + speed * dt * math.cos(heading), y + speed * dt * math.sin(heading)
+        heading += speed * 2.0 * math.tan(steer) / wheelbase * dt
+        speed, steer = v, u
+    assert fallbacks == 3
+    assert beyond >= 1, "the plan never left the bound: the case does not test it"
+
+
 def test_late_solves_fall_back_when_a_deadline_is_set(vp: VehicleParams) -> None:
     mpc = LtvMpcController(MpcParams(deadline_ms=1e-6), vp)
     out = mpc.step(moving_state(), line(1.0)(0.0))

@@ -249,6 +249,28 @@ def test_without_a_fresh_cue_the_motion_rule_stands_and_a_cue_is_ignored_unless_
     assert _hover_and_decoy(sel, 40, cue=lambda k: np.array([7.0, 3.0]))[30] == "reacquired"
 
 
+@pytest.mark.parametrize("distance", [14.0, 20.0, 35.0])
+def test_the_cue_takes_the_drone_wherever_the_lidar_sees_it(distance: float) -> None:
+    """reacquire_range_m (15 m) keeps the motion rule off the far canopy's flickering fragments;
+    the cue has its own radius for that. A drone hovering 20 m off, within the lidar's 40 m and
+    0.22 m from its own reported position, was never taken: the cue looked only within 15 m."""
+    cfg = _cfg(reacquire_cue="truth")
+    assert cfg.reacquire_range_m < 20.0 and cfg.max_range_m > 35.0
+    sel = TargetSelector(cfg)
+    reasons = [
+        sel.select(k * DT, np.array([[distance, 0.0, 2.0]]), None, cue=np.array([distance + 0.2, 0.1])).reason
+        for k in range(40)
+    ]
+    assert reasons[:30] == ["not_acquired"] * 30 and reasons[30] == "cued"
+    assert reasons[31:] == ["tracked"] * 9
+    # Two candidates within the radius: the one nearest the cue, whichever is nearer the sensor.
+    sel = TargetSelector(cfg)
+    two = np.array([[distance - 0.6, 0.0, 2.0], [distance + 0.5, 0.3, 2.0]])
+    for k in range(31):
+        r = sel.select(k * DT, two, None, cue=np.array([distance + 0.2, 0.1]))
+    assert r.reason == "cued" and r.position is not None and np.allclose(r.position, two[1, :2])
+
+
 def test_the_node_gives_the_cue_only_when_asked_for_and_fresh() -> None:
     from runtime.messages import TargetTruth
     from runtime.nodes.perception import BridgeAdapter

@@ -170,10 +170,12 @@ class PurePursuit:
         # steering for the speed, commanded or measured: a turn grows only as the speed comes
         # down, not beyond (turning round at the lock from 2.5 m/s: 2.6 m/s^2 with the speed's
         # bound alone). The steering held is never unwound for it: the speed comes down instead.
+        # On its own side only: a turn the other way is a new one, and the held angle's magnitude
+        # let it start beyond the bound (0.40 rad at 2 m/s against 0.29, with no increment bound).
         casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(steer)))
-        limit = self.cascade.turn_steer_limit(max(casc.speed, state.speed))
-        bound = max(min(self.max_steer, limit), abs(held))
-        steer = min(max(steer, -bound), bound)
+        limit = min(self.max_steer, self.cascade.turn_steer_limit(max(casc.speed, state.speed)))
+        bound = max(limit, abs(held))
+        steer = min(max(steer, min(-limit, held)), max(limit, held))
         self._steer = steer
         diag = {
             "along_track_error": casc.along_error,

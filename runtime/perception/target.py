@@ -11,10 +11,11 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
 - with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
   sensor (the UGV starts under the drone and follows it, so the target is the one close by);
 - after `reacquire_after_frames` misses in a row, whatever the gates say: the one target-like
-  candidate that moves like a drone (runtime/perception/reacquire.py), wherever it is; or, with
-  `reacquire_cue = "truth"` and the drone's own position fresh, the candidate nearest that
-  (`cued`). From then on the selector's own gate follows it until the tracker's prediction has
-  come to it (the tracker rejects the first detections far from where it coasted).
+  candidate within `reacquire_range_m` that moves like a drone (runtime/perception/reacquire.py);
+  or, with `reacquire_cue = "truth"` and the drone's own position fresh, the candidate nearest
+  that within `reacquire_cue_radius_m`, at any range (`cued`). From then on the selector's own
+  gate follows it until the tracker's prediction has come to it (the tracker rejects the first
+  detections far from where it coasted).
 A frame without the target is a result with `position=None` and a reason; `lost` says when the
 misses have lasted long enough to distrust any prediction.
 """
@@ -174,11 +175,16 @@ class TargetSelector:
             waited = self.misses > cfg.reacquire_after_frames
             if cfg.reacquire_cue == "truth" and cue is not None:
                 # The target says where it is: the nearest candidate to that, or none (a mover
-                # elsewhere is not it).
-                dist = np.hypot(*(fixed - np.asarray(cue, dtype=float)).T) if len(fixed) else np.zeros(0)
-                c = int(np.argmin(dist)) if dist.size else -1
-                if waited and c >= 0 and dist[c] <= cfg.reacquire_cue_radius_m:
-                    return self._take(stamp, centers, int(near[c]), "cued", gate)
+                # elsewhere is not it). Every candidate, not only those within reacquire_range_m:
+                # that range keeps the motion rule off the far canopy's flickering fragments, the
+                # cue's radius does it here (a drone hovering 20 m off was never taken).
+                if waited and len(centers):
+                    xy_all = centers[:, :2]
+                    every = xy_all if to_fixed is None else to_fixed(xy_all)
+                    dist = np.hypot(*(every - np.asarray(cue, dtype=float)).T)
+                    c = int(np.argmin(dist))
+                    if dist[c] <= cfg.reacquire_cue_radius_m:
+                        return self._take(stamp, centers, c, "cued", gate)
             elif k is not None and waited:
                 return self._take(stamp, centers, int(near[k]), "reacquired", gate)
         return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)

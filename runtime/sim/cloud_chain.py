@@ -51,7 +51,9 @@ class CloudChain:
         cloud = self.sim.frame(i, true_pose, self.mount)
         prediction = prediction_from_estimate(previous, cloud.stamp, odom.pose, self.mount)
         t0 = time.perf_counter()
-        out = self.bridge.from_cloud(cloud, prediction, odom.pose)
+        # The drone's own position for a cued re-acquisition (reacquire_cue = "truth"), as the
+        # node takes it from target/truth: here the truth itself (the selector ignores it otherwise).
+        out = self.bridge.from_cloud(cloud, prediction, odom.pose, np.asarray(truth_xy, dtype=float))
         dt = time.perf_counter() - t0
         r = self.record
         r.present.append(self.sim.last_target_returns > 0)

@@ -396,7 +396,7 @@ class LtvMpcController:
             diag["qp_objective"] = result.objective + cost_free
         else:
             self.qp_failures += 1
-            u, fallback = self._fallback_input(u_prev)
+            u, fallback = self._fallback_input(u_prev, bound)
             self._fallback_steps += 1
             status = "fallback"
             if fallback == FALLBACK_HOLD:
@@ -641,8 +641,9 @@ class LtvMpcController:
             self._curvature_bias = min(max(b, -p.curvature_bias_max), p.curvature_bias_max)
         return self._curvature_bias
 
-    def _fallback_input(self, u_prev: float) -> tuple[float, float]:
-        """The previous plan's input for this step while it is fresh enough, else hold."""
+    def _fallback_input(self, u_prev: float, bound: float) -> tuple[float, float]:
+        """The previous plan's input for this step while it is fresh enough, else hold; within
+        `bound`, this step's steering bound (at most max_steer, at least |u_prev|)."""
         self._plan_age += 1
         plan = self._plan
         if plan is not None and self._plan_age < self.Nc:
@@ -650,8 +651,11 @@ class LtvMpcController:
         else:
             u, kind = u_prev, FALLBACK_HOLD
         # The plan was feasible when made; the bounds are applied again against the current memory.
+        # The turn's bound too: the plan's was of its own speed, and played back while the speed
+        # rose its inputs steered up to 0.04 rad beyond this step's (2.28 m/s^2 against 2).
         u = min(max(u, u_prev - self._increment), u_prev + self._increment)
-        u = min(max(u, -self.max_steer), self.max_steer)
+        u = min(max(u, -bound), bound)
+        self._pressing = bound < self.max_steer and abs(u) >= bound - 1e-6
         self._u_prev = u
         return u, kind
 
@@ -674,7 +678,10 @@ class LtvMpcController:
         self.bad_states += 1
         prev = self.cascade.previous_command
         speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
-        u, fallback = self._fallback_input(u_prev)
+        # The turn's bound of the last command, which the speed ramps down from (the measured
+        # speed is not to be trusted here).
+        limit = self.cascade.turn_steer_limit(prev if prev is not None else 0.0)
+        u, fallback = self._fallback_input(u_prev, max(min(self.max_steer, limit), abs(u_prev)))
         self._fallback_steps += 1
         diag = {
             "speed_command": speed,
