@@ -221,24 +221,31 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     spec = load_launch(args.file)
     if args.check:
-        return _preflight(spec, args.file)
+        return _preflight(spec, args.file, router=args.router, log_dir=args.log_dir)
     stop = threading.Event()
     install_stop_handlers(stop)
     sup = Supervisor(spec, router_endpoint=args.router, log_dir=Path(args.log_dir) if args.log_dir else None)
     return sup.run(stop)
 
 
-def _preflight(spec: LaunchSpec, source: str) -> int:
-    """`ugv launch FILE --check`: the preflight table; 1 if any check fails (nothing started)."""
+def _preflight(spec: LaunchSpec, source: str, router: str | None = None, log_dir: str | None = None) -> int:
+    """`ugv launch FILE --check`: the preflight table; 1 if any check fails (nothing started).
+
+    `router`, `log_dir`: the launch's --router and --log-dir, checked in place of the file's."""
+    from rich.text import Text
+
     from runtime.launch.preflight import preflight
 
-    checks = preflight(spec)
+    checks = preflight(spec, router_endpoint=router, log_dir=log_dir)
     style = {"ok": "green", "warn": "yellow", "fail": "bold red"}
-    table = Table(title=f"preflight: {source}")
-    for col in ("check", "status", "detail"):
-        table.add_column(col, overflow="fold")
+    # Names, details and the title as plain Text: they carry paths, endpoints (tcp/[::1]:7447) and
+    # error messages, whose brackets rich would read as markup (dropped, or a MarkupError)
+    table = Table(title=Text(f"preflight: {source}"))
+    table.add_column("check", overflow="fold")
+    table.add_column("status", no_wrap=True, min_width=6)  # "fail" stays whole on a narrow terminal
+    table.add_column("detail", overflow="fold")
     for c in checks:
-        table.add_row(c.name, f"[{style[c.status]}]{c.status}[/]", c.detail)
+        table.add_row(Text(c.name), Text(c.status, style=style[c.status]), Text(c.detail))
     Console().print(table)
     failed = sum(c.status == "fail" for c in checks)
     warned = sum(c.status == "warn" for c in checks)

@@ -7,6 +7,13 @@ What it reads of this computer (the clock, ports, the CAN interface, permissions
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,10 +30,11 @@ SIM, VEHICLE = DEPLOY / "launch" / "sim.toml", DEPLOY / "launch" / "vehicle.toml
 READY = Probes(
     now=time.time,
     ntp_synchronized=lambda: True,
-    port_free=lambda host, port: True,
+    bind_error=lambda kind, host, port: None,
+    unix_in_use=lambda path: False,
     can_interface=lambda channel: "up",
     has_af_can=lambda: True,
-    realtime_allowed=lambda: True,
+    realtime_allowed=lambda priority: True,
     writable=lambda path: True,
 )
 
@@ -80,13 +88,15 @@ def test_the_clock_is_set_and_synchronised(now: float, synced: bool | None, stat
 
 
 def test_a_router_port_in_use_fails() -> None:
-    probes = dataclasses.replace(READY, port_free=lambda host, port: port != 7448)
+    probes = dataclasses.replace(
+        READY, bind_error=lambda kind, host, port: "in use" if port == 7448 else None
+    )
     listens = by_name(preflight(load_launch(VEHICLE), probes), "router: listen")
     assert [c.status for c in listens] == ["ok", "fail"] and "in use" in listens[1].detail
 
 
 def test_missing_permissions_warn_or_fail() -> None:
-    probes = dataclasses.replace(READY, realtime_allowed=lambda: False, writable=lambda path: False)
+    probes = dataclasses.replace(READY, realtime_allowed=lambda priority: False, writable=lambda path: False)
     checks = preflight(load_launch(VEHICLE), probes)
     assert by_name(checks, "realtime")[0].status == "warn"  # the nodes run, on the default scheduler
     assert by_name(checks, "perception: cpu latency")[0].status == "warn"
@@ -121,11 +131,17 @@ def deployment(
     extra: str = "",
     tracker: Path = DEPLOY / "tracker.toml",
     zenoh: Path = DEPLOY / "zenoh" / "node.json5",
+    credentials: Path | None = None,
+    scenario: Path = DEPLOY / "scenarios" / "paper.toml",
 ) -> Path:
     """A deployment file in tmp_path naming the shipped files (or these) absolutely, plus `extra`."""
     path = tmp_path / "deployment.toml"
     dbc = DEPLOY / "can" / "ugv.dbc"
-    path.write_text(f'tracker = "{tracker}"\n[zenoh]\nconfig = "{zenoh}"\n[can]\ndbc = "{dbc}"\n{extra}')
+    cred = f'credentials = "{credentials}"\n' if credentials else ""
+    path.write_text(
+        f'tracker = "{tracker}"\n[zenoh]\nconfig = "{zenoh}"\n{cred}[can]\ndbc = "{dbc}"\n'
+        f'[sim]\nscenario = "{scenario}"\n{extra}'
+    )
     return path
 
 
@@ -173,3 +189,384 @@ def test_the_command_exits_1_on_a_failure_and_starts_nothing(tmp_path: Path, cap
     assert main(["launch", str(write_launch(tmp_path, "controller", config)), "--check"]) == 1
     out = capsys.readouterr().out
     assert "preflight" in out and "not ready to launch" in out
+
+
+# -- the launch as the launcher starts it -------------------------------------------------------
+
+
+def write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
+
+
+ROUTER_JSON5 = DEPLOY / "zenoh" / "router.json5"
+PEM = "-----BEGIN PRIVATE KEY-----\nAAAA\n-----END PRIVATE KEY-----\n"  # the shape zenoh reads, no key
+
+
+@pytest.mark.parametrize(
+    "router",
+    [
+        'listen = "tcp/0.0.0.0:7447"\n',  # no config: the launcher's loopback router on these endpoints
+        f'config = "{ROUTER_JSON5}"\nextra_listen = ["tcp/0.0.0.0:7448"]\n',  # --listen replaces the file's
+    ],
+)
+def test_a_router_listening_on_every_interface_fails(tmp_path: Path, router: str) -> None:
+    """The router refuses endpoints on every interface (check_config) in the list the launcher
+    passes as --listen; the preflight checked the file's own list, or nothing without a file."""
+    spec = load_launch(write(tmp_path / "launch.toml", f"[router]\n{router}"))
+    (zenoh,) = by_name(preflight(spec, READY), "router: zenoh")
+    assert zenoh.status == "fail" and "every interface" in zenoh.detail
+
+
+def test_a_router_config_without_listen_endpoints_takes_the_launchs(tmp_path: Path) -> None:
+    """The launcher always passes --listen, which replaces the file's list: a router file without
+    one is a working router (router.json5 without its listen section)."""
+    text = ROUTER_JSON5.read_text()
+    start = text.index("  listen: {")
+    end = text.index("},", start) + 2
+    config = write(tmp_path / "router.json5", text[:start] + text[end:])
+    spec = load_launch(write(tmp_path / "launch.toml", f'[router]\nconfig = "{config}"\n'))
+    (zenoh,) = by_name(preflight(spec, READY), "router: zenoh")
+    assert zenoh.status == "ok", zenoh.detail
+
+
+def test_the_router_endpoint_and_log_dir_given_are_the_ones_checked(tmp_path: Path) -> None:
+    """`ugv launch FILE --router EP --log-dir DIR` runs the router on EP and logs to DIR, not the
+    file's: those are what the preflight checks."""
+    probed: list[tuple[str, int]] = []
+
+    def bind_error(kind: str, host: str, port: int) -> str | None:
+        probed.append((host, port))
+        return None
+
+    probes = dataclasses.replace(READY, bind_error=bind_error, writable=lambda path: path != tmp_path)
+    checks = preflight(
+        load_launch(SIM), probes, router_endpoint="tcp/127.0.0.1:7450", log_dir=tmp_path / "logs"
+    )
+    assert probed == [("127.0.0.1", 7450)]
+    assert by_name(checks, "router: listen")[0].detail == "tcp/127.0.0.1:7450"
+    (logs,) = by_name(checks, "logs")
+    assert logs.status == "fail" and str(tmp_path / "logs") in logs.detail
+
+
+@pytest.mark.parametrize(
+    ("text", "mode", "status", "says"),
+    [
+        ("vehicle:secret\n", 0o600, "ok", "private"),
+        ("vehicle:secret\n", 0o644, "fail", "readable by group/others"),  # `ugv node` refuses it
+        ("vehicle secret\n", 0o600, "fail", "user:password"),  # not a user:password line
+    ],
+)
+def test_a_credentials_file_the_nodes_refuse_fails(
+    tmp_path: Path, text: str, mode: int, status: str, says: str
+) -> None:
+    cred = write(tmp_path / "vehicle.credentials", text)
+    cred.chmod(mode)
+    (row,) = by_name(
+        launched(tmp_path, "tracker", deployment(tmp_path, credentials=cred)), "nodes: credentials"
+    )
+    assert row.status == status and says in row.detail, row.detail
+
+
+def test_a_raw_command_whose_program_is_missing_fails(tmp_path: Path) -> None:
+    """The launcher retries a process it cannot start, then ends the launch if it is required:
+    the preflight said nothing of raw commands."""
+    spec = load_launch(
+        write(
+            tmp_path / "launch.toml",
+            '[[process]]\nname = "bus"\ncommand = ["{python}", "-m", "runtime.drivers.can.simbus"]\n'
+            f'[[process]]\nname = "gone"\ncommand = ["{tmp_path}/no-such-program"]\n'
+            '[[process]]\nname = "extra"\ncommand = ["no-such-program-on-path"]\nrequired = false\n',
+        )
+    )
+    checks = preflight(spec, READY)
+    assert by_name(checks, "bus: command")[0].status == "ok"
+    (gone,) = by_name(checks, "gone: command")
+    assert gone.status == "fail" and "no-such-program" in gone.detail
+    (extra,) = by_name(checks, "extra: command")  # the launch runs on without it
+    assert extra.status == "warn" and "required = false" in extra.detail
+
+
+def test_a_node_process_without_config_fails(tmp_path: Path) -> None:
+    """`ugv node` requires --config: such a process exits at once, every restart."""
+    config = deployment(tmp_path)
+    spec = load_launch(
+        write(
+            tmp_path / "launch.toml",
+            '[[process]]\nname = "tracker"\nnode = "tracker"\n'
+            f'[[process]]\nname = "given"\nnode = "tracker"\nargs = ["--config", "{config}"]\n',
+        )
+    )
+    checks = preflight(spec, READY)
+    (row,) = by_name(checks, "tracker: config")
+    assert row.status == "fail" and "--config" in row.detail
+    assert by_name(checks, "given: config")[0].status == "ok"  # its own --config: the node runs
+
+
+@pytest.mark.parametrize("missing", ["scenario", "vehicle"])
+def test_the_ecu_loads_its_vehicle_and_scenario(tmp_path: Path, missing: str) -> None:
+    """The simulated ECU loads the vehicle file (through the tracker file) and the scenario at its
+    start (runtime/nodes/ecu.py): the preflight checked only its DBC."""
+    tracker, scenario = DEPLOY / "tracker.toml", DEPLOY / "scenarios" / "paper.toml"
+    if missing == "vehicle":
+        text = tracker.read_text().replace('vehicle_file = "vehicle/ugv.toml"', 'vehicle_file = "none.toml"')
+        tracker = write(tmp_path / "tracker.toml", text)
+    else:
+        scenario = tmp_path / "none.toml"
+    (row,) = by_name(
+        launched(tmp_path, "ecu", deployment(tmp_path, tracker=tracker, scenario=scenario)), "ecu: config"
+    )
+    assert row.status == "fail" and "none.toml: no such file" in row.detail
+
+
+def test_a_recorded_track_the_world_cannot_read_fails(tmp_path: Path) -> None:
+    """A scenario replaying a CSV track loads without reading it; the world reads it when it builds
+    the world at its start, and exits."""
+    text = (DEPLOY / "scenarios" / "paper.toml").read_text()
+    track = text.index("[track]")
+    end = text.index("\n[", track + 1)
+    scenario = write(
+        tmp_path / "scenario.toml", text[:track] + '[track]\nkind = "csv"\npath = "gone.csv"\n' + text[end:]
+    )
+    checks = launched(tmp_path, "world", deployment(tmp_path, scenario=scenario))
+    (row,) = by_name(checks, "world: config")
+    assert row.status == "fail" and "gone.csv" in row.detail
+
+
+def test_listen_endpoints_are_checked_by_their_protocol(tmp_path: Path) -> None:
+    """udp binds a UDP port, unixsock-stream a path, an endpoint may carry zenoh's #config: the
+    preflight bound TCP for every one and refused the rest as malformed."""
+    probed: list[tuple[str, str, int]] = []
+
+    def bind_error(kind: str, host: str, port: int) -> str | None:
+        probed.append((kind, host, port))
+        return None
+
+    free, taken = tmp_path / "free.sock", tmp_path / "taken.sock"
+    extra = [
+        "udp/127.0.0.1:7449",
+        f"unixsock-stream/{free}",
+        f"unixsock-stream/{taken}",
+        "tcp/[::1]:7450#iface=lo",
+    ]
+    spec = load_launch(
+        write(tmp_path / "launch.toml", f"[router]\nextra_listen = {extra!r}\n".replace("'", '"'))
+    )
+    probes = dataclasses.replace(READY, bind_error=bind_error, unix_in_use=Probes().unix_in_use)
+    with socket.socket(socket.AF_UNIX) as listener:
+        listener.bind(str(taken))
+        listener.listen()
+        rows = by_name(preflight(spec, probes), "router: listen")
+    assert probed == [("tcp", "127.0.0.1", 7447), ("udp", "127.0.0.1", 7449), ("tcp", "::1", 7450)]
+    assert [r.status for r in rows] == ["ok", "ok", "ok", "fail", "ok"], rows
+    assert "in use" in rows[3].detail
+
+
+def test_the_routers_own_listen_must_be_one_the_launcher_can_wait_for(tmp_path: Path) -> None:
+    """The launcher waits for its router with a TCP connect to [router].listen: on udp it waits
+    10 s and fails the launch."""
+    spec = load_launch(write(tmp_path / "launch.toml", '[router]\nlisten = "udp/127.0.0.1:7447"\n'))
+    (row,) = by_name(preflight(spec, READY), "router: listen")
+    assert row.status == "fail" and "TCP" in row.detail
+
+
+def router_config(tmp_path: Path, tls: str, listen: str) -> Path:
+    """router.json5 with a TLS section and these listen endpoints."""
+    text = ROUTER_JSON5.read_text()
+    text = text.replace('endpoints: ["tcp/127.0.0.1:7447"]', f"endpoints: {listen}")
+    text = text.replace("link: {", f"link: {{\n      tls: {{ {tls} }},", 1)
+    assert "tls: {" in text
+    return write(tmp_path / "router.json5", text)
+
+
+def test_tls_files_are_checked_for_tls_links_and_must_be_pem(tmp_path: Path) -> None:
+    """zenoh opens the TLS certificate and key when it creates a tls listener (a file that is no
+    PEM fails the router's open, and the launch with it), and not at all without one."""
+    key = write(tmp_path / "router.key", PEM)
+    garbage = write(tmp_path / "router.pem", "not a certificate\n")
+    tls = f'listen_certificate: "{garbage}", listen_private_key: "{key}"'
+
+    def zenoh_row(config: Path, extra: str = "") -> Check:
+        spec = load_launch(write(tmp_path / "launch.toml", f'[router]\nconfig = "{config}"\n{extra}'))
+        return by_name(preflight(spec, READY), "router: zenoh")[0]
+
+    with_tls = zenoh_row(router_config(tmp_path, tls, "[]"), 'extra_listen = ["tls/127.0.0.1:7448"]\n')
+    assert (
+        with_tls.status == "fail" and "not PEM" in with_tls.detail and "listen_certificate" in with_tls.detail
+    )
+    missing = f'listen_certificate: "{tmp_path}/gone.pem", listen_private_key: "{tmp_path}/gone.key"'
+    tcp_only = zenoh_row(router_config(tmp_path, missing, '["tcp/127.0.0.1:7447"]'))
+    assert tcp_only.status == "ok", tcp_only.detail  # no tls listener: zenoh never opens them
+    spec = load_launch(write(tmp_path / "launch.toml", '[router]\nextra_listen = ["tls/127.0.0.1:7448"]\n'))
+    (bare,) = by_name(preflight(spec, READY), "router: zenoh")  # the loopback router has no certificate
+    assert bare.status == "fail" and "listen_certificate not set" in bare.detail
+
+
+def test_a_file_many_nodes_share_fails_in_full_once(tmp_path: Path) -> None:
+    """The sim launch's eight nodes read one deployment file: a bad field there is written out once
+    and the other rows point at it, each still failing."""
+    config = deployment(tmp_path, "[control]\npose_timeout_s = 9.0\n")
+    text = SIM.read_text().replace("../config/sim.toml", str(config))
+    checks = preflight(load_launch(write(tmp_path / "sim.toml", text)), READY)
+    rows = [c for c in checks if c.name.endswith(": config")]
+    assert len(rows) == 8 and all(c.status == "fail" for c in rows)
+    assert "pose_timeout_s" in rows[0].detail
+    assert all("pose_timeout_s" not in c.detail and "as for ecu: config" in c.detail for c in rows[1:])
+    assert all(str(config) in c.detail for c in rows)
+
+
+@pytest.mark.parametrize("case", ["symlink loop", "router symlink loop", "nul in a channel"])
+def test_a_path_the_os_refuses_is_a_failure_row_not_a_traceback(tmp_path: Path, capsys, case: str) -> None:
+    """pathlib raises RuntimeError on a symlink loop and ValueError on a NUL byte (TOML can spell
+    "\\u0000"): the preflight died with a traceback instead of its table."""
+    loop = tmp_path / "loop"
+    loop.symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(loop)
+    if case == "symlink loop":
+        launch = write_launch(tmp_path, "tracker", loop)
+    elif case == "router symlink loop":
+        launch = write(tmp_path / "launch.toml", f'[router]\nconfig = "{loop}"\n')
+    else:
+        bus = '[can.bus]\ninterface = "socketcan"\nchannel = "can\\u00000"\n'
+        launch = write_launch(tmp_path, "can_driver", deployment(tmp_path, bus))
+    assert main(["launch", str(launch), "--check"]) == 1
+    assert "not ready to launch" in capsys.readouterr().out
+
+
+def test_realtime_needs_a_limit_of_the_priority_asked(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without CAP_SYS_NICE the kernel allows SCHED_FIFO up to RLIMIT_RTPRIO: a limit of 5
+    refuses the launch files' 10, and the nodes warn and run on the default scheduler."""
+    from runtime.launch import preflight as module
+
+    monkeypatch.setattr(module, "_has_cap_sys_nice", lambda: False)
+    monkeypatch.setattr(module, "_rtprio_limit", lambda: 5.0)
+    assert module._realtime_allowed(5) and not module._realtime_allowed(10)
+    monkeypatch.setattr(module, "_has_cap_sys_nice", lambda: True)
+    assert module._realtime_allowed(99)
+
+
+def test_the_address_not_on_this_computer_is_not_called_in_use() -> None:
+    """A port held by another listener is in use; an address this computer does not have (the
+    vehicle network's, set on another computer) is not: the row named the wrong fix."""
+    bind_error = Probes().bind_error
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        assert "in use" in (bind_error("tcp", "127.0.0.1", port) or "")
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.bind(("127.0.0.1", 0))
+        assert "in use" in (bind_error("udp", "127.0.0.1", held.getsockname()[1]) or "")
+    nonlocal_bind = Path("/proc/sys/net/ipv4/ip_nonlocal_bind")
+    if nonlocal_bind.exists() and nonlocal_bind.read_text().strip() != "0":
+        return  # this kernel binds any address
+    error = bind_error("tcp", "192.0.2.1", port)  # TEST-NET-1: on no computer
+    assert error is not None and "in use" not in error
+
+
+def test_details_are_printed_as_written(tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Details carry paths, endpoints and error messages: rich read their brackets as markup,
+    dropping "[cfg]" from a path (and raising on a "[/...]")."""
+    monkeypatch.setenv("COLUMNS", "250")
+    folder = tmp_path / "[cfg]"
+    folder.mkdir()
+    assert main(["launch", str(write_launch(tmp_path, "tracker", folder / "gone.toml")), "--check"]) == 1
+    assert f"{folder}/gone.toml: no such file" in capsys.readouterr().out
+
+
+def test_the_preflight_opens_no_session_and_compiles_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Loading the tracker file imports the kernels' modules; nothing may compile them, nor open
+    a zenoh session or start a process (timedatectl's query aside)."""
+    import zenoh
+    from numba.core.registry import CPUDispatcher
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the preflight started something")
+
+    monkeypatch.setattr(zenoh, "open", refuse)
+    monkeypatch.setattr(subprocess, "Popen", refuse)
+    for launch in (SIM, VEHICLE):
+        preflight(load_launch(launch), dataclasses.replace(Probes(), ntp_synchronized=lambda: None))
+    compiled = [
+        f"{name}.{attr}"
+        for name, module in list(sys.modules.items())
+        if name.startswith("runtime.")
+        for attr, value in list(vars(module).items())
+        if isinstance(value, CPUDispatcher) and value.signatures
+    ]
+    assert compiled == []
+
+
+def run_as_nobody(code: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd="/",
+        env={**os.environ, "PYTHONPATH": str(DEPLOY.parent)},
+        check=False,
+    )
+
+
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None,
+    reason="runs the check as another user: root, setpriv",
+)
+def test_files_the_launching_user_cannot_read_fail() -> None:
+    """Root reads everything; the `ugv` user does not. A TLS key or password file it cannot read
+    stops the router (the preflight called it ok: it asked only whether the file exists), and a
+    log_dir under a directory it cannot search raised PermissionError out of the preflight."""
+    if run_as_nobody("pass").returncode != 0:
+        pytest.skip("this interpreter cannot run as nobody")
+    work = Path(tempfile.mkdtemp(dir="/tmp"))
+    try:
+        work.chmod(0o755)
+        users, key = write(work / "users.txt", "vehicle:secret\n"), write(work / "router.key", PEM)
+        cert = write(work / "router.pem", PEM)
+        for secret in (users, key):
+            secret.chmod(0o600)  # root's: the other user cannot read them
+        cert.chmod(0o644)
+        config = router_config(work, f'listen_certificate: "{cert}", listen_private_key: "{key}"', "[]")
+        auth = f'transport: {{\n    auth: {{ usrpwd: {{ dictionary_file: "{users}" }} }},'
+        config.write_text(config.read_text().replace("transport: {", auth, 1))
+        config.chmod(0o644)
+        locked = work / "locked"
+        locked.mkdir(mode=0o700)
+        launch = write(
+            work / "launch.toml",
+            f'log_dir = "{locked}/logs"\n[router]\nconfig = "{config}"\n'
+            'extra_listen = ["tls/127.0.0.1:7448"]\n',
+        )
+        launch.chmod(0o644)
+        code = (
+            "import json; from runtime.launch.preflight import preflight; from runtime.launch.spec import"
+            f" load_launch; print(json.dumps([c.__dict__ for c in preflight(load_launch({str(launch)!r}))]))"
+        )
+        out = run_as_nobody(code)
+        assert out.returncode == 0, out.stderr[-2000:]
+        rows = {c["name"]: c for c in json.loads(out.stdout)}
+        zenoh = rows["router: zenoh"]
+        assert zenoh["status"] == "fail", zenoh
+        assert f"{users}: cannot be read" in zenoh["detail"] and f"{key}: cannot be read" in zenoh["detail"]
+        assert str(cert) not in zenoh["detail"]  # readable by all
+        assert rows["logs"]["status"] == "fail"
+    finally:
+        shutil.rmtree(work)
+
+
+def test_a_fifo_in_place_of_a_file_fails_without_blocking(tmp_path: Path) -> None:
+    """The checks read the files zenoh and the nodes read: a FIFO there would block the preflight."""
+    fifo = tmp_path / "users.txt"
+    os.mkfifo(fifo, 0o600)
+    text = ROUTER_JSON5.read_text().replace(
+        "transport: {", f'transport: {{\n    auth: {{ usrpwd: {{ dictionary_file: "{fifo}" }} }},', 1
+    )
+    config = write(tmp_path / "router.json5", text)
+    spec = load_launch(write(tmp_path / "launch.toml", f'[router]\nconfig = "{config}"\n'))
+    (zenoh,) = by_name(preflight(spec, READY), "router: zenoh")
+    assert zenoh.status == "fail" and "not a regular file" in zenoh.detail
+    (cred,) = by_name(
+        launched(tmp_path, "tracker", deployment(tmp_path, credentials=fifo)), "nodes: credentials"
+    )
+    assert cred.status == "fail" and "not a regular file" in cred.detail
