@@ -392,3 +392,14 @@ def test_a_router_port_already_taken_fails_the_launch_before_any_process():
         assert all(c.proc is None and not c.starts for c in sup.children)  # nothing was started
     finally:
         holder.close()
+
+
+def test_the_router_endpoint_is_read_without_zenohs_metadata_and_config() -> None:
+    """The launcher waits for its router on [router].listen: an endpoint carrying zenoh's
+    `?metadata` or `#config` raised on its port (int('7447#iface=lo')), a traceback out of the
+    launch."""
+    from runtime.launch.supervisor import endpoint_host_port
+
+    assert endpoint_host_port("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert endpoint_host_port("tcp/[::1]:7447#iface=lo") == ("::1", 7447)
+    assert endpoint_host_port("tls/127.0.0.1:7448?prio=1-7#iface=lo") == ("127.0.0.1", 7448)

@@ -127,8 +127,10 @@ _GUARDIAN = Path(__file__).with_name("guardian.py")
 
 
 def endpoint_host_port(endpoint: str) -> tuple[str, int]:
-    """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
+    """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447); zenoh's metadata (after '?') and config (after
+    '#') left out ('tcp/[::1]:7447#iface=lo' raised on the port, a traceback out of the launch)."""
     _, _, addr = endpoint.partition("/")
+    addr = addr.split("#", 1)[0].split("?", 1)[0]
     host, _, port = addr.rpartition(":")
     return host.strip("[]"), int(port)
 
