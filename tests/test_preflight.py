@@ -483,18 +483,24 @@ def test_the_preflight_opens_no_session_and_compiles_nothing(monkeypatch: pytest
     def refuse(*args: object, **kwargs: object) -> None:
         raise AssertionError("the preflight started something")
 
+    def compiled() -> dict[str, int]:
+        """Each of our kernels and how many signatures it has compiled (or loaded) in this process:
+        earlier tests of the suite may have loaded some already."""
+        return {
+            f"{name}.{attr}": len(value.signatures)
+            for name, module in list(sys.modules.items())
+            if name.startswith("runtime.")
+            for attr, value in list(vars(module).items())
+            if isinstance(value, CPUDispatcher)
+        }
+
     monkeypatch.setattr(zenoh, "open", refuse)
     monkeypatch.setattr(subprocess, "Popen", refuse)
+    before = compiled()
     for launch in (SIM, VEHICLE):
         preflight(load_launch(launch), dataclasses.replace(Probes(), ntp_synchronized=lambda: None))
-    compiled = [
-        f"{name}.{attr}"
-        for name, module in list(sys.modules.items())
-        if name.startswith("runtime.")
-        for attr, value in list(vars(module).items())
-        if isinstance(value, CPUDispatcher) and value.signatures
-    ]
-    assert compiled == []
+    after = compiled()
+    assert {k: n for k, n in after.items() if n > before.get(k, 0)} == {}
 
 
 def run_as_nobody(code: str) -> subprocess.CompletedProcess[str]:
