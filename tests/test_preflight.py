@@ -523,8 +523,9 @@ def test_files_the_launching_user_cannot_read_fail() -> None:
     """Root reads everything; the `ugv` user does not. A TLS key or password file it cannot read
     stops the router (the preflight called it ok: it asked only whether the file exists), and a
     log_dir under a directory it cannot search raised PermissionError out of the preflight."""
-    if run_as_nobody("pass").returncode != 0:
-        pytest.skip("this interpreter cannot run as nobody")
+    if run_as_nobody("import runtime.launch.preflight").returncode != 0:
+        # e.g. a checkout under a directory only root may enter (a fresh clone in mktemp -d's)
+        pytest.skip("nobody cannot run this interpreter on this checkout")
     work = Path(tempfile.mkdtemp(dir="/tmp"))
     try:
         work.chmod(0o755)
