@@ -80,6 +80,16 @@ class CascadeParams(Frozen):
     )
 
 
+def forward_only(cascade: CascadeParams, law: str, why: str) -> CascadeParams:
+    """`cascade` for a steering law that does not reverse (`law`, `why`: for the message): a
+    ValueError (a ConfigError naming cascade.min_speed through pydantic) for a negative min_speed."""
+    if cascade.min_speed < 0:
+        raise ValueError(
+            f"cascade.min_speed = {cascade.min_speed}: {law} does not drive in reverse ({why}); set it >= 0"
+        )
+    return cascade
+
+
 @dataclass(frozen=True)
 class CascadeOutput:
     speed: float  # command to the ECU, m/s

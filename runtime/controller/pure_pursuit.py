@@ -27,7 +27,7 @@ from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
-from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only
 from runtime.controller.reference import (
     ReferencePath,
     build_path,
@@ -68,12 +68,7 @@ class PurePursuitParams(Frozen):
         # sense and the goal-behind rule are a forward-driving vehicle's, and the lookahead takes
         # the speed as positive. Reversing on it turned the vehicle round and drove it away from
         # the target (a line target at 0.3 m/s, the vehicle 3 m ahead: 7.7 m off after 15 s).
-        if cascade.min_speed < 0:
-            raise ValueError(
-                f"cascade.min_speed = {cascade.min_speed}: Pure Pursuit does not drive in reverse (its "
-                "steering law is for forward motion); set it >= 0"
-            )
-        return cascade
+        return forward_only(cascade, "Pure Pursuit", "its steering law is for forward motion")
 
     @model_validator(mode="after")
     def _clip_order(self) -> PurePursuitParams:

@@ -55,7 +55,7 @@ from pydantic import Field, field_validator, model_validator
 from runtime.config import Frozen
 from runtime.controller import reference_kernel as rk
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
-from runtime.controller.cascade import CascadeParams, SpeedCascade
+from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only
 from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
 from runtime.controller.mpc.vehicle_model import ErrorModel, KinematicErrorModel, make_error_model
@@ -172,12 +172,7 @@ class MpcParams(Frozen):
         # The MPC does not reverse: the speed plan is floored at +min_speed (the linearisation's
         # speed) and the error models are written for forward motion, so a reversing vehicle would
         # be predicted to drive forwards and steered the wrong way.
-        if cascade.min_speed < 0:
-            raise ValueError(
-                f"cascade.min_speed = {cascade.min_speed}: the MPC does not drive in reverse (its "
-                "prediction assumes forward motion); set it >= 0"
-            )
-        return cascade
+        return forward_only(cascade, "the MPC", "its prediction assumes forward motion")
 
     @model_validator(mode="after")
     def _horizons(self) -> MpcParams:
