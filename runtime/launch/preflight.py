@@ -409,23 +409,21 @@ def _node_files(dep: Deployment, node: str, worlds: dict[tuple[Path, int], str])
     parts: list[str] = []
     if node in ("tracker", "controller", "ecu"):
         from runtime.tracker_config import load_tracker, vehicle_path
+        from runtime.vehicle.params import load_vehicle
 
-        tracker = load_tracker(dep.resolve(dep.tracker))
-        parts.append(f"tracker {Path(tracker.source).resolve()}")
-        if node != "ecu":
-            tracker.pipeline(dep.control.pipeline)
-        if node in ("controller", "ecu"):
-            from runtime.vehicle.params import load_vehicle
-
-            vehicle = load_vehicle(vehicle_path(tracker))
-            parts.append(f"vehicle {vehicle_path(tracker).resolve()}")
         if node == "controller":
-            from runtime.drivers.can.codec import CanCodec
-            from runtime.nodes.controller import check_forecast_covers_timeout, check_vehicle_fits_can
+            from runtime.nodes.controller import checked_files
 
-            check_forecast_covers_timeout(tracker, dep.control.prediction_timeout_s)
-            codec = CanCodec(str(dep.resolve(dep.can.dbc)))
-            check_vehicle_fits_can(vehicle, str(vehicle_path(tracker)), codec)
+            tracker, vehicle = checked_files(dep)  # the controller's own start-up checks
+        else:
+            tracker = load_tracker(dep.resolve(dep.tracker))
+            if node == "tracker":
+                tracker.pipeline(dep.control.pipeline)
+            else:
+                vehicle = load_vehicle(vehicle_path(tracker))
+        parts.append(f"tracker {Path(tracker.source).resolve()}")
+        if node != "tracker":
+            parts.append(f"vehicle {vehicle_path(tracker).resolve()}")
         if node == "ecu":
             from runtime.sim.ecu import EcuParams
 

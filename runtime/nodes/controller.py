@@ -34,7 +34,7 @@ from runtime.errors import ConfigError
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes import pose_history
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
-from runtime.nodes.settings import NodeContext
+from runtime.nodes.settings import Deployment, NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.stamp_step import Arrival, WallClockWatch
 from runtime.nodes.tick_schedule import TickReason, TickSchedule
@@ -473,16 +473,24 @@ def check_vehicle_fits_can(vehicle: VehicleParams, vehicle_source: str, codec: C
             )
 
 
+def checked_files(dep: Deployment) -> tuple[TrackerConfig, VehicleParams]:
+    """The tracker and vehicle files the controller runs on, with the checks it makes before it
+    starts (ConfigError naming the file and the field); `ugv launch --check` makes the same."""
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    check_forecast_covers_timeout(tracker, dep.control.prediction_timeout_s)
+    tracker.pipeline(dep.control.pipeline)  # an unknown pipeline
+    vehicle = load_vehicle(vehicle_path(tracker))
+    check_vehicle_fits_can(vehicle, str(vehicle_path(tracker)), CanCodec(str(dep.resolve(dep.can.dbc))))
+    return tracker, vehicle
+
+
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
     dep = ctx.deployment
-    tracker = load_tracker(dep.resolve(dep.tracker))
-    check_forecast_covers_timeout(tracker, dep.control.prediction_timeout_s)
+    tracker, vehicle = checked_files(dep)
     pipe = tracker.pipeline(dep.control.pipeline)
     params = tracker.pipeline_controller_params(dep.control.pipeline)
-    vehicle = load_vehicle(vehicle_path(tracker))
-    check_vehicle_fits_can(vehicle, str(vehicle_path(tracker)), CanCodec(str(dep.resolve(dep.can.dbc))))
 
     def new_core(name: str) -> ControllerCore:
         ctl = make_controller(pipe.controller, params, vehicle)
