@@ -208,17 +208,6 @@ def _split_endpoint(endpoint: str) -> tuple[str, str]:
     return proto, rest.split("#", 1)[0].split("?", 1)[0]
 
 
-def _host_port(address: str) -> tuple[str, int]:
-    """'127.0.0.1:7447' / '[::1]:7447' / 'localhost:7447' -> (host, port); ValueError otherwise."""
-    host, sep, port = address.rpartition(":")
-    if host.startswith("[") and host.endswith("]"):
-        host = host[1:-1]
-    number = int(port)
-    if not sep or not host or not 0 <= number <= 65535:
-        raise ValueError(address)
-    return host, number
-
-
 def _listen(report: _Report, endpoint: str, main: bool, probes: Probes) -> None:
     """One router listen endpoint: free to bind, by its protocol's socket."""
     name = "router: listen"
@@ -227,23 +216,19 @@ def _listen(report: _Report, endpoint: str, main: bool, probes: Probes) -> None:
     except ValueError:
         report.failed(name, f"{endpoint}: not a zenoh endpoint <proto>/<address>")
         return
-    if main:
-        try:
-            endpoint_host_port(endpoint)  # how the launcher reads it, to wait for the router
-            readable = proto in TCP_LINKS
-        except ValueError:
-            readable = False
-        if not readable:
-            report.failed(
-                name,
-                f"{endpoint}: the launcher waits for its router to accept TCP connections on this"
-                " endpoint: give [router].listen (or --router) as tcp/<host>:<port> (tls, ws too), other"
-                " links in extra_listen",
-            )
-            return
+    if main and proto not in TCP_LINKS:
+        report.failed(
+            name,
+            f"{endpoint}: the launcher waits for its router to accept TCP connections on this"
+            " endpoint: give [router].listen (or --router) as tcp/<host>:<port> (tls, ws too), other"
+            " links in extra_listen",
+        )
+        return
     if proto in TCP_LINKS or proto in UDP_LINKS:
         try:
-            host, port = _host_port(address)
+            host, port = endpoint_host_port(endpoint)  # as the launcher reads it
+            if not host or not 0 <= port <= 65535:  # what the launcher would only find at its start
+                raise ValueError(endpoint)
         except ValueError:
             report.failed(name, f"{endpoint}: not {proto}/<host>:<port>")
             return
