@@ -5,16 +5,20 @@ the target's (x, y) in the turntable frame, or an explicit miss. Inputs (docs/pe
 - sensor/detections: an external 3-D detector's objects (JSON);
 - sensor/points: binary clouds of the bus layout (runtime.perception.cloud);
 - optionally `perception.ros_topic`: ROS 2 PointCloud2 in CDR from zenoh-bridge-ros2dds.
-Candidates are gated against the tracker's target/estimate (carried to the frame's stamp and seen
-from the latest vehicle/pose); a malformed cloud, or one stamped in the future or out of order, is
-counted per reason in the node's drops report (diag/perception/drops, under the key it came on)
-and dropped (no frame is published: not even its stamp can be trusted); losing the target is
-logged when it happens.
+Each frame is placed with the vehicle's pose at the frame's own stamp, as the tracker places its
+detections (runtime/nodes/pose_history.py): the tracker's target/estimate, carried to that stamp,
+is the gate's centre seen from there, and the re-acquisition follows the candidates in Sigma_G
+with it. A frame no pose within `control.pose_timeout_s` brackets or precedes is still detected,
+in Sigma_T alone, as before the first pose (`BridgeAdapter.place`). A malformed cloud, or one
+stamped in the future or out of order, is counted per reason in the node's drops report
+(diag/perception/drops, under the key it came on) and dropped (no frame is published: not even its
+stamp can be trusted); losing the target is logged when it happens.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import Counter
@@ -35,8 +39,9 @@ from runtime.messages import (
     TargetTruth,
     VehiclePose,
 )
-from runtime.nodes.pose_history import POSE_MAX_FUTURE_S
-from runtime.nodes.settings import NodeContext, PerceptionSection, mount_of
+from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
+from runtime.nodes.settings import ControlSection, NodeContext, PerceptionSection, mount_of
+from runtime.nodes.stamp_step import Arrival, WallClockWatch
 from runtime.perception.bridge import BridgeOutput, PerceptionBridge, prediction_from_estimate
 from runtime.perception.cloud import KEY as POINTS_KEY
 from runtime.perception.cloud import MAX_CLOUD_BYTES, PointCloud, decode_cloud
@@ -53,6 +58,9 @@ DETECTION_KEY = "perception/detection"
 MAX_BYTES = {"points": MAX_CLOUD_BYTES, "ros": MAX_POINTCLOUD2_BYTES}
 # Where a drop is counted: (key, reason, message), e.g. Node.count_drop.
 DropSink = Callable[[str, str, str], None]
+# How far from a frame's stamp the nearest pose may be (control.pose_timeout_s, which the node
+# passes): the tracker's bound for placing the same frame, so the two agree on which frames have one.
+POSE_MAX_AGE_S: float = ControlSection.model_fields["pose_timeout_s"].default
 
 
 def to_detection(frame: SensorDetections, min_score: float) -> Detection:
@@ -71,13 +79,16 @@ def as_detection(out: BridgeOutput) -> Detection:
 
 
 class BridgeAdapter:
-    """The node's state around the core: the latest estimate and pose, drop counts, loss events.
+    """The node's state around the core: the latest estimate, the poses, drop counts, loss events.
 
     Thread-safe: zenoh calls each subscription from its own thread; one lock serialises frames.
     `clock` is the stamps' timebase (the future check, as the bus's StampGuard on sensor/detections);
-    `on_drop` also counts each drop where the node reports them (Node.count_drop): clouds arrive
-    on raw zenoh subscribers, which the node's own drop counting never sees. `drops` keeps
-    "kind:reason" counts for the shutdown log and for tools without a node.
+    `mono` the monotonic clock beside it, which tells a step of that clock (the poses held move with
+    it; a fake `clock` fed poses needs its own); `pose_max_age_s` bounds a frame's placement
+    (`place`). `on_drop` also counts each drop where the node reports them (Node.count_drop):
+    clouds arrive on raw zenoh subscribers, which the node's own drop counting never sees. `drops`
+    keeps "kind:reason" counts for the shutdown log and for tools without a node; `unplaced` the
+    frames no pose placed, by reason (`place`).
     """
 
     def __init__(
@@ -85,17 +96,24 @@ class BridgeAdapter:
         section: PerceptionSection,
         clock: Callable[[], float] = time.time,
         on_drop: DropSink | None = None,
+        *,
+        mono: Callable[[], float] = time.monotonic,
+        pose_max_age_s: float = POSE_MAX_AGE_S,
     ) -> None:
         self.section = section
         self.mount = mount_of(section)
         self.bridge = PerceptionBridge(section.detector, section.extrinsic, section.min_score, self.mount)
         self.clock = clock
+        self.mono = mono
+        self.pose_max_age_s = pose_max_age_s
         self.lock = threading.Lock()
         # Drops have their own lock: zenoh's callback thread counts an oversized cloud without
         # waiting for the frame the detector thread holds `lock` for. Order: lock, then this.
         self._drops_lock = threading.Lock()
         self.estimate: TargetEstimate | None = None
-        self.pose: VehiclePose | None = None
+        self.poses = PoseHistory()
+        self._poses_clock = WallClockWatch()  # the wall clock the poses held are stamped on
+        self.unplaced: Counter[str] = Counter()
         self.truth: TargetTruth | None = None  # the drone's own position (reacquire_cue = "truth")
         self.drops: Counter[str] = Counter()
         self.outcomes: Counter[str] = Counter()
@@ -114,7 +132,59 @@ class BridgeAdapter:
 
     def on_pose(self, msg: VehiclePose) -> None:
         with self.lock:
-            self.pose = msg
+            self._follow_clock()
+            self.poses.add(msg)
+
+    def _follow_clock(self) -> None:
+        """The poses held onto this machine's wall clock, if it stepped since the last pose or frame
+        (as the tracker's FramePlacer): kept on the old clock, a step back under the history's
+        CLOCK_STEP_S put the new clock's poses among the old ones, and a frame was placed between."""
+        now = Arrival(self.mono(), self.clock())
+        step = self._poses_clock.step(now)
+        if step:
+            self.poses.shift(step)
+        self._poses_clock.mark(now)
+
+    def place(self, stamp: float) -> Pose2D | None:
+        """The vehicle's pose at a frame's stamp (the caller holds `lock`): interpolated between
+        the two poses around it, or dead-reckoned past the newest (runtime/nodes/pose_history.py),
+        within `pose_max_age_s` of the nearest pose. Why: with the newest pose as it was, 1-25 ms
+        after the frame, a target 15 m off was 0.18 m wrong in Sigma_G in a 0.5 rad/s turn (the
+        gate's centre, the re-acquisition's tracks; tests/test_perception_pose_at_stamp.py), and
+        with poses 0.1 s late the gate's centre was 0.7 m off and the drone gated out.
+
+        None when no pose places it, counted in `unplaced` by reason: `no_pose` (none received
+        yet), `older_than_poses` (before the oldest held: stalled longer than the history's 64
+        poses), `past_newest_pose` (the poses stopped, or late by more than the bound),
+        `pose_gap` (two poses around it, both farther than the bound). The frame is still
+        detected, in Sigma_T alone, as before the first pose: no gate on the tracker's estimate
+        (it cannot be seen from the vehicle), the selector's own gate instead, re-acquisition in
+        Sigma_T, no cue. Its Sigma_T position needs no pose; a wrong one would only mislead the
+        gate. The tracker places the detection by the same rule on the same poses (or drops it,
+        no_pose), and poses missing beyond the bound stop the vehicle (the controller's pose
+        watchdog): for a vehicle at rest Sigma_T is as good as Sigma_G."""
+        self._follow_clock()
+        used = self.poses.at(stamp, self.pose_max_age_s)
+        if used is not None:
+            s = state_at(used, stamp)
+            return Pose2D(s.x, s.y, s.heading)
+        reason = self._why_unplaced(stamp)
+        self.unplaced[reason] += 1
+        n = self.unplaced[reason]
+        if n in (1, 10, 100) or n % 1000 == 0:
+            log.warning(
+                "perception: frame at %.3f placed without a pose (%s, none within %.3f s); %d so far",
+                stamp, reason, self.pose_max_age_s, n,
+            )  # fmt: skip
+        return None
+
+    def _why_unplaced(self, stamp: float) -> str:
+        if not len(self.poses):
+            return "no_pose"
+        around = self.poses.at(stamp, math.inf)  # without the bound: which side of the poses it is
+        if around is None:
+            return "older_than_poses"
+        return "past_newest_pose" if len(around) == 1 else "pose_gap"
 
     def on_truth(self, msg: TargetTruth) -> None:
         with self.lock:
@@ -130,13 +200,14 @@ class BridgeAdapter:
             return None
         return np.array([truth.x, truth.y])
 
-    def _prediction(self, stamp: float) -> Prediction | None:
-        est, pose = self.estimate, self.pose
+    def _prediction(self, stamp: float, pose: Pose2D | None) -> Prediction | None:
+        """The tracker's estimate carried to the frame's stamp, seen from the vehicle's pose there."""
+        est = self.estimate
         if est is None or pose is None or stamp - est.stamp > self.section.estimate_max_age_s:
             return None
         vel = np.array([est.vx, est.vy]) if est.vx is not None and est.vy is not None else None
         e = Estimate(est.stamp, np.array([est.x, est.y]), np.array(est.covariance), vel)
-        return prediction_from_estimate(e, stamp, Pose2D(pose.x, pose.y, pose.heading), self.mount)
+        return prediction_from_estimate(e, stamp, pose, self.mount)
 
     def _count(self, kind: str, key: str, reason: str, detail: str) -> None:
         with self._drops_lock:
@@ -179,8 +250,9 @@ class BridgeAdapter:
 
     def on_objects(self, frame: SensorDetections) -> Detection:
         with self.lock:
+            pose = self.place(frame.stamp)
             return self._finish(
-                self.bridge.from_objects(frame.stamp, frame.objects, self._prediction(frame.stamp))
+                self.bridge.from_objects(frame.stamp, frame.objects, self._prediction(frame.stamp, pose))
             )
 
     def on_cloud_bytes(self, data: bytes, kind: str) -> Detection | None:
@@ -190,9 +262,9 @@ class BridgeAdapter:
             with self.lock:
                 seq = cloud.seq if kind == "points" else None
                 self._guards[kind].check(cloud.stamp, seq, now=self.clock())
-                pose = None if self.pose is None else Pose2D(self.pose.x, self.pose.y, self.pose.heading)
+                pose = self.place(cloud.stamp)
                 out = self.bridge.from_cloud(
-                    cloud, self._prediction(cloud.stamp), pose, self._cue(cloud.stamp)
+                    cloud, self._prediction(cloud.stamp, pose), pose, self._cue(cloud.stamp)
                 )
                 return self._finish(out)
         except PayloadRejected as exc:
@@ -265,7 +337,9 @@ def run(ctx: NodeContext) -> int:
         held_request(ctx.deployment.cpu_latency),
     ):
         # Cloud drops go to the node's drops report (it logs them, rate-limited per key).
-        adapter = BridgeAdapter(section, on_drop=node.count_drop)
+        adapter = BridgeAdapter(
+            section, on_drop=node.count_drop, pose_max_age_s=ctx.deployment.control.pose_timeout_s
+        )
         pub = node.publisher(DETECTION_KEY)
 
         def publish(det: Detection | None) -> None:
@@ -312,10 +386,11 @@ def run(ctx: NodeContext) -> int:
             s.undeclare()
         worker.join(timeout=2.0)
         log.info(
-            "perception: outcomes %s, losses %d, drops %s, overruns %d",
+            "perception: outcomes %s, losses %d, drops %s, overruns %d, placed without a pose %s",
             dict(adapter.outcomes),
             adapter.losses,
             dict(adapter.drops),
             mailbox.overruns,
+            dict(adapter.unplaced),
         )
     return 0
