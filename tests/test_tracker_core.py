@@ -170,11 +170,11 @@ def _machine(step_s: float, step_at: float) -> list[tuple[float, float, str | No
     target crossing at 1 m/s. Per detection: (real time, placement error m, estimate status)."""
     from runtime.estimator.observation import h
     from runtime.geometry import Pose2D
+    from runtime.nodes.pose_history import FramePlacer
     from runtime.nodes.stamp_step import Arrival
-    from runtime.nodes.tracker import FramePlacer
 
     core = _core()
-    placer = FramePlacer(core.stamp_step, 0.3)
+    placer = FramePlacer(0.3, core.stamp_step.lag_of)
 
     def wall(r: float) -> float:
         return T0 + r + (step_s if r >= step_at else 0.0)
@@ -189,7 +189,7 @@ def _machine(step_s: float, step_at: float) -> list[tuple[float, float, str | No
             continue
         z = h(np.array([r + 5.0, -3.0 + r]), Pose2D(r, 0.0, 0.0), core.estimator.mount)
         det = Detection.hit(wall(r), float(z[0]), float(z[1])).model_copy(update={"seq": round(r * 10)})
-        placed = placer.place(det, arrived)
+        placed = placer.place(det.stamp, arrived)
         if placed is None:
             out.append((r, math.inf, None))
             continue

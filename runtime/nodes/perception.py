@@ -39,9 +39,9 @@ from runtime.messages import (
     TargetTruth,
     VehiclePose,
 )
-from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
+from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.settings import ControlSection, NodeContext, PerceptionSection, mount_of
-from runtime.nodes.stamp_step import Arrival, WallClockWatch
+from runtime.nodes.stamp_step import Arrival
 from runtime.perception.bridge import BridgeOutput, PerceptionBridge, prediction_from_estimate
 from runtime.perception.cloud import KEY as POINTS_KEY
 from runtime.perception.cloud import MAX_CLOUD_BYTES, PointCloud, decode_cloud
@@ -111,8 +111,8 @@ class BridgeAdapter:
         # waiting for the frame the detector thread holds `lock` for. Order: lock, then this.
         self._drops_lock = threading.Lock()
         self.estimate: TargetEstimate | None = None
-        self.poses = PoseHistory()
-        self._poses_clock = WallClockWatch()  # the wall clock the poses held are stamped on
+        # The poses held, following this machine's wall clock when it steps (as the tracker's).
+        self.placer = FramePlacer(pose_max_age_s)
         self.unplaced: Counter[str] = Counter()
         self.truth: TargetTruth | None = None  # the drone's own position (reacquire_cue = "truth")
         self.drops: Counter[str] = Counter()
@@ -132,18 +132,10 @@ class BridgeAdapter:
 
     def on_pose(self, msg: VehiclePose) -> None:
         with self.lock:
-            self._follow_clock()
-            self.poses.add(msg)
+            self.placer.add(msg, self._arrival())
 
-    def _follow_clock(self) -> None:
-        """The poses held onto this machine's wall clock, if it stepped since the last pose or frame
-        (as the tracker's FramePlacer): kept on the old clock, a step back under the history's
-        CLOCK_STEP_S put the new clock's poses among the old ones, and a frame was placed between."""
-        now = Arrival(self.mono(), self.clock())
-        step = self._poses_clock.step(now)
-        if step:
-            self.poses.shift(step)
-        self._poses_clock.mark(now)
+    def _arrival(self) -> Arrival:
+        return Arrival(self.mono(), self.clock())
 
     def place(self, stamp: float) -> Pose2D | None:
         """The vehicle's pose at a frame's stamp (the caller holds `lock`): interpolated between
@@ -163,10 +155,9 @@ class BridgeAdapter:
         gate. The tracker places the detection by the same rule on the same poses (or drops it,
         no_pose), and poses missing beyond the bound stop the vehicle (the controller's pose
         watchdog): for a vehicle at rest Sigma_T is as good as Sigma_G."""
-        self._follow_clock()
-        used = self.poses.at(stamp, self.pose_max_age_s)
-        if used is not None:
-            s = state_at(used, stamp)
+        placed = self.placer.place(stamp, self._arrival())
+        if placed is not None:
+            s = placed[1]
             return Pose2D(s.x, s.y, s.heading)
         reason = self._why_unplaced(stamp)
         self.unplaced[reason] += 1
@@ -179,9 +170,10 @@ class BridgeAdapter:
         return None
 
     def _why_unplaced(self, stamp: float) -> str:
-        if not len(self.poses):
+        poses = self.placer.poses
+        if not len(poses):
             return "no_pose"
-        around = self.poses.at(stamp, math.inf)  # without the bound: which side of the poses it is
+        around = poses.at(stamp, math.inf)  # without the bound: which side of the poses it is
         if around is None:
             return "older_than_poses"
         return "past_newest_pose" if len(around) == 1 else "pose_gap"

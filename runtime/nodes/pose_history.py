@@ -18,9 +18,11 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
+from collections.abc import Callable
 
 from runtime.controller.base import VehicleState
 from runtime.messages import VehiclePose
+from runtime.nodes.stamp_step import Arrival, WallClockWatch
 
 # A pose is stamped on the vehicle's clock as it is published, so one ahead of a subscriber's
 # clock by more than a clock sync's error is a glitch; admitted, it would hold back every genuine
@@ -181,3 +183,42 @@ class PoseHistory:
         if min(t - a.stamp, b.stamp - t) > max_age:
             return None
         return (a, b)
+
+
+class FramePlacer:
+    """The vehicle's poses held, on this machine's wall clock, and the pose a frame is placed with:
+    the one at the frame's instant on that clock (the caller's lock held around each call). The
+    tracker places its detections with it, the perception node its clouds.
+
+    When the clock steps, the poses held move with it (`PoseHistory.shift`), at the first pose or
+    frame after the step: kept on the old clock, a step back put the new clock's poses among the
+    old ones and a frame was placed between (0.53 m off after 0.15 s). `lag_of(stamp, arrived)`,
+    if given, says how far a frame's stamp is on the old clock: a detection stamped before the
+    step and arriving after it (in flight or stalled) is placed at its stamp plus that (the
+    tracker's StampStep); placed at its stamp, the pose was the step's time off (0.12 m at 1 m/s
+    after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m forward).
+    """
+
+    def __init__(self, max_age_s: float, lag_of: Callable[[float, Arrival], float] | None = None) -> None:
+        self.poses = PoseHistory()
+        self.max_age_s = max_age_s
+        self._lag_of = lag_of
+        self._clock = WallClockWatch()  # the clock the poses held are stamped on
+
+    def follow_clock(self, now: Arrival) -> None:
+        step = self._clock.step(now)
+        if step:  # the poses held are stamped on the old clock
+            self.poses.shift(step)
+        self._clock.mark(now)
+
+    def add(self, pose: VehiclePose, arrived: Arrival) -> None:
+        self.follow_clock(arrived)
+        self.poses.add(pose)
+
+    def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
+        """The poses used and the vehicle's state at the frame's instant; None when no pose is
+        within max_age_s of it (the frame cannot be placed)."""
+        self.follow_clock(arrived)  # a frame may come first after a step
+        t = stamp + (self._lag_of(stamp, arrived) if self._lag_of is not None else 0.0)
+        used = self.poses.at(t, self.max_age_s)
+        return None if used is None else (used, state_at(used, t))

@@ -39,11 +39,11 @@ from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import MAX_SPEED_MPS, Detection, TargetEstimate, TargetPrediction, VehiclePose
-from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, PoseHistory, state_at
+from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep, WallClockWatch
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -281,42 +281,6 @@ class TrackerCore:
             return None
 
 
-class FramePlacer:
-    """The vehicle's poses held, on this machine's wall clock, and the pose a detection is placed
-    with: the one at the detection's instant on that clock (the node's lock held around each call).
-
-    When the clock steps, the poses held move with it (`PoseHistory.shift`), at the first pose or
-    detection after the step. A detection stamped before the step and arriving after it (in
-    flight or stalled) is on the old clock: the core's StampStep says by how much (`lag_of`), and
-    it is placed at its stamp plus that; placed at its stamp, the pose was the step's time off
-    (0.12 m at 1 m/s after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m forward).
-    """
-
-    def __init__(self, stamps: StampStep, max_age_s: float) -> None:
-        self.poses = PoseHistory()
-        self.max_age_s = max_age_s
-        self._stamps = stamps
-        self._clock = WallClockWatch()  # the clock the poses held are stamped on
-
-    def follow_clock(self, now: Arrival) -> None:
-        step = self._clock.step(now)
-        if step:  # the poses held are stamped on the old clock
-            self.poses.shift(step)
-        self._clock.mark(now)
-
-    def add(self, pose: VehiclePose, arrived: Arrival) -> None:
-        self.follow_clock(arrived)
-        self.poses.add(pose)
-
-    def place(self, det: Detection, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
-        """The poses used and the vehicle's state at the detection's instant; None when no pose
-        within max_age_s of it (the frame cannot be placed)."""
-        self.follow_clock(arrived)  # a detection may come first after a step
-        t = det.stamp + self._stamps.lag_of(det.stamp, arrived)
-        used = self.poses.at(t, self.max_age_s)
-        return None if used is None else (used, state_at(used, t))
-
-
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
@@ -331,7 +295,7 @@ def run(ctx: NodeContext) -> int:
     latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
     lock = threading.Lock()
     max_pose_age = dep.control.pose_timeout_s
-    placer = FramePlacer(core.stamp_step, max_pose_age)
+    placer = FramePlacer(max_pose_age, core.stamp_step.lag_of)
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
     # A warm spare runs the same core on the same inputs in the shadow of the active tracker
@@ -398,7 +362,7 @@ def run(ctx: NodeContext) -> int:
             rehearsal.served()
             with lock:
                 # The pose at the frame's own instant (runtime/nodes/pose_history.py), as lockstep.
-                placed = placer.place(det, arrived)
+                placed = placer.place(det.stamp, arrived)
                 behind, ahead = core.behind_track, core.ahead_of_clock
                 if placed is not None:
                     used, pose = placed
