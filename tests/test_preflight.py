@@ -7,6 +7,7 @@ What it reads of this computer (the clock, ports, the CAN interface, permissions
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import os
 import shutil
@@ -20,7 +21,9 @@ from pathlib import Path
 import pytest
 
 from runtime.cli import main
-from runtime.launch.preflight import Check, Probes, preflight
+from runtime.errors import ConfigError
+from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
+from runtime.launch.preflight import Check, Probes, preflight, read_dictionary
 from runtime.launch.spec import load_launch
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
@@ -243,7 +246,8 @@ def test_the_router_endpoint_and_log_dir_given_are_the_ones_checked(tmp_path: Pa
     checks = preflight(
         load_launch(SIM), probes, router_endpoint="tcp/127.0.0.1:7450", log_dir=tmp_path / "logs"
     )
-    assert probed == [("127.0.0.1", 7450)]
+    # The router's port given, not the file's 7447; then the simulated CAN bus's and the telemetry's
+    assert probed == [("127.0.0.1", 7450), ("127.0.0.1", 29536), ("127.0.0.1", 14550)]
     assert by_name(checks, "router: listen")[0].detail == "tcp/127.0.0.1:7450"
     (logs,) = by_name(checks, "logs")
     assert logs.status == "fail" and str(tmp_path / "logs") in logs.detail
@@ -577,3 +581,394 @@ def test_a_fifo_in_place_of_a_file_fails_without_blocking(tmp_path: Path) -> Non
         launched(tmp_path, "tracker", deployment(tmp_path, credentials=fifo)), "nodes: credentials"
     )
     assert cred.status == "fail" and "not a regular file" in cred.detail
+
+
+# -- what the processes need of each other: ports, the simulated CAN bus, logins ----------------
+
+REAL_PORTS = dataclasses.replace(READY, bind_error=Probes().bind_error)  # binds on 127.0.0.1, released
+
+
+def sim_launch(tmp_path: Path, config_edit=lambda text: text, launch_edit=lambda text: text) -> Path:
+    """The shipped sim launch and deployment in tmp_path (absolute paths), each edited."""
+    config = (DEPLOY / "config" / "sim.toml").read_text().replace('"../', f'"{DEPLOY}/')
+    write(tmp_path / "sim.toml", config_edit(config))
+    text = SIM.read_text().replace('"../zenoh/', f'"{DEPLOY}/zenoh/')
+    return write(
+        tmp_path / "launch.toml", launch_edit(text.replace("../config/sim.toml", str(tmp_path / "sim.toml")))
+    )
+
+
+def mavlink_at(connection: str):
+    return lambda text: text.replace('connection = "udpin:127.0.0.1:14550"', f'connection = "{connection}"')
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "0.0.0.0"])
+def test_a_telemetry_port_another_process_holds_fails(tmp_path: Path, host: str) -> None:
+    """The bridge binds its udpin port with SO_REUSEADDR (pymavlink), so beside another such socket
+    (a MAVProxy, another bench's bridge) it starts and the two split the drone's datagrams: the
+    preflight, binding without it on 127.0.0.1, finds the holder (for 0.0.0.0 too)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held:
+        held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        held.bind(("127.0.0.1", 0))
+        port = held.getsockname()[1]
+        launch = sim_launch(tmp_path, mavlink_at(f"udpin:{host}:{port}"))
+        (row,) = by_name(preflight(load_launch(launch), REAL_PORTS), "mavlink: telemetry")
+    assert row.status == "fail", row.detail
+    assert f"{tmp_path / 'sim.toml'}: [mavlink].connection 'udpin:{host}:{port}'" in row.detail
+    assert "in use" in row.detail and "move [mavlink].connection" in row.detail
+    (free,) = by_name(preflight(load_launch(launch), REAL_PORTS), "mavlink: telemetry")  # released
+    assert free.status == "ok" and f"UDP port {port} free" in free.detail
+
+
+@pytest.mark.parametrize(
+    ("connection", "status", "says"),
+    [
+        ("udpin:127.0.0.1:0", "fail", "port 0 lets the OS pick"),  # the drone emulator cannot know it
+        ("udpout:127.0.0.1:0", "fail", "no destination"),
+        ("udpin:::1:14550", "fail", "IPv4"),  # pymavlink: "UDP ports must be specified as host:port"
+        ("/dev/ugv-no-such-radio", "fail", "plugged in"),
+        ("udpout:127.0.0.1:14550", "ok", "dials 127.0.0.1:14550"),
+        ("tcp:127.0.0.1:5760", "ok", "dials"),
+        ("tcpin:127.0.0.1:5760", "ok", "TCP port 5760 free"),
+    ],
+)
+def test_the_telemetry_channel_must_be_one_the_bridge_can_use(
+    tmp_path: Path, connection: str, status: str, says: str
+) -> None:
+    """Each of these loads (check_connection_string accepts it); the bridge then exits at its start,
+    or listens where nothing can reach it."""
+    config = deployment(tmp_path, f'[mavlink]\nconnection = "{connection}"\n')
+    (row,) = by_name(launched(tmp_path, "mavlink", config), "mavlink: telemetry")
+    assert row.status == status and says in row.detail, row.detail
+    if status == "fail":
+        assert f"{config}: [mavlink].connection" in row.detail
+
+
+def test_the_vehicles_telemetry_on_the_routers_udp_port_warns_as_it_is_not_required(tmp_path: Path) -> None:
+    """vehicle.toml's bridge listens on udpin:0.0.0.0:14550: a router udp listener on 14550 of any
+    address takes it first. The bridge has required = false: the launch runs on without it."""
+    text = VEHICLE.read_text().replace(
+        'extra_listen = ["tls/127.0.0.1:7448"]', 'extra_listen = ["udp/127.0.0.1:14550"]'
+    )
+    text = text.replace('"../', f'"{DEPLOY}/')
+    (row,) = by_name(preflight(load_launch(write(tmp_path / "vehicle.toml", text)), READY), "ports")
+    assert row.status == "warn" and "required = false" in row.detail
+    assert "UDP port 14550: router ([router].extra_listen udp/127.0.0.1:14550)" in row.detail
+    assert "mavlink" in row.detail and "[mavlink].connection" in row.detail
+
+
+@pytest.mark.parametrize(
+    ("config_edit", "launch_edit", "says"),
+    [
+        (  # the bridge's udpin port is the router's udp listener's
+            lambda t: t,
+            lambda t: t.replace("config = ", 'extra_listen = ["udp/127.0.0.1:14550"]\nconfig = ', 1),
+            "UDP port 14550: router",
+        ),
+        (  # the simulated CAN bus on the router's port
+            lambda t: t.replace("port = 29536, tcp_tune", "port = 7447, tcp_tune"),
+            lambda t: t.replace('"29536"', '"7447"'),
+            "TCP port 7447: router ([router].listen tcp/127.0.0.1:7447) and simbus",
+        ),
+        (  # the bridge's tcpin on the simulated CAN bus's port
+            mavlink_at("tcpin:127.0.0.1:29536"),
+            lambda t: t,
+            "TCP port 29536: simbus (its command's --host 127.0.0.1 --port 29536) and mavlink",
+        ),
+    ],
+)
+def test_two_processes_of_the_launch_on_one_port_fail(
+    tmp_path: Path, config_edit, launch_edit, says: str
+) -> None:
+    """Before the launch each port is free, so the probes pass: the processes take them one after
+    the other, and the later one fails at its start."""
+    checks = preflight(load_launch(sim_launch(tmp_path, config_edit, launch_edit)), READY)
+    (row,) = by_name(checks, "ports")
+    assert row.status == "fail" and says in row.detail and "give one of them another port" in row.detail, (
+        row.detail
+    )
+
+
+def test_one_port_number_on_tcp_and_udp_is_no_collision(tmp_path: Path) -> None:
+    checks = preflight(load_launch(sim_launch(tmp_path, mavlink_at("udpin:127.0.0.1:7447"))), READY)
+    (row,) = by_name(checks, "ports")
+    assert (
+        row.status == "ok"
+        and "tcp 127.0.0.1:7447 router" in row.detail
+        and "udp 127.0.0.1:7447 mavlink" in row.detail
+    )
+
+
+def test_a_fixed_zenoh_listen_port_is_taken_by_every_node_that_loads_it(tmp_path: Path) -> None:
+    """node.json5 listens on port 0 (the OS's pick): every node of the sim launch loads it. A fixed
+    port there is bound by the first node to start; the others' sessions fail."""
+    node = (DEPLOY / "zenoh" / "node.json5").read_text()
+    assert 'endpoints: ["tcp/127.0.0.1:0"]' in node
+    fixed = write(
+        tmp_path / "node.json5",
+        node.replace('endpoints: ["tcp/127.0.0.1:0"]', 'endpoints: ["tcp/127.0.0.1:7460"]'),
+    )
+    launch = sim_launch(tmp_path, lambda t: t.replace(f'"{DEPLOY}/zenoh/node.json5"', f'"{fixed}"'))
+    rows = by_name(preflight(load_launch(launch), READY), "ports")
+    assert all(r.status == "fail" for r in rows) and "TCP port 7460: ecu" in rows[0].detail
+    assert f"{fixed}: listen/endpoints tcp/127.0.0.1:7460" in rows[0].detail
+
+
+def test_the_simulated_can_bus_port_another_process_holds_fails(tmp_path: Path) -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        launch = sim_launch(
+            tmp_path,
+            lambda t: t.replace("port = 29536", f"port = {port}"),
+            lambda t: t.replace('"29536"', f'"{port}"'),
+        )
+        checks = preflight(load_launch(launch), REAL_PORTS)
+    (row,) = by_name(checks, "simbus: port")
+    assert row.status == "fail" and f"--port {port}" in row.detail and "in use" in row.detail, row.detail
+    assert "[can.bus] options.port" in row.detail  # what to change with it
+    assert by_name(checks, "can_driver: bus")[0].status == "ok"  # they agree on the port
+
+
+@pytest.mark.parametrize(
+    ("config_edit", "launch_edit", "row", "says"),
+    [
+        (  # the nodes on another port than the bus's
+            lambda t: t.replace("port = 29536, tcp_tune", "port = 29537, tcp_tune"),
+            lambda t: t,
+            "can_driver: bus",
+            "options host/port 127.0.0.1:29537: no simulated CAN bus of this launch there"
+            " (simbus serves 127.0.0.1:29536",
+        ),
+        (  # a channel the bus does not serve: its `open` is refused
+            lambda t: t.replace('channel = "vcan0"', 'channel = "vcan1"'),
+            lambda t: t,
+            "ecu: bus",
+            "channel 'vcan1': simbus serves vcan0",
+        ),
+        (  # port 0: the OS's pick, which no client can name
+            lambda t: t,
+            lambda t: t.replace('"29536"', '"0"'),
+            "simbus: port",
+            "--port 0 lets the OS pick",
+        ),
+        (lambda t: t, lambda t: t.replace('"29536"', '"x"'), "simbus: port", "invalid int value"),
+    ],
+)
+def test_the_can_nodes_must_reach_the_launchs_simulated_bus(
+    tmp_path: Path, config_edit, launch_edit, row: str, says: str
+) -> None:
+    """The bus's address is set twice: the simbus command's --host/--port (the server) and the CAN
+    nodes' [can.bus] options (its clients); each node otherwise waits 5 s for a server and exits."""
+    checks = preflight(load_launch(sim_launch(tmp_path, config_edit, launch_edit)), READY)
+    (found,) = by_name(checks, row)
+    assert found.status == "fail" and says in found.detail, found.detail
+    if row.endswith(": bus"):
+        assert f"{tmp_path / 'sim.toml'}: [can.bus]" in found.detail
+
+
+def test_the_af_can_probe_asks_the_kernel() -> None:
+    """Python defines socket.AF_CAN on a kernel without SocketCAN (this bench's machines): the probe
+    said yes there, and the row blamed a missing can0 instead of the kernel."""
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        kernel = True
+    except OSError as exc:
+        if exc.errno != errno.EAFNOSUPPORT:
+            pytest.skip(f"AF_CAN refused otherwise: {exc}")
+        kernel = False
+    assert Probes().has_af_can() is kernel
+    if not kernel:
+        probes = dataclasses.replace(READY, has_af_can=Probes().has_af_can)
+        (bus,) = by_name(preflight(load_launch(VEHICLE), probes), "can_driver: bus")
+        assert bus.status == "fail" and "no SocketCAN (AF_CAN)" in bus.detail and "vehicle.toml" in bus.detail
+
+
+def can_interfaces() -> list[str]:
+    """This computer's CAN interfaces (ARPHRD_CAN, 280): a vehicle's can0, a vcan."""
+    return [p.parent.name for p in Path("/sys/class/net").glob("*/type") if p.read_text().strip() == "280"]
+
+
+@pytest.mark.skipif(
+    not Probes().has_af_can() or not can_interfaces(), reason="no AF_CAN, or no CAN interface"
+)
+def test_a_real_can_interface_is_found(tmp_path: Path) -> None:
+    """On a computer with SocketCAN and a CAN interface (a vehicle's can0; ip link add vcan0 type
+    vcan): its row with the real probes finds it."""
+    channel = can_interfaces()[0]
+    config = deployment(tmp_path, f'[can.bus]\ninterface = "socketcan"\nchannel = "{channel}"\n')
+    probes = dataclasses.replace(READY, has_af_can=Probes().has_af_can, can_interface=Probes().can_interface)
+    launch = load_launch(write_launch(tmp_path, "can_driver", config))
+    (bus,) = by_name(preflight(launch, probes), "can_driver: bus")
+    assert channel in bus.detail and "no such interface" not in bus.detail and "AF_CAN" not in bus.detail
+
+
+def secured_vehicle(tmp_path: Path) -> tuple[Path, Secrets]:
+    """The shipped vehicle launch with its secrets installed as docs/deploy.md says (`ugv secrets`'
+    files), in tmp_path in place of /etc/ugv/zenoh."""
+    secrets = make_secrets(tmp_path / "secrets")
+    listen = ["tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"]
+    router = write_secured_router(
+        DEPLOY / "zenoh" / "vehicle-router.json5", secrets, listen, tmp_path / "router.json5"
+    )
+    config = (DEPLOY / "config" / "vehicle.toml").read_text().replace('"../', f'"{DEPLOY}/')
+    assert "/etc/ugv/zenoh/vehicle.credentials" in config
+    write(
+        tmp_path / "vehicle.toml", config.replace("/etc/ugv/zenoh/vehicle.credentials", str(secrets.vehicle))
+    )
+    text = VEHICLE.read_text().replace("../config/vehicle.toml", str(tmp_path / "vehicle.toml"))
+    return write(
+        tmp_path / "launch.toml", text.replace("../zenoh/vehicle-router.json5", str(router))
+    ), secrets
+
+
+VEHICLE_NODES = ("perception", "tracker", "controller", "can_driver", "mavlink")
+
+
+def test_the_vehicle_with_its_secrets_installed_logs_in(tmp_path: Path) -> None:
+    launch, _ = secured_vehicle(tmp_path)
+    checks = preflight(load_launch(launch), READY)
+    (dictionary,) = by_name(checks, "router: dictionary")
+    assert dictionary.status == "ok" and "private, users groundstation, vehicle" in dictionary.detail
+    for node in VEHICLE_NODES:
+        (login,) = by_name(checks, f"{node}: login")
+        assert login.status == "ok" and "user vehicle" in login.detail and "the router" in login.detail
+
+
+def test_the_sim_without_auth_has_no_login_rows() -> None:
+    checks = preflight(load_launch(SIM), READY)
+    assert [c.name for c in checks if c.name.endswith((": login", ": dictionary"))] == []
+
+
+@pytest.mark.parametrize(
+    ("users", "says"),
+    [
+        ("vehicle:another-password\n", "the password of user 'vehicle' is not the one in"),
+        ("groundstation:gs\n", "user 'vehicle' is not in"),
+    ],
+)
+def test_a_login_the_routers_dictionary_lacks_fails(tmp_path: Path, users: str, says: str) -> None:
+    """zenoh refuses such a node's link (the node times out at its start, the router logs it): the
+    preflight said nothing, every file being well-formed."""
+    launch, secrets = secured_vehicle(tmp_path)
+    secrets.users.write_text(users)
+    checks = preflight(load_launch(launch), READY)
+    rows = [by_name(checks, f"{node}: login")[0] for node in VEHICLE_NODES]
+    assert [r.status for r in rows] == ["fail"] * 4 + ["warn"]  # mavlink: required = false
+    assert (
+        says in rows[0].detail
+        and str(secrets.vehicle) in rows[0].detail
+        and str(secrets.users) in rows[0].detail
+    )
+    assert "another-password" not in rows[0].detail  # no password in a row
+
+
+def test_the_routers_dictionary_must_be_private(tmp_path: Path) -> None:
+    """Every password of the vehicle is in it: the nodes' own rule for their credentials file
+    (auth.check_private), which zenoh does not apply."""
+    launch, secrets = secured_vehicle(tmp_path)
+    secrets.users.chmod(0o644)
+    (row,) = by_name(preflight(load_launch(launch), READY), "router: dictionary")
+    assert row.status == "fail" and "readable by group/others (mode 0o644); chmod 600 it" in row.detail
+    assert str(secrets.users) in row.detail and "transport/auth/usrpwd/dictionary_file" in row.detail
+
+
+def test_a_comment_in_a_dictionary_stops_its_session(tmp_path: Path) -> None:
+    """zenoh refuses a dictionary with a line not `user:password`, a # comment too. `ugv node`'s
+    reader skips comments in the credentials file, which is the node's own dictionary: it passed."""
+    launch, secrets = secured_vehicle(tmp_path)
+    secrets.users.write_text("# the vehicle's users\n" + secrets.users.read_text())
+    checks = preflight(load_launch(launch), READY)
+    (row,) = by_name(checks, "router: dictionary")
+    assert row.status == "fail" and "line 1 is not `user:password` (a # comment" in row.detail
+    secrets.users.write_text(secrets.users.read_text().split("\n", 1)[1])
+    secrets.vehicle.write_text("# the nodes' login\n" + secrets.vehicle.read_text())
+    checks = preflight(load_launch(launch), READY)
+    assert by_name(checks, "nodes: credentials")[0].status == "ok"  # as `ugv node` reads it
+    (row,) = by_name(checks, "tracker: login")
+    assert (
+        row.status == "fail" and f"{secrets.vehicle}: line 1" in row.detail and "would not open" in row.detail
+    )
+
+
+def test_credentials_without_auth_at_the_router_and_the_reverse_fail(tmp_path: Path) -> None:
+    """Checked with zenoh 1.10.2: a node with a user/password cannot link to a router without auth,
+    nor one without to a router with it."""
+    cred = write(tmp_path / "vehicle.credentials", "vehicle:secret\n")
+    cred.chmod(0o600)
+    launch = sim_launch(tmp_path, lambda t: t.replace("[zenoh]\n", f'[zenoh]\ncredentials = "{cred}"\n'))
+    (row,) = by_name(preflight(load_launch(launch), READY), "tracker: login")
+    assert (
+        row.status == "fail"
+        and "the router asks for none" in row.detail
+        and "remove [zenoh] credentials" in row.detail
+    )
+    launch, _ = secured_vehicle(tmp_path / "vehicle")
+    config = tmp_path / "vehicle" / "vehicle.toml"
+    config.write_text(
+        "\n".join(line for line in config.read_text().splitlines() if not line.startswith("credentials"))
+    )
+    (row,) = by_name(preflight(load_launch(launch), READY), "controller: login")
+    assert row.status == "fail" and "no [zenoh] credentials, but the router asks" in row.detail
+
+
+def test_nodes_with_different_logins_never_meet(tmp_path: Path) -> None:
+    """Each node's own credentials file is its dictionary (auth.apply_auth): two users the router
+    both knows still cannot link to each other, and their samples never meet (the router does not
+    relay between peers; checked with zenoh 1.10.2: 0 of 5 samples)."""
+    launch, secrets = secured_vehicle(tmp_path)
+    other = write(tmp_path / "tracker.credentials", "tracker:t-secret\n")
+    other.chmod(0o600)
+    secrets.users.write_text(secrets.users.read_text() + "tracker:t-secret\n")
+    config = (tmp_path / "vehicle.toml").read_text().replace(str(secrets.vehicle), str(other))
+    tracker_config = write(tmp_path / "tracker.toml", config)
+    text = launch.read_text()
+    start = text.index('name = "tracker"')
+    text = text[:start] + text[start:].replace(str(tmp_path / "vehicle.toml"), str(tracker_config), 1)
+    checks = preflight(load_launch(write(launch, text)), READY)
+    (tracker,) = by_name(checks, "tracker: login")
+    assert tracker.status == "fail", tracker.detail
+    # One message for the four nodes that share a deployment and a dictionary
+    assert tracker.detail == (
+        f"{other}: user 'tracker' is not in {secrets.vehicle}, the dictionary of nodes perception,"
+        " controller, can_driver, mavlink: add its `tracker:<password>` line there"
+    )
+    (perception,) = by_name(checks, "perception: login")
+    assert perception.status == "fail"
+    assert f"user 'vehicle' is not in {other}, the dictionary of node tracker" in perception.detail
+    assert "the router" not in perception.detail  # the router knows both users
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "vehicle:secret\n",
+        " vehicle : secret \n\nother:x",
+        "# users\nvehicle:secret\n",
+        "vehicle\n",
+        "vehicle:\n",
+        ":x\n",
+    ],
+)
+def test_the_dictionary_reads_as_zenoh_reads_it(tmp_path: Path, text: str) -> None:
+    """read_dictionary refuses exactly what zenoh refuses (a router opened on loopback, multicast off)."""
+    import zenoh
+
+    from runtime.bus.session import loopback_config
+
+    dictionary = write(tmp_path / "users.txt", text)
+    cfg = loopback_config("router", listen=["tcp/127.0.0.1:0"])
+    cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(dictionary)}}
+    try:
+        zenoh.open(zenoh.Config.from_json5(json.dumps(cfg))).close()
+        zenoh_reads = True
+    except zenoh.ZError:
+        zenoh_reads = False
+    try:
+        users = read_dictionary(dictionary)
+    except ConfigError:
+        users = None
+    assert (users is not None) is zenoh_reads
+    if users is not None:
+        assert users["vehicle"] == "secret"

@@ -15,11 +15,22 @@ router's `--listen`, the nodes' `--connect`; `preflight`'s router_endpoint and l
 `ugv launch`'s --router and --log-dir), and what they read of this computer goes through
 `Probes`, so that tests give their own. No zenoh session is opened, no kernel compiled, no
 process started.
+
+Beside each process's own files, what the processes need of each other: the ports they bind
+(the router's endpoints, the simulated CAN bus, the MAVLink bridge's telemetry port, a node's
+fixed zenoh listen port) free now and not one port twice once they all run, since a probe sees only
+what holds a port before the launch; the CAN nodes pointed at the simulated bus the launch
+serves; and, with zenoh's user/password auth, every node's login accepted by the router and by the
+other nodes (zenoh refuses a link silently: the node times out, or two nodes never meet). A probe
+that binds for these uses 127.0.0.1 only, and releases the port at once.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import errno
+import ipaddress
 import os
 import shlex
 import shutil
@@ -31,7 +42,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
 from runtime.errors import ConfigError
 from runtime.launch.spec import ROUTER_NAME, LaunchSpec, ProcessSpec
@@ -40,6 +51,7 @@ from runtime.launch.supervisor import endpoint_host_port
 if TYPE_CHECKING:
     import zenoh
 
+    from runtime.drivers.can.bus import BusConfig
     from runtime.nodes.settings import Deployment
 
 Status = Literal["ok", "warn", "fail"]
@@ -100,7 +112,7 @@ def _bind_error(kind: Literal["tcp", "udp"], host: str, port: int) -> str | None
         return "cannot bind it: not a host name"
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
-            return "in use (another router or launch listens there)"
+            return "in use (another process listens there: another router or launch?)"
         return f"cannot bind it: {exc.strerror or exc}"
     return None
 
@@ -114,6 +126,19 @@ def _unix_in_use(path: str) -> bool:
         except (OSError, ValueError):
             return False
     return True
+
+
+def _has_af_can() -> bool:
+    """Whether this kernel opens SocketCAN sockets. Python defines AF_CAN wherever its headers did,
+    also on a kernel without CAN support (the virtual bench's machines: EAFNOSUPPORT), so a socket
+    is opened to ask (it binds nothing; the kernel loads can_raw on demand where it can)."""
+    if not hasattr(socket, "AF_CAN"):
+        return False
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW):
+            return True
+    except OSError as exc:  # another refusal (EPERM in a sandbox) is not a missing AF_CAN
+        return exc.errno not in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT)
 
 
 def _can_interface(channel: str) -> str | None:
@@ -171,7 +196,7 @@ class Probes:
     bind_error: Callable[[Literal["tcp", "udp"], str, int], str | None] = _bind_error
     unix_in_use: Callable[[str], bool] = _unix_in_use
     can_interface: Callable[[str], str | None] = _can_interface
-    has_af_can: Callable[[], bool] = lambda: hasattr(socket, "AF_CAN")
+    has_af_can: Callable[[], bool] = _has_af_can
     realtime_allowed: Callable[[int], bool] = _realtime_allowed
     writable: Callable[[Path], bool] = _writable
 
@@ -196,6 +221,93 @@ class _Report:
         self.add(name, "fail", detail, proc)
 
 
+# -- ports ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Binding:
+    """A port that a process of the launch binds once it runs. The probes see only what holds a port
+    before the launch: two of its own processes on one port are found by comparing these."""
+
+    proc: ProcessSpec | None  # None: the [router]
+    kind: Literal["tcp", "udp"]
+    host: str
+    port: int
+    where: str  # what sets it (file and field), for the message
+
+    @property
+    def owner(self) -> str:
+        return ROUTER_NAME if self.proc is None else self.proc.name
+
+
+def _address(host: str) -> str:
+    """A host as binds compare it: an IP address's canonical form, `localhost` as 127.0.0.1, any
+    other name as written (resolving it could ask DNS)."""
+    host = host.strip("[]").lower()
+    if host == "localhost":
+        return "127.0.0.1"
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        return host
+
+
+def _is_wildcard(host: str) -> bool:
+    address = _address(host)
+    return address == "" or address in ("0.0.0.0", "::")
+
+
+def _overlap(a: str, b: str) -> bool:
+    """Whether binds of one port on hosts a and b collide: one address, or either on every one."""
+    return _is_wildcard(a) or _is_wildcard(b) or _address(a) == _address(b)
+
+
+def collisions(bindings: list[Binding]) -> list[tuple[Binding, Binding]]:
+    """Each pair (earlier, later) in the launcher's start order of one kind and port on overlapping
+    addresses: the later finds the port taken (or, both with SO_REUSEADDR as pymavlink's UDP socket,
+    the two share its datagrams). Port 0 is the OS's pick, never shared."""
+    return [
+        (a, b)
+        for i, a in enumerate(bindings)
+        for b in bindings[i + 1 :]
+        if a.kind == b.kind and a.port == b.port != 0 and _overlap(a.host, b.host)
+    ]
+
+
+def _loopback_probe(host: str) -> str | None:
+    """Where to probe a port that a process will bind on `host`: 127.0.0.1 for loopback and for
+    every address (a holder there, or on 0.0.0.0, takes the port from it too); None for any other
+    address, which the preflight does not bind."""
+    return "127.0.0.1" if _is_wildcard(host) or _address(host) == "127.0.0.1" else None
+
+
+def _probe_port(kind: Literal["tcp", "udp"], host: str, port: int, probes: Probes) -> tuple[Status, str]:
+    """(ok, what was probed) or (fail / warn, why): a port to be bound on host, probed on loopback."""
+    at = _loopback_probe(host)
+    if at is None:
+        return "warn", f"{kind.upper()} {host}:{port} not probed (the preflight binds on 127.0.0.1 only)"
+    error = probes.bind_error(kind, at, port)
+    if error is not None:
+        return "fail", f"{kind.upper()} port {port} on {at}: {error}"
+    return "ok", f"{kind.upper()} port {port} free" + ("" if _address(host) == at else f" (probed on {at})")
+
+
+def _ports(report: _Report, bindings: list[Binding]) -> None:
+    """The launch's ports against each other: one row per collision, or one listing them all."""
+    pairs = collisions(bindings)
+    for first, later in pairs:
+        report.failed(
+            "ports",
+            f"{later.kind.upper()} port {later.port}: {first.owner} ({first.where}) and {later.owner}"
+            f" ({later.where}) bind it: {later.owner}, started after {first.owner}, would find it taken;"
+            " give one of them another port",
+            later.proc,
+        )
+    if bindings and not pairs:
+        each = "; ".join(f"{b.kind} {b.host}:{b.port} {b.owner}" for b in bindings if b.port)
+        report.add("ports", "ok", f"{each}: no two processes of the launch on one port")
+
+
 # -- endpoints --------------------------------------------------------------------------------
 
 
@@ -208,14 +320,27 @@ def _split_endpoint(endpoint: str) -> tuple[str, str]:
     return proto, rest.split("#", 1)[0].split("?", 1)[0]
 
 
-def _listen(report: _Report, endpoint: str, main: bool, probes: Probes) -> None:
-    """One router listen endpoint: free to bind, by its protocol's socket."""
+def _socket_endpoint(endpoint: str) -> tuple[Literal["tcp", "udp"], str, int] | None:
+    """(socket kind, host, port) of a zenoh endpoint on a TCP or UDP link, read as the launcher
+    reads it; None for other links; ValueError if it is not <proto>/<host>:<port>."""
+    proto, _ = _split_endpoint(endpoint)
+    if proto not in TCP_LINKS and proto not in UDP_LINKS:
+        return None
+    host, port = endpoint_host_port(endpoint)
+    if not host or not 0 <= port <= 65535:  # what the launcher would only find at its start
+        raise ValueError(endpoint)
+    return ("tcp" if proto in TCP_LINKS else "udp"), host, port
+
+
+def _listen(report: _Report, endpoint: str, main: bool, probes: Probes, where: str) -> Binding | None:
+    """One router listen endpoint (set by `where`): free to bind, by its protocol's socket; the
+    port it takes, for the launch's other ports."""
     name = "router: listen"
     try:
         proto, address = _split_endpoint(endpoint)
     except ValueError:
         report.failed(name, f"{endpoint}: not a zenoh endpoint <proto>/<address>")
-        return
+        return None
     if main and proto not in TCP_LINKS:
         report.failed(
             name,
@@ -223,16 +348,18 @@ def _listen(report: _Report, endpoint: str, main: bool, probes: Probes) -> None:
             " endpoint: give [router].listen (or --router) as tcp/<host>:<port> (tls, ws too), other"
             " links in extra_listen",
         )
-        return
+        return None
+    binding = None
     if proto in TCP_LINKS or proto in UDP_LINKS:
         try:
-            host, port = endpoint_host_port(endpoint)  # as the launcher reads it
-            if not host or not 0 <= port <= 65535:  # what the launcher would only find at its start
-                raise ValueError(endpoint)
+            parsed = _socket_endpoint(endpoint)
         except ValueError:
             report.failed(name, f"{endpoint}: not {proto}/<host>:<port>")
-            return
-        error = probes.bind_error("tcp" if proto in TCP_LINKS else "udp", host, port)
+            return None
+        assert parsed is not None  # a TCP or UDP link
+        kind, host, port = parsed
+        binding = Binding(None, kind, host, port, f"{where} {endpoint}")
+        error = probes.bind_error(kind, host, port)
     elif proto in UNIX_LINKS:
         path = Path(address)
         if not (path.parent.is_dir() and probes.writable(path.parent)):
@@ -243,11 +370,12 @@ def _listen(report: _Report, endpoint: str, main: bool, probes: Probes) -> None:
             error = None
     else:
         report.add(name, "warn", f"{endpoint}: a {proto} link, not checked here")
-        return
+        return None
     if error is None:
         report.add(name, "ok", endpoint)
     else:
         report.failed(name, f"{endpoint}: {error}")
+    return binding
 
 
 # -- zenoh configs ----------------------------------------------------------------------------
@@ -328,9 +456,10 @@ def _zenoh(
     connect: list[str] | None = None,
     credentials: Path | None = None,
     router: bool = False,
-) -> None:
+) -> zenoh.Config | None:
     """A zenoh config as its process loads it: the launcher's overrides (the router's --listen, the
-    nodes' --connect), the credentials applied, the result checked as the session's open checks it."""
+    nodes' --connect), the credentials applied, the result checked as the session's open checks it;
+    the effective config, or None where it failed."""
     from runtime.bus.auth import apply_auth
     from runtime.bus.session import check_config, config_value, load_config
 
@@ -346,12 +475,13 @@ def _zenoh(
     except LOAD_ERRORS as exc:  # multicast on, no mode, no endpoints, every interface: refused here too
         detail = str(exc).removeprefix("<config mapping>: ")
         report.failed(name, detail if isinstance(source, Path) else f"{where}: {detail}")
-        return
+        return None
     problems = _config_problems(cfg)
     if problems:
         report.failed(name, f"{where}: {'; '.join(problems)}")
-        return
+        return None
     report.add(name, "ok", f"{where}: mode {mode}, multicast scouting off")
+    return cfg
 
 
 def _credentials(report: _Report, path: Path) -> bool:
@@ -369,6 +499,178 @@ def _credentials(report: _Report, path: Path) -> bool:
         return False
     report.add("nodes: credentials", "ok", f"{path}: private, one user:password line")
     return True
+
+
+# -- user/password auth -----------------------------------------------------------------------
+
+DICTIONARY = "transport/auth/usrpwd/dictionary_file"
+
+
+def read_dictionary(path: str | Path) -> dict[str, str]:
+    """A usrpwd dictionary as zenoh 1.x reads it (usrpwd.rs, checked with 1.10.2): each non-blank
+    line `user:password`, split at its first ':', both trimmed and non-empty, a later line of a
+    user replacing an earlier one. Anything else makes zenoh refuse the whole file, a `#` comment
+    included (read_credentials skips those: a node's credentials file is its own dictionary, and a
+    comment in it stops its session). ConfigError naming the file and line."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text, which zenoh refuses") from None
+    users: dict[str, str] = {}
+    for number, line in enumerate(text.split("\n"), 1):
+        if not line.strip():
+            continue
+        user, sep, password = line.strip().partition(":")
+        if not sep or not user.strip() or not password.strip():
+            comment = " (a # comment is no such line: remove it)" if line.lstrip().startswith("#") else ""
+            raise ConfigError(
+                f"{path}: line {number} is not `user:password`{comment}, and zenoh refuses the file"
+            )
+        users[user.strip()] = password.strip()
+    return users
+
+
+def _router_dictionary(report: _Report, cfg: zenoh.Config, source: str) -> None:
+    """The router's dictionary (every password of the vehicle): private as the nodes' credentials
+    must be (auth.check_private), and as zenoh reads it. Unreadable: the router's zenoh row says so."""
+    from runtime.bus.auth import check_private
+    from runtime.bus.session import config_value
+
+    path = config_value(cfg, DICTIONARY)
+    if not isinstance(path, str) or not path or _file_problem(path, pem=False) is not None:
+        return
+    name, where = "router: dictionary", f"the router's {DICTIONARY} in {source}"
+    try:
+        check_private(path)
+        users = read_dictionary(path)
+    except ConfigError as exc:
+        report.failed(name, f"{exc} ({where})")
+        return
+    report.add(name, "ok", f"{path}: private, users {', '.join(sorted(users)) or 'none'}")
+
+
+@dataclass(frozen=True)
+class Login:
+    """A session's side of zenoh's user/password auth: the user/password it presents when it links
+    (a node's [zenoh] credentials, applied), and the dictionary it checks the links it accepts
+    against (auth is on for it with a dictionary or a user of its own). Who accepts: the router
+    every node's link; a peer node the other peers' (the greater id dials: either way round)."""
+
+    proc: ProcessSpec | None  # None: the [router]
+    source: str  # its zenoh config, or its deployment file for a node
+    peer: bool
+    credentials: Path | None
+    user_password: tuple[str, str] | None
+    dictionary: str | None
+
+    @property
+    def who(self) -> str:
+        return "the router" if self.proc is None else f"node {self.proc.name}"
+
+
+def _login(proc: ProcessSpec | None, source: str, cfg: zenoh.Config, credentials: Path | None) -> Login:
+    from runtime.bus.session import config_value
+
+    user = config_value(cfg, "transport/auth/usrpwd/user")
+    password = config_value(cfg, "transport/auth/usrpwd/password")
+    dictionary = config_value(cfg, DICTIONARY)
+    return Login(
+        proc,
+        source,
+        config_value(cfg, "mode") == "peer",
+        credentials,
+        (user, password) if isinstance(user, str) and isinstance(password, str) else None,
+        dictionary if isinstance(dictionary, str) and dictionary else None,
+    )
+
+
+def _refused(dialer: Login, acceptor: Login, users: dict[str, str] | None, who: str) -> str | None:
+    """Why `acceptor` (`who`: it and the acceptors like it) refuses `dialer`'s link (zenoh logs it; the
+    dialer times out, or never links), or None. `users`: its dictionary as zenoh reads it."""
+    if not users and acceptor.user_password is None:  # no usrpwd on the accepting side
+        if dialer.user_password is None:
+            return None
+        none = f"{acceptor.source} has no {DICTIONARY}" if acceptor.proc is None else "no [zenoh] credentials"
+        return (
+            f"{dialer.credentials}: a user/password, but {who} asks for none ({none}), and zenoh refuses a"
+            f" login it does not ask for: remove [zenoh] credentials from {dialer.source}, or give {who} a"
+            " dictionary"
+        )
+    if dialer.user_password is None:
+        return (
+            f"{dialer.source}: no [zenoh] credentials, but {who} asks for a user/password ({DICTIONARY}"
+            f" {acceptor.dictionary}): set [zenoh] credentials to a user:password file of that dictionary"
+        )
+    user, password = dialer.user_password
+    if users is None:  # a user of its own and no dictionary: zenoh's lookup is empty
+        return f"{who} has a user/password of its own but no {DICTIONARY}: it accepts no login; give it one"
+    if user not in users:
+        return (
+            f"{dialer.credentials}: user {user!r} is not in {acceptor.dictionary}, the dictionary of {who}:"
+            f" add its `{user}:<password>` line there"
+        )
+    if users[user] != password:  # never the passwords themselves in a row
+        return (
+            f"{dialer.credentials}: the password of user {user!r} is not the one in {acceptor.dictionary},"
+            f" the dictionary of {who}: make them one"
+        )
+    return None
+
+
+def _logins(report: _Report, router: Login | None, nodes: list[Login]) -> None:
+    """Each node's login at the router and at the other peer nodes, where any of them uses
+    user/password auth (the virtual bench does not: no rows). A dictionary zenoh refuses stops
+    its own process: the router's row says so, a node's own row here."""
+    everyone = [login for login in (router, *nodes) if login is not None]
+    if not any(login.user_password or login.dictionary for login in everyone):
+        return
+    read: dict[str, dict[str, str] | ConfigError] = {}
+
+    def users(login: Login) -> dict[str, str] | ConfigError | None:
+        if login.dictionary is None:
+            return None
+        if login.dictionary not in read:
+            try:
+                read[login.dictionary] = read_dictionary(login.dictionary)
+            except ConfigError as exc:
+                read[login.dictionary] = exc
+        return read[login.dictionary]
+
+    for node in nodes:
+        assert node.proc is not None
+        own = users(node)
+        problems = [f"{own}: the node's session would not open"] if isinstance(own, ConfigError) else []
+        acceptors = [router] if router is not None else []
+        if node.peer:
+            acceptors += [other for other in nodes if other.peer and other is not node]
+        # The other nodes mostly share one deployment and dictionary: one message for them all
+        alike: dict[tuple[bool, str, str | None, bool], list[Login]] = {}
+        for acceptor in acceptors:
+            key = (
+                acceptor.proc is None,
+                acceptor.source,
+                acceptor.dictionary,
+                acceptor.user_password is None,
+            )
+            alike.setdefault(key, []).append(acceptor)
+        for group in alike.values():
+            known = users(group[0])
+            if isinstance(known, ConfigError):  # its own row says why
+                continue
+            names = [a.proc.name for a in group if a.proc is not None]
+            who = group[0].who if len(group) == 1 else f"nodes {', '.join(names)}"
+            if (problem := _refused(node, group[0], known, who)) is not None:
+                problems.append(problem)
+        name = f"{node.proc.name}: login"
+        if problems:
+            report.failed(name, "; ".join(problems), node.proc)
+        elif node.user_password is None:
+            report.add(name, "ok", "no user/password, and none asked")
+        else:
+            at = ", ".join(dict.fromkeys(a.who.removeprefix("node ") for a in acceptors)) or "nobody"
+            report.add(name, "ok", f"user {node.user_password[0]} ({node.credentials}): accepted by {at}")
 
 
 # -- processes --------------------------------------------------------------------------------
@@ -437,21 +739,208 @@ def _node_files(dep: Deployment, node: str, worlds: dict[tuple[Path, int], str])
     return "; ".join(parts)
 
 
-def _can(report: _Report, proc: ProcessSpec, interface: str, channel: str, probes: Probes) -> None:
+@dataclass(frozen=True)
+class SimBus:
+    """The simulated CAN bus a raw command of the launch serves: where, and which channels."""
+
+    proc: str
+    host: str
+    port: int
+    channels: tuple[str, ...]
+
+
+SIMBUS_MODULE = "runtime.drivers.can.simbus"
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # a row, never an exit
+        raise ValueError(message)
+
+
+def simbus_of(proc: ProcessSpec) -> SimBus | None:
+    """The simulated CAN bus that `proc` serves if its command is `... -m runtime.drivers.can.simbus
+    [--host H] [--port P] [--channel C ...]` (its `args` appended, as the launcher does), with the
+    server's defaults; None for any other command; ValueError for options the server refuses."""
+    from runtime.drivers.can import simbus
+
+    argv = [*(proc.command or ()), *proc.args]
+    starts = [i + 2 for i in range(len(argv) - 1) if argv[i : i + 2] == ["-m", SIMBUS_MODULE]]
+    if not starts:
+        return None
+    # The server's own options (simbus.main builds its parser inside main), read the same way
+    parser = _RaisingParser(add_help=False)
+    parser.add_argument("--host", default=simbus.DEFAULT_HOST)
+    parser.add_argument("--port", type=int, default=simbus.DEFAULT_PORT)
+    parser.add_argument("--channel", action="append", dest="channels")
+    args, _ = parser.parse_known_args(argv[starts[0] :])
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port {args.port}: not a port")
+    return SimBus(proc.name, args.host, args.port, tuple(args.channels or [simbus.DEFAULT_CHANNEL]))
+
+
+def _simbus_port(report: _Report, proc: ProcessSpec, probes: Probes, seen: _Seen) -> None:
+    """The simulated CAN bus's server port: fixed (its clients name it), free."""
+    name, command = f"{proc.name}: port", shlex.join([*(proc.command or ()), *proc.args])
+    try:
+        bus = simbus_of(proc)
+    except ValueError as exc:
+        report.add(name, "fail", f"{command}: {exc} (the simulated CAN bus would exit at its start)", proc)
+        return
+    if bus is None:
+        return
+    if bus.port == 0:
+        report.add(
+            name,
+            "fail",
+            f"{command}: --port 0 lets the OS pick the port, which the CAN nodes' [can.bus] options.port"
+            " cannot name: give it a fixed port",
+            proc,
+        )
+        return
+    where = f"its command's --host {bus.host} --port {bus.port}"
+    seen.bindings.append(Binding(proc, "tcp", bus.host, bus.port, where))
+    status, detail = _probe_port("tcp", bus.host, bus.port, probes)
+    if status == "fail":
+        detail += (
+            ": stop what holds it, or move the simbus's --port and the CAN nodes' [can.bus] options.port"
+        )
+    report.add(
+        name, status, f"the simulated CAN bus ({where}, channels {', '.join(bus.channels)}): {detail}", proc
+    )
+
+
+def _can(
+    report: _Report, proc: ProcessSpec, source: Path, bus: BusConfig, probes: Probes, seen: _Seen
+) -> None:
     name = f"{proc.name}: bus"
-    if interface != "socketcan":
-        report.add(name, "ok", f"{interface} {channel} (not SocketCAN: no interface to check)")
+    where = f"{source}: [can.bus]"
+    if bus.interface == "socketcand":
+        _socketcand(report, proc, where, bus, seen.simbuses)
+        return
+    channel = bus.channel
+    if bus.interface != "socketcan":
+        report.add(name, "ok", f"{bus.interface} {channel} (not SocketCAN: no interface to check)")
         return
     if not probes.has_af_can():
-        report.add(name, "fail", f"socketcan {channel}: this kernel or Python has no AF_CAN", proc)
+        report.add(
+            name,
+            "fail",
+            f"{where} socketcan {channel}: this kernel has no SocketCAN (AF_CAN): load it (modprobe can_raw)"
+            " or run on the vehicle's computer",
+            proc,
+        )
         return
     state = probes.can_interface(channel)
     if state is None:
-        report.add(name, "fail", f"socketcan {channel!r}: no such interface (ip link)", proc)
+        report.add(
+            name,
+            "fail",
+            f"{where} socketcan {channel!r}: no such interface (ip link): bring it up (docs/deploy.md"
+            " step 2), or set channel to the vehicle's CAN interface",
+            proc,
+        )
     elif state not in ("up", "unknown"):  # a vcan reports 'unknown' once up
-        report.add(name, "fail", f"socketcan {channel}: {state} (ip link set {channel} up)", proc)
+        report.add(name, "fail", f"{where} socketcan {channel}: {state} (ip link set {channel} up)", proc)
     else:
         report.add(name, "ok", f"socketcan {channel}: {state}")
+
+
+def _socketcand(
+    report: _Report, proc: ProcessSpec, where: str, bus: BusConfig, simbuses: list[SimBus]
+) -> None:
+    """A socketcand client (the simulated bus's: the ECU, the CAN driver): pointed at a bus the launch
+    serves, on a channel it serves (else the node finds no server, or its `open` is refused)."""
+    name = f"{proc.name}: bus"
+    host, port = bus.options["host"], bus.options["port"]  # BusConfig requires both for socketcand
+    at = f"{host}:{port}"
+    if not isinstance(port, int) or isinstance(port, bool):
+        report.add(name, "fail", f"{where} options.port = {port!r}: not a port number", proc)
+        return
+    if not simbuses:
+        report.add(
+            name, "ok", f"socketcand {bus.channel} at {at} (no simbus in this launch: a socketcand server)"
+        )
+        return
+    served = [s for s in simbuses if s.port == port and _overlap(str(host), s.host)]
+    if not served:
+        theirs = ", ".join(f"{s.proc} serves {s.host}:{s.port}" for s in simbuses)
+        report.add(
+            name,
+            "fail",
+            f"{where} options host/port {at}: no simulated CAN bus of this launch there ({theirs}, its"
+            " command's --host/--port): the node would find no CAN server and exit; point options.host and"
+            " options.port at it",
+            proc,
+        )
+        return
+    if bus.channel not in served[0].channels:
+        report.add(
+            name,
+            "fail",
+            f"{where} channel {bus.channel!r}: {served[0].proc} serves {', '.join(served[0].channels)} (its"
+            " --channel): the node's open would be refused; set channel to one of them",
+            proc,
+        )
+        return
+    report.add(name, "ok", f"socketcand {bus.channel} at {at}: served by {served[0].proc}")
+
+
+# The bridge's connection forms that bind a port (the others dial out, or open a serial port).
+MAVLINK_LISTENS: dict[str, Literal["tcp", "udp"]] = {"udpin": "udp", "tcpin": "tcp"}
+
+
+def _telemetry(
+    report: _Report, proc: ProcessSpec, source: Path, connection: str, probes: Probes, seen: _Seen
+) -> None:
+    """The MAVLink bridge's telemetry channel: a port it binds free and fixed (the radio, or the sim's
+    drone emulator, sends there), a destination it dials well-formed, a serial port there."""
+    name = f"{proc.name}: telemetry"
+    where = f"{source}: [mavlink].connection {connection!r}"
+    if connection.startswith("/dev/"):
+        device = connection.split(",", 1)[0]
+        try:
+            is_serial = stat.S_ISCHR(os.stat(device).st_mode)
+        except OSError as exc:
+            report.add(name, "fail", f"{where}: {exc.strerror}: is the telemetry radio plugged in?", proc)
+            return
+        if is_serial:
+            report.add(name, "ok", f"{device}: a character device (the radio's serial port)")
+        else:
+            report.add(name, "fail", f"{where}: {device} is not a serial port (a character device)", proc)
+        return
+    # check_connection_string accepted FORM:HOST:PORT when the file loaded
+    form, _, host_port = connection.partition(":")
+    host, _, port_text = host_port.rpartition(":")
+    port = int(port_text)
+    if ":" in host:  # pymavlink splits HOST:PORT at each ':' and opens IPv4 sockets only
+        report.add(name, "fail", f"{where}: pymavlink takes an IPv4 address or a name as HOST", proc)
+        return
+    kind = MAVLINK_LISTENS.get(form)
+    if kind is None:  # udpout, tcp: the bridge dials out, binding nothing of its own
+        if port == 0:
+            report.add(
+                name, "fail", f"{where}: port 0 is no destination: give the port the telemetry serves", proc
+            )
+        else:
+            report.add(name, "ok", f"{connection}: dials {host}:{port} (binds no fixed port)")
+        return
+    if port == 0:
+        report.add(
+            name,
+            "fail",
+            f"{where}: port 0 lets the OS pick the port, which the radio (in simulation, the drone emulator)"
+            " cannot know: give the port it sends to",
+            proc,
+        )
+        return
+    seen.bindings.append(Binding(proc, kind, host, port, f"{source}: [mavlink].connection"))
+    status, detail = _probe_port(kind, host, port, probes)
+    if status == "fail":
+        detail += (
+            ": the bridge would not receive the drone there; stop what holds it (ss -lnp names it), or move"
+            " [mavlink].connection and the radio's output to a free port"
+        )
+    report.add(name, status, f"{where}: {detail}" if status != "ok" else f"{connection}: {detail}", proc)
 
 
 def _command(report: _Report, proc: ProcessSpec) -> None:
@@ -475,11 +964,16 @@ def _command(report: _Report, proc: ProcessSpec) -> None:
 
 @dataclass
 class _Seen:
-    """The zenoh configs and credential files checked: the nodes share them, one row each."""
+    """The zenoh configs and credential files checked: the nodes share them, one row each; and what
+    the processes need of each other, checked once all are seen."""
 
-    zenoh: set[tuple[Path, Path | None, tuple[str, ...]]] = field(default_factory=set)
+    # Each zenoh config, with the credentials and endpoints given: the effective config, or None
+    zenoh: dict[tuple[Path, Path | None, tuple[str, ...]], zenoh.Config | None] = field(default_factory=dict)
     credentials: dict[Path, bool] = field(default_factory=dict)
     worlds: dict[tuple[Path, int], str] = field(default_factory=dict)
+    simbuses: list[SimBus] = field(default_factory=list)  # the launch's simulated CAN buses
+    bindings: list[Binding] = field(default_factory=list)  # in the launcher's start order
+    logins: list[Login] = field(default_factory=list)  # the nodes'
 
 
 def _node(
@@ -512,7 +1006,9 @@ def _node(
         return
     report.add(name, "ok", f"{path}; {files}" if files else str(path))
     if proc.node in ("can_driver", "ecu"):
-        _can(report, proc, dep.can.bus.interface, dep.can.bus.channel, probes)
+        _can(report, proc, path, dep.can.bus, probes, seen)
+    if proc.node == "mavlink":
+        _telemetry(report, proc, path, dep.mavlink.connection, probes, seen)
     if proc.node == "perception" and dep.cpu_latency.hold:
         device = Path(dep.cpu_latency.device)
         if device.exists() and probes.writable(device):
@@ -533,8 +1029,18 @@ def _node(
     zenoh_path = dep.resolve(dep.zenoh.config).resolve()
     key = (zenoh_path, credentials, tuple(connect or ()))
     if key not in seen.zenoh:
-        seen.zenoh.add(key)
-        _zenoh(report, "nodes: zenoh", zenoh_path, connect=connect, credentials=credentials)
+        seen.zenoh[key] = _zenoh(report, "nodes: zenoh", zenoh_path, connect=connect, credentials=credentials)
+    cfg = seen.zenoh[key]
+    if cfg is None:
+        return
+    for endpoint in _endpoint_list(cfg, "listen/endpoints"):
+        # A fixed port (node.json5's is 0, the OS's pick) is taken by each process that loads the file
+        with contextlib.suppress(ValueError):  # a malformed one: zenoh's own refusal, above
+            if (parsed := _socket_endpoint(endpoint)) is not None and parsed[2] != 0:
+                where = f"{zenoh_path}: listen/endpoints {endpoint}"
+                seen.bindings.append(Binding(proc, parsed[0], parsed[1], parsed[2], where))
+    if dep.zenoh.credentials is None or credentials is not None:  # a failed credentials file: judged above
+        seen.logins.append(_login(proc, str(path), cfg, credentials))
 
 
 def _clock(report: _Report, probes: Probes) -> None:
@@ -572,6 +1078,36 @@ def _logs(report: _Report, log_dir: Path, probes: Probes) -> None:
     report.add("logs", "ok" if ok else "fail", f"{log_dir}" + ("" if ok else ": cannot be written"))
 
 
+def _router(
+    report: _Report, spec: LaunchSpec, endpoint: str, given: bool, probes: Probes, seen: _Seen
+) -> Login | None:
+    """The [router] on `endpoint` (`given`: by --router) and its extra_listen: its ports, its zenoh
+    config as it loads it, its dictionary; its side of the nodes' logins (None: its config failed)."""
+    assert spec.router is not None
+    listen = [endpoint, *spec.router.extra_listen]  # the router's --listen, replacing the file's
+    for i, ep in enumerate(listen):
+        where = "[router].extra_listen" if i else "--router" if given else "[router].listen"
+        if (binding := _listen(report, ep, i == 0, probes, where)) is not None:
+            seen.bindings.append(binding)
+    if spec.router.config is None:
+        from runtime.bus.session import loopback_config
+
+        cfg = _zenoh(report, "router: zenoh", loopback_config("router", listen=listen), router=True)
+        source = "[router] (no config: the launcher's loopback router)"
+    else:
+        try:
+            path = spec.resolve(spec.router.config).resolve()
+        except LOAD_ERRORS as exc:
+            report.failed("router: zenoh", f"{spec.resolve(spec.router.config)}: {exc}")
+            return None
+        cfg = _zenoh(report, "router: zenoh", path, listen=listen, router=True)
+        source = str(path)
+    if cfg is None:
+        return None
+    _router_dictionary(report, cfg, source)
+    return _login(None, source, cfg, None)
+
+
 def preflight(
     spec: LaunchSpec,
     probes: Probes | None = None,
@@ -587,33 +1123,28 @@ def preflight(
     """
     probes = probes or Probes()
     report = _Report()
+    seen = _Seen()
     _clock(report, probes)
+    router: Login | None = None
     endpoint = router_endpoint or (spec.router.listen if spec.router else None)
     if spec.router is not None and endpoint is not None:
-        listen = [endpoint, *spec.router.extra_listen]  # the router's --listen, replacing the file's
-        for i, ep in enumerate(listen):
-            _listen(report, ep, i == 0, probes)
-        if spec.router.config is None:
-            from runtime.bus.session import loopback_config
-
-            _zenoh(report, "router: zenoh", loopback_config("router", listen=listen), router=True)
-        else:
-            try:
-                router_config = spec.resolve(spec.router.config).resolve()
-            except LOAD_ERRORS as exc:
-                report.failed("router: zenoh", f"{spec.resolve(spec.router.config)}: {exc}")
-            else:
-                _zenoh(report, "router: zenoh", router_config, listen=listen, router=True)
+        router = _router(report, spec, endpoint, router_endpoint is not None, probes, seen)
     connect = [endpoint] if endpoint else None  # the launcher's --connect for every node
-    seen = _Seen()
+    for proc in spec.process:
+        with contextlib.suppress(ValueError):  # refused in its own row
+            if proc.command is not None and (bus := simbus_of(proc)) is not None:
+                seen.simbuses.append(bus)
     for proc in spec.process:
         try:
             if proc.command is not None:
                 _command(report, proc)
+                _simbus_port(report, proc, probes, seen)
             else:
                 _node(report, spec, proc, connect, seen, probes)
         except Exception as exc:  # a check's own fault: a row, never a traceback in place of the table
             report.add(f"{proc.name}: check", "fail", f"the preflight could not check it: {exc!r}", proc)
+    _logins(report, router, seen.logins)
+    _ports(report, seen.bindings)
     wanted = [(p.name, p.realtime_priority) for p in spec.process if p.realtime_priority is not None]
     if spec.router is not None and spec.router.realtime_priority is not None:
         wanted.insert(0, (ROUTER_NAME, spec.router.realtime_priority))
