@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import operator
 import re
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
@@ -575,6 +576,20 @@ def json_schema(short: str) -> dict[str, Any]:
 
 # -- stale / out-of-order / duplicate detection -------------------------------------------------
 
+# The reader's wall clock moving back against its monotonic clock by more than this since the last
+# acceptance is a step (NTP, chrony, date), and a stamp may lie this much further behind the last
+# accepted one than the step and still be taken across it. Why so small: on Linux slewing moves the
+# monotonic clock with the wall clock (only a step moves one against the other), so what else moves
+# them is the reads' skew (microseconds between reading the two, unless preempted); and the stamps
+# of one machine step by exactly the step, give or take their rounding (1 ms for a source stamping
+# in milliseconds, the MAVLink autopilot's boot time).
+STEP_SLACK_S = 1e-3
+# How long after a step back the last accepted stamp is still taken to be on the clock before it:
+# a stamp made before the step may arrive after it (a prediction carries its lidar frame's stamp,
+# made 30 ms to a frame before; after a stall, up to 0.5 s: runtime/nodes/stamp_step.py STALL_S),
+# and the stream's first stamp on the new clock is then older than that late one by up to the step.
+STEP_SETTLE_S = 0.5
+
 
 class StampGuard:
     """Accepts a stream of stamps only forwards in time, and optionally only fresh ones.
@@ -583,17 +598,35 @@ class StampGuard:
     - a stamp more than `max_future_s` ahead of now (future): accepting it would make every
       later, genuine message look out of order;
     - a stamp older than now - `max_age_s` (stale);
-    - a stamp older than the last accepted one (out_of_order);
+    - a stamp older than the last accepted one (out_of_order), unless the reader's clock stepped
+      back by at least as much (below);
     - the last accepted stamp again with a seq not above the last one (duplicate). A lower seq
       with a newer stamp is accepted: that is a restarted publisher, not a replay.
 
     Now-based checks need a time: `check(..., now=t)` or a `clock` given at construction
     (`admit`). Without one, only the ordering checks run. With one, a last accepted stamp more
     than `max_future_s` ahead of now means the clock was stepped back: the memory is dropped
-    (`clock_steps`), so the stream resumes at once instead of after the step. The state advances
-    only on acceptance, so a rejected payload never changes what is accepted next. Not
-    thread-safe: one guard per subscription (zenoh calls one subscription's callback from one
-    thread).
+    (`clock_steps`), so the stream resumes at once instead of after the step.
+
+    A smaller step back (less than `max_future_s` plus the last stamp's age: ntpd steps from
+    128 ms) is followed on the `monotonic` clock, read with `now` (or given: `check`'s `mono`).
+    `now` is this machine's wall clock, and a publisher on the machine stamps on it too: after the
+    wall clock moved back by s against the monotonic clock, every genuine stamp is up to s older
+    than the last accepted one, which refused them all as out of order until the clock re-reached
+    it (six 0.09 s steps back 45 ms apart: 10 commands at 20 Hz, 0.55 s without one; the ECU stops
+    after 0.2 s). So a stamp behind the last by no more than the net step back since the clock the
+    last stamp was taken on (+ STEP_SLACK_S), with a seq above the last one's (an older payload
+    replayed has a lower one), is accepted across the step (counted in `clock_steps`), and from it
+    the stream is ordered on the new clock. A stamp made before a step may arrive after it (the
+    lidar frame's, which a prediction carries), so for STEP_SETTLE_S after a step back the stamps
+    have not shown, the last one is still taken on the clock before it. A publisher on another
+    machine, whose clock did not step, sends no older stamps: nothing changes for it; a sender's
+    clock stepping alone is refused as before. No `now`, or `monotonic=None` (for a `now` that is
+    not this machine's wall clock: simulated or recorded time): no step is followed.
+
+    The state advances only on acceptance, so a rejected payload never changes what is accepted
+    next. Not thread-safe: one guard per subscription (zenoh calls one subscription's callback
+    from one thread).
     """
 
     def __init__(
@@ -603,6 +636,7 @@ class StampGuard:
         *,
         max_future_s: float = 0.25,
         key: str = "",
+        monotonic: Callable[[], float] | None = time.monotonic,
     ) -> None:
         if max_age_s is not None and not (math.isfinite(max_age_s) and max_age_s > 0):
             raise ValueError(f"max_age_s must be a positive number or None, got {max_age_s!r}")
@@ -612,31 +646,76 @@ class StampGuard:
         self.max_future_s = max_future_s
         self.key = key
         self._clock = clock
+        self._monotonic = monotonic
         self.last_stamp: float | None = None
         self.last_seq: int | None = None
-        self.clock_steps = 0  # times the memory was dropped because the clock went back past it
+        # The times the guard followed its clock back: the memory dropped because the clock went
+        # back past it, or a stamp taken across a step back.
+        self.clock_steps = 0
+        # now - mono of the clock last_stamp is taken to be on (None: not known)
+        self._offset: float | None = None
+        # the monotonic time an acceptance first saw a step back since then that the stamps did not show
+        self._stepped_at: float | None = None
 
-    def check(self, stamp: float, seq: int | None = None, now: float | None = None) -> None:
-        """Accept (and remember) `stamp`, or raise PayloadRejected. Pure apart from that memory."""
+    def check(
+        self, stamp: float, seq: int | None = None, now: float | None = None, mono: float | None = None
+    ) -> None:
+        """Accept (and remember) `stamp`, or raise PayloadRejected. Pure apart from that memory
+        (and reading `monotonic` when `now` comes without its `mono`)."""
+        clocks: tuple[float, float] | None = None  # (now - mono, mono)
         if now is not None:
+            if mono is None and self._monotonic is not None:
+                mono = self._monotonic()
+            if mono is not None:
+                clocks = (now - mono, mono)
             if self.last_stamp is not None and self.last_stamp > now + self.max_future_s:
                 # The last accepted stamp lies in our future: the clock was stepped back (NTP).
                 # Every genuine stamp is now older than it; kept, it would refuse them all as
                 # out of order for the length of the step. Forget it (counted: `clock_steps`).
                 self.clock_steps += 1
-                self.last_stamp = self.last_seq = None
+                self.reset()
             if stamp > now + self.max_future_s:
                 raise PayloadRejected(self.key, "future", f"stamp {stamp:.6f} > now {now:.6f}")
             if self.max_age_s is not None and now - stamp > self.max_age_s:
                 raise PayloadRejected(self.key, "stale", f"age {now - stamp:.3f} s > {self.max_age_s:.3f} s")
+        back = self._stepped_back(clocks)
+        across = False
         if self.last_stamp is not None:
             if stamp < self.last_stamp:
-                raise PayloadRejected(
-                    self.key, "out_of_order", f"stamp {stamp:.6f} < last {self.last_stamp:.6f}"
-                )
-            if stamp == self.last_stamp and (seq is None or self.last_seq is None or seq <= self.last_seq):
+                across = bool(back) and self.last_stamp - stamp <= back + STEP_SLACK_S
+                across = across and (seq is None or self.last_seq is None or seq > self.last_seq)
+                if not across:
+                    raise PayloadRejected(
+                        self.key, "out_of_order", f"stamp {stamp:.6f} < last {self.last_stamp:.6f}"
+                    )
+            elif stamp == self.last_stamp and (seq is None or self.last_seq is None or seq <= self.last_seq):
                 raise PayloadRejected(self.key, "duplicate", f"stamp {stamp:.6f} seq {seq}")
         self.last_stamp, self.last_seq = stamp, seq
+        if across:
+            self.clock_steps += 1
+        self._follow(clocks, back, across)
+
+    def _stepped_back(self, clocks: tuple[float, float] | None) -> float:
+        """How far the reader's wall clock moved back against the monotonic one since the clock the
+        last stamp is on (0.0 for less than STEP_SLACK_S, forwards, or not known)."""
+        if clocks is None or self._offset is None:
+            return 0.0
+        back = self._offset - clocks[0]
+        return back if back > STEP_SLACK_S else 0.0  # NaN: no step
+
+    def _follow(self, clocks: tuple[float, float] | None, back: float, across: bool) -> None:
+        """The clock the stamp just accepted is taken to be on: the reader's now, unless a step back
+        came that the stamps have not shown (the stamp may have been made before it, in flight):
+        then the one before the step, until STEP_SETTLE_S after it."""
+        if clocks is None:
+            self._offset = self._stepped_at = None
+            return
+        offset, mono = clocks
+        if back and not across and (self._stepped_at is None or mono - self._stepped_at <= STEP_SETTLE_S):
+            if self._stepped_at is None:
+                self._stepped_at = mono
+            return
+        self._offset, self._stepped_at = offset, None
 
     def admit(self, msg: Payload) -> None:
         """`check` a payload against the guard's clock (if any)."""
@@ -644,3 +723,4 @@ class StampGuard:
 
     def reset(self) -> None:
         self.last_stamp = self.last_seq = None
+        self._offset = self._stepped_at = None
