@@ -654,3 +654,59 @@ def test_the_tail_curvature_forgets_a_wobble(vp: VehicleParams) -> None:
         mpc.step(state, fc)
         tails.append(mpc._tail)
     assert abs(tails[-1]) < 0.1 * 0.2  # the alternating curvature is +-0.2 /m at the start
+
+
+@pytest.mark.parametrize(
+    ("model", "nominal"), [("kinematic", "path"), ("dynamic", "path"), ("kinematic", "arc")]
+)
+def test_a_gap_beyond_the_horizons_reach_is_planned_at_its_reach(
+    vp: VehicleParams, model: str, nominal: str
+) -> None:
+    """The plan is given at most approach_heading x the horizon's distance (the speed plan's sum
+    of v_k dt) of a lateral error, on the fused kernel's path and the piecewise one alike; within
+    that reach the error is the plan's as measured, with no diagnostic (the paper's runs)."""
+    params = MpcParams(model=model, nominal=nominal)
+    mpc = LtvMpcController(params, vp)
+    fc = line(1.0)
+    far = mpc.step(VehicleState(0.0, 0.0, -5.0, 0.0, 1.0, 0.0), fc(0.0)).diagnostics
+    reach = params.approach_heading * float(np.sum(mpc._plan_v) * params.dt)
+    assert 0.5 < reach < 5.0  # the case is one the reach decides
+    assert far["lateral_error"] == pytest.approx(-5.0, abs=1e-9)
+    assert far["lateral_planned"] == pytest.approx(-reach, rel=1e-12)
+    mpc.reset()
+    near = mpc.step(VehicleState(0.0, 0.0, 0.4, 0.0, 1.0, 0.0), fc(0.0)).diagnostics
+    assert "lateral_planned" not in near and near["lateral_error"] == pytest.approx(0.4, abs=1e-9)
+    # Off: the whole error is planned with, as before.
+    whole = LtvMpcController(params.model_copy(update={"approach_heading": None}), vp)
+    assert (
+        "lateral_planned" not in whole.step(VehicleState(0.0, 0.0, -5.0, 0.0, 1.0, 0.0), fc(0.0)).diagnostics
+    )
+
+
+def _turned_past(run) -> tuple[float, float]:
+    """(the largest heading off the line's direction after the vehicle first came within 0.35 rad
+    of it, the time from which the error stays below 0.5 m)."""
+    h = np.array([math.remainder(s.heading, math.tau) for s in run.states])
+    aligned = int(np.argmax(np.abs(h) < 0.35))
+    off = np.nonzero(run.errors > 0.5)[0]
+    return float(np.abs(h[aligned:]).max()), float(run.t[off[-1]]) if off.size else 0.0
+
+
+@pytest.mark.parametrize("start", [(0.0, -5.0, 0.0), (0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi)])
+def test_a_gap_beyond_the_horizons_reach_is_closed_without_turning_past_the_path(
+    vp: VehicleParams, tracker, start: tuple[float, float, float]
+) -> None:
+    """At rest 5-6 m beside a line target (1 m/s), facing along or away: the shipped MPC turns
+    towards the line and joins it without turning past 90 deg to it. Planning with the whole gap
+    it did (1.9-2.6 rad; `ugv bench rejoin` 2.0-2.7 rad): its linear model's e_y' = v e_theta
+    asks for a heading error of the gap over the horizon's distance, 2.2 m at the lateral limit's
+    1.48 m/s at the lock, and the turn past the path was unwound at the approach's 2-2.5 m/s,
+    where the limit allows 0.19-0.27 rad: it joined 1.3-4.2 s later."""
+    params = tracker.controller["mpc"]
+    mpc = make_controller("mpc", params, vp)
+    past, joined = _turned_past(closed_loop(mpc, line(1.0), vp, 25.0, start=start, speed=0.0))
+    assert past < 0.5 * math.pi, f"turned {past:.2f} rad off the line's direction"
+    whole = make_controller("mpc", {**params, "approach_heading": None}, vp)
+    past_whole, joined_whole = _turned_past(closed_loop(whole, line(1.0), vp, 25.0, start=start, speed=0.0))
+    assert past_whole > 0.5 * math.pi + 0.2, "the whole gap no longer turns it past the path: not the case"
+    assert 0.0 < joined < joined_whole - 1.0, (joined, joined_whole)

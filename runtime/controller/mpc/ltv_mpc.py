@@ -27,6 +27,11 @@ Steps 2-5 and the reference's geometry run as compiled kernels (mpc_kernel, refe
 cascade_kernel: one control step is ~60 small-array operations, each a cold numpy call path at
 10-20 Hz otherwise), loaded when the controller is constructed.
 
+Beyond Eq. 20, on by default: a lateral error larger than `approach_heading` x the horizon's
+distance is planned with that much (the linear model's e_y' = v e_theta does not saturate, and
+asked to close a larger gap within the horizon the plan turned the vehicle past 90 deg to the path;
+docs/control.md "A gap beyond the horizon's reach").
+
 Options beyond Eq. 20 (docs/control.md "Formulation"; off by default): the reference heading from
 a chord (`heading_window`), the errors about a smooth nominal arc with the forecast's points as
 offsets (`nominal = "arc"`), and an integrated curvature bias for a forecast that bends less than
@@ -96,6 +101,13 @@ class MpcParams(Frozen):
     r_increment: float = Field(10.0, gt=0, description="r_du: weight of du^2, 1/rad^2")
     r_steer: float = Field(0.0, ge=0, description="r_u: weight of (u - u_ff)^2, 1/rad^2")
     corridor: float = Field(0.2, gt=0, description="soft bound on |e_y| over the horizon, m")
+    approach_heading: float | None = Field(
+        1.0,
+        gt=0,
+        description="the lateral error the plan is given is at most this x the horizon's distance: a "
+        "larger gap is closed at a mean heading error of at most this, rad, where the linear model's "
+        "e_y' = v e_theta still holds (None: the whole error)",
+    )
     corridor_stride: int = Field(
         2, ge=1, description="the corridor is imposed every this many steps (and at the end)"
     )
@@ -274,6 +286,8 @@ class LtvMpcController:
         # The shipped configuration runs steps 2-5 in one kernel (`kinematic_qp`), its arguments
         # after the step's own in this order; the other options piece by piece (`_horizon_qp`).
         self._fused: tuple[object, ...] | None = None
+        self._x0 = np.empty(3)  # the fused kernel's initial state: its e_y is the one planned with
+        self._approach = math.inf if p.approach_heading is None else float(p.approach_heading)
         self._fused_tail: tuple[object, ...] = ()  # after the steering bound, which each step gives
         if isinstance(self.model, KinematicErrorModel) and p.nominal == "path" and p.r_steer == 0.0:
             m = self.model
@@ -289,12 +303,13 @@ class LtvMpcController:
                 m.tau,
                 m.max_steer,
                 *self._abw,
-                np.empty(3),  # x0
+                self._x0,
                 self.T,
                 self.R,
                 self.sqrt_q,
                 self.corridor_steps,
                 float(p.corridor),
+                self._approach,
             )
             self._fused_tail = (self.H_const, self._Z, self.P, self.c, self.G, self.h_l, self.h_u)
         # The lateral output is usually one state: read directly then (-1: the row's contraction).
@@ -463,8 +478,9 @@ class LtvMpcController:
                 float(bound),
                 *self._fused_tail,
             )
+            measured, planned = proj.lateral, float(self._x0[0])
         else:
-            e_th0, cost_free = self._horizon_qp(
+            e_th0, measured, planned, cost_free = self._horizon_qp(
                 state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev, bound
             )
         kappa = self._kappa
@@ -474,6 +490,14 @@ class LtvMpcController:
             "curvature": float(kappa[0]),
             "cost_free": cost_free,
         }
+        # A gap beyond the horizon's reach was planned with less (`approach_heading`): the linear
+        # model's e_y' = v e_theta does not saturate as v sin(e_theta) does, so to close 5-7 m
+        # within a horizon of 2.2 m (1.5 s at the lateral limit's 1.48 m/s at the lock) the plan
+        # asked for a heading error of 2-3 rad and turned the vehicle past 90 deg to the path,
+        # which it then unwound at 2-2.5 m/s, where the lateral limit allows 0.19-0.27 rad
+        # (docs/control.md "Rejoining"). Reported only then: the paper's runs never see it.
+        if abs(planned) < abs(measured):
+            info["lateral_planned"] = planned
         if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
             info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
@@ -491,9 +515,10 @@ class LtvMpcController:
         speed_cmd: float,
         u_prev: float,
         bound: float,
-    ) -> tuple[float, float]:
+    ) -> tuple[float, float, float, float]:
         """Steps 2-5 piece by piece: the options that `mpc_kernel.kinematic_qp` leaves out (the
-        dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0, the free cost)."""
+        dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0, the lateral error
+        measured about the nominal, the one planned with, the free cost)."""
         p = self.params
         arc = p.nominal == "arc"
         v_lin, advance, kappa = self._plan_v, self._advance, self._kappa
@@ -521,13 +546,14 @@ class LtvMpcController:
                 # carries the linearisation): an arc's offset grows as b s^2 / 2.
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
+        planned = mpc_kernel.planned_lateral(lateral0, advance, self._approach)
         A, B, W = self._abw
         if isinstance(self.model, KinematicErrorModel):  # its kernel straight on the buffers
             m = self.model
             mpc_kernel.discretize_kinematic(v_lin, kappa, p.dt, m.wheelbase, m.tau, m.max_steer, A, B, W)
         else:
             self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
-        x0 = self.model.initial_state(lateral0, e_th0, float(kappa[0]), state)
+        x0 = self.model.initial_state(planned, e_th0, float(kappa[0]), state)
         u_ff = self.model.feedforward(kappa) if p.r_steer > 0 else self._none
         cost_free = mpc_kernel.qp_build(
             A,
@@ -555,7 +581,7 @@ class LtvMpcController:
             self.h_l,
             self.h_u,
         )
-        return e_th0, cost_free
+        return e_th0, lateral0, planned, cost_free
 
     def _arc_offsets(
         self,

@@ -63,6 +63,17 @@ def speed_plan(
 
 
 @kernel
+def planned_lateral(lateral: float, advance: np.ndarray, approach_heading: float) -> float:
+    """The lateral error the plan is given: `lateral` within +-approach_heading x the horizon's
+    distance (the sum of `advance`); NaN stays NaN (the solver seam rejects it). Why: ltv_mpc's
+    `MpcParams.approach_heading`."""
+    reach = 0.0
+    for a in advance:
+        reach += a
+    return clip(lateral, -approach_heading * reach, approach_heading * reach)
+
+
+@kernel
 def discretize_kinematic(
     v: np.ndarray,
     kappa: np.ndarray,
@@ -285,6 +296,7 @@ def kinematic_qp(
     sqrt_q: np.ndarray,
     corridor_steps: np.ndarray,
     corridor: float,
+    approach_heading: float,
     max_steer: float,
     H_const: np.ndarray,
     Z: np.ndarray,
@@ -295,9 +307,9 @@ def kinematic_qp(
     h_u: np.ndarray,
 ) -> float:
     """The shipped configuration's steps 2-5 in one call: `speed_plan`, `discretize_kinematic`,
-    x0 = [e_y, e_theta, delta] (the kinematic model's state) and `qp_build` without offsets or
-    feed-forward (nominal = "path", r_steer = 0). One kernel entry instead of three: each costs a
-    cold dispatch at the control rate."""
+    x0 = [e_y, e_theta, delta] (the kinematic model's state, e_y as `planned_lateral` gives it)
+    and `qp_build` without offsets or feed-forward (nominal = "path", r_steer = 0). One kernel
+    entry instead of three: each costs a cold dispatch at the control rate."""
     speed_plan(
         s0,
         v0,
@@ -315,7 +327,7 @@ def kinematic_qp(
         kappa,
     )
     discretize_kinematic(v_lin, kappa, dt, wheelbase, tau, model_max_steer, A, B, W)
-    x0[0], x0[1], x0[2] = lateral0, e_th0, steer
+    x0[0], x0[1], x0[2] = planned_lateral(lateral0, advance, approach_heading), e_th0, steer
     none = np.empty(0)
     return qp_build(
         A, B, W, x0, u_prev, T, R, x0, 0, 1, sqrt_q, none, corridor_steps, corridor, max_steer, H_const, 0.0,
