@@ -93,9 +93,7 @@ def write_deployment(
     """
     text = SIM_DEPLOYMENT.read_text()
     text = text.replace('"../', f'"{DEPLOY}/')
-    text = text.replace("port = 29536", f"port = {ports.simbus}").replace(
-        "sim_port = 29536", f"sim_port = {ports.simbus}"
-    )
+    text = text.replace("port = 29536", f"port = {ports.simbus}")  # [can.bus] options.port
     text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}")
     if seed is not None:
         text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)

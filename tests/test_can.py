@@ -620,6 +620,40 @@ def test_simbus_stops_cleanly_on_sigterm():
     assert any("stopped:" in line for line in proc.stderr)
 
 
+def test_simbus_parser_is_the_servers_command_line():
+    """simbus.parser() is what main parses (the launch preflight reads a launch's simbus command
+    with it): its defaults, and the options the server takes."""
+    from runtime.drivers.can import simbus
+
+    args = simbus.parser().parse_args([])
+    assert (args.host, args.port, args.channels) == (simbus.DEFAULT_HOST, simbus.DEFAULT_PORT, None)
+    args = simbus.parser().parse_args(["--port", "0", "--channel", "vcan0", "--channel", "vcan1"])
+    assert args.port == 0 and args.channels == ["vcan0", "vcan1"]
+    with pytest.raises(SystemExit):
+        simbus.main(["--port", "x"])
+    # Out of range: a usage error (exit 2) naming the port, not the bind's OverflowError traceback.
+    with pytest.raises(SystemExit) as exit_:
+        simbus.main(["--port", "70000"])
+    assert exit_.value.code == 2
+
+
+def test_an_old_deployment_setting_can_sim_port_is_refused(tmp_path: Path):
+    """[can] sim_port was read by nothing (the simulated bus takes --port; its clients [can.bus]
+    options.port): `sim_port = 1` loaded and changed nothing. Gone: an old file that sets it is
+    refused naming the file and the field (the config models forbid unknown keys)."""
+    from runtime.nodes.settings import CanSection, load_deployment
+
+    assert "sim_port" not in CanSection.model_fields
+    shipped = (REPO / "deploy" / "config" / "sim.toml").read_text().replace('"../', f'"{REPO}/deploy/')
+    assert "sim_port" not in shipped
+    path = tmp_path / "old.toml"
+    path.write_text(shipped.replace("[can]\n", "[can]\nsim_port = 1\n", 1))
+    with pytest.raises(ConfigError, match=r"old\.toml: 1 invalid field.*\n  can\.sim_port: Extra inputs"):
+        load_deployment(path)
+    path.write_text(shipped)
+    assert load_deployment(path).can.bus.options["port"] == 29536
+
+
 def test_a_stalled_client_never_blocks_the_bus():
     """A client that stops reading (SIGSTOP in the chaos tests) loses frames; the others lose none."""
     # No handshake hold here: the flood starts only after both clients finished opening, and at this

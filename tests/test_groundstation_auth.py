@@ -7,12 +7,13 @@ station connects with the shipped deploy/zenoh/groundstation.json5 over TLS.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
 import pytest
 
-from runtime.bus.auth import apply_auth, read_credentials
+from runtime.bus.auth import apply_auth, read_credentials, read_dictionary
 from runtime.bus.router import open_router
 from runtime.bus.session import BusError, load_config, open_loaded
 from runtime.demo import DEPLOY, free_port
@@ -215,3 +216,117 @@ def test_credentials_files_are_checked(tmp_path):
     f.write_bytes(b"\xff\xfe:\x00\n")  # a UnicodeDecodeError traceback, also out of `ugv monitor`
     with pytest.raises(ConfigError, match="is not UTF-8 text"):
         read_credentials(f)
+
+
+# -- the dictionary format: one reader, as zenoh reads it ----------------------------------------
+
+
+def _zenoh_reads(dictionary) -> bool:
+    """Whether zenoh opens a session with `dictionary` as its usrpwd dictionary (a router on a
+    loopback port of the OS's pick, multicast off)."""
+    import zenoh
+
+    from runtime.bus.session import loopback_config
+
+    cfg = loopback_config("router", listen=["tcp/127.0.0.1:0"])
+    cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(dictionary)}}
+    try:
+        zenoh.open(zenoh.Config.from_json5(json.dumps(cfg))).close()
+    except zenoh.ZError:
+        return False
+    return True
+
+
+# Lines zenoh 1.x takes or refuses: its trim is Rust's (Unicode White_Space: U+0085 and U+00A0 in,
+# U+001C out, which Python's str.strip() also strips), its lines split at '\n' only (a lone '\r'
+# stays inside a password, where read_text's universal newlines split the line)
+DICTIONARY_TEXTS = [
+    "vehicle:secret\n",
+    " vehicle : secret \n",
+    " vehicle : secret \n\nother:x",
+    "vehicle:secret\r\n",
+    "vehicle:se:cret\n",
+    "vehicle:se\rcret\n",
+    "\x1c:x\nvehicle:secret\n",
+    "\x85:x\nvehicle:secret\n",
+    "\xa0vehicle\xa0:\xa0secret\n",
+    "# users\nvehicle:secret\n",
+    "vehicle:secret\n# end\n",
+    "vehicle\n",
+    "vehicle:\n",
+    ":x\n",
+]
+
+
+@pytest.mark.parametrize("text", DICTIONARY_TEXTS)
+def test_the_dictionary_reads_as_zenoh_reads_it(tmp_path, text: str) -> None:
+    """read_dictionary refuses exactly what zenoh refuses. (Moved from test_preflight with its
+    reader; the \\x1c and the lone \\r lines are new: the preflight's reader refused them.)"""
+    dictionary = tmp_path / "users.txt"
+    dictionary.write_bytes(text.encode())
+    try:
+        users = read_dictionary(dictionary)
+    except ConfigError:
+        users = None
+    assert (users is not None) is _zenoh_reads(dictionary)
+    if users is not None:
+        assert users["vehicle"] in ("secret", "se:cret", "se\rcret")
+
+
+@pytest.mark.parametrize("text", DICTIONARY_TEXTS)
+def test_a_credentials_file_is_read_as_zenoh_reads_it_as_a_dictionary(tmp_path, text: str) -> None:
+    """A peer's credentials file is its own dictionary (apply_auth): read_credentials accepted a `#`
+    comment line, which zenoh refuses there (the node's session did not open), and kept the spaces
+    around user and password, which zenoh trims in the dictionary (two nodes then never linked:
+    test_nodes_with_a_padded_credentials_line_link). It accepts a file zenoh reads, of one line,
+    and gives what zenoh's dictionary holds."""
+    cred = tmp_path / "vehicle.credentials"
+    cred.write_bytes(text.encode())
+    try:
+        got = read_credentials(cred)
+    except ConfigError as exc:
+        got = None
+        assert str(cred) in str(exc)
+        if text.startswith("#") or "\n#" in text:
+            line = text.count("\n", 0, text.index("#")) + 1
+            assert f"line {line} is not `user:password` (a # comment is no such line" in str(exc)
+    if not _zenoh_reads(cred):
+        assert got is None
+    elif got is not None:
+        assert read_dictionary(cred) == dict([got])
+    else:  # zenoh reads it: refused only for more than one user
+        assert len(read_dictionary(cred)) > 1
+
+
+def test_nodes_with_a_padded_credentials_line_link(tmp_path) -> None:
+    """` vehicle : secret `: zenoh's dictionary holds vehicle/secret, and the node presented
+    'vehicle '/' secret': two such peers never linked (none of 30 samples put in 3 s arrived)."""
+    cred = tmp_path / "vehicle.credentials"
+    cred.write_text(" vehicle : secret \n")
+    cred.chmod(0o600)
+    from runtime.bus.session import loopback_config
+
+    at = f"tcp/127.0.0.1:{free_port()}"
+    listener = apply_auth(load_config(loopback_config("peer", listen=[at])), credentials=cred)
+    dialer = apply_auth(load_config(loopback_config("peer", connect=[at])), credentials=cred)
+    got: list[bytes] = []
+    with open_loaded(listener) as a, open_loaded(dialer) as b:
+        a.declare_subscriber("loose/auth", lambda s: got.append(s.payload.to_bytes()))
+
+        def delivered() -> bool:
+            b.put("loose/auth", b"x")
+            time.sleep(0.05)
+            return bool(got)
+
+        assert _wait(delivered, 3.0), "the two nodes never linked"
+
+
+def test_ugv_secrets_writes_files_zenoh_reads(tmp_path) -> None:
+    """`ugv secrets`' dictionary and credentials files, read as zenoh reads them: every user's
+    login in the dictionary (passwords of token_urlsafe's alphabet: no ':' nor whitespace)."""
+    secrets = make_secrets(tmp_path)
+    users = read_dictionary(secrets.users)
+    assert sorted(users) == ["groundstation", "vehicle"] and _zenoh_reads(secrets.users)
+    for cred in (secrets.vehicle, secrets.groundstation):
+        user, password = read_credentials(cred)
+        assert users[user] == password and _zenoh_reads(cred)

@@ -467,6 +467,26 @@ def test_connection_strings_are_checked() -> None:
         assert rx.decoder.expected_system_id == 3 and rx.decoder.origin == GeodeticOrigin(47.0, 8.0, 400.0)
 
 
+def test_an_ipv6_host_is_refused_as_pymavlink_would_refuse_it_at_open() -> None:
+    """pymavlink splits HOST:PORT at every ':' and opens IPv4 sockets: `udpin:::1:14550` passed the
+    check and the config loaded, then the bridge failed at open ("UDP ports must be specified as
+    host:port")."""
+    for bad in [
+        "udpin:::1:14550",
+        "udpin:[::1]:14550",
+        "udpout:[::1]:14550",
+        "tcp:::1:5760",
+        "tcpin:::1:5760",
+    ]:
+        with pytest.raises(ConfigError, match=r"is not an IPv4 address or a host name.*\(no IPv6\)"):
+            check_connection_string(bad)
+    from runtime.config import validate
+
+    with pytest.raises(ConfigError, match=r"connection.*HOST '::1'"):
+        validate(MavlinkParams, {"connection": "udpin:::1:14550", "origin": [47.0, 8.0, 400.0]}, "test")
+    assert check_connection_string("udpin:localhost:14550") == "udpin:localhost:14550"  # a name is a host
+
+
 def test_open_failure_is_a_driver_error() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:  # no SO_REUSEADDR: exclusive
         taken.bind(("127.0.0.1", 0))

@@ -21,9 +21,8 @@ from pathlib import Path
 import pytest
 
 from runtime.cli import main
-from runtime.errors import ConfigError
 from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
-from runtime.launch.preflight import Check, Probes, preflight, read_dictionary
+from runtime.launch.preflight import Check, Probes, preflight
 from runtime.launch.spec import load_launch
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
@@ -625,7 +624,6 @@ def test_a_telemetry_port_another_process_holds_fails(tmp_path: Path, host: str)
     [
         ("udpin:127.0.0.1:0", "fail", "port 0 lets the OS pick"),  # the drone emulator cannot know it
         ("udpout:127.0.0.1:0", "fail", "no destination"),
-        ("udpin:::1:14550", "fail", "IPv4"),  # pymavlink: "UDP ports must be specified as host:port"
         ("/dev/ugv-no-such-radio", "fail", "plugged in"),
         ("udpout:127.0.0.1:14550", "ok", "dials 127.0.0.1:14550"),
         ("tcp:127.0.0.1:5760", "ok", "dials"),
@@ -642,6 +640,18 @@ def test_the_telemetry_channel_must_be_one_the_bridge_can_use(
     assert row.status == status and says in row.detail, row.detail
     if status == "fail":
         assert f"{config}: [mavlink].connection" in row.detail
+
+
+def test_an_ipv6_telemetry_host_fails_as_the_bridge_loads_its_config(tmp_path: Path) -> None:
+    """pymavlink refuses an IPv6 HOST at open ("UDP ports must be specified as host:port"): the
+    loader's check_connection_string refuses it now, so the config row fails (the telemetry row,
+    which refused it before, is never reached)."""
+    config = deployment(tmp_path, '[mavlink]\nconnection = "udpin:::1:14550"\n')
+    checks = launched(tmp_path, "mavlink", config)
+    (row,) = by_name(checks, "mavlink: config")
+    assert row.status == "fail" and "HOST '::1' is not an IPv4 address" in row.detail, row.detail
+    assert str(config) in row.detail and "mavlink.connection" in row.detail
+    assert "mavlink: telemetry" not in [c.name for c in checks]
 
 
 def test_the_vehicles_telemetry_on_the_routers_udp_port_warns_as_it_is_not_required(tmp_path: Path) -> None:
@@ -753,7 +763,7 @@ def test_the_simulated_can_bus_port_another_process_holds_fails(tmp_path: Path) 
             "simbus: port",
             "--port 0 lets the OS pick",
         ),
-        (lambda t: t, lambda t: t.replace('"29536"', '"x"'), "simbus: port", "invalid int value"),
+        (lambda t: t, lambda t: t.replace('"29536"', '"x"'), "simbus: port", "invalid port_number value"),
     ],
 )
 def test_the_can_nodes_must_reach_the_launchs_simulated_bus(
@@ -766,6 +776,30 @@ def test_the_can_nodes_must_reach_the_launchs_simulated_bus(
     assert found.status == "fail" and says in found.detail, found.detail
     if row.endswith(": bus"):
         assert f"{tmp_path / 'sim.toml'}: [can.bus]" in found.detail
+
+
+@pytest.mark.parametrize(
+    ("option", "says"),
+    [
+        ('"--bogus"', "unrecognized arguments: --bogus"),
+        ('"--log-level", "LOUD"', "argument --log-level: invalid choice: 'LOUD'"),
+        ('"--help"', "-h/--help prints the server's help"),
+    ],
+)
+def test_simbus_options_are_read_by_the_servers_own_parser(
+    tmp_path: Path, option: str, says: str, capsys
+) -> None:
+    """The preflight restated --host/--port/--channel and skipped every other option: a command the
+    server refuses at its start (exit 2; --help: it prints and exits 0) passed its row. It reads them
+    with simbus.parser now, and neither exits nor prints."""
+    launch = sim_launch(
+        tmp_path, launch_edit=lambda t: t.replace('"--port", "29536"', f'"--port", "29536", {option}')
+    )
+    checks = preflight(load_launch(launch), READY)
+    (row,) = by_name(checks, "simbus: port")
+    assert row.status == "fail" and says in row.detail, row.detail
+    assert "the simulated CAN bus would exit at its start" in row.detail
+    assert capsys.readouterr().out == ""
 
 
 def test_the_af_can_probe_asks_the_kernel() -> None:
@@ -876,7 +910,9 @@ def test_the_routers_dictionary_must_be_private(tmp_path: Path) -> None:
 
 def test_a_comment_in_a_dictionary_stops_its_session(tmp_path: Path) -> None:
     """zenoh refuses a dictionary with a line not `user:password`, a # comment too. `ugv node`'s
-    reader skips comments in the credentials file, which is the node's own dictionary: it passed."""
+    reader skipped comments in the credentials file, which is the node's own dictionary: its row
+    passed, and only the login rows said the sessions would not open. It refuses them now, as
+    `ugv node` does (auth.read_credentials)."""
     launch, secrets = secured_vehicle(tmp_path)
     secrets.users.write_text("# the vehicle's users\n" + secrets.users.read_text())
     checks = preflight(load_launch(launch), READY)
@@ -885,11 +921,13 @@ def test_a_comment_in_a_dictionary_stops_its_session(tmp_path: Path) -> None:
     secrets.users.write_text(secrets.users.read_text().split("\n", 1)[1])
     secrets.vehicle.write_text("# the nodes' login\n" + secrets.vehicle.read_text())
     checks = preflight(load_launch(launch), READY)
-    assert by_name(checks, "nodes: credentials")[0].status == "ok"  # as `ugv node` reads it
-    (row,) = by_name(checks, "tracker: login")
+    (row,) = by_name(checks, "nodes: credentials")
     assert (
-        row.status == "fail" and f"{secrets.vehicle}: line 1" in row.detail and "would not open" in row.detail
+        row.status == "fail"
+        and f"{secrets.vehicle}: line 1 is not `user:password` (a # comment" in row.detail
     )
+    assert "zenoh would refuse it" in row.detail
+    assert "tracker: login" not in [c.name for c in checks]  # judged in the credentials row
 
 
 def test_credentials_without_auth_at_the_router_and_the_reverse_fail(tmp_path: Path) -> None:
@@ -938,37 +976,3 @@ def test_nodes_with_different_logins_never_meet(tmp_path: Path) -> None:
     assert perception.status == "fail"
     assert f"user 'vehicle' is not in {other}, the dictionary of node tracker" in perception.detail
     assert "the router" not in perception.detail  # the router knows both users
-
-
-@pytest.mark.parametrize(
-    "text",
-    [
-        "vehicle:secret\n",
-        " vehicle : secret \n\nother:x",
-        "# users\nvehicle:secret\n",
-        "vehicle\n",
-        "vehicle:\n",
-        ":x\n",
-    ],
-)
-def test_the_dictionary_reads_as_zenoh_reads_it(tmp_path: Path, text: str) -> None:
-    """read_dictionary refuses exactly what zenoh refuses (a router opened on loopback, multicast off)."""
-    import zenoh
-
-    from runtime.bus.session import loopback_config
-
-    dictionary = write(tmp_path / "users.txt", text)
-    cfg = loopback_config("router", listen=["tcp/127.0.0.1:0"])
-    cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": str(dictionary)}}
-    try:
-        zenoh.open(zenoh.Config.from_json5(json.dumps(cfg))).close()
-        zenoh_reads = True
-    except zenoh.ZError:
-        zenoh_reads = False
-    try:
-        users = read_dictionary(dictionary)
-    except ConfigError:
-        users = None
-    assert (users is not None) is zenoh_reads
-    if users is not None:
-        assert users["vehicle"] == "secret"

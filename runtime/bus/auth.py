@@ -7,6 +7,11 @@ a credentials file (one line `user:password`, the format of zenoh's own dictiona
 to `apply_auth` by path; the deployment names that path (`[zenoh] credentials`), the ground
 station tools take `--credentials`. See docs/deploy.md, "Ground station access".
 
+One reader of that format, `read_dictionary`, reads a file as zenoh 1.x reads a dictionary, and
+refuses what zenoh refuses (a `#` comment line included: zenoh has no comments, and refuses the
+whole file); `read_credentials` reads the credentials file with it, so that a node's credentials
+file, which is also its dictionary, never opens here and then stops its session.
+
 The vehicle's nodes are peers that link to each other directly (deploy/zenoh/node.json5). usrpwd
 is checked by the side that accepts a link, against its dictionary; so a peer given credentials
 also takes its own credentials file as its dictionary (the file's one `user:password` line is the
@@ -31,24 +36,77 @@ import zenoh
 from runtime.bus.session import config_value
 from runtime.errors import ConfigError
 
-__all__ = ["apply_auth", "read_credentials"]
+__all__ = ["apply_auth", "check_private", "read_credentials", "read_dictionary"]
+
+
+# What zenoh trims off a dictionary line and off its user and password: Rust's `str::trim`, i.e.
+# Unicode White_Space. Python's str.strip() also strips U+001C..U+001F, which zenoh keeps.
+_ZENOH_WHITESPACE = (
+    "\t\n\v\f\r \x85\xa0\u1680" + "".join(map(chr, range(0x2000, 0x200B))) + "\u2028\u2029\u202f\u205f\u3000"
+)
+
+
+def _dictionary_lines(path: Path, text: str, why: str) -> list[tuple[int, str, str]]:
+    """(line number, user, password) of each non-blank line of `text`, a usrpwd dictionary read as
+    zenoh 1.x reads one (usrpwd.rs `from_config`, checked with 1.10.2): lines split at '\n' only,
+    each trimmed and split at its first ':', user and password trimmed and both non-empty. Any other
+    line makes zenoh refuse the whole file: a ConfigError naming `path` and the line, then `why`."""
+    entries = []
+    for number, raw in enumerate(text.split("\n"), 1):
+        line = raw.strip(_ZENOH_WHITESPACE)
+        if not line:
+            continue
+        user, sep, password = line.partition(":")
+        user, password = user.strip(_ZENOH_WHITESPACE), password.strip(_ZENOH_WHITESPACE)
+        if not sep or not user or not password:
+            comment = " (a # comment is no such line: remove it)" if line.startswith("#") else ""
+            raise ConfigError(f"{path}: line {number} is not `user:password`{comment}{why}")
+        entries.append((number, user, password))
+    return entries
+
+
+def _utf8(path: Path) -> str:
+    """The file's text as zenoh reads it (UnicodeDecodeError if it is not UTF-8). Bytes decoded, not
+    read_text, whose universal newlines would split a line at a lone '\r' where zenoh does not."""
+    return path.read_bytes().decode("utf-8")
+
+
+def read_dictionary(path: str | Path) -> dict[str, str]:
+    """A usrpwd dictionary (`transport.auth.usrpwd.dictionary_file`) as zenoh reads it: each
+    non-blank line `user:password`, a later line of a user replacing an earlier one; anything else,
+    a `#` comment included, a ConfigError naming the file and line, as zenoh refuses the file."""
+    path = Path(path)
+    try:
+        text = _utf8(path)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot be read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not UTF-8 text, which zenoh refuses") from None
+    lines = _dictionary_lines(path, text, ", and zenoh refuses the file")
+    return {user: password for _, user, password in lines}
 
 
 def read_credentials(path: str | Path) -> tuple[str, str]:
-    """(user, password) from a one-line `user:password` file; ConfigError naming the file."""
+    """(user, password) from a credentials file: one line `user:password`, read as zenoh reads a
+    dictionary (a peer's credentials file is its own dictionary: apply_auth), user and password
+    trimmed as zenoh trims them there. A ConfigError naming the file (and the line zenoh would
+    refuse, a `#` comment too) for anything else."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = _utf8(path)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the credentials file: {exc.strerror}") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: the credentials file is not UTF-8 text") from None
-    lines = [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
-    if len(lines) != 1 or ":" not in lines[0]:
-        raise ConfigError(f"{path}: expected one line `user:password`")
-    user, _, password = lines[0].partition(":")
-    if not user or not password:
-        raise ConfigError(f"{path}: user and password must both be non-empty")
+    why = (
+        ": a credentials file is one such line, in the format of zenoh's usrpwd dictionary, which a"
+        " node's credentials file also is (zenoh would refuse it, and the node's session not open)"
+    )
+    entries = _dictionary_lines(path, text, why)
+    if len(entries) != 1:
+        found = f"lines {', '.join(str(n) for n, _, _ in entries)}" if entries else "none"
+        raise ConfigError(f"{path}: expected one line `user:password`, found {found}")
+    _, user, password = entries[0]
     return user, password
 
 

@@ -486,7 +486,7 @@ def _zenoh(
 
 def _credentials(report: _Report, path: Path) -> bool:
     """The nodes' credentials file, refused as `ugv node` refuses it (readable by group or others,
-    not one `user:password` line)."""
+    not one `user:password` line as zenoh reads its dictionary: a `#` comment, say)."""
     from runtime.bus.auth import check_private, read_credentials
 
     try:
@@ -506,36 +506,10 @@ def _credentials(report: _Report, path: Path) -> bool:
 DICTIONARY = "transport/auth/usrpwd/dictionary_file"
 
 
-def read_dictionary(path: str | Path) -> dict[str, str]:
-    """A usrpwd dictionary as zenoh 1.x reads it (usrpwd.rs, checked with 1.10.2): each non-blank
-    line `user:password`, split at its first ':', both trimmed and non-empty, a later line of a
-    user replacing an earlier one. Anything else makes zenoh refuse the whole file, a `#` comment
-    included (read_credentials skips those: a node's credentials file is its own dictionary, and a
-    comment in it stops its session). ConfigError naming the file and line."""
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot be read ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not UTF-8 text, which zenoh refuses") from None
-    users: dict[str, str] = {}
-    for number, line in enumerate(text.split("\n"), 1):
-        if not line.strip():
-            continue
-        user, sep, password = line.strip().partition(":")
-        if not sep or not user.strip() or not password.strip():
-            comment = " (a # comment is no such line: remove it)" if line.lstrip().startswith("#") else ""
-            raise ConfigError(
-                f"{path}: line {number} is not `user:password`{comment}, and zenoh refuses the file"
-            )
-        users[user.strip()] = password.strip()
-    return users
-
-
 def _router_dictionary(report: _Report, cfg: zenoh.Config, source: str) -> None:
     """The router's dictionary (every password of the vehicle): private as the nodes' credentials
     must be (auth.check_private), and as zenoh reads it. Unreadable: the router's zenoh row says so."""
-    from runtime.bus.auth import check_private
+    from runtime.bus.auth import check_private, read_dictionary
     from runtime.bus.session import config_value
 
     path = config_value(cfg, DICTIONARY)
@@ -623,6 +597,8 @@ def _logins(report: _Report, router: Login | None, nodes: list[Login]) -> None:
     """Each node's login at the router and at the other peer nodes, where any of them uses
     user/password auth (the virtual bench does not: no rows). A dictionary zenoh refuses stops
     its own process: the router's row says so, a node's own row here."""
+    from runtime.bus.auth import read_dictionary
+
     everyone = [login for login in (router, *nodes) if login is not None]
     if not any(login.user_password or login.dictionary for login in everyone):
         return
@@ -753,28 +729,30 @@ SIMBUS_MODULE = "runtime.drivers.can.simbus"
 
 
 class _RaisingParser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # a row, never an exit
+    """The server's parser (simbus.parser) raising ValueError where it would print and exit: a row,
+    never an exit of the preflight."""
+
+    def error(self, message: str) -> NoReturn:
         raise ValueError(message)
+
+    def exit(self, status: int = 0, message: str | None = None) -> NoReturn:
+        raise ValueError(message or "-h/--help prints the server's help")
+
+    def print_help(self, file: Any = None) -> None:  # --help: the exit above says it, not a print
+        pass
 
 
 def simbus_of(proc: ProcessSpec) -> SimBus | None:
     """The simulated CAN bus that `proc` serves if its command is `... -m runtime.drivers.can.simbus
-    [--host H] [--port P] [--channel C ...]` (its `args` appended, as the launcher does), with the
-    server's defaults; None for any other command; ValueError for options the server refuses."""
+    [OPTIONS]` (its `args` appended, as the launcher does), read by the server's own parser; None
+    for any other command; ValueError for options the server refuses (it would exit at its start)."""
     from runtime.drivers.can import simbus
 
     argv = [*(proc.command or ()), *proc.args]
     starts = [i + 2 for i in range(len(argv) - 1) if argv[i : i + 2] == ["-m", SIMBUS_MODULE]]
     if not starts:
         return None
-    # The server's own options (simbus.main builds its parser inside main), read the same way
-    parser = _RaisingParser(add_help=False)
-    parser.add_argument("--host", default=simbus.DEFAULT_HOST)
-    parser.add_argument("--port", type=int, default=simbus.DEFAULT_PORT)
-    parser.add_argument("--channel", action="append", dest="channels")
-    args, _ = parser.parse_known_args(argv[starts[0] :])
-    if not 0 <= args.port <= 65535:
-        raise ValueError(f"--port {args.port}: not a port")
+    args = simbus.parser(_RaisingParser).parse_args(argv[starts[0] :])  # what python -m hands main
     return SimBus(proc.name, args.host, args.port, tuple(args.channels or [simbus.DEFAULT_CHANNEL]))
 
 
@@ -908,13 +886,11 @@ def _telemetry(
         else:
             report.add(name, "fail", f"{where}: {device} is not a serial port (a character device)", proc)
         return
-    # check_connection_string accepted FORM:HOST:PORT when the file loaded
+    # check_connection_string accepted FORM:HOST:PORT when the file loaded, HOST without a ':' (no
+    # IPv6 address, which pymavlink cannot open)
     form, _, host_port = connection.partition(":")
     host, _, port_text = host_port.rpartition(":")
     port = int(port_text)
-    if ":" in host:  # pymavlink splits HOST:PORT at each ':' and opens IPv4 sockets only
-        report.add(name, "fail", f"{where}: pymavlink takes an IPv4 address or a name as HOST", proc)
-        return
     kind = MAVLINK_LISTENS.get(form)
     if kind is None:  # udpout, tcp: the bridge dials out, binding nothing of its own
         if port == 0:

@@ -79,7 +79,6 @@ class CanSection(Frozen):
         0.2, gt=0, le=MAX_STOP_TIMEOUT_S, description="ECU: stop when valid commands stop this long"
     )
     status_rate_hz: float = Field(50.0, gt=0, description="ECU status frame rate")
-    sim_port: int = Field(29536, ge=1, le=65535, description="sim: the simulated CAN bus server's port")
 
 
 class PerceptionSection(Frozen):

@@ -347,21 +347,35 @@ async def serve(host: str, port: int, channels: Sequence[str]) -> BusStats:
     return server.stats
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+def port_number(text: str) -> int:
+    """A TCP port for argparse: out of range it is a usage error, not the bind's OverflowError."""
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a TCP port (0-65535)")
+    return port
+
+
+def parser(parser_class: type[argparse.ArgumentParser] = argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The server's command line (`main` parses it): also read by the launch preflight, which passes
+    a `parser_class` that raises where argparse would print and exit."""
+    p = parser_class(
         prog="python -m runtime.drivers.can.simbus",
         description="Simulated CAN bus over TCP (socketcand protocol) for python-can's socketcand interface.",
     )
-    parser.add_argument("--host", default=DEFAULT_HOST, help="address to listen on (default: loopback only)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
-    parser.add_argument(
+    p.add_argument("--host", default=DEFAULT_HOST, help="address to listen on (default: loopback only)")
+    p.add_argument("--port", type=port_number, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
+    p.add_argument(
         "--channel",
         action="append",
         dest="channels",
         help=f"bus name to host (repeatable; default {DEFAULT_CHANNEL})",
     )
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    args = parser.parse_args(argv)
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level, stream=sys.stderr, format="%(asctime)s simbus %(levelname)s %(message)s"
     )

@@ -68,6 +68,13 @@ def check_connection_string(connection: str) -> str:
     if connection.startswith(_PREFIXES):
         host_port = connection.split(":", 1)[1]
         host, _, port = host_port.rpartition(":")
+        if ":" in host:
+            # pymavlink splits HOST:PORT at every ':' and opens IPv4 sockets: it refuses an IPv6
+            # address at open ("UDP ports must be specified as host:port"), bracketed or not
+            raise ConfigError(
+                f"MAVLink connection {connection!r}: HOST {host!r} is not an IPv4 address or a host"
+                " name, the only hosts pymavlink opens (no IPv6)"
+            )
         if host and port.isdigit() and 0 <= int(port) <= 65535:
             return connection
     elif connection.startswith("/dev/") and len(connection) > 5:
