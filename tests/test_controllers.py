@@ -318,6 +318,55 @@ def test_cascade_does_not_drive_off_towards_a_hovering_target_beside_it(vp: Vehi
     assert plain.step(VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0), hover).along_error == pytest.approx(0.15)
 
 
+def test_a_stop_asked_is_not_driven_forward_by_the_measured_speeds_noise(vp: VehicleParams) -> None:
+    """The target hovering 6 m behind a vehicle at rest: the position loop asks it to stand, and
+    the speed loop drove the command up on the negative half of the localisation's noise on the
+    measured speed (2 cm/s here: commands up to 0.03 m/s in 100 steps)."""
+    q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+    behind = Forecast(q, np.tile([-6.0, 0.0], (q.size, 1)))
+    rng = np.random.default_rng(0)
+
+    def commands(casc: SpeedCascade) -> np.ndarray:
+        return np.array(
+            [
+                casc.step(VehicleState(0.05 * i, 0.0, 0.0, 0.0, rng.normal(0.0, 0.02), 0.0), behind).speed
+                for i in range(100)
+            ]
+        )
+
+    assert commands(SpeedCascade(CascadeParams(), vp, 0.05)).max() == 0.0
+    # A cascade allowed to reverse still does: the loop may brake harder, only not drive forward.
+    reversing = commands(SpeedCascade(CascadeParams(min_speed=-1.0), vp, 0.05))
+    assert reversing[-1] < -0.5
+
+
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+def test_a_standing_vehicle_holds_its_steering(name: str, vp: VehicleParams) -> None:
+    """Waiting ahead of a hovering drone (6 m behind), the forecast's direction is its noise: Pure
+    Pursuit's goal side flipped with it and the command went lock to lock at rest (48 times in 100
+    steps, seed 1, with the cascade standing), the MPC's plan after it (5.3 rad of travel); a
+    standing car's heading does not follow its wheels. Once the target is ahead and the vehicle is
+    told to move, each law steers again."""
+    law = make_controller(name, None, vp)
+    rng = np.random.default_rng(1)
+    q0 = np.arange(0.0, 2.0 + 1e-9, 0.1)
+    steer = 0.0
+    commands = []
+    for i in range(100):
+        # A hover's forecast: the estimate's noise on where it is and on its drift.
+        xy = np.array([-6.0, 0.0]) + rng.normal(0.0, 0.05, 2) + np.outer(q0, rng.normal(0.0, 0.02, 2))
+        state = VehicleState(0.05 * i, 0.0, 0.0, 0.0, rng.normal(0.0, 0.02), steer)
+        out = law.step(state, Forecast(0.05 * i + q0, xy))
+        steer = out.command.steer  # an ideal servo
+        commands.append((out.command.speed, steer))
+    speed, steering = np.array(commands).T
+    assert speed.max() == 0.0
+    assert np.abs(steering).max() == 0.0
+    ahead_left = Forecast(5.0 + q0, np.stack([3.0 + q0, 1.0 + 0.0 * q0], -1))
+    out = law.step(VehicleState(5.0, 0.0, 0.0, 0.0, 0.0, 0.0), ahead_left)
+    assert out.command.speed > 0.0 and out.command.steer > 0.05
+
+
 # -- Pure Pursuit ----------------------------------------------------------------------------------
 
 
@@ -360,7 +409,8 @@ def test_pure_pursuit_turns_as_tightly_as_it_can_towards_a_goal_behind(side, sig
     pp = PurePursuit(PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0), vp)
     # Facing -x at (3, -side) on a path along +x: the goal (4, 0) is behind, on the vehicle's
     # right for a positive side (north of a vehicle facing west): a right turn, negative steering.
-    out = pp.step(VehicleState(0.0, 3.0, -side, math.pi, 0.0, 0.0), line(1.0)(0.0))
+    # Moving (at rest, told to stand, it would hold its steering: a standing vehicle's test).
+    out = pp.step(VehicleState(0.0, 3.0, -side, math.pi, 1.0, 0.0), line(1.0)(0.0))
     assert out.command.steer == pytest.approx(sign * vp.steering.max_angle)
 
 
@@ -373,8 +423,11 @@ def test_pure_pursuit_keeps_turning_its_way_for_a_goal_just_past_dead_behind(vp:
 
     def behind(pp: PurePursuit, y: float, speed: float) -> float:
         # Facing -x at (3, y) on a path along +x: the goal (4, 0) is behind, on the vehicle's left
-        # for y > 0 (alpha = 180 deg - atan(y)), on its right for y < 0.
-        return pp.step(VehicleState(0.0, 3.0, y, math.pi, speed, 0.0), line(1.0)(0.0)).command.steer
+        # for y > 0 (alpha = 180 deg - atan(y)), on its right for y < 0. At rest the target is
+        # ahead along its path (5 m on): the vehicle is told to move (told to stand, it holds).
+        q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+        forecast = line(1.0)(0.0) if speed else Forecast(q, np.stack([5.0 + q, 0.0 * q], -1))
+        return pp.step(VehicleState(0.0, 3.0, y, math.pi, speed, 0.0), forecast).command.steer
 
     pp = PurePursuit(params, vp)
     assert behind(pp, -0.1, 1.0) == pytest.approx(-limit)  # right behind, turning right
@@ -411,7 +464,8 @@ def test_pure_pursuit_waiting_past_the_forecasts_end_aims_along_its_line(vp: Veh
     """A vehicle ahead of the whole forecast (waiting for the target to come by) has its foot
     point on the last segment's straight extension; the goal was on the end arc, s - length + L_d
     along it: 4 m past the end of a forecast curving at 0.5 /m that put it 4.6 m off, 129 deg round
-    behind the vehicle, and the steering at its lock."""
+    behind the vehicle, and the steering at its lock. (At 0.5 m/s, slowing down to wait: once at
+    rest and told to stand it holds its steering.)"""
     params = PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0)
     forecast = circle(2.0, 1.0)(0.0)  # 2 m of a circle of radius 2 m
     path = build_path(forecast, vp.max_curvature)
@@ -419,12 +473,12 @@ def test_pure_pursuit_waiting_past_the_forecasts_end_aims_along_its_line(vp: Veh
     chord = path.d[-1] / path.seg[-1]
     x, y = path.xy[-1] + 4.0 * chord
     heading = math.atan2(chord[1], chord[0])
-    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.0, 0.0), forecast)
+    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.5, 0.0), forecast)
     assert out.status == "ok"
     assert out.command.steer == pytest.approx(0.0, abs=1e-9)  # the goal 1 m straight ahead
     # Where the foot point is still on the forecast, the goal past its end is on the end arc.
     x, y = path.xy[-1]
-    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.0, 0.0), forecast)
+    out = PurePursuit(params, vp).step(VehicleState(0.0, x, y, heading, 0.5, 0.0), forecast)
     gx, gy = path.point(path.length + 1.0)
     alpha = math.atan2(gy - y, gx - x) - heading
     expected = math.atan(0.5 * (2 * math.sin(alpha) / math.hypot(gx - x, gy - y)) * vp.geometry.wheelbase)

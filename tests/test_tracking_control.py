@@ -59,7 +59,9 @@ def test_shipped_mpc_obeys_its_bounds_at_every_step_of_a_closed_loop(
     inc = np.abs(np.diff(steer))[active[1:] & active[:-1]]
     assert inc.max() <= du_max + 1e-6
     assert inc.max() > 0.5 * du_max  # the bound is reached: the check is not vacuous
-    assert len(run.step_ms) == active.sum()
+    # Every tick's step is timed, but for those that stood (no plan solved: the steering held).
+    assert 0 < run.standing < active.sum()
+    assert len(run.step_ms) == active.sum() - run.standing
 
 
 def test_shipped_pipelines_track_the_short_scenario(short_scenario: Scenario, tracker: TrackerConfig) -> None:

@@ -40,6 +40,10 @@ from runtime.controller.cascade_kernel import cascade_law
 from runtime.predictor.base import Forecast
 from runtime.vehicle.params import VehicleParams
 
+# A vehicle told to stand (speed command 0) that moves slower than this stands: the laws hold
+# its steering (`stands`).
+STANDING_MPS = 0.1
+
 # Where max_speed sits among `cascade_law`'s constants (SpeedCascade._gains): the turn's bound
 # replaces it for a step.
 _MAX_SPEED = 12
@@ -88,6 +92,18 @@ def forward_only(cascade: CascadeParams, law: str, why: str) -> CascadeParams:
             f"cascade.min_speed = {cascade.min_speed}: {law} does not drive in reverse ({why}); set it >= 0"
         )
     return cascade
+
+
+def stands(speed_command: float, measured_speed: float) -> bool:
+    """Whether the vehicle stands and is to stay standing: its steering then only scrubs the tyres.
+
+    Waiting ahead of a hovering drone, the forecast's direction is its noise, and both laws
+    steered after it at rest (Pure Pursuit's command jumped by more than 0.3 rad 17 times in 8 s,
+    the wheels turning 4.9 rad in all; the MPC's 3.3 rad): wear on the servo and the tyres, and no
+    use, since a standing car's heading does not follow its wheels. The laws hold the angle
+    instead; the first step with a speed command steers again (the servo's 0.4 s lock to lock then
+    costs a few cm)."""
+    return speed_command <= 0.0 and abs(measured_speed) < STANDING_MPS
 
 
 @dataclass(frozen=True)

@@ -89,6 +89,11 @@ def cascade_law(
         # integrating it would only overshoot afterwards.
         i_speed_new = _clamp(i_speed + speed_i_gain * err_v * dt, speed_integral_limit)
     raw = v_sp_clipped + speed_p_gain * err_v + i_speed_new
+    if v_sp_clipped <= 0.0:
+        # A stop asked: the loop may brake harder, never drive forward. Around a vehicle at rest
+        # the measured speed is its localisation's noise, and its negative half drove the command
+        # up (0.02-0.1 m/s blips every few ticks while the vehicle waited ahead of the drone).
+        raw = min(raw, 0.0)
     cmd = min(max(raw, min_speed), max_speed)
     cmd = min(max(cmd, prev - max_decel * dt), prev + max_accel * dt)
     saturated = abs(cmd - raw) > 1e-9 or abs(v_sp_clipped - v_sp) > 1e-9

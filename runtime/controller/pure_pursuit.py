@@ -27,7 +27,7 @@ from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
-from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only
+from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only, stands
 from runtime.controller.reference import (
     ReferencePath,
     build_path,
@@ -168,6 +168,8 @@ class PurePursuit:
         # On its own side only: a turn the other way is a new one, and the held angle's magnitude
         # let it start beyond the bound (0.40 rad at 2 m/s against 0.29, with no increment bound).
         casc = self.cascade.step(state, reference, steer=max(abs(state.steer), abs(steer)))
+        if stands(casc.speed, state.speed):
+            steer = held
         limit = min(self.max_steer, self.cascade.turn_steer_limit(max(casc.speed, state.speed)))
         bound = max(limit, abs(held))
         steer = min(max(steer, min(-limit, held)), max(limit, held))

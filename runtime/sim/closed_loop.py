@@ -49,6 +49,7 @@ class TrackingRun:
     predict_ms: list[float] = field(default_factory=list)
     qp_failures: int = 0
     fallbacks: int = 0
+    standing: int = 0  # ticks the law held its steering at rest, told to stand (no plan solved)
     # Per lidar frame: truth, detections and the driving and shadow estimators' outputs, in the
     # same form as an open-loop run, so the estimation and prediction tables come from the very
     # data the closed loop produced (the vehicle drives as the tracker makes it drive).
@@ -139,7 +140,7 @@ def run_tracking(
     qp_ms: list[float] = []
     step_cpu_ms: list[float] = []
     predict_ms: list[float] = []
-    qp_failures = fallbacks = 0
+    qp_failures = fallbacks = standing = 0
     frame_i, now = 0, 0.0
     n_frames = len(schedule)
     shadows = dict(shadows or {})
@@ -181,7 +182,10 @@ def run_tracking(
             cpu_ms = (time.thread_time() - c0) * 1e3
             command, status = out.command, out.status
             d = out.diagnostics
-            if "mpc_step_ms" in d:
+            # A standing tick solves nothing (the MPC holds its angle): the step's figure is the
+            # linearisation, build and solve of the ticks that plan.
+            standing += bool(d.get("standing"))
+            if "mpc_step_ms" in d and not d.get("standing"):
                 step_ms.append(d["mpc_step_ms"])
                 # Beside the wall time: the benches run one closed loop per core, and a wall
                 # time's tail is partly the other processes' (CPU time is what the step costs).
@@ -211,5 +215,6 @@ def run_tracking(
         predict_ms=predict_ms,
         qp_failures=qp_failures,
         fallbacks=fallbacks,
+        standing=standing,
         estimation=est_rec,
     )

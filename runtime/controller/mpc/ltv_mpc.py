@@ -60,7 +60,7 @@ from pydantic import Field, field_validator, model_validator
 from runtime.config import Frozen
 from runtime.controller import reference_kernel as rk
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
-from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only
+from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only, stands
 from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
 from runtime.controller.mpc.vehicle_model import ErrorModel, KinematicErrorModel, make_error_model
@@ -369,6 +369,14 @@ class LtvMpcController:
             "speed_command": casc.speed,
             "target_speed": casc.target_speed,
         }
+        if stands(casc.speed, state.speed):
+            # Standing and told to stand (runtime/controller/cascade.py `stands`): the plan's
+            # steering would follow the forecast's noise at rest. Hold the angle; no solve.
+            self._remember(u_prev, None)
+            self._pressing = False
+            diag["standing"] = 1.0
+            diag.update(self._timing(t0, None))
+            return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
         path = build_path(reference, self.max_curvature, self.params.curvature_window)
         if path is None or path.length < MIN_PATH_M:
             path = self._path_to_target(state, reference)
