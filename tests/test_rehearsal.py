@@ -128,9 +128,10 @@ def test_the_controllers_twin_leaves_the_real_commands_unchanged():
     plain, rehearsed = run(False), run(True)
     assert plain == rehearsed
     # The MPC ran (the comparison is not vacuous); "none" is the hover's degenerate forecast (a path
-    # shorter than 5 cm: the steering is held, no QP), which the twin must not change either.
+    # shorter than 5 cm) or a tick standing at rest (docs/control.md "Standing"): the steering
+    # held, no QP, which the twin must not change either. 42 of the 60 solve.
     statuses = [s for _, _, s in plain]
-    assert set(statuses) <= {"solved", "none"} and statuses.count("solved") >= 45
+    assert set(statuses) <= {"solved", "none"} and statuses.count("solved") >= 40
     assert np.ptp([steer for _, steer, _ in plain]) > 0.01
 
 
