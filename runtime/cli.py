@@ -736,7 +736,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--check",
         action="store_true",
-        help="preflight: check the files, the clock, the CAN interface, ports and permissions; start nothing",
+        help="preflight: check the files, the clock, ports, telemetry, the CAN bus or interface, logins"
+        " and permissions; start nothing",
     )
     p.set_defaults(func=cmd_launch)
 

@@ -7,12 +7,14 @@ only the vehicle's inputs are replayed (detections, pose, status, the MAVLink tr
 epoch): a live tracker (`ugv node tracker`) then recomputes the estimates and predictions.
 
 The timing is the arrival at the recorder (MCAP log_time). Replayed into a tracker, that order
-reproduces the run: the tracker pairs each detection with the newest pose it has received, and a
-recorder on the same router sees poses and detections in nearly the tracker's order (offline,
-the demo's recording in log order gives the node's estimates exactly for the first 22 frames and
-for half of all frames, 166 of 333; ordered by the sources' stamps instead, they differ from the
-second frame). What breaks a replay is a tracker that misses its first inputs: `wait_for` holds
-the replay until those keys have a subscriber (`--wait-for perception/detection vehicle/pose`).
+reproduces the run: the tracker places each detection with the poses it has received by then
+(interpolated at the detection's stamp, dead-reckoned past the newest: runtime/nodes/pose_history.py),
+and a recorder on the same router sees poses and detections in nearly the tracker's order (when the
+tracker still took the newest pose as it was, the demo's recording in log order gave the node's
+estimates exactly for the first 22 frames and for half of all frames, 166 of 333; ordered by the
+sources' stamps instead, they differed from the second frame). What breaks a replay is a tracker
+that misses its first inputs: `wait_for` holds the replay until those keys have a subscriber
+(`--wait-for perception/detection vehicle/pose`).
 
 Payload stamps stay those of the recording: the tracker checks a detection against its pose by
 stamp, and its stamp checks only refuse stamps from the future, so old stamps are fine for it.
