@@ -65,10 +65,16 @@ def _dictionary_lines(path: Path, text: str, why: str) -> list[tuple[int, str, s
     return entries
 
 
-def _utf8(path: Path) -> str:
-    """The file's text as zenoh reads it (UnicodeDecodeError if it is not UTF-8). Bytes decoded, not
-    read_text, whose universal newlines would split a line at a lone '\r' where zenoh does not."""
-    return path.read_bytes().decode("utf-8")
+def _utf8(path: Path, what: str) -> str:
+    """The text of `what` (a file) as zenoh reads it, or a ConfigError naming it: unreadable, or not
+    UTF-8. Bytes decoded, not read_text, whose universal newlines would split a line at a lone '\r'
+    where zenoh does not."""
+    try:
+        return path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {what}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: {what} is not UTF-8 text, which zenoh refuses") from None
 
 
 def read_dictionary(path: str | Path) -> dict[str, str]:
@@ -76,13 +82,7 @@ def read_dictionary(path: str | Path) -> dict[str, str]:
     non-blank line `user:password`, a later line of a user replacing an earlier one; anything else,
     a `#` comment included, a ConfigError naming the file and line, as zenoh refuses the file."""
     path = Path(path)
-    try:
-        text = _utf8(path)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot be read ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not UTF-8 text, which zenoh refuses") from None
-    lines = _dictionary_lines(path, text, ", and zenoh refuses the file")
+    lines = _dictionary_lines(path, _utf8(path, "the dictionary"), ", and zenoh refuses the file")
     return {user: password for _, user, password in lines}
 
 
@@ -92,12 +92,7 @@ def read_credentials(path: str | Path) -> tuple[str, str]:
     trimmed as zenoh trims them there. A ConfigError naming the file (and the line zenoh would
     refuse, a `#` comment too) for anything else."""
     path = Path(path)
-    try:
-        text = _utf8(path)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the credentials file: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: the credentials file is not UTF-8 text") from None
+    text = _utf8(path, "the credentials file")
     why = (
         ": a credentials file is one such line, in the format of zenoh's usrpwd dictionary, which a"
         " node's credentials file also is (zenoh would refuse it, and the node's session not open)"
