@@ -107,3 +107,52 @@ def test_history_is_bounded_and_a_repeated_stamp_replaces():
     assert used is not None and [p.seq for p in used] == [7, 3]
     h.add(pose(0.08, x=5.0, seq=8))  # the newest's stamp: replaced
     assert [p.x for p in h.at(T0 + 0.09, max_age=0.3)] == [5.0]
+
+
+def _arrival(real: float, step: float = 0.0, late_read: float = 0.0):
+    """Both clocks at real time `real` (s after T0) on a machine whose wall clock stepped by
+    `step`; `late_read`: the wall clock read that much after the monotonic one (a preempted read)."""
+    from runtime.nodes.stamp_step import Arrival
+
+    return Arrival(1000.0 + real, T0 + real + late_read + step)
+
+
+def test_the_poses_held_follow_a_step_back_smaller_than_a_tenth_of_a_second():
+    """The machine's clock 0.05 s back, which the pose subscription's stamp guard now crosses: the
+    poses held followed steps from 0.1 s only, the new clock's poses were put among the old ones,
+    and a frame stamped on the new clock was placed between a pose of each (25 mm off at 1 m/s). A
+    read preempted for 5 ms between the two clocks' reads is no step (FOLLOW_STEP_S)."""
+    from runtime.nodes.pose_history import FOLLOW_STEP_S, FramePlacer
+
+    placer = FramePlacer(0.3)
+    for k in range(10):  # true time 0.02 k; pose 4's arrival read 5 ms late
+        placer.add(pose(0.02 * k, x=0.02 * k, seq=k), _arrival(0.02 * k + 0.001, late_read=0.005 * (k == 4)))
+    assert FOLLOW_STEP_S > 0.005
+    stamps = [p.stamp - T0 for p in placer.poses._poses]
+    assert stamps == pytest.approx([0.02 * k for k in range(10)], abs=1e-6)  # nothing moved at the late read
+    for k in range(10, 14):  # the step at 0.19
+        placer.add(pose(0.02 * k - 0.05, x=0.02 * k, seq=k), _arrival(0.02 * k + 0.001, -0.05))
+    stamps = [p.stamp - T0 for p in placer.poses._poses]
+    assert stamps == pytest.approx([0.02 * k - 0.05 for k in range(14)], abs=1e-6)  # one clock, in order
+    placed = placer.place(T0 + 0.235 - 0.05, _arrival(0.239, -0.05))  # a frame of the new clock
+    assert placed is not None and placed[1].x == pytest.approx(0.235, abs=1e-6)
+
+
+def test_a_pose_in_flight_across_a_small_step_back_is_put_on_the_new_clock():
+    """Stamped just before a step back of 0.05 s and arriving just after it, the pose lay 0.05 s in
+    the new clock's future: once the poses held followed the step it was their newest, the next
+    poses went in below it, and a frame after them was placed between it and one of the new clock
+    (25 mm off at 1 m/s)."""
+    from runtime.nodes.pose_history import FramePlacer
+
+    placer = FramePlacer(0.3)
+    for k in range(5):
+        placer.add(pose(0.02 * k, x=0.02 * k, seq=k), _arrival(0.02 * k + 0.001))
+    # Pose 5 stamped at 0.1, the step at 0.1005, the pose at 0.1015; then poses 6, 7 of the new clock.
+    placer.add(pose(0.1, x=0.1, seq=5), _arrival(0.1015, -0.05))
+    for k in (6, 7):
+        placer.add(pose(0.02 * k - 0.05, x=0.02 * k, seq=k), _arrival(0.02 * k + 0.001, -0.05))
+    assert [p.seq for p in placer.poses._poses] == list(range(8))
+    assert placer.poses._poses[5].stamp == pytest.approx(T0 + 0.1 - 0.05, abs=1e-6)
+    placed = placer.place(T0 + 0.145 - 0.05, _arrival(0.149, -0.05))
+    assert placed is not None and placed[1].x == pytest.approx(0.145, abs=1e-6)

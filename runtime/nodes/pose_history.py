@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 from runtime.controller.base import VehicleState
 from runtime.messages import VehiclePose
-from runtime.nodes.stamp_step import Arrival, WallClockWatch
+from runtime.nodes.stamp_step import MIN_WALL_STEP_S, Arrival, WallClockWatch
 
 # A pose is stamped on the vehicle's clock as it is published, so one ahead of a subscriber's
 # clock by more than a clock sync's error is a glitch; admitted, it would hold back every genuine
@@ -185,25 +185,39 @@ class PoseHistory:
         return (a, b)
 
 
+# The poses held follow their wall clock's steps from this much against the monotonic clock. On
+# Linux slewing moves both clocks alike, so between two arrivals their offset moves only by the
+# reads' skew: under 0.03 ms, or 2-8 ms for a thread preempted between its two reads (~1e-5 of the
+# reads with both cores overloaded, none beyond 8.2 ms in 4.7e7). From stamp_step's
+# MIN_WALL_STEP_S (0.1 s), the poses of a smaller step back stayed on the old clock and the new
+# clock's, which the bus's stamp guard now admits (runtime/messages.py), fell among them: a frame
+# was placed up to the step's motion off, and through six steps back of 0.09 s 45 ms apart, none
+# of them followed, 0.54 m off at 1 m/s (docs/reliability.md "Wall clock steps").
+FOLLOW_STEP_S = 0.01
+
+
 class FramePlacer:
     """The vehicle's poses held, on this machine's wall clock, and the pose a frame is placed with:
     the one at the frame's instant on that clock (the caller's lock held around each call). The
     tracker places its detections with it, the perception node its clouds.
 
-    When the clock steps, the poses held move with it (`PoseHistory.shift`), at the first pose or
-    frame after the step: kept on the old clock, a step back put the new clock's poses among the
-    old ones and a frame was placed between (0.53 m off after 0.15 s). `lag_of(stamp, arrived)`,
-    if given, says how far a frame's stamp is on the old clock: a detection stamped before the
-    step and arriving after it (in flight or stalled) is placed at its stamp plus that (the
-    tracker's StampStep); placed at its stamp, the pose was the step's time off (0.12 m at 1 m/s
-    after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m forward).
+    When the clock steps (from FOLLOW_STEP_S), the poses held move with it (`PoseHistory.shift`),
+    at the first pose or frame after the step: kept on the old clock, a step back put the new
+    clock's poses among the old ones and a frame was placed between (0.53 m off after 0.15 s).
+    `lag_of(stamp, arrived)`, if given, says how far a frame's stamp is on the old clock: a
+    detection stamped before the step and arriving after it (in flight or stalled) is placed at
+    its stamp plus that (the tracker's StampStep); placed at its stamp, the pose was the step's
+    time off (0.12 m at 1 m/s after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m
+    forward). A step under MIN_WALL_STEP_S, which StampStep does not see, is judged from the
+    stamp's bounds (`WallClockWatch.lag_of`), for a frame and for a pose: a pose in flight across
+    a step back of 0.05 s was held 0.05 s ahead, the newest, with the new clock's poses put below it.
     """
 
     def __init__(self, max_age_s: float, lag_of: Callable[[float, Arrival], float] | None = None) -> None:
         self.poses = PoseHistory()
         self.max_age_s = max_age_s
         self._lag_of = lag_of
-        self._clock = WallClockWatch()  # the clock the poses held are stamped on
+        self._clock = WallClockWatch(FOLLOW_STEP_S)  # the clock the poses held are stamped on
 
     def follow_clock(self, now: Arrival) -> None:
         step = self._clock.step(now)
@@ -211,14 +225,26 @@ class FramePlacer:
             self.poses.shift(step)
         self._clock.mark(now)
 
+    def _small_lag(self, stamp: float, now: Arrival) -> float:
+        """The lag of a stamp made before the latest step if that step is under MIN_WALL_STEP_S
+        (a larger one is StampStep's, or without it placed at its stamp as before)."""
+        lag = self._clock.lag_of(stamp, now)
+        return lag if abs(lag) < MIN_WALL_STEP_S else 0.0
+
     def add(self, pose: VehiclePose, arrived: Arrival) -> None:
         self.follow_clock(arrived)
-        self.poses.add(pose)
+        lag = self._small_lag(pose.stamp, arrived)
+        self.poses.add(pose.model_copy(update={"stamp": pose.stamp + lag}) if lag else pose)
 
     def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
         """The poses used and the vehicle's state at the frame's instant; None when no pose is
         within max_age_s of it (the frame cannot be placed)."""
         self.follow_clock(arrived)  # a frame may come first after a step
-        t = stamp + (self._lag_of(stamp, arrived) if self._lag_of is not None else 0.0)
+        # Its own bounds first: StampStep's lag is of the sum of the steps between two frames (two
+        # steps back of 0.09 s, a frame in flight across the second: placed 0.09 s off).
+        lag = self._small_lag(stamp, arrived)
+        if not lag and self._lag_of is not None:
+            lag = self._lag_of(stamp, arrived)
+        t = stamp + lag
         used = self.poses.at(t, self.max_age_s)
         return None if used is None else (used, state_at(used, t))

@@ -93,11 +93,14 @@ def wall_step(since: Arrival, now: Arrival) -> float:
 class WallClockWatch:
     """What a node holds, and the wall clock it was stamped on: `mark(now)` when something
     arrives, `step(now)` for how far the wall clock stepped since (as `wall_step`, from
-    `min_step_s`; 0.0 for none, or nothing marked), after which the watch reads the new clock."""
+    `min_step_s`; 0.0 for none, or nothing marked), after which the watch reads the new clock;
+    `lag_of(stamp, now)` for a stamp made on the clock before the latest step."""
 
     def __init__(self, min_step_s: float = MIN_WALL_STEP_S) -> None:
         self.min_step_s = min_step_s
         self._since: Arrival | None = None
+        # The latest step: a read before it (the mark), the read that saw it, the step.
+        self._latest: tuple[Arrival, Arrival, float] | None = None
 
     def mark(self, now: Arrival) -> None:
         self._since = now
@@ -109,8 +112,29 @@ class WallClockWatch:
         step = (now.wall - now.mono) - (since.wall - since.mono)
         if not abs(step) > self.min_step_s:  # `not >`: a clock that reads NaN is no step
             return 0.0
+        self._latest = (since, now, step)
         self._since = Arrival(since.mono, since.wall + step)
         return step
+
+    def lag_of(self, stamp: float, now: Arrival) -> float:
+        """How far `stamp`, a sender's on this machine's clock arriving at `now`, lies behind now's
+        clock: the latest step if it was made on the clock before that step (in flight across it,
+        or stalled), else 0.0. Its instant on now's clock is stamp + lag (StampStep's `lag`).
+
+        From bounds, not latencies: a stamp of the clock before the step was made before the read
+        that saw it, so it is no later than that read on that clock (after.wall - step); one of the
+        new clock was made after the read before the step and before it arrived, within
+        [before.wall + step, now.wall] (ORDER_SLACK_S either side: rounding). Of the old clock if
+        within its bound and outside the new clock's: a step back larger than the stamp's latency
+        puts it in now's future, a step forward larger than the time from the read before it puts
+        it before the new clock's first stamp. Within both, the new clock: misjudged by at most the
+        step, which is then no larger than that latency or that time (a pose or a frame apart)."""
+        if self._latest is None:
+            return 0.0
+        before, after, step = self._latest
+        on_old = stamp <= after.wall - step
+        on_new = before.wall + step - ORDER_SLACK_S <= stamp <= now.wall + ORDER_SLACK_S
+        return step if on_old and not on_new else 0.0
 
 
 class _Pending(NamedTuple):
