@@ -13,7 +13,7 @@ it has, under the acceleration limits, not from the command it had before the st
 
 Wall clock steps: what the node holds (pose, prediction, the estimate's last update) and its tick
 schedule follow its own wall clock's steps against the monotonic one (`HeldInputs`), and what
-arrives after a step forward stamped before it is put on the new clock with them
+arrives after a step stamped before it is put on the new clock with them
 (docs/reliability.md "Wall clock steps").
 """
 
@@ -74,8 +74,10 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
 # one since it was stamped (stamp_step's MIN_WALL_STEP_S, 0.1 s, is too coarse here): a pose held
 # across a step back it does not restamp reads that much ahead of the new clock, and the tick takes
 # a pose more than POSE_MAX_FUTURE_S ahead for one that never aged (0.065-0.08 s back: a standby
-# tick on the pose received just before the step). Slewing moves the clock by at most 83 ms/s
-# (chrony's ceiling): ~2 ms in a pose's or a prediction's holding.
+# tick on the pose received just before the step). On Linux slewing moves the monotonic clock
+# with the wall clock (pose_history.FOLLOW_STEP_S): what else moves their offset between two reads
+# is the reads' skew, under 0.5 ms with `read_clocks`. A smaller step leaves what is held up to
+# 25 ms off (the forecast until the next prediction).
 RESTAMP_FROM_S = 0.5 * pose_history.POSE_MAX_FUTURE_S
 
 
@@ -101,54 +103,42 @@ def _offset(at: Arrival) -> float:
 class HeldClocks:
     """The wall clock each input the node holds (the pose, the prediction, the estimate's last
     update) is stamped on, a WallClockWatch from RESTAMP_FROM_S each, and the node's own clock as
-    it reads it at every call (`read`): its steps, and the clock an input arriving after a step
-    forward was stamped on (`stamped_on`). One watch per input, so that a step is measured from
+    it reads it at every call (`read`, another watch): its steps, and the clock an input arriving
+    after one was stamped on (`stamped_on`). One watch per input, so that a step is measured from
     that input's own clock: with one watch marked at every pose, the steps under the threshold
     between poses were forgotten at each while the prediction held across them moved by all."""
 
     def __init__(self) -> None:
         self.pose, self.pred, self.update = (WallClockWatch(RESTAMP_FROM_S) for _ in range(3))
-        self._read: Arrival | None = None  # the previous read
-        # The latest step, if forward: the last read before it and the read that saw it.
-        self._forward: tuple[Arrival, Arrival] | None = None
+        self.node = WallClockWatch(RESTAMP_FROM_S)  # marked at every read: its latest step
 
     def stamped_on(self, stamp: float, now: Arrival) -> Arrival:
-        """The clock `stamp`, arriving at `now`, was made on: the one before the latest step
-        forward of the node's clock if it was made before that step, else now's.
+        """The clock `stamp`, arriving at `now` (read already: `read(now)`), was made on: the one
+        before the node's latest step if it was made before that step, else now's; as the instant
+        `now` on that clock. The bounds are `WallClockWatch.lag_of`'s, from the last read before the
+        step and the read that saw it: a stamp of the old clock is no later than that read on the
+        old clock, one of the new lies between the read before plus the step and its arrival.
 
-        Why: a lidar frame stamped just before the machine's clock stepped forward reaches the
-        controller after it, as a prediction stamped with the frame (~30 ms before), and a pose
-        published then arrives a millisecond later: each read a step old, stale (a step of
-        0.5-2 s, which perception lets through: two standby commands, the ECU braking, at 9 of 25
-        instants within a frame). Stamped on the clock before the step, it is restamped as what was
-        held then. The step came between two reads, `before` and `after`: a stamp made before it
-        on the old clock is no later than `after` on that clock; one made after it on the new clock
-        lies after `before` on the new clock, which a stamp earlier than `before` + step on the old
-        clock cannot. A step back needs nothing: what was stamped before it reads from the future,
-        refused by the subscriptions beyond what they admit (the held prediction goes on, restamped)."""
-        window = self._forward
-        read = self._read
-        if read is not None and abs(_offset(now) - _offset(read)) > RESTAMP_FROM_S:
-            # Stepped since the previous read, which `read(now)` is yet to record.
-            window = (read, now) if _offset(now) > _offset(read) else None
-        if window is None:
-            return now
-        before, after = window
-        step = _offset(after) - _offset(before)
-        return before if stamp <= after.wall - step and stamp < before.wall + step else now
+        Why: a lidar frame stamped just before the machine's clock stepped reaches the controller
+        after it, as a prediction stamped with the frame (~30 ms before), and a pose published then
+        arrives a millisecond later. Forward, each read a step old, stale (0.5-2 s, which perception
+        lets through: two standby commands, the ECU braking, at 9 of 25 instants within a frame).
+        Back by less than the subscriptions' future bounds, which the bus's stamp guard admits, the
+        prediction was held on the new clock, its forecast read the step late until the next one
+        (0.09 s: 9 cm behind a target at 1 m/s, at 7 of 25 instants), the pose the step ahead, not
+        dead-reckoned. Stamped on the clock before the step, each is restamped as what was held
+        then. Within both bounds (a step back smaller than the stamp's latency) it is taken on the
+        new clock, at most the step off. The latest step only: a step back after a step forward
+        ends what that one tells (1 s forward, then 3 s back: a stamp on the clock stepped back to
+        read as made before the step forward, 2 s old)."""
+        lag = self.node.lag_of(stamp, now)
+        return Arrival(now.mono, now.wall - lag) if lag else now
 
     def read(self, now: Arrival) -> float:
         """The node's clock at `now`; how far it stepped since the previous read (0.0 for no more
         than RESTAMP_FROM_S)."""
-        before, self._read = self._read, now
-        if before is None:
-            return 0.0
-        step = _offset(now) - _offset(before)
-        if not abs(step) > RESTAMP_FROM_S:
-            return 0.0
-        # A step back after it ends what the step forward tells: a stamp on the clock stepped back
-        # to could read as made before the step forward (1 s forward then 3 s back: 2 s old).
-        self._forward = (before, now) if step > 0.0 else None
+        step = self.node.step(now)
+        self.node.mark(now)
         return step
 
 
@@ -224,14 +214,22 @@ class HeldInputs:
             self.steps += 1
             log.info("controller: the wall clock stepped by %+.3f s (%d so far): restamped", step, self.steps)
 
+    def _arrived(self, stamp: float, watch: WallClockWatch, now: Arrival) -> Arrival:
+        """The clock an input stamped `stamp` and arriving at `now` was made on (`stamped_on`),
+        marked on its watch. What is held follows now's clock first: the node's step at now, if
+        any, is the one the stamp is judged against."""
+        self._follow(now)
+        on = self.clocks.stamped_on(stamp, now)
+        watch.mark(on)
+        return on
+
     def on_pose(self, pose: VehiclePose, now: Arrival) -> None:
-        self.clocks.pose.mark(self.clocks.stamped_on(pose.stamp, now))
+        self._arrived(pose.stamp, self.clocks.pose, now)
         self.state["pose"], self.state["pose_mono"] = pose, now.mono
         self._follow(now)
 
     def on_prediction(self, pred: TargetPrediction, now: Arrival) -> None:
-        on = self.clocks.stamped_on(pred.stamp, now)
-        self.clocks.pred.mark(on)
+        on = self._arrived(pred.stamp, self.clocks.pred, now)
         # The arrival on the prediction's clock, so that they move together onto now's.
         self.state["pred"], self.state["arrival"] = pred, now.mono + _offset(on)
         self.state["pred_mono"] = now.mono
@@ -242,7 +240,7 @@ class HeldInputs:
 
     def on_estimate(self, est: TargetEstimate, now: Arrival) -> None:
         if est.status in UPDATED:
-            self.clocks.update.mark(self.clocks.stamped_on(est.stamp, now))
+            self._arrived(est.stamp, self.clocks.update, now)
             self.seen["update"] = est.stamp
         self.seen["cov"] = est.covariance[0][0] + est.covariance[1][1]
         self._follow(now)
