@@ -219,6 +219,11 @@ class FramePlacer:
         self._lag_of = lag_of
         self._clock = WallClockWatch(FOLLOW_STEP_S)  # the clock the poses held are stamped on
 
+    @property
+    def watch(self) -> WallClockWatch:
+        """The watch the poses held follow (the steps it saw: `WallClockWatch.small_steps_of`)."""
+        return self._clock
+
     def follow_clock(self, now: Arrival) -> None:
         step = self._clock.step(now)
         if step:  # the poses held are stamped on the old clock

@@ -54,8 +54,13 @@ from typing import NamedTuple
 # (late frames: 0.3-0.5 s under load); the pose history's CLOCK_STEP_S (1 s) draws the same line.
 MIN_STEP_S = 1.0
 # The reader's own wall clock moving this much against the monotonic clock between two arrivals
-# is a step: slewing moves it by at most 0.5 ms/s (ntpd) or 83 ms/s (chrony's ceiling), a few
-# milliseconds between frames; over a long gap the slew itself, which the stamps then share.
+# is a step StampStep follows. On Linux slewing (ntpd, chrony, adjtimex) moves the monotonic clock
+# with the wall clock, so their offset moves only by a step (ntpd's, from 128 ms down to its
+# threshold; chrony's makestep; a manual date) or by a read's skew (a thread preempted between its
+# two reads: 2-8 ms, pose_history's FOLLOW_STEP_S). Why not from less: StampStep tells the frames of
+# the new clock by their latencies, within LEAN_S, and misjudged them for steps of 0.05 s and less.
+# Smaller steps are followed from the stamps' bounds instead (`WallClockWatch.lag_of`): the poses
+# held (runtime/nodes/pose_history.py) and with them the tracker's belief (`SmallSteps`).
 MIN_WALL_STEP_S = 0.1
 # A jump of the stamps and the reader's own step agree within this, a frame apart: consecutive
 # frames' latencies differ by milliseconds, short of a stall.
@@ -85,22 +90,33 @@ class Arrival(NamedTuple):
 
 def wall_step(since: Arrival, now: Arrival) -> float:
     """How far the wall clock stepped between two instants beyond the monotonic clock's advance
-    (0.0 for less than MIN_WALL_STEP_S: slewing)."""
+    (0.0 for less than MIN_WALL_STEP_S)."""
     step = (now.wall - now.mono) - (since.wall - since.mono)
     return step if abs(step) > MIN_WALL_STEP_S else 0.0
+
+
+class SmallSteps(NamedTuple):
+    """How far a WallClockWatch has seen the wall clock step in steps under MIN_WALL_STEP_S, which
+    StampStep does not see (their sum since the watch began): on the clock a stamp was made on,
+    and at the read it arrived at (`WallClockWatch.small_steps_of`)."""
+
+    stamp: float = 0.0
+    arrival: float = 0.0
 
 
 class WallClockWatch:
     """What a node holds, and the wall clock it was stamped on: `mark(now)` when something
     arrives, `step(now)` for how far the wall clock stepped since (as `wall_step`, from
     `min_step_s`; 0.0 for none, or nothing marked), after which the watch reads the new clock;
-    `lag_of(stamp, now)` for a stamp made on the clock before the latest step."""
+    `lag_of(stamp, now)` for a stamp made on the clock before the latest step; `small_steps_of`
+    for the sum of the steps under MIN_WALL_STEP_S seen, on a stamp's clock."""
 
     def __init__(self, min_step_s: float = MIN_WALL_STEP_S) -> None:
         self.min_step_s = min_step_s
         self._since: Arrival | None = None
         # The latest step: a read before it (the mark), the read that saw it, the step.
         self._latest: tuple[Arrival, Arrival, float] | None = None
+        self._small_steps = 0.0  # the sum of the steps seen under MIN_WALL_STEP_S
 
     def mark(self, now: Arrival) -> None:
         self._since = now
@@ -114,6 +130,8 @@ class WallClockWatch:
             return 0.0
         self._latest = (since, now, step)
         self._since = Arrival(since.mono, since.wall + step)
+        if abs(step) < MIN_WALL_STEP_S:
+            self._small_steps += step
         return step
 
     def lag_of(self, stamp: float, now: Arrival) -> float:
@@ -135,6 +153,16 @@ class WallClockWatch:
         on_old = stamp <= after.wall - step
         on_new = before.wall + step - ORDER_SLACK_S <= stamp <= now.wall + ORDER_SLACK_S
         return step if on_old and not on_new else 0.0
+
+    def small_steps_of(self, stamp: float, now: Arrival) -> SmallSteps:
+        """The sum of the steps under MIN_WALL_STEP_S seen, at `now` and on the clock `stamp` was
+        made on: without the latest step if that is one and the stamp is of the clock before it
+        (`lag_of`, as the FramePlacer judges it). A reader holding times on the stamps' clock (the
+        tracker's belief) follows these steps by the difference, and feeds StampStep the stamp and
+        the read less them: each step is then followed once, by this watch or by StampStep."""
+        lag = self.lag_of(stamp, now)
+        small = self._small_steps
+        return SmallSteps(small - lag if abs(lag) < MIN_WALL_STEP_S else small, small)
 
 
 class _Pending(NamedTuple):

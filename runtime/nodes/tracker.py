@@ -18,9 +18,10 @@ divergence reset, and the forecasts are withheld until the predictor is warm aga
 controller stops meanwhile): fitted across the jump, a target standing still was forecast 2 km
 away. A step of the frames' clock is not a new track: told from a gap by the monotonic time
 between arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with
-it and the track carries on. A payload the core cannot build (a forecast or an estimate beyond
-the bus's bounds) is withheld and counted in `refused`, never raised into the node's callback,
-which would lose the frame's other payload too.
+it and the track carries on; after a step under StampStep's 0.1 s, by the steps the poses it is
+placed with followed (`small_steps`), at the first frame on the new clock. A payload the core
+cannot build (a forecast or an estimate beyond the bus's bounds) is withheld and counted in
+`refused`, never raised into the node's callback, which would lose the frame's other payload too.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, StampStep
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, SmallSteps, StampStep
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -55,6 +56,8 @@ log = logging.getLogger(__name__)
 # (MAX_SPEED_MPS) covers in the horizon, plus this, is a predictor's wild extrapolation, not a
 # forecast: withheld like one that is not ok.
 FORECAST_SLACK_M = 10.0
+# A frame's small steps when the caller passes none (the lockstep loop, a core fed without a placer).
+NO_SMALL_STEPS = SmallSteps()
 
 
 class _History:
@@ -116,6 +119,7 @@ class TrackerCore:
         self.history = _History(tracker.prediction.history_len)
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
+        self.small_steps_followed = 0.0  # by the belief: the SmallSteps.stamp of the clock it is on
         self.behind_track = 0  # frames dropped as older than the track (below)
         self.ahead_of_clock = 0  # frames dropped as ahead of this machine's clock by a step (below)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
@@ -141,6 +145,11 @@ class TrackerCore:
         if self.last_stamp is not None:
             self.last_stamp += dt
 
+    def lag_of(self, stamp: float, arrived: Arrival, small: SmallSteps) -> float:
+        """StampStep's `lag` of a frame before it is observed (the FramePlacer's `lag_of`), on the
+        clock StampStep is fed."""
+        return self.stamp_step.lag_of(*_without_small_steps(stamp, arrived, small))
+
     def step(
         self, det: Detection, pose: VehiclePose | VehicleState
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
@@ -148,7 +157,12 @@ class TrackerCore:
         return finish(), prediction
 
     def step_prediction_first(
-        self, det: Detection, pose: VehiclePose | VehicleState, seq: int = 0, arrived: Arrival | None = None
+        self,
+        det: Detection,
+        pose: VehiclePose | VehicleState,
+        seq: int = 0,
+        arrived: Arrival | None = None,
+        small: SmallSteps = NO_SMALL_STEPS,
     ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
         """`step` for the node's hot path: the prediction, and a function that builds the estimate.
 
@@ -156,10 +170,20 @@ class TrackerCore:
         its payload is built after the prediction is published (`finish()`, pure). `seq`: the
         prediction's number, the publisher's next_seq in the node (then put sends it uncopied).
         `arrived`: when the detection arrived, to tell a step of the frames' clock from a gap
-        (None: the stamps are taken as they come, as the lockstep loop takes them).
+        (None: the stamps are taken as they come, as the lockstep loop takes them); `small`: the
+        steps under 0.1 s the poses it was placed with followed (`small_steps`; none: as before).
         """
         if arrived is not None:
-            step = self.stamp_step.observe(det.stamp, arrived)
+            if small.stamp != self.small_steps_followed:
+                # This machine's wall clock stepped by less than StampStep sees: the belief moves
+                # with the poses held, at the first frame on the new clock (one stamped before the
+                # step is of the belief's). Left, the frames' stamps were the step closer together
+                # (back) or further apart than the time that passed, and the filter integrated it:
+                # at 1 m/s after 0.09 s back the estimate 0.13 m and the forecast 1.03 m off, a
+                # detection rejected; at 2.5 m/s a new track at +-0.09 s (docs/reliability.md).
+                self.shift_clock(small.stamp - self.small_steps_followed)
+                self.small_steps_followed = small.stamp
+            step = self.stamp_step.observe(*_without_small_steps(det.stamp, arrived, small))
             if step:
                 self.shift_clock(step)
                 if not self.quiet:
@@ -281,6 +305,34 @@ class TrackerCore:
             return None
 
 
+def _without_small_steps(stamp: float, arrived: Arrival, small: SmallSteps) -> tuple[float, Arrival]:
+    """A frame's stamp and arrival on the clock StampStep is fed: this machine's less the small
+    steps the belief follows by itself, so that StampStep sees each step from 0.1 s as before and
+    none of those (six of 0.09 s 45 ms apart add up to 0.18-0.27 s between two frames: taken again,
+    the belief moved twice). With no small step seen, as they are."""
+    if not (small.stamp or small.arrival):
+        return stamp, arrived
+    return stamp - small.stamp, Arrival(arrived.mono, arrived.wall - small.arrival)
+
+
+def small_steps(placer: FramePlacer, stamp: float, arrived: Arrival) -> SmallSteps:
+    """The steps under 0.1 s the placer's poses followed, on a frame's clock and at its arrival
+    (the frame just placed): the belief follows the steps of the poses it is placed with, told by
+    the one watch that moved them)."""
+    return placer.watch.small_steps_of(stamp, arrived)
+
+
+def frame_placer(core: TrackerCore, max_age_s: float) -> FramePlacer:
+    """The node's FramePlacer: a frame its own watch does not put on the poses' clock is placed by
+    StampStep's lag, on the clock StampStep is fed (`TrackerCore.lag_of`)."""
+
+    def lag_of(stamp: float, arrived: Arrival) -> float:
+        return core.lag_of(stamp, arrived, small_steps(placer, stamp, arrived))
+
+    placer = FramePlacer(max_age_s, lag_of)
+    return placer
+
+
 def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
@@ -292,10 +344,10 @@ def run(ctx: NodeContext) -> int:
     if twin is not None:
         twin.quiet = True
     # The newest detection and the pose it was placed with; the last one the twin was given.
-    latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "twin_seq": None}
+    latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "small": None, "twin_seq": None}
     lock = threading.Lock()
     max_pose_age = dep.control.pose_timeout_s
-    placer = FramePlacer(max_pose_age, core.stamp_step.lag_of)
+    placer = frame_placer(core, max_pose_age)
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
     # A warm spare runs the same core on the same inputs in the shadow of the active tracker
@@ -342,13 +394,14 @@ def run(ctx: NodeContext) -> int:
             if not live.is_set():
                 return False  # a shadow spare needs no warm caches until it is promoted
             with lock:
-                det, pose, arrived = latest["det"], latest["pose"], latest["arrived"]
+                det, pose, arrived, small = latest["det"], latest["pose"], latest["arrived"], latest["small"]
                 if not isinstance(det, Detection) or det.seq == latest["twin_seq"]:
                     return False  # nothing new: the twin must not see a frame twice
                 latest["twin_seq"] = det.seq
             assert isinstance(pose, VehicleState) and isinstance(arrived, Arrival)
+            assert isinstance(small, SmallSteps)
             det_sub.rehearse()  # the decode and validation of the detection to come
-            pred, finish = twin.step_prediction_first(det, pose, arrived=arrived)
+            pred, finish = twin.step_prediction_first(det, pose, arrived=arrived, small=small)
             if pred is not None:
                 pub_pred.rehearse(pred)
             est = finish()
@@ -366,8 +419,9 @@ def run(ctx: NodeContext) -> int:
                 behind, ahead = core.behind_track, core.ahead_of_clock
                 if placed is not None:
                     used, pose = placed
-                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived)
-                    latest["det"], latest["pose"], latest["arrived"] = det, pose, arrived
+                    small = small_steps(placer, det.stamp, arrived)
+                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived, small)
+                    latest.update(det=det, pose=pose, arrived=arrived, small=small)
                 behind, ahead = core.behind_track - behind, core.ahead_of_clock - ahead
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
                 if placed is not None:
