@@ -157,3 +157,71 @@ def test_unreadable_recording_is_a_clear_error(tmp_path):
         list(read_records(bad))
     with pytest.raises(RecordingError, match=r"missing\.mcap"):
         list(read_records(tmp_path / "missing.mcap"))
+
+
+# -- diag/perception/stats ----------------------------------------------------------------------
+
+PERCEPTION_STATS = {
+    "frames": 12,
+    "outcomes": {"tracked": 9, "acquired": 1, "no_candidate": 2},
+    "losses": 0,
+    "unplaced": {"no_pose": 1},
+    "overruns": 3,
+}
+
+
+def _view_text(snap) -> str:
+    import io
+
+    from rich.console import Console
+
+    from runtime.groundstation.monitor import render
+
+    out = io.StringIO()
+    Console(file=out, width=200).print(render(snap))
+    return out.getvalue()
+
+
+def test_perception_stats_are_in_the_snapshot_and_the_view_beside_mavlinks():
+    state = GroundState("ugv1")
+    state.on_sample("ugv/ugv1/diag/mavlink/stats", b'{"published": 7}', 1.0)
+    state.on_sample("ugv/ugv1/diag/perception/stats", json.dumps(PERCEPTION_STATS).encode(), 1.0)
+    snap = json.loads(json.dumps(state.snapshot(2.0)))
+    veh = snap["vehicles"]["ugv1"]
+    assert veh["perception"] == PERCEPTION_STATS and veh["mavlink"] == {"published": 7}
+    assert snap["keys"]["ugv/ugv1/diag/perception/stats"]["invalid"] == 0
+    text = _view_text(snap)
+    row = "frames 12 (tracked 9, no_candidate 2, acquired 1)  losses 0  overruns 3  unplaced 1 (no_pose 1)"
+    assert row in text and "MAVLink" in text
+    # None received (a node of an older version, or before its first): an empty document, no row.
+    quiet = GroundState("ugv1")
+    quiet.on_sample("ugv/ugv1/diag/mavlink/stats", b'{"published": 7}', 1.0)
+    snap = quiet.snapshot(2.0)
+    assert snap["vehicles"]["ugv1"]["perception"] == {} and "frames" not in _view_text(snap)
+
+
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {k: v for k, v in PERCEPTION_STATS.items() if k != "overruns"},  # a field missing
+        PERCEPTION_STATS | {"frames": -1},
+        PERCEPTION_STATS | {"losses": 1.5},
+        PERCEPTION_STATS | {"overruns": True},
+        PERCEPTION_STATS | {"outcomes": [9, 1]},
+        PERCEPTION_STATS | {"outcomes": {"tracked": "many"}},
+        PERCEPTION_STATS | {"unplaced": None},
+        PERCEPTION_STATS | {"unplaced": {"no_pose": {"n": 1}}},
+        [PERCEPTION_STATS],
+        '{"frames": NaN, "outcomes": {}, "losses": 0, "unplaced": {}, "overruns": 0}',  # not JSON
+        "not json at all",
+    ],
+)
+def test_a_malformed_perception_stats_document_is_counted_invalid_and_the_last_good_one_stays(doc):
+    state = GroundState("ugv1")
+    key = "ugv/ugv1/diag/perception/stats"
+    state.on_sample(key, json.dumps(PERCEPTION_STATS).encode(), 1.0)
+    state.on_sample(key, (doc if isinstance(doc, str) else json.dumps(doc)).encode(), 1.5)
+    snap = json.loads(json.dumps(state.snapshot(2.0)))
+    assert snap["keys"][key]["invalid"] == 1 and snap["keys"][key]["count"] == 1
+    assert snap["vehicles"]["ugv1"]["perception"] == PERCEPTION_STATS
+    assert "frames 12 (" in _view_text(snap) and state.errors == 0

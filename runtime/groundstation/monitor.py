@@ -89,6 +89,21 @@ def _fmt(v: Any, spec: str = ".3f") -> str:
     return str(v)
 
 
+def _by_count(counts: dict[str, int]) -> str:
+    """The counts as `reason n, ...`, the largest first; "-" for none."""
+    return ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: -kv[1])) or "-"
+
+
+def _perception_row(p: dict[str, Any]) -> str:
+    """diag/perception/stats in one line (the state has checked its shape: counts only)."""
+    unplaced = p["unplaced"]
+    return (
+        f"frames {p['frames']} ({_by_count(p['outcomes'])})  losses {p['losses']}  "
+        f"overruns {p['overruns']}  unplaced {sum(unplaced.values())}"
+        + (f" ({_by_count(unplaced)})" if unplaced else "")
+    )
+
+
 def render(snap: dict[str, Any], status: str = "") -> Any:
     """The snapshot as rich renderables (tables of nodes, keys and each vehicle)."""
     from rich.console import Group
@@ -169,6 +184,8 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
         if v["mavlink"]:
             m = v["mavlink"]
             t.add_row("MAVLink", ", ".join(f"{k} {m[k]}" for k in list(m)[:6] if not isinstance(m[k], dict)))
+        if v.get("perception"):
+            t.add_row("perception", _perception_row(v["perception"]))
         parts.append(t)
     return Group(*parts)
 

@@ -11,7 +11,7 @@ The snapshot's top-level keys `nodes` and `keys` are a contract (`ugv monitor --
      "keys": {"ugv/<id>/<key>": {"rate_hz": 10.0, "expected_hz": 10.0, "rate_ok": true,
                                  "count": 52, "age_s": 0.04, "invalid": 0}, ...},
      "vehicles": {"<id>": {"target": ..., "ugv": ..., "errors": ..., "control": ...,
-                           "can": ..., "mavlink": ...}}, ...}
+                           "can": ..., "mavlink": ..., "perception": ...}}, ...}
 
 While nodes of several vehicles are known, the node names are `<id>/<node>` (their nodes share
 names); with one vehicle in view they are the plain node names.
@@ -109,6 +109,32 @@ def _drops_ok(doc: dict[str, Any]) -> bool:
     )
 
 
+def _counts_ok(v: object) -> bool:
+    return isinstance(v, dict) and all(map(_is_count, v.values()))
+
+
+def _perception_stats_ok(doc: dict[str, Any]) -> bool:
+    """diag/perception/stats as runtime.nodes.perception's stats_doc() makes it: {"frames": n,
+    "outcomes": {reason: n}, "losses": n, "overruns": n, "unplaced": {reason: n}}. The view prints
+    these as counts, so each must be one (more fields, of a newer node, are kept)."""
+    return (
+        all(_is_count(doc.get(k)) for k in ("frames", "losses", "overruns"))
+        and _counts_ok(doc.get("outcomes"))
+        and _counts_ok(doc.get("unplaced"))
+    )
+
+
+def _diag_ok(what: str, doc: dict[str, Any]) -> bool:
+    """Whether a diagnostics document (what: "<node>/<what>") has the shape the snapshot and the
+    view rely on. Only the documents they compute with or format are checked; the others (the CAN
+    driver's and MAVLink bridge's stats) are shown key by key as they come."""
+    if what.endswith("/drops"):
+        return _drops_ok(doc)
+    if what == "perception/stats":
+        return _perception_stats_ok(doc)
+    return True
+
+
 @dataclass
 class _Node:
     alive: bool
@@ -181,11 +207,12 @@ class GroundState:
                 doc = json.loads(data, parse_constant=_no_constant)
             except ValueError:
                 doc = None
-            if not isinstance(doc, dict) or (short.endswith("/drops") and not _drops_ok(doc)):
+            what = short[len("diag/") :]
+            if not isinstance(doc, dict) or not _diag_ok(what, doc):
                 self._invalid[key] = self._invalid.get(key, 0) + 1
                 return
             meter.add(t)
-            veh.diag[short[len("diag/") :]] = doc
+            veh.diag[what] = doc
             return
         if short not in KEYS and short not in AUX_KEYS:
             meter.add(t)
@@ -288,6 +315,7 @@ class GroundState:
         doc["errors"] = self._errors(veh, now)
         doc["can"] = veh.diag.get("can_driver/stats", {})
         doc["mavlink"] = veh.diag.get("mavlink/stats", {})
+        doc["perception"] = veh.diag.get("perception/stats", {})
         return doc
 
     def snapshot(self, now: float) -> dict[str, Any]:

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 from runtime.messages import diag_key
@@ -18,6 +21,59 @@ log = logging.getLogger(__name__)
 
 def put(session: Any, vehicle_id: str, node: str, what: str, doc: dict[str, Any]) -> None:
     session.put(diag_key(vehicle_id, node, what), json.dumps(doc))
+
+
+class PeriodicDoc:
+    """A node's counters document on ugv/<id>/diag/<node>/<what>: at once, then every `period_s`,
+    and once more on the way out (`put`). From a loop with other work, `tick` on each round (the
+    MAVLink bridge's poll loop); from a thread with nothing else to do, `until` (the perception
+    node's main thread).
+
+    `make` builds the document when it goes out: cumulative counts, so a document lost on the way
+    costs nothing and the ground station shows the newest it has (the last one stays after the
+    node goes). Put whether anything happened or not: counters that stand still are news too (a
+    MAVLink link on which everything is refused, a detector that gets no clouds). `clock` is
+    monotonic: a wall clock stepped back would hold the next document back for the step.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        vehicle_id: str,
+        node: str,
+        what: str,
+        make: Callable[[], dict[str, Any]],
+        *,
+        period_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.session = session
+        self.key = diag_key(vehicle_id, node, what)
+        self.make = make
+        self.period_s = period_s
+        self.clock = clock
+        self._next = -math.inf  # the first tick puts
+
+    def tick(self) -> bool:
+        """Put the document if `period_s` has passed since the last one (the first tick does)."""
+        now = self.clock()
+        if now < self._next:
+            return False
+        self._next = now + self.period_s
+        self.put()
+        return True
+
+    def until(self, stop: threading.Event) -> None:
+        """Put the document at once and every `period_s` until `stop` is set."""
+        self.put()
+        while not stop.wait(self.period_s):
+            self.put()
+
+    def put(self) -> dict[str, Any]:
+        """Put the document now (the last one, on the way out: the final counts); returns it."""
+        doc = self.make()
+        self.session.put(self.key, json.dumps(doc))
+        return doc
 
 
 def start_drop_reporter(stop: threading.Event, period_s: float = 1.0) -> threading.Thread:

@@ -13,7 +13,6 @@ optional: the tracker never needs it.
 from __future__ import annotations
 
 import logging
-import time
 from typing import Any
 
 from pydantic import ValidationError
@@ -69,7 +68,14 @@ def run(ctx: NodeContext) -> int:
         rx.on_drop = lambda reason, detail: node.count_drop(DROPS_KEY, reason, detail, log=False)
         pub = node.publisher("target/truth")
         published = 0
-        next_stats = 0.0
+        stats = diag.PeriodicDoc(
+            session,
+            ctx.vehicle_id,
+            "mavlink",
+            "stats",
+            lambda: stats_doc(rx.counters, published),
+            period_s=STATS_PERIOD_S,
+        )
         while not ctx.stop.is_set():
             for fix in rx.poll(timeout=0.2):
                 msg = truth_payload(fix)
@@ -82,9 +88,6 @@ def run(ctx: NodeContext) -> int:
                     continue
                 pub.put(msg)
                 published += 1
-            now = time.monotonic()
-            if now >= next_stats:
-                next_stats = now + STATS_PERIOD_S
-                diag.put(session, ctx.vehicle_id, "mavlink", "stats", stats_doc(rx.counters, published))
-        diag.put(session, ctx.vehicle_id, "mavlink", "stats", stats_doc(rx.counters, published))
+            stats.tick()
+        stats.put()
     return 0

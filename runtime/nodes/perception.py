@@ -12,7 +12,9 @@ with it. A frame no pose within `control.pose_timeout_s` brackets or precedes is
 in Sigma_T alone, as before the first pose (`BridgeAdapter.place`). A malformed cloud, or one
 stamped in the future or out of order, is counted per reason in the node's drops report
 (diag/perception/drops, under the key it came on) and dropped (no frame is published: not even its
-stamp can be trusted); losing the target is logged when it happens.
+stamp can be trusted); losing the target is logged when it happens. The frame counters (outcomes,
+losses, the mailbox's overruns, frames no pose placed) go out on diag/perception/stats every
+STATS_PERIOD_S and once more on the way out (`stats_doc`), for the ground station.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from runtime.messages import (
     TargetTruth,
     VehiclePose,
 )
+from runtime.nodes import diag
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.settings import ControlSection, NodeContext, PerceptionSection, mount_of
 from runtime.nodes.stamp_step import Arrival
@@ -54,6 +57,8 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 DETECTION_KEY = "perception/detection"
+#: diag/perception/stats goes out this often (and once more on the way out).
+STATS_PERIOD_S = 1.0
 # The largest payload of each cloud kind: checked on zenoh's length before the payload is copied.
 MAX_BYTES = {"points": MAX_CLOUD_BYTES, "ros": MAX_POINTCLOUD2_BYTES}
 # Where a drop is counted: (key, reason, message), e.g. Node.count_drop.
@@ -87,8 +92,9 @@ class BridgeAdapter:
     it; a fake `clock` fed poses needs its own); `pose_max_age_s` bounds a frame's placement
     (`place`). `on_drop` also counts each drop where the node reports them (Node.count_drop):
     clouds arrive on raw zenoh subscribers, which the node's own drop counting never sees. `drops`
-    keeps "kind:reason" counts for the shutdown log and for tools without a node; `unplaced` the
-    frames no pose placed, by reason (`place`).
+    keeps "kind:reason" counts for the shutdown log and for tools without a node; `outcomes` the
+    frames by result, `losses` the target's losses, `unplaced` the frames no pose placed, by reason
+    (`place`): the node publishes these three (`counts`, `stats_doc`).
     """
 
     def __init__(
@@ -125,6 +131,14 @@ class BridgeAdapter:
         # The same future limit as sensor/detections (StampGuard's default, Node.subscribe's): a
         # far-future stamp accepted once would make every later genuine cloud look out of order.
         self._guards = {k: StampGuard(section.sensor_max_age_s, key=key) for k, key in self.keys.items()}
+
+    def counts(self) -> dict[str, Any]:
+        """The frame counters as they stand, cumulative: `lock` is held only to copy them (a frame
+        holds it for its whole detection, and the counts must not hold a frame up)."""
+        with self.lock:
+            outcomes, unplaced, losses = dict(self.outcomes), dict(self.unplaced), self.losses
+        frames = sum(outcomes.values())
+        return {"frames": frames, "outcomes": outcomes, "losses": losses, "unplaced": unplaced}
 
     def on_estimate(self, msg: TargetEstimate) -> None:
         with self.lock:
@@ -294,6 +308,15 @@ class LatestMailbox:
             return item
 
 
+def stats_doc(adapter: BridgeAdapter, mailbox: LatestMailbox) -> dict[str, Any]:
+    """The diag/perception/stats document, cumulative since the node started: `frames` (each gave
+    one perception/detection), `outcomes` (frames by the selector's reason, and `out_of_range`),
+    `losses` (times the target was lost), `overruns` (clouds the detector never took: it fell
+    behind) and `unplaced` (frames no pose placed, by reason: `BridgeAdapter.place`). Dropped
+    payloads are not here: they are in the node's drops document (diag/perception/drops)."""
+    return {**adapter.counts(), "overruns": mailbox.overruns}
+
+
 def cloud_callback(
     adapter: BridgeAdapter, mailbox: LatestMailbox, kind: str, rate_log: RateLimitedLog
 ) -> Callable[[Any], None]:
@@ -373,16 +396,25 @@ def run(ctx: NodeContext) -> int:
                     section.ros_topic, cloud_callback(adapter, mailbox, "ros", rate_log)
                 )
             )
-        ctx.stop.wait()
+        stats = diag.PeriodicDoc(
+            session,
+            ctx.vehicle_id,
+            "perception",
+            "stats",
+            lambda: stats_doc(adapter, mailbox),
+            period_s=STATS_PERIOD_S,
+        )
+        stats.until(ctx.stop)
         for s in subs:
             s.undeclare()
         worker.join(timeout=2.0)
+        final = stats.put()  # after the detector's last frame: the run's own counts
         log.info(
             "perception: outcomes %s, losses %d, drops %s, overruns %d, placed without a pose %s",
-            dict(adapter.outcomes),
-            adapter.losses,
+            final["outcomes"],
+            final["losses"],
             dict(adapter.drops),
-            mailbox.overruns,
-            dict(adapter.unplaced),
+            final["overruns"],
+            final["unplaced"],
         )
     return 0
