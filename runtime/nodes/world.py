@@ -188,8 +188,12 @@ def run(ctx: NodeContext) -> int:
                 pub_epoch.put(SimEpoch(stamp=time.time(), epoch=epoch))
                 ctx.stop.wait(0.5)
 
-        threading.Thread(target=pose_loop, name="pose", daemon=True).start()
-        threading.Thread(target=epoch_loop, name="epoch", daemon=True).start()
+        loops = [
+            threading.Thread(target=pose_loop, name="pose", daemon=True),
+            threading.Thread(target=epoch_loop, name="epoch", daemon=True),
+        ]
+        for loop in loops:
+            loop.start()
         for k in range(len(schedule)):
             due = mono_epoch + float(schedule.t[k])
             if ctx.stop.wait(max(0.0, due - time.monotonic())):
@@ -211,4 +215,8 @@ def run(ctx: NodeContext) -> int:
                     stale.warning("sensor/detections", f"not a valid detection: {exc.errors()[0]['msg']}")
             pub_det.put(SensorDetections(stamp=t_frame, objects=objects))
         ctx.stop.wait()
+        # Before the node undeclares its publishers: a loop between its stop check and its put
+        # raised "Undeclared publisher" into its thread at SIGTERM (a traceback in world.log).
+        for loop in loops:
+            loop.join(timeout=2.0)
     return 0
