@@ -383,13 +383,13 @@ def test_steps_under_the_threshold_add_up_on_what_is_held() -> None:
     marked at every pose forgot each, while the prediction held across both read 40 ms ahead of
     the clock (its forecast taken 40 ms early). Each input's own clock counts both."""
     held = HeldInputs(TickSchedule(0.05))
-    assert 0.02 < RESTAMP_FROM_S < 0.04
+    assert 0.006 < RESTAMP_FROM_S < 0.012
     held.on_prediction(_pred(T0 - 0.03), _clocks(MONO))
-    held.on_pose(pose(T0 + 0.01 - 0.02), _clocks(MONO + 0.011, -0.02))  # the first step at MONO + 0.005
-    held.on_pose(pose(T0 + 0.03 - 0.04), _clocks(MONO + 0.031, -0.04))  # the second at MONO + 0.02
-    got = held.inputs(_clocks(MONO + 0.04, -0.04))
-    assert got.pred.stamp == pytest.approx(T0 - 0.07, abs=1e-9)
-    assert got.pose.stamp == T0 - 0.01  # stamped on the clock it is read on
+    held.on_pose(pose(T0 + 0.01 - 0.006), _clocks(MONO + 0.011, -0.006))  # the first step at MONO + 0.005
+    held.on_pose(pose(T0 + 0.03 - 0.012), _clocks(MONO + 0.031, -0.012))  # the second at MONO + 0.02
+    got = held.inputs(_clocks(MONO + 0.04, -0.012))
+    assert got.pred.stamp == pytest.approx(T0 - 0.042, abs=1e-9)
+    assert got.pose.stamp == T0 + 0.03 - 0.012  # stamped on the clock it is read on
 
 
 def _node_ticks(held: HeldInputs, step_at: float, step: float, until: float) -> list[float]:

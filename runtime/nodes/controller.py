@@ -76,9 +76,10 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
 # a pose more than POSE_MAX_FUTURE_S ahead for one that never aged (0.065-0.08 s back: a standby
 # tick on the pose received just before the step). On Linux slewing moves the monotonic clock
 # with the wall clock (pose_history.FOLLOW_STEP_S): what else moves their offset between two reads
-# is the reads' skew, under 0.5 ms with `read_clocks`. A smaller step leaves what is held up to
-# 25 ms off (the forecast until the next prediction).
-RESTAMP_FROM_S = 0.5 * pose_history.POSE_MAX_FUTURE_S
+# is the reads' skew, under 0.5 ms with `read_clocks`. From the pose history's threshold (a
+# smaller step leaves what is held up to 10 ms off, the forecast until the next prediction; at
+# 25 ms, 15-20 ms steps left the forecast off at 11 of 25 instants within a frame).
+RESTAMP_FROM_S = pose_history.FOLLOW_STEP_S
 
 
 def read_clocks(tries: int = 3) -> Arrival:
