@@ -78,6 +78,18 @@ def _set(text: str, section: str, key: str, value: str) -> str:
     return header.sub(lambda m: m.group(0) + line, text, count=1)
 
 
+def replaced(text: str, old: str, new: str, source: Path, count: int = -1) -> str:
+    """`text` with `old` replaced, or a RuntimeError naming `source` when `old` is not there: the
+    demo rewrites the shipped sim deployment by its text, and an edit of that file that moved a
+    value (the simulated CAN bus's port, the MAVLink port) would leave the demo's free port unused
+    and two runs colliding on the shipped one."""
+    if old not in text:
+        raise RuntimeError(
+            f"{source}: no longer contains {old!r}, which the demo rewrites: update runtime/demo.py"
+        )
+    return text.replace(old, new, count)
+
+
 def write_deployment(
     out: Path,
     ports: Ports,
@@ -91,14 +103,15 @@ def write_deployment(
     sensor: "points" makes the world publish clouds and the perception node detect in them;
     overrides: the settings a bench changes (`Overrides`).
     """
-    text = SIM_DEPLOYMENT.read_text()
-    text = text.replace('"../', f'"{DEPLOY}/')
-    text = text.replace("port = 29536", f"port = {ports.simbus}")  # [can.bus] options.port
-    text = text.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}")
+    src = SIM_DEPLOYMENT
+    text = src.read_text()
+    text = replaced(text, '"../', f'"{DEPLOY}/', src)
+    text = replaced(text, "port = 29536", f"port = {ports.simbus}", src)  # [can.bus] options.port
+    text = replaced(text, "udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{ports.mavlink}", src)
     if seed is not None:
-        text = text.replace("seed = 1\n", f"seed = {seed}\n", 1)
+        text = replaced(text, "seed = 1\n", f"seed = {seed}\n", src, 1)
     if sensor is not None:  # "points": the world publishes clouds, the perception node detects
-        text = text.replace('sensor = "detections"', f'sensor = "{sensor}"', 1)
+        text = replaced(text, 'sensor = "detections"', f'sensor = "{sensor}"', src, 1)
     if overrides is not None:
         text = overrides.apply(text)
     path = out / "deployment.toml"

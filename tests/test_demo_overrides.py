@@ -29,3 +29,24 @@ def test_a_missing_section_is_added():
     text = Overrides(cpu_latency_hold=True, rehearse=()).apply('vehicle_id = "x"\n')
     expected = {"vehicle_id": "x", "cpu_latency": {"hold": True}, "control": {"rehearse": []}}
     assert tomllib.loads(text) == expected
+
+
+def test_the_demos_ports_reach_the_deployment_and_a_moved_value_is_an_error(tmp_path, monkeypatch):
+    """The demo rewrites the shipped sim deployment by its text (the simulated CAN bus's and the
+    MAVLink ports it picked free): each lands; a file edited so that a rewritten text is gone is a
+    clear error naming the file, where the replace did nothing and two runs shared the port."""
+    import pytest
+
+    import runtime.demo as demo
+
+    ports = Ports.pick()
+    dep = load_deployment(write_deployment(tmp_path, ports))
+    assert dep.can.bus.options["port"] == ports.simbus
+    assert dep.mavlink.connection == f"udpin:127.0.0.1:{ports.mavlink}"
+    edited = tmp_path / "sim.toml"
+    edited.write_text(SIM_DEPLOYMENT.read_text().replace("port = 29536", "port = 29999"))
+    monkeypatch.setattr(demo, "SIM_DEPLOYMENT", edited)
+    (tmp_path / "out").mkdir()
+    with pytest.raises(RuntimeError, match="no longer contains 'port = 29536'") as error:
+        write_deployment(tmp_path / "out", ports)
+    assert str(edited) in str(error.value)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from runtime.demo import DEPLOY, Ports, sim_launch, write_deployment
+from runtime.demo import DEPLOY, Ports, replaced, sim_launch, write_deployment
 from runtime.launch.supervisor import Supervisor, has_exited
 
 CHAOS = b"chaos"  # attachment of every harness put
@@ -84,11 +84,8 @@ class Tape:
 
 def write_chaos_deployment(out: Path, ports: Ports, seed: int | None, scenario: Path) -> Path:
     path = write_deployment(out, ports, seed=seed)
-    text = path.read_text()
-    old = str(DEPLOY / "scenarios" / "paper.toml")
-    if old not in text:
-        raise RuntimeError(f"{path}: the sim deployment no longer names {old}")
-    path.write_text(text.replace(old, str(scenario)))
+    scenarios = str(DEPLOY / "scenarios" / "paper.toml")
+    path.write_text(replaced(path.read_text(), scenarios, str(scenario), path))
     return path
 
 
