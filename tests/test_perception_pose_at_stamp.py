@@ -239,3 +239,28 @@ def test_the_poses_held_move_with_a_step_of_the_wall_clock() -> None:
     world, gate = errors(pose, prediction, g, t_t)
     assert world < 1e-4 and gate < 1e-4
     assert det is not None and det.detected
+
+
+@pytest.mark.parametrize("step", [0.5, 1.5])
+def test_a_cloud_in_flight_across_a_large_step_forward_is_placed_on_its_own_clock(step: float) -> None:
+    """A cloud stamped just before the machine's clock stepped forward by 0.5 or 1.5 s, processed
+    after it: the poses held moved with the step, and placed at its stamp the cloud fell among the
+    poses of 0.5 s before (3.5 m wrong in Sigma_G, 15 m off in the turn), or at 1.5 s before every
+    pose held (not placed at all). The perception node has no StampStep: the stamp's bounds place it
+    (`WallClockWatch.lag_of`) whatever the step's size."""
+    b = Bench()
+    newest = b.poses(T0 - 1.2, T0 + 0.2)  # a full history, 1.26 s
+    stamp = newest - 0.005  # the cloud's instant, before the step
+    g, t = target_at(stamp)
+    b.estimate_at(stamp, g)
+    b.offset += step  # the wall clock steps forward at true time newest + 0.002
+    b.at(newest + step + 0.02 + 0.001)
+    b.ad.on_pose(pose_msg(newest + 0.02, 500, stamp=newest + step + 0.02))  # on the new clock
+    b.at(newest + step + 0.025)
+    det = b.cloud(stamp, t)
+    prediction, pose = b.seen[-1]
+    assert pose is not None and prediction is not None
+    world, gate = errors(pose, prediction, g, t)
+    assert world < 1e-3 and gate < 1e-3
+    assert det is not None and det.detected
+    assert not b.ad.unplaced

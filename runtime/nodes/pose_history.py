@@ -211,6 +211,7 @@ class FramePlacer:
     forward). A step under MIN_WALL_STEP_S, which StampStep does not see, is judged from the
     stamp's bounds (`WallClockWatch.lag_of`), for a frame and for a pose: a pose in flight across
     a step back of 0.05 s was held 0.05 s ahead, the newest, with the new clock's poses put below it.
+    Without `lag_of` (no StampStep: the perception node) the bounds judge every step.
     """
 
     def __init__(self, max_age_s: float, lag_of: Callable[[float, Arrival], float] | None = None) -> None:
@@ -230,15 +231,17 @@ class FramePlacer:
             self.poses.shift(step)
         self._clock.mark(now)
 
-    def _small_lag(self, stamp: float, now: Arrival) -> float:
-        """The lag of a stamp made before the latest step if that step is under MIN_WALL_STEP_S
-        (a larger one is StampStep's, or without it placed at its stamp as before)."""
+    def _own_lag(self, stamp: float, now: Arrival) -> float:
+        """The lag of a stamp made before the latest step: a step of any size for a placer without
+        `lag_of` (the perception node, which has no StampStep: a cloud in flight across a step of
+        0.5 s forward fell among the poses of 0.5 s before, 3.5 m wrong 15 m off in a turn);
+        with one, only under MIN_WALL_STEP_S (a larger one is StampStep's)."""
         lag = self._clock.lag_of(stamp, now)
-        return lag if abs(lag) < MIN_WALL_STEP_S else 0.0
+        return lag if self._lag_of is None or abs(lag) < MIN_WALL_STEP_S else 0.0
 
     def add(self, pose: VehiclePose, arrived: Arrival) -> None:
         self.follow_clock(arrived)
-        lag = self._small_lag(pose.stamp, arrived)
+        lag = self._own_lag(pose.stamp, arrived)
         self.poses.add(pose.model_copy(update={"stamp": pose.stamp + lag}) if lag else pose)
 
     def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
@@ -247,7 +250,7 @@ class FramePlacer:
         self.follow_clock(arrived)  # a frame may come first after a step
         # Its own bounds first: StampStep's lag is of the sum of the steps between two frames (two
         # steps back of 0.09 s, a frame in flight across the second: placed 0.09 s off).
-        lag = self._small_lag(stamp, arrived)
+        lag = self._own_lag(stamp, arrived)
         if not lag and self._lag_of is not None:
             lag = self._lag_of(stamp, arrived)
         t = stamp + lag
