@@ -120,6 +120,7 @@ class TrackerCore:
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
         self.small_steps_followed = 0.0  # by the belief: the SmallSteps.stamp of the clock it is on
+        self.small_steps = 0  # the frames at which the belief followed such a step
         self.behind_track = 0  # frames dropped as older than the track (below)
         self.ahead_of_clock = 0  # frames dropped as ahead of this machine's clock by a step (below)
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
@@ -182,6 +183,14 @@ class TrackerCore:
                 # at 1 m/s after 0.09 s back the estimate 0.13 m and the forecast 1.03 m off, a
                 # detection rejected; at 2.5 m/s a new track at +-0.09 s (docs/reliability.md).
                 self.shift_clock(small.stamp - self.small_steps_followed)
+                self.small_steps += 1
+                if not self.quiet and (self.small_steps in (1, 10, 100) or self.small_steps % 1000 == 0):
+                    # Logged as they add up: a run shows them (a preempted read can fake one).
+                    log.info(
+                        "tracker: followed a wall clock step of %+.3f s under 0.1 s at detection %d"
+                        " (%d so far, %+.3f s in all)",
+                        small.stamp - self.small_steps_followed, det.seq, self.small_steps, small.stamp,
+                    )  # fmt: skip
                 self.small_steps_followed = small.stamp
             step = self.stamp_step.observe(*_without_small_steps(det.stamp, arrived, small))
             if step:
