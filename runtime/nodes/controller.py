@@ -96,11 +96,6 @@ def read_clocks(tries: int = 3) -> Arrival:
     return Arrival(0.5 * (m0 + m1), wall)
 
 
-def _offset(at: Arrival) -> float:
-    """Where the wall clock stood against the monotonic one at `at`."""
-    return at.wall - at.mono
-
-
 class HeldClocks:
     """The wall clock each input the node holds (the pose, the prediction, the estimate's last
     update) is stamped on, a WallClockWatch from RESTAMP_FROM_S each, and the node's own clock as
@@ -231,8 +226,9 @@ class HeldInputs:
 
     def on_prediction(self, pred: TargetPrediction, now: Arrival) -> None:
         on = self._arrived(pred.stamp, self.clocks.pred, now)
-        # The arrival on the prediction's clock, so that they move together onto now's.
-        self.state["pred"], self.state["arrival"] = pred, now.mono + _offset(on)
+        # The arrival on the prediction's clock (`on` is now on it), so that they move together
+        # onto now's.
+        self.state["pred"], self.state["arrival"] = pred, on.wall
         self.state["pred_mono"] = now.mono
         self._follow(now)
         held = self.state["pred"]

@@ -88,11 +88,11 @@ class Arrival(NamedTuple):
     wall: float
 
 
-def wall_step(since: Arrival, now: Arrival) -> float:
+def wall_step(since: Arrival, now: Arrival, min_step_s: float = MIN_WALL_STEP_S) -> float:
     """How far the wall clock stepped between two instants beyond the monotonic clock's advance
-    (0.0 for less than MIN_WALL_STEP_S)."""
+    (0.0 for no more than `min_step_s`, and for a clock that reads NaN)."""
     step = (now.wall - now.mono) - (since.wall - since.mono)
-    return step if abs(step) > MIN_WALL_STEP_S else 0.0
+    return step if abs(step) > min_step_s else 0.0
 
 
 class SmallSteps(NamedTuple):
@@ -125,8 +125,8 @@ class WallClockWatch:
         since = self._since
         if since is None:
             return 0.0
-        step = (now.wall - now.mono) - (since.wall - since.mono)
-        if not abs(step) > self.min_step_s:  # `not >`: a clock that reads NaN is no step
+        step = wall_step(since, now, self.min_step_s)
+        if not step:
             return 0.0
         self._latest = (since, now, step)
         self._since = Arrival(since.mono, since.wall + step)
