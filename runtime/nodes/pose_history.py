@@ -218,25 +218,21 @@ class FramePlacer:
         self.poses = PoseHistory()
         self.max_age_s = max_age_s
         self._lag_of = lag_of
-        self._clock = WallClockWatch(FOLLOW_STEP_S)  # the clock the poses held are stamped on
-
-    @property
-    def watch(self) -> WallClockWatch:
-        """The watch the poses held follow (the steps it saw: `WallClockWatch.small_steps_of`)."""
-        return self._clock
+        # The clock the poses held are stamped on (the steps it saw: `WallClockWatch.small_steps_of`).
+        self.watch = WallClockWatch(FOLLOW_STEP_S)
 
     def follow_clock(self, now: Arrival) -> None:
-        step = self._clock.step(now)
+        step = self.watch.step(now)
         if step:  # the poses held are stamped on the old clock
             self.poses.shift(step)
-        self._clock.mark(now)
+        self.watch.mark(now)
 
     def _own_lag(self, stamp: float, now: Arrival) -> float:
         """The lag of a stamp made before the latest step: a step of any size for a placer without
         `lag_of` (the perception node, which has no StampStep: a cloud in flight across a step of
         0.5 s forward fell among the poses of 0.5 s before, 3.5 m wrong 15 m off in a turn);
         with one, only under MIN_WALL_STEP_S (a larger one is StampStep's)."""
-        lag = self._clock.lag_of(stamp, now)
+        lag = self.watch.lag_of(stamp, now)
         return lag if self._lag_of is None or abs(lag) < MIN_WALL_STEP_S else 0.0
 
     def add(self, pose: VehiclePose, arrived: Arrival) -> None:
