@@ -23,6 +23,12 @@ def put(session: Any, vehicle_id: str, node: str, what: str, doc: dict[str, Any]
     session.put(diag_key(vehicle_id, node, what), json.dumps(doc))
 
 
+def logged_at(n: int) -> bool:
+    """Whether the n-th of a recurring event is logged: the 1st, 10th, 100th and every 1000th, so
+    that a log shows it happening and how often without one line each."""
+    return n in (1, 10, 100) or n % 1000 == 0
+
+
 class PeriodicDoc:
     """A node's counters document on ugv/<id>/diag/<node>/<what>: at once, then every `period_s`,
     and once more on the way out (`put`). From a loop with other work, `tick` on each round (the

@@ -176,7 +176,7 @@ class BridgeAdapter:
         reason = self._why_unplaced(stamp)
         self.unplaced[reason] += 1
         n = self.unplaced[reason]
-        if n in (1, 10, 100) or n % 1000 == 0:
+        if diag.logged_at(n):
             log.warning(
                 "perception: frame at %.3f placed without a pose (%s, none within %.3f s); %d so far",
                 stamp, reason, self.pose_max_age_s, n,

@@ -40,6 +40,7 @@ from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import MAX_SPEED_MPS, Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes.diag import logged_at
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
@@ -184,7 +185,7 @@ class TrackerCore:
                 # detection rejected; at 2.5 m/s a new track at +-0.09 s (docs/reliability.md).
                 self.shift_clock(small.stamp - self.small_steps_followed)
                 self.small_steps += 1
-                if not self.quiet and (self.small_steps in (1, 10, 100) or self.small_steps % 1000 == 0):
+                if not self.quiet and logged_at(self.small_steps):
                     # Logged as they add up: a run shows them (a preempted read can fake one).
                     log.info(
                         "tracker: followed a wall clock step of %+.3f s under 0.1 s at detection %d"
@@ -286,7 +287,7 @@ class TrackerCore:
         key, _, why = reason.partition("_")
         if self.on_refuse is not None:
             self.on_refuse(f"target/{key}", why, f"{key} of detection {det.seq}: {why}: {detail}")
-        if self.refused[reason] in (1, 10, 100) or self.refused[reason] % 1000 == 0:
+        if logged_at(self.refused[reason]):
             log.warning(
                 "tracker: %s for detection %d (%s); %d so far", reason, det.seq, detail, self.refused[reason]
             )
