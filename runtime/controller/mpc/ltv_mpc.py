@@ -361,8 +361,7 @@ class LtvMpcController:
         if self._pressing:
             wanted = min(wanted + self.max_increment, self.max_steer)
         casc = self.cascade.step(state, reference, steer=wanted)
-        limit = self.cascade.turn_steer_limit(max(casc.speed, state.speed))
-        bound = max(min(self.max_steer, limit), abs(u_prev))
+        bound = self._steer_bound(max(casc.speed, state.speed), u_prev)
         diag: dict[str, float] = {
             "along_track_error": casc.along_error,
             "speed_setpoint": casc.setpoint,
@@ -401,8 +400,7 @@ class LtvMpcController:
         if result.ok:
             assert result.x is not None
             du = result.x[: self.Nc]
-            u = min(max(u_prev + float(du[0]), -bound), bound)
-            self._pressing = bound < self.max_steer and abs(u) >= bound - 1e-6
+            u = self._bounded(u_prev + float(du[0]), bound)
             if self._increment < self.max_increment:  # sooner than a period: the QP bounds a period
                 u = min(max(u, u_prev - self._increment), u_prev + self._increment)
             # The plan's inputs while the increments last (a fallback reads no further): the
@@ -683,8 +681,7 @@ class LtvMpcController:
         # The turn's bound too: the plan's was of its own speed, and played back while the speed
         # rose its inputs steered up to 0.04 rad beyond this step's (2.28 m/s^2 against 2).
         u = min(max(u, u_prev - self._increment), u_prev + self._increment)
-        u = min(max(u, -bound), bound)
-        self._pressing = bound < self.max_steer and abs(u) >= bound - 1e-6
+        u = self._bounded(u, bound)
         self._u_prev = u
         return u, kind
 
@@ -709,8 +706,9 @@ class LtvMpcController:
         speed = self.cascade.hold(replace(state, speed=prev if prev is not None else 0.0))
         # The turn's bound of the last command, which the speed ramps down from (the measured
         # speed is not to be trusted here).
-        limit = self.cascade.turn_steer_limit(prev if prev is not None else 0.0)
-        u, fallback = self._fallback_input(u_prev, max(min(self.max_steer, limit), abs(u_prev)))
+        u, fallback = self._fallback_input(
+            u_prev, self._steer_bound(prev if prev is not None else 0.0, u_prev)
+        )
         self._fallback_steps += 1
         diag = {
             "speed_command": speed,
@@ -721,6 +719,18 @@ class LtvMpcController:
         }
         diag.update(self._timing(t0, None))
         return ControlOutput(Command(speed, u), "fallback", diag)
+
+    def _steer_bound(self, speed: float, u_prev: float) -> float:
+        """The step's steering bound: the turn's at `speed`, at most max_steer, and never below the
+        angle held (the QP stays feasible: its increments start there)."""
+        return max(min(self.max_steer, self.cascade.turn_steer_limit(speed)), abs(u_prev))
+
+    def _bounded(self, u: float, bound: float) -> float:
+        """`u` within +-bound, noting whether it presses on a turn's bound below max_steer (the next
+        step's speed then reads one increment more: `step`)."""
+        u = min(max(u, -bound), bound)
+        self._pressing = bound < self.max_steer and abs(u) >= bound - 1e-6
+        return u
 
     def _remember(self, u: float, plan: list[float] | None) -> None:
         self._u_prev = u
