@@ -188,7 +188,12 @@ def _listens_everywhere(endpoint: object) -> bool:
     if not isinstance(endpoint, str) or "/" not in endpoint:
         return False
     address = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
-    host = address.rsplit(":", 1)[0].strip("[]")
+    return unspecified_host(address.rsplit(":", 1)[0])
+
+
+def unspecified_host(host: str) -> bool:
+    """Whether a bind on `host` (brackets allowed) is a bind on every interface."""
+    host = host.strip("[]")
     if host == "":
         return True
     try:  # every spelling of the unspecified address: "[::0]" and "[0:0:0:0:0:0:0:0]" bound every interface

@@ -253,8 +253,11 @@ def _address(host: str) -> str:
 
 
 def _is_wildcard(host: str) -> bool:
-    address = _address(host)
-    return address == "" or address in ("0.0.0.0", "::")
+    """A bind on every interface, as the session's own check judges it (imported here: the
+    session module loads zenoh, which a preflight of files alone need not)."""
+    from runtime.bus.session import unspecified_host
+
+    return unspecified_host(host)
 
 
 def _overlap(a: str, b: str) -> bool:
