@@ -8,7 +8,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ import zenoh
 from runtime.bus import BusError, Node, loopback_config, open_router, open_session, run_router
 from runtime.bus.node import RateLimitedLog
 from runtime.bus.session import check_config, load_config
+from runtime.demo import free_port
 from runtime.errors import ConfigError
 from runtime.messages import Detection, VehiclePose, encode, example, health_key, key_for
 from tests.waiting import wait_for
@@ -31,12 +31,6 @@ from tests.waiting import wait_for
 REPO = Path(__file__).resolve().parents[1]
 VID = "t1"
 DEADLINE_S = 5.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,7 @@ import pymap3d
 import pytest
 
 from runtime.bus import loopback_config, open_router, open_session
+from runtime.demo import free_port
 from runtime.drivers.mavlink import SIM_ORIGIN, FixSource, TruthFix
 from runtime.messages import PayloadRejected, TargetTruth, decode, diag_key, key_for
 from runtime.nodes import mavlink_bridge
@@ -26,12 +27,6 @@ from tests.waiting import wait_for
 
 VID = "t1"
 DEADLINE_S = 5.0
-
-
-def free_port(kind: socket.SocketKind) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

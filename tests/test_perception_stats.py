@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import json
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -21,6 +20,7 @@ from typing import Any
 import pytest
 
 from runtime.bus import loopback_config, open_router, open_session
+from runtime.demo import free_port
 from runtime.groundstation.monitor import render, watching
 from runtime.groundstation.state import GroundState
 from runtime.messages import Detection3D, SensorDetections, VehiclePose, diag_key, encode, key_for
@@ -138,15 +138,9 @@ def test_periodic_doc_until_puts_at_once_then_every_period_until_stopped():
 # -- the node on a bus ----------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     with open_router(ep):
         yield ep
 

@@ -9,7 +9,6 @@ test runs a Node subscription over a loopback router, its wall clock a step away
 from __future__ import annotations
 
 import itertools
-import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from runtime.bus import Node, loopback_config, open_router, open_session
+from runtime.demo import free_port
 from runtime.messages import STEP_SETTLE_S, STEP_SLACK_S, PayloadRejected, StampGuard, example
 from tests.waiting import wait_for
 
@@ -292,12 +292,6 @@ def test_property_without_a_step_the_decisions_are_the_follow_less_guards(events
 
 
 # -- the whole path: a Node subscription ---------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture
