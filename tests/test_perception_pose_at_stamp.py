@@ -110,6 +110,15 @@ def errors(pose: Pose2D, prediction, target_g: np.ndarray, target_t: np.ndarray)
     return world, gate
 
 
+def placed_cloud(b: Bench, stamp: float, target_g: np.ndarray, target_t: np.ndarray):
+    """A cloud of the target at `stamp` through the adapter: its detection, and how far off (m) the
+    pose handed to the bridge put the target in Sigma_G and the gate's centre (`errors`)."""
+    det = b.cloud(stamp, target_t)
+    prediction, pose = b.seen[-1]
+    assert pose is not None and prediction is not None
+    return (det, *errors(pose, prediction, target_g, target_t))
+
+
 @pytest.mark.parametrize("age_s", [0.001, 0.010, 0.025])
 def test_a_cloud_between_poses_is_placed_with_the_pose_at_its_stamp(age_s: float) -> None:
     """The old adapter: 0.007 / 0.071 / 0.177 m in Sigma_G and at the gate (the newest pose)."""
@@ -119,10 +128,7 @@ def test_a_cloud_between_poses_is_placed_with_the_pose_at_its_stamp(age_s: float
     g, t = target_at(stamp)
     b.estimate_at(stamp, g)
     b.at(newest + 0.005)
-    det = b.cloud(stamp, t)
-    prediction, pose = b.seen[-1]
-    assert pose is not None and prediction is not None
-    world, gate = errors(pose, prediction, g, t)
+    det, world, gate = placed_cloud(b, stamp, g, t)
     assert world < 1e-4 and gate < 1e-4  # the chord of 20 ms on the circle: ~25 um
     assert det is not None and det.detected and det.stamp == stamp
     assert not b.ad.unplaced
@@ -156,10 +162,7 @@ def test_a_cloud_past_the_newest_pose_is_dead_reckoned_within_the_bound() -> Non
     g, t = target_at(stamp)
     b.estimate_at(stamp, g)
     b.at(stamp + 0.005)
-    det = b.cloud(stamp, t)
-    prediction, pose = b.seen[-1]
-    assert pose is not None and prediction is not None
-    world, gate = errors(pose, prediction, g, t)
+    det, world, gate = placed_cloud(b, stamp, g, t)
     assert world < 1e-3 and gate < 1e-3  # constant speed and yaw rate: the midpoint rule's error
     assert det is not None and det.detected and det.stamp == stamp
 
@@ -233,10 +236,7 @@ def test_the_poses_held_move_with_a_step_of_the_wall_clock() -> None:
     t_t = global_to_turntable(g, true_pose(stamp + 0.15), MOUNT)
     b.estimate_at(stamp, g)
     b.at(newest + 0.005)
-    det = b.cloud(stamp, t_t)
-    prediction, pose = b.seen[-1]
-    assert pose is not None and prediction is not None
-    world, gate = errors(pose, prediction, g, t_t)
+    det, world, gate = placed_cloud(b, stamp, g, t_t)
     assert world < 1e-4 and gate < 1e-4
     assert det is not None and det.detected
 
@@ -257,10 +257,7 @@ def test_a_cloud_in_flight_across_a_large_step_forward_is_placed_on_its_own_cloc
     b.at(newest + step + 0.02 + 0.001)
     b.ad.on_pose(pose_msg(newest + 0.02, 500, stamp=newest + step + 0.02))  # on the new clock
     b.at(newest + step + 0.025)
-    det = b.cloud(stamp, t)
-    prediction, pose = b.seen[-1]
-    assert pose is not None and prediction is not None
-    world, gate = errors(pose, prediction, g, t)
+    det, world, gate = placed_cloud(b, stamp, g, t)
     assert world < 1e-3 and gate < 1e-3
     assert det is not None and det.detected
     assert not b.ad.unplaced
