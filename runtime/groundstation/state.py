@@ -101,15 +101,11 @@ def _drops_ok(doc: dict[str, Any]) -> bool:
     n}}, "delivered": {short: n}}. The snapshot sums its counts, so another shape (a node of
     another version, a bug) must be refused here, not crash every snapshot after it."""
     dropped, delivered = doc.get("dropped", {}), doc.get("delivered", {})
-    return (
-        isinstance(dropped, dict)
-        and all(isinstance(r, dict) and all(map(_is_count, r.values())) for r in dropped.values())
-        and isinstance(delivered, dict)
-        and all(map(_is_count, delivered.values()))
-    )
+    return isinstance(dropped, dict) and all(map(_counts_ok, dropped.values())) and _counts_ok(delivered)
 
 
 def _counts_ok(v: object) -> bool:
+    """A dict of counts ({reason: n})."""
     return isinstance(v, dict) and all(map(_is_count, v.values()))
 
 
