@@ -891,8 +891,11 @@ def _telemetry(
         return
     # check_connection_string accepted FORM:HOST:PORT when the file loaded, HOST without a ':' (no
     # IPv6 address, which pymavlink cannot open)
-    form, _, host_port = connection.partition(":")
-    host, _, port_text = host_port.rpartition(":")
+    from runtime.drivers.mavlink.link import network_parts
+
+    parts = network_parts(connection)
+    assert parts is not None
+    form, host, port_text = parts
     port = int(port_text)
     kind = MAVLINK_LISTENS.get(form)
     if kind is None:  # udpout, tcp: the bridge dials out, binding nothing of its own

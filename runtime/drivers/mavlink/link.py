@@ -63,11 +63,21 @@ MAX_MESSAGES_PER_POLL = 1000
 DROP_REASONS = (*(r.value for r in RejectReason), "bad_crc", "bad_data", "unknown", "read_error")
 
 
+def network_parts(connection: str) -> tuple[str, str, str] | None:
+    """(form, host, port as written) of a network connection string ("udpin:127.0.0.1:14550"),
+    split as pymavlink splits it (the port after the last ':'); None for any other form."""
+    if not connection.startswith(_PREFIXES):
+        return None
+    form, _, host_port = connection.partition(":")
+    host, _, port = host_port.rpartition(":")
+    return form, host, port
+
+
 def check_connection_string(connection: str) -> str:
     """Return `connection` if it is one of CONNECTION_FORMS, else raise ConfigError naming them."""
-    if connection.startswith(_PREFIXES):
-        host_port = connection.split(":", 1)[1]
-        host, _, port = host_port.rpartition(":")
+    parts = network_parts(connection)
+    if parts is not None:
+        _, host, port = parts
         if ":" in host:
             # pymavlink splits HOST:PORT at every ':' and opens IPv4 sockets: it refuses an IPv6
             # address at open ("UDP ports must be specified as host:port"), bracketed or not
