@@ -8,10 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import functools
+import grp
 import json
 import os
+import pwd
 import shutil
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -20,24 +24,36 @@ from pathlib import Path
 
 import pytest
 
+from runtime.bus.session import BusError, loopback_config, open_session
 from runtime.cli import main
+from runtime.demo import free_port
 from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
-from runtime.launch.preflight import Check, Probes, preflight
+from runtime.launch.preflight import (
+    ARPHRD_CAN,
+    Check,
+    NetInterface,
+    Probes,
+    preflight,
+    read_net_interface,
+    serial_access_fix,
+)
 from runtime.launch.spec import load_launch
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 SIM, VEHICLE = DEPLOY / "launch" / "sim.toml", DEPLOY / "launch" / "vehicle.toml"
 
-# A computer ready to launch: set and synchronised clock, free ports, can0 up, real-time allowed.
+# A computer ready to launch: set and synchronised clock, free ports, can0 up (a CAN interface),
+# real-time allowed, a serial device (where there is one) open to this user.
 READY = Probes(
     now=time.time,
     ntp_synchronized=lambda: True,
     bind_error=lambda kind, host, port: None,
     unix_in_use=lambda path: False,
-    can_interface=lambda channel: "up",
+    net_interface=lambda channel: NetInterface("up", ARPHRD_CAN),
     has_af_can=lambda: True,
     realtime_allowed=lambda priority: True,
     writable=lambda path: True,
+    device_read_write=lambda device: True,
 )
 
 
@@ -63,7 +79,8 @@ def test_the_virtual_bench_is_ready_on_a_ready_computer() -> None:
     [(None, "fail", "no such interface"), ("down", "fail", "ip link set can0 up"), ("up", "ok", "can0: up")],
 )
 def test_the_vehicles_can_interface_must_exist_and_be_up(state: str | None, status: str, says: str) -> None:
-    probes = dataclasses.replace(READY, can_interface=lambda channel: state)
+    interface = None if state is None else NetInterface(state, ARPHRD_CAN)
+    probes = dataclasses.replace(READY, net_interface=lambda channel: interface)
     (bus,) = by_name(preflight(load_launch(VEHICLE), probes), "can_driver: bus")
     assert bus.status == status and says in bus.detail
 
@@ -642,6 +659,114 @@ def test_the_telemetry_channel_must_be_one_the_bridge_can_use(
         assert f"{config}: [mavlink].connection" in row.detail
 
 
+def standing_in(radio: Path, device: str = "/dev/ttyUSB0", read_write=None) -> Probes:
+    """Probes on which the regular file `radio` is the serial device `device` (nothing else is
+    there); `read_write`: whether this user may open it (default: os.access on the file)."""
+
+    def device_stat(path: str) -> os.stat_result:
+        if path != device:
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", path)
+        return os.stat(radio)
+
+    return dataclasses.replace(
+        READY,
+        device_stat=device_stat,
+        is_serial=lambda st: stat.S_ISREG(st.st_mode),
+        device_read_write=read_write or (lambda path: os.access(radio, os.R_OK | os.W_OK)),
+    )
+
+
+def test_a_serial_device_the_user_cannot_open_fails(tmp_path: Path) -> None:
+    """A telemetry radio's /dev/ttyUSB0 is root:dialout, crw-rw----: a `ugv` user not in dialout
+    cannot open it (pymavlink: EACCES, the bridge exits at its start), and the row called it ok,
+    asking only whether it is a character device."""
+    radio = write(tmp_path / "ttyUSB0", "")
+    radio.chmod(0o660)
+    config = deployment(tmp_path, '[mavlink]\nconnection = "/dev/ttyUSB0,57600"\n')
+    launch = load_launch(write_launch(tmp_path, "mavlink", config))
+    (row,) = by_name(
+        preflight(launch, standing_in(radio, read_write=lambda path: False)), "mavlink: telemetry"
+    )
+    st = radio.stat()
+    owner, group = pwd.getpwuid(st.st_uid).pw_name, grp.getgrgid(st.st_gid).gr_name
+    assert row.status == "fail", row.detail
+    assert row.detail.startswith(f"{config}: [mavlink].connection '/dev/ttyUSB0,57600': ")
+    assert (
+        f"cannot open /dev/ttyUSB0 read-write (owner {owner}, group {group}, mode -rw-rw----)" in row.detail
+    )
+    assert "EACCES" in row.detail
+    (row,) = by_name(
+        preflight(launch, standing_in(radio, read_write=lambda path: True)), "mavlink: telemetry"
+    )
+    assert (
+        row.status == "ok"
+        and "/dev/ttyUSB0: a character device" in row.detail
+        and "read-write by" in row.detail
+    )
+
+
+@pytest.mark.parametrize(
+    ("facts", "says"),
+    [
+        (  # the `ugv` user of docs/deploy.md, never added to the radio's group
+            {"owner": False, "group_rw": True, "in_group": False, "listed": False},
+            ["add ugv to group dialout (sudo usermod -aG dialout ugv", 'KERNEL=="ttyUSB0", GROUP="dialout"'],
+        ),
+        (  # added to it since it logged in: its session has not got the group yet
+            {"owner": False, "group_rw": True, "in_group": False, "listed": True},
+            ["ugv is in group dialout since this login began: log in again"],
+        ),
+        (  # a mode that shuts the group out (crw-------): a group is no help without a rule
+            {"owner": False, "group_rw": False, "in_group": True, "listed": True},
+            ['a udev rule in /etc/udev/rules.d/ (SUBSYSTEM=="tty", KERNEL=="ttyUSB0"', 'MODE="0660"'],
+        ),
+        (  # the mode lets the group in, the user is in it, and is refused
+            {"owner": False, "group_rw": True, "in_group": True, "listed": True},
+            ["ugv is in group dialout, yet refused: an ACL (getfacl)"],
+        ),
+    ],
+)
+def test_the_serial_fix_follows_the_cause(facts: dict[str, bool], says: list[str]) -> None:
+    fix = serial_access_fix("ttyUSB0", "ugv", "dialout", **facts)
+    assert all(s in fix for s in says), fix
+
+
+@pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None,
+    reason="runs the check as another user: root, setpriv",
+)
+def test_a_serial_device_of_a_group_the_user_lacks_fails_for_that_user() -> None:
+    """Root opens every device; the launch's user only those of its groups: the real os.access as
+    nobody (not in dialout) on a root:dialout rw-rw---- stand-in for /dev/ttyUSB0."""
+    if run_as_nobody("import runtime.launch.preflight").returncode != 0:
+        pytest.skip("nobody cannot run this interpreter on this checkout")
+    dialout = grp.getgrnam("dialout").gr_gid if "dialout" in {g.gr_name for g in grp.getgrall()} else 20
+    work = Path(tempfile.mkdtemp(dir="/tmp"))
+    try:
+        work.chmod(0o755)
+        radio = write(work / "ttyUSB0", "")
+        os.chown(radio, 0, dialout)
+        radio.chmod(0o660)
+        config = deployment(work, '[mavlink]\nconnection = "/dev/ttyUSB0"\n')
+        launch = write_launch(work, "mavlink", config)
+        for path in (config, launch):
+            path.chmod(0o644)
+        code = (
+            "import json; from pathlib import Path; from runtime.launch.preflight import preflight;"
+            " from runtime.launch.spec import load_launch; from tests.test_preflight import standing_in;"
+            f" print(json.dumps([c.__dict__ for c in preflight(load_launch({str(launch)!r}),"
+            f" standing_in(Path({str(radio)!r})))]))"
+        )
+        out = run_as_nobody(code)
+        assert out.returncode == 0, out.stderr[-2000:]
+        (row,) = [c for c in json.loads(out.stdout) if c["name"] == "mavlink: telemetry"]
+        assert row["status"] == "fail", row
+        assert "nobody cannot open /dev/ttyUSB0 read-write (owner root, group" in row["detail"]
+        assert "mode -rw-rw----" in row["detail"] and "sudo usermod -aG" in row["detail"]
+    finally:
+        shutil.rmtree(work)
+
+
 def test_an_ipv6_telemetry_host_fails_as_the_bridge_loads_its_config(tmp_path: Path) -> None:
     """pymavlink refuses an IPv6 HOST at open ("UDP ports must be specified as host:port"): the
     loader's check_connection_string refuses it now, so the config row fails (the telemetry row,
@@ -722,6 +847,45 @@ def test_a_fixed_zenoh_listen_port_is_taken_by_every_node_that_loads_it(tmp_path
     rows = by_name(preflight(load_launch(launch), READY), "ports")
     assert all(r.status == "fail" for r in rows) and "TCP port 7460: ecu" in rows[0].detail
     assert f"{fixed}: listen/endpoints tcp/127.0.0.1:7460" in rows[0].detail
+
+
+def test_zenoh_refuses_a_second_listener_on_one_port() -> None:
+    """What the spare check below rests on (eclipse-zenoh 1.10.2): no SO_REUSEPORT sharing of a
+    listen port between two sessions, the second one's open fails."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    listener = loopback_config("peer", listen=[endpoint])
+    with open_session(listener), pytest.raises(BusError, match="Address already in use"):
+        open_session(listener).close()
+
+
+@pytest.mark.parametrize(("node", "status"), [("tracker", "fail"), ("controller", "ok")])
+def test_the_trackers_warm_spare_listens_beside_it(tmp_path: Path, node: str, status: str) -> None:
+    """The tracker's warm spare runs in the active tracker's shadow, its session open: on a fixed
+    zenoh listen port it exits at its start, every backoff_max_s, and is never ready (a launch of
+    it: 4 spares started and refused "Address already in use" in 25 s). The other nodes' spares
+    open their session once promoted, the active process gone: no second listener."""
+    node_json5 = (DEPLOY / "zenoh" / "node.json5").read_text()
+    fixed = write(
+        tmp_path / "node.json5",
+        node_json5.replace('endpoints: ["tcp/127.0.0.1:0"]', 'endpoints: ["tcp/127.0.0.1:7460"]'),
+    )
+
+    def launch(zenoh: Path) -> Path:
+        config = deployment(tmp_path, zenoh=zenoh)
+        return write(
+            tmp_path / "launch.toml",
+            f'[router]\n[[process]]\nname = "{node}"\nnode = "{node}"\nconfig = "{config}"\nstandby = true\n',
+        )
+
+    (row,) = by_name(preflight(load_launch(launch(fixed)), READY), "ports")
+    assert row.status == status, row.detail
+    if status == "fail":
+        assert row.detail.startswith("TCP port 7460: tracker's warm spare runs in the shadow of tracker")
+        assert f"({fixed}: listen/endpoints tcp/127.0.0.1:7460)" in row.detail
+        assert "listen on port 0" in row.detail
+    # node.json5's port 0, the OS's pick for each session: the shipped vehicle launch's spares
+    (row,) = by_name(preflight(load_launch(launch(DEPLOY / "zenoh" / "node.json5")), READY), "ports")
+    assert row.status == "ok", row.detail
 
 
 def test_the_simulated_can_bus_port_another_process_holds_fails(tmp_path: Path) -> None:
@@ -832,10 +996,58 @@ def test_a_real_can_interface_is_found(tmp_path: Path) -> None:
     vcan): its row with the real probes finds it."""
     channel = can_interfaces()[0]
     config = deployment(tmp_path, f'[can.bus]\ninterface = "socketcan"\nchannel = "{channel}"\n')
-    probes = dataclasses.replace(READY, has_af_can=Probes().has_af_can, can_interface=Probes().can_interface)
+    probes = dataclasses.replace(READY, has_af_can=Probes().has_af_can, net_interface=Probes().net_interface)
     launch = load_launch(write_launch(tmp_path, "can_driver", config))
     (bus,) = by_name(preflight(launch, probes), "can_driver: bus")
     assert channel in bus.detail and "no such interface" not in bus.detail and "AF_CAN" not in bus.detail
+
+
+def fake_sysfs(root: Path) -> Path:
+    """A /sys/class/net of a vehicle's computer: loopback, Ethernet, and CAN interfaces."""
+    interfaces = {"lo": (772, "unknown"), "eth0": (1, "up"), "can0": (280, "up"), "can1": (280, "down")}
+    interfaces["vcan0"] = (280, "unknown")  # a vcan once up
+    for name, (kind, state) in interfaces.items():
+        (root / name).mkdir(parents=True)
+        write(root / name / "type", f"{kind}\n")
+        write(root / name / "operstate", f"{state}\n")
+    return root
+
+
+@pytest.mark.parametrize(
+    ("channel", "status", "says"),
+    [
+        ("lo", "fail", "'lo': not a CAN interface (its link type 772, loopback; a CAN interface's is 280)"),
+        ("eth0", "fail", "'eth0': not a CAN interface (its link type 1, Ethernet"),
+        ("can9", "fail", "'can9': no such interface"),
+        ("can1", "fail", "can1: down (ip link set can1 up)"),
+        ("can0", "ok", "socketcan can0: up"),
+        ("vcan0", "ok", "socketcan vcan0: unknown"),
+    ],
+)
+def test_a_socketcan_channel_must_be_a_can_interface(
+    tmp_path: Path, channel: str, status: str, says: str
+) -> None:
+    """`lo` reads 'unknown' and `eth0` 'up' in their operstate, as a vcan and a CAN controller do:
+    both passed, and the CAN driver's socket then cannot bind (the kernel's raw_bind: ENODEV for a
+    link type other than ARPHRD_CAN). Read from a fake /sys/class/net, not this computer's."""
+    sysfs = fake_sysfs(tmp_path / "sys" / "class" / "net")
+    probes = dataclasses.replace(READY, net_interface=functools.partial(read_net_interface, root=sysfs))
+    config = deployment(tmp_path, f'[can.bus]\ninterface = "socketcan"\nchannel = "{channel}"\n')
+    (bus,) = by_name(
+        preflight(load_launch(write_launch(tmp_path, "can_driver", config)), probes), "can_driver: bus"
+    )
+    assert bus.status == status and says in bus.detail, bus.detail
+    if status == "fail":
+        assert f"{config}: [can.bus] socketcan" in bus.detail
+
+
+def test_the_interface_reader_stays_under_its_root(tmp_path: Path) -> None:
+    sysfs = fake_sysfs(tmp_path / "net")
+    write(tmp_path / "operstate", "up\n")  # beside the root: no interface
+    assert read_net_interface("can0", root=sysfs) == NetInterface("up", ARPHRD_CAN)
+    assert [read_net_interface(name, root=sysfs) for name in ("..", ".", "", "../net/can0")] == [None] * 4
+    (sysfs / "can0" / "type").unlink()  # a type sysfs does not give: the state alone
+    assert read_net_interface("can0", root=sysfs) == NetInterface("up", None)
 
 
 def secured_vehicle(tmp_path: Path) -> tuple[Path, Secrets]:

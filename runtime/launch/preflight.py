@@ -18,11 +18,12 @@ process started.
 
 Beside each process's own files, what the processes need of each other: the ports they bind
 (the router's endpoints, the simulated CAN bus, the MAVLink bridge's telemetry port, a node's
-fixed zenoh listen port) free now and not one port twice once they all run, since a probe sees only
-what holds a port before the launch; the CAN nodes pointed at the simulated bus the launch
-serves; and, with zenoh's user/password auth, every node's login accepted by the router and by the
-other nodes (zenoh refuses a link silently: the node times out, or two nodes never meet). A probe
-that binds for these uses 127.0.0.1 only, and releases the port at once.
+fixed zenoh listen port, the tracker's warm spare's beside it) free now and not one port twice
+once they all run, since a probe sees only what holds a port before the launch; the CAN nodes
+pointed at the simulated bus the launch serves; and, with zenoh's user/password auth, every
+node's login accepted by the router and by the other nodes (zenoh refuses a link silently: the
+node times out, or two nodes never meet). A probe that binds for these uses 127.0.0.1 only, and
+releases the port at once.
 """
 
 from __future__ import annotations
@@ -141,13 +142,35 @@ def _has_af_can() -> bool:
         return exc.errno not in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT)
 
 
-def _can_interface(channel: str) -> str | None:
-    """A SocketCAN interface's state ('up', 'down', ...), or None if there is no such interface."""
-    state = Path("/sys/class/net") / channel / "operstate"
+SYS_CLASS_NET = Path("/sys/class/net")
+# linux/if_arp.h: the link type of every CAN interface (a controller's, vcan, slcan). The kernel's
+# CAN sockets bind to no other (raw_bind: ENODEV), so `lo` or `eth0` as the channel ends the node.
+ARPHRD_CAN = 280
+LINK_TYPES = {1: "Ethernet", 772: "loopback", 65534: "no link layer (a tun, a WireGuard)"}
+
+
+@dataclass(frozen=True)
+class NetInterface:
+    """A network interface as sysfs describes it."""
+
+    operstate: str  # 'up', 'down', 'unknown' (a vcan once up), ...
+    type: int | None  # its link type (ARPHRD_*, /sys/class/net/<name>/type); None where unreadable
+
+
+def read_net_interface(name: str, root: Path = SYS_CLASS_NET) -> NetInterface | None:
+    """The interface `name` under `root` (sysfs's /sys/class/net, or a test's own), or None if
+    there is no such interface."""
+    if "/" in name or name in ("", ".", ".."):  # no interface name (the kernel's dev_valid_name)
+        return None
     try:
-        return state.read_text().strip()
+        operstate = (root / name / "operstate").read_text().strip()
     except (OSError, ValueError):  # ValueError: a NUL in the name, no interface of that name
         return None
+    try:
+        kind: int | None = int((root / name / "type").read_text().strip())
+    except (OSError, ValueError):
+        kind = None
+    return NetInterface(operstate, kind)
 
 
 CAP_SYS_NICE = 23  # linux/capability.h
@@ -187,6 +210,15 @@ def _writable(path: Path) -> bool:
     return os.access(path, os.W_OK | (os.X_OK if path.is_dir() else 0))
 
 
+def _is_char_device(st: os.stat_result) -> bool:
+    return stat.S_ISCHR(st.st_mode)
+
+
+def _read_write(path: str) -> bool:
+    # pymavlink opens a serial port O_RDWR: read and write permission for this user
+    return os.access(path, os.R_OK | os.W_OK)
+
+
 @dataclass(frozen=True)
 class Probes:
     """What the checks read of this computer."""
@@ -195,10 +227,15 @@ class Probes:
     ntp_synchronized: Callable[[], bool | None] = _ntp_synchronized
     bind_error: Callable[[Literal["tcp", "udp"], str, int], str | None] = _bind_error
     unix_in_use: Callable[[str], bool] = _unix_in_use
-    can_interface: Callable[[str], str | None] = _can_interface
+    net_interface: Callable[[str], NetInterface | None] = read_net_interface
     has_af_can: Callable[[], bool] = _has_af_can
     realtime_allowed: Callable[[int], bool] = _realtime_allowed
     writable: Callable[[Path], bool] = _writable
+    # The MAVLink bridge's serial device: what is there (os.stat: OSError if nothing), whether it is a
+    # serial port, whether this user may open it read-write
+    device_stat: Callable[[str], os.stat_result] = os.stat
+    is_serial: Callable[[os.stat_result], bool] = _is_char_device
+    device_read_write: Callable[[str], bool] = _read_write
 
 
 @dataclass
@@ -234,10 +271,12 @@ class Binding:
     host: str
     port: int
     where: str  # what sets it (file and field), for the message
+    spare: bool = False  # bound by the process's warm spare, beside the process itself
 
     @property
     def owner(self) -> str:
-        return ROUTER_NAME if self.proc is None else self.proc.name
+        name = ROUTER_NAME if self.proc is None else self.proc.name
+        return f"{name}'s warm spare" if self.spare else name
 
 
 def _address(host: str) -> str:
@@ -299,6 +338,9 @@ def _ports(report: _Report, bindings: list[Binding]) -> None:
     """The launch's ports against each other: one row per collision, or one listing them all."""
     pairs = collisions(bindings)
     for first, later in pairs:
+        if later.spare and later.proc is first.proc:
+            report.failed("ports", _spare_collision(first, later), later.proc)
+            continue
         report.failed(
             "ports",
             f"{later.kind.upper()} port {later.port}: {first.owner} ({first.where}) and {later.owner}"
@@ -309,6 +351,16 @@ def _ports(report: _Report, bindings: list[Binding]) -> None:
     if bindings and not pairs:
         each = "; ".join(f"{b.kind} {b.host}:{b.port} {b.owner}" for b in bindings if b.port)
         report.add("ports", "ok", f"{each}: no two processes of the launch on one port")
+
+
+def _spare_collision(active: Binding, spare: Binding) -> str:
+    return (
+        f"{spare.kind.upper()} port {spare.port}: {spare.owner} runs in the shadow of {active.owner} (its"
+        f" own session, subscribed before it is promoted) and listens where it does ({active.where}): it"
+        " would find the port taken and exit, again every backoff_max_s, never ready, and a restart of"
+        f" {active.owner} would be a cold one; listen on port 0 (the OS's pick, as"
+        " deploy/zenoh/node.json5: the router's gossip tells the other nodes the port)"
+    )
 
 
 # -- endpoints --------------------------------------------------------------------------------
@@ -811,8 +863,8 @@ def _can(
             proc,
         )
         return
-    state = probes.can_interface(channel)
-    if state is None:
+    interface = probes.net_interface(channel)
+    if interface is None:
         report.add(
             name,
             "fail",
@@ -820,10 +872,21 @@ def _can(
             " step 2), or set channel to the vehicle's CAN interface",
             proc,
         )
-    elif state not in ("up", "unknown"):  # a vcan reports 'unknown' once up
+    elif interface.type is not None and interface.type != ARPHRD_CAN:
+        kind = LINK_TYPES.get(interface.type, "not CAN")
+        report.add(
+            name,
+            "fail",
+            f"{where} socketcan {channel!r}: not a CAN interface (its link type {interface.type}, {kind};"
+            f" a CAN interface's is {ARPHRD_CAN}): the node's CAN socket cannot bind to it (ENODEV); set"
+            " channel to the vehicle's CAN interface (`ip link` shows it as link/can)",
+            proc,
+        )
+    elif interface.operstate not in ("up", "unknown"):  # a vcan reports 'unknown' once up
+        state = interface.operstate
         report.add(name, "fail", f"{where} socketcan {channel}: {state} (ip link set {channel} up)", proc)
     else:
-        report.add(name, "ok", f"socketcan {channel}: {state}")
+        report.add(name, "ok", f"socketcan {channel}: {interface.operstate}")
 
 
 def _socketcand(
@@ -878,16 +941,7 @@ def _telemetry(
     name = f"{proc.name}: telemetry"
     where = f"{source}: [mavlink].connection {connection!r}"
     if connection.startswith("/dev/"):
-        device = connection.split(",", 1)[0]
-        try:
-            is_serial = stat.S_ISCHR(os.stat(device).st_mode)
-        except OSError as exc:
-            report.add(name, "fail", f"{where}: {exc.strerror}: is the telemetry radio plugged in?", proc)
-            return
-        if is_serial:
-            report.add(name, "ok", f"{device}: a character device (the radio's serial port)")
-        else:
-            report.add(name, "fail", f"{where}: {device} is not a serial port (a character device)", proc)
+        _serial(report, proc, where, connection.split(",", 1)[0], probes)
         return
     # check_connection_string accepted FORM:HOST:PORT when the file loaded, HOST without a ':' (no
     # IPv6 address, which pymavlink cannot open)
@@ -925,6 +979,101 @@ def _telemetry(
     report.add(name, status, f"{where}: {detail}" if status != "ok" else f"{connection}: {detail}", proc)
 
 
+def _serial(report: _Report, proc: ProcessSpec, where: str, device: str, probes: Probes) -> None:
+    """The telemetry radio's serial port: there, a serial port, and one this user (the launch's) may
+    open read-write: else pymavlink's open is refused (EACCES) and the bridge exits at its start."""
+    name = f"{proc.name}: telemetry"
+    try:
+        st = probes.device_stat(device)
+    except OSError as exc:
+        report.add(name, "fail", f"{where}: {exc.strerror}: is the telemetry radio plugged in?", proc)
+        return
+    if not probes.is_serial(st):
+        report.add(name, "fail", f"{where}: {device} is not a serial port (a character device)", proc)
+        return
+    user = _user_name(os.geteuid())
+    if probes.device_read_write(device):
+        report.add(
+            name, "ok", f"{device}: a character device (the radio's serial port), read-write by {user}"
+        )
+        return
+    group = _group_name(st.st_gid)
+    fix = serial_access_fix(
+        Path(os.path.realpath(device)).name,  # a /dev/serial/by-id/ link: the kernel's name for the rule
+        user,
+        group,
+        owner=st.st_uid == os.geteuid(),
+        group_rw=st.st_mode & 0o060 == 0o060,
+        in_group=st.st_gid in {os.getegid(), *os.getgroups()},
+        listed=_listed_in(user, st.st_gid),
+    )
+    report.add(
+        name,
+        "fail",
+        f"{where}: {user} cannot open {device} read-write (owner {_user_name(st.st_uid)}, group {group},"
+        f" mode {stat.filemode(st.st_mode)}): the bridge would exit at its start (EACCES); {fix}",
+        proc,
+    )
+
+
+# The group that owns serial ports on Debian and Ubuntu (docs/deploy.md step 1: the `ugv` user is in it)
+SERIAL_GROUP = "dialout"
+
+
+def serial_access_fix(
+    kernel_name: str, user: str, group: str, *, owner: bool, group_rw: bool, in_group: bool, listed: bool
+) -> str:
+    """How `user` gets read-write access to a serial device (`kernel_name`, of `group`) it cannot
+    open: `owner` it owns it; `group_rw` the group may read and write it; `in_group` the group is
+    among this process's; `listed` /etc/group puts the user in it (a login since would have it)."""
+    rule = (
+        f'a udev rule in /etc/udev/rules.d/ (SUBSYSTEM=="tty", KERNEL=="{kernel_name}",'
+        f' GROUP="{SERIAL_GROUP}", MODE="0660"; then udevadm control --reload && udevadm trigger)'
+    )
+    if owner or not group_rw:
+        return (
+            f"give group {SERIAL_GROUP} read-write on it with {rule}, and {user} in that group (sudo usermod"
+            f" -aG {SERIAL_GROUP} {user})"
+        )
+    if in_group:  # the mode lets the group in: an ACL or a security module refuses it
+        return f"{user} is in group {group}, yet refused: an ACL (getfacl) or a security module; or {rule}"
+    if listed:
+        return f"{user} is in group {group} since this login began: log in again (or restart the service)"
+    return (
+        f"add {user} to group {group} (sudo usermod -aG {group} {user}: from its next login, or the"
+        f" service's next start), or give the device to a group of {user} with {rule}"
+    )
+
+
+def _user_name(uid: int) -> str:
+    import pwd
+
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:  # a uid without a name (a container's)
+        return str(uid)
+
+
+def _group_name(gid: int) -> str:
+    import grp
+
+    try:
+        return grp.getgrgid(gid).gr_name
+    except KeyError:
+        return str(gid)
+
+
+def _listed_in(user: str, gid: int) -> bool:
+    """Whether the user database puts `user` in group `gid` (its primary group, or a member)."""
+    import grp
+    import pwd
+
+    try:
+        return pwd.getpwnam(user).pw_gid == gid or user in grp.getgrgid(gid).gr_mem
+    except KeyError:
+        return False
+
+
 def _command(report: _Report, proc: ProcessSpec) -> None:
     """A raw command's program, found as the launcher's Popen finds it (the process's PATH)."""
     assert proc.command is not None
@@ -955,6 +1104,7 @@ class _Seen:
     worlds: dict[tuple[Path, int], str] = field(default_factory=dict)
     simbuses: list[SimBus] = field(default_factory=list)  # the launch's simulated CAN buses
     bindings: list[Binding] = field(default_factory=list)  # in the launcher's start order
+    spares: list[Binding] = field(default_factory=list)  # the warm spares': started once all are up
     logins: list[Login] = field(default_factory=list)  # the nodes'
 
 
@@ -1021,8 +1171,20 @@ def _node(
             if (parsed := _socket_endpoint(endpoint)) is not None and parsed[2] != 0:
                 where = f"{zenoh_path}: listen/endpoints {endpoint}"
                 seen.bindings.append(Binding(proc, parsed[0], parsed[1], parsed[2], where))
+                if _spare_listens(proc):
+                    seen.spares.append(Binding(proc, parsed[0], parsed[1], parsed[2], where, spare=True))
     if dep.zenoh.credentials is None or credentials is not None:  # a failed credentials file: judged above
         seen.logins.append(_login(proc, str(path), cfg, credentials))
+
+
+def _spare_listens(proc: ProcessSpec) -> bool:
+    """Whether the process's warm spare opens its zenoh session, and so its listeners, while the
+    process runs: a shadow spare (the tracker's: runtime/cli.py) does, and zenoh refuses a second
+    listener on a port (EADDRINUSE; eclipse-zenoh 1.10.2). The others open it once promoted, their
+    process gone: a session opened at once after a SIGKILL of the listener, links open, binds it."""
+    from runtime.cli import SHADOW_NODES
+
+    return proc.standby and proc.node in SHADOW_NODES
 
 
 def _clock(report: _Report, probes: Probes) -> None:
@@ -1126,7 +1288,7 @@ def preflight(
         except Exception as exc:  # a check's own fault: a row, never a traceback in place of the table
             report.add(f"{proc.name}: check", "fail", f"the preflight could not check it: {exc!r}", proc)
     _logins(report, router, seen.logins)
-    _ports(report, seen.bindings)
+    _ports(report, [*seen.bindings, *seen.spares])
     wanted = [(p.name, p.realtime_priority) for p in spec.process if p.realtime_priority is not None]
     if spec.router is not None and spec.router.realtime_priority is not None:
         wanted.insert(0, (ROUTER_NAME, spec.router.realtime_priority))
