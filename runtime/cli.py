@@ -255,11 +255,6 @@ def _preflight(spec: LaunchSpec, source: str, router: str | None = None, log_dir
 
 
 _STANDBY_SIGNALS = {signal.SIGUSR1, signal.SIGTERM, signal.SIGINT}
-# Nodes whose warm spare runs in the shadow of the active process (subscribed, unannounced, not
-# publishing) instead of waiting before its start: their state takes long to rebuild. The
-# tracker's forecasts are withheld until ATP has N_L estimates (~1 s), longer than the
-# controller's prediction timeout, so a tracker started fresh stops the vehicle.
-SHADOW_NODES = frozenset({"tracker"})
 
 
 def _wait_promotion(name: str, deployment: Deployment) -> bool:
@@ -289,6 +284,7 @@ def cmd_node(args: argparse.Namespace) -> int:
     import threading
 
     from runtime.bus.node import handle_stop_signals
+    from runtime.launch.spec import SHADOW_NODES
     from runtime.nodes import NODES
     from runtime.nodes.settings import NodeContext, load_deployment
     from runtime.registry import resolve

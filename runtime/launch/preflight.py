@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
 from runtime.errors import ConfigError
-from runtime.launch.spec import ROUTER_NAME, LaunchSpec, ProcessSpec
+from runtime.launch.spec import ROUTER_NAME, SHADOW_NODES, LaunchSpec, ProcessSpec
 from runtime.launch.supervisor import endpoint_host_port
 
 if TYPE_CHECKING:
@@ -1179,11 +1179,9 @@ def _node(
 
 def _spare_listens(proc: ProcessSpec) -> bool:
     """Whether the process's warm spare opens its zenoh session, and so its listeners, while the
-    process runs: a shadow spare (the tracker's: runtime/cli.py) does, and zenoh refuses a second
+    process runs: a shadow spare (SHADOW_NODES: the tracker's) does, and zenoh refuses a second
     listener on a port (EADDRINUSE; eclipse-zenoh 1.10.2). The others open it once promoted, their
     process gone: a session opened at once after a SIGKILL of the listener, links open, binds it."""
-    from runtime.cli import SHADOW_NODES
-
     return proc.standby and proc.node in SHADOW_NODES
 
 

@@ -39,6 +39,14 @@ class RouterSpec(Frozen):
     )
 
 
+# Nodes whose warm spare runs in the shadow of the active process (subscribed, unannounced, not
+# publishing) instead of waiting before its start: their state takes long to rebuild. The
+# tracker's forecasts are withheld until ATP has N_L estimates (~1 s), longer than the
+# controller's prediction timeout, so a tracker started fresh stops the vehicle.
+# The launch's preflight reads it too: such a spare listens on the node's ports beside it.
+SHADOW_NODES = frozenset({"tracker"})
+
+
 class ProcessSpec(Frozen):
     name: str = Field(
         pattern=r"^[A-Za-z0-9_.-]+$",

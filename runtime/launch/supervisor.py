@@ -23,7 +23,7 @@ solver), prints STANDBY_READY and waits for SIGUSR1. When the active process die
 promoted at once (no backoff, no imports) and a new spare is started `spare_delay_s` later, so
 its imports do not compete with the promoted process's start. A spare not ready yet is not
 promoted: the restart is then a cold one, as without a spare. The tracker's spare (SHADOW_NODES
-in runtime/cli.py) does more while it waits: it subscribes and runs its filter unannounced, so
+in runtime/launch/spec.py) does more while it waits: it subscribes and runs its filter unannounced, so
 that it is promoted with warm state; to the launcher it is a spare like the others.
 """
 
