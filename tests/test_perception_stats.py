@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -18,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from runtime.bus import loopback_config, open_router, open_session
 from runtime.demo import free_port
@@ -26,6 +29,7 @@ from runtime.groundstation.state import GroundState
 from runtime.messages import Detection3D, SensorDetections, VehiclePose, diag_key, encode, key_for
 from runtime.nodes import diag, perception
 from runtime.nodes.perception import BridgeAdapter, LatestMailbox, stats_doc
+from runtime.nodes.pose_history import PoseHistory
 from runtime.nodes.settings import Deployment, NodeContext, PerceptionSection
 from tests.waiting import wait_for
 
@@ -77,6 +81,46 @@ def test_the_stats_document_counts_what_the_adapter_saw():
     assert doc["frames"] == 16 and doc["outcomes"]["no_candidate"] == 12
     assert doc["unplaced"]["past_newest_pose"] == 12
     assert stats_doc(ad, mailbox)["frames"] == 17
+
+
+def test_a_frame_no_pose_places_is_told_why_without_a_second_query_of_the_poses():
+    """Every reason of `unplaced`, from the span of the poses held (`PoseHistory.span`): one
+    query of the poses per frame (before, a second one per frame no pose placed)."""
+    ad = BridgeAdapter(PerceptionSection(), clock=lambda: 100.0, mono=lambda: 0.0)
+    for t in (90.0, 91.0):
+        ad.on_pose(VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0))
+    poses, queries = ad.placer.poses, []
+    at = poses.at
+    poses.at = lambda t, max_age: queries.append(t) or at(t, max_age)  # type: ignore[method-assign]
+    for stamp in (89.0, 90.5, 91.5, 90.1):  # before the oldest, between two far off, past, placed
+        _frame(ad, stamp, DRONE)
+    assert ad.counts()["unplaced"] == {"older_than_poses": 1, "pose_gap": 1, "past_newest_pose": 1}
+    assert queries == [89.0, 90.5, 91.5, 90.1]
+
+
+def _why_by_query(poses: PoseHistory, stamp: float) -> str:
+    """The reason as the adapter told it before: a second query of the poses, without the bound."""
+    if not len(poses):
+        return "no_pose"
+    around = poses.at(stamp, math.inf)
+    if around is None:
+        return "older_than_poses"
+    return "past_newest_pose" if len(around) == 1 else "pose_gap"
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    stamps=st.lists(st.floats(0.0, 10.0), max_size=8),
+    asked=st.lists(
+        st.one_of(st.floats(-1.0, 11.0), st.sampled_from([math.nan, math.inf, -math.inf])), max_size=8
+    ),
+)
+def test_the_reasons_from_the_span_are_the_querys(stamps: list[float], asked: list[float]) -> None:
+    ad = BridgeAdapter(PerceptionSection(), clock=lambda: 100.0, mono=lambda: 0.0)
+    for t in stamps:
+        ad.placer.poses.add(VehiclePose(stamp=t, x=0.0, y=0.0, heading=0.0, speed=0.0, steering=0.0))
+    for stamp in asked + stamps:
+        assert ad._why_unplaced(stamp) == _why_by_query(ad.placer.poses, stamp), stamp
 
 
 def test_the_ground_station_takes_the_nodes_own_document():

@@ -95,6 +95,18 @@ def test_history_starts_anew_on_the_poses_of_a_clock_stepped_back():
     assert len(h) == 51
 
 
+def test_the_span_is_the_oldest_and_the_newest_stamp_held():
+    h = PoseHistory(maxlen=3)
+    assert h.span() is None
+    for k in (2, 0, 1, 3):  # out of order, bounded: 1..3 kept
+        h.add(pose(0.02 * k, seq=k))
+    assert h.span() == (T0 + 0.02, T0 + 0.06)
+    h.shift(-0.5)
+    assert h.span() == (T0 + 0.02 - 0.5, T0 + 0.06 - 0.5)
+    h.clear()
+    assert h.span() is None
+
+
 def test_history_is_bounded_and_a_repeated_stamp_replaces():
     h = PoseHistory(maxlen=3)
     for k in range(5):

@@ -5,7 +5,7 @@ moves with them at the first frame on the new clock. Left on the old clock, the 
 were the step closer together (back) or further apart (forward) than the time that passed, and
 the filter integrated that.
 
-The tracker node's frame path is driven as the node wires it (`frame_placer`, `small_steps`) on
+The tracker node's frame path is driven as the node wires it (`frame_placer`, `place_frame`) on
 one machine's clocks, through the subscriptions' stamp guards: wall = T0 + real time + the steps
 so far, monotonic = MONO0 + real time; the vehicle along x, its poses at 50 Hz delivered 1 ms
 after their stamps, the lidar's frames at 10 Hz (at 0.1 k + 0.005 s) 4 ms after theirs, a target
@@ -24,7 +24,7 @@ from runtime.geometry import Pose2D
 from runtime.messages import Detection, PayloadRejected, StampGuard, VehiclePose
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S
 from runtime.nodes.stamp_step import MIN_WALL_STEP_S, Arrival, SmallSteps, WallClockWatch
-from runtime.nodes.tracker import TrackerCore, frame_placer, small_steps
+from runtime.nodes.tracker import TrackerCore, frame_placer, place_frame
 
 T0 = 1_800_000_000.0
 MONO0 = 1000.0
@@ -72,13 +72,12 @@ def _track(steps: list[tuple[float, float]], speed: float) -> tuple[dict[int, tu
         target = np.array([speed * r + 5.0, -3.0 + r])
         z = h(target, Pose2D(speed * r, 0.0, 0.0), core.estimator.mount) + NOISE[seq]
         det = Detection.hit(wall(r), float(z[0]), float(z[1])).model_copy(update={"seq": seq})
-        placed = placer.place(det.stamp, at)
+        placed = place_frame(placer, core, det.stamp, at)
         if placed is None:
             out[seq] = ("no_pose", None, None)
             continue
         behind, ahead = core.behind_track, core.ahead_of_clock
-        small = small_steps(placer, det.stamp, at)
-        pred, finish = core.step_prediction_first(det, placed[1], seq, at, small)
+        pred, finish = core.step_prediction_first(det, placed.state, seq, at, placed.small, placed.verdict)
         est = finish()
         if core.behind_track != behind or core.ahead_of_clock != ahead:
             out[seq] = ("behind_track" if core.behind_track != behind else "ahead_of_clock", None, None)

@@ -33,10 +33,11 @@ from runtime.drivers.can.codec import COMMAND, CanCodec
 from runtime.errors import ConfigError
 from runtime.messages import ControlCommand, TargetEstimate, TargetPrediction, VehiclePose
 from runtime.nodes import pose_history
+from runtime.nodes.diag import logged_at
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import Deployment, NodeContext
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import Arrival, WallClockWatch
+from runtime.nodes.stamp_step import MIN_WALL_STEP_S, Arrival, WallClockWatch, read_clocks
 from runtime.nodes.tick_schedule import TickReason, TickSchedule
 from runtime.predictor.base import Forecast
 from runtime.safety import SpeedGovernor
@@ -76,24 +77,10 @@ def state_at(pose: VehiclePose, t: float) -> VehicleState:
 # a pose more than POSE_MAX_FUTURE_S ahead for one that never aged (0.065-0.08 s back: a standby
 # tick on the pose received just before the step). On Linux slewing moves the monotonic clock
 # with the wall clock (pose_history.FOLLOW_STEP_S): what else moves their offset between two reads
-# is the reads' skew, under 0.5 ms with `read_clocks`. From the pose history's threshold (a
-# smaller step leaves what is held up to 10 ms off, the forecast until the next prediction; at
-# 25 ms, 15-20 ms steps left the forecast off at 11 of 25 instants within a frame).
+# is the reads' skew, under 0.5 ms with `read_clocks` (runtime/nodes/stamp_step.py). From the pose
+# history's threshold (a smaller step leaves what is held up to 10 ms off, the forecast until the
+# next prediction; at 25 ms, 15-20 ms steps left the forecast off at 11 of 25 instants within a frame).
 RESTAMP_FROM_S = pose_history.FOLLOW_STEP_S
-
-
-def read_clocks(tries: int = 3) -> Arrival:
-    """Both clocks at one instant: the wall clock read between two monotonic reads, again when
-    those lie more than 1 ms apart. Why: a thread preempted between the two reads sees the clocks
-    that far apart, a step to the node, which restamps from RESTAMP_FROM_S."""
-    m0 = wall = m1 = 0.0
-    for _ in range(tries):
-        m0 = time.monotonic()
-        wall = time.time()
-        m1 = time.monotonic()
-        if m1 - m0 <= 1e-3:
-            break
-    return Arrival(0.5 * (m0 + m1), wall)
 
 
 class HeldClocks:
@@ -199,16 +186,26 @@ class HeldInputs:
         }
         self.seen: dict[str, float | None] = {"update": None, "cov": 0.0}
         self.steps = 0  # steps of the node's clock seen (diagnostics)
+        self.small_steps = 0  # of which under MIN_WALL_STEP_S
 
     def _follow(self, now: Arrival) -> None:
         """Onto now's clock: each input by its clock's move since it was stamped, the schedule by
-        the step since the previous call."""
+        the step since the previous call. Each step from MIN_WALL_STEP_S is logged; the smaller
+        ones at the 1st, 10th, 100th and every 1000th, as the tracker logs its (they add up as
+        they come, and a preempted read could fake one)."""
         restamped(self.state, self.seen, self.clocks, now)
         step = self.clocks.read(now)
         if step:
             self.schedule.shift(step)
             self.steps += 1
-            log.info("controller: the wall clock stepped by %+.3f s (%d so far): restamped", step, self.steps)
+            small = abs(step) < MIN_WALL_STEP_S
+            self.small_steps += small
+            if not small or logged_at(self.small_steps):
+                log.info(
+                    "controller: the wall clock stepped by %+.3f s (%d so far, %d of them under %g s): "
+                    "restamped",
+                    step, self.steps, self.small_steps, MIN_WALL_STEP_S,
+                )  # fmt: skip
 
     def _arrived(self, stamp: float, watch: WallClockWatch, now: Arrival) -> Arrival:
         """The clock an input stamped `stamp` and arriving at `now` was made on (`stamped_on`),

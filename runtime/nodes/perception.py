@@ -44,7 +44,7 @@ from runtime.messages import (
 from runtime.nodes import diag
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.settings import ControlSection, NodeContext, PerceptionSection, mount_of
-from runtime.nodes.stamp_step import Arrival
+from runtime.nodes.stamp_step import MIN_WALL_STEP_S, Arrival, read_clocks
 from runtime.perception.bridge import BridgeOutput, PerceptionBridge, prediction_from_estimate
 from runtime.perception.cloud import KEY as POINTS_KEY
 from runtime.perception.cloud import MAX_CLOUD_BYTES, PointCloud, decode_cloud
@@ -119,6 +119,8 @@ class BridgeAdapter:
         self.estimate: TargetEstimate | None = None
         # The poses held, following this machine's wall clock when it steps (as the tracker's).
         self.placer = FramePlacer(pose_max_age_s)
+        self.clock_steps = 0  # steps of this machine's wall clock the poses held followed
+        self.small_clock_steps = 0  # of which under MIN_WALL_STEP_S
         self.unplaced: Counter[str] = Counter()
         self.truth: TargetTruth | None = None  # the drone's own position (reacquire_cue = "truth")
         self.drops: Counter[str] = Counter()
@@ -149,7 +151,26 @@ class BridgeAdapter:
             self.placer.add(msg, self._arrival())
 
     def _arrival(self) -> Arrival:
-        return Arrival(self.mono(), self.clock())
+        """Both clocks now (`read_clocks`: a read preempted between the two is no step), the poses
+        held followed onto them."""
+        now = read_clocks(self.mono, self.clock)
+        self._log_step(self.placer.follow_clock(now))
+        return now
+
+    def _log_step(self, step: float) -> None:
+        """A step of this machine's wall clock the poses held followed: each from MIN_WALL_STEP_S,
+        the smaller ones at the 1st, 10th, 100th and every 1000th, as the tracker logs its."""
+        if not step:
+            return
+        self.clock_steps += 1
+        small = abs(step) < MIN_WALL_STEP_S
+        self.small_clock_steps += small
+        if not small or diag.logged_at(self.small_clock_steps):
+            log.info(
+                "perception: the wall clock stepped by %+.3f s (%d so far, %d of them under %g s): "
+                "the poses held moved with it",
+                step, self.clock_steps, self.small_clock_steps, MIN_WALL_STEP_S,
+            )  # fmt: skip
 
     def place(self, stamp: float) -> Pose2D | None:
         """The vehicle's pose at a frame's stamp (the caller holds `lock`): interpolated between
@@ -184,13 +205,15 @@ class BridgeAdapter:
         return None
 
     def _why_unplaced(self, stamp: float) -> str:
-        poses = self.placer.poses
-        if not len(poses):
+        """Which side of the poses held the stamp is (`place`'s reasons), from their span: no
+        second query of the poses (non-finite: older_than_poses, as PoseHistory.at answers)."""
+        span = self.placer.poses.span()
+        if span is None:
             return "no_pose"
-        around = poses.at(stamp, math.inf)  # without the bound: which side of the poses it is
-        if around is None:
+        oldest, newest = span
+        if not math.isfinite(stamp) or stamp < oldest:
             return "older_than_poses"
-        return "past_newest_pose" if len(around) == 1 else "pose_gap"
+        return "past_newest_pose" if stamp >= newest else "pose_gap"
 
     def on_truth(self, msg: TargetTruth) -> None:
         with self.lock:

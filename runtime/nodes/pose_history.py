@@ -156,6 +156,11 @@ class PoseHistory:
     def clear(self) -> None:
         self._poses.clear()
 
+    def span(self) -> tuple[float, float] | None:
+        """The oldest and the newest stamp held; None for none."""
+        poses = self._poses
+        return (poses[0].stamp, poses[-1].stamp) if poses else None
+
     def shift(self, dt: float) -> None:
         """Every pose's stamp by dt: the wall clock they were stamped on stepped (the reader's
         own, runtime/nodes/stamp_step.py). Kept as they were, a step back under CLOCK_STEP_S put
@@ -212,6 +217,8 @@ class FramePlacer:
     stamp's bounds (`WallClockWatch.lag_of`), for a frame and for a pose: a pose in flight across
     a step back of 0.05 s was held 0.05 s ahead, the newest, with the new clock's poses put below it.
     Without `lag_of` (no StampStep: the perception node) the bounds judge every step.
+    A caller that judges the frame itself (the tracker: once per frame, runtime/nodes/tracker.py
+    `place_frame`) takes the bounds' lag (`lag_by_bounds`) and places with both (`place_at`).
     """
 
     def __init__(self, max_age_s: float, lag_of: Callable[[float, Arrival], float] | None = None) -> None:
@@ -221,34 +228,49 @@ class FramePlacer:
         # The clock the poses held are stamped on (the steps it saw: `WallClockWatch.small_steps_of`).
         self.watch = WallClockWatch(FOLLOW_STEP_S)
 
-    def follow_clock(self, now: Arrival) -> None:
+    def follow_clock(self, now: Arrival) -> float:
+        """Onto now's clock: the poses held move by the step since the last call (from
+        FOLLOW_STEP_S); that step, or 0.0. Again at the same `now`, 0.0."""
         step = self.watch.step(now)
         if step:  # the poses held are stamped on the old clock
             self.poses.shift(step)
         self.watch.mark(now)
+        return step
 
-    def _own_lag(self, stamp: float, now: Arrival) -> float:
-        """The lag of a stamp made before the latest step: a step of any size for a placer without
-        `lag_of` (the perception node, which has no StampStep: a cloud in flight across a step of
-        0.5 s forward fell among the poses of 0.5 s before, 3.5 m wrong 15 m off in a turn);
-        with one, only under MIN_WALL_STEP_S (a larger one is StampStep's)."""
-        lag = self.watch.lag_of(stamp, now)
-        return lag if self._lag_of is None or abs(lag) < MIN_WALL_STEP_S else 0.0
+    def _own_lag(self, bounds_lag: float) -> float:
+        """The lag of a stamp made before the latest step, from its bounds' (`lag_by_bounds`): a
+        step of any size for a placer without `lag_of` (the perception node, which has no
+        StampStep: a cloud in flight across a step of 0.5 s forward fell among the poses of 0.5 s
+        before, 3.5 m wrong 15 m off in a turn); with one, only under MIN_WALL_STEP_S (a larger
+        one is StampStep's)."""
+        return bounds_lag if self._lag_of is None or abs(bounds_lag) < MIN_WALL_STEP_S else 0.0
+
+    def lag_by_bounds(self, stamp: float, arrived: Arrival) -> float:
+        """The clock followed to `arrived` (`follow_clock`; a frame may come first after a step),
+        how far `stamp` lies behind it by its bounds (`WallClockWatch.lag_of`)."""
+        self.follow_clock(arrived)
+        return self.watch.lag_of(stamp, arrived)
 
     def add(self, pose: VehiclePose, arrived: Arrival) -> None:
-        self.follow_clock(arrived)
-        lag = self._own_lag(pose.stamp, arrived)
+        lag = self._own_lag(self.lag_by_bounds(pose.stamp, arrived))
         self.poses.add(pose.model_copy(update={"stamp": pose.stamp + lag}) if lag else pose)
 
-    def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
-        """The poses used and the vehicle's state at the frame's instant; None when no pose is
-        within max_age_s of it (the frame cannot be placed)."""
-        self.follow_clock(arrived)  # a frame may come first after a step
-        # Its own bounds first: StampStep's lag is of the sum of the steps between two frames (two
-        # steps back of 0.09 s, a frame in flight across the second: placed 0.09 s off).
-        lag = self._own_lag(stamp, arrived)
-        if not lag and self._lag_of is not None:
-            lag = self._lag_of(stamp, arrived)
-        t = stamp + lag
+    def place_at(
+        self, stamp: float, bounds_lag: float, stamp_step_lag: float = 0.0
+    ) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
+        """The poses used and the vehicle's state at the frame's instant, stamp plus its lag: its
+        bounds' (`lag_by_bounds`, read at its arrival) first, else StampStep's; None when no pose
+        is within max_age_s of it (the frame cannot be placed). Its own bounds first: StampStep's
+        lag is of the sum of the steps between two frames (two steps back of 0.09 s, a frame in
+        flight across the second: placed 0.09 s off)."""
+        t = stamp + (self._own_lag(bounds_lag) or stamp_step_lag)
         used = self.poses.at(t, self.max_age_s)
         return None if used is None else (used, state_at(used, t))
+
+    def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
+        """`place_at` with the bounds read at `arrived` and StampStep's lag from `lag_of` (asked
+        only when the bounds give none)."""
+        bounds_lag = self.lag_by_bounds(stamp, arrived)
+        own = self._own_lag(bounds_lag)
+        lag = 0.0 if own or self._lag_of is None else self._lag_of(stamp, arrived)
+        return self.place_at(stamp, bounds_lag, lag)

@@ -41,13 +41,15 @@ track, it drops it as `behind_track`).
 its own wall clock stepped since, against the monotonic one, so that what it holds can be
 restamped onto the new clock instead of reading 3 s ahead of it (or behind) and stopping the
 vehicle for a tick.
-Pure: the arrival times are given.
+Pure: the arrival times are given; `read_clocks` is how every node reads them.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections import deque
+from collections.abc import Callable
 from typing import NamedTuple
 
 # A frame this much older than the track is of another track or another clock, not a late frame
@@ -86,6 +88,31 @@ class Arrival(NamedTuple):
 
     mono: float
     wall: float
+
+
+# A pair of reads whose monotonic reads lie further apart than this is read again (`read_clocks`).
+READ_SPAN_S = 1e-3
+
+
+def read_clocks(
+    mono: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time, tries: int = 3
+) -> Arrival:
+    """Both clocks at one instant, as every node reads an arrival: the wall clock read between two
+    monotonic reads, again when those lie more than READ_SPAN_S apart; the monotonic time is their
+    midpoint, so the pair's skew is under half that (0.5 ms). Why: a thread preempted between two
+    reads back to back sees the clocks as far apart as it waited (2-8 ms on overloaded cores, ~1e-5
+    of the reads), which the poses held and the tracker's belief follow as a step from
+    FOLLOW_STEP_S (10 ms, runtime/nodes/pose_history.py) and the controller restamps from: with a
+    12 ms preemption a pose was held 12 ms early and the frame placed with it 12 mm off at 1 m/s,
+    the belief moved there and back (docs/reliability.md "Wall clock steps")."""
+    m0 = w = m1 = 0.0
+    for _ in range(tries):
+        m0 = mono()
+        w = wall()
+        m1 = mono()
+        if m1 - m0 <= READ_SPAN_S:
+            break
+    return Arrival(0.5 * (m0 + m1), w)
 
 
 def wall_step(since: Arrival, now: Arrival, min_step_s: float = MIN_WALL_STEP_S) -> float:
@@ -154,13 +181,15 @@ class WallClockWatch:
         on_new = before.wall + step - ORDER_SLACK_S <= stamp <= now.wall + ORDER_SLACK_S
         return step if on_old and not on_new else 0.0
 
-    def small_steps_of(self, stamp: float, now: Arrival) -> SmallSteps:
+    def small_steps_of(self, stamp: float, now: Arrival, lag: float | None = None) -> SmallSteps:
         """The sum of the steps under MIN_WALL_STEP_S seen, at `now` and on the clock `stamp` was
         made on: without the latest step if that is one and the stamp is of the clock before it
-        (`lag_of`, as the FramePlacer judges it). A reader holding times on the stamps' clock (the
-        tracker's belief) follows these steps by the difference, and feeds StampStep the stamp and
-        the read less them: each step is then followed once, by this watch or by StampStep."""
-        lag = self.lag_of(stamp, now)
+        (`lag_of`, as the FramePlacer judges it; `lag`: that, if the caller has it). A reader
+        holding times on the stamps' clock (the tracker's belief) follows these steps by the
+        difference, and feeds StampStep the stamp and the read less them: each step is then
+        followed once, by this watch or by StampStep."""
+        if lag is None:
+            lag = self.lag_of(stamp, now)
         small = self._small_steps
         return SmallSteps(small - lag if abs(lag) < MIN_WALL_STEP_S else small, small)
 
@@ -174,7 +203,10 @@ class _Pending(NamedTuple):
     since: float  # the monotonic time it was seen
 
 
-class _Verdict(NamedTuple):
+class Verdict(NamedTuple):
+    """What observing a frame gives (`StampStep.judge`): the step, the frame's `lag` and `early`,
+    and the state after it."""
+
     step: float
     lag: float
     early: bool
@@ -188,7 +220,8 @@ class StampStep:
     since the previous frame (0.0 for none); after it `lag` (the frame's stamp is that far behind
     the reader's clock, stamped before its step: its instant on the reader's clock is stamp + lag)
     and `early` (the frame jumped ahead of the reader by a step the reader has not made yet).
-    `lag_of(stamp, arrival)`: the `lag` that observing the frame would give, observing nothing."""
+    `judge(stamp, arrival)`: what observing the frame would give, observing nothing (pure);
+    `lag_of(stamp, arrival)`: its `lag`."""
 
     def __init__(self, settle_s: float = SETTLE_S) -> None:
         if not (math.isfinite(settle_s) and settle_s > 0):
@@ -204,8 +237,10 @@ class StampStep:
         # largest is the least-delayed frame's
         self._offsets: deque[float] = deque(maxlen=FLOOR_FRAMES)
 
-    def observe(self, stamp: float, arrival: Arrival) -> float:
-        v = self._judge(stamp, arrival)
+    def observe(self, stamp: float, arrival: Arrival, verdict: Verdict | None = None) -> float:
+        """`verdict`: `judge(stamp, arrival)`'s, if the caller judged the frame already with nothing
+        observed since (the tracker, which judges each frame once to place it)."""
+        v = self.judge(stamp, arrival) if verdict is None else verdict
         step, self.lag, self.early, self._pending, self._jump = v.step, v.lag, v.early, v.pending, v.jump
         self._last = (stamp, arrival)
         if step:
@@ -221,13 +256,13 @@ class StampStep:
         return step
 
     def lag_of(self, stamp: float, arrival: Arrival) -> float:
-        return self._judge(stamp, arrival).lag
+        return self.judge(stamp, arrival).lag
 
-    def _judge(self, stamp: float, arrival: Arrival) -> _Verdict:
+    def judge(self, stamp: float, arrival: Arrival) -> Verdict:
         """What observing the frame gives; pure."""
         last = self._last
         if last is None:
-            return _Verdict(0.0, 0.0, False, None, 0.0)
+            return Verdict(0.0, 0.0, False, None, 0.0)
         jump = (stamp - last[0]) - (arrival.mono - last[1].mono)
         own = wall_step(last[1], arrival)
         pending = self._pending
@@ -237,14 +272,14 @@ class StampStep:
             # A sender that stepped a moment before the reader: the jump came a frame before.
             # `not ... >`: NaN is no step.
             if abs(self._jump) > MIN_WALL_STEP_S and abs(self._jump - own) <= AGREE_S:
-                return _Verdict(own, 0.0, False, None, 0.0, before=True)
+                return Verdict(own, 0.0, False, None, 0.0, before=True)
             pending = _Pending(own, last[0], last[1].mono, arrival.mono)
         elif own:
             pending = pending._replace(step=pending.step + own)  # stepped again before the stamps did
         if pending is not None:
             p = pending.step
             if not abs(p) > MIN_WALL_STEP_S:
-                return _Verdict(0.0, 0.0, False, None, 0.0)  # stepped back where it was
+                return Verdict(0.0, 0.0, False, None, 0.0)  # stepped back where it was
             # Its latency beyond the least of the last frames', if of the new clock or the old;
             # None where its instant would come before the previous frame's (frames come in
             # order), or for the old clock once a frame stamped on it would have arrived.
@@ -255,15 +290,15 @@ class StampStep:
             on_old = -shown if stamp >= last[0] - ORDER_SLACK_S and not late else None
             new = _likelier(on_new, on_old, p > 0, wide=last[1].mono == pending.mono)
             if new:
-                return _Verdict(p, 0.0, False, None, 0.0)
+                return Verdict(p, 0.0, False, None, 0.0)
             if new is None and late:
-                return _Verdict(0.0, 0.0, False, None, 0.0)  # the stamps did not follow: another clock's
-            return _Verdict(0.0, p if new is False else 0.0, False, pending, 0.0)
+                return Verdict(0.0, 0.0, False, None, 0.0)  # the stamps did not follow: another clock's
+            return Verdict(0.0, p if new is False else 0.0, False, pending, 0.0)
         # Ahead of the reader by its jump: its sender stepped forward first (no stall makes a
         # frame younger than zero on one clock; a burst after one, from a sender a few ms ahead,
         # is as many ms in the future, not LEAN_S).
         early = MIN_WALL_STEP_S < jump < math.inf and stamp - arrival.wall >= max(jump - AGREE_S, LEAN_S)
-        return _Verdict(0.0, 0.0, early, None, jump)
+        return Verdict(0.0, 0.0, early, None, jump)
 
     def _late(self, pending: _Pending, arrival: Arrival) -> bool:
         """Past the time by which every frame stamped before the step has arrived."""

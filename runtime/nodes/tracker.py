@@ -32,6 +32,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 from pydantic import ValidationError
@@ -45,7 +46,7 @@ from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
-from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, SmallSteps, StampStep
+from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, SmallSteps, StampStep, Verdict, read_clocks
 from runtime.predictor import History, make_predictor
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -147,10 +148,14 @@ class TrackerCore:
         if self.last_stamp is not None:
             self.last_stamp += dt
 
+    def judge(self, stamp: float, arrived: Arrival, small: SmallSteps) -> Verdict:
+        """StampStep's judgement of a frame before it is observed, on the clock StampStep is fed:
+        its `lag` places the frame (`place_frame`), and `step_prediction_first` observes it."""
+        return self.stamp_step.judge(*_without_small_steps(stamp, arrived, small))
+
     def lag_of(self, stamp: float, arrived: Arrival, small: SmallSteps) -> float:
-        """StampStep's `lag` of a frame before it is observed (the FramePlacer's `lag_of`), on the
-        clock StampStep is fed."""
-        return self.stamp_step.lag_of(*_without_small_steps(stamp, arrived, small))
+        """StampStep's `lag` of a frame before it is observed (the FramePlacer's `lag_of`)."""
+        return self.judge(stamp, arrived, small).lag
 
     def step(
         self, det: Detection, pose: VehiclePose | VehicleState
@@ -165,6 +170,7 @@ class TrackerCore:
         seq: int = 0,
         arrived: Arrival | None = None,
         small: SmallSteps = NO_SMALL_STEPS,
+        verdict: Verdict | None = None,
     ) -> tuple[TargetPrediction | None, Callable[[], TargetEstimate | None]]:
         """`step` for the node's hot path: the prediction, and a function that builds the estimate.
 
@@ -173,7 +179,9 @@ class TrackerCore:
         prediction's number, the publisher's next_seq in the node (then put sends it uncopied).
         `arrived`: when the detection arrived, to tell a step of the frames' clock from a gap
         (None: the stamps are taken as they come, as the lockstep loop takes them); `small`: the
-        steps under 0.1 s the poses it was placed with followed (`small_steps`; none: as before).
+        steps under 0.1 s the poses it was placed with followed (`small_steps`; none: as before);
+        `verdict`: `judge(det.stamp, arrived, small)`'s, if the caller judged the frame to place it
+        (`place_frame`: once per frame; None: judged here).
         """
         if arrived is not None:
             if small.stamp != self.small_steps_followed:
@@ -193,7 +201,7 @@ class TrackerCore:
                         small.stamp - self.small_steps_followed, det.seq, self.small_steps, small.stamp,
                     )  # fmt: skip
                 self.small_steps_followed = small.stamp
-            step = self.stamp_step.observe(*_without_small_steps(det.stamp, arrived, small))
+            step = self.stamp_step.observe(*_without_small_steps(det.stamp, arrived, small), verdict)
             if step:
                 self.shift_clock(step)
                 if not self.quiet:
@@ -334,13 +342,37 @@ def small_steps(placer: FramePlacer, stamp: float, arrived: Arrival) -> SmallSte
 
 def frame_placer(core: TrackerCore, max_age_s: float) -> FramePlacer:
     """The node's FramePlacer: a frame its own watch does not put on the poses' clock is placed by
-    StampStep's lag, on the clock StampStep is fed (`TrackerCore.lag_of`)."""
+    StampStep's lag, on the clock StampStep is fed (`TrackerCore.lag_of`; `place_frame` judges
+    the same, once)."""
 
     def lag_of(stamp: float, arrived: Arrival) -> float:
         return core.lag_of(stamp, arrived, small_steps(placer, stamp, arrived))
 
     placer = FramePlacer(max_age_s, lag_of)
     return placer
+
+
+class PlacedFrame(NamedTuple):
+    """A detection placed (`place_frame`): the poses used and the vehicle's state at its instant,
+    the steps under 0.1 s those poses followed, and StampStep's judgement of it."""
+
+    used: tuple[VehiclePose, ...]
+    state: VehicleState
+    small: SmallSteps
+    verdict: Verdict
+
+
+def place_frame(placer: FramePlacer, core: TrackerCore, stamp: float, arrived: Arrival) -> PlacedFrame | None:
+    """The node's frame path up to the step (the caller's lock held): the frame placed as
+    `placer.place` places it (`frame_placer`), judged once, and what `step_prediction_first` then
+    takes (`small`, `verdict`); None when no pose places it. Why once: through `place` and
+    `small_steps` the watch's bounds were read three times per frame and StampStep judged the
+    frame twice (for its lag, then again to observe it), the same inputs each time."""
+    bounds_lag = placer.lag_by_bounds(stamp, arrived)
+    small = placer.watch.small_steps_of(stamp, arrived, bounds_lag)
+    verdict = core.judge(stamp, arrived, small)
+    placed = placer.place_at(stamp, bounds_lag, verdict.lag)
+    return None if placed is None else PlacedFrame(*placed, small, verdict)
 
 
 def run(ctx: NodeContext) -> int:
@@ -379,7 +411,7 @@ def run(ctx: NodeContext) -> int:
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
         def on_pose(pose: VehiclePose) -> None:
-            arrived = Arrival(time.monotonic(), time.time())
+            arrived = read_clocks()  # a read preempted between the two clocks would be a step
             with lock:
                 placer.add(pose, arrived)
 
@@ -420,17 +452,18 @@ def run(ctx: NodeContext) -> int:
             return True
 
         def on_detection(det: Detection) -> None:
-            spans = Spans()
-            arrived = Arrival(time.monotonic(), spans.t_in)  # t_in: the wall clock at arrival
+            arrived = read_clocks()
+            spans = Spans(arrived.wall)  # t_in: the wall clock at arrival
             rehearsal.served()
             with lock:
                 # The pose at the frame's own instant (runtime/nodes/pose_history.py), as lockstep.
-                placed = placer.place(det.stamp, arrived)
+                placed = place_frame(placer, core, det.stamp, arrived)
                 behind, ahead = core.behind_track, core.ahead_of_clock
                 if placed is not None:
-                    used, pose = placed
-                    small = small_steps(placer, det.stamp, arrived)
-                    pred, finish = core.step_prediction_first(det, pose, pub_pred.next_seq, arrived, small)
+                    used, pose, small = placed.used, placed.state, placed.small
+                    pred, finish = core.step_prediction_first(
+                        det, pose, pub_pred.next_seq, arrived, small, placed.verdict
+                    )
                     latest.update(det=det, pose=pose, arrived=arrived, small=small)
                 behind, ahead = core.behind_track - behind, core.ahead_of_clock - ahead
             if not live.is_set():  # the shadow: state only (its drops are the active one's too)
