@@ -7,11 +7,25 @@ ugv/<id>/** from its own Zenoh session, and at the end prints and writes DIR/sum
 tracking and estimation errors against the MAVLink truth, CAN counters, per-key counts and rates,
 and the pipeline latency (perception bridge publication -> first CAN command frame computed from
 that detection, minus the deliberate wait for the control tick) and the detection age.
+
+summary.json is strict JSON: a figure without a value (a percentile of no samples, the `wait`
+stage's share) is null, never NaN, which JSON has not (Python's json wrote it, and jq, JavaScript
+and Go refused the file). The recording goes to DIR/recording.mcap, written by the ground
+station's writer (runtime/groundstation/mcapfile.py: the format of `ugv record`, which `ugv
+report` and `ugv replay` read), and to DIR/recording.jsonl (one JSON line per sample: t, key,
+payload), which scripts and tests read; clouds (sensor/points) are counted, not kept, in both.
+
+Before it starts anything, the world's deployment is checked against the lidar its scenario
+simulates, as the world node checks it (runtime/nodes/sim_calibration.py): a difference is refused
+(a ConfigError) unless `sim.allow_calibration_mismatch` opts into the experiment; then each
+difference is in the summary's `calibration_mismatch`.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
 import re
 import socket
 import threading
@@ -23,11 +37,13 @@ from typing import Any
 
 import numpy as np
 
+from runtime.groundstation.mcapfile import McapRecorder
 from runtime.groundstation.state import covered_truth
 from runtime.latency import rehearsal_report, stage_rows, stage_table, tick_report
 from runtime.launch.spec import LaunchSpec, load_launch
 from runtime.launch.supervisor import Supervisor
 
+log = logging.getLogger(__name__)
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 SIM_LAUNCH = DEPLOY / "launch" / "sim.toml"
 SIM_DEPLOYMENT = DEPLOY / "config" / "sim.toml"
@@ -159,6 +175,37 @@ class Recorder:
         return out
 
 
+def write_mcap(path: Path, rec: Recorder) -> dict[str, int]:
+    """The recorded samples as MCAP (runtime/groundstation/mcapfile.py), log time their arrival at
+    the demo's session; the counts: written, and skipped (a cloud's emptied payload, no JSON)."""
+    import runtime
+
+    meta = {"recorder": f"ugv demo (ugv-runtime {runtime.__version__})", "keys": f"ugv/{rec.vehicle_id}/**"}
+    with rec.lock:
+        samples = list(rec.samples)
+    with McapRecorder(path, meta) as mcap:
+        for t, key, data in samples:
+            mcap.write(key, data, t)
+    return {"written": mcap.written, "skipped": mcap.skipped}
+
+
+def strict_json(value: Any) -> Any:
+    """`value` with every float that is not finite (NaN: no value) as None, for strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    return value
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """summary.json: strict JSON, null where a figure has no value (the in-memory summary keeps
+    NaN there, which the command's table prints as nan)."""
+    path.write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False) + "\n")
+
+
 def _stats(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
@@ -282,6 +329,7 @@ def run_demo(
     `sensor`, `overrides`: see `write_deployment`."""
     from runtime.bus.session import open_session
     from runtime.nodes.settings import load_deployment
+    from runtime.nodes.sim_calibration import check_sim_calibration
     from runtime.scenario.model import load_scenario
 
     out = out.resolve()  # the launch file resolves relative paths against its own folder
@@ -306,7 +354,12 @@ def run_demo(
         spec, endpoint = sim_launch(deployment_path, ports, out / "logs")
     (out / "endpoint.txt").write_text(endpoint + "\n")  # for `ugv monitor --connect` (docs/groundstation.md)
     dep = load_deployment(deployment_path)
-    scenario = load_scenario(dep.resolve(dep.sim.scenario))
+    scenario_path = dep.resolve(dep.sim.scenario)
+    scenario = load_scenario(scenario_path)
+    # The world refuses it at its start too, but the launcher would only restart it until it gave up.
+    mismatches = check_sim_calibration(dep, scenario, str(deployment_path), str(scenario_path))
+    for line in mismatches:
+        log.warning("calibration-error experiment (sim.allow_calibration_mismatch): %s", line)
     duration = duration_s if duration_s is not None else scenario.duration_s
     log_lines: list[str] = []
     sup = Supervisor(spec, router_endpoint=endpoint, sink=log_lines.append)
@@ -349,8 +402,11 @@ def run_demo(
         for t, key, data in rec.samples:
             fh.write(json.dumps({"t": t, "key": key, "payload": data.decode(errors="replace")}) + "\n")
     summary = summarize(rec)
+    summary["recording"] = write_mcap(out / "recording.mcap", rec)
     summary["duration_s"] = duration
     summary["launcher_exit"] = result[0] if result else None
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if mismatches:
+        summary["calibration_mismatch"] = mismatches
+    write_summary(out / "summary.json", summary)
     (out / "launch.log").write_text("\n".join(log_lines) + "\n")
     return summary

@@ -125,14 +125,16 @@ def rehearsal_report(rows: list[dict[str, float]]) -> dict[str, dict[str, float]
     return out
 
 
-def stage_table(rows: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    """p50 / p99 / max of every stage, and each stage's share of the median pipeline."""
-    out: dict[str, dict[str, float]] = {}
+def stage_table(rows: list[dict[str, float]]) -> dict[str, dict[str, float | None]]:
+    """p50 / p99 / max of every stage, and each stage's share of the median pipeline: None for
+    `wait`, whose deliberate part the pipeline leaves out (no share: null in JSON, where NaN made
+    every demo's summary.json invalid JSON); NaN when there is no pipeline to share."""
+    out: dict[str, dict[str, float | None]] = {}
     total = float(np.median([r["pipeline"] for r in rows])) if rows else float("nan")
     for name in (*STAGES, "pipeline"):
         s = stats(r[name] for r in rows)
-        s["share_of_p50"] = s["p50"] / total if name != "wait" and total > 0 else float("nan")
-        out[name] = s
+        share = None if name == "wait" else s["p50"] / total if total > 0 else float("nan")
+        out[name] = {**s, "share_of_p50": share}
     return out
 
 

@@ -64,6 +64,31 @@ def test_summary_contract_and_sane_figures(demo_run):
         assert {"p50", "p99", "max"} <= on_disk["latency_ms"][name].keys()
 
 
+def test_the_demos_files_are_strict_json_and_a_recording_report_reads(demo_run, tmp_path):
+    """summary.json had `"share_of_p50": NaN`, which strict JSON readers refuse; the demo's one
+    recording was recording.jsonl, which `ugv report` and `ugv replay` refuse (not MCAP). Now
+    recording.mcap beside it (the ground station's writer) holds the same samples, and the report
+    of it gives the demo's own figures."""
+    from runtime.cli import main
+    from runtime.groundstation.mcapfile import read_records
+
+    out, _ = demo_run
+
+    def refuse(constant: str):
+        raise ValueError(f"not JSON: {constant}")
+
+    on_disk = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
+    assert on_disk["latency_ms"]["stages"]["wait"]["share_of_p50"] is None
+    lines = [json.loads(line) for line in (out / "recording.jsonl").read_text().splitlines()]
+    records = list(read_records(out / "recording.mcap"))
+    assert on_disk["recording"] == {"written": len(lines), "skipped": 0}  # detections: no cloud
+    assert sorted((r.t, r.key) for r in records) == sorted((d["t"], d["key"]) for d in lines)
+    assert main(["report", str(out / "recording.mcap"), "--out", str(tmp_path / "report")]) == 0
+    report = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert report["estimation_m"]["mean"] == pytest.approx(on_disk["estimation"]["mean_error_m"], rel=1e-9)
+    assert report["tracking_m"]["rmse"] == pytest.approx(on_disk["tracking"]["rms_error_m"], rel=1e-9)
+
+
 def test_the_bridge_holds_the_cpu_latency_request(demo_run):
     """The perception bridge holds it (deploy/config/sim.toml: cpu_latency.hold) where the device is
     writable, and says it is off where it is not (runtime/launch/cpu_latency.py)."""

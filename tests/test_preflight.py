@@ -53,6 +53,7 @@ READY = Probes(
     has_af_can=lambda: True,
     realtime_allowed=lambda priority: True,
     writable=lambda path: True,
+    creation_error=lambda path: None,
     device_read_write=lambda device: True,
 )
 
@@ -1188,3 +1189,85 @@ def test_nodes_with_different_logins_never_meet(tmp_path: Path) -> None:
     assert perception.status == "fail"
     assert f"user 'vehicle' is not in {other}, the dictionary of node tracker" in perception.detail
     assert "the router" not in perception.detail  # the router knows both users
+
+
+# -- the sim's calibration against the simulated lidar (runtime/nodes/sim_calibration.py) -------
+
+
+def sim_nodes(tmp_path: Path, world: Path, vehicle: Path | None = None) -> list[Check]:
+    """The preflight of a world on `world` and a perception bridge and tracker on `vehicle`."""
+    vehicle = vehicle or world
+    text = "".join(
+        f'[[process]]\nname = "{node}"\nnode = "{node}"\nconfig = "{config}"\n'
+        for node, config in (("world", world), ("perception", vehicle), ("tracker", vehicle))
+    )
+    return preflight(load_launch(write(tmp_path / "launch.toml", text)), READY)
+
+
+def test_a_calibration_that_is_not_the_simulated_lidars_fails_naming_both_files(tmp_path: Path) -> None:
+    """mount_x 0.50 where the scenario's lidar sits at 0.30: "20 checks, 0 failed", and the run's
+    estimation error 0.208 m (0.019 m matched). Likewise a ground_z_m of -0.3 against the
+    scenario's sensor_height_m 0.8."""
+    config = deployment(tmp_path, "[perception]\nmount_x = 0.5\n[perception.detector]\nground_z_m = -0.3\n")
+    (row,) = by_name(sim_nodes(tmp_path, config), "world: calibration")
+    assert row.status == "fail"
+    scenario = str(DEPLOY / "scenarios" / "paper.toml")
+    assert f"perception.mount_x = 0.5 ({config})" in row.detail
+    assert f"the scenario's lidar.mount.x = 0.3 ({scenario})" in row.detail
+    assert f"perception.detector.ground_z_m = -0.3 ({config})" in row.detail
+    assert "lidar.points.sensor_height_m = 0.8" in row.detail
+    assert row.detail.startswith("world, perception, tracker:")
+
+
+def test_the_calibration_of_the_shipped_sim_matches_and_of_a_vehicle_is_not_checked() -> None:
+    (row,) = by_name(preflight(load_launch(SIM), READY), "world: calibration")
+    assert row.status == "ok" and "world, perception, tracker" in row.detail
+    assert not [c for c in preflight(load_launch(VEHICLE), READY) if "calibration" in c.name]
+
+
+def test_each_file_the_vehicles_nodes_read_is_compared_with_the_worlds_scenario(tmp_path: Path) -> None:
+    """The world on the matching file, the perception bridge and tracker on another: that one fails."""
+    (tmp_path / "w").mkdir()
+    world = deployment(tmp_path / "w")
+    vehicle = deployment(tmp_path, "[perception]\nmount_yaw_deg = 3.0\n")
+    rows = by_name(sim_nodes(tmp_path, world, vehicle), "world: calibration")
+    assert [(r.status, r.detail.split(" (")[0].split(":")[0]) for r in rows] == [
+        ("ok", "world"),
+        ("fail", "perception, tracker"),
+    ]
+    assert f"perception.mount_yaw_deg = 3 ({vehicle})" in rows[1].detail
+
+
+def test_a_calibration_error_experiment_is_an_explicit_opt_in_and_warns(tmp_path: Path) -> None:
+    config = deployment(tmp_path, "allow_calibration_mismatch = true\n[perception]\nmount_x = 0.5\n")
+    (row,) = by_name(sim_nodes(tmp_path, config), "world: calibration")
+    assert row.status == "warn" and "calibration-error experiment" in row.detail
+    assert "perception.mount_x = 0.5" in row.detail
+
+
+def test_a_negative_seed_fails_naming_the_field(tmp_path: Path) -> None:
+    """Numpy's generator refused it in the world node at run time; the rows said only "expected
+    non-negative integer", and the other nodes' rows were ok."""
+    checks = sim_nodes(tmp_path, deployment(tmp_path, "seed = -1\n"))
+    rows = [c for c in checks if c.name.endswith(": config")]
+    assert len(rows) == 3 and all(c.status == "fail" for c in rows)
+    assert "sim.seed: Input should be greater than or equal to 0" in rows[0].detail
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="no procfs")
+def test_a_log_dir_the_launcher_cannot_make_fails_where_os_access_says_yes() -> None:
+    """As root os.access says /proc is writable, and the preflight called /proc/nope/logs ok; the
+    launch then failed making it. The launcher's mkdir decides now (made and removed again)."""
+    probes = dataclasses.replace(READY, creation_error=Probes().creation_error)  # os.access: yes, as root's
+    (logs,) = by_name(preflight(load_launch(SIM), probes, log_dir="/proc/nope/logs"), "logs")
+    assert logs.status == "fail" and "/proc/nope/logs: cannot be created" in logs.detail
+
+
+def test_a_log_dir_the_launcher_can_make_is_ok_and_left_as_it_was(tmp_path: Path) -> None:
+    probes = dataclasses.replace(READY, creation_error=Probes().creation_error)
+    (logs,) = by_name(preflight(load_launch(SIM), probes, log_dir=tmp_path / "a" / "b" / "logs"), "logs")
+    assert logs.status == "ok"
+    assert list(tmp_path.iterdir()) == []  # what it made to try is gone
+    (tmp_path / "a").write_text("")  # a file where a directory of the path should be
+    (logs,) = by_name(preflight(load_launch(SIM), probes, log_dir=tmp_path / "a" / "logs"), "logs")
+    assert logs.status == "fail" and (tmp_path / "a").read_text() == ""

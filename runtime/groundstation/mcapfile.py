@@ -14,6 +14,11 @@
 A sample that is not a JSON object cannot go on a json channel (Foxglove would reject the file):
 it is counted in `skipped` and not written.
 
+Creating: the file and the directories of its path that are missing, at once (a path that cannot
+be written fails before a recorder waits for its router); `discard` deletes what the recorder
+created, the directories too, and so does a failed start: nothing is left behind when nothing
+was recorded.
+
 Writing: chunks of CHUNK_SIZE bytes (uncompressed), so a recorder that dies without finishing
 the file (killed, power lost) loses the last seconds, not minutes. The first write error (a full
 disk) ends the recording: `error` holds it, `failed` is set, and `close()` raises RecordingError.
@@ -101,17 +106,31 @@ class McapRecorder:
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None) -> None:
         self.path = Path(path)
+        # The directories of the path this recorder made (outermost first), and whether it made the
+        # file: `discard` removes only these (never a device: /dev/null, nor an earlier directory).
+        self._made_dirs: list[Path] = []
+        self._created = False
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            missing = [d for d in self.path.parents if not d.exists()]
+            for directory in reversed(missing):
+                try:
+                    directory.mkdir()
+                except FileExistsError:
+                    if directory.is_dir():  # made meanwhile by someone else: not ours to remove
+                        continue
+                    raise
+                self._made_dirs.append(directory)
         except OSError as exc:  # e.g. a file where a directory of the path should be
+            self._remove_made()
             raise RecordingError(
                 f"{self.path}: cannot create its directory {self.path.parent}: {exc.strerror}"
             ) from None
-        # Only a file this recorder made may be deleted by `discard` (never a device: /dev/null).
-        self._created = not self.path.exists()
         try:
+            self._created = not self.path.exists()  # exists() raises too: a name the file system refuses
             self._fh: IO[bytes] = self.path.open("wb")
         except OSError as exc:
+            self._created = False
+            self._remove_made()
             raise RecordingError(f"{self.path}: cannot create the recording: {exc.strerror}") from None
         self._writer = Writer(self._fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         try:
@@ -122,6 +141,7 @@ class McapRecorder:
         except OSError as exc:
             with suppress(OSError):
                 self._fh.close()
+            self._remove_made()
             raise RecordingError(f"{self.path}: cannot write the recording: {exc.strerror}") from None
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -204,15 +224,24 @@ class McapRecorder:
             )
 
     def discard(self) -> None:
-        """Close the file, unfinished, and delete it if this recorder created it: nothing was
-        recorded (no router answered)."""
+        """Close the file, unfinished, and delete it and the directories made for it, if this
+        recorder created them: nothing was recorded (no router answered)."""
         with self._lock:
             self._closed = True
             with suppress(OSError):
                 self._fh.close()
-            if self._created and self.path.is_file():
-                with suppress(OSError):
-                    self.path.unlink()
+            self._remove_made()
+
+    def _remove_made(self) -> None:
+        """Delete the file and the directories this recorder created, innermost first; a
+        directory something else has written into meanwhile stays."""
+        if self._created and self.path.is_file():
+            with suppress(OSError):
+                self.path.unlink()
+        for directory in reversed(self._made_dirs):
+            with suppress(OSError):  # not empty: not only ours
+                directory.rmdir()
+        self._made_dirs = []
 
     def __enter__(self) -> McapRecorder:
         return self

@@ -14,7 +14,8 @@ degraded (no real-time scheduling, a clock whose synchronisation is unknown, a p
 router's `--listen`, the nodes' `--connect`; `preflight`'s router_endpoint and log_dir stand for
 `ugv launch`'s --router and --log-dir), and what they read of this computer goes through
 `Probes`, so that tests give their own. No zenoh session is opened, no kernel compiled, no
-process started.
+process started; a log directory that does not exist yet is made and removed again, as the
+launcher would make it (nothing is left behind).
 
 Beside each process's own files, what the processes need of each other: the ports they bind
 (the router's endpoints, the simulated CAN bus, the MAVLink bridge's telemetry port, a node's
@@ -23,7 +24,9 @@ once they all run, since a probe sees only what holds a port before the launch; 
 pointed at the simulated bus the launch serves; and, with zenoh's user/password auth, every
 node's login accepted by the router and by the other nodes (zenoh refuses a link silently: the
 node times out, or two nodes never meet). A probe that binds for these uses 127.0.0.1 only, and
-releases the port at once.
+releases the port at once. In simulation, the lidar each world simulates (its scenario) against
+the calibration the world, the perception bridge and the tracker read (their deployments'
+`[perception]`, runtime/nodes/sim_calibration.py): a difference is a silent calibration error.
 """
 
 from __future__ import annotations
@@ -210,6 +213,28 @@ def _writable(path: Path) -> bool:
     return os.access(path, os.W_OK | (os.X_OK if path.is_dir() else 0))
 
 
+def _creation_error(path: Path) -> str | None:
+    """Why the launcher could not make the log directory `path`, None if it could: its missing
+    directories are made as the launcher's mkdir(parents=True) makes them, checked as it checks
+    them (writable and searchable), and removed again, deepest first. os.access alone said yes
+    for root on procfs (/proc/nope/logs), where mkdir then fails."""
+    made: list[Path] = []
+    try:
+        for directory in reversed([p for p in (path, *path.parents) if not p.exists()]):
+            with contextlib.suppress(FileExistsError):  # made meanwhile by someone else: not ours
+                directory.mkdir()
+                made.append(directory)
+        if not os.access(path, os.W_OK | os.X_OK):
+            return "not writable"
+        return None
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    finally:
+        for directory in reversed(made):
+            with contextlib.suppress(OSError):  # no longer empty: something else wrote there, keep it
+                directory.rmdir()
+
+
 def _is_char_device(st: os.stat_result) -> bool:
     return stat.S_ISCHR(st.st_mode)
 
@@ -231,6 +256,8 @@ class Probes:
     has_af_can: Callable[[], bool] = _has_af_can
     realtime_allowed: Callable[[int], bool] = _realtime_allowed
     writable: Callable[[Path], bool] = _writable
+    # The log directory, as the launcher makes it: why it could not (made and removed again), or None
+    creation_error: Callable[[Path], str | None] = _creation_error
     # The MAVLink bridge's serial device: what is there (os.stat: OSError if nothing), whether it is a
     # serial port, whether this user may open it read-write
     device_stat: Callable[[str], os.stat_result] = os.stat
@@ -1106,6 +1133,8 @@ class _Seen:
     bindings: list[Binding] = field(default_factory=list)  # in the launcher's start order
     spares: list[Binding] = field(default_factory=list)  # the warm spares': started once all are up
     logins: list[Login] = field(default_factory=list)  # the nodes'
+    # Each node's deployment as loaded (its path resolved): the sim's calibration, compared once all are seen
+    deployments: list[tuple[ProcessSpec, Path, Deployment]] = field(default_factory=list)
 
 
 def _node(
@@ -1137,6 +1166,7 @@ def _node(
         report.failed(name, detail, proc)
         return
     report.add(name, "ok", f"{path}; {files}" if files else str(path))
+    seen.deployments.append((proc, path, dep))
     if proc.node in ("can_driver", "ecu"):
         _can(report, proc, path, dep.can.bus, probes, seen)
     if proc.node == "mavlink":
@@ -1185,6 +1215,53 @@ def _spare_listens(proc: ProcessSpec) -> bool:
     return proc.standby and proc.node in SHADOW_NODES
 
 
+# The nodes that read the deployment's [perception] against the simulated lidar: the bridge and the
+# tracker place what it sees with it, and the world refuses to start on a difference in its own.
+CALIBRATED_NODES = ("world", "perception", "tracker")
+
+
+def _sim_calibration(report: _Report, deployments: list[tuple[ProcessSpec, Path, Deployment]]) -> None:
+    """In simulation, each world's scenario against the [perception] of every deployment the world,
+    the perception bridge and the tracker read (runtime/nodes/sim_calibration.py): one row per world
+    and file; a difference fails, or warns with the world's sim.allow_calibration_mismatch."""
+    from runtime.nodes.sim_calibration import OPT_IN, sim_mismatches
+    from runtime.scenario.model import load_scenario
+
+    readers: dict[Path, tuple[Deployment, list[str]]] = {}
+    for proc, path, dep in deployments:
+        if proc.node in CALIBRATED_NODES:
+            readers.setdefault(path, (dep, []))[1].append(proc.name)
+    for world, world_path, world_dep in deployments:
+        if world.node != "world":
+            continue
+        scenario_path = world_dep.resolve(world_dep.sim.scenario).resolve()
+        scenario = load_scenario(scenario_path)  # loaded in the world's config row: it loads
+        allowed = world_dep.sim.allow_calibration_mismatch
+        for path, (dep, names) in readers.items():
+            name = f"{world.name}: calibration"
+            found = sim_mismatches(dep.perception, scenario, world_dep.sim.sensor)
+            who = ", ".join(names)
+            if not found:
+                report.add(name, "ok", f"{who} ({path}): [perception] as the lidar of {scenario_path}")
+                continue
+            lines = "; ".join(m.describe(str(path), str(scenario_path)) for m in found)
+            if allowed:
+                report.add(
+                    name,
+                    "warn",
+                    f"{who}: a calibration-error experiment ({OPT_IN} in {world_path}): {lines}",
+                    world,
+                )
+            else:
+                report.add(
+                    name,
+                    "fail",
+                    f"{who}: {lines}. Set them equal, or {OPT_IN} in {world_path} for a calibration-error"
+                    " experiment (the world refuses to start otherwise)",
+                    world,
+                )
+
+
 def _clock(report: _Report, probes: Probes) -> None:
     now = probes.now()
     stamp = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(now)) if now == now else str(now)
@@ -1211,13 +1288,19 @@ def _clock(report: _Report, probes: Probes) -> None:
 
 
 def _logs(report: _Report, log_dir: Path, probes: Probes) -> None:
-    """The log directory: created by the launcher before anything starts (its parents too)."""
+    """The log directory: created by the launcher before anything starts (its parents too); the
+    nearest directory that exists must be writable, and the missing ones are made and removed
+    again as the launcher would make them (`Probes.creation_error`)."""
+    why = None
     try:
         parent = next((p for p in (log_dir, *log_dir.parents) if p.exists()), None)
-        ok = parent is not None and parent.is_dir() and probes.writable(parent)
+        if parent is None or not parent.is_dir() or not probes.writable(parent):
+            why = "cannot be written"
+        elif (error := probes.creation_error(log_dir)) is not None:
+            why = f"cannot be created: {error}"
     except (OSError, ValueError):  # a NUL in the path: mkdir would raise too
-        ok = False
-    report.add("logs", "ok" if ok else "fail", f"{log_dir}" + ("" if ok else ": cannot be written"))
+        why = "cannot be written"
+    report.add("logs", "fail" if why else "ok", f"{log_dir}" + (f": {why}" if why else ""))
 
 
 def _router(
@@ -1286,6 +1369,10 @@ def preflight(
         except Exception as exc:  # a check's own fault: a row, never a traceback in place of the table
             report.add(f"{proc.name}: check", "fail", f"the preflight could not check it: {exc!r}", proc)
     _logins(report, router, seen.logins)
+    try:
+        _sim_calibration(report, seen.deployments)
+    except Exception as exc:  # as a process's: a row, never a traceback
+        report.add("calibration: check", "fail", f"the preflight could not check it: {exc!r}")
     _ports(report, [*seen.bindings, *seen.spares])
     wanted = [(p.name, p.realtime_priority) for p in spec.process if p.realtime_priority is not None]
     if spec.router is not None and spec.router.realtime_priority is not None:

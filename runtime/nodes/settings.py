@@ -39,7 +39,9 @@ class ZenohSection(Frozen):
 
 class SimSection(Frozen):
     scenario: str = Field("scenarios/paper.toml", description="the world's scenario")
-    seed: int = Field(1, description="the run's seed (same meaning as in `ugv bench paper`)")
+    # Bounded here, so that a negative seed fails at load naming sim.seed (numpy's generator
+    # refused it only in the world node, at run time: "expected non-negative integer").
+    seed: int = Field(1, ge=0, description="the run's seed (same meaning as in `ugv bench paper`)")
     epoch_wait_s: float = Field(
         45.0,
         gt=0,
@@ -57,6 +59,13 @@ class SimSection(Frozen):
     )
     start_timeout_s: float = Field(
         30.0, gt=0, description="longest wait for `start_when_up`; then the world starts anyway and warns"
+    )
+    allow_calibration_mismatch: bool = Field(
+        False,
+        description="a calibration-error experiment: `[perception]` (mount, extrinsic, ground_z_m,"
+        " min_score) may differ from the lidar the world simulates (the scenario's); the preflight warns"
+        " and the world logs each difference at its start, where they otherwise refuse it"
+        " (runtime/nodes/sim_calibration.py)",
     )
 
     @model_validator(mode="after")

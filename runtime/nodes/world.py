@@ -8,7 +8,10 @@ is not stepped). Each frame is seen from the vehicle's true pose, which the simu
 publishes on sim/vehicle_truth; the world extrapolates it to the frame's stamp. With
 `sim.sensor = "points"` the frames are point clouds (runtime.sim.pointcloud, the same schedule)
 on sensor/points instead of 3-D detections. vehicle/pose is the vehicle's localisation: the true
-pose plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`.
+pose plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`. At its start
+it refuses a deployment whose `[perception]` (the mount the tracker places detections with, the
+extrinsic, the ground, min_score) is not the lidar it simulates, unless
+`sim.allow_calibration_mismatch` opts into the experiment (runtime/nodes/sim_calibration.py).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from runtime.geometry import Pose2D, global_to_turntable
 from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose, health_key, health_keys
 from runtime.nodes.pose_history import extrapolate
 from runtime.nodes.settings import NodeContext
+from runtime.nodes.sim_calibration import SIM_DETECTION_SCORE, check_sim_calibration
 from runtime.scenario.model import load_scenario
 from runtime.sim.lidar import make_schedule, mount_of
 from runtime.sim.world import make_world
@@ -75,7 +79,13 @@ def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node, RateLimitedLog
 
     dep = ctx.deployment
-    scenario = load_scenario(dep.resolve(dep.sim.scenario))
+    scenario_path = dep.resolve(dep.sim.scenario)
+    scenario = load_scenario(scenario_path)
+    # The tracker places what this lidar sees with the deployment's [perception]: a difference is
+    # refused here (a ConfigError), or, opted into, said at every start (the experiment's log).
+    deployment = f"the deployment in {dep.source_dir}"
+    for line in check_sim_calibration(dep, scenario, deployment, str(scenario_path)):
+        log.warning("calibration-error experiment (sim.allow_calibration_mismatch): %s", line)
     seed = dep.sim.seed
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
@@ -210,7 +220,11 @@ def run(ctx: NodeContext) -> int:
                 p_t = global_to_turntable(world.drone_position(float(schedule.t[k])), pose, mount)
                 p_t = p_t + schedule.noise[k]
                 try:
-                    objects = (Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=0.9),)
+                    objects = (
+                        Detection3D(
+                            x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=SIM_DETECTION_SCORE
+                        ),
+                    )
                 except ValidationError as exc:  # beyond the sensor's range: a frame without the target
                     stale.warning("sensor/detections", f"not a valid detection: {exc.errors()[0]['msg']}")
             pub_det.put(SensorDetections(stamp=t_frame, objects=objects))
