@@ -7,6 +7,7 @@ import functools
 import json
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -106,9 +107,44 @@ def cmd_bench_paper(args: argparse.Namespace) -> int:
             f"{st['overall']['rmse_m']:.4f}",
         )
     Console().print(table)
-    print(f"wrote {args.out}/results.json, results.md and figures")
+    _print_paper_prediction(results)
+    _print_paper_tracking(results)
+    print(f"wrote {args.out}/results.json, results.md (every table, with the paper's numbers) and figures")
     print(f"wall time {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _print_paper_prediction(results: dict) -> None:
+    """Table II's RMSE at the horizon, one row per predictor (results.md has max, mean, bias)."""
+    pred = results.get("prediction")
+    if not pred:
+        return
+    table = Table(title=f"prediction, h = {pred['horizon_s']:g} s: RMSE (mm)")
+    for col in ("predictor", "disturbed", "smooth"):
+        table.add_column(col)
+    for name, st in pred.items():
+        if name != "horizon_s":
+            table.add_row(name, f"{st['disturbed']['rmse_mm']:.1f}", f"{st['smooth']['rmse_mm']:.1f}")
+    Console().print(table)
+
+
+def _print_paper_tracking(results: dict) -> None:
+    """The closed loop's error per pipeline (results.md has lateral, steering, the true-forecast floor)."""
+    trk = results.get("tracking")
+    if not trk:
+        return
+    table = Table(title="tracking (closed loop), RMS / max error (m)")
+    for col in ("pipeline", "disturbed", "smooth", "overall"):
+        table.add_column(col)
+    for name, st in trk.items():
+        table.add_row(
+            name,
+            *(
+                f"{st[s]['rms_error_m']:.4f} / {st[s]['max_error_m']:.3f}"
+                for s in ("disturbed", "smooth", "overall")
+            ),
+        )
+    Console().print(table)
 
 
 def cmd_bench_tune(args: argparse.Namespace) -> int:
@@ -133,6 +169,8 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
         raise ConfigError(f"--pipeline {args.pipeline}: tunes a pipeline's controller (--family controller)")
     if args.true_forecast and args.family != "controller":
         raise ConfigError("--true-forecast: drives the controllers' closed loops (--family controller)")
+    if args.only and args.family != "controller":  # before any bar draws (the cores check them again)
+        tune.check_names(args.only, tune.family_grids(args.family), args.family)
     with progress_bars() as make:
         if args.family == "estimator":
             result = tune.tune_estimators(
@@ -284,6 +322,7 @@ def cmd_node(args: argparse.Namespace) -> int:
     import threading
 
     from runtime.bus.node import handle_stop_signals
+    from runtime.bus.session import BusError
     from runtime.launch.spec import SHADOW_NODES
     from runtime.nodes import NODES
     from runtime.nodes.settings import NodeContext, load_deployment
@@ -311,8 +350,30 @@ def cmd_node(args: argparse.Namespace) -> int:
     from runtime.nodes.diag import start_drop_reporter
 
     start_drop_reporter(stop)  # dropped-payload counters for the ground station
-    with handle_stop_signals(stop):
-        return int(run(ctx))
+    try:
+        with handle_stop_signals(stop):
+            return int(run(ctx))
+    except BusError as exc:  # no router at the endpoints, a port taken: the cause is outside the node
+        reason = re.sub(r"\.? at \S+\.rs:\d+\.?$", "", str(exc))  # zenoh's source line: not for operators
+        print(f"ugv node {args.name}: {reason}; {_router_fix(deployment, args.connect)}", file=sys.stderr)
+        return 1
+
+
+def _router_fix(deployment: Deployment, connect: list[str] | None) -> str:
+    """Where the node looked for its router, and how to give it one."""
+    from runtime.bus.session import config_value, load_config
+
+    endpoints = list(connect or [])
+    if not endpoints:
+        try:
+            cfg = load_config(deployment.resolve(deployment.zenoh.config))
+            endpoints = list(config_value(cfg, "connect/endpoints") or [])
+        except ConfigError:  # the session opened with it, or failed on it before: nothing to add
+            pass
+    return (
+        f"the router at {', '.join(endpoints) or '(no connect endpoint)'} must be up first (`ugv launch "
+        "FILE` starts it with the nodes; alone: python -m runtime.bus.router --listen EP), or --connect EP"
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -365,11 +426,8 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
     from runtime.demo import Overrides
 
-    rehearse = None
-    if args.rehearse is not None:
-        rehearse = () if args.rehearse == "none" else tuple(n for n in args.rehearse.split(",") if n)
     hold = None if args.cpu_latency is None else args.cpu_latency == "hold"
-    overrides = Overrides(tick_schedule=args.ticks, rehearse=rehearse, cpu_latency_hold=hold)
+    overrides = Overrides(tick_schedule=args.ticks, rehearse=args.rehearse, cpu_latency_hold=hold)
     result = latency.run(args.duration, Path(args.out), overrides)
     f, fp, fq = result["zenoh_floor"], result["zenoh_floor_paced"], result["zenoh_floor_paced_polling"]
     lat = result["latency_ms"]
@@ -410,8 +468,10 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
         ]
         print(f"rehearsals (docs/latency.md): {', '.join(parts)}")
     ticks = result.get("ticks") or {}
-    if ticks.get("interval_ms"):
-        iv = ticks["interval_ms"]
+    iv = ticks.get("interval_ms") or {}
+    if "p1" not in iv and "reasons" in ticks:  # runtime/latency.py tick_report: fewer than 2 ticks
+        print(f"control ticks: too few for intervals ({sum(ticks['reasons'].values())} in the run)")
+    elif iv:
         print(
             f"control ticks: {ticks['rate_hz']:.2f} Hz, interval p1 / p50 / p99 "
             f"{iv['p1']:.1f} / {iv['p50']:.1f} / {iv['p99']:.1f} ms, by reason {ticks['reasons']}"
@@ -455,13 +515,20 @@ def cmd_bench_ticks(args: argparse.Namespace) -> int:
         f"{iv['mean']:.2f} ms; ticks {r['phase_locked']['ticks']} vs {r['fixed']['ticks']}"
     )
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
     return 0
 
 
 def cmd_bench_rejoin(args: argparse.Namespace) -> int:
     from runtime.bench.rejoin import STARTS, compare
+    from runtime.tracker_config import load_tracker
 
+    tracker = load_tracker(args.tracker)  # the file compare() reads: its pipelines, before any run
+    unknown = [p for p in args.pipelines if p not in tracker.tracking.pipelines]
+    if unknown:
+        known = ", ".join(tracker.tracking.pipelines)
+        raise ConfigError(f"--pipelines {' '.join(unknown)}: not in {tracker.source} (pipelines: {known})")
     kwargs: dict[str, object] = {"pipelines": args.pipelines}
     if args.scenario:
         kwargs["scenario_path"] = Path(args.scenario)
@@ -487,6 +554,7 @@ def cmd_bench_rejoin(args: argparse.Namespace) -> int:
         table.add_row(*cells)
     Console().print(table)
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
     return 0
 
@@ -577,20 +645,116 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     return chaos_cli.main(args)
 
 
-def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+# -- argument types ------------------------------------------------------------------------------
+# Each refuses at parsing, in argparse's one line (exit 2), what a command otherwise took and failed
+# on later: after a bench's set-up, in a worker pool, or in a node under the launcher (a crash loop).
+
+
+def _number(kind: type[int] | type[float], text: str) -> int | float:
+    try:
+        return kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not {'an integer' if kind is int else 'a number'}"
+        ) from None
+
+
+def positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
     """An argparse type: a finite number above 0 (a rate of 0 divided by zero after the bench had
-    started, a count of -5 reported -5 payloads sent and passed)."""
+    started, a count of -5 reported -5 payloads sent and passed, 0 seeds failed in the pool)."""
 
     def parse(text: str) -> int | float:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        value = _number(kind, text)
         if not (math.isfinite(value) and value > 0):
             raise argparse.ArgumentTypeError(f"{text!r} must be a finite number above 0")
         return value
 
     return parse
+
+
+def non_negative(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    """An argparse type: a finite number of 0 or more (a seed of -1: numpy refused it in the world
+    node, and the demo said only that the bench did not start)."""
+
+    def parse(text: str) -> int | float:
+        value = _number(kind, text)
+        if not (math.isfinite(value) and value >= 0):
+            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of 0 or more")
+        return value
+
+    return parse
+
+
+def _nearest_existing(path: Path) -> Path | None:
+    return next((p for p in (path, *path.parents) if p.exists()), None)
+
+
+def output_dir(text: str) -> str:
+    """An argparse type: a directory that exists or can be created (a file at the path, or in its
+    way, raised FileExistsError once the run had set up)."""
+    path = Path(text)
+    existing = _nearest_existing(path)
+    if existing is not None and not existing.is_dir():
+        what = "is a file" if existing == path else f"cannot be made: {existing} is a file"
+        raise argparse.ArgumentTypeError(f"{text!r} {what}, not a directory")
+    return text
+
+
+def output_file(text: str) -> str:
+    """An argparse type: a file to write at the end of a run (a directory at the path raised
+    IsADirectoryError after the whole run)."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, not a file")
+    existing = _nearest_existing(path.parent)
+    if existing is not None and not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be written: {existing} is a file")
+    return text
+
+
+def realtime_priority(text: str) -> int:
+    """An argparse type: a SCHED_FIFO priority (a node checked it once up: under the launcher, a
+    crash loop)."""
+    from runtime.launch.priority import MAX_PRIORITY, MIN_PRIORITY
+
+    value = _number(int, text)
+    if not MIN_PRIORITY <= value <= MAX_PRIORITY:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a SCHED_FIFO priority ({MIN_PRIORITY}..{MAX_PRIORITY})"
+        )
+    return int(value)
+
+
+def rehearsing_nodes(text: str) -> tuple[str, ...]:
+    """An argparse type for `bench latency --rehearse`: comma-separated nodes of the deployment's
+    control.rehearse, or 'none' (a wrong name failed after the bench's first 6 s, naming the
+    generated deployment file's field rather than the option)."""
+    from typing import get_args
+
+    from runtime.nodes.settings import ControlSection
+
+    (name_type, _) = get_args(ControlSection.model_fields["rehearse"].annotation)  # tuple[Literal, ...]
+    known = get_args(name_type)
+    if text == "none":
+        return ()
+    names = tuple(n for n in text.split(",") if n)
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: {'not a node that rehearses: ' + ', '.join(unknown) if unknown else 'no node'}"
+            f" (nodes: {', '.join(known)}; or 'none')"
+        )
+    return names
+
+
+def rejoin_start(text: str) -> str:
+    """An argparse type: a start of runtime/bench/rejoin.py STARTS (imported when used: `ugv --help`
+    stays light; an unknown one raised KeyError after the scenario had loaded)."""
+    from runtime.bench.rejoin import STARTS
+
+    if text not in STARTS:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a start (starts: {', '.join(STARTS)})")
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -601,8 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = bench.add_parser("paper", help="the paper's tables on a scenario, over seeds")
     p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
     p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
-    p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--seeds", type=positive(int), default=5, help="number of seeds (default 5)")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     add_set_option(p)
     p.set_defaults(func=cmd_bench_paper)
 
@@ -612,12 +776,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config", help="deployment whose [perception.detector] is used (default deploy/config/sim.toml)"
     )
-    p.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--seeds", type=positive(int), default=5, help="number of seeds (default 5)")
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_bench_perception)
 
     p = bench.add_parser("mpc", help="our MPC step beside piqp's bare solve and cvxpy, same QPs")
-    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--steps", type=positive(int), default=400)
     p.add_argument(
         "--tracker", help="tracker file whose [controller.mpc] is timed (default: the shipped one)"
     )
@@ -625,13 +789,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = bench.add_parser("predictors", help="each predictor's per-call time (median, p99)")
     p.add_argument("--tracker")
-    p.add_argument("--calls", type=int, default=2000)
+    p.add_argument("--calls", type=positive(int), default=2000)
     p.add_argument("--only", nargs="*")
     p.set_defaults(func=cmd_bench_predictors)
 
     p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of the virtual bench (default 20)")
-    p.add_argument("--out", default="runs/latency")
+    p.add_argument(
+        "--duration", type=positive(float), default=20.0, help="seconds of the virtual bench (default 20)"
+    )
+    p.add_argument("--out", type=output_dir, default="runs/latency")
     p.add_argument(
         "--ticks",
         choices=("phase_locked", "fixed"),
@@ -640,6 +806,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--rehearse",
+        type=rehearsing_nodes,
         default=None,
         metavar="NODES",
         help="comma-separated nodes that rehearse (tracker,controller,can_driver), or 'none' "
@@ -654,29 +821,34 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_bench_latency)
     p = bench.add_parser("ticks", help="tracking with fixed vs phase-locked control ticks (lockstep)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
-    p.add_argument("--json", default=None, help="also write the figures to this file")
+    p.add_argument("--seeds", type=positive(int), default=3, help="seeds 1..N (default 3)")
+    p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
     p.set_defaults(func=cmd_bench_ticks)
 
     p = bench.add_parser("rejoin", help="the closed loop started at rest off the drone (lockstep)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds 1..N (default 3)")
-    p.add_argument("--starts", nargs="*", help="start names (default: all; runtime/bench/rejoin.py STARTS)")
+    p.add_argument("--seeds", type=positive(int), default=3, help="seeds 1..N (default 3)")
+    p.add_argument(
+        "--starts",
+        nargs="*",
+        type=rejoin_start,
+        help="start names (default: all; runtime/bench/rejoin.py STARTS)",
+    )
     p.add_argument(
         "--pipelines", nargs="+", default=["mpc", "pp"], help="tracker-file pipelines (default mpc pp)"
     )
     p.add_argument("--scenario")
     p.add_argument("--tracker")
-    p.add_argument("--json", default=None, help="also write the figures to this file")
+    p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
     p.set_defaults(func=cmd_bench_rejoin)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario")
     p.add_argument("--tracker")
-    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--seeds", type=positive(int), default=5)
     p.add_argument("--family", choices=["estimator", "predictor", "controller"], default="estimator")
     p.add_argument("--only", nargs="*", help="method names (default: all with a grid)")
-    p.add_argument("--top", type=int, default=5, help="rows shown per method")
-    p.add_argument("--json", help="write the full tables here")
+    p.add_argument("--top", type=positive(int), default=5, help="rows shown per method")
+    p.add_argument("--json", type=output_file, help="write the full tables here")
     add_set_option(p)
     p.add_argument(
         "--grid",
@@ -701,9 +873,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_bench_tune)
     p = sub.add_parser("demo", help="the virtual bench end to end as separate processes")
-    p.add_argument("--duration", type=float, help="seconds (default: the scenario's duration)")
-    p.add_argument("--seed", type=int, help="the run's seed (default: the deployment's)")
-    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    p.add_argument("--duration", type=positive(float), help="seconds (default: the scenario's duration)")
+    p.add_argument("--seed", type=non_negative(int), help="the run's seed (default: the deployment's)")
+    p.add_argument("--out", type=output_dir, default="runs/demo", help="output directory (default runs/demo)")
     p.add_argument(
         "--sensor", choices=["detections", "points"], help="the lidar's output (default: detections)"
     )
@@ -721,7 +893,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--standby", action="store_true", help="a warm spare: load, then wait for SIGUSR1 (the launcher's)"
     )
     p.add_argument(
-        "--realtime", type=int, default=None, metavar="PRIO", help="SCHED_FIFO at PRIO once the node is up"
+        "--realtime",
+        type=realtime_priority,
+        default=None,
+        metavar="PRIO",
+        help="SCHED_FIFO at PRIO (1..99) once the node is up",
     )
     p.set_defaults(func=cmd_node)
 
@@ -740,20 +916,20 @@ def build_parser() -> argparse.ArgumentParser:
     chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
     chaos_sub = chaos.add_subparsers(dest="chaos", required=True)
     p = chaos_sub.add_parser("fuzz", help="N seeded malformed payloads on every key -> DIR/fuzz.json")
-    p.add_argument("--count", type=_positive(int), default=10_000)
+    p.add_argument("--count", type=positive(int), default=10_000)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--rate", type=_positive(float), default=800.0, help="payloads per second (default 800)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--rate", type=positive(float), default=800.0, help="payloads per second (default 800)")
+    p.add_argument("--out", type=output_dir, required=True)
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("faults", help="kill / pause each node, restart the router -> DIR/faults.json")
     p.add_argument("--only", nargs="*", help="node names (default: every node, then the router)")
-    p.add_argument("--pause", type=_positive(float), default=1.5, help="SIGSTOP duration, s (default 1.5)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--pause", type=positive(float), default=1.5, help="SIGSTOP duration, s (default 1.5)")
+    p.add_argument("--out", type=output_dir, required=True)
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
-    p.add_argument("--minutes", type=_positive(float), default=30.0)
-    p.add_argument("--sample", type=_positive(float), default=5.0, help="sampling period, s (default 5)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--minutes", type=positive(float), default=30.0)
+    p.add_argument("--sample", type=positive(float), default=5.0, help="sampling period, s (default 5)")
+    p.add_argument("--out", type=output_dir, required=True)
     p.set_defaults(func=cmd_chaos)
 
     from runtime.groundstation.cli import add_commands as add_groundstation_commands

@@ -9,12 +9,13 @@ tables are never measured on the seeds the parameters were picked on.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from runtime.bench.metrics import stage_masks
+from runtime.errors import ConfigError
 from runtime.estimator import TUNING_GRID, make_estimator
 from runtime.scenario.model import Scenario
 from runtime.sim.lidar import mount_of
@@ -26,6 +27,24 @@ TUNING_SEED_OFFSET = 1000  # tuning seeds: scenario.seed + 1000 + i, never used 
 
 def tuning_seeds(scenario: Scenario, n: int) -> list[int]:
     return [scenario.seed + TUNING_SEED_OFFSET + i for i in range(n)]
+
+
+def family_grids(family: str) -> Mapping[str, Any]:
+    """The shipped tuning grids of the estimators or the predictors, by method name."""
+    if family == "estimator":
+        return TUNING_GRID
+    from runtime.predictor import TUNING_GRID as PREDICTOR_GRID
+
+    return PREDICTOR_GRID
+
+
+def check_names(names: Sequence[str], grids: Mapping[str, Any], family: str) -> list[str]:
+    """`names` if each has a tuning grid; else ConfigError naming the ones that have (an unknown
+    name raised KeyError from the grid, after the tuning runs had been set up)."""
+    unknown = [n for n in names if n not in grids]
+    if unknown:
+        raise ConfigError(f"no tuning grid for {', '.join(unknown)} ({family} grids: {', '.join(grids)})")
+    return list(names)
 
 
 def grid(space: dict[str, list[Any]]) -> list[dict[str, Any]]:
@@ -41,8 +60,8 @@ def tune_estimators(
     progress: Callable[[], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """{name: {"best": params, "score": x, "stages": {...}, "table": [(params, score), ...]}}"""
+    names = check_names(names or list(TUNING_GRID), TUNING_GRID, "estimator")
     mount, noise = mount_of(scenario.lidar), tracker.sensor.noise()
-    names = list(names or TUNING_GRID)
     candidates: dict[tuple[str, int], Any] = {}
     params_of: dict[tuple[str, int], dict[str, Any]] = {}
     for name in names:
@@ -87,13 +106,12 @@ def tune_predictors(
     """Each predictor's grid, scored by the mean of its disturbed and smooth RMSE at the horizon."""
     from runtime.bench.estimation import build_estimators
     from runtime.bench.prediction import prediction_stats, run_predictions
-    from runtime.errors import ConfigError
     from runtime.predictor import TUNING_GRID as PREDICTOR_GRID
     from runtime.predictor import make_predictor
 
+    names = check_names(names or list(PREDICTOR_GRID), PREDICTOR_GRID, "predictor")
     source = tracker.prediction.source_estimator
     runs = [run_estimation(scenario, s, build_estimators(scenario, tracker, [source])) for s in seeds]
-    names = list(names or PREDICTOR_GRID)
     out: dict[str, dict[str, Any]] = {}
     for name in names:
         rows = []

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from runtime.bench.tracking import run_pipeline, tracking_stats
-from runtime.bench.tune import grid
+from runtime.bench.tune import check_names, grid
 from runtime.errors import ConfigError
 from runtime.scenario.model import Scenario
 from runtime.sim.true_future import TrueFutureKind
@@ -323,10 +323,7 @@ def tune_controllers(
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
     if pipeline is not None:
         names = pipeline_names(tracker, pipeline, names)
-    names = list(names or grids)
-    missing = [n for n in names if n not in grids]
-    if missing:
-        raise ConfigError(f"no tuning grid for {', '.join(missing)} (grids: {', '.join(grids)})")
+    names = check_names(names or list(grids), grids, "controller")
     lateral = [n for n in names if n != "cascade"]
     out: dict[str, dict[str, Any]] = {}
     if "cascade" in names:
@@ -406,6 +403,7 @@ def n_runs(
     from runtime.controller import CASCADE_GRID, TUNING_GRID
 
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
+    check_names(names, grids, "controller")  # before the bar: an unknown name raised KeyError here
     lateral = [n for n in names if n != "cascade"]
     total = sum(int(np.prod([len(v) for v in grids[n].values()])) for n in lateral)
     if "cascade" in names:

@@ -176,6 +176,9 @@ def bench_mpc(
     """Time our MPC step against piqp's bare solve and cvxpy on the same QPs; see the module doc."""
     from runtime.vehicle.params import load_vehicle
 
+    if n_steps < 1:  # no QP to time: piqp's bare pass indexed the first of none (IndexError)
+        raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+
     vehicle = vehicle or load_vehicle()
     params = params or MpcParams()
     pairs = record_inputs(vehicle, params, n_steps)

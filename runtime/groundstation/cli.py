@@ -31,7 +31,7 @@ def _link(args: argparse.Namespace, default: Path | None = None):
 def cmd_monitor(args: argparse.Namespace) -> int:
     import threading
 
-    from runtime.groundstation.monitor import dumps, run_monitor, snapshot_once
+    from runtime.groundstation.monitor import dumps, heard, run_monitor, snapshot_once
     from runtime.groundstation.rates import expected_rates
     from runtime.groundstation.state import GroundState
 
@@ -44,16 +44,23 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     state = GroundState(args.vehicle, rates, window_s=args.window, tolerance=args.tolerance)
     link = _link(args)
     if args.once:
-        snap = snapshot_once(link, state, window_s=args.window, connect_timeout_s=args.timeout)
-        if snap is None:
+        shot = snapshot_once(link, state, window_s=args.window, connect_timeout_s=args.timeout)
+        if shot is None:
             print(f"ugv monitor: no router answered within {args.timeout} s", file=sys.stderr)
             return 1
         if args.json:
-            print(dumps(snap))
+            print(dumps(shot.snapshot))
         else:
             from runtime.groundstation.monitor import render
 
-            Console().print(render(snap))
+            Console().print(render(shot.snapshot))
+        if not heard(shot.snapshot):  # printed all the same (the JSON's shape); exit 1, and who is there
+            what = "any vehicle" if args.vehicle == "*" else f"vehicle {args.vehicle}"
+            seen = (
+                f"vehicles on the bus: {', '.join(shot.on_bus)}" if shot.on_bus else "no vehicle on the bus"
+            )
+            print(f"ugv monitor: nothing from {what} within {args.window:g} s; {seen}", file=sys.stderr)
+            return 1
         return 0
     from runtime.bus.node import handle_stop_signals
 
@@ -120,16 +127,18 @@ def _connection_flags(p: argparse.ArgumentParser, default: str) -> None:
 
 
 def _bus_errors(fn):
-    """A router that never answered, an unreadable recording or a file that cannot be written
-    (the report's directory, an @FILE endpoint): one line and exit code 1."""
+    """A router that never answered, an unreadable recording, a replay's --wait-for key the
+    recording lacks or a file that cannot be written (the report's directory, an @FILE endpoint):
+    one line and exit code 1."""
 
     def wrapped(args: argparse.Namespace) -> int:
         from runtime.bus.session import BusError
         from runtime.groundstation.mcapfile import RecordingError
+        from runtime.groundstation.replay import ReplayError
 
         try:
             return fn(args)
-        except (BusError, TimeoutError, RecordingError) as exc:
+        except (BusError, TimeoutError, RecordingError, ReplayError) as exc:
             print(f"ugv {args.command}: {exc}", file=sys.stderr)
             return 1
         except OSError as exc:
@@ -140,9 +149,33 @@ def _bus_errors(fn):
     return wrapped
 
 
+def _router_host(text: str) -> str:
+    """argparse type of `secrets --host` (pki.check_host; an empty one was a traceback)."""
+    from runtime.groundstation.pki import check_host
+
+    try:
+        return check_host(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _validity_days(text: str) -> int:
+    """argparse type of `secrets --days`: 1..pki.MAX_DAYS (0 wrote an expired certificate, exit 0)."""
+    from runtime.groundstation.pki import MAX_DAYS
+
+    try:
+        days = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= days <= MAX_DAYS:
+        raise argparse.ArgumentTypeError(f"{text!r} must be within 1..{MAX_DAYS} days")
+    return days
+
+
 def add_commands(sub: Any) -> None:
     """Register the ground station's commands on `ugv`'s subparsers."""
-    from runtime.cli import vehicle_id, vehicle_id_or_all  # the command line's argument types
+    # the command line's argument types
+    from runtime.cli import non_negative, output_dir, positive, vehicle_id, vehicle_id_or_all
 
     p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
@@ -152,16 +185,26 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--config", help="the vehicle's deployment file: expected rates from its settings")
     p.add_argument("--once", action="store_true", help="print one snapshot after --window seconds")
     p.add_argument("--json", action="store_true", help="with --once: the snapshot as JSON")
-    p.add_argument("--window", type=float, default=5.0, help="rate window, s (default 5)")
-    p.add_argument("--tolerance", type=float, default=0.10, help="rate_ok tolerance, relative (default 0.10)")
-    p.add_argument("--timeout", type=float, default=10.0, help="with --once: wait this long for the router")
+    p.add_argument("--window", type=positive(float), default=5.0, help="rate window, s (default 5)")
+    p.add_argument(
+        "--tolerance",
+        type=non_negative(float),
+        default=0.10,
+        help="rate_ok tolerance, relative (default 0.10)",
+    )
+    p.add_argument(
+        "--timeout",
+        type=non_negative(float),
+        default=10.0,
+        help="with --once: wait this long for the router, s (default 10; 0: one attempt)",
+    )
     p.set_defaults(func=_bus_errors(cmd_monitor))
 
     p = sub.add_parser("record", help="record every key under ugv/** into an MCAP file")
     p.add_argument("file")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
     p.add_argument("--vehicle", default="*", type=vehicle_id_or_all, help="vehicle id, or '*' (default)")
-    p.add_argument("--duration", type=float, help="seconds (default: until Ctrl-C)")
+    p.add_argument("--duration", type=positive(float), help="seconds (default: until Ctrl-C)")
     p.set_defaults(func=_bus_errors(cmd_record))
 
     p = sub.add_parser("replay", help="publish a recording back at its recorded timing")
@@ -171,7 +214,9 @@ def add_commands(sub: Any) -> None:
         "--sensors", action="store_true", help="only the sensor-side keys (a live tracker recomputes)"
     )
     p.add_argument("--keys", nargs="*", help="only these short keys (fnmatch patterns, e.g. 'vehicle/*')")
-    p.add_argument("--speed", type=float, default=1.0, help="time factor (default 1: recorded timing)")
+    p.add_argument(
+        "--speed", type=positive(float), default=1.0, help="time factor (default 1: recorded timing)"
+    )
     p.add_argument(
         "--wait-for",
         nargs="*",
@@ -182,9 +227,15 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=_bus_errors(cmd_replay))
 
     p = sub.add_parser("secrets", help="generate a CA, the router's TLS certificate and the zenoh passwords")
-    p.add_argument("out", help="output directory (created; keys and passwords mode 600)")
-    p.add_argument("--host", action="append", required=True, help="address or name the router is reached at")
-    p.add_argument("--days", type=int, default=365, help="certificate validity (default 365)")
+    p.add_argument("out", type=output_dir, help="output directory (created; keys and passwords mode 600)")
+    p.add_argument(
+        "--host",
+        action="append",
+        required=True,
+        type=_router_host,
+        help="IP address or DNS name the router is reached at (repeatable)",
+    )
+    p.add_argument("--days", type=_validity_days, default=365, help="certificate validity (default 365)")
     p.set_defaults(func=cmd_secrets)
 
     p = sub.add_parser("report", help="paper-style figures and a summary table from a recording")

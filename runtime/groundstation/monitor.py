@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -21,7 +22,16 @@ import zenoh
 from runtime.groundstation.connect import GroundLink, open_with_retry
 from runtime.groundstation.state import GroundState
 
-__all__ = ["render", "run_monitor", "snapshot_once", "view", "watching"]
+__all__ = [
+    "OneShot",
+    "heard",
+    "render",
+    "run_monitor",
+    "snapshot_once",
+    "vehicles_on_bus",
+    "view",
+    "watching",
+]
 
 
 def _prefix(vehicle: str) -> str:
@@ -59,23 +69,49 @@ def watching(session: zenoh.Session, state: GroundState, lock: threading.Lock) -
                 s.undeclare()
 
 
+@dataclass(frozen=True)
+class OneShot:
+    """What `ugv monitor --once` saw: the snapshot and, when it heard nothing of the vehicle(s) it
+    watched, the vehicles whose nodes hold a health token on the bus (a mistyped --vehicle gave an
+    empty snapshot and no hint)."""
+
+    snapshot: dict[str, Any]
+    on_bus: tuple[str, ...] = ()
+
+
+def heard(snap: dict[str, Any]) -> bool:
+    """Whether the snapshot has anything of its vehicle(s): a node's token or a key's sample."""
+    return bool(snap["nodes"] or snap["keys"])
+
+
+def vehicles_on_bus(session: zenoh.Session, timeout_s: float = 1.0) -> tuple[str, ...]:
+    """The vehicle ids that have a node's health token (ugv/<id>/health/<node>) on the bus now."""
+    replies = session.liveliness().get("ugv/*/health/*", timeout=timeout_s)
+    return tuple(sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok}))
+
+
 def snapshot_once(
     link: GroundLink,
     state: GroundState,
     *,
     window_s: float,
     connect_timeout_s: float = 10.0,
-) -> dict[str, Any] | None:
-    """Connect, listen for `window_s`, return the snapshot (None when no router answered)."""
+) -> OneShot | None:
+    """Connect, listen for `window_s`, return the snapshot (None when no router answered); with
+    the vehicles on the bus when it heard nothing."""
+    if not (window_s >= 0 and connect_timeout_s >= 0):  # nan too: time.sleep raised after connecting
+        raise ValueError(f"window_s and connect_timeout_s must be >= 0, got {window_s}, {connect_timeout_s}")
     stop = threading.Event()
     session = open_with_retry(link, stop, deadline_s=connect_timeout_s)
     if session is None:
         return None
     lock = threading.Lock()
-    with session, watching(session, state, lock):
-        time.sleep(window_s)
-        with lock:
-            return state.snapshot(time.time())
+    with session:
+        with watching(session, state, lock):
+            time.sleep(window_s)
+            with lock:
+                snap = state.snapshot(time.time())
+        return OneShot(snap) if heard(snap) else OneShot(snap, vehicles_on_bus(session))
 
 
 # -- the live view ------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 import datetime as dt
 import ipaddress
 import os
+import re
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,12 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
-__all__ = ["Secrets", "make_secrets"]
+__all__ = ["Secrets", "check_host", "make_secrets"]
+
+# A DNS label (RFC 1123): letters, digits, inner hyphens, 1-63 characters
+_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
+_CN_MAX = 64  # X.509's upper bound on a common name (RFC 5280 ub-common-name)
+MAX_DAYS = 36_500  # a century; far more overflowed the date (OverflowError)
 
 
 @dataclass(frozen=True)
@@ -43,10 +49,31 @@ def _name(cn: str) -> x509.Name:
     return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
 
 
+def check_host(host: str) -> str:
+    """`host` if it is an IP address or a DNS name the router can be reached at; ValueError else
+    (an empty one failed in the certificate's common name, a traceback)."""
+    try:
+        ipaddress.ip_address(host)
+        return host
+    except ValueError:
+        pass
+    name = host[:-1] if host.endswith(".") else host
+    if not (0 < len(name) <= 253 and all(_LABEL.fullmatch(label) for label in name.split("."))):
+        raise ValueError(f"{host!r} is neither an IP address nor a DNS name (labels of letters, digits, '-')")
+    return host
+
+
 def make_secrets(
     out: str | Path, hosts: tuple[str, ...] = ("127.0.0.1", "localhost"), *, days: int = 2
 ) -> Secrets:
-    """Write a CA, a router certificate for `hosts` (IP addresses or DNS names) and two users."""
+    """Write a CA, a router certificate for `hosts` (IP addresses or DNS names) and two users;
+    both certificates valid for `days` (1..MAX_DAYS: 0 wrote one that had expired at once)."""
+    if not hosts:
+        raise ValueError("no host: name the address(es) the router is reached at")
+    for h in hosts:
+        check_host(h)
+    if not 1 <= days <= MAX_DAYS:
+        raise ValueError(f"days must be within 1..{MAX_DAYS}, got {days}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     now = dt.datetime.now(dt.UTC)
@@ -76,7 +103,8 @@ def make_secrets(
     key = ec.generate_private_key(ec.SECP256R1())
     cert = (
         x509.CertificateBuilder()
-        .subject_name(_name(hosts[0]))
+        # A name too long for a common name is in the SAN below all the same, where TLS clients look
+        .subject_name(_name(hosts[0] if len(hosts[0]) <= _CN_MAX else "ugv-runtime router"))
         .issuer_name(ca_name)
         .public_key(key.public_key())
         .serial_number(x509.random_serial_number())

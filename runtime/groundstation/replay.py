@@ -39,7 +39,7 @@ from runtime.groundstation.mcapfile import Record, read_records
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SENSOR_KEYS", "playable", "replay", "select"]
+__all__ = ["SENSOR_KEYS", "ReplayError", "playable", "replay", "select", "unknown_wait_for"]
 
 # What the vehicle's sensors and the bench produce, i.e. everything upstream of the tracker.
 SENSOR_KEYS: tuple[str, ...] = (
@@ -49,6 +49,17 @@ SENSOR_KEYS: tuple[str, ...] = (
     "target/truth",
     "sim/epoch",
 )
+
+
+class ReplayError(ValueError):
+    """The recording cannot be replayed as asked: a `wait_for` key it does not carry."""
+
+
+def unknown_wait_for(records: Iterable[Record], wait_for: Sequence[str]) -> list[str]:
+    """The `wait_for` short keys that no replayed (non-liveliness) record's key ends with: the
+    replay would wait for nothing on them."""
+    keys = {r.key for r in records if r.schema != "ugv.Liveliness"}
+    return [w for w in wait_for if not any(k.endswith("/" + w) for k in keys)]
 
 
 def select(records: Iterable[Record], keys: Sequence[str] | None) -> list[Record]:
@@ -110,6 +121,13 @@ def replay(
     records, skipped = playable(select(read_records(path), keys))
     if skipped:
         log.warning("%s: %d records skipped (not a key zenoh carries, or not our liveliness)", path, skipped)
+    # Each one checked, before any publisher: a typo beside a right key waited for the right one only
+    if missing := unknown_wait_for(records, wait_for):
+        shorts = sorted({r.short for r in records if r.schema != "ugv.Liveliness"})
+        diag = sum(s.startswith("diag/") for s in shorts)
+        known = ", ".join(s for s in shorts if not s.startswith("diag/")) or "none"
+        known += f"; and {diag} diag/ keys" if diag else ""
+        raise ReplayError(f"{path}: wait for {', '.join(missing)}: not among the replayed keys ({known})")
     pubs: dict[str, zenoh.Publisher] = {}
     tokens: dict[str, zenoh.LivelinessToken] = {}
     sent = lateness_ms = 0
@@ -117,8 +135,6 @@ def replay(
         if r.schema != "ugv.Liveliness" and r.key not in pubs:
             pubs[r.key] = session.declare_publisher(r.key, encoding=zenoh.Encoding.APPLICATION_JSON)
     waiting = [p for key, p in pubs.items() if any(key.endswith("/" + w) for w in wait_for)]
-    if wait_for and not waiting:
-        raise ValueError(f"none of {list(wait_for)} is in the replayed keys")
     end = time.monotonic() + wait_timeout_s
     while not all(p.matching_status.matching for p in waiting):
         if time.monotonic() > end:

@@ -20,11 +20,15 @@ import os
 
 log = logging.getLogger(__name__)
 
+# SCHED_FIFO's priorities on Linux (sched_get_priority_min / max); `ugv node --realtime` checks
+# against them at parsing, where a node that checked once up was a crash loop under the launcher.
+MIN_PRIORITY, MAX_PRIORITY = 1, 99
+
 
 def make_realtime(priority: int, who: str = "process") -> bool:
     """Move every thread of this process to SCHED_FIFO at `priority`; False (and a warning) if refused."""
-    if not 1 <= priority <= 99:
-        raise ValueError(f"realtime priority must be within 1..99, got {priority!r}")
+    if not MIN_PRIORITY <= priority <= MAX_PRIORITY:
+        raise ValueError(f"realtime priority must be within {MIN_PRIORITY}..{MAX_PRIORITY}, got {priority!r}")
     if not hasattr(os, "sched_setscheduler"):
         log.warning("%s: no SCHED_FIFO on this platform: running under the default scheduler", who)
         return False
