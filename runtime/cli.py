@@ -424,7 +424,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
-    from runtime.demo import Overrides
+    from runtime.demo import Overrides, strict_json
 
     hold = None if args.cpu_latency is None else args.cpu_latency == "hold"
     overrides = Overrides(tick_schedule=args.ticks, rehearse=args.rehearse, cpu_latency_hold=hold)
@@ -486,7 +486,10 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
             f"machine load (1 min) before / after: {load['before'][0]:.2f} / {load['after'][0]:.2f}"
             f" on {os.cpu_count()} cores"
         )
-    (Path(args.out) / "latency.json").write_text(json.dumps(result, indent=2) + "\n")
+    # strict JSON, as the demo's summary.json: null where a figure has no value (NaN is not JSON)
+    (Path(args.out) / "latency.json").write_text(
+        json.dumps(strict_json(result), indent=2, allow_nan=False) + "\n"
+    )
     print(f"targets: pipeline p50 <= 2, p99 <= 5; detection_age p99 <= {result['control_period_ms'] + 5:.0f}")
     return 0
 
@@ -715,14 +718,9 @@ def output_file(text: str) -> str:
 def realtime_priority(text: str) -> int:
     """An argparse type: a SCHED_FIFO priority (a node checked it once up: under the launcher, a
     crash loop)."""
-    from runtime.launch.priority import MAX_PRIORITY, MIN_PRIORITY
+    from runtime.launch.priority import parse_priority
 
-    value = _number(int, text)
-    if not MIN_PRIORITY <= value <= MAX_PRIORITY:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a SCHED_FIFO priority ({MIN_PRIORITY}..{MAX_PRIORITY})"
-        )
-    return int(value)
+    return parse_priority(text)
 
 
 def rehearsing_nodes(text: str) -> tuple[str, ...]:

@@ -297,3 +297,15 @@ def test_vehicles_on_bus_lists_the_health_tokens_vehicles():
         assert seen == ("ugv1", "ugv2")
         for t in tokens:
             t.undeclare()
+
+
+@pytest.mark.parametrize("prio", ["0", "100", "-3", "x"])
+def test_the_routers_realtime_priority_is_refused_at_parsing(
+    prio: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from runtime.bus import router
+
+    with pytest.raises(SystemExit) as exc:
+        router.main(["--realtime", prio])
+    assert exc.value.code == 2
+    assert "--realtime" in capsys.readouterr().err

@@ -30,6 +30,7 @@ from runtime.bus.session import (
     open_session,
 )
 from runtime.errors import ConfigError
+from runtime.launch.priority import parse_priority
 
 __all__ = ["DEFAULT_LISTEN", "main", "open_router", "run_router"]
 
@@ -96,7 +97,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--config", default=None, help="zenoh JSON5 config (default: loopback only)")
     parser.add_argument("--log-level", default="INFO")
     parser.add_argument(
-        "--realtime", type=int, default=None, metavar="PRIO", help="SCHED_FIFO at PRIO once listening"
+        "--realtime",
+        type=parse_priority,
+        default=None,
+        metavar="PRIO",
+        help="SCHED_FIFO at PRIO once listening",
     )
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")

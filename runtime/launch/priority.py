@@ -25,6 +25,23 @@ log = logging.getLogger(__name__)
 MIN_PRIORITY, MAX_PRIORITY = 1, 99
 
 
+def parse_priority(text: str) -> int:
+    """An argparse type for a `--realtime PRIO` option (`ugv node`, the router): a SCHED_FIFO
+    priority, refused at parsing in one line (a process that checked once up crash-looped under
+    the launcher)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not MIN_PRIORITY <= value <= MAX_PRIORITY:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a SCHED_FIFO priority ({MIN_PRIORITY}..{MAX_PRIORITY})"
+        )
+    return value
+
+
 def make_realtime(priority: int, who: str = "process") -> bool:
     """Move every thread of this process to SCHED_FIFO at `priority`; False (and a warning) if refused."""
     if not MIN_PRIORITY <= priority <= MAX_PRIORITY:
