@@ -12,7 +12,6 @@ import time
 from runtime.drivers.mavlink.decode import GeodeticOrigin
 from runtime.messages import SimEpoch
 from runtime.nodes.settings import NodeContext
-from runtime.nodes.world import DRONE_ALTITUDE_M
 from runtime.scenario.model import load_scenario
 from runtime.sim.drone_emulator import DroneEmulator
 from runtime.sim.world import make_world
@@ -22,7 +21,9 @@ def run(ctx: NodeContext) -> int:
     from runtime.bus.node import Node
 
     dep = ctx.deployment
-    world = make_world(load_scenario(dep.resolve(dep.sim.scenario)), dep.sim.seed)
+    scenario = load_scenario(dep.resolve(dep.sim.scenario))
+    world = make_world(scenario, dep.sim.seed)
+    altitude = scenario.lidar.points.drone_altitude_m  # above the ground, as the lidar sees it
     got = threading.Event()
     epoch = [0.0]
     with ctx.open_session() as session, Node("drone", ctx.vehicle_id, session) as node:
@@ -39,9 +40,10 @@ def run(ctx: NodeContext) -> int:
             if time.monotonic() > deadline:
                 print("no sim/epoch from the world: is it running?", flush=True)
                 return 1
+
         def position(t: float) -> tuple[float, float, float]:
             x, y = world.drone_position(started + t - epoch[0])
-            return float(x), float(y), DRONE_ALTITUDE_M
+            return float(x), float(y), altitude
 
         target = dep.mavlink.connection.replace("udpin:", "udpout:", 1)
         emu = DroneEmulator(

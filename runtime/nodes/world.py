@@ -35,7 +35,6 @@ from runtime.sim.lidar import make_schedule, mount_of
 from runtime.sim.world import make_world
 
 log = logging.getLogger(__name__)
-DRONE_ALTITUDE_M = 3.0  # the drone flies above the UGV; the bridge projects onto the ground plane
 START_DELAY_S = 1.0  # time for the other processes to connect before t = 0
 # The simulated ECU publishes the vehicle's state at 100 Hz: older than this, the physics has
 # stopped (the ECU node died or hangs), and a localisation without a vehicle to measure gives no
@@ -88,6 +87,9 @@ def run(ctx: NodeContext) -> int:
         log.warning("calibration-error experiment (sim.allow_calibration_mismatch): %s", line)
     seed = dep.sim.seed
     world = make_world(scenario, seed)
+    # The drone's height in Sigma_T, as the point clouds place it (runtime/sim/pointcloud.py): the
+    # scenario's altitude above the turntable; the bridge projects onto the ground plane.
+    drone_z = scenario.lidar.points.drone_altitude_m - scenario.lidar.points.sensor_height_m
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
     start = scenario.vehicle.start
@@ -221,9 +223,7 @@ def run(ctx: NodeContext) -> int:
                 p_t = p_t + schedule.noise[k]
                 try:
                     objects = (
-                        Detection3D(
-                            x=float(p_t[0]), y=float(p_t[1]), z=DRONE_ALTITUDE_M, score=SIM_DETECTION_SCORE
-                        ),
+                        Detection3D(x=float(p_t[0]), y=float(p_t[1]), z=drone_z, score=SIM_DETECTION_SCORE),
                     )
                 except ValidationError as exc:  # beyond the sensor's range: a frame without the target
                     stale.warning("sensor/detections", f"not a valid detection: {exc.errors()[0]['msg']}")
