@@ -234,3 +234,9 @@ def test_a_track_beyond_what_a_machine_holds_is_a_config_error(overrides: dict, 
     with pytest.raises(ConfigError, match=says):
         build_track(load_scenario(None, overrides))
     assert build_track(load_scenario(None, {"track.kind": "figure_eight", "track.radius_m": 0.1})).t.size > 0
+
+
+def test_a_negative_seed_is_refused_naming_the_field() -> None:
+    # numpy's generator refused it only when a bench or the world drew from it
+    with pytest.raises(ConfigError, match=r"(?s)paper\.toml.*seed: Input should be greater"):
+        load_scenario(None, {"seed": -1})

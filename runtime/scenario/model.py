@@ -186,7 +186,7 @@ class VehicleSpec(Frozen):
 class Scenario(Frozen):
     name: str
     duration_s: PositiveFloat
-    seed: int = Field(0, description="base seed; bench runs use seed, seed+1, ...")
+    seed: int = Field(0, ge=0, description="base seed; bench runs use seed, seed+1, ...")
     track: TrackSpec
     stages: list[Stage] = Field(default_factory=list)
     stage_blend: Literal["crossfade", "glide"] = Field(
