@@ -491,3 +491,73 @@ def test_a_voxel_too_fine_for_the_cell_keys_is_a_config_error():
     DetectorConfig(cluster_eps_m=0.01, max_range_m=500.0)  # 5e4 cells per axis: the keys hold 1e6
     with pytest.raises(ValidationError, match="cluster_eps_m"):
         DetectorConfig(cluster_eps_m=1e-5)
+
+
+# -- a cluster's position: strays left out -------------------------------------------------------
+
+
+def quadrotor(rng, centre, n=80, span=0.35, height=0.10):
+    """n returns on a quadrotor's cross of arms (as runtime.sim.pointcloud draws them), float32."""
+    arm = rng.integers(0, 4, n)
+    along = rng.uniform(0.0, 0.5 * span, n)
+    angle = math.pi / 4 + arm * (math.pi / 2)
+    p = np.column_stack([along * np.cos(angle), along * np.sin(angle), rng.uniform(-0.5, 0.5, n) * height])
+    return (p + np.asarray(centre)).astype(np.float32)
+
+
+def old_centre(points):
+    """The position before strays were left out: the mean of the centroid and the box centre."""
+    p = np.asarray(points, dtype=np.float64)
+    return 0.5 * (0.5 * (p.min(axis=0) + p.max(axis=0)) + p.sum(axis=0) / len(p))
+
+
+def test_a_stray_return_joined_to_the_drone_does_not_move_its_position():
+    """A spurious return in a voxel touching the drone's (the paper scenario's dust: 300 a frame)
+    joins its cluster; the box reached out to it and the detection moved 0.05-0.18 m (in 2 % of
+    the lockstep chain's frames), enough for the tracker to re-initialise (tests/test_points_reinit.py)."""
+    rng = np.random.default_rng(21)
+    drone = quadrotor(rng, (0.2, 0.1, 2.2))
+    alone = find_candidates(drone, CFG)
+    for offset in ([0.4, 0.3, 0.1], [-0.45, 0.0, -0.05], [0.0, -0.5, 0.0]):
+        stray = np.array([[0.2, 0.1, 2.2]]) + np.array([offset])
+        joined = find_candidates(np.vstack([drone, stray.astype(np.float32)]), CFG)
+        assert len(joined) == 1 and joined.counts[0] == len(drone) + 1  # one cluster, the stray in it
+        assert float(np.hypot(*(old_centre(np.vstack([drone, stray]))[:2] - alone.centers[0, :2]))) > 0.05
+        assert float(np.hypot(*(joined.centers[0, :2] - alone.centers[0, :2]))) < 0.005
+        assert joined.extents[0] > 0.4  # the shape tests still see every return
+
+
+def test_a_cluster_without_strays_keeps_its_position_exactly():
+    rng = np.random.default_rng(22)
+    dense, sparse = quadrotor(rng, (0.2, 0.1, 2.2)), quadrotor(rng, (6.0, -3.0, 2.2), n=5)
+    sparse[0, :2] += 0.3  # a far return of 5: too few to tell a stray from the target's own spread
+    cands = find_candidates(np.vstack([dense, sparse]), CFG)
+    assert len(cands) == 2
+    got = sorted(map(tuple, cands.centers))
+    want = sorted(map(tuple, (old_centre(dense), old_centre(sparse))))
+    np.testing.assert_array_equal(got, want)  # bit for bit: the frames without a stray do not move
+
+
+def test_strays_are_told_at_the_rate_the_test_promises():
+    """Returns spread evenly (a target filling its silhouette): each end of each axis is taken for a
+    stray with probability gap_p, whatever the number of returns; gap_p = 0 takes none."""
+    from runtime.perception.detector import STRAY_MIN_RETURNS, stray_returns
+
+    def told(pts, n, gap_p):
+        starts = np.arange(len(pts) // n) * n
+        lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+        return stray_returns(pts, starts, lo, hi, gap_p)
+
+    rng = np.random.default_rng(23)
+    clusters, gap_p = 20_000, 0.01
+    for n in (STRAY_MIN_RETURNS, 30, 200):
+        pts = rng.uniform([0.0, 0.0, 0.0], [0.25, 0.25, 0.1], (clusters * n, 3))
+        expected = 4 * clusters * gap_p  # two ends of two axes (one return may be told twice: rare)
+        assert 0.85 * expected < int(told(pts, n, gap_p).sum()) < 1.15 * expected, n
+        assert not told(pts, n, 0.0).any()
+    few = rng.uniform(0.0, 0.25, (STRAY_MIN_RETURNS - 1, 3))
+    few[0, 0] = 10.0  # far out, but among too few returns to be judged
+    assert not told(few, len(few), gap_p).any()
+    # Two returns at one extreme: neither is told a stray, and no cluster is emptied
+    two_valued = np.repeat([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0]], STRAY_MIN_RETURNS, axis=0)
+    assert not told(two_valued, len(two_valued), gap_p).any()

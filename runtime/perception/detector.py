@@ -9,7 +9,10 @@ Steps (docs/perception.md, "Detector"), each vectorised over the frame:
    the M band points, independent of how dense a cluster is (a k-d tree's pair query explodes on
    a dense canopy);
 4. target-like clusters: few enough points, small extent, not cut by the band's floor (a pole or
-   a tree trunk rising from the ground is cut there and so rejected).
+   a tree trunk rising from the ground is cut there and so rejected);
+5. each one's position from its returns less its strays (`stray_returns`): a spurious return that
+   a touching voxel joined to the target's cluster moved the box's side, and the position, by up
+   to half its distance.
 Selection among the candidates (gating against the tracker's prediction) is `runtime.perception.target`.
 """
 
@@ -32,6 +35,10 @@ _BIAS = 1 << (_BITS - 1)
 # coordinates, so a column's cells are key + offset + (0, 1, 2), offset taken at dz = -1.
 _FORWARD_COLUMNS = np.array([(0, 1), (1, -1), (1, 0), (1, 1)], dtype=np.int64)
 _COLUMN_OFFSETS = (_FORWARD_COLUMNS[:, 0] << (2 * _BITS)) + (_FORWARD_COLUMNS[:, 1] << _BITS) - 1
+# Fewer returns than this: none is told a stray. A target seen with a few returns (the paper's
+# drone gives ~4 at 10 m) leaves wide gaps of its own, so only a far stray would pass the test:
+# the tracker's gate is the better judge of such a frame.
+STRAY_MIN_RETURNS = 6
 
 
 class DetectorConfig(Frozen):
@@ -61,6 +68,15 @@ class DetectorConfig(Frozen):
         ge=0,
         allow_inf_nan=False,
         description="a cluster reaching this close to the band floor rises from the ground: rejected, m",
+    )
+    stray_gap_p: float = Field(
+        0.001,
+        ge=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="a cluster's outermost return along x or y is a stray (dust, multipath), left out of"
+        " its position, when returns spread evenly over the rest would leave a gap that wide with less"
+        " than this probability (0: none is; docs/perception.md)",
     )
     gate_m: float = Field(0.5, gt=0, allow_inf_nan=False, description="gate radius around the prediction, m")
     gate_sigma: float = Field(
@@ -148,6 +164,42 @@ def voxel_clusters(points: np.ndarray, eps: float) -> np.ndarray:
     return cell_labels(uniq, _COLUMN_OFFSETS)[inverse.ravel()]
 
 
+def stray_returns(
+    points: np.ndarray, starts: np.ndarray, lo: np.ndarray, hi: np.ndarray, gap_p: float
+) -> np.ndarray:
+    """(M,) True for the returns that are no part of their cluster's target: `points` (M, 3) grouped
+    by cluster, each from `starts`, with its box `lo`, `hi` (K, 3); a cluster of fewer than
+    STRAY_MIN_RETURNS has none.
+
+    Per cluster and planar axis, each outermost return is tested against the rest: n returns
+    spread evenly over a width leave a gap g at one end beyond the width w of the others with
+    probability (1 + g / w)^-(n - 2) (the spacings of uniform points are exchangeable: the end
+    gap's share of the n - 1 gaps is Beta(1, n - 2)); below `gap_p` the outermost one is a stray.
+    A target's returns fill its silhouette, so its own end gaps are about one spacing: 80 returns
+    over 0.25 m leave ~3 mm, and at p = 0.001 a gap must exceed 0.09 w (~2 cm) to be a stray; 8
+    returns, 2.2 w; 6, 4.6 w. A spurious return that a touching voxel joined to the cluster lies
+    0.1-0.6 m out. One per end and axis (two at the same extreme: neither), so a tested cluster
+    keeps at least 2 returns; a second stray beyond the same end is left in.
+    """
+    counts = np.diff(np.r_[starts, points.shape[0]])
+    tested = counts >= STRAY_MIN_RETURNS
+    if gap_p <= 0.0 or not tested.any():
+        return np.zeros(points.shape[0], dtype=bool)
+    # Min and max reduced again without the outermost: the second smallest and largest per axis
+    xy, lo, hi = points[:, :2], lo[:, :2], hi[:, :2]
+    at_lo, at_hi = xy == np.repeat(lo, counts, axis=0), xy == np.repeat(hi, counts, axis=0)
+    lo2 = np.minimum.reduceat(np.where(at_lo, np.inf, xy), starts, axis=0)
+    hi2 = np.maximum.reduceat(np.where(at_hi, -np.inf, xy), starts, axis=0)
+    # The gap beyond which an end return is a stray, as a multiple of the rest's width
+    ratio = (gap_p ** (-1.0 / np.maximum(counts - 2.0, 1.0)) - 1.0)[:, None]
+    single_lo = tested[:, None] & (np.add.reduceat(at_lo, starts, axis=0) == 1)
+    single_hi = tested[:, None] & (np.add.reduceat(at_hi, starts, axis=0) == 1)
+    stray_lo = single_lo & (lo2 - lo > ratio * (hi - lo2))
+    stray_hi = single_hi & (hi - hi2 > ratio * (hi2 - lo))
+    stray = (at_lo & np.repeat(stray_lo, counts, axis=0)) | (at_hi & np.repeat(stray_hi, counts, axis=0))
+    return stray.any(axis=1)
+
+
 def warm_detector() -> None:
     """Compile (or load) the clustering kernel now: a node must not stall on its first cloud."""
     voxel_clusters(np.zeros((2, 3), dtype=np.float32), 0.3)
@@ -196,7 +248,25 @@ def find_candidates(points: np.ndarray, cfg: DetectorConfig) -> Candidates:
     counts = np.diff(np.r_[starts, sorted_lab.size])
     lo = np.minimum.reduceat(sorted_pts, starts, axis=0)
     hi = np.maximum.reduceat(sorted_pts, starts, axis=0)
-    centers = 0.5 * (0.5 * (lo + hi) + np.add.reduceat(sorted_pts, starts, axis=0) / counts[:, None])
+    # The shape tests (extent, floor) take every return; the position leaves the strays out.
     extents = (hi - lo).max(axis=1)
     ok = (extents <= cfg.max_extent_m) & (lo[:, 2] >= floor + cfg.floor_margin_m)
-    return Candidates(centers[ok], counts[ok], extents[ok], n, n_nonfinite, band.shape[0], n_clusters)
+    if not ok.any():
+        return Candidates(
+            np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros(0), n, n_nonfinite, band.shape[0], n_clusters
+        )
+    # Only the target-like clusters' returns, in the same order: their sums are the same
+    rows = np.repeat(ok, counts)
+    pts, lab, counts, lo, hi = sorted_pts[rows], sorted_lab[rows], counts[ok], lo[ok], hi[ok]
+    starts = np.r_[0, np.cumsum(counts[:-1])]
+    stray = stray_returns(pts, starts, lo, hi, cfg.stray_gap_p)
+    kept, kept_starts, kept_counts = pts, starts, counts
+    if stray.any():  # at most 4 of a tested cluster's >= STRAY_MIN_RETURNS: none empties
+        kept, kept_lab = pts[~stray], lab[~stray]
+        kept_starts = np.flatnonzero(np.r_[True, kept_lab[1:] != kept_lab[:-1]])
+        kept_counts = np.diff(np.r_[kept_starts, kept_lab.size])
+        lo = np.minimum.reduceat(kept, kept_starts, axis=0)
+        hi = np.maximum.reduceat(kept, kept_starts, axis=0)
+    centroids = np.add.reduceat(kept, kept_starts, axis=0) / kept_counts[:, None]
+    centers = 0.5 * (0.5 * (lo + hi) + centroids)
+    return Candidates(centers, counts, extents[ok], n, n_nonfinite, band.shape[0], n_clusters)
