@@ -84,3 +84,21 @@ def test_the_command_prints_and_writes_the_figures(tmp_path, capsys) -> None:
     assert r["seeds"] == [1] and set(r["starts"]) == {"beside"}
     f = r["starts"]["beside"]["pp"]
     assert f["joined"] == 1 and 2.0 < f["join_s_mean"] < 20.0 and len(f["runs"]) == 1
+
+
+def test_the_mpc_turns_round_towards_the_path_it_faces_away_from() -> None:
+    """ahead_facing_back (8 m ahead of the drone, 4 m to its left, facing back), tuning seed 1001:
+    the MPC turned round the smaller angle, away from the path, came out of the turn 6.4 m off it
+    and joined after 14.4 s (Pure Pursuit, turning towards the goal's side: 10.9 s). Turning round
+    whichever way is estimated to join sooner (`controller.mpc.turn_round`, session 21): 10.4 s."""
+    new = compare([1001], starts=["ahead_facing_back"], pipelines=["mpc"])["starts"]["ahead_facing_back"][
+        "mpc"
+    ]
+    assert new["joined"] == 1 and new["join_s_max"] < 11.5, new
+    old = compare(
+        [1001],
+        starts=["ahead_facing_back"],
+        pipelines=["mpc"],
+        tracker_overrides={"controller.mpc.turn_round": False},
+    )["starts"]["ahead_facing_back"]["mpc"]
+    assert old["join_s_max"] > 13.5, old  # the case is one the choice decides

@@ -710,3 +710,100 @@ def test_a_gap_beyond_the_horizons_reach_is_closed_without_turning_past_the_path
     past_whole, joined_whole = _turned_past(closed_loop(whole, line(1.0), vp, 25.0, start=start, speed=0.0))
     assert past_whole > 0.5 * math.pi + 0.2, "the whole gap no longer turns it past the path: not the case"
     assert 0.0 < joined < joined_whole - 1.0, (joined, joined_whole)
+
+
+def _turned_round(run) -> dict[str, float]:
+    """The largest |y| (off the line y = 0), the lateral offset when the heading first came within
+    0.35 rad of the line's direction, the sense of the turn over its first 2 s (+1 left), and the
+    time from which the error stays below 0.5 m."""
+    y = np.array([s.y for s in run.states])
+    h = np.unwrap([s.heading for s in run.states])
+    aligned = int(np.argmax(np.abs(np.remainder(h + math.pi, math.tau) - math.pi) < 0.35))
+    off = np.nonzero(run.errors > 0.5)[0]
+    return {
+        "most_off": float(np.abs(y).max()),
+        "off_when_aligned": float(abs(y[aligned])),
+        "sense": float(np.sign(h[40] - h[0])),
+        "joined": float(run.t[off[-1]]) if off.size else 0.0,
+    }
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_a_vehicle_facing_back_away_from_the_path_turns_round_towards_it(
+    vp: VehicleParams, tracker, side: float
+) -> None:
+    """At rest 3 m beside a line target (1 m/s), level with it, facing back and 0.3 rad away from
+    the line: the shipped MPC turns round the larger angle, towards the line, and comes out of the
+    turn on it. The smaller angle (the wrapped heading error's, `turn_round` off, as until session
+    21) first carried it away: out of the turn 5.2 m off the line, joined 1.3 s later (`ugv bench
+    rejoin` near_oblique / ahead_facing_back: 4.3-6.4 m off, joined up to 3.7 s after Pure Pursuit)."""
+    params = tracker.controller["mpc"]
+    start = (0.0, 3.0 * side, side * (math.pi - 0.3))
+    mpc = make_controller("mpc", params, vp)
+    new = _turned_round(closed_loop(mpc, line(1.0), vp, 20.0, start=start, speed=0.0))
+    assert new["sense"] == side, new  # towards the line: left when left of it and facing back-left
+    assert new["most_off"] < 3.2 and new["off_when_aligned"] < 0.5, new
+    old_mpc = make_controller("mpc", {**params, "turn_round": False}, vp)
+    old = _turned_round(closed_loop(old_mpc, line(1.0), vp, 20.0, start=start, speed=0.0))
+    assert old["most_off"] > 5.0 and old["sense"] == -side, old  # the case is one the rule decides
+    assert new["joined"] < old["joined"] - 1.0, (new, old)
+
+
+def test_a_vehicle_far_behind_the_target_turns_round_the_smaller_angle(vp: VehicleParams, tracker) -> None:
+    """3 m behind the target instead of level with it (facing back and away, 3 m beside): the
+    lateral gap closes while the vehicle catches up, and the larger angle's longer turn, facing
+    away, would add to the along-track gap: the estimate keeps the smaller angle, the same run."""
+    params = tracker.controller["mpc"]
+    start = (-3.0, 3.0, math.pi - 0.3)
+    runs = [
+        closed_loop(make_controller("mpc", {**params, "turn_round": on}, vp), line(1.0), vp, 12.0, start, 0.0)
+        for on in (True, False)
+    ]
+    assert np.array_equal(runs[0].errors, runs[1].errors)
+    assert _turned_round(runs[0])["sense"] == -1.0
+
+
+def test_near_dead_behind_the_turn_keeps_the_way_the_wheels_point(vp: VehicleParams, tracker) -> None:
+    """On the line 5 m behind the target, facing dead back, with a forecast whose direction
+    jitters by +-0.05 rad from frame to frame: the wrapped heading error's sign flips with it, and
+    without the band the plan's turn flipped too (the command changed sign 30 times, the vehicle
+    turned round 1.1 s later; `ugv bench rejoin` behind_facing_away drove straight away from the
+    drone for over a second at up to 2.5 m/s). The shipped MPC keeps turning the way it set off."""
+    params = tracker.controller["mpc"]
+
+    def turn_round(on: bool) -> tuple[int, float]:
+        mpc = make_controller("mpc", params if on else {**params, "turn_round": False}, vp)
+        sim = VehicleSim(vp, VehicleState(0.0, -5.0, 0.0, math.pi, 0.0, 0.0))
+        state, steer, heading = sim.state, [], []
+        for k in range(120):
+            out = mpc.step(state, line(1.0, heading=0.05 if k % 2 else -0.05)(state.t))
+            state = sim.step(out.command, mpc.params.dt)
+            steer.append(out.command.steer)
+            heading.append(abs(math.remainder(state.heading, math.tau)))
+        aligned = int(np.argmax(np.array(heading) < 0.35))
+        flips = int(np.count_nonzero(np.diff(np.sign(steer[:aligned]))))
+        return flips, (aligned + 1) * mpc.params.dt
+
+    flips, aligned = turn_round(True)
+    assert flips <= 1 and aligned < 3.2, (flips, aligned)
+    flips_off, aligned_off = turn_round(False)
+    assert flips_off > 10 and aligned_off > aligned + 0.8, (flips_off, aligned_off, aligned)
+
+
+@pytest.mark.parametrize(
+    ("model", "nominal"), [("kinematic", "path"), ("dynamic", "path"), ("kinematic", "arc")]
+)
+def test_the_turn_round_is_reported_and_costs_nothing_near_the_path(
+    vp: VehicleParams, tracker, model: str, nominal: str
+) -> None:
+    """`heading_planned` is in the diagnostics only on a step that turns the larger angle (facing
+    back 3 m beside the line), on the fused kernel's path and the piecewise one alike; on a line
+    followed from close (the paper's runs) never."""
+    params = {**tracker.controller["mpc"], "model": model, "nominal": nominal}
+    mpc = make_controller("mpc", params, vp)
+    out = mpc.step(VehicleState(0.0, 0.0, 3.0, math.pi - 0.3, 1.0, 0.0), line(1.0)(0.0))
+    assert out.diagnostics["heading_error"] == pytest.approx(math.pi - 0.3)
+    assert out.diagnostics["heading_planned"] == pytest.approx(math.pi - 0.3 - math.tau)
+    assert out.command.steer > 0.0  # left, towards the line
+    run = closed_loop(make_controller("mpc", params, vp), line(1.0), vp, 10.0, start=(0.0, 0.5, 0.4))
+    assert all("heading_planned" not in o.diagnostics for o in run.outputs)

@@ -13,7 +13,7 @@ straight on, 64 m off in 36 s, from a target behind it (docs/control.md "Pure Pu
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -89,9 +89,11 @@ def compare(
     pipelines: Sequence[str] = ("mpc", "pp"),
     scenario_path: Path = DEPLOY / "scenarios" / "paper.toml",
     tracker_path: Path = DEPLOY / "tracker.toml",
+    tracker_overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """`tracker_overrides`: dotted keys set in the tracker file before validation (`load_tracker`)."""
     scenario = load_scenario(scenario_path)
-    tracker = load_tracker(tracker_path)
+    tracker = load_tracker(tracker_path, tracker_overrides)
     hover = scenario.track.hold_s  # the drone starts moving here: the clock of every figure
     out: dict[str, Any] = {"seeds": list(seeds), "join_m": JOIN_M, "from_s": hover, "starts": {}}
     for name in starts:

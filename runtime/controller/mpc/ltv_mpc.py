@@ -30,7 +30,9 @@ cascade_kernel: one control step is ~60 small-array operations, each a cold nump
 Beyond Eq. 20, on by default: a lateral error larger than `approach_heading` x the horizon's
 distance is planned with that much (the linear model's e_y' = v e_theta does not saturate, and
 asked to close a larger gap within the horizon the plan turned the vehicle past 90 deg to the path;
-docs/control.md "A gap beyond the horizon's reach").
+docs/control.md "A gap beyond the horizon's reach"); and a vehicle facing away from the path's
+direction is planned to turn round whichever way joins sooner, which may be the larger angle (the
+wrapped heading error names the smaller one; `turn_round`, docs/control.md "Which way round").
 
 Options beyond Eq. 20 (docs/control.md "Formulation"; off by default): the reference heading from
 a chord (`heading_window`), the errors about a smooth nominal arc with the forecast's points as
@@ -60,9 +62,10 @@ from pydantic import Field, field_validator, model_validator
 from runtime.config import Frozen
 from runtime.controller import reference_kernel as rk
 from runtime.controller.base import Command, ControlOutput, VehicleState, steering_memory
-from runtime.controller.cascade import CascadeParams, SpeedCascade, forward_only, stands
+from runtime.controller.cascade import CascadeOutput, CascadeParams, SpeedCascade, forward_only, stands
 from runtime.controller.mpc import mpc_kernel
 from runtime.controller.mpc.qp import PiqpDenseSolver, PiqpSettings, QPProblem, QPResult, QPSolver
+from runtime.controller.mpc.turn_round import TurnRound
 from runtime.controller.mpc.vehicle_model import ErrorModel, KinematicErrorModel, make_error_model
 from runtime.controller.reference import (
     Projection,
@@ -107,6 +110,13 @@ class MpcParams(Frozen):
         description="the lateral error the plan is given is at most this x the horizon's distance: a "
         "larger gap is closed at a mean heading error of at most this, rad, where the linear model's "
         "e_y' = v e_theta still holds (None: the whole error)",
+    )
+    turn_round: bool = Field(
+        True,
+        description="facing more than 90 deg off the path's direction behind a moving target, the plan "
+        "turns round whichever way is estimated to join it sooner, and near dead behind the way the wheels "
+        "point (runtime/controller/mpc/turn_round.py; false: always the smaller angle, as the wrapped "
+        "heading error names it)",
     )
     corridor_stride: int = Field(
         2, ge=1, description="the corridor is imposed every this many steps (and at the end)"
@@ -215,6 +225,23 @@ class LtvMpcController:
         rate = params.max_steer_rate or vehicle.steering.max_rate
         self.max_increment = rate * params.dt
         self.max_curvature = vehicle.max_curvature
+        # Which way round to turn a vehicle facing away (`turn_round`): its turn at the lock at the
+        # speed the cascade's turn bound allows there; a lateral gap closed at the plan's own
+        # approach heading (at most 90 deg).
+        self.turn_round: TurnRound | None = (
+            TurnRound(
+                radius=0.5 * vehicle.geometry.wheelbase / math.tan(self.max_steer),
+                turn_speed=self.cascade.turn_speed_limit(self.max_steer),
+                max_speed=self.cascade.max_speed,
+                max_steer=self.max_steer,
+                steer_rate=rate,
+                max_lateral_accel=vehicle.drive.max_lateral_accel,
+                approach_heading=min(params.approach_heading or 0.5 * math.pi, 0.5 * math.pi),
+                min_target_speed=params.cascade.direction_speed,
+            )
+            if params.turn_round
+            else None
+        )
         self._precompute()
         self.qp_failures = 0
         self.late_solves = 0
@@ -385,7 +412,7 @@ class LtvMpcController:
                 diag.update(self._timing(t0, None))
                 return ControlOutput(Command(casc.speed, u_prev), "ok", diag)
 
-        problem, info = self._build(state, path, casc.speed, u_prev, bound)
+        problem, info = self._build(state, path, casc.speed, u_prev, bound, casc)
         cost_free = info.pop("cost_free")  # the constant part of the cost, for the objective
         diag.update(info)
         late = (
@@ -446,9 +473,11 @@ class LtvMpcController:
         speed_cmd: float,
         u_prev: float,
         bound: float | None = None,
+        target: CascadeOutput | None = None,
     ) -> tuple[QPProblem, dict[str, float]]:
         """The step's QP; `bound`: its steering bound (at most max_steer, at least |u_prev|;
-        None: max_steer)."""
+        None: max_steer); `target`: the step's cascade output, where the target is (for which way
+        round to turn, `turn_round`; None: the smaller angle)."""
         bound = self.max_steer if bound is None else bound
         p = self.params
         proj = project(path, state.x, state.y)
@@ -475,7 +504,7 @@ class LtvMpcController:
                 bias,
                 tail,
                 proj.lateral,
-                e_th0,
+                self._heading_to_plan(e_th0, proj.lateral, u_prev, target),
                 float(state.steer),
                 float(u_prev),
                 path.s,
@@ -485,9 +514,10 @@ class LtvMpcController:
                 *self._fused_tail,
             )
             measured, planned = proj.lateral, float(self._x0[0])
+            heading_planned = float(self._x0[1])
         else:
-            e_th0, measured, planned, cost_free = self._horizon_qp(
-                state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev, bound
+            e_th0, measured, planned, heading_planned, cost_free = self._horizon_qp(
+                state, path, proj, heading, e_th0, bias, tail, speed_cmd, u_prev, bound, target
             )
         kappa = self._kappa
         info = {
@@ -504,6 +534,11 @@ class LtvMpcController:
         # (docs/control.md "Rejoining"). Reported only then: the paper's runs never see it.
         if abs(planned) < abs(measured):
             info["lateral_planned"] = planned
+        # Turned round the other way than the wrapped heading error names (`turn_round`): the larger
+        # angle towards a path metres off, or near dead behind the way the wheels point. Reported
+        # only then, as lateral_planned: the paper's runs never see it.
+        if heading_planned != e_th0 and heading_planned == heading_planned:
+            info["heading_planned"] = heading_planned
         if self._learns_curvature:  # only then: the diagnostics of the MPC without it are unchanged
             info["curvature_bias"] = bias
         # NaN/inf anywhere (a corrupt state) is caught by the solver seam's validation.
@@ -521,10 +556,11 @@ class LtvMpcController:
         speed_cmd: float,
         u_prev: float,
         bound: float,
-    ) -> tuple[float, float, float, float]:
+        target: CascadeOutput | None,
+    ) -> tuple[float, float, float, float, float]:
         """Steps 2-5 piece by piece: the options that `mpc_kernel.kinematic_qp` leaves out (the
-        dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0, the lateral error
-        measured about the nominal, the one planned with, the free cost)."""
+        dynamic model, nominal = "arc", r_steer > 0). Returns (e_theta0 and the lateral error
+        measured about the nominal, the lateral and heading errors planned with, the free cost)."""
         p = self.params
         arc = p.nominal == "arc"
         v_lin, advance, kappa = self._plan_v, self._advance, self._kappa
@@ -553,13 +589,14 @@ class LtvMpcController:
                 ahead = advance.cumsum()
                 offsets += 0.5 * bias * ahead * ahead
         planned = mpc_kernel.planned_lateral(lateral0, advance, self._approach)
+        heading_planned = self._heading_to_plan(e_th0, lateral0, u_prev, target)
         A, B, W = self._abw
         if isinstance(self.model, KinematicErrorModel):  # its kernel straight on the buffers
             m = self.model
             mpc_kernel.discretize_kinematic(v_lin, kappa, p.dt, m.wheelbase, m.tau, m.max_steer, A, B, W)
         else:
             self.model.discretize(v_lin, kappa, p.dt, out=self._abw)
-        x0 = self.model.initial_state(planned, e_th0, float(kappa[0]), state)
+        x0 = self.model.initial_state(planned, heading_planned, float(kappa[0]), state)
         u_ff = self.model.feedforward(kappa) if p.r_steer > 0 else self._none
         cost_free = mpc_kernel.qp_build(
             A,
@@ -587,7 +624,7 @@ class LtvMpcController:
             self.h_l,
             self.h_u,
         )
-        return e_th0, lateral0, planned, cost_free
+        return e_th0, lateral0, planned, heading_planned, cost_free
 
     def _arc_offsets(
         self,
@@ -620,6 +657,17 @@ class LtvMpcController:
         d = r - c
         offsets = np.cos(h_end) * d[:, 1] - np.sin(h_end) * d[:, 0]
         return e_y0, e_th0, offsets
+
+    def _heading_to_plan(
+        self, heading_error: float, lateral: float, u_prev: float, target: CascadeOutput | None
+    ) -> float:
+        """The heading error the plan is given: the measured one, or facing away from the path's
+        direction the other way round (`turn_round`, runtime/controller/mpc/turn_round.py)."""
+        if self.turn_round is None or target is None:
+            return heading_error
+        return self.turn_round.heading_error_to_plan(
+            heading_error, lateral, target.along_error, target.target_speed, u_prev
+        )
 
     def _chord_heading(self, path: ReferencePath, s: float, local: float) -> float:
         """The path's direction at s from the chord over `heading_window` (on `local`'s branch).
