@@ -42,10 +42,18 @@ def test_the_world_gives_no_pose_once_the_vehicle_state_is_stale():
     """The ECU's state comes at 100 Hz. When it stopped, the world dead-reckoned the last state on
     and published fresh poses of a vehicle driving at its last speed (x = 6.96 m 3 s later), so
     the controller's stale-pose stop never fired."""
+    from runtime.geometry import Pose2D
     from runtime.messages import VehiclePose
-    from runtime.nodes.world import TRUTH_STALE_S, fresh_truth
+    from runtime.nodes.stamp_step import Arrival
+    from runtime.nodes.world import TRUTH_STALE_S, TrueTrack
 
-    state = VehiclePose(stamp=100.0, x=1.0, y=0.0, heading=0.0, speed=2.0, steering=0.0)
-    assert fresh_truth(state, 100.0 + 0.01) is state
-    assert fresh_truth(state, 100.0 + TRUTH_STALE_S + 0.01) is None
-    assert fresh_truth(state, 100.0 + 7200.0) is None  # 2 h old: its extrapolation killed the pose thread
+    def at(t: float) -> Arrival:
+        return Arrival(t - 1000.0, t)
+
+    track = TrueTrack(Pose2D(0.0, 0.0, 0.0))
+    track.add(VehiclePose(stamp=100.0, x=1.0, y=0.0, heading=0.0, speed=2.0, steering=0.0), at(100.0))
+    fresh = track.state_at(100.0 + 0.01, at(100.01))
+    assert fresh is not None and abs(fresh.x - 1.02) < 1e-12
+    assert track.state_at(100.0 + TRUTH_STALE_S + 0.01, at(100.0 + TRUTH_STALE_S + 0.01)) is None
+    # 2 h old: its extrapolation killed the pose thread
+    assert track.state_at(100.0 + 7200.0, at(100.0 + 7200.0)) is None

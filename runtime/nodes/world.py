@@ -4,8 +4,9 @@ Real time: t = 0 is the epoch it publishes on sim/epoch (the drone emulator uses
 truth and the lidar see the same drone). Lidar frames follow the seeded schedule of the lockstep
 simulator (`make_schedule`): same times, dropouts and noise for the same seed, due on the
 monotonic clock and stamped with the wall clock at their instant (epoch + t while the wall clock
-is not stepped). Each frame is seen from the vehicle's true pose, which the simulated ECU
-publishes on sim/vehicle_truth; the world extrapolates it to the frame's stamp. With
+is not stepped). Each frame is seen from the vehicle's true pose at the frame's stamp, from the
+states the simulated ECU publishes on sim/vehicle_truth (`TrueTrack`: interpolated between the two
+around the stamp, dead-reckoned past the newest), however late the frame loop renders it. With
 `sim.sensor = "points"` the frames are point clouds (runtime.sim.pointcloud, the same schedule)
 on sensor/points instead of 3-D detections. vehicle/pose is the vehicle's localisation: the true
 pose plus the scenario's localisation and odometry noise, at `control.pose_rate_hz`. At its start
@@ -25,11 +26,13 @@ import numpy as np
 import zenoh
 from pydantic import ValidationError
 
+from runtime.controller.base import VehicleState
 from runtime.geometry import Pose2D, global_to_turntable
 from runtime.messages import Detection3D, SensorDetections, SimEpoch, VehiclePose, health_key, health_keys
-from runtime.nodes.pose_history import extrapolate
+from runtime.nodes.pose_history import FramePlacer, state_at
 from runtime.nodes.settings import NodeContext
 from runtime.nodes.sim_calibration import SIM_DETECTION_SCORE, check_sim_calibration
+from runtime.nodes.stamp_step import Arrival, read_clocks
 from runtime.scenario.model import load_scenario
 from runtime.sim.lidar import make_schedule, mount_of
 from runtime.sim.world import make_world
@@ -69,9 +72,67 @@ def wait_until_up(
     return not missing
 
 
-def fresh_truth(state: VehiclePose, now: float) -> VehiclePose | None:
-    """The vehicle's true state if the physics is running (at most TRUTH_STALE_S old), else None."""
-    return state if now - state.stamp <= TRUTH_STALE_S else None
+class TrueTrack:
+    """The vehicle's true states from the simulated ECU (sim/vehicle_truth, 100 Hz), held on this
+    machine's wall clock, and the vehicle's state at an instant from them: interpolated between the
+    two around it, dead-reckoned past the newest (runtime/nodes/pose_history.py, as the tracker and
+    the perception bridge place their frames). The newest 64 are held (FramePlacer's history: 0.64 s),
+    moved with the wall clock when it steps. Before the first state: the vehicle at rest at its start.
+
+    Why: each lidar frame is rendered from the pose at its stamp. Holding only the last state and
+    dead-reckoning it to the stamp, a frame loop woken late (rendering a cloud takes tens of ms; a
+    loaded machine wakes it later) held a state from after the frame and took it as it was (no dead
+    reckoning backwards): in a `ugv demo --sensor points` a stall of the machine held the ECU's
+    states back 107 ms and woke the frame loop late, and that cloud was rendered from the pose
+    0.10 s after its stamp, 93 mm off at 1 m/s (tests/test_world_frames.py).
+
+    Thread-safe: the states arrive on zenoh's thread, the frames and the poses are read on two others.
+    """
+
+    def __init__(self, start: Pose2D) -> None:
+        self._start = start
+        self._placer = FramePlacer(TRUTH_STALE_S)
+        self._lock = threading.Lock()
+
+    def add(self, truth: VehiclePose, arrived: Arrival) -> None:
+        with self._lock:
+            self._placer.add(truth, arrived)
+
+    def state_at(self, t: float, now: Arrival) -> VehicleState | None:
+        """The state at t, on now's wall clock; None when no state held lies within TRUTH_STALE_S
+        of it (the physics stopped: the ECU node died or hangs; or t is older than the states held)."""
+        with self._lock:
+            return self._state_at(t, now)
+
+    def pose_at(self, t: float, now: Arrival) -> Pose2D:
+        """The pose a frame at t is rendered from: `state_at`'s, else the states' own track at t
+        held within their span (across a longer gap interpolated; past the newest, or before the
+        oldest, that one as it was: dead-reckoned on, a vehicle whose physics stopped would drive
+        on through the scene at its last speed)."""
+        with self._lock:
+            s = self._state_at(t, now)
+            if s is None:
+                s = self._held_at(t)
+        return Pose2D(s.x, s.y, s.heading)
+
+    def _state_at(self, t: float, now: Arrival) -> VehicleState | None:
+        self._placer.follow_clock(now)
+        if not len(self._placer.poses):
+            return self._at_start(t)
+        placed = self._placer.place_at(t, 0.0)  # t is on now's clock: no lag
+        return None if placed is None else placed[1]
+
+    def _held_at(self, t: float) -> VehicleState:
+        poses = self._placer.poses
+        span = poses.span()
+        used = None
+        if span is not None:
+            t = min(max(t, span[0]), span[1])
+            used = poses.at(t, math.inf)
+        return self._at_start(t) if used is None else state_at(used, t)
+
+    def _at_start(self, t: float) -> VehicleState:
+        return VehicleState(t, self._start.x, self._start.y, self._start.heading, 0.0, 0.0)
 
 
 def run(ctx: NodeContext) -> int:
@@ -93,8 +154,7 @@ def run(ctx: NodeContext) -> int:
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
     start = scenario.vehicle.start
-    lock = threading.Lock()
-    truth: list[VehiclePose] = []
+    track = TrueTrack(Pose2D(start.x, start.y, math.radians(start.heading_deg)))
     rng = np.random.default_rng([seed, 0x90E5])
     veh = scenario.vehicle
     stale = RateLimitedLog(log)  # what the world could not publish, once per 5 s per key
@@ -126,33 +186,17 @@ def run(ctx: NodeContext) -> int:
         # once they part by more (a step, or a slew that has added up).
         offset = [epoch - mono_epoch]
 
-        def wall_at(mono: float) -> float:
-            """The wall clock's reading at monotonic time `mono`."""
-            now_offset = time.time() - time.monotonic()
+        def wall_at(mono: float, now: Arrival) -> float:
+            """The wall clock's reading at monotonic time `mono`, by its offset at `now`."""
+            now_offset = now.wall - now.mono
             if abs(now_offset - offset[0]) > STAMP_OFFSET_SLACK_S:
                 offset[0] = now_offset
             return mono + offset[0]
 
-        def on_truth(p: VehiclePose) -> None:
-            with lock:
-                truth[:] = [p]
+        def clocks() -> Arrival:
+            return read_clocks(time.monotonic, time.time)
 
-        node.subscribe("sim/vehicle_truth", on_truth)
-
-        def true_state(now: float) -> VehiclePose:
-            with lock:
-                if truth:
-                    return truth[0]
-            heading = math.radians(start.heading_deg)
-            return VehiclePose(stamp=now, x=start.x, y=start.y, heading=heading, speed=0.0, steering=0.0)
-
-        def fresh_state(now: float) -> VehiclePose | None:
-            return fresh_truth(true_state(now), now)
-
-        def true_pose_at(t: float) -> Pose2D:
-            """The true pose at t: the ECU's last state (100 Hz, over a hop) dead-reckoned to t."""
-            p = extrapolate(true_state(t), t)
-            return Pose2D(p.x, p.y, p.heading)
+        node.subscribe("sim/vehicle_truth", lambda p: track.add(p, clocks()))
 
         def pose_loop() -> None:
             period = 1.0 / dep.control.pose_rate_hz
@@ -166,14 +210,13 @@ def run(ctx: NodeContext) -> int:
                     next_tick = time.monotonic()
                 elif delay > 0 and ctx.stop.wait(delay):
                     break
-                now = time.time()
-                state = fresh_state(now)
-                if state is None:
-                    stale.warning("vehicle/pose", f"no vehicle state for {TRUTH_STALE_S} s: no pose")
-                    continue
+                now = clocks()
                 # A localisation stamps its pose when it holds: the truth carried to `now` (the
                 # ECU's last state is up to 10 ms old, plus its hop).
-                p = extrapolate(state, now)
+                p = track.state_at(now.wall, now)
+                if p is None:
+                    stale.warning("vehicle/pose", f"no vehicle state for {TRUTH_STALE_S} s: no pose")
+                    continue
                 dx, dy = veh.pose_noise_m * rng.standard_normal(2)
                 x, y = p.x + dx, p.y + dy
                 heading = math.remainder(
@@ -181,12 +224,12 @@ def run(ctx: NodeContext) -> int:
                 )
                 try:
                     pose = VehiclePose(
-                        stamp=now,
+                        stamp=now.wall,
                         x=float(x),
                         y=float(y),
                         heading=heading,
                         speed=p.speed + veh.speed_noise_mps * float(rng.standard_normal()),
-                        steering=p.steering,
+                        steering=p.steer,
                         yaw_rate=p.yaw_rate
                         + math.radians(veh.yaw_rate_noise_dps) * float(rng.standard_normal()),
                     )
@@ -210,15 +253,19 @@ def run(ctx: NodeContext) -> int:
             due = mono_epoch + float(schedule.t[k])
             if ctx.stop.wait(max(0.0, due - time.monotonic())):
                 break
-            t_frame = wall_at(due)
+            # Late (a render, a loaded machine), the frame keeps its instant: its stamp and the pose
+            # there, between the states held since.
+            now = clocks()
+            t_frame = wall_at(due, now)
             if clouds is not None:
-                cloud = clouds.frame(k, true_pose_at(t_frame), mount)
+                cloud = clouds.frame(k, track.pose_at(t_frame, now), mount)
                 # The sensor's stamp: the wall clock at the frame's instant, as for detections.
                 pub_points.put(encode_cloud(t_frame, cloud.points, cloud.intensity, seq=k))
                 continue
             objects: tuple[Detection3D, ...] = ()
-            if schedule.detected[k] and fresh_state(t_frame) is not None:
-                pose = true_pose_at(t_frame)
+            state = track.state_at(t_frame, now) if schedule.detected[k] else None
+            if state is not None:
+                pose = Pose2D(state.x, state.y, state.heading)
                 p_t = global_to_turntable(world.drone_position(float(schedule.t[k])), pose, mount)
                 p_t = p_t + schedule.noise[k]
                 try:
