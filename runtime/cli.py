@@ -21,7 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from runtime.config import parse_assignments
-from runtime.errors import ConfigError
+from runtime.errors import ConfigError, DriverError
 
 if TYPE_CHECKING:
     from runtime.launch.spec import LaunchSpec
@@ -356,6 +356,9 @@ def cmd_node(args: argparse.Namespace) -> int:
     except BusError as exc:  # no router at the endpoints, a port taken: the cause is outside the node
         reason = re.sub(r"\.? at \S+\.rs:\d+\.?$", "", str(exc))  # zenoh's source line: not for operators
         print(f"ugv node {args.name}: {reason}; {_router_fix(deployment, args.connect)}", file=sys.stderr)
+        return 1
+    except DriverError as exc:  # no CAN interface, no bus server: outside too; the error names the fix
+        print(f"ugv node {args.name}: {exc}", file=sys.stderr)
         return 1
 
 

@@ -36,6 +36,7 @@ __all__ = [
     "REASONS",
     "ControlCommand",
     "Detection",
+    "EstopRequest",
     "KeySpec",
     "Payload",
     "PayloadRejected",
@@ -407,6 +408,20 @@ class PointCloudHeader(Payload):
     n_points: Annotated[int, Field(ge=0, le=500_000)] = 0
 
 
+class EstopRequest(Payload):
+    """operator/estop: an operator's e-stop request (`ugv estop [--release]`), acted on by the CAN driver.
+
+    `engage` stops the vehicle and latches the ECU's e-stop whatever its stamp; `release` releases
+    it only when fresh, newer than every engage, and once the vehicle is at rest (the rules:
+    runtime/drivers/can/estop.py, docs/can.md "The e-stop"). A key of its own, so that no other
+    publisher's stamps can drop an engage (one stamp guard serves all of control/command).
+    """
+
+    schema_version: Literal[1] = 1
+    action: Literal["engage", "release"]
+    operator: Ident  # who asked (a login name): the CAN driver logs it
+
+
 class SimEpoch(Payload):
     """sim/epoch: the virtual bench's time origin (wall clock of the world's t = 0)."""
 
@@ -414,8 +429,9 @@ class SimEpoch(Payload):
     epoch: Stamp
 
 
-# Keys beside DESIGN.md's table: the raw sensor input of the perception bridge, and the virtual
-# bench's own (the ECU's true vehicle state for the world; the world's time origin).
+# Keys beside DESIGN.md's table: the raw sensor input of the perception bridge, the virtual
+# bench's own (the ECU's true vehicle state for the world; the world's time origin), and the
+# operator's e-stop requests.
 AUX_KEYS: Mapping[str, KeySpec] = {
     "sensor/detections": KeySpec(SensorDetections, 10.0, "3-D detector (sim: world)", "one per lidar frame"),
     "sensor/points": KeySpec(
@@ -423,6 +439,8 @@ AUX_KEYS: Mapping[str, KeySpec] = {
     ),
     "sim/vehicle_truth": KeySpec(VehiclePose, 100.0, "simulated ECU", "the simulated vehicle's true state"),
     "sim/epoch": KeySpec(SimEpoch, 2.0, "world", "the bench's t = 0 (every 0.5 s)"),
+    # An event key: no nominal rate (0), published only while `ugv estop` asks (5 Hz until confirmed)
+    "operator/estop": KeySpec(EstopRequest, 0.0, "operator (`ugv estop`)", "an e-stop engage or release"),
 }
 
 ROOT = "ugv"

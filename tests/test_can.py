@@ -49,7 +49,7 @@ from runtime.drivers.can import (
     open_bus,
     sim_bus_config,
 )
-from runtime.drivers.can.codec import crc8_sae_j1850, frame_checksum
+from runtime.drivers.can.codec import APPLIED_MODES, crc8_sae_j1850, frame_checksum
 from runtime.drivers.can.simbus import SimBusThread, format_frame, parse_send
 from runtime.errors import ConfigError, DriverError
 from runtime.sim.ecu import Ecu, EcuParams
@@ -134,7 +134,8 @@ def test_command_packer_gives_cantools_bytes(speed: float, steer: float, mode: M
 def test_command_packer_refuses_what_cantools_refuses():
     packer = CODEC._packers["UGV_Command"]
     good = {"SpeedSetpoint": 0.0, "SteerFront": 0.0, "SteerRear": 0.0, "Mode": 1, "Counter": 0, "Checksum": 0}
-    for name, bad in (("SpeedSetpoint", 3.2), ("SteerRear", -0.61), ("Mode", 3), ("Counter", 16)):
+    # Mode 3 is EstopRelease (ugv-can 1.1): 4 is the first mode the frame does not define
+    for name, bad in (("SpeedSetpoint", 3.2), ("SteerRear", -0.61), ("Mode", 4), ("Counter", 16)):
         with pytest.raises(ValueError, match=name):
             packer.pack({**good, name: bad})
 
@@ -143,7 +144,7 @@ def test_command_packer_refuses_what_cantools_refuses():
 @given(
     speed=st.floats(-4.0, 4.0, allow_nan=False),
     steer=st.floats(-0.7, 0.7, allow_nan=False),
-    mode=st.sampled_from(Mode),
+    mode=st.sampled_from(APPLIED_MODES),
     faults=st.integers(0, 15),
     counter=counters,
 )
@@ -172,6 +173,27 @@ def test_encode_refuses_non_finite(bad: float):
         CODEC.encode_command(0.0, bad, Mode.AUTO, 0)
     with pytest.raises(ValueError, match="finite"):
         CODEC.encode_status(bad, 0.0, Mode.AUTO, Fault.NONE, 0)
+
+
+def test_a_status_frame_never_carries_a_release():
+    assert CODEC.range("UGV_Command", "Mode").maximum == Mode.RELEASE
+    assert CODEC.range("UGV_Status", "Mode").maximum == Mode.ESTOP  # an applied mode only
+    with pytest.raises(ValueError, match="applied mode"):
+        CODEC.encode_status(0.0, 0.0, Mode.RELEASE, Fault.NONE, 0)
+    data = bytearray(CODEC.encode_status(0.0, 0.0, Mode.ESTOP, Fault.NONE, 0).frame.data)
+    data[6] = (data[6] & 0xF0) | int(Mode.RELEASE)  # a sender that put one there anyway
+    out = CODEC.decode(_frame(STS, _with_crc(STS, data)))
+    assert isinstance(out, Rejected) and out.reason is RejectReason.OUT_OF_RANGE
+
+
+def test_a_dbc_whose_mode_range_outgrows_the_enum_is_refused(tmp_path: Path):
+    text = CODEC.dbc_path.read_text().replace(
+        'SG_ Mode : 48|4@1+ (1,0) [0|3] "" UGV_ECU', 'SG_ Mode : 48|4@1+ (1,0) [0|5] "" UGV_ECU'
+    )
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=r"UGV_Command.Mode range"):
+        CanCodec(bad)
 
 
 def test_encode_refuses_bad_mode_and_counter():
@@ -203,10 +225,11 @@ def test_decode_rejections_are_typed():
     assert _reason(_frame(CMD, status.data)) is RejectReason.BAD_CHECKSUM
     # Raw speed 32.767 m/s with a valid CRC: outside the DBC range.
     assert _reason(_frame(CMD, _with_crc(CMD, b"\xff\x7f" + good.data[2:]))) is RejectReason.OUT_OF_RANGE
-    # Mode 3 is undefined.
-    data = bytearray(good.data)
-    data[6] = (data[6] & 0xF0) | 3
-    assert _reason(_frame(CMD, _with_crc(CMD, data))) is RejectReason.OUT_OF_RANGE
+    # Modes 4..15 are undefined (3 is EstopRelease since ugv-can 1.1).
+    for mode in (4, 15):
+        data = bytearray(good.data)
+        data[6] = (data[6] & 0xF0) | mode
+        assert _reason(_frame(CMD, _with_crc(CMD, data))) is RejectReason.OUT_OF_RANGE
     # Rear angle not the negative of the front one.
     data = bytearray(good.data)
     data[4:6] = (1000).to_bytes(2, "little", signed=True)
@@ -856,22 +879,57 @@ def test_ecu_ramps_from_the_measured_speed():
     assert ecu.status(0.25).speed == 0.8  # the status carries what is measured
 
 
-def test_ecu_estop_latches_until_standby():
+def test_ecu_estop_latches_until_a_release_at_rest():
+    """Neither Auto nor Standby frames release the latch (the controller sends Standby on every
+    stale tick: until ugv-can 1.1 that released it within a tick); only a Release frame at rest."""
     ecu = Ecu()
     _drive(ecu, 0.5, speed=1.0)
     ecu.command(_cmd(0.0, mode=Mode.ESTOP), 0.55)
-    for t in (0.6, 0.65, 0.7, 0.8, 1.0):
-        ecu.command(_cmd(1.0), t)  # fresh Auto frames: ignored while latched
+    ecu.setpoint(0.55)
+    ecu.command(_cmd(0.0, mode=Mode.RELEASE), 0.6)  # while braking: refused, latch held
+    assert ecu.releases_refused == 1 and ecu.setpoint(0.6).mode is Mode.ESTOP
+    for t, mode in (
+        (0.65, Mode.AUTO),
+        (0.7, Mode.STANDBY),
+        (0.8, Mode.AUTO),
+        (0.9, Mode.STANDBY),
+        (1.0, Mode.AUTO),
+    ):
+        ecu.command(_cmd(1.0, mode=mode), t)  # fresh Auto and Standby frames: ignored while latched
         sp = ecu.setpoint(t)
-        assert sp.stopping and sp.mode is Mode.ESTOP and Fault.ESTOP in sp.faults
+        assert sp.stopping and sp.mode is Mode.ESTOP and Fault.ESTOP in sp.faults, (t, mode)
         assert Fault.CMD_TIMEOUT not in sp.faults
     assert ecu.setpoint(1.0).speed == 0.0  # 1 m/s at 5 m/s^2, held below 0.2: at rest after 0.16 s
-    ecu.command(_cmd(0.0, mode=Mode.STANDBY), 1.05)
+    ecu.command(_cmd(0.0, mode=Mode.RELEASE), 1.05)
     sp = ecu.setpoint(1.05)
-    assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE
+    assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE  # released into Standby
+    assert ecu.estop_releases == 1 and ecu.status(1.05).mode is Mode.STANDBY
     ecu.command(_cmd(0.6), 1.1)
     sp = ecu.setpoint(1.1)
     assert not sp.stopping and sp.speed == 0.6 and sp.mode is Mode.AUTO
+
+
+def test_ecu_release_at_rest_waits_for_the_measured_speed():
+    ecu = Ecu()
+    _drive(ecu, 0.5, speed=1.0)
+    ecu.command(_cmd(0.0, mode=Mode.ESTOP), 0.55)
+    ecu.measure(0.3, 0.1)  # the setpoint ramps to 0 faster than this vehicle brakes
+    ecu.setpoint(1.0)
+    ecu.command(_cmd(0.0, mode=Mode.RELEASE), 1.0)
+    assert ecu.setpoint(1.0).mode is Mode.ESTOP and ecu.releases_refused == 1
+    ecu.measure(0.0, 0.1)
+    ecu.command(_cmd(0.0, mode=Mode.RELEASE), 1.05)
+    assert ecu.setpoint(1.05).mode is Mode.STANDBY
+
+
+def test_ecu_release_without_a_latch_is_a_standby():
+    ecu = Ecu()
+    _drive(ecu, 0.5, speed=1.0)
+    ecu.command(_cmd(1.0, mode=Mode.RELEASE), 0.55)  # its setpoints are not applied
+    sp = ecu.setpoint(0.6)
+    assert sp.stopping and sp.mode is Mode.STANDBY and sp.faults == Fault.NONE
+    assert sp.speed == pytest.approx(1.0 - ecu.params.stop_decel * 0.05)
+    assert ecu.estop_releases == ecu.releases_refused == 0
 
 
 def test_ecu_rejected_frames_do_not_keep_it_alive():

@@ -78,7 +78,8 @@ def test_the_stop_frames_are_the_last_frames_and_keep_an_estop():
             assert sender.send(1.0, 0.1, Mode.AUTO) is None  # after the stop: nothing more
             assert sender.stop() == 0
             frames = _commands(ecu, 0.05)
-            assert [(f.mode, f.speed) for f in frames] == [(last, 1.0), (stop_mode, 0.0), (stop_mode, 0.0)]
+            first = 1.0 if last is Mode.AUTO else 0.0  # an Estop frame carries speed 0: no ECU applies it
+            assert [(f.mode, f.speed) for f in frames] == [(last, first), (stop_mode, 0.0), (stop_mode, 0.0)]
             assert [f.counter for f in frames] == [0, 1, 2]  # in order: the ECU accepts both
 
 
@@ -110,28 +111,32 @@ def test_the_watchdog_frame_goes_only_after_a_silence_and_keeps_an_estop():
 
 
 def test_an_auto_after_an_estop_does_not_make_the_stop_frames_release_the_latch():
-    """Estop, then Auto (the latched ECU ignores it): the watchdog's and the stop's frames stay
-    Estop until a deliberate Standby command. They followed the last frame's mode: a Standby
-    watchdog frame released the ECU's latch and the next Auto drove at 1 m/s."""
+    """Estop, then Auto and Standby commands (routine traffic): every frame stays Estop, the
+    watchdog's and the stop's too, until an operator's release. They followed the last frame's
+    mode once: a Standby watchdog frame released the ECU's latch and the next Auto drove at 1 m/s;
+    then a Standby command did (ugv-can 1.0), and the controller sends one on every stale tick."""
     now = [100.0]
     with _clocked_sender(now) as (sender, ecu):
         sender.send(0.0, 0.0, Mode.ESTOP)
         sender.send(1.0, 0.0, Mode.AUTO)
         now[0] += 0.3
         assert sender.send_stop_if_silent(0.25) and sender.stop_mode() is Mode.ESTOP
-        sender.send(0.0, 0.0, Mode.STANDBY)  # the deliberate release
-        assert sender.stop_mode() is Mode.STANDBY
-        sender.send(0.0, 0.0, Mode.ESTOP)
+        sender.send(0.0, 0.0, Mode.STANDBY)  # the controller's stale tick: no release
+        assert sender.stop_mode() is Mode.ESTOP
+        sender.request_release("operator")  # the operator's: Release frames until the ECU confirms
+        assert sender.stop_mode() is Mode.RELEASE
+        sender.send(0.0, 0.0, Mode.ESTOP)  # engaged again: a later engage wins
         sender.send(1.0, 0.0, Mode.AUTO)
         assert sender.stop() == 2
         modes = [f.mode for f in _commands(ecu, 0.05)]
         assert modes == [
             Mode.ESTOP,
-            Mode.AUTO,
             Mode.ESTOP,
-            Mode.STANDBY,
             Mode.ESTOP,
-            Mode.AUTO,
+            Mode.ESTOP,
+            Mode.RELEASE,
+            Mode.ESTOP,
+            Mode.ESTOP,
             Mode.ESTOP,
             Mode.ESTOP,
         ]
@@ -254,8 +259,8 @@ def _commands_then_silence(mode: str, speed: float) -> list[Any]:
 
 
 def test_the_watchdog_keeps_an_estop_when_commands_stop():
-    """The watchdog's frames stop the vehicle as Standby, except after an Estop: a Standby frame
-    would release the ECU's latch, which only a deliberate Standby command may do."""
+    """The watchdog's frames stop the vehicle as Standby, except after an Estop: every frame is an
+    Estop then, until an operator's release."""
     modes = [f.mode for f in _commands_then_silence("estop", 0.0)]
     assert Mode.ESTOP in modes
     # Before the first command the watchdog's frames are Standby; from the first Estop on:

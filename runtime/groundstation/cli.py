@@ -1,4 +1,4 @@
-"""The ground station's commands of `ugv` (monitor, record, replay, report): parsing only.
+"""The ground station's commands of `ugv` (monitor, record, replay, report, estop): parsing only.
 
 Registered by runtime.cli; each command calls a plain function of runtime.groundstation.
 """
@@ -109,6 +109,49 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_estop(args: argparse.Namespace) -> int:
+    import threading
+
+    from runtime.bus.node import handle_stop_signals
+    from runtime.groundstation.connect import open_with_retry
+    from runtime.groundstation.estop import default_operator, request_estop
+
+    action = "release" if args.release else "engage"
+    stop = threading.Event()
+    link = _link(args)
+    with handle_stop_signals(stop):
+        session = open_with_retry(link, stop, deadline_s=args.timeout)
+        if session is None:
+            print(
+                f"ugv estop: no router answered within {args.timeout:g} s: {action} NOT sent", file=sys.stderr
+            )
+            return 1
+        with session:
+            operator = args.operator or default_operator()
+            out = request_estop(session, args.vehicle, action, operator, timeout_s=args.timeout, stop=stop)
+    seen = (
+        "no vehicle/status"
+        if out.status is None
+        else f"status mode {out.status.mode}, faults " + (", ".join(out.status.faults) or "none")
+    )
+    if out.confirmed:
+        done = "engaged: the ECU latched it" if action == "engage" else "released: the ECU's latch is clear"
+        print(f"{args.vehicle}: e-stop {done} ({seen}; {out.requests} sent in {out.waited_s:.2f} s)")
+        return 0
+    why = (
+        "is the vehicle's CAN driver up, and may this user publish? (the ground station's may not: "
+        "docs/groundstation.md)"
+        if out.status is None or action == "engage"
+        else "the ECU releases only at rest, on a fresh request: try again once the vehicle stands"
+    )
+    print(
+        f"ugv estop: {args.vehicle}: {action} NOT confirmed within {args.timeout:g} s ({seen};"
+        f" {out.requests} sent): {why}",
+        file=sys.stderr,
+    )
+    return 1
+
+
 def cmd_secrets(args: argparse.Namespace) -> int:
     from runtime.groundstation.pki import make_secrets
 
@@ -147,6 +190,15 @@ def _bus_errors(fn):
             return 1
 
     return wrapped
+
+
+def _operator_name(text: str) -> str:
+    """argparse type of `estop --operator`: what EstopRequest.operator takes."""
+    import re
+
+    if not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", text):
+        raise argparse.ArgumentTypeError(f"{text!r}: 1-32 of [a-z0-9_], starting with a letter")
+    return text
 
 
 def _router_host(text: str) -> str:
@@ -225,6 +277,23 @@ def add_commands(sub: Any) -> None:
         "(e.g. perception/detection vehicle/pose: a live tracker is listening); up to 30 s",
     )
     p.set_defaults(func=_bus_errors(cmd_replay))
+
+    p = sub.add_parser("estop", help="an operator's e-stop of one vehicle (or its release), until confirmed")
+    _connection_flags(p, "deploy/zenoh/groundstation.json5")
+    p.add_argument("--vehicle", required=True, type=vehicle_id, help="the vehicle id (one vehicle)")
+    p.add_argument(
+        "--release",
+        action="store_true",
+        help="release a latched e-stop (the ECU takes it only at rest; default: engage)",
+    )
+    p.add_argument("--operator", type=_operator_name, help="who asks, for the vehicle's log (default: login)")
+    p.add_argument(
+        "--timeout",
+        type=positive(float),
+        default=5.0,
+        help="wait this long for the router, then as long for the ECU's confirmation, s (default 5)",
+    )
+    p.set_defaults(func=_bus_errors(cmd_estop))
 
     p = sub.add_parser("secrets", help="generate a CA, the router's TLS certificate and the zenoh passwords")
     p.add_argument("out", type=output_dir, help="output directory (created; keys and passwords mode 600)")

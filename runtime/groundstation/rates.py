@@ -17,8 +17,9 @@ __all__ = ["RateMeter", "expected_rates", "within"]
 
 
 def expected_rates(deployment: Any | None = None) -> dict[str, float]:
-    """{short key: expected Hz}: the key table's nominal rates, then the deployment's settings."""
-    rates = {short: spec.rate_hz for short, spec in {**KEYS, **AUX_KEYS}.items()}
+    """{short key: expected Hz}: the key table's nominal rates, then the deployment's settings. An
+    event key (rate 0: operator/estop) has none: a rate judged against 0 would read as a fault."""
+    rates = {short: spec.rate_hz for short, spec in {**KEYS, **AUX_KEYS}.items() if spec.rate_hz > 0}
     if deployment is not None:
         rates["vehicle/pose"] = float(deployment.control.pose_rate_hz)
         rates["vehicle/status"] = float(deployment.can.status_rate_hz)

@@ -3,7 +3,11 @@
 What it does, in order of priority:
 
 1. **Emergency stop.** A valid command with mode Estop starts a stop and, with ``estop_latch``
-   (default), latches: later Auto commands are ignored until a Standby command resets the latch.
+   (default), latches: later Auto and Standby commands do not release it (routine traffic: the
+   controller sends Standby on every stale tick). Only a Release command (the DBC's EstopRelease)
+   that arrives while the vehicle is at rest releases it, into Standby; a Release at any other
+   time is a Standby (counted in ``releases_refused`` while latched), so it never makes the vehicle
+   move. The CAN driver sends Release on an operator's release alone (docs/can.md, "The e-stop").
    Resuming motion straight from an e-stop is what a latch exists to prevent.
 2. **Command timeout.** When no *valid* command has arrived for longer than
    ``command_timeout_s`` (and before the first one), the ECU stops and reports CMD_TIMEOUT. The
@@ -12,7 +16,7 @@ What it does, in order of priority:
    With ``timeout_stop_to_rest`` (off by default) a stop, once begun, runs to standstill first: a
    flapping link then cannot keep the vehicle lurching, but every command gap longer than the
    timeout (a loaded machine's scheduling jitter included) costs a full stop.
-3. **Standby.** A valid Standby command stops the vehicle (no fault).
+3. **Standby.** A valid Standby (or Release) command stops the vehicle (no fault).
 4. **Auto.** The commanded speed and steering, clamped to the vehicle's limits (LIMITED fault bit).
 
 A stop ramps the speed setpoint to 0 at ``stop_decel`` from the speed at its onset (the measured
@@ -85,7 +89,9 @@ class EcuParams(Frozen):
     )
     max_speed: float = Field(2.5, gt=0, description="|speed| limit applied to commands, m/s")
     max_steer: float = Field(0.5, gt=0, lt=math.pi / 2, description="|front steering| limit, rad")
-    estop_latch: bool = Field(True, description="an e-stop holds until a Standby command resets it")
+    estop_latch: bool = Field(
+        True, description="an e-stop holds until a Release command at rest (False: any non-Estop frame)"
+    )
     invalid_hold_s: float = Field(
         1.0, ge=0, description="CMD_INVALID stays set this long after a rejected frame, s"
     )
@@ -166,6 +172,8 @@ class Ecu:
         self._measured: tuple[float, float] | None = None
         self.commands_accepted = 0
         self.commands_rejected = 0
+        self.estop_releases = 0  # latched e-stops a Release at rest released
+        self.releases_refused = 0  # Release commands while latched and not at rest
 
     # -- inputs --------------------------------------------------------------------------------
 
@@ -175,16 +183,24 @@ class Ecu:
         p = self.params
         self.commands_accepted += 1
         self._last_valid_t = t if self._last_valid_t is None else max(self._last_valid_t, t)
-        if frame.mode is not self._mode:
-            self._mode, self._mode_t = frame.mode, t
+        mode = Mode.STANDBY if frame.mode is Mode.RELEASE else frame.mode  # a Release applies as Standby
+        if mode is not self._mode:
+            self._mode, self._mode_t = mode, t
         if frame.mode is Mode.ESTOP:
             if self._estop_t is None:
                 self._estop_t = t
             return  # an e-stop frame's setpoints mean nothing
-        if frame.mode is Mode.STANDBY or not p.estop_latch:
-            self._estop_t = None  # Standby resets the latch; without a latch any non-estop frame does
+        if not p.estop_latch:
+            self._estop_t = None  # without a latch any non-estop frame resets it
+        elif frame.mode is Mode.RELEASE and self._estop_t is not None:
+            # Only at rest: a release while the brakes still work would hand a moving vehicle back
+            if self._at_rest():
+                self._estop_t = None
+                self.estop_releases += 1
+            else:
+                self.releases_refused += 1
         if self._estop_t is not None or frame.mode is not Mode.AUTO:
-            return  # setpoints of a Standby frame, or sent during a latched e-stop, are not applied
+            return  # setpoints of Standby and Release frames, or sent while latched, are not applied
         speed = min(max(frame.speed, -p.max_speed), p.max_speed)
         steer = min(max(frame.steer_front, -p.max_steer), p.max_steer)
         self._limited = speed != frame.speed or steer != frame.steer_front
@@ -225,15 +241,18 @@ class Ecu:
             return Mode.STANDBY
         return self._mode
 
+    def _at_rest(self) -> bool:
+        """The stop's setpoint is 0 and the vehicle, where measured, stands."""
+        return self._out_speed == 0.0 and (
+            self._measured is None or abs(self._measured[0]) < self.params.rest_speed
+        )
+
     def _finishing(self) -> bool:
         """A command-timeout stop still under way (with timeout_stop_to_rest): Auto waits for it."""
         stop = self._stop
         if stop is None or not stop.timeout or not self.params.timeout_stop_to_rest:
             return False
-        at_rest = self._out_speed == 0.0 and (
-            self._measured is None or abs(self._measured[0]) < self.params.rest_speed
-        )
-        return not at_rest
+        return not self._at_rest()
 
     def setpoint(self, t: float) -> Setpoint:
         """The actuator setpoint at time t (advances the stop ramp; call once per tick)."""

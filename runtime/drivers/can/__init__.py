@@ -4,6 +4,8 @@
   typed, counted rejections.
 - ``bus``: ``BusConfig`` and ``open_bus`` (socketcan on a vehicle, socketcand on the bench).
 - ``driver``: ``CanDriver`` (controller end) and ``EcuCanDriver`` (vehicle end).
+- ``limits``: the vehicle's limits at the last hop (pure): ``CommandLimits``, ``CommandLimiter``.
+- ``estop``: the CAN driver's copy of the ECU's e-stop latch and the operator key's rules (pure).
 - ``simbus``: the simulated bus, a socketcand-protocol server (``python -m runtime.drivers.can.simbus``).
 
 See docs/can.md.

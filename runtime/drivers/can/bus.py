@@ -18,8 +18,10 @@ Everything above the bus (codec, driver, ECU) is the same code for all three.
 
 from __future__ import annotations
 
+import errno
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 import can
@@ -57,7 +59,11 @@ class BusConfig(Frozen):
         default_factory=dict, description="backend-specific keyword arguments passed to can.Bus"
     )
     connect_timeout_s: float = Field(
-        5.0, gt=0, le=60, description="how long to wait for a network backend's server to accept"
+        5.0,
+        gt=0,
+        le=60,
+        description="how long to wait for a network backend's server to accept, or a SocketCAN interface"
+        " to be there and up",
     )
 
     @field_validator("interface")
@@ -114,10 +120,86 @@ def _wait_for_server(host: str, port: int, timeout_s: float) -> None:
             time.sleep(0.05)
 
 
+SYS_CLASS_NET = Path("/sys/class/net")
+IFF_UP = 0x1  # linux/if.h: the interface is up (`ip link set DEV up`)
+
+
+def _has_af_can() -> bool:
+    """Whether this kernel has SocketCAN (Python defines AF_CAN everywhere: a socket tells)."""
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW):
+            return True
+    except OSError as exc:  # another refusal (EPERM in a sandbox) is not a missing AF_CAN
+        return exc.errno not in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT)
+
+
+def interface_problem(channel: str, root: Path | None = None) -> str | None:
+    """What keeps a SocketCAN node off `channel` now (sysfs under `root`, default SYS_CLASS_NET),
+    or None: there and up. Unreadable flags are not a problem here: the kernel's bind says what it is."""
+    root = SYS_CLASS_NET if root is None else root
+    if "/" in channel or channel in ("", ".", ".."):
+        return "no interface name"
+    try:
+        flags = int((root / channel / "flags").read_text().strip(), 16)
+    except FileNotFoundError:
+        return "no such interface"
+    except (OSError, ValueError):
+        return None
+    return None if flags & IFF_UP else "down"
+
+
+def wait_for_interface(channel: str, timeout_s: float, root: Path | None = None) -> str | None:
+    """`interface_problem` until it is None or `timeout_s` passed (at boot, can0 appears, then
+    systemd-networkd or `ip link` brings it up): None, or the problem that stayed."""
+    deadline = time.monotonic() + timeout_s
+    while (problem := interface_problem(channel, root)) is not None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return problem
+
+
+def _socketcan_fix(channel: str) -> str:
+    return (
+        f"bring it up (`ip link set {channel} up type can bitrate 500000`, docs/can.md), or set [can.bus]"
+        " channel to the vehicle's CAN interface (`ip -br link` lists them)"
+    )
+
+
+def _open_socketcan(config: BusConfig, kwargs: dict[str, Any]) -> can.BusABC:
+    # One line naming the channel and the fix for each way this fails on a vehicle, instead of
+    # python-can's traceback (a unit restarting every 0.5 s wrote 38 lines each time).
+    channel, where = config.channel, f"socketcan:{config.channel}"
+    if not _has_af_can():
+        raise DriverError(
+            f"cannot open CAN bus {where}: this kernel has no SocketCAN (AF_CAN): load it"
+            " (`modprobe can_raw`) or run the node on the vehicle's computer"
+        )
+    if (problem := wait_for_interface(channel, config.connect_timeout_s)) is not None:
+        raise DriverError(
+            f"cannot open CAN bus {where}: {problem} after {config.connect_timeout_s:g} s:"
+            f" {_socketcan_fix(channel)}"
+        )
+    try:
+        return can.Bus(**kwargs)
+    except OSError as exc:
+        if exc.errno == errno.ENODEV:
+            what = f"no such interface: {_socketcan_fix(channel)}"
+        elif exc.errno == errno.ENETDOWN:
+            what = f"down: {_socketcan_fix(channel)}"
+        elif exc.errno in (errno.EPERM, errno.EACCES):
+            what = "permission denied: run the node as a user the interface allows (docs/deploy.md step 1)"
+        else:
+            what = f"{type(exc).__name__}: {exc}"
+        raise DriverError(f"cannot open CAN bus {where}: {what}") from exc
+    except (can.CanError, ValueError, TypeError) as exc:
+        raise DriverError(f"cannot open CAN bus {where}: {type(exc).__name__}: {exc}") from exc
+
+
 def open_bus(config: BusConfig) -> can.BusABC:
-    """Open the bus or raise DriverError (with the backend's error chained). Close it with
-    ``shutdown()`` or use it as a context manager."""
+    """Open the bus or raise DriverError (with the backend's error chained; one line naming the
+    channel and the fix for SocketCAN). Close it with ``shutdown()`` or use it as a context manager."""
     kwargs = config.bus_kwargs()
+    if config.interface == "socketcan":
+        return _open_socketcan(config, kwargs)
     attempts = 1
     if config.interface == "socketcand":
         _wait_for_server(str(config.options["host"]), int(config.options["port"]), config.connect_timeout_s)

@@ -68,11 +68,21 @@ _REQUIRED = {
 
 
 class Mode(IntEnum):
-    """Driving mode, requested in UGV_Command and applied (reported) in UGV_Status."""
+    """Driving mode, requested in UGV_Command and applied (reported) in UGV_Status.
+
+    RELEASE (the DBC's EstopRelease) is requested only: it asks the ECU to release a latched
+    e-stop, which it does only at rest, and is a Standby otherwise (docs/can.md, "The e-stop").
+    No ECU applies it, so UGV_Status never carries it (its Mode range ends at Estop).
+    """
 
     STANDBY = 0
     AUTO = 1
     ESTOP = 2
+    RELEASE = 3
+
+
+# The modes an ECU applies and reports in UGV_Status.
+APPLIED_MODES = (Mode.STANDBY, Mode.AUTO, Mode.ESTOP)
 
 
 class Fault(IntFlag):
@@ -336,6 +346,10 @@ class CanCodec:
                 raise ConfigError(f"{dbc_path}: {name} lacks signals {missing}")
             if msg.is_extended_frame or msg.is_fd:
                 raise ConfigError(f"{dbc_path}: {name} must be a classic frame with an 11-bit id")
+            # decode names every Mode in range, so the range must lie within the enum
+            lo, hi = msg.get_signal_by_name("Mode").minimum, msg.get_signal_by_name("Mode").maximum
+            if lo is None or hi is None or not 0 <= lo <= hi <= max(Mode):
+                raise ConfigError(f"{dbc_path}: {name}.Mode range must lie within 0..{int(max(Mode))}")
             crc = msg.get_signal_by_name("Checksum")
             if crc.length != 8 or crc.start % 8 or crc.byte_order != "little_endian":
                 raise ConfigError(f"{dbc_path}: {name}.Checksum must be one whole byte")
@@ -416,7 +430,10 @@ class CanCodec:
     def encode_status(
         self, speed: float, steer: float, mode: Mode | int, faults: Fault | int, counter: int
     ) -> Encoded:
-        """UGV_Status. NaN/inf -> ValueError; finite values clamped to the DBC range."""
+        """UGV_Status. NaN/inf, or a mode no ECU applies (RELEASE) -> ValueError; finite values
+        clamped to the DBC range."""
+        if Mode(mode) not in APPLIED_MODES:
+            raise ValueError(f"UGV_Status reports an applied mode, not {Mode(mode).name}")
         values: dict[str, float | int] = {
             "SpeedMeasured": _finite("speed", speed),
             "SteerMeasured": _finite("steer", steer),
@@ -473,7 +490,7 @@ class CanCodec:
                     fid,
                     f"{sig.name}={value:g} outside [{rng.minimum:g}, {rng.maximum:g}]",
                 )
-        mode = Mode(int(values["Mode"]))  # in range, so defined (the DBC range is the enum's)
+        mode = Mode(int(values["Mode"]))  # in range, so defined (checked at load: within the enum)
         counter = int(values["Counter"])
         if msg.name == COMMAND:
             front, rear = float(values["SteerFront"]), float(values["SteerRear"])
