@@ -87,18 +87,17 @@ def test_the_command_prints_and_writes_the_figures(tmp_path, capsys) -> None:
 
 
 def test_the_mpc_turns_round_towards_the_path_it_faces_away_from() -> None:
-    """ahead_facing_back (8 m ahead of the drone, 4 m to its left, facing back), tuning seed 1001:
-    the MPC turned round the smaller angle, away from the path, came out of the turn 6.4 m off it
-    and joined after 14.4 s (Pure Pursuit, turning towards the goal's side: 10.9 s). Turning round
-    whichever way is estimated to join sooner (`controller.mpc.turn_round`, session 21): 10.4 s."""
-    new = compare([1001], starts=["ahead_facing_back"], pipelines=["mpc"])["starts"]["ahead_facing_back"][
-        "mpc"
-    ]
-    assert new["joined"] == 1 and new["join_s_max"] < 11.5, new
+    """near_oblique (3 m ahead of the drone, 3 m to its left, facing back across its path), tuning
+    seed 1002: turning round the smaller angle, away from the path, the MPC joined after 12.25 s;
+    turning round whichever way is estimated to join sooner (`controller.mpc.turn_round`, session
+    21): 9.45 s. (The case first chosen, ahead_facing_back seed 1001, 14.4 -> 10.4 s, no longer
+    decides: since the cascade ramps at the vehicle's 1 m/s^2, session 21, both ways join at 13.1 s.)"""
+    new = compare([1002], starts=["near_oblique"], pipelines=["mpc"])["starts"]["near_oblique"]["mpc"]
+    assert new["joined"] == 1 and new["join_s_max"] < 10.5, new
     old = compare(
-        [1001],
-        starts=["ahead_facing_back"],
+        [1002],
+        starts=["near_oblique"],
         pipelines=["mpc"],
         tracker_overrides={"controller.mpc.turn_round": False},
-    )["starts"]["ahead_facing_back"]["mpc"]
-    assert old["join_s_max"] > 13.5, old  # the case is one the choice decides
+    )["starts"]["near_oblique"]["mpc"]
+    assert old["join_s_max"] > 11.5, old  # the case is one the choice decides

@@ -120,6 +120,15 @@ def test_after_a_stale_stop_the_vehicle_sets_off_from_the_speed_it_has(pipeline:
     assert 0.0 < cmd.speed <= max_accel * 0.05 + 1e-9
 
 
+@pytest.mark.parametrize("pipeline", ["mpc", "pp"])
+def test_the_first_command_after_the_start_is_one_acceleration_step(pipeline: str) -> None:
+    """The shipped tracker file's cascade max_accel = 5 made the first command from rest 0.25 m/s
+    in one tick (5 m/s^2) against the vehicle file's 1 m/s^2: the vehicle file's limit binds now."""
+    core, max_accel = _shipped_core(pipeline)
+    cmd = core.tick(T0, _at(T0, 0.0, 0.0), _moving_target(T0, 3.0), T0)
+    assert cmd.mode == "auto" and 0.0 < cmd.speed <= max_accel * 0.05 + 1e-9, cmd.speed
+
+
 @pytest.mark.parametrize(
     ("shift", "mode"), [(0.0, "auto"), (-30.0, "standby"), (30.0, "standby"), (-2.5, "standby")]
 )
@@ -180,7 +189,7 @@ def test_a_non_finite_command_is_a_stop_that_clears_the_memory() -> None:
     """A forecast the bus admits that overflows the cascade (1e5 m in 5e-324 s: an infinite target
     speed): the NaN command raised out of the tick, and the cascade kept NaN as its last command,
     so the next tick's rate limit let the speed jump from 0 to 2.5 m/s."""
-    core, _ = _shipped_core("mpc")
+    core, max_accel = _shipped_core("mpc")
     far = _moving_target(0.0, 10.0, speed=2.0)
     assert core.tick(0.0, _at(0.0, 0.0, 0.0), far, 0.0).mode == "auto"
     bad = TargetPrediction(
@@ -189,7 +198,7 @@ def test_a_non_finite_command_is_a_stop_that_clears_the_memory() -> None:
     cmd = core.tick(0.0, _at(0.0, 0.0, 0.0), bad, 0.0)
     assert (cmd.mode, cmd.qp_status, core.resets) == ("standby", "error", 1)
     nxt = core.tick(0.05, _at(0.05, 0.0, 0.0), _moving_target(0.05, 10.0, speed=2.0), 0.05)
-    assert nxt.mode == "auto" and 0.0 < nxt.speed <= 5.0 * 0.05 + 1e-9  # the cascade's own 5 m/s^2
+    assert nxt.mode == "auto" and 0.0 < nxt.speed <= max_accel * 0.05 + 1e-9  # the cascade's own rate limit
 
 
 def test_a_forecast_horizon_within_the_prediction_timeout_is_a_config_error() -> None:

@@ -236,6 +236,81 @@ def test_cascade_keeps_a_turn_within_the_lateral_acceleration_limit(vp: VehicleP
     assert SpeedCascade(CascadeParams(), lax, dt).turn_speed_limit(lock) == lax.drive.max_speed
 
 
+def _vehicle_with(vp: VehicleParams, **drive: float) -> VehicleParams:
+    return vp.model_copy(update={"drive": vp.drive.model_copy(update=drive)})
+
+
+@pytest.mark.parametrize("max_accel", [1.0, 0.3])
+def test_the_vehicle_files_limits_bind_the_cascade(max_accel: float, vp: VehicleParams) -> None:
+    """A cascade field may lower the vehicle file's speed, acceleration and deceleration limits,
+    never raise them (as the MPC's steering bounds): the tracker file's max_accel = 5 ramped the
+    commands at 5 m/s^2 towards a drive that ramps at 1, and a vehicle file's gentler 0.3 bound
+    nothing; max_decel = 50 stepped them down at 50 (the audit's hops.py). A vehicle that does
+    what it is told, far behind the target, then far ahead of it."""
+    dt, vehicle = 0.05, _vehicle_with(vp, max_accel=max_accel)
+    asked = SpeedCascade(CascadeParams(max_speed=10.0, max_accel=50.0, max_decel=50.0), vehicle, dt)
+    assert (asked.max_speed, asked.max_accel, asked.max_decel) == (2.5, max_accel, vehicle.drive.max_decel)
+    lower = SpeedCascade(CascadeParams(max_speed=1.0, max_accel=0.2, max_decel=1.0), vehicle, dt)
+    assert (lower.max_speed, lower.max_accel, lower.max_decel) == (1.0, 0.2, 1.0)  # lowering stands
+    target, speed, rises, falls = line(1.0), 0.0, [], []
+    for k in range(200):
+        x = -20.0 if k < 150 else 40.0
+        out = asked.step(VehicleState(k * dt, x, 0.0, 0.0, speed, 0.0), target(k * dt))
+        (rises if out.speed > speed else falls).append(abs(out.speed - speed) / dt)
+        speed = out.speed
+    assert max(rises) == pytest.approx(max_accel) and max(falls) == pytest.approx(vehicle.drive.max_decel)
+
+
+def test_the_vehicle_files_steering_rate_binds_the_mpc(vp: VehicleParams) -> None:
+    """max_steer_rate = 100 rad/s planned increments of 5 rad a tick (the wheels lock to lock in
+    one) for a servo of 1.2 rad/s; it is capped as max_steer is. 4 m beside the path at 1 m/s, the
+    law turns as fast as its bound lets it."""
+    mpc = make_controller("mpc", {"max_steer_rate": 100.0, "max_steer": 0.9}, vp)
+    bound = vp.steering.max_rate * mpc.params.dt
+    assert mpc.max_steer == vp.steering.max_angle and mpc.max_increment == pytest.approx(bound)
+    slow = make_controller("mpc", {"max_steer_rate": 0.5}, vp)
+    assert slow.max_increment == pytest.approx(0.5 * slow.params.dt)  # lowering stands
+    target, steer, steps = line(1.0), 0.0, []
+    for k in range(10):
+        t = k * mpc.params.dt
+        out = mpc.step(VehicleState(t, t, -4.0, 0.0, 1.0, steer), target(t))
+        steps.append(abs(out.command.steer - steer))
+        steer = out.command.steer
+    assert max(steps) == pytest.approx(bound)
+
+
+@pytest.mark.parametrize("name", ["mpc", "pp"])
+def test_a_vehicle_held_at_rest_is_never_asked_to_set_off_faster_than_it_can(
+    name: str, vp: VehicleParams, tracker
+) -> None:
+    """The ECU holds the vehicle without the controller's knowledge (an E-stop, frames lost while
+    the CAN driver restarts) while the target runs away: the measured speed is 0 for 3 s. The
+    commands wound up to 2.5 m/s, and the first frame the ECU took again asked 2.5 m/s from
+    standstill. They stay within a (speed_tau + dt) = 0.4 m/s of the measured speed (the envelope,
+    runtime/controller/cascade.py), and once the vehicle moves they rise at the acceleration limit."""
+    ctl = make_controller(name, tracker.pipeline_controller_params(name), vp)
+    dt, accel = ctl.params.dt, vp.drive.max_accel
+    envelope = accel * (vp.drive.speed_tau + dt)
+    target = Target(lambda t: np.stack([1.5 + 2.0 * t, 0.0 * t], -1), 2.0)
+    x, speed, last, held = 0.0, 0.0, 0.0, []
+    for k in range(140):
+        t = k * dt
+        moving = k < 40 or k >= 100  # held from 2 s to 5 s
+        out = ctl.step(VehicleState(t, x, 0.0, 0.0, speed if moving else 0.0, 0.0), target(t))
+        if not moving or k == 100:  # held, and the first command the ECU takes again
+            held.append(out.command.speed)
+        elif k > 100:
+            assert out.command.speed - last <= accel * dt + 1e-9, (k, out.command.speed, last)
+        if moving:
+            x, speed = x + speed * dt, out.command.speed  # a vehicle that does what it is told
+        else:
+            speed = 0.0
+        last = out.command.speed
+    assert max(held) <= envelope + 1e-9, max(held)
+    assert held[-1] == pytest.approx(envelope)  # the acceleration limit's set-off, not a crawl
+    assert last > 2.0  # and it chases the target again
+
+
 @pytest.mark.parametrize("name", ["mpc", "pp"])
 @pytest.mark.parametrize(
     "start", [(-5.0, 0.0, math.pi), (0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi)]

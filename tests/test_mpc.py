@@ -768,7 +768,8 @@ def test_near_dead_behind_the_turn_keeps_the_way_the_wheels_point(vp: VehiclePar
     jitters by +-0.05 rad from frame to frame: the wrapped heading error's sign flips with it, and
     without the band the plan's turn flipped too (the command changed sign 30 times, the vehicle
     turned round 1.1 s later; `ugv bench rejoin` behind_facing_away drove straight away from the
-    drone for over a second at up to 2.5 m/s). The shipped MPC keeps turning the way it set off."""
+    drone for over a second at up to 2.5 m/s). The shipped MPC keeps turning the way it set off
+    (aligned at 3.20 s since the cascade ramps at the vehicle's 1 m/s^2, session 21; 2.95 s at 5)."""
     params = tracker.controller["mpc"]
 
     def turn_round(on: bool) -> tuple[int, float]:
@@ -785,7 +786,7 @@ def test_near_dead_behind_the_turn_keeps_the_way_the_wheels_point(vp: VehiclePar
         return flips, (aligned + 1) * mpc.params.dt
 
     flips, aligned = turn_round(True)
-    assert flips <= 1 and aligned < 3.2, (flips, aligned)
+    assert flips <= 1 and aligned < 3.5, (flips, aligned)
     flips_off, aligned_off = turn_round(False)
     assert flips_off > 10 and aligned_off > aligned + 0.8, (flips_off, aligned_off, aligned)
 

@@ -129,9 +129,10 @@ def test_the_controllers_twin_leaves_the_real_commands_unchanged():
     assert plain == rehearsed
     # The MPC ran (the comparison is not vacuous); "none" is the hover's degenerate forecast (a path
     # shorter than 5 cm) or a tick standing at rest (docs/control.md "Standing"): the steering
-    # held, no QP, which the twin must not change either. 42 of the 60 solve.
+    # held, no QP, which the twin must not change either. 37 of the 60 solve (42 until the cascade
+    # ramped at the vehicle's 1 m/s^2, session 21: the vehicle sets off later and stands longer).
     statuses = [s for _, _, s in plain]
-    assert set(statuses) <= {"solved", "none"} and statuses.count("solved") >= 40
+    assert set(statuses) <= {"solved", "none"} and statuses.count("solved") >= 35
     assert np.ptp([steer for _, steer, _ in plain]) > 0.01
 
 

@@ -144,6 +144,53 @@ def test_governor_slows_on_a_wide_covariance_and_refuses_nonsense():
     assert gov.step(0.1, 0.1, 0.001, -1.0, -1.0).speed <= 0.0  # sign of the wanted speed kept
 
 
+@pytest.mark.parametrize("max_accel", [1.0, 0.3])
+def test_governor_ramps_within_the_vehicle_files_drive_limits(max_accel: float):
+    """resume_accel = 50 let the governed commands rise at the cascade's 5 m/s^2 over a drive that
+    ramps at 1 (the audit's hops.py); a stop_decel above the vehicle's max_decel asked a braking ramp
+    it does not have. Both are capped by the vehicle file, as the controllers' limits are."""
+    vehicle = load_vehicle()
+    vehicle = vehicle.model_copy(update={"drive": vehicle.drive.model_copy(update={"max_accel": max_accel})})
+    gov = SpeedGovernor(GovernorParams(resume_accel=50.0, stop_decel=5.0), vehicle)
+    assert (gov.resume_accel, gov.stop_decel) == (max_accel, vehicle.drive.max_decel)
+    assert SpeedGovernor(GovernorParams(resume_accel=0.2), vehicle).resume_accel == 0.2  # lowering stands
+    dt, measured, speeds = 0.05, 2.0, []
+    for k in range(80):  # lost from t = 0 (a stop from 2 m/s), the vehicle following the cap
+        st = gov.step(k * dt, 0.0 if k == 0 else -0.01, 0.001, 2.0, measured)
+        measured = abs(st.speed)
+        speeds.append(st.speed)
+    assert st.standby
+    stop = [a - b for a, b in itertools.pairwise(speeds)]
+    assert max(stop) == pytest.approx(vehicle.drive.max_decel * dt)
+    back = [gov.step(4.0 + k * dt, 4.0 + k * dt, 0.001, 2.0, 0.0).speed for k in range(10)]  # seen again
+    assert max(b - a for a, b in itertools.pairwise([0.0, *back])) == pytest.approx(max_accel * dt)
+
+
+@pytest.mark.parametrize(
+    ("fields", "named"),
+    [
+        ("coast_s = 3599.0\nstop_after_s = 3600.0\nmin_factor = 1.0\n", "stop_after_s"),
+        ("stop_after_s = 2.5\n", "stop_after_s"),
+        ("cov_ok_m2 = 1000000.0\n", "cov_ok_m2"),
+        ("stop_decel = 0.001\n", "stop_decel"),
+    ],
+)
+def test_the_lost_target_stop_cannot_be_configured_away(tmp_path, fields: str, named: str):
+    """Accepted until session 21: the first drove 34 m blind over 34 s at 1 m/s (with cov_ok_m2
+    = 1e6), the last would have ramped a stop from 2.5 m/s over 42 min. The bounds (module doc of
+    runtime/safety/governor.py) refuse them at load, naming the field; the bounds themselves pass."""
+    from runtime.nodes.settings import load_deployment
+    from runtime.safety.governor import MAX_COV_OK_M2, MAX_LOST_S, MIN_STOP_DECEL
+
+    bad = tmp_path / "dep.toml"
+    bad.write_text("[safety.governor]\n" + fields)
+    with pytest.raises(ConfigError) as err:
+        load_deployment(bad)
+    assert "dep.toml" in str(err.value) and named in str(err.value)
+    edge = GovernorParams(stop_after_s=MAX_LOST_S, cov_ok_m2=MAX_COV_OK_M2, stop_decel=MIN_STOP_DECEL)
+    assert (edge.stop_after_s, edge.cov_ok_m2, edge.stop_decel) == (2.0, 1.0, 0.5)
+
+
 def test_bad_safety_config_names_file_and_field(tmp_path):
     from runtime.nodes.settings import load_deployment
 
@@ -414,7 +461,7 @@ def _closed_loop(loss: tuple[float, float], duration: float = 16.0):
     ctrl = ControllerCore(
         make_controller(pipe.controller, tracker.controller.get(pipe.controller, {}), vp), 0.5, 0.3
     )
-    gov = SpeedGovernor(dep.safety.governor)
+    gov = SpeedGovernor(dep.safety.governor, vp)
     ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
     sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
     mount = mount_of(dep.perception)
@@ -473,6 +520,59 @@ def test_closed_loop_long_loss_ends_in_a_controlled_stop_then_reacquires():
     # reacquired: moving again, and back on the target
     assert max(v for t, v, *_ in rows if t > 10.5) > 1.0
     assert rows[-1][2] < 0.5
+
+
+@pytest.mark.parametrize("pipeline", ["mpc", "pp"])
+def test_frames_lost_to_the_ecu_end_in_a_set_off_at_the_acceleration_limit(pipeline: str) -> None:
+    """No command frame reaches the ECU from 5 to 7 s (a cold CAN-driver restart): the ECU times
+    out and brakes the vehicle to rest, the controller knows nothing of it and chases the target
+    (3 m ahead at the start, walking at 1 m/s). Its commands wound up to 2.5 m/s over the standing
+    vehicle, and the first frame the ECU took at 7 s asked 2.5 m/s from standstill (the audit's
+    outage_windup.py). Now every command stays within the cascade's envelope, a (speed_tau + dt) =
+    0.4 m/s above the measured speed, and the vehicle is back on the target 4 s later."""
+    from runtime.controller import make_controller
+    from runtime.drivers.can.codec import CommandFrame, Mode
+    from runtime.nodes.controller import ControllerCore
+    from runtime.safety.hooks import govern_command
+    from runtime.tracker_config import load_tracker, vehicle_path
+
+    dep, _core = _tracker_core()
+    tracker = load_tracker(dep.resolve(dep.tracker))
+    vp = load_vehicle(vehicle_path(tracker))
+    ctrl = ControllerCore(
+        make_controller(pipeline, tracker.pipeline_controller_params(pipeline), vp), 0.5, 0.3
+    )
+    gov = SpeedGovernor(dep.safety.governor, vp)
+    ecu = Ecu(EcuParams.from_vehicle(vp, command_timeout_s=0.2))
+    sim = VehicleSim(vp, VehicleState(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    envelope = vp.drive.max_accel * (vp.drive.speed_tau + 0.05)
+    modes = {"auto": Mode.AUTO, "standby": Mode.STANDBY, "estop": Mode.ESTOP}
+    dt, k, t, ahead, taken = 0.01, 0, 0.0, [], []
+    while t < 11.0:
+        s = sim.state
+        pose = VehiclePose(stamp=t, x=s.x, y=s.y, heading=math.remainder(s.heading, math.tau),
+                           speed=s.speed, steering=s.steer)  # fmt: skip
+        x0 = 3.0 + t
+        if k % 10 == 0:  # a forecast each lidar frame
+            ts = t + 0.1 * np.arange(21)
+            pred = TargetPrediction(stamp=t, t=tuple(map(float, ts)), x=tuple(map(float, x0 + (ts - t))),
+                                    y=(0.0,) * 21, method="atp")  # fmt: skip
+        if k % 5 == 0:  # controller, 20 Hz, with the node's governor hook; the target always seen
+            cmd = govern_command(gov, ctrl.tick(t, pose, pred, t), t, 1e-3, pose.speed)
+            ahead.append(cmd.speed - max(s.speed, 0.0))
+            if not 500 <= k < 700:  # frames lost from 5 s to 7 s
+                ecu.command(CommandFrame(cmd.speed, cmd.steer, -cmd.steer, modes[cmd.mode], k % 16), t)
+                if k >= 700 and not taken:
+                    taken.append((cmd.speed, s.speed))
+        sp = ecu.setpoint(t)
+        sim.step(Command(sp.speed, sp.steer_front), dt, brake=sp.stopping)
+        ecu.measure(sim.state.speed, sim.state.steer)
+        t, k = t + dt, k + 1
+    (first, at), gap = taken[0], x0 - sim.state.x
+    assert at < 0.01, at  # the case is a set-off from rest
+    assert first <= envelope + 1e-9, first
+    assert max(ahead) <= envelope + 1e-9, max(ahead)
+    assert abs(gap) < 0.5, gap
 
 
 def test_the_tracker_withholds_forecasts_its_predictor_calls_unfit() -> None:

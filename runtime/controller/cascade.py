@@ -5,8 +5,14 @@
     u_vel = v_sp + k_pv (v_sp - v) + k_iv int(v_sp - v)     speed loop (PI) around the ECU's own
     u_vel clipped to [min_speed, max_speed], rate-limited to the acceleration limits
     max_speed at most sqrt(a_lat / |kappa|), kappa = 2 tan(delta) / L of the steering measured
+    u_vel at most a (speed_tau + dt) beyond the measured speed v (the envelope)
 
-The last bound is the vehicle's lateral acceleration limit (`drive.max_lateral_accel`): turning
+The limits are the vehicle file's (`drive.max_speed`, `max_accel`, `max_decel`): a cascade field
+may lower them, never raise them, as with the MPC's steering bounds. A tracker file's max_accel = 5
+ramped the lockstep bench's commands at 5 m/s^2 towards a drive that ramps at 1, while on the
+vehicle the speed governor's `resume_accel` (1 m/s^2) capped the same commands' rise.
+
+The second bound is the vehicle's lateral acceleration limit (`drive.max_lateral_accel`): turning
 round at the lock towards a target found behind, the gap asked for the speed limit (2.1 m/s on the
 1.1 m radius of the lock, 4 m/s^2; up to 5.6 m/s^2 over `ugv bench rejoin`'s starts), where the
 paper's runs stay below 1.6 m/s^2. `step(steer=...)` reads the steering the law wants (Pure
@@ -15,6 +21,18 @@ increment more while its plan presses on the bound), and the laws bound the stee
 commanded or measured in turn (`turn_steer_limit`): a turn tightens only as the speed comes down,
 at the deceleration limit. With the speed's side alone the ECU's lag let the vehicle pass the
 limit (3.2 m/s^2 turning round); with both, 2.0.
+
+The envelope: the drive follows the command with its first-order lag speed_tau, so a command
+a speed_tau above the vehicle's speed asks the full acceleration a, and one period more covers a
+speed measured up to a period ago. A command beyond it is one the vehicle does not follow: while
+the ECU held the vehicle without the controller's knowledge (a CAN driver's cold restart, an
+E-stop) the last command, which the rate limit starts from, wound up to 2.5 m/s over a vehicle at
+rest, and the first frame the ECU took again asked 2.5 m/s from standstill. The rate limit starts
+at most a speed_tau beyond the measured speed instead (`_previous`), so any stop ends in a set-off
+at the acceleration limit: 0.4 m/s above standstill for the shipped vehicle, then 0.05 m/s a tick.
+Following the vehicle the command ramps at a and the drive trails it by a speed_tau at most: on
+`ugv bench paper`'s runs the envelope bound 1-7 of 3590 steps per pipeline (the speed measured
+through its noise).
 
 t_hat is the target's direction of motion from the forecast, blended towards the UGV's heading as
 the target's speed falls below `direction_speed`: a hovering drone's velocity is its jitter, and
@@ -69,9 +87,11 @@ class CascadeParams(Frozen):
     )
     min_speed: float = Field(0.0, description="lowest speed command, m/s (0: never reverse)")
     max_speed: float | None = Field(None, gt=0, description="highest speed command (None: the vehicle's)")
-    max_accel: float | None = Field(None, gt=0, description="command rate limit up, m/s^2 (None: vehicle's)")
+    max_accel: float | None = Field(
+        None, gt=0, description="command rate limit up, m/s^2 (None, or above the vehicle's: the vehicle's)"
+    )
     max_decel: float | None = Field(
-        None, gt=0, description="command rate limit down, m/s^2 (None: vehicle's)"
+        None, gt=0, description="command rate limit down, m/s^2 (None, or above the vehicle's: the vehicle's)"
     )
     direction_speed: float = Field(
         0.3,
@@ -122,9 +142,12 @@ class SpeedCascade:
         self.params = params
         self.dt = float(dt)
         d = vehicle.drive
+        # The vehicle file's limits bind (module doc): a field may lower them, never raise them.
         self.max_speed = min(params.max_speed or d.max_speed, d.max_speed)
-        self.max_accel = params.max_accel or d.max_accel
-        self.max_decel = params.max_decel or d.max_decel
+        self.max_accel = min(params.max_accel or d.max_accel, d.max_accel)
+        self.max_decel = min(params.max_decel or d.max_decel, d.max_decel)
+        # How far the command may lie beyond the measured speed (module doc), m/s.
+        self.envelope = self.max_accel * (d.speed_tau + self.dt)
         self.lead = d.speed_tau if params.feedforward_lead is None else params.feedforward_lead
         self.max_lateral_accel = d.max_lateral_accel
         self.wheelbase = vehicle.geometry.wheelbase
@@ -160,13 +183,18 @@ class SpeedCascade:
 
     def _previous(self, measured: float) -> float:
         """The command the rate limits start from: the last one, or without one the measured
-        speed, kept finite and in [min_speed, max_speed] (the limits hold from the first step;
-        a command within them never leaves them by its rate limit)."""
-        if self._prev is not None:
-            return self._prev
+        speed, kept finite and in [min_speed, max_speed] (the limits hold from the first step; a
+        command within them never leaves them by its rate limit). The last one no farther from
+        standstill than the envelope less this step's rise beyond the measured speed (module doc),
+        so that the step's command stays within the envelope. Forward only (both laws refuse to
+        reverse); braking is never bound, a min_speed above the envelope stands, and a measured
+        speed that is not a number bounds nothing."""
         if not math.isfinite(measured):
-            return 0.0
-        return min(max(measured, self.params.min_speed), self.max_speed)
+            return 0.0 if self._prev is None else self._prev
+        if self._prev is None:
+            return min(max(measured, self.params.min_speed), self.max_speed)
+        room = self.envelope - self.max_accel * self.dt
+        return min(self._prev, max(max(measured, 0.0) + room, self.params.min_speed))
 
     def withdraw(self, previous: float | None) -> None:
         """Take back this step's command: the next rate limit starts from `previous` (the

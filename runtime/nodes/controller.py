@@ -9,7 +9,10 @@ commands a stop (speed 0, mode standby) instead of steering on stale data; the E
 itself as well when commands stop coming. A controller exception never escapes: the tick commands
 a stop. Once a tick has stopped the vehicle, the controller's memory is cleared (and the speed
 governor's cap lowered to the measured speed), so that the vehicle sets off again from the speed
-it has, under the acceleration limits, not from the command it had before the stop.
+it has, under the acceleration limits, not from the command it had before the stop. A stop the
+node does not see (the ECU held by an E-stop, frames lost while the CAN driver restarts) ends the
+same way: the speed cascade keeps its command within an envelope around the measured speed
+(runtime/controller/cascade.py).
 
 Wall clock steps: what the node holds (pose, prediction, the estimate's last update) and its tick
 schedule follow its own wall clock's steps against the monotonic one (`HeldInputs`), and what
@@ -504,8 +507,9 @@ def run(ctx: NodeContext) -> int:
     tick_lock = threading.Lock()  # one tick at a time: the controller core keeps memory
     wake = threading.Event()  # a hint that the schedule changed; the schedule itself is the truth
     # Safety hook (runtime/safety): the governor slows the vehicle while the target is unseen.
-    governor = SpeedGovernor(dep.safety.governor)
-    twin_governor = SpeedGovernor(dep.safety.governor)
+    # Its ramps within the vehicle file's drive limits, as the controller's.
+    governor = SpeedGovernor(dep.safety.governor, vehicle)
+    twin_governor = SpeedGovernor(dep.safety.governor, vehicle)
 
     with ctx.open_session() as session, Node("controller", ctx.vehicle_id, session) as node:
         pub = node.publisher("control/command")

@@ -1,8 +1,9 @@
 """Safety cores beside the control pipeline: pure, no I/O, explicit float time.
 
 - `governor.SpeedGovernor`: caps the commanded speed while the target is not seen (a lidar
-  dropout), and after a longer loss brings the vehicle to a controlled stop; it lets speed come
-  back (rate-limited) once the target is reacquired.
+  dropout), and after a longer loss (at most 2 s: its fields are bounded) brings the vehicle to a
+  controlled stop; it lets speed come back (rate-limited, within the vehicle file's acceleration)
+  once the target is reacquired.
 - `divergence.DivergenceDetector`: tells when the estimator no longer agrees with its
   measurements (or its numbers are absurd), so the tracker node resets it.
 

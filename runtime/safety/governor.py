@@ -21,6 +21,25 @@ The cap, a factor of the wanted speed then a ramp:
 Reacquisition: the cap may rise at most at `resume_accel` per second, so a target that comes
 back after a stop is rejoined smoothly, not with a step. The cap never exceeds |speed| and
 keeps its sign.
+
+The vehicle file binds the ramps: `resume_accel` at most `drive.max_accel`, `stop_decel` at most
+`drive.max_decel` (as the controllers' limits, runtime/controller/cascade.py): resume_accel = 50
+let the governed commands rise at the cascade's 5 m/s^2 over a drive that ramps at 1.
+
+The bounds keep the lost-target stop from being configured away (accepted before: coast_s 3599,
+stop_after_s 3600, min_factor 1, cov_ok_m2 1e6 drove 34 m blind over 34 s at 1 m/s):
+- stop_after_s <= MAX_LOST_S = 2 s, the stale-input stops' bound (runtime/nodes/settings.py
+  MAX_STOP_TIMEOUT_S, for the same reason): at the vehicle's 2.5 m/s, 5 m driven on a forecast
+  with no detection behind it before the stop begins, and a larger figure is more likely a unit
+  slip than a wish. coast_s < stop_after_s follows. min_factor keeps [0, 1]: with the loss
+  bounded it only shapes the slow-down before the stop.
+- stop_decel >= MIN_STOP_DECEL = 0.5 m/s^2: from 2.5 m/s the stop then takes at most 5 s and
+  6.3 m (at the shipped 1 m/s^2: 2.5 s, 3.1 m); 0.001 m/s^2 would have driven on for 42 min.
+- cov_ok_m2 <= MAX_COV_OK_M2 = 1 m^2: an estimate whose spread (the trace's root) is 1 m, about
+  the vehicle's length (1.2 m wheelbase) and ten times the tracking error (~0.1 m RMS), is not
+  followed at full speed (twice it: half speed). Above, the factor would act only near an
+  estimate the divergence detector resets anyway (a trace above 100 m^2,
+  runtime/safety/divergence.py).
 """
 
 from __future__ import annotations
@@ -31,6 +50,12 @@ from dataclasses import dataclass
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
+from runtime.vehicle.params import VehicleParams
+
+# The bounds of GovernorParams (module doc).
+MAX_LOST_S = 2.0
+MIN_STOP_DECEL = 0.5
+MAX_COV_OK_M2 = 1.0
 
 
 class GovernorParams(Frozen):
@@ -38,14 +63,29 @@ class GovernorParams(Frozen):
 
     coast_s: float = Field(0.3, ge=0, description="dropout up to this long: full speed, s")
     stop_after_s: float = Field(
-        1.5, gt=0, description="no detection for longer: controlled stop (dropout bursts up to 1 s coast)"
+        1.5,
+        gt=0,
+        le=MAX_LOST_S,
+        description=f"no detection for longer: controlled stop (dropout bursts up to 1 s coast), s; at most"
+        f" {MAX_LOST_S:g}",
     )
     min_factor: float = Field(0.4, ge=0, le=1, description="speed factor reached at stop_after_s")
     cov_ok_m2: float = Field(
-        0.05, gt=0, description="covariance trace up to which speed is not reduced (twice it: half), m^2"
+        0.05,
+        gt=0,
+        le=MAX_COV_OK_M2,
+        description="covariance trace up to which speed is not reduced (twice it: half), m^2; at most"
+        f" {MAX_COV_OK_M2:g}",
     )
-    stop_decel: float = Field(1.0, gt=0, description="controlled-stop ramp, m/s^2")
-    resume_accel: float = Field(1.0, gt=0, description="how fast the cap may rise again, m/s^2")
+    stop_decel: float = Field(
+        1.0,
+        ge=MIN_STOP_DECEL,
+        description=f"controlled-stop ramp, m/s^2; at least {MIN_STOP_DECEL:g}, at most the vehicle's"
+        " max_decel",
+    )
+    resume_accel: float = Field(
+        1.0, gt=0, description="how fast the cap may rise again, m/s^2; at most the vehicle's max_accel"
+    )
     at_rest_mps: float = Field(0.05, gt=0, description="below this measured speed a stop is complete")
 
     @model_validator(mode="after")
@@ -67,10 +107,14 @@ class GovernorState:
 
 
 class SpeedGovernor:
-    """See the module docstring. Keeps only the previous cap and the stop's onset."""
+    """See the module docstring. Keeps only the previous cap and the stop's onset. `vehicle`: the
+    vehicle whose drive limits bind the ramps (None: the default vehicle's)."""
 
-    def __init__(self, params: GovernorParams | None = None) -> None:
+    def __init__(self, params: GovernorParams | None = None, vehicle: VehicleParams | None = None) -> None:
         self.params = params or GovernorParams()
+        drive = (vehicle or VehicleParams()).drive
+        self.resume_accel = min(self.params.resume_accel, drive.max_accel)
+        self.stop_decel = min(self.params.stop_decel, drive.max_decel)
         self._cap: float | None = None  # last |speed| cap handed out
         self._t: float | None = None
         self._mono: float | None = None  # the previous tick's monotonic clock, when given
@@ -125,7 +169,7 @@ class SpeedGovernor:
                 self._stop = (self._elapsed, v0)
                 self.stops += 1
             onset, v0 = self._stop
-            cap = max(0.0, v0 - p.stop_decel * (self._elapsed - onset))
+            cap = max(0.0, v0 - self.stop_decel * (self._elapsed - onset))
             self._cap = min(cap, want)
             at_rest = cap == 0.0 and abs(measured) < p.at_rest_mps
             reason = "lost" if at_rest else "stopping"
@@ -144,7 +188,7 @@ class SpeedGovernor:
             factor, reason = 0.0, "uncertain"
         target = factor * want
         if self._cap is not None:
-            target = min(target, self._cap + p.resume_accel * dt)  # no step up on reacquisition
+            target = min(target, self._cap + self.resume_accel * dt)  # no step up on reacquisition
         self._cap = target
         self.last = GovernorState(math.copysign(target, speed), False, reason, factor, lost_s)
         return self.last

@@ -123,9 +123,14 @@ class MpcParams(Frozen):
     )
     slack_quadratic: float = Field(2.0e3, ge=0, description="rho: weight of eps^2")
     slack_linear: float = Field(2.0e2, ge=0, description="rho_1: weight of eps (exact penalty)")
-    max_steer: float | None = Field(None, gt=0, description="steering bound, rad (None: the vehicle's)")
+    max_steer: float | None = Field(
+        None, gt=0, description="steering bound, rad (None, or above the vehicle's: the vehicle's)"
+    )
     max_steer_rate: float | None = Field(
-        None, gt=0, description="increment bound / dt, rad/s (None: the vehicle's steering rate limit)"
+        None,
+        gt=0,
+        description="increment bound / dt, rad/s (None, or above the vehicle's steering rate limit: the"
+        " vehicle's)",
     )
     min_speed: float = Field(0.3, gt=0, description="speed floor of the linearisation, m/s")
     curvature_window: float = Field(
@@ -221,8 +226,11 @@ class LtvMpcController:
         self.model: ErrorModel = model or make_error_model(params.model, vehicle)
         self.solver: QPSolver = solver or PiqpDenseSolver(params.solver)
         self.cascade = SpeedCascade(params.cascade, vehicle, params.dt)
+        # The vehicle file's limits bind (as the cascade's): a field may lower them, never raise
+        # them (max_steer_rate = 100 planned 5 rad increments, lock to lock in a tick, for a servo
+        # of 1.2 rad/s).
         self.max_steer = min(params.max_steer or vehicle.steering.max_angle, vehicle.steering.max_angle)
-        rate = params.max_steer_rate or vehicle.steering.max_rate
+        rate = min(params.max_steer_rate or vehicle.steering.max_rate, vehicle.steering.max_rate)
         self.max_increment = rate * params.dt
         self.max_curvature = vehicle.max_curvature
         # Which way round to turn a vehicle facing away (`turn_round`): its turn at the lock at the
