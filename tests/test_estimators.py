@@ -286,12 +286,12 @@ def test_cv_ekf_nees_inside_chi_square_bounds():
     assert 1.8 < avg.mean() < 2.2
 
 
-def _hover_then_set_off(gate_on: str, seed: int) -> tuple[str, object]:
+def _hover_then_set_off(gate_on: str, seed: int, **more: float) -> tuple[str, object]:
     """The tracker pipelines' IMM: a 3 s hover, then the drone sets off at 0.5 m/s^2 (paper.toml's
     start), detections with 1.5 cm noise. One letter per frame of the set-off: u(pdated),
-    r(ejected), i(nit)."""
+    r(ejected), i(nit). `more`: further parameters of the IMM."""
     params = {"frame": "global", "quiet_accel_psd": 1e-4, "manoeuvre_accel_psd": 0.1, "sojourn_s": 8.0}
-    est = make_estimator("imm", {**params, "gate_on": gate_on}, NO_MOUNT, SensorNoise(0.015))
+    est = make_estimator("imm", {**params, "gate_on": gate_on, **more}, NO_MOUNT, SensorNoise(0.015))
     rng = np.random.default_rng(seed)
     for k in range(31):
         est.step(frame(0.1 * k, np.array([2.0, 0.0]) + rng.normal(0.0, 0.015, 2)), ORIGIN)
@@ -305,9 +305,13 @@ def _hover_then_set_off(gate_on: str, seed: int) -> tuple[str, object]:
 
 def test_the_any_model_gate_keeps_a_manoeuvre_onset_and_still_rejects_outliers():
     # The combined gate (the quiet model's, after a calm) turns the set-off away on some seeds:
-    # seed 3 rejects twice and re-initialises, as the distributed demo's tracker did.
-    combined = [_hover_then_set_off("combined", seed)[0] for seed in range(6)]
+    # seed 3 rejects twice and re-initialises, as the distributed demo's tracker did (before the
+    # re-anchoring of session 21, reanchor_m = 0).
+    combined = [_hover_then_set_off("combined", seed, reanchor_m=0.0)[0] for seed in range(6)]
     assert "rri" in combined[3] and sum(c.count("r") for c in combined) >= 3, combined
+    # The set-off is the same target, near the track: the third re-anchors it, the track carries on.
+    reanchored, est = _hover_then_set_off("combined", 3)
+    assert reanchored == combined[3].replace("rri", "rru") and est.reanchored_total == 1, reanchored
     for seed in range(6):
         letters, est = _hover_then_set_off("any_model", seed)
         assert letters == "u" * 15, (seed, letters)

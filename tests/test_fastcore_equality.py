@@ -112,8 +112,12 @@ def recorded_forecasts(case: str, queries: list[np.ndarray]) -> list[Forecast]:
 
 
 def _estimator(case: dict):
+    """The case's estimator as the recorded frame loop ran it: a new track at every
+    re-initialisation (`reanchor_m` 0, session 21; the re-anchoring gives the same numbers with the
+    status "updated" where the detection is within `reanchor_m` of the estimate)."""
     mount = TurntableMount(*case["mount"])
-    return make_estimator(case["estimator"], case["params"], mount, SensorNoise(**case["noise"])), mount
+    params = {**case["params"], "reanchor_m": 0.0}
+    return make_estimator(case["estimator"], params, mount, SensorNoise(**case["noise"])), mount
 
 
 @pytest.mark.parametrize("case", _cases("imm"))

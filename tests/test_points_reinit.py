@@ -33,13 +33,13 @@ def short_paper():
     return load_scenario(None, {"duration_s": 10.0})
 
 
-def cloud_chain_statuses(scenario, seed: int, cfg: DetectorConfig) -> list[str]:
+def cloud_chain_statuses(scenario, seed: int, cfg: DetectorConfig, **more) -> list[str]:
     """Each frame's estimate status: the mpc pipeline's estimator (the demo's tracker) fed by the
-    lockstep cloud chain, the bridge gated on that estimator's estimates."""
+    lockstep cloud chain, the bridge gated on that estimator's estimates. `more`: its parameters
+    changed."""
     tracker = load_tracker(None)
-    est = make_estimator(
-        "imm", tracker.pipeline_estimator_params("mpc"), mount_of(scenario.lidar), tracker.sensor.noise()
-    )
+    params = {**tracker.pipeline_estimator_params("mpc"), **more}
+    est = make_estimator("imm", params, mount_of(scenario.lidar), tracker.sensor.noise())
     statuses: list[str] = []
     step = est.step
 
@@ -67,6 +67,10 @@ def test_stray_returns_no_longer_reinitialise_the_tracker_on_clouds(short_paper)
     new = [cloud_chain_statuses(short_paper, seed, DetectorConfig()) for seed in REINIT_SEEDS]
     assert [reinitialisations(s) for s in new] == [0] * len(REINIT_SEEDS)
     assert sum(s.count("rejected") for s in new) == 0  # on these frames nothing is far enough to reject
-    # The same frames with the strays kept in the position (the old centre): each seed re-initialises.
-    old = [cloud_chain_statuses(short_paper, seed, DetectorConfig(stray_gap_p=0.0)) for seed in REINIT_SEEDS]
+    # The same frames with the strays kept in the position (the old centre): each seed re-initialised
+    # as a new track (reanchor_m 0: before session 21); now the filter re-anchors on its target.
+    old_centre = DetectorConfig(stray_gap_p=0.0)
+    old = [cloud_chain_statuses(short_paper, seed, old_centre, reanchor_m=0.0) for seed in REINIT_SEEDS]
     assert [reinitialisations(s) for s in old] == [1] * len(REINIT_SEEDS)
+    kept = [cloud_chain_statuses(short_paper, seed, old_centre) for seed in REINIT_SEEDS]
+    assert [reinitialisations(s) for s in kept] == [0] * len(REINIT_SEEDS)

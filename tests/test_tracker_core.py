@@ -13,6 +13,8 @@ from runtime.nodes.tracker import FORECAST_SLACK_M, TrackerCore
 from runtime.predictor.base import Forecast
 
 T0 = 1_800_000_000.0
+# Seeds of _moving_target on which a re-acquisition 0.14 m off made the old tracker start a new track
+REACQUIRED_OFF_SEEDS = (0, 3, 4)
 
 
 def _core() -> TrackerCore:
@@ -218,3 +220,66 @@ def test_a_detection_stamped_before_a_step_is_placed_with_the_pose_at_its_instan
         assert all(s == "updated" for _, _, s in placed), (
             f"{step_s:+} s: {[row for row in placed if row[2] != 'updated']}"
         )
+
+
+def _moving_target(core: TrackerCore, offset, n: int = 90, seed: int = 0) -> list[tuple]:
+    """A target at 1 m/s along x, the vehicle under it (the turntable over it), detections with
+    1.5 cm noise; `offset(k)`: frame k's detection moved by (dx, dy) m, or None: dropped. Per frame
+    (estimate status, the forecast's end or None when withheld, where the target is at that end)."""
+    rng = np.random.default_rng(seed)
+    mount = core.estimator.mount
+    out = []
+    for k in range(n):
+        t = T0 + 0.1 * k
+        pose = VehiclePose(stamp=t, x=0.1 * k - mount.x, y=0.0, heading=0.0, speed=1.0, steering=0.0)
+        off, noise = offset(k), rng.normal(0.0, 0.015, 2)
+        if off is None:
+            det = Detection(stamp=t, detected=False, seq=k)
+        else:
+            det = Detection.hit(t, *(noise + off).tolist()).model_copy(update={"seq": k})
+        pred, finish = core.step_prediction_first(det, pose)
+        est = finish()
+        end = None if pred is None else (pred.x[-1], pred.y[-1])
+        truth_at_end = None if pred is None else (0.1 * k + (pred.t[-1] - t), 0.0)
+        out.append((None if est is None else est.status, end, truth_at_end))
+    return out
+
+
+def _reacquired_off(dx: float, dy: float):
+    """_moving_target's offsets: frames 50 and 51 dropped, the re-acquiring 52 moved (dx, dy)."""
+    return lambda k: None if k in (50, 51) else (dx, dy) if k == 52 else (0.0, 0.0)
+
+
+def test_a_track_that_ran_ahead_on_a_reacquisition_outlier_keeps_its_forecasts() -> None:
+    """Session 21 (/work/notes/s21/reanchor): after a dropout the shipped IMM took the re-acquiring
+    detection 0.14 m off, ran ahead, rejected the next good detections and re-initialised; the
+    forecast history was cleared and 9 forecasts withheld (the controller stopped ~1 s). Now the
+    filter re-anchors on its own target: the track and its forecasts carry on."""
+    for seed in REACQUIRED_OFF_SEEDS:
+        core = _core()
+        angle = 2.0 * math.pi * np.random.default_rng(seed + 100).random()
+        out = _moving_target(core, _reacquired_off(0.14 * math.cos(angle), 0.14 * math.sin(angle)), seed=seed)
+        statuses = [s for s, _, _ in out]
+        assert "init" not in statuses[1:] and statuses.count("rejected") >= 2, (seed, statuses)
+        assert core.estimator.reanchored_total == 1, seed
+        first = next(k for k, (_, end, _) in enumerate(out) if end is not None)
+        assert all(end is not None for _, end, _ in out[first:]), (seed, "a forecast withheld")
+        # The forecasts' ends (2 s ahead) from the re-anchoring on: no farther off than while the
+        # filter ran ahead (0.6-1.3 m: the history holds those estimates), within 0.3 m from 0.3 s on
+        at = 53 + statuses[53:].index("rejected") + 2
+        off = [math.nan if end is None else math.dist(end, truth) for _, end, truth in out]
+        assert max(off[at:]) < max(off[52:at]), seed
+        assert max(off[at + 3 :]) < 0.3, seed
+
+
+def test_a_swap_to_another_target_still_clears_the_history() -> None:
+    """The detections jump 2 m aside (another object): rejected, then a new track, whose forecasts
+    are withheld until it is warm, and then fitted to the new object only."""
+    core = _core()
+    out = _moving_target(core, lambda k: (0.0, 2.0) if k >= 60 else (0.0, 0.0))
+    statuses = [s for s, _, _ in out]
+    assert statuses[60:63] == ["rejected", "rejected", "init"]
+    withheld = [k for k, (_, end, _) in enumerate(out) if k >= 62 and end is None]
+    assert withheld[0] == 62 and len(withheld) >= 8, withheld  # the new track warms up afresh
+    published = [(end, truth) for _, end, truth in out[62:] if end is not None]
+    assert published and all(math.dist(end, (truth[0], 2.0)) < 0.5 for end, truth in published)

@@ -72,7 +72,7 @@ class Imm(GatedFilter):
         # What _out copies, as views made once: position, its covariance, velocity, mu
         self._out_views = tuple((x[:2], pc[:2, :2], x[2:], mu) for _, _, mu, x, pc in self._slots)
         self._update_code = ker.OK  # imm_step's code for the update being gated
-        self.rejected_total = 0
+        self.rejected_total = self.reanchored_total = 0
         self._load_kernels()
         self.reset()
 

@@ -4,8 +4,12 @@
 model, keep the filter. The observation is Eq. 6 with the pose-noise Jacobian M; a detection whose
 normalised innovation squared exceeds the chi-square gate is rejected and counted, and after
 `max_rejections` rejections in a row the filter re-initialises from the detection (it has lost the
-target, not the sensor). Prediction runs through frames without a target; a gap longer than
-`max_dt` re-initialises.
+target, not the sensor). Whether that is a new track is the newest detection's distance from the
+estimate: within `reanchor_m` the filter drifted off its own target (it took an outlier, ran ahead
+with its velocity jumped, and turned the good detections after it away) and re-anchors on it, the
+track carrying on (status "updated"; the tracker keeps its forecast history); farther, it is
+another object (a swap), a new track (status "init"; the tracker starts its history anew).
+Prediction runs through frames without a target; a gap longer than `max_dt` re-initialises.
 """
 
 from __future__ import annotations
@@ -82,18 +86,27 @@ class GateParams(Frozen):
     gate_chi2: float = Field(13.8, gt=0, description="chi-square gate, 2 dof (13.8 = 99.9 %)")
     max_rejections: int = Field(3, ge=1, description="consecutive rejections before re-initialising")
     max_dt: float = Field(1.5, gt=0, description="longer gaps re-initialise from the next detection, s")
+    reanchor_m: float = Field(
+        0.75,
+        ge=0,
+        description="a re-initialisation on a detection within this of the estimate keeps the track"
+        " (the filter drifted off its own target); farther, a new track (0: always new), m",
+    )
 
 
 class GatedFilter:
     """The frame loop every gated filter shares: (re)initialise, predict to the frame's stamp with
     the previous frame's input, gate the detection on its NIS, update; counted rejections, and a
-    re-initialisation after `max_rejections` in a row. Subclasses give the filter itself:
-    `_initialise`, `_predict`, `_gate` and `_out` (or `_advance` for the middle two)."""
+    re-initialisation after `max_rejections` in a row (`_reanchor_or_restart`). Subclasses give
+    the filter itself: `_initialise`, `_predict`, `_gate` and `_out` (or `_advance` for the middle
+    two)."""
 
     params: GateParams
+    mount: TurntableMount
     s: np.ndarray | None
     t: float
     rejected_total: int
+    reanchored_total: int  # re-initialisations that kept the track
     _odom: Odometry | None
     _rejected_in_row: int
 
@@ -149,11 +162,31 @@ class GatedFilter:
             self.rejected_total += 1
             self._rejected_in_row += 1
             if self._rejected_in_row >= self.params.max_rejections:
-                return self._initialise(frame, odom)
+                return self._reanchor_or_restart(frame, odom)
             return self._out(frame.t, "rejected", nis)
         self._rejected_in_row = 0
         apply_update()
         return self._out(frame.t, "updated", nis)
+
+    def _reanchor_or_restart(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        """The `max_rejections`-th rejection in a row: the filter re-initialises from the detection,
+        on the same track when it lies within `reanchor_m` of the estimate (module docstring).
+
+        Why the belief is the re-initialisation's, not one fitted to the rejected detections with
+        the velocity kept: in the closed loop with outliers injected the two track alike (RMS
+        within 3 %), and on clean data (Table I) the fitted one was worse where a gust had made
+        the gate reject (confident again, it lagged the gust). Why no test that the rejected
+        detections agree with each other: those that did not were the same target with a second
+        outlier among them, and a new track there stopped the vehicle (docs/estimators.md
+        "Re-anchoring")."""
+        assert frame.position is not None
+        estimate = self._out(frame.t, "rejected").position  # predicted to the frame, the detection not taken
+        near = math.dist(invert(frame.position, odom.pose, self.mount), estimate) <= self.params.reanchor_m
+        out = self._initialise(frame, odom)
+        if not near:
+            return out
+        self.reanchored_total += 1
+        return self._out(frame.t, "updated")
 
 
 class GatedEkf(GatedFilter):
@@ -164,7 +197,7 @@ class GatedEkf(GatedFilter):
     def __init__(self, params: GateParams, mount: TurntableMount, noise: SensorNoise) -> None:
         self.params, self.mount, self.noise = params, mount, noise
         self.model = self.make_model(params)
-        self.rejected_total = 0
+        self.rejected_total = self.reanchored_total = 0
         self.reset()
 
     def make_model(self, params: GateParams) -> MotionModel:

@@ -12,14 +12,19 @@ the lockstep loop places each frame; a frame no pose within `control.pose_timeou
 precedes is not placed: counted on diag/tracker/drops (reason no_pose), and the controller's pose
 watchdog sees the silence.
 
-The forecast history is of one track: when the estimator re-initialises on its own (status
-"init": after rejections in a row, or a gap longer than its max_dt) it is cleared, as after a
-divergence reset, and the forecasts are withheld until the predictor is warm again (the
-controller stops meanwhile): fitted across the jump, a target standing still was forecast 2 km
-away. A step of the frames' clock is not a new track: told from a gap by the monotonic time
-between arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with
-it and the track carries on; after a step under StampStep's 0.1 s, by the steps the poses it is
-placed with followed (`small_steps`), at the first frame on the new clock. A payload the core
+The forecast history is of one track: when the estimator starts a new track on its own (status
+"init": after rejections in a row far from its estimate or disagreeing, another object; or a gap
+longer than its max_dt) it is cleared, as after a divergence reset, and the forecasts are withheld
+until the predictor is warm again (the controller stops meanwhile): fitted across the jump, a
+target standing still was forecast 2 km away. A gated filter that drifted a few tenths of a metre
+off its own target (an outlier taken, the good detections after it rejected) re-anchors on them
+instead (runtime/estimator/kalman.py): status "updated", the track and its history carry on and
+no forecast is withheld (until session 21 it re-initialised, and the vehicle stopped ~1 s).
+
+A step of the frames' clock is not a new track: told from a gap by the monotonic time between
+arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with it and the
+track carries on; after a step under StampStep's 0.1 s, by the steps the poses it is placed with
+followed (`small_steps`), at the first frame on the new clock. A payload the core
 cannot build (a forecast or an estimate beyond the bus's bounds) is withheld and counted in
 `refused`, never raised into the node's callback, which would lose the frame's other payload too.
 """

@@ -1,0 +1,133 @@
+"""A gated filter that lost its lock by 0.1-0.3 m re-anchors on its own target; a new track starts
+only for another object (runtime/estimator/kalman.py, GatedFilter._reanchor_or_restart).
+
+The fault (session 21, /work/notes/s21/reanchor): after a dropout the IMM took a re-acquiring
+detection 0.14 m off, ran ahead with its velocity jumped, rejected the next three good detections
+and re-initialised; the tracker cleared its forecast history as for a new track and withheld its
+forecasts ~1 s, and the controller stopped the vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from runtime.estimator import make_estimator
+from runtime.estimator.base import LidarFrame, Odometry
+from runtime.estimator.observation import SensorNoise
+from runtime.geometry import Pose2D, TurntableMount
+from runtime.tracker_config import load_tracker
+
+MOUNT = TurntableMount(0.3, 0.0, 0.0)
+
+
+def _pipeline_imm():
+    """The shipped closed-loop pipelines' IMM (mpc and pp: frame global, gate on any model)."""
+    tracker = load_tracker(None)
+    return make_estimator("imm", tracker.pipeline_estimator_params("mpc"), MOUNT, tracker.sensor.noise())
+
+
+def _target(t: float) -> np.ndarray:
+    return np.array([1.0 * t, 0.3 * math.sin(0.5 * t)])
+
+
+def _frame(t: float, z: np.ndarray | None) -> tuple[LidarFrame, Odometry]:
+    """The vehicle under the target (its turntable over it), the detection z offset from the truth."""
+    truth = _target(t)
+    pose = Pose2D(truth[0] - 0.3, truth[1], 0.0)
+    return LidarFrame(t, None if z is None else z), Odometry(pose, 1.0, 0.0)
+
+
+def _reacquired_off(seed: int, shift_m: float):
+    """A target at 1 m/s, detections with 1.5 cm noise, a 2-frame dropout at 5 s and the re-acquiring
+    detection `shift_m` off in a random direction. The statuses from the dropout on, one letter a
+    frame (p(redicted), u(pdated), r(ejected), i(nit)), and the estimator."""
+    est = _pipeline_imm()
+    rng = np.random.default_rng(seed)
+    angle = rng.uniform(0.0, 2.0 * math.pi)
+    letters, errors = "", []
+    for k in range(80):
+        t = 0.1 * k
+        z = rng.normal(0.0, 0.015, 2)  # the truth in Sigma_T is (0, 0): the turntable is over it
+        if k in (50, 51):
+            z = None
+        elif k == 52:
+            z = z + shift_m * np.array([math.cos(angle), math.sin(angle)])
+        out = est.step(*_frame(t, z))
+        if k >= 50:
+            letters += out.status[0]
+            errors.append(math.dist(out.position, _target(t)))
+    return letters, errors, est
+
+
+def test_a_filter_that_ran_ahead_on_a_reacquisition_outlier_keeps_its_track():
+    """The recorded fault, synthetic: the old frame loop re-initialised on 12 of these 20 seeds."""
+    runs = [_reacquired_off(seed, 0.14) for seed in range(20)]
+    letters = [r[0] for r in runs]
+    assert not any("i" in x for x in letters), letters
+    # Where the old loop re-initialised, three rejections in a row: the third re-anchors, an update
+    assert sum(r[2].reanchored_total for r in runs) >= 10, letters
+    # Re-anchored on the target: within 5 cm of it from the re-anchoring on
+    for x, errors, est in runs:
+        if est.reanchored_total:
+            at = x.index("rru") + 2
+            assert max(errors[at:]) < 0.05, (x, max(errors[at:]))
+
+
+@pytest.mark.parametrize("name", ["cv_ekf", "ekf_cv", "imm", "singer_ekf"])
+def test_each_gated_filter_re_anchors_near_its_track_and_starts_anew_far_from_it(name):
+    noise = SensorNoise(0.015)
+    for jump, expected in ((0.25, "rru"), (3.0, "rri")):
+        est = make_estimator(name, {}, MOUNT, noise)
+        still = Odometry(Pose2D(0.0, 0.0, 0.0))
+        for k in range(30):
+            est.step(LidarFrame(0.1 * k, np.array([2.0, 0.0])), still)
+        moved = np.array([2.0 + jump, 0.0])
+        outs = [est.step(LidarFrame(3.0 + 0.1 * j, moved), still) for j in range(3)]
+        assert "".join(o.status[0] for o in outs) == expected, (name, jump)
+        # Either way the estimate is on the detections (the sensor frame is 0.3 m ahead of the pose)
+        assert math.dist(outs[-1].position, moved + np.array([0.3, 0.0])) < 0.02, (
+            name,
+            jump,
+            outs[-1].position,
+        )
+        assert est.reanchored_total == (expected == "rru")
+    # The track carries on from a re-anchoring: the next detection there is an update
+    assert est.step(LidarFrame(3.3, moved), still).status == "updated"
+
+
+@pytest.mark.parametrize(("reanchor_m", "expected"), [(0.0, "init"), (0.2, "init"), (0.3, "updated")])
+def test_reanchor_m_is_the_distance_that_keeps_the_track(reanchor_m, expected):
+    """0.25 m off (the detections' noise-free jump): a new track below it, the same one above;
+    0 is the frame loop before session 21, a new track at every re-initialisation."""
+    est = make_estimator("imm", {"reanchor_m": reanchor_m}, MOUNT, SensorNoise(0.015))
+    still = Odometry(Pose2D(0.0, 0.0, 0.0))
+    for k in range(30):
+        est.step(LidarFrame(0.1 * k, np.array([2.0, 0.0])), still)
+    statuses = [est.step(LidarFrame(3.0 + 0.1 * j, np.array([2.25, 0.0])), still).status for j in range(3)]
+    assert statuses == ["rejected", "rejected", expected]
+
+
+# Seeds of the paper scenario cut to 12 s with 5 % outliers of 0.1 m std (the scenario's own
+# lidar.outlier_* settings) on which the old frame loop started a new track and the MPC row's
+# vehicle stopped 18-20 ticks (0.9-1.0 s) after the warm-up, its max error 0.84, 1.53, 1.32 m
+# (0.25-0.57 m now).
+STOPPED_SEEDS = (4, 14, 29)
+
+
+def test_the_closed_loop_does_not_stop_for_a_lost_lock():
+    from runtime.bench.tracking import run_pipeline
+    from runtime.scenario.model import load_scenario
+
+    scenario = load_scenario(
+        None, {"duration_s": 12.0, "lidar.outlier_probability": 0.05, "lidar.outlier_std_m": 0.1}
+    )
+    tracker = load_tracker(None)
+    for seed in STOPPED_SEEDS:
+        run = run_pipeline(scenario, tracker, seed, "mpc")
+        after = run.t >= tracker.tracking.warmup_s
+        stopped = [s for s in np.array(run.status)[after] if s != "ok"]
+        assert not stopped, (seed, len(stopped))
+        assert float(run.error[after].max()) < 0.7, seed
