@@ -340,6 +340,25 @@ def test_the_ecu_loads_its_vehicle_and_scenario(tmp_path: Path, missing: str) ->
     assert row.status == "fail" and "none.toml: no such file" in row.detail
 
 
+def test_the_can_driver_loads_the_vehicle_file_it_clamps_commands_into(tmp_path: Path) -> None:
+    """The CAN driver loads the vehicle file (through the tracker file) at its start since session
+    21 (its limits, runtime/drivers/can/limits.py): the preflight called its config ok without it."""
+    text = (DEPLOY / "tracker.toml").read_text()
+    tracker = write(
+        tmp_path / "tracker.toml",
+        text.replace('vehicle_file = "vehicle/ugv.toml"', 'vehicle_file = "none.toml"'),
+    )
+    (row,) = by_name(
+        launched(tmp_path, "can_driver", deployment(tmp_path, tracker=tracker)), "can_driver: config"
+    )
+    assert row.status == "fail" and "none.toml: no such file" in row.detail
+    (tmp_path / "good").mkdir()
+    (good,) = by_name(
+        launched(tmp_path / "good", "can_driver", deployment(tmp_path / "good")), "can_driver: config"
+    )
+    assert good.status == "ok" and "vehicle" in good.detail and "ugv.toml" in good.detail
+
+
 def test_a_recorded_track_the_world_cannot_read_fails(tmp_path: Path) -> None:
     """A scenario replaying a CSV track loads without reading it; the world reads it when it builds
     the world at its start, and exits."""

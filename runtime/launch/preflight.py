@@ -776,6 +776,14 @@ def _node_files(dep: Deployment, node: str, worlds: dict[tuple[Path, int], str])
                 EcuParams.from_vehicle(vehicle, command_timeout_s=dep.can.command_timeout_s)
             except ValueError as exc:
                 raise ConfigError(f"{vehicle_path(tracker)}: the simulated ECU refuses it: {exc}") from None
+    if node == "can_driver":  # the vehicle's limits it clamps every command into, loaded as it does
+        from runtime.nodes.can_driver import command_limits
+        from runtime.tracker_config import load_tracker, vehicle_path
+
+        command_limits(dep)
+        tracker_path = dep.resolve(dep.tracker)
+        parts.append(f"tracker {Path(tracker_path).resolve()}")
+        parts.append(f"vehicle {vehicle_path(load_tracker(tracker_path)).resolve()}")
     if node in ("world", "drone", "ecu"):  # the simulated world's scenario
         from runtime.scenario.model import load_scenario
 
