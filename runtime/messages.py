@@ -31,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from runtime.errors import PayloadError
 
 __all__ = [
+    "IDENT_PATTERN",
     "KEYS",
     "MAX_PAYLOAD_BYTES",
     "REASONS",
@@ -75,7 +76,7 @@ MAX_PREDICTION_POINTS = 500
 MAX_SOLVE_MS = 60_000.0
 MAX_FAULTS = 32
 
-_IDENT = r"^[a-z][a-z0-9_]{0,31}$"  # method, QP status and fault names: registry-style identifiers
+IDENT_PATTERN = r"^[a-z][a-z0-9_]{0,31}$"  # method, QP status and fault names: registry-style identifiers
 # Vehicle ids and node names (one key chunk each); matched whole (fullmatch: `$` admits a final
 # newline, and "ugv1\n" would run a node under another vehicle's keys). The config files' vehicle
 # ids are validated by the same pattern (ID_FIELD_PATTERN: pydantic's regex ends at `$`).
@@ -89,7 +90,7 @@ GlobalM = Annotated[float, Field(ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
 RangeM = Annotated[float, Field(ge=-MAX_RANGE_M, le=MAX_RANGE_M)]
 SpeedMps = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 SteerRad = Annotated[float, Field(ge=-MAX_STEER_RAD, le=MAX_STEER_RAD)]
-Ident = Annotated[str, Field(pattern=_IDENT)]
+Ident = Annotated[str, Field(pattern=IDENT_PATTERN)]
 CovM2 = Annotated[float, Field(ge=-MAX_COVARIANCE, le=MAX_COVARIANCE)]
 
 # The CAN frames' Mode signal (deploy/can/ugv.dbc; runtime.drivers.can.codec.Mode by lower-case

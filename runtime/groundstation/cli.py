@@ -196,7 +196,9 @@ def _operator_name(text: str) -> str:
     """argparse type of `estop --operator`: what EstopRequest.operator takes."""
     import re
 
-    if not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", text):
+    from runtime.messages import IDENT_PATTERN
+
+    if not re.fullmatch(IDENT_PATTERN, text):
         raise argparse.ArgumentTypeError(f"{text!r}: 1-32 of [a-z0-9_], starting with a letter")
     return text
 

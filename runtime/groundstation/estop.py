@@ -26,7 +26,7 @@ from typing import Literal
 import zenoh
 
 from runtime.bus.node import TypedPublisher
-from runtime.messages import EstopRequest, PayloadRejected, VehicleStatus, decode, key_for
+from runtime.messages import IDENT_PATTERN, EstopRequest, PayloadRejected, VehicleStatus, decode, key_for
 
 __all__ = ["REPEAT_S", "EstopOutcome", "confirms", "default_operator", "request_estop"]
 
@@ -47,7 +47,7 @@ def default_operator() -> str:
     except (KeyError, OSError):  # no passwd entry, no LOGNAME
         return "operator"
     name = re.sub(r"[^a-z0-9_]", "_", name)[:32]
-    return name if re.fullmatch(r"[a-z][a-z0-9_]{0,31}", name) else "operator"
+    return name if re.fullmatch(IDENT_PATTERN, name) else "operator"
 
 
 @dataclass(frozen=True)
