@@ -21,6 +21,7 @@ import zenoh
 
 from runtime.groundstation.connect import GroundLink, open_with_retry
 from runtime.groundstation.state import GroundState
+from runtime.messages import HEALTH, fleet_key, parse_key
 
 __all__ = [
     "OneShot",
@@ -86,8 +87,13 @@ def heard(snap: dict[str, Any]) -> bool:
 
 def vehicles_on_bus(session: zenoh.Session, timeout_s: float = 1.0) -> tuple[str, ...]:
     """The vehicle ids that have a node's health token (ugv/<id>/health/<node>) on the bus now."""
-    replies = session.liveliness().get("ugv/*/health/*", timeout=timeout_s)
-    return tuple(sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok}))
+    replies = session.liveliness().get(fleet_key(HEALTH), timeout=timeout_s)
+    ids = set()
+    for r in replies:
+        if r.ok:
+            with suppress(ValueError):  # not one of our keys (parse_key's rules): no vehicle of ours
+                ids.add(parse_key(str(r.ok.key_expr))[0])
+    return tuple(sorted(ids))
 
 
 def snapshot_once(
