@@ -66,7 +66,7 @@ def test_each_way_of_failing_is_one_line_with_its_fix(tmp_path: Path, monkeypatc
 
     import runtime.drivers.can.bus as bus
 
-    monkeypatch.setattr(bus, "_has_af_can", lambda: True)  # a vehicle's kernel
+    monkeypatch.setattr(bus, "has_af_can", lambda: True)  # a vehicle's kernel
     monkeypatch.setattr(bus, "SYS_CLASS_NET", tmp_path)
     cfg = BusConfig(interface="socketcan", channel="can0", connect_timeout_s=0.2)
     with pytest.raises(DriverError) as missing:

@@ -133,16 +133,10 @@ def _unix_in_use(path: str) -> bool:
 
 
 def _has_af_can() -> bool:
-    """Whether this kernel opens SocketCAN sockets. Python defines AF_CAN wherever its headers did,
-    also on a kernel without CAN support (the virtual bench's machines: EAFNOSUPPORT), so a socket
-    is opened to ask (it binds nothing; the kernel loads can_raw on demand where it can)."""
-    if not hasattr(socket, "AF_CAN"):
-        return False
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW):
-            return True
-    except OSError as exc:  # another refusal (EPERM in a sandbox) is not a missing AF_CAN
-        return exc.errno not in (errno.EAFNOSUPPORT, errno.EPROTONOSUPPORT)
+    """Whether this kernel opens SocketCAN sockets, asked as the CAN driver asks at its start."""
+    from runtime.drivers.can.bus import has_af_can
+
+    return has_af_can()
 
 
 SYS_CLASS_NET = Path("/sys/class/net")

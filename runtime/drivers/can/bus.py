@@ -124,8 +124,13 @@ SYS_CLASS_NET = Path("/sys/class/net")
 IFF_UP = 0x1  # linux/if.h: the interface is up (`ip link set DEV up`)
 
 
-def _has_af_can() -> bool:
-    """Whether this kernel has SocketCAN (Python defines AF_CAN everywhere: a socket tells)."""
+def has_af_can() -> bool:
+    """Whether this kernel opens SocketCAN sockets. Python defines AF_CAN wherever its headers did,
+    also on a kernel without CAN support (the virtual bench's machines: EAFNOSUPPORT), so a socket
+    is opened to ask (it binds nothing; the kernel loads can_raw on demand where it can). The
+    launch's preflight asks the same (runtime/launch/preflight.py)."""
+    if not hasattr(socket, "AF_CAN"):
+        return False
     try:
         with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW):
             return True
@@ -168,7 +173,7 @@ def _open_socketcan(config: BusConfig, kwargs: dict[str, Any]) -> can.BusABC:
     # One line naming the channel and the fix for each way this fails on a vehicle, instead of
     # python-can's traceback (a unit restarting every 0.5 s wrote 38 lines each time).
     channel, where = config.channel, f"socketcan:{config.channel}"
-    if not _has_af_can():
+    if not has_af_can():
         raise DriverError(
             f"cannot open CAN bus {where}: this kernel has no SocketCAN (AF_CAN): load it"
             " (`modprobe can_raw`) or run the node on the vehicle's computer"
