@@ -427,7 +427,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_bench_latency(args: argparse.Namespace) -> int:
     from runtime.bench import latency
-    from runtime.demo import Overrides, strict_json
+    from runtime.demo import Overrides, write_summary
 
     hold = None if args.cpu_latency is None else args.cpu_latency == "hold"
     overrides = Overrides(tick_schedule=args.ticks, rehearse=args.rehearse, cpu_latency_hold=hold)
@@ -489,10 +489,7 @@ def cmd_bench_latency(args: argparse.Namespace) -> int:
             f"machine load (1 min) before / after: {load['before'][0]:.2f} / {load['after'][0]:.2f}"
             f" on {os.cpu_count()} cores"
         )
-    # strict JSON, as the demo's summary.json: null where a figure has no value (NaN is not JSON)
-    (Path(args.out) / "latency.json").write_text(
-        json.dumps(strict_json(result), indent=2, allow_nan=False) + "\n"
-    )
+    write_summary(Path(args.out) / "latency.json", result)  # strict JSON, as the demo's summary.json
     print(f"targets: pipeline p50 <= 2, p99 <= 5; detection_age p99 <= {result['control_period_ms'] + 5:.0f}")
     return 0
 

@@ -201,8 +201,8 @@ def strict_json(value: Any) -> Any:
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> None:
-    """summary.json: strict JSON, null where a figure has no value (the in-memory summary keeps
-    NaN there, which the command's table prints as nan)."""
+    """summary.json (and `ugv bench latency`'s latency.json): strict JSON, null where a figure has
+    no value (the in-memory summary keeps NaN there, which the command's table prints as nan)."""
     path.write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False) + "\n")
 
 
