@@ -464,3 +464,12 @@ def test_the_controller_sees_the_vehicle_through_its_localisation(
     assert all(s.lateral_speed == 0.0 for s in seen)  # a pose carries none
     # The wheels' angle is measured, not estimated: as the vehicle holds it.
     assert np.array([s.steer for s in seen]) == pytest.approx(run.vehicle[rows, 4])
+
+
+def test_the_progress_total_of_a_cascade_only_grid_counts_every_controller():
+    # A grid file of only a [cascade] table tunes the cascade with every controller (tune_cascade
+    # takes none as all); the bar's total had counted none: "480/0".
+    grids = {"cascade": {"position_gain": [1.2, 2.0, 3.0]}}
+    assert tune_control.n_runs(["cascade"], 8, grids) == 3 * len(TUNING_GRID) * 8
+    assert tune_control.cascade_controllers([], grids) == list(TUNING_GRID)
+    assert tune_control.cascade_controllers(["pp"], grids) == ["pp"]

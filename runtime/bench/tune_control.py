@@ -327,7 +327,7 @@ def tune_controllers(
     lateral = [n for n in names if n != "cascade"]
     out: dict[str, dict[str, Any]] = {}
     if "cascade" in names:
-        controllers = lateral or [n for n in grids if n != "cascade"]
+        controllers = cascade_controllers(lateral, grids)
         out["cascade"] = tune_cascade(
             scenario, tracker, seeds, controllers, grids["cascade"], progress, workers, true_forecast
         )
@@ -408,6 +408,15 @@ def n_runs(
     total = sum(int(np.prod([len(v) for v in grids[n].values()])) for n in lateral)
     if "cascade" in names:
         total += int(np.prod([len(v) for v in grids["cascade"].values()])) * len(
-            lateral or [n for n in grids if n != "cascade"]
+            cascade_controllers(lateral, grids)
         )
     return total * n_seeds
+
+
+def cascade_controllers(lateral: Sequence[str], grids: Mapping[str, Any]) -> list[str]:
+    """The controllers the shared cascade is tuned with: those named with it, else those with a
+    grid, else all (a grid file of only a [cascade] table: the cascade for every controller, as
+    `tune_cascade` takes none; the bar's total had counted none and read 480/0)."""
+    from runtime.controller import TUNING_GRID
+
+    return list(lateral) or [n for n in grids if n != "cascade"] or list(TUNING_GRID)
