@@ -1,8 +1,10 @@
 """The CAN driver's start on a vehicle: no interface, a down one, no SocketCAN at all, each one line
-naming the channel and the fix; the systemd unit ordered after the interface.
+naming the channel and the fix; an interface that is not CAN (`lo`, `eth0`) refused at once; the
+systemd unit ordered after the interface.
 
 These machines have no AF_CAN, so the node's own start shows that branch; the others run on a
-sysfs tree of the test's own (the node reads /sys/class/net/<channel>/flags).
+sysfs tree of the test's own (the node reads /sys/class/net/<channel>/flags, type and operstate:
+runtime/drivers/can/netif.py), and the real bind where AF_CAN and a CAN interface are there.
 """
 
 from __future__ import annotations
@@ -15,11 +17,13 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from runtime.drivers.can import BusConfig, open_bus
+from runtime.drivers.can.bus import has_af_can
 from runtime.errors import DriverError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -136,3 +140,135 @@ def test_the_units_verify(tmp_path: Path):
         timeout=60,
     )
     assert proc.returncode == 0 and "can0.conf" not in proc.stderr, proc.stderr
+
+
+def _netdev(root: Path, name: str, kind: int, flags: int, operstate: str | None = None) -> None:
+    """An interface in a sysfs tree of the test's own: its link type, flags and (given) operstate."""
+    _sysfs(root, name, flags)
+    (root / name / "type").write_text(f"{kind}\n")
+    if operstate is not None:
+        (root / name / "operstate").write_text(f"{operstate}\n")
+
+
+def _kernel_bind(binds: list[str]) -> Callable[..., object]:
+    """can.Bus as the kernel's raw_bind answers a socket bound to a non-CAN interface: ENODEV."""
+
+    def bind(**kwargs: object) -> object:
+        binds.append(str(kwargs["channel"]))
+        raise OSError(errno.ENODEV, os.strerror(errno.ENODEV))
+
+    return bind
+
+
+@pytest.mark.parametrize(
+    ("channel", "kind", "flags", "link_type"),
+    [("lo", 772, 0x9, "772, loopback"), ("eth0", 1, 0x1003, "1, Ethernet")],  # IFF_UP|IFF_LOOPBACK, ...
+)
+def test_an_interface_that_is_up_but_not_can_is_refused_at_once_in_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, channel: str, kind: int, flags: int, link_type: str
+):
+    """`lo` and `eth0` are there and up: the driver went on to the bind, which the kernel refuses
+    (ENODEV), and said "no such interface: bring it up (`ip link set lo up type can bitrate
+    500000`...)", a fix that cannot work. The preflight refused them already (its link type row)."""
+    import can
+
+    import runtime.drivers.can.bus as bus
+
+    monkeypatch.setattr(bus, "has_af_can", lambda: True)
+    monkeypatch.setattr(bus, "SYS_CLASS_NET", tmp_path)
+    binds: list[str] = []
+    monkeypatch.setattr(can, "Bus", _kernel_bind(binds))
+    _netdev(tmp_path, channel, kind, flags, "unknown" if channel == "lo" else "up")
+    t0 = time.monotonic()
+    with pytest.raises(DriverError) as refused:
+        open_bus(BusConfig(interface="socketcan", channel=channel, connect_timeout_s=3.0))
+    assert str(refused.value) == (
+        f"cannot open CAN bus socketcan:{channel}: not a CAN interface (its link type {link_type}; a CAN"
+        " interface's is 280): set [can.bus] channel to the vehicle's CAN interface (`ip -br link` lists"
+        " them; `ip link` shows it as link/can)"
+    )
+    assert time.monotonic() - t0 < 1.0  # not waited for: no waiting makes it a CAN interface
+    assert binds == []
+    _netdev(tmp_path, "can0", 280, 0x81, "up")  # IFF_UP | IFF_NOARP: a CAN interface goes on to the bind
+    with pytest.raises(DriverError):
+        open_bus(BusConfig(interface="socketcan", channel="can0", connect_timeout_s=3.0))
+    assert binds == ["can0"]
+
+
+def test_a_bus_off_interface_is_waited_for_then_refused_with_its_fix(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """Up (IFF_UP) with no carrier (operstate 'down'): a controller in bus-off. Its socket binds and
+    its frames go nowhere; the driver took it, the preflight called it 'down (ip link set can0 up)'
+    when it is up. `restart-ms` restarts it: waited for, as a booting interface is."""
+    import runtime.drivers.can.bus as bus
+    from runtime.drivers.can.bus import interface_problem, wait_for_interface
+
+    _netdev(tmp_path, "can0", 280, 0x81, "down")
+    assert interface_problem("can0", tmp_path) == "bus-off (up, no carrier)"
+    threading.Timer(0.3, _netdev, (tmp_path, "can0", 280, 0x81, "up")).start()  # restart-ms
+    assert wait_for_interface("can0", 5.0, tmp_path) is None
+    monkeypatch.setattr(bus, "has_af_can", lambda: True)
+    monkeypatch.setattr(bus, "SYS_CLASS_NET", tmp_path)
+    _netdev(tmp_path, "can0", 280, 0x81, "down")
+    with pytest.raises(DriverError) as refused:
+        open_bus(BusConfig(interface="socketcan", channel="can0", connect_timeout_s=0.2))
+    assert str(refused.value).startswith(
+        "cannot open CAN bus socketcan:can0: bus-off (up, no carrier) after 0.2 s: restart it (`ip link set"
+        " can0 down`, then up; `restart-ms 100` restarts it by itself, docs/can.md)"
+    )
+    assert "\n" not in str(refused.value)
+
+
+def test_without_sysfs_the_driver_leaves_the_interface_to_the_bind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """No /sys/class/net (sysfs not mounted: a container without /sys) says nothing of can0: the
+    driver waited its 5 s and said "no such interface" of an interface it could not see."""
+    import can
+
+    import runtime.drivers.can.bus as bus
+    from runtime.drivers.can.bus import interface_problem
+
+    assert interface_problem("can0", tmp_path / "missing") is None
+    assert interface_problem("../etc", tmp_path / "missing") == "no interface name"
+    monkeypatch.setattr(bus, "has_af_can", lambda: True)
+    monkeypatch.setattr(bus, "SYS_CLASS_NET", tmp_path / "missing")
+    binds: list[str] = []
+    monkeypatch.setattr(can, "Bus", _kernel_bind(binds))
+    t0 = time.monotonic()
+    with pytest.raises(DriverError, match="socketcan:can0: no such interface: bring it up"):
+        open_bus(BusConfig(interface="socketcan", channel="can0", connect_timeout_s=3.0))
+    assert binds == ["can0"] and time.monotonic() - t0 < 1.0
+
+
+@pytest.mark.skipif(not Path("/sys/class/net/lo/type").exists(), reason="no sysfs here")
+def test_this_computers_lo_is_not_a_can_interface():
+    """The real /sys/class/net: `lo` is up, and of link type 772 (the driver called it fine)."""
+    from runtime.drivers.can.bus import interface_problem
+
+    assert (
+        interface_problem("lo")
+        == "not a CAN interface (its link type 772, loopback; a CAN interface's is 280)"
+    )
+
+
+def _can_interfaces() -> list[str]:
+    return [p.parent.name for p in Path("/sys/class/net").glob("*/type") if p.read_text().strip() == "280"]
+
+
+@pytest.mark.skipif(
+    not has_af_can() or not _can_interfaces(),
+    reason="no AF_CAN, or no CAN interface (ip link add vcan0 type vcan)",
+)
+def test_the_kernel_binds_what_the_driver_lets_through_and_refuses_what_it_refuses():
+    """On a computer with SocketCAN and a CAN interface (a vehicle's can0, a vcan): the real sysfs
+    and the real bind. A CAN interface that is up opens; `lo` is refused before the bind."""
+    from runtime.drivers.can.bus import interface_problem
+
+    channel = _can_interfaces()[0]
+    if interface_problem(channel) is None:
+        with open_bus(BusConfig(interface="socketcan", channel=channel, connect_timeout_s=0.5)):
+            pass
+    with pytest.raises(DriverError, match="socketcan:lo: not a CAN interface"):
+        open_bus(BusConfig(interface="socketcan", channel="lo", connect_timeout_s=0.5))

@@ -27,16 +27,9 @@ import pytest
 from runtime.bus.session import BusError, loopback_config, open_session
 from runtime.cli import main
 from runtime.demo import free_port
+from runtime.drivers.can.netif import ARPHRD_CAN, NetInterface, read_net_interface
 from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
-from runtime.launch.preflight import (
-    ARPHRD_CAN,
-    Check,
-    NetInterface,
-    Probes,
-    preflight,
-    read_net_interface,
-    serial_access_fix,
-)
+from runtime.launch.preflight import Check, Probes, preflight, serial_access_fix
 from runtime.launch.spec import load_launch
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
@@ -725,6 +718,102 @@ def test_a_serial_device_the_user_cannot_open_fails(tmp_path: Path) -> None:
     )
 
 
+# /proc/tty/drivers of a vehicle's computer: this kernel's own lines, a USB serial adapter, a USB
+# modem (CDC ACM), and a UART whose driver took its major dynamically (a Jetson's ttyTHS)
+TTY_DRIVERS = """\
+/dev/tty             /dev/tty        5       0 system:/dev/tty
+/dev/console         /dev/console    5       1 system:console
+/dev/ptmx            /dev/ptmx       5       2 system
+/dev/vc/0            /dev/vc/0       4       0 system:vtmaster
+tegra_hsuart         /dev/ttyTHS   238 0-3 serial
+acm                  /dev/ttyACM   166 0-255 serial
+usbserial            /dev/ttyUSB   188 0-511 serial
+serial               /dev/ttyS       4      64 serial
+pty_slave            /dev/pts      136 0-1048575 pty:slave
+pty_master           /dev/ptm      128 0-1048575 pty:master
+unknown              /dev/tty        4 1-63 console
+"""
+
+
+def device_number(major: int, minor: int, kind: int = stat.S_IFCHR) -> os.stat_result:
+    """What os.stat says of a device node major:minor (crw-rw----, root's)."""
+    return os.stat_result((kind | 0o660, 0, 0, 1, 0, 0, 0, 0, 0, 0), {"st_rdev": os.makedev(major, minor)})
+
+
+@pytest.mark.parametrize(
+    ("device", "st", "status", "says"),
+    [
+        ("/dev/ttyUSB0", device_number(188, 0), "ok", "/dev/ttyUSB0: a character device of a tty"),
+        ("/dev/ttyTHS1", device_number(238, 1), "ok", "/dev/ttyTHS1: a character device of a tty"),
+        ("/dev/pts/3", device_number(136, 3), "ok", "/dev/pts/3: a character device of a tty"),  # socat's
+        ("/dev/ttyS0", device_number(4, 64), "ok", "/dev/ttyS0: a character device of a tty"),
+        (
+            "/dev/null",
+            device_number(1, 3),
+            "fail",
+            "/dev/null is not a serial port (a tty): character device 1:3, which no tty driver serves",
+        ),
+        ("/dev/ttyTHS9", device_number(238, 9), "fail", "character device 238:9, which no tty driver serves"),
+        (
+            "/dev/sda",
+            device_number(8, 0, stat.S_IFBLK),
+            "fail",
+            "/dev/sda is not a serial port (a tty): not a",
+        ),
+    ],
+)
+def test_a_serial_device_must_be_a_tty(
+    tmp_path: Path, device: str, st: os.stat_result, status: str, says: str
+) -> None:
+    """Any character device passed (/dev/null, /dev/zero, a block device failed): the bridge then
+    met a port that is none. Read from a fake /proc/tty/drivers, with dynamic majors and ptys."""
+    from runtime.launch.preflight import is_tty
+
+    drivers = write(tmp_path / "drivers", TTY_DRIVERS)
+    config = deployment(tmp_path, f'[mavlink]\nconnection = "{device},57600"\n')
+    probes = dataclasses.replace(
+        READY,
+        device_stat=lambda path: st if path == device else os.stat(path),
+        is_serial=functools.partial(is_tty, drivers=drivers),
+    )
+    (row,) = by_name(
+        preflight(load_launch(write_launch(tmp_path, "mavlink", config)), probes), "mavlink: telemetry"
+    )
+    assert row.status == status and says in row.detail, row.detail
+
+
+def test_a_serial_device_warns_where_the_kernels_list_of_tty_drivers_is_unreadable(tmp_path: Path) -> None:
+    """No /proc/tty/drivers (procfs not mounted): whether it is a tty is unknown, and said so."""
+    from runtime.launch.preflight import is_tty
+
+    config = deployment(tmp_path, '[mavlink]\nconnection = "/dev/ttyUSB0"\n')
+    probes = dataclasses.replace(
+        READY,
+        device_stat=lambda path: device_number(188, 0),
+        is_serial=functools.partial(is_tty, drivers=tmp_path / "proc" / "tty" / "drivers"),
+    )
+    (row,) = by_name(
+        preflight(load_launch(write_launch(tmp_path, "mavlink", config)), probes), "mavlink: telemetry"
+    )
+    assert row.status == "warn" and "whether a tty (a serial port) is unknown" in row.detail, row.detail
+
+
+@pytest.mark.skipif(
+    not Path("/proc/tty/drivers").exists() or not Path("/dev/null").exists(), reason="no procfs"
+)
+def test_this_computers_dev_null_is_no_serial_port(tmp_path: Path) -> None:
+    """The real probes: /dev/null is a character device (1:3, the mem driver's), no tty; a pty this
+    test opens is one."""
+    is_serial = Probes().is_serial
+    assert is_serial(os.stat("/dev/null")) is False
+    leader, follower = os.openpty()
+    try:
+        assert is_serial(os.fstat(follower)) is True
+    finally:
+        os.close(leader)
+        os.close(follower)
+
+
 @pytest.mark.parametrize(
     ("facts", "says"),
     [
@@ -1068,6 +1157,60 @@ def test_the_interface_reader_stays_under_its_root(tmp_path: Path) -> None:
     assert [read_net_interface(name, root=sysfs) for name in ("..", ".", "", "../net/can0")] == [None] * 4
     (sysfs / "can0" / "type").unlink()  # a type sysfs does not give: the state alone
     assert read_net_interface("can0", root=sysfs) == NetInterface("up", None)
+
+
+def test_without_sysfs_the_can_row_says_so(tmp_path: Path) -> None:
+    """No /sys/class/net (sysfs not mounted: a container or a chroot without /sys): the row said
+    "no such interface (ip link): bring it up" of an interface it could not see."""
+    missing = tmp_path / "sys" / "class" / "net"
+    probes = dataclasses.replace(READY, net_interface=functools.partial(read_net_interface, root=missing))
+    config = deployment(tmp_path, '[can.bus]\ninterface = "socketcan"\nchannel = "can0"\n')
+    (bus,) = by_name(
+        preflight(load_launch(write_launch(tmp_path, "can_driver", config)), probes), "can_driver: bus"
+    )
+    assert bus.status == "warn", bus.detail
+    assert (
+        f"{config}: [can.bus] socketcan 'can0': cannot check the interface: {missing} is missing"
+        in bus.detail
+    )
+    assert "sysfs not mounted" in bus.detail and "no such interface" not in bus.detail
+
+
+def kernel_sysfs(root: Path) -> Path:
+    """A /sys/class/net as the kernel writes it: each interface's link type, flags and operstate."""
+    interfaces = {
+        "lo": (772, 0x9, "unknown"),  # IFF_UP | IFF_LOOPBACK
+        "eth0": (1, 0x1003, "up"),  # IFF_UP | IFF_BROADCAST | IFF_MULTICAST
+        "can0": (280, 0x81, "up"),  # IFF_UP | IFF_NOARP
+        "can1": (280, 0x80, "down"),  # `ip link set can1 down`
+        "can2": (280, 0x81, "down"),  # up, no carrier: bus-off
+        "vcan0": (280, 0x81, "unknown"),
+    }
+    for name, (kind, flags, state) in interfaces.items():
+        (root / name).mkdir(parents=True)
+        write(root / name / "type", f"{kind}\n")
+        write(root / name / "flags", f"0x{flags:x}\n")
+        write(root / name / "operstate", f"{state}\n")
+    return root
+
+
+@pytest.mark.parametrize("channel", ["lo", "eth0", "can0", "can1", "can2", "vcan0", "can9"])
+def test_the_preflight_and_the_driver_read_an_interface_alike(tmp_path: Path, channel: str) -> None:
+    """One reader (runtime/drivers/can/netif.py): the row is ok exactly where the CAN driver's start
+    finds no problem, and a failing row names the driver's problem. The driver read only the flags
+    (`lo`, `eth0` were fine to it, and a bus-off can2), the preflight only operstate and type."""
+    from runtime.drivers.can.bus import interface_problem
+
+    sysfs = kernel_sysfs(tmp_path / "sys" / "class" / "net")
+    probes = dataclasses.replace(READY, net_interface=functools.partial(read_net_interface, root=sysfs))
+    config = deployment(tmp_path, f'[can.bus]\ninterface = "socketcan"\nchannel = "{channel}"\n')
+    (bus,) = by_name(
+        preflight(load_launch(write_launch(tmp_path, "can_driver", config)), probes), "can_driver: bus"
+    )
+    problem = interface_problem(channel, sysfs)
+    assert (bus.status == "ok") == (problem is None), (bus.detail, problem)
+    if problem is not None:
+        assert bus.status == "fail" and problem in bus.detail, (bus.detail, problem)
 
 
 def secured_vehicle(tmp_path: Path) -> tuple[Path, Secrets]:

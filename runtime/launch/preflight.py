@@ -8,8 +8,9 @@ lidar frame "from the future"; a computer and sensors that disagree make them st
 are one table, each naming its file and field or its cause, before anything moves.
 
 Statuses: `fail` stops a launch (it would not come up, or would come up unsafe), `warn` runs
-degraded (no real-time scheduling, a clock whose synchronisation is unknown, a process with
-`required = false` that would keep failing), `ok`. The checks reuse the nodes' own validation
+degraded or unknown (no real-time scheduling, a clock whose synchronisation is unknown, a process
+with `required = false` that would keep failing, a CAN interface or serial port this computer's
+sysfs or procfs cannot describe), `ok`. The checks reuse the nodes' own validation
 (the same functions raise at a node's start) on the configs as the launcher hands them over (the
 router's `--listen`, the nodes' `--connect`; `preflight`'s router_endpoint and log_dir stand for
 `ugv launch`'s --router and --log-dir), and what they read of this computer goes through
@@ -48,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NoReturn
 
+from runtime.drivers.can.netif import BUS_OFF, NetInterface, SysfsMissing, bus_off_fix, read_net_interface
 from runtime.errors import ConfigError
 from runtime.launch.spec import ROUTER_NAME, SHADOW_NODES, LaunchSpec, ProcessSpec
 from runtime.launch.supervisor import endpoint_host_port
@@ -139,37 +141,6 @@ def _has_af_can() -> bool:
     return has_af_can()
 
 
-SYS_CLASS_NET = Path("/sys/class/net")
-# linux/if_arp.h: the link type of every CAN interface (a controller's, vcan, slcan). The kernel's
-# CAN sockets bind to no other (raw_bind: ENODEV), so `lo` or `eth0` as the channel ends the node.
-ARPHRD_CAN = 280
-LINK_TYPES = {1: "Ethernet", 772: "loopback", 65534: "no link layer (a tun, a WireGuard)"}
-
-
-@dataclass(frozen=True)
-class NetInterface:
-    """A network interface as sysfs describes it."""
-
-    operstate: str  # 'up', 'down', 'unknown' (a vcan once up), ...
-    type: int | None  # its link type (ARPHRD_*, /sys/class/net/<name>/type); None where unreadable
-
-
-def read_net_interface(name: str, root: Path = SYS_CLASS_NET) -> NetInterface | None:
-    """The interface `name` under `root` (sysfs's /sys/class/net, or a test's own), or None if
-    there is no such interface."""
-    if "/" in name or name in ("", ".", ".."):  # no interface name (the kernel's dev_valid_name)
-        return None
-    try:
-        operstate = (root / name / "operstate").read_text().strip()
-    except (OSError, ValueError):  # ValueError: a NUL in the name, no interface of that name
-        return None
-    try:
-        kind: int | None = int((root / name / "type").read_text().strip())
-    except (OSError, ValueError):
-        kind = None
-    return NetInterface(operstate, kind)
-
-
 CAP_SYS_NICE = 23  # linux/capability.h
 
 
@@ -229,8 +200,39 @@ def _creation_error(path: Path) -> str | None:
                 directory.rmdir()
 
 
-def _is_char_device(st: os.stat_result) -> bool:
-    return stat.S_ISCHR(st.st_mode)
+PROC_TTY_DRIVERS = Path("/proc/tty/drivers")
+
+
+def tty_numbers(drivers: str) -> list[tuple[int, range]]:
+    """The device numbers each tty driver serves, (major, minors), from /proc/tty/drivers's text:
+    `usbserial  /dev/ttyUSB  188 0-511 serial`, `serial  /dev/ttyS  4  64 serial`, one a line (read
+    from the right: a driver's name is its own)."""
+    numbers = []
+    for line in drivers.splitlines():
+        fields = line.split()
+        if len(fields) < 5 or not fields[-3].isdigit():
+            continue
+        first, _, last = fields[-2].partition("-")
+        if first.isdigit() and (last or first).isdigit():
+            numbers.append((int(fields[-3]), range(int(first), int(last or first) + 1)))
+    return numbers
+
+
+def is_tty(st: os.stat_result, drivers: Path = PROC_TTY_DRIVERS) -> bool | None:
+    """Whether `st` is a tty's device node (a UART, a USB serial adapter or modem, a pty): a
+    character device whose number a tty driver serves, by the kernel's list of them
+    (/proc/tty/drivers); None where that list cannot be read. Not a table of majors: many serial
+    drivers take theirs dynamically (a Jetson's ttyTHS, a USB gadget's ttyGS); not /sys/class/tty:
+    it lists no pty (a /dev/pts/N of socat or a simulator's bridge is a tty all the same); not
+    isatty(): it opens the port, and an open raises DTR, which resets some radios and boards."""
+    if not stat.S_ISCHR(st.st_mode):
+        return False
+    try:
+        text = drivers.read_text()
+    except (OSError, ValueError):
+        return None
+    major, minor = os.major(st.st_rdev), os.minor(st.st_rdev)
+    return any(major == m and minor in minors for m, minors in tty_numbers(text))
 
 
 def _read_write(path: str) -> bool:
@@ -253,9 +255,9 @@ class Probes:
     # The log directory, as the launcher makes it: why it could not (made and removed again), or None
     creation_error: Callable[[Path], str | None] = _creation_error
     # The MAVLink bridge's serial device: what is there (os.stat: OSError if nothing), whether it is a
-    # serial port, whether this user may open it read-write
+    # serial port (a tty; None: unknown), whether this user may open it read-write
     device_stat: Callable[[str], os.stat_result] = os.stat
-    is_serial: Callable[[os.stat_result], bool] = _is_char_device
+    is_serial: Callable[[os.stat_result], bool | None] = is_tty
     device_read_write: Callable[[str], bool] = _read_write
 
 
@@ -892,7 +894,17 @@ def _can(
             proc,
         )
         return
-    interface = probes.net_interface(channel)
+    try:
+        interface = probes.net_interface(channel)
+    except SysfsMissing as exc:  # the node goes to its bind all the same (interface_problem)
+        report.add(
+            name,
+            "warn",
+            f"{where} socketcan {channel!r}: cannot check the interface: {exc} (sysfs not mounted: a"
+            " container or a chroot without /sys); the node's bind will say whether it is there, CAN and up",
+            proc,
+        )
+        return
     if interface is None:
         report.add(
             name,
@@ -901,21 +913,22 @@ def _can(
             " step 2), or set channel to the vehicle's CAN interface",
             proc,
         )
-    elif interface.type is not None and interface.type != ARPHRD_CAN:
-        kind = LINK_TYPES.get(interface.type, "not CAN")
+    elif not interface.is_can:
         report.add(
             name,
             "fail",
-            f"{where} socketcan {channel!r}: not a CAN interface (its link type {interface.type}, {kind};"
-            f" a CAN interface's is {ARPHRD_CAN}): the node's CAN socket cannot bind to it (ENODEV); set"
-            " channel to the vehicle's CAN interface (`ip link` shows it as link/can)",
+            f"{where} socketcan {channel!r}: not a CAN interface ({interface.link_type()}): the node's CAN"
+            " socket cannot bind to it (ENODEV); set channel to the vehicle's CAN interface (`ip link`"
+            " shows it as link/can)",
             proc,
         )
-    elif interface.operstate not in ("up", "unknown"):  # a vcan reports 'unknown' once up
-        state = interface.operstate
+    elif interface.bus_off:
+        report.add(name, "fail", f"{where} socketcan {channel}: {BUS_OFF}: {bus_off_fix(channel)}", proc)
+    elif not interface.is_up:
+        state = interface.operstate or "down"
         report.add(name, "fail", f"{where} socketcan {channel}: {state} (ip link set {channel} up)", proc)
     else:
-        report.add(name, "ok", f"socketcan {channel}: {interface.operstate}")
+        report.add(name, "ok", f"socketcan {channel}: {interface.operstate or 'up'}")
 
 
 def _socketcand(
@@ -1009,22 +1022,38 @@ def _telemetry(
 
 
 def _serial(report: _Report, proc: ProcessSpec, where: str, device: str, probes: Probes) -> None:
-    """The telemetry radio's serial port: there, a serial port, and one this user (the launch's) may
-    open read-write: else pymavlink's open is refused (EACCES) and the bridge exits at its start."""
+    """The telemetry radio's serial port: there, a serial port (a tty, `is_tty`: /dev/null is a
+    character device too), and one this user (the launch's) may open read-write: else pymavlink's
+    open is refused (EACCES) and the bridge exits at its start."""
     name = f"{proc.name}: telemetry"
     try:
         st = probes.device_stat(device)
     except OSError as exc:
         report.add(name, "fail", f"{where}: {exc.strerror}: is the telemetry radio plugged in?", proc)
         return
-    if not probes.is_serial(st):
-        report.add(name, "fail", f"{where}: {device} is not a serial port (a character device)", proc)
+    tty = probes.is_serial(st)
+    if tty is False:
+        what = (
+            f"character device {os.major(st.st_rdev)}:{os.minor(st.st_rdev)}, which no tty driver serves"
+            f" ({PROC_TTY_DRIVERS})"
+            if stat.S_ISCHR(st.st_mode)
+            else "not a character device"
+        )
+        report.add(name, "fail", f"{where}: {device} is not a serial port (a tty): {what}", proc)
         return
     user = _user_name(os.geteuid())
     if probes.device_read_write(device):
-        report.add(
-            name, "ok", f"{device}: a character device (the radio's serial port), read-write by {user}"
-        )
+        if tty:
+            detail = f"{device}: a character device of a tty (the radio's serial port), read-write by {user}"
+            report.add(name, "ok", detail)
+        else:  # the kernel's list unreadable: what is known is said, and the bridge's open will tell
+            report.add(
+                name,
+                "warn",
+                f"{device}: a character device, read-write by {user}; whether a tty (a serial port) is"
+                f" unknown: {PROC_TTY_DRIVERS} unreadable",
+                proc,
+            )
         return
     group = _group_name(st.st_gid)
     fix = serial_access_fix(

@@ -28,6 +28,14 @@ import can
 from pydantic import Field, field_validator, model_validator
 
 from runtime.config import Frozen
+from runtime.drivers.can.netif import (
+    BUS_OFF,
+    SYS_CLASS_NET,
+    SysfsMissing,
+    bus_off_fix,
+    is_interface_name,
+    read_net_interface,
+)
 from runtime.errors import DriverError
 
 # Options a backend cannot open without; checked up front so a bad file names the missing key
@@ -120,10 +128,6 @@ def _wait_for_server(host: str, port: int, timeout_s: float) -> None:
             time.sleep(0.05)
 
 
-SYS_CLASS_NET = Path("/sys/class/net")
-IFF_UP = 0x1  # linux/if.h: the interface is up (`ip link set DEV up`)
-
-
 def has_af_can() -> bool:
     """Whether this kernel opens SocketCAN sockets. Python defines AF_CAN wherever its headers did,
     also on a kernel without CAN support (the virtual bench's machines: EAFNOSUPPORT), so a socket
@@ -139,34 +143,53 @@ def has_af_can() -> bool:
 
 
 def interface_problem(channel: str, root: Path | None = None) -> str | None:
-    """What keeps a SocketCAN node off `channel` now (sysfs under `root`, default SYS_CLASS_NET),
-    or None: there and up. Unreadable flags are not a problem here: the kernel's bind says what it is."""
+    """What keeps a SocketCAN node off `channel` now (sysfs under `root`, default SYS_CLASS_NET), or
+    None: there, CAN and up. What sysfs cannot say is not a problem here (a file unreadable, no
+    sysfs at all): the kernel's bind says what it is."""
     root = SYS_CLASS_NET if root is None else root
-    if "/" in channel or channel in ("", ".", ".."):
+    if not is_interface_name(channel):
         return "no interface name"
     try:
-        flags = int((root / channel / "flags").read_text().strip(), 16)
-    except FileNotFoundError:
-        return "no such interface"
-    except (OSError, ValueError):
+        interface = read_net_interface(channel, root)
+    except SysfsMissing:
         return None
-    return None if flags & IFF_UP else "down"
+    if interface is None:
+        return "no such interface"
+    if not interface.is_can:
+        return f"not a CAN interface ({interface.link_type()})"
+    if interface.bus_off:
+        return BUS_OFF
+    return None if interface.is_up else "down"
+
+
+# The problems of an interface on its way up (`interface_problem`): waited out, up to connect_timeout_s
+# (`restart-ms` ends a bus-off)
+_PASSING = ("no such interface", "down", BUS_OFF)
 
 
 def wait_for_interface(channel: str, timeout_s: float, root: Path | None = None) -> str | None:
     """`interface_problem` until it is None or `timeout_s` passed (at boot, can0 appears, then
-    systemd-networkd or `ip link` brings it up): None, or the problem that stayed."""
+    systemd-networkd or `ip link` brings it up): None, or the problem that stayed. A problem that
+    no waiting mends (no interface name, not a CAN interface) is returned at once."""
     deadline = time.monotonic() + timeout_s
-    while (problem := interface_problem(channel, root)) is not None and time.monotonic() < deadline:
+    while (problem := interface_problem(channel, root)) in _PASSING and time.monotonic() < deadline:
         time.sleep(0.1)
     return problem
 
 
-def _socketcan_fix(channel: str) -> str:
+def _socketcan_fix(channel: str, problem: str | None = None) -> str:
+    if problem == BUS_OFF:
+        return bus_off_fix(channel)
     return (
         f"bring it up (`ip link set {channel} up type can bitrate 500000`, docs/can.md), or set [can.bus]"
         " channel to the vehicle's CAN interface (`ip -br link` lists them)"
     )
+
+
+_CHANNEL_FIX = (
+    "set [can.bus] channel to the vehicle's CAN interface (`ip -br link` lists them; `ip link` shows it"
+    " as link/can)"
+)
 
 
 def _open_socketcan(config: BusConfig, kwargs: dict[str, Any]) -> can.BusABC:
@@ -178,11 +201,13 @@ def _open_socketcan(config: BusConfig, kwargs: dict[str, Any]) -> can.BusABC:
             f"cannot open CAN bus {where}: this kernel has no SocketCAN (AF_CAN): load it"
             " (`modprobe can_raw`) or run the node on the vehicle's computer"
         )
-    if (problem := wait_for_interface(channel, config.connect_timeout_s)) is not None:
+    if (problem := wait_for_interface(channel, config.connect_timeout_s)) in _PASSING:
         raise DriverError(
             f"cannot open CAN bus {where}: {problem} after {config.connect_timeout_s:g} s:"
-            f" {_socketcan_fix(channel)}"
+            f" {_socketcan_fix(channel, problem)}"
         )
+    if problem is not None:  # `lo`, `eth0`: their state reads like a CAN interface's, the bind refuses
+        raise DriverError(f"cannot open CAN bus {where}: {problem}: {_CHANNEL_FIX}")
     try:
         return can.Bus(**kwargs)
     except OSError as exc:
