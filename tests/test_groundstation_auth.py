@@ -326,7 +326,7 @@ def test_ugv_secrets_writes_files_zenoh_reads(tmp_path) -> None:
     login in the dictionary (passwords of token_urlsafe's alphabet: no ':' nor whitespace)."""
     secrets = make_secrets(tmp_path)
     users = read_dictionary(secrets.users)
-    assert sorted(users) == ["groundstation", "vehicle"] and _zenoh_reads(secrets.users)
-    for cred in (secrets.vehicle, secrets.groundstation):
+    assert sorted(users) == ["groundstation", "operator", "vehicle"] and _zenoh_reads(secrets.users)
+    for cred in (secrets.vehicle, secrets.groundstation, secrets.operator):
         user, password = read_credentials(cred)
         assert users[user] == password and _zenoh_reads(cred)

@@ -1239,7 +1239,8 @@ def test_the_vehicle_with_its_secrets_installed_logs_in(tmp_path: Path) -> None:
     launch, _ = secured_vehicle(tmp_path)
     checks = preflight(load_launch(launch), READY)
     (dictionary,) = by_name(checks, "router: dictionary")
-    assert dictionary.status == "ok" and "private, users groundstation, vehicle" in dictionary.detail
+    assert dictionary.status == "ok"
+    assert "private, users groundstation, operator, vehicle" in dictionary.detail
     for node in VEHICLE_NODES:
         (login,) = by_name(checks, f"{node}: login")
         assert login.status == "ok" and "user vehicle" in login.detail and "the router" in login.detail

@@ -139,8 +139,8 @@ def cmd_estop(args: argparse.Namespace) -> int:
         print(f"{args.vehicle}: e-stop {done} ({seen}; {out.requests} sent in {out.waited_s:.2f} s)")
         return 0
     why = (
-        "is the vehicle's CAN driver up, and may this user publish? (the ground station's may not: "
-        "docs/groundstation.md)"
+        "is the vehicle's CAN driver up, and may this user publish? (user operator or vehicle may, the"
+        " ground station's may not: docs/groundstation.md)"
         if out.status is None or action == "engage"
         else "the ECU releases only at rest, on a fresh request: try again once the vehicle stands"
     )
@@ -159,6 +159,7 @@ def cmd_secrets(args: argparse.Namespace) -> int:
     print(f"router (to /etc/ugv/zenoh/, mode 600 kept): {s.users}, {s.router_cert}, {s.router_key}")
     print(f"vehicle nodes: {s.vehicle}")
     print(f"ground station: {s.ca}, {s.groundstation} (docs/deploy.md, 'Ground station access')")
+    print(f"operator's e-stop (ugv estop): {s.ca}, {s.operator}")
     return 0
 
 
@@ -215,15 +216,10 @@ def _router_host(text: str) -> str:
 
 def _validity_days(text: str) -> int:
     """argparse type of `secrets --days`: 1..pki.MAX_DAYS (0 wrote an expired certificate, exit 0)."""
+    from runtime.argtypes import int_in_range
     from runtime.groundstation.pki import MAX_DAYS
 
-    try:
-        days = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= days <= MAX_DAYS:
-        raise argparse.ArgumentTypeError(f"{text!r} must be within 1..{MAX_DAYS} days")
-    return days
+    return int_in_range(1, MAX_DAYS, "days")(text)
 
 
 def add_commands(sub: Any) -> None:

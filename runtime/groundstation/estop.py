@@ -8,9 +8,11 @@ timeout: a put made before the session's routes are up is lost, and a release th
 means what the ECU says (vehicle/status: its UGV_Status frames as the CAN driver publishes them):
 engaged once its `estop` fault is set, released once it is clear.
 
-Who may publish: the router's access control decides. On a vehicle's router the nodes' user may
-(`vehicle`: run the tool on the vehicle's computer with its credentials), the ground station's
-may not (read-only: docs/deploy.md "Ground station access").
+Who may publish: the router's access control decides (deploy/zenoh/vehicle-router.json5). On a
+vehicle's router user `operator` may (from the ground station, with `ugv secrets`'
+operator.credentials: a put on operator/estop and a subscription to vehicle/status, nothing
+else), and so may the nodes' `vehicle`; the ground station's `groundstation` may not (read-only:
+docs/deploy.md "Ground station access").
 """
 
 from __future__ import annotations

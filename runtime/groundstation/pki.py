@@ -1,5 +1,9 @@
 """Generated secrets for the ground-station link: a CA, the router's TLS certificate, passwords.
 
+Three zenoh users, the ones deploy/zenoh/vehicle-router.json5's access control names: `vehicle`
+(every node), `groundstation` (read-only: `ugv monitor`, `ugv record`) and `operator` (`ugv
+estop`: it may put on ugv/*/operator/estop and read ugv/*/vehicle/status, nothing else).
+
 Nothing here is committed: tests (and a bench that wants the secured topology) generate a fresh
 set into a temporary directory, with random passwords and keys that live as long as the run. A
 vehicle can use the same function once at install time (docs/deploy.md) or its own PKI.
@@ -36,6 +40,7 @@ class Secrets:
     users: Path  # the router's dictionary file (`user:password` lines)
     vehicle: Path  # the nodes' credentials file
     groundstation: Path  # the ground station's credentials file
+    operator: Path  # the operator's credentials file (`ugv estop`)
 
 
 def _write_private(path: Path, data: bytes) -> Path:
@@ -66,7 +71,7 @@ def check_host(host: str) -> str:
 def make_secrets(
     out: str | Path, hosts: tuple[str, ...] = ("127.0.0.1", "localhost"), *, days: int = 2
 ) -> Secrets:
-    """Write a CA, a router certificate for `hosts` (IP addresses or DNS names) and two users;
+    """Write a CA, a router certificate for `hosts` (IP addresses or DNS names) and the three users;
     both certificates valid for `days` (1..MAX_DAYS: 0 wrote one that had expired at once)."""
     if not hosts:
         raise ValueError("no host: name the address(es) the router is reached at")
@@ -119,7 +124,7 @@ def make_secrets(
     (out / "router.pem").write_bytes(cert.public_bytes(pem))
     key_bytes = key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
     _write_private(out / "router.key", key_bytes)
-    users = {"vehicle": secrets.token_urlsafe(18), "groundstation": secrets.token_urlsafe(18)}
+    users = {name: secrets.token_urlsafe(18) for name in ("vehicle", "groundstation", "operator")}
     _write_private(out / "users.txt", "".join(f"{u}:{p}\n" for u, p in users.items()).encode())
     for user, password in users.items():
         _write_private(out / f"{user}.credentials", f"{user}:{password}\n".encode())
@@ -130,6 +135,7 @@ def make_secrets(
         out / "users.txt",
         out / "vehicle.credentials",
         out / "groundstation.credentials",
+        out / "operator.credentials",
     )
 
 

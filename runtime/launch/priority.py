@@ -18,28 +18,21 @@ from __future__ import annotations
 import logging
 import os
 
+from runtime.argtypes import int_in_range
+
 log = logging.getLogger(__name__)
 
 # SCHED_FIFO's priorities on Linux (sched_get_priority_min / max); `ugv node --realtime` checks
 # against them at parsing, where a node that checked once up was a crash loop under the launcher.
 MIN_PRIORITY, MAX_PRIORITY = 1, 99
+_PRIORITY = int_in_range(MIN_PRIORITY, MAX_PRIORITY, "a SCHED_FIFO priority")
 
 
 def parse_priority(text: str) -> int:
     """An argparse type for a `--realtime PRIO` option (`ugv node`, the router): a SCHED_FIFO
     priority, refused at parsing in one line (a process that checked once up crash-looped under
     the launcher)."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not MIN_PRIORITY <= value <= MAX_PRIORITY:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a SCHED_FIFO priority ({MIN_PRIORITY}..{MAX_PRIORITY})"
-        )
-    return value
+    return _PRIORITY(text)
 
 
 def make_realtime(priority: int, who: str = "process") -> bool:
