@@ -111,6 +111,12 @@ class TrackingSettings(Frozen):
     warmup_s: float = Field(2.0, ge=0, description="acquisition: tracking errors are counted after this, s")
     forecast_horizon_s: float = Field(2.0, gt=0, description="how far the controller's forecast reaches, s")
     forecast_step_s: float = Field(0.1, gt=0, description="spacing of the forecast's points, s")
+    forecast_max_lost_s: float = Field(
+        4.0,
+        gt=0,
+        description="the tracker withholds a forecast whose newest detection taken is older than this"
+        " (counted: target/prediction, lost); above the controller's own stop, s",
+    )
 
     @field_validator("forecast_step_s")
     @classmethod

@@ -225,3 +225,39 @@ def test_a_malformed_perception_stats_document_is_counted_invalid_and_the_last_g
     assert snap["keys"][key]["invalid"] == 1 and snap["keys"][key]["count"] == 1
     assert snap["vehicles"]["ugv1"]["perception"] == PERCEPTION_STATS
     assert "frames 12 (" in _view_text(snap) and state.errors == 0
+
+
+# -- diag/tracker/stats -------------------------------------------------------------------------
+
+TRACKER_STATS = {"reanchored": 2, "rejected": 7, "withheld": 11}
+
+
+def test_tracker_stats_are_in_the_snapshot_and_the_view():
+    state = GroundState("ugv1")
+    state.on_sample("ugv/ugv1/diag/tracker/stats", json.dumps(TRACKER_STATS).encode(), 1.0)
+    snap = json.loads(json.dumps(state.snapshot(2.0)))
+    assert snap["vehicles"]["ugv1"]["tracker"] == TRACKER_STATS
+    assert "re-anchored 2  rejected 7  withheld 11" in _view_text(snap)
+    quiet = GroundState("ugv1")
+    quiet.on_sample("ugv/ugv1/diag/mavlink/stats", b'{"published": 7}', 1.0)
+    snap = quiet.snapshot(2.0)
+    assert snap["vehicles"]["ugv1"]["tracker"] == {} and "re-anchored" not in _view_text(snap)
+
+
+@pytest.mark.parametrize(
+    "doc",
+    [
+        {"reanchored": 2, "rejected": 7},  # a field missing
+        TRACKER_STATS | {"withheld": -1},
+        TRACKER_STATS | {"rejected": 1.5},
+        TRACKER_STATS | {"reanchored": True},
+        [TRACKER_STATS],
+    ],
+)
+def test_a_malformed_tracker_stats_document_is_counted_invalid_and_the_last_good_one_stays(doc):
+    state = GroundState("ugv1")
+    key = "ugv/ugv1/diag/tracker/stats"
+    state.on_sample(key, json.dumps(TRACKER_STATS).encode(), 1.0)
+    state.on_sample(key, json.dumps(doc).encode(), 1.5)
+    snap = json.loads(json.dumps(state.snapshot(2.0)))
+    assert snap["keys"][key]["invalid"] == 1 and snap["vehicles"]["ugv1"]["tracker"] == TRACKER_STATS

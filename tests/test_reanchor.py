@@ -131,3 +131,68 @@ def test_the_closed_loop_does_not_stop_for_a_lost_lock():
         stopped = [s for s in np.array(run.status)[after] if s != "ok"]
         assert not stopped, (seed, len(stopped))
         assert float(run.error[after].max()) < 0.7, seed
+
+
+def _held_then_moved(name: str, moved_frames: list[np.ndarray | None]):
+    """A gated filter on a still target at (2, 0) in Sigma_T for 3 s (30 frames), then the frames
+    `moved_frames` (None: no detection) from 3.0 s; the statuses of those and the re-anchoring seen
+    after each step."""
+    est = make_estimator(name, {}, MOUNT, SensorNoise(0.015))
+    still = Odometry(Pose2D(0.0, 0.0, 0.0))
+    for k in range(30):
+        est.step(LidarFrame(0.1 * k, np.array([2.0, 0.0])), still)
+    letters, seen = "", []
+    for j, z in enumerate(moved_frames):
+        letters += est.step(LidarFrame(3.0 + 0.1 * j, z), still).status[0]
+        seen.append(est.reanchoring)
+    return letters, seen, est
+
+
+@pytest.mark.parametrize("name", ["cv_ekf", "ekf_cv", "imm", "singer_ekf"])
+def test_a_reanchoring_gives_the_drifted_frames_and_the_detections_turned_away(name):
+    """Session 22: what the tracker's forecast history needs to replace its drifted estimates.
+    The last detection taken at 2.9 s; the two rejected ones (3.0, 3.1 s) in Sigma_G (the sensor
+    0.3 m ahead of the pose); nothing on any other step."""
+    moved = np.array([2.25, 0.0])
+    letters, seen, _ = _held_then_moved(name, [moved, moved, moved, moved])
+    assert letters == "rruu", (name, letters)
+    assert seen[0] is None and seen[1] is None and seen[3] is None
+    r = seen[2]
+    assert r is not None
+    assert r.since == pytest.approx(2.9)
+    np.testing.assert_allclose(r.t, [3.0, 3.1])
+    np.testing.assert_allclose(r.xy, [[2.55, 0.0], [2.55, 0.0]], atol=1e-12)
+
+
+def test_a_frame_without_a_detection_among_the_rejections_is_dropped_from_the_history():
+    """r, p (no detection), r, re-anchored: the predicted frame's estimate is of the drifted belief
+    too, and no detection stands in for it: `rewrite` drops it."""
+    moved = np.array([2.25, 0.0])
+    letters, seen, _ = _held_then_moved("imm", [moved, None, moved, moved])
+    assert letters == "rpru", letters
+    r = seen[3]
+    assert r is not None and r.since == pytest.approx(2.9)
+    np.testing.assert_allclose(r.t, [3.0, 3.2])
+    t = np.round(np.arange(2.5, 3.25, 0.1), 10)  # a history through 3.2 s, the drifted 3.0-3.2
+    xy = np.column_stack([t, np.ones_like(t)])
+    t_new, xy_new = r.rewrite(t, xy)
+    np.testing.assert_allclose(t_new, [2.5, 2.6, 2.7, 2.8, 2.9, 3.0, 3.2])
+    np.testing.assert_allclose(xy_new[:5], xy[:5])
+    np.testing.assert_allclose(xy_new[5:], [[2.55, 0.0], [2.55, 0.0]], atol=1e-12)
+
+
+def test_a_clock_step_during_the_rejections_moves_the_drifted_frames_with_it():
+    """The tracker shifts its history and the belief's times together (a step of the frames'
+    clock): the re-anchoring's stamps are on the new clock, the history's."""
+    est = make_estimator("imm", {}, MOUNT, SensorNoise(0.015))
+    still = Odometry(Pose2D(0.0, 0.0, 0.0))
+    for k in range(30):
+        est.step(LidarFrame(0.1 * k, np.array([2.0, 0.0])), still)
+    moved = np.array([2.25, 0.0])
+    est.step(LidarFrame(3.0, moved), still)
+    est.shift_clock(100.0)
+    est.step(LidarFrame(103.1, moved), still)
+    assert est.step(LidarFrame(103.2, moved), still).status == "updated"
+    r = est.reanchoring
+    assert r is not None and r.since == pytest.approx(102.9)
+    np.testing.assert_allclose(r.t, [103.0, 103.1])

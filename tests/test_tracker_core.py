@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from runtime.estimator.base import Estimate
 from runtime.messages import MAX_SPEED_MPS, Detection, VehiclePose
@@ -283,3 +284,81 @@ def test_a_swap_to_another_target_still_clears_the_history() -> None:
     assert withheld[0] == 62 and len(withheld) >= 8, withheld  # the new track warms up afresh
     published = [(end, truth) for _, end, truth in out[62:] if end is not None]
     assert published and all(math.dist(end, (truth[0], 2.0)) < 0.5 for end, truth in published)
+
+
+def test_after_a_reanchoring_the_forecasts_are_not_fitted_to_the_drifted_estimates() -> None:
+    """Session 22 (/work/notes/s22/tracker): after the re-anchoring the history still held the
+    estimates of the frames the filter had drifted through (0.1-0.5 m off, ahead of the target),
+    and the forecasts' ends (2 s ahead) fitted to them were 0.3-0.9 m off for 2-3 frames (mean
+    0.34 m over these seeds' re-anchoring frame and the two after it; a clean run's 0.02-0.15 m).
+    Now those entries are the detections the filter turned away meanwhile."""
+    ends = []
+    for seed in REACQUIRED_OFF_SEEDS:
+        core = _core()
+        angle = 2.0 * math.pi * np.random.default_rng(seed + 100).random()
+        out = _moving_target(core, _reacquired_off(0.14 * math.cos(angle), 0.14 * math.sin(angle)), seed=seed)
+        statuses = [s for s, _, _ in out]
+        assert core.estimator.reanchored_total == 1, seed
+        at = 53 + statuses[53:].index("rejected") + 2  # the re-anchoring frame
+        t, xy = core.history.arrays()
+        # The target is at x = 0.1 k at frame k (y = 0); the detections' noise is 1.5 cm per axis
+        drifted = [(stamp, p) for stamp, p in zip(t, xy, strict=True) if 53 <= round((stamp - T0) / 0.1) < at]
+        assert len(drifted) == at - 53, (seed, len(drifted))
+        for stamp, p in drifted:
+            assert math.dist(p, (stamp - T0, 0.0)) < 0.06, (seed, stamp - T0, p)
+        ends += [math.dist(end, truth) for _, end, truth in out[at : at + 3]]
+    assert np.mean(ends) < 0.2, ends
+
+
+def test_the_stats_count_the_reanchorings_rejections_and_withheld_forecasts() -> None:
+    """diag/tracker/stats's document (TrackerCore.stats): the re-anchoring of the recorded fault,
+    the rejections before it, the forecasts withheld while the predictor warmed up."""
+    core = _core()
+    assert core.stats() == {"reanchored": 0, "rejected": 0, "withheld": 0}
+    angle = 2.0 * math.pi * np.random.default_rng(100).random()
+    out = _moving_target(core, _reacquired_off(0.14 * math.cos(angle), 0.14 * math.sin(angle)), seed=0)
+    withheld = sum(end is None for _, end, _ in out)
+    statuses = [s for s, _, _ in out]
+    assert core.stats() == {
+        "reanchored": 1,
+        "rejected": statuses.count("rejected") + 1,  # the third rejection re-anchored: "updated"
+        "withheld": withheld,
+    }
+
+
+def test_a_forecast_with_no_detection_for_longer_than_the_bound_is_withheld() -> None:
+    """Session 22: through a dropout the forecasts kept coming, fresh by their stamps, for as long
+    as it lasted (our controller's governor stops the vehicle by 2.6-3.2 s; one that is not ours
+    drove 8.3 m blind on them in 8 s). From `forecast_max_lost_s` (4 s) after the newest detection
+    taken they are withheld and counted; the estimates still go out; a detection brings them back."""
+    core = _core()
+    assert core.max_lost_s == 4.0
+    mount = core.estimator.mount
+    rows = []
+    for k in range(140):  # seen for 5 s, unseen for 6 s, seen again
+        t = T0 + 0.1 * k
+        pose = VehiclePose(stamp=t, x=0.1 * k - mount.x, y=0.0, heading=0.0, speed=1.0, steering=0.0)
+        if 50 <= k < 110:
+            det = Detection(stamp=t, detected=False, seq=k)
+        else:
+            det = Detection.hit(t, 0.0, 0.0).model_copy(update={"seq": k})
+        pred, finish = core.step_prediction_first(det, pose)
+        est = finish()
+        rows.append((k, pred is not None, None if est is None else est.status))
+    blind = [(k, published) for k, published, _ in rows if 50 <= k < 110]
+    # The newest detection taken is frame 49's: published through 4 s after it (frame 89), not after
+    assert all(published for k, published in blind if k <= 89), blind
+    assert not any(published for k, published in blind if k >= 90), blind
+    assert core.refused["prediction_lost"] == 20
+    assert all(status == "predicted" for k, _, status in rows if 50 <= k < 110)  # the estimates go on
+    assert all(published for k, published, _ in rows if k >= 110), rows[110:]
+
+
+def test_the_forecast_age_bound_is_a_positive_tracker_setting() -> None:
+    from runtime.errors import ConfigError
+    from runtime.tracker_config import load_tracker
+
+    assert load_tracker(None).tracking.forecast_max_lost_s == 4.0
+    assert load_tracker(None, {"tracking.forecast_max_lost_s": 2.5}).tracking.forecast_max_lost_s == 2.5
+    with pytest.raises(ConfigError, match="forecast_max_lost_s"):
+        load_tracker(None, {"tracking.forecast_max_lost_s": 0.0})

@@ -1,5 +1,6 @@
 """The tracker node as a process: a detection no pose can place is a counted drop (no_pose), and
-one ahead of its clock by a step it has not made yet too (ahead_of_clock).
+one ahead of its clock by a step it has not made yet too (ahead_of_clock); a re-anchoring is
+counted in diag/tracker/stats.
 
 Hermetic: an in-process router on a free loopback port, the node as a child process in its own
 process group (tests/node_process.py ends it by its pid whatever happens), multicast scouting off
@@ -8,6 +9,7 @@ process group (tests/node_process.py ends it by its pid whatever happens), multi
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -18,7 +20,7 @@ from runtime.bus.router import open_router
 from runtime.bus.session import open_session
 from runtime.chaos.bench import read_counters
 from runtime.demo import DEPLOY, Ports, free_port, write_deployment
-from runtime.messages import Detection, VehiclePose, encode, key_for
+from runtime.messages import Detection, VehiclePose, diag_key, encode, key_for
 from tests.node_process import node_process, wait_alive
 from tests.waiting import wait_for
 
@@ -116,3 +118,38 @@ def decode_stamp(payload: bytes) -> float:
     from runtime.messages import decode
 
     return decode("target/estimate", payload).stamp
+
+
+def test_a_reanchoring_is_counted_in_the_tracker_stats(tmp_path):
+    """Session 22: the estimator's re-anchorings were counted (reanchored_total) but reached no
+    one. A target standing still 2 m ahead, then 0.5 m aside (within reanchor_m, 0.75 m): three
+    rejections, the third re-anchors, the track kept (no "init"); diag/tracker/stats says so, with
+    the rejections and the forecasts withheld while the predictor warmed up."""
+    statuses: dict[float, str] = {}
+
+    def on_estimate(payload: bytes) -> None:
+        from runtime.messages import decode
+
+        est = decode("target/estimate", payload)
+        statuses[est.stamp] = est.status
+
+    with tracker_bench(tmp_path, on_estimate) as (session, det, pose):
+        docs: list[dict] = []
+        session.declare_subscriber(
+            diag_key("ugv1", "tracker", "stats"), lambda s: docs.append(json.loads(s.payload.to_bytes()))
+        )
+        order = []
+        for seq in range(1, 34):
+            now = time.time()
+            pose.put(encode(VehiclePose(stamp=now, seq=seq, x=0.0, y=0.0, heading=0.0, speed=0.0,
+                                        steering=0.0)))  # fmt: skip
+            time.sleep(0.05)  # the pose's delivery before the detection's
+            stamp, x = time.time(), 2.0 if seq <= 30 else 2.5
+            det.put(encode(Detection(stamp=stamp, seq=seq, detected=True, x=x, y=0.0)))
+            estimated = wait_for(lambda s=stamp: s in statuses, timeout=10, poll_s=0.01)
+            assert estimated, f"detection {seq} not estimated"
+            order.append(statuses[stamp])
+        assert order[30:] == ["rejected", "rejected", "updated"] and "init" not in order[1:], order
+        assert wait_for(lambda: docs and docs[-1]["reanchored"] >= 1, timeout=10, poll_s=0.05), docs[-1:]
+        last = docs[-1]
+        assert last["reanchored"] == 1 and last["rejected"] == 3 and last["withheld"] >= 1, last

@@ -90,6 +90,7 @@ class Imm(GatedFilter):
         self.t = 0.0
         self._odom = None
         self._rejected_in_row = 0
+        self._accepted_t, self._rejected_run = 0.0, []
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self._odom is not None

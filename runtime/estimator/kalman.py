@@ -8,7 +8,10 @@ target, not the sensor). Whether that is a new track is the newest detection's d
 estimate: within `reanchor_m` the filter drifted off its own target (it took an outlier, ran ahead
 with its velocity jumped, and turned the good detections after it away) and re-anchors on it, the
 track carrying on (status "updated"; the tracker keeps its forecast history); farther, it is
-another object (a swap), a new track (status "init"; the tracker starts its history anew).
+another object (a swap), a new track (status "init"; the tracker starts its history anew). A
+re-anchoring also says which of the filter's earlier estimates were its drifted belief and where
+the detections it turned away put the target meanwhile (`GatedFilter.reanchoring`): a forecast
+history of the track replaces the first by the second (`Reanchoring.rewrite`).
 Prediction runs through frames without a target; a gap longer than `max_dt` re-initialises.
 """
 
@@ -26,6 +29,32 @@ from runtime.estimator.base import Estimate, LidarFrame, Odometry
 from runtime.estimator.motion import GlobalCv, MotionModel, RelativeCv, SingerCa
 from runtime.estimator.observation import SensorNoise, h, innovation_covariance, invert
 from runtime.geometry import TurntableMount
+
+
+@dataclass(frozen=True)
+class Reanchoring:
+    """What a re-anchoring (`GatedFilter._reanchor_or_restart`) says of the frames before it: the
+    belief drifted after the frame of the last detection it took (stamp `since`), and the
+    detections it turned away since were its target's, at stamps `t` (k,), positions `xy` (k, 2)
+    in Sigma_G, oldest first.
+
+    Why a forecast history takes them in place of its estimates of those frames: left, the
+    predictor fitted the drifted estimates (0.1-0.5 m off, ahead of the target) for the next
+    frames, and the forecasts' ends after a re-anchoring were 0.3-0.9 m off, where the detections
+    are the sensor's few centimetres off; dropped, the fit lost those frames of the target's path
+    where the forecast starts, and twice as many re-anchorings' forecasts came out worse than left
+    (docs/estimators.md "The forecast history after a re-anchoring")."""
+
+    since: float
+    t: np.ndarray
+    xy: np.ndarray
+
+    def rewrite(self, t: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A history of the track (stamps t (N,) increasing, positions xy (N, 2)) with its entries
+        after `since` (the drifted estimates, and the frames without a detection between them)
+        replaced by the rejected detections."""
+        keep = int(np.searchsorted(t, self.since, side="right"))
+        return np.concatenate([t[:keep], self.t]), np.concatenate([xy[:keep], self.xy])
 
 
 @dataclass(frozen=True)
@@ -107,8 +136,13 @@ class GatedFilter:
     t: float
     rejected_total: int
     reanchored_total: int  # re-initialisations that kept the track
+    # The re-anchoring the latest step made (None: it made none): the drifted stretch it ended.
+    reanchoring: Reanchoring | None = None
     _odom: Odometry | None
     _rejected_in_row: int
+    _accepted_t: float  # the stamp of the last frame whose detection the belief took
+    # The detections turned away since then, (stamp, Sigma_G position): inverted only when rejected
+    _rejected_run: list[tuple[float, np.ndarray]]
 
     def _initialise(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         raise NotImplementedError
@@ -135,8 +169,11 @@ class GatedFilter:
 
     def shift_clock(self, dt: float) -> None:
         self.t += dt
+        self._accepted_t += dt
+        self._rejected_run = [(t + dt, xy) for t, xy in self._rejected_run]
 
     def step(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        self.reanchoring = None
         z = frame.position
         # math, not np.isfinite + np.all: two numpy calls cost ~40 us more on a cold cache
         has_z = z is not None and all(map(math.isfinite, z.tolist()))
@@ -148,7 +185,7 @@ class GatedFilter:
             if not has_z:
                 self.s = None
                 return Estimate(frame.t, np.full(2, np.nan), np.full((2, 2), np.nan), status="waiting")
-            return self._initialise(frame, odom)
+            return self._start(frame, odom)
         assert self._odom is not None
         dt, prev = frame.t - self.t, self._odom
         if frame.t > self.t:
@@ -163,10 +200,20 @@ class GatedFilter:
             self._rejected_in_row += 1
             if self._rejected_in_row >= self.params.max_rejections:
                 return self._reanchor_or_restart(frame, odom)
+            assert z is not None
+            self._rejected_run.append((frame.t, invert(z, odom.pose, self.mount)))
             return self._out(frame.t, "rejected", nis)
         self._rejected_in_row = 0
+        self._accepted_t = frame.t
+        if self._rejected_run:
+            self._rejected_run = []
         apply_update()
         return self._out(frame.t, "updated", nis)
+
+    def _start(self, frame: LidarFrame, odom: Odometry) -> Estimate:
+        """`_initialise` from the frame's detection, which the belief then has taken."""
+        self._accepted_t, self._rejected_run = frame.t, []
+        return self._initialise(frame, odom)
 
     def _reanchor_or_restart(self, frame: LidarFrame, odom: Odometry) -> Estimate:
         """The `max_rejections`-th rejection in a row: the filter re-initialises from the detection,
@@ -182,10 +229,14 @@ class GatedFilter:
         assert frame.position is not None
         estimate = self._out(frame.t, "rejected").position  # predicted to the frame, the detection not taken
         near = math.dist(invert(frame.position, odom.pose, self.mount), estimate) <= self.params.reanchor_m
-        out = self._initialise(frame, odom)
+        since, run = self._accepted_t, self._rejected_run
+        out = self._start(frame, odom)
         if not near:
             return out
         self.reanchored_total += 1
+        self.reanchoring = Reanchoring(
+            since, np.array([t for t, _ in run]), np.array([xy for _, xy in run]).reshape(len(run), 2)
+        )
         return self._out(frame.t, "updated")
 
 
@@ -209,6 +260,7 @@ class GatedEkf(GatedFilter):
         self.t = 0.0
         self._odom = None
         self._rejected_in_row = 0
+        self._accepted_t, self._rejected_run = 0.0, []
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self.s is not None and self._odom is not None

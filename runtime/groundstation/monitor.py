@@ -228,6 +228,10 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
             t.add_row("MAVLink", ", ".join(f"{k} {m[k]}" for k in list(m)[:6] if not isinstance(m[k], dict)))
         if v.get("perception"):
             t.add_row("perception", _perception_row(v["perception"]))
+        if v.get("tracker"):
+            k = v["tracker"]
+            counts = f"re-anchored {k['reanchored']}  rejected {k['rejected']}  withheld {k['withheld']}"
+            t.add_row("tracker", counts)
         parts.append(t)
     return Group(*parts)
 

@@ -128,6 +128,8 @@ def _diag_ok(what: str, doc: dict[str, Any]) -> bool:
         return _drops_ok(doc)
     if what == "perception/stats":
         return _perception_stats_ok(doc)
+    if what == "tracker/stats":  # runtime.nodes.tracker's TrackerCore.stats(): counts only
+        return all(_is_count(doc.get(k)) for k in ("reanchored", "rejected", "withheld"))
     return True
 
 
@@ -312,6 +314,7 @@ class GroundState:
         doc["can"] = veh.diag.get("can_driver/stats", {})
         doc["mavlink"] = veh.diag.get("mavlink/stats", {})
         doc["perception"] = veh.diag.get("perception/stats", {})
+        doc["tracker"] = veh.diag.get("tracker/stats", {})
         return doc
 
     def snapshot(self, now: float) -> dict[str, Any]:

@@ -19,7 +19,24 @@ until the predictor is warm again (the controller stops meanwhile): fitted acros
 target standing still was forecast 2 km away. A gated filter that drifted a few tenths of a metre
 off its own target (an outlier taken, the good detections after it rejected) re-anchors on them
 instead (runtime/estimator/kalman.py): status "updated", the track and its history carry on and
-no forecast is withheld (until session 21 it re-initialised, and the vehicle stopped ~1 s).
+no forecast is withheld (until session 21 it re-initialised, and the vehicle stopped ~1 s). The
+history's estimates of the drifted frames (from the last detection the filter took) are replaced
+by the detections it turned away meanwhile (`Reanchoring.rewrite`): fitted, those estimates put
+the next forecasts' ends 0.3-0.9 m off (session 22).
+
+Counters: a payload refused (below) and a detection not placed are drops, in the node's drops
+document (docs/bus.md "Counters"); what the drops do not carry goes out as diag/tracker/stats
+every STATS_PERIOD_S and once more on the way out (`TrackerCore.stats`): re-anchorings, rejected
+detections and forecasts withheld as not ok, cumulative since the node started.
+
+Through a dropout the estimator predicts on and the forecasts keep coming, fresh by their stamps,
+with nothing the bus carries to tell that no detection stands behind them. Our controller's speed
+governor stops the vehicle (runtime/safety/governor.py: its stop begins at most 2 s into the loss;
+the shipped one is at rest by 2.6-3.2 s from 1-2.5 m/s); a controller that is not ours need not.
+A forecast whose newest detection taken is older than `tracking.forecast_max_lost_s` (4 s) is
+withheld (counted: target/prediction, lost): such a consumer then sees the silence the bus's
+contract makes staleness. Blind for 8 s on a curve in the lockstep loop (no governor there),
+the MPC drove 8.3 m on forecasts whose end was 5.9 m off by then (docs/reliability.md).
 
 A step of the frames' clock is not a new track: told from a gap by the monotonic time between
 arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with it and the
@@ -46,6 +63,7 @@ from runtime.controller.base import VehicleState
 from runtime.estimator.base import LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.messages import MAX_SPEED_MPS, Detection, TargetEstimate, TargetPrediction, VehiclePose
+from runtime.nodes import diag
 from runtime.nodes.diag import logged_at
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S, FramePlacer
 from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
@@ -65,6 +83,8 @@ log = logging.getLogger(__name__)
 FORECAST_SLACK_M = 10.0
 # A frame's small steps when the caller passes none (the lockstep loop, a core fed without a placer).
 NO_SMALL_STEPS = SmallSteps()
+# diag/tracker/stats goes out this often (the perception and MAVLink bridges' period).
+STATS_PERIOD_S = 1.0
 
 
 class _History:
@@ -96,6 +116,13 @@ class _History:
     def clear(self) -> None:
         self._end = 0
 
+    def replace(self, stamps: np.ndarray, positions: np.ndarray) -> None:
+        """Every entry anew, oldest first (the newest `maxlen` kept)."""
+        n = min(len(stamps), self.maxlen)
+        self._t[:n] = stamps[len(stamps) - n :]
+        self._xy[:n] = positions[len(stamps) - n :]
+        self._end = n
+
     def shift(self, dt: float) -> None:
         """Every stamp by dt (the frames' clock stepped)."""
         self._t[: self._end] += dt
@@ -124,6 +151,8 @@ class TrackerCore:
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
         self.history = _History(tracker.prediction.history_len)
+        self.max_lost_s = tracker.tracking.forecast_max_lost_s
+        self.last_taken: float | None = None  # the stamp of the newest frame whose detection was taken
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
         self.small_steps_followed = 0.0  # by the belief: the SmallSteps.stamp of the clock it is on
@@ -133,18 +162,31 @@ class TrackerCore:
         self.last_ms: dict[str, float] = {}  # the last step's stage times (diag/tracker/span)
         self.withheld = 0  # forecasts not published because the predictor said they are not ok
         # Payloads withheld because they cannot or must not be built, by reason: prediction_invalid,
-        # prediction_implausible, estimate_invalid, estimate_velocity_implausible (sent without
-        # the velocity). `on_refuse(key, reason, message)` also counts each where the node reports
-        # drops (Node.count_drop, under the output key); `quiet`: neither that nor a log line (the
-        # rehearsal's twin, whose refusals repeat the core's).
+        # prediction_implausible, prediction_lost, estimate_invalid, estimate_velocity_implausible
+        # (sent without the velocity). `on_refuse(key, reason, message)` also counts each where the
+        # node reports drops (Node.count_drop, under the output key); `quiet`: neither that nor a log
+        # line (the rehearsal's twin, whose refusals repeat the core's).
         self.refused: Counter[str] = Counter()
         self.on_refuse: Callable[[str, str, str], None] | None = None
         self.quiet = False
+
+    def stats(self) -> dict[str, int]:
+        """diag/tracker/stats (module docstring; docs/bus.md "Counters"): `reanchored`, times the
+        estimator lost its lock on its own target and re-anchored on it, the track kept
+        (docs/estimators.md "Re-anchoring"); `rejected`, detections its gate turned away; `withheld`,
+        forecasts not published as not ok (a predictor's warm-up). 0 for an estimator without the
+        counter (the mean filter)."""
+        return {
+            "reanchored": int(getattr(self.estimator, "reanchored_total", 0)),
+            "rejected": int(getattr(self.estimator, "rejected_total", 0)),
+            "withheld": self.withheld,
+        }
 
     def reset(self) -> None:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
         self.estimator.reset()
         self.history.clear()
+        self.last_taken = None
 
     def shift_clock(self, dt: float) -> None:
         """The frames' clock stepped by dt: the belief and the forecast history move with it."""
@@ -152,6 +194,8 @@ class TrackerCore:
         self.history.shift(dt)
         if self.last_stamp is not None:
             self.last_stamp += dt
+        if self.last_taken is not None:
+            self.last_taken += dt
 
     def judge(self, stamp: float, arrived: Arrival, small: SmallSteps) -> Verdict:
         """StampStep's judgement of a frame before it is observed, on the clock StampStep is fed:
@@ -247,11 +291,24 @@ class TrackerCore:
             return None, lambda: None
         if est.status == "init":  # a new track (module docstring): the old estimates are of another
             self.history.clear()
+        elif (reanchoring := getattr(self.estimator, "reanchoring", None)) is not None:
+            # The same track, its drifted estimates replaced by the detections (module docstring)
+            self.history.replace(*reanchoring.rewrite(*self.history.arrays()))
+            n = self.estimator.reanchored_total
+            if not self.quiet and logged_at(n):
+                log.info("tracker: re-anchored on the target at detection %d (%d so far)", det.seq, n)
         self.history.append(det.stamp, est.position)
+        if est.status in ("updated", "init"):  # a detection taken (a re-anchoring's too)
+            self.last_taken = det.stamp
 
         def finish() -> TargetEstimate | None:
             return self._estimate_payload(det, est)
 
+        lost = det.stamp - self.last_taken if self.last_taken is not None else math.inf
+        if not lost <= self.max_lost_s:  # nothing seen for too long (module docstring)
+            self._refuse("prediction_lost", det, f"the newest detection taken {lost:.1f} s before it")
+            self.last_ms.update(history=(time.perf_counter() - t1) * 1e3)
+            return None, finish
         t, xy = self.history.arrays()
         t2 = time.perf_counter()
         fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
@@ -415,6 +472,14 @@ def run(ctx: NodeContext) -> int:
         pub_pred = node.publisher("target/prediction")
         span_log = SpanBuffer(session, ctx.vehicle_id, "tracker")
 
+        def tracker_stats() -> dict[str, int]:
+            with lock:
+                return core.stats()
+
+        stats = diag.PeriodicDoc(
+            session, ctx.vehicle_id, "tracker", "stats", tracker_stats, period_s=STATS_PERIOD_S
+        )
+
         def on_pose(pose: VehiclePose) -> None:
             arrived = read_clocks()  # a read preempted between the two clocks would be a step
             with lock:
@@ -522,8 +587,12 @@ def run(ctx: NodeContext) -> int:
             node.announce()
             live.set()
             log.info("promoted: the shadow's filter and history carry on")
+        # The live tracker's counters only: a shadow spare returns above unless it is promoted
+        stats.tick()
         while not ctx.stop.wait(span_log.interval_s):
             span_log.flush()
+            stats.tick()
         rehearsal.close()
         span_log.flush()
+        stats.put()  # the final counts
     return 0

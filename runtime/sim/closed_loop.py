@@ -162,6 +162,11 @@ def run_tracking(
                 if est.status == "init":  # a new track: the tracker node clears its history too
                     hist_t.clear()
                     hist_xy.clear()
+                elif (reanchoring := getattr(estimator, "reanchoring", None)) is not None:
+                    # The same track, its drifted estimates replaced by the detections (as the node's)
+                    old_xy = np.asarray(hist_xy).reshape(-1, 2)
+                    t_new, xy_new = reanchoring.rewrite(np.asarray(hist_t), old_xy)
+                    hist_t[:], hist_xy[:] = t_new.tolist(), list(xy_new)
                 hist_t.append(est.t)
                 hist_xy.append(est.position)
                 lo = max(0, len(hist_t) - history_len)
