@@ -100,7 +100,7 @@ def _tracker_run(
 
     dep = load_deployment(SIM_DEPLOYMENT)
     core = TrackerCore(dep, load_tracker(dep.resolve(dep.tracker)), mount_of(dep.perception))
-    placer = frame_placer(core, 0.3)
+    placer = frame_placer(0.3)
     m = Machine()
     events = [(0.02 * j + 0.001, 0.02 * j, j, "pose") for j in range(150)]
     events += [(0.1 * k + 0.009, 0.1 * k + 0.005, k, "frame") for k in range(30)]

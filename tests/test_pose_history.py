@@ -168,3 +168,34 @@ def test_a_pose_in_flight_across_a_small_step_back_is_put_on_the_new_clock():
     assert placer.poses._poses[5].stamp == pytest.approx(T0 + 0.1 - 0.05, abs=1e-6)
     placed = placer.place(T0 + 0.145 - 0.05, _arrival(0.149, -0.05))
     assert placed is not None and placed[1].x == pytest.approx(0.145, abs=1e-6)
+
+
+@pytest.mark.parametrize("step", [-0.2, -0.05])
+def test_a_placer_of_small_steps_only_leaves_a_larger_step_to_its_caller(step: float):
+    """The placer's two modes (`small_steps_only`, the tracker's; it was the presence of a callback
+    for StampStep's lag, which the tracker's frame path never called). A frame stamped at 0.185 s,
+    in flight across a step back and arriving after it: by default the stamp's bounds judge every
+    step and it is placed at its instant; small_steps_only, they judge a step under MIN_WALL_STEP_S
+    alone, and a larger one is placed at the caller's lag (at its stamp without it: the step's
+    time off, 0.2 m at 1 m/s), where `place`, which has no such lag, refuses."""
+    from runtime.nodes.pose_history import FramePlacer
+    from runtime.nodes.stamp_step import MIN_WALL_STEP_S
+
+    placers = {mode: FramePlacer(0.3, small_steps_only=mode) for mode in (False, True)}
+    for placer in placers.values():
+        for k in range(11):  # true time 0.02 k, arriving 1 ms later; the step between poses 9 and 10
+            s = step if k >= 10 else 0.0
+            placer.add(pose(0.02 * k + s, x=0.02 * k, seq=k), _arrival(0.02 * k + 0.001, s))
+    stamp, arrived = T0 + 0.185, _arrival(0.205, step)
+    placed = placers[False].place(stamp, arrived)
+    assert placed is not None and placed[1].x == pytest.approx(0.185, abs=1e-6)
+    ours = placers[True]
+    bounds_lag = ours.lag_by_bounds(stamp, arrived)
+    assert bounds_lag == pytest.approx(step, abs=1e-6)
+    by_caller = ours.place_at(stamp, bounds_lag, step)  # the caller's (StampStep's) lag of the step
+    assert by_caller is not None and by_caller[1].x == pytest.approx(0.185, abs=1e-6)
+    without = ours.place_at(stamp, bounds_lag)
+    large = abs(step) >= MIN_WALL_STEP_S
+    assert without is not None and without[1].x == pytest.approx(0.185 - step if large else 0.185, abs=1e-6)
+    with pytest.raises(ValueError):
+        ours.place(stamp, arrived)

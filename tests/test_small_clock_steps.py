@@ -27,15 +27,16 @@ INSTANTS = [6.0005 + 0.004 * i for i in range(25)]
 def _placements(steps: list[tuple[float, float]], tracker: bool) -> list[tuple[float, float]]:
     """The vehicle at SPEED, its poses at 50 Hz stamped on the machine's wall clock and admitted by
     the pose subscription's StampGuard 1 ms later; lidar frames at 10 Hz through the detection
-    subscription's guard 4 ms after their stamps, placed by the FramePlacer, with the lag of the
-    tracker's StampStep (`tracker`) or none (the perception node). `steps`: (real time, step s).
+    subscription's guard 4 ms after their stamps, placed by the FramePlacer: the tracker's
+    (`tracker`: its bounds judge the steps under 0.1 s, its StampStep the larger) or the perception
+    node's (the bounds judge every step). `steps`: (real time, step s).
     Per frame from 5.5 s: (real time, how far from the vehicle it was placed, m; inf: no pose)."""
 
     def wall(r: float) -> float:
         return T0 + r + sum(s for at, s in steps if r >= at)
 
     stamp_step = StampStep()
-    placer = FramePlacer(0.3, stamp_step.lag_of if tracker else None)
+    placer = FramePlacer(0.3, small_steps_only=tracker)
     pose_guard = StampGuard(None, max_future_s=POSE_MAX_FUTURE_S, monotonic=None)
     frame_guard = StampGuard(None, monotonic=None)
     events = [(0.02 * j + 0.001, 0.02 * j, j, "pose") for j in range(250, 375)]
@@ -57,9 +58,13 @@ def _placements(steps: list[tuple[float, float]], tracker: bool) -> list[tuple[f
             placer.add(pose, at)
             continue
         det = Detection.miss(wall(r))
-        placed = placer.place(det.stamp, at)
-        if tracker:  # TrackerCore observes the frame after the node placed it
+        if tracker:  # placed with StampStep's lag of a step from 0.1 s; TrackerCore then observes it
+            placed = placer.place_at(
+                det.stamp, placer.lag_by_bounds(det.stamp, at), stamp_step.lag_of(det.stamp, at)
+            )
             stamp_step.observe(det.stamp, at)
+        else:
+            placed = placer.place(det.stamp, at)
         if r >= 5.5:
             out.append((r, math.inf if placed is None else abs(placed[1].x - SPEED * r)))
     return out

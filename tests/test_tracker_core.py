@@ -177,7 +177,7 @@ def _machine(step_s: float, step_at: float) -> list[tuple[float, float, str | No
     from runtime.nodes.stamp_step import Arrival
 
     core = _core()
-    placer = FramePlacer(0.3, core.stamp_step.lag_of)
+    placer = FramePlacer(0.3, small_steps_only=True)  # the tracker's: StampStep judges a step from 0.1 s
 
     def wall(r: float) -> float:
         return T0 + r + (step_s if r >= step_at else 0.0)
@@ -192,7 +192,9 @@ def _machine(step_s: float, step_at: float) -> list[tuple[float, float, str | No
             continue
         z = h(np.array([r + 5.0, -3.0 + r]), Pose2D(r, 0.0, 0.0), core.estimator.mount)
         det = Detection.hit(wall(r), float(z[0]), float(z[1])).model_copy(update={"seq": round(r * 10)})
-        placed = placer.place(det.stamp, arrived)
+        placed = placer.place_at(
+            det.stamp, placer.lag_by_bounds(det.stamp, arrived), core.stamp_step.lag_of(det.stamp, arrived)
+        )
         if placed is None:
             out.append((r, math.inf, None))
             continue

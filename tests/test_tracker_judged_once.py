@@ -2,11 +2,12 @@
 watch's bounds read once, StampStep's judgement made once and passed to `step_prediction_first`.
 
 Before, the node placed a frame with `FramePlacer.place` (the watch's bounds, then StampStep's
-lag through `frame_placer`'s lag_of: the bounds again for the small steps, StampStep judging the
-frame), took the small steps again (`small_steps`: the bounds a third time) and StampStep judged
-the frame a second time to observe it. Both paths are kept (`place` for a placer without the
-tracker), and on random sequences of the machine's clock steps, stalls and losses they decide
-alike, to the bit: placements, estimates, forecasts, statuses, drops and StampStep's state.
+lag through a callback of the placer's, `frame_placer`'s lag_of: the bounds again for the small
+steps, StampStep judging the frame), took the small steps again (`small_steps`: the bounds a third
+time) and StampStep judged the frame a second time to observe it. That path is spelled out here
+(`_frame_as_before`: the placer's callback is gone since session 22), and on random sequences of
+the machine's clock steps, stalls and losses the two decide alike, to the bit: placements,
+estimates, forecasts, statuses, drops and StampStep's state.
 
 One machine's clocks: wall = T0 + real time + the steps so far, monotonic = MONO0 + real time;
 poses at 50 Hz and the lidar's frames at 10 Hz stamped on the wall clock, through the
@@ -23,7 +24,7 @@ from runtime.estimator.observation import h
 from runtime.geometry import Pose2D
 from runtime.messages import Detection, PayloadRejected, StampGuard, VehiclePose
 from runtime.nodes.pose_history import POSE_MAX_FUTURE_S
-from runtime.nodes.stamp_step import Arrival
+from runtime.nodes.stamp_step import MIN_WALL_STEP_S, Arrival
 from runtime.nodes.tracker import TrackerCore, frame_placer, place_frame, small_steps
 
 T0 = 1_800_000_000.0
@@ -88,8 +89,12 @@ def _events(steps: list[tuple[float, float]], seed: int, speed: float, lead: flo
 
 
 def _frame_as_before(placer, core: TrackerCore, det: Detection, at: Arrival) -> tuple:
-    """The node's frame path before `place_frame`."""
-    placed = placer.place(det.stamp, at)
+    """The node's frame path before `place_frame`: `FramePlacer.place` as it was, with
+    `frame_placer`'s lag_of (StampStep's lag, asked when the bounds gave none) inlined."""
+    bounds_lag = placer.lag_by_bounds(det.stamp, at)
+    own = bounds_lag if abs(bounds_lag) < MIN_WALL_STEP_S else 0.0
+    lag = 0.0 if own else core.judge(det.stamp, at, small_steps(placer, det.stamp, at)).lag
+    placed = placer.place_at(det.stamp, bounds_lag, lag)
     if placed is None:
         return None, None
     small = small_steps(placer, det.stamp, at)
@@ -120,7 +125,7 @@ def test_judging_a_frame_once_decides_as_judging_it_twice(
 ) -> None:
     speed = 2.5 if fast else 1.0
     cores = (_core(), _core())
-    placers = tuple(frame_placer(c, 0.3) for c in cores)
+    placers = tuple(frame_placer(0.3) for _ in cores)
     paths = (_frame_as_before, _frame_judged_once)
     pose_guard = StampGuard(None, max_future_s=POSE_MAX_FUTURE_S, monotonic=None)
     frame_guard = StampGuard(None, monotonic=None)
@@ -154,7 +159,7 @@ def test_the_node_judges_each_frame_once() -> None:
     """Per frame, place_frame reads the watch's bounds once and StampStep judges once (before:
     three reads of the bounds and two judgements)."""
     core = _core()
-    placer = frame_placer(core, 0.3)
+    placer = frame_placer(0.3)
     calls = {"judge": 0, "bounds": 0}
     judge, bounds = core.stamp_step.judge, placer.watch.lag_of
 

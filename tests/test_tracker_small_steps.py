@@ -51,7 +51,7 @@ def _track(steps: list[tuple[float, float]], speed: float) -> tuple[dict[int, tu
         return T0 + r + sum(s for at, s in steps if r >= at)
 
     core = _core()
-    placer = frame_placer(core, 0.3)
+    placer = frame_placer(0.3)
     pose_guard = StampGuard(None, max_future_s=POSE_MAX_FUTURE_S, monotonic=None)
     frame_guard = StampGuard(None, monotonic=None)
     events = [(0.02 * j + 0.001, 0.02 * j, j, "pose") for j in range(int(UNTIL_S / 0.02) + 1)]

@@ -18,7 +18,6 @@ from __future__ import annotations
 import bisect
 import math
 from collections import deque
-from collections.abc import Callable
 
 from runtime.controller.base import VehicleState
 from runtime.messages import VehiclePose
@@ -209,22 +208,23 @@ class FramePlacer:
     When the clock steps (from FOLLOW_STEP_S), the poses held move with it (`PoseHistory.shift`),
     at the first pose or frame after the step: kept on the old clock, a step back put the new
     clock's poses among the old ones and a frame was placed between (0.53 m off after 0.15 s).
-    `lag_of(stamp, arrived)`, if given, says how far a frame's stamp is on the old clock: a
-    detection stamped before the step and arriving after it (in flight or stalled) is placed at
-    its stamp plus that (the tracker's StampStep); placed at its stamp, the pose was the step's
-    time off (0.12 m at 1 m/s after a 0.12 s step back: fused, the estimate 0.22 m off; 0.4 m
-    forward). A step under MIN_WALL_STEP_S, which StampStep does not see, is judged from the
-    stamp's bounds (`WallClockWatch.lag_of`), for a frame and for a pose: a pose in flight across
-    a step back of 0.05 s was held 0.05 s ahead, the newest, with the new clock's poses put below it.
-    Without `lag_of` (no StampStep: the perception node) the bounds judge every step.
-    A caller that judges the frame itself (the tracker: once per frame, runtime/nodes/tracker.py
-    `place_frame`) takes the bounds' lag (`lag_by_bounds`) and places with both (`place_at`).
+    A pose or a frame stamped before the step and arriving after it (in flight or stalled) is put
+    on the new clock from the stamp's bounds (`WallClockWatch.lag_of`): a pose in flight across a
+    step back of 0.05 s was held 0.05 s ahead, the newest, with the new clock's poses put below it.
+    Which steps the bounds judge is the placer's mode:
+    - every step, by default (no StampStep: the perception node); `place` places a frame.
+    - `small_steps_only`: those under MIN_WALL_STEP_S, for a pose and for a frame; a larger one,
+      a frame's, is judged by the caller's StampStep, which sees it (the tracker's `place_frame`,
+      runtime/nodes/tracker.py: the bounds' lag from `lag_by_bounds`, the frame judged once,
+      placed with both by `place_at`). Placed at its stamp, a detection across such a step had the
+      pose the step's time off (0.12 m at 1 m/s after a 0.12 s step back: fused, the estimate
+      0.22 m off; 0.4 m forward).
     """
 
-    def __init__(self, max_age_s: float, lag_of: Callable[[float, Arrival], float] | None = None) -> None:
+    def __init__(self, max_age_s: float, *, small_steps_only: bool = False) -> None:
         self.poses = PoseHistory()
         self.max_age_s = max_age_s
-        self._lag_of = lag_of
+        self.small_steps_only = small_steps_only
         # The clock the poses held are stamped on (the steps it saw: `WallClockWatch.small_steps_of`).
         self.watch = WallClockWatch(FOLLOW_STEP_S)
 
@@ -239,11 +239,11 @@ class FramePlacer:
 
     def _own_lag(self, bounds_lag: float) -> float:
         """The lag of a stamp made before the latest step, from its bounds' (`lag_by_bounds`): a
-        step of any size for a placer without `lag_of` (the perception node, which has no
-        StampStep: a cloud in flight across a step of 0.5 s forward fell among the poses of 0.5 s
-        before, 3.5 m wrong 15 m off in a turn); with one, only under MIN_WALL_STEP_S (a larger
-        one is StampStep's)."""
-        return bounds_lag if self._lag_of is None or abs(bounds_lag) < MIN_WALL_STEP_S else 0.0
+        step of any size by default (the perception node, which has no StampStep: a cloud in
+        flight across a step of 0.5 s forward fell among the poses of 0.5 s before, 3.5 m wrong
+        15 m off in a turn); `small_steps_only`, only under MIN_WALL_STEP_S (a larger one is the
+        caller's StampStep's)."""
+        return bounds_lag if not self.small_steps_only or abs(bounds_lag) < MIN_WALL_STEP_S else 0.0
 
     def lag_by_bounds(self, stamp: float, arrived: Arrival) -> float:
         """The clock followed to `arrived` (`follow_clock`; a frame may come first after a step),
@@ -268,9 +268,8 @@ class FramePlacer:
         return None if used is None else (used, state_at(used, t))
 
     def place(self, stamp: float, arrived: Arrival) -> tuple[tuple[VehiclePose, ...], VehicleState] | None:
-        """`place_at` with the bounds read at `arrived` and StampStep's lag from `lag_of` (asked
-        only when the bounds give none)."""
-        bounds_lag = self.lag_by_bounds(stamp, arrived)
-        own = self._own_lag(bounds_lag)
-        lag = 0.0 if own or self._lag_of is None else self._lag_of(stamp, arrived)
-        return self.place_at(stamp, bounds_lag, lag)
+        """`place_at` with the bounds read at `arrived`, for a placer whose bounds judge every step;
+        a `small_steps_only` one's caller has the lag of a larger step, and passes it to `place_at`."""
+        if self.small_steps_only:
+            raise ValueError("a small_steps_only FramePlacer places with place_at and its caller's lag")
+        return self.place_at(stamp, self.lag_by_bounds(stamp, arrived))

@@ -202,10 +202,6 @@ class TrackerCore:
         its `lag` places the frame (`place_frame`), and `step_prediction_first` observes it."""
         return self.stamp_step.judge(*_without_small_steps(stamp, arrived, small))
 
-    def lag_of(self, stamp: float, arrived: Arrival, small: SmallSteps) -> float:
-        """StampStep's `lag` of a frame before it is observed (the FramePlacer's `lag_of`)."""
-        return self.judge(stamp, arrived, small).lag
-
     def step(
         self, det: Detection, pose: VehiclePose | VehicleState
     ) -> tuple[TargetEstimate | None, TargetPrediction | None]:
@@ -402,16 +398,10 @@ def small_steps(placer: FramePlacer, stamp: float, arrived: Arrival) -> SmallSte
     return placer.watch.small_steps_of(stamp, arrived)
 
 
-def frame_placer(core: TrackerCore, max_age_s: float) -> FramePlacer:
-    """The node's FramePlacer: a frame its own watch does not put on the poses' clock is placed by
-    StampStep's lag, on the clock StampStep is fed (`TrackerCore.lag_of`; `place_frame` judges
-    the same, once)."""
-
-    def lag_of(stamp: float, arrived: Arrival) -> float:
-        return core.lag_of(stamp, arrived, small_steps(placer, stamp, arrived))
-
-    placer = FramePlacer(max_age_s, lag_of)
-    return placer
+def frame_placer(max_age_s: float) -> FramePlacer:
+    """The node's FramePlacer: its watch's bounds judge the steps under 0.1 s, StampStep the larger
+    ones, whose lag `place_frame` passes it (`small_steps_only`)."""
+    return FramePlacer(max_age_s, small_steps_only=True)
 
 
 class PlacedFrame(NamedTuple):
@@ -425,11 +415,12 @@ class PlacedFrame(NamedTuple):
 
 
 def place_frame(placer: FramePlacer, core: TrackerCore, stamp: float, arrived: Arrival) -> PlacedFrame | None:
-    """The node's frame path up to the step (the caller's lock held): the frame placed as
-    `placer.place` places it (`frame_placer`), judged once, and what `step_prediction_first` then
-    takes (`small`, `verdict`); None when no pose places it. Why once: through `place` and
-    `small_steps` the watch's bounds were read three times per frame and StampStep judged the
-    frame twice (for its lag, then again to observe it), the same inputs each time."""
+    """The node's frame path up to the step (the caller's lock held): the frame placed at its stamp
+    plus the bounds' lag of a step under 0.1 s, else StampStep's (`frame_placer`), judged once, and
+    what `step_prediction_first` then takes (`small`, `verdict`); None when no pose places it. Why
+    once: placed by `FramePlacer.place` with a callback for StampStep's lag, then `small_steps`, the
+    watch's bounds were read three times per frame and StampStep judged the frame twice (for its
+    lag, then again to observe it), the same inputs each time."""
     bounds_lag = placer.lag_by_bounds(stamp, arrived)
     small = placer.watch.small_steps_of(stamp, arrived, bounds_lag)
     verdict = core.judge(stamp, arrived, small)
@@ -451,7 +442,7 @@ def run(ctx: NodeContext) -> int:
     latest: dict[str, object] = {"det": None, "pose": None, "arrived": None, "small": None, "twin_seq": None}
     lock = threading.Lock()
     max_pose_age = dep.control.pose_timeout_s
-    placer = frame_placer(core, max_pose_age)
+    placer = frame_placer(max_pose_age)
     # Safety hook (runtime/safety): a diverged estimator is reset and re-initialises.
     divergence, mount = DivergenceDetector(dep.safety.divergence), mount_of(dep.perception)
     # A warm spare runs the same core on the same inputs in the shadow of the active tracker
