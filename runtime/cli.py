@@ -183,7 +183,7 @@ def cmd_bench_tune(args: argparse.Namespace) -> int:
                 names = tune_control.pipeline_names(tracker, args.pipeline, args.only)
             else:
                 names = args.only or (list(grids) if grids else tune_control.DEFAULT_NAMES)
-            bar = make("tuning", tune_control.n_runs(names, len(seeds), grids))
+            bar = make("tuning", tune_control.n_runs(names, len(seeds), grids, tracker))
             result = tune_control.tune_controllers(
                 scenario,
                 tracker,

@@ -219,7 +219,13 @@ def test_cascade_is_tuned_once_for_all_controllers(tiny_scenario: Scenario, trac
         tiny_scenario, tracker, [1001], ["mpc", "pp"], {"position_gain": [0.8, 2.0]}, workers=1
     )
     assert out["controllers"] == ["mpc", "pp"] and len(out["table"]) == 2
-    assert out["score"] == pytest.approx(np.mean(list(out["per_controller"].values())))
+    # Scored on every row of the two laws, the paper's upstream rows too (a pick on the main rows
+    # alone raised theirs by 15-20 %), each row once.
+    rows = out["per_pipeline"]
+    assert out["pipelines"] == list(rows) == ["mpc", "pp", "mpc_paper", "pp_paper"]
+    assert out["score"] == pytest.approx(np.mean(list(rows.values())))
+    assert out["per_controller"]["mpc"] == pytest.approx(np.mean([rows["mpc"], rows["mpc_paper"]]))
+    assert len(set(rows.values())) == 4
     shared = tune_control.with_cascade(tracker, out["best"], ["mpc", "pp"])
     for name in ("mpc", "pp"):
         assert shared.controller[name]["cascade"]["position_gain"] == out["best"]["position_gain"]
@@ -466,10 +472,12 @@ def test_the_controller_sees_the_vehicle_through_its_localisation(
     assert np.array([s.steer for s in seen]) == pytest.approx(run.vehicle[rows, 4])
 
 
-def test_the_progress_total_of_a_cascade_only_grid_counts_every_controller():
+def test_the_progress_total_of_a_cascade_only_grid_counts_every_controller(tracker: TrackerConfig) -> None:
     # A grid file of only a [cascade] table tunes the cascade with every controller (tune_cascade
     # takes none as all); the bar's total had counted none: "480/0".
     grids = {"cascade": {"position_gain": [1.2, 2.0, 3.0]}}
     assert tune_control.n_runs(["cascade"], 8, grids) == 3 * len(TUNING_GRID) * 8
+    # With the tracker file: once per row the cascade is scored on (four: two laws x two upstreams)
+    assert tune_control.n_runs(["cascade"], 8, grids, tracker) == 3 * 4 * 8
     assert tune_control.cascade_controllers([], grids) == list(TUNING_GRID)
     assert tune_control.cascade_controllers(["pp"], grids) == ["pp"]

@@ -239,22 +239,26 @@ def tune_cascade(
     true_forecast: TrueFutureKind | None = None,
 ) -> dict[str, Any]:
     """The shared longitudinal cascade, tuned once for every controller: each grid point is run
-    with each controller (its lateral parameters as in the tracker file) on that controller's
-    pipeline, and scored by the mean of the controllers' scores, so the cascade favours none."""
+    on every tracking row whose controller is one of `controllers` (`cascade_rows`: the main rows
+    and the paper's upstream rows alike; each law's lateral parameters as its row runs them), and
+    scored by the mean of the rows' scores, so the cascade favours no law and no upstream. Until
+    session 22 only each controller's own row (`pipeline_for`) was scored: its pick at the
+    vehicle's 1 m/s^2 (position_gain 2.0) cut those rows' score by 1.8 % and raised the paper
+    upstream rows' by 15-20 % (docs/control.md "Tuning grids")."""
     from runtime.controller import CASCADE_GRID, TUNING_GRID
 
     space = space if space is not None else CASCADE_GRID
     controllers = list(controllers or TUNING_GRID)
     cascade_space = {f"cascade.{k}": v for k, v in space.items()}
-    per_controller: dict[str, list[dict[str, Any]]] = {}
+    per_pipeline: dict[str, list[dict[str, Any]]] = {}
     points: list[dict[str, Any]] = []
-    for name in controllers:
-        pipeline = pipeline_for(tracker, name)
+    rows_of = cascade_rows(tracker, controllers)
+    for pipeline, name in rows_of.items():
         pts, full = _valid_points(name, tracker.pipeline_controller_params(pipeline), cascade_space)
         if points and pts != points:
             raise ConfigError(f"cascade grid is valid for some controllers only ({name})")
         points = pts
-        per_controller[name] = evaluate(
+        per_pipeline[pipeline] = evaluate(
             scenario,
             tracker,
             pipeline,
@@ -266,23 +270,39 @@ def tune_cascade(
         )
     combined = []
     for i in range(len(points)):
-        rows = [per_controller[n][i] for n in controllers]
+        scores = {p: per_pipeline[p][i]["score"] for p in rows_of}
         combined.append(
             {
-                "score": float(np.mean([r["score"] for r in rows])),
-                "qp_failures": int(sum(r["qp_failures"] for r in rows)),
-                "per_controller": {n: r["score"] for n, r in zip(controllers, rows, strict=True)},
+                "score": float(np.mean(list(scores.values()))),
+                "qp_failures": int(sum(per_pipeline[p][i]["qp_failures"] for p in rows_of)),
+                "per_pipeline": scores,
+                "per_controller": {
+                    n: float(np.mean([scores[p] for p, c in rows_of.items() if c == n])) for n in controllers
+                },
             }
         )
     rows = _ranked([{k.removeprefix("cascade."): v for k, v in p.items()} for p in points], combined)
     best_point, best = rows[0]
     return {
         "controllers": controllers,
+        "pipelines": list(rows_of),
         "best": best_point,
         "score": best["score"],
         "per_controller": best["per_controller"],
+        "per_pipeline": best["per_pipeline"],
         "table": [(p, s["score"]) for p, s in rows],
     }
+
+
+def cascade_rows(tracker: TrackerConfig, controllers: Sequence[str]) -> dict[str, str]:
+    """{pipeline: controller}: the tracking rows the shared cascade is scored on, every row that
+    runs one of `controllers` (the tracker file's order); a controller without a row is an error."""
+    rows = {
+        p: pipe.controller for p, pipe in tracker.tracking.pipelines.items() if pipe.controller in controllers
+    }
+    for name in controllers:
+        pipeline_for(tracker, name)  # raises, naming the controller, where no row runs it
+    return rows
 
 
 def with_cascade(
@@ -396,10 +416,14 @@ def tune_upstreams(
 
 
 def n_runs(
-    names: Sequence[str], n_seeds: int, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None
+    names: Sequence[str],
+    n_seeds: int,
+    grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
+    tracker: TrackerConfig | None = None,
 ) -> int:
     """Closed-loop runs `tune_controllers` makes (for a progress bar): grid points x seeds, the
-    cascade's once per controller."""
+    cascade's once per row it is scored on (`cascade_rows` of `tracker`; without one, once per
+    controller)."""
     from runtime.controller import CASCADE_GRID, TUNING_GRID
 
     grids = dict(grids) if grids is not None else {**TUNING_GRID, "cascade": CASCADE_GRID}
@@ -407,9 +431,9 @@ def n_runs(
     lateral = [n for n in names if n != "cascade"]
     total = sum(int(np.prod([len(v) for v in grids[n].values()])) for n in lateral)
     if "cascade" in names:
-        total += int(np.prod([len(v) for v in grids["cascade"].values()])) * len(
-            cascade_controllers(lateral, grids)
-        )
+        controllers = cascade_controllers(lateral, grids)
+        rows = len(cascade_rows(tracker, controllers)) if tracker is not None else len(controllers)
+        total += int(np.prod([len(v) for v in grids["cascade"].values()])) * rows
     return total * n_seeds
 
 

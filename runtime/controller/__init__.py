@@ -47,28 +47,31 @@ TUNING_GRID: dict[str, dict[str, list[Any]]] = {
     "pp": {
         "lookahead_distance": [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.3, 1.6],
         "lookahead_time": [0.0, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
-        "lookahead_min": [0.3, 0.6],
+        "lookahead_min": [0.3, 0.6, 0.8, 1.0],
     },
-    # The integrated curvature bias (gain, the clip of the error it integrates, the error above
-    # which it holds) is searched with the weights it interacts with. Held at the tracker file's
-    # values, from the earlier grids (docs/control.md "Tuning"): horizon, r_increment,
-    # control_horizon, weight_decay, trust_horizon, the nominal, heading_window, curvature_bias_max.
+    # The weights and the trust horizon, with the integrated curvature bias off and on (its clip
+    # and gate at session 3's pick), around the tracker file's point (session 22, at the vehicle's
+    # 1 m/s^2). Held at the tracker file's values, from the earlier grids (docs/control.md
+    # "Tuning"): horizon, control_horizon, q_heading, weight_decay, tail_curvature_tau, the nominal,
+    # heading_window, curvature_bias_max.
     "mpc": {
-        "q_lateral": [400.0, 800.0],
-        "q_heading": [1.0, 3.0],
-        "curvature_gain": [1.0, 2.0, 4.0],
-        "curvature_error_clip": [0.01, 0.02, 0.05],
-        "curvature_error_gate": [None, 0.07, 0.1, 0.15],
+        "q_lateral": [200.0, 400.0, 800.0],
+        "r_increment": [30.0, 100.0, 300.0],
+        "trust_horizon": [0.3, 0.6, 1.0],
+        "q_terminal": [1.0, 3.0, 10.0],
+        "curvature_gain": [0.0, 1.0],
+        "curvature_error_clip": [0.01],
+        "curvature_error_gate": [0.15],
     },
 }
 
 # The shared longitudinal cascade's grid (CascadeParams fields), searched once for all the
-# controllers together (`runtime.bench.tune_control.tune_cascade`): whatever it finds applies
-# to every controller alike, so it cannot tilt the comparison.
+# controllers together, on every row they run in (`runtime.bench.tune_control.tune_cascade`):
+# whatever it finds applies to every controller alike, so it cannot tilt the comparison. Its
+# max_accel axis went in session 22: the vehicle file's 1 m/s^2 binds every value above it.
 CASCADE_GRID: dict[str, list[Any]] = {
-    "position_gain": [0.8, 1.2, 1.6, 2.0],
-    "speed_p_gain": [0.3, 1.0, 2.0],
-    "max_accel": [None, 2.0, 3.0, 5.0],
+    "position_gain": [0.8, 1.0, 1.2, 1.6, 2.0],
+    "speed_p_gain": [0.3, 0.6, 1.0, 2.0],
 }
 
 
