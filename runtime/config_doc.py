@@ -38,6 +38,7 @@ def model_table(title: str, model: type[BaseModel], skip: tuple[str, ...] = ()) 
 
 
 def render() -> str:
+    from runtime.drivers.can.bus import BusConfig
     from runtime.estimator import ESTIMATORS, params_model
     from runtime.safety import DivergenceParams, GovernorParams
     from runtime.scenario import model as sm
@@ -86,6 +87,10 @@ def render() -> str:
     out += model_table("[tracking.pipelines.<name>] (a table row)", Pipeline)
     for name in CONTROLLERS:
         out += model_table(f"[controller.{name}]", controller_params(name))
+    from runtime.controller.cascade import CascadeParams
+
+    # Every controller's `cascade` table: the one longitudinal loop, equal in every section
+    out += model_table("[controller.<name>.cascade] (the same in every controller's section)", CascadeParams)
     from runtime.launch.spec import LaunchSpec, ProcessSpec, RouterSpec
     from runtime.nodes import settings as ns
 
@@ -95,6 +100,7 @@ def render() -> str:
         ("[zenoh]", ns.ZenohSection),
         ("[sim]", ns.SimSection),
         ("[can]", ns.CanSection),
+        ("[can.bus]", BusConfig),
         ("[mavlink]", ns.MavlinkSection),
         ("[perception]", ns.PerceptionSection),
         ("[perception.detector]", ns.DetectorConfig),
