@@ -43,6 +43,7 @@ from runtime.groundstation.connect import GroundLink
 from runtime.groundstation.estop import REPEAT_S
 from runtime.groundstation.pki import Secrets, make_secrets, write_secured_router
 from runtime.messages import EstopRequest, VehicleStatus, decode, key_for
+from tests.waiting import wait_for
 
 VID = "ugv1"
 ESTOP = key_for(VID, "operator/estop")
@@ -57,15 +58,6 @@ class Router:
     secrets: Secrets
     tcp: str  # the nodes' listener
     tls: str  # the ground station's
-
-
-def _wait(cond: Callable[[], bool], timeout_s: float = 10.0, every_s: float = 0.02) -> bool:
-    end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > end:
-            return False
-        time.sleep(every_s)
-    return True
 
 
 def _vehicle_session(router: Router) -> zenoh.Session:
@@ -111,7 +103,7 @@ def _serving(proc: subprocess.Popen, router: Router, log: Path) -> None:
             return False
         return True
 
-    assert _wait(opens, 30.0, 0.2), f"the router never served: {log.read_text()[-2000:]}"
+    assert wait_for(opens, 30.0, 0.2), f"the router never served: {log.read_text()[-2000:]}"
 
 
 def _with_declarations_open(path: Path, out: Path) -> Path:
@@ -195,7 +187,7 @@ def _estop_arrives(operator: zenoh.Session, inbox: Inbox, marker: bytes) -> bool
         operator.put(ESTOP, marker)
         return inbox.has(marker)
 
-    return _wait(arrived, 10.0, 0.05)
+    return wait_for(arrived, 10.0, 0.05)
 
 
 def test_the_operators_estop_reaches_the_vehicle(shipped: Router) -> None:
@@ -216,7 +208,7 @@ def test_the_operators_estop_reaches_the_vehicle(shipped: Router) -> None:
             pub.put(_request("op_test"))
             return bool(got)
 
-        assert _wait(arrived, 10.0, 0.05), "no e-stop request of the operator arrived in 10 s"
+        assert wait_for(arrived, 10.0, 0.05), "no e-stop request of the operator arrived in 10 s"
         assert got[0].action == "engage" and got[0].operator == "op_test"
         # And every one after it, at `ugv estop`'s pace: a release repeats until the vehicle stands
         # (without the router telling the operator of the CAN driver's subscription, none did)
@@ -224,7 +216,7 @@ def test_the_operators_estop_reaches_the_vehicle(shipped: Router) -> None:
         for _ in range(5):
             time.sleep(REPEAT_S)
             pub.put(_request("op_test"))
-        assert _wait(lambda: len(got) == before + 5, 5.0), f"{len(got) - before} of 5 arrived"
+        assert wait_for(lambda: len(got) == before + 5, 5.0), f"{len(got) - before} of 5 arrived"
 
 
 def test_ugv_estop_is_confirmed_with_the_operators_credentials(
@@ -283,7 +275,7 @@ def test_the_operator_puts_on_nothing_but_the_estop_key(
             pub.undeclare()
         operator.delete(ESTOP)
         operator.put(ESTOP, b'{"marker": true}')
-        assert _wait(lambda: inbox.has(b'{"marker": true}')), "the marker never arrived"
+        assert wait_for(lambda: inbox.has(b'{"marker": true}'), 10.0), "the marker never arrived"
         time.sleep(0.2)  # a margin: the marker came after them on the same link
     got = inbox.got()
     assert not [g for g in got if g[0] != ESTOP], got
@@ -313,7 +305,7 @@ def test_the_ground_station_still_cannot_put_on_the_estop_key(
             ground.put(key, json.dumps({"action": "engage", "from": "groundstation"}).encode())
         list(ground.liveliness().get(f"ugv/{VID}/health/*", timeout=5.0))  # the router's answer
         operator.put(ESTOP, b'{"marker": true}')
-        assert _wait(lambda: inbox.has(b'{"marker": true}')), "the marker never arrived"
+        assert wait_for(lambda: inbox.has(b'{"marker": true}'), 10.0), "the marker never arrived"
         time.sleep(0.2)
     assert not [g for g in inbox.got() if b"groundstation" in g[2]], inbox.got()
 
@@ -341,8 +333,8 @@ def test_the_operator_reads_nothing_but_the_vehicles_status(
 
             return sent
 
-        assert _wait(status_after_the_others(1), 10.0, 0.05), "no vehicle/status reached the operator"
-        assert _wait(status_after_the_others(2), 10.0, 0.05)
+        assert wait_for(status_after_the_others(1), 10.0, 0.05), "no vehicle/status reached the operator"
+        assert wait_for(status_after_the_others(2), 10.0, 0.05)
         time.sleep(0.2)
     assert not [g for g in other_inbox.got() if g[0] != STATUS], other_inbox.got()
 
