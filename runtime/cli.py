@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import math
 import os
 import re
 import signal
@@ -20,6 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from runtime.argtypes import non_negative, positive
 from runtime.config import parse_assignments
 from runtime.errors import ConfigError, DriverError
 
@@ -651,41 +651,6 @@ def cmd_chaos(args: argparse.Namespace) -> int:
 # -- argument types ------------------------------------------------------------------------------
 # Each refuses at parsing, in argparse's one line (exit 2), what a command otherwise took and failed
 # on later: after a bench's set-up, in a worker pool, or in a node under the launcher (a crash loop).
-
-
-def _number(kind: type[int] | type[float], text: str) -> int | float:
-    try:
-        return kind(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not {'an integer' if kind is int else 'a number'}"
-        ) from None
-
-
-def positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
-    """An argparse type: a finite number above 0 (a rate of 0 divided by zero after the bench had
-    started, a count of -5 reported -5 payloads sent and passed, 0 seeds failed in the pool)."""
-
-    def parse(text: str) -> int | float:
-        value = _number(kind, text)
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number above 0")
-        return value
-
-    return parse
-
-
-def non_negative(kind: type[int] | type[float]) -> Callable[[str], int | float]:
-    """An argparse type: a finite number of 0 or more (a seed of -1: numpy refused it in the world
-    node, and the demo said only that the bench did not start)."""
-
-    def parse(text: str) -> int | float:
-        value = _number(kind, text)
-        if not (math.isfinite(value) and value >= 0):
-            raise argparse.ArgumentTypeError(f"{text!r} must be a finite number of 0 or more")
-        return value
-
-    return parse
 
 
 def _nearest_existing(path: Path) -> Path | None:

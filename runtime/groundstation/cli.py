@@ -225,7 +225,8 @@ def _validity_days(text: str) -> int:
 def add_commands(sub: Any) -> None:
     """Register the ground station's commands on `ugv`'s subparsers."""
     # the command line's argument types
-    from runtime.cli import non_negative, output_dir, positive, vehicle_id, vehicle_id_or_all
+    from runtime.argtypes import non_negative, positive
+    from runtime.cli import output_dir, vehicle_id, vehicle_id_or_all
 
     p = sub.add_parser("monitor", help="live view of a vehicle or a fleet (or one JSON snapshot)")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
