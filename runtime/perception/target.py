@@ -6,6 +6,9 @@ stays pure and replayable. Policy (docs/perception.md, "Selection and loss"):
   nearest candidate within the gate; the gate spans `gate_sigma` predicted std, at least `gate_m`,
   at most `max_gate_m`. A candidate outside it (clutter, the decoy) never captures the track;
   The prediction is used even after a loss: the tracker's covariance grows while it coasts;
+- when that gate holds none, the nearest candidate within `gate_m` of the selector's own last
+  take, until the target is lost (`followed`): the tracker's estimate can run off a target
+  plainly in the cloud (it rejected a detection and coasted on);
 - without one, the selector's own last position, the gate grown by the distance the target can
   fly since (MAX_SPEED_MPS), until the target is lost (`lost_after_frames` misses in a row);
 - with neither: acquisition, the nearest target-like candidate within `acquire_range_m` of the
@@ -32,6 +35,7 @@ from runtime.perception.reacquire import TRACK_GAP_S, MotionReacquirer
 
 REASONS = (
     "tracked",
+    "followed",
     "acquired",
     "sole_object",
     "reacquired",
@@ -163,6 +167,9 @@ class TargetSelector:
             reason = "acquired" if ok else ("not_acquired" if len(centers) else "no_candidate")
         if ok:
             return self._take(stamp, centers, i, reason, gate)
+        k = self._followed(centers, centre, gate)
+        if k is not None:
+            return self._take(stamp, centers, k, "followed", gate)
         self.misses += 1
         if self.lost:
             self._own_track = False  # its memory is too old to gate on: the prediction's turn
@@ -188,6 +195,24 @@ class TargetSelector:
             elif k is not None and waited:
                 return self._take(stamp, centers, int(near[k]), "reacquired", gate)
         return TargetResult(stamp, None, None, reason, self.lost, self.misses, len(centers), gate)
+
+    def _followed(self, centers: np.ndarray, centre: np.ndarray | None, gate: float | None) -> int | None:
+        """The candidate to take when the prediction's gate held none: the nearest to the selector's
+        own last take within `gate_m` (the gate while tracking, not grown), or None.
+
+        Why: the tracker's estimate can run off a target that is plainly there (it rejected a
+        detection, e.g. the first after a dropout, and coasted on). Gated on that estimate alone,
+        the target was a miss frame after frame while the gate grew, until a decoy came inside it
+        first (lockstep clouds with the dropout shift, seed 152: the drone seen 2-3 cm from its
+        cluster, the prediction 0.54-0.86 m off it with a 0.5-0.74 m gate; the decoy 1.2 m off the
+        drone was taken at the sixth frame and followed for good). Not grown with the prediction's
+        std nor with the time since the take: grown, it took a decoy 1.1 m from a take 0.6 s old
+        while the drone was hidden (seed 191, a gate of 1.33 m), and the tracker followed that."""
+        if centre is None or gate is None or self._last is None or self.lost or not len(centers):
+            return None
+        d = np.hypot(*(centers[:, :2] - self._last).T)
+        k = int(np.argmin(d))
+        return k if d[k] <= self.cfg.gate_m else None
 
     def _take(
         self, stamp: float, centers: np.ndarray, i: int, reason: str, gate: float | None
