@@ -56,7 +56,7 @@ from runtime.controller import reference_kernel
 from runtime.controller.base import VehicleState
 from runtime.controller.cascade_kernel import cascade_law
 from runtime.predictor.base import Forecast
-from runtime.vehicle.params import VehicleParams
+from runtime.vehicle.params import VehicleParams, within_vehicle
 
 # A vehicle told to stand (speed command 0) that moves slower than this stands: the laws hold
 # its steering (`stands`).
@@ -143,9 +143,9 @@ class SpeedCascade:
         self.dt = float(dt)
         d = vehicle.drive
         # The vehicle file's limits bind (module doc): a field may lower them, never raise them.
-        self.max_speed = min(params.max_speed or d.max_speed, d.max_speed)
-        self.max_accel = min(params.max_accel or d.max_accel, d.max_accel)
-        self.max_decel = min(params.max_decel or d.max_decel, d.max_decel)
+        self.max_speed = within_vehicle(d.max_speed, params.max_speed)
+        self.max_accel = within_vehicle(d.max_accel, params.max_accel)
+        self.max_decel = within_vehicle(d.max_decel, params.max_decel)
         # How far the command may lie beyond the measured speed (module doc), m/s.
         self.envelope = self.max_accel * (d.speed_tau + self.dt)
         self.lead = d.speed_tau if params.feedforward_lead is None else params.feedforward_lead

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 from pydantic import Field, model_validator
 
 from runtime.config import Frozen
-from runtime.vehicle.params import VehicleParams
+from runtime.vehicle.params import VehicleParams, within_vehicle
 
 # The bounds of GovernorParams (module doc).
 MAX_LOST_S = 2.0
@@ -113,8 +113,8 @@ class SpeedGovernor:
     def __init__(self, params: GovernorParams | None = None, vehicle: VehicleParams | None = None) -> None:
         self.params = params or GovernorParams()
         drive = (vehicle or VehicleParams()).drive
-        self.resume_accel = min(self.params.resume_accel, drive.max_accel)
-        self.stop_decel = min(self.params.stop_decel, drive.max_decel)
+        self.resume_accel = within_vehicle(drive.max_accel, self.params.resume_accel)
+        self.stop_decel = within_vehicle(drive.max_decel, self.params.stop_decel)
         self._cap: float | None = None  # last |speed| cap handed out
         self._t: float | None = None
         self._mono: float | None = None  # the previous tick's monotonic clock, when given

@@ -104,6 +104,14 @@ class VehicleParams(Frozen):
 DEFAULT_VEHICLE = Path(__file__).resolve().parents[2] / "deploy" / "vehicle" / "ugv.toml"
 
 
+def within_vehicle(limit: float, asked: float | None) -> float:
+    """A limit a config field may lower but never raise past the vehicle file's `limit` (None: the
+    vehicle's). The controllers' and the speed governor's bounds all follow this rule, so that a
+    tracker or deployment file cannot command beyond what the vehicle does (max_steer_rate = 100
+    had planned steering steps of 5 rad for a servo of 1.2 rad/s)."""
+    return limit if asked is None else min(asked, limit)
+
+
 def load_vehicle(path: str | Path | None = None, overrides: dict[str, object] | None = None) -> VehicleParams:
     """Read a vehicle file (default: deploy/vehicle/ugv.toml); dotted `overrides` replace values."""
     return load(VehicleParams, Path(path) if path else DEFAULT_VEHICLE, overrides)

@@ -78,7 +78,7 @@ from runtime.controller.reference import (
     target_at,
 )
 from runtime.predictor.base import Forecast
-from runtime.vehicle.params import VehicleParams
+from runtime.vehicle.params import VehicleParams, within_vehicle
 
 # Shorter forecast paths carry no direction (a hovering target): drive straight at it instead.
 MIN_PATH_M = 0.05
@@ -226,11 +226,9 @@ class LtvMpcController:
         self.model: ErrorModel = model or make_error_model(params.model, vehicle)
         self.solver: QPSolver = solver or PiqpDenseSolver(params.solver)
         self.cascade = SpeedCascade(params.cascade, vehicle, params.dt)
-        # The vehicle file's limits bind (as the cascade's): a field may lower them, never raise
-        # them (max_steer_rate = 100 planned 5 rad increments, lock to lock in a tick, for a servo
-        # of 1.2 rad/s).
-        self.max_steer = min(params.max_steer or vehicle.steering.max_angle, vehicle.steering.max_angle)
-        rate = min(params.max_steer_rate or vehicle.steering.max_rate, vehicle.steering.max_rate)
+        # The vehicle file's limits bind (`within_vehicle`, as the cascade's)
+        self.max_steer = within_vehicle(vehicle.steering.max_angle, params.max_steer)
+        rate = within_vehicle(vehicle.steering.max_rate, params.max_steer_rate)
         self.max_increment = rate * params.dt
         self.max_curvature = vehicle.max_curvature
         # Which way round to turn a vehicle facing away (`turn_round`): its turn at the lock at the
