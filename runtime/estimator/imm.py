@@ -87,10 +87,7 @@ class Imm(GatedFilter):
     def reset(self) -> None:
         self.s = None  # the current slot's model states (2, 4) when there is a belief
         self._cur = 0
-        self.t = 0.0
-        self._odom = None
-        self._rejected_in_row = 0
-        self._accepted_t, self._rejected_run = 0.0, []
+        self._reset_gate()
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self._odom is not None

@@ -167,6 +167,14 @@ class GatedFilter:
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         raise NotImplementedError
 
+    def _reset_gate(self) -> None:
+        """Forget what the gate keeps, the same in every gated filter (their `reset`): the belief's
+        time and odometry, the rejections in a row and the detections they turned away."""
+        self.t = 0.0
+        self._odom = None
+        self._rejected_in_row = 0
+        self._accepted_t, self._rejected_run = 0.0, []
+
     def shift_clock(self, dt: float) -> None:
         self.t += dt
         self._accepted_t += dt
@@ -257,10 +265,7 @@ class GatedEkf(GatedFilter):
     def reset(self) -> None:
         self.s = None
         self.p = np.eye(self.model.dim)
-        self.t = 0.0
-        self._odom = None
-        self._rejected_in_row = 0
-        self._accepted_t, self._rejected_run = 0.0, []
+        self._reset_gate()
 
     def _out(self, t: float, status: str, nis: float = float("nan")) -> Estimate:
         assert self.s is not None and self._odom is not None
