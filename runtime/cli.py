@@ -744,23 +744,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench_perception)
 
     p = bench.add_parser("mpc", help="our MPC step beside piqp's bare solve and cvxpy, same QPs")
-    p.add_argument("--steps", type=positive(int), default=400)
+    p.add_argument(
+        "--steps",
+        type=positive(int),
+        default=400,
+        help="closed-loop MPC steps whose QPs are timed (default 400)",
+    )
     p.add_argument(
         "--tracker", help="tracker file whose [controller.mpc] is timed (default: the shipped one)"
     )
     p.set_defaults(func=cmd_bench_mpc)
 
     p = bench.add_parser("predictors", help="each predictor's per-call time (median, p99)")
-    p.add_argument("--tracker")
-    p.add_argument("--calls", type=positive(int), default=2000)
-    p.add_argument("--only", nargs="*")
+    p.add_argument(
+        "--tracker", help="tracker TOML whose [predictor.*] are timed (default deploy/tracker.toml)"
+    )
+    p.add_argument("--calls", type=positive(int), default=2000, help="calls per predictor (default 2000)")
+    p.add_argument("--only", nargs="*", help="predictor names (default: every predictor)")
     p.set_defaults(func=cmd_bench_predictors)
 
     p = bench.add_parser("latency", help="the virtual bench's latency beside the zenoh floor")
     p.add_argument(
         "--duration", type=positive(float), default=20.0, help="seconds of the virtual bench (default 20)"
     )
-    p.add_argument("--out", type=output_dir, default="runs/latency")
+    p.add_argument(
+        "--out", type=output_dir, default="runs/latency", help="output directory (default runs/latency)"
+    )
     p.add_argument(
         "--ticks",
         choices=("phase_locked", "fixed"),
@@ -799,16 +808,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--pipelines", nargs="+", default=["mpc", "pp"], help="tracker-file pipelines (default mpc pp)"
     )
-    p.add_argument("--scenario")
-    p.add_argument("--tracker")
+    p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
+    p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
     p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
     p.set_defaults(func=cmd_bench_rejoin)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
-    p.add_argument("--scenario")
-    p.add_argument("--tracker")
-    p.add_argument("--seeds", type=positive(int), default=5)
-    p.add_argument("--family", choices=["estimator", "predictor", "controller"], default="estimator")
+    p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
+    p.add_argument(
+        "--tracker", help="tracker TOML whose values the grids search around (default deploy/tracker.toml)"
+    )
+    p.add_argument(
+        "--seeds",
+        type=positive(int),
+        default=5,
+        help="number of tuning seeds: the scenario's seed + 1000, + 1001, ... (disjoint from bench paper's; "
+        "default 5)",
+    )
+    p.add_argument(
+        "--family",
+        choices=["estimator", "predictor", "controller"],
+        default="estimator",
+        help="which methods to tune (default estimator)",
+    )
     p.add_argument("--only", nargs="*", help="method names (default: all with a grid)")
     p.add_argument("--top", type=positive(int), default=5, help="rows shown per method")
     p.add_argument("--json", type=output_file, help="write the full tables here")
@@ -879,20 +901,20 @@ def build_parser() -> argparse.ArgumentParser:
     chaos = sub.add_parser("chaos", help="malformed payloads, faults and a soak against the virtual bench")
     chaos_sub = chaos.add_subparsers(dest="chaos", required=True)
     p = chaos_sub.add_parser("fuzz", help="N seeded malformed payloads on every key -> DIR/fuzz.json")
-    p.add_argument("--count", type=positive(int), default=10_000)
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--count", type=positive(int), default=10_000, help="payloads to send (default 10000)")
+    p.add_argument("--seed", type=int, default=1, help="the payloads' random seed (default 1)")
     p.add_argument("--rate", type=positive(float), default=800.0, help="payloads per second (default 800)")
-    p.add_argument("--out", type=output_dir, required=True)
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("faults", help="kill / pause each node, restart the router -> DIR/faults.json")
     p.add_argument("--only", nargs="*", help="node names (default: every node, then the router)")
     p.add_argument("--pause", type=positive(float), default=1.5, help="SIGSTOP duration, s (default 1.5)")
-    p.add_argument("--out", type=output_dir, required=True)
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
-    p.add_argument("--minutes", type=positive(float), default=30.0)
+    p.add_argument("--minutes", type=positive(float), default=30.0, help="soak duration, minutes (default 30)")
     p.add_argument("--sample", type=positive(float), default=5.0, help="sampling period, s (default 5)")
-    p.add_argument("--out", type=output_dir, required=True)
+    p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_chaos)
 
     from runtime.groundstation.cli import add_commands as add_groundstation_commands

@@ -252,14 +252,14 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=_bus_errors(cmd_monitor))
 
     p = sub.add_parser("record", help="record every key under ugv/** into an MCAP file")
-    p.add_argument("file")
+    p.add_argument("file", help="the MCAP file to write")
     _connection_flags(p, "deploy/zenoh/groundstation.json5")
     p.add_argument("--vehicle", default="*", type=vehicle_id_or_all, help="vehicle id, or '*' (default)")
     p.add_argument("--duration", type=positive(float), help="seconds (default: until Ctrl-C)")
     p.set_defaults(func=_bus_errors(cmd_record))
 
     p = sub.add_parser("replay", help="publish a recording back at its recorded timing")
-    p.add_argument("file")
+    p.add_argument("file", help="the MCAP recording to publish")
     _connection_flags(p, "deploy/zenoh/node.json5: a bench router on tcp/127.0.0.1:7447")
     p.add_argument(
         "--sensors", action="store_true", help="only the sensor-side keys (a live tracker recomputes)"
@@ -307,7 +307,7 @@ def add_commands(sub: Any) -> None:
     p.set_defaults(func=cmd_secrets)
 
     p = sub.add_parser("report", help="paper-style figures and a summary table from a recording")
-    p.add_argument("file")
+    p.add_argument("file", help="the MCAP recording to read")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--vehicle", type=vehicle_id, help="vehicle id (default: the first in the recording)")
     p.add_argument("--scenario", help="the run's scenario file: figures per stage (disturbed, smooth)")
