@@ -360,11 +360,13 @@ def test_started_is_set_once_every_process_is_spawned():
     assert result == [0]
 
     # A router that never listens: start fails, `started` stays clear, run returns 1 (after the
-    # supervisor's 10 s wait for the router).
+    # supervisor's wait for the router, 10 s by default).
     from runtime.demo import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    silent = Supervisor(spec(proc), router_endpoint=endpoint, sink=lambda _: None)
+    silent = Supervisor(
+        spec(proc), router_endpoint=endpoint, sink=lambda _: None, router_listen_timeout_s=1.0
+    )
     silent.router = silent.children[0]  # the "router" is the sleeper: it never listens there
     assert silent.run(threading.Event()) == 1
     assert not silent.started.is_set() and silent.failed == "router did not start listening"

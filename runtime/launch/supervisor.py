@@ -174,12 +174,14 @@ class Supervisor:
         sink: Callable[[str], None] | None = None,
         log_dir: Path | None = None,
         spare_delay_s: float = 2.0,
+        router_listen_timeout_s: float = 10.0,
     ) -> None:
         self.spec = spec
         self.router_endpoint = router_endpoint or (spec.router.listen if spec.router else None)
         self.sink = sink or _print_line
         self.log_dir = log_dir or (spec.resolve(spec.log_dir) if spec.log_dir else None)
         self.spare_delay_s = spare_delay_s
+        self.router_listen_timeout_s = router_listen_timeout_s
         self._lock = threading.Lock()
         self._guardian: subprocess.Popen[bytes] | None = None
         self._warned: set[str] = set()  # each warning about lost lines once
@@ -458,7 +460,7 @@ class Supervisor:
                 self._ended(child, time.monotonic(), None)  # its restart, as for a crash
                 continue
             listening = child is not self.router or not self.router_endpoint
-            if not listening and not wait_listening(str(self.router_endpoint), 10.0):
+            if not listening and not wait_listening(str(self.router_endpoint), self.router_listen_timeout_s):
                 self.failed = "router did not start listening"
                 return
         self.started.set()
