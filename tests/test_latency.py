@@ -142,10 +142,10 @@ def test_tracker_history_keeps_the_newest_pairs_like_a_deque(maxlen):
 
     import numpy as np
 
-    from runtime.nodes.tracker import _History
+    from runtime.predictor.history import ForecastHistory
 
     rng = np.random.default_rng(maxlen)
-    hist, ref = _History(maxlen), deque(maxlen=maxlen)
+    hist, ref = ForecastHistory(maxlen), deque(maxlen=maxlen)
     for k in range(3 * maxlen + 7):
         p = rng.standard_normal(2)
         hist.append(float(k), p)

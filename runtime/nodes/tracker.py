@@ -22,7 +22,8 @@ instead (runtime/estimator/kalman.py): status "updated", the track and its histo
 no forecast is withheld (until session 21 it re-initialised, and the vehicle stopped ~1 s). The
 history's estimates of the drifted frames (from the last detection the filter took) are replaced
 by the detections it turned away meanwhile (`Reanchoring.rewrite`): fitted, those estimates put
-the next forecasts' ends 0.3-0.9 m off (session 22).
+the next forecasts' ends 0.3-0.9 m off (session 22). Those rules are runtime/predictor/history.py's
+`ForecastHistory`, the lockstep loop's too (runtime/sim/closed_loop.py).
 
 Counters: a payload refused (below) and a detection not placed are drops, in the node's drops
 document (docs/bus.md "Counters"); what the drops do not carry goes out as diag/tracker/stats
@@ -70,7 +71,8 @@ from runtime.nodes.rehearsal import FRAME_CUES, Rehearsal
 from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, SmallSteps, StampStep, Verdict, read_clocks
-from runtime.predictor import History, make_predictor
+from runtime.predictor import make_predictor
+from runtime.predictor.history import ForecastHistory
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
 from runtime.tracker_config import load_tracker
@@ -85,51 +87,6 @@ FORECAST_SLACK_M = 10.0
 NO_SMALL_STEPS = SmallSteps()
 # diag/tracker/stats goes out this often (the perception and MAVLink bridges' period).
 STATS_PERIOD_S = 1.0
-
-
-class _History:
-    """The newest `maxlen` (stamp, position) pairs as arrays, without rebuilding them every frame.
-
-    Twice the length is allocated so that appending is a write, and once in `maxlen` frames a
-    shift; `arrays()` returns copies (a predictor may keep what it is given).
-    """
-
-    def __init__(self, maxlen: int) -> None:
-        self.maxlen = maxlen
-        self._t = np.empty(2 * maxlen)
-        self._xy = np.empty((2 * maxlen, 2))
-        self._end = 0
-
-    def __len__(self) -> int:
-        return min(self._end, self.maxlen)
-
-    def append(self, stamp: float, position: np.ndarray) -> None:
-        if self._end == self._t.size:  # full: keep the newest maxlen - 1 at the front
-            keep = self.maxlen - 1
-            self._t[:keep] = self._t[self._end - keep : self._end]
-            self._xy[:keep] = self._xy[self._end - keep : self._end]
-            self._end = keep
-        self._t[self._end] = stamp
-        self._xy[self._end] = position
-        self._end += 1
-
-    def clear(self) -> None:
-        self._end = 0
-
-    def replace(self, stamps: np.ndarray, positions: np.ndarray) -> None:
-        """Every entry anew, oldest first (the newest `maxlen` kept)."""
-        n = min(len(stamps), self.maxlen)
-        self._t[:n] = stamps[len(stamps) - n :]
-        self._xy[:n] = positions[len(stamps) - n :]
-        self._end = n
-
-    def shift(self, dt: float) -> None:
-        """Every stamp by dt (the frames' clock stepped)."""
-        self._t[: self._end] += dt
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        start = max(0, self._end - self.maxlen)
-        return self._t[start : self._end].copy(), self._xy[start : self._end].copy()
 
 
 class TrackerCore:
@@ -150,9 +107,9 @@ class TrackerCore:
         self.offsets = np.arange(
             0.0, tracker.tracking.forecast_horizon_s + 1e-9, tracker.tracking.forecast_step_s
         )
-        self.history = _History(tracker.prediction.history_len)
+        # The track's estimates for the predictor and its newest detection taken (`last_taken`)
+        self.history = ForecastHistory(tracker.prediction.history_len)
         self.max_lost_s = tracker.tracking.forecast_max_lost_s
-        self.last_taken: float | None = None  # the stamp of the newest frame whose detection was taken
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
         self.small_steps_followed = 0.0  # by the belief: the SmallSteps.stamp of the clock it is on
@@ -186,7 +143,6 @@ class TrackerCore:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
         self.estimator.reset()
         self.history.clear()
-        self.last_taken = None
 
     def shift_clock(self, dt: float) -> None:
         """The frames' clock stepped by dt: the belief and the forecast history move with it."""
@@ -194,8 +150,6 @@ class TrackerCore:
         self.history.shift(dt)
         if self.last_stamp is not None:
             self.last_stamp += dt
-        if self.last_taken is not None:
-            self.last_taken += dt
 
     def judge(self, stamp: float, arrived: Arrival, small: SmallSteps) -> Verdict:
         """StampStep's judgement of a frame before it is observed, on the clock StampStep is fed:
@@ -285,29 +239,26 @@ class TrackerCore:
             self._refuse("estimate_non_finite", det, f"position {est.position.tolist()}: estimator reset")
             self.reset()
             return None, lambda: None
-        if est.status == "init":  # a new track (module docstring): the old estimates are of another
-            self.history.clear()
-        elif (reanchoring := getattr(self.estimator, "reanchoring", None)) is not None:
-            # The same track, its drifted estimates replaced by the detections (module docstring)
-            self.history.replace(*reanchoring.rewrite(*self.history.arrays()))
+        # Cleared on a new track, rewritten after a re-anchoring (module docstring), then appended
+        reanchoring = getattr(self.estimator, "reanchoring", None)
+        self.history.add(det.stamp, est.position, est.status, reanchoring)
+        if reanchoring is not None and est.status != "init":
             n = self.estimator.reanchored_total
             if not self.quiet and logged_at(n):
                 log.info("tracker: re-anchored on the target at detection %d (%d so far)", det.seq, n)
-        self.history.append(det.stamp, est.position)
-        if est.status in ("updated", "init"):  # a detection taken (a re-anchoring's too)
-            self.last_taken = det.stamp
 
         def finish() -> TargetEstimate | None:
             return self._estimate_payload(det, est)
 
-        lost = det.stamp - self.last_taken if self.last_taken is not None else math.inf
+        last_taken = self.history.last_taken
+        lost = det.stamp - last_taken if last_taken is not None else math.inf
         if not lost <= self.max_lost_s:  # nothing seen for too long (module docstring)
             self._refuse("prediction_lost", det, f"the newest detection taken {lost:.1f} s before it")
             self.last_ms.update(history=(time.perf_counter() - t1) * 1e3)
             return None, finish
-        t, xy = self.history.arrays()
+        history = self.history.history()
         t2 = time.perf_counter()
-        fc = self.predictor.predict(History(t, xy), det.stamp + self.offsets)
+        fc = self.predictor.predict(history, det.stamp + self.offsets)
         t3 = time.perf_counter()
         if not fc.ok:
             # Not fit to act on (a warm-up, a numerical failure): TargetPrediction's contract is

@@ -22,8 +22,9 @@ from runtime.controller import make_controller
 from runtime.controller.base import Command, VehicleState
 from runtime.estimator.base import Estimator, Odometry
 from runtime.geometry import Pose2D, lateral_component
-from runtime.predictor import History, TrajectoryPredictor
+from runtime.predictor import TrajectoryPredictor
 from runtime.predictor.base import Forecast
+from runtime.predictor.history import ForecastHistory
 from runtime.scenario.model import Scenario
 from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
 from runtime.sim.lockstep import EstimationRun
@@ -121,8 +122,9 @@ def run_tracking(
     )
     estimator.reset()
     offsets = np.arange(0.0, forecast_horizon_s + 1e-9, forecast_step_s)
-    hist_t: list[float] = []
-    hist_xy: list[np.ndarray] = []
+    # The tracker node's forecast history (runtime/predictor/history.py); no forecast_max_lost_s
+    # here, so its last_taken goes unread.
+    history = ForecastHistory(history_len)
     forecast: Forecast | None = None
     command = Command(0.0, 0.0)
     if tick_times is None:
@@ -159,20 +161,11 @@ def run_tracking(
             est = estimator.step(frame, odom)
             est_rec.record_frame(frame_i, frame, odom, true.pose, mount, shadows)
             if est.valid:
-                if est.status == "init":  # a new track: the tracker node clears its history too
-                    hist_t.clear()
-                    hist_xy.clear()
-                elif (reanchoring := getattr(estimator, "reanchoring", None)) is not None:
-                    # The same track, its drifted estimates replaced by the detections (as the node's)
-                    old_xy = np.asarray(hist_xy).reshape(-1, 2)
-                    t_new, xy_new = reanchoring.rewrite(np.asarray(hist_t), old_xy)
-                    hist_t[:], hist_xy[:] = t_new.tolist(), list(xy_new)
-                hist_t.append(est.t)
-                hist_xy.append(est.position)
-                lo = max(0, len(hist_t) - history_len)
-                history = History(np.asarray(hist_t[lo:]), np.asarray(hist_xy[lo:]))
+                # Cleared on a new track, rewritten after a re-anchoring, then appended
+                history.add(est.t, est.position, est.status, getattr(estimator, "reanchoring", None))
+                handed = history.history()
                 t0 = time.perf_counter()
-                forecast = predictor.predict(history, t_frame + offsets)
+                forecast = predictor.predict(handed, t_frame + offsets)
                 predict_ms.append((time.perf_counter() - t0) * 1e3)
             frame_i += 1
         if t_tick > now:
