@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from runtime.estimator.kalman import Reanchoring
-from runtime.predictor.base import History
-from runtime.predictor.history import ForecastHistory
+from runtime.predictor.base import Forecast, History
+from runtime.predictor.history import MIN_REJECTIONS, ForecastHistory
 
 # A valid estimate's statuses ("waiting" is not valid: neither caller adds it), updates the likeliest
 STATUSES = ("init", "updated", "updated", "updated", "predicted", "rejected")
@@ -280,3 +280,65 @@ def test_an_append_writes_into_the_arrays_it_has():
 def test_maxlen_must_be_positive():
     with pytest.raises(ValueError, match="maxlen"):
         ForecastHistory(0)
+
+
+class _Recording:
+    """A predictor that records how many entries it is given; not ok below `min_points`."""
+
+    def __init__(self, min_points: int = 2) -> None:
+        self.min_points = min_points
+        self.given: list[int] = []
+
+    def predict(self, history: History, query_t: np.ndarray) -> Forecast:
+        self.given.append(len(history))
+        xy = np.repeat(history.xy[-1:], query_t.size, axis=0)
+        return Forecast(query_t, xy, ok=len(history) >= self.min_points)
+
+
+def _track(statuses: list[str], maxlen: int = 20) -> ForecastHistory:
+    h = ForecastHistory(maxlen)
+    for k, status in enumerate(statuses):
+        h.add(0.1 * k, np.array([0.1 * k, 0.0]), status, None)
+    return h
+
+
+def test_the_rejections_restart_at_a_detection_taken_and_a_frame_without_one_leaves_them():
+    h = ForecastHistory(20)
+    counts = []
+    for k, status in enumerate(["init", "rejected", "predicted", "rejected", "updated", "rejected", "init"]):
+        h.add(0.1 * k, np.zeros(2), status, None)
+        counts.append(h.rejections)
+    assert counts == [0, 1, 1, 2, 0, 1, 0]
+    h.add(0.7, np.zeros(2), "rejected", None)
+    h.clear()
+    assert h.rejections == 0 and not h.newest_rejected
+
+
+def test_only_a_second_rejection_on_leaves_out_the_estimates_from_the_last_detection_taken():
+    assert MIN_REJECTIONS == 2
+    taken = ["init", *["updated"] * 6]  # frames 0-6, the last detection taken at frame 6
+    assert _track([*taken, "rejected"]).fitted_span() == 8  # a lone rejection: all of it
+    assert _track([*taken, "rejected", "predicted", "rejected"]).fitted_span() == 6  # frames 0-5
+    assert _track([*taken, "rejected", "rejected", "rejected"]).fitted_span() == 6
+    # the newest frame not a rejection: all of it, whatever came before
+    assert _track([*taken, "rejected", "rejected", "predicted"]).fitted_span() == 10
+    assert _track([*taken, "rejected", "rejected", "updated"]).fitted_span() == 10
+    # nothing before the last detection taken (the track's first): all of it
+    assert _track(["init", "rejected", "rejected"]).fitted_span() == 3
+    # the window's oldest entries gone: counted within the window
+    h = _track([*taken, "rejected", "rejected"], maxlen=5)
+    assert h.fitted_span() == 2 and h.arrays()[0][:2].tolist() == pytest.approx([0.4, 0.5])
+
+
+def test_the_forecast_falls_back_to_the_whole_history_when_the_shorter_one_is_not_ok():
+    statuses = ["init", *["updated"] * 6, "rejected", "rejected"]
+    query = 0.9 + np.arange(3) * 0.1
+    predictor = _Recording()
+    fc = _track(statuses).forecast(predictor, query)
+    assert predictor.given == [6] and fc.ok and fc.xy[0, 0] == pytest.approx(0.5)
+    predictor = _Recording(min_points=7)
+    fc = _track(statuses).forecast(predictor, query)
+    assert predictor.given == [6, 9] and fc.ok and fc.xy[0, 0] == pytest.approx(0.8)
+    predictor = _Recording()
+    _track(["init", "updated", "updated"]).forecast(predictor, query)
+    assert predictor.given == [3]

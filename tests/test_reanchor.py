@@ -196,3 +196,64 @@ def test_a_clock_step_during_the_rejections_moves_the_drifted_frames_with_it():
     r = est.reanchoring
     assert r is not None and r.since == pytest.approx(102.9)
     np.testing.assert_allclose(r.t, [103.0, 103.1])
+
+
+def test_the_lockstep_loop_forecasts_a_second_rejection_from_before_the_last_detection_taken(monkeypatch):
+    """The tracker node's rule in the lockstep loop (runtime/predictor/history.py, sessions 22-23): on
+    a frame whose detection is the second or later rejected since the last one taken, the predictor
+    is given the history before that detection; on every other frame, all of it. Here every
+    re-acquisition after a dropout is shifted 0.15 m (12 s of the paper scenario, seed 1; its
+    tracking RMS 0.176 -> 0.147 m)."""
+    import runtime.bench.tracking as bt
+    import runtime.sim.closed_loop as cl
+    from runtime.scenario.model import load_scenario
+
+    real_observe, real_run_tracking = cl.observe, cl.run_tracking
+    rng = np.random.default_rng(1)
+    state = {"missing": False}
+    # (stamp, status, [(the newest stamp the predictor was given, whether its forecast was ok)])
+    frames: list[tuple[float, str, list[tuple[float, bool]]]] = []
+
+    def observe(schedule, k, drone_xy, true_pose, mount):
+        frame = real_observe(schedule, k, drone_xy, true_pose, mount)
+        missing = frame.position is None
+        if not missing and state["missing"]:
+            angle = rng.uniform(0.0, 2.0 * math.pi)
+            frame = LidarFrame(frame.t, frame.position + 0.15 * np.array([math.cos(angle), math.sin(angle)]))
+        state["missing"] = missing
+        return frame
+
+    def run_tracking(scenario, seed, estimator, predictor, *args, **kw):
+        step, predict = estimator.step, predictor.predict
+
+        def stepped(frame, odom):
+            est = step(frame, odom)
+            frames.append((frame.t, est.status, []))
+            return est
+
+        def predicted(history, query_t):
+            forecast = predict(history, query_t)
+            frames[-1][2].append((float(history.t[-1]), forecast.ok))
+            return forecast
+
+        estimator.step, predictor.predict = stepped, predicted
+        return real_run_tracking(scenario, seed, estimator, predictor, *args, **kw)
+
+    monkeypatch.setattr(cl, "observe", observe)
+    monkeypatch.setattr(bt, "run_tracking", run_tracking)
+    bt.run_pipeline(load_scenario(None, {"duration_s": 12.0}), load_tracker(None), 1, "mpc")
+    last_taken, rejections, seconds = None, 0, 0
+    for stamp, status, calls in frames:
+        if status in ("updated", "init"):
+            last_taken, rejections = stamp, 0
+        rejections += status == "rejected"
+        if not calls:
+            continue  # not forecast (the estimator waiting)
+        if status == "rejected" and rejections >= 2:
+            assert calls[0][0] < last_taken, (stamp, calls, last_taken)
+            # all of it only when the shorter history was not enough (a young track)
+            assert [newest for newest, _ in calls[1:]] == ([] if calls[0][1] else [stamp]), (stamp, calls)
+            seconds += calls[0][1]
+        else:
+            assert [newest for newest, _ in calls] == [stamp], (stamp, status, calls)
+    assert seconds >= 5, seconds

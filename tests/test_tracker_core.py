@@ -225,10 +225,13 @@ def test_a_detection_stamped_before_a_step_is_placed_with_the_pose_at_its_instan
         )
 
 
-def _moving_target(core: TrackerCore, offset, n: int = 90, seed: int = 0) -> list[tuple]:
+def _moving_target(
+    core: TrackerCore, offset, n: int = 90, seed: int = 0, published: list | None = None
+) -> list[tuple]:
     """A target at 1 m/s along x, the vehicle under it (the turntable over it), detections with
     1.5 cm noise; `offset(k)`: frame k's detection moved by (dx, dy) m, or None: dropped. Per frame
-    (estimate status, the forecast's end or None when withheld, where the target is at that end)."""
+    (estimate status, the forecast's end or None when withheld, where the target is at that end);
+    `published`, if given, gets every frame's TargetPrediction (or None)."""
     rng = np.random.default_rng(seed)
     mount = core.estimator.mount
     out = []
@@ -242,6 +245,8 @@ def _moving_target(core: TrackerCore, offset, n: int = 90, seed: int = 0) -> lis
             det = Detection.hit(t, *(noise + off).tolist()).model_copy(update={"seq": k})
         pred, finish = core.step_prediction_first(det, pose)
         est = finish()
+        if published is not None:
+            published.append(pred)
         end = None if pred is None else (pred.x[-1], pred.y[-1])
         truth_at_end = None if pred is None else (0.1 * k + (pred.t[-1] - t), 0.0)
         out.append((None if est is None else est.status, end, truth_at_end))
@@ -289,7 +294,7 @@ def test_a_swap_to_another_target_still_clears_the_history() -> None:
 
 
 def test_after_a_reanchoring_the_forecasts_are_not_fitted_to_the_drifted_estimates() -> None:
-    """Session 22 (/work/notes/s22/tracker): after the re-anchoring the history still held the
+    """Session 22 (issue 4's notes, tracker/): after the re-anchoring the history still held the
     estimates of the frames the filter had drifted through (0.1-0.5 m off, ahead of the target),
     and the forecasts' ends (2 s ahead) fitted to them were 0.3-0.9 m off for 2-3 frames (mean
     0.34 m over these seeds' re-anchoring frame and the two after it; a clean run's 0.02-0.15 m).
@@ -310,6 +315,32 @@ def test_after_a_reanchoring_the_forecasts_are_not_fitted_to_the_drifted_estimat
             assert math.dist(p, (stamp - T0, 0.0)) < 0.06, (seed, stamp - T0, p)
         ends += [math.dist(end, truth) for _, end, truth in out[at : at + 3]]
     assert np.mean(ends) < 0.2, ends
+
+
+def test_a_second_rejection_is_forecast_from_the_history_before_the_outlier() -> None:
+    """Session 22 (issue 4's notes, hold/): the filter took the re-acquiring outlier (frame 52), ran
+    ahead and rejected the good detections of frames 53 and 54; the forecasts of those frames,
+    fitted to its drifted estimates, ended 0.6-1.3 m off the target and drove the vehicle until the
+    re-anchoring (frame 55). From the second rejection on the forecast is fitted to the history
+    before the outlier's frame (runtime/predictor/history.py): frame 54's ends 0.04-0.05 m off."""
+    from runtime.predictor import History
+
+    for seed in REACQUIRED_OFF_SEEDS:
+        core = _core()
+        angle = 2.0 * math.pi * np.random.default_rng(seed + 100).random()
+        published: list = []
+        offset = _reacquired_off(0.14 * math.cos(angle), 0.14 * math.sin(angle))
+        out = _moving_target(core, offset, n=55, seed=seed, published=published)
+        assert [s for s, _, _ in out[50:55]] == ["predicted", "predicted", "updated", "rejected", "rejected"]
+        t, xy = core.history.arrays()  # no re-anchoring yet: the history as the frame fitted it
+        before = t < T0 + 0.1 * 52  # the stamps are T0 + 0.1 k
+        expected = _core().predictor.predict(History(t[before], xy[before]), T0 + 0.1 * 54 + core.offsets)
+        fc = published[54]
+        assert fc is not None and expected.ok, seed
+        np.testing.assert_allclose(np.column_stack([fc.x, fc.y]), expected.xy, rtol=0, atol=1e-9)
+        assert math.dist(out[54][1], out[54][2]) < 0.15, (seed, out[54])
+        # A lone rejection (frame 53) is forecast as before: from the whole history
+        assert math.dist(out[53][1], out[53][2]) > 0.5, (seed, out[53])
 
 
 def test_the_stats_count_the_reanchorings_rejections_and_withheld_forecasts() -> None:

@@ -22,8 +22,10 @@ instead (runtime/estimator/kalman.py): status "updated", the track and its histo
 no forecast is withheld (until session 21 it re-initialised, and the vehicle stopped ~1 s). The
 history's estimates of the drifted frames (from the last detection the filter took) are replaced
 by the detections it turned away meanwhile (`Reanchoring.rewrite`): fitted, those estimates put
-the next forecasts' ends 0.3-0.9 m off (session 22). Those rules are runtime/predictor/history.py's
-`ForecastHistory`, the lockstep loop's too (runtime/sim/closed_loop.py).
+the next forecasts' ends 0.3-0.9 m off (session 22). Until the re-anchoring, the forecast of the
+second rejection in a row on is fitted to the history before the last detection taken (session
+23). Those rules are runtime/predictor/history.py's `ForecastHistory`, the lockstep loop's too
+(runtime/sim/closed_loop.py).
 
 Counters: a payload refused (below) and a detection not placed are drops, in the node's drops
 document (docs/bus.md "Counters"); what the drops do not carry goes out as diag/tracker/stats
@@ -256,9 +258,10 @@ class TrackerCore:
             self._refuse("prediction_lost", det, f"the newest detection taken {lost:.1f} s before it")
             self.last_ms.update(history=(time.perf_counter() - t1) * 1e3)
             return None, finish
-        history = self.history.history()
         t2 = time.perf_counter()
-        fc = self.predictor.predict(history, det.stamp + self.offsets)
+        # From the second rejection on, fitted to the history before the last detection taken
+        # (runtime/predictor/history.py): not to a filter's that may have taken an outlier
+        fc = self.history.forecast(self.predictor, det.stamp + self.offsets)
         t3 = time.perf_counter()
         if not fc.ok:
             # Not fit to act on (a warm-up, a numerical failure): TargetPrediction's contract is

@@ -11,7 +11,17 @@ keep it the same way, through this one class, so that a rule added to one is the
   detections the filter turned away meanwhile (`Reanchoring.rewrite`): fitted, those estimates put
   the next forecasts' ends 0.3-0.9 m off (session 22);
 - then the frame's estimate is appended, and `last_taken` is the stamp of the newest frame whose
-  detection the estimator took (status "updated", a re-anchoring's too, or "init").
+  detection the estimator took (status "updated", a re-anchoring's too, or "init");
+- the frame's forecast (`forecast`): on a frame whose detection is the `MIN_REJECTIONS`-th (2) or
+  later rejected since the last one taken, it is fitted to the history before that detection
+  taken. A gated filter that took an outlier runs ahead of its target and turns away the good
+  detections after it until it re-anchors; fitted to the estimates it published meanwhile, those
+  frames' forecasts ended 0.5-0.97 m off and drove the vehicle. Fitted without them (the update
+  that may have taken the outlier included), the forecast is the track's from before it. From the
+  second rejection because a lone one is most often an outlier turned away by a filter still on
+  its target: refitted there, the forecast only lost the newest update (with 5 % outliers on the
+  tuning seeds, RMS up 2 %, seeds 1-5's worst max 0.429 -> 0.514 m). docs/estimators.md "The
+  forecast on a rejected frame" has the figures.
 
 What the caller does with `last_taken` is its own: the node withholds a forecast whose newest
 detection taken is older than `tracking.forecast_max_lost_s`; the lockstep loop has no such rule.
@@ -25,10 +35,13 @@ from typing import Protocol
 
 import numpy as np
 
-from runtime.predictor.base import History
+from runtime.predictor.base import Forecast, History, TrajectoryPredictor
 
 # The statuses whose frame's detection the estimator took (runtime/estimator/base.py `Estimate`).
 TAKEN_STATUSES = ("updated", "init")
+# The rejections since the last detection taken from which a frame's forecast leaves out the
+# estimates from that detection on (module docstring).
+MIN_REJECTIONS = 2
 
 
 class Rewrite(Protocol):
@@ -62,6 +75,8 @@ class ForecastHistory:
         self._xy = np.empty((2 * maxlen, 2))
         self._end = 0
         self.last_taken: float | None = None  # the stamp of the newest frame whose detection was taken
+        self.rejections = 0  # detections rejected since then
+        self.newest_rejected = False  # whether the newest frame's detection was rejected
 
     def __len__(self) -> int:
         return min(self._end, self.maxlen)
@@ -76,6 +91,9 @@ class ForecastHistory:
         self.append(stamp, position)
         if status in TAKEN_STATUSES:
             self.last_taken = stamp
+            self.rejections = 0
+        self.newest_rejected = status == "rejected"
+        self.rejections += self.newest_rejected
 
     def append(self, stamp: float, position: np.ndarray) -> None:
         if self._end == self._t.size:  # full: keep the newest maxlen - 1 at the front
@@ -88,9 +106,11 @@ class ForecastHistory:
         self._end += 1
 
     def clear(self) -> None:
-        """Forget the track: its estimates and the newest detection taken."""
+        """Forget the track: its estimates, the newest detection taken, the rejections since."""
         self._end = 0
         self.last_taken = None
+        self.rejections = 0
+        self.newest_rejected = False
 
     def replace(self, stamps: np.ndarray, positions: np.ndarray) -> None:
         """Every entry anew, oldest first (the newest `maxlen` kept); `last_taken` stays."""
@@ -113,3 +133,26 @@ class ForecastHistory:
     def history(self) -> History:
         """The predictor's input (`arrays()` as a History)."""
         return History(*self.arrays())
+
+    def fitted_span(self) -> int:
+        """How many of `arrays()`' oldest entries the newest frame's forecast is fitted to: those
+        before the last detection taken when the frame's detection was the `MIN_REJECTIONS`-th or
+        later rejected since; all of them otherwise, and when none would be left."""
+        n = len(self)
+        if not self.newest_rejected or self.rejections < MIN_REJECTIONS or self.last_taken is None:
+            return n
+        start = max(0, self._end - self.maxlen)
+        kept = int(np.searchsorted(self._t[start : self._end], self.last_taken, side="left"))
+        return kept if kept > 0 else n
+
+    def forecast(self, predictor: TrajectoryPredictor, query_t: np.ndarray) -> Forecast:
+        """The newest frame's forecast at `query_t` (module docstring): `predictor` on the
+        `fitted_span` oldest entries, or on all of them when that forecast is not ok (too few left
+        for the predictor: a forecast on the drifted estimates beats none, which stops the vehicle)."""
+        t, xy = self.arrays()
+        n = self.fitted_span()
+        if n < t.shape[0]:
+            shorter = predictor.predict(History(t[:n], xy[:n]), query_t)
+            if shorter.ok:
+                return shorter
+        return predictor.predict(History(t, xy), query_t)

@@ -163,9 +163,10 @@ def run_tracking(
             if est.valid:
                 # Cleared on a new track, rewritten after a re-anchoring, then appended
                 history.add(est.t, est.position, est.status, getattr(estimator, "reanchoring", None))
-                handed = history.history()
                 t0 = time.perf_counter()
-                forecast = predictor.predict(handed, t_frame + offsets)
+                # The node's forecast: from the second rejection on, fitted to the history before
+                # the last detection taken (runtime/predictor/history.py)
+                forecast = history.forecast(predictor, t_frame + offsets)
                 predict_ms.append((time.perf_counter() - t0) * 1e3)
             frame_i += 1
         if t_tick > now:
