@@ -912,7 +912,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_chaos)
     p = chaos_sub.add_parser("soak", help="the bench for M minutes; RSS, CPU, latency per process -> report")
-    p.add_argument("--minutes", type=positive(float), default=30.0, help="soak duration, minutes (default 30)")
+    p.add_argument(
+        "--minutes", type=positive(float), default=30.0, help="soak duration, minutes (default 30)"
+    )
     p.add_argument("--sample", type=positive(float), default=5.0, help="sampling period, s (default 5)")
     p.add_argument("--out", type=output_dir, required=True, help="output directory")
     p.set_defaults(func=cmd_chaos)
