@@ -342,3 +342,16 @@ def test_the_forecast_falls_back_to_the_whole_history_when_the_shorter_one_is_no
     predictor = _Recording()
     _track(["init", "updated", "updated"]).forecast(predictor, query)
     assert predictor.given == [3]
+
+
+def test_lost_s_counts_from_the_newest_detection_taken():
+    h = ForecastHistory(10)
+    assert h.lost_s(5.0) == float("inf")  # nothing taken on this track
+    h.add(1.0, np.zeros(2), "init", None)
+    h.add(1.1, np.zeros(2), "predicted", None)
+    h.add(1.2, np.zeros(2), "rejected", None)
+    assert h.lost_s(1.2) == pytest.approx(0.2)
+    h.shift(10.0)  # a clock step moves the newest detection taken with the frames
+    assert h.lost_s(11.2) == pytest.approx(0.2)
+    h.clear()
+    assert h.lost_s(11.3) == float("inf")

@@ -90,6 +90,7 @@ def run_pipeline(
         forecast_horizon_s=tracker.tracking.forecast_horizon_s,
         forecast_step_s=tracker.tracking.forecast_step_s,
         history_len=tracker.prediction.history_len,
+        forecast_max_lost_s=tracker.tracking.forecast_max_lost_s,
         shadows=shadows,
         tick_times=tick_times,
     )

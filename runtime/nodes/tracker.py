@@ -39,7 +39,8 @@ the shipped one is at rest by 2.6-3.2 s from 1-2.5 m/s); a controller that is no
 A forecast whose newest detection taken is older than `tracking.forecast_max_lost_s` (4 s) is
 withheld (counted: target/prediction, lost): such a consumer then sees the silence the bus's
 contract makes staleness. Blind for 8 s on a curve in the lockstep loop (no governor there),
-the MPC drove 8.3 m on forecasts whose end was 5.9 m off by then (docs/reliability.md).
+the MPC drove 8.3 m on forecasts whose end was 5.9 m off by then (docs/reliability.md); the
+lockstep loop withholds them too since session 23.
 
 A step of the frames' clock is not a new track: told from a gap by the monotonic time between
 arrivals (runtime/nodes/stamp_step.py), the belief's and the history's times move with it and the
@@ -252,8 +253,7 @@ class TrackerCore:
         def finish() -> TargetEstimate | None:
             return self._estimate_payload(det, est)
 
-        last_taken = self.history.last_taken
-        lost = det.stamp - last_taken if last_taken is not None else math.inf
+        lost = self.history.lost_s(det.stamp)
         if not lost <= self.max_lost_s:  # nothing seen for too long (module docstring)
             self._refuse("prediction_lost", det, f"the newest detection taken {lost:.1f} s before it")
             self.last_ms.update(history=(time.perf_counter() - t1) * 1e3)

@@ -23,14 +23,17 @@ keep it the same way, through this one class, so that a rule added to one is the
   tuning seeds, RMS up 2 %, seeds 1-5's worst max 0.429 -> 0.514 m). docs/estimators.md "The
   forecast on a rejected frame" has the figures.
 
-What the caller does with `last_taken` is its own: the node withholds a forecast whose newest
-detection taken is older than `tracking.forecast_max_lost_s`; the lockstep loop has no such rule.
+Both callers withhold a forecast whose newest detection taken is older than
+`tracking.forecast_max_lost_s` (`lost_s`): the node publishes none, the lockstep loop hands its
+controller a forecast that is not ok (it brakes on one), as the node's controller stops on the
+silence.
 
 Pure: no I/O, no clock; stamps are the frames' own, float seconds.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
@@ -129,6 +132,10 @@ class ForecastHistory:
         """Copies of the newest `maxlen` stamps (N,) and positions (N, 2), oldest first."""
         start = max(0, self._end - self.maxlen)
         return self._t[start : self._end].copy(), self._xy[start : self._end].copy()
+
+    def lost_s(self, stamp: float) -> float:
+        """Seconds from the newest detection taken to `stamp` (inf: none taken on this track)."""
+        return stamp - self.last_taken if self.last_taken is not None else math.inf
 
     def history(self) -> History:
         """The predictor's input (`arrays()` as a History)."""

@@ -12,9 +12,10 @@ errors are measured from the true vehicle.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -102,6 +103,7 @@ def run_tracking(
     forecast_horizon_s: float = 2.0,
     forecast_step_s: float = 0.1,
     history_len: int = 150,
+    forecast_max_lost_s: float = math.inf,
     shadows: Mapping[str, Estimator] | None = None,
     tick_times: np.ndarray | None = None,
 ) -> TrackingRun:
@@ -109,7 +111,9 @@ def run_tracking(
     driving one, without acting: every estimator is judged on identical data. `tick_times`: the
     controller's ticks (s, increasing) instead of every control period, e.g. the distributed
     controller's phase-locked ticks (runtime/nodes/tick_schedule.py); the controller still
-    assumes its own period between ticks, which is what such a run measures."""
+    assumes its own period between ticks, which is what such a run measures.
+    `forecast_max_lost_s`: the tracker node's bound (`tracking.forecast_max_lost_s`): a forecast
+    whose newest detection taken is older is handed over not ok (the controller brakes)."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
@@ -122,8 +126,7 @@ def run_tracking(
     )
     estimator.reset()
     offsets = np.arange(0.0, forecast_horizon_s + 1e-9, forecast_step_s)
-    # The tracker node's forecast history (runtime/predictor/history.py); no forecast_max_lost_s
-    # here, so its last_taken goes unread.
+    # The tracker node's forecast history (runtime/predictor/history.py)
     history = ForecastHistory(history_len)
     forecast: Forecast | None = None
     command = Command(0.0, 0.0)
@@ -168,6 +171,11 @@ def run_tracking(
                 # the last detection taken (runtime/predictor/history.py)
                 forecast = history.forecast(predictor, t_frame + offsets)
                 predict_ms.append((time.perf_counter() - t0) * 1e3)
+                lost = history.lost_s(est.t)
+                if not lost <= forecast_max_lost_s:
+                    # The node withholds it (runtime/nodes/tracker.py) and its controller stops on
+                    # the silence; here the controller brakes on a forecast that is not ok.
+                    forecast = replace(forecast, ok=False, reason=f"no detection taken for {lost:.1f} s")
             frame_i += 1
         if t_tick > now:
             sim.step(command, t_tick - now)
