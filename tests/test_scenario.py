@@ -38,6 +38,11 @@ def test_paper_scenario_loads(paper_scenario):
         ("[lidar]\ndropout_probability = 1.5", "lidar.dropout_probability"),
         ("[lidar]\nrate_hz = nan", "lidar.rate_hz"),
         ("[lidar]\nrate_hz = 10\nratehz = 5", "lidar.ratehz"),
+        ("[lidar]\nreacquire_shift_m = -0.15", "lidar.reacquire_shift_m: Input should be greater"),
+        (
+            "[lidar]\nreacquire_shift_probability = 2.0",
+            "lidar.reacquire_shift_probability: Input should be less",
+        ),
     ],
 )
 def test_bad_field_names_file_and_field(tmp_path, patch, field):

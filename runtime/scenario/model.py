@@ -162,6 +162,16 @@ class LidarSpec(Frozen):
     noise_std_m: NonNegFloat = Field(0.0, description="detection noise std per axis in Sigma_T, m")
     outlier_probability: Probability = Field(0.0, description="chance of a wild detection")
     outlier_std_m: NonNegFloat = Field(1.0, description="std of a wild detection's error, m")
+    # The re-acquisition outlier docs/estimators.md measures with ("dropout shift"): after a dropout
+    # the wide gate takes a detection 0.1-0.2 m off (a stray return in the cluster), see "Re-anchoring".
+    reacquire_shift_m: NonNegFloat = Field(
+        0.0,
+        description="the first detection after a dropped frame is moved this far in a uniformly random "
+        "direction, m (0: off; point clouds move the drone's cluster)",
+    )
+    reacquire_shift_probability: Probability = Field(
+        1.0, description="chance that a re-acquisition is moved by reacquire_shift_m (1: every one)"
+    )
     mount: Mount = Field(default_factory=Mount)
     points: PointCloudSpec = Field(default_factory=PointCloudSpec, description="point-cloud simulation")
 

@@ -22,7 +22,7 @@ from runtime.scenario.model import LidarSpec, Scenario
 class LidarSchedule:
     t: np.ndarray  # (K,) sensor stamps of the frames
     detected: np.ndarray  # (K,) bool: False where the frame has no target (a dropout)
-    noise: np.ndarray  # (K, 2) detection error in Sigma_T, m (outliers included)
+    noise: np.ndarray  # (K, 2) detection error in Sigma_T, m (outliers and re-acquisition shifts included)
     pose_noise: np.ndarray  # (K, 3) localisation error (x, y, heading) of the vehicle at the frame
     odom_noise: np.ndarray  # (K, 2) odometry error (speed m/s, yaw rate rad/s) at the frame
 
@@ -58,6 +58,8 @@ def make_schedule(scenario: Scenario, seed: int) -> LidarSchedule:
     noise = spec.noise_std_m * rng.standard_normal((k, 2))
     wild = rng.random(k) < spec.outlier_probability
     noise[wild] += spec.outlier_std_m * rng.standard_normal((int(wild.sum()), 2))
+    if spec.reacquire_shift_m > 0.0:  # off: not even a zero added (a -0.0 error stays -0.0)
+        noise += reacquire_shifts(detected, spec, seed)
     veh = scenario.vehicle
     pose_noise = np.column_stack(
         [
@@ -72,6 +74,24 @@ def make_schedule(scenario: Scenario, seed: int) -> LidarSchedule:
         ]
     )
     return LidarSchedule(t, detected, noise, pose_noise, odom_noise)
+
+
+def reacquire_shifts(detected: np.ndarray, spec: LidarSpec, seed: int) -> np.ndarray:
+    """(K, 2) extra detection error in Sigma_T: `reacquire_shift_m` in a uniformly random direction
+    on a detected frame after a dropped one, with `reacquire_shift_probability`; zero elsewhere.
+
+    Its own generator, so the schedule's other draws (and, with the shift off, every schedule) stay
+    what they were. Per re-acquisition an angle, then the coin, in the order and from the seed the
+    notes' injection used (issue 4's session-21 repro.py "dropout:D:P"), so on direct detections
+    this is that injection draw for draw."""
+    shifts = np.zeros((detected.size, 2))
+    reacquired = np.flatnonzero(detected[1:] & ~detected[:-1]) + 1
+    draws = np.random.default_rng([seed, 0x5EA4C]).random((reacquired.size, 2))
+    angle = 2.0 * np.pi * draws[:, 0]
+    moved = draws[:, 1] < spec.reacquire_shift_probability
+    k = reacquired[moved]
+    shifts[k] = spec.reacquire_shift_m * np.column_stack([np.cos(angle[moved]), np.sin(angle[moved])])
+    return shifts
 
 
 def observe(
