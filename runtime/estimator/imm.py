@@ -10,7 +10,9 @@ with two process noises. Switching is a continuous-time Markov chain, a mode's m
 `sojourn_s` in seconds; its transition probabilities over each frame's interval are exact
 (imm_kernel._mix), so irregular frame intervals and long gaps are handled. Outliers are gated on the
 combined estimate, as in `GatedEkf` (`gate_on = "any_model"`: on the most permissive of it and the
-two models').
+two models'). `robust_dof` (off by default) gives the detection noise a Student-t tail in the
+models' updates: a detection that passes the gate several sigma off moves the state by less than
+its Gaussian gain (docs/estimators.md "A heavy-tailed detection noise").
 
 The per-frame arithmetic is compiled (runtime.estimator.imm_kernel): one kernel call a frame for
 the GlobalCv frames the pipelines run; the `relative` frame mixes in a kernel, predicts its models
@@ -45,6 +47,13 @@ class ImmParams(GateParams):
         description="the gate's innovation: the combined estimate's, or the most permissive of the"
         " combined and the models' (a detection any model explains is kept)",
     )
+    robust_dof: float = Field(
+        0.0,
+        ge=0,
+        description="degrees of freedom of a Student-t detection noise in the models' updates (a"
+        " detection at NIS n > 2 is taken with R scaled by (dof + n) / (dof + 2)); the mode"
+        " probabilities keep the Gaussian likelihood; 0: Gaussian",
+    )
 
 
 class Imm(GatedFilter):
@@ -66,6 +75,7 @@ class Imm(GatedFilter):
         buf[ker.CFG_SOJOURN], buf[ker.CFG_FOLLOW_TURN] = params.sojourn_s, params.frame == "global_turn"
         buf[ker.CFG_MOUNT_X], buf[ker.CFG_MOUNT_Y], buf[ker.CFG_MOUNT_YAW] = mount.x, mount.y, mount.yaw
         buf[ker.CFG_ANY_MODEL] = params.gate_on == "any_model"
+        buf[ker.CFG_ROBUST_DOF] = params.robust_dof
         buf[ker.R : ker.R + 25] = noise.r.ravel()
         self._buf = buf
         self._slots = (ker.slot(buf, 0), ker.slot(buf, 1))  # views: s, p, mu, x, pc

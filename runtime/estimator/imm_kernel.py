@@ -37,7 +37,8 @@ _S, _P, _MU, _X, _PC, SLOT_SIZE = 0, 8, 40, 42, 46, 62  # s (2, 4), p (2, 4, 4),
 CFG = 2 * SLOT_SIZE
 CFG_Q_QUIET, CFG_Q_MANOEUVRE, CFG_SOJOURN, CFG_FOLLOW_TURN = CFG, CFG + 1, CFG + 2, CFG + 3
 CFG_MOUNT_X, CFG_MOUNT_Y, CFG_MOUNT_YAW, CFG_ANY_MODEL = CFG + 4, CFG + 5, CFG + 6, CFG + 7
-R = CFG + 8
+CFG_ROBUST_DOF = CFG + 8
+R = CFG + 9
 BUF_SIZE = R + 25
 
 # imm_step's code: which Python float exception the numpy code raised (a zero or negative
@@ -245,6 +246,23 @@ def _innovation(
 
 
 @kernel
+def _robust_noise(inn: np.ndarray, nis: float, dof: float) -> float:
+    """Student-t detection noise of `dof` degrees of freedom: the model's detection noise M R M^T
+    (inn[2], and with it S, inn[1]) scaled by 1/w, w = (dof + 2) / (dof + nis) capped at 1 (the
+    weight a 2-d Student-t gives a residual at NIS `nis`, one step of the variational update of
+    Roth et al. 2013); returns the new det S. A detection the model explains (nis <= 2) keeps
+    its full weight."""
+    s_cov, mrm = inn[1], inn[2]
+    w = _py_min(1.0, (dof + 2.0) / (dof + nis))
+    scale = 1.0 / w - 1.0
+    for i in range(2):
+        for j in range(2):
+            s_cov[i, j] += scale * mrm[i, j]
+            mrm[i, j] += scale * mrm[i, j]
+    return s_cov[0, 0] * s_cov[1, 1] - s_cov[0, 1] * s_cov[1, 0]
+
+
+@kernel
 def _update(
     s: np.ndarray,
     p: np.ndarray,
@@ -353,9 +371,26 @@ def imm_step(
     # The tentative update: each model's, then Bayes on the mode probabilities in the log domain
     s_up, p_up, mu_up, x_up, pc_up = _slot(buf, 1 - cur)
     log_mu = w[14, 1]
+    # With `robust_dof`, each model's update takes the detection through a heavy-tailed noise
+    # (`_robust_noise`: a detection several sigma off moves the state by less than its Gaussian
+    # gain), while the mode probabilities keep the Gaussian likelihood: whether the target
+    # manoeuvres is still judged on the model's own S. Why: a shifted detection after a dropout
+    # passed the gate (NIS ~6) and, taken at full gain by the manoeuvring model, put 0.42 m/s of
+    # error into the velocity against its std of 0.14 m/s, and the coast after it ran off
+    # (docs/estimators.md "Coasting after a dropout"). A t-likelihood for the modes as well made
+    # the mode switch at a gust's onset sluggish (closed loop, seeds 1-5 without outliers, with
+    # sojourn_s 2: RMS 0.1058 m against 0.1033 with Gaussian modes).
+    dof = buf[CFG_ROBUST_DOF]
+    robust = dof > 0.0 and code == OK
     for j in range(2):
-        log_l = _update(s[j], p[j], w[8 + 3 * j : 11 + 3 * j], det[j + 1], lin[2], s_up[j], p_up[j], w[15:])
-        log_mu[j] = math.log(_py_max(mu[j], _TINY)) + log_l
+        inn = w[8 + 3 * j : 11 + 3 * j]
+        log_l_gauss = 0.0
+        if robust:
+            nis_j = _nis(inn[0, 0, 0], inn[0, 0, 1], inn[1])
+            log_l_gauss = -0.5 * nis_j - _LOG_2PI - 0.5 * math.log(det[j + 1])
+            det[j + 1] = _robust_noise(inn, nis_j, dof)
+        log_l = _update(s[j], p[j], inn, det[j + 1], lin[2], s_up[j], p_up[j], w[15:])
+        log_mu[j] = math.log(_py_max(mu[j], _TINY)) + (log_l_gauss if robust else log_l)
     top = _py_max(log_mu[0], log_mu[1])
     e0, e1 = math.exp(log_mu[0] - top), math.exp(log_mu[1] - top)
     mu_up[0], mu_up[1] = e0 / (e0 + e1), e1 / (e0 + e1)
