@@ -265,8 +265,16 @@ def test_the_node_publishes_its_counts_at_start_and_on_the_way_out(node, monkeyp
         node.thread.join(10.0)
         assert node.rc == 0 and node.error is None
         assert wait_for(lambda: len(node.stats) == 2, DEADLINE_S), node.stats
-        with node.ground_lock:
-            snap = node.ground.snapshot(time.time())
+
+        def ground_snapshot() -> dict:
+            with node.ground_lock:
+                return node.ground.snapshot(time.time())
+
+        # The ground station's adapter is a second subscriber on the bus: its callback for the last
+        # document may run after this test's own (a fresh clone's CI run saw the first one still)
+        shown = node.stats[1][1]
+        wait_for(lambda: ground_snapshot()["vehicles"].get(VID, {}).get("perception") == shown, DEADLINE_S)
+        snap = ground_snapshot()
     arrived, last = node.stats[1]
     assert arrived > stopped
     assert last == {
