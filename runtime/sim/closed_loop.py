@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -166,16 +166,20 @@ def run_tracking(
             if est.valid:
                 # Cleared on a new track, rewritten after a re-anchoring, then appended
                 history.add(est.t, est.position, est.status, getattr(estimator, "reanchoring", None))
-                t0 = time.perf_counter()
-                # The node's forecast: from the second rejection on, fitted to the history before
-                # the last detection taken (runtime/predictor/history.py)
-                forecast = history.forecast(predictor, t_frame + offsets)
-                predict_ms.append((time.perf_counter() - t0) * 1e3)
+                query = t_frame + offsets
                 lost = history.lost_s(est.t)
                 if not lost <= forecast_max_lost_s:
-                    # The node withholds it (runtime/nodes/tracker.py) and its controller stops on
-                    # the silence; here the controller brakes on a forecast that is not ok.
-                    forecast = replace(forecast, ok=False, reason=f"no detection taken for {lost:.1f} s")
+                    # The node withholds it, unpredicted (runtime/nodes/tracker.py), and its
+                    # controller stops on the silence; here the controller brakes on a forecast
+                    # that is not ok (holding the estimate, as a predictor's not-ok forecast does).
+                    hold = np.tile(est.position, (query.size, 1))
+                    forecast = Forecast(query, hold, ok=False, reason=f"no detection taken for {lost:.1f} s")
+                else:
+                    t0 = time.perf_counter()
+                    # The node's forecast: from the second rejection on, fitted to the history
+                    # before the last detection taken (runtime/predictor/history.py)
+                    forecast = history.forecast(predictor, query)
+                    predict_ms.append((time.perf_counter() - t0) * 1e3)
             frame_i += 1
         if t_tick > now:
             sim.step(command, t_tick - now)
