@@ -562,6 +562,82 @@ def cmd_bench_rejoin(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
+    from runtime.bench import closed_loop
+    from runtime.nodes.settings import load_deployment
+    from runtime.scenario.model import load_scenario
+    from runtime.tracker_config import load_tracker
+
+    scenario_overrides = parse_assignments(args.scenario_set, "--scenario-set")
+    overrides = parse_assignments(args.set)
+    scenario = load_scenario(args.scenario, scenario_overrides or None)
+    tracker = load_tracker(args.tracker, overrides or None)
+    detector = None
+    if args.sensor == "points":
+        dep = load_deployment(
+            args.config or Path(__file__).resolve().parents[1] / "deploy" / "config" / "sim.toml"
+        )
+        detector = dep.perception.detector
+    first = scenario.seed if args.first_seed is None else args.first_seed
+    seeds = list(range(first, first + args.seeds))
+    t0 = time.perf_counter()
+    with progress_bars() as make:
+        r = closed_loop.run(
+            scenario,
+            tracker,
+            seeds,
+            args.pipeline,
+            args.sensor,
+            detector,
+            args.workers,
+            make("seeds", len(seeds)),
+        )
+    r["tracker_overrides"], r["scenario_overrides"] = overrides, scenario_overrides
+    r["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    if args.per_seed:
+        table = Table(
+            title=f"{args.pipeline} on {args.sensor}, per seed (after the {r['warmup_s']:g} s warm-up)"
+        )
+        for col in ("seed", "RMS / max m (at s)", "rejected", "re-inits", "re-anchored", "withheld", "stops"):
+            table.add_column(col)
+        for o in r["per_seed"]:
+            table.add_row(
+                str(o["seed"]),
+                f"{o['rms_error_m']:.4f} / {o['max_error_m']:.3f} ({o['max_error_t_s']:.2f})",
+                str(o["rejected"]),
+                " ".join(f"{t:.1f}" for t in o["reinit_s"]) or "0",
+                str(o["reanchored"]),
+                str(o["withheld"]),
+                str(o["stops"]),
+            )
+        Console().print(table)
+    s = r["summary"]
+    table = Table(
+        title=f"closed loop, pipeline {args.pipeline}, {args.sensor}, scenario {r['scenario']}, "
+        f"seeds {seeds[0]}-{seeds[-1]}"
+    )
+    for col in ("figure", "value"):
+        table.add_column(col)
+    for stage in ("disturbed", "smooth", "overall"):
+        t = r["tracking"][stage]
+        table.add_row(f"{stage} RMS / max (m)", f"{t['rms_error_m']:.4f} / {t['max_error_m']:.3f}")
+    table.add_row("worst max (m), its seed", f"{s['worst_max_error_m']:.3f}, seed {s['worst_seed']}")
+    table.add_row("runs with a re-init / re-inits", f"{s['runs_with_reinit']} / {s['reinits']}")
+    for key in ("rejected", "reanchored", "withheld", "stops", "qp_failures", "shifted"):
+        table.add_row(key, str(s[key]))
+    if "bridge_lost_frames" in s:
+        table.add_row("bridge lost frames", str(s["bridge_lost_frames"]))
+    Console().print(table)
+    if args.json:
+        from runtime.demo import write_summary  # strict JSON: null for a stage without a tick
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        write_summary(Path(args.json), r)
+        print(f"wrote {args.json}")
+    print(f"wall time {r['wall_time_s']} s")
+    return 0
+
+
 def cmd_bench_predictors(args: argparse.Namespace) -> int:
     from runtime.predictor import PREDICTORS
     from runtime.predictor.timing import time_predictors
@@ -812,6 +888,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
     p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
     p.set_defaults(func=cmd_bench_rejoin)
+
+    p = bench.add_parser(
+        "closed-loop", help="one pipeline's closed loop over many seeds, with its events (lockstep)"
+    )
+    p.add_argument("--pipeline", default="mpc", help="tracker-file pipeline (default mpc)")
+    p.add_argument("--seeds", type=positive(int), default=5, help="number of seeds (default 5)")
+    p.add_argument(
+        "--first-seed",
+        type=non_negative(int),
+        default=None,
+        help="the first seed (default: the scenario's seed, as bench paper; tuning seeds start 1000 later)",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=("detections", "points"),
+        default="detections",
+        help="the lidar as direct detections, or as point clouds through the perception bridge "
+        "(default detections)",
+    )
+    p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")
+    p.add_argument("--tracker", help="tracker TOML (default deploy/tracker.toml)")
+    p.add_argument(
+        "--config",
+        help="with --sensor points: the deployment whose [perception.detector] is used "
+        "(default deploy/config/sim.toml)",
+    )
+    p.add_argument("--workers", type=positive(int), default=None, help="processes (default: one per core)")
+    p.add_argument("--per-seed", action="store_true", help="also print every seed's row")
+    p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
+    add_set_option(p)
+    p.set_defaults(func=cmd_bench_closed_loop)
 
     p = bench.add_parser("tune", help="grid-search every method's parameters on tuning seeds")
     p.add_argument("--scenario", help="scenario TOML (default deploy/scenarios/paper.toml)")

@@ -26,7 +26,7 @@ from runtime.bench.estimation import build_estimators, run_error
 from runtime.errors import ConfigError
 from runtime.perception.cloud import decode_cloud, encode_cloud
 from runtime.perception.detector import DetectorConfig
-from runtime.scenario.model import load_scenario
+from runtime.scenario.model import Scenario, load_scenario
 from runtime.sim.cloud_chain import CloudChain
 from runtime.sim.lockstep import run_estimation
 from runtime.tracker_config import load_tracker
@@ -40,6 +40,17 @@ def _mean_error(run, name: str) -> float:
     return float(np.nanmean(e))
 
 
+def check_detector_ground(cfg: DetectorConfig, scenario: Scenario) -> None:
+    """The detector's ground must be the scenario's: its band hangs off the ground, and a wrong
+    ground silently empties or floods it."""
+    height = scenario.lidar.points.sensor_height_m
+    if abs(cfg.ground_z_m + height) > 0.05:
+        raise ConfigError(
+            f"perception.detector.ground_z_m = {cfg.ground_z_m} but the scenario's "
+            f"lidar.points.sensor_height_m = {height}: the ground must be at z = {-height} in Sigma_T"
+        )
+
+
 def run(
     scenario_path: str | None,
     tracker_path: str | None,
@@ -51,13 +62,7 @@ def run(
     scenario = load_scenario(scenario_path)
     tracker = load_tracker(tracker_path)
     cfg = cfg or DetectorConfig()
-    height = scenario.lidar.points.sensor_height_m
-    if abs(cfg.ground_z_m + height) > 0.05:
-        # The detector's band hangs off the ground; a wrong ground silently empties or floods it.
-        raise ConfigError(
-            f"perception.detector.ground_z_m = {cfg.ground_z_m} but the scenario's "
-            f"lidar.points.sensor_height_m = {height}: the ground must be at z = {-height} in Sigma_T"
-        )
+    check_detector_ground(cfg, scenario)
     hits = present = false = frames = 0
     times: list[float] = []
     per_seed = []

@@ -13,7 +13,7 @@ limit bounds the first; the second shows how hard the steering law itself jerks.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -23,9 +23,10 @@ from runtime.estimator import make_estimator
 from runtime.predictor import make_predictor
 from runtime.scenario.model import Scenario
 from runtime.sim.closed_loop import TrackingRun, run_tracking
-from runtime.sim.lidar import mount_of
+from runtime.sim.lidar import LidarSchedule, mount_of
+from runtime.sim.lockstep import FrameSource
 from runtime.sim.true_future import TrueFuture, TrueFutureKind
-from runtime.sim.world import make_world
+from runtime.sim.world import World, make_world
 from runtime.tracker_config import TrackerConfig, vehicle_path
 from runtime.vehicle.params import load_vehicle
 
@@ -61,10 +62,12 @@ def run_pipeline(
     shadows: dict | None = None,
     true_forecast: TrueFutureKind | None = None,
     tick_times: np.ndarray | None = None,
+    source: Callable[[World, LidarSchedule], FrameSource] | None = None,
 ) -> TrackingRun:
     """One seed of pipeline `name`; with `true_forecast` its predictor is replaced by the true
     future (`runtime.sim.true_future`): the controller's own floor on the same loop. "truth" is
-    the drone's path; "drift" leaves the drone's jitter out of it."""
+    the drone's path; "drift" leaves the drone's jitter out of it. `source`: the frames' source
+    instead of the direct detections (`run_tracking`)."""
     pipe = tracker.tracking.pipelines[name]
     est = make_estimator(
         pipe.estimator,
@@ -93,6 +96,7 @@ def run_pipeline(
         forecast_max_lost_s=tracker.tracking.forecast_max_lost_s,
         shadows=shadows,
         tick_times=tick_times,
+        source=source,
     )
 
 

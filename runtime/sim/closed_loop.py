@@ -14,22 +14,22 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from runtime.controller import make_controller
 from runtime.controller.base import Command, VehicleState
-from runtime.estimator.base import Estimator, Odometry
+from runtime.estimator.base import Estimate, Estimator, Odometry
 from runtime.geometry import Pose2D, lateral_component
 from runtime.predictor import TrajectoryPredictor
 from runtime.predictor.base import Forecast
 from runtime.predictor.history import ForecastHistory
 from runtime.scenario.model import Scenario
-from runtime.sim.lidar import make_schedule, measured_odometry, mount_of, observe
-from runtime.sim.lockstep import EstimationRun
-from runtime.sim.world import make_world
+from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of, observe
+from runtime.sim.lockstep import EstimationRun, FrameSource
+from runtime.sim.world import World, make_world
 from runtime.vehicle.models import VehicleSim
 from runtime.vehicle.params import VehicleParams
 
@@ -52,6 +52,9 @@ class TrackingRun:
     qp_failures: int = 0
     fallbacks: int = 0
     standing: int = 0  # ticks the law held its steering at rest, told to stand (no plan solved)
+    frame_status: list[str] = field(default_factory=list)  # per lidar frame, the driving estimator's
+    forecast_ok: list[bool] = field(default_factory=list)  # per forecast handed to the controller
+    reanchored: int = 0  # the driving estimator's re-anchorings (re-initialisations that kept the track)
     # Per lidar frame: truth, detections and the driving and shadow estimators' outputs, in the
     # same form as an open-loop run, so the estimation and prediction tables come from the very
     # data the closed loop produced (the vehicle drives as the tracker makes it drive).
@@ -106,6 +109,7 @@ def run_tracking(
     forecast_max_lost_s: float = math.inf,
     shadows: Mapping[str, Estimator] | None = None,
     tick_times: np.ndarray | None = None,
+    source: Callable[[World, LidarSchedule], FrameSource] | None = None,
 ) -> TrackingRun:
     """One seed's closed loop. `shadows` are estimators fed the same frames and odometry as the
     driving one, without acting: every estimator is judged on identical data. `tick_times`: the
@@ -113,9 +117,14 @@ def run_tracking(
     controller's phase-locked ticks (runtime/nodes/tick_schedule.py); the controller still
     assumes its own period between ticks, which is what such a run measures.
     `forecast_max_lost_s`: the tracker node's bound (`tracking.forecast_max_lost_s`): a forecast
-    whose newest detection taken is older is handed over not ok (the controller brakes)."""
+    whose newest detection taken is older is handed over not ok (the controller brakes).
+    `source` (built from the run's world and schedule) replaces the direct detections, e.g. by the
+    point-cloud chain (runtime/sim/cloud_chain.py), gated against the driving estimator's last
+    estimate as the distributed bridge gates against target/estimate."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
+    frames = source(world, schedule) if source is not None else None
+    previous: Estimate | None = None
     mount = mount_of(scenario.lidar)
     controller = make_controller(controller_name, controller_params, vehicle_params)
     period = float(getattr(controller.params, "dt", 0.05))
@@ -145,6 +154,8 @@ def run_tracking(
     qp_ms: list[float] = []
     step_cpu_ms: list[float] = []
     predict_ms: list[float] = []
+    frame_status: list[str] = []
+    forecast_ok: list[bool] = []
     qp_failures = fallbacks = standing = 0
     frame_i, now = 0, 0.0
     n_frames = len(schedule)
@@ -159,9 +170,14 @@ def run_tracking(
                 now = t_frame
             st = sim.state
             true = Odometry(Pose2D(st.x, st.y, st.heading), st.speed, st.yaw_rate)
-            frame = observe(schedule, frame_i, est_rec.truth[frame_i], true.pose, mount)
             odom = measured_odometry(schedule, frame_i, true)
+            if frames is None:
+                frame = observe(schedule, frame_i, est_rec.truth[frame_i], true.pose, mount)
+            else:
+                frame = frames.frame(frame_i, est_rec.truth[frame_i], true.pose, odom, previous)
             est = estimator.step(frame, odom)
+            previous = est if est.valid else None
+            frame_status.append(est.status)
             est_rec.record_frame(frame_i, frame, odom, true.pose, mount, shadows)
             if est.valid:
                 # Cleared on a new track, rewritten after a re-anchoring, then appended
@@ -180,6 +196,7 @@ def run_tracking(
                     # before the last detection taken (runtime/predictor/history.py)
                     forecast = history.forecast(predictor, query)
                     predict_ms.append((time.perf_counter() - t0) * 1e3)
+                forecast_ok.append(bool(forecast.ok))
             frame_i += 1
         if t_tick > now:
             sim.step(command, t_tick - now)
@@ -227,5 +244,8 @@ def run_tracking(
         qp_failures=qp_failures,
         fallbacks=fallbacks,
         standing=standing,
+        frame_status=frame_status,
+        forecast_ok=forecast_ok,
+        reanchored=int(getattr(estimator, "reanchored_total", 0)),
         estimation=est_rec,
     )
