@@ -96,6 +96,8 @@ def cmd_bench_paper(args: argparse.Namespace) -> int:
             parse_assignments(args.set),
             parse_assignments(args.scenario_set, "--scenario-set"),
         )
+    for w in results["warnings"]:
+        console.print(f"[yellow]warning:[/yellow] {w}", markup=True, highlight=False)
     table = Table(title=f"estimation, scenario {results['scenario']}, seeds {results['seeds']}")
     for col in ("estimator", "disturbed mean (m)", "smooth mean (m)", "overall RMSE (m)"):
         table.add_column(col)
@@ -611,6 +613,8 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
                 str(o["stops"]),
             )
         Console().print(table)
+    for w in r["warnings"]:
+        console.print(f"[yellow]warning:[/yellow] {w}", markup=True, highlight=False)
     s = r["summary"]
     table = Table(
         title=f"closed loop, pipeline {args.pipeline}, {args.sensor}, scenario {r['scenario']}, "

@@ -48,6 +48,15 @@ class PredictionSettings(Frozen):
     report_horizons_s: list[float] = Field([0.5, 1.0, 2.0], description="extra horizons in results.md, s")
     history_len: int = Field(150, ge=2, description="most recent estimates handed to a predictor")
     warmup_s: float = Field(1.0, ge=0, description="no predictions are scored before this time, s")
+    frame_rate_hz: float = Field(
+        10.0,
+        gt=0,
+        description="the lidar frame rate history_len and the predictors' windows (counted in frames) were "
+        "tuned at, Hz; the tracker and the benches warn when the lidar's rate departs from it",
+    )
+    frame_rate_tolerance: float = Field(
+        0.2, gt=0, lt=1, description="how far (a fraction) the lidar's rate may depart before the warning"
+    )
 
 
 class Pipeline(Frozen):

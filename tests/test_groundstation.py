@@ -242,6 +242,14 @@ def test_tracker_stats_are_in_the_snapshot_and_the_view():
     quiet.on_sample("ugv/ugv1/diag/mavlink/stats", b'{"published": 7}', 1.0)
     snap = quiet.snapshot(2.0)
     assert snap["vehicles"]["ugv1"]["tracker"] == {} and "re-anchored" not in _view_text(snap)
+    assert "lidar rate" not in _view_text(state.snapshot(2.0))  # an older tracker's document
+    newer = GroundState("ugv1")
+    newer.on_sample(
+        "ugv/ugv1/diag/tracker/stats",
+        json.dumps(TRACKER_STATS | {"frame_rate_departures": 1}).encode(),
+        1.0,
+    )
+    assert "withheld 11  lidar rate off the tuned one 1x" in _view_text(newer.snapshot(2.0))
 
 
 @pytest.mark.parametrize(
@@ -251,6 +259,8 @@ def test_tracker_stats_are_in_the_snapshot_and_the_view():
         TRACKER_STATS | {"withheld": -1},
         TRACKER_STATS | {"rejected": 1.5},
         TRACKER_STATS | {"reanchored": True},
+        TRACKER_STATS | {"frame_rate_departures": -1},
+        TRACKER_STATS | {"frame_rate_departures": "often"},
         [TRACKER_STATS],
     ],
 )

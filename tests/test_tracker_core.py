@@ -347,7 +347,7 @@ def test_the_stats_count_the_reanchorings_rejections_and_withheld_forecasts() ->
     """diag/tracker/stats's document (TrackerCore.stats): the re-anchoring of the recorded fault,
     the rejections before it, the forecasts withheld while the predictor warmed up."""
     core = _core()
-    assert core.stats() == {"reanchored": 0, "rejected": 0, "withheld": 0}
+    assert core.stats() == {"reanchored": 0, "rejected": 0, "withheld": 0, "frame_rate_departures": 0}
     angle = 2.0 * math.pi * np.random.default_rng(100).random()
     out = _moving_target(core, _reacquired_off(0.14 * math.cos(angle), 0.14 * math.sin(angle)), seed=0)
     withheld = sum(end is None for _, end, _ in out)
@@ -356,6 +356,7 @@ def test_the_stats_count_the_reanchorings_rejections_and_withheld_forecasts() ->
         "reanchored": 1,
         "rejected": statuses.count("rejected") + 1,  # the third rejection re-anchored: "updated"
         "withheld": withheld,
+        "frame_rate_departures": 0,  # the node's watch_rate is not fed here
     }
 
 

@@ -153,3 +153,24 @@ def test_a_reanchoring_is_counted_in_the_tracker_stats(tmp_path):
         assert wait_for(lambda: docs and docs[-1]["reanchored"] >= 1, timeout=10, poll_s=0.05), docs[-1:]
         last = docs[-1]
         assert last["reanchored"] == 1 and last["rejected"] == 3 and last["withheld"] >= 1, last
+
+
+def test_a_lidar_at_twice_the_tuned_rate_is_counted_in_the_tracker_stats(tmp_path):
+    """Session 24: the predictors' windows count frames, tuned at 10 Hz; a 20 Hz lidar halves
+    every span they cover, silently until now. The node measures the rate and counts the departure
+    (runtime/predictor/frame_rate.py)."""
+    with tracker_bench(tmp_path, lambda payload: None) as (session, det, pose):
+        docs: list[dict] = []
+        session.declare_subscriber(
+            diag_key("ugv1", "tracker", "stats"), lambda s: docs.append(json.loads(s.payload.to_bytes()))
+        )
+        for seq in range(1, 81):
+            now = time.time()
+            pose.put(encode(VehiclePose(stamp=now, seq=seq, x=0.0, y=0.0, heading=0.0, speed=0.0,
+                                        steering=0.0)))  # fmt: skip
+            det.put(encode(Detection(stamp=now, seq=seq, detected=True, x=2.0, y=0.0)))
+            time.sleep(0.05)
+        counted = wait_for(
+            lambda: docs and docs[-1].get("frame_rate_departures") == 1, timeout=10, poll_s=0.05
+        )
+        assert counted, docs[-1:]

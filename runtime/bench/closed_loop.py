@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from runtime.bench.paper import lidar_rate_warnings
 from runtime.bench.perception import check_detector_ground
 from runtime.bench.tracking import run_pipeline, tick_weights, tracking_stats
 from runtime.errors import ConfigError
@@ -184,6 +185,7 @@ def run(
         "tracker": str(tracker.source),
         "pipeline": pipeline,
         "sensor": sensor,
+        "warnings": lidar_rate_warnings(scenario, tracker),
         "warmup_s": tracker.tracking.warmup_s,
         "summary": summarise(outcomes),
         "tracking": tracking_stats(runs, tracker.tracking.warmup_s),

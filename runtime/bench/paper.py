@@ -19,6 +19,7 @@ from typing import Any
 
 from runtime.bench import estimation, prediction, tracking
 from runtime.bench.figures import estimation_figure, prediction_figure, tracking_figure
+from runtime.predictor.frame_rate import scenario_rate_warning
 from runtime.scenario.model import Scenario, load_scenario
 from runtime.sim.true_future import TrueFutureKind
 from runtime.tracker_config import TrackerConfig, load_tracker
@@ -45,6 +46,7 @@ def run(
     t_start = time.perf_counter()
     scenario = load_scenario(scenario_path, dict(scenario_overrides or {}))
     tracker = load_tracker(tracker_path, tracker_overrides)
+    warnings = lidar_rate_warnings(scenario, tracker)
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
     reference = tracker.tracking.reference_pipeline
@@ -62,6 +64,7 @@ def run(
         "seeds": seeds,
         "tracker_overrides": dict(tracker_overrides or {}),
         "scenario_overrides": dict(scenario_overrides or {}),
+        "warnings": warnings,
         # Where each table starts scoring (docs/decisions.md D7): Table I at every frame.
         "prediction_warmup_s": tracker.prediction.warmup_s,
         "tracking_warmup_s": tracker.tracking.warmup_s,
@@ -168,6 +171,15 @@ def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], prog
     return out
 
 
+def lidar_rate_warnings(scenario: Scenario, tracker: TrackerConfig) -> list[str]:
+    """The bench's warnings: a scenario lidar whose rate departs from the predictors' tuned one."""
+    p = tracker.prediction
+    w = scenario_rate_warning(
+        scenario.lidar.rate_hz, p.frame_rate_hz, p.frame_rate_tolerance, str(tracker.source)
+    )
+    return [w] if w else []
+
+
 def _pct(ours: float, base: float) -> str:
     return f"{100.0 * (1.0 - ours / base):.1f} %"
 
@@ -182,6 +194,7 @@ def render_markdown(results: dict[str, Any], scenario: Scenario, tracker: Tracke
         + "".join(f", scenario `{k} = {v!r}`" for k, v in results.get("scenario_overrides", {}).items())
         + f"; wall time {results['wall_time_s']} s.",
         f"Estimation data: {results['estimation_source']}; all estimators see the same frames and odometry.",
+        *(f"**Warning:** {w}." for w in results.get("warnings", [])),
         "Errors are averaged over seeds, the max the largest over every seed (results.json has the mean",
         "of the seeds' maxima too); each seed's error is taken at every lidar frame (dropped frames",
         "included: an estimator must say where the target is even when the frame has no detection).",

@@ -231,6 +231,8 @@ def render(snap: dict[str, Any], status: str = "") -> Any:
         if v.get("tracker"):
             k = v["tracker"]
             counts = f"re-anchored {k['reanchored']}  rejected {k['rejected']}  withheld {k['withheld']}"
+            if k.get("frame_rate_departures"):  # a newer tracker's: the lidar off the tuned rate
+                counts += f"  lidar rate off the tuned one {k['frame_rate_departures']}x"
             t.add_row("tracker", counts)
         parts.append(t)
     return Group(*parts)

@@ -129,7 +129,10 @@ def _diag_ok(what: str, doc: dict[str, Any]) -> bool:
     if what == "perception/stats":
         return _perception_stats_ok(doc)
     if what == "tracker/stats":  # runtime.nodes.tracker's TrackerCore.stats(): counts only
-        return all(_is_count(doc.get(k)) for k in ("reanchored", "rejected", "withheld"))
+        # frame_rate_departures: a newer tracker's (session 24), shown when present
+        return all(_is_count(doc.get(k)) for k in ("reanchored", "rejected", "withheld")) and (
+            "frame_rate_departures" not in doc or _is_count(doc["frame_rate_departures"])
+        )
     return True
 
 

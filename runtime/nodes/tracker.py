@@ -30,7 +30,9 @@ second rejection in a row on is fitted to the history before the last detection 
 Counters: a payload refused (below) and a detection not placed are drops, in the node's drops
 document (docs/bus.md "Counters"); what the drops do not carry goes out as diag/tracker/stats
 every STATS_PERIOD_S and once more on the way out (`TrackerCore.stats`): re-anchorings, rejected
-detections and forecasts withheld as not ok, cumulative since the node started.
+detections, forecasts withheld as not ok, and the times the lidar's frame rate left the rate the
+predictors' windows were tuned at (runtime/predictor/frame_rate.py, logged as a warning), cumulative
+since the node started.
 
 Through a dropout the estimator predicts on and the forecasts keep coming, fresh by their stamps,
 with nothing the bus carries to tell that no detection stands behind them. Our controller's speed
@@ -75,6 +77,7 @@ from runtime.nodes.settings import NodeContext, mount_of
 from runtime.nodes.spans import SpanBuffer, Spans
 from runtime.nodes.stamp_step import MIN_STEP_S, Arrival, SmallSteps, StampStep, Verdict, read_clocks
 from runtime.predictor import make_predictor
+from runtime.predictor.frame_rate import FrameRateWatch, departure_message
 from runtime.predictor.history import ForecastHistory
 from runtime.safety import DivergenceDetector
 from runtime.safety.hooks import check_estimate
@@ -113,6 +116,11 @@ class TrackerCore:
         # The track's estimates for the predictor and its newest detection taken (`last_taken`)
         self.history = ForecastHistory(tracker.prediction.history_len)
         self.max_lost_s = tracker.tracking.forecast_max_lost_s
+        # The lidar's rate against the one the predictors' windows were tuned at (off the hot path)
+        self.frame_rate = FrameRateWatch(
+            tracker.prediction.frame_rate_hz, tracker.prediction.frame_rate_tolerance
+        )
+        self.tracker_file = str(tracker.source)
         self.stamp_step = StampStep()  # fed only when the caller gives arrival times (the node)
         self.last_stamp: float | None = None  # the newest frame stepped
         self.small_steps_followed = 0.0  # by the belief: the SmallSteps.stamp of the clock it is on
@@ -134,13 +142,33 @@ class TrackerCore:
         """diag/tracker/stats (module docstring; docs/bus.md "Counters"): `reanchored`, times the
         estimator lost its lock on its own target and re-anchored on it, the track kept
         (docs/estimators.md "Re-anchoring"); `rejected`, detections its gate turned away; `withheld`,
-        forecasts not published as not ok (a predictor's warm-up). 0 for an estimator without the
-        counter (the mean filter)."""
+        forecasts not published as not ok (a predictor's warm-up); `frame_rate_departures`, times
+        the lidar's rate left the one the predictors were tuned at (`watch_rate`). 0 for an estimator
+        without the counter (the mean filter)."""
         return {
             "reanchored": int(getattr(self.estimator, "reanchored_total", 0)),
             "rejected": int(getattr(self.estimator, "rejected_total", 0)),
             "withheld": self.withheld,
+            "frame_rate_departures": self.frame_rate.departures,
         }
+
+    def watch_rate(self, stamp: float) -> None:
+        """A frame's stamp for the frame-rate watch (runtime/predictor/frame_rate.py): logged when the
+        lidar's rate leaves the predictors' tuned rate, and when it comes back. The node calls it
+        after the frame's payloads are out."""
+        change = self.frame_rate.add(stamp)
+        if change is None or self.quiet:
+            return
+        if change.departed:
+            log.warning(
+                "tracker: %s",
+                departure_message(change.rate_hz, self.frame_rate.expected_hz, self.tracker_file),
+            )
+        else:
+            log.info(
+                "tracker: the lidar's frames come at %.1f Hz again, within %.0f %% of the predictors' %g Hz",
+                change.rate_hz, 100 * self.frame_rate.tolerance, self.frame_rate.expected_hz,
+            )  # fmt: skip
 
     def reset(self) -> None:
         """Forget the target (a diverged estimator): the next detection re-initialises."""
@@ -467,6 +495,12 @@ def run(ctx: NodeContext) -> int:
             return True
 
         def on_detection(det: Detection) -> None:
+            handle_detection(det)
+            # After the frame's payloads are out: the lidar's rate against the predictors' tuned rate
+            with lock:
+                core.watch_rate(det.stamp)
+
+        def handle_detection(det: Detection) -> None:
             arrived = read_clocks()
             spans = Spans(arrived.wall)  # t_in: the wall clock at arrival
             rehearsal.served()
