@@ -580,20 +580,23 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
             args.config or Path(__file__).resolve().parents[1] / "deploy" / "config" / "sim.toml"
         )
         detector = dep.perception.detector
+    for name in (args.pipeline, args.against):
+        if name:
+            closed_loop.check_pipeline(tracker, name)  # both, before either runs
     first = scenario.seed if args.first_seed is None else args.first_seed
     seeds = list(range(first, first + args.seeds))
     t0 = time.perf_counter()
     with progress_bars() as make:
-        r = closed_loop.run(
-            scenario,
-            tracker,
-            seeds,
-            args.pipeline,
-            args.sensor,
-            detector,
-            args.workers,
-            make("seeds", len(seeds)),
-        )
+        runs = {
+            name: closed_loop.run(
+                scenario, tracker, seeds, name, args.sensor, detector, args.workers, make(name, len(seeds))
+            )
+            for name in (args.pipeline, args.against) if name
+        }  # fmt: skip
+    r = runs[args.pipeline]
+    if args.against:
+        b = runs[args.against]
+        r["against"], r["comparison"] = b, closed_loop.paired_comparison(r, b)
     r["tracker_overrides"], r["scenario_overrides"] = overrides, scenario_overrides
     r["wall_time_s"] = round(time.perf_counter() - t0, 1)
     if args.per_seed:
@@ -632,6 +635,35 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
     if "bridge_lost_frames" in s:
         table.add_row("bridge lost frames", str(s["bridge_lost_frames"]))
     Console().print(table)
+    if "comparison" in r:
+        c = r["comparison"]
+        table = Table(
+            title=f"{args.pipeline} against {args.against}, the same {len(seeds)} seeds: how much lower "
+            f"{args.pipeline}'s RMS is (1 - mean / mean, as bench paper), its 95 % bootstrap interval"
+        )
+        for col in (
+            "stage",
+            f"{args.pipeline} RMS m",
+            f"{args.against} RMS m",
+            "lower by",
+            "95 %",
+            "seeds lower",
+        ):
+            table.add_column(col)
+        for stage in ("disturbed", "smooth", "overall"):
+            f = c[stage]
+            if f is None:
+                continue
+            lo, hi = f["cut_95"]
+            table.add_row(
+                stage,
+                f"{f['rms_a_m']:.4f}",
+                f"{f['rms_b_m']:.4f}",
+                f"{100 * f['cut']:+.1f} %",
+                f"{100 * lo:+.1f}..{100 * hi:+.1f} %",
+                f"{f['seeds_a_lower']} / {f['seeds']}",
+            )
+        Console().print(table)
     if args.json:
         from runtime.demo import write_summary  # strict JSON: null for a stage without a tick
 
@@ -919,6 +951,13 @@ def build_parser() -> argparse.ArgumentParser:
         "(default deploy/config/sim.toml)",
     )
     p.add_argument("--workers", type=positive(int), default=None, help="processes (default: one per core)")
+    p.add_argument(
+        "--against",
+        metavar="PIPELINE",
+        default=None,
+        help="also run this pipeline on the same seeds and compare the two, seed by seed "
+        "(e.g. --pipeline mpc --against pp)",
+    )
     p.add_argument("--per-seed", action="store_true", help="also print every seed's row")
     p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")
     add_set_option(p)

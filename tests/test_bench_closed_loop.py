@@ -143,3 +143,66 @@ def test_the_command_prints_and_writes_the_figures(tmp_path, capsys) -> None:
     assert r["tracking"]["disturbed"]["rms_error_m"] > 0
     assert main(["bench", "closed-loop", "--pipeline", "nope", "--seeds", "1"]) == 2
     assert "'nope' is not in" in capsys.readouterr().err
+
+
+def _result(pipeline: str, rms: dict[int, tuple[float, float | None]]) -> dict:
+    """A run's result as paired_comparison reads it: per seed its disturbed and smooth RMS."""
+    per_seed = []
+    for seed, (d, s) in rms.items():
+        overall = d if s is None else (d + s) / 2
+        per_seed.append({"seed": seed, "stage_rms_m": {"disturbed": d, "smooth": s, "overall": overall}})
+    return {"pipeline": pipeline, "per_seed": per_seed}
+
+
+def test_a_paired_comparison_gives_the_cut_its_interval_and_the_seeds_it_won() -> None:
+    rng = np.random.default_rng(5)
+    b_rms = {seed: (float(rng.uniform(0.1, 0.2)), float(rng.uniform(0.05, 0.1))) for seed in range(1, 41)}
+    exact = closed_loop.paired_comparison(
+        _result("mpc", {k: (0.9 * d, 0.8 * s) for k, (d, s) in b_rms.items()}), _result("pp", b_rms)
+    )
+    assert exact["disturbed"]["cut"] == pytest.approx(0.1)
+    assert exact["disturbed"]["cut_95"] == pytest.approx([0.1, 0.1])
+    assert exact["smooth"]["cut"] == pytest.approx(0.2)
+    assert exact["disturbed"]["seeds_a_lower"] == 40 and exact["seeds"] == 40
+    # Noisy pairs: the interval holds the cut, is the same on every call, and narrows with more seeds
+    noisy = {
+        k: (d * float(rng.uniform(0.8, 1.1)), s * float(rng.uniform(0.8, 1.1))) for k, (d, s) in b_rms.items()
+    }
+    a, b = _result("mpc", noisy), _result("pp", b_rms)
+    c = closed_loop.paired_comparison(a, b)
+    lo, hi = c["disturbed"]["cut_95"]
+    assert lo < c["disturbed"]["cut"] < hi
+    assert closed_loop.paired_comparison(a, b) == c
+    few = closed_loop.paired_comparison(
+        {**a, "per_seed": a["per_seed"][:5]}, {**b, "per_seed": b["per_seed"][:5]}
+    )
+    assert few["disturbed"]["cut_95"][1] - few["disturbed"]["cut_95"][0] > hi - lo
+    assert 0 < c["disturbed"]["seeds_a_lower"] < 40
+    with pytest.raises(ValueError, match="same seeds"):
+        closed_loop.paired_comparison(a, {**b, "per_seed": b["per_seed"][1:]})
+
+
+def test_a_stage_no_seed_reached_has_no_comparison() -> None:
+    a = _result("mpc", {1: (0.1, None), 2: (0.12, None)})
+    b = _result("pp", {1: (0.11, None), 2: (0.13, None)})
+    c = closed_loop.paired_comparison(a, b)
+    assert c["smooth"] is None and c["disturbed"]["seeds"] == 2
+
+
+def test_the_command_compares_two_pipelines_on_the_same_seeds(tmp_path, capsys) -> None:
+    out = tmp_path / "cmp.json"
+    args = ["bench", "closed-loop", "--pipeline", "mpc", "--against", "pp", "--seeds", "3", "--workers", "1"]
+    args += ["--scenario-set", "duration_s=9", "--json", str(out)]
+    assert main(args) == 0
+    assert "mpc against pp, the same 3 seeds" in capsys.readouterr().out
+    r = json.loads(out.read_text())
+    c = r["comparison"]
+    assert r["against"]["pipeline"] == "pp" and c["against"] == "pp"
+    d = c["disturbed"]
+    assert d["rms_a_m"] == pytest.approx(np.mean([o["stage_rms_m"]["disturbed"] for o in r["per_seed"]]))
+    assert d["cut"] == pytest.approx(1 - d["rms_a_m"] / d["rms_b_m"])
+    assert c["smooth"] is None
+    # An unknown pipeline on either side is refused before anything runs
+    assert main(["bench", "closed-loop", "--pipeline", "mpc", "--against", "nope", "--seeds", "1"]) == 2
+    captured = capsys.readouterr()
+    assert "'nope' is not in" in captured.err and "seeds" not in captured.out

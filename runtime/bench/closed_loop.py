@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Literal
 
 import numpy as np
 
+from runtime.bench.metrics import STAGES
 from runtime.bench.paper import lidar_rate_warnings
 from runtime.bench.perception import check_detector_ground
 from runtime.bench.tracking import run_pipeline, tick_weights, tracking_stats
@@ -70,6 +71,7 @@ def seed_outcome(
     if scenario.lidar.reacquire_shift_m > 0.0:
         shifts = reacquire_shifts(schedule.detected, scenario.lidar, run.seed)
         shifted = int(np.any(shifts != 0.0, axis=1).sum())
+    per_stage = tracking_stats([run], warmup_s)
     out: dict[str, Any] = {
         "seed": run.seed,
         "frames": len(status),
@@ -81,6 +83,8 @@ def seed_outcome(
         "withheld": withheld,
         "stops": int(sum(s != "ok" for s in np.asarray(run.status)[after])),
         "rms_error_m": float(np.sqrt(np.sum(w * e**2) / np.sum(w))),
+        # Per stage as bench paper's table has it (None: the run has no tick in the stage)
+        "stage_rms_m": {stage: _finite_or_none(per_stage[stage]["rms_error_m"]) for stage in STAGES},
         "max_error_m": float(e[i_max]),
         "max_error_t_s": round(float(run.t[after][i_max]), 3),
         "qp_failures": run.qp_failures,
@@ -91,6 +95,47 @@ def seed_outcome(
             reasons[r] = reasons.get(r, 0) + 1
         out["bridge_lost_frames"] = int(sum(chain.lost))
         out["bridge_reasons"] = reasons
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def paired_comparison(
+    a: Mapping[str, Any], b: Mapping[str, Any], resamples: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """Per stage, run `a`'s seeds against run `b`'s (`run`'s results, the same seeds): how much
+    lower `a`'s RMS is, as bench paper's comparison has it (1 - mean_a / mean_b over the seeds), a
+    95 % bootstrap interval of that cut (the seeds resampled in pairs, `resamples` times, from a
+    fixed generator: the same figures every run), and on how many seeds `a` was lower. Five seeds
+    say little; the interval says how little."""
+    seeds_a = [o["seed"] for o in a["per_seed"]]
+    if seeds_a != [o["seed"] for o in b["per_seed"]]:
+        raise ValueError("a paired comparison needs the same seeds on both sides")
+    rng = np.random.default_rng(seed)
+    out: dict[str, Any] = {"pipeline": a["pipeline"], "against": b["pipeline"], "seeds": len(seeds_a)}
+    for stage in STAGES:
+        pairs = [
+            (oa["stage_rms_m"][stage], ob["stage_rms_m"][stage])
+            for oa, ob in zip(a["per_seed"], b["per_seed"], strict=True)
+        ]
+        pairs = [p for p in pairs if p[0] is not None and p[1] is not None]
+        if not pairs:
+            out[stage] = None
+            continue
+        ra, rb = np.array(pairs).T
+        idx = rng.integers(0, ra.size, size=(resamples, ra.size))
+        cuts = 1.0 - ra[idx].mean(axis=1) / rb[idx].mean(axis=1)
+        lo, hi = np.percentile(cuts, [2.5, 97.5])
+        out[stage] = {
+            "rms_a_m": float(ra.mean()),
+            "rms_b_m": float(rb.mean()),
+            "cut": float(1.0 - ra.mean() / rb.mean()),
+            "cut_95": [float(lo), float(hi)],
+            "seeds_a_lower": int(np.sum(ra < rb)),
+            "seeds": int(ra.size),
+        }
     return out
 
 
@@ -139,6 +184,13 @@ def summarise(outcomes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def check_pipeline(tracker: TrackerConfig, pipeline: str) -> None:
+    """A ConfigError for a pipeline the tracker file does not define, naming those it does."""
+    if pipeline not in tracker.tracking.pipelines:
+        known = ", ".join(tracker.tracking.pipelines)
+        raise ConfigError(f"pipeline {pipeline!r} is not in {tracker.source} (pipelines: {known})")
+
+
 def run(
     scenario: Scenario,
     tracker: TrackerConfig,
@@ -151,9 +203,7 @@ def run(
 ) -> dict[str, Any]:
     """Every seed of `seeds`, spread over `workers` processes (default: the machine's cores).
     Returns per-seed outcomes, their summary and `ugv bench paper`'s tracking figures per stage."""
-    if pipeline not in tracker.tracking.pipelines:
-        known = ", ".join(tracker.tracking.pipelines)
-        raise ConfigError(f"pipeline {pipeline!r} is not in {tracker.source} (pipelines: {known})")
+    check_pipeline(tracker, pipeline)
     if sensor not in SENSORS:
         raise ConfigError(f"sensor {sensor!r}: one of {', '.join(SENSORS)}")
     if not seeds:
