@@ -19,7 +19,10 @@ is Eq. 2's) and the IMM's mode transition over dt (docs/estimators.md), which ch
 and the plant (the per-step replays passed on the old recording), and, in session 19, the
 lateral acceleration limit's steering bound (docs/control.md "Longitudinal cascade"): never
 active on these runs, it changes the QP's bound rows where the speed command passes 1.48 m/s,
-and the solutions there by ~1e-11 (29 of 1438 steps; the closed loop's commands by 2e-9 at most).
+and the solutions there by ~1e-11 (29 of 1438 steps; the closed loop's commands by 2e-9 at most),
+and, in session 24, the main rows' curvature bias, on and gated on a persisting curve
+(`curvature_tail_gate`; with it off the per-step replays and the closed loop passed on the old
+recording).
 The replay goes
 through the current MPC and through the node's ControllerCore.tick from payloads: every command,
 QP objective, slack and piqp iteration count must agree to 1e-12 (iterations exactly).

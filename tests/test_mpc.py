@@ -808,3 +808,38 @@ def test_the_turn_round_is_reported_and_costs_nothing_near_the_path(
     assert out.command.steer > 0.0  # left, towards the line
     run = closed_loop(make_controller("mpc", params, vp), line(1.0), vp, 10.0, start=(0.0, 0.5, 0.4))
     assert all("heading_planned" not in o.diagnostics for o in run.outputs)
+
+
+def test_the_curvature_bias_gated_on_a_persisting_curve_still_removes_the_offset(vp: VehicleParams) -> None:
+    """Session 24: `curvature_tail_gate` integrates the bias only while the tail's low-passed
+    curvature says a curve persists; on the under-curved circle it opens and does the work."""
+    target = _UnderCurved(8.0, 1.0, share=0.4)
+    base = {"q_lateral": 400.0, "q_heading": 1.0, "control_horizon": 3, "trust_horizon": 0.3}
+    plain = closed_loop(LtvMpcController(MpcParams(**base), vp), target, vp, seconds=20.0)
+    gated = MpcParams(
+        **base,
+        tail_curvature_tau=4.0,
+        curvature_gain=2.0,
+        curvature_error_clip=0.02,
+        curvature_tail_gate=0.03,
+    )
+    run = closed_loop(LtvMpcController(gated, vp), target, vp, seconds=20.0)
+    bias = np.array([o.diagnostics["curvature_bias"] for o in run.outputs])
+    assert bias[-40:].mean() > 0.02
+    assert run.errors[-100:].mean() < 0.5 * plain.errors[-100:].mean()
+
+
+def test_the_gated_curvature_bias_unwinds_where_no_curve_persists(vp: VehicleParams) -> None:
+    params = MpcParams(
+        trust_horizon=1.0, tail_curvature_tau=4.0, curvature_gain=1.0, curvature_error_clip=0.02,
+        curvature_tail_gate=0.03,
+    )  # fmt: skip
+    mpc = LtvMpcController(params, vp)
+    mpc._curvature_bias, mpc._tail = 0.05, 0.01  # a bias left from a curve; the tail says straight
+    assert mpc._missed_curvature(0.2, 1.0) == pytest.approx(0.05 * (1.0 - params.dt / 4.0))
+    mpc._tail = -0.1  # a curve persists: integrated, the error clipped
+    before = mpc._curvature_bias
+    assert mpc._missed_curvature(0.2, 1.0) == pytest.approx(before - 1.0 * 0.02 * params.dt)
+    assert mpc._missed_curvature(0.2, 0.0) == pytest.approx(before - 1.0 * 0.02 * params.dt)  # at rest: held
+    with pytest.raises(ValueError, match="curvature_tail_gate needs"):
+        MpcParams(trust_horizon=1.0, curvature_gain=1.0, curvature_tail_gate=0.03)

@@ -172,6 +172,13 @@ class MpcParams(Frozen):
         description="the bias is not integrated while |e_y| exceeds this, m: a gust's excursion, "
         "not a curve's steady offset (None: always)",
     )
+    curvature_tail_gate: float | None = Field(
+        None,
+        gt=0,
+        description="the bias is integrated only while the reference's low-passed tail curvature "
+        "(`tail_curvature_tau`) is at least this in magnitude, 1/m: a curve persists over seconds, a "
+        "gust's wobble averages out; below it the bias decays over tail_curvature_tau (None: always)",
+    )
     tail_curvature_tau: float | None = Field(
         None,
         gt=0,
@@ -205,6 +212,11 @@ class MpcParams(Frozen):
     def _horizons(self) -> MpcParams:
         if self.control_horizon > self.horizon:
             raise ValueError(f"control_horizon {self.control_horizon} exceeds horizon {self.horizon}")
+        if self.curvature_tail_gate is not None and (
+            self.tail_curvature_tau is None or self.trust_horizon is None
+        ):
+            # The tail curvature is 0 without both: the gate would never open
+            raise ValueError("curvature_tail_gate needs tail_curvature_tau and trust_horizon")
         return self
 
 
@@ -714,6 +726,12 @@ class LtvMpcController:
         offset-free MPC; it is integrated only while moving (a standing vehicle does not turn)."""
         p = self.params
         if speed > p.min_speed:
+            if p.curvature_tail_gate is not None and abs(self._tail) < p.curvature_tail_gate:
+                # No curve persists: a gust's excursion is not the forecast's missed curvature, and
+                # a bias left from the last curve unwinds as the tail's own low-pass does
+                assert p.tail_curvature_tau is not None  # the model's validator
+                self._curvature_bias -= min(1.0, p.dt / p.tail_curvature_tau) * self._curvature_bias
+                return self._curvature_bias
             if p.curvature_error_gate is not None and abs(lateral) > p.curvature_error_gate:
                 return self._curvature_bias  # held: a gust's excursion, not the curve's offset
             if p.curvature_error_clip is not None:
