@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from runtime.bench.paper import lidar_rate_warnings
+from runtime.bench.tracking import lidar_rate_warnings
 from runtime.errors import ConfigError
 from runtime.messages import Detection, VehiclePose
 from runtime.predictor.frame_rate import EVERY, WINDOW, FrameRateWatch, departs

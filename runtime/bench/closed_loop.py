@@ -10,7 +10,9 @@ estimator's rejections, re-initialisations of a track it had and re-anchorings, 
 handed to the controller not ok after its first ok one ("withheld"), the controller's ticks not
 "ok" after the warm-up ("stops"); on point clouds the bridge's lost frames and reasons too. The
 tracking figures per stage are `ugv bench paper`'s (`tracking_stats`), so a row here and a row
-there agree on the same seeds.
+there agree on the same seeds. `paired_comparison` sets two pipelines' runs on the same seeds side
+by side (`--against`): bench paper's cut with a bootstrap interval over the seeds, because five
+seeds cannot tell two laws a few per cent apart (docs/control.md "The comparison over 100 seeds").
 """
 
 from __future__ import annotations
@@ -24,9 +26,8 @@ from typing import Any, Literal
 import numpy as np
 
 from runtime.bench.metrics import STAGES
-from runtime.bench.paper import lidar_rate_warnings
 from runtime.bench.perception import check_detector_ground
-from runtime.bench.tracking import run_pipeline, tick_weights, tracking_stats
+from runtime.bench.tracking import lidar_rate_warnings, run_pipeline, tick_weights, tracking_stats
 from runtime.errors import ConfigError
 from runtime.perception.detector import DetectorConfig
 from runtime.scenario.model import Scenario

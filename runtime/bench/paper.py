@@ -19,7 +19,6 @@ from typing import Any
 
 from runtime.bench import estimation, prediction, tracking
 from runtime.bench.figures import estimation_figure, prediction_figure, tracking_figure
-from runtime.predictor.frame_rate import scenario_rate_warning
 from runtime.scenario.model import Scenario, load_scenario
 from runtime.sim.true_future import TrueFutureKind
 from runtime.tracker_config import TrackerConfig, load_tracker
@@ -46,7 +45,7 @@ def run(
     t_start = time.perf_counter()
     scenario = load_scenario(scenario_path, dict(scenario_overrides or {}))
     tracker = load_tracker(tracker_path, tracker_overrides)
-    warnings = lidar_rate_warnings(scenario, tracker)
+    warnings = tracking.lidar_rate_warnings(scenario, tracker)
     seeds = [scenario.seed + i for i in range(n_seeds)]
     out.mkdir(parents=True, exist_ok=True)
     reference = tracker.tracking.reference_pipeline
@@ -169,15 +168,6 @@ def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], prog
             if tick:
                 tick()
     return out
-
-
-def lidar_rate_warnings(scenario: Scenario, tracker: TrackerConfig) -> list[str]:
-    """The bench's warnings: a scenario lidar whose rate departs from the predictors' tuned one."""
-    p = tracker.prediction
-    w = scenario_rate_warning(
-        scenario.lidar.rate_hz, p.frame_rate_hz, p.frame_rate_tolerance, str(tracker.source)
-    )
-    return [w] if w else []
 
 
 def _pct(ours: float, base: float) -> str:

@@ -21,6 +21,7 @@ import numpy as np
 from runtime.bench.metrics import STAGES, stage_masks
 from runtime.estimator import make_estimator
 from runtime.predictor import make_predictor
+from runtime.predictor.frame_rate import scenario_rate_warning
 from runtime.scenario.model import Scenario
 from runtime.sim.closed_loop import TrackingRun, run_tracking
 from runtime.sim.lidar import LidarSchedule, mount_of
@@ -98,6 +99,16 @@ def run_pipeline(
         tick_times=tick_times,
         source=source,
     )
+
+
+def lidar_rate_warnings(scenario: Scenario, tracker: TrackerConfig) -> list[str]:
+    """A bench's warnings: a scenario lidar whose rate departs from the one the predictors'
+    windows were tuned at (runtime/predictor/frame_rate.py)."""
+    p = tracker.prediction
+    w = scenario_rate_warning(
+        scenario.lidar.rate_hz, p.frame_rate_hz, p.frame_rate_tolerance, str(tracker.source)
+    )
+    return [w] if w else []
 
 
 def steer_rates(run: TrackingRun) -> tuple[np.ndarray, np.ndarray]:
