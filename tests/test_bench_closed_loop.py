@@ -206,3 +206,14 @@ def test_the_command_compares_two_pipelines_on_the_same_seeds(tmp_path, capsys) 
     assert main(["bench", "closed-loop", "--pipeline", "mpc", "--against", "nope", "--seeds", "1"]) == 2
     captured = capsys.readouterr()
     assert "'nope' is not in" in captured.err and "seeds" not in captured.out
+
+
+def test_a_paired_cut_refuses_rows_of_unequal_seeds() -> None:
+    from runtime.bench.tracking import paired_cut
+
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        paired_cut([0.1, 0.2], [0.1])
+    with pytest.raises(ValueError, match="equal, non-empty"):
+        paired_cut([], [])
+    one = paired_cut([0.09], [0.1])  # one seed: the interval is the point
+    assert one["cut_95"] == pytest.approx([0.1, 0.1]) and one["seeds_a_lower"] == 1

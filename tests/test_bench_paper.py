@@ -62,7 +62,14 @@ def test_bench_paper_command_writes_the_contract(tmp_path, capsys):
             cut = 1 - mpc[stage]["rms_error_m"] / pp[stage]["rms_error_m"]
             assert c["rms_cut"][stage] == pytest.approx(cut)
         assert c["mpc_max_error_m"] == mpc["overall"]["max_error_m"]
+        # What two seeds can tell: the interval of the cut over them, and who won each seed
+        for stage in ("disturbed", "smooth"):
+            lo, hi = c["rms_cut_95"][stage]
+            assert lo <= c["rms_cut"][stage] <= hi
+            assert c["seeds"][stage] == 2 and 0 <= c["seeds_mpc_lower"][stage] <= 2
+    assert results["warnings"] == []
     md = (out / "results.md").read_text()
+    assert "95 % bootstrap intervals of the cut over the seeds: disturbed" in md
     assert md.startswith("# Bench") and "`predictor.atp.omega_max = 0.1`" in md
     assert "scenario `stage_blend = 'crossfade'`" in md
     # Where each table starts scoring, as the tracker file says (docs/decisions.md D7).

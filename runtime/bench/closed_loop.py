@@ -27,7 +27,14 @@ import numpy as np
 
 from runtime.bench.metrics import STAGES
 from runtime.bench.perception import check_detector_ground
-from runtime.bench.tracking import lidar_rate_warnings, run_pipeline, tick_weights, tracking_stats
+from runtime.bench.tracking import (
+    lidar_rate_warnings,
+    paired_cut,
+    run_pipeline,
+    seed_stage_rms,
+    tick_weights,
+    tracking_stats,
+)
 from runtime.errors import ConfigError
 from runtime.perception.detector import DetectorConfig
 from runtime.scenario.model import Scenario
@@ -72,7 +79,7 @@ def seed_outcome(
     if scenario.lidar.reacquire_shift_m > 0.0:
         shifts = reacquire_shifts(schedule.detected, scenario.lidar, run.seed)
         shifted = int(np.any(shifts != 0.0, axis=1).sum())
-    per_stage = tracking_stats([run], warmup_s)
+    (per_stage,) = seed_stage_rms([run], warmup_s)
     out: dict[str, Any] = {
         "seed": run.seed,
         "frames": len(status),
@@ -85,7 +92,7 @@ def seed_outcome(
         "stops": int(sum(s != "ok" for s in np.asarray(run.status)[after])),
         "rms_error_m": float(np.sqrt(np.sum(w * e**2) / np.sum(w))),
         # Per stage as bench paper's table has it (None: the run has no tick in the stage)
-        "stage_rms_m": {stage: _finite_or_none(per_stage[stage]["rms_error_m"]) for stage in STAGES},
+        "stage_rms_m": {stage: _finite_or_none(per_stage[stage]) for stage in STAGES},
         "max_error_m": float(e[i_max]),
         "max_error_t_s": round(float(run.t[after][i_max]), 3),
         "qp_failures": run.qp_failures,
@@ -103,18 +110,13 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def paired_comparison(
-    a: Mapping[str, Any], b: Mapping[str, Any], resamples: int = 10_000, seed: int = 0
-) -> dict[str, Any]:
-    """Per stage, run `a`'s seeds against run `b`'s (`run`'s results, the same seeds): how much
-    lower `a`'s RMS is, as bench paper's comparison has it (1 - mean_a / mean_b over the seeds), a
-    95 % bootstrap interval of that cut (the seeds resampled in pairs, `resamples` times, from a
-    fixed generator: the same figures every run), and on how many seeds `a` was lower. Five seeds
-    say little; the interval says how little."""
+def paired_comparison(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
+    """Per stage, run `a`'s seeds against run `b`'s (`run`'s results, the same seeds): bench
+    paper's cut with its 95 % bootstrap interval and the seeds `a` won (`paired_cut`); None for a
+    stage no seed of both reached. Five seeds say little; the interval says how little."""
     seeds_a = [o["seed"] for o in a["per_seed"]]
     if seeds_a != [o["seed"] for o in b["per_seed"]]:
         raise ValueError("a paired comparison needs the same seeds on both sides")
-    rng = np.random.default_rng(seed)
     out: dict[str, Any] = {"pipeline": a["pipeline"], "against": b["pipeline"], "seeds": len(seeds_a)}
     for stage in STAGES:
         pairs = [
@@ -122,21 +124,7 @@ def paired_comparison(
             for oa, ob in zip(a["per_seed"], b["per_seed"], strict=True)
         ]
         pairs = [p for p in pairs if p[0] is not None and p[1] is not None]
-        if not pairs:
-            out[stage] = None
-            continue
-        ra, rb = np.array(pairs).T
-        idx = rng.integers(0, ra.size, size=(resamples, ra.size))
-        cuts = 1.0 - ra[idx].mean(axis=1) / rb[idx].mean(axis=1)
-        lo, hi = np.percentile(cuts, [2.5, 97.5])
-        out[stage] = {
-            "rms_a_m": float(ra.mean()),
-            "rms_b_m": float(rb.mean()),
-            "cut": float(1.0 - ra.mean() / rb.mean()),
-            "cut_95": [float(lo), float(hi)],
-            "seeds_a_lower": int(np.sum(ra < rb)),
-            "seeds": int(ra.size),
-        }
+        out[stage] = paired_cut(*zip(*pairs, strict=True)) if pairs else None
     return out
 
 

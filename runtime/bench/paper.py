@@ -87,7 +87,12 @@ def run(
             for n, r in tracking_runs.items()
             if not n.endswith(TRUE_SUFFIX)
         }
-        results["tracking_comparison"] = tracking.comparisons(results["tracking"])
+        per_seed = {
+            n: tracking.seed_stage_rms(r, warm)
+            for n, r in tracking_runs.items()
+            if not n.endswith(TRUE_SUFFIX)
+        }
+        results["tracking_comparison"] = tracking.comparisons(results["tracking"], per_seed)
         floor = {
             n.removesuffix(TRUE_SUFFIX): tracking.tracking_stats(r, warm)
             for n, r in tracking_runs.items()
@@ -168,6 +173,21 @@ def _tracking(scenario: Scenario, tracker: TrackerConfig, seeds: list[int], prog
             if tick:
                 tick()
     return out
+
+
+def _cut_intervals(c: Mapping[str, Any]) -> list[str]:
+    """The comparison's 95 % bootstrap intervals over the seeds, when it has them."""
+    if not c.get("rms_cut_95"):
+        return []
+    parts = [
+        f"{s} {100 * lo:+.1f} .. {100 * hi:+.1f} % "
+        f"(lower on {c['seeds_mpc_lower'][s]} of {c['seeds'][s]} seeds)"
+        for s, (lo, hi) in c["rms_cut_95"].items()
+    ]
+    return [
+        f"95 % bootstrap intervals of the cut over the seeds: {'; '.join(parts)}; `ugv bench closed-loop "
+        '--against` runs more seeds (docs/control.md "The comparison over 100 seeds").'
+    ]
 
 
 def _pct(ours: float, base: float) -> str:
@@ -452,13 +472,14 @@ def render_tracking(results: dict[str, Any]) -> list[str]:
     paper = tracking.PAPER_TRACKING
     paper_cut = paper["mpc_vs_pp_rms_cut"]
     claim = f"paper: {_lower(paper_cut['disturbed'])} and {_lower(paper_cut['smooth'])}"
-    for c in tracking.comparisons(trk).values():
+    for c in (results.get("tracking_comparison") or tracking.comparisons(trk)).values():
         mpc, pp = c["rows"]
         where = "" if c["upstream"] == "ours" else f"On {c['upstream']}, "
         lines += [
             "",
             f"{where}{mpc}'s RMS error against {pp}'s: {_lower(c['rms_cut']['disturbed'])} (disturbed), "
             f"{_lower(c['rms_cut']['smooth'])} (smooth); {claim}.",
+            *_cut_intervals(c),
             f"{mpc}'s overall max error {c['mpc_max_error_m']:.3f} m over every seed, "
             f"{c['mpc_mean_seed_max_error_m']:.3f} m the mean of the seeds' maxima "
             f"(paper: within {paper['max_error_m']:.3f} m).",

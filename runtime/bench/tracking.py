@@ -13,6 +13,7 @@ limit bounds the first; the second shows how hard the steering law itself jerks.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -36,21 +37,68 @@ PAPER_TRACKING = {"mpc_vs_pp_rms_cut": {"disturbed": 0.410, "smooth": 0.527}, "m
 COMPARED_ROWS = (("mpc", "pp", "ours"), ("mpc_paper", "pp_paper", "the paper's upstream (its EKF -> ATP)"))
 
 
-def comparisons(table: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+def paired_cut(
+    ra: Sequence[float], rb: Sequence[float], resamples: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """Row a's per-seed RMS against row b's on the same seeds: the cut 1 - mean_a / mean_b (bench
+    paper's), its 95 % bootstrap interval (the seeds resampled in pairs, `resamples` times, from a
+    fixed generator: the same figures every run) and on how many seeds a was lower."""
+    a, b = np.asarray(ra, dtype=float), np.asarray(rb, dtype=float)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(
+            f"a paired cut needs two equal, non-empty rows of seeds ({a.shape} against {b.shape})"
+        )
+    idx = np.random.default_rng(seed).integers(0, a.size, size=(resamples, a.size))
+    lo, hi = np.percentile(1.0 - a[idx].mean(axis=1) / b[idx].mean(axis=1), [2.5, 97.5])
+    return {
+        "rms_a_m": float(a.mean()),
+        "rms_b_m": float(b.mean()),
+        "cut": float(1.0 - a.mean() / b.mean()),
+        "cut_95": [float(lo), float(hi)],
+        "seeds_a_lower": int(np.sum(a < b)),
+        "seeds": int(a.size),
+    }
+
+
+def seed_stage_rms(runs: Sequence[TrackingRun], warmup_s: float) -> list[dict[str, float]]:
+    """Per run, each stage's RMS as `tracking_stats` computes it (NaN: no tick in the stage)."""
+    return [{s: tracking_stats([r], warmup_s)[s]["rms_error_m"] for s in STAGES} for r in runs]
+
+
+def comparisons(
+    table: Mapping[str, Mapping[str, Any]],
+    per_seed: Mapping[str, Sequence[Mapping[str, float]]] | None = None,
+) -> dict[str, dict[str, Any]]:
     """{"<mpc row>_vs_<pp row>": {"rows", "upstream", "rms_cut": {stage: 1 - mpc / pp RMS},
     "mpc_max_error_m", "mpc_mean_seed_max_error_m"}} for each pair of COMPARED_ROWS in the tracking
-    table (a positive cut: the MPC's error is lower)."""
+    table (a positive cut: the MPC's error is lower). With `per_seed` (`seed_stage_rms` of each
+    row's runs, the same seeds) also "rms_cut_95" and "seeds_mpc_lower" per stage (`paired_cut`):
+    what five seeds can tell."""
     out = {}
     for mpc, pp, upstream in COMPARED_ROWS:
         if mpc in table and pp in table:
             rms = {r: {s: table[r][s]["rms_error_m"] for s in ("disturbed", "smooth")} for r in (mpc, pp)}
-            out[f"{mpc}_vs_{pp}"] = {
+            c: dict[str, Any] = {
                 "rows": [mpc, pp],
                 "upstream": upstream,
                 "rms_cut": {s: 1.0 - rms[mpc][s] / rms[pp][s] for s in rms[mpc]},
                 "mpc_max_error_m": table[mpc]["overall"]["max_error_m"],
                 "mpc_mean_seed_max_error_m": table[mpc]["overall"]["mean_seed_max_error_m"],
             }
+            if per_seed is not None and mpc in per_seed and pp in per_seed:
+                cuts = {}
+                for stage in ("disturbed", "smooth"):
+                    pairs = [
+                        (a[stage], b[stage])
+                        for a, b in zip(per_seed[mpc], per_seed[pp], strict=True)
+                        if math.isfinite(a[stage]) and math.isfinite(b[stage])  # a stage the run had
+                    ]
+                    if pairs:
+                        cuts[stage] = paired_cut(*zip(*pairs, strict=True))
+                c["rms_cut_95"] = {s: v["cut_95"] for s, v in cuts.items()}
+                c["seeds_mpc_lower"] = {s: v["seeds_a_lower"] for s, v in cuts.items()}
+                c["seeds"] = {s: v["seeds"] for s, v in cuts.items()}
+            out[f"{mpc}_vs_{pp}"] = c
     return out
 
 
