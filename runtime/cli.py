@@ -580,6 +580,8 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
             args.config or Path(__file__).resolve().parents[1] / "deploy" / "config" / "sim.toml"
         )
         detector = dep.perception.detector
+    if args.against == args.pipeline:
+        raise ConfigError(f"--against {args.against}: the same pipeline as --pipeline, nothing to compare")
     for name in (args.pipeline, args.against):
         if name:
             closed_loop.check_pipeline(tracker, name)  # both, before either runs

@@ -206,6 +206,8 @@ def test_the_command_compares_two_pipelines_on_the_same_seeds(tmp_path, capsys) 
     assert main(["bench", "closed-loop", "--pipeline", "mpc", "--against", "nope", "--seeds", "1"]) == 2
     captured = capsys.readouterr()
     assert "'nope' is not in" in captured.err and "seeds" not in captured.out
+    assert main(["bench", "closed-loop", "--pipeline", "pp", "--against", "pp", "--seeds", "1"]) == 2
+    assert "nothing to compare" in capsys.readouterr().err
 
 
 def test_a_paired_cut_refuses_rows_of_unequal_seeds() -> None:
