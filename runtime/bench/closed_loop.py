@@ -21,6 +21,7 @@ import multiprocessing
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from typing import Any, Literal
 
 import numpy as np
@@ -29,10 +30,9 @@ from runtime.bench.metrics import STAGES
 from runtime.bench.perception import check_detector_ground
 from runtime.bench.tracking import (
     lidar_rate_warnings,
-    paired_cut,
     run_pipeline,
     seed_stage_rms,
-    tick_weights,
+    stage_cut,
     tracking_stats,
 )
 from runtime.errors import ConfigError
@@ -73,7 +73,7 @@ def seed_outcome(
     after = run.t >= warmup_s
     if not after.any():
         raise ValueError(f"no control tick after the warm-up ({warmup_s:g} s): nothing to judge")
-    e, w = run.error[after], tick_weights(run.t)[after]
+    e = run.error[after]
     i_max = int(np.argmax(e))
     shifted = 0
     if scenario.lidar.reacquire_shift_m > 0.0:
@@ -90,7 +90,7 @@ def seed_outcome(
         "reanchored": run.reanchored,
         "withheld": withheld,
         "stops": int(sum(s != "ok" for s in np.asarray(run.status)[after])),
-        "rms_error_m": float(np.sqrt(np.sum(w * e**2) / np.sum(w))),
+        "rms_error_m": per_stage["overall"],  # every tick after the warm-up, time-weighted
         # Per stage as bench paper's table has it (None: the run has no tick in the stage)
         "stage_rms_m": {stage: _finite_or_none(per_stage[stage]) for stage in STAGES},
         "max_error_m": float(e[i_max]),
@@ -112,19 +112,14 @@ def _finite_or_none(x: float) -> float | None:
 
 def paired_comparison(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     """Per stage, run `a`'s seeds against run `b`'s (`run`'s results, the same seeds): bench
-    paper's cut with its 95 % bootstrap interval and the seeds `a` won (`paired_cut`); None for a
+    paper's cut with its 95 % bootstrap interval and the seeds `a` won (`stage_cut`); None for a
     stage no seed of both reached. Five seeds say little; the interval says how little."""
     seeds_a = [o["seed"] for o in a["per_seed"]]
     if seeds_a != [o["seed"] for o in b["per_seed"]]:
         raise ValueError("a paired comparison needs the same seeds on both sides")
+    rows_a, rows_b = ([o["stage_rms_m"] for o in r["per_seed"]] for r in (a, b))
     out: dict[str, Any] = {"pipeline": a["pipeline"], "against": b["pipeline"], "seeds": len(seeds_a)}
-    for stage in STAGES:
-        pairs = [
-            (oa["stage_rms_m"][stage], ob["stage_rms_m"][stage])
-            for oa, ob in zip(a["per_seed"], b["per_seed"], strict=True)
-        ]
-        pairs = [p for p in pairs if p[0] is not None and p[1] is not None]
-        out[stage] = paired_cut(*zip(*pairs, strict=True)) if pairs else None
+    out.update({stage: stage_cut(rows_a, rows_b, stage) for stage in STAGES})
     return out
 
 
@@ -203,22 +198,16 @@ def run(
     n = max(1, min(len(jobs), workers or os.cpu_count() or 1))
     runs: list[TrackingRun] = []
     outcomes: list[dict[str, Any]] = []
-    if n == 1:
-        results = map(_job, jobs)
-        for r, o in results:
+    # Fork, as `bench paper` does: the workers inherit the imported (and compiled) modules.
+    pool = (
+        ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) if n > 1 else None
+    )
+    with pool or nullcontext():
+        for r, o in (pool.map if pool else map)(_job, jobs):
             runs.append(r)
             outcomes.append(o)
             if progress:
                 progress()
-    else:
-        # Fork, as `bench paper` does: the workers inherit the imported (and compiled) modules.
-        ctx = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
-            for r, o in pool.map(_job, jobs):
-                runs.append(r)
-                outcomes.append(o)
-                if progress:
-                    progress()
     return {
         "scenario": scenario.name,
         "tracker": str(tracker.source),

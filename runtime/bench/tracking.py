@@ -62,7 +62,22 @@ def paired_cut(
 
 def seed_stage_rms(runs: Sequence[TrackingRun], warmup_s: float) -> list[dict[str, float]]:
     """Per run, each stage's RMS as `tracking_stats` computes it (NaN: no tick in the stage)."""
-    return [{s: tracking_stats([r], warmup_s)[s]["rms_error_m"] for s in STAGES} for r in runs]
+    return [{s: st[s]["rms_error_m"] for s in STAGES} for st in (tracking_stats([r], warmup_s) for r in runs)]
+
+
+def stage_cut(
+    rows_a: Sequence[Mapping[str, float | None]], rows_b: Sequence[Mapping[str, float | None]], stage: str
+) -> dict[str, Any] | None:
+    """`paired_cut` of one stage over the seeds where both rows have it (a value that is None or
+    not finite: the run had no tick in the stage); None when no seed has it on both sides."""
+
+    def has(x: float | None) -> bool:
+        return x is not None and math.isfinite(x)
+
+    pairs = [
+        (a[stage], b[stage]) for a, b in zip(rows_a, rows_b, strict=True) if has(a[stage]) and has(b[stage])
+    ]
+    return paired_cut(*zip(*pairs, strict=True)) if pairs else None
 
 
 def comparisons(
@@ -86,15 +101,8 @@ def comparisons(
                 "mpc_mean_seed_max_error_m": table[mpc]["overall"]["mean_seed_max_error_m"],
             }
             if per_seed is not None and mpc in per_seed and pp in per_seed:
-                cuts = {}
-                for stage in ("disturbed", "smooth"):
-                    pairs = [
-                        (a[stage], b[stage])
-                        for a, b in zip(per_seed[mpc], per_seed[pp], strict=True)
-                        if math.isfinite(a[stage]) and math.isfinite(b[stage])  # a stage the run had
-                    ]
-                    if pairs:
-                        cuts[stage] = paired_cut(*zip(*pairs, strict=True))
+                found = {s: stage_cut(per_seed[mpc], per_seed[pp], s) for s in ("disturbed", "smooth")}
+                cuts = {s: v for s, v in found.items() if v is not None}
                 c["rms_cut_95"] = {s: v["cut_95"] for s, v in cuts.items()}
                 c["seeds_mpc_lower"] = {s: v["seeds_a_lower"] for s, v in cuts.items()}
                 c["seeds"] = {s: v["seeds"] for s, v in cuts.items()}
