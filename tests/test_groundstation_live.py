@@ -30,7 +30,7 @@ from runtime.groundstation.bench import SecureBench, secure_launch
 from runtime.groundstation.connect import GroundLink, open_with_retry
 from runtime.groundstation.mcapfile import Record
 from runtime.launch.supervisor import Supervisor
-from runtime.messages import KEYS
+from runtime.messages import KEYS, decode
 from tests.node_process import node_process, wait_alive
 
 pytestmark = pytest.mark.slow
@@ -122,8 +122,24 @@ def _wait_for_run(bench: Bench, seconds: float) -> None:
         time.sleep(0.1)
 
 
+def _wait_until_driving(bench: Bench, speed_mps: float, deadline_s: float) -> None:
+    """Until a vehicle/pose on the ground link shows the vehicle driving. Through the drone's
+    hover the MPC stands, told to stand, and solves no plan: its commands say qp_status "none"
+    (runtime/controller/mpc/ltv_mpc.py `step`), and on a slow start the snapshot fell there
+    (2026-12-24: the simulation's epoch came late, the last command at 5 s was still standing)."""
+    deadline = time.monotonic() + deadline_s
+    while time.monotonic() < deadline:
+        assert not bench.supervisor.failed, bench.supervisor.failed
+        for rec in list(bench.live):
+            if rec.key.endswith("vehicle/pose") and decode("vehicle/pose", rec.data).speed > speed_mps:
+                return
+        time.sleep(0.2)
+    raise AssertionError(f"the vehicle never drove faster than {speed_mps} m/s in {deadline_s} s")
+
+
 def test_monitor_once_every_node_alive_every_rate_within_10pct(bench):
     _wait_for_run(bench, 5.0)
+    _wait_until_driving(bench, 0.3, 30.0)
     expected_nodes = {p.node for p in bench.supervisor.spec.process if p.node}
     # Up to three 3-s snapshots: on this shared 2-core machine a burst of other work can starve
     # every process of the bench for a second or more (seen once: every rate 25-30 % low at once),
