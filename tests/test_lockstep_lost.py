@@ -8,36 +8,32 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import runtime.sim.closed_loop as cl
 from runtime.bench.tracking import run_pipeline
 from runtime.estimator.base import LidarFrame
 from runtime.scenario.model import load_scenario
+from runtime.sim.lockstep import DirectDetections
 from runtime.tracker_config import load_tracker
 
 BLIND = (10.0, 18.0)  # every detection removed in this span
 
 
-@pytest.fixture(scope="module")
-def blind_runs():
-    real_observe = cl.observe
+class BlindSpan(DirectDetections):
+    """The direct detections with every one in BLIND removed."""
 
-    def observe(schedule, k, drone_xy, true_pose, mount):
-        frame = real_observe(schedule, k, drone_xy, true_pose, mount)
+    def frame(self, i, truth_xy, true_pose, odom, previous):
+        frame = super().frame(i, truth_xy, true_pose, odom, previous)
         return LidarFrame(frame.t, None) if BLIND[0] <= frame.t < BLIND[1] else frame
 
+
+@pytest.fixture(scope="module")
+def blind_runs():
     scenario = load_scenario(None, {"duration_s": 22.0})
-    mp = pytest.MonkeyPatch()
-    mp.setattr(cl, "observe", observe)
-    try:
-        runs = {
-            bound: run_pipeline(
-                scenario, load_tracker(None, {"tracking.forecast_max_lost_s": bound}), 1, "mpc"
-            )
-            for bound in (4.0, 1000.0)
-        }
-    finally:
-        mp.undo()
-    return runs
+    return {
+        bound: run_pipeline(
+            scenario, load_tracker(None, {"tracking.forecast_max_lost_s": bound}), 1, "mpc", source=BlindSpan
+        )
+        for bound in (4.0, 1000.0)
+    }
 
 
 def _speed_at(run, t: float) -> float:

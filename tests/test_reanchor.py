@@ -207,21 +207,24 @@ def test_the_lockstep_loop_forecasts_a_second_rejection_from_before_the_last_det
     import runtime.bench.tracking as bt
     import runtime.sim.closed_loop as cl
     from runtime.scenario.model import load_scenario
+    from runtime.sim.lockstep import DirectDetections
 
-    real_observe, real_run_tracking = cl.observe, cl.run_tracking
+    real_run_tracking = cl.run_tracking
     rng = np.random.default_rng(1)
     state = {"missing": False}
     # (stamp, status, [(the newest stamp the predictor was given, whether its forecast was ok)])
     frames: list[tuple[float, str, list[tuple[float, bool]]]] = []
 
-    def observe(schedule, k, drone_xy, true_pose, mount):
-        frame = real_observe(schedule, k, drone_xy, true_pose, mount)
-        missing = frame.position is None
-        if not missing and state["missing"]:
-            angle = rng.uniform(0.0, 2.0 * math.pi)
-            frame = LidarFrame(frame.t, frame.position + 0.15 * np.array([math.cos(angle), math.sin(angle)]))
-        state["missing"] = missing
-        return frame
+    class Shifted(DirectDetections):
+        def frame(self, i, truth_xy, true_pose, odom, previous):
+            frame = super().frame(i, truth_xy, true_pose, odom, previous)
+            missing = frame.position is None
+            if not missing and state["missing"]:
+                angle = rng.uniform(0.0, 2.0 * math.pi)
+                shift = 0.15 * np.array([math.cos(angle), math.sin(angle)])
+                frame = LidarFrame(frame.t, frame.position + shift)
+            state["missing"] = missing
+            return frame
 
     def run_tracking(scenario, seed, estimator, predictor, *args, **kw):
         step, predict = estimator.step, predictor.predict
@@ -239,9 +242,8 @@ def test_the_lockstep_loop_forecasts_a_second_rejection_from_before_the_last_det
         estimator.step, predictor.predict = stepped, predicted
         return real_run_tracking(scenario, seed, estimator, predictor, *args, **kw)
 
-    monkeypatch.setattr(cl, "observe", observe)
     monkeypatch.setattr(bt, "run_tracking", run_tracking)
-    bt.run_pipeline(load_scenario(None, {"duration_s": 12.0}), load_tracker(None), 1, "mpc")
+    bt.run_pipeline(load_scenario(None, {"duration_s": 12.0}), load_tracker(None), 1, "mpc", source=Shifted)
     last_taken, rejections, seconds = None, 0, 0
     for stamp, status, calls in frames:
         if status in ("updated", "init"):

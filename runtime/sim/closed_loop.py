@@ -27,8 +27,8 @@ from runtime.predictor import TrajectoryPredictor
 from runtime.predictor.base import Forecast
 from runtime.predictor.history import ForecastHistory
 from runtime.scenario.model import Scenario
-from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of, observe
-from runtime.sim.lockstep import EstimationRun, FrameSource
+from runtime.sim.lidar import LidarSchedule, make_schedule, measured_odometry, mount_of
+from runtime.sim.lockstep import DirectDetections, EstimationRun, FrameSource
 from runtime.sim.world import World, make_world
 from runtime.vehicle.models import VehicleSim
 from runtime.vehicle.params import VehicleParams
@@ -118,12 +118,12 @@ def run_tracking(
     assumes its own period between ticks, which is what such a run measures.
     `forecast_max_lost_s`: the tracker node's bound (`tracking.forecast_max_lost_s`): a forecast
     whose newest detection taken is older is handed over not ok (the controller brakes).
-    `source` (built from the run's world and schedule) replaces the direct detections, e.g. by the
-    point-cloud chain (runtime/sim/cloud_chain.py), gated against the driving estimator's last
-    estimate as the distributed bridge gates against target/estimate."""
+    `source` (built from the run's world and schedule) replaces the direct detections
+    (`DirectDetections`), e.g. by the point-cloud chain (runtime/sim/cloud_chain.py), gated against
+    the driving estimator's last estimate as the distributed bridge gates against target/estimate."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
-    frames = source(world, schedule) if source is not None else None
+    frames = (source or DirectDetections)(world, schedule)
     previous: Estimate | None = None
     mount = mount_of(scenario.lidar)
     controller = make_controller(controller_name, controller_params, vehicle_params)
@@ -171,10 +171,7 @@ def run_tracking(
             st = sim.state
             true = Odometry(Pose2D(st.x, st.y, st.heading), st.speed, st.yaw_rate)
             odom = measured_odometry(schedule, frame_i, true)
-            if frames is None:
-                frame = observe(schedule, frame_i, est_rec.truth[frame_i], true.pose, mount)
-            else:
-                frame = frames.frame(frame_i, est_rec.truth[frame_i], true.pose, odom, previous)
+            frame = frames.frame(frame_i, est_rec.truth[frame_i], true.pose, odom, previous)
             est = estimator.step(frame, odom)
             previous = est if est.valid else None
             frame_status.append(est.status)

@@ -96,6 +96,21 @@ class FrameSource(Protocol):
     ) -> LidarFrame: ...
 
 
+class DirectDetections:
+    """The simulator's own detections (`observe`: the true relative position plus the schedule's
+    noise, or none): the frame source of a run that names no other, and the one a test wraps to
+    drop or shift frames."""
+
+    def __init__(self, world: World, schedule: LidarSchedule) -> None:
+        self.schedule = schedule
+        self.mount = mount_of(world.scenario.lidar)
+
+    def frame(
+        self, i: int, truth_xy: np.ndarray, true_pose: Pose2D, odom: Odometry, previous: Estimate | None
+    ) -> LidarFrame:
+        return observe(self.schedule, i, truth_xy, true_pose, self.mount)
+
+
 def run_estimation(
     scenario: Scenario,
     seed: int,
@@ -104,21 +119,19 @@ def run_estimation(
     gate_on: str | None = None,
 ) -> EstimationRun:
     """One seed in lockstep. `source` (built from the run's world and schedule) replaces the direct
-    detections, e.g. by the point-cloud chain; `gate_on` names the estimator it gates against."""
+    detections (`DirectDetections`), e.g. by the point-cloud chain; `gate_on` names the estimator it
+    gates against."""
     world = make_world(scenario, seed)
     schedule = make_schedule(scenario, seed)
     mount = mount_of(scenario.lidar)
-    frames = source(world, schedule) if source is not None else None
+    frames = (source or DirectDetections)(world, schedule)
     previous: Estimate | None = None
     vehicle = ScriptedVehicle(world.nominal, scenario.vehicle.lag_s)
     run = EstimationRun.start(scenario, seed, world, schedule, estimators)
     for i in range(len(schedule)):
         true = vehicle.odometry(float(schedule.t[i]))
         odom = measured_odometry(schedule, i, true)
-        if frames is None:
-            frame = observe(schedule, i, run.truth[i], true.pose, mount)
-        else:
-            frame = frames.frame(i, run.truth[i], true.pose, odom, previous)
+        frame = frames.frame(i, run.truth[i], true.pose, odom, previous)
         outs = run.record_frame(i, frame, odom, true.pose, mount, estimators)
         if gate_on is not None:
             out = outs[gate_on]
