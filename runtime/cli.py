@@ -580,25 +580,37 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
             args.config or Path(__file__).resolve().parents[1] / "deploy" / "config" / "sim.toml"
         )
         detector = dep.perception.detector
-    if args.against == args.pipeline:
-        raise ConfigError(f"--against {args.against}: the same pipeline as --pipeline, nothing to compare")
-    for name in (args.pipeline, args.against):
-        if name:
-            closed_loop.check_pipeline(tracker, name)  # both, before either runs
+    # The comparison's side: another pipeline, or the same one with other tracker-file values
+    # (--against-set, on top of --set), so that a parameter is judged seed by seed on its own.
+    against_overrides = parse_assignments(args.against_set, "--against-set")
+    against = args.against or (args.pipeline if against_overrides else None)
+    if args.against == args.pipeline and not against_overrides:
+        raise ConfigError(
+            f"--against {args.against}: the same pipeline as --pipeline, nothing to compare "
+            "(--against-set KEY=VALUE compares it with other values)"
+        )
+    both = {**overrides, **against_overrides}
+    tracker_b = load_tracker(args.tracker, both) if against_overrides else tracker
+    closed_loop.check_pipeline(tracker, args.pipeline)  # both, before either runs
+    if against:
+        closed_loop.check_pipeline(tracker_b, against)
+    label_b = f"{against} with {', '.join(args.against_set)}" if against_overrides else against
     first = scenario.seed if args.first_seed is None else args.first_seed
     seeds = list(range(first, first + args.seeds))
     t0 = time.perf_counter()
     with progress_bars() as make:
-        runs = {
-            name: closed_loop.run(
-                scenario, tracker, seeds, name, args.sensor, detector, args.workers, make(name, len(seeds))
-            )
-            for name in (args.pipeline, args.against) if name
-        }  # fmt: skip
-    r = runs[args.pipeline]
-    if args.against:
-        b = runs[args.against]
-        r["against"], r["comparison"] = b, closed_loop.paired_comparison(r, b)
+        r = closed_loop.run(
+            scenario, tracker, seeds, args.pipeline, args.sensor, detector, args.workers,
+            make(args.pipeline, len(seeds)),
+        )  # fmt: skip
+        if against:
+            b = closed_loop.run(
+                scenario, tracker_b, seeds, against, args.sensor, detector, args.workers,
+                make(str(label_b), len(seeds)),
+            )  # fmt: skip
+            b["tracker_overrides"] = both
+            r["against"], r["comparison"] = b, closed_loop.paired_comparison(r, b)
+            r["comparison"]["against_overrides"] = against_overrides
     r["tracker_overrides"], r["scenario_overrides"] = overrides, scenario_overrides
     r["wall_time_s"] = round(time.perf_counter() - t0, 1)
     if args.per_seed:
@@ -640,13 +652,13 @@ def cmd_bench_closed_loop(args: argparse.Namespace) -> int:
     if "comparison" in r:
         c = r["comparison"]
         table = Table(
-            title=f"{args.pipeline} against {args.against}, the same {len(seeds)} seeds: how much lower "
+            title=f"{args.pipeline} against {label_b}, the same {len(seeds)} seeds: how much lower "
             f"{args.pipeline}'s RMS is (1 - mean / mean, as bench paper), its 95 % bootstrap interval"
         )
         for col in (
             "stage",
             f"{args.pipeline} RMS m",
-            f"{args.against} RMS m",
+            f"{against} RMS m" if not against_overrides else f"{against} --against-set RMS m",
             "lower by",
             "95 %",
             "seeds lower",
@@ -959,6 +971,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="also run this pipeline on the same seeds and compare the two, seed by seed "
         "(e.g. --pipeline mpc --against pp)",
+    )
+    p.add_argument(
+        "--against-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the compared run takes this tracker-file value too, on top of --set (repeatable); "
+        "without --against it runs --pipeline itself: a parameter judged seed by seed (e.g. "
+        "--against-set 'tracking.pipelines.mpc.predictor_params={ lags_s = [0.15] }')",
     )
     p.add_argument("--per-seed", action="store_true", help="also print every seed's row")
     p.add_argument("--json", type=output_file, default=None, help="also write the figures to this file")

@@ -210,6 +210,40 @@ def test_the_command_compares_two_pipelines_on_the_same_seeds(tmp_path, capsys) 
     assert "nothing to compare" in capsys.readouterr().err
 
 
+def test_against_set_compares_a_pipeline_with_other_values_of_its_own(tmp_path, capsys) -> None:
+    """--against-set without --against: the same pipeline, the compared run with the value on top
+    of --set; its figures are those of a run with both values set directly."""
+    out = tmp_path / "set.json"
+    short = ["--scenario-set", "duration_s=9", "--seeds", "2", "--workers", "1"]
+    lag = "tracking.pipelines.mpc.predictor_params={ lags_s = [0.15], combine = 'min_variance' }"
+    args = ["bench", "closed-loop", "--pipeline", "mpc", *short, "--set", "controller.mpc.r_increment=50"]
+    assert main([*args, "--against-set", lag, "--json", str(out)]) == 0
+    assert "mpc against mpc with tracking.pipelines.mpc.predictor_params" in capsys.readouterr().out
+    r = json.loads(out.read_text())
+    b, c = r["against"], r["comparison"]
+    assert b["pipeline"] == "mpc" and c["against"] == "mpc"
+    assert b["tracker_overrides"] == {
+        "controller.mpc.r_increment": 50,
+        "tracking.pipelines.mpc.predictor_params": {"lags_s": [0.15], "combine": "min_variance"},
+    }
+    assert r["tracker_overrides"] == {"controller.mpc.r_increment": 50}
+    direct = tmp_path / "direct.json"
+    both = ["--set", "controller.mpc.r_increment=50", "--set", lag]
+    assert main(["bench", "closed-loop", "--pipeline", "mpc", *short, *both, "--json", str(direct)]) == 0
+    d = json.loads(direct.read_text())
+    assert [o["rms_error_m"] for o in b["per_seed"]] == [o["rms_error_m"] for o in d["per_seed"]]
+    # The value changes the run (else the comparison would be of a run with itself)
+    assert [o["rms_error_m"] for o in b["per_seed"]] != [o["rms_error_m"] for o in r["per_seed"]]
+    d_cut = c["disturbed"]
+    assert d_cut["cut"] == pytest.approx(1 - d_cut["rms_a_m"] / d_cut["rms_b_m"])
+    # A bad value on the compared side is refused before anything runs, naming the key
+    capsys.readouterr()
+    bad = ["--against-set", "tracking.pipelines.mpc.predictor_params={ lags_s = [-1] }"]
+    assert main(["bench", "closed-loop", "--pipeline", "mpc", "--seeds", "1", *bad]) == 2
+    captured = capsys.readouterr()
+    assert "lags_s" in captured.err and "seeds" not in captured.out
+
+
 def test_a_paired_cut_refuses_rows_of_unequal_seeds() -> None:
     from runtime.bench.tracking import paired_cut
 
