@@ -515,6 +515,28 @@ def test_pure_pursuit_keeps_turning_its_way_for_a_goal_just_past_dead_behind(vp:
     assert behind(pp, 0.1, 0.0) == pytest.approx(limit)
 
 
+def test_pure_pursuit_setting_off_near_dead_behind_turns_towards_the_targets_course(vp) -> None:
+    """At rest, facing away beside a target that moves on (the rejoin bench's beside_facing_away),
+    with the goal near dead behind: the goal's side is a tie the forecast's noise decides (on one
+    seed the vehicle turned away from the drone's way and came back 3 s later). It turns the way
+    that brings its heading onto the target's course; for a target too slow to have one, the
+    goal's side."""
+    params = PurePursuitParams(lookahead_distance=1.0, lookahead_time=0.0)
+    limit = vp.steering.max_angle
+    q = np.arange(0.0, 2.0 + 1e-9, 0.1)
+
+    def set_off(target_speed: float) -> float:
+        # At (0, -6) heading -115 deg; the target at (1, 0) moving +x: the goal (2, 0) bears
+        # 71.6 deg, 6.6 deg past dead behind on the vehicle's right; the course (0 deg) is 115 deg
+        # to its left.
+        forecast = Forecast(q, np.stack([1.0 + target_speed * q, 0.0 * q], -1))
+        pp = PurePursuit(params, vp)
+        return pp.step(VehicleState(0.0, 0.0, -6.0, math.radians(-115.0), 0.0, 0.0), forecast).command.steer
+
+    assert set_off(1.0) == pytest.approx(limit)  # left: towards the target's course
+    assert set_off(0.25) == pytest.approx(-limit)  # below direction_speed: the goal's side, right
+
+
 @pytest.mark.parametrize("start", [(0.0, -6.0, -0.5 * math.pi), (0.0, 5.0, 0.5 * math.pi)])
 def test_turning_round_on_a_jittered_forecast_never_slams_the_steering_across(start, vp) -> None:
     """A forecast with 2 cm of jitter on each point, the target far behind a vehicle facing away:

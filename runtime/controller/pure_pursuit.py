@@ -12,7 +12,8 @@ alpha the goal's bearing in the body frame and l its distance, the arc through i
 kappa = 2 sin(alpha) / l; the counter-phase vehicle drives curvature 2 tan(delta) / L (Eq. 2), so
 delta = atan(kappa L / 2), clipped to the steering limit; a goal behind (|alpha| > 90 deg) takes
 the steering limit towards its side, and while the vehicle moves it keeps the side it turns to
-until the goal is more than BEHIND_HYSTERESIS past dead behind. No increment bound: the servo's own
+until the goal is more than BEHIND_HYSTERESIS past dead behind; setting off within that band, it
+turns towards the target's course where the course says a side. No increment bound: the servo's own
 rate limit applies. The lateral acceleration limit bounds the steering by the speed and the speed
 by the steering (runtime/controller/cascade.py).
 """
@@ -115,6 +116,27 @@ class PurePursuit:
         end = path.xy[k + 1]
         return float(end[0] + u * path.d[k, 0]), float(end[1] + u * path.d[k, 1])
 
+    def _side_near_dead_behind(
+        self, state: VehicleState, reference: Forecast, held: float, side: float
+    ) -> float:
+        """The side to turn to for a goal within BEHIND_HYSTERESIS of dead behind, where the goal's
+        own side flips with the forecast's noise and as the turn sweeps the tail past it.
+
+        Turning (moving, the wheels off centre): the side it already turns to. Each flip sent the
+        command from lock to lock (the servo needs 0.8 s for it) in the middle of a turn.
+        Setting off: the side that turns the heading towards the target's course, where that
+        course says one (a moving target, not near dead ahead or behind the vehicle's heading).
+        Facing away beside the drone, the goal's side was a tie the first centimetres decided;
+        the other way round cost 3 s and 2.4 m on one seed (docs/control.md "Rejoining")."""
+        if state.speed > TURNING_MPS and held != 0.0:
+            return math.copysign(1.0, held)
+        _, _, vx, vy = target_at(reference, state.t)
+        if math.hypot(vx, vy) >= self.params.cascade.direction_speed:
+            turn = math.remainder(math.atan2(vy, vx) - state.heading, math.tau)
+            if BEHIND_HYSTERESIS < abs(turn) < math.pi - BEHIND_HYSTERESIS:
+                return math.copysign(1.0, turn)
+        return side
+
     def step(self, state: VehicleState, reference: Forecast) -> ControlOutput:
         t0 = time.perf_counter()
         held = self._steer if self._steer is not None else steering_memory(state.steer)
@@ -148,13 +170,8 @@ class PurePursuit:
                 # (2 sin(alpha) / l -> 0 at 180 deg): facing away, the vehicle drove straight on
                 # and never came back (64 m off in 36 s). Turn towards it as tightly as it can.
                 side = math.copysign(1.0, alpha)
-                turning_the_other_way = state.speed > TURNING_MPS and held * side < 0.0
-                if turning_the_other_way and math.pi - abs(alpha) < BEHIND_HYSTERESIS:
-                    # Near dead behind the side flips with the forecast's noise and as the turn
-                    # sweeps the vehicle's tail past the goal: each flip sent the command from
-                    # lock to lock (the servo needs 0.8 s for it) in the middle of a turn.
-                    # Keep turning the way it already does.
-                    side = -side
+                if math.pi - abs(alpha) < BEHIND_HYSTERESIS:
+                    side = self._side_near_dead_behind(state, reference, held, side)
                 steer = side * self.max_steer
             else:
                 kappa = 2.0 * math.sin(alpha) / dist
