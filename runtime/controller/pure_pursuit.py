@@ -124,10 +124,11 @@ class PurePursuit:
 
         Turning (moving, the wheels off centre): the side it already turns to. Each flip sent the
         command from lock to lock (the servo needs 0.8 s for it) in the middle of a turn.
-        Setting off: the side that turns the heading towards the target's course, where that
-        course says one (a moving target, not near dead ahead or behind the vehicle's heading).
-        Facing away beside the drone, the goal's side was a tie the first centimetres decided;
-        the other way round cost 3 s and 2.4 m on one seed (docs/control.md "Rejoining")."""
+        No turn under way (setting off, or the wheels centred): the side that turns the heading
+        towards the target's course, where that course says one (a moving target, its course not
+        near the vehicle's heading or its reverse). Facing away beside the drone, the goal's side
+        was a tie the forecast's noise decided: on 4 of 6 tuning seeds the vehicle went the long
+        way round, 4-5 s later (docs/control.md "Rejoining")."""
         if state.speed > TURNING_MPS and held != 0.0:
             return math.copysign(1.0, held)
         _, _, vx, vy = target_at(reference, state.t)
