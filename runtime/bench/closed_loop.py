@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
@@ -98,11 +99,8 @@ def seed_outcome(
         "qp_failures": run.qp_failures,
     }
     if chain is not None:
-        reasons: dict[str, int] = {}
-        for r in chain.reasons:
-            reasons[r] = reasons.get(r, 0) + 1
         out["bridge_lost_frames"] = int(sum(chain.lost))
-        out["bridge_reasons"] = reasons
+        out["bridge_reasons"] = dict(Counter(chain.reasons))
     return out
 
 
