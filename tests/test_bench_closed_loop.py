@@ -16,24 +16,25 @@ from runtime.estimator.base import Estimate, LidarFrame, Odometry
 from runtime.geometry import Pose2D
 from runtime.perception.detector import DetectorConfig
 from runtime.scenario.model import load_scenario
-from runtime.sim.lidar import make_schedule, mount_of, observe
+from runtime.sim.lidar import make_schedule
+from runtime.sim.lockstep import DirectDetections
 from runtime.tracker_config import load_tracker
 
 SHORT = {"duration_s": 9.0}  # the hover, the set-off and a few seconds of gusts
 
 
-class PassThrough:
+class PassThrough(DirectDetections):
     """The direct detections through the source seam, recording what the loop hands it."""
 
-    def __init__(self, schedule, mount) -> None:
-        self.schedule, self.mount = schedule, mount
+    def __init__(self, world, schedule) -> None:
+        super().__init__(world, schedule)
         self.previous: list[Estimate | None] = []
 
     def frame(
         self, i: int, truth_xy: np.ndarray, true_pose: Pose2D, odom: Odometry, previous: Estimate | None
     ) -> LidarFrame:
         self.previous.append(previous)
-        return observe(self.schedule, i, truth_xy, true_pose, self.mount)
+        return super().frame(i, truth_xy, true_pose, odom, previous)
 
 
 def test_a_source_of_the_direct_detections_drives_the_same_loop_and_sees_the_last_estimate() -> None:
@@ -41,7 +42,7 @@ def test_a_source_of_the_direct_detections_drives_the_same_loop_and_sees_the_las
     sources: list[PassThrough] = []
 
     def source(world, schedule):
-        sources.append(PassThrough(schedule, mount_of(scenario.lidar)))
+        sources.append(PassThrough(world, schedule))
         return sources[-1]
 
     direct = run_pipeline(scenario, tracker, 1, "mpc")
